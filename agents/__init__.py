@@ -1,0 +1,1 @@
+"""The robot process and its step logic (the distributed runtime; see ARCHITECTURE.md)."""

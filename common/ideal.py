@@ -1,0 +1,223 @@
+r"""The ideal reference: the paper's closed loop in continuous time, with perfect information.
+
+:func:`simulate` integrates eqs. (xiDot), (vi), (g) with scipy's ``solve_ivp`` at tight
+tolerances; :func:`steady_state` solves :math:`g(x_0) = 0` with the formation at
+:math:`r^*`; :func:`simulate_batch` runs many initial conditions at once with fixed-step RK4,
+vectorised over runs. All three call the same :func:`common.law.control_law` as the agents.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import integrate, optimize
+
+from common.field import GaussianField
+from common.formation import corollary1_bound, lemma1_lower_bound
+from common.law import Gains, control_law, relative_positions
+from common.scenario import Scenario
+
+#: Radii (m) for the "time to within" metrics, keyed in JSON by their ``str``.
+WITHIN_RADII = (1.0, 0.3)
+
+
+@dataclass(frozen=True)
+class IdealRun:
+    r"""Result of :func:`simulate`.
+
+    Attributes
+    ----------
+    t : ``(N,)`` s, a dense uniform grid plus the integrator's own steps, sorted.
+    positions : ``(N, 3, 2)`` m.
+    error : ``(N,)`` :math:`\|x_0(t) - x^*\|`, m.
+    time_to_within : dict radius -> first time (s) the leader gets within it, or ``None``.
+    min_abs_det_R : float, :math:`\min_t |\det R(t)|` over the grid, m^2.
+    corollary1_holds : bool, Corollary 1's pointwise bound held at every grid time.
+    solve_s : float, wall time of ``solve_ivp`` alone.
+    """
+
+    t: np.ndarray
+    positions: np.ndarray
+    error: np.ndarray
+    time_to_within: dict
+    min_abs_det_R: float
+    corollary1_holds: bool
+    solve_s: float
+    n_rhs: int
+
+
+def closed_loop_rhs(field: GaussianField, formation: np.ndarray, gains: Gains):
+    """``rhs(t, X) -> dX/dt`` of the ideal closed loop; ``X`` is the flattened ``(3, 2)`` positions."""
+
+    def rhs(_t: float, state: np.ndarray) -> np.ndarray:
+        positions = state.reshape(3, 2)
+        _, v = control_law(positions, field.value(positions), formation, gains)
+        return v.reshape(6)
+
+    return rhs
+
+
+def simulate(
+    scenario: Scenario,
+    duration: float | None = None,
+    initial: np.ndarray | None = None,
+    samples: int = 2001,
+    rtol: float = 1e-10,
+    atol: float = 1e-10,
+) -> IdealRun:
+    """Integrate the ideal closed loop from ``initial`` (default: the scenario's) for ``duration`` s."""
+    duration = scenario.run.duration if duration is None else float(duration)
+    x_init = scenario.initial if initial is None else np.asarray(initial, float)
+    formation = scenario.formation if initial is None else scenario.formation_for(x_init)
+    source = scenario.source
+    rhs = closed_loop_rhs(scenario.field, formation, scenario.gains)
+
+    def within(radius):
+        def event(_t, state):
+            return np.hypot(state[0] - source[0], state[1] - source[1]) - radius
+
+        event.direction = -1
+        return event
+
+    events = [within(rad) for rad in WITHIN_RADII]
+    t0 = time.perf_counter()
+    sol = integrate.solve_ivp(
+        rhs, (0.0, duration), x_init.reshape(6), method="DOP853",
+        rtol=rtol, atol=atol, dense_output=True, events=events,
+    )
+    solve_s = time.perf_counter() - t0
+    if not sol.success:
+        raise RuntimeError(f"ideal integration failed: {sol.message}")
+    t = np.union1d(np.linspace(0.0, duration, samples), sol.t)
+    positions = sol.sol(t).T.reshape(-1, 3, 2)
+    error = np.linalg.norm(positions[:, 0] - source, axis=-1)
+    first = {}
+    for rad, hits in zip(WITHIN_RADII, sol.t_events):
+        inside_at_start = error[0] <= rad
+        first[rad] = 0.0 if inside_at_start else (float(hits[0]) if len(hits) else None)
+    rel = relative_positions(positions)
+    det = np.abs(rel[:, 0, 0] * rel[:, 1, 1] - rel[:, 0, 1] * rel[:, 1, 0])
+    bound = corollary1_bound(formation, x_init, rel)
+    return IdealRun(
+        t=t, positions=positions, error=error, time_to_within=first,
+        min_abs_det_R=float(det.min()),
+        # relative slack: positions ~100 m carry ~1e-8 m of integration error
+        corollary1_holds=bool(np.all(det >= bound * (1 - 1e-6))),
+        solve_s=solve_s, n_rhs=int(sol.nfev),
+    )
+
+
+def steady_state(scenario: Scenario) -> np.ndarray:
+    r"""Leader position :math:`x_0` with :math:`g(x_0) = 0` when the formation sits at :math:`r^*`.
+
+    In the closed loop :math:`r_i \to r_i^*` exponentially (eq. deltaioft), so the leader's
+    equilibrium solves :math:`f(x_0 + r_i^*) = f(x_0)`, :math:`i = 1, 2` (eq. g). Newton-type
+    root finding (``scipy.optimize.root``) from the source. Raises ``RuntimeError`` if it fails.
+    """
+    f, form = scenario.field, scenario.formation
+
+    def residual(x0):
+        pts = np.stack([x0, x0 + form[0], x0 + form[1]])
+        vals = f.value(pts)
+        return vals[1:] - vals[0]
+
+    def jac(x0):
+        pts = np.stack([x0, x0 + form[0], x0 + form[1]])
+        grads = f.gradient(pts)
+        return grads[1:] - grads[0]
+
+    sol = optimize.root(residual, np.array(scenario.source), jac=jac, method="hybr", options={"xtol": 1e-14})
+    scale = abs(float(f.value(scenario.source))) or 1.0
+    if not sol.success or np.max(np.abs(residual(sol.x))) > 1e-10 * scale:
+        raise RuntimeError(f"steady state not found: {sol.message}")
+    return sol.x
+
+
+def report(scenario: Scenario, run: IdealRun, x_ss: np.ndarray) -> dict:
+    """The JSON report of ``triseek ideal`` (keys documented in README)."""
+    return {
+        "scenario": scenario.name,
+        "source": scenario.source.tolist(),
+        "final_error_m": float(run.error[-1]),
+        "steady_state_error_m": float(np.linalg.norm(x_ss - scenario.source)),
+        "time_to_within_s": {str(r): run.time_to_within[r] for r in WITHIN_RADII},
+        "min_abs_det_R": run.min_abs_det_R,
+        "lemma1_lower_bound": float(lemma1_lower_bound(scenario.formation, scenario.initial)),
+        "formation": {"r1": scenario.formation[0].tolist(), "r2": scenario.formation[1].tolist()},
+        "duration_s": float(run.t[-1]),
+    }
+
+
+# -- batch ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Result of :func:`simulate_batch`: per-run final error (m) and time to 1 m (s, NaN if never)."""
+
+    initial: np.ndarray
+    final_error: np.ndarray
+    time_to_1m: np.ndarray
+    wall_s: float
+    steps: int
+
+
+def random_initial_conditions(scenario: Scenario, n: int, seed: int, spread: float) -> np.ndarray:
+    """``(n, 3, 2)`` initial positions: the scenario's plus isotropic Gaussian noise (std ``spread`` m).
+
+    Draws that are (nearly) collinear are redrawn, so every run satisfies the law's precondition.
+    """
+    rng = np.random.default_rng(seed)
+    out = scenario.initial + spread * rng.standard_normal((n, 3, 2))
+    for _ in range(100):
+        rel = out[:, 1:] - out[:, :1]
+        sin = np.abs(rel[:, 0, 0] * rel[:, 1, 1] - rel[:, 0, 1] * rel[:, 1, 0]) / (
+            np.linalg.norm(rel[:, 0], axis=-1) * np.linalg.norm(rel[:, 1], axis=-1)
+        )
+        bad = ~(sin > 1e-3)
+        if not bad.any():
+            return out
+        out[bad] = scenario.initial + spread * rng.standard_normal((int(bad.sum()), 3, 2))
+    raise RuntimeError("could not draw non-collinear initial conditions")
+
+
+def simulate_batch(
+    scenario: Scenario, initial: np.ndarray, duration: float, dt: float
+) -> BatchResult:
+    """Fixed-step RK4 of the ideal closed loop for ``initial`` of shape ``(n, 3, 2)``, all at once.
+
+    The formation is oriented per run (Assumption 2 depends on the initial positions).
+    """
+    initial = np.asarray(initial, float)
+    formation = scenario.formation_for(initial)
+    # Fortran order puts the run axis innermost in memory, so each per-agent, per-coordinate
+    # slice the law takes is a contiguous vector over runs (about 3x faster than C order).
+    formation = np.asfortranarray(formation)
+    f, gains, source = scenario.field, scenario.gains, scenario.source
+    n_steps = int(round(duration / dt))
+
+    def rhs(x):
+        return control_law(x, f.value(x), formation, gains)[1]
+
+    x = np.asfortranarray(initial).copy(order="F")
+    t_to_1m = np.full(x.shape[0], np.nan)
+    inside = np.linalg.norm(x[:, 0] - source, axis=-1) <= 1.0
+    t_to_1m[inside] = 0.0
+    start = time.perf_counter()
+    for k in range(n_steps):
+        k1 = rhs(x)
+        k2 = rhs(x + (0.5 * dt) * k1)
+        k3 = rhs(x + (0.5 * dt) * k2)
+        k4 = rhs(x + dt * k3)
+        x += (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        newly = ~inside & (np.linalg.norm(x[:, 0] - source, axis=-1) <= 1.0)
+        if newly.any():
+            t_to_1m[newly] = (k + 1) * dt
+            inside |= newly
+    wall = time.perf_counter() - start
+    return BatchResult(
+        initial=initial, final_error=np.linalg.norm(x[:, 0] - source, axis=-1),
+        time_to_1m=t_to_1m, wall_s=wall, steps=n_steps,
+    )

@@ -1,0 +1,142 @@
+r"""The paper's control law: gradient estimate (eq. g) and velocities (eq. vi).
+
+Pure functions, vectorised over leading axes. Positions are ``(..., 3, 2)`` arrays in metres
+(rows: agent 0 = leader, agents 1 and 2), measurements ``(..., 3)`` in signal units.
+No clock, no I/O, no randomness: the ideal simulator, the in-process world and the agent
+processes all call these same functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: ``|sin(theta_12)|`` below which ``R`` is treated as singular (agents 0, 1, 2 collinear).
+SINGULAR_SINE = 1e-9
+
+
+class SingularFormationError(ValueError):
+    """``R(t)`` of eq. (g) is (near-)singular: the three agents are (nearly) collinear."""
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Positive scalar gains :math:`K_i = k_i I_2` of eq. (vi), in 1/s (``k0`` also per signal unit)."""
+
+    k0: float
+    k1: float
+    k2: float
+
+
+def relative_positions(positions: np.ndarray) -> np.ndarray:
+    """:math:`r_i = x_i - x_0` (eq. ri), shape ``(..., 2, 2)``: rows ``r_1``, ``r_2``, i.e. ``R`` of eq. (g)."""
+    positions = _check_positions(positions)
+    return positions[..., 1:, :] - positions[..., :1, :]
+
+
+def gradient_estimate(positions: np.ndarray, measurements: np.ndarray) -> np.ndarray:
+    r"""Gradient estimate of eq. (g).
+
+    .. math::
+
+        g = R^{-1} \begin{bmatrix} f_1 - f_0 \\ f_2 - f_0 \end{bmatrix},
+        \qquad R = \begin{bmatrix} r_1^T \\ r_2^T \end{bmatrix}
+
+    Parameters
+    ----------
+    positions : array ``(..., 3, 2)``
+        :math:`x_0, x_1, x_2`, metres.
+    measurements : array ``(..., 3)``
+        :math:`f_0, f_1, f_2` taken at those positions.
+
+    Returns
+    -------
+    g : array ``(..., 2)``
+        Estimate of :math:`\nabla f(x_0)`, signal units per metre. Exact when ``f`` is affine.
+
+    Raises
+    ------
+    SingularFormationError
+        If :math:`|\sin\theta_{12}| < 10^{-9}` for any leading index (collinear agents).
+    """
+    positions = _check_positions(positions)
+    measurements = np.asarray(measurements, dtype=float)
+    if measurements.shape != positions.shape[:-1]:
+        raise ValueError(
+            f"measurements must have shape {positions.shape[:-1]} to match positions, "
+            f"got {measurements.shape}"
+        )
+    r1x = positions[..., 1, 0] - positions[..., 0, 0]
+    r1y = positions[..., 1, 1] - positions[..., 0, 1]
+    r2x = positions[..., 2, 0] - positions[..., 0, 0]
+    r2y = positions[..., 2, 1] - positions[..., 0, 1]
+    det = r1x * r2y - r1y * r2x
+    # |sin theta_12| = |det| / (|r1| |r2|); compared squared to avoid two square roots.
+    scale2 = (r1x * r1x + r1y * r1y) * (r2x * r2x + r2y * r2y)
+    singular = ~(det * det > (SINGULAR_SINE * SINGULAR_SINE) * scale2)  # also NaN, r_i = 0
+    if np.any(singular):
+        idx = np.unravel_index(np.argmax(singular), singular.shape) if singular.ndim else ()
+        at = f" at index {tuple(int(i) for i in idx)}" if idx else ""
+        raise SingularFormationError(
+            f"R = [r1^T; r2^T] is singular{at}: det R = {det[idx]:.3g} for |r1| |r2| = "
+            f"{np.sqrt(scale2[idx]):.3g} m^2 (agents collinear or coincident)"
+        )
+    df1 = measurements[..., 1] - measurements[..., 0]
+    df2 = measurements[..., 2] - measurements[..., 0]
+    g = np.empty(positions.shape[:-2] + (2,))
+    np.divide(r2y * df1 - r1y * df2, det, out=g[..., 0])
+    np.divide(r1x * df2 - r2x * df1, det, out=g[..., 1])
+    return g
+
+
+def velocities(
+    positions: np.ndarray, gradient: np.ndarray, formation: np.ndarray, gains: Gains
+) -> np.ndarray:
+    r"""Velocities of eq. (vi).
+
+    .. math::
+
+        v_0 = K_0 g, \qquad v_i = -K_i (r_i - r_i^*) + K_0 g, \quad i \in \{1, 2\}
+
+    Parameters
+    ----------
+    positions : array ``(..., 3, 2)``
+        Agent positions, metres.
+    gradient : array ``(..., 2)``
+        The gradient estimate ``g`` used by all three agents (eq. g).
+    formation : array ``(2, 2)`` or ``(..., 2, 2)``
+        Desired relative positions :math:`r_1^*, r_2^*` as rows, metres.
+    gains : Gains
+
+    Returns
+    -------
+    v : array ``(..., 3, 2)``, metres per second.
+    """
+    positions = _check_positions(positions)
+    formation = np.asarray(formation, dtype=float)
+    common = gains.k0 * np.asarray(gradient, dtype=float)
+    x0 = positions[..., 0, :]
+    shape = np.broadcast_shapes(positions.shape[:-2], common.shape[:-1]) + (3, 2)
+    # empty_like keeps the caller's memory layout: the batch simulator passes Fortran-ordered
+    # arrays so that every x[..., i, :] slice is contiguous along the runs.
+    v = np.empty_like(positions) if shape == positions.shape else np.empty(shape)
+    v[..., 0, :] = common
+    v[..., 1, :] = common - gains.k1 * (positions[..., 1, :] - x0 - formation[..., 0, :])
+    v[..., 2, :] = common - gains.k2 * (positions[..., 2, :] - x0 - formation[..., 1, :])
+    return v
+
+
+def control_law(
+    positions: np.ndarray, measurements: np.ndarray, formation: np.ndarray, gains: Gains
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eqs. (g) and (vi) together: ``(g, v)`` with shapes ``(..., 2)`` and ``(..., 3, 2)``."""
+    g = gradient_estimate(positions, measurements)
+    return g, velocities(positions, g, formation, gains)
+
+
+def _check_positions(positions: np.ndarray) -> np.ndarray:
+    positions = np.asarray(positions, dtype=float)
+    if positions.ndim < 2 or positions.shape[-2:] != (3, 2):
+        raise ValueError(f"positions must have shape (..., 3, 2), got {positions.shape}")
+    return positions

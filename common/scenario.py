@@ -1,0 +1,332 @@
+"""Scenario files: TOML in, a validated frozen :class:`Scenario` out.
+
+The format is a public contract documented in README.md. Every error raised while loading is a
+:class:`ScenarioError` whose message names the file, the key and what was expected, so the
+command line can print it as one line and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field as dc_field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import optimize
+
+from common.field import GaussianField, GaussianTerm
+from common.formation import orient_assumption2, sine_between
+from common.law import Gains
+
+#: |sin| of the angle between two vectors below which they count as parallel / collinear.
+PARALLEL_SINE = 1e-6
+#: How far (m) a declared source may be from the maximum that Newton's method polishes it to.
+SOURCE_TOLERANCE_M = 1e-6
+
+ORIENTATIONS = ("assumption2", "as_given")
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed; ``str(err)`` is ``"<file>: <key>: <what was expected>"``."""
+
+    def __init__(self, file: str | Path, key: str, message: str):
+        self.file, self.key = str(file), key
+        super().__init__(f"{file}: {key}: {message}" if key else f"{file}: {message}")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """``[run]``: simulated duration and control period (s), wall-time scale, seed."""
+
+    duration: float
+    dt: float
+    time_scale: float
+    seed: int
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Arrays are read-only copies; see README for the file format.
+
+    Attributes
+    ----------
+    formation : ``(2, 2)``
+        :math:`r_1^*, r_2^*` as oriented for this run (``orientation`` applied).
+    formation_as_given : ``(2, 2)``
+        The rows as written in the file.
+    initial : ``(3, 2)``
+        Initial positions :math:`x_0(0), x_1(0), x_2(0)`, metres.
+    source : ``(2,)``
+        The field's maximiser :math:`x^*` (declared and checked, or found).
+    """
+
+    name: str
+    path: str
+    field: GaussianField
+    source: np.ndarray
+    source_declared: bool
+    gains: Gains
+    formation: np.ndarray
+    formation_as_given: np.ndarray
+    orientation: str
+    mirrored: bool
+    initial: np.ndarray
+    run: RunSpec
+    raw: dict = dc_field(repr=False, compare=False)
+
+    def formation_for(self, initial: np.ndarray) -> np.ndarray:
+        """The desired formation oriented for other initial positions ``(..., 3, 2)``, per ``orientation``."""
+        initial = np.asarray(initial, dtype=float)
+        if self.orientation == "assumption2":
+            return orient_assumption2(self.formation_as_given, initial)[0]
+        return np.broadcast_to(self.formation_as_given, initial.shape[:-2] + (2, 2)).copy()
+
+    def resolved(self) -> dict[str, Any]:
+        """The scenario as a TOML-shaped dict with the source and formation resolved."""
+        return {
+            "name": self.name,
+            "field": {
+                "source": self.source.tolist(),
+                "terms": [
+                    {"amplitude": t.amplitude, "center": list(t.center), "q": [list(r) for r in t.q]}
+                    for t in self.field.terms
+                ],
+            },
+            "gains": {"k0": self.gains.k0, "k1": self.gains.k1, "k2": self.gains.k2},
+            "formation": {
+                "r1": self.formation[0].tolist(),
+                "r2": self.formation[1].tolist(),
+                "orientation": "as_given",
+            },
+            "initial": {f"x{i}": self.initial[i].tolist() for i in range(3)},
+            "run": {
+                "duration": self.run.duration,
+                "dt": self.run.dt,
+                "time_scale": self.run.time_scale,
+                "seed": self.run.seed,
+            },
+        }
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file. Raises :class:`ScenarioError`."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ScenarioError(path, "", f"cannot read: {err.strerror or err}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(path, "", f"not valid TOML: {err}") from None
+    return parse_scenario(data, path)
+
+
+def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
+    """Validate an already-parsed TOML document (``dict``) as a scenario."""
+    r = _Reader(path)
+    r.keys(data, "", required={"name", "field", "gains", "formation", "initial", "run"})
+    name = r.string(data, "name")
+
+    fld = r.table(data, "field")
+    r.keys(fld, "field", required={"terms"}, optional={"source"})
+    terms_raw = fld["terms"]
+    if not isinstance(terms_raw, list) or not terms_raw or not all(isinstance(t, dict) for t in terms_raw):
+        raise ScenarioError(path, "field.terms", "expected one or more [[field.terms]] tables")
+    terms = []
+    for k, t in enumerate(terms_raw):
+        key = f"field.terms[{k}]"
+        r.keys(t, key, required={"amplitude", "center", "q"})
+        amp = r.positive(t, "amplitude", key)
+        center = r.vector(t, "center", key)
+        q = r.matrix(t, "q", key)
+        if not np.allclose(q, q.T, rtol=1e-12, atol=0.0):
+            raise ScenarioError(path, f"{key}.q", f"expected a symmetric matrix, got {q.tolist()}")
+        if np.linalg.eigvalsh(q)[0] <= 0:
+            raise ScenarioError(
+                path, f"{key}.q", f"expected a positive definite matrix, eigenvalues are {np.linalg.eigvalsh(q).tolist()}"
+            )
+        terms.append(GaussianTerm(amp, tuple(center.tolist()), tuple(map(tuple, q.tolist()))))
+    gfield = GaussianField(tuple(terms))
+
+    gains_t = r.table(data, "gains")
+    r.keys(gains_t, "gains", required={"k0", "k1", "k2"})
+    gains = Gains(*(r.positive(gains_t, k, "gains") for k in ("k0", "k1", "k2")))
+
+    form = r.table(data, "formation")
+    r.keys(form, "formation", required={"r1", "r2"}, optional={"orientation"})
+    r1, r2 = r.vector(form, "r1", "formation"), r.vector(form, "r2", "formation")
+    orientation = form.get("orientation", "assumption2")
+    if orientation not in ORIENTATIONS:
+        raise ScenarioError(path, "formation.orientation", f"expected one of {', '.join(map(repr, ORIENTATIONS))}, got {orientation!r}")
+    for key, v in (("r1", r1), ("r2", r2)):
+        if not np.linalg.norm(v) > 0:
+            raise ScenarioError(path, f"formation.{key}", "expected a non-zero vector")
+    formation_given = np.stack([r1, r2])
+    rho_star = float(sine_between(r1, r2))
+    if abs(rho_star) < PARALLEL_SINE:
+        raise ScenarioError(
+            path, "formation.r2", f"expected a vector not parallel to formation.r1 (sin of the angle is {rho_star:.3g})"
+        )
+
+    init = r.table(data, "initial")
+    r.keys(init, "initial", required={"x0", "x1", "x2"})
+    initial = np.stack([r.vector(init, f"x{i}", "initial") for i in range(3)])
+    r01, r02 = initial[1] - initial[0], initial[2] - initial[0]
+    if not (np.linalg.norm(r01) > 0 and np.linalg.norm(r02) > 0):
+        raise ScenarioError(path, "initial", "expected x1 and x2 to differ from x0")
+    sin0 = float(sine_between(r01, r02))
+    if abs(sin0) < PARALLEL_SINE:
+        raise ScenarioError(path, "initial", f"expected non-collinear initial positions (sin theta_12(0) = {sin0:.3g})")
+
+    run_t = r.table(data, "run")
+    r.keys(run_t, "run", required={"duration", "dt", "time_scale", "seed"})
+    run = RunSpec(
+        duration=r.positive(run_t, "duration", "run"),
+        dt=r.positive(run_t, "dt", "run"),
+        time_scale=r.positive(run_t, "time_scale", "run"),
+        seed=r.integer(run_t, "seed", "run", minimum=0),
+    )
+    if run.dt > run.duration:
+        raise ScenarioError(path, "run.dt", f"expected dt <= duration ({run.duration}), got {run.dt}")
+
+    if "source" in fld:
+        declared = r.vector(fld, "source", "field")
+        source = _polish_maximum(gfield, declared)
+        if source is None or np.linalg.norm(source - declared) > SOURCE_TOLERANCE_M:
+            where = "no maximum nearby" if source is None else f"the nearest maximum is at {np.round(source, 6).tolist()}"
+            raise ScenarioError(
+                path, "field.source",
+                f"expected a strict local maximum of the field, got {declared.tolist()} "
+                f"(gradient norm {np.linalg.norm(gfield.gradient(declared)):.3g}; {where})",
+            )
+        source = declared
+    else:
+        source = find_source(gfield)
+        if source is None:
+            raise ScenarioError(path, "field", "could not locate a strict maximum of the field; give field.source")
+
+    if orientation == "assumption2":
+        oriented, mirrored = orient_assumption2(formation_given, initial)
+    else:
+        oriented, mirrored = formation_given.copy(), np.bool_(False)
+
+    return Scenario(
+        name=name,
+        path=str(path),
+        field=gfield,
+        source=_frozen(source),
+        source_declared="source" in fld,
+        gains=gains,
+        formation=_frozen(oriented),
+        formation_as_given=_frozen(formation_given),
+        orientation=orientation,
+        mirrored=bool(mirrored),
+        initial=_frozen(initial),
+        run=run,
+        raw=data,
+    )
+
+
+def find_source(gfield: GaussianField) -> np.ndarray | None:
+    """Highest strict local maximum reached by Newton polishing from every term's centre."""
+    best, best_value = None, -math.inf
+    for c in gfield.centers:
+        x = _polish_maximum(gfield, c)
+        if x is not None and gfield.value(x) > best_value:
+            best, best_value = x, float(gfield.value(x))
+    return best
+
+
+def _polish_maximum(gfield: GaussianField, start: np.ndarray) -> np.ndarray | None:
+    """Trust-region Newton ascent from ``start``; the maximiser if it is strict, else ``None``."""
+    scale = float(gfield.value(start)) or 1.0
+    res = optimize.minimize(
+        lambda x: -gfield.value(x) / scale,
+        np.asarray(start, float),
+        jac=lambda x: -gfield.gradient(x) / scale,
+        hess=lambda x: -gfield.hessian(x) / scale,
+        method="trust-exact",
+        options={"gtol": 1e-14},
+    )
+    x = res.x
+    if np.linalg.eigvalsh(gfield.hessian(x))[-1] >= 0:
+        return None
+    return x
+
+
+def _frozen(a) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+class _Reader:
+    """Typed access to TOML tables that raises :class:`ScenarioError` naming file and key."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def fail(self, key: str, message: str):
+        raise ScenarioError(self.path, key, message)
+
+    def keys(self, table: dict, where: str, required: set[str], optional: set[str] = frozenset()) -> None:
+        prefix = f"{where}." if where else ""
+        for k in table:
+            if k not in required | optional:
+                allowed = ", ".join(sorted(required | optional))
+                self.fail(f"{prefix}{k}", f"unknown key (expected one of: {allowed})")
+        for k in sorted(required):
+            if k not in table:
+                self.fail(f"{prefix}{k}", "missing required key")
+
+    def table(self, data: dict, key: str) -> dict:
+        v = data[key]
+        if not isinstance(v, dict):
+            self.fail(key, f"expected a table [{key}], got {type(v).__name__}")
+        return v
+
+    def string(self, data: dict, key: str) -> str:
+        v = data[key]
+        if not isinstance(v, str) or not v:
+            self.fail(key, f"expected a non-empty string, got {v!r}")
+        return v
+
+    def number(self, data: dict, key: str, where: str) -> float:
+        v = data[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            self.fail(f"{where}.{key}", f"expected a finite number, got {v!r}")
+        return float(v)
+
+    def positive(self, data: dict, key: str, where: str) -> float:
+        v = self.number(data, key, where)
+        if not v > 0:
+            self.fail(f"{where}.{key}", f"expected a positive number, got {v!r}")
+        return v
+
+    def integer(self, data: dict, key: str, where: str, minimum: int) -> int:
+        v = data[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            self.fail(f"{where}.{key}", f"expected an integer >= {minimum}, got {v!r}")
+        return v
+
+    def vector(self, data: dict, key: str, where: str) -> np.ndarray:
+        v = data[key]
+        if not (isinstance(v, list) and len(v) == 2 and all(_is_finite_number(e) for e in v)):
+            self.fail(f"{where}.{key}", f"expected [x, y], two finite numbers in metres, got {v!r}")
+        return np.array(v, dtype=float)
+
+    def matrix(self, data: dict, key: str, where: str) -> np.ndarray:
+        v = data[key]
+        ok = isinstance(v, list) and len(v) == 2 and all(
+            isinstance(row, list) and len(row) == 2 and all(_is_finite_number(e) for e in row) for row in v
+        )
+        if not ok:
+            self.fail(f"{where}.{key}", f"expected a 2x2 matrix [[a, b], [c, d]] of finite numbers, got {v!r}")
+        return np.array(v, dtype=float)
+
+
+def _is_finite_number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)

@@ -1,0 +1,1 @@
+"""How triseek is run: the ``triseek`` command, shipped scenarios, (later) launcher and configs."""

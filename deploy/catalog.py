@@ -1,0 +1,34 @@
+"""Find scenario files: a path on disk, or the name of one shipped in ``deploy/scenarios/``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from common.scenario import Scenario, ScenarioError, load_scenario
+
+DEFAULT_SCENARIO = "paper-field1"
+
+
+def shipped_scenarios() -> dict[str, Path]:
+    """Names and paths of the scenarios shipped as package data."""
+    folder = Path(__file__).resolve().parent / "scenarios"  # installed as package data
+    return {p.stem: p for p in sorted(folder.glob("*.toml"))}
+
+
+def scenario_path(name_or_path: str) -> Path:
+    """``name_or_path`` if it is a file, else the shipped scenario of that name."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    shipped = shipped_scenarios()
+    if name_or_path in shipped:
+        return shipped[name_or_path]
+    raise ScenarioError(
+        name_or_path, "",
+        f"no such file, and not a shipped scenario (shipped: {', '.join(sorted(shipped))})",
+    )
+
+
+def load(name_or_path: str) -> Scenario:
+    """Load and validate a scenario by path or shipped name; raises ``ScenarioError``."""
+    return load_scenario(scenario_path(name_or_path))

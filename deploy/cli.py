@@ -1,0 +1,170 @@
+"""The ``triseek`` command.
+
+Each subcommand parses its arguments, builds its inputs and calls a library function; results are
+data first (``--json``), and human output and pictures are made from that data. A malformed
+scenario exits with code 2 and one line naming the file, the key and what was expected.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from common.scenario import ScenarioError
+from deploy.catalog import DEFAULT_SCENARIO, load
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return value
+
+
+def _print(result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return
+    for key, value in result.items():
+        if isinstance(value, float):
+            value = f"{value:.6g}"
+        elif isinstance(value, dict):
+            value = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in value.items())
+        print(f"{key:24s} {value}")
+
+
+# -- triseek ideal ---------------------------------------------------------------------------
+
+
+def cmd_ideal(args) -> int:
+    from common import ideal
+
+    scenario = load(args.scenario)
+    if args.batch:
+        duration = args.duration or scenario.run.duration
+        dt = args.dt or scenario.run.dt
+        initial = ideal.random_initial_conditions(scenario, args.batch, args.seed, args.spread)
+        res = ideal.simulate_batch(scenario, initial, duration, dt)
+        _print(batch_report(scenario, res, args), args.json)
+        return 0
+    run = ideal.simulate(scenario, duration=args.duration)
+    x_ss = ideal.steady_state(scenario)
+    result = ideal.report(scenario, run, x_ss)
+    if args.plot:
+        from common.plotting import plot_ideal
+
+        plot_ideal(scenario, run, result["steady_state_error_m"], args.plot)
+    _print(result, args.json)
+    return 0
+
+
+def batch_report(scenario, res, args) -> dict:
+    def stats(a):
+        a = a[np.isfinite(a)]
+        if not a.size:
+            return {"min": None, "median": None, "max": None}
+        return {"min": float(a.min()), "median": float(np.median(a)), "max": float(a.max())}
+
+    n = res.final_error.size
+    return {
+        "scenario": scenario.name,
+        "runs": n,
+        "seed": args.seed,
+        "spread_m": args.spread,
+        "duration_s": res.steps * (args.dt or scenario.run.dt),
+        "dt_s": args.dt or scenario.run.dt,
+        "final_error_m": stats(res.final_error),
+        "time_to_1m_s": {**stats(res.time_to_1m), "never": int(np.isnan(res.time_to_1m).sum())},
+        "wall_s": res.wall_s,
+        "ns_per_system_step": res.wall_s / (n * res.steps) * 1e9,
+    }
+
+
+# -- triseek bound ---------------------------------------------------------------------------
+
+
+def cmd_bound(args) -> int:
+    from common.theory import bound_report
+
+    scenario = load(args.scenario)
+    result = bound_report(
+        scenario, lam=None if args.best_lambda else args.lam, best_lambda=args.best_lambda,
+        disc_radius=args.disc_radius, gh=args.gh,
+    )
+    _print(result, args.json)
+    return 0
+
+
+# -- triseek bench ---------------------------------------------------------------------------
+
+
+def cmd_bench(args) -> int:
+    from deploy.bench import run_core
+
+    result = run_core(quick=args.quick)
+    _print(result, args.json)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="triseek", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("ideal", help="the ideal continuous-time closed loop of the paper")
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or shipped name")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="trajectories over the field and error vs time")
+    p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--batch", type=_count, metavar="N", help="Monte Carlo over N random initial conditions (RK4)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the batch's initial conditions")
+    p.add_argument("--spread", type=_positive, default=1.0, help="std (m) of the batch's initial perturbation")
+    p.add_argument("--dt", type=_positive, help="batch RK4 step, s (default: the scenario's dt)")
+    p.set_defaults(func=cmd_ideal)
+
+    p = sub.add_parser("bound", help="Theorem 1's bound from the LMI (eq. LMI)")
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or shipped name")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--lambda", dest="lam", type=_positive, default=0.01, help="decay rate lambda (default 0.01)")
+    g.add_argument("--best-lambda", action="store_true", help="search lambda for the tightest bound")
+    p.add_argument("--disc-radius", type=_positive, metavar="RHO", help="field constants on the disc |x - x*| <= RHO")
+    p.add_argument("--gh", type=_positive, metavar="G", help="override G_H")
+    p.set_defaults(func=cmd_bound)
+
+    p = sub.add_parser("bench", help="benchmarks of the core (ideal solve, batch RK4, LMI)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ScenarioError as err:
+        print(f"triseek: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

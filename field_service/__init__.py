@@ -1,0 +1,1 @@
+"""The field process: answers the agents' sensor queries (the distributed runtime)."""

@@ -1,0 +1,45 @@
+"""The ``triseek`` command as a user runs it: real processes, JSON out."""
+
+import json
+import subprocess
+
+import pytest
+
+from tests.conftest import ROOT
+
+
+def _run(cmd, *args):
+    proc = subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_ideal_json_and_plot(triseek_cmd, tmp_path):
+    png = tmp_path / "ideal.png"
+    out = json.loads(_run(triseek_cmd, "ideal", "paper-field1", "--json", "--plot", str(png)))
+    assert out["scenario"] == "paper-field1" and out["duration_s"] == 500.0
+    assert 0 < out["steady_state_error_m"] <= out["final_error_m"] < 1.0
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_ideal_batch_json(triseek_cmd):
+    out = json.loads(_run(triseek_cmd, "ideal", "--batch", "64", "--seed", "5", "--duration", "400", "--json"))
+    assert out["runs"] == 64 and out["seed"] == 5
+    fe = out["final_error_m"]
+    assert fe["min"] <= fe["median"] <= fe["max"] < 1.0
+    assert out["time_to_1m_s"]["never"] == 0 and out["wall_s"] > 0
+
+
+def test_bound_json_keys(triseek_cmd):
+    out = json.loads(_run(triseek_cmd, "bound", "paper-field1", "--gh", "0.01", "--json"))
+    assert set(out) >= {"feasible", "lambda", "constants", "alpha1", "alpha2_star", "sigma_min_over_gamma1",
+                        "tau_over_gamma1", "gamma2_over_gamma1", "bound_m", "certificate", "max_feasible_gh",
+                        "solver", "status", "reason"}
+    assert set(out["constants"]) >= {"M_H", "L_H", "G_H", "region"}
+    assert out["feasible"] and 2.4 < out["bound_m"] < 2.7
+
+
+@pytest.mark.parametrize("args", [["--lambda", "0"], ["--lambda", "0.01", "--best-lambda"], ["--gh", "x"]])
+def test_bad_arguments_exit_2(triseek_cmd, args):
+    proc = subprocess.run(triseek_cmd + ["bound"] + args, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr

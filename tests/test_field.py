@@ -1,0 +1,79 @@
+"""Field derivatives against finite differences; value against a direct formula."""
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from common.field import GaussianField, GaussianTerm
+
+coords = st.floats(-60, 60)
+
+
+@st.composite
+def fields(draw):
+    terms = []
+    for _ in range(draw(st.integers(1, 3))):
+        a = draw(st.floats(0.5, 50))
+        c = (draw(st.floats(-20, 20)), draw(st.floats(-20, 20)))
+        l1, l2 = draw(st.floats(1e-3, 0.05)), draw(st.floats(1e-3, 0.05))
+        th = draw(st.floats(0, np.pi))
+        v = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        q = v @ np.diag([l1, l2]) @ v.T
+        q = (q + q.T) / 2
+        terms.append(GaussianTerm(a, c, tuple(map(tuple, q.tolist()))))
+    return GaussianField(tuple(terms))
+
+
+def _fd(fn, x, h=1e-5):
+    """Central differences of ``fn`` at ``x`` (2,), stacked on a new last axis."""
+    e = np.eye(2) * h
+    return np.stack([(fn(x + e[j]) - fn(x - e[j])) / (2 * h) for j in range(2)], -1)
+
+
+@given(fields(), coords, coords)
+def test_gradient_matches_finite_differences(field, x, y):
+    p = np.array([x, y])
+    np.testing.assert_allclose(field.gradient(p), _fd(field.value, p), rtol=1e-6, atol=1e-9)
+
+
+@given(fields(), coords, coords)
+def test_hessian_matches_finite_differences_of_gradient(field, x, y):
+    p = np.array([x, y])
+    np.testing.assert_allclose(field.hessian(p), _fd(field.gradient, p), rtol=1e-6, atol=1e-10)
+
+
+@given(fields(), coords, coords)
+def test_third_derivative_matches_finite_differences_of_hessian(field, x, y):
+    p = np.array([x, y])
+    np.testing.assert_allclose(field.third_derivative(p), _fd(field.hessian, p), rtol=1e-5, atol=1e-11)
+
+
+@given(fields())
+def test_value_vectorised_matches_direct_formula(field):
+    pts = np.random.default_rng(0).uniform(-50, 50, size=(4, 3, 2))
+    direct = sum(
+        t.amplitude * np.exp(-np.einsum("...a,ab,...b->...", pts - t.center, np.array(t.q), pts - t.center))
+        for t in field.terms
+    )
+    np.testing.assert_allclose(field.value(pts), direct, rtol=1e-13)
+    assert field.value(pts[0, 0]).shape == ()
+    assert field.gradient(pts).shape == (4, 3, 2)
+    assert field.hessian(pts).shape == (4, 3, 2, 2)
+    np.testing.assert_allclose(field.value(np.asfortranarray(pts)), field.value(pts), rtol=0, atol=0)
+
+
+@given(fields())
+def test_hessian_norm_upper_bound_holds_on_samples(field):
+    pts = np.random.default_rng(1).uniform(-80, 80, size=(2000, 2))
+    norms = np.linalg.norm(field.hessian(pts), ord=2, axis=(-2, -1))
+    assert norms.max() <= field.hessian_norm_upper_bound() * (1 + 1e-12)
+
+
+def test_positions_of_wrong_shape_are_rejected():
+    f = GaussianField((GaussianTerm(1.0, (0.0, 0.0), ((1.0, 0.0), (0.0, 1.0))),))
+    try:
+        f.value(np.zeros(3))
+    except ValueError as err:
+        assert "(..., 2)" in str(err)
+    else:
+        raise AssertionError("expected ValueError")

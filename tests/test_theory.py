@@ -1,0 +1,132 @@
+"""Field constants and the LMI, checked against closed forms on both sides of the boundary.
+
+For an isotropic field, f = A exp(-q |x - c|^2), everything is known in closed form:
+M_H = 2 A q, G_H = 2 A q (1 + 2 e^{-3/2}); with h = 2 A q the LMI's leader block is scalar and
+(for gamma2 -> inf) it is feasible iff 2 k0 h - lambda > 4 k0 G_H, with
+sigma_min(P)/gamma1 = 2 k0 h - lambda - 4 k0 G_H at the optimum. These are derived by hand
+(Schur complement, then minimising over tau), independently of the SDP.
+"""
+
+import copy
+
+import numpy as np
+import pytest
+
+from common import theory
+from common.field import GaussianField, GaussianTerm
+from common.scenario import parse_scenario
+
+
+@pytest.fixture
+def field1(field1_doc):
+    return parse_scenario(field1_doc, "paper-field1.toml")
+
+
+def _iso_constants(s):
+    a, q = s.field.terms[0].amplitude, s.field.terms[0].q[0][0]
+    h = 2 * a * q
+    return h, h * (1 + 2 * np.exp(-1.5))
+
+
+def test_constants_match_isotropic_closed_forms(field1):
+    c = theory.field_constants(field1.field, field1.source)
+    h, gh = _iso_constants(field1)
+    assert c.M_H == pytest.approx(h, rel=1e-9)
+    assert c.G_H == pytest.approx(gh, rel=1e-7)
+    assert c.M_H <= c.M_H_analytic_upper * (1 + 1e-12)
+
+
+def test_lipschitz_constant_bounds_observed_ratios():
+    f = GaussianField((
+        GaussianTerm(2.0, (0.0, 0.0), ((0.02, 0.005), (0.005, 0.01))),
+        GaussianTerm(1.0, (8.0, -3.0), ((0.05, 0.0), (0.0, 0.08))),
+    ))
+    c = theory.field_constants(f, np.zeros(2))
+    rng = np.random.default_rng(0)
+    x1 = rng.uniform(-20, 25, (20000, 2))
+    x2 = x1 + rng.normal(0, 0.05, x1.shape)
+    diff = np.linalg.norm(f.hessian(x1) - f.hessian(x2), ord=2, axis=(-2, -1))
+    ratios = diff / np.linalg.norm(x1 - x2, axis=-1)
+    assert ratios.max() <= c.L_H * (1 + 1e-6)
+    assert ratios.max() >= 0.9 * c.L_H  # and the estimate is not loose
+    pairs = np.linalg.norm(f.hessian(x1) - f.hessian(rng.uniform(-20, 25, x1.shape)), ord=2, axis=(-2, -1))
+    assert pairs.max() <= c.G_H * (1 + 1e-9)
+
+
+def test_disc_constants_shrink_with_the_disc(field1):
+    small = theory.field_constants(field1.field, field1.source, disc_radius=5.0)
+    large = theory.field_constants(field1.field, field1.source, disc_radius=50.0)
+    glob = theory.field_constants(field1.field, field1.source)
+    assert small.G_H < large.G_H < glob.G_H
+    # on the disc, G_H is attained between the centre and the rim: H(rim) - H(c) in closed form
+    a, q = 1000.0, 1 / 70000
+    s = q * 5.0**2
+    expected = 2 * a * q * max(abs(np.exp(-s) * (2 * s - 1) + 1), abs(1 - np.exp(-s)))
+    assert small.G_H == pytest.approx(expected, rel=1e-6)
+
+
+@pytest.mark.parametrize("lam", [0.005, 0.01, 0.02])
+def test_lmi_on_both_sides_of_the_isotropic_boundary(field1, lam):
+    k = field1.gains
+    h, _ = _iso_constants(field1)
+    gh_star = (2 * k.k0 * h - lam) / (4 * k.k0)
+    solver = theory.LmiSolver(field1.field.hessian(field1.source), k.k0, k.k1, k.k2)
+    inside = solver.solve(2 * 0.95 * gh_star * k.k0, lam)
+    outside = solver.solve(2 * 1.05 * gh_star * k.k0, lam)
+    assert inside.feasible and inside.status == "optimal"
+    assert inside.lmi_max_eig < 0 and inside.p_min_eig > 0
+    assert not outside.feasible
+    expected = (2 * k.k0 * h - lam - 4 * k.k0 * 0.95 * gh_star)
+    # the gamma2 cap costs at most a factor 1 + 1/cap; the margin a little more
+    assert inside.p_min_eig / inside.gamma1 == pytest.approx(expected / (1 + inside.gamma1 / inside.gamma2), rel=1e-2)
+    assert solver.max_feasible_alpha1(lam) / (2 * k.k0) == pytest.approx(gh_star, rel=1e-3)
+
+
+def test_max_feasible_gh_matches_small_gain_for_an_anisotropic_leader():
+    """For symmetric K0 H*, the LMI is feasible iff alpha1 < k0 min|eig H*| - lambda/2."""
+    hess = np.array([[-0.03, 0.01], [0.01, -0.05]])
+    k0, lam = 0.5, 0.004
+    solver = theory.LmiSolver(hess, k0, 0.05, 0.05)
+    expected = k0 * np.abs(np.linalg.eigvalsh(hess)).min() - lam / 2
+    assert solver.max_feasible_alpha1(lam) == pytest.approx(expected, rel=1e-3)
+    assert solver.solve(0.97 * expected, lam).feasible
+    assert not solver.solve(1.03 * expected, lam).feasible
+
+
+def test_bound_report_reproduces_the_closed_form_bound(field1):
+    k = field1.gains
+    rep = theory.bound_report(field1, lam=0.01, gh=0.01)
+    h, _ = _iso_constants(field1)
+    r = field1.formation
+    alpha2 = 0.5 * k.k0 * h / np.linalg.svd(r, compute_uv=False)[-1] * np.sum(r * r)
+    sigma = 2 * k.k0 * h - 0.01 - 4 * k.k0 * 0.01
+    sigma /= 1 + 1 / rep["gamma2_over_gamma1"]  # what the gamma2 cap costs
+    assert rep["feasible"] and rep["status"] == "optimal"
+    assert rep["alpha2_star"] == pytest.approx(alpha2, rel=1e-12)
+    assert rep["bound_m"] == pytest.approx(alpha2 / np.sqrt(0.01 * sigma), rel=1e-2)
+    assert rep["tau_over_gamma1"] == pytest.approx(sigma / (2 * k.k0 * 0.01), rel=1e-2)
+    assert rep["certificate"]["lmi_max_eig"] < 0
+
+
+def test_global_field1_is_infeasible_with_a_reason(field1):
+    rep = theory.bound_report(field1)
+    assert rep["feasible"] is False and rep["bound_m"] is None
+    assert rep["status"].startswith("infeasible")
+    h, _ = _iso_constants(field1)
+    assert rep["max_feasible_gh"] == pytest.approx((2 * 0.7 * h - 0.01) / 2.8, rel=1e-3)
+    assert "G_H" in rep["reason"]
+
+
+def test_best_lambda_is_no_worse_than_the_default(field1):
+    default = theory.bound_report(field1, lam=0.01, gh=0.01)
+    best = theory.bound_report(field1, lam=None, best_lambda=True, gh=0.01)
+    assert best["feasible"] and best["bound_m"] <= default["bound_m"]
+    # closed form: bound^2 = alpha2^2 / (lam (c0 - lam)), c0 = 2 k0 h - 4 k0 G_H, least at lam = c0/2
+    h, _ = _iso_constants(field1)
+    c0 = 2 * 0.7 * h - 4 * 0.7 * 0.01
+    assert best["bound_m"] == pytest.approx(best["alpha2_star"] / np.sqrt((c0 / 2) ** 2), rel=2e-3)
+
+
+def test_lambda_beyond_the_formation_rate_is_explained(field1):
+    rep = theory.bound_report(field1, lam=0.2, gh=0.001)
+    assert not rep["feasible"] and "min(k1, k2)" in rep["reason"]
