@@ -144,7 +144,9 @@ def report(scenario: Scenario, run: IdealRun, x_ss: np.ndarray) -> dict:
         "steady_state_error_m": float(np.linalg.norm(x_ss - scenario.source)),
         "time_to_within_s": {str(r): run.time_to_within[r] for r in WITHIN_RADII},
         "min_abs_det_R": run.min_abs_det_R,
-        "lemma1_lower_bound": float(lemma1_lower_bound(scenario.formation, scenario.initial)),
+        # Lemma 1 needs Assumption 2; with orientation = "as_given" it may not hold
+        "lemma1_lower_bound": (float(lemma1_lower_bound(scenario.formation, scenario.initial))
+                               if scenario.assumption2_holds else None),
         "formation": {"r1": scenario.formation[0].tolist(), "r2": scenario.formation[1].tolist()},
         "duration_s": float(run.t[-1]),
     }

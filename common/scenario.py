@@ -17,7 +17,7 @@ import numpy as np
 from scipy import optimize
 
 from common.field import GaussianField, GaussianTerm
-from common.formation import orient_assumption2, sine_between
+from common.formation import cross2, orient_assumption2, sine_between
 from common.law import Gains
 
 #: |sin| of the angle between two vectors below which they count as parallel / collinear.
@@ -75,6 +75,19 @@ class Scenario:
     initial: np.ndarray
     run: RunSpec
     raw: dict = dc_field(repr=False, compare=False)
+
+    @property
+    def assumption2_holds(self) -> bool:
+        """Whether the formation as used satisfies Assumption 2 for the initial positions.
+
+        Always true for ``orientation = "assumption2"``; with ``"as_given"`` Lemma 1 and the
+        invertibility of ``R(t)`` are not guaranteed when it is false.
+        """
+        r0 = self.initial[1:] - self.initial[0]
+        r1s, r2s = self.formation
+        same_direction = abs(cross2(r1s, r0[0])) <= 1e-9 * np.linalg.norm(r1s) * np.linalg.norm(r0[0]) and r1s @ r0[0] > 0
+        same_side = np.sign(cross2(r0[0], r2s)) == np.sign(cross2(r0[0], r0[1]))
+        return bool(same_direction and same_side)
 
     def formation_for(self, initial: np.ndarray) -> np.ndarray:
         """The desired formation oriented for other initial positions ``(..., 3, 2)``, per ``orientation``."""

@@ -358,7 +358,8 @@ def bound_report(
     hess_star = scenario.field.hessian(scenario.source)
     solver = LmiSolver(hess_star, k0, k1, k2)
     alpha1 = 2.0 * g_h * k0
-    alpha2 = alpha2_star_bound(scenario, consts.M_H)
+    # alpha2* must be an upper bound: use the certified M_H bound, not the attained estimate
+    alpha2 = alpha2_star_bound(scenario, consts.M_H_analytic_upper)
 
     def bound_of(res: LmiResult, lam_: float) -> float:
         return alpha2 * float(np.sqrt(res.gamma1 / (lam_ * res.p_min_eig)))

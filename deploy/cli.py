@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from common.law import SingularFormationError
 from common.scenario import ScenarioError
 from deploy.catalog import DEFAULT_SCENARIO, load
 
@@ -38,6 +39,20 @@ def _count(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return value
+
+
+class UsageError(Exception):
+    """Arguments that are each valid but do not fit together; exit code 2."""
+
+
 def _print(result: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(result, indent=2))
@@ -60,6 +75,8 @@ def cmd_ideal(args) -> int:
     if args.batch:
         duration = args.duration or scenario.run.duration
         dt = args.dt or scenario.run.dt
+        if dt > duration:
+            raise UsageError(f"--dt {dt:g} is longer than the duration {duration:g} s")
         initial = ideal.random_initial_conditions(scenario, args.batch, args.seed, args.spread)
         res = ideal.simulate_batch(scenario, initial, duration, dt)
         _print(batch_report(scenario, res, args), args.json)
@@ -133,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png", help="trajectories over the field and error vs time")
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--batch", type=_count, metavar="N", help="Monte Carlo over N random initial conditions (RK4)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the batch's initial conditions")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the batch's initial conditions")
     p.add_argument("--spread", type=_positive, default=1.0, help="std (m) of the batch's initial perturbation")
     p.add_argument("--dt", type=_positive, help="batch RK4 step, s (default: the scenario's dt)")
     p.set_defaults(func=cmd_ideal)
@@ -159,8 +176,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ScenarioError as err:
+    except (ScenarioError, UsageError) as err:
         print(f"triseek: {err}", file=sys.stderr)
+        return 2
+    except SingularFormationError as err:
+        print(f"triseek: {args.scenario}: the control law failed: {err}; with formation.orientation = "
+              f"\"as_given\" Assumption 2 may not hold, so R(t) can become singular", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -43,3 +43,38 @@ def test_bound_json_keys(triseek_cmd):
 def test_bad_arguments_exit_2(triseek_cmd, args):
     proc = subprocess.run(triseek_cmd + ["bound"] + args, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["--batch", "5", "--dt", "1", "--duration", "0.4"],
+    ["--batch", "5", "--seed", "-1"],
+])
+def test_bad_batch_arguments_exit_2(triseek_cmd, args):
+    proc = subprocess.run(triseek_cmd + ["ideal"] + args, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and proc.stderr.strip()
+
+
+def test_as_given_orientation_that_breaks_assumption2(triseek_cmd, tmp_path, field1_doc):
+    """r2* on the other side of x0x1 than x2(0): R(t) must pass through singular."""
+    from tests.test_scenario import _dump
+
+    field1_doc["formation"]["orientation"] = "as_given"
+    field1_doc["formation"]["r2"] = [0.2, -0.3464101615137755]
+    path = tmp_path / "flip.toml"
+    path.write_text(_dump(field1_doc))
+    proc = subprocess.run(triseek_cmd + ["ideal", str(path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "singular" in proc.stderr and "as_given" in proc.stderr
+
+
+def test_lemma1_bound_is_null_without_assumption2(tmp_path, field1_doc):
+    from common import ideal
+    from common.scenario import parse_scenario
+
+    field1_doc["formation"]["orientation"] = "as_given"
+    field1_doc["formation"]["r1"] = [0.0, 0.4]          # not along r1(0) = (1, 0)
+    field1_doc["formation"]["r2"] = [-0.3464101615137755, 0.2]
+    s = parse_scenario(field1_doc, "x.toml")
+    assert not s.assumption2_holds
+    rep = ideal.report(s, ideal.simulate(s, duration=20.0), ideal.steady_state(s))
+    assert rep["lemma1_lower_bound"] is None
