@@ -223,3 +223,19 @@ def simulate_batch(
         initial=initial, final_error=np.linalg.norm(x[:, 0] - source, axis=-1),
         time_to_1m=t_to_1m, wall_s=wall, steps=n_steps,
     )
+
+
+def euler(scenario: Scenario, steps: int | None = None, dt: float | None = None) -> np.ndarray:
+    """Forward-Euler recursion ``x(k+1) = x(k) + dt v(x(k))`` of the ideal closed loop.
+
+    Returns ``(steps + 1, 3, 2)`` positions; the reference for the networked worlds, whose step
+    semantics reduce to exactly this when every state arrives on time.
+    """
+    dt = scenario.run.dt if dt is None else dt
+    steps = int(round(scenario.run.duration / dt)) if steps is None else steps
+    x = np.empty((steps + 1, 3, 2))
+    x[0] = scenario.initial
+    for k in range(steps):
+        _, v = control_law(x[k], scenario.field.value(x[k]), scenario.formation, scenario.gains)
+        x[k + 1] = x[k] + dt * v
+    return x

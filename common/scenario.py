@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import optimize
 
 from common.field import GaussianField, GaussianTerm
 from common.formation import cross2, orient_assumption2, sine_between
@@ -26,6 +25,7 @@ PARALLEL_SINE = 1e-6
 SOURCE_TOLERANCE_M = 1e-6
 
 ORIENTATIONS = ("assumption2", "as_given")
+GRADIENT_MODES = ("local", "leader")
 
 
 class ScenarioError(ValueError):
@@ -74,7 +74,9 @@ class Scenario:
     mirrored: bool
     initial: np.ndarray
     run: RunSpec
-    raw: dict = dc_field(repr=False, compare=False)
+    noise_std: float = 0.0
+    gradient_mode: str = "local"
+    raw: dict = dc_field(default_factory=dict, repr=False, compare=False)
 
     @property
     def assumption2_holds(self) -> bool:
@@ -102,6 +104,7 @@ class Scenario:
             "name": self.name,
             "field": {
                 "source": self.source.tolist(),
+                "noise": {"std": self.noise_std},
                 "terms": [
                     {"amplitude": t.amplitude, "center": list(t.center), "q": [list(r) for r in t.q]}
                     for t in self.field.terms
@@ -114,6 +117,7 @@ class Scenario:
                 "orientation": "as_given",
             },
             "initial": {f"x{i}": self.initial[i].tolist() for i in range(3)},
+            "network": {"gradient": self.gradient_mode},
             "run": {
                 "duration": self.run.duration,
                 "dt": self.run.dt,
@@ -140,11 +144,18 @@ def load_scenario(path: str | Path) -> Scenario:
 def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     """Validate an already-parsed TOML document (``dict``) as a scenario."""
     r = _Reader(path)
-    r.keys(data, "", required={"name", "field", "gains", "formation", "initial", "run"})
+    r.keys(data, "", required={"name", "field", "gains", "formation", "initial", "run"}, optional={"network"})
     name = r.string(data, "name")
 
     fld = r.table(data, "field")
-    r.keys(fld, "field", required={"terms"}, optional={"source"})
+    r.keys(fld, "field", required={"terms"}, optional={"source", "noise"})
+    noise_std = 0.0
+    if "noise" in fld:
+        noise = r.table(fld, "noise", "field.noise")
+        r.keys(noise, "field.noise", required={"std"})
+        noise_std = r.number(noise, "std", "field.noise")
+        if noise_std < 0:
+            raise ScenarioError(path, "field.noise.std", f"expected a number >= 0, got {noise_std!r}")
     terms_raw = fld["terms"]
     if not isinstance(terms_raw, list) or not terms_raw or not all(isinstance(t, dict) for t in terms_raw):
         raise ScenarioError(path, "field.terms", "expected one or more [[field.terms]] tables")
@@ -202,6 +213,15 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         time_scale=r.positive(run_t, "time_scale", "run"),
         seed=r.integer(run_t, "seed", "run", minimum=0),
     )
+    gradient_mode = "local"
+    if "network" in data:
+        net = r.table(data, "network")
+        r.keys(net, "network", required=set(), optional={"gradient"})
+        gradient_mode = net.get("gradient", "local")
+        if gradient_mode not in GRADIENT_MODES:
+            raise ScenarioError(path, "network.gradient",
+                                f"expected one of {', '.join(map(repr, GRADIENT_MODES))}, got {gradient_mode!r}")
+
     if run.dt > run.duration:
         raise ScenarioError(path, "run.dt", f"expected dt <= duration ({run.duration}), got {run.dt}")
 
@@ -239,8 +259,43 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         mirrored=bool(mirrored),
         initial=_frozen(initial),
         run=run,
+        noise_std=noise_std,
+        gradient_mode=gradient_mode,
         raw=data,
     )
+
+
+def to_toml(doc: dict) -> str:
+    """TOML text of a scenario-shaped dict (tables, arrays of tables, scalars, lists, ``None`` omitted)."""
+
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(val(e) for e in v) + "]"
+        if isinstance(v, float):
+            return repr(v)
+        return str(v)
+
+    def table(name, t, out):
+        scalars = {k: v for k, v in t.items() if v is not None and not isinstance(v, dict)
+                   and not (isinstance(v, list) and v and all(isinstance(e, dict) for e in v))}
+        if name:
+            out.append(f"[{name}]")
+        out += [f"{k} = {val(v)}" for k, v in scalars.items()]
+        for k, v in t.items():
+            if isinstance(v, dict):
+                table(f"{name}.{k}" if name else k, v, out)
+            elif isinstance(v, list) and v and all(isinstance(e, dict) for e in v):
+                for item in v:
+                    out.append(f"[[{name}.{k}]]" if name else f"[[{k}]]")
+                    out += [f"{kk} = {val(vv)}" for kk, vv in item.items()]
+
+    out: list[str] = []
+    table("", doc, out)
+    return "\n".join(out) + "\n"
 
 
 def find_source(gfield: GaussianField) -> np.ndarray | None:
@@ -253,18 +308,34 @@ def find_source(gfield: GaussianField) -> np.ndarray | None:
     return best
 
 
-def _polish_maximum(gfield: GaussianField, start: np.ndarray) -> np.ndarray | None:
-    """Trust-region Newton ascent from ``start``; the maximiser if it is strict, else ``None``."""
-    scale = float(gfield.value(start)) or 1.0
-    res = optimize.minimize(
-        lambda x: -gfield.value(x) / scale,
-        np.asarray(start, float),
-        jac=lambda x: -gfield.gradient(x) / scale,
-        hess=lambda x: -gfield.hessian(x) / scale,
-        method="trust-exact",
-        options={"gtol": 1e-14},
-    )
-    x = res.x
+def _polish_maximum(gfield: GaussianField, start: np.ndarray, iterations: int = 200) -> np.ndarray | None:
+    """Damped Newton ascent from ``start``; the maximiser if it is strict, else ``None``.
+
+    Newton steps where the Hessian is negative definite, gradient steps elsewhere, halved until
+    ``f`` increases. Written out (not scipy) so that loading a scenario stays light: every agent
+    process loads one at start-up.
+    """
+    x = np.array(start, dtype=float)
+    fx = float(gfield.value(x))
+    for _ in range(iterations):
+        g, h = gfield.gradient(x), gfield.hessian(x)
+        eig = np.linalg.eigvalsh(h)
+        if eig[-1] < 0:
+            step = -np.linalg.solve(h, g)
+        else:
+            step = g / max(abs(eig[0]), np.linalg.norm(g), 1e-300)
+        for _ in range(60):
+            trial = x + step
+            ft = float(gfield.value(trial))
+            if ft >= fx:
+                break
+            step = step / 2
+        else:
+            break
+        converged = np.linalg.norm(trial - x) <= 1e-13 * max(1.0, np.linalg.norm(x))
+        x, fx = trial, ft
+        if converged:
+            break
     if np.linalg.eigvalsh(gfield.hessian(x))[-1] >= 0:
         return None
     return x
@@ -295,10 +366,10 @@ class _Reader:
             if k not in table:
                 self.fail(f"{prefix}{k}", "missing required key")
 
-    def table(self, data: dict, key: str) -> dict:
+    def table(self, data: dict, key: str, name: str | None = None) -> dict:
         v = data[key]
         if not isinstance(v, dict):
-            self.fail(key, f"expected a table [{key}], got {type(v).__name__}")
+            self.fail(name or key, f"expected a table [{name or key}], got {type(v).__name__}")
         return v
 
     def string(self, data: dict, key: str) -> str:

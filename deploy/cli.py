@@ -129,6 +129,42 @@ def cmd_bound(args) -> int:
     return 0
 
 
+# -- triseek run / router ------------------------------------------------------------------
+
+
+def cmd_run(args) -> int:
+    import signal
+    from pathlib import Path
+
+    from deploy.launcher import Launcher, prepare
+
+    def sigterm(_signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, sigterm)
+    scenario = load(args.scenario)
+    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%dT%H%M%S')}"
+    scenario, path = prepare(scenario, out, args.time_scale, args.duration, args.gradient)
+    launcher = Launcher(scenario, path, out, layout=args.layout,
+                        log=(lambda m: print(m, file=sys.stderr)) if args.json else print)
+    summary = launcher.run()
+    code = summary.pop("_exit", None)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print({k: v for k, v in summary.items() if k not in ("processes", "state_latency_s")}, False)
+        print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
+    if code is not None:
+        return code
+    return 0 if summary["status"] == "ok" else 1
+
+
+def cmd_router(args) -> int:
+    from deploy.router import main as router_main
+
+    return router_main(args)
+
+
 # -- triseek bench ---------------------------------------------------------------------------
 
 
@@ -164,6 +200,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--disc-radius", type=_positive, metavar="RHO", help="field constants on the disc |x - x*| <= RHO")
     p.add_argument("--gh", type=_positive, metavar="G", help="override G_H")
     p.set_defaults(func=cmd_bound)
+
+    p = sub.add_parser("run", help="the distributed system: field service, recorder, three agents over Zenoh")
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or shipped name")
+    p.add_argument("--out", metavar="DIR", help="run folder (default runs/<name>-<time>/)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--time-scale", type=_positive, help="simulated seconds per wall second")
+    p.add_argument("--duration", type=_positive, help="simulated seconds")
+    p.add_argument("--layout", choices=["peer", "router"], default="peer", help="Zenoh layout (default peer mesh)")
+    p.add_argument("--gradient", choices=["local", "leader"], help="where g is formed (default: the scenario's)")
+    p.set_defaults(func=cmd_run)
+
+    from deploy.router import build_parser as router_parser
+
+    p = sub.add_parser("router", help="a Zenoh router (router + clients layout, several hosts)")
+    router_parser(p)
+    p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("bench", help="benchmarks of the core (ideal solve, batch RK4, LMI)")
     p.add_argument("--json", action="store_true", help="print JSON")

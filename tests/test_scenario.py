@@ -7,38 +7,12 @@ import tomllib
 import numpy as np
 import pytest
 
-from common.scenario import ScenarioError, load_scenario, parse_scenario
+from common.scenario import ScenarioError, load_scenario, parse_scenario, to_toml
 from tests.conftest import SCENARIOS
 
 
 def _dump(doc: dict) -> str:
-    """A minimal TOML writer for the scenario's shapes (tables, arrays of tables, scalars, lists)."""
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(val(e) for e in v) + "]"
-        return repr(v)
-
-    lines, tables = [], []
-    for k, v in doc.items():
-        (tables if isinstance(v, dict) else lines).append((k, v))
-    out = [f"{k} = {val(v)}" for k, v in lines]
-    for name, table in tables:
-        out.append(f"[{name}]")
-        subs = []
-        for k, v in table.items():
-            if isinstance(v, list) and v and all(isinstance(e, dict) for e in v):
-                subs.append((k, v))
-            else:
-                out.append(f"{k} = {val(v)}")
-        for k, items in subs:
-            for item in items:
-                out.append(f"[[{name}.{k}]]")
-                out += [f"{kk} = {val(vv)}" for kk, vv in item.items()]
-    return "\n".join(out) + "\n"
+    return to_toml(doc)
 
 
 def test_shipped_scenarios_load():
@@ -48,8 +22,11 @@ def test_shipped_scenarios_load():
         assert np.linalg.eigvalsh(s.field.hessian(s.source))[-1] < 0
 
 
-def test_dump_round_trips(field1_doc):
-    assert tomllib.loads(_dump(field1_doc)) == field1_doc
+def test_toml_writer_round_trips(field1_doc):
+    assert tomllib.loads(to_toml(field1_doc)) == field1_doc
+    s = parse_scenario(field1_doc, "a.toml")
+    again = parse_scenario(tomllib.loads(to_toml(s.resolved())), "b.toml")
+    assert again.resolved() == s.resolved()
 
 
 def test_missing_source_is_found(field1_doc):
@@ -99,6 +76,10 @@ def _mutations():
         ("zero formation vector", set_(["formation", "r1"], [0.0, 0.0]), "formation.r1", "non-zero"),
         ("bad orientation", set_(["formation", "orientation"], "sideways"), "formation.orientation", "assumption2"),
         ("source not a maximum", set_(["field", "source"], [0.0, 0.0]), "field.source", "strict local maximum"),
+        ("negative noise", lambda d: d["field"].update(noise={"std": -1.0}), "field.noise.std", ">= 0"),
+        ("unknown noise key", lambda d: d["field"].update(noise={"sigma": 1.0}), "field.noise.sigma", "unknown key"),
+        ("bad gradient mode", set_(["network"], {"gradient": "everyone"}), "network.gradient", "local"),
+        ("network not a table", set_(["network"], 3), "network", "table"),
         ("source slightly off", set_(["field", "source"], [100.0, 100.01]), "field.source", "strict local maximum"),
     ]
 

@@ -1,0 +1,97 @@
+"""``python -m agents --id {0,1,2} --scenario S --run R [zenoh flags]``: one robot process.
+
+Declares its subscribers, then its liveliness token ``alive/<id>``; waits for the launcher's
+start message; steps on the common grid ``t_k = k dt`` from the broadcast start time; publishes
+a diag report; exits 0 (130 if stopped by a signal, 2 for a bad scenario, 1 on other errors).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+
+from common import keys, messages
+from common.proc import add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common.scenario import ScenarioError, load_scenario
+
+
+def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
+    from agents.runtime import Inbox, Interrupted, drive
+    from agents.step import Agent
+    from common.clock import WallClock
+    from common.transport import ZenohTransport
+
+    role = str(agent_id)
+    log = setup_logging(f"agent{role}")
+    stop = stop_event()
+    try:
+        scenario = load_scenario(scenario_path)
+    except ScenarioError as err:
+        log.error("%s", err)
+        return 2
+    session = open_session(zenoh_args)
+    transport = ZenohTransport(session)
+    token = None
+    clock_box: list[WallClock] = []
+    started = threading.Event()
+    closed_cleanly = True
+    try:
+        agent = Agent(agent_id, scenario, run_id, publish=transport.publish,
+                      now=lambda: clock_box[0].now() if clock_box else 0.0, wall=time.time)
+        inbox = Inbox(agent)
+        for expr in agent.subscriptions():
+            transport.subscribe(expr, inbox.deliver)
+
+        def on_control(_key, payload):
+            try:
+                msg = messages.decode(payload)
+            except messages.MessageError as err:
+                log.warning("dropped control message: %s", err)
+                return
+            if isinstance(msg, messages.Control) and msg.command == "start" and not started.is_set():
+                clock_box.append(WallClock(msg.start_wall, scenario.run.time_scale))
+                started.set()
+            elif isinstance(msg, messages.Control) and msg.command == "stop":
+                stop.set()
+
+        transport.subscribe(keys.control(run_id), on_control)
+        transport.declare_publisher(keys.state(run_id, role))
+        transport.declare_publisher(keys.diag(run_id, role))
+        token = session.liveliness().declare_token(keys.alive(run_id, role))
+        log.info("alive; waiting for start (run %s, mode %s)", run_id, scenario.gradient_mode)
+        deadline = time.monotonic() + start_timeout
+        while not started.wait(0.05):
+            if stop.is_set() or time.monotonic() > deadline:
+                log.error("no start message within %.0f s" % start_timeout if not stop.is_set() else "stopped before start")
+                return 130 if stop.is_set() else 1
+        clock = clock_box[0]
+        status, code = "ok", 0
+        try:
+            drive(agent, inbox, transport, clock, stop)
+        except Interrupted:
+            status, code = "interrupted", 130
+        with inbox.cond:
+            diag = agent.diag(status, clock.now())
+        transport.publish(keys.diag(run_id, role), messages.encode(diag))
+        log.info("finished: %s %s", status, diag.stats)
+        return code
+    finally:
+        if token is not None:
+            token.undeclare()
+        transport.undeclare_all()
+        closed_cleanly = close_session(session, log)
+        if not closed_cleanly:
+            hard_exit(1)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m agents", description=__doc__.splitlines()[0])
+    parser.add_argument("--id", type=int, choices=[0, 1, 2], required=True)
+    parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    parser.add_argument("--run", required=True, help="run id (one key chunk)")
+    parser.add_argument("--start-timeout", type=float, default=60.0, help="wall seconds to wait for the start")
+    add_zenoh_arguments(parser)
+    args = parser.parse_args()
+    sys.exit(main(args.id, args.scenario, keys.check_run_id(args.run), args, args.start_timeout))

@@ -1,0 +1,58 @@
+"""The distributed driver: carries out an :class:`~agents.step.Agent`'s operations on the wall
+clock, over a real transport, with messages arriving on another thread."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from agents.step import Agent, Query, SleepUntil, WaitFor
+from common.clock import WallClock
+
+
+class Interrupted(Exception):
+    """The process was asked to stop (SIGTERM/SIGINT) mid-run."""
+
+
+class Inbox:
+    """Serialises the agent's state: transport callbacks and the agent's own code never overlap."""
+
+    def __init__(self, agent: Agent):
+        self.agent = agent
+        self.cond = threading.Condition(threading.RLock())
+
+    def deliver(self, key: str, payload: bytes) -> None:
+        recv = time.time()
+        with self.cond:
+            self.agent.on_message(key, payload, recv)
+            self.cond.notify_all()
+
+
+def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threading.Event) -> None:
+    """Run ``agent.run()`` to the end; raises :class:`Interrupted` if ``stop`` is set."""
+    gen = agent.run()
+    with inbox.cond:
+        op = next(gen)
+    while True:
+        if stop.is_set():
+            raise Interrupted()
+        if isinstance(op, SleepUntil):
+            remaining = clock.wall_remaining(op.t)
+            while remaining > 0:
+                if stop.wait(remaining):
+                    raise Interrupted()
+                remaining = clock.wall_remaining(op.t)
+            result = None
+        elif isinstance(op, Query):
+            # at least 1 ms, so a late step still gets its measurement instead of failing outright
+            result = transport.query(op.key, op.payload, timeout=max(clock.wall_remaining(op.deadline), 1e-3))
+        elif isinstance(op, WaitFor):
+            with inbox.cond:
+                result = inbox.cond.wait_for(op.ready, timeout=max(clock.wall_remaining(op.deadline), 0.0))
+        else:
+            raise TypeError(f"unknown operation {op!r}")
+        with inbox.cond:
+            try:
+                op = gen.send(result)
+            except StopIteration:
+                return

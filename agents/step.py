@@ -1,0 +1,274 @@
+r"""One agent's step logic, written once for every world.
+
+An :class:`Agent` is a generator of *operations* (:class:`SleepUntil`, :class:`Query`,
+:class:`WaitFor`) that a driver carries out: :func:`agents.runtime.drive` with a wall clock and
+Zenoh, or the in-process scheduler of :mod:`agents.inproc` with a virtual clock and in-memory
+delivery. Messages reach the agent through :meth:`Agent.on_message`. The agent never reads a
+clock, a socket or a random generator itself.
+
+Step semantics (issue 3), for step ``k`` at :math:`t_k = k\,dt`:
+
+1. measure at :math:`x_i(k)` (field query);
+2. publish the step-``k`` state (in ``leader`` mode the leader publishes after step 4, with g);
+3. wait until the step-``k`` states it needs are held, or the deadline :math:`t_{k+1}` passes;
+4. compute g (eq. g) and :math:`v_i` (eq. vi) from the newest states held;
+5. :math:`x_i(k+1) = x_i(k) + dt\, v_i(k)`.
+
+With every state on time this is exactly the forward-Euler discretisation of the ideal closed
+loop. What it does when data is missing is a policy, documented on :meth:`Agent.run`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Generator
+
+import numpy as np
+
+from common import keys, messages
+from common.law import SingularFormationError, gradient_estimate, velocities
+from common.scenario import Scenario
+
+AGENTS = (0, 1, 2)
+#: Steps of each peer's states an agent keeps.
+HISTORY_STEPS = 64
+
+
+@dataclass(frozen=True)
+class SleepUntil:
+    """Resume at simulated time ``t``."""
+
+    t: float
+
+
+@dataclass(frozen=True)
+class Query:
+    """Send ``payload`` to the queryable ``key``; resume with the reply bytes or ``None``.
+
+    ``deadline`` is the simulated time after which no reply is useful."""
+
+    key: str
+    payload: bytes
+    deadline: float
+
+
+@dataclass(frozen=True)
+class WaitFor:
+    """Resume with ``True`` once ``ready()`` holds, or ``False`` at simulated time ``deadline``."""
+
+    ready: Callable[[], bool]
+    deadline: float
+
+
+Operation = SleepUntil | Query | WaitFor
+
+
+@dataclass
+class AgentStats:
+    """Counters an agent reports at the end of a run (all also in its diag message)."""
+
+    steps: int = 0
+    deadline_misses: int = 0
+    wait_timeouts: int = 0
+    late_steps: int = 0
+    field_failures: int = 0
+    no_data_steps: int = 0
+    singular_steps: int = 0
+    bad_messages: int = 0
+    received: int = 0
+    latencies_s: list = field(default_factory=list)
+    first_misses: list = field(default_factory=list)  # [step, seconds late, data complete]
+
+    def as_dict(self) -> dict:
+        lat = np.array(self.latencies_s) if self.latencies_s else np.zeros(0)
+        out = {k: v for k, v in self.__dict__.items() if k != "latencies_s"}
+        out["latency_p50_s"] = float(np.percentile(lat, 50)) if lat.size else None
+        out["latency_p99_s"] = float(np.percentile(lat, 99)) if lat.size else None
+        out["latency_max_s"] = float(lat.max()) if lat.size else None
+        return out
+
+
+class Agent:
+    """Agent ``agent_id`` (0 = leader) of ``scenario`` in run ``run_id``.
+
+    ``publish(key, payload)`` sends on the bus (a :class:`~common.transport.Transport`'s
+    ``publish``); ``now`` gives the driver's simulated time, used only to count late steps;
+    ``wall`` gives the wall time stamped into states (for latency; 0 in the virtual world).
+    """
+
+    def __init__(self, agent_id: int, scenario: Scenario, run_id: str,
+                 publish: Callable[[str, bytes], None],
+                 now: Callable[[], float] | None = None, wall: Callable[[], float] | None = None):
+        if agent_id not in AGENTS:
+            raise ValueError(f"agent id must be 0, 1 or 2, got {agent_id!r}")
+        self.id = agent_id
+        self.role = str(agent_id)
+        self.publish = publish
+        self.scenario = scenario
+        self.run_id = run_id
+        self.mode = scenario.gradient_mode
+        self.dt = scenario.run.dt
+        self.n_steps = int(round(scenario.run.duration / self.dt))
+        self.position = np.array(scenario.initial[agent_id], dtype=float)
+        # Per sender, the states held by step (a bounded window): a fast peer's step k+1 must
+        # not leak into our step k, and time-aligned estimators need the history.
+        self.history: dict[int, dict[int, messages.State]] = {j: {} for j in AGENTS}
+        self.stats = AgentStats()
+        self.trajectory: list[tuple[int, float, float]] = []  # (step, x, y) at each measurement
+        self.last_gradient: np.ndarray | None = None
+        self._now = now or (lambda: 0.0)
+        self._wall = wall or (lambda: 0.0)
+        self._query_seq = 0
+        self.errors: list[str] = []
+
+    # -- inputs ----------------------------------------------------------------------------
+    def subscriptions(self) -> list[str]:
+        """Key expressions this agent listens to: the other agents' states."""
+        return [keys.state(self.run_id, j) for j in AGENTS if j != self.id]
+
+    def on_message(self, key: str, payload: bytes, recv_wall: float = 0.0) -> None:
+        """Take a state from the bus: decode, validate, keep the newest per sender."""
+        try:
+            msg = messages.decode(payload)
+            if not isinstance(msg, messages.State) or msg.sender not in ("0", "1", "2"):
+                raise messages.MessageError(f"expected a state from an agent on {key}")
+            if keys.state(self.run_id, msg.sender) != key:
+                raise messages.MessageError(f"state from {msg.sender} arrived on {key}")
+        except messages.MessageError as err:
+            self.stats.bad_messages += 1
+            if len(self.errors) < 20:
+                self.errors.append(f"dropped message on {key}: {err}")
+            return
+        j = int(msg.sender)
+        if j == self.id:
+            return  # our own publication echoed back
+        self.stats.received += 1
+        if recv_wall and msg.wall:
+            self.stats.latencies_s.append(recv_wall - msg.wall)
+        self._hold(j, msg)
+
+    def _hold(self, j: int, msg: messages.State) -> None:
+        hist = self.history[j]
+        old = hist.get(msg.step)
+        if old is None or (old.gradient is None and msg.gradient is not None):
+            hist[msg.step] = msg
+        if len(hist) > HISTORY_STEPS:
+            for step in sorted(hist)[: len(hist) - HISTORY_STEPS]:
+                del hist[step]
+
+    def state_at(self, j: int, k: int) -> messages.State | None:
+        """Agent ``j``'s newest state with step <= ``k`` held, or ``None``."""
+        hist = self.history[j]
+        if k in hist:
+            return hist[k]
+        older = [s for s in hist if s <= k]
+        return hist[max(older)] if older else None
+
+    # -- what a step needs -----------------------------------------------------------------
+    def needed(self) -> tuple[int, ...]:
+        if self.mode == "local":
+            return tuple(j for j in AGENTS if j != self.id)
+        return (1, 2) if self.id == 0 else (0,)
+
+    def _have_step(self, k: int) -> bool:
+        for j in self.needed():
+            s = self.history[j].get(k)
+            if s is None or (self.mode == "leader" and j == 0 and s.gradient is None):
+                return False
+        return True
+
+    # -- the loop --------------------------------------------------------------------------
+    def run(self) -> Generator[Operation, object, None]:
+        """The agent's life: steps ``0 .. N`` (``N = duration/dt``); the last only measures and publishes.
+
+        Policy when data is missing (no fault injection yet, but the loop must never crash):
+        a step whose needed states have not all arrived by the deadline uses the newest ones
+        held (counted in ``wait_timeouts``); with no state at all from a needed peer, or a
+        singular ``R``, the velocity is zero for that step (``no_data_steps``,
+        ``singular_steps``); a failed field query leaves the step unpublished and reuses the
+        agent's previous measurement for its own gradient (``field_failures``).
+        """
+        run = self.run_id
+        for k in range(self.n_steps + 1):
+            t_k = k * self.dt
+            yield SleepUntil(t_k)
+            deadline = t_k + self.dt
+            self._query_seq += 1
+            query = messages.FieldQuery(self.role, self._query_seq, t_k, (float(self.position[0]), float(self.position[1])))
+            reply = yield Query(keys.field_sample(run), messages.encode(query), deadline)
+            measurement = self._measurement(reply)
+            own = None
+            if measurement is not None:
+                own = messages.State(self.role, k, k, t_k, (float(self.position[0]), float(self.position[1])),
+                                     measurement, None, self._wall())
+                self._hold(self.id, own)
+                self.trajectory.append((k, own.position[0], own.position[1]))
+                if not (self.mode == "leader" and self.id == 0):
+                    self._publish(own)
+            if k == self.n_steps:
+                if own is not None and self.mode == "leader" and self.id == 0:
+                    self._publish(own)
+                break
+            on_time = yield WaitFor(lambda k=k: self._have_step(k), deadline)
+            if not on_time:
+                self.stats.wait_timeouts += 1
+            velocity, gradient = self._velocity(k)
+            if self.mode == "leader" and self.id == 0 and own is not None:
+                g = None if gradient is None else (float(gradient[0]), float(gradient[1]))
+                self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall()))
+            self.position = self.position + self.dt * velocity
+            self.stats.steps += 1
+            late = self._now() > deadline + 1e-9
+            if (late or not on_time) and len(self.stats.first_misses) < 10:
+                self.stats.first_misses.append([k, round(self._now() - deadline, 4), bool(on_time)])
+            self.stats.late_steps += int(late)
+            self.stats.deadline_misses += int(late or not on_time)
+
+    def _publish(self, state: messages.State) -> None:
+        self.publish(keys.state(self.run_id, self.role), messages.encode(state))
+
+    def _measurement(self, reply: bytes | None) -> float | None:
+        if reply is None:
+            self.stats.field_failures += 1
+            return None
+        try:
+            sample = messages.decode(reply)
+            if not isinstance(sample, messages.FieldSample):
+                raise messages.MessageError("expected a field sample")
+        except messages.MessageError as err:
+            self.stats.field_failures += 1
+            if len(self.errors) < 20:
+                self.errors.append(f"field query failed: {err}")
+            return None
+        return sample.value
+
+    def _velocity(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(v_i, g)`` from the newest states held up to step ``k``; zero where the law cannot apply."""
+        held = {j: self.state_at(j, k) for j in AGENTS}
+        gains, formation = self.scenario.gains, self.scenario.formation
+        if self.mode == "leader" and self.id != 0:
+            leader = held[0]
+            if leader is None or leader.gradient is None or held[self.id] is None:
+                self.stats.no_data_steps += 1
+                return np.zeros(2), None
+            g = np.array(leader.gradient)
+            positions = np.array([leader.position, self.position, self.position])
+            positions[self.id] = self.position
+            return velocities(positions, g, formation, gains)[self.id], g
+        if any(held[j] is None for j in AGENTS):
+            self.stats.no_data_steps += 1
+            return np.zeros(2), None
+        positions = np.array([held[j].position for j in AGENTS])
+        positions[self.id] = self.position
+        measurements = np.array([held[j].measurement for j in AGENTS])
+        try:
+            g = gradient_estimate(positions, measurements)
+        except SingularFormationError:
+            self.stats.singular_steps += 1
+            return np.zeros(2), None
+        self.last_gradient = g
+        return velocities(positions, g, formation, gains)[self.id], g
+
+    def diag(self, status: str, stamp: float) -> messages.Diag:
+        return messages.Diag(self.role, 1, stamp, {**self.stats.as_dict(), "status": status,
+                                                    "errors": "; ".join(self.errors[:5])})

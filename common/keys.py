@@ -1,0 +1,72 @@
+"""Zenoh key expressions of a run. Nothing else in triseek spells a key.
+
+``triseek/<run>/agent/<i>/state``, ``.../agent/<i>/diag``, ``.../field/sample`` (queryable),
+``.../control``, ``.../log/<role>``, liveliness ``triseek/<run>/alive/<role>``.
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "triseek"
+ROLES_AGENTS = ("0", "1", "2")
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def check_run_id(run: str) -> str:
+    """A run id is one key chunk: letters, digits, ``_ . -`` (no ``/``, ``*``, ``$``, ``?``, ``#``)."""
+    if not _RUN_ID.match(run or ""):
+        raise ValueError(f"run id must match [A-Za-z0-9_.-]+, got {run!r}")
+    return run
+
+
+def run_root(run: str) -> str:
+    return f"{PREFIX}/{check_run_id(run)}"
+
+
+def everything(run: str) -> str:
+    """All of a run's data keys (what the recorder subscribes to)."""
+    return f"{run_root(run)}/**"
+
+
+def state(run: str, agent: int | str) -> str:
+    return f"{run_root(run)}/agent/{agent}/state"
+
+
+def all_states(run: str) -> str:
+    return f"{run_root(run)}/agent/*/state"
+
+
+def diag(run: str, agent: int | str) -> str:
+    return f"{run_root(run)}/agent/{agent}/diag"
+
+
+def field_sample(run: str) -> str:
+    return f"{run_root(run)}/field/sample"
+
+
+def control(run: str) -> str:
+    return f"{run_root(run)}/control"
+
+
+def log(run: str, role: str) -> str:
+    return f"{run_root(run)}/log/{role}"
+
+
+def alive(run: str, role: str) -> str:
+    return f"{run_root(run)}/alive/{role}"
+
+
+def all_alive(run: str) -> str:
+    return f"{run_root(run)}/alive/*"
+
+
+def role_of(key: str) -> str:
+    """The last chunk of a key: the role of an ``alive/<role>`` or ``log/<role>`` key."""
+    return key.rsplit("/", 1)[-1]
+
+
+def topic_of(run: str, key: str) -> str:
+    """A key relative to the run root, e.g. ``agent/0/state`` (used as the MCAP topic)."""
+    root = run_root(run) + "/"
+    return key[len(root):] if key.startswith(root) else key

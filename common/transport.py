@@ -1,0 +1,152 @@
+"""Transports: publish / subscribe / query, in memory or over Zenoh.
+
+The agent step and the field service only see :class:`Transport`; the in-process world plugs in
+:class:`InMemoryTransport` (synchronous, deterministic delivery through an
+:class:`InMemoryBus`), the distributed world :class:`ZenohTransport`.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+from typing import Callable, Protocol
+
+Callback = Callable[[str, bytes], None]
+Handler = Callable[[bytes], bytes]
+
+
+class Transport(Protocol):
+    def publish(self, key: str, payload: bytes) -> None: ...
+
+    def subscribe(self, key_expr: str, callback: Callback) -> None:
+        """Call ``callback(key, payload)`` for every sample on keys matching ``key_expr``."""
+
+    def serve(self, key: str, handler: Handler) -> None:
+        """Answer queries on ``key`` with ``handler(query_payload) -> reply_payload``."""
+
+    def query(self, key: str, payload: bytes, timeout: float) -> bytes | None:
+        """The first reply to a query, or ``None`` if none came within ``timeout`` wall seconds."""
+
+
+def key_matches(expr: str, key: str) -> bool:
+    """Zenoh-style match of a concrete ``key`` against ``expr`` with ``*`` (one chunk) and ``**``."""
+    e, k = expr.split("/"), key.split("/")
+
+    def match(i: int, j: int) -> bool:
+        if i == len(e):
+            return j == len(k)
+        if e[i] == "**":
+            return any(match(i + 1, jj) for jj in range(j, len(k) + 1))
+        return j < len(k) and (e[i] == "*" or e[i] == k[j]) and match(i + 1, j + 1)
+
+    return match(0, 0)
+
+
+class InMemoryBus:
+    """Shared by the in-memory transports of one in-process run."""
+
+    def __init__(self) -> None:
+        self.subscribers: list[tuple[str, Callback]] = []
+        self.servers: dict[str, Handler] = {}
+
+
+class InMemoryTransport:
+    """Delivers synchronously, in subscription order: deterministic, and no wall time passes."""
+
+    def __init__(self, bus: InMemoryBus, name: str = ""):
+        self.bus, self.name = bus, name
+
+    def publish(self, key: str, payload: bytes) -> None:
+        for expr, callback in list(self.bus.subscribers):
+            if key_matches(expr, key):
+                callback(key, payload)
+
+    def subscribe(self, key_expr: str, callback: Callback) -> None:
+        self.bus.subscribers.append((key_expr, callback))
+
+    def serve(self, key: str, handler: Handler) -> None:
+        self.bus.servers[key] = handler
+
+    def query(self, key: str, payload: bytes, timeout: float) -> bytes | None:
+        handler = self.bus.servers.get(key)
+        return None if handler is None else handler(payload)
+
+
+# -- Zenoh ------------------------------------------------------------------------------------------
+
+
+def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
+                 connect: list[str] | None = None, listen: list[str] | None = None):
+    """A ``zenoh.Config`` from an optional JSON5 file plus flags; multicast scouting is always off."""
+    import zenoh
+
+    conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    if mode:
+        conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+class ZenohTransport:
+    """:class:`Transport` over an open ``zenoh.Session`` (which the caller owns and closes)."""
+
+    def __init__(self, session):
+        import zenoh
+
+        self._zenoh = zenoh
+        self.session = session
+        self._publishers: dict[str, object] = {}
+        self._entities: list[object] = []
+        self._lock = threading.Lock()
+
+    def _publisher(self, key: str):
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    key, congestion_control=self._zenoh.CongestionControl.BLOCK,
+                    reliability=self._zenoh.Reliability.RELIABLE)
+                self._publishers[key] = pub
+            return pub
+
+    def publish(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key) or self._publisher(key)
+        pub.put(payload)
+
+    def declare_publisher(self, key: str) -> None:
+        """Declare ahead of use, so subscribers see it before the first sample."""
+        self._publisher(key)
+
+    def subscribe(self, key_expr: str, callback: Callback) -> None:
+        def on_sample(sample):
+            callback(str(sample.key_expr), sample.payload.to_bytes())
+
+        self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def serve(self, key: str, handler: Handler) -> None:
+        def on_query(query):
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            query.reply(query.key_expr, handler(payload))
+
+        self._entities.append(self.session.declare_queryable(key, on_query))
+
+    def query(self, key: str, payload: bytes, timeout: float) -> bytes | None:
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        return None
+
+    def undeclare_all(self) -> None:
+        """Undeclare subscribers, queryables and publishers (before closing the session)."""
+        for ent in self._entities + list(self._publishers.values()):
+            try:
+                ent.undeclare()
+            except Exception:  # already undeclared or session closing: nothing left to release
+                pass
+        self._entities.clear()
+        self._publishers.clear()

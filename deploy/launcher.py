@@ -1,0 +1,290 @@
+"""``triseek run``: start the distributed system, run it, stop it, summarise it from its trace.
+
+Spawns (``subprocess``, a fresh interpreter each: never ``fork`` around Zenoh) the field service,
+the recorder and the three agents — plus a router in the router layout — each with its own log
+file; waits on liveliness until all are up; broadcasts a common start time; waits for the agents
+to finish; stops every child (SIGTERM, then SIGKILL after a timeout); and writes
+``summary.json`` computed from ``trace.mcap``. A child that dies ends the run with a message
+naming it and a non-zero exit code; Ctrl-C stops everything and leaves a finished trace.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common import keys, messages
+from common.proc import close_session
+from common.scenario import Scenario, load_scenario, to_toml
+from common.trace import read_trace
+from common.transport import zenoh_config
+
+ZENOH_DIR = Path(__file__).resolve().parent / "zenoh"
+LAYOUTS = ("peer", "router")
+ALIVE_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 5.0
+#: Wall seconds between the start broadcast and the common start time t = 0.
+START_LEAD_S = 0.5
+
+
+class LaunchError(RuntimeError):
+    """The run could not be started or did not finish; the text says which process and why."""
+
+
+@dataclass
+class Child:
+    role: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    @property
+    def exit_code(self):
+        return self.proc.poll()
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_port(port: int, timeout: float, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise LaunchError(f"router exited with code {proc.returncode} before listening")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.02)
+    raise LaunchError(f"router not listening on port {port} after {timeout:.0f} s")
+
+
+def prepare(scenario: Scenario, out_dir: Path, time_scale: float | None, duration: float | None,
+            gradient: str | None) -> tuple[Scenario, Path]:
+    """Write the resolved scenario (with overrides) to ``out_dir/scenario.toml`` and reload it."""
+    doc = scenario.resolved()
+    if time_scale is not None:
+        doc["run"]["time_scale"] = float(time_scale)
+    if duration is not None:
+        doc["run"]["duration"] = float(duration)
+    if gradient is not None:
+        doc["network"]["gradient"] = gradient
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "scenario.toml"
+    path.write_text(to_toml(doc))
+    return load_scenario(path), path
+
+
+class Launcher:
+    def __init__(self, scenario: Scenario, scenario_file: Path, out_dir: Path, layout: str = "peer",
+                 run_id: str | None = None, log=print):
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        self.scenario, self.scenario_file, self.out_dir, self.layout = scenario, scenario_file, out_dir, layout
+        self.run_id = keys.check_run_id(run_id or f"{scenario.name}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}")
+        self.children: list[Child] = []
+        self.log = log
+        self.trace = out_dir / "trace.mcap"
+        self.alive: set[str] = set()
+        self._alive_cond = threading.Condition()
+
+    # -- zenoh wiring ---------------------------------------------------------------------
+    def _endpoints(self):
+        roles = ["launcher", "field", "recorder", "0", "1", "2"]
+        if self.layout == "router":
+            self.router_port = free_port()
+            router = f"tcp/127.0.0.1:{self.router_port}"
+            client = {"zenoh_config": ZENOH_DIR / "client.json5", "mode": "client", "listen": [], "connect": [router]}
+            return {r: dict(client) for r in roles}
+        # Every process listens on its own port and connects to the launcher, which listens before
+        # any child starts; gossip scouting then tells each peer the others' locators and they
+        # connect directly (a full mesh), with no connection attempts to peers not yet listening.
+        ep = {r: f"tcp/127.0.0.1:{free_port()}" for r in roles}
+        return {r: {"zenoh_config": ZENOH_DIR / "peer.json5", "mode": "peer", "listen": [ep[r]],
+                    "connect": [] if r == "launcher" else [ep["launcher"]]} for r in roles}
+
+    @staticmethod
+    def _flags(ep: dict) -> list[str]:
+        flags = ["--zenoh-config", str(ep["zenoh_config"]), "--mode", ep["mode"]]
+        for e in ep["listen"]:
+            flags += ["--listen", e]
+        for e in ep["connect"]:
+            flags += ["--connect", e]
+        return flags
+
+    def _spawn(self, role: str, module: str, args: list[str]) -> Child:
+        log_path = self.out_dir / f"{role if not role.isdigit() else 'agent' + role}.log"
+        with log_path.open("wb") as logf:
+            proc = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd())
+        child = Child(role, proc, log_path)
+        self.children.append(child)
+        return child
+
+    def _write_processes(self) -> None:
+        (self.out_dir / "processes.json").write_text(json.dumps(
+            [{"role": c.role, "pid": c.proc.pid, "log": str(c.log_path)} for c in self.children], indent=2))
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        role = keys.role_of(str(sample.key_expr))
+        with self._alive_cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(role)
+            else:
+                self.alive.discard(role)
+            self._alive_cond.notify_all()
+
+    # -- the run --------------------------------------------------------------------------
+    def run(self) -> dict:
+        import zenoh
+
+        t_launch = time.monotonic()
+        eps = self._endpoints()
+        common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
+        if self.layout == "router":
+            router = self._spawn("router", "deploy.router", ["--listen", f"tcp/127.0.0.1:{self.router_port}"])
+            _wait_port(self.router_port, ALIVE_TIMEOUT_S, router.proc)
+        le = eps["launcher"]
+        session = zenoh.open(zenoh_config(le["zenoh_config"], le["mode"], le["connect"], le["listen"]))
+        status, reason = "ok", None
+        start_wall = None
+        launch_to_alive = None
+        interrupted = False
+        try:
+            alive_sub = session.liveliness().declare_subscriber(keys.all_alive(self.run_id), self._on_alive, history=True)
+            control = session.declare_publisher(keys.control(self.run_id))
+            self._spawn("field", "field_service", common + self._flags(eps["field"]))
+            self._spawn("recorder", "deploy.recorder", common + ["--out", str(self.trace)] + self._flags(eps["recorder"]))
+            for i in ("0", "1", "2"):
+                self._spawn(i, "agents", ["--id", i] + common + self._flags(eps[i]))
+            self._write_processes()
+            try:
+                self._wait_alive({"field", "recorder", "0", "1", "2"})
+                launch_to_alive = time.monotonic() - t_launch
+                start_wall = time.time() + START_LEAD_S
+                control.put(messages.encode(messages.Control("launcher", 1, 0.0, "start", start_wall)))
+                self.log(f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started")
+                self._wait_agents(start_wall)
+            except KeyboardInterrupt:
+                interrupted = True
+                status, reason = "interrupted", "stopped by Ctrl-C"
+                try:
+                    control.put(messages.encode(messages.Control("launcher", 2, 0.0, "stop", 0.0)))
+                except Exception:  # the session may already be going down; SIGTERM follows anyway
+                    pass
+            except LaunchError as err:
+                status, reason = "failed", str(err)
+            alive_sub.undeclare()
+            control.undeclare()
+        finally:
+            self._stop_all()
+            close_session(session)
+        wall_s = time.time() - start_wall if start_wall else None
+        summary = self.summarise(status, reason, wall_s, launch_to_alive)
+        (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        if interrupted:
+            summary["_exit"] = 130
+        return summary
+
+    def _wait_alive(self, roles: set[str]) -> None:
+        deadline = time.monotonic() + ALIVE_TIMEOUT_S
+        with self._alive_cond:
+            while not roles <= self.alive:
+                self._check_children()
+                if time.monotonic() > deadline:
+                    raise LaunchError(f"not alive after {ALIVE_TIMEOUT_S:.0f} s: {', '.join(sorted(roles - self.alive))}")
+                self._alive_cond.wait(0.05)
+
+    def _check_children(self, finished_ok: set[str] = frozenset()) -> None:
+        for c in self.children:
+            code = c.exit_code
+            if code is not None and not (c.role in finished_ok and code == 0):
+                tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+                raise LaunchError(f"{_name(c.role)} (pid {c.proc.pid}) exited with code {code}"
+                                  + (f": {' | '.join(tail)}" if tail else "") + f" (log: {c.log_path})")
+
+    def _wait_agents(self, start_wall: float) -> None:
+        sc = self.scenario
+        expected = START_LEAD_S + sc.run.duration / sc.run.time_scale
+        deadline = time.monotonic() + 2 * expected + 30.0
+        agents = {c.role: c for c in self.children if c.role.isdigit()}
+        while True:
+            self._check_children(finished_ok=set(agents))
+            if all(c.exit_code == 0 for c in agents.values()):
+                return
+            if time.monotonic() > deadline:
+                raise LaunchError(f"agents still running {2 * expected + 30:.0f} s after the start")
+            time.sleep(0.05)
+
+    def _stop_all(self) -> None:
+        """SIGTERM, in order agents, field, recorder, router (so the trace sees the end); then SIGKILL."""
+        order = {"0": 0, "1": 0, "2": 0, "field": 1, "recorder": 2, "router": 3}
+        for rank in sorted(set(order.values())):
+            group = [c for c in self.children if order.get(c.role, 9) == rank and c.exit_code is None]
+            for c in group:
+                c.proc.send_signal(signal.SIGTERM)
+            for c in group:
+                try:
+                    c.proc.wait(STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    c.proc.kill()
+                    c.proc.wait(STOP_TIMEOUT_S)
+
+    # -- summary --------------------------------------------------------------------------
+    def summarise(self, status: str, reason: str | None, wall_s: float | None, launch_to_alive: float | None) -> dict:
+        from common import ideal
+
+        sc = self.scenario
+        final_error = steps = misses = None
+        latency = {}
+        if self.trace.exists():
+            try:
+                tr = read_trace(self.trace)
+                leader = tr.states.get("0", {})
+                if leader:
+                    last = max(leader)
+                    steps = last
+                    final_error = float(np.linalg.norm(np.array(leader[last].position) - sc.source))
+                if tr.diags:
+                    misses = int(sum(d.get("deadline_misses", 0) for d in tr.diags.values()))
+                    latency = {r: {k: d.get(k) for k in ("latency_p50_s", "latency_p99_s", "latency_max_s")}
+                               for r, d in sorted(tr.diags.items())}
+            except Exception as err:  # a damaged trace is reported, not fatal to the summary
+                reason = (reason + "; " if reason else "") + f"trace unreadable: {err}"
+        return {
+            "scenario": sc.name,
+            "run_id": self.run_id,
+            "trace": str(self.trace),
+            "final_error_m": final_error,
+            "ideal_final_error_m": float(ideal.simulate(sc).error[-1]),
+            "steps": steps,
+            "deadline_misses": misses,
+            "wall_s": wall_s,
+            "time_scale": sc.run.time_scale,
+            "status": status,
+            "reason": reason,
+            "layout": self.layout,
+            "gradient": sc.gradient_mode,
+            "launch_to_alive_s": launch_to_alive,
+            "state_latency_s": latency,
+            "processes": [{"role": c.role, "pid": c.proc.pid, "exit_code": c.exit_code} for c in self.children],
+        }
+
+
+def _name(role: str) -> str:
+    return f"agent {role}" if role.isdigit() else role

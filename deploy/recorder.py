@@ -1,0 +1,162 @@
+"""``python -m deploy.recorder --run R --scenario S --out TRACE [zenoh flags]``: the recorder.
+
+Subscribes to the run's whole key space and writes every sample as received into an MCAP trace
+(format in :mod:`common.trace`). Flushes a chunk at least once a second, so a crash loses at
+most the last second; finishes the file (summary, metadata, attachment) on SIGTERM/SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import socket
+import sys
+import time
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+from common import keys, messages
+from common.proc import add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common.scenario import ScenarioError, load_scenario, to_toml
+from common.trace import MESSAGE_ENCODING, TRACE_FORMAT, json_schema
+
+FLUSH_EVERY_S = 1.0
+
+
+class TraceWriter:
+    """Wraps ``mcap.writer.Writer``: schemas and channels registered on first use."""
+
+    def __init__(self, path: Path, run_id: str, time_scale: float):
+        from mcap.writer import Writer
+
+        self.file = path.open("wb")
+        self.writer = Writer(self.file)
+        self.writer.start(profile="", library=f"triseek {_version('triseek')}")
+        self.run_id, self.time_scale = run_id, time_scale
+        self.start_wall: float | None = None
+        self.schemas: dict[str, int] = {}
+        self.channels: dict[str, int] = {}
+        self.written = 0
+        self.invalid = 0
+
+    def _channel(self, key: str, schema: str | None) -> int:
+        ch = self.channels.get(key)
+        if ch is None:
+            sid = 0
+            if schema in messages.SCHEMAS and schema != messages.FIELD_ERROR:
+                sid = self.schemas.get(schema)
+                if sid is None:
+                    sid = self.writer.register_schema(schema, "jsonschema", json_schema(schema))
+                    self.schemas[schema] = sid
+            ch = self.writer.register_channel(key, MESSAGE_ENCODING, sid, {"zenoh_key": key})
+            self.channels[key] = ch
+        return ch
+
+    def sim_ns(self, wall: float) -> int:
+        if self.start_wall is None:
+            return 0
+        return max(0, int(round((wall - self.start_wall) * self.time_scale * 1e9)))
+
+    def add(self, key: str, payload: bytes, recv_wall: float) -> None:
+        try:
+            d = messages.as_dict(payload)
+            schema = d.get("schema") if isinstance(d, dict) else None
+            msg = messages.decode(payload)
+        except Exception:  # kept raw: the trace records what was on the wire, valid or not
+            schema, msg = None, None
+            self.invalid += 1
+        if isinstance(msg, messages.Control) and msg.command == "start" and self.start_wall is None:
+            self.start_wall = msg.start_wall
+        stamp = getattr(msg, "stamp", 0.0) if msg is not None else 0.0
+        seq = getattr(msg, "seq", 0) if msg is not None else 0
+        self.writer.add_message(self._channel(key, schema), log_time=self.sim_ns(recv_wall), data=payload,
+                                publish_time=int(round(stamp * 1e9)), sequence=int(seq) & 0xFFFFFFFF)
+        self.written += 1
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def finish(self, scenario_toml: str) -> None:
+        meta = {
+            "format": TRACE_FORMAT,
+            "run_id": self.run_id,
+            "time_scale": repr(self.time_scale),
+            "start_wall": repr(self.start_wall) if self.start_wall is not None else "",
+            "scenario_toml": scenario_toml,
+            "triseek_version": _version("triseek"),
+            "zenoh_version": _version("eclipse-zenoh"),
+            "host": socket.gethostname(),
+            "messages": str(self.written),
+            "invalid_messages": str(self.invalid),
+        }
+        self.writer.add_metadata("triseek", meta)
+        now = time.time_ns()
+        self.writer.add_attachment(now, now, "scenario.toml", "application/toml", scenario_toml.encode())
+        self.writer.finish()
+        self.file.close()
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib_metadata.version(dist)
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def main(scenario_path: str, run_id: str, out: Path, zenoh_args) -> int:
+    log = setup_logging("recorder")
+    stop = stop_event()
+    try:
+        scenario = load_scenario(scenario_path)
+    except ScenarioError as err:
+        log.error("%s", err)
+        return 2
+    scenario_toml = to_toml(scenario.resolved())
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    writer = TraceWriter(out, run_id, scenario.run.time_scale)
+    session = open_session(zenoh_args)
+    sub = token = None
+    try:
+        sub = session.declare_subscriber(
+            keys.everything(run_id),
+            lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
+        token = session.liveliness().declare_token(keys.alive(run_id, "recorder"))
+        log.info("alive; recording %s to %s", keys.everything(run_id), out)
+        next_flush = time.monotonic() + FLUSH_EVERY_S
+        while not stop.is_set():
+            try:
+                item = inbox.get(timeout=0.1)
+                writer.add(*item)
+            except queue.Empty:
+                pass
+            if time.monotonic() >= next_flush:
+                writer.flush()
+                next_flush = time.monotonic() + FLUSH_EVERY_S
+        return 0
+    finally:
+        if token is not None:
+            token.undeclare()
+        if sub is not None:
+            sub.undeclare()
+        while True:  # what arrived before the subscriber went away
+            try:
+                writer.add(*inbox.get_nowait())
+            except queue.Empty:
+                break
+        writer.finish(scenario_toml)
+        log.info("trace finished: %d messages (%d invalid) on %d channels", writer.written, writer.invalid,
+                 len(writer.channels))
+        if not close_session(session, log):
+            hard_exit(0)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m deploy.recorder", description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    parser.add_argument("--run", required=True, help="run id (one key chunk)")
+    parser.add_argument("--out", required=True, type=Path, help="MCAP file to write")
+    add_zenoh_arguments(parser)
+    args = parser.parse_args()
+    sys.exit(main(args.scenario, keys.check_run_id(args.run), args.out, args))

@@ -1,0 +1,55 @@
+"""``python -m field_service --scenario S --run R [zenoh flags]``: the field process.
+
+A Zenoh queryable on ``triseek/<run>/field/sample`` answering f(x) (with the scenario's seeded
+sensor noise); malformed queries get an error reply and are counted. Runs until SIGTERM/SIGINT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from common import keys
+from common.proc import add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common.scenario import ScenarioError, load_scenario
+
+
+def main(scenario_path: str, run_id: str, zenoh_args) -> int:
+    from common.transport import ZenohTransport
+    from field_service.service import FieldService
+
+    log = setup_logging("field")
+    stop = stop_event()
+    try:
+        scenario = load_scenario(scenario_path)
+    except ScenarioError as err:
+        log.error("%s", err)
+        return 2
+    service = FieldService(scenario)
+    session = open_session(zenoh_args)
+    transport = ZenohTransport(session)
+    token = None
+    try:
+        transport.serve(keys.field_sample(run_id), service.reply)
+        token = session.liveliness().declare_token(keys.alive(run_id, "field"))
+        log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)
+        while not stop.wait(0.5):
+            pass
+        log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,
+                 f" ({'; '.join(service.errors[:3])})" if service.errors else "")
+        return 0
+    finally:
+        if token is not None:
+            token.undeclare()
+        transport.undeclare_all()
+        if not close_session(session, log):
+            hard_exit(0)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m field_service", description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    parser.add_argument("--run", required=True, help="run id (one key chunk)")
+    add_zenoh_arguments(parser)
+    args = parser.parse_args()
+    sys.exit(main(args.scenario, keys.check_run_id(args.run), args))

@@ -1,0 +1,100 @@
+"""The agent step logic in the in-process world (in-memory bus, virtual clock)."""
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agents.inproc import run_inproc, schedule
+from agents.step import Agent
+from common import ideal, keys, messages
+from common.clock import VirtualClock
+from common.scenario import parse_scenario
+from common.transport import InMemoryBus, InMemoryTransport
+from field_service.service import FieldService
+
+
+@pytest.fixture
+def short(field1_doc):
+    doc = copy.deepcopy(field1_doc)
+    doc["run"]["duration"] = 60.0
+    return parse_scenario(doc, "short.toml")
+
+
+@pytest.mark.parametrize("mode", ["local", "leader"])
+def test_inproc_run_is_the_forward_euler_recursion(short, mode):
+    s = dataclasses.replace(short, gradient_mode=mode)
+    run = run_inproc(s)
+    euler = ideal.euler(s)
+    assert run.positions.shape == euler.shape
+    np.testing.assert_allclose(run.positions, euler, rtol=0, atol=1e-12)
+    for agent in run.agents:
+        st = agent.stats
+        assert st.steps == 600 and st.deadline_misses == 0 and st.bad_messages == 0 and st.no_data_steps == 0
+
+
+def test_same_seed_same_result_with_noise(short):
+    noisy = dataclasses.replace(short, noise_std=0.5)
+    a, b = run_inproc(noisy), run_inproc(noisy)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    assert not np.allclose(a.positions, run_inproc(short).positions)
+
+
+def _world(scenario, field_handler=None):
+    bus = InMemoryBus()
+    clock = VirtualClock()
+    service = FieldService(scenario)
+    InMemoryTransport(bus).serve(keys.field_sample("t"), field_handler or service.reply)
+    agents = []
+    for i in (0, 1, 2):
+        tr = InMemoryTransport(bus, str(i))
+        agent = Agent(i, scenario, "t", publish=tr.publish, now=clock.now)
+        for expr in agent.subscriptions():
+            tr.subscribe(expr, agent.on_message)
+        agents.append((agent, tr))
+    return bus, clock, agents
+
+
+def test_a_silent_peer_stops_nobody_and_makes_no_nan(short):
+    bus, clock, agents = _world(short)
+    # agent 2 is deaf and mute: its publications go nowhere
+    agents[2][0].publish = lambda key, payload: None
+    schedule(agents, clock)
+    a0 = agents[0][0]
+    assert a0.stats.wait_timeouts == a0.stats.steps == 600
+    assert a0.stats.no_data_steps == 600 and np.all(np.isfinite(a0.position))
+    np.testing.assert_array_equal(a0.position, short.initial[0])  # no data, no motion
+
+
+def test_garbage_on_the_bus_is_counted_and_dropped(short):
+    bus, clock, agents = _world(short)
+    a1 = agents[1][0]
+    a1.on_message(keys.state("t", 0), b"\x00garbage")
+    a1.on_message(keys.state("t", 0), messages.encode(messages.State("2", 1, 1, 0.1, (0.0, 0.0), 1.0)))
+    assert a1.stats.bad_messages == 2 and "arrived on" in a1.errors[1]
+    schedule(agents, clock)
+    assert np.all(np.isfinite(a1.position)) and a1.stats.deadline_misses == 0
+
+
+def test_field_errors_are_counted_never_fatal(short):
+    calls = {"n": 0}
+    service = FieldService(short)
+
+    def flaky(payload):
+        calls["n"] += 1
+        return b"\xc1" if calls["n"] % 7 == 0 else service.reply(payload)
+
+    bus, clock, agents = _world(short, flaky)
+    schedule(agents, clock)
+    fails = sum(a.stats.field_failures for a, _ in agents)
+    assert fails == calls["n"] // 7 and all(np.all(np.isfinite(a.position)) for a, _ in agents)
+
+
+def test_field_service_rejects_malformed_queries(short):
+    service = FieldService(short)
+    with pytest.raises(messages.MessageError, match="bad query"):
+        messages.decode(service.reply(b"nope"))
+    assert service.rejected == 1
+    ok = messages.decode(service.reply(messages.encode(messages.FieldQuery("0", 1, 0.0, (100.0, 100.0)))))
+    assert ok.value == pytest.approx(1000.0)

@@ -1,0 +1,62 @@
+"""Wire messages and keys: round trips, and every malformed payload named and rejected."""
+
+import math
+
+import msgpack
+import pytest
+
+from common import keys, messages
+from common.transport import key_matches
+
+
+@pytest.mark.parametrize("msg", [
+    messages.State("1", 7, 7, 0.7, (1.0, -2.5), 998.2, None, 1700000000.5),
+    messages.State("0", 3, 3, 0.3, (1.0, 2.0), 3.0, (0.1, -0.2), 0.0),
+    messages.FieldQuery("2", 1, 0.0, (3.0, 4.0)),
+    messages.FieldSample("field", 9, 0.9, (3.0, 4.0), 12.5),
+    messages.Control("launcher", 1, 0.0, "start", 1700000000.25),
+    messages.Diag("0", 1, 50.0, {"steps": 500, "status": "ok"}),
+    messages.Log("field", 4, 1.0, "info", "hello"),
+])
+def test_round_trip(msg):
+    assert messages.decode(messages.encode(msg)) == msg
+
+
+def _state(**over):
+    d = {"schema": messages.STATE, "sender": "1", "seq": 1, "step": 1, "stamp": 0.1,
+         "position": [0.0, 1.0], "measurement": 2.0, "gradient": None, "wall": 0.0}
+    d.update(over)
+    return msgpack.packb(d)
+
+
+@pytest.mark.parametrize("payload,expected", [
+    (b"\xc1", "not msgpack"),
+    (msgpack.packb([1, 2]), "expected a map"),
+    (msgpack.packb({"schema": "x/9"}), "unknown schema"),
+    (_state(position=[0.0]), "position"),
+    (_state(position=[0.0, math.nan]), "finite"),
+    (_state(measurement=math.inf), "measurement"),
+    (_state(seq=-1), "seq"),
+    (_state(step=True), "step"),
+    (_state(sender=1), "sender"),
+    (_state(gradient=[1.0, "x"]), "gradient"),
+    (msgpack.packb({"schema": messages.CONTROL, "sender": "l", "seq": 1, "stamp": 0.0, "command": "explode",
+                    "start_wall": 0.0}), "control command"),
+    (messages.encode_field_error(1, 0.0, "bad query"), "field service error"),
+])
+def test_malformed_payloads_are_rejected_with_a_reason(payload, expected):
+    with pytest.raises(messages.MessageError, match=expected):
+        messages.decode(payload)
+
+
+def test_keys_are_built_in_one_place():
+    assert keys.state("r1", 2) == "triseek/r1/agent/2/state"
+    assert keys.field_sample("r1") == "triseek/r1/field/sample"
+    assert keys.alive("r1", "recorder") == "triseek/r1/alive/recorder"
+    assert key_matches(keys.everything("r1"), keys.state("r1", 0))
+    assert key_matches(keys.all_states("r1"), keys.state("r1", 1))
+    assert not key_matches(keys.all_states("r1"), keys.diag("r1", 1))
+    assert not key_matches(keys.everything("r1"), keys.state("r2", 1))
+    for bad in ("a/b", "x*", "", "r$1"):
+        with pytest.raises(ValueError, match="run id"):
+            keys.state(bad, 0)

@@ -1,0 +1,128 @@
+"""Whole-system runs: `triseek run` starting real OS processes over real Zenoh on loopback.
+
+Exactness runs use time_scale 0.5 (200 ms of wall time per 0.1 s step): this VM stalls every
+process for up to ~100 ms every few seconds (a plain 1 ms sleep loop shows it, see README), and
+the step-by-step equality below is only promised when no deadline is missed — which these
+tests assert rather than assume.
+"""
+
+import copy
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from agents.inproc import run_inproc
+from common import ideal
+from common.scenario import load_scenario, parse_scenario, to_toml
+from common.trace import read_trace
+from tests.conftest import ROOT
+from tests.zenoh_util import kill_run, wait_for
+
+TRISEEK = [sys.executable, "-m", "deploy.cli"]
+SUMMARY_KEYS = {"scenario", "run_id", "trace", "final_error_m", "ideal_final_error_m", "steps",
+                "deadline_misses", "wall_s", "time_scale", "status", "processes"}
+
+
+def _run(out, *args, timeout=120):
+    proc = subprocess.Popen(TRISEEK + ["run", *args, "--out", str(out), "--json"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+        return proc.returncode, stdout, stderr
+    finally:
+        kill_run(proc, out)
+
+
+@pytest.mark.parametrize("layout,mode", [("peer", "local"), ("peer", "leader"), ("router", "local"), ("router", "leader")])
+def test_distributed_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, mode):
+    out = tmp_path / "run"
+    code, stdout, stderr = _run(out, "paper-field1", "--duration", "3", "--time-scale", "0.5",
+                                "--layout", layout, "--gradient", mode)
+    assert code == 0, stderr
+    summary = json.loads(stdout)
+    assert SUMMARY_KEYS <= set(summary) and summary["status"] == "ok"
+    assert summary["deadline_misses"] == 0, summary
+    assert {p["role"] for p in summary["processes"]} >= {"field", "recorder", "0", "1", "2"}
+    assert all(p["exit_code"] == 0 for p in summary["processes"])
+
+    scenario = load_scenario(out / "scenario.toml")
+    trace = read_trace(out / "trace.mcap")
+    steps = summary["steps"]
+    assert steps == 30
+    dist = np.array([[trace.states[str(i)][k].position for i in range(3)] for k in range(steps + 1)])
+    inproc = run_inproc(scenario).positions
+    euler = ideal.euler(scenario)
+    np.testing.assert_allclose(dist, inproc, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(dist, euler, rtol=0, atol=1e-9)
+    assert summary["final_error_m"] == pytest.approx(np.linalg.norm(euler[-1, 0] - scenario.source), abs=1e-9)
+
+
+def test_long_distributed_run_reaches_the_ideal_steady_state(tmp_path, field1_doc):
+    """A fast-converging variant of field 1 (k0 = 7, k_i = 0.5, starting 1.1 m from x*)."""
+    doc = copy.deepcopy(field1_doc)
+    doc["gains"] = {"k0": 7.0, "k1": 0.5, "k2": 0.5}
+    doc["initial"] = {"x0": [99.0, 99.5], "x1": [99.6, 99.4], "x2": [99.1, 100.1]}
+    doc["run"].update(duration=100.0, time_scale=20.0)
+    path = tmp_path / "fast.toml"
+    path.write_text(to_toml(doc))
+    out = tmp_path / "run"
+    code, stdout, stderr = _run(out, str(path))
+    assert code == 0, stderr
+    summary = json.loads(stdout)
+    steady = np.linalg.norm(ideal.steady_state(parse_scenario(doc)) - np.array([100.0, 100.0]))
+    assert abs(summary["final_error_m"] - steady) < 1e-3, (summary, steady)
+
+
+def _start_background(out, *args):
+    return subprocess.Popen(TRISEEK + ["run", *args, "--out", str(out), "--json"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_started(out):
+    wait_for(lambda: (out / "processes.json").exists() and (out / "agent2.log").exists()
+             and "alive" in (out / "agent2.log").read_text(), 60, "agent 2 alive")
+    wait_for(lambda: (out / "trace.mcap").exists() and (out / "trace.mcap").stat().st_size > 2000, 60,
+             "the trace to grow")
+
+
+def test_a_crashed_agent_ends_the_run_with_a_clear_status(tmp_path):
+    out = tmp_path / "run"
+    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2")
+    try:
+        _wait_started(out)
+        pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
+        import os
+
+        os.kill(pids["2"], signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 1
+        summary = json.loads(stdout)
+        assert summary["status"] == "failed" and "agent 2" in summary["reason"] and "-9" in summary["reason"]
+        assert {p["role"]: p["exit_code"] for p in summary["processes"]}["2"] == -9
+        trace = read_trace(out / "trace.mcap")  # finished and readable
+        assert trace.metadata["run_id"] == summary["run_id"] and len(trace.states["0"]) > 0
+    finally:
+        kill_run(proc, out)
+
+
+def test_ctrl_c_stops_everything_and_leaves_a_finished_trace(tmp_path):
+    out = tmp_path / "run"
+    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2")
+    try:
+        _wait_started(out)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+        assert proc.returncode == 130 and time.monotonic() - t0 < 30
+        summary = json.loads(stdout)
+        assert summary["status"] == "interrupted"
+        assert all(p["exit_code"] is not None for p in summary["processes"])
+        trace = read_trace(out / "trace.mcap")
+        assert trace.metadata["scenario_toml"] and len(trace.states["1"]) > 0
+    finally:
+        kill_run(proc, out)

@@ -1,0 +1,87 @@
+"""ZenohTransport on real sessions over loopback."""
+
+import threading
+
+import pytest
+
+from common import keys, messages
+from common.transport import ZenohTransport
+from deploy.catalog import load
+from field_service.service import FieldService
+from tests.zenoh_util import loopback_pair
+
+
+@pytest.fixture
+def pair():
+    a, b = loopback_pair()
+    try:
+        yield ZenohTransport(a), ZenohTransport(b)
+    finally:
+        for s in (a, b):
+            s.close()
+
+
+def _matched(transport, key, timeout=5.0):
+    transport.declare_publisher(key)
+    pub = transport._publishers[key]
+    ev = threading.Event()
+    for _ in range(int(timeout / 0.01)):
+        if pub.matching_status.matching:
+            return True
+        ev.wait(0.01)
+    return False
+
+
+def test_publish_subscribe_across_sessions(pair):
+    ta, tb = pair
+    got, done = [], threading.Event()
+
+    def on(key, payload):
+        got.append((key, messages.decode(payload)))
+        if len(got) == 3:
+            done.set()
+
+    tb.subscribe(keys.all_states("w"), on)
+    assert _matched(ta, keys.state("w", 1))
+    for k in range(3):
+        ta.publish(keys.state("w", 1), messages.encode(messages.State("1", k, k, 0.1 * k, (k, 0.0), 1.0)))
+    assert done.wait(5)
+    assert [m.step for _, m in got] == [0, 1, 2] and got[0][0] == keys.state("w", 1)
+
+
+def test_field_query_and_error_reply(pair):
+    ta, tb = pair
+    service = FieldService(load("paper-field1"))
+    ta.serve(keys.field_sample("w"), service.reply)
+    q = messages.encode(messages.FieldQuery("0", 1, 0.0, (100.0, 100.0)))
+    reply = None
+    for _ in range(50):  # the queryable's declaration reaches b asynchronously
+        reply = tb.query(keys.field_sample("w"), q, timeout=0.2)
+        if reply is not None:
+            break
+    assert messages.decode(reply).value == pytest.approx(1000.0)
+    bad = tb.query(keys.field_sample("w"), b"junk", timeout=2.0)
+    with pytest.raises(messages.MessageError, match="bad query"):
+        messages.decode(bad)
+    assert tb.query(keys.field_sample("nobody"), q, timeout=0.2) is None
+
+
+def test_liveliness_token_seen_and_withdrawn(pair):
+    import zenoh
+
+    ta, tb = pair
+    seen, cond = [], threading.Condition()
+
+    def on(sample):
+        with cond:
+            seen.append((keys.role_of(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT))
+            cond.notify_all()
+
+    sub = tb.session.liveliness().declare_subscriber(keys.all_alive("w"), on, history=True)
+    token = ta.session.liveliness().declare_token(keys.alive("w", "field"))
+    with cond:
+        assert cond.wait_for(lambda: ("field", True) in seen, 5)
+    token.undeclare()
+    with cond:
+        assert cond.wait_for(lambda: ("field", False) in seen, 5)
+    sub.undeclare()
