@@ -13,7 +13,8 @@ import threading
 import time
 
 from common import keys, messages
-from common.proc import add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common.proc import (SessionError, TokenWatcher, add_zenoh_arguments, close_session, hard_exit, open_session,
+                         setup_logging, stop_event)
 from common.scenario import ScenarioError, load_scenario
 
 
@@ -31,12 +32,16 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
     except ScenarioError as err:
         log.error("%s", err)
         return 2
-    session = open_session(zenoh_args)
+    try:
+        session = open_session(zenoh_args)
+    except SessionError as err:
+        log.error("%s", err)
+        return 1
     transport = ZenohTransport(session)
-    token = None
+    token = ready = None
     clock_box: list[WallClock] = []
     started = threading.Event()
-    closed_cleanly = True
+    code = 1
     try:
         agent = Agent(agent_id, scenario, run_id, publish=transport.publish,
                       now=lambda: clock_box[0].now() if clock_box else 0.0, wall=time.time)
@@ -60,7 +65,16 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
         transport.declare_publisher(keys.state(run_id, role))
         transport.declare_publisher(keys.diag(run_id, role))
         token = session.liveliness().declare_token(keys.alive(run_id, role))
-        log.info("alive; waiting for start (run %s, mode %s)", run_id, scenario.gradient_mode)
+        peers = {"field"} | {str(j) for j in (0, 1, 2) if j != agent_id}
+        watcher = TokenWatcher(session, keys.all_alive(run_id))
+        missing = watcher.wait(peers, start_timeout, stop)
+        watcher.close()
+        if missing:
+            log.error("no link to %s after %.0f s", ", ".join(sorted(missing)), start_timeout)
+            return 130 if stop.is_set() else 1
+        ready = session.liveliness().declare_token(keys.ready(run_id, role))
+        log.info("alive and linked to %s; waiting for start (run %s, mode %s)", ", ".join(sorted(peers)),
+                 run_id, scenario.gradient_mode)
         deadline = time.monotonic() + start_timeout
         while not started.wait(0.05):
             if stop.is_set() or time.monotonic() > deadline:
@@ -78,12 +92,12 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
         log.info("finished: %s %s", status, diag.stats)
         return code
     finally:
-        if token is not None:
-            token.undeclare()
+        for t in (ready, token):
+            if t is not None:
+                t.undeclare()
         transport.undeclare_all()
-        closed_cleanly = close_session(session, log)
-        if not closed_cleanly:
-            hard_exit(1)
+        if not close_session(session, log):
+            hard_exit(code)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,10 @@ from agents.step import Agent, Query, SleepUntil, WaitFor
 from common.clock import WallClock
 
 
+#: Wall seconds a field query may always wait, even when its step is already late.
+QUERY_MIN_WAIT_S = 0.1
+
+
 class Interrupted(Exception):
     """The process was asked to stop (SIGTERM/SIGINT) mid-run."""
 
@@ -44,8 +48,10 @@ def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threadi
                 remaining = clock.wall_remaining(op.t)
             result = None
         elif isinstance(op, Query):
-            # at least 1 ms, so a late step still gets its measurement instead of failing outright
-            result = transport.query(op.key, op.payload, timeout=max(clock.wall_remaining(op.deadline), 1e-3))
+            # A late agent still wants its measurement: give the query at least QUERY_MIN_WAIT_S
+            # (longer than this VM's usual stalls) rather than failing it outright.
+            result = transport.query(op.key, op.payload,
+                                     timeout=max(clock.wall_remaining(op.deadline), QUERY_MIN_WAIT_S))
         elif isinstance(op, WaitFor):
             with inbox.cond:
                 result = inbox.cond.wait_for(op.ready, timeout=max(clock.wall_remaining(op.deadline), 0.0))

@@ -8,7 +8,7 @@ clock, a socket or a random generator itself.
 
 Step semantics (issue 3), for step ``k`` at :math:`t_k = k\,dt`:
 
-1. measure at :math:`x_i(k)` (field query);
+1. measure at :math:`x_i(k)` (field query, issued as soon as :math:`x_i(k)` is known);
 2. publish the step-``k`` state (in ``leader`` mode the leader publishes after step 4, with g);
 3. wait until the step-``k`` states it needs are held, or the deadline :math:`t_{k+1}` passes;
 4. compute g (eq. g) and :math:`v_i` (eq. vi) from the newest states held;
@@ -157,12 +157,16 @@ class Agent:
                 del hist[step]
 
     def state_at(self, j: int, k: int) -> messages.State | None:
-        """Agent ``j``'s newest state with step <= ``k`` held, or ``None``."""
+        """Agent ``j``'s state for our step ``k``: its step-``k`` state if held, else the newest
+        older one, else (a peer running ahead of a late agent) the oldest newer one; ``None``
+        only if nothing at all is held from ``j``."""
         hist = self.history[j]
         if k in hist:
             return hist[k]
         older = [s for s in hist if s <= k]
-        return hist[max(older)] if older else None
+        if older:
+            return hist[max(older)]
+        return hist[min(hist)] if hist else None
 
     # -- what a step needs -----------------------------------------------------------------
     def needed(self) -> tuple[int, ...]:
@@ -189,14 +193,14 @@ class Agent:
         agent's previous measurement for its own gradient (``field_failures``).
         """
         run = self.run_id
+        # The field is static, so x_i(k) is measured as soon as it is known -- right after the
+        # move of step k-1 -- and the reply is in hand at t_k: the query's round trip is taken
+        # off the step's critical path. The sample is still the one at x_i(k).
+        measurement = yield from self._measure(0, self.dt)
         for k in range(self.n_steps + 1):
             t_k = k * self.dt
             yield SleepUntil(t_k)
             deadline = t_k + self.dt
-            self._query_seq += 1
-            query = messages.FieldQuery(self.role, self._query_seq, t_k, (float(self.position[0]), float(self.position[1])))
-            reply = yield Query(keys.field_sample(run), messages.encode(query), deadline)
-            measurement = self._measurement(reply)
             own = None
             if measurement is not None:
                 own = messages.State(self.role, k, k, t_k, (float(self.position[0]), float(self.position[1])),
@@ -219,10 +223,19 @@ class Agent:
             self.position = self.position + self.dt * velocity
             self.stats.steps += 1
             late = self._now() > deadline + 1e-9
+            measurement = yield from self._measure(k + 1, deadline + self.dt)
             if (late or not on_time) and len(self.stats.first_misses) < 10:
                 self.stats.first_misses.append([k, round(self._now() - deadline, 4), bool(on_time)])
             self.stats.late_steps += int(late)
             self.stats.deadline_misses += int(late or not on_time)
+
+    def _measure(self, k: int, deadline: float):
+        """Query the field at the current position (for step ``k``); the value, or ``None``."""
+        self._query_seq += 1
+        query = messages.FieldQuery(self.role, self._query_seq, k * self.dt,
+                                    (float(self.position[0]), float(self.position[1])))
+        reply = yield Query(keys.field_sample(self.run_id), messages.encode(query), deadline)
+        return self._measurement(reply)
 
     def _publish(self, state: messages.State) -> None:
         self.publish(keys.state(self.run_id, self.role), messages.encode(state))
@@ -258,15 +271,19 @@ class Agent:
         if any(held[j] is None for j in AGENTS):
             self.stats.no_data_steps += 1
             return np.zeros(2), None
-        positions = np.array([held[j].position for j in AGENTS])
-        positions[self.id] = self.position
+        # g from whole samples only (each position with the measurement taken there, our own
+        # included): after a failed field query our current position has no measurement, and
+        # pairing it with an old one would corrupt both R and the differences in eq. (g).
+        samples = np.array([held[j].position for j in AGENTS])
         measurements = np.array([held[j].measurement for j in AGENTS])
         try:
-            g = gradient_estimate(positions, measurements)
+            g = gradient_estimate(samples, measurements)
         except SingularFormationError:
             self.stats.singular_steps += 1
             return np.zeros(2), None
         self.last_gradient = g
+        positions = samples.copy()
+        positions[self.id] = self.position  # the formation term uses where we are now
         return velocities(positions, g, formation, gains)[self.id], g
 
     def diag(self, status: str, stamp: float) -> messages.Diag:

@@ -1,7 +1,8 @@
 """Zenoh key expressions of a run. Nothing else in triseek spells a key.
 
 ``triseek/<run>/agent/<i>/state``, ``.../agent/<i>/diag``, ``.../field/sample`` (queryable),
-``.../control``, ``.../log/<role>``, liveliness ``triseek/<run>/alive/<role>``.
+``.../control``, ``.../log/<role>``, liveliness ``triseek/<run>/alive/<role>`` and
+``triseek/<run>/ready/<role>``.
 """
 
 from __future__ import annotations
@@ -59,6 +60,16 @@ def alive(run: str, role: str) -> str:
 
 def all_alive(run: str) -> str:
     return f"{run_root(run)}/alive/*"
+
+
+def ready(run: str, role: str) -> str:
+    """Declared by a process once it sees the ``alive`` tokens of everyone it talks to: in a peer
+    mesh tokens travel only over direct links, so this proves its links are up."""
+    return f"{run_root(run)}/ready/{role}"
+
+
+def all_ready(run: str) -> str:
+    return f"{run_root(run)}/ready/*"
 
 
 def role_of(key: str) -> str:

@@ -32,11 +32,22 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--listen", metavar="ENDPOINT", action="append", default=[], help="endpoint to listen on (repeatable)")
 
 
+class SessionError(RuntimeError):
+    """A Zenoh session could not be opened (bad config file, unreachable router, port in use)."""
+
+
 def open_session(args):
-    """Open a Zenoh session from the parsed flags; multicast scouting is always off."""
+    """Open a Zenoh session from the parsed flags; multicast scouting is always off.
+
+    Raises :class:`SessionError` with the endpoints involved instead of Zenoh's own error."""
     import zenoh
 
-    return zenoh.open(zenoh_config(args.zenoh_config, args.mode, args.connect, args.listen))
+    try:
+        return zenoh.open(zenoh_config(args.zenoh_config, args.mode, args.connect, args.listen))
+    except zenoh.ZError as err:
+        where = ", ".join(f"{k} {' '.join(v)}" for k, v in (("connect", args.connect), ("listen", args.listen)) if v)
+        raise SessionError(f"cannot open a Zenoh session ({where or 'defaults'}"
+                           f"{', config ' + str(args.zenoh_config) if args.zenoh_config else ''}): {err}") from None
 
 
 def close_session(session, log: logging.Logger | None = None) -> bool:
@@ -85,3 +96,62 @@ def setup_logging(role: str) -> logging.Logger:
                         format=f"%(asctime)s {role} %(levelname)s %(message)s")
     logging.Formatter.converter = time.gmtime
     return logging.getLogger(f"triseek.{role}")
+
+
+class TokenWatcher:
+    """The liveliness tokens under a key expression, as a set of roles kept up to date."""
+
+    def __init__(self, session, key_expr: str):
+        import zenoh
+
+        self._put = zenoh.SampleKind.PUT
+        self.roles: set[str] = set()
+        self.cond = threading.Condition()
+        self._session, self._key_expr = session, key_expr
+        self._sub = session.liveliness().declare_subscriber(key_expr, self._on, history=True)
+
+    def _on(self, sample) -> None:
+        role = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.cond:
+            (self.roles.add if sample.kind == self._put else self.roles.discard)(role)
+            self.cond.notify_all()
+
+    def wait(self, roles, timeout: float, stop: threading.Event | None = None, check=None) -> set[str]:
+        """Wait until every role in ``roles`` is present; return the missing ones on timeout/stop.
+
+        ``check()`` is called while waiting (it may raise, e.g. when a child process died)."""
+        roles = set(roles)
+        deadline = time.monotonic() + timeout
+        next_poll = time.monotonic() + self.POLL_S
+        with self.cond:
+            while not roles <= self.roles:
+                if check is not None:
+                    check()
+                if time.monotonic() > deadline or (stop is not None and stop.is_set()):
+                    return roles - self.roles
+                if time.monotonic() >= next_poll:
+                    self.cond.release()
+                    try:
+                        self._poll()
+                    finally:
+                        self.cond.acquire()
+                    next_poll = time.monotonic() + self.POLL_S
+                self.cond.wait(0.05)
+        return set()
+
+    #: The subscriber's history is fetched once, at declaration; a client whose router came up
+    #: later would miss tokens declared before it connected, so they are also polled.
+    POLL_S = 0.5
+
+    def _poll(self) -> None:
+        found = set()
+        for reply in self._session.liveliness().get(self._key_expr, timeout=0.2):
+            if reply.ok is not None:
+                found.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        with self.cond:
+            if not found <= self.roles:
+                self.roles |= found
+                self.cond.notify_all()
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -71,3 +71,148 @@ def run_core(quick: bool = False) -> dict:
         "bound_clarabel_only_median_ms": statistics.median(clarabel) * 1e3,
         "bound_over_clarabel": lmi_s / statistics.median(clarabel),
     }
+
+
+# -- distributed ----------------------------------------------------------------------------
+
+
+def _pong_main(argv: list[str]) -> int:
+    """``python -m deploy.bench --pong PING PONG ENDPOINT``: echo every sample on PING to PONG."""
+    import threading
+
+    import zenoh
+
+    from common.proc import close_session
+    from common.transport import ZenohTransport, zenoh_config
+
+    ping_key, pong_key, endpoint = argv
+    session = zenoh.open(zenoh_config(None, "peer", [endpoint], []))
+    transport = ZenohTransport(session)
+    transport.declare_publisher(pong_key)
+    transport.subscribe(ping_key, lambda _k, payload: transport.publish(pong_key, payload))
+    token = session.liveliness().declare_token("triseek/bench/alive/pong")
+    done = threading.Event()
+    transport.subscribe("triseek/bench/stop", lambda _k, _p: done.set())
+    done.wait(120)
+    token.undeclare()
+    transport.undeclare_all()
+    close_session(session)
+    return 0
+
+
+def ping_pong(samples: int = 2000) -> dict:
+    """One-way latency (RTT / 2) of Zenoh pub/sub between two processes, state-sized payloads."""
+    import subprocess
+    import sys
+    import threading
+
+    import zenoh
+
+    from common import messages
+    from common.proc import close_session
+    from common.transport import ZenohTransport, zenoh_config
+    from deploy.launcher import free_port
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    session = zenoh.open(zenoh_config(None, "peer", [], [endpoint]))
+    transport = ZenohTransport(session)
+    got = threading.Event()
+    alive = threading.Event()
+    transport.subscribe("triseek/bench/pong", lambda _k, _p: got.set())
+    sub = session.liveliness().declare_subscriber("triseek/bench/alive/*", lambda s: alive.set(), history=True)
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.bench", "--pong", "triseek/bench/ping",
+                             "triseek/bench/pong", endpoint], stdin=subprocess.DEVNULL)
+    try:
+        if not alive.wait(30):
+            raise RuntimeError("pong process not alive after 30 s")
+        payload = messages.encode(messages.State("0", 1, 1, 0.1, (100.0, 100.0), 999.0, None, time.time()))
+        transport.declare_publisher("triseek/bench/ping")
+        rtts = []
+        for i in range(samples + 50):
+            got.clear()
+            t0 = time.perf_counter()
+            transport.publish("triseek/bench/ping", payload)
+            if not got.wait(1.0):
+                continue
+            if i >= 50:  # warm-up
+                rtts.append(time.perf_counter() - t0)
+        transport.publish("triseek/bench/stop", b"")
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        sub.undeclare()
+        transport.undeclare_all()
+        close_session(session)
+    one_way = np.array(rtts) / 2
+    return {"p50_s": float(np.percentile(one_way, 50)), "p99_s": float(np.percentile(one_way, 99)),
+            "samples": len(rtts)}
+
+
+def sleep_stalls(seconds: float = 10.0) -> dict:
+    """How often this machine stalls a plain 1 ms sleep by more than 10 ms (a property of the VM)."""
+    over = []
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        t0 = time.perf_counter()
+        time.sleep(0.001)
+        over.append(time.perf_counter() - t0 - 0.001)
+    over = np.array(over)
+    return {"seconds": seconds, "stalls_over_10ms": int((over > 0.01).sum()), "max_stall_s": float(over.max())}
+
+
+def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0, 100.0)) -> dict:
+    """Ping-pong baseline vs state delivery in a run; launch-to-alive; largest time_scale within
+    the deadline-miss budget (0.1 %) for paper-field1, 500 s at dt 0.1."""
+    import tempfile
+    from pathlib import Path
+
+    from deploy.launcher import Launcher, prepare
+
+    baseline = ping_pong(500 if quick else 2000)
+    stalls = sleep_stalls(3.0 if quick else 10.0)
+    scenario = load("paper-field1")
+    duration = 100.0 if quick else scenario.run.duration
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
+        for ts in (time_scales[2:] if quick else time_scales):
+            out = Path(tmp) / f"ts{ts:g}"
+            sc, path = prepare(scenario, out, ts, duration, None)
+            summary = Launcher(sc, path, out, log=lambda m: None).run()
+            steps = summary["steps"] or 0
+            lat = [v["latency_p50_s"] for v in summary["state_latency_s"].values() if v.get("latency_p50_s")]
+            lat99 = [v["latency_p99_s"] for v in summary["state_latency_s"].values() if v.get("latency_p99_s")]
+            misses = summary["deadline_misses"]
+            runs.append({
+                "time_scale": ts, "status": summary["status"], "steps": steps,
+                "deadline_misses": misses,
+                "miss_fraction": (misses / (3 * steps)) if steps and misses is not None else None,
+                "wall_s": summary["wall_s"], "launch_to_alive_s": summary["launch_to_alive_s"],
+                "state_latency_p50_s": float(np.median(lat)) if lat else None,
+                "state_latency_p99_s": float(np.median(lat99)) if lat99 else None,
+                "final_error_m": summary["final_error_m"],
+            })
+    ok = [r["time_scale"] for r in runs if r["miss_fraction"] is not None and r["miss_fraction"] <= 1e-3]
+    lat50 = float(np.median([r["state_latency_p50_s"] for r in runs if r["state_latency_p50_s"]]))
+    return {
+        "raw_pingpong_one_way_p50_s": baseline["p50_s"],
+        "raw_pingpong_one_way_p99_s": baseline["p99_s"],
+        "state_delivery_p50_s": lat50,
+        "state_delivery_p99_s": float(np.median([r["state_latency_p99_s"] for r in runs if r["state_latency_p99_s"]])),
+        "state_over_raw_p50": lat50 / baseline["p50_s"],
+        "launch_to_alive_s_median": float(np.median([r["launch_to_alive_s"] for r in runs])),
+        "largest_time_scale_within_budget": max(ok) if ok else None,
+        "duration_s": duration,
+        "sleep_loop_stalls": stalls,
+        "runs": runs,
+    }
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) > 1 and sys.argv[1] == "--pong":
+        sys.exit(_pong_main(sys.argv[2:]))
+    raise SystemExit("usage: python -m deploy.bench --pong PING PONG ENDPOINT (internal; see triseek bench)")

@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from common import keys
 from common.law import SingularFormationError
 from common.scenario import ScenarioError
 from deploy.catalog import DEFAULT_SCENARIO, load
@@ -159,6 +160,28 @@ def cmd_run(args) -> int:
     return 0 if summary["status"] == "ok" else 1
 
 
+def cmd_start(args) -> int:
+    from common.proc import SessionError, close_session, open_session
+    from deploy.launcher import LaunchError, start_external
+
+    scenario = load(args.scenario)
+    try:
+        session = open_session(args)
+    except SessionError as err:
+        print(f"triseek: {err}", file=sys.stderr)
+        return 1
+    try:
+        report = start_external(session, keys.check_run_id(args.run), scenario, args.timeout,
+                                log=lambda m: print(m, file=sys.stderr))
+    except LaunchError as err:
+        print(f"triseek: {err}", file=sys.stderr)
+        return 1
+    finally:
+        close_session(session)
+    _print(report, args.json)
+    return 0
+
+
 def cmd_router(args) -> int:
     from deploy.router import main as router_main
 
@@ -169,10 +192,21 @@ def cmd_router(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from deploy.bench import run_core
+    from deploy.bench import run_core, run_distributed
 
-    result = run_core(quick=args.quick)
-    _print(result, args.json)
+    result = {}
+    if args.part in ("all", "core"):
+        result["core"] = run_core(quick=args.quick)
+    if args.part in ("all", "zenoh"):
+        result["zenoh"] = run_distributed(quick=args.quick)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for part, values in result.items():
+            print(f"[{part}]")
+            _print({k: v for k, v in values.items() if k != "runs"}, False)
+            for r in values.get("runs", []):
+                print("  run " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
     return 0
 
 
@@ -211,15 +245,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gradient", choices=["local", "leader"], help="where g is formed (default: the scenario's)")
     p.set_defaults(func=cmd_run)
 
+    p = sub.add_parser("start", help="start a run whose processes were launched by hand (several hosts)")
+    p.add_argument("scenario", help="the scenario file every process was given")
+    p.add_argument("--run", required=True, help="the run id every process was given")
+    p.add_argument("--timeout", type=_positive, default=60.0, help="wall seconds to wait for all processes")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    from common.proc import add_zenoh_arguments
+
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_start)
+
     from deploy.router import build_parser as router_parser
 
     p = sub.add_parser("router", help="a Zenoh router (router + clients layout, several hosts)")
     router_parser(p)
     p.set_defaults(func=cmd_router)
 
-    p = sub.add_parser("bench", help="benchmarks of the core (ideal solve, batch RK4, LMI)")
+    p = sub.add_parser("bench", help="benchmarks: the core and the distributed runtime")
     p.add_argument("--json", action="store_true", help="print JSON")
-    p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats")
+    p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
+    p.add_argument("part", nargs="?", choices=["all", "core", "zenoh"], default="all",
+                   help="core (ideal, batch, LMI) or zenoh (latency, launch, time_scale); default all")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -16,7 +16,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from common import keys, messages
-from common.proc import close_session
+from common.proc import TokenWatcher, close_session
 from common.scenario import Scenario, load_scenario, to_toml
 from common.trace import read_trace
 from common.transport import zenoh_config
@@ -98,8 +97,6 @@ class Launcher:
         self.children: list[Child] = []
         self.log = log
         self.trace = out_dir / "trace.mcap"
-        self.alive: set[str] = set()
-        self._alive_cond = threading.Condition()
 
     # -- zenoh wiring ---------------------------------------------------------------------
     def _endpoints(self):
@@ -110,11 +107,13 @@ class Launcher:
             client = {"zenoh_config": ZENOH_DIR / "client.json5", "mode": "client", "listen": [], "connect": [router]}
             return {r: dict(client) for r in roles}
         # Every process listens on its own port and connects to the launcher, which listens before
-        # any child starts; gossip scouting then tells each peer the others' locators and they
-        # connect directly (a full mesh), with no connection attempts to peers not yet listening.
+        # any child starts; gossip scouting tells each peer the others' locators.
+        # Every child also names all the others, so the mesh does not depend on gossip alone
+        # (gossip once left two agents unlinked here); connections to peers that are not
+        # listening yet are retried every 20-200 ms (peer.json5).
         ep = {r: f"tcp/127.0.0.1:{free_port()}" for r in roles}
         return {r: {"zenoh_config": ZENOH_DIR / "peer.json5", "mode": "peer", "listen": [ep[r]],
-                    "connect": [] if r == "launcher" else [ep["launcher"]]} for r in roles}
+                    "connect": [] if r == "launcher" else [ep[o] for o in roles if o != r]} for r in roles}
 
     @staticmethod
     def _flags(ep: dict) -> list[str]:
@@ -138,17 +137,6 @@ class Launcher:
         (self.out_dir / "processes.json").write_text(json.dumps(
             [{"role": c.role, "pid": c.proc.pid, "log": str(c.log_path)} for c in self.children], indent=2))
 
-    def _on_alive(self, sample) -> None:
-        import zenoh
-
-        role = keys.role_of(str(sample.key_expr))
-        with self._alive_cond:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(role)
-            else:
-                self.alive.discard(role)
-            self._alive_cond.notify_all()
-
     # -- the run --------------------------------------------------------------------------
     def run(self) -> dict:
         import zenoh
@@ -166,7 +154,8 @@ class Launcher:
         launch_to_alive = None
         interrupted = False
         try:
-            alive_sub = session.liveliness().declare_subscriber(keys.all_alive(self.run_id), self._on_alive, history=True)
+            alive = TokenWatcher(session, keys.all_alive(self.run_id))
+            ready = TokenWatcher(session, keys.all_ready(self.run_id))
             control = session.declare_publisher(keys.control(self.run_id))
             self._spawn("field", "field_service", common + self._flags(eps["field"]))
             self._spawn("recorder", "deploy.recorder", common + ["--out", str(self.trace)] + self._flags(eps["recorder"]))
@@ -174,7 +163,12 @@ class Launcher:
                 self._spawn(i, "agents", ["--id", i] + common + self._flags(eps[i]))
             self._write_processes()
             try:
-                self._wait_alive({"field", "recorder", "0", "1", "2"})
+                for watcher, roles, what in ((alive, {"field", "recorder", "0", "1", "2"}, "alive"),
+                                             (ready, {"recorder", "0", "1", "2"}, "linked to their peers")):
+                    missing = watcher.wait(roles, ALIVE_TIMEOUT_S, check=self._check_children)
+                    if missing:
+                        raise LaunchError(f"not {what} after {ALIVE_TIMEOUT_S:.0f} s: "
+                                          + ", ".join(_name(r) for r in sorted(missing)))
                 launch_to_alive = time.monotonic() - t_launch
                 start_wall = time.time() + START_LEAD_S
                 control.put(messages.encode(messages.Control("launcher", 1, 0.0, "start", start_wall)))
@@ -184,12 +178,13 @@ class Launcher:
                 interrupted = True
                 status, reason = "interrupted", "stopped by Ctrl-C"
                 try:
-                    control.put(messages.encode(messages.Control("launcher", 2, 0.0, "stop", 0.0)))
+                    self._send_stop(control)
                 except Exception:  # the session may already be going down; SIGTERM follows anyway
                     pass
             except LaunchError as err:
                 status, reason = "failed", str(err)
-            alive_sub.undeclare()
+            alive.close()
+            ready.close()
             control.undeclare()
         finally:
             self._stop_all()
@@ -201,14 +196,8 @@ class Launcher:
             summary["_exit"] = 130
         return summary
 
-    def _wait_alive(self, roles: set[str]) -> None:
-        deadline = time.monotonic() + ALIVE_TIMEOUT_S
-        with self._alive_cond:
-            while not roles <= self.alive:
-                self._check_children()
-                if time.monotonic() > deadline:
-                    raise LaunchError(f"not alive after {ALIVE_TIMEOUT_S:.0f} s: {', '.join(sorted(roles - self.alive))}")
-                self._alive_cond.wait(0.05)
+    def _send_stop(self, control) -> None:
+        control.put(messages.encode(messages.Control("launcher", 2, 0.0, "stop", 0.0)))
 
     def _check_children(self, finished_ok: set[str] = frozenset()) -> None:
         for c in self.children:
@@ -288,3 +277,38 @@ class Launcher:
 
 def _name(role: str) -> str:
     return f"agent {role}" if role.isdigit() else role
+
+
+def start_external(session, run_id: str, scenario: Scenario, timeout: float = ALIVE_TIMEOUT_S, log=print) -> dict:
+    """Coordinate a run whose processes were started by hand (e.g. on several hosts).
+
+    Waits until the field service, the recorder and the three agents are alive and linked,
+    broadcasts the start, waits until the agents' tokens go away (they exit when done), then
+    broadcasts ``stop`` so the field service and the recorder finish. Returns a short report.
+    """
+    alive = TokenWatcher(session, keys.all_alive(run_id))
+    ready = TokenWatcher(session, keys.all_ready(run_id))
+    control = session.declare_publisher(keys.control(run_id))
+    try:
+        t0 = time.monotonic()
+        for watcher, roles, what in ((alive, {"field", "recorder", "0", "1", "2"}, "alive"),
+                                     (ready, {"recorder", "0", "1", "2"}, "linked to their peers")):
+            missing = watcher.wait(roles, timeout)
+            if missing:
+                raise LaunchError(f"not {what} after {timeout:.0f} s: " + ", ".join(_name(r) for r in sorted(missing)))
+        start_wall = time.time() + START_LEAD_S
+        control.put(messages.encode(messages.Control("launcher", 1, 0.0, "start", start_wall)))
+        log(f"run {run_id}: all alive after {time.monotonic() - t0:.2f} s; started")
+        expected = START_LEAD_S + scenario.run.duration / scenario.run.time_scale
+        deadline = time.monotonic() + 2 * expected + 30.0
+        with alive.cond:
+            while alive.roles & {"0", "1", "2"}:
+                if time.monotonic() > deadline:
+                    raise LaunchError(f"agents still running {2 * expected + 30:.0f} s after the start")
+                alive.cond.wait(0.1)
+        control.put(messages.encode(messages.Control("launcher", 2, 0.0, "stop", 0.0)))
+        return {"run_id": run_id, "status": "ok", "wall_s": time.time() - start_wall}
+    finally:
+        alive.close()
+        ready.close()
+        control.undeclare()

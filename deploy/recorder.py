@@ -2,13 +2,13 @@
 
 Subscribes to the run's whole key space and writes every sample as received into an MCAP trace
 (format in :mod:`common.trace`). Flushes a chunk at least once a second, so a crash loses at
-most the last second; finishes the file (summary, metadata, attachment) on SIGTERM/SIGINT.
+most the last second; finishes the file (summary, metadata, attachment) on SIGTERM/SIGINT or
+the run's ``stop`` control message.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import queue
 import socket
 import sys
@@ -17,11 +17,13 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from common import keys, messages
-from common.proc import add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common.proc import (SessionError, TokenWatcher, add_zenoh_arguments, close_session, hard_exit, open_session,
+                         setup_logging, stop_event)
 from common.scenario import ScenarioError, load_scenario, to_toml
 from common.trace import MESSAGE_ENCODING, TRACE_FORMAT, json_schema
 
 FLUSH_EVERY_S = 1.0
+LINK_TIMEOUT_S = 30.0
 
 
 class TraceWriter:
@@ -39,6 +41,7 @@ class TraceWriter:
         self.channels: dict[str, int] = {}
         self.written = 0
         self.invalid = 0
+        self.stopped = False
 
     def _channel(self, key: str, schema: str | None) -> int:
         ch = self.channels.get(key)
@@ -68,6 +71,8 @@ class TraceWriter:
             self.invalid += 1
         if isinstance(msg, messages.Control) and msg.command == "start" and self.start_wall is None:
             self.start_wall = msg.start_wall
+        if isinstance(msg, messages.Control) and msg.command == "stop":
+            self.stopped = True
         stamp = getattr(msg, "stamp", 0.0) if msg is not None else 0.0
         seq = getattr(msg, "seq", 0) if msg is not None else 0
         self.writer.add_message(self._channel(key, schema), log_time=self.sim_ns(recv_wall), data=payload,
@@ -116,19 +121,32 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args) -> int:
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     out.parent.mkdir(parents=True, exist_ok=True)
     writer = TraceWriter(out, run_id, scenario.run.time_scale)
-    session = open_session(zenoh_args)
-    sub = token = None
+    try:
+        session = open_session(zenoh_args)
+    except SessionError as err:
+        log.error("%s", err)
+        return 1
+    sub = token = ready = None
     try:
         sub = session.declare_subscriber(
             keys.everything(run_id),
             lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
         token = session.liveliness().declare_token(keys.alive(run_id, "recorder"))
+        watcher = TokenWatcher(session, keys.all_alive(run_id))
+        missing = watcher.wait({"0", "1", "2", "field"}, LINK_TIMEOUT_S, stop)
+        watcher.close()
+        if missing:
+            log.error("no link to %s after %.0f s; recording what arrives", ", ".join(sorted(missing)), LINK_TIMEOUT_S)
+        else:
+            ready = session.liveliness().declare_token(keys.ready(run_id, "recorder"))
         log.info("alive; recording %s to %s", keys.everything(run_id), out)
         next_flush = time.monotonic() + FLUSH_EVERY_S
         while not stop.is_set():
             try:
                 item = inbox.get(timeout=0.1)
                 writer.add(*item)
+                if writer.stopped:  # the run's stop message (multi-host runs end this way)
+                    stop.set()
             except queue.Empty:
                 pass
             if time.monotonic() >= next_flush:
@@ -136,8 +154,9 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args) -> int:
                 next_flush = time.monotonic() + FLUSH_EVERY_S
         return 0
     finally:
-        if token is not None:
-            token.undeclare()
+        for t in (ready, token):
+            if t is not None:
+                t.undeclare()
         if sub is not None:
             sub.undeclare()
         while True:  # what arrived before the subscriber went away

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from common.proc import add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common.proc import SessionError, add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
 
 ROUTER_CONFIG = Path(__file__).resolve().parent / "zenoh" / "router.json5"
 
@@ -22,7 +22,11 @@ def main(zenoh_args) -> int:
     zenoh_args.zenoh_config = zenoh_args.zenoh_config or str(ROUTER_CONFIG)
     if not zenoh_args.listen:
         zenoh_args.listen = ["tcp/127.0.0.1:7447"]
-    session = open_session(zenoh_args)
+    try:
+        session = open_session(zenoh_args)
+    except SessionError as err:
+        log.error("%s", err)
+        return 1
     try:
         log.info("router %s listening on %s", session.zid(), ", ".join(zenoh_args.listen))
         while not stop.wait(0.5):

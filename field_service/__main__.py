@@ -1,7 +1,8 @@
 """``python -m field_service --scenario S --run R [zenoh flags]``: the field process.
 
 A Zenoh queryable on ``triseek/<run>/field/sample`` answering f(x) (with the scenario's seeded
-sensor noise); malformed queries get an error reply and are counted. Runs until SIGTERM/SIGINT.
+sensor noise); malformed queries get an error reply and are counted. Runs until SIGTERM/SIGINT
+or the run's ``stop`` control message.
 """
 
 from __future__ import annotations
@@ -9,8 +10,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common import keys
-from common.proc import add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common import keys, messages
+from common.proc import (SessionError, add_zenoh_arguments, close_session, hard_exit, open_session,
+                         setup_logging, stop_event)
 from common.scenario import ScenarioError, load_scenario
 
 
@@ -26,11 +28,16 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         log.error("%s", err)
         return 2
     service = FieldService(scenario)
-    session = open_session(zenoh_args)
+    try:
+        session = open_session(zenoh_args)
+    except SessionError as err:
+        log.error("%s", err)
+        return 1
     transport = ZenohTransport(session)
     token = None
     try:
         transport.serve(keys.field_sample(run_id), service.reply)
+        transport.subscribe(keys.control(run_id), lambda _k, p: stop.set() if _is_stop(p) else None)
         token = session.liveliness().declare_token(keys.alive(run_id, "field"))
         log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)
         while not stop.wait(0.5):
@@ -44,6 +51,14 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         transport.undeclare_all()
         if not close_session(session, log):
             hard_exit(0)
+
+
+def _is_stop(payload: bytes) -> bool:
+    try:
+        msg = messages.decode(payload)
+    except messages.MessageError:
+        return False
+    return isinstance(msg, messages.Control) and msg.command == "stop"
 
 
 if __name__ == "__main__":

@@ -98,3 +98,23 @@ def test_field_service_rejects_malformed_queries(short):
     assert service.rejected == 1
     ok = messages.decode(service.reply(messages.encode(messages.FieldQuery("0", 1, 0.0, (100.0, 100.0)))))
     assert ok.value == pytest.approx(1000.0)
+
+
+def test_a_lost_measurement_does_not_corrupt_the_gradient(short):
+    """All three agents lose their field samples for two steps: g comes from the last whole
+    samples, so the run stays within centimetres of the lossless one (mixing a new position
+    with an old measurement once threw the leader 3.9 m off in two steps)."""
+    service = FieldService(short)
+
+    def lossy(payload):
+        q = messages.decode(payload)
+        return b"\xc1" if 29.75 < q.stamp < 29.95 else service.reply(payload)
+
+    bus, clock, agents = _world(short, lossy)
+    schedule(agents, clock)
+    a0 = agents[0][0]
+    got = {k: (x, y) for k, x, y in a0.trajectory}
+    assert sorted(set(range(601)) - set(got)) == [298, 299]
+    euler = ideal.euler(short)
+    assert np.linalg.norm(np.array(got[600]) - euler[600, 0]) < 0.02
+    assert a0.stats.field_failures == 2

@@ -126,3 +126,40 @@ def test_ctrl_c_stops_everything_and_leaves_a_finished_trace(tmp_path):
         assert trace.metadata["scenario_toml"] and len(trace.states["1"]) > 0
     finally:
         kill_run(proc, out)
+
+
+def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
+    """The multi-host recipe of README, on loopback: a router, each process started on its own
+    with --connect to it, and `triseek start` to coordinate; field and recorder stop by themselves."""
+    from deploy.launcher import free_port
+
+    port = free_port()
+    router = f"tcp/127.0.0.1:{port}"
+    scenario = ROOT / "deploy" / "scenarios" / "paper-field1.toml"
+    sc_path = tmp_path / "short.toml"
+    doc = __import__("tomllib").loads(scenario.read_text())
+    doc["run"].update(duration=2.0, time_scale=1.0)
+    sc_path.write_text(to_toml(doc))
+    client = ["--zenoh-config", str(ROOT / "deploy" / "zenoh" / "client.json5"), "--mode", "client", "--connect", router]
+    common = ["--scenario", str(sc_path), "--run", "handmade"]
+    trace = tmp_path / "trace.mcap"
+    procs = []
+    try:
+        procs.append(subprocess.Popen(TRISEEK + ["router", "--listen", router], cwd=ROOT))
+        procs.append(subprocess.Popen([sys.executable, "-m", "field_service", *common, *client], cwd=ROOT))
+        procs.append(subprocess.Popen([sys.executable, "-m", "deploy.recorder", *common, "--out", str(trace), *client], cwd=ROOT))
+        for i in "012":
+            procs.append(subprocess.Popen([sys.executable, "-m", "agents", "--id", i, *common, *client], cwd=ROOT))
+        start = subprocess.run(TRISEEK + ["start", str(sc_path), "--run", "handmade", "--json", *client[2:]],
+                               cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert start.returncode == 0, start.stderr
+        assert json.loads(start.stdout)["status"] == "ok"
+        for p in procs[1:]:
+            assert p.wait(30) == 0  # agents finished; field and recorder stopped on "stop"
+        tr = read_trace(trace)
+        assert len(tr.states["0"]) == 21 and set(tr.diags) == {"0", "1", "2"}
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)

@@ -54,11 +54,15 @@ def test_field_query_and_error_reply(pair):
     service = FieldService(load("paper-field1"))
     ta.serve(keys.field_sample("w"), service.reply)
     q = messages.encode(messages.FieldQuery("0", 1, 0.0, (100.0, 100.0)))
-    reply = None
-    for _ in range(50):  # the queryable's declaration reaches b asynchronously
-        reply = tb.query(keys.field_sample("w"), q, timeout=0.2)
-        if reply is not None:
+    # the queryable's declaration reaches b asynchronously: wait for a querier to match it
+    querier = tb.session.declare_querier(keys.field_sample("w"))
+    ev = threading.Event()
+    for _ in range(500):
+        if querier.matching_status.matching:
             break
+        ev.wait(0.01)
+    querier.undeclare()
+    reply = tb.query(keys.field_sample("w"), q, timeout=2.0)
     assert messages.decode(reply).value == pytest.approx(1000.0)
     bad = tb.query(keys.field_sample("w"), b"junk", timeout=2.0)
     with pytest.raises(messages.MessageError, match="bad query"):
