@@ -43,9 +43,9 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
     started = threading.Event()
     code = 1
     try:
-        agent = Agent(agent_id, scenario, run_id, publish=transport.publish,
+        agent = Agent(agent_id, scenario, run_id, publish=None,
                       now=lambda: clock_box[0].now() if clock_box else 0.0, wall=time.time)
-        inbox = Inbox(agent)
+        inbox = Inbox(agent)  # also takes over agent.publish: sends happen outside its lock
         for expr in agent.subscriptions():
             transport.subscribe(expr, inbox.deliver)
 
@@ -81,20 +81,24 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
                 log.error("no start message within %.0f s" % start_timeout if not stop.is_set() else "stopped before start")
                 return 130 if stop.is_set() else 1
         clock = clock_box[0]
-        status, code = "ok", 0
+        status = "ok"
         try:
             drive(agent, inbox, transport, clock, stop)
         except Interrupted:
-            status, code = "interrupted", 130
+            status = "interrupted"
         with inbox.cond:
             diag = agent.diag(status, clock.now())
         transport.publish(keys.diag(run_id, role), messages.encode(diag))
         log.info("finished: %s %s", status, diag.stats)
+        code = 0 if status == "ok" else 130
         return code
     finally:
         for t in (ready, token):
             if t is not None:
-                t.undeclare()
+                try:
+                    t.undeclare()
+                except Exception as err:  # closing the session below still matters most
+                    log.warning("undeclare failed: %s", err)
         transport.undeclare_all()
         if not close_session(session, log):
             hard_exit(code)

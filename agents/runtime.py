@@ -19,11 +19,23 @@ class Interrupted(Exception):
 
 
 class Inbox:
-    """Serialises the agent's state: transport callbacks and the agent's own code never overlap."""
+    """Serialises the agent's state: transport callbacks and the agent's own code never overlap.
+
+    The agent's publications are queued (``outbox``) and sent by :func:`drive` after the lock is
+    released, so a blocking ``put`` can never wait on a receive callback that waits on the lock.
+    """
 
     def __init__(self, agent: Agent):
         self.agent = agent
         self.cond = threading.Condition(threading.RLock())
+        self.outbox: list[tuple[str, bytes]] = []
+        agent.publish = lambda key, payload: self.outbox.append((key, payload))
+
+    def flush(self, transport) -> None:
+        with self.cond:
+            pending, self.outbox = self.outbox, []
+        for key, payload in pending:
+            transport.publish(key, payload)
 
     def deliver(self, key: str, payload: bytes) -> None:
         recv = time.time()
@@ -37,6 +49,7 @@ def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threadi
     gen = agent.run()
     with inbox.cond:
         op = next(gen)
+    inbox.flush(transport)
     while True:
         if stop.is_set():
             raise Interrupted()
@@ -61,4 +74,7 @@ def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threadi
             try:
                 op = gen.send(result)
             except StopIteration:
-                return
+                op = None
+        inbox.flush(transport)
+        if op is None:
+            return

@@ -97,7 +97,7 @@ class Agent:
     """
 
     def __init__(self, agent_id: int, scenario: Scenario, run_id: str,
-                 publish: Callable[[str, bytes], None],
+                 publish: Callable[[str, bytes], None] | None,
                  now: Callable[[], float] | None = None, wall: Callable[[], float] | None = None):
         if agent_id not in AGENTS:
             raise ValueError(f"agent id must be 0, 1 or 2, got {agent_id!r}")

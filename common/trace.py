@@ -57,36 +57,77 @@ class TraceContents:
     diags: dict = field(default_factory=dict)  # sender -> stats
     counts: dict = field(default_factory=lambda: defaultdict(int))  # topic -> messages
     invalid: int = 0
+    truncated: bool = False  # an unfinished file, read up to its last complete record
     log_times: dict = field(default_factory=lambda: defaultdict(list))  # topic -> [ns]
 
 
 def read_trace(path: str | Path) -> TraceContents:
     """Read a trace with the ``mcap`` package's reader and decode the triseek messages."""
     from mcap.exceptions import McapError
-    from mcap.reader import make_reader
 
     path = Path(path)
-    out = TraceContents()
     try:
-        with path.open("rb") as f:
-            reader = make_reader(f)
-            for meta in reader.iter_metadata():
-                if meta.name == "triseek":
-                    out.metadata = dict(meta.metadata)
-            f.seek(0)
-            reader = make_reader(f)
-            for _schema, channel, msg in reader.iter_messages():
-                out.counts[channel.topic] += 1
-                out.log_times[channel.topic].append(msg.log_time)
-                try:
-                    decoded = messages.decode(msg.data)
-                except messages.MessageError:
-                    out.invalid += 1
-                    continue
-                if isinstance(decoded, messages.State):
-                    out.states[decoded.sender][decoded.step] = decoded
-                elif isinstance(decoded, messages.Diag):
-                    out.diags[decoded.sender] = decoded.stats
+        return _read(path, tolerant=False)
     except (McapError, OSError, EOFError, ValueError) as err:
-        raise TraceError(f"{path}: not a readable MCAP trace: {err}") from None
+        first = err
+    # An unfinished trace (recorder killed, or still writing): stream it record by record and
+    # keep everything up to the first torn record.
+    try:
+        out = _read(path, tolerant=True)
+    except (McapError, OSError, EOFError, ValueError):
+        out = None
+    if out is None or not out.counts:
+        raise TraceError(f"{path}: not a readable MCAP trace: {first}") from None
+    out.truncated = True
     return out
+
+
+def _read(path: Path, tolerant: bool) -> TraceContents:
+    from mcap.reader import make_reader
+
+    out = TraceContents()
+    with path.open("rb") as f:
+        if tolerant:
+            _stream(f, out)
+            return out
+        reader = make_reader(f)
+        for meta in reader.iter_metadata():
+            if meta.name == "triseek":
+                out.metadata = dict(meta.metadata)
+        f.seek(0)
+        for _schema, channel, msg in make_reader(f).iter_messages():
+            _take(out, channel.topic, msg)
+    return out
+
+
+def _stream(f, out: TraceContents) -> None:
+    """Record by record with the mcap stream reader, stopping quietly at the first torn record."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    topics: dict[int, str] = {}
+    try:
+        for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message) and record.channel_id in topics:
+                _take(out, topics[record.channel_id], record)
+            elif isinstance(record, Metadata) and record.name == "triseek":
+                out.metadata = dict(record.metadata)
+    except (McapError, EOFError, ValueError):
+        pass
+
+
+def _take(out: TraceContents, topic: str, msg) -> None:
+    out.counts[topic] += 1
+    out.log_times[topic].append(msg.log_time)
+    try:
+        decoded = messages.decode(msg.data)
+    except messages.MessageError:
+        out.invalid += 1
+        return
+    if isinstance(decoded, messages.State):
+        out.states[decoded.sender][decoded.step] = decoded
+    elif isinstance(decoded, messages.Diag):
+        out.diags[decoded.sender] = decoded.stats

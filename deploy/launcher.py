@@ -10,12 +10,14 @@ naming it and a non-zero exit code; Ctrl-C stops everything and leaves a finishe
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,25 +146,27 @@ class Launcher:
         t_launch = time.monotonic()
         eps = self._endpoints()
         common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
-        if self.layout == "router":
-            router = self._spawn("router", "deploy.router", ["--listen", f"tcp/127.0.0.1:{self.router_port}"])
-            _wait_port(self.router_port, ALIVE_TIMEOUT_S, router.proc)
-        le = eps["launcher"]
-        session = zenoh.open(zenoh_config(le["zenoh_config"], le["mode"], le["connect"], le["listen"]))
         status, reason = "ok", None
-        start_wall = None
-        launch_to_alive = None
+        start_wall = launch_to_alive = None
         interrupted = False
+        session = control = None
+        watchers: list[TokenWatcher] = []
         try:
-            alive = TokenWatcher(session, keys.all_alive(self.run_id))
-            ready = TokenWatcher(session, keys.all_ready(self.run_id))
-            control = session.declare_publisher(keys.control(self.run_id))
-            self._spawn("field", "field_service", common + self._flags(eps["field"]))
-            self._spawn("recorder", "deploy.recorder", common + ["--out", str(self.trace)] + self._flags(eps["recorder"]))
-            for i in ("0", "1", "2"):
-                self._spawn(i, "agents", ["--id", i] + common + self._flags(eps[i]))
-            self._write_processes()
             try:
+                if self.layout == "router":
+                    router = self._spawn("router", "deploy.router", ["--listen", f"tcp/127.0.0.1:{self.router_port}"])
+                    _wait_port(self.router_port, ALIVE_TIMEOUT_S, router.proc)
+                le = eps["launcher"]
+                session = zenoh.open(zenoh_config(le["zenoh_config"], le["mode"], le["connect"], le["listen"]))
+                alive = TokenWatcher(session, keys.all_alive(self.run_id))
+                ready = TokenWatcher(session, keys.all_ready(self.run_id))
+                watchers = [alive, ready]
+                control = session.declare_publisher(keys.control(self.run_id))
+                self._spawn("field", "field_service", common + self._flags(eps["field"]))
+                self._spawn("recorder", "deploy.recorder", common + ["--out", str(self.trace)] + self._flags(eps["recorder"]))
+                for i in ("0", "1", "2"):
+                    self._spawn(i, "agents", ["--id", i] + common + self._flags(eps[i]))
+                self._write_processes()
                 for watcher, roles, what in ((alive, {"field", "recorder", "0", "1", "2"}, "alive"),
                                              (ready, {"recorder", "0", "1", "2"}, "linked to their peers")):
                     missing = watcher.wait(roles, ALIVE_TIMEOUT_S, check=self._check_children)
@@ -177,18 +181,24 @@ class Launcher:
             except KeyboardInterrupt:
                 interrupted = True
                 status, reason = "interrupted", "stopped by Ctrl-C"
-                try:
-                    self._send_stop(control)
-                except Exception:  # the session may already be going down; SIGTERM follows anyway
-                    pass
+                if control is not None:
+                    try:
+                        self._send_stop(control)
+                    except Exception:  # the session may already be going down; SIGTERM follows anyway
+                        pass
             except LaunchError as err:
                 status, reason = "failed", str(err)
-            alive.close()
-            ready.close()
-            control.undeclare()
+            except zenoh.ZError as err:
+                status, reason = "failed", f"cannot open the launcher's Zenoh session: {err}"
         finally:
-            self._stop_all()
-            close_session(session)
+            with _signals_deferred():  # a second Ctrl-C must not abandon children mid-stop
+                self._stop_all()
+                for w in watchers:
+                    w.close()
+                if control is not None:
+                    control.undeclare()
+                if session is not None:
+                    close_session(session)
         wall_s = time.time() - start_wall if start_wall else None
         summary = self.summarise(status, reason, wall_s, launch_to_alive)
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -275,6 +285,20 @@ class Launcher:
         }
 
 
+@contextlib.contextmanager
+def _signals_deferred():
+    """Ignore SIGINT and SIGTERM inside the block (restored after), in the main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 def _name(role: str) -> str:
     return f"agent {role}" if role.isdigit() else role
 
@@ -306,9 +330,13 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
                 if time.monotonic() > deadline:
                     raise LaunchError(f"agents still running {2 * expected + 30:.0f} s after the start")
                 alive.cond.wait(0.1)
-        control.put(messages.encode(messages.Control("launcher", 2, 0.0, "stop", 0.0)))
         return {"run_id": run_id, "status": "ok", "wall_s": time.time() - start_wall}
     finally:
+        # whatever happened, tell the hand-started processes that the run is over
+        try:
+            control.put(messages.encode(messages.Control("launcher", 2, 0.0, "stop", 0.0)))
+        except Exception:  # the session may be going down: nothing more can be told
+            pass
         alive.close()
         ready.close()
         control.undeclare()

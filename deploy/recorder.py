@@ -2,8 +2,8 @@
 
 Subscribes to the run's whole key space and writes every sample as received into an MCAP trace
 (format in :mod:`common.trace`). Flushes a chunk at least once a second, so a crash loses at
-most the last second; finishes the file (summary, metadata, attachment) on SIGTERM/SIGINT or
-the run's ``stop`` control message.
+most the last second; finishes the file (summary, metadata, attachment) on SIGTERM/SIGINT, or
+after the run's ``stop`` control message once the agents (and their final reports) are gone.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ from common.trace import MESSAGE_ENCODING, TRACE_FORMAT, json_schema
 
 FLUSH_EVERY_S = 1.0
 LINK_TIMEOUT_S = 30.0
+#: After the run's stop message, how long the recorder waits for the agents' final reports.
+AGENTS_GONE_S = 10.0
 
 
 class TraceWriter:
@@ -125,48 +127,57 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args) -> int:
         session = open_session(zenoh_args)
     except SessionError as err:
         log.error("%s", err)
+        writer.finish(scenario_toml)  # an empty but complete trace, not a torn file
         return 1
-    sub = token = ready = None
+    sub = token = ready = agents = None
     try:
         sub = session.declare_subscriber(
             keys.everything(run_id),
             lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
         token = session.liveliness().declare_token(keys.alive(run_id, "recorder"))
-        watcher = TokenWatcher(session, keys.all_alive(run_id))
-        missing = watcher.wait({"0", "1", "2", "field"}, LINK_TIMEOUT_S, stop)
-        watcher.close()
+        agents = TokenWatcher(session, keys.all_alive(run_id))
+        missing = agents.wait({"0", "1", "2", "field"}, LINK_TIMEOUT_S, stop)
         if missing:
             log.error("no link to %s after %.0f s; recording what arrives", ", ".join(sorted(missing)), LINK_TIMEOUT_S)
         else:
             ready = session.liveliness().declare_token(keys.ready(run_id, "recorder"))
         log.info("alive; recording %s to %s", keys.everything(run_id), out)
         next_flush = time.monotonic() + FLUSH_EVERY_S
+        stop_by = None  # after the run's stop message: until the agents are gone, at most AGENTS_GONE_S
         while not stop.is_set():
             try:
-                item = inbox.get(timeout=0.1)
-                writer.add(*item)
-                if writer.stopped:  # the run's stop message (multi-host runs end this way)
-                    stop.set()
+                writer.add(*inbox.get(timeout=0.1))
             except queue.Empty:
                 pass
+            if writer.stopped and stop_by is None:
+                stop_by = time.monotonic() + AGENTS_GONE_S
+            if stop_by is not None:
+                with agents.cond:
+                    gone = not (agents.roles & {"0", "1", "2"})
+                if (gone and inbox.empty()) or time.monotonic() > stop_by:
+                    break
             if time.monotonic() >= next_flush:
                 writer.flush()
                 next_flush = time.monotonic() + FLUSH_EVERY_S
         return 0
     finally:
-        for t in (ready, token):
-            if t is not None:
-                t.undeclare()
-        if sub is not None:
-            sub.undeclare()
-        while True:  # what arrived before the subscriber went away
-            try:
-                writer.add(*inbox.get_nowait())
-            except queue.Empty:
-                break
-        writer.finish(scenario_toml)
-        log.info("trace finished: %d messages (%d invalid) on %d channels", writer.written, writer.invalid,
-                 len(writer.channels))
+        # finish the trace whatever happens while letting go of Zenoh
+        try:
+            for entity in (agents, ready, token, sub):
+                if entity is not None:
+                    try:
+                        entity.close() if isinstance(entity, TokenWatcher) else entity.undeclare()
+                    except Exception as err:  # the session may be going down; the trace matters more
+                        log.warning("undeclare failed: %s", err)
+            while True:  # what arrived before the subscriber went away
+                try:
+                    writer.add(*inbox.get_nowait())
+                except queue.Empty:
+                    break
+        finally:
+            writer.finish(scenario_toml)
+            log.info("trace finished: %d messages (%d invalid) on %d channels", writer.written, writer.invalid,
+                     len(writer.channels))
         if not close_session(session, log):
             hard_exit(0)
 

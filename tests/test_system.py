@@ -1,8 +1,8 @@
 """Whole-system runs: `triseek run` starting real OS processes over real Zenoh on loopback.
 
-Exactness runs use time_scale 0.5 (200 ms of wall time per 0.1 s step): this VM stalls every
-process for up to ~100 ms every few seconds (a plain 1 ms sleep loop shows it, see README), and
-the step-by-step equality below is only promised when no deadline is missed — which these
+Exactness runs use time_scale 0.25 (400 ms of wall time per 0.1 s step): this VM stalls every
+process for up to ~175 ms every second or so (a plain 1 ms sleep loop shows it, see README),
+and the step-by-step equality below is only promised when no deadline is missed — which these
 tests assert rather than assume.
 """
 
@@ -41,7 +41,7 @@ def _run(out, *args, timeout=120):
 @pytest.mark.parametrize("layout,mode", [("peer", "local"), ("peer", "leader"), ("router", "local"), ("router", "leader")])
 def test_distributed_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, mode):
     out = tmp_path / "run"
-    code, stdout, stderr = _run(out, "paper-field1", "--duration", "3", "--time-scale", "0.5",
+    code, stdout, stderr = _run(out, "paper-field1", "--duration", "2", "--time-scale", "0.25",
                                 "--layout", layout, "--gradient", mode)
     assert code == 0, stderr
     summary = json.loads(stdout)
@@ -53,7 +53,7 @@ def test_distributed_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, 
     scenario = load_scenario(out / "scenario.toml")
     trace = read_trace(out / "trace.mcap")
     steps = summary["steps"]
-    assert steps == 30
+    assert steps == 20
     dist = np.array([[trace.states[str(i)][k].position for i in range(3)] for k in range(steps + 1)])
     inproc = run_inproc(scenario).positions
     euler = ideal.euler(scenario)
@@ -124,6 +124,8 @@ def test_ctrl_c_stops_everything_and_leaves_a_finished_trace(tmp_path):
         assert all(p["exit_code"] is not None for p in summary["processes"])
         trace = read_trace(out / "trace.mcap")
         assert trace.metadata["scenario_toml"] and len(trace.states["1"]) > 0
+        assert set(trace.diags) == {"0", "1", "2"}  # the agents' final reports made it
+        assert all(d["status"] == "interrupted" for d in trace.diags.values())
     finally:
         kill_run(proc, out)
 

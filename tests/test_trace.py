@@ -1,0 +1,60 @@
+"""The trace format: what TraceWriter writes, read back by the mcap package's own reader."""
+
+import pytest
+from mcap.reader import make_reader
+
+from common import keys, messages
+from common.trace import TraceError, read_trace
+from deploy.recorder import TraceWriter
+
+
+def _write(path, n=300, finish=True):
+    w = TraceWriter(path, "t1", time_scale=10.0)
+    w.add(keys.control("t1"), messages.encode(messages.Control("launcher", 1, 0.0, "start", 1000.0)), 1000.0)
+    for k in range(n):
+        st = messages.State("0", k, k, 0.1 * k, (float(k), 0.0), 1.0, None, 1000.0 + 0.01 * k)
+        w.add(keys.state("t1", 0), messages.encode(st), 1000.0 + 0.01 * k + 0.001)
+        if k % 100 == 99:
+            w.flush()
+    w.add(keys.state("t1", 1), b"\xc1 not msgpack", 1001.0)
+    if finish:
+        w.finish('name = "x"\n')
+    else:
+        w.file.flush()
+    return w
+
+
+def test_writer_output_reads_back_with_the_mcap_reader(tmp_path):
+    path = tmp_path / "t.mcap"
+    _write(path)
+    with path.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == 302
+        schemas = {s.name: s.encoding for s in summary.schemas.values()}
+        assert schemas == {messages.CONTROL: "jsonschema", messages.STATE: "jsonschema"}
+        msgs = [(c.topic, m) for _s, c, m in reader.iter_messages(topics=[keys.state("t1", 0)])]
+        assert len(msgs) == 300
+        # log_time: receive time on the simulated timeline (x time_scale); publish_time: stamp
+        assert msgs[5][1].publish_time == round(0.5e9) and msgs[5][1].log_time == round((0.05 + 0.001) * 10 * 1e9)
+        assert msgs[5][1].sequence == 5
+        assert {a.name for a in reader.iter_attachments()} == {"scenario.toml"}
+    tr = read_trace(path)
+    assert len(tr.states["0"]) == 300 and tr.invalid == 1 and tr.metadata["run_id"] == "t1"
+    assert not tr.truncated
+
+
+def test_a_torn_trace_is_read_up_to_its_last_complete_record(tmp_path):
+    path = tmp_path / "torn.mcap"
+    _write(path, finish=False)
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * 0.8)])
+    tr = read_trace(path)
+    assert tr.truncated and 0 < len(tr.states["0"]) < 300
+
+
+def test_not_a_trace(tmp_path):
+    path = tmp_path / "x.mcap"
+    path.write_bytes(b"hello, not mcap")
+    with pytest.raises(TraceError, match="not a readable MCAP trace"):
+        read_trace(path)
