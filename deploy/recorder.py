@@ -32,10 +32,14 @@ class TraceWriter:
     """Wraps ``mcap.writer.Writer``: schemas and channels registered on first use."""
 
     def __init__(self, path: Path, run_id: str, time_scale: float):
-        from mcap.writer import Writer
+        from mcap.writer import CompressionType, Writer
 
         self.file = path.open("wb")
-        self.writer = Writer(self.file)
+        # Uncompressed on purpose: zstd compression of a chunk holds the GIL, which stalls this
+        # process's Zenoh callbacks, and with the low-latency transport that back-pressure
+        # reached the agents' publishers (measured: 23 deadline misses in a 40 s run at
+        # time_scale 2 with zstd, 0-6 without). A 500 s run is about 1.5 MB.
+        self.writer = Writer(self.file, compression=CompressionType.NONE)
         self.writer.start(profile="", library=f"triseek {_version('triseek')}")
         self.run_id, self.time_scale = run_id, time_scale
         self.start_wall: float | None = None

@@ -29,7 +29,7 @@ def main(zenoh_args) -> int:
         return 1
     try:
         log.info("router %s listening on %s", session.zid(), ", ".join(zenoh_args.listen))
-        while not stop.wait(0.5):
+        while not stop.wait(3600):
             pass
         return 0
     finally:

@@ -40,7 +40,9 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         transport.subscribe(keys.control(run_id), lambda _k, p: stop.set() if _is_stop(p) else None)
         token = session.liveliness().declare_token(keys.alive(run_id, "field"))
         log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)
-        while not stop.wait(0.5):
+        # block until told to stop; no periodic wake-ups (each one measurably delayed the agents'
+        # queries on this VM)
+        while not stop.wait(3600):
             pass
         log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,
                  f" ({'; '.join(service.errors[:3])})" if service.errors else "")
