@@ -218,17 +218,30 @@ class Launcher:
                                   + (f": {' | '.join(tail)}" if tail else "") + f" (log: {c.log_path})")
 
     def _wait_agents(self, start_wall: float) -> None:
+        """Block until the agents have exited (or a child fails): no polling, since periodic
+        wake-ups of any process measurably delayed the agents on this VM."""
         sc = self.scenario
         expected = START_LEAD_S + sc.run.duration / sc.run.time_scale
         deadline = time.monotonic() + 2 * expected + 30.0
         agents = {c.role: c for c in self.children if c.role.isdigit()}
-        while True:
-            self._check_children(finished_ok=set(agents))
-            if all(c.exit_code == 0 for c in agents.values()):
-                return
-            if time.monotonic() > deadline:
-                raise LaunchError(f"agents still running {2 * expected + 30:.0f} s after the start")
-            time.sleep(0.05)
+        exited = threading.Condition()
+
+        def watch(child: Child) -> None:
+            child.proc.wait()
+            with exited:
+                exited.notify_all()
+
+        for c in self.children:
+            threading.Thread(target=watch, args=(c,), daemon=True, name=f"watch-{c.role}").start()
+        with exited:
+            while True:
+                self._check_children(finished_ok=set(agents))
+                if all(c.exit_code == 0 for c in agents.values()):
+                    return
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise LaunchError(f"agents still running {2 * expected + 30:.0f} s after the start")
+                exited.wait(remaining)
 
     def _stop_all(self) -> None:
         """SIGTERM, in order agents, field, recorder, router (so the trace sees the end); then SIGKILL."""
