@@ -13,9 +13,7 @@ import threading
 import time
 
 from common import keys, messages
-from common.proc import (SessionError, TokenWatcher, add_zenoh_arguments, close_session, hard_exit, open_session,
-                         setup_logging, stop_event)
-from common.scenario import ScenarioError, load_scenario
+from common.proc import TokenWatcher, add_zenoh_arguments, close_session, hard_exit, start
 
 
 def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
@@ -25,18 +23,9 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
     from common.transport import ZenohTransport
 
     role = str(agent_id)
-    log = setup_logging(f"agent{role}")
-    stop = stop_event()
-    try:
-        scenario = load_scenario(scenario_path)
-    except ScenarioError as err:
-        log.error("%s", err)
-        return 2
-    try:
-        session = open_session(zenoh_args)
-    except SessionError as err:
-        log.error("%s", err)
-        return 1
+    log, stop, scenario, session, code = start(f"agent{role}", scenario_path, zenoh_args)
+    if code:
+        return code
     transport = ZenohTransport(session)
     token = ready = None
     clock_box: list[WallClock] = []

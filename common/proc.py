@@ -50,6 +50,32 @@ def open_session(args):
                            f"{', config ' + str(args.zenoh_config) if args.zenoh_config else ''}): {err}") from None
 
 
+def start(role: str, scenario_path: str, zenoh_args, connect: bool = True):
+    """What every triseek process does first: logging, stop signals, its scenario, its session.
+
+    Returns ``(log, stop, scenario, session, code)``: ``code`` is 0 on success, else the exit
+    code to return (2: bad scenario, 1: no session), with the reason already logged; ``session``
+    is ``None`` when not connected (``connect=False`` leaves the opening to the caller).
+    """
+    from common.scenario import ScenarioError, load_scenario
+
+    log = setup_logging(role)
+    stop = stop_event()
+    try:
+        scenario = load_scenario(scenario_path)
+    except ScenarioError as err:
+        log.error("%s", err)
+        return log, stop, None, None, 2
+    if not connect:
+        return log, stop, scenario, None, 0
+    try:
+        session = open_session(zenoh_args)
+    except SessionError as err:
+        log.error("%s", err)
+        return log, stop, scenario, None, 1
+    return log, stop, scenario, session, 0
+
+
 def close_session(session, log: logging.Logger | None = None) -> bool:
     """Close ``session`` within :data:`CLOSE_TIMEOUT_S`; ``False`` if it had to be abandoned."""
     done = threading.Event()

@@ -17,9 +17,8 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from common import keys, messages
-from common.proc import (SessionError, TokenWatcher, add_zenoh_arguments, close_session, hard_exit, open_session,
-                         setup_logging, stop_event)
-from common.scenario import ScenarioError, load_scenario, to_toml
+from common.proc import SessionError, TokenWatcher, add_zenoh_arguments, close_session, hard_exit, open_session, start
+from common.scenario import to_toml
 from common.trace import MESSAGE_ENCODING, TRACE_FORMAT, json_schema
 
 FLUSH_EVERY_S = 1.0
@@ -116,13 +115,9 @@ def _version(dist: str) -> str:
 
 
 def main(scenario_path: str, run_id: str, out: Path, zenoh_args) -> int:
-    log = setup_logging("recorder")
-    stop = stop_event()
-    try:
-        scenario = load_scenario(scenario_path)
-    except ScenarioError as err:
-        log.error("%s", err)
-        return 2
+    log, stop, scenario, _, code = start("recorder", scenario_path, zenoh_args, connect=False)
+    if code:
+        return code
     scenario_toml = to_toml(scenario.resolved())
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     out.parent.mkdir(parents=True, exist_ok=True)

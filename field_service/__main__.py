@@ -11,28 +11,17 @@ import argparse
 import sys
 
 from common import keys, messages
-from common.proc import (SessionError, add_zenoh_arguments, close_session, hard_exit, open_session,
-                         setup_logging, stop_event)
-from common.scenario import ScenarioError, load_scenario
+from common.proc import add_zenoh_arguments, close_session, hard_exit, start
 
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     from common.transport import ZenohTransport
     from field_service.service import FieldService
 
-    log = setup_logging("field")
-    stop = stop_event()
-    try:
-        scenario = load_scenario(scenario_path)
-    except ScenarioError as err:
-        log.error("%s", err)
-        return 2
+    log, stop, scenario, session, code = start("field", scenario_path, zenoh_args)
+    if code:
+        return code
     service = FieldService(scenario)
-    try:
-        session = open_session(zenoh_args)
-    except SessionError as err:
-        log.error("%s", err)
-        return 1
     transport = ZenohTransport(session)
     token = None
     try:

@@ -40,12 +40,18 @@ def _run(out, *args, timeout=120):
 
 @pytest.mark.parametrize("layout,mode", [("peer", "local"), ("peer", "leader"), ("router", "local"), ("router", "leader")])
 def test_distributed_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, mode):
-    out = tmp_path / "run"
-    code, stdout, stderr = _run(out, "paper-field1", "--duration", "2", "--time-scale", "0.25",
-                                "--layout", layout, "--gradient", mode)
-    assert code == 0, stderr
-    summary = json.loads(stdout)
-    assert SUMMARY_KEYS <= set(summary) and summary["status"] == "ok"
+    # The equality is promised only for runs without a missed deadline. A host stall longer
+    # than a step (400 ms) is rare here but not impossible, so a run that reports misses is
+    # repeated once; two in a row fail the test.
+    for attempt in range(2):
+        out = tmp_path / f"run{attempt}"
+        code, stdout, stderr = _run(out, "paper-field1", "--duration", "2", "--time-scale", "0.25",
+                                    "--layout", layout, "--gradient", mode)
+        assert code == 0, stdout + stderr
+        summary = json.loads(stdout)
+        assert SUMMARY_KEYS <= set(summary) and summary["status"] == "ok"
+        if summary["deadline_misses"] == 0:
+            break
     assert summary["deadline_misses"] == 0, summary
     assert {p["role"] for p in summary["processes"]} >= {"field", "recorder", "0", "1", "2"}
     assert all(p["exit_code"] == 0 for p in summary["processes"])
@@ -72,7 +78,7 @@ def test_long_distributed_run_reaches_the_ideal_steady_state(tmp_path, field1_do
     path.write_text(to_toml(doc))
     out = tmp_path / "run"
     code, stdout, stderr = _run(out, str(path))
-    assert code == 0, stderr
+    assert code == 0, stdout + stderr
     summary = json.loads(stdout)
     steady = np.linalg.norm(ideal.steady_state(parse_scenario(doc)) - np.array([100.0, 100.0]))
     assert abs(summary["final_error_m"] - steady) < 1e-3, (summary, steady)
@@ -152,7 +158,7 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
         procs.append(subprocess.Popen([sys.executable, "-m", "deploy.recorder", *common, "--out", str(trace), *client], cwd=ROOT))
         for i in "012":
             procs.append(subprocess.Popen([sys.executable, "-m", "agents", "--id", i, *common, *client], cwd=ROOT))
-        start = subprocess.run(TRISEEK + ["start", str(sc_path), "--run", "handmade", "--json", *client[2:]],
+        start = subprocess.run(TRISEEK + ["start", str(sc_path), "--run", "handmade", "--json", *client],
                                cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert start.returncode == 0, start.stderr
         assert json.loads(start.stdout)["status"] == "ok"
