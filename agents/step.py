@@ -189,10 +189,9 @@ class Agent:
         a step whose needed states have not all arrived by the deadline uses the newest ones
         held (counted in ``wait_timeouts``); with no state at all from a needed peer, or a
         singular ``R``, the velocity is zero for that step (``no_data_steps``,
-        ``singular_steps``); a failed field query leaves the step unpublished and reuses the
-        agent's previous measurement for its own gradient (``field_failures``).
+        ``singular_steps``); a failed field query leaves the step unpublished, and g is formed
+        from the last whole samples held (``field_failures``).
         """
-        run = self.run_id
         # The field is static, so x_i(k) is measured as soon as it is known -- right after the
         # move of step k-1 -- and the reply is in hand at t_k: the query's round trip is taken
         # off the step's critical path. The sample is still the one at x_i(k).

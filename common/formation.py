@@ -46,7 +46,7 @@ def orient_assumption2(formation: np.ndarray, positions: np.ndarray) -> tuple[np
     positions = np.asarray(positions, dtype=float)
     r0 = positions[..., 1:, :] - positions[..., :1, :]
     u = r0[..., 0, :] / np.linalg.norm(r0[..., 0, :], axis=-1, keepdims=True)
-    rs1, rs2 = formation[..., 0, :], formation[..., 1, :]
+    rs1 = formation[..., 0, :]
     v = rs1 / np.linalg.norm(rs1, axis=-1, keepdims=True)
     cos, sin = np.sum(u * v, axis=-1), cross2(v, u)  # rotation taking v onto u
     rot = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)

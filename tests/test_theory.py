@@ -7,8 +7,6 @@ sigma_min(P)/gamma1 = 2 k0 h - lambda - 4 k0 G_H at the optimum. These are deriv
 (Schur complement, then minimising over tau), independently of the SDP.
 """
 
-import copy
-
 import numpy as np
 import pytest
 
