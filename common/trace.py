@@ -4,8 +4,9 @@ Raw channels: one per Zenoh key (topic = the key), message encoding ``msgpack``,
 ``jsonschema`` schema record per message schema (``triseek.state/1``, ...) describing the map.
 ``log_time`` is the recorder's receive time and ``publish_time`` the sender's ``stamp``, both in
 nanoseconds on the run's simulated timeline; ``sequence`` is the sender's ``seq``. A metadata
-record ``triseek`` holds the run id, the resolved scenario (TOML), ``time_scale``, versions and
-the start time; the scenario file is also attached as ``scenario.toml``.
+record ``triseek`` holds the run id, the resolved scenario (TOML), ``time_scale``, the seed,
+triseek's and Zenoh's versions, the git revision where known, the host and the start time; the
+scenario file is also attached as ``scenario.toml``.
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ AGENTS_GONE_S = 10.0
 class TraceWriter:
     """Wraps ``mcap.writer.Writer``: schemas and channels registered on first use."""
 
-    def __init__(self, path: Path, run_id: str, time_scale: float):
+    def __init__(self, path: Path, run_id: str, time_scale: float, seed: int = 0):
         from mcap.writer import CompressionType, Writer
 
         self.file = path.open("wb")
@@ -40,7 +40,7 @@ class TraceWriter:
         # time_scale 2 with zstd, 0-6 without). A 500 s run is about 1.5 MB.
         self.writer = Writer(self.file, compression=CompressionType.NONE)
         self.writer.start(profile="", library=f"triseek {_version('triseek')}")
-        self.run_id, self.time_scale = run_id, time_scale
+        self.run_id, self.time_scale, self.seed = run_id, time_scale, seed
         self.start_wall: float | None = None
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
@@ -94,6 +94,8 @@ class TraceWriter:
             "time_scale": repr(self.time_scale),
             "start_wall": repr(self.start_wall) if self.start_wall is not None else "",
             "scenario_toml": scenario_toml,
+            "seed": str(self.seed),
+            "git_revision": _git_revision(),
             "triseek_version": _version("triseek"),
             "zenoh_version": _version("eclipse-zenoh"),
             "host": socket.gethostname(),
@@ -105,6 +107,18 @@ class TraceWriter:
         self.writer.add_attachment(now, now, "scenario.toml", "application/toml", scenario_toml.encode())
         self.writer.finish()
         self.file.close()
+
+
+def _git_revision() -> str:
+    """The source tree's commit where triseek runs from a checkout, else ``unknown``."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=2)
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
 def _version(dist: str) -> str:
@@ -121,7 +135,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args) -> int:
     scenario_toml = to_toml(scenario.resolved())
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     out.parent.mkdir(parents=True, exist_ok=True)
-    writer = TraceWriter(out, run_id, scenario.run.time_scale)
+    writer = TraceWriter(out, run_id, scenario.run.time_scale, scenario.run.seed)
     try:
         session = open_session(zenoh_args)
     except SessionError as err:

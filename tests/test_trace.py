@@ -41,6 +41,8 @@ def test_writer_output_reads_back_with_the_mcap_reader(tmp_path):
         assert {a.name for a in reader.iter_attachments()} == {"scenario.toml"}
     tr = read_trace(path)
     assert len(tr.states["0"]) == 300 and tr.invalid == 1 and tr.metadata["run_id"] == "t1"
+    assert tr.metadata["time_scale"] == "10.0" and tr.metadata["seed"] == "0"
+    assert len(tr.metadata["git_revision"]) in (40, len("unknown"))
     assert not tr.truncated
 
 
