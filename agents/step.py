@@ -115,7 +115,6 @@ class Agent:
         self.history: dict[int, dict[int, messages.State]] = {j: {} for j in AGENTS}
         self.stats = AgentStats()
         self.trajectory: list[tuple[int, float, float]] = []  # (step, x, y) at each measurement
-        self.last_gradient: np.ndarray | None = None
         self._now = now or (lambda: 0.0)
         self._wall = wall or (lambda: 0.0)
         self._query_seq = 0
@@ -280,7 +279,6 @@ class Agent:
         except SingularFormationError:
             self.stats.singular_steps += 1
             return np.zeros(2), None
-        self.last_gradient = g
         positions = samples.copy()
         positions[self.id] = self.position  # the formation term uses where we are now
         return velocities(positions, g, formation, gains)[self.id], g

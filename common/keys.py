@@ -10,7 +10,6 @@ from __future__ import annotations
 import re
 
 PREFIX = "triseek"
-ROLES_AGENTS = ("0", "1", "2")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -77,7 +76,6 @@ def role_of(key: str) -> str:
     return key.rsplit("/", 1)[-1]
 
 
-def topic_of(run: str, key: str) -> str:
-    """A key relative to the run root, e.g. ``agent/0/state`` (used as the MCAP topic)."""
-    root = run_root(run) + "/"
-    return key[len(root):] if key.startswith(root) else key
+def bench(name: str) -> str:
+    """Keys of ``triseek bench``'s ping-pong, outside any run: ``triseek/bench/<name>``."""
+    return f"{PREFIX}/bench/{name}"

@@ -9,6 +9,7 @@ finiteness and raises :class:`MessageError`; receivers count and drop bad messag
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -91,6 +92,11 @@ class Log:
     text: str
 
 
+#: The schema name of each message class.
+SCHEMA_OF = {State: STATE, FieldQuery: FIELD_QUERY, FieldSample: FIELD_SAMPLE, Control: CONTROL,
+             Diag: DIAG, Log: LOG}
+
+
 # -- encoding -------------------------------------------------------------------------------------
 
 
@@ -99,28 +105,11 @@ def _pack(d: dict) -> bytes:
 
 
 def encode(msg) -> bytes:
-    """msgpack bytes of any message dataclass above."""
-    if isinstance(msg, State):
-        d = {"schema": STATE, "sender": msg.sender, "seq": msg.seq, "step": msg.step, "stamp": msg.stamp,
-             "position": list(msg.position), "measurement": msg.measurement,
-             "gradient": None if msg.gradient is None else list(msg.gradient), "wall": msg.wall}
-    elif isinstance(msg, FieldQuery):
-        d = {"schema": FIELD_QUERY, "sender": msg.sender, "seq": msg.seq, "stamp": msg.stamp,
-             "position": list(msg.position)}
-    elif isinstance(msg, FieldSample):
-        d = {"schema": FIELD_SAMPLE, "sender": msg.sender, "seq": msg.seq, "stamp": msg.stamp,
-             "position": list(msg.position), "value": msg.value}
-    elif isinstance(msg, Control):
-        d = {"schema": CONTROL, "sender": msg.sender, "seq": msg.seq, "stamp": msg.stamp,
-             "command": msg.command, "start_wall": msg.start_wall}
-    elif isinstance(msg, Diag):
-        d = {"schema": DIAG, "sender": msg.sender, "seq": msg.seq, "stamp": msg.stamp, "stats": msg.stats}
-    elif isinstance(msg, Log):
-        d = {"schema": LOG, "sender": msg.sender, "seq": msg.seq, "stamp": msg.stamp,
-             "level": msg.level, "text": msg.text}
-    else:
+    """msgpack bytes of any message dataclass above: its fields plus ``schema``."""
+    schema = SCHEMA_OF.get(type(msg))
+    if schema is None:
         raise TypeError(f"not a triseek message: {type(msg).__name__}")
-    return _pack(d)
+    return _pack({"schema": schema, **dataclasses.asdict(msg)})  # tuples pack as arrays
 
 
 def encode_field_error(seq: int, stamp: float, error: str) -> bytes:
@@ -165,11 +154,6 @@ def decode(payload: bytes):
             raise MessageError("stats: expected a map")
         return Diag(sender, seq, stamp, stats)
     return Log(sender, seq, stamp, _str(d, "level"), _str(d, "text"))
-
-
-def as_dict(payload: bytes) -> dict:
-    """The raw map of a payload (for traces and review), without validation beyond msgpack."""
-    return msgpack.unpackb(payload, raw=False)
 
 
 def _str(d, key) -> str:

@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from common import keys
 from deploy.catalog import load
 
 
@@ -90,9 +91,9 @@ def _pong_main(argv: list[str]) -> int:
     transport = ZenohTransport(session)
     transport.declare_publisher(pong_key)
     transport.subscribe(ping_key, lambda _k, payload: transport.publish(pong_key, payload))
-    token = session.liveliness().declare_token("triseek/bench/alive/pong")
+    token = session.liveliness().declare_token(keys.bench("alive/pong"))
     done = threading.Event()
-    transport.subscribe("triseek/bench/stop", lambda _k, _p: done.set())
+    transport.subscribe(keys.bench("stop"), lambda _k, _p: done.set())
     done.wait(120)
     token.undeclare()
     transport.undeclare_all()
@@ -119,25 +120,25 @@ def ping_pong(samples: int = 2000) -> dict:
     transport = ZenohTransport(session)
     got = threading.Event()
     alive = threading.Event()
-    transport.subscribe("triseek/bench/pong", lambda _k, _p: got.set())
-    sub = session.liveliness().declare_subscriber("triseek/bench/alive/*", lambda s: alive.set(), history=True)
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.bench", "--pong", "triseek/bench/ping",
-                             "triseek/bench/pong", endpoint], stdin=subprocess.DEVNULL)
+    transport.subscribe(keys.bench("pong"), lambda _k, _p: got.set())
+    sub = session.liveliness().declare_subscriber(keys.bench("alive/*"), lambda s: alive.set(), history=True)
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.bench", "--pong", keys.bench("ping"),
+                             keys.bench("pong"), endpoint], stdin=subprocess.DEVNULL)
     try:
         if not alive.wait(30):
             raise RuntimeError("pong process not alive after 30 s")
         payload = messages.encode(messages.State("0", 1, 1, 0.1, (100.0, 100.0), 999.0, None, time.time()))
-        transport.declare_publisher("triseek/bench/ping")
+        transport.declare_publisher(keys.bench("ping"))
         rtts = []
         for i in range(samples + 50):
             got.clear()
             t0 = time.perf_counter()
-            transport.publish("triseek/bench/ping", payload)
+            transport.publish(keys.bench("ping"), payload)
             if not got.wait(1.0):
                 continue
             if i >= 50:  # warm-up
                 rtts.append(time.perf_counter() - t0)
-        transport.publish("triseek/bench/stop", b"")
+        transport.publish(keys.bench("stop"), b"")
         proc.wait(10)
     finally:
         if proc.poll() is None:

@@ -52,7 +52,7 @@ class TraceWriter:
         ch = self.channels.get(key)
         if ch is None:
             sid = 0
-            if schema in messages.SCHEMAS and schema != messages.FIELD_ERROR:
+            if schema is not None:
                 sid = self.schemas.get(schema)
                 if sid is None:
                     sid = self.writer.register_schema(schema, "jsonschema", json_schema(schema))
@@ -68,11 +68,10 @@ class TraceWriter:
 
     def add(self, key: str, payload: bytes, recv_wall: float) -> None:
         try:
-            d = messages.as_dict(payload)
-            schema = d.get("schema") if isinstance(d, dict) else None
             msg = messages.decode(payload)
-        except Exception:  # kept raw: the trace records what was on the wire, valid or not
-            schema, msg = None, None
+            schema = messages.SCHEMA_OF[type(msg)]
+        except messages.MessageError:  # kept raw: the trace records what was on the wire
+            msg, schema = None, None
             self.invalid += 1
         if isinstance(msg, messages.Control) and msg.command == "start" and self.start_wall is None:
             self.start_wall = msg.start_wall

@@ -45,7 +45,9 @@ def test_hessian_matches_finite_differences_of_gradient(field, x, y):
 @given(fields(), coords, coords)
 def test_third_derivative_matches_finite_differences_of_hessian(field, x, y):
     p = np.array([x, y])
-    np.testing.assert_allclose(field.third_derivative(p), _fd(field.hessian, p), rtol=1e-5, atol=1e-11)
+    fd = _fd(field.hessian, p)
+    # central differences lose ~1e-6 of the tensor's scale where entries nearly cancel
+    np.testing.assert_allclose(field.third_derivative(p), fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max() + 1e-14)
 
 
 @given(fields())
