@@ -28,12 +28,10 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
         return code
     transport = ZenohTransport(session)
     token = ready = None
-    clock_box: list[WallClock] = []
     started = threading.Event()
     code = 1
     try:
-        agent = Agent(agent_id, scenario, run_id, publish=None,
-                      now=lambda: clock_box[0].now() if clock_box else 0.0, wall=time.time)
+        agent = Agent(agent_id, scenario, run_id, publish=None)
         inbox = Inbox(agent)  # also takes over agent.publish: sends happen outside its lock
         for expr in agent.subscriptions():
             transport.subscribe(expr, inbox.deliver)
@@ -45,7 +43,8 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
                 log.warning("dropped control message: %s", err)
                 return
             if isinstance(msg, messages.Control) and msg.command == "start" and not started.is_set():
-                clock_box.append(WallClock(msg.start_wall, scenario.run.time_scale))
+                with inbox.cond:
+                    agent.clock = WallClock(msg.start_wall, scenario.run.time_scale)
                 started.set()
             elif isinstance(msg, messages.Control) and msg.command == "stop":
                 stop.set()
@@ -53,6 +52,7 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
         transport.subscribe(keys.control(run_id), on_control)
         transport.declare_publisher(keys.state(run_id, role))
         transport.declare_publisher(keys.diag(run_id, role))
+        transport.declare_publisher(keys.report(run_id, role))
         token = session.liveliness().declare_token(keys.alive(run_id, role))
         peers = {"field"} | {str(j) for j in (0, 1, 2) if j != agent_id}
         watcher = TokenWatcher(session, keys.all_alive(run_id))
@@ -69,14 +69,16 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
             if stop.is_set() or time.monotonic() > deadline:
                 log.error("no start message within %.0f s" % start_timeout if not stop.is_set() else "stopped before start")
                 return 130 if stop.is_set() else 1
-        clock = clock_box[0]
+        clock = agent.clock
         status = "ok"
         try:
             drive(agent, inbox, transport, clock, stop)
         except Interrupted:
             status = "interrupted"
         with inbox.cond:
+            agent.flush_report(clock.now())  # what arrived after the last step's report
             diag = agent.diag(status, clock.now())
+        inbox.flush(transport)
         transport.publish(keys.diag(run_id, role), messages.encode(diag))
         log.info("finished: %s %s", status, diag.stats)
         code = 0 if status == "ok" else 130

@@ -11,15 +11,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from agents.step import AGENTS, Agent, Query, SleepUntil, WaitFor
-from common import keys
+from common import keys, messages
 from common.clock import VirtualClock
 from common.scenario import Scenario
+from common.trace import TraceWriter
 from common.transport import InMemoryBus, InMemoryTransport
 from field_service.service import FieldService
+
+
+#: Simulated seconds between flushes of an in-process run's trace (a crash loses at most these).
+TRACE_FLUSH_EVERY_S = 10.0
 
 
 @dataclass
@@ -29,20 +35,44 @@ class InprocRun:
     final_error_m: float
 
 
-def run_inproc(scenario: Scenario, run_id: str = "inproc") -> InprocRun:
-    """Run ``scenario`` in the in-process world and return the agents and their trajectories."""
+def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = None, tap=None,
+               bound: dict | None = None) -> InprocRun:
+    """Run ``scenario`` in the in-process world and return the agents and their trajectories.
+
+    With ``trace``, the bus is recorded into an MCAP trace there, as the recorder would;
+    ``tap(key, payload, t)`` sees every message on the bus too; ``bound`` (from
+    :func:`common.review.bound_of`) saves the trace writer computing it."""
     bus = InMemoryBus()
     clock = VirtualClock()
-    field = FieldService(scenario)
-    InMemoryTransport(bus, "field").serve(keys.field_sample(run_id), field.reply)
+    writer = None
+    listeners = [tap] if tap is not None else []
+    if trace is not None:
+        writer = TraceWriter(trace, run_id, scenario, engine="inproc", flush_every_sim_s=TRACE_FLUSH_EVERY_S)
+        listeners.append(writer.add)
+    if listeners:
+        InMemoryTransport(bus, "recorder").subscribe(
+            keys.everything(run_id), lambda key, payload: [f(key, payload, clock.now()) for f in listeners])
+    field_transport = InMemoryTransport(bus, "field")
+    field = FieldService(scenario, run_id, publish=field_transport.publish, clock=clock)
+    field_transport.serve(keys.field_sample(run_id), field.reply)
     agents = []
     for i in AGENTS:
         transport = InMemoryTransport(bus, str(i))
-        agent = Agent(i, scenario, run_id, publish=transport.publish, now=clock.now)
+        agent = Agent(i, scenario, run_id, publish=transport.publish, clock=clock)
         for expr in agent.subscriptions():
             transport.subscribe(expr, agent.on_message)
         agents.append((agent, transport))
-    schedule(agents, clock)
+    try:
+        schedule(agents, clock)
+        for agent, _ in agents:
+            agent.flush_report(clock.now())  # what arrived after its last step
+        field.flush_report()
+        if listeners:
+            for agent, transport in agents:
+                transport.publish(keys.diag(run_id, agent.role), messages.encode(agent.diag("ok", clock.now())))
+    finally:
+        if writer is not None:
+            writer.finish(bound)
     steps = agents[0][0].n_steps + 1
     positions = np.full((steps, 3, 2), np.nan)
     for agent, _ in agents:

@@ -32,6 +32,8 @@ from common.scenario import Scenario
 AGENTS = (0, 1, 2)
 #: Steps of each peer's states an agent keeps.
 HISTORY_STEPS = 64
+#: Steps between an agent's receive reports (at dt = 0.1 s: one every 5 simulated seconds).
+REPORT_EVERY_STEPS = 50
 
 
 @dataclass(frozen=True)
@@ -92,13 +94,13 @@ class Agent:
     """Agent ``agent_id`` (0 = leader) of ``scenario`` in run ``run_id``.
 
     ``publish(key, payload)`` sends on the bus (a :class:`~common.transport.Transport`'s
-    ``publish``); ``now`` gives the driver's simulated time, used only to count late steps;
-    ``wall`` gives the wall time stamped into states (for latency; 0 in the virtual world).
+    ``publish``). ``clock`` (a :mod:`common.clock` clock, settable later: the distributed agent
+    only has one once the start time is known) gives simulated time (to count late steps and
+    stamp receive reports) and the ``wall`` stamp of outgoing messages.
     """
 
     def __init__(self, agent_id: int, scenario: Scenario, run_id: str,
-                 publish: Callable[[str, bytes], None] | None,
-                 now: Callable[[], float] | None = None, wall: Callable[[], float] | None = None):
+                 publish: Callable[[str, bytes], None] | None, clock=None):
         if agent_id not in AGENTS:
             raise ValueError(f"agent id must be 0, 1 or 2, got {agent_id!r}")
         self.id = agent_id
@@ -115,10 +117,21 @@ class Agent:
         self.history: dict[int, dict[int, messages.State]] = {j: {} for j in AGENTS}
         self.stats = AgentStats()
         self.trajectory: list[tuple[int, float, float]] = []  # (step, x, y) at each measurement
-        self._now = now or (lambda: 0.0)
-        self._wall = wall or (lambda: 0.0)
+        self.clock = clock
         self._query_seq = 0
+        self._report_seq = 0
+        self._received: list[list] = []  # receive-report rows not yet published
+        self._steps: list[list] = []  # step-report rows not yet published
         self.errors: list[str] = []
+
+    def _now(self) -> float:
+        return self.clock.now() if self.clock is not None else 0.0
+
+    def _wall(self) -> float:
+        return self.clock.wall() if self.clock is not None else 0.0
+
+    def _sim_of_wall(self, wall: float) -> float:
+        return self.clock.sim_of_wall(wall) if self.clock is not None else 0.0
 
     # -- inputs ----------------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
@@ -144,6 +157,8 @@ class Agent:
         self.stats.received += 1
         if recv_wall and msg.wall:
             self.stats.latencies_s.append(recv_wall - msg.wall)
+        recv_s = self._sim_of_wall(recv_wall) if recv_wall else self._now()
+        self._received.append([msg.sender, msg.seq, self._sim_of_wall(msg.wall), recv_s])
         self._hold(j, msg)
 
     def _hold(self, j: int, msg: messages.State) -> None:
@@ -210,11 +225,16 @@ class Agent:
             if k == self.n_steps:
                 if own is not None and self.mode == "leader" and self.id == 0:
                     self._publish(own)
+                self._steps.append([k, float(self.position[0]), float(self.position[1]), None, None, None])
+                self.flush_report(t_k)
                 break
             on_time = yield WaitFor(lambda k=k: self._have_step(k), deadline)
             if not on_time:
                 self.stats.wait_timeouts += 1
-            velocity, gradient = self._velocity(k)
+            velocity, gradient, age = self._velocity(k)
+            self._steps.append([k, float(self.position[0]), float(self.position[1]),
+                                None if gradient is None else float(gradient[0]),
+                                None if gradient is None else float(gradient[1]), age])
             if self.mode == "leader" and self.id == 0 and own is not None:
                 g = None if gradient is None else (float(gradient[0]), float(gradient[1]))
                 self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall()))
@@ -226,12 +246,23 @@ class Agent:
                 self.stats.first_misses.append([k, round(self._now() - deadline, 4), bool(on_time)])
             self.stats.late_steps += int(late)
             self.stats.deadline_misses += int(late or not on_time)
+            if len(self._steps) >= REPORT_EVERY_STEPS:
+                self.flush_report(t_k)
+
+    def flush_report(self, stamp: float) -> None:
+        """Publish what was received and done since the last report (nothing if nothing new)."""
+        if not (self._received or self._steps):
+            return
+        self._report_seq += 1
+        report = messages.Report(self.role, self._report_seq, stamp, self._received, self._steps)
+        self._received, self._steps = [], []
+        self.publish(keys.report(self.run_id, self.role), messages.encode(report))
 
     def _measure(self, k: int, deadline: float):
         """Query the field at the current position (for step ``k``); the value, or ``None``."""
         self._query_seq += 1
         query = messages.FieldQuery(self.role, self._query_seq, k * self.dt,
-                                    (float(self.position[0]), float(self.position[1])))
+                                    (float(self.position[0]), float(self.position[1])), self._wall())
         reply = yield Query(keys.field_sample(self.run_id), messages.encode(query), deadline)
         return self._measurement(reply)
 
@@ -251,24 +282,29 @@ class Agent:
             if len(self.errors) < 20:
                 self.errors.append(f"field query failed: {err}")
             return None
+        self._received.append(["field", sample.seq, self._sim_of_wall(sample.wall), self._now()])
         return sample.value
 
-    def _velocity(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
-        """``(v_i, g)`` from the newest states held up to step ``k``; zero where the law cannot apply."""
+    def _velocity(self, k: int) -> tuple[np.ndarray, np.ndarray | None, float | None]:
+        """``(v_i, g, age)`` from the newest states held up to step ``k``; zero velocity where the
+        law cannot apply. ``age``: simulated seconds between step ``k`` and the oldest neighbour
+        state used."""
         held = {j: self.state_at(j, k) for j in AGENTS}
         gains, formation = self.scenario.gains, self.scenario.formation
+        t_k = k * self.dt
         if self.mode == "leader" and self.id != 0:
             leader = held[0]
             if leader is None or leader.gradient is None or held[self.id] is None:
                 self.stats.no_data_steps += 1
-                return np.zeros(2), None
+                return np.zeros(2), None, None
             g = np.array(leader.gradient)
             positions = np.array([leader.position, self.position, self.position])
             positions[self.id] = self.position
-            return velocities(positions, g, formation, gains)[self.id], g
+            return velocities(positions, g, formation, gains)[self.id], g, t_k - leader.stamp
         if any(held[j] is None for j in AGENTS):
             self.stats.no_data_steps += 1
-            return np.zeros(2), None
+            return np.zeros(2), None, None
+        age = max(t_k - held[j].stamp for j in AGENTS if j != self.id)
         # g from whole samples only (each position with the measurement taken there, our own
         # included): after a failed field query our current position has no measurement, and
         # pairing it with an old one would corrupt both R and the differences in eq. (g).
@@ -278,10 +314,10 @@ class Agent:
             g = gradient_estimate(samples, measurements)
         except SingularFormationError:
             self.stats.singular_steps += 1
-            return np.zeros(2), None
+            return np.zeros(2), None, age
         positions = samples.copy()
         positions[self.id] = self.position  # the formation term uses where we are now
-        return velocities(positions, g, formation, gains)[self.id], g
+        return velocities(positions, g, formation, gains)[self.id], g, age
 
     def diag(self, status: str, stamp: float) -> messages.Diag:
         return messages.Diag(self.role, 1, stamp, {**self.stats.as_dict(), "status": status,

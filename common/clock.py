@@ -57,6 +57,11 @@ class WallClock:
         """Simulated time of a Unix time."""
         return (wall - self.start_wall) * self.time_scale
 
+    @staticmethod
+    def wall() -> float:
+        """The stamp a sender puts in a message's ``wall``: Unix time."""
+        return time.time()
+
 
 class VirtualClock:
     """Simulated time that only the in-process scheduler advances (``advance_to``)."""
@@ -72,6 +77,14 @@ class VirtualClock:
 
     def sleep_until(self, t: float) -> None:
         self.advance_to(t)
+
+    def wall(self) -> float:
+        """In the virtual world a message's ``wall`` stamp is simulated time itself."""
+        return self.t
+
+    @staticmethod
+    def sim_of_wall(wall: float) -> float:
+        return wall
 
     def advance_to(self, t: float) -> None:
         if t > self.t:

@@ -1,7 +1,7 @@
 """Zenoh key expressions of a run. Nothing else in triseek spells a key.
 
 ``triseek/<run>/agent/<i>/state``, ``.../agent/<i>/diag``, ``.../field/sample`` (queryable),
-``.../control``, ``.../log/<role>``, liveliness ``triseek/<run>/alive/<role>`` and
+``.../control``, ``.../log/<role>``, ``.../report/<role>``, liveliness ``triseek/<run>/alive/<role>`` and
 ``triseek/<run>/ready/<role>``.
 """
 
@@ -39,6 +39,11 @@ def all_states(run: str) -> str:
 
 def diag(run: str, agent: int | str) -> str:
     return f"{run_root(run)}/agent/{agent}/diag"
+
+
+def report(run: str, role: str) -> str:
+    """A process's receive/step reports (:class:`common.messages.Report`)."""
+    return f"{run_root(run)}/report/{role}"
 
 
 def field_sample(run: str) -> str:

@@ -10,6 +10,7 @@ finiteness and raises :class:`MessageError`; receivers count and drop bad messag
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -22,8 +23,9 @@ FIELD_ERROR = "triseek.field_error/1"
 CONTROL = "triseek.control/1"
 DIAG = "triseek.diag/1"
 LOG = "triseek.log/1"
+REPORT = "triseek.report/1"
 
-SCHEMAS = (STATE, FIELD_QUERY, FIELD_SAMPLE, FIELD_ERROR, CONTROL, DIAG, LOG)
+SCHEMAS = (STATE, FIELD_QUERY, FIELD_SAMPLE, FIELD_ERROR, CONTROL, DIAG, LOG, REPORT)
 
 
 class MessageError(ValueError):
@@ -47,19 +49,25 @@ class State:
 
 @dataclass(frozen=True)
 class FieldQuery:
+    """A request for f at ``position``; ``seq`` counts the sender's queries from 1."""
+
     sender: str
     seq: int
     stamp: float
     position: tuple[float, float]
+    wall: float = 0.0
 
 
 @dataclass(frozen=True)
 class FieldSample:
+    """The field service's answer; ``seq`` counts its replies to that requester from 1."""
+
     sender: str
     seq: int
     stamp: float
     position: tuple[float, float]
     value: float
+    wall: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -92,9 +100,27 @@ class Log:
     text: str
 
 
+@dataclass(frozen=True)
+class Report:
+    """What a process received and what it did, in batches (agents every few steps, the field
+    service every few queries, and once more at the end).
+
+    ``received``: ``[from_role, seq, sent_s, recv_s]`` per message taken off a link, times in
+    simulated seconds (the sender's publish time and the receiver's receive time).
+    ``steps`` (agents): ``[step, x, y, gx, gy, age_s]`` per step -- the position at the step, the
+    gradient estimate it used (``None`` when it had none) and the age of the oldest neighbour
+    data it used (simulated seconds, ``None`` without data)."""
+
+    sender: str
+    seq: int
+    stamp: float
+    received: list
+    steps: list
+
+
 #: The schema name of each message class.
 SCHEMA_OF = {State: STATE, FieldQuery: FIELD_QUERY, FieldSample: FIELD_SAMPLE, Control: CONTROL,
-             Diag: DIAG, Log: LOG}
+             Diag: DIAG, Log: LOG, Report: REPORT}
 
 
 # -- encoding -------------------------------------------------------------------------------------
@@ -109,7 +135,13 @@ def encode(msg) -> bytes:
     schema = SCHEMA_OF.get(type(msg))
     if schema is None:
         raise TypeError(f"not a triseek message: {type(msg).__name__}")
-    return _pack({"schema": schema, **dataclasses.asdict(msg)})  # tuples pack as arrays
+    # a shallow map (dataclasses.asdict deep-copies every row of a report); tuples pack as arrays
+    return _pack({"schema": schema, **{name: getattr(msg, name) for name in _field_names(type(msg))}})
+
+
+@functools.cache
+def _field_names(cls) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
 
 
 def encode_field_error(seq: int, stamp: float, error: str) -> bytes:
@@ -138,9 +170,9 @@ def decode(payload: bytes):
         return State(sender, seq, _int(d, "step"), stamp, _vec(d, "position"), _num(d, "measurement"),
                      None if grad is None else _vec(d, "gradient"), _num(d, "wall"))
     if schema == FIELD_QUERY:
-        return FieldQuery(sender, seq, stamp, _vec(d, "position"))
+        return FieldQuery(sender, seq, stamp, _vec(d, "position"), _num(d, "wall", 0.0))
     if schema == FIELD_SAMPLE:
-        return FieldSample(sender, seq, stamp, _vec(d, "position"), _num(d, "value"))
+        return FieldSample(sender, seq, stamp, _vec(d, "position"), _num(d, "value"), _num(d, "wall", 0.0))
     if schema == FIELD_ERROR:
         raise MessageError(f"field service error: {_str(d, 'error')}")
     if schema == CONTROL:
@@ -153,7 +185,40 @@ def decode(payload: bytes):
         if not isinstance(stats, dict):
             raise MessageError("stats: expected a map")
         return Diag(sender, seq, stamp, stats)
+    if schema == REPORT:
+        return Report(sender, seq, stamp, _rows(d, "received", _RECEIVED_ROW), _rows(d, "steps", _STEP_ROW))
     return Log(sender, seq, stamp, _str(d, "level"), _str(d, "text"))
+
+
+_MISSING = object()
+_RECEIVED_ROW = (str, int, float, float)
+_STEP_ROW = (int, float, float, float | None, float | None, float | None)
+
+
+def _rows(d, key, kinds) -> list:
+    """A list of fixed-length rows whose cells have the given kinds (``float | None``: nullable).
+
+    Checked column by column (reports carry thousands of cells per second)."""
+    rows = d.get(key)
+    if not isinstance(rows, list):
+        raise MessageError(f"{key}: expected a list of rows, got {type(rows).__name__}")
+    n = len(kinds)
+    if not all(type(row) is list and len(row) == n for row in rows):
+        raise MessageError(f"{key}: expected rows of {n} cells")
+    if not rows:
+        return rows
+    for col, kind in zip(zip(*rows), kinds):
+        if kind is str:
+            ok = all(type(c) is str for c in col)
+        elif kind is int:
+            ok = all(type(c) is int and c >= 0 for c in col)
+        else:
+            nullable = kind is not float
+            ok = all((type(c) is float or type(c) is int) and math.isfinite(c) or (nullable and c is None)
+                     for c in col)
+        if not ok:
+            raise MessageError(f"{key}: a cell is not {getattr(kind, '__name__', str(kind))}")
+    return rows
 
 
 def _str(d, key) -> str:
@@ -170,8 +235,10 @@ def _int(d, key) -> int:
     return v
 
 
-def _num(d, key) -> float:
+def _num(d, key, default=_MISSING) -> float:
     v = d.get(key)
+    if v is None and default is not _MISSING:
+        return default
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise MessageError(f"{key}: expected a finite number, got {v!r}")
     return float(v)

@@ -51,3 +51,127 @@ def plot_ideal(scenario, run, steady_state_error: float, path: str | Path) -> No
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+_AGENT_COLORS = ("tab:red", "tab:blue", "tab:green")
+_AGENT_NAMES = ("agent 0 (leader)", "agent 1", "agent 2")
+
+
+def _contours(ax, field, lo, hi, n=200, levels=14):
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+    fv = field.value(np.stack([gx, gy], -1))
+    cs = ax.contour(gx, gy, fv, levels=levels, cmap="Greys", linewidths=0.6)
+    ax.clabel(cs, fontsize=6, fmt="%.5g")
+
+
+def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
+    """The pictures of ``triseek review --plots DIR``; returns the files written."""
+    plt = _pyplot()
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    sc = series["scenario"]
+    src = np.asarray(sc.source)
+    title = f"{sc.name} — run {result['metadata'].get('run_id', '?')} ({result['metadata'].get('engine', '?')})"
+    bound = result.get("bound_m")
+    written = []
+
+    # 1. trajectories over the field, formation snapshots, the bound's disc
+    fig, (ax, zoom) = plt.subplots(1, 2, figsize=(14, 6.2))
+    pos = series["positions"]
+    ideal = series["ideal"]
+    allpts = np.vstack([p for _, p in pos.values() if len(p)] + [src[None, :]])
+    lo, hi = allpts.min(0) - 10, allpts.max(0) + 10
+    zr = max(1.5, 1.3 * (bound or 0), 4 * result["final_error_m"])
+    for a, (l, h), name in ((ax, (lo, hi), "trajectories over the field f(x)"),
+                            (zoom, (src - zr, src + zr), f"near the source (±{zr:.3g} m)")):
+        _contours(a, sc.field, l, h)
+        a.plot(ideal.positions[:, 0, 0], ideal.positions[:, 0, 1], color="k", ls="--", lw=1,
+               label="leader, ideal system")
+        for i, (role, (steps, p)) in enumerate(pos.items()):
+            if len(p):
+                a.plot(p[:, 0], p[:, 1], color=_AGENT_COLORS[i], lw=1.1, label=_AGENT_NAMES[i] + ", this run")
+        # formation snapshots: the triangle at a few steps held by all three
+        common = sorted(set(pos["0"][0].tolist()) & set(pos["1"][0].tolist()) & set(pos["2"][0].tolist()))
+        for k in (common[:: max(1, len(common) // 6)] + common[-1:]) if common else []:
+            tri = np.array([pos[r][1][np.searchsorted(pos[r][0], k)] for r in ("0", "1", "2", "0")])
+            a.plot(tri[:, 0], tri[:, 1], color="0.35", lw=0.8)
+        if bound is not None:
+            a.add_patch(plt.Circle(src, bound, fill=False, color="tab:purple", ls="-.", lw=1.2,
+                                   label=f"Theorem 1 bound {bound:.3g} m"))
+        a.plot(*src, marker="*", color="gold", mec="k", ms=14, ls="none", label="source x*")
+        a.set_xlim(l[0], h[0]); a.set_ylim(l[1], h[1]); a.set_aspect("equal")
+        a.set_xlabel("x (m)"); a.set_ylabel("y (m)"); a.set_title(name)
+    ax.legend(loc="upper left", fontsize=7)
+    fig.suptitle(title + ": trajectories and formation (grey triangles: snapshots)")
+    fig.tight_layout(rect=(0, 0.06 if bound is None else 0, 1, 1))
+    if bound is None:
+        import textwrap
+
+        fig.text(0.01, 0.01, "\n".join(textwrap.wrap("No Theorem 1 bound (LMI): " + (result.get("bound_reason") or ""),
+                                                     180)), fontsize=7, color="tab:purple")
+    written.append(_save(fig, out / "trajectories.png", plt))
+
+    # 2. error vs time: run, ideal, bound
+    fig, ax = plt.subplots(figsize=(10, 5))
+    ax.semilogy(series["t"], series["error"], color="tab:red", label="this run: ‖x0 − x*‖")
+    ax.semilogy(ideal.t, ideal.error, color="k", ls="--", lw=1, label="ideal system, same start")
+    if bound is not None:
+        ax.axhline(bound, color="tab:purple", ls="-.", label=f"Theorem 1 bound (limsup) {bound:.3g} m")
+    for r in (1.0, 0.3):
+        ax.axhline(r, color="grey", ls=":", lw=0.8)
+        t = result["time_to_within_s"].get(str(r))
+        if t is not None:
+            ax.annotate(f"within {r} m at {t:.0f} s", (t, r), fontsize=8, xytext=(5, 5), textcoords="offset points")
+    ax.set_xlabel("t (simulated s)"); ax.set_ylabel("leader's distance to the source (m)")
+    ax.set_title(f"{title}\nfinal error {result['final_error_m']:.4g} m (ideal {result['ideal_final_error_m']:.4g} m), "
+                 f"largest deviation from the ideal leader {result['max_deviation_from_ideal_m']:.3g} m", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=8)
+    fig.tight_layout()
+    written.append(_save(fig, out / "error.png", plt))
+
+    # 3. gradient-estimate error vs time
+    fig, ax = plt.subplots(figsize=(10, 5))
+    for i, role in enumerate(("0", "1", "2")):
+        if role in series["gradient"]:
+            t, e, true_norm = series["gradient"][role]
+            ax.semilogy(t, np.maximum(e, 1e-16), color=_AGENT_COLORS[i], lw=(2.6, 1.4, 0.8)[i], ls=("-", "--", ":")[i],
+                        label=f"‖g − ∇f(x0)‖, {_AGENT_NAMES[i]}")
+    if "0" in series["gradient"]:
+        t, _e, true_norm = series["gradient"]["0"]
+        ax.semilogy(t, true_norm, color="k", lw=0.8, ls="--", label="‖∇f(x0)‖ (for scale)")
+    ax.set_xlabel("t (simulated s)"); ax.set_ylabel("gradient-estimate error")
+    ax.set_title(f"{title}\nerror of the gradient estimate (eq. g) each agent used, against the true gradient at the "
+                 "leader", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=8)
+    fig.tight_layout()
+    written.append(_save(fig, out / "gradient_error.png", plt))
+
+    # 4. per-link delay histograms
+    delays = series["delays"]
+    links = sorted(delays)
+    if links:
+        cols = 3
+        rows = (len(links) + cols - 1) // cols
+        fig, axes = plt.subplots(rows, cols, figsize=(13, 2.6 * rows), squeeze=False)
+        for a, link in zip(axes.flat, links):
+            d = delays[link]
+            st = result["links"][link]
+            a.hist(d, bins=50, color="tab:blue", alpha=0.8)
+            a.set_yscale("log")
+            a.set_title(f"{link}: {st['delivered']} delivered, {st['lost']} lost\n"
+                        f"p50 {st['delay_p50_s']:.3g} s, p99 {st['delay_p99_s']:.3g} s, max {st['delay_max_s']:.3g} s",
+                        fontsize=8)
+            a.set_xlabel("delay publish → receive (simulated s)", fontsize=8)
+            a.tick_params(labelsize=7)
+        for a in list(axes.flat)[len(links):]:
+            a.axis("off")
+        fig.suptitle(f"{title}: delivery delay per directed link, as the receiver saw it", fontsize=10)
+        fig.tight_layout()
+        written.append(_save(fig, out / "link_delays.png", plt))
+    return written
+
+
+def _save(fig, path: Path, plt) -> Path:
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

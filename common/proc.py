@@ -73,11 +73,59 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True):
     except SessionError as err:
         log.error("%s", err)
         return log, stop, scenario, None, 1
+    run_id = getattr(zenoh_args, "run", None)
+    if run_id:
+        attach_bus_log(lambda key, payload: session.put(key, payload), run_id, role)
     return log, stop, scenario, session, 0
+
+
+class BusLogHandler(logging.Handler):
+    """Sends every log record of this process also as a ``triseek.log/1`` message on
+    ``log/<role>`` (the recorder turns them into ``foxglove.Log``). Never raises: a log record
+    that cannot be sent (session closing) is dropped; the stderr log keeps it."""
+
+    def __init__(self, send, key: str, role: str):
+        super().__init__(level=logging.INFO)
+        self.send, self.key, self.role = send, key, role
+        self.seq = 0
+        self._local = threading.local()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        from common import messages
+
+        if getattr(self._local, "busy", False):  # a log record raised while sending one
+            return
+        self._local.busy = True
+        try:
+            self.seq += 1
+            text = record.getMessage()
+            self.send(self.key, messages.encode(messages.Log(self.role, self.seq, 0.0, record.levelname, text)))
+        except Exception:  # the bus copy of a log line is best effort
+            pass
+        finally:
+            self._local.busy = False
+
+
+def attach_bus_log(send, run_id: str, role: str) -> BusLogHandler:
+    """Copy this process's log records to the run's bus (``role``: ``agent0`` is sent as ``0``)."""
+    from common import keys
+
+    bus_role = role[len("agent"):] if role.startswith("agent") else role
+    handler = BusLogHandler(send, keys.log(run_id, bus_role), bus_role)
+    logging.getLogger("triseek").addHandler(handler)
+    return handler
+
+
+def detach_bus_log() -> None:
+    logger = logging.getLogger("triseek")
+    for h in list(logger.handlers):
+        if isinstance(h, BusLogHandler):
+            logger.removeHandler(h)
 
 
 def close_session(session, log: logging.Logger | None = None) -> bool:
     """Close ``session`` within :data:`CLOSE_TIMEOUT_S`; ``False`` if it had to be abandoned."""
+    detach_bus_log()
     done = threading.Event()
 
     def close():

@@ -265,6 +265,18 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     )
 
 
+def with_overrides(scenario: Scenario, **changes) -> Scenario:
+    """``scenario`` with ``table.key`` values replaced, e.g. ``with_overrides(s, run__duration=100)``
+    (``None`` values are ignored); re-validated like a file."""
+    doc = scenario.resolved()
+    for name, value in changes.items():
+        if value is None:
+            continue
+        table, key = name.split("__", 1)
+        doc.setdefault(table, {})[key] = value
+    return parse_scenario(doc, scenario.path)
+
+
 def to_toml(doc: dict) -> str:
     """TOML text of a scenario-shaped dict (tables, arrays of tables, scalars, lists, ``None`` omitted)."""
 

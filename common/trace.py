@@ -1,22 +1,32 @@
 """The MCAP trace format of a run: what the recorder writes and how it is read back.
 
-Raw channels: one per Zenoh key (topic = the key), message encoding ``msgpack``, with a
-``jsonschema`` schema record per message schema (``triseek.state/1``, ...) describing the map.
-``log_time`` is the recorder's receive time and ``publish_time`` the sender's ``stamp``, both in
-nanoseconds on the run's simulated timeline; ``sequence`` is the sender's ``seq``. A metadata
-record ``triseek`` holds the run id, the resolved scenario (TOML), ``time_scale``, the seed,
-triseek's and Zenoh's versions, the git revision where known, the host and the start time; the
-scenario file is also attached as ``scenario.toml``.
+Raw channels (the ground truth): one per Zenoh key (topic = the key), message encoding
+``msgpack``, with a ``jsonschema`` schema record per message schema (``triseek.state/1``, ...)
+describing the map. ``log_time`` is the receive time and ``publish_time`` the sender's
+``stamp``, both in nanoseconds on the run's simulated timeline; ``sequence`` is the sender's
+``seq``. View channels (``json``, Foxglove schemas): see :mod:`common.views`.
+
+Metadata record ``triseek`` (written first, so a trace cut short still has it): ``format``, the
+run id, the resolved scenario (TOML), ``time_scale``, the seed, triseek's and Zenoh's versions,
+the git revision where known, the host, the ``engine`` (``zenoh`` or ``inproc``); the scenario
+file is attached as ``scenario.toml``. Metadata ``triseek.end`` (written by a clean finish):
+message counts and the wall start time.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import socket
+import struct
 from collections import defaultdict
 from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
 from pathlib import Path
 
-from common import messages
+from mcap.exceptions import McapError
+
+from common import messages, views
 
 TRACE_FORMAT = "triseek.trace/1"
 MESSAGE_ENCODING = "msgpack"
@@ -26,6 +36,7 @@ _STR = {"type": "string"}
 _INT = {"type": "integer", "minimum": 0}
 _VEC = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
 _COMMON = {"schema": _STR, "sender": _STR, "seq": _INT, "stamp": _NUM}
+_ROWS = {"type": "array", "items": {"type": "array"}}
 
 #: JSON Schemas (of the msgpack maps) for the schema records of the raw channels.
 JSON_SCHEMAS = {
@@ -34,8 +45,9 @@ JSON_SCHEMAS = {
     messages.CONTROL: {**_COMMON, "command": {"enum": ["start", "stop"]}, "start_wall": _NUM},
     messages.DIAG: {**_COMMON, "stats": {"type": "object"}},
     messages.LOG: {**_COMMON, "level": _STR, "text": _STR},
-    messages.FIELD_QUERY: {**_COMMON, "position": _VEC},
-    messages.FIELD_SAMPLE: {**_COMMON, "position": _VEC, "value": _NUM},
+    messages.FIELD_QUERY: {**_COMMON, "position": _VEC, "wall": _NUM},
+    messages.FIELD_SAMPLE: {**_COMMON, "position": _VEC, "value": _NUM, "wall": _NUM},
+    messages.REPORT: {**_COMMON, "received": _ROWS, "steps": _ROWS},
 }
 
 
@@ -45,41 +57,219 @@ def json_schema(name: str) -> bytes:
                        "type": "object", "properties": props, "required": sorted(_COMMON)}).encode()
 
 
+def run_metadata(run_id: str, scenario_toml: str, time_scale: float, seed: int, engine: str) -> dict:
+    """The ``triseek`` metadata record of a trace (all values strings, as MCAP wants)."""
+    return {
+        "format": TRACE_FORMAT,
+        "run_id": run_id,
+        "engine": engine,
+        "time_scale": repr(float(time_scale)),
+        "scenario_toml": scenario_toml,
+        "seed": str(seed),
+        "git_revision": _git_revision(),
+        "triseek_version": version("triseek"),
+        "zenoh_version": version("eclipse-zenoh"),
+        "host": socket.gethostname(),
+    }
+
+
+class TraceWriter:
+    """Writes a run's trace: ``mcap.writer.Writer`` with schemas and channels registered on
+    first use, the raw messages, the Foxglove views made from them, and the metadata.
+
+    ``add(key, payload, log_s)`` takes a wire message received at simulated time ``log_s``;
+    ``add_wire`` one received at a Unix time (the recorder's case: converted with the start
+    time of the run's ``start`` control message). ``flush()`` ends the current chunk, so a crash
+    loses only what came after it.
+    """
+
+    def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
+                 engine: str = "zenoh", with_views: bool = True, flush_every_sim_s: float | None = None):
+        from mcap.writer import CompressionType, Writer
+
+        from common.scenario import to_toml
+
+        self.path = Path(path)
+        self.file = self.path.open("wb")
+        # Uncompressed on purpose: zstd compression of a chunk holds the GIL, which stalls this
+        # process's Zenoh callbacks, and with the low-latency transport that back-pressure
+        # reached the agents' publishers (measured: 23 deadline misses in a 40 s run at
+        # time_scale 2 with zstd, 0-6 without). `triseek trace recover --compress` compresses.
+        self.writer = Writer(self.file, compression=CompressionType.NONE, chunk_size=1 << 20)
+        self.writer.start(profile="", library=f"triseek {version('triseek')}")
+        self.run_id, self.scenario = run_id, scenario
+        self.time_scale = float(time_scale if time_scale is not None else scenario.run.time_scale)
+        self.scenario_toml = to_toml(scenario.resolved())
+        self.start_wall: float | None = None
+        self.schemas: dict[str, int] = {}
+        self.channels: dict[str, int] = {}
+        self.written = 0
+        self.invalid = 0
+        self.view_messages = 0
+        self.stopped = False
+        self.flush_every_sim_s = flush_every_sim_s  # in-process runs: flush on simulated time
+        self._next_flush_s = flush_every_sim_s
+        self.writer.add_metadata("triseek", run_metadata(run_id, self.scenario_toml, self.time_scale,
+                                                         scenario.run.seed, engine))
+        self.writer.add_attachment(0, 0, "scenario.toml", "application/toml", self.scenario_toml.encode())
+        self.views = views.ViewBuilder(scenario) if with_views else None
+        if self.views is not None:
+            self._write_view(*self.views.field_grid())
+            self._write_view(*self.views.fixtures())
+        self.flush()
+
+    def _channel(self, key: str, schema: str | None, encoding: str = MESSAGE_ENCODING) -> int:
+        ch = self.channels.get(key)
+        if ch is None:
+            sid = 0
+            if schema is not None:
+                sid = self.schemas.get(schema)
+                if sid is None:
+                    if encoding == MESSAGE_ENCODING:
+                        sid = self.writer.register_schema(schema, "jsonschema", json_schema(schema))
+                    else:
+                        sid = self.writer.register_schema(schema, "jsonschema", views.schema_bytes(schema))
+                    self.schemas[schema] = sid
+            meta = {"zenoh_key": key} if encoding == MESSAGE_ENCODING else {}
+            ch = self.writer.register_channel(key, encoding, sid, meta)
+            self.channels[key] = ch
+        return ch
+
+    def sim_of_wall(self, wall: float) -> float:
+        return 0.0 if self.start_wall is None else (wall - self.start_wall) * self.time_scale
+
+    def add_wire(self, key: str, payload: bytes, recv_wall: float) -> None:
+        self.add(key, payload, None, recv_wall)
+
+    def add(self, key: str, payload: bytes, log_s: float | None, recv_wall: float | None = None) -> None:
+        try:
+            msg = messages.decode(payload)
+            schema = messages.SCHEMA_OF[type(msg)]
+        except messages.MessageError:  # kept raw: the trace records what was on the wire
+            msg, schema = None, None
+            self.invalid += 1
+        if isinstance(msg, messages.Control):
+            if msg.command == "start" and self.start_wall is None:
+                self.start_wall = msg.start_wall
+            elif msg.command == "stop":
+                self.stopped = True
+        if log_s is None:
+            log_s = self.sim_of_wall(recv_wall)
+        log_ns = max(0, int(round(log_s * 1e9)))
+        stamp = getattr(msg, "stamp", 0.0) if msg is not None else 0.0
+        seq = getattr(msg, "seq", 0) if msg is not None else 0
+        self.writer.add_message(self._channel(key, schema), log_time=log_ns, data=payload,
+                                publish_time=max(0, int(round(stamp * 1e9))), sequence=int(seq) & 0xFFFFFFFF)
+        self.written += 1
+        if msg is not None and self.views is not None:
+            for view in self.views.on_message(key, msg, log_ns):
+                self._write_view(*view)
+        if self._next_flush_s is not None and log_s >= self._next_flush_s:
+            self.flush()
+            self._next_flush_s = log_s + self.flush_every_sim_s
+
+    def _write_view(self, topic: str, schema: str, log_ns: int, msg: dict) -> None:
+        self.writer.add_message(self._channel(topic, schema, "json"), log_time=log_ns, data=views.encode(msg),
+                                publish_time=log_ns)
+        self.view_messages += 1
+
+    def flush(self) -> None:
+        self.writer.flush()  # ends the open chunk (mcap's Writer)
+        self.file.flush()
+
+    def finish(self, bound: dict | None = None, compute_bound: bool = True) -> None:
+        """End the file: summary, index, and metadata ``triseek.end``, which caches Theorem 1's
+        bound for the scenario (``bound``, or computed here: ~1 s, after the run) for review."""
+        if bound is None and compute_bound:
+            from common.review import bound_of
+
+            try:
+                bound = bound_of(self.scenario)
+            except Exception as err:  # the trace matters more than the cache; review recomputes
+                bound = None
+                self.bound_error = f"{type(err).__name__}: {err}"
+        end = {"start_wall": repr(self.start_wall) if self.start_wall is not None else "",
+               "messages": str(self.written), "invalid_messages": str(self.invalid),
+               "view_messages": str(self.view_messages)}
+        if bound is not None:
+            end["bound_json"] = json.dumps(bound)
+        self.writer.add_metadata("triseek.end", end)
+        self.writer.finish()
+        self.file.close()
+
+
+def _git_revision() -> str:
+    """The source tree's commit where triseek runs from a checkout, else ``unknown``."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=2)
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
+
+
+def version(dist: str) -> str:
+    try:
+        return importlib_metadata.version(dist)
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+#: What the mcap readers raise on a damaged or foreign file (struct.error on short reads).
+_READ_ERRORS = (McapError, OSError, EOFError, ValueError, AssertionError, KeyError, IndexError, struct.error)
+
+
 class TraceError(ValueError):
     """A file that is not a readable triseek trace; the text says why."""
 
 
 @dataclass
 class TraceContents:
-    """Decoded contents of a trace, as the summary and the tests need them."""
+    """Decoded contents of a trace, as review, the summary and the tests need them."""
 
-    metadata: dict = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)  # ``triseek`` and ``triseek.end`` merged
     states: dict = field(default_factory=lambda: defaultdict(dict))  # sender -> step -> State
     diags: dict = field(default_factory=dict)  # sender -> stats
+    received: dict = field(default_factory=lambda: defaultdict(list))  # receiver -> [from, seq, sent_s, recv_s]
+    steps: dict = field(default_factory=lambda: defaultdict(dict))  # agent -> step -> [k, x, y, gx, gy, age]
+    logs: list = field(default_factory=list)  # (log_ns, sender, level, text)
     counts: dict = field(default_factory=lambda: defaultdict(int))  # topic -> messages
+    time_range: dict = field(default_factory=dict)  # topic -> [first, last] log_time ns
+    channels: dict = field(default_factory=dict)  # topic -> (schema name, message encoding)
     invalid: int = 0
     truncated: bool = False  # an unfinished file, read up to its last complete record
-    log_times: dict = field(default_factory=lambda: defaultdict(list))  # topic -> [ns]
 
 
-def read_trace(path: str | Path) -> TraceContents:
-    """Read a trace with the ``mcap`` package's reader and decode the triseek messages."""
-    from mcap.exceptions import McapError
+def read_trace(path: str | Path, decode_views: bool = False) -> TraceContents:
+    """Read a trace with the ``mcap`` package's reader and decode the triseek messages.
 
+    A finished trace is read through its index; an unfinished one (recorder killed, or still
+    writing) is streamed record by record up to its first torn record (``truncated``). Raises
+    :class:`TraceError` for a file that is not MCAP, holds no messages, or is of another format.
+    """
     path = Path(path)
+    if not path.is_file():
+        raise TraceError(f"{path}: no such file")
     try:
-        return _read(path, tolerant=False)
-    except (McapError, OSError, EOFError, ValueError) as err:
+        out = _read(path, tolerant=False)
+    except _READ_ERRORS as err:
         first = err
-    # An unfinished trace (recorder killed, or still writing): stream it record by record and
-    # keep everything up to the first torn record.
-    try:
-        out = _read(path, tolerant=True)
-    except (McapError, OSError, EOFError, ValueError):
-        out = None
-    if out is None or not out.counts:
-        raise TraceError(f"{path}: not a readable MCAP trace: {first}") from None
-    out.truncated = True
+        try:
+            out = _read(path, tolerant=True)
+        except _READ_ERRORS:
+            out = None
+        if out is None or not (out.counts or out.metadata):
+            raise TraceError(f"{path}: not a readable MCAP trace: {first}") from None
+        out.truncated = True
+    fmt = out.metadata.get("format")
+    if fmt is None:
+        raise TraceError(f"{path}: not a triseek trace (no 'triseek' metadata record with a format)")
+    if fmt != TRACE_FORMAT:
+        raise TraceError(f"{path}: trace format {fmt!r}; this triseek reads {TRACE_FORMAT!r}")
+    if not any(topic.startswith("triseek/") for topic in out.counts):
+        raise TraceError(f"{path}: the trace holds no messages of the run (an empty trace)")
     return out
 
 
@@ -89,46 +279,133 @@ def _read(path: Path, tolerant: bool) -> TraceContents:
     out = TraceContents()
     with path.open("rb") as f:
         if tolerant:
-            _stream(f, out)
+            for kind, a, b in _records(f):
+                if kind == "message":
+                    _take(out, a, b)
+                elif kind == "channel":
+                    out.channels[a.topic] = (b.name if b is not None else "", a.message_encoding)
+                elif kind == "metadata":
+                    _meta(out, a)
             return out
         reader = make_reader(f)
+        summary = reader.get_summary()
+        if summary is None:
+            raise ValueError("no summary section")
         for meta in reader.iter_metadata():
-            if meta.name == "triseek":
-                out.metadata = dict(meta.metadata)
-        f.seek(0)
-        for _schema, channel, msg in make_reader(f).iter_messages():
+            _meta(out, meta)
+        for ch in summary.channels.values():
+            schema = summary.schemas.get(ch.schema_id)
+            out.channels[ch.topic] = (schema.name if schema is not None else "", ch.message_encoding)
+        for _schema, channel, msg in reader.iter_messages(log_time_order=False):
             _take(out, channel.topic, msg)
     return out
 
 
-def _stream(f, out: TraceContents) -> None:
-    """Record by record with the mcap stream reader, stopping quietly at the first torn record."""
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Metadata
+def _meta(out: TraceContents, meta) -> None:
+    if meta.name in ("triseek", "triseek.end"):
+        out.metadata.update(meta.metadata)
+
+
+def _records(f):
+    """``(kind, ...)`` for every record of a possibly torn MCAP stream, stopping quietly at the
+    first torn record: ``("schema", Schema, None)``, ``("channel", Channel, Schema|None)``,
+    ``("message", topic, Message)``, ``("metadata", Metadata, None)``, ``("attachment", Attachment, None)``."""
+    from mcap.records import Attachment, Channel, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
+    schemas: dict[int, Schema] = {}
     topics: dict[int, str] = {}
     try:
         for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-            if isinstance(record, Channel):
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+                yield "schema", record, None
+            elif isinstance(record, Channel):
                 topics[record.id] = record.topic
+                yield "channel", record, schemas.get(record.schema_id)
             elif isinstance(record, Message) and record.channel_id in topics:
-                _take(out, topics[record.channel_id], record)
-            elif isinstance(record, Metadata) and record.name == "triseek":
-                out.metadata = dict(record.metadata)
-    except (McapError, EOFError, ValueError):
-        pass
+                yield "message", topics[record.channel_id], record
+            elif isinstance(record, Metadata):
+                yield "metadata", record, None
+            elif isinstance(record, Attachment):
+                yield "attachment", record, None
+    except _READ_ERRORS:
+        return
 
 
 def _take(out: TraceContents, topic: str, msg) -> None:
     out.counts[topic] += 1
-    out.log_times[topic].append(msg.log_time)
+    rng = out.time_range.get(topic)
+    if rng is None:
+        out.time_range[topic] = [msg.log_time, msg.log_time]
+    else:
+        rng[0] = min(rng[0], msg.log_time)
+        rng[1] = max(rng[1], msg.log_time)
+    if not topic.startswith("triseek/"):
+        return  # a view channel (JSON): derived data, not decoded here
     try:
         decoded = messages.decode(msg.data)
     except messages.MessageError:
         out.invalid += 1
         return
     if isinstance(decoded, messages.State):
-        out.states[decoded.sender][decoded.step] = decoded
+        held = out.states[decoded.sender]
+        old = held.get(decoded.step)
+        if old is None or (old.gradient is None and decoded.gradient is not None):
+            held[decoded.step] = decoded
+    elif isinstance(decoded, messages.Report):
+        out.received[decoded.sender].extend(decoded.received)
+        for row in decoded.steps:
+            out.steps[decoded.sender][row[0]] = row
     elif isinstance(decoded, messages.Diag):
         out.diags[decoded.sender] = decoded.stats
+    elif isinstance(decoded, messages.Log):
+        out.logs.append((msg.log_time, decoded.sender, decoded.level, decoded.text))
+
+
+def recover(path: str | Path, out_path: str | Path | None = None, compress: bool = False) -> dict:
+    """Rewrite a (possibly torn) trace as a complete, indexed MCAP: every schema, channel,
+    message, metadata record and attachment up to the first torn record. In place (through a
+    temporary file) unless ``out_path`` is given; zstd chunks with ``compress``. Returns counts."""
+    from mcap.writer import CompressionType, Writer
+
+    path = Path(path)
+    if not path.is_file():
+        raise TraceError(f"{path}: no such file")
+    dest = Path(out_path) if out_path is not None else path
+    tmp = dest.with_name(dest.name + ".recovering")
+    counts = {"messages": 0, "channels": 0, "metadata": 0, "attachments": 0}
+    with path.open("rb") as f:
+        head = f.read(8)
+        if head != b"\x89MCAP0\r\n":
+            raise TraceError(f"{path}: not an MCAP file (bad magic)")
+        f.seek(0)
+        with tmp.open("wb") as g:
+            w = Writer(g, compression=CompressionType.ZSTD if compress else CompressionType.NONE)
+            w.start(profile="", library=f"triseek {version('triseek')} (recovered)")
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
+            for kind, a, b in _records(f):
+                if kind == "schema":
+                    schema_ids[a.id] = w.register_schema(a.name, a.encoding, a.data)
+                elif kind == "channel":
+                    channel_ids[a.id] = w.register_channel(a.topic, a.message_encoding,
+                                                           schema_ids.get(a.schema_id, 0), dict(a.metadata))
+                    counts["channels"] += 1
+                elif kind == "message":
+                    w.add_message(channel_ids[b.channel_id], b.log_time, b.data, b.publish_time, b.sequence)
+                    counts["messages"] += 1
+                elif kind == "metadata":
+                    w.add_metadata(a.name, dict(a.metadata))
+                    counts["metadata"] += 1
+                elif kind == "attachment":
+                    w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+                    counts["attachments"] += 1
+            if not counts["messages"] and not counts["metadata"]:
+                g.close()
+                tmp.unlink()
+                raise TraceError(f"{path}: nothing recoverable (no complete record)")
+            w.finish()
+    os.replace(tmp, dest)
+    counts["path"] = str(dest)
+    return counts

@@ -7,6 +7,8 @@ The agent step and the field service only see :class:`Transport`; the in-process
 
 from __future__ import annotations
 
+import functools
+
 import json
 import threading
 from pathlib import Path
@@ -29,6 +31,7 @@ class Transport(Protocol):
         """The first reply to a query, or ``None`` if none came within ``timeout`` wall seconds."""
 
 
+@functools.lru_cache(maxsize=4096)
 def key_matches(expr: str, key: str) -> bool:
     """Zenoh-style match of a concrete ``key`` against ``expr`` with ``*`` (one chunk) and ``**``."""
     e, k = expr.split("/"), key.split("/")

@@ -17,6 +17,7 @@ import numpy as np
 from common import keys
 from common.law import SingularFormationError
 from common.scenario import ScenarioError
+from common.trace import TraceError
 from deploy.catalog import DEFAULT_SCENARIO, load
 
 
@@ -125,6 +126,15 @@ def cmd_bound(args) -> int:
 # -- triseek run / router ------------------------------------------------------------------
 
 
+def _scenario_from_trace(path: str):
+    from pathlib import Path
+
+    from common.review import scenario_of
+    from common.trace import read_trace
+
+    return scenario_of(read_trace(path), Path(path))
+
+
 def cmd_run(args) -> int:
     import signal
     from pathlib import Path
@@ -135,7 +145,9 @@ def cmd_run(args) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, sigterm)
-    scenario = load(args.scenario)
+    if args.from_trace and args.scenario is not None:
+        raise UsageError("give a scenario or --from-trace, not both")
+    scenario = _scenario_from_trace(args.from_trace) if args.from_trace else load(args.scenario or DEFAULT_SCENARIO)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%dT%H%M%S')}"
     scenario, path = prepare(scenario, out, args.time_scale, args.duration, args.gradient)
     launcher = Launcher(scenario, path, out, layout=args.layout,
@@ -150,6 +162,57 @@ def cmd_run(args) -> int:
     if code is not None:
         return code
     return 0 if summary["status"] == "ok" else 1
+
+
+# -- triseek review / trace -----------------------------------------------------------------
+
+
+def cmd_review(args) -> int:
+    from common.review import review
+
+    result = review(args.trace, with_series=bool(args.plots))
+    series = result.pop("series", None)
+    if args.plots:
+        from common.plotting import plot_review
+
+        result["plots"] = [str(p) for p in plot_review(result, series, args.plots)]
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f"trace {result['trace']}{'  (TRUNCATED: read up to its last complete record)' if result['truncated'] else ''}")
+    meta = result["metadata"]
+    print(f"run {meta.get('run_id')}  engine {meta.get('engine')}  time_scale {meta.get('time_scale')}  seed "
+          f"{meta.get('seed')}  triseek {meta.get('triseek_version')}  zenoh {meta.get('zenoh_version')}  "
+          f"git {meta.get('git_revision', '')[:12]}  host {meta.get('host')}")
+    print(f"time {result['start_s']:.3f} .. {result['end_s']:.3f} s (simulated; {result['duration_s']:.1f} s)  "
+          f"messages {result['messages']}  invalid {result['invalid_messages']}")
+    print(f"{'channel':44s} {'schema':28s} {'enc':8s} {'msgs':>7s} {'rate/s':>8s}")
+    for topic, c in result["channel_info"].items():
+        rate = f"{c['rate_hz']:.2f}" if c["rate_hz"] is not None else "-"
+        print(f"{topic:44s} {c['schema']:28s} {c['encoding']:8s} {c['messages']:7d} {rate:>8s}")
+    print(f"\n{'link (as received)':18s} {'delivered':>9s} {'lost':>6s} {'dup':>5s} {'delay p50':>10s} {'p99':>10s} {'max':>10s}  (simulated s)")
+    for link, l in result["links"].items():
+        print(f"{link:18s} {l['delivered']:9d} {l['lost']:6d} {l['duplicates']:5d} {l['delay_p50_s']:10.4g} "
+              f"{l['delay_p99_s']:10.4g} {l['delay_max_s']:10.4g}")
+    print()
+    _print({k: result[k] for k in ("scenario", "status", "final_error_m", "ideal_final_error_m",
+                                   "max_deviation_from_ideal_m", "time_to_within_s", "ideal_time_to_within_s",
+                                   "formation_error_m", "deadline_misses", "bound_m", "bound_reason")}, False)
+    for role, g in result["gradient_error"].items():
+        _print({f"gradient_error agent {role}": g}, False)
+    for p in result.get("plots", []):
+        print(f"plot                     {p}")
+    return 0
+
+
+def cmd_trace_recover(args) -> int:
+    from common.trace import read_trace, recover
+
+    counts = recover(args.trace, args.out, compress=args.compress)
+    tr = read_trace(counts["path"])  # the result must read back as a complete trace
+    counts["complete"] = not tr.truncated
+    _print(counts, args.json)
+    return 0
 
 
 def cmd_start(args) -> int:
@@ -189,6 +252,10 @@ def cmd_bench(args) -> int:
     result = {}
     if args.part in ("all", "core"):
         result["core"] = run_core(quick=args.quick)
+    if args.part in ("all", "trace"):
+        from deploy.bench import run_trace
+
+        result["trace"] = run_trace(quick=args.quick)
     if args.part in ("all", "zenoh"):
         result["zenoh"] = run_distributed(quick=args.quick)
     if args.json:
@@ -228,7 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bound)
 
     p = sub.add_parser("run", help="the distributed system: field service, recorder, three agents over Zenoh")
-    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or shipped name")
+    p.add_argument("scenario", nargs="?", help=f"scenario file or shipped name (default {DEFAULT_SCENARIO})")
+    p.add_argument("--from-trace", metavar="TRACE", help="re-run the experiment of a trace (its stored scenario)")
     p.add_argument("--out", metavar="DIR", help="run folder (default runs/<name>-<time>/)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--time-scale", type=_positive, help="simulated seconds per wall second")
@@ -256,9 +324,25 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: the core and the distributed runtime")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
-    p.add_argument("part", nargs="?", choices=["all", "core", "zenoh"], default="all",
-                   help="core (ideal, batch, LMI) or zenoh (latency, launch, time_scale); default all")
+    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "zenoh"], default="all",
+                   help="core (ideal, batch, LMI), trace (recorder throughput, review time) or zenoh "
+                        "(latency, launch, time_scale); default all")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("review", help="what happened in a run and how far from the proof, from its trace")
+    p.add_argument("trace", help="an MCAP trace (runs/<run>/trace.mcap)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR")
+    p.set_defaults(func=cmd_review)
+
+    p = sub.add_parser("trace", help="trace utilities")
+    tsub = p.add_subparsers(dest="trace_command", required=True)
+    q = tsub.add_parser("recover", help="rewrite a torn trace (recorder killed) as a complete, indexed MCAP")
+    q.add_argument("trace", help="the MCAP file")
+    q.add_argument("--out", metavar="FILE", help="write here instead of in place")
+    q.add_argument("--compress", action="store_true", help="zstd-compress the chunks")
+    q.add_argument("--json", action="store_true", help="print JSON")
+    q.set_defaults(func=cmd_trace_recover)
     return parser
 
 
@@ -266,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ScenarioError, UsageError) as err:
+    except (ScenarioError, UsageError, TraceError) as err:
         print(f"triseek: {err}", file=sys.stderr)
         return 2
     except SingularFormationError as err:

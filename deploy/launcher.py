@@ -176,18 +176,22 @@ class Launcher:
                 launch_to_alive = time.monotonic() - t_launch
                 start_wall = time.time() + START_LEAD_S
                 control.put(messages.encode(messages.Control("launcher", 1, 0.0, "start", start_wall)))
-                self.log(f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started")
+                self._say(session, f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started")
                 self._wait_agents(start_wall)
             except KeyboardInterrupt:
                 interrupted = True
                 status, reason = "interrupted", "stopped by Ctrl-C"
                 if control is not None:
                     try:
+                        self._say(session, "interrupted (Ctrl-C or SIGTERM): stopping the run", "WARNING")
                         self._send_stop(control)
                     except Exception:  # the session may already be going down; SIGTERM follows anyway
                         pass
             except LaunchError as err:
                 status, reason = "failed", str(err)
+                if session is not None:
+                    with contextlib.suppress(Exception):
+                        self._say(session, f"run failed: {err}", "ERROR")
             except zenoh.ZError as err:
                 status, reason = "failed", f"cannot open the launcher's Zenoh session: {err}"
         finally:
@@ -205,6 +209,13 @@ class Launcher:
         if interrupted:
             summary["_exit"] = 130
         return summary
+
+    def _say(self, session, text: str, level: str = "INFO") -> None:
+        """Print ``text`` and put it in the trace's log (``log/launcher``)."""
+        self.log(text)
+        self._log_seq = getattr(self, "_log_seq", 0) + 1
+        session.put(keys.log(self.run_id, "launcher"),
+                    messages.encode(messages.Log("launcher", self._log_seq, 0.0, level, text)))
 
     def _send_stop(self, control) -> None:
         control.put(messages.encode(messages.Control("launcher", 2, 0.0, "stop", 0.0)))

@@ -9,30 +9,51 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 
 from common import keys, messages
 from common.proc import add_zenoh_arguments, close_session, hard_exit, start
 
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
+    from common.clock import WallClock
     from common.transport import ZenohTransport
     from field_service.service import FieldService
 
     log, stop, scenario, session, code = start("field", scenario_path, zenoh_args)
     if code:
         return code
-    service = FieldService(scenario)
     transport = ZenohTransport(session)
+    service = FieldService(scenario, run_id, publish=transport.publish)
+    lock = threading.Lock()  # queries and the final report never interleave
+
+    def reply(payload: bytes) -> bytes:
+        with lock:
+            return service.reply(payload)
+
+    def on_control(_key, payload: bytes) -> None:
+        msg = _control(payload)
+        if msg is None:
+            return
+        if msg.command == "start" and service.clock is None:
+            with lock:
+                service.clock = WallClock(msg.start_wall, scenario.run.time_scale)
+        elif msg.command == "stop":
+            stop.set()
+
     token = None
     try:
-        transport.serve(keys.field_sample(run_id), service.reply)
-        transport.subscribe(keys.control(run_id), lambda _k, p: stop.set() if _is_stop(p) else None)
+        transport.declare_publisher(keys.report(run_id, "field"))
+        transport.serve(keys.field_sample(run_id), reply)
+        transport.subscribe(keys.control(run_id), on_control)
         token = session.liveliness().declare_token(keys.alive(run_id, "field"))
         log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)
         # block until told to stop; no periodic wake-ups (each one measurably delayed the agents'
         # queries on this VM)
         while not stop.wait(3600):
             pass
+        with lock:
+            service.flush_report()
         log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,
                  f" ({'; '.join(service.errors[:3])})" if service.errors else "")
         return 0
@@ -44,12 +65,12 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
             hard_exit(0)
 
 
-def _is_stop(payload: bytes) -> bool:
+def _control(payload: bytes) -> messages.Control | None:
     try:
         msg = messages.decode(payload)
     except messages.MessageError:
-        return False
-    return isinstance(msg, messages.Control) and msg.command == "stop"
+        return None
+    return msg if isinstance(msg, messages.Control) else None
 
 
 if __name__ == "__main__":

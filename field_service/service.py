@@ -4,6 +4,10 @@
 over Zenoh, the in-process world over the in-memory bus, and both give the same answers. Noise
 for a query is drawn from a generator seeded by (scenario seed, sender, query seq), so it does
 not depend on the order in which queries arrive.
+
+Each query taken is also noted as a receive-report row (requester, query seq, sent and received
+in simulated seconds), published in batches on ``report/field``: the agent -> field links as the
+field service saw them.
 """
 
 from __future__ import annotations
@@ -12,16 +16,29 @@ import zlib
 
 import numpy as np
 
-from common import messages
+from common import keys, messages
 from common.scenario import Scenario
+
+#: Queries between the field service's receive reports.
+REPORT_EVERY_QUERIES = 150
 
 
 class FieldService:
-    def __init__(self, scenario: Scenario):
+    """``clock`` (settable later, see :class:`agents.step.Agent`) stamps receipts and replies;
+    ``publish(key, payload)`` sends the receive reports of run ``run_id`` (none without it)."""
+
+    def __init__(self, scenario: Scenario, run_id: str = "", publish=None, clock=None):
         self.scenario = scenario
+        self.run_id, self.publish, self.clock = run_id, publish, clock
         self.answered = 0
         self.rejected = 0
         self.errors: list[str] = []
+        self._replies: dict[str, int] = {}  # per requester: replies sent
+        self._received: list[list] = []
+        self._report_seq = 0
+
+    def _now(self) -> float:
+        return self.clock.now() if self.clock is not None else 0.0
 
     def reply(self, payload: bytes) -> bytes:
         """Reply bytes for a query payload: a field sample, or a field error naming the problem."""
@@ -34,10 +51,25 @@ class FieldService:
             if len(self.errors) < 20:
                 self.errors.append(str(err))
             return messages.encode_field_error(self.rejected, 0.0, f"bad query: {err}")
+        wall = self.clock.wall() if self.clock is not None else 0.0
+        sent = self.clock.sim_of_wall(query.wall) if self.clock is not None else 0.0
+        self._received.append([query.sender, query.seq, sent, self._now()])
         value = float(self.scenario.field.value(np.array(query.position)))
         std = self.scenario.noise_std
         if std > 0:
             rng = np.random.default_rng([self.scenario.run.seed, zlib.crc32(query.sender.encode()), query.seq])
             value += std * float(rng.standard_normal())
         self.answered += 1
-        return messages.encode(messages.FieldSample("field", self.answered, query.stamp, query.position, value))
+        seq = self._replies[query.sender] = self._replies.get(query.sender, 0) + 1
+        if len(self._received) >= REPORT_EVERY_QUERIES:
+            self.flush_report()
+        return messages.encode(messages.FieldSample("field", seq, query.stamp, query.position, value, wall))
+
+    def flush_report(self) -> None:
+        """Publish the receipts since the last report (nothing if none, or nowhere to send)."""
+        if not self._received or self.publish is None:
+            return
+        self._report_seq += 1
+        rows, self._received = self._received, []
+        report = messages.Report("field", self._report_seq, self._now(), rows, [])
+        self.publish(keys.report(self.run_id, "field"), messages.encode(report))

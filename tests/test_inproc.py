@@ -49,7 +49,7 @@ def _world(scenario, field_handler=None):
     agents = []
     for i in (0, 1, 2):
         tr = InMemoryTransport(bus, str(i))
-        agent = Agent(i, scenario, "t", publish=tr.publish, now=clock.now)
+        agent = Agent(i, scenario, "t", publish=tr.publish, clock=clock)
         for expr in agent.subscriptions():
             tr.subscribe(expr, agent.on_message)
         agents.append((agent, tr))

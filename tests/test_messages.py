@@ -60,3 +60,16 @@ def test_keys_are_built_in_one_place():
     for bad in ("a/b", "x*", "", "r$1"):
         with pytest.raises(ValueError, match="run id"):
             keys.state(bad, 0)
+
+
+def test_reports_round_trip_and_bad_rows_are_rejected():
+    rep = messages.Report("1", 3, 5.0, [["0", 7, 0.7, 0.71], ["field", 8, 0.8, 0.8]],
+                          [[7, 1.0, 2.0, 0.1, -0.2, 0.0], [8, 1.0, 2.0, None, None, None]])
+    assert messages.decode(messages.encode(rep)) == rep
+    for received, steps in (([["0", -1, 0.0, 0.0]], []), ([["0", 1, float("nan"), 0.0]], []),
+                            ([[0, 1, 0.0, 0.0]], []), ([["0", 1, 0.0]], []), ([], [[1, None, 2.0, 0.1, 0.1, 0.0]]),
+                            ("rows", [])):
+        payload = msgpack.packb({"schema": messages.REPORT, "sender": "1", "seq": 1, "stamp": 0.0,
+                                 "received": received, "steps": steps})
+        with pytest.raises(messages.MessageError):
+            messages.decode(payload)

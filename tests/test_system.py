@@ -92,8 +92,13 @@ def _start_background(out, *args):
 def _wait_started(out):
     wait_for(lambda: (out / "processes.json").exists() and (out / "agent2.log").exists()
              and "alive" in (out / "agent2.log").read_text(), 60, "agent 2 alive")
-    wait_for(lambda: (out / "trace.mcap").exists() and (out / "trace.mcap").stat().st_size > 2000, 60,
-             "the trace to grow")
+    def leader_recorded():
+        try:
+            return len(read_trace(out / "trace.mcap").states.get("0", {})) > 0
+        except Exception:  # not there yet, or not a first complete chunk yet
+            return False
+
+    wait_for(leader_recorded, 60, "the leader's states in the trace")
 
 
 def test_a_crashed_agent_ends_the_run_with_a_clear_status(tmp_path):
@@ -175,3 +180,94 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
             if p.poll() is None:
                 p.kill()
                 p.wait(10)
+
+
+def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its_trace(tmp_path):
+    out = tmp_path / "run"
+    code, stdout, stderr = _run(out, "paper-field1", "--duration", "20", "--time-scale", "5")
+    assert code == 0, stdout + stderr
+    summary = json.loads(stdout)
+    rev = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert rev.returncode == 0, rev.stderr
+    res = json.loads(rev.stdout)
+    assert res["final_error_m"] == summary["final_error_m"] and res["final_step"] == summary["steps"] == 200
+    assert res["deadline_misses"] == summary["deadline_misses"]
+    assert res["ideal_final_error_m"] == pytest.approx(summary["ideal_final_error_m"], rel=1e-9)
+    assert res["status"] == "ok" and res["metadata"]["engine"] == "zenoh" and res["metadata"]["zenoh_version"] == "1.10.2"
+    # channel counts against the mcap package's own reader
+    from mcap.reader import make_reader
+
+    with (out / "trace.mcap").open("rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    assert sum(res["channels"].values()) == stats.message_count
+    # Zenoh is reliable on loopback: every directed link delivered everything, with a real delay
+    assert len(res["links"]) == 12
+    for link, st in res["links"].items():
+        assert st["lost"] == 0 and st["delivered"] >= 200, (link, st)
+        assert 0 < st["delay_p50_s"] <= st["delay_p99_s"] <= st["delay_max_s"], (link, st)
+    # every process's log is in the trace, Foxglove-ready
+    logs = {t.rsplit("/", 1)[-1] for t in res["channels"] if "/log/" in t}
+    assert logs >= {"0", "1", "2", "field", "recorder", "launcher"} and res["channels"]["/triseek/log"] >= 6
+
+    again = tmp_path / "again"
+    code, stdout, stderr = _run(again, "--from-trace", str(out / "trace.mcap"), "--duration", "5")
+    assert code == 0, stdout + stderr
+    first, second = read_trace(out / "trace.mcap"), read_trace(again / "trace.mcap")
+    a = parse_scenario(__import__("tomllib").loads(first.metadata["scenario_toml"]))
+    b = parse_scenario(__import__("tomllib").loads(second.metadata["scenario_toml"]))
+    assert b.run.duration == 5.0 and b.run.time_scale == a.run.time_scale == 5.0
+    assert np.array_equal(a.initial, b.initial) and a.run.seed == b.run.seed and a.field == b.field
+
+
+def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_completes(tmp_path):
+    out = tmp_path / "run"
+    ts = 10.0
+    proc = _start_background(out, "paper-field1", "--duration", "300", "--time-scale", str(ts))
+    try:
+        _wait_started(out)
+        time.sleep(3.0)
+        pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
+        import os
+
+        os.kill(pids["recorder"], signal.SIGKILL)
+        kill_wall = time.time()
+        stdout, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 1 and "recorder" in json.loads(stdout)["reason"]
+    finally:
+        kill_run(proc, out)
+    trace = out / "trace.mcap"
+    rev = subprocess.run(TRISEEK + ["review", str(trace), "--json"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert rev.returncode == 0, rev.stderr
+    res = json.loads(rev.stdout)
+    assert res["truncated"] is True and res["status"] == "truncated"
+    # at most the last second (wall) of the run is lost: compare with the start time on the wire
+    import msgpack
+    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Message
+
+    topics, start_wall = {}, None
+    with trace.open("rb") as f:
+        try:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Channel):
+                    topics[rec.id] = rec.topic
+                elif isinstance(rec, Message) and topics.get(rec.channel_id, "").endswith("/control"):
+                    start_wall = msgpack.unpackb(rec.data)["start_wall"]
+        except Exception:  # the torn end
+            pass
+    assert start_wall is not None
+    sim_at_kill = (kill_wall - start_wall) * ts
+    last_sim = res["final_step"] * 0.1
+    assert sim_at_kill - last_sim <= (1.0 + 0.5) * ts, (sim_at_kill, last_sim)  # 1 s flush + 0.5 s slack
+
+    rec = subprocess.run(TRISEEK + ["trace", "recover", str(trace), "--json"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert rec.returncode == 0, rec.stderr
+    assert json.loads(rec.stdout)["complete"] is True
+    from mcap.reader import make_reader
+
+    with trace.open("rb") as f:
+        assert make_reader(f).get_summary().statistics.message_count == res["messages"]
+    assert read_trace(trace).truncated is False

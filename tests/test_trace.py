@@ -4,21 +4,21 @@ import pytest
 from mcap.reader import make_reader
 
 from common import keys, messages
-from common.trace import TraceError, read_trace
-from deploy.recorder import TraceWriter
+from common.trace import TraceError, TraceWriter, read_trace
+from deploy.catalog import load
 
 
 def _write(path, n=300, finish=True):
-    w = TraceWriter(path, "t1", time_scale=10.0)
-    w.add(keys.control("t1"), messages.encode(messages.Control("launcher", 1, 0.0, "start", 1000.0)), 1000.0)
+    w = TraceWriter(path, "t1", load("paper-field1"), time_scale=10.0, with_views=False)
+    w.add_wire(keys.control("t1"), messages.encode(messages.Control("launcher", 1, 0.0, "start", 1000.0)), 1000.0)
     for k in range(n):
         st = messages.State("0", k, k, 0.1 * k, (float(k), 0.0), 1.0, None, 1000.0 + 0.01 * k)
-        w.add(keys.state("t1", 0), messages.encode(st), 1000.0 + 0.01 * k + 0.001)
+        w.add_wire(keys.state("t1", 0), messages.encode(st), 1000.0 + 0.01 * k + 0.001)
         if k % 100 == 99:
             w.flush()
-    w.add(keys.state("t1", 1), b"\xc1 not msgpack", 1001.0)
+    w.add_wire(keys.state("t1", 1), b"\xc1 not msgpack", 1001.0)
     if finish:
-        w.finish('name = "x"\n')
+        w.finish()
     else:
         w.file.flush()
     return w
@@ -41,7 +41,7 @@ def test_writer_output_reads_back_with_the_mcap_reader(tmp_path):
         assert {a.name for a in reader.iter_attachments()} == {"scenario.toml"}
     tr = read_trace(path)
     assert len(tr.states["0"]) == 300 and tr.invalid == 1 and tr.metadata["run_id"] == "t1"
-    assert tr.metadata["time_scale"] == "10.0" and tr.metadata["seed"] == "0"
+    assert tr.metadata["time_scale"] == "10.0" and tr.metadata["seed"] == str(load("paper-field1").run.seed)
     assert len(tr.metadata["git_revision"]) in (40, len("unknown"))
     assert not tr.truncated
 

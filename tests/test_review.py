@@ -1,0 +1,216 @@
+"""Traces of in-process runs: Foxglove views against Foxglove's schemas, `triseek review`'s numbers
+against the run itself and against the mcap package's own reader, torn traces and recovery."""
+
+import json
+import subprocess
+import sys
+
+import jsonschema
+import msgpack
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from agents.inproc import run_inproc
+from common import views
+from common.review import bound_of, review
+from common.scenario import with_overrides
+from common.trace import TraceError, read_trace, recover
+from deploy.catalog import load
+from tests.conftest import ROOT
+
+TRISEEK = [sys.executable, "-m", "deploy.cli"]
+
+
+@pytest.fixture(scope="module")
+def short():
+    return with_overrides(load("paper-field1"), run__duration=40.0)
+
+
+@pytest.fixture(scope="module")
+def bound(short):
+    return bound_of(short)
+
+
+@pytest.fixture(scope="module")
+def traced(tmp_path_factory, short, bound):
+    path = tmp_path_factory.mktemp("trace") / "run.mcap"
+    run = run_inproc(short, "t1", trace=path, bound=bound)
+    return run, path
+
+
+def _messages(path):
+    with path.open("rb") as f:
+        yield from make_reader(f).iter_messages(log_time_order=False)
+
+
+def test_every_view_message_validates_against_foxglove_schemas(traced):
+    _run, path = traced
+    validators, seen = {}, {}
+    for schema, channel, msg in _messages(path):
+        if channel.message_encoding != "json":
+            continue
+        if schema.name not in validators:
+            if schema.name.startswith("foxglove."):  # the schema record is Foxglove's published one
+                assert json.loads(schema.data) == json.loads(views.schema_bytes(schema.name))
+            validators[schema.name] = jsonschema.Draft202012Validator(json.loads(schema.data))
+        validators[schema.name].validate(json.loads(msg.data))
+        seen[channel.topic] = seen.get(channel.topic, 0) + 1
+    assert {"/triseek/scene", "/triseek/trails", "/triseek/fixtures", "/tf", "/triseek/field",
+            "/triseek/agent/0/plot", "/triseek/agent/1/plot", "/triseek/agent/2/plot"} <= set(seen)
+    assert seen["/tf"] == 401 and seen["/triseek/agent/1/plot"] == 401  # one per step
+    assert set(validators) >= {"foxglove.SceneUpdate", "foxglove.FrameTransforms", "foxglove.Grid", views.AGENT_PLOT}
+
+
+def test_a_view_that_breaks_the_schema_is_caught():
+    # the check above can fail: a SceneUpdate entity without its required primitives lists
+    schema = json.loads(views.schema_bytes("foxglove.SceneUpdate"))
+    bad = {"deletions": [], "entities": [{"id": "x", "frame_id": "world"}]}
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, schema)
+
+
+def test_log_views_validate(short, tmp_path):
+    from common import messages
+    from common.trace import TraceWriter
+
+    w = TraceWriter(tmp_path / "log.mcap", "t", short, engine="inproc")
+    w.add("triseek/t/log/0", messages.encode(messages.Log("0", 1, 0.0, "WARNING", "late step 4")), 0.4)
+    w.finish(compute_bound=False)
+    logs = [(s, m) for s, c, m in _messages(tmp_path / "log.mcap") if c.topic == views.LOG]
+    assert len(logs) == 1
+    schema, msg = logs[0]
+    body = json.loads(msg.data)
+    jsonschema.validate(body, json.loads(schema.data))
+    assert body["level"] == 3 and body["name"] == "0" and body["message"] == "late step 4"
+
+
+def test_plot_values_are_the_agents_own(traced, short):
+    run, path = traced
+    leader = run.positions[:, 0]
+    plots = [json.loads(m.data) for _s, c, m in _messages(path) if c.topic == views.plot_topic("0")]
+    by_step = {p["step"]: p for p in plots}
+    k = 200
+    p = by_step[k]
+    assert p["distance_to_source_m"] == pytest.approx(np.linalg.norm(leader[k] - short.source), rel=1e-12)
+    true_g = short.field.gradient(leader[k])
+    assert p["true_gradient"]["x"] == pytest.approx(true_g[0], rel=1e-12)
+    assert p["estimate_error"] > 0 and p["data_age_s"] == 0.0  # no faults: the data of the same step
+
+
+def test_review_matches_the_run_and_an_independent_decoding(traced, short):
+    run, path = traced
+    res = review(path)
+    # channel counts from the mcap reader itself
+    counts = {}
+    for _s, channel, _m in _messages(path):
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert res["channels"] == counts
+    # the leader's last state, decoded with msgpack directly
+    last = max((msgpack.unpackb(m.data) for _s, c, m in _messages(path) if c.topic == "triseek/t1/agent/0/state"),
+               key=lambda d: d["step"])
+    assert res["final_error_m"] == pytest.approx(np.linalg.norm(np.array(last["position"]) - short.source), abs=1e-12)
+    assert res["final_error_m"] == pytest.approx(run.final_error_m, abs=1e-12)
+    assert res["duration_s"] == pytest.approx(40.0)
+    assert res["ideal_final_error_m"] > 0 and res["max_deviation_from_ideal_m"] < 0.05  # Euler vs exact
+    assert res["bound_m"] is None and "G_H" in res["bound_reason"]  # field 1: infeasible (see README)
+    for link, st in res["links"].items():  # no faults: everything arrives at once
+        assert st["lost"] == 0 and st["duplicates"] == 0 and st["delay_max_s"] == 0.0, link
+        assert st["delivered"] == 401, link
+    assert len(res["links"]) == 12  # 6 agent links, 3 queries, 3 replies
+    assert res["status"] == "ok" and res["truncated"] is False
+
+
+def test_review_cli_json_keys_and_plots(traced, tmp_path):
+    _run, path = traced
+    out = subprocess.run(TRISEEK + ["review", str(path), "--json", "--plots", str(tmp_path / "plots")], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert {"channels", "duration_s", "final_error_m", "ideal_final_error_m", "max_deviation_from_ideal_m",
+            "time_to_within_s", "bound_m", "links"} <= set(res)
+    assert set(res["links"]["1->0"]) >= {"delivered", "lost", "delay_p50_s", "delay_p99_s", "delay_max_s"}
+    pngs = sorted(p.name for p in (tmp_path / "plots").iterdir())
+    assert pngs == ["error.png", "gradient_error.png", "link_delays.png", "trajectories.png"]
+    assert all((tmp_path / "plots" / p).stat().st_size > 10_000 for p in pngs)
+
+
+def test_torn_trace_reads_and_recovers(traced, tmp_path):
+    _run, path = traced
+    data = path.read_bytes()
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: int(len(data) * 0.6)])  # no summary, no footer, a chunk cut in half
+    tr = read_trace(torn)
+    assert tr.truncated and tr.metadata["run_id"] == "t1" and 0 < len(tr.states["0"]) < 401
+    counts = recover(torn, tmp_path / "fixed.mcap", compress=True)
+    with (tmp_path / "fixed.mcap").open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()  # indexed: a summary section with statistics
+        assert summary.statistics.message_count == counts["messages"] == sum(tr.counts.values())
+        assert {a.name for a in reader.iter_attachments()} == {"scenario.toml"}
+    fixed = read_trace(tmp_path / "fixed.mcap")
+    assert not fixed.truncated and len(fixed.states["0"]) == len(tr.states["0"])
+
+
+def _cli(*args):
+    return subprocess.run(TRISEEK + list(args), cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+
+def test_bad_traces_exit_2_with_a_message(tmp_path, traced):
+    _run, good = traced
+    not_mcap = tmp_path / "notes.mcap"
+    not_mcap.write_text("hello")
+    out = _cli("review", str(not_mcap))
+    assert out.returncode == 2 and "not a readable MCAP trace" in out.stderr
+
+    empty = tmp_path / "empty.mcap"
+    with empty.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("triseek", {"format": "triseek.trace/1"})
+        w.finish()
+    out = _cli("review", str(empty))
+    assert out.returncode == 2 and "empty trace" in out.stderr
+
+    other = tmp_path / "other.mcap"
+    with other.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("triseek", {"format": "triseek.trace/0"})
+        ch = w.register_channel("triseek/x/agent/0/state", "msgpack", 0)
+        w.add_message(ch, 0, b"\x80", 0)
+        w.finish()
+    out = _cli("review", str(other))
+    assert out.returncode == 2 and "triseek.trace/0" in out.stderr
+
+    out = _cli("review", str(tmp_path / "missing.mcap"))
+    assert out.returncode == 2 and "no such file" in out.stderr
+    out = _cli("trace", "recover", str(not_mcap))
+    assert out.returncode == 2 and "not an MCAP file" in out.stderr
+    assert _cli("review", str(good), "--json").returncode == 0
+
+
+def test_from_trace_reads_the_stored_scenario(traced, tmp_path):
+    from deploy.cli import _scenario_from_trace
+
+    _run, path = traced
+    sc = _scenario_from_trace(str(path))
+    assert sc.run.duration == 40.0 and np.array_equal(sc.initial, load("paper-field1").initial)
+    with pytest.raises(TraceError):
+        bad = tmp_path / "x.mcap"
+        bad.write_bytes(b"junk")
+        _scenario_from_trace(str(bad))
+
+
+def test_layout_shows_topics_the_trace_has(traced):
+    _run, path = traced
+    layout = json.loads((ROOT / "deploy" / "foxglove" / "triseek-layout.json").read_text())
+    topics = set(read_trace(path).counts)
+    used = set(layout["configById"]["3D!triseek"]["topics"])
+    for cfg in layout["configById"].values():
+        for p in cfg.get("paths", []):
+            used.add(p["value"].split(".", 1)[0])
+    assert used <= topics, used - topics
+    plot_fields = {p["value"].split(".", 1)[1] for c in layout["configById"].values() for p in c.get("paths", [])}
+    assert plot_fields <= set(views.PLOT_JSON_SCHEMA["properties"])
