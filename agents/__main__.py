@@ -17,9 +17,12 @@ from common.proc import TokenWatcher, add_zenoh_arguments, close_session, hard_e
 
 
 def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
-    from agents.runtime import Inbox, Interrupted, drive
+    import zenoh
+
+    from agents.runtime import FaultyLinks, Inbox, Interrupted, drive
     from agents.step import Agent
     from common.clock import WallClock
+    from common.faults import DelayLine, Links
     from common.transport import ZenohTransport
 
     role = str(agent_id)
@@ -27,14 +30,30 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
     if code:
         return code
     transport = ZenohTransport(session)
-    token = ready = None
+    token = ready = peers_watch = delay_line = None
     started = threading.Event()
     code = 1
     try:
         agent = Agent(agent_id, scenario, run_id, publish=None)
         inbox = Inbox(agent)  # also takes over agent.publish: sends happen outside its lock
+        links = Links(scenario.faults, scenario.run.seed)
+        delay_line = DelayLine(f"agent{role}-delays")
+        faulty = FaultyLinks(agent, inbox, transport, links, delay_line)
         for expr in agent.subscriptions():
-            transport.subscribe(expr, inbox.deliver)
+            transport.subscribe(expr, faulty.on_state)
+
+        def on_liveliness(sample) -> None:  # a peer's token went (crashed, cut off) or came back
+            peer = keys.role_of(str(sample.key_expr))
+            if peer in ("0", "1", "2") and peer != role:
+                with inbox.cond:
+                    if sample.kind == zenoh.SampleKind.DELETE:
+                        agent.peer_gone(int(peer))
+                        log.warning("agent %s gone (liveliness)", peer)
+                    else:
+                        agent.peer_back(int(peer))
+                    inbox.cond.notify_all()
+
+        peers_watch = session.liveliness().declare_subscriber(keys.all_alive(run_id), on_liveliness)
 
         def on_control(_key, payload):
             try:
@@ -72,7 +91,7 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
         clock = agent.clock
         status = "ok"
         try:
-            drive(agent, inbox, transport, clock, stop)
+            drive(agent, inbox, transport, clock, stop, query=faulty.query)
         except Interrupted:
             status = "interrupted"
         with inbox.cond:
@@ -84,6 +103,13 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
         code = 0 if status == "ok" else 130
         return code
     finally:
+        if peers_watch is not None:
+            try:
+                peers_watch.undeclare()
+            except Exception as err:  # the session is closing anyway
+                log.warning("undeclare failed: %s", err)
+        if delay_line is not None:
+            delay_line.close()
         for t in (ready, token):
             if t is not None:
                 try:

@@ -14,6 +14,52 @@ from common.clock import WallClock
 QUERY_MIN_WAIT_S = 0.1
 
 
+class FaultyLinks:
+    """The scenario's link faults as this agent's receivers apply them on the wall clock: states
+    from peers (:meth:`on_state`) and replies from the field service (:meth:`query`), with the
+    same per-message decisions as the in-process world (:mod:`common.faults`)."""
+
+    def __init__(self, agent: Agent, inbox: "Inbox", transport, links, delay_line):
+        self.agent, self.inbox, self.transport, self.links, self.delay_line = agent, inbox, transport, links, delay_line
+        self.ts = agent.scenario.run.time_scale
+
+    def _sim(self, wall: float) -> float:
+        clock = self.agent.clock
+        return clock.sim_of_wall(wall) if clock is not None else 0.0
+
+    def on_state(self, key: str, payload: bytes) -> None:
+        from common.faults import peek
+
+        sender, seq, wall = peek(payload)
+        link = self.links.get(sender, self.agent.role) if sender else None
+        if link is None:
+            self.inbox.deliver(key, payload)
+            return
+        now = time.time()
+        for delay in link.decide(seq, self._sim(wall)):
+            if delay == 0.0:
+                self.inbox.deliver(key, payload)
+            else:
+                self.delay_line.at(now + delay / self.ts, self.inbox.deliver, key, payload)
+
+    def query(self, key: str, payload: bytes, timeout: float) -> bytes | None:
+        from common.faults import peek
+
+        t0 = time.monotonic()
+        reply = self.transport.query(key, payload, timeout)
+        link = self.links.get("field", self.agent.role)
+        if reply is None or link is None:
+            return reply
+        _sender, seq, wall = peek(reply)
+        delays = link.decide(seq, self._sim(wall))
+        remaining = timeout - (time.monotonic() - t0)
+        if not delays or min(delays) / self.ts > remaining:
+            time.sleep(max(remaining, 0.0))  # lost, or later than the agent waits: it waits in vain
+            return None
+        time.sleep(min(delays) / self.ts)
+        return reply
+
+
 class Interrupted(Exception):
     """The process was asked to stop (SIGTERM/SIGINT) mid-run."""
 
@@ -44,8 +90,11 @@ class Inbox:
             self.cond.notify_all()
 
 
-def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threading.Event) -> None:
-    """Run ``agent.run()`` to the end; raises :class:`Interrupted` if ``stop`` is set."""
+def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threading.Event, query=None) -> None:
+    """Run ``agent.run()`` to the end; raises :class:`Interrupted` if ``stop`` is set.
+
+    ``query`` replaces ``transport.query`` (fault injection on the replies)."""
+    query = query or transport.query
     gen = agent.run()
     with inbox.cond:
         op = next(gen)
@@ -63,8 +112,7 @@ def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threadi
         elif isinstance(op, Query):
             # A late agent still wants its measurement: give the query at least QUERY_MIN_WAIT_S
             # (longer than this VM's usual stalls) rather than failing it outright.
-            result = transport.query(op.key, op.payload,
-                                     timeout=max(clock.wall_remaining(op.deadline), QUERY_MIN_WAIT_S))
+            result = query(op.key, op.payload, timeout=max(clock.wall_remaining(op.deadline), QUERY_MIN_WAIT_S))
         elif isinstance(op, WaitFor):
             with inbox.cond:
                 result = inbox.cond.wait_for(op.ready, timeout=max(clock.wall_remaining(op.deadline), 0.0))

@@ -23,6 +23,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable, Generator
 
+import math
+
 import numpy as np
 
 from common import keys, messages
@@ -75,7 +77,9 @@ class AgentStats:
     late_steps: int = 0
     field_failures: int = 0
     no_data_steps: int = 0
+    no_gradient_steps: int = 0
     singular_steps: int = 0
+    peers_gone: int = 0
     bad_messages: int = 0
     received: int = 0
     latencies_s: list = field(default_factory=list)
@@ -115,6 +119,11 @@ class Agent:
         # Per sender, the states held by step (a bounded window): a fast peer's step k+1 must
         # not leak into our step k, and time-aligned estimators need the history.
         self.history: dict[int, dict[int, messages.State]] = {j: {} for j in AGENTS}
+        self.estimator = scenario.estimator
+        self.staleness = scenario.staleness
+        # steps kept per peer: enough for the aligned estimator to look back `staleness` s
+        self.window = max(HISTORY_STEPS, int(math.ceil(self.staleness / self.dt)) + 2)
+        self.gone: set[int] = set()  # peers whose liveliness ended (crashed, or cut off)
         self.stats = AgentStats()
         self.trajectory: list[tuple[int, float, float]] = []  # (step, x, y) at each measurement
         self.clock = clock
@@ -166,9 +175,21 @@ class Agent:
         old = hist.get(msg.step)
         if old is None or (old.gradient is None and msg.gradient is not None):
             hist[msg.step] = msg
-        if len(hist) > HISTORY_STEPS:
-            for step in sorted(hist)[: len(hist) - HISTORY_STEPS]:
+        if len(hist) > self.window + 32:  # prune in batches: drop what is older than the window
+            newest = max(hist)
+            for step in [s for s in hist if s < newest - self.window]:
                 del hist[step]
+
+    def peer_gone(self, j: int) -> None:
+        """Peer ``j``'s liveliness ended: stop waiting for it and stop using its data."""
+        if j != self.id and j not in self.gone:
+            self.gone.add(j)
+            self.stats.peers_gone += 1
+            if len(self.errors) < 20:
+                self.errors.append(f"agent {j} gone at t={self._now():.1f} s")
+
+    def peer_back(self, j: int) -> None:
+        self.gone.discard(j)
 
     def state_at(self, j: int, k: int) -> messages.State | None:
         """Agent ``j``'s state for our step ``k``: its step-``k`` state if held, else the newest
@@ -188,8 +209,14 @@ class Agent:
             return tuple(j for j in AGENTS if j != self.id)
         return (1, 2) if self.id == 0 else (0,)
 
-    def _have_step(self, k: int) -> bool:
-        for j in self.needed():
+    def _waits_for(self, k: int) -> list[int]:
+        """Peers worth waiting for at step ``k``: needed, not gone, and on time last step (a
+        peer behind -- delayed, partitioned, paused -- is not waited for; its newest state is
+        used)."""
+        return [j for j in self.needed() if j not in self.gone and (k == 0 or (k - 1) in self.history[j])]
+
+    def _have_step(self, k: int, peers: list[int]) -> bool:
+        for j in peers:
             s = self.history[j].get(k)
             if s is None or (self.mode == "leader" and j == 0 and s.gradient is None):
                 return False
@@ -225,16 +252,19 @@ class Agent:
             if k == self.n_steps:
                 if own is not None and self.mode == "leader" and self.id == 0:
                     self._publish(own)
-                self._steps.append([k, float(self.position[0]), float(self.position[1]), None, None, None])
+                self._steps.append([k, float(self.position[0]), float(self.position[1]), None, None, None,
+                                    int(own is not None), self._query_seq])
                 self.flush_report(t_k)
                 break
-            on_time = yield WaitFor(lambda k=k: self._have_step(k), deadline)
+            peers = self._waits_for(k)
+            on_time = yield WaitFor(lambda k=k, peers=peers: self._have_step(k, peers), deadline)
             if not on_time:
                 self.stats.wait_timeouts += 1
             velocity, gradient, age = self._velocity(k)
             self._steps.append([k, float(self.position[0]), float(self.position[1]),
                                 None if gradient is None else float(gradient[0]),
-                                None if gradient is None else float(gradient[1]), age])
+                                None if gradient is None else float(gradient[1]), age,
+                                int(own is not None), self._query_seq])
             if self.mode == "leader" and self.id == 0 and own is not None:
                 g = None if gradient is None else (float(gradient[0]), float(gradient[1]))
                 self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall()))
@@ -285,39 +315,80 @@ class Agent:
         self._received.append(["field", sample.seq, self._sim_of_wall(sample.wall), self._now()])
         return sample.value
 
+    def _fresh(self, j: int, k: int) -> messages.State | None:
+        """Peer ``j``'s state for step ``k`` (:meth:`state_at`) if usable: not gone, and at most
+        ``staleness`` simulated seconds older than step ``k``."""
+        if j in self.gone:
+            return None
+        st = self.state_at(j, k)
+        return st if st is not None and k * self.dt - st.stamp <= self.staleness + 1e-9 else None
+
+    def _estimate(self, k: int) -> tuple[dict | None, float | None]:
+        """The three samples g is formed from, per the estimator, and their age; ``(None, None)``
+        when there are not three usable ones.
+
+        ``latest``: each agent's newest usable sample (our own: the newest whole one, i.e. with
+        its measurement). ``aligned``: the samples of the newest step ``m <= k`` for which all
+        three are held (our own from our history), so the triangle in R is one instant's."""
+        if self.estimator == "latest":
+            held = {j: (self.state_at(j, k) if j == self.id else self._fresh(j, k)) for j in AGENTS}
+            if any(v is None for v in held.values()):
+                return None, None
+            return held, max(k * self.dt - held[j].stamp for j in AGENTS if j != self.id)
+        if any(j in self.gone for j in AGENTS):
+            return None, None
+        h = self.history
+        oldest = k - int(self.staleness / self.dt + 1e-9)
+        for m in range(k, max(oldest, min(h[0], default=k), min(h[1], default=k), min(h[2], default=k)) - 1, -1):
+            if m in h[0] and m in h[1] and m in h[2]:
+                return {j: h[j][m] for j in AGENTS}, (k - m) * self.dt
+        return None, None
+
     def _velocity(self, k: int) -> tuple[np.ndarray, np.ndarray | None, float | None]:
-        """``(v_i, g, age)`` from the newest states held up to step ``k``; zero velocity where the
-        law cannot apply. ``age``: simulated seconds between step ``k`` and the oldest neighbour
-        state used."""
-        held = {j: self.state_at(j, k) for j in AGENTS}
+        """``(v_i, g, age)`` for step ``k``; ``age``: simulated seconds between step ``k`` and the
+        oldest neighbour sample g was formed from.
+
+        Policy: g only from usable samples (:meth:`_estimate`); without g the law runs with
+        g = 0 -- the leader holds its position, followers keep the formation
+        (``no_gradient_steps``); a follower without a usable leader state stops
+        (``no_data_steps``); a singular R counts as no g (``singular_steps``)."""
         gains, formation = self.scenario.gains, self.scenario.formation
-        t_k = k * self.dt
         if self.mode == "leader" and self.id != 0:
-            leader = held[0]
-            if leader is None or leader.gradient is None or held[self.id] is None:
+            leader = self._fresh(0, k)
+            if leader is None or self.state_at(self.id, k) is None:
                 self.stats.no_data_steps += 1
                 return np.zeros(2), None, None
-            g = np.array(leader.gradient)
             positions = np.array([leader.position, self.position, self.position])
             positions[self.id] = self.position
-            return velocities(positions, g, formation, gains)[self.id], g, t_k - leader.stamp
-        if any(held[j] is None for j in AGENTS):
+            if leader.gradient is None:
+                self.stats.no_gradient_steps += 1
+                return velocities(positions, np.zeros(2), formation, gains)[self.id], None, None
+            g = np.array(leader.gradient)
+            return velocities(positions, g, formation, gains)[self.id], g, k * self.dt - leader.stamp
+        leader = None if self.id == 0 else self._fresh(0, k)
+        if self.id != 0 and leader is None:
             self.stats.no_data_steps += 1
             return np.zeros(2), None, None
-        age = max(t_k - held[j].stamp for j in AGENTS if j != self.id)
-        # g from whole samples only (each position with the measurement taken there, our own
-        # included): after a failed field query our current position has no measurement, and
-        # pairing it with an old one would corrupt both R and the differences in eq. (g).
-        samples = np.array([held[j].position for j in AGENTS])
-        measurements = np.array([held[j].measurement for j in AGENTS])
-        try:
-            g = gradient_estimate(samples, measurements)
-        except SingularFormationError:
-            self.stats.singular_steps += 1
-            return np.zeros(2), None, age
-        positions = samples.copy()
-        positions[self.id] = self.position  # the formation term uses where we are now
-        return velocities(positions, g, formation, gains)[self.id], g, age
+        samples, age = self._estimate(k)
+        g = None
+        if samples is not None:
+            # g from whole samples only (each position with the measurement taken there, our
+            # own included): after a failed field query our current position has no
+            # measurement, and pairing it with an old one would corrupt R and eq. (g).
+            pts = np.array([samples[j].position for j in AGENTS])
+            try:
+                g = gradient_estimate(pts, np.array([samples[j].measurement for j in AGENTS]))
+            except SingularFormationError:
+                self.stats.singular_steps += 1
+        if g is None:
+            self.stats.no_gradient_steps += 1
+        # the formation term: where we are now, and the newest usable leader position
+        positions = np.array([self.position if self.id == 0 else leader.position, self.position, self.position])
+        if samples is not None and self.estimator == "latest" and self.id != 0:
+            positions = np.array([samples[j].position for j in AGENTS])
+        positions[self.id] = self.position
+        v = velocities(positions, np.zeros(2) if g is None else g, formation, gains)[self.id]
+        return v, g, (age if g is not None else None)
 
     def diag(self, status: str, stamp: float) -> messages.Diag:
         return messages.Diag(self.role, 1, stamp, {**self.stats.as_dict(), "status": status,

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import functools
 import re
 
 PREFIX = "triseek"
@@ -20,40 +21,49 @@ def check_run_id(run: str) -> str:
     return run
 
 
+@functools.lru_cache(maxsize=1024)
 def run_root(run: str) -> str:
     return f"{PREFIX}/{check_run_id(run)}"
 
 
+@functools.lru_cache(maxsize=1024)
 def everything(run: str) -> str:
     """All of a run's data keys (what the recorder subscribes to)."""
     return f"{run_root(run)}/**"
 
 
+@functools.lru_cache(maxsize=1024)
 def state(run: str, agent: int | str) -> str:
     return f"{run_root(run)}/agent/{agent}/state"
 
 
+@functools.lru_cache(maxsize=1024)
 def all_states(run: str) -> str:
     return f"{run_root(run)}/agent/*/state"
 
 
+@functools.lru_cache(maxsize=1024)
 def diag(run: str, agent: int | str) -> str:
     return f"{run_root(run)}/agent/{agent}/diag"
 
 
+@functools.lru_cache(maxsize=1024)
 def report(run: str, role: str) -> str:
     """A process's receive/step reports (:class:`common.messages.Report`)."""
     return f"{run_root(run)}/report/{role}"
 
 
+@functools.lru_cache(maxsize=1024)
 def field_sample(run: str) -> str:
     return f"{run_root(run)}/field/sample"
 
 
+@functools.lru_cache(maxsize=1024)
 def control(run: str) -> str:
     return f"{run_root(run)}/control"
 
 
+@functools.lru_cache(maxsize=1024)
 def log(run: str, role: str) -> str:
     return f"{run_root(run)}/log/{role}"
 

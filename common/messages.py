@@ -107,9 +107,11 @@ class Report:
 
     ``received``: ``[from_role, seq, sent_s, recv_s]`` per message taken off a link, times in
     simulated seconds (the sender's publish time and the receiver's receive time).
-    ``steps`` (agents): ``[step, x, y, gx, gy, age_s]`` per step -- the position at the step, the
-    gradient estimate it used (``None`` when it had none) and the age of the oldest neighbour
-    data it used (simulated seconds, ``None`` without data)."""
+    ``steps`` (agents): ``[step, x, y, gx, gy, age_s, published, queries]`` per step -- the
+    position at the step, the gradient estimate it used (``None`` when it had none), the age of
+    the oldest neighbour data it used (simulated seconds, ``None`` without data), whether its
+    step state was published (1/0: not after a failed field query), and how many field queries
+    it had issued."""
 
     sender: str
     seq: int
@@ -151,8 +153,23 @@ def encode_field_error(seq: int, stamp: float, error: str) -> bytes:
 # -- decoding -------------------------------------------------------------------------------------
 
 
+#: ``(payload, message)`` of the last decode: the in-process bus hands one bytes object to
+#: every receiver. Rebound as one tuple, so threads never see a payload with another's message.
+_last: tuple = (None, None)
+
+
 def decode(payload: bytes):
     """Decode and validate any triseek message; raises :class:`MessageError`."""
+    global _last
+    last = _last
+    if payload is last[0]:  # the same (immutable) bytes object as the last call: same message
+        return last[1]
+    msg = _decode(payload)
+    _last = (payload, msg)
+    return msg
+
+
+def _decode(payload: bytes):
     try:
         d = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as err:  # msgpack raises several unrelated types
@@ -162,6 +179,11 @@ def decode(payload: bytes):
     schema = d.get("schema")
     if schema not in SCHEMAS:
         raise MessageError(f"unknown schema {schema!r}")
+    fast = _FAST.get(schema)
+    if fast is not None:  # the hot messages, well formed: checked inline
+        msg = fast(d)
+        if msg is not None:
+            return msg
     sender = _str(d, "sender")
     seq = _int(d, "seq")
     stamp = _num(d, "stamp")
@@ -186,13 +208,53 @@ def decode(payload: bytes):
             raise MessageError("stats: expected a map")
         return Diag(sender, seq, stamp, stats)
     if schema == REPORT:
-        return Report(sender, seq, stamp, _rows(d, "received", _RECEIVED_ROW), _rows(d, "steps", _STEP_ROW))
+        steps = _rows(d, "steps", _STEP_ROW)
+        if any((row[3] is None) != (row[4] is None) for row in steps):
+            raise MessageError("steps: gx and gy must both be numbers or both null")
+        return Report(sender, seq, stamp, _rows(d, "received", _RECEIVED_ROW), steps)
     return Log(sender, seq, stamp, _str(d, "level"), _str(d, "text"))
 
 
+def _ok(v) -> bool:
+    return (type(v) is float or type(v) is int) and math.isfinite(v)
+
+
+def _ok_vec(v) -> bool:
+    return type(v) is list and len(v) == 2 and _ok(v[0]) and _ok(v[1])
+
+
+def _head_ok(d) -> bool:
+    seq = d.get("seq")
+    return type(d.get("sender")) is str and type(seq) is int and seq >= 0 and _ok(d.get("stamp"))
+
+
+def _fast_state(d):
+    p, g, step, m, w = d.get("position"), d.get("gradient"), d.get("step"), d.get("measurement"), d.get("wall")
+    if (_head_ok(d) and type(step) is int and step >= 0 and _ok_vec(p) and _ok(m) and _ok(w)
+            and (g is None or _ok_vec(g))):
+        return State(d["sender"], d["seq"], step, float(d["stamp"]), (float(p[0]), float(p[1])), float(m),
+                     None if g is None else (float(g[0]), float(g[1])), float(w))
+    return None
+
+
+def _fast_query(d):
+    p, w = d.get("position"), d.get("wall", 0.0)
+    if _head_ok(d) and _ok_vec(p) and _ok(w):
+        return FieldQuery(d["sender"], d["seq"], float(d["stamp"]), (float(p[0]), float(p[1])), float(w))
+    return None
+
+
+def _fast_sample(d):
+    p, v, w = d.get("position"), d.get("value"), d.get("wall", 0.0)
+    if _head_ok(d) and _ok_vec(p) and _ok(v) and _ok(w):
+        return FieldSample(d["sender"], d["seq"], float(d["stamp"]), (float(p[0]), float(p[1])), float(v), float(w))
+    return None
+
+
+_FAST = {STATE: _fast_state, FIELD_QUERY: _fast_query, FIELD_SAMPLE: _fast_sample}
 _MISSING = object()
 _RECEIVED_ROW = (str, int, float, float)
-_STEP_ROW = (int, float, float, float | None, float | None, float | None)
+_STEP_ROW = (int, float, float, float | None, float | None, float | None, int, int)
 
 
 def _rows(d, key, kinds) -> list:

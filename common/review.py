@@ -97,14 +97,23 @@ def _summary(tr: TraceContents) -> dict:
 
 
 def link_stats(tr: TraceContents) -> tuple[dict, dict]:
-    """``({"i->j": stats}, {"i->j": delays array})`` from the receivers' own reports."""
+    """``({"i->j": stats}, {"i->j": delays array})`` from the receivers' own reports.
+
+    Lost = messages the sender sent on the link that the receiver never got: for states, the
+    steps the sender reports as published (up to the receiver's own last step but one: the last
+    step only measures and publishes, nobody waits for the others' last states); for queries,
+    up to the number the agent reports having issued; for replies, one per query the field
+    service took from that agent."""
     rows_by_link: dict[str, list] = {}
     for receiver, rows in tr.received.items():
         for row in rows:
             rows_by_link.setdefault(f"{row[0]}->{receiver}", []).append(row)
-    field_got = {}
+    field_got: dict[str, set] = {}
     for row in tr.received.get("field", []):
         field_got.setdefault(row[0], set()).add(row[1])
+    published = {r: {k for k, row in steps.items() if row[6]} for r, steps in tr.steps.items()}
+    queries = {r: max((row[7] for row in steps.values()), default=0) for r, steps in tr.steps.items()}
+    last_step = {r: max(steps) for r, steps in tr.steps.items() if steps}
     links, delays = {}, {}
     for link in sorted(rows_by_link):
         rows = rows_by_link[link]
@@ -113,23 +122,21 @@ def link_stats(tr: TraceContents) -> tuple[dict, dict]:
         for _frm, seq, sent, recv in rows:
             if seq not in first:
                 first[seq] = recv - sent
-        seqs = np.fromiter(first, dtype=np.int64)
-        lo, hi = int(seqs.min()), int(seqs.max())
-        if receiver == "field":  # queries: seq from 1
-            lo = 1
-        elif sender == "field":  # replies to receiver: one per query the field service took from it
-            lo, hi = 1, max(hi, len(field_got.get(receiver, ())))
-        elif tr.states.get(sender):
-            # states: seq = step, from 0. A receiver needs its peers' states up to its own last
-            # step but one (the last step only measures and publishes), so later ones are
-            # expected only if they came.
-            last = max(tr.states[receiver]) if tr.states.get(receiver) else max(tr.states[sender])
-            lo, hi = 0, max(hi, min(max(tr.states[sender]), last - 1))
+        got = set(first)
+        if receiver == "field":
+            expected = set(range(1, max(max(got), queries.get(sender, 0)) + 1))
+        elif sender == "field":
+            expected = set(range(1, max(max(got), len(field_got.get(receiver, ()))) + 1))
+        else:
+            sent_steps = published.get(sender) or set(tr.states.get(sender, {}))
+            last = last_step.get(receiver, max(sent_steps, default=0))
+            expected = {k for k in sent_steps if k <= last - 1} | got
         d = np.fromiter(first.values(), dtype=float)
         delays[link] = d
         links[link] = {
-            "delivered": len(first),
-            "lost": max(0, hi - lo + 1 - len(first)),
+            "expected": len(expected),
+            "delivered": len(got),
+            "lost": len(expected - got),
             "duplicates": len(rows) - len(first),
             "delay_p50_s": float(np.percentile(d, 50)),
             "delay_p99_s": float(np.percentile(d, 99)),
@@ -195,7 +202,7 @@ def _metrics(tr: TraceContents, scenario) -> tuple[dict, dict]:
     misses = [d.get("deadline_misses") for d in tr.diags.values() if d.get("deadline_misses") is not None]
     metrics = {
         "scenario": scenario.name,
-        "status": _status(tr),
+        "status": _status(tr, scenario),
         "final_error_m": float(err[-1]),
         "final_step": int(steps0[-1]),
         "ideal_final_error_m": float(ref.error[-1]),
@@ -218,13 +225,18 @@ def _metrics(tr: TraceContents, scenario) -> tuple[dict, dict]:
     return metrics, series
 
 
-def _status(tr: TraceContents) -> str:
+def _status(tr: TraceContents, scenario) -> str:
     if tr.truncated:
         return "truncated"
+    crashed = {p.role for p in scenario.faults.processes if p.action == "crash"}
     statuses = {d.get("status") for d in tr.diags.values()}
-    if len(tr.diags) < 3:
-        return "incomplete: final reports from " + (", ".join(sorted(tr.diags)) or "no agent")
-    return "ok" if statuses == {"ok"} else ",".join(sorted(str(s) for s in statuses))
+    missing = {"0", "1", "2"} - set(tr.diags)
+    if missing - crashed:
+        return "incomplete: no final report from agent " + ", ".join(sorted(missing - crashed))
+    if statuses - {"ok"}:
+        return ",".join(sorted(str(s) for s in statuses))
+    injected = [p.describe() for p in scenario.faults.processes]
+    return "degraded: " + "; ".join(injected) if injected else "ok"
 
 
 def _bound(tr: TraceContents, scenario) -> dict:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from common.field import GaussianField, GaussianTerm
+from common.faults import FaultPlan, parse_faults
 from common.formation import cross2, orient_assumption2, sine_between
 from common.law import Gains
 
@@ -26,6 +27,9 @@ SOURCE_TOLERANCE_M = 1e-6
 
 ORIENTATIONS = ("assumption2", "as_given")
 GRADIENT_MODES = ("local", "leader")
+ESTIMATORS = ("latest", "aligned")
+#: Default ``[network] staleness``: neighbour data older than this (simulated s) is not used.
+DEFAULT_STALENESS_S = 30.0
 
 
 class ScenarioError(ValueError):
@@ -76,6 +80,9 @@ class Scenario:
     run: RunSpec
     noise_std: float = 0.0
     gradient_mode: str = "local"
+    estimator: str = "latest"
+    staleness: float = DEFAULT_STALENESS_S
+    faults: FaultPlan = dc_field(default_factory=FaultPlan)
     raw: dict = dc_field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -117,7 +124,8 @@ class Scenario:
                 "orientation": "as_given",
             },
             "initial": {f"x{i}": self.initial[i].tolist() for i in range(3)},
-            "network": {"gradient": self.gradient_mode},
+            "network": {"gradient": self.gradient_mode, "estimator": self.estimator, "staleness": self.staleness},
+            **({"faults": self.faults.to_doc()} if not self.faults.empty else {}),
             "run": {
                 "duration": self.run.duration,
                 "dt": self.run.dt,
@@ -144,7 +152,7 @@ def load_scenario(path: str | Path) -> Scenario:
 def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     """Validate an already-parsed TOML document (``dict``) as a scenario."""
     r = _Reader(path)
-    r.keys(data, "", required={"name", "field", "gains", "formation", "initial", "run"}, optional={"network"})
+    r.keys(data, "", required={"name", "field", "gains", "formation", "initial", "run"}, optional={"network", "faults"})
     name = r.string(data, "name")
 
     fld = r.table(data, "field")
@@ -213,14 +221,21 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         time_scale=r.positive(run_t, "time_scale", "run"),
         seed=r.integer(run_t, "seed", "run", minimum=0),
     )
-    gradient_mode = "local"
+    gradient_mode, estimator, staleness = "local", "latest", DEFAULT_STALENESS_S
     if "network" in data:
         net = r.table(data, "network")
-        r.keys(net, "network", required=set(), optional={"gradient"})
+        r.keys(net, "network", required=set(), optional={"gradient", "estimator", "staleness"})
         gradient_mode = net.get("gradient", "local")
         if gradient_mode not in GRADIENT_MODES:
             raise ScenarioError(path, "network.gradient",
                                 f"expected one of {', '.join(map(repr, GRADIENT_MODES))}, got {gradient_mode!r}")
+        estimator = net.get("estimator", "latest")
+        if estimator not in ESTIMATORS:
+            raise ScenarioError(path, "network.estimator",
+                                f"expected one of {', '.join(map(repr, ESTIMATORS))}, got {estimator!r}")
+        if "staleness" in net:
+            staleness = r.positive(net, "staleness", "network")
+    faults = parse_faults(r, r.table(data, "faults"), run.duration) if "faults" in data else FaultPlan()
 
     if run.dt > run.duration:
         raise ScenarioError(path, "run.dt", f"expected dt <= duration ({run.duration}), got {run.dt}")
@@ -261,6 +276,9 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         run=run,
         noise_std=noise_std,
         gradient_mode=gradient_mode,
+        estimator=estimator,
+        staleness=staleness,
+        faults=faults,
         raw=data,
     )
 
@@ -289,6 +307,8 @@ def to_toml(doc: dict) -> str:
             return "[" + ", ".join(val(e) for e in v) + "]"
         if isinstance(v, float):
             return repr(v)
+        if isinstance(v, dict):  # inline table (inside an array of tables)
+            return "{ " + ", ".join(f"{k} = {val(e)}" for k, e in v.items() if e is not None) + " }"
         return str(v)
 
     def table(name, t, out):

@@ -30,6 +30,16 @@ from common import messages, views
 
 TRACE_FORMAT = "triseek.trace/1"
 MESSAGE_ENCODING = "msgpack"
+#: Payloads that do not decode are kept on the channel ``<key>#invalid`` (no schema).
+INVALID_SUFFIX = "#invalid"
+_NS_MAX = 2**63 - 1
+
+
+def _ns(seconds: float) -> int:
+    """Nanoseconds for an MCAP time field (unsigned 64 bit): clamped, never an error."""
+    if not seconds > 0:
+        return 0
+    return min(int(round(seconds * 1e9)), _NS_MAX) if seconds < 9.2e9 else _NS_MAX
 
 _NUM = {"type": "number"}
 _STR = {"type": "string"}
@@ -84,7 +94,8 @@ class TraceWriter:
     """
 
     def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
-                 engine: str = "zenoh", with_views: bool = True, flush_every_sim_s: float | None = None):
+                 engine: str = "zenoh", with_views: bool = True, flush_every_sim_s: float | None = None,
+                 bound: dict | None = None):
         from mcap.writer import CompressionType, Writer
 
         from common.scenario import to_toml
@@ -109,8 +120,12 @@ class TraceWriter:
         self.stopped = False
         self.flush_every_sim_s = flush_every_sim_s  # in-process runs: flush on simulated time
         self._next_flush_s = flush_every_sim_s
-        self.writer.add_metadata("triseek", run_metadata(run_id, self.scenario_toml, self.time_scale,
-                                                         scenario.run.seed, engine))
+        meta = run_metadata(run_id, self.scenario_toml, self.time_scale, scenario.run.seed, engine)
+        self.bound = bound
+        if bound is not None:  # known up front (the launcher computes it): even a torn trace has it
+            meta["bound_json"] = json.dumps(bound)
+        self.writer.add_metadata("triseek", meta)
+        self.view_errors = 0
         self.writer.add_attachment(0, 0, "scenario.toml", "application/toml", self.scenario_toml.encode())
         self.views = views.ViewBuilder(scenario) if with_views else None
         if self.views is not None:
@@ -142,11 +157,13 @@ class TraceWriter:
         self.add(key, payload, None, recv_wall)
 
     def add(self, key: str, payload: bytes, log_s: float | None, recv_wall: float | None = None) -> None:
+        channel_key = key
         try:
             msg = messages.decode(payload)
             schema = messages.SCHEMA_OF[type(msg)]
-        except messages.MessageError:  # kept raw: the trace records what was on the wire
+        except messages.MessageError:  # kept raw, on a channel of its own: what was on the wire
             msg, schema = None, None
+            channel_key = key + INVALID_SUFFIX
             self.invalid += 1
         if isinstance(msg, messages.Control):
             if msg.command == "start" and self.start_wall is None:
@@ -155,20 +172,27 @@ class TraceWriter:
                 self.stopped = True
         if log_s is None:
             log_s = self.sim_of_wall(recv_wall)
-        log_ns = max(0, int(round(log_s * 1e9)))
+        log_ns = _ns(log_s)
         stamp = getattr(msg, "stamp", 0.0) if msg is not None else 0.0
         seq = getattr(msg, "seq", 0) if msg is not None else 0
-        self.writer.add_message(self._channel(key, schema), log_time=log_ns, data=payload,
-                                publish_time=max(0, int(round(stamp * 1e9))), sequence=int(seq) & 0xFFFFFFFF)
+        self.writer.add_message(self._channel(channel_key, schema), log_time=log_ns, data=payload,
+                                publish_time=_ns(stamp), sequence=int(seq) & 0xFFFFFFFF)
         self.written += 1
         if msg is not None and self.views is not None:
-            for view in self.views.on_message(key, msg, log_ns):
-                self._write_view(*view)
+            try:
+                for view in self.views.on_message(key, msg, log_ns):
+                    self._write_view(*view)
+            except (ValueError, TypeError, KeyError, IndexError, OverflowError) as err:
+                # a valid message the views cannot draw (absurd values): counted, never fatal
+                self.view_errors += 1
+                if self.view_errors <= 5:
+                    self.view_error_text = f"{key}: {type(err).__name__}: {err}"
         if self._next_flush_s is not None and log_s >= self._next_flush_s:
             self.flush()
             self._next_flush_s = log_s + self.flush_every_sim_s
 
     def _write_view(self, topic: str, schema: str, log_ns: int, msg: dict) -> None:
+        log_ns = min(max(0, log_ns), _NS_MAX)
         self.writer.add_message(self._channel(topic, schema, "json"), log_time=log_ns, data=views.encode(msg),
                                 publish_time=log_ns)
         self.view_messages += 1
@@ -180,19 +204,21 @@ class TraceWriter:
     def finish(self, bound: dict | None = None, compute_bound: bool = True) -> None:
         """End the file: summary, index, and metadata ``triseek.end``, which caches Theorem 1's
         bound for the scenario (``bound``, or computed here: ~1 s, after the run) for review."""
-        if bound is None and compute_bound:
-            from common.review import bound_of
-
-            try:
-                bound = bound_of(self.scenario)
-            except Exception as err:  # the trace matters more than the cache; review recomputes
-                bound = None
-                self.bound_error = f"{type(err).__name__}: {err}"
         end = {"start_wall": repr(self.start_wall) if self.start_wall is not None else "",
                "messages": str(self.written), "invalid_messages": str(self.invalid),
-               "view_messages": str(self.view_messages)}
-        if bound is not None:
-            end["bound_json"] = json.dumps(bound)
+               "view_messages": str(self.view_messages), "view_errors": str(self.view_errors)}
+        if self.view_errors:
+            end["view_error_first"] = self.view_error_text
+        if self.bound is None:
+            if bound is None and compute_bound:
+                from common.review import bound_of
+
+                try:
+                    bound = bound_of(self.scenario)
+                except Exception as err:  # the trace matters more than the cache; review recomputes
+                    end["bound_error"] = f"{type(err).__name__}: {err}"
+            if bound is not None:
+                end["bound_json"] = json.dumps(bound)
         self.writer.add_metadata("triseek.end", end)
         self.writer.finish()
         self.file.close()
@@ -310,19 +336,23 @@ def _records(f):
     """``(kind, ...)`` for every record of a possibly torn MCAP stream, stopping quietly at the
     first torn record: ``("schema", Schema, None)``, ``("channel", Channel, Schema|None)``,
     ``("message", topic, Message)``, ``("metadata", Metadata, None)``, ``("attachment", Attachment, None)``."""
-    from mcap.records import Attachment, Channel, Message, Metadata, Schema
+    from mcap.records import Attachment, Channel, DataEnd, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
     schemas: dict[int, Schema] = {}
     topics: dict[int, str] = {}
     try:
         for record in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+            if isinstance(record, DataEnd):
+                return  # the summary section repeats schemas and channels: the data is complete
             if isinstance(record, Schema):
-                schemas[record.id] = record
-                yield "schema", record, None
+                if record.id not in schemas:
+                    schemas[record.id] = record
+                    yield "schema", record, None
             elif isinstance(record, Channel):
-                topics[record.id] = record.topic
-                yield "channel", record, schemas.get(record.schema_id)
+                if record.id not in topics:
+                    topics[record.id] = record.topic
+                    yield "channel", record, schemas.get(record.schema_id)
             elif isinstance(record, Message) and record.channel_id in topics:
                 yield "message", topics[record.channel_id], record
             elif isinstance(record, Metadata):

@@ -47,11 +47,15 @@ def key_matches(expr: str, key: str) -> bool:
 
 
 class InMemoryBus:
-    """Shared by the in-memory transports of one in-process run."""
+    """Shared by the in-memory transports of one in-process run. :meth:`route` hands a
+    publication to a subscriber; the in-process world overrides it to inject faults."""
 
     def __init__(self) -> None:
-        self.subscribers: list[tuple[str, Callback]] = []
+        self.subscribers: list[tuple[str, Callback, str]] = []  # (key expr, callback, subscriber's name)
         self.servers: dict[str, Handler] = {}
+
+    def route(self, sender: str, receiver: str, key: str, payload: bytes, callback: Callback) -> None:
+        callback(key, payload)
 
 
 class InMemoryTransport:
@@ -61,12 +65,12 @@ class InMemoryTransport:
         self.bus, self.name = bus, name
 
     def publish(self, key: str, payload: bytes) -> None:
-        for expr, callback in list(self.bus.subscribers):
+        for expr, callback, receiver in list(self.bus.subscribers):
             if key_matches(expr, key):
-                callback(key, payload)
+                self.bus.route(self.name, receiver, key, payload, callback)
 
     def subscribe(self, key_expr: str, callback: Callback) -> None:
-        self.bus.subscribers.append((key_expr, callback))
+        self.bus.subscribers.append((key_expr, callback, self.name))
 
     def serve(self, key: str, handler: Handler) -> None:
         self.bus.servers[key] = handler
@@ -135,6 +139,23 @@ class ZenohTransport:
         def on_query(query):
             payload = query.payload.to_bytes() if query.payload is not None else b""
             query.reply(query.key_expr, handler(payload))
+
+        self._entities.append(self.session.declare_queryable(key, on_query))
+
+    def serve_deferred(self, key: str, handler) -> None:
+        """Like :meth:`serve`, but ``handler(payload, respond)`` may answer later, from any thread:
+        ``respond(reply_bytes)`` replies, ``respond(None)`` ends the query without a reply."""
+        def on_query(query):
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+
+            def respond(reply: bytes | None) -> None:
+                try:
+                    if reply is not None:
+                        query.reply(query.key_expr, reply)
+                finally:
+                    query.drop()  # the final message: the querier stops waiting for more
+
+            handler(payload, respond)
 
         self._entities.append(self.session.declare_queryable(key, on_query))
 

@@ -211,8 +211,8 @@ class ViewBuilder:
             self.last_scene_step = k
         return out
 
-    def _scene(self, k: int, pos: dict, log_ns: int) -> list[tuple]:
-        t_ns = int(round(k * self.dt * 1e9))
+    def _scene(self, k: int, pos: dict, _log_ns: int) -> list[tuple]:
+        t_ns = log_ns = int(round(k * self.dt * 1e9))  # logged at the step's time, like the plots
         t = k * self.dt
         p = [pos[r] for r in ("0", "1", "2")]
         stamp = _stamp_json(t_ns)
@@ -248,16 +248,17 @@ class ViewBuilder:
         r_star = self.formation[int(agent) - 1] if agent != "0" else None
         topic = plot_topic(agent)
         out = []
-        for i, (k, x, y, gx, gy, age) in enumerate(rows):
+        for i, (k, x, y, gx, gy, age, *_rest) in enumerate(rows):
             tg = true_g.get(i)
             err = None if (tg is None or gx is None) else float(np.hypot(gx - tg[0], gy - tg[1]))
             formation_err = None
             if r_star is not None and x0[i] is not None:
                 formation_err = float(np.hypot(x - x0[i][0] - r_star[0], y - x0[i][1] - r_star[1]))
-            msg = _PLOT % (_stamp_json(int(round(k * self.dt * 1e9))), int(k),
+            t_ns = int(round(k * self.dt * 1e9))
+            msg = _PLOT % (_stamp_json(t_ns), int(k),
                            _num(float(np.hypot(x - self.source[0], y - self.source[1]))), _num(formation_err),
                            _vec_json(gx, gy), _vec_json(*tg) if tg is not None else "null", _num(err), _num(age))
-            out.append((topic, AGENT_PLOT, log_ns, msg.encode()))
+            out.append((topic, AGENT_PLOT, t_ns, msg.encode()))  # logged at the step's time
         return out
 
 

@@ -161,7 +161,7 @@ def cmd_run(args) -> int:
         print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
     if code is not None:
         return code
-    return 0 if summary["status"] == "ok" else 1
+    return 0 if summary["status"] in ("ok", "degraded") else 1
 
 
 # -- triseek review / trace -----------------------------------------------------------------

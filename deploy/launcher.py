@@ -97,6 +97,8 @@ class Launcher:
         self.scenario, self.scenario_file, self.out_dir, self.layout = scenario, scenario_file, out_dir, layout
         self.run_id = keys.check_run_id(run_id or f"{scenario.name}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}")
         self.children: list[Child] = []
+        self.crashed: set[str] = set()  # roles we SIGKILLed on purpose (faults.processes)
+        self.injected: list[str] = []  # what the injected process faults did, for the summary
         self.log = log
         self.trace = out_dir / "trace.mcap"
 
@@ -143,6 +145,16 @@ class Launcher:
     def run(self) -> dict:
         import zenoh
 
+        # Theorem 1's bound (~1 s, mostly importing cvxpy) before anything runs: the recorder
+        # caches it in the trace, so neither the run nor the recorder's shutdown pays for it
+        from common.review import bound_of
+
+        bound_args = []
+        try:
+            (self.out_dir / "bound.json").write_text(json.dumps(bound_of(self.scenario)))
+            bound_args = ["--bound", str(self.out_dir / "bound.json")]
+        except Exception as err:  # no cache: the recorder computes it when it finishes
+            self.log(f"warning: Theorem 1's bound not computed ahead ({type(err).__name__}: {err})")
         t_launch = time.monotonic()
         eps = self._endpoints()
         common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
@@ -151,6 +163,7 @@ class Launcher:
         interrupted = False
         session = control = None
         watchers: list[TokenWatcher] = []
+        timers: list[threading.Timer] = []
         try:
             try:
                 if self.layout == "router":
@@ -163,7 +176,8 @@ class Launcher:
                 watchers = [alive, ready]
                 control = session.declare_publisher(keys.control(self.run_id))
                 self._spawn("field", "field_service", common + self._flags(eps["field"]))
-                self._spawn("recorder", "deploy.recorder", common + ["--out", str(self.trace)] + self._flags(eps["recorder"]))
+                self._spawn("recorder", "deploy.recorder", common + ["--out", str(self.trace), *bound_args]
+                            + self._flags(eps["recorder"]))
                 for i in ("0", "1", "2"):
                     self._spawn(i, "agents", ["--id", i] + common + self._flags(eps[i]))
                 self._write_processes()
@@ -177,6 +191,7 @@ class Launcher:
                 start_wall = time.time() + START_LEAD_S
                 control.put(messages.encode(messages.Control("launcher", 1, 0.0, "start", start_wall)))
                 self._say(session, f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started")
+                timers = self._schedule_process_faults(session, start_wall)
                 self._wait_agents(start_wall)
             except KeyboardInterrupt:
                 interrupted = True
@@ -195,6 +210,8 @@ class Launcher:
             except zenoh.ZError as err:
                 status, reason = "failed", f"cannot open the launcher's Zenoh session: {err}"
         finally:
+            for t in timers:
+                t.cancel()
             with _signals_deferred():  # a second Ctrl-C must not abandon children mid-stop
                 self._stop_all()
                 for w in watchers:
@@ -204,6 +221,8 @@ class Launcher:
                 if session is not None:
                     close_session(session)
         wall_s = time.time() - start_wall if start_wall else None
+        if status == "ok" and self.injected:
+            status, reason = "degraded", "; ".join(self.injected)
         summary = self.summarise(status, reason, wall_s, launch_to_alive)
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         if interrupted:
@@ -217,12 +236,44 @@ class Launcher:
         session.put(keys.log(self.run_id, "launcher"),
                     messages.encode(messages.Log("launcher", self._log_seq, 0.0, level, text)))
 
+    def _schedule_process_faults(self, session, start_wall: float) -> list[threading.Timer]:
+        """The scenario's process faults as signals at their simulated times: SIGKILL for a
+        crash, SIGSTOP then SIGCONT for a pause."""
+        ts = self.scenario.run.time_scale
+        by_role = {c.role: c for c in self.children}
+        timers = []
+
+        def fire(child: Child, sig: int, text: str) -> None:
+            if child.exit_code is None:
+                os.kill(child.proc.pid, sig)
+                if sig == signal.SIGKILL:
+                    self.crashed.add(child.role)
+                if sig != signal.SIGCONT:
+                    self.injected.append(text)
+                with contextlib.suppress(Exception):
+                    self._say(session, f"fault injected: {text} (pid {child.proc.pid}, signal {signal.Signals(sig).name})",
+                              "WARNING")
+
+        for p in self.scenario.faults.processes:
+            child = by_role[p.role]
+            wait = start_wall + p.at / ts - time.time()
+            sig = signal.SIGKILL if p.action == "crash" else signal.SIGSTOP
+            timers.append(threading.Timer(max(0.0, wait), fire, (child, sig, p.describe())))
+            if p.action == "pause":
+                timers.append(threading.Timer(max(0.0, wait + p.duration / ts), fire, (child, signal.SIGCONT, "")))
+        for t in timers:
+            t.daemon = True
+            t.start()
+        return timers
+
     def _send_stop(self, control) -> None:
         control.put(messages.encode(messages.Control("launcher", 2, 0.0, "stop", 0.0)))
 
     def _check_children(self, finished_ok: set[str] = frozenset()) -> None:
         for c in self.children:
             code = c.exit_code
+            if c.role in self.crashed and code == -signal.SIGKILL:
+                continue  # the crash we injected
             if code is not None and not (c.role in finished_ok and code == 0):
                 tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
                 raise LaunchError(f"{_name(c.role)} (pid {c.proc.pid}) exited with code {code}"
@@ -247,7 +298,7 @@ class Launcher:
         with exited:
             while True:
                 self._check_children(finished_ok=set(agents))
-                if all(c.exit_code == 0 for c in agents.values()):
+                if all(c.exit_code == 0 or c.role in self.crashed for c in agents.values()):
                     return
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -257,6 +308,10 @@ class Launcher:
     def _stop_all(self) -> None:
         """SIGTERM, in order agents, field, recorder, router (so the trace sees the end); then SIGKILL."""
         order = {"0": 0, "1": 0, "2": 0, "field": 1, "recorder": 2, "router": 3}
+        for c in self.children:  # a paused process cannot take SIGTERM
+            if c.exit_code is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(c.proc.pid, signal.SIGCONT)
         for rank in sorted(set(order.values())):
             group = [c for c in self.children if order.get(c.role, 9) == rank and c.exit_code is None]
             for c in group:

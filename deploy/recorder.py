@@ -9,6 +9,7 @@ after the run's ``stop`` control message once the agents (and their final report
 from __future__ import annotations
 
 import argparse
+import json
 import queue
 import sys
 import time
@@ -21,17 +22,24 @@ from common.trace import TraceWriter
 
 FLUSH_EVERY_S = 1.0
 LINK_TIMEOUT_S = 30.0
-#: After the run's stop message, how long the recorder waits for the agents' final reports.
+#: After the run's stop message, how long the recorder waits for the agents' and the field
+#: service's final reports (until their liveliness tokens are gone).
 AGENTS_GONE_S = 10.0
 
 
-def main(scenario_path: str, run_id: str, out: Path, zenoh_args) -> int:
+def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Path | None = None) -> int:
     log, stop, scenario, _, code = start("recorder", scenario_path, zenoh_args, connect=False)
     if code:
         return code
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     out.parent.mkdir(parents=True, exist_ok=True)
-    writer = TraceWriter(out, run_id, scenario)
+    bound = None
+    if bound_file is not None:
+        try:
+            bound = json.loads(bound_file.read_text())
+        except (OSError, ValueError) as err:
+            log.warning("--bound %s unreadable (%s); computing the bound at the end", bound_file, err)
+    writer = TraceWriter(out, run_id, scenario, bound=bound)
     # the recorder's own log records go into the trace like everyone else's
     attach_bus_log(lambda key, payload: inbox.put((key, payload, time.time())), run_id, "recorder")
     try:
@@ -65,7 +73,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args) -> int:
                 stop_by = time.monotonic() + AGENTS_GONE_S
             if stop_by is not None:
                 with agents.cond:
-                    gone = not (agents.roles & {"0", "1", "2"})
+                    gone = not (agents.roles & {"0", "1", "2", "field"})  # and their last reports
                 if (gone and inbox.empty()) or time.monotonic() > stop_by:
                     break
             if time.monotonic() >= next_flush:
@@ -103,6 +111,9 @@ if __name__ == "__main__":
     parser.add_argument("--scenario", required=True, help="scenario TOML file")
     parser.add_argument("--run", required=True, help="run id (one key chunk)")
     parser.add_argument("--out", required=True, type=Path, help="MCAP file to write")
+    parser.add_argument("--bound", type=Path, metavar="FILE",
+                        help="Theorem 1's bound as JSON (common.review.bound_of), cached in the trace's metadata; "
+                             "without it the recorder computes it when it finishes")
     add_zenoh_arguments(parser)
     args = parser.parse_args()
-    sys.exit(main(args.scenario, keys.check_run_id(args.run), args.out, args))
+    sys.exit(main(args.scenario, keys.check_run_id(args.run), args.out, args, args.bound))

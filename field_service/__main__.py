@@ -8,8 +8,10 @@ or the run's ``stop`` control message.
 from __future__ import annotations
 
 import argparse
+import queue
 import sys
 import threading
+import time
 
 from common import keys, messages
 from common.proc import add_zenoh_arguments, close_session, hard_exit, start
@@ -17,6 +19,7 @@ from common.proc import add_zenoh_arguments, close_session, hard_exit, start
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     from common.clock import WallClock
+    from common.faults import DelayLine, Links, peek
     from common.transport import ZenohTransport
     from field_service.service import FieldService
 
@@ -24,12 +27,46 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     if code:
         return code
     transport = ZenohTransport(session)
-    service = FieldService(scenario, run_id, publish=transport.publish)
+    # Reports are sent by a thread of their own: a publication that blocks (congestion control)
+    # must never hold up the query callback, and so the agents' measurements.
+    outbox: queue.SimpleQueue = queue.SimpleQueue()
+    service = FieldService(scenario, run_id, publish=lambda key, payload: outbox.put((key, payload)), wall=time.time)
     lock = threading.Lock()  # queries and the final report never interleave
+
+    def send_reports() -> None:
+        while (item := outbox.get()) is not None:
+            try:
+                transport.publish(*item)
+            except Exception as err:  # a report is best effort; the service keeps answering
+                log.warning("report not sent: %s", err)
+
+    sender = threading.Thread(target=send_reports, name="reports", daemon=True)
+    sender.start()
 
     def reply(payload: bytes) -> bytes:
         with lock:
             return service.reply(payload)
+
+    links = Links(scenario.faults, scenario.run.seed)
+    delays = DelayLine("field-delays")
+    hold_s = 2 * scenario.run.dt / scenario.run.time_scale  # a lost query: the querier has given up by then
+
+    def reply_faulty(payload: bytes, respond) -> None:
+        """The agent -> field link's faults, applied where the queries arrive."""
+        sender, seq, wall = peek(payload)
+        link = links.get(sender, "field") if sender else None
+        if link is None:
+            respond(reply(payload))
+            return
+        clock = service.clock
+        got = link.decide(seq, clock.sim_of_wall(wall) if clock is not None else 0.0)
+        now = time.time()
+        if not got:
+            delays.at(now + hold_s, respond, None)
+        elif min(got) == 0.0:
+            respond(reply(payload))
+        else:
+            delays.at(now + min(got) / scenario.run.time_scale, lambda: respond(reply(payload)))
 
     def on_control(_key, payload: bytes) -> None:
         msg = _control(payload)
@@ -44,7 +81,10 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     token = None
     try:
         transport.declare_publisher(keys.report(run_id, "field"))
-        transport.serve(keys.field_sample(run_id), reply)
+        if any(links.get(a, "field") is not None for a in ("0", "1", "2")):
+            transport.serve_deferred(keys.field_sample(run_id), reply_faulty)
+        else:
+            transport.serve(keys.field_sample(run_id), reply)
         transport.subscribe(keys.control(run_id), on_control)
         token = session.liveliness().declare_token(keys.alive(run_id, "field"))
         log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)
@@ -54,6 +94,9 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
             pass
         with lock:
             service.flush_report()
+        outbox.put(None)
+        sender.join(3.0)
+        delays.close()
         log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,
                  f" ({'; '.join(service.errors[:3])})" if service.errors else "")
         return 0

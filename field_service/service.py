@@ -27,9 +27,12 @@ class FieldService:
     """``clock`` (settable later, see :class:`agents.step.Agent`) stamps receipts and replies;
     ``publish(key, payload)`` sends the receive reports of run ``run_id`` (none without it)."""
 
-    def __init__(self, scenario: Scenario, run_id: str = "", publish=None, clock=None):
+    def __init__(self, scenario: Scenario, run_id: str = "", publish=None, clock=None, wall=None):
         self.scenario = scenario
         self.run_id, self.publish, self.clock = run_id, publish, clock
+        # the wall stamp of replies; in the distributed world Unix time even before the run's
+        # clock is known (a query can beat the start message here)
+        self._wall_fn = wall
         self.answered = 0
         self.rejected = 0
         self.errors: list[str] = []
@@ -40,8 +43,10 @@ class FieldService:
     def _now(self) -> float:
         return self.clock.now() if self.clock is not None else 0.0
 
-    def reply(self, payload: bytes) -> bytes:
-        """Reply bytes for a query payload: a field sample, or a field error naming the problem."""
+    def reply(self, payload: bytes, at: float | None = None) -> bytes:
+        """Reply bytes for a query payload: a field sample, or a field error naming the problem.
+
+        ``at``: the simulated time the query reached the service (default: the clock's now)."""
         try:
             query = messages.decode(payload)
             if not isinstance(query, messages.FieldQuery):
@@ -51,9 +56,13 @@ class FieldService:
             if len(self.errors) < 20:
                 self.errors.append(str(err))
             return messages.encode_field_error(self.rejected, 0.0, f"bad query: {err}")
-        wall = self.clock.wall() if self.clock is not None else 0.0
-        sent = self.clock.sim_of_wall(query.wall) if self.clock is not None else 0.0
-        self._received.append([query.sender, query.seq, sent, self._now()])
+        if at is not None:  # the in-process world: simulated time is the wall stamp
+            wall = at
+        elif self._wall_fn is not None:
+            wall = self._wall_fn()
+        else:
+            wall = self.clock.wall() if self.clock is not None else 0.0
+        self._received.append([query.sender, query.seq, query.wall, wall])  # walls; simulated at flush
         value = float(self.scenario.field.value(np.array(query.position)))
         std = self.scenario.noise_std
         if std > 0:
@@ -69,7 +78,11 @@ class FieldService:
         """Publish the receipts since the last report (nothing if none, or nowhere to send)."""
         if not self._received or self.publish is None:
             return
+        if self.clock is None:
+            return  # no run clock yet (no start message): nothing can be stamped in simulated time
         self._report_seq += 1
         rows, self._received = self._received, []
+        sim = self.clock.sim_of_wall
+        rows = [[frm, seq, sim(sent), sim(recv)] for frm, seq, sent, recv in rows]
         report = messages.Report("field", self._report_seq, self._now(), rows, [])
         self.publish(keys.report(self.run_id, "field"), messages.encode(report))

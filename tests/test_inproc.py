@@ -61,10 +61,14 @@ def test_a_silent_peer_stops_nobody_and_makes_no_nan(short):
     # agent 2 is deaf and mute: its publications go nowhere
     agents[2][0].publish = lambda key, payload: None
     schedule(agents, clock)
-    a0 = agents[0][0]
-    assert a0.stats.wait_timeouts == a0.stats.steps == 600
-    assert a0.stats.no_data_steps == 600 and np.all(np.isfinite(a0.position))
-    np.testing.assert_array_equal(a0.position, short.initial[0])  # no data, no motion
+    a0, a1 = agents[0][0], agents[1][0]
+    # waited for it once (step 0), then not again: a peer behind is not waited for
+    assert a0.stats.wait_timeouts == 1 and a0.stats.steps == 600
+    assert a0.stats.no_gradient_steps == 600 and np.all(np.isfinite(a0.position))
+    np.testing.assert_array_equal(a0.position, short.initial[0])  # no g: the leader holds
+    # follower 1 has a leader but no g: it keeps the formation (r1 -> r1*)
+    r1 = a1.position - a0.position
+    assert np.linalg.norm(r1 - short.formation[0]) < 0.1 * np.linalg.norm(short.initial[1] - short.initial[0] - short.formation[0])
 
 
 def test_garbage_on_the_bus_is_counted_and_dropped(short):

@@ -64,10 +64,11 @@ def test_keys_are_built_in_one_place():
 
 def test_reports_round_trip_and_bad_rows_are_rejected():
     rep = messages.Report("1", 3, 5.0, [["0", 7, 0.7, 0.71], ["field", 8, 0.8, 0.8]],
-                          [[7, 1.0, 2.0, 0.1, -0.2, 0.0], [8, 1.0, 2.0, None, None, None]])
+                          [[7, 1.0, 2.0, 0.1, -0.2, 0.0, 1, 8], [8, 1.0, 2.0, None, None, None, 0, 9]])
     assert messages.decode(messages.encode(rep)) == rep
     for received, steps in (([["0", -1, 0.0, 0.0]], []), ([["0", 1, float("nan"), 0.0]], []),
-                            ([[0, 1, 0.0, 0.0]], []), ([["0", 1, 0.0]], []), ([], [[1, None, 2.0, 0.1, 0.1, 0.0]]),
+                            ([[0, 1, 0.0, 0.0]], []), ([["0", 1, 0.0]], []), ([], [[1, None, 2.0, 0.1, 0.1, 0.0, 1, 1]]),
+                            ([], [[1, 1.0, 2.0, 0.1, None, 0.0, 1, 1]]), ([], [[1, 1.0, 2.0, 0.1, 0.1, 0.0]]),
                             ("rows", [])):
         payload = msgpack.packb({"schema": messages.REPORT, "sender": "1", "seq": 1, "stamp": 0.0,
                                  "received": received, "steps": steps})

@@ -206,6 +206,14 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
     for link, st in res["links"].items():
         assert st["lost"] == 0 and st["delivered"] >= 200, (link, st)
         assert 0 < st["delay_p50_s"] <= st["delay_p99_s"] <= st["delay_max_s"], (link, st)
+    # the links' delays (receive reports -> trace -> review) against the agents' own latency
+    # counters (kept in the agent, sent in its final diag): same deliveries, other code paths
+    from common.review import link_stats
+
+    _links, delays = link_stats(read_trace(out / "trace.mcap"))
+    for i, peers in (("0", "12"), ("1", "02"), ("2", "01")):
+        both = np.concatenate([delays[f"{j}->{i}"] for j in peers])
+        assert np.median(both) == pytest.approx(summary["state_latency_s"][i]["latency_p50_s"] * 5.0, rel=1e-6)
     # every process's log is in the trace, Foxglove-ready
     logs = {t.rsplit("/", 1)[-1] for t in res["channels"] if "/log/" in t}
     assert logs >= {"0", "1", "2", "field", "recorder", "launcher"} and res["channels"]["/triseek/log"] >= 6
