@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from common import keys, messages
-from common.law import SingularFormationError, gradient_estimate, velocities
+from common.law import SingularFormationError, gradient_estimate_3, velocity_of
 from common.scenario import Scenario
 
 AGENTS = (0, 1, 2)
@@ -124,6 +124,8 @@ class Agent:
         # steps kept per peer: enough for the aligned estimator to look back `staleness` s
         self.window = max(HISTORY_STEPS, int(math.ceil(self.staleness / self.dt)) + 2)
         self.gone: set[int] = set()  # peers whose liveliness ended (crashed, or cut off)
+        self._newest: dict[int, int] = {}  # per peer: the newest step held
+        self._formation = tuple((float(r[0]), float(r[1])) for r in scenario.formation)
         self.stats = AgentStats()
         self.trajectory: list[tuple[int, float, float]] = []  # (step, x, y) at each measurement
         self.clock = clock
@@ -175,6 +177,8 @@ class Agent:
         old = hist.get(msg.step)
         if old is None or (old.gradient is None and msg.gradient is not None):
             hist[msg.step] = msg
+            if msg.step > self._newest.get(j, -1):
+                self._newest[j] = msg.step
         if len(hist) > self.window + 32:  # prune in batches: drop what is older than the window
             newest = max(hist)
             for step in [s for s in hist if s < newest - self.window]:
@@ -198,6 +202,9 @@ class Agent:
         hist = self.history[j]
         if k in hist:
             return hist[k]
+        newest = self._newest.get(j)
+        if newest is not None and newest <= k:  # the usual case under delay: all held are older
+            return hist[newest]
         older = [s for s in hist if s <= k]
         if older:
             return hist[max(older)]
@@ -352,19 +359,18 @@ class Agent:
         g = 0 -- the leader holds its position, followers keep the formation
         (``no_gradient_steps``); a follower without a usable leader state stops
         (``no_data_steps``); a singular R counts as no g (``singular_steps``)."""
-        gains, formation = self.scenario.gains, self.scenario.formation
+        gains, formation = self.scenario.gains, self._formation
+        me = (float(self.position[0]), float(self.position[1]))
         if self.mode == "leader" and self.id != 0:
             leader = self._fresh(0, k)
             if leader is None or self.state_at(self.id, k) is None:
                 self.stats.no_data_steps += 1
                 return np.zeros(2), None, None
-            positions = np.array([leader.position, self.position, self.position])
-            positions[self.id] = self.position
             if leader.gradient is None:
                 self.stats.no_gradient_steps += 1
-                return velocities(positions, np.zeros(2), formation, gains)[self.id], None, None
-            g = np.array(leader.gradient)
-            return velocities(positions, g, formation, gains)[self.id], g, k * self.dt - leader.stamp
+                return np.array(velocity_of(self.id, leader.position, me, (0.0, 0.0), formation, gains)), None, None
+            v = velocity_of(self.id, leader.position, me, leader.gradient, formation, gains)
+            return np.array(v), np.array(leader.gradient), k * self.dt - leader.stamp
         leader = None if self.id == 0 else self._fresh(0, k)
         if self.id != 0 and leader is None:
             self.stats.no_data_steps += 1
@@ -375,20 +381,20 @@ class Agent:
             # g from whole samples only (each position with the measurement taken there, our
             # own included): after a failed field query our current position has no
             # measurement, and pairing it with an old one would corrupt R and eq. (g).
-            pts = np.array([samples[j].position for j in AGENTS])
+            s0, s1, s2 = samples[0], samples[1], samples[2]
             try:
-                g = gradient_estimate(pts, np.array([samples[j].measurement for j in AGENTS]))
+                g = gradient_estimate_3(s0.position, s1.position, s2.position,
+                                        s0.measurement, s1.measurement, s2.measurement)
             except SingularFormationError:
                 self.stats.singular_steps += 1
         if g is None:
             self.stats.no_gradient_steps += 1
-        # the formation term: where we are now, and the newest usable leader position
-        positions = np.array([self.position if self.id == 0 else leader.position, self.position, self.position])
-        if samples is not None and self.estimator == "latest" and self.id != 0:
-            positions = np.array([samples[j].position for j in AGENTS])
-        positions[self.id] = self.position
-        v = velocities(positions, np.zeros(2) if g is None else g, formation, gains)[self.id]
-        return v, g, (age if g is not None else None)
+        # the formation term: where we are now, relative to the leader's position -- the
+        # sample's under `latest` (eq. vi on the same states as eq. g), else the newest usable
+        x0 = me if self.id == 0 else (samples[0].position if samples is not None and self.estimator == "latest"
+                                      else leader.position)
+        v = velocity_of(self.id, x0, me, (0.0, 0.0) if g is None else g, formation, gains)
+        return np.array(v), (None if g is None else np.array(g)), (age if g is not None else None)
 
     def diag(self, status: str, stamp: float) -> messages.Diag:
         return messages.Diag(self.role, 1, stamp, {**self.stats.as_dict(), "status": status,

@@ -140,3 +140,36 @@ def _check_positions(positions: np.ndarray) -> np.ndarray:
     if positions.ndim < 2 or positions.shape[-2:] != (3, 2):
         raise ValueError(f"positions must have shape (..., 3, 2), got {positions.shape}")
     return positions
+
+
+# -- one agent's step, on plain floats --------------------------------------------------------
+# The agents evaluate the law for one triangle per step, where numpy's per-call overhead is most
+# of the cost. These are the functions above written out on floats, operation by operation in
+# the same order: IEEE arithmetic makes them bit-identical (tests/test_law.py checks it).
+
+
+def gradient_estimate_3(p0, p1, p2, f0: float, f1: float, f2: float) -> tuple[float, float]:
+    """:func:`gradient_estimate` for one triangle: positions ``(x, y)``, measurements; ``(gx, gy)``."""
+    r1x = p1[0] - p0[0]
+    r1y = p1[1] - p0[1]
+    r2x = p2[0] - p0[0]
+    r2y = p2[1] - p0[1]
+    det = r1x * r2y - r1y * r2x
+    scale2 = (r1x * r1x + r1y * r1y) * (r2x * r2x + r2y * r2y)
+    if not det * det > (SINGULAR_SINE * SINGULAR_SINE) * scale2:
+        raise SingularFormationError(
+            f"R = [r1^T; r2^T] is singular: det R = {det:.3g} for |r1| |r2| = {scale2 ** 0.5:.3g} m^2 "
+            "(agents collinear or coincident)")
+    df1 = f1 - f0
+    df2 = f2 - f0
+    return (r2y * df1 - r1y * df2) / det, (r1x * df2 - r2x * df1) / det
+
+
+def velocity_of(i: int, x0, xi, g, formation, gains: Gains) -> tuple[float, float]:
+    """Agent ``i``'s row of :func:`velocities`: leader position ``x0``, own ``xi``, estimate ``g``."""
+    cx, cy = gains.k0 * g[0], gains.k0 * g[1]
+    if i == 0:
+        return cx, cy
+    k = gains.k1 if i == 1 else gains.k2
+    rs = formation[i - 1]
+    return cx - k * (xi[0] - x0[0] - rs[0]), cy - k * (xi[1] - x0[1] - rs[1])

@@ -175,3 +175,61 @@ def _save(fig, path: Path, plt) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_sweep(summary: dict, outdir: str | Path) -> list[Path]:
+    """Final error, time to 1 m and peak gradient-estimate error against delay: one line per
+    loss rate (mean over seeds, the band spans min to max), one column per estimator, with the
+    ideal system and the Theorem 1 bound."""
+    plt = _pyplot()
+    out = Path(outdir)
+    res = summary["results"]
+    estimators = sorted({r["estimator"] for r in res}, key=["latest", "aligned"].index)
+    losses = sorted({r["loss"] for r in res})
+    delays = sorted({r["delay"] for r in res})
+    cmap = plt.get_cmap("viridis")
+    metrics = (("final_error_m", "final error ‖x0(T) − x*‖ (m)", True),
+               ("time_to_1m_s", "time to within 1 m (s)", False),
+               ("peak_gradient_error", "peak ‖g − ∇f(x0)‖ of the leader", True))
+    written = []
+    ideal, bound = summary["ideal"], summary["bound"]
+    for key, label, log in metrics:
+        fig, axes = plt.subplots(1, len(estimators), figsize=(6.2 * len(estimators), 4.6), squeeze=False,
+                                 sharey=True)
+        for ax, est in zip(axes[0], estimators):
+            for n, loss in enumerate(losses):
+                mean, lo, hi, never = [], [], [], []
+                for d in delays:
+                    vals = [r.get(key) for r in res if r["estimator"] == est and r["loss"] == loss and r["delay"] == d]
+                    ok = [v for v in vals if v is not None and np.isfinite(v)]
+                    never.append(len(vals) - len(ok))
+                    mean.append(np.mean(ok) if ok else np.nan)
+                    lo.append(min(ok) if ok else np.nan)
+                    hi.append(max(ok) if ok else np.nan)
+                color = cmap(n / max(1, len(losses) - 1))
+                ax.plot(delays, mean, "o-", color=color, ms=4, label=f"loss {loss:g}")
+                ax.fill_between(delays, lo, hi, color=color, alpha=0.15)
+                for d, m, nv in zip(delays, mean, never):
+                    if nv:
+                        ax.annotate(f"{nv}× never", (d, m if np.isfinite(m) else 0), fontsize=6, color=color)
+            if key == "final_error_m":
+                ax.axhline(ideal["final_error_m"], color="k", ls="--", lw=1, label="ideal system")
+                if bound.get("bound_m") is not None:
+                    ax.axhline(bound["bound_m"], color="tab:purple", ls="-.", label="Theorem 1 bound")
+            elif key == "time_to_1m_s" and ideal.get("time_to_1m_s") is not None:
+                ax.axhline(ideal["time_to_1m_s"], color="k", ls="--", lw=1, label="ideal system")
+            if log:
+                ax.set_yscale("log")
+            ax.set_xlabel("delay on each agent-to-agent link (simulated s)")
+            ax.set_title(f"estimator: {est}")
+            ax.grid(True, which="both", alpha=0.3)
+        axes[0][0].set_ylabel(label)
+        axes[0][-1].legend(fontsize=7, loc="best")
+        note = (f"{summary['sweep']}: {summary['runs']} runs ({summary['engine']}), {summary['duration_s']:g} s each, "
+                f"jitter ±{summary['jitter_fraction']:g}×delay; lines: mean over seeds, bands: min–max")
+        if bound.get("bound_m") is None:
+            note += "; no Theorem 1 bound for this scenario (LMI infeasible)"
+        fig.suptitle(note, fontsize=9)
+        fig.tight_layout()
+        written.append(_save(fig, out / f"{key.replace('_m', '').replace('_s', '')}.png", plt))
+    return written

@@ -215,6 +215,34 @@ def cmd_trace_recover(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from pathlib import Path
+
+    from deploy.sweep import load_sweep, progress_printer, run_sweep
+
+    sweep = load_sweep(args.sweep)
+    if args.jobs > 1 and args.engine == "zenoh":
+        raise UsageError("--engine zenoh runs one grid point at a time (six processes each on this machine)")
+    summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
+                        progress=progress_printer())
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"{'delay':>6s} {'loss':>5s} {'estimator':9s} {'seed':>4s} {'final_error_m':>13s} {'to_1m_s':>8s} "
+          f"{'peak_g_err':>10s} {'no_g':>5s} {'misses':>6s}  status")
+    for r in summary["results"]:
+        t1 = f"{r['time_to_1m_s']:.1f}" if r.get("time_to_1m_s") is not None else "never"
+        pg = f"{r['peak_gradient_error']:.3g}" if r.get("peak_gradient_error") is not None else "-"
+        fe = f"{r['final_error_m']:.4g}" if r.get("final_error_m") is not None else "-"
+        print(f"{r['delay']:6g} {r['loss']:5g} {r['estimator']:9s} {r['seed']:4d} {fe:>13s} {t1:>8s} {pg:>10s} "
+              f"{r.get('no_gradient_steps_leader', '-')!s:>5s} {r['deadline_misses']!s:>6s}  {r['status']}")
+    print(f"ideal: final error {summary['ideal']['final_error_m']:.4g} m, within 1 m at "
+          f"{summary['ideal']['time_to_1m_s']} s; bound: {summary['bound'].get('bound_m')}")
+    print(f"{summary['runs']} runs in {summary['wall_s']:.1f} s ({summary['simulated_s_per_wall_s']:.0f} simulated s "
+          f"per wall s); results and plots in {summary['out']}")
+    return 0
+
+
 def cmd_start(args) -> int:
     from common.proc import SessionError, close_session, open_session
     from deploy.launcher import LaunchError, start_external
@@ -258,6 +286,10 @@ def cmd_bench(args) -> int:
         result["trace"] = run_trace(quick=args.quick)
     if args.part in ("all", "zenoh"):
         result["zenoh"] = run_distributed(quick=args.quick)
+    if args.part in ("all", "sweep"):
+        from deploy.bench import run_sweeps
+
+        result["sweep"] = run_sweeps(quick=args.quick)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -324,10 +356,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: the core and the distributed runtime")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
-    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "zenoh"], default="all",
-                   help="core (ideal, batch, LMI), trace (recorder throughput, review time) or zenoh "
-                        "(latency, launch, time_scale); default all")
+    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "zenoh", "sweep"], default="all",
+                   help="core (ideal, batch, LMI), trace (recorder throughput, review time), zenoh "
+                        "(latency, launch, time_scale) or sweep (5x5x3 in-process, 3x3 Zenoh); default all")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("sweep", help="the degradation study: a grid of link faults x estimators x seeds")
+    p.add_argument("sweep", help="a sweep file (deploy/sweeps/delay-loss.toml)")
+    p.add_argument("--engine", choices=["inproc", "zenoh"], default="inproc",
+                   help="in-process (default) or real processes over Zenoh")
+    p.add_argument("--jobs", type=_count, default=1, help="grid points run in parallel (in-process only)")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/)")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("review", help="what happened in a run and how far from the proof, from its trace")
     p.add_argument("trace", help="an MCAP trace (runs/<run>/trace.mcap)")

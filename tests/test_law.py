@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import assume, given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from common.law import Gains, SingularFormationError, control_law, gradient_estimate, velocities
@@ -78,3 +78,27 @@ def test_shape_errors_name_the_shape():
         gradient_estimate(np.zeros((2, 2)), np.zeros(2))
     with pytest.raises(ValueError, match="measurements"):
         gradient_estimate(np.zeros((3, 2)), np.zeros(2))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3), min_size=9, max_size=9), st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=2))
+def test_float_versions_are_bit_identical_to_the_array_law(v, g):
+    """The agents' per-step law on floats (gradient_estimate_3, velocity_of) equals the array law
+    bit for bit, so a networked run with every state on time is exactly the Euler recursion."""
+    from common.law import gradient_estimate_3, velocity_of
+
+    pos = np.array(v[:6]).reshape(3, 2)
+    meas = np.array(v[6:])
+    gains = Gains(0.7, 0.05, 0.11)
+    formation = np.array([[0.4, 0.0], [0.2, 0.35]])
+    try:
+        ref = gradient_estimate(pos, meas)
+    except SingularFormationError:
+        with pytest.raises(SingularFormationError):
+            gradient_estimate_3(*map(tuple, pos), *meas)
+        return
+    got = gradient_estimate_3(*map(tuple, pos), *meas)
+    assert got == (ref[0], ref[1])
+    vel = velocities(pos, np.array(g), formation, gains)
+    for i in range(3):
+        assert velocity_of(i, tuple(pos[0]), tuple(pos[i]), tuple(g), formation, gains) == (vel[i, 0], vel[i, 1])

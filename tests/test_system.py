@@ -279,3 +279,62 @@ def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_compl
     with trace.open("rb") as f:
         assert make_reader(f).get_summary().statistics.message_count == res["messages"]
     assert read_trace(trace).truncated is False
+
+
+def _faulty_doc(field1_doc, seed, **faults):
+    doc = copy.deepcopy(field1_doc)
+    doc["run"].update(duration=60.0, time_scale=5.0, seed=seed)
+    doc["faults"] = faults
+    return doc
+
+
+def test_distributed_run_with_delay_and_loss_stays_close_to_the_inproc_run(tmp_path, field1_doc):
+    """Both worlds make the same per-message fault decisions (seed, link, seq), so they differ
+    only by the real network's latency (~1 ms wall = 5 ms simulated here) and the VM's missed
+    deadlines, which move a state that arrives near a step boundary by one step. Measured on
+    this VM over two seeds: loss counts equal to within 1 %, delay p50 within 10 ms, final
+    errors within 0.32 m (49 m from the source after 60 s). Tolerances: 3 %, 50 ms, 1.5 m."""
+    from common.review import review
+
+    links = [{"from": a, "to": b, "delay": 1.0, "jitter": 0.2, "loss": 0.3} for a in "012" for b in "012" if a != b]
+    gaps = []
+    for seed in (1, 2):
+        doc = _faulty_doc(field1_doc, seed, links=links)
+        path = tmp_path / f"s{seed}.toml"
+        path.write_text(to_toml(doc))
+        out = tmp_path / f"run{seed}"
+        code, stdout, stderr = _run(out, str(path))
+        assert code == 0, stdout + stderr
+        dist = review(out / "trace.mcap")
+        inproc_trace = tmp_path / f"inproc{seed}.mcap"
+        run_inproc(parse_scenario(doc), trace=inproc_trace)
+        ref = review(inproc_trace)
+        for link in ("1->0", "0->1", "2->1"):
+            d, r = dist["links"][link], ref["links"][link]
+            assert abs(d["lost"] / d["expected"] - r["lost"] / r["expected"]) < 0.03, (link, d, r)
+            assert abs(d["delay_p50_s"] - r["delay_p50_s"]) < 0.05, (link, d, r)
+            assert abs(d["lost"] / d["expected"] - 0.3) < 0.06, (link, d)  # and both near the injected 0.3
+        gaps.append(abs(dist["final_error_m"] - ref["final_error_m"]))
+    assert max(gaps) < 1.5, gaps
+
+
+def test_a_crashed_follower_ends_a_distributed_run_degraded_with_a_readable_trace(tmp_path, field1_doc):
+    from common.review import review
+
+    doc = _faulty_doc(field1_doc, 1, processes=[{"role": "2", "action": "crash", "at": 20.0}])
+    doc["run"]["duration"] = 40.0
+    path = tmp_path / "crash.toml"
+    path.write_text(to_toml(doc))
+    out = tmp_path / "run"
+    code, stdout, stderr = _run(out, str(path))
+    summary = json.loads(stdout)
+    assert code == 0 and summary["status"] == "degraded", summary
+    assert summary["reason"] == "agent 2 crashed at t=20 s (injected)"
+    assert {p["role"]: p["exit_code"] for p in summary["processes"]} == {"field": 0, "recorder": 0, "0": 0, "1": 0, "2": -9}
+    res = review(out / "trace.mcap")
+    assert res["status"] == "degraded: agent 2 crashed at t=20 s (injected)" and set(res["agents"]) == {"0", "1"}
+    # the leader saw agent 2 go (liveliness) and held position: no gradient after the crash
+    tr = read_trace(out / "trace.mcap")
+    late = [row for k, row in tr.steps["0"].items() if k > 230]
+    assert late and all(row[3] is None for row in late)
+    assert tr.diags["0"]["peers_gone"] == 1
