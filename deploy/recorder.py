@@ -42,6 +42,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
     writer = TraceWriter(out, run_id, scenario, bound=bound)
     # the recorder's own log records go into the trace like everyone else's
     attach_bus_log(lambda key, payload: inbox.put((key, payload, time.time())), run_id, "recorder")
+    log.info("trace %s started; opening the Zenoh session", out)
     try:
         session = open_session(zenoh_args)
     except SessionError as err:
@@ -55,6 +56,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
             keys.everything(run_id),
             lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
         token = session.liveliness().declare_token(keys.alive(run_id, "recorder"))
+        log.info("session open, subscribed; waiting for the others' liveliness")
         agents = TokenWatcher(session, keys.all_alive(run_id))
         missing = agents.wait({"0", "1", "2", "field"}, LINK_TIMEOUT_S, stop)
         if missing:

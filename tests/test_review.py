@@ -164,23 +164,20 @@ def test_bad_traces_exit_2_with_a_message(tmp_path, traced):
     out = _cli("review", str(not_mcap))
     assert out.returncode == 2 and "not a readable MCAP trace" in out.stderr
 
-    empty = tmp_path / "empty.mcap"
-    with empty.open("wb") as f:
-        w = Writer(f)
-        w.start()
-        w.add_metadata("triseek", {"format": "triseek.trace/1"})
-        w.finish()
-    out = _cli("review", str(empty))
-    assert out.returncode == 2 and "empty trace" in out.stderr
+    def mcap(name, fmt, with_message):
+        path = tmp_path / name
+        with path.open("wb") as f:
+            w = Writer(f)
+            w.start()
+            w.add_metadata("triseek", {"format": fmt})
+            if with_message:
+                w.add_message(w.register_channel("triseek/x/agent/0/state", "msgpack", 0), 0, b"\x80", 0)
+            w.finish()
+        return path
 
-    other = tmp_path / "other.mcap"
-    with other.open("wb") as f:
-        w = Writer(f)
-        w.start()
-        w.add_metadata("triseek", {"format": "triseek.trace/0"})
-        ch = w.register_channel("triseek/x/agent/0/state", "msgpack", 0)
-        w.add_message(ch, 0, b"\x80", 0)
-        w.finish()
+    out = _cli("review", str(mcap("empty.mcap", "triseek.trace/1", False)))
+    assert out.returncode == 2 and "empty trace" in out.stderr
+    other = mcap("other.mcap", "triseek.trace/0", True)
     out = _cli("review", str(other))
     assert out.returncode == 2 and "triseek.trace/0" in out.stderr
 
