@@ -123,9 +123,14 @@ class World(InMemoryBus):
 
     def query(self, agent: str, field: FieldService, payload: bytes, deadline: float) -> tuple[float, bytes | None]:
         """``(t, reply)``: when agent ``agent``'s query is answered (``reply``), or gives up at
-        its ``deadline`` (``None``): query link, field crashes and pauses, reply link."""
+        its ``deadline`` (``None``): query link, field crashes and pauses, reply link.
+
+        The rule both worlds apply: a reply counts if the injected delays (both links, a pause
+        of the field service) end by the step's deadline -- for a query issued after its
+        deadline (an agent catching up), only a reply without injected delay counts."""
         now = self.clock.now()
-        give_up = (max(deadline, now), None)
+        deadline = max(deadline, now)
+        give_up = (deadline, None)
         q_link = self.links.get(agent, "field")
         delays = [0.0] if q_link is None else q_link.decide(_seq(payload), now)
         if not delays:

@@ -42,21 +42,37 @@ class FaultyLinks:
             else:
                 self.delay_line.at(now + delay / self.ts, self.inbox.deliver, key, payload)
 
-    def query(self, key: str, payload: bytes, timeout: float) -> bytes | None:
+    def query(self, key: str, payload: bytes, timeout: float, until_deadline: float) -> bytes | None:
+        """The field query under the field links' faults. ``until_deadline``: wall seconds to the
+        step's deadline (negative for a late agent), ``timeout`` (longer, for host stalls) bounds
+        the wait for the real reply.
+
+        The rule of the in-process world (:meth:`agents.inproc.World.query`): the reply counts if
+        the injected delays of both links end by the deadline. The field service applies the
+        query link's delay; the same decision, made here from the same (seed, link, seq, send
+        time), tells the agent how much of the wait was injected."""
         from common.faults import peek
 
+        q_link = self.links.get(self.agent.role, "field")
+        r_link = self.links.get("field", self.agent.role)
+        if q_link is None and r_link is None:
+            return self.transport.query(key, payload, timeout)
         t0 = time.monotonic()
-        reply = self.transport.query(key, payload, timeout)
-        link = self.links.get("field", self.agent.role)
-        if reply is None or link is None:
-            return reply
-        _sender, seq, wall = peek(reply)
-        delays = link.decide(seq, self._sim(wall))
-        remaining = timeout - (time.monotonic() - t0)
-        if not delays or min(delays) / self.ts > remaining:
-            time.sleep(max(remaining, 0.0))  # lost, or later than the agent waits: it waits in vain
+        budget = max(until_deadline, 0.0) * self.ts  # simulated seconds of injected delay allowed
+        _me, qseq, qwall = peek(payload)
+        d1 = q_link.decide(qseq, self._sim(qwall)) if q_link is not None else [0.0]
+        reply = self.transport.query(key, payload, timeout) if d1 else None
+        if reply is not None and r_link is not None:
+            _sender, seq, wall = peek(reply)
+            d2 = r_link.decide(seq, self._sim(wall))
+            reply = reply if d2 else None
+        else:
+            d2 = [0.0]
+        if reply is None or min(d1) + min(d2) > budget + 1e-9:
+            # lost, or later than the deadline: the agent waits in vain until then
+            time.sleep(max(until_deadline - (time.monotonic() - t0), 0.0))
             return None
-        time.sleep(min(delays) / self.ts)
+        time.sleep(min(d2) / self.ts)
         return reply
 
 
@@ -93,8 +109,9 @@ class Inbox:
 def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threading.Event, query=None) -> None:
     """Run ``agent.run()`` to the end; raises :class:`Interrupted` if ``stop`` is set.
 
-    ``query`` replaces ``transport.query`` (fault injection on the replies)."""
-    query = query or transport.query
+    ``query(key, payload, timeout, until_deadline)`` replaces ``transport.query`` (fault
+    injection on the field links)."""
+    query = query or (lambda key, payload, timeout, _until: transport.query(key, payload, timeout))
     gen = agent.run()
     with inbox.cond:
         op = next(gen)
@@ -112,7 +129,8 @@ def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threadi
         elif isinstance(op, Query):
             # A late agent still wants its measurement: give the query at least QUERY_MIN_WAIT_S
             # (longer than this VM's usual stalls) rather than failing it outright.
-            result = query(op.key, op.payload, timeout=max(clock.wall_remaining(op.deadline), QUERY_MIN_WAIT_S))
+            until = clock.wall_remaining(op.deadline)
+            result = query(op.key, op.payload, max(until, QUERY_MIN_WAIT_S), until)
         elif isinstance(op, WaitFor):
             with inbox.cond:
                 result = inbox.cond.wait_for(op.ready, timeout=max(clock.wall_remaining(op.deadline), 0.0))

@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from common import keys, messages
-from common.law import SingularFormationError, gradient_estimate_3, velocity_of
+from common.law import SingularFormationError, gradient_estimate_3, sine_of, velocity_of
 from common.scenario import Scenario
 
 AGENTS = (0, 1, 2)
@@ -79,6 +79,7 @@ class AgentStats:
     no_data_steps: int = 0
     no_gradient_steps: int = 0
     singular_steps: int = 0
+    ill_conditioned_steps: int = 0
     peers_gone: int = 0
     bad_messages: int = 0
     received: int = 0
@@ -121,6 +122,7 @@ class Agent:
         self.history: dict[int, dict[int, messages.State]] = {j: {} for j in AGENTS}
         self.estimator = scenario.estimator
         self.staleness = scenario.staleness
+        self.min_sine = scenario.min_sine
         # steps kept per peer: enough for the aligned estimator to look back `staleness` s
         self.window = max(HISTORY_STEPS, int(math.ceil(self.staleness / self.dt)) + 2)
         self.gone: set[int] = set()  # peers whose liveliness ended (crashed, or cut off)
@@ -185,7 +187,12 @@ class Agent:
                 del hist[step]
 
     def peer_gone(self, j: int) -> None:
-        """Peer ``j``'s liveliness ended: stop waiting for it and stop using its data."""
+        """Peer ``j``'s liveliness ended: stop waiting for it and stop using its data.
+
+        From the last step but one on, a peer's token going is a peer that finished, not one
+        that failed (agents finish a few milliseconds apart): ignored."""
+        if self._now() >= (self.n_steps - 1) * self.dt - 1e-9:
+            return
         if j != self.id and j not in self.gone:
             self.gone.add(j)
             self.stats.peers_gone += 1
@@ -233,12 +240,11 @@ class Agent:
     def run(self) -> Generator[Operation, object, None]:
         """The agent's life: steps ``0 .. N`` (``N = duration/dt``); the last only measures and publishes.
 
-        Policy when data is missing (no fault injection yet, but the loop must never crash):
-        a step whose needed states have not all arrived by the deadline uses the newest ones
-        held (counted in ``wait_timeouts``); with no state at all from a needed peer, or a
-        singular ``R``, the velocity is zero for that step (``no_data_steps``,
-        ``singular_steps``); a failed field query leaves the step unpublished, and g is formed
-        from the last whole samples held (``field_failures``).
+        Policy when data is missing (README, *Agents under faults*): a step waits for the
+        step-``k`` states of the peers that were on time at step ``k - 1`` until the deadline
+        (``wait_timeouts``), then uses what is usable (:meth:`_velocity`); a failed field query
+        leaves the step unpublished, and g is formed from the last whole samples held
+        (``field_failures``).
         """
         # The field is static, so x_i(k) is measured as soon as it is known -- right after the
         # move of step k-1 -- and the reply is in hand at t_k: the query's round trip is taken
@@ -358,7 +364,9 @@ class Agent:
         Policy: g only from usable samples (:meth:`_estimate`); without g the law runs with
         g = 0 -- the leader holds its position, followers keep the formation
         (``no_gradient_steps``); a follower without a usable leader state stops
-        (``no_data_steps``); a singular R counts as no g (``singular_steps``)."""
+        (``no_data_steps``); a singular R counts as no g (``singular_steps``), and so does, with
+        ``[network] min_sine`` > 0, a sample triangle with ``|sin θ12|`` below it
+        (``ill_conditioned_steps``)."""
         gains, formation = self.scenario.gains, self._formation
         me = (float(self.position[0]), float(self.position[1]))
         if self.mode == "leader" and self.id != 0:
@@ -382,11 +390,14 @@ class Agent:
             # own included): after a failed field query our current position has no
             # measurement, and pairing it with an old one would corrupt R and eq. (g).
             s0, s1, s2 = samples[0], samples[1], samples[2]
-            try:
-                g = gradient_estimate_3(s0.position, s1.position, s2.position,
-                                        s0.measurement, s1.measurement, s2.measurement)
-            except SingularFormationError:
-                self.stats.singular_steps += 1
+            if self.min_sine and abs(sine_of(s0.position, s1.position, s2.position)) < self.min_sine:
+                self.stats.ill_conditioned_steps += 1  # the gate: a thin triangle's g is not trusted
+            else:
+                try:
+                    g = gradient_estimate_3(s0.position, s1.position, s2.position,
+                                            s0.measurement, s1.measurement, s2.measurement)
+                except SingularFormationError:
+                    self.stats.singular_steps += 1
         if g is None:
             self.stats.no_gradient_steps += 1
         # the formation term: where we are now, relative to the leader's position -- the

@@ -263,6 +263,8 @@ def parse_faults(r, data: dict, duration: float) -> FaultPlan:
             for v in (a, b):
                 if v not in ROLES + ("*",):
                     r.fail(f"{key}.links[{n}]", f"unknown role {v!r} (expected one of {', '.join(ROLES)} or *)")
+            if a == b and a != "*":
+                r.fail(f"{key}.links[{n}]", f"a link goes between two different roles, got [{a!r}, {b!r}]")
         start, end = _nonneg(r, t, "start", key), _nonneg(r, t, "end", key)
         if end <= start:
             r.fail(f"{key}.end", f"the window must end after it starts ({start:g}), got {end:g}")
@@ -289,6 +291,15 @@ def parse_faults(r, data: dict, duration: float) -> FaultPlan:
     crashed = [p.role for p in processes if p.action == "crash"]
     if len(crashed) != len(set(crashed)):
         r.fail("faults.processes", "a role can crash only once")
+    for k, p in enumerate(processes):
+        if p.action != "pause":
+            continue
+        crash = min((q.at for q in processes if q.role == p.role and q.action == "crash"), default=math.inf)
+        if p.at >= crash:
+            r.fail(f"faults.processes[{k}].at", f"role {p.role!r} has crashed at {crash:g} s before this pause")
+        for m, q in enumerate(processes[:k]):
+            if q.role == p.role and q.action == "pause" and p.at < q.end and q.at < p.end:
+                r.fail(f"faults.processes[{k}]", f"overlaps the pause faults.processes[{m}] of role {p.role!r}")
     return FaultPlan(tuple(links), tuple(partitions), tuple(processes))
 
 

@@ -173,3 +173,11 @@ def velocity_of(i: int, x0, xi, g, formation, gains: Gains) -> tuple[float, floa
     k = gains.k1 if i == 1 else gains.k2
     rs = formation[i - 1]
     return cx - k * (xi[0] - x0[0] - rs[0]), cy - k * (xi[1] - x0[1] - rs[1])
+
+
+def sine_of(p0, p1, p2) -> float:
+    r""":math:`\sin\theta_{12}` of the triangle: ``det R / (|r1| |r2|)`` (0 for coincident points)."""
+    r1x, r1y = p1[0] - p0[0], p1[1] - p0[1]
+    r2x, r2y = p2[0] - p0[0], p2[1] - p0[1]
+    norm = ((r1x * r1x + r1y * r1y) * (r2x * r2x + r2y * r2y)) ** 0.5
+    return (r1x * r2y - r1y * r2x) / norm if norm > 0 else 0.0

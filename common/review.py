@@ -183,12 +183,14 @@ def _metrics(tr: TraceContents, scenario) -> tuple[dict, dict]:
         f_err[n] = np.linalg.norm(np.concatenate([p[1] - p[0] - formation[0], p[2] - p[0] - formation[1]]))
 
     grad_series, grad_stats = {}, {}
+    last_step = {r: max(steps) for r, steps in tr.steps.items() if steps}  # only measures: never a g
     leader_at = dict(zip(steps0.tolist(), x0))
     for role in AGENT_ROLES:
         rows = [r for k, r in sorted(tr.steps.get(role, {}).items()) if r[3] is not None and k in leader_at]
         if not rows:
             grad_stats[role] = {"peak": None, "median": None, "final": None, "steps_without_estimate":
-                                sum(1 for r in tr.steps.get(role, {}).values() if r[3] is None)}
+                                sum(1 for k, r in tr.steps.get(role, {}).items()
+                                    if r[3] is None and k != last_step.get(role))}
             continue
         k = np.array([r[0] for r in rows])
         g = np.array([[r[3], r[4]] for r in rows], dtype=float)
@@ -196,7 +198,8 @@ def _metrics(tr: TraceContents, scenario) -> tuple[dict, dict]:
         e = np.linalg.norm(g - true_g, axis=1)
         grad_series[role] = (k * dt, e, np.linalg.norm(true_g, axis=1))
         grad_stats[role] = {"peak": float(e.max()), "median": float(np.median(e)), "final": float(e[-1]),
-                            "steps_without_estimate": sum(1 for r in tr.steps[role].values() if r[3] is None)}
+                            "steps_without_estimate": sum(1 for k, r in tr.steps[role].items()
+                                                          if r[3] is None and k != last_step.get(role))}
 
     bound = _bound(tr, scenario)
     misses = [d.get("deadline_misses") for d in tr.diags.values() if d.get("deadline_misses") is not None]

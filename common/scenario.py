@@ -82,6 +82,7 @@ class Scenario:
     gradient_mode: str = "local"
     estimator: str = "latest"
     staleness: float = DEFAULT_STALENESS_S
+    min_sine: float = 0.0
     faults: FaultPlan = dc_field(default_factory=FaultPlan)
     raw: dict = dc_field(default_factory=dict, repr=False, compare=False)
 
@@ -124,7 +125,8 @@ class Scenario:
                 "orientation": "as_given",
             },
             "initial": {f"x{i}": self.initial[i].tolist() for i in range(3)},
-            "network": {"gradient": self.gradient_mode, "estimator": self.estimator, "staleness": self.staleness},
+            "network": {"gradient": self.gradient_mode, "estimator": self.estimator, "staleness": self.staleness,
+                        "min_sine": self.min_sine},
             **({"faults": self.faults.to_doc()} if not self.faults.empty else {}),
             "run": {
                 "duration": self.run.duration,
@@ -221,10 +223,10 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         time_scale=r.positive(run_t, "time_scale", "run"),
         seed=r.integer(run_t, "seed", "run", minimum=0),
     )
-    gradient_mode, estimator, staleness = "local", "latest", DEFAULT_STALENESS_S
+    gradient_mode, estimator, staleness, min_sine = "local", "latest", DEFAULT_STALENESS_S, 0.0
     if "network" in data:
         net = r.table(data, "network")
-        r.keys(net, "network", required=set(), optional={"gradient", "estimator", "staleness"})
+        r.keys(net, "network", required=set(), optional={"gradient", "estimator", "staleness", "min_sine"})
         gradient_mode = net.get("gradient", "local")
         if gradient_mode not in GRADIENT_MODES:
             raise ScenarioError(path, "network.gradient",
@@ -235,6 +237,10 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
                                 f"expected one of {', '.join(map(repr, ESTIMATORS))}, got {estimator!r}")
         if "staleness" in net:
             staleness = r.positive(net, "staleness", "network")
+        if "min_sine" in net:
+            min_sine = r.number(net, "min_sine", "network")
+            if not 0.0 <= min_sine < 1.0:
+                raise ScenarioError(path, "network.min_sine", f"expected a number in [0, 1), got {min_sine:g}")
     faults = parse_faults(r, r.table(data, "faults"), run.duration) if "faults" in data else FaultPlan()
 
     if run.dt > run.duration:
@@ -278,6 +284,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         gradient_mode=gradient_mode,
         estimator=estimator,
         staleness=staleness,
+        min_sine=min_sine,
         faults=faults,
         raw=data,
     )

@@ -227,7 +227,7 @@ def cmd_sweep(args) -> int:
                         progress=progress_printer())
     if args.json:
         print(json.dumps(summary, indent=2))
-        return 0
+        return _sweep_code(summary)
     print(f"{'delay':>6s} {'loss':>5s} {'estimator':9s} {'seed':>4s} {'final_error_m':>13s} {'to_1m_s':>8s} "
           f"{'peak_g_err':>10s} {'no_g':>5s} {'misses':>6s}  status")
     for r in summary["results"]:
@@ -240,7 +240,16 @@ def cmd_sweep(args) -> int:
           f"{summary['ideal']['time_to_1m_s']} s; bound: {summary['bound'].get('bound_m')}")
     print(f"{summary['runs']} runs in {summary['wall_s']:.1f} s ({summary['simulated_s_per_wall_s']:.0f} simulated s "
           f"per wall s); results and plots in {summary['out']}")
-    return 0
+    return _sweep_code(summary)
+
+
+def _sweep_code(summary: dict) -> int:
+    """1 when a grid point could not run (its row says why), else 0."""
+    failed = [r for r in summary["results"] if str(r.get("status", "")).startswith("error")]
+    for r in failed:
+        print(f"triseek: sweep point delay {r['delay']:g} loss {r['loss']:g} {r['estimator']} seed {r['seed']}: "
+              f"{r['status']}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 def cmd_start(args) -> int:

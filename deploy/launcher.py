@@ -245,9 +245,12 @@ class Launcher:
 
         def fire(child: Child, sig: int, text: str) -> None:
             if child.exit_code is None:
-                os.kill(child.proc.pid, sig)
-                if sig == signal.SIGKILL:
+                if sig == signal.SIGKILL:  # before the kill: the exit watcher must know it was us
                     self.crashed.add(child.role)
+                try:
+                    os.kill(child.proc.pid, sig)
+                except ProcessLookupError:  # it exited on its own just now
+                    return
                 if sig != signal.SIGCONT:
                     self.injected.append(text)
                 with contextlib.suppress(Exception):

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from common.faults import ROLES
+from common.keys import check_run_id
 from common.scenario import ESTIMATORS, Scenario, ScenarioError, parse_scenario
 
 AGENT_LINKS = [[a, b] for a in "012" for b in "012" if a != b]
@@ -64,7 +65,8 @@ class Sweep:
     def scenario_doc(self, point: dict, engine: str) -> dict:
         """The base scenario with this point's faults, estimator and seed (a TOML-shaped dict)."""
         doc = self.base.resolved()
-        doc["name"] = f"{self.name}-d{point['delay']:g}-l{point['loss']:g}-{point['estimator']}-s{point['seed']}"
+        doc["name"] = (f"{self.name}-d{_safe(point['delay'])}-l{_safe(point['loss'])}-{point['estimator']}"
+                       f"-s{point['seed']}")
         doc["run"]["duration"] = self.duration
         doc["run"]["seed"] = point["seed"]
         if engine == "zenoh" and self.zenoh_time_scale is not None:
@@ -77,6 +79,11 @@ class Sweep:
         else:
             doc.pop("faults", None)
         return doc
+
+
+def _safe(x: float) -> str:
+    """A number as a run-id chunk (``1e+06`` has a ``+``, which a run id may not)."""
+    return f"{x:g}".replace("+", "")
 
 
 def load_sweep(path: str | Path) -> Sweep:
@@ -104,6 +111,10 @@ def load_sweep(path: str | Path) -> Sweep:
     name = data["name"]
     if not isinstance(name, str) or not name:
         fail("name", f"expected a non-empty string, got {name!r}")
+    try:
+        check_run_id(name)
+    except ValueError:
+        fail("name", f"expected letters, digits, '_', '.' or '-' (it names the runs), got {name!r}")
     base_ref = data["base"]
     if not isinstance(base_ref, str):
         fail("base", f"expected a scenario name or path, got {base_ref!r}")
@@ -197,7 +208,18 @@ def _metrics(scenario: Scenario, leader: np.ndarray, steps: np.ndarray, grad_row
 
 
 def run_point(args: tuple) -> dict:
-    """One grid point (in a worker process for ``--jobs``): ``(doc, point, engine, trace, bound)``."""
+    """One grid point (in a worker process for ``--jobs``); a point that fails is recorded with
+    ``status = "error: ..."``, never the end of the sweep."""
+    try:
+        return _run_point(args)
+    except Exception as err:  # one bad point must not lose the others' results
+        _doc, point = args[0], args[1]
+        return {**point, "final_error_m": None, "time_to_1m_s": None, "peak_gradient_error": None,
+                "median_gradient_error": None, "deadline_misses": None,
+                "status": f"error: {type(err).__name__}: {err}", "wall_s": 0.0}
+
+
+def _run_point(args: tuple) -> dict:
     doc, point, engine, trace, bound, out_dir = args
     scenario = parse_scenario(doc, f"<sweep point {doc['name']}>")
     t0 = time.perf_counter()

@@ -92,11 +92,11 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         # queries on this VM)
         while not stop.wait(3600):
             pass
+        delays.close()  # no more delayed replies: the final report covers every query taken
         with lock:
             service.flush_report()
         outbox.put(None)
         sender.join(3.0)
-        delays.close()
         log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,
                  f" ({'; '.join(service.errors[:3])})" if service.errors else "")
         return 0

@@ -78,6 +78,11 @@ def test_a_partition_cuts_only_inside_its_window():
     ({"processes": [{"role": "1", "action": "pause", "at": 1.0}]}, "faults.processes[0].duration"),
     ({"processes": [{"role": "1", "action": "crash", "at": 900.0}]}, "faults.processes[0].at"),
     ({"surprise": 1}, "faults.surprise"),
+    ({"partitions": [{"links": [["0", "0"]], "start": 1.0, "end": 2.0}]}, "faults.partitions[0].links[0]"),
+    ({"processes": [{"role": "1", "action": "crash", "at": 10.0},
+                    {"role": "1", "action": "pause", "at": 20.0, "duration": 5.0}]}, "faults.processes[1].at"),
+    ({"processes": [{"role": "1", "action": "pause", "at": 10.0, "duration": 5.0},
+                    {"role": "1", "action": "pause", "at": 12.0, "duration": 5.0}]}, "faults.processes[1]"),
 ])
 def test_bad_faults_sections_name_the_key(faults, key, tmp_path):
     doc = load("paper-field1").resolved()
@@ -121,8 +126,12 @@ def test_zero_faults_reproduce_the_ideal_discretisation(estimator):
     doc = load("paper-field1").resolved()
     doc["run"]["duration"] = 60.0
     doc["network"]["estimator"] = estimator
-    doc["faults"] = {"links": [{"from": "*", "to": "*", "delay": 0.0, "loss": 0.0}]}  # present, inert
+    # a partition after the end: every link gets a fault model and takes the faulty delivery
+    # path (decisions drawn, deliveries routed), yet nothing happens to any message
+    doc["faults"] = {"partitions": [{"links": [["*", "*"]], "start": 1e6, "end": 2e6}]}
     sc = parse_scenario(doc)
+    assert run_inproc(sc).agents and all(l is not None for l in
+                                         __import__("common.faults", fromlist=["Links"]).Links(sc.faults, 1)._links.values())
     np.testing.assert_array_equal(run_inproc(sc).positions, ideal.euler(sc))
 
 

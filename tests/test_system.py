@@ -309,6 +309,17 @@ def test_distributed_run_with_delay_and_loss_stays_close_to_the_inproc_run(tmp_p
         inproc_trace = tmp_path / f"inproc{seed}.mcap"
         run_inproc(parse_scenario(doc), trace=inproc_trace)
         ref = review(inproc_trace)
+        # the same messages were lost: for every state both worlds' senders published (and the
+        # receiver still needed), delivered in one world <=> delivered in the other
+        t_d, t_r = read_trace(out / "trace.mcap"), read_trace(inproc_trace)
+        for src, dst in (("1", "0"), ("0", "1"), ("2", "1")):
+            pub = {k for k, row in t_d.steps[src].items() if row[6]} & {k for k, row in t_r.steps[src].items() if row[6]}
+            last = min(max(t_d.steps[dst]), max(t_r.steps[dst])) - 2
+            got_d = {row[1] for row in t_d.received[dst] if row[0] == src}
+            got_r = {row[1] for row in t_r.received[dst] if row[0] == src}
+            both = {k for k in pub if k <= last}
+            assert both & got_d == both & got_r, (src, dst, sorted((both & got_d) ^ (both & got_r))[:10])
+            assert len(both) > 500
         for link in ("1->0", "0->1", "2->1"):
             d, r = dist["links"][link], ref["links"][link]
             assert abs(d["lost"] / d["expected"] - r["lost"] / r["expected"]) < 0.03, (link, d, r)

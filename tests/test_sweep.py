@@ -1,0 +1,83 @@
+"""`triseek sweep`: the sweep file's validation, and a small grid end to end through the CLI."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from common.scenario import ScenarioError
+from deploy.sweep import load_sweep
+from tests.conftest import ROOT
+
+TRISEEK = [sys.executable, "-m", "deploy.cli"]
+
+
+def _write(tmp_path, text):
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    return path
+
+
+GOOD = """name = "small"
+base = "paper-field1"
+seeds = [1, 2]
+estimators = ["latest", "aligned"]
+[grid]
+delay = [0.0, 3.0]
+loss = [0.5]
+[links]
+jitter_fraction = 0.1
+[run]
+duration = 30.0
+"""
+
+
+def test_the_shipped_sweep_loads_and_has_the_issue_grid():
+    sweep = load_sweep(ROOT / "deploy" / "sweeps" / "delay-loss.toml")
+    assert len(sweep.delays) == 5 and len(sweep.losses) == 5 and len(sweep.seeds) == 3
+    assert max(sweep.delays) >= 10 and max(sweep.losses) == 0.9 and len(sweep.points()) == 150
+
+
+@pytest.mark.parametrize("change,key", [
+    (("name = \"small\"", "name = \"my sweep\""), "name"),
+    (("loss = [0.5]", "loss = [1.5]"), "grid.loss"),
+    (("delay = [0.0, 3.0]", "delay = [-1.0]"), "grid.delay"),
+    (("estimators = [\"latest\", \"aligned\"]", "estimators = [\"newest\"]"), "estimators"),
+    (("jitter_fraction = 0.1", "jitter = 0.1"), "links.jitter"),
+    (("[run]", "[run]\nspeed = 2"), "run"),
+    (("base = \"paper-field1\"", "base = \"nowhere\""), ""),
+])
+def test_bad_sweep_files_name_the_key(tmp_path, change, key):
+    path = _write(tmp_path, GOOD.replace(*change))
+    with pytest.raises(ScenarioError) as err:
+        load_sweep(path)
+    assert key in str(err.value)
+    out = subprocess.run(TRISEEK + ["sweep", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and out.stderr.startswith("triseek: ") and key in out.stderr
+
+
+def test_a_small_sweep_end_to_end(tmp_path):
+    path = _write(tmp_path, GOOD)
+    out_dir = tmp_path / "out"
+    out = subprocess.run(TRISEEK + ["sweep", str(path), "--jobs", "2", "--json", "--out", str(out_dir)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["runs"] == 8 and len(summary["results"]) == 8
+    assert "ETA" in out.stderr and "8/8" in out.stderr  # the progress line
+    rows = [(r["estimator"], r["delay"], r["loss"], r["seed"]) for r in summary["results"]]
+    assert rows == sorted(rows, key=lambda r: (["latest", "aligned"].index(r[0]), r[1], r[2], r[3]))
+    by = {(r["estimator"], r["delay"], r["seed"]): r for r in summary["results"]}
+    # every run ran to its end and moved the leader (it starts 141 m from the source)
+    assert all(r["final_error_m"] < 140 and r["status"] == "ok" for r in summary["results"])
+    # the seeds change the losses, hence the runs
+    assert by[("latest", 3.0, 1)]["final_error_m"] != by[("latest", 3.0, 2)]["final_error_m"]
+    for name in ("results.csv", "results.json", "final_error.png", "time_to_1m.png", "peak_gradient_error.png"):
+        assert (out_dir / name).stat().st_size > 500, name
+    header = (out_dir / "results.csv").read_text().splitlines()[0].split(",")
+    assert header[:6] == ["delay", "loss", "estimator", "seed", "final_error_m", "time_to_1m_s"]
+    # the same sweep again: identical numbers (in-process runs repeat exactly)
+    again = subprocess.run(TRISEEK + ["sweep", str(path), "--json", "--out", str(tmp_path / "again")], cwd=ROOT,
+                           capture_output=True, text=True, timeout=300)
+    assert [r["final_error_m"] for r in json.loads(again.stdout)["results"]] == [r["final_error_m"] for r in summary["results"]]
