@@ -191,7 +191,9 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
                          text=True, timeout=120)
     assert rev.returncode == 0, rev.stderr
     res = json.loads(rev.stdout)
-    assert res["final_error_m"] == summary["final_error_m"] and res["final_step"] == summary["steps"] == 200
+    # (two norms of the same vector, computed as a row of an array and alone: equal to 1 ulp)
+    assert res["final_error_m"] == pytest.approx(summary["final_error_m"], rel=1e-12)
+    assert res["final_step"] == summary["steps"] == 200
     assert res["deadline_misses"] == summary["deadline_misses"]
     assert res["ideal_final_error_m"] == pytest.approx(summary["ideal_final_error_m"], rel=1e-9)
     assert res["status"] == "ok" and res["metadata"]["engine"] == "zenoh" and res["metadata"]["zenoh_version"] == "1.10.2"
