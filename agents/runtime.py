@@ -43,36 +43,56 @@ class FaultyLinks:
                 self.delay_line.at(now + delay / self.ts, self.inbox.deliver, key, payload)
 
     def query(self, key: str, payload: bytes, timeout: float, until_deadline: float) -> bytes | None:
-        """The field query under the field links' faults. ``until_deadline``: wall seconds to the
-        step's deadline (negative for a late agent), ``timeout`` (longer, for host stalls) bounds
+        """The field query under the scenario's faults. ``until_deadline``: wall seconds to the
+        step's deadline (negative for a late agent); ``timeout`` (longer, for host stalls) bounds
         the wait for the real reply.
 
         The rule of the in-process world (:meth:`agents.inproc.World.query`): the reply counts if
-        the injected delays of both links end by the deadline. The field service applies the
-        query link's delay; the same decision, made here from the same (seed, link, seq, send
-        time), tells the agent how much of the wait was injected."""
+        the injected delays -- query link, a pause of the field service, reply link -- end by the
+        deadline (for a late agent: only without injected delay). The field service applies the
+        query link's delay (and a pause is a real SIGSTOP); the same decisions, made here from the
+        same (seed, link, seq, send time) and the same plan, tell the agent when the reply would
+        count, so it never waits for one that cannot."""
         from common.faults import peek
 
+        plan = self.agent.scenario.faults
         q_link = self.links.get(self.agent.role, "field")
         r_link = self.links.get("field", self.agent.role)
-        if q_link is None and r_link is None:
+        field_faults = bool(plan.pauses("field")) or plan.crash_time("field") < float("inf")
+        if q_link is None and r_link is None and not field_faults:
             return self.transport.query(key, payload, timeout)
         t0 = time.monotonic()
+        now = self._sim(time.time())
         budget = max(until_deadline, 0.0) * self.ts  # simulated seconds of injected delay allowed
-        _me, qseq, qwall = peek(payload)
-        d1 = q_link.decide(qseq, self._sim(qwall)) if q_link is not None else [0.0]
-        reply = self.transport.query(key, payload, timeout) if d1 else None
-        if reply is not None and r_link is not None:
-            _sender, seq, wall = peek(reply)
-            d2 = r_link.decide(seq, self._sim(wall))
-            reply = reply if d2 else None
-        else:
-            d2 = [0.0]
-        if reply is None or min(d1) + min(d2) > budget + 1e-9:
-            # lost, or later than the deadline: the agent waits in vain until then
+
+        def give_up():  # the agent waits in vain until its deadline, as in-process
             time.sleep(max(until_deadline - (time.monotonic() - t0), 0.0))
             return None
-        time.sleep(min(d2) / self.ts)
+
+        _me, qseq, qwall = peek(payload)
+        d1 = q_link.decide(qseq, self._sim(qwall)) if q_link is not None else [0.0]
+        if not d1:
+            return give_up()  # lost on the way: the field service never sees it
+        t_arr = now + min(d1)
+        for p in plan.pauses("field"):
+            if p.at <= t_arr < p.end:
+                t_arr = p.end
+        if t_arr >= plan.crash_time("field"):
+            return give_up()
+        if t_arr - now > budget + 1e-9:
+            # the field service still takes and answers it (its reply numbers advance, as
+            # in-process), but the answer cannot count: do not wait for it
+            threading.Thread(target=self.transport.query, args=(key, payload, timeout), daemon=True).start()
+            return give_up()
+        reply = self.transport.query(key, payload, timeout)
+        if reply is None:
+            return give_up()
+        if r_link is not None:
+            _sender, seq, wall = peek(reply)
+            d2 = r_link.decide(seq, self._sim(wall))
+            if not d2 or t_arr - now + min(d2) > budget + 1e-9:
+                return give_up()
+            time.sleep(min(d2) / self.ts)
         return reply
 
 

@@ -249,6 +249,7 @@ class Agent:
         # The field is static, so x_i(k) is measured as soon as it is known -- right after the
         # move of step k-1 -- and the reply is in hand at t_k: the query's round trip is taken
         # off the step's critical path. The sample is still the one at x_i(k).
+        yield SleepUntil(0.0)  # a distributed agent is started ahead of t = 0: measure from t = 0 on
         measurement = yield from self._measure(0, self.dt)
         for k in range(self.n_steps + 1):
             t_k = k * self.dt

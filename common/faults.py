@@ -298,8 +298,9 @@ def parse_faults(r, data: dict, duration: float) -> FaultPlan:
         if p.at >= crash:
             r.fail(f"faults.processes[{k}].at", f"role {p.role!r} has crashed at {crash:g} s before this pause")
         for m, q in enumerate(processes[:k]):
-            if q.role == p.role and q.action == "pause" and p.at < q.end and q.at < p.end:
-                r.fail(f"faults.processes[{k}]", f"overlaps the pause faults.processes[{m}] of role {p.role!r}")
+            if q.role == p.role and q.action == "pause" and p.at <= q.end and q.at <= p.end:
+                r.fail(f"faults.processes[{k}]",
+                       f"overlaps or touches the pause faults.processes[{m}] of role {p.role!r} (make it one pause)")
     return FaultPlan(tuple(links), tuple(partitions), tuple(processes))
 
 
@@ -390,7 +391,15 @@ class DelayLine:
             except Exception:  # a late delivery that fails must not stop the others
                 pass
 
-    def close(self) -> None:
+    def close(self, run_pending: bool = False) -> None:
+        """Stop the thread; with ``run_pending``, first run what is still queued (now)."""
         with self._cond:
             self._closed = True
+            pending = [self._heapq.heappop(self._heap) for _ in range(len(self._heap))] if run_pending else []
             self._cond.notify()
+        self._thread.join(5.0)  # let a call already running finish
+        for _t, _n, fn, args in pending:
+            try:
+                fn(*args)
+            except Exception:  # as in the loop: one failing call must not stop the others
+                pass

@@ -244,8 +244,8 @@ def cmd_sweep(args) -> int:
 
 
 def _sweep_code(summary: dict) -> int:
-    """1 when a grid point could not run (its row says why), else 0."""
-    failed = [r for r in summary["results"] if str(r.get("status", "")).startswith("error")]
+    """1 when a grid point could not run or its run failed (its row says why), else 0."""
+    failed = [r for r in summary["results"] if not (r.get("status") == "ok" or str(r.get("status")).startswith("degraded"))]
     for r in failed:
         print(f"triseek: sweep point delay {r['delay']:g} loss {r['loss']:g} {r['estimator']} seed {r['seed']}: "
               f"{r['status']}", file=sys.stderr)

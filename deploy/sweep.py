@@ -83,7 +83,7 @@ class Sweep:
 
 def _safe(x: float) -> str:
     """A number as a run-id chunk (``1e+06`` has a ``+``, which a run id may not)."""
-    return f"{x:g}".replace("+", "")
+    return f"{x:.10g}".replace("+", "")
 
 
 def load_sweep(path: str | Path) -> Sweep:
@@ -210,13 +210,14 @@ def _metrics(scenario: Scenario, leader: np.ndarray, steps: np.ndarray, grad_row
 def run_point(args: tuple) -> dict:
     """One grid point (in a worker process for ``--jobs``); a point that fails is recorded with
     ``status = "error: ..."``, never the end of the sweep."""
+    t0 = time.perf_counter()
     try:
         return _run_point(args)
     except Exception as err:  # one bad point must not lose the others' results
         _doc, point = args[0], args[1]
         return {**point, "final_error_m": None, "time_to_1m_s": None, "peak_gradient_error": None,
                 "median_gradient_error": None, "deadline_misses": None,
-                "status": f"error: {type(err).__name__}: {err}", "wall_s": 0.0}
+                "status": f"error: {type(err).__name__}: {err}", "wall_s": time.perf_counter() - t0}
 
 
 def _run_point(args: tuple) -> dict:

@@ -92,7 +92,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         # queries on this VM)
         while not stop.wait(3600):
             pass
-        delays.close()  # no more delayed replies: the final report covers every query taken
+        delays.close(run_pending=True)  # answer what is still delayed: the report covers every query taken
         with lock:
             service.flush_report()
         outbox.put(None)
