@@ -316,7 +316,9 @@ def test_distributed_run_with_delay_and_loss_stays_close_to_the_inproc_run(tmp_p
         t_d, t_r = read_trace(out / "trace.mcap"), read_trace(inproc_trace)
         for src, dst in (("1", "0"), ("0", "1"), ("2", "1")):
             pub = {k for k, row in t_d.steps[src].items() if row[6]} & {k for k, row in t_r.steps[src].items() if row[6]}
-            last = min(max(t_d.steps[dst]), max(t_r.steps[dst])) - 2
+            # a state sent in the last delay + jitter (1.2 s) may arrive after the receiver's end,
+            # which timing decides differently in the two worlds: compare up to 2 s before it
+            last = min(max(t_d.steps[dst]), max(t_r.steps[dst])) - 20
             got_d = {row[1] for row in t_d.received[dst] if row[0] == src}
             got_r = {row[1] for row in t_r.received[dst] if row[0] == src}
             both = {k for k in pub if k <= last}
