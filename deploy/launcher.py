@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -53,11 +54,35 @@ class Child:
         return self.proc.poll()
 
 
+#: Listen ports are drawn below the kernel's ephemeral range (32768-60999 here): a port the OS
+#: hands out for bind(0) is also what it hands out as the source port of outgoing connections,
+#: and during a launch five processes open a dozen of those; and successive bind(0) calls can
+#: return the same port (5 of 3000 sets of six did here).
+_PORTS = (20000, 32000)
+_random = random.Random()
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free now (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that is free now, outside the ephemeral range."""
+    return free_ports(1)[0]
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct TCP ports on 127.0.0.1, each free (bindable) now, outside the ephemeral range."""
+    chosen: list[int] = []
+    for _ in range(200 * n):
+        port = _random.randrange(*_PORTS)
+        if port in chosen:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        chosen.append(port)
+        if len(chosen) == n:
+            return chosen
+    raise LaunchError(f"no {n} free TCP ports in {_PORTS[0]}-{_PORTS[1]} on 127.0.0.1")
 
 
 def _wait_port(port: int, timeout: float, proc: subprocess.Popen) -> None:
@@ -110,14 +135,16 @@ class Launcher:
             router = f"tcp/127.0.0.1:{self.router_port}"
             client = {"zenoh_config": ZENOH_DIR / "client.json5", "mode": "client", "listen": [], "connect": [router]}
             return {r: dict(client) for r in roles}
-        # Every process listens on its own port and connects to the launcher, which listens before
-        # any child starts; gossip scouting tells each peer the others' locators.
-        # Every child also names all the others, so the mesh does not depend on gossip alone
-        # (gossip once left two agents unlinked here); connections to peers that are not
-        # listening yet are retried every 20-200 ms (peer.json5).
-        ep = {r: f"tcp/127.0.0.1:{free_port()}" for r in roles}
+        # Every process listens on its own port and connects to every process started before
+        # it (the launcher first, which listens before any child starts), so each pair is linked
+        # by one explicit connect -- the mesh does not depend on gossip alone, which once left
+        # two agents unlinked here -- and no pair dials each other at once: with everyone
+        # connecting to everyone, a simultaneous open now and then never completed (the
+        # recorder's or an agent's open() hung, or the link never came up). Connections to
+        # processes not listening yet are retried every 20-200 ms (peer.json5).
+        ep = {r: f"tcp/127.0.0.1:{port}" for r, port in zip(roles, free_ports(len(roles)))}
         return {r: {"zenoh_config": ZENOH_DIR / "peer.json5", "mode": "peer", "listen": [ep[r]],
-                    "connect": [] if r == "launcher" else [ep[o] for o in roles if o != r]} for r in roles}
+                    "connect": [ep[o] for o in roles[:n]]} for n, r in enumerate(roles)}
 
     @staticmethod
     def _flags(ep: dict) -> list[str]:
