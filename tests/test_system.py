@@ -206,7 +206,8 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
     # Zenoh is reliable on loopback: every directed link delivered everything, with a real delay
     assert len(res["links"]) == 12
     for link, st in res["links"].items():
-        assert st["lost"] == 0 and st["delivered"] >= 200, (link, st)
+        # (a step whose field query a host stall timed out is not published: not expected)
+        assert st["lost"] == 0 and st["delivered"] == st["expected"] >= 190, (link, st)
         assert 0 < st["delay_p50_s"] <= st["delay_p99_s"] <= st["delay_max_s"], (link, st)
     # the links' delays (receive reports -> trace -> review) against the agents' own latency
     # counters (kept in the agent, sent in its final diag): same deliveries, other code paths
