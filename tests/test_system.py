@@ -203,11 +203,15 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
     with (out / "trace.mcap").open("rb") as f:
         stats = make_reader(f).get_summary().statistics
     assert sum(res["channels"].values()) == stats.message_count
-    # Zenoh is reliable on loopback: every directed link delivered everything, with a real delay
+    # Zenoh is reliable on loopback: every directed link delivered everything, with a real delay.
+    # Two host-stall effects are allowed for: a step whose field query timed out is not
+    # published (so not expected), and a reply that came after its agent stopped waiting was
+    # not taken (lost on field -> i, counted in that agent's field_failures).
     assert len(res["links"]) == 12
     for link, st in res["links"].items():
-        # (a step whose field query a host stall timed out is not published: not expected)
-        assert st["lost"] == 0 and st["delivered"] == st["expected"] >= 190, (link, st)
+        src, dst = link.split("->")
+        allowed = res["agents"][dst]["field_failures"] if src == "field" else 0
+        assert st["lost"] <= allowed and st["delivered"] + st["lost"] == st["expected"] >= 190, (link, st)
         assert 0 < st["delay_p50_s"] <= st["delay_p99_s"] <= st["delay_max_s"], (link, st)
     # the links' delays (receive reports -> trace -> review) against the agents' own latency
     # counters (kept in the agent, sent in its final diag): same deliveries, other code paths
