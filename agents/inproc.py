@@ -41,7 +41,6 @@ class InprocRun:
     positions: np.ndarray  # (N + 1, 3, 2): agent positions at each step's measurement (NaN: none)
     final_error_m: float
     status: str  # "ok", or "degraded: ..." naming the injected process faults
-    field: FieldService
 
 
 class World(InMemoryBus):
@@ -208,7 +207,7 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     error = float(np.linalg.norm(agents[0][0].position - scenario.source))  # where the leader ended
     injected = [p.describe() for p in scenario.faults.processes]
     status = "ok" if not injected else "degraded: " + "; ".join(injected)
-    return InprocRun([a for a, _ in agents], positions, error, status, field)
+    return InprocRun([a for a, _ in agents], positions, error, status)
 
 
 def schedule(agents: list[tuple[Agent, InMemoryTransport]], clock: VirtualClock, world: World | None = None,

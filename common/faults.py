@@ -161,7 +161,6 @@ class LinkFaults:
         self._key = [int(seed), zlib.crc32(src.encode()), zlib.crc32(dst.encode())]
         self._blocks: dict[int, np.ndarray] = {}
         self._bad: list[bool] = []  # Gilbert-Elliott state per sequence number (burst links)
-        self.counts = {"sent": 0, "lost": 0, "cut": 0, "duplicated": 0}
 
     def _uniforms(self, seq: int) -> np.ndarray:
         b, i = divmod(seq, BLOCK)
@@ -183,10 +182,8 @@ class LinkFaults:
         """Delays (simulated s) of the copies of message ``seq`` sent at ``t_send`` that arrive:
         ``[]`` lost, one delay normally, two when duplicated."""
         s = self.spec
-        self.counts["sent"] += 1
         for p in self.partitions:
             if p.start <= t_send < p.end:
-                self.counts["cut"] += 1
                 return []
         u = self._uniforms(seq)
         if s.burst is not None:
@@ -194,11 +191,9 @@ class LinkFaults:
         else:
             p_loss = s.loss
         if u[0] < p_loss:
-            self.counts["lost"] += 1
             return []
         out = [max(0.0, s.delay + s.jitter * (2.0 * u[1] - 1.0))]
         if u[2] < s.duplicate:
-            self.counts["duplicated"] += 1
             out.append(max(0.0, s.delay + s.jitter * (2.0 * u[3] - 1.0)))
         return out
 
