@@ -207,10 +207,21 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
     # Two host-stall effects are allowed for: a step whose field query timed out is not
     # published (so not expected), and a reply that came after its agent stopped waiting was
     # not taken (lost on field -> i, counted in that agent's field_failures).
+    # And at the tail: a state a late sender publishes after the receiver's final report is
+    # never observed, so review counts it lost -- allowed only within the last 5 steps.
     assert len(res["links"]) == 12
+    tr = read_trace(out / "trace.mcap")
     for link, st in res["links"].items():
         src, dst = link.split("->")
-        allowed = res["agents"][dst]["field_failures"] if src == "field" else 0
+        if src == "field":
+            allowed = res["agents"][dst]["field_failures"]
+        elif dst == "field":
+            allowed = 0
+        else:
+            got = {row[1] for row in tr.received[dst] if row[0] == src}
+            missing = {k for k, row in tr.steps[src].items() if row[6] and k <= max(tr.steps[dst]) - 1} - got
+            assert all(k >= 200 - 5 for k in missing), (link, sorted(missing))
+            allowed = len(missing)
         assert st["lost"] <= allowed and st["delivered"] + st["lost"] == st["expected"] >= 190, (link, st)
         assert 0 < st["delay_p50_s"] <= st["delay_p99_s"] <= st["delay_max_s"], (link, st)
     # the links' delays (receive reports -> trace -> review) against the agents' own latency
