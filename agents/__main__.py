@@ -12,45 +12,44 @@ import sys
 import threading
 import time
 
-from common import keys, messages
-from common.proc import TokenWatcher, add_zenoh_arguments, close_session, hard_exit, start
+from common import keys, messages, roster
+from common.io.proc import TokenWatcher, add_zenoh_arguments, close_session, hard_exit, start
 
 
-def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
+def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
     import zenoh
 
-    from agents.runtime import FaultyLinks, Inbox, Interrupted, drive
+    from agents.runtime import Inbox, Interrupted, drive
     from agents.step import Agent
-    from common.clock import WallClock
-    from common.faults import DelayLine, Links
-    from common.transport import ZenohTransport
+    from common.io.clock import WallClock
+    from common.io.netem import FaultyTransport, LinkLayer
+    from common.io.transport import ZenohTransport
 
-    role = str(agent_id)
-    log, stop, scenario, session, code = start(f"agent{role}", scenario_path, zenoh_args)
+    log, stop, scenario, session, code = start(role, scenario_path, zenoh_args)
     if code:
         return code
-    transport = ZenohTransport(session)
-    token = ready = peers_watch = delay_line = None
+    zenoh_transport = ZenohTransport(session)
+    transport = FaultyTransport(zenoh_transport, role, LinkLayer(scenario.faults, scenario.run.seed), stop=stop)
+    token = ready = peers_watch = None
     started = threading.Event()
     code = 1
     try:
-        agent = Agent(agent_id, scenario, run_id, publish=None)
+        agent = Agent(role, scenario, run_id, publish=None)
         inbox = Inbox(agent)  # also takes over agent.publish: sends happen outside its lock
-        links = Links(scenario.faults, scenario.run.seed)
-        delay_line = DelayLine(f"agent{role}-delays")
-        faulty = FaultyLinks(agent, inbox, transport, links, delay_line)
         for expr in agent.subscriptions():
-            transport.subscribe(expr, faulty.on_state)
+            transport.subscribe(expr, inbox.deliver)
 
-        def on_liveliness(sample) -> None:  # a peer's token went (crashed, cut off) or came back
+        def on_liveliness(sample) -> None:  # a peer's token went (crashed, cut off, finished) or came back
             peer = keys.role_of(str(sample.key_expr))
-            if peer in ("0", "1", "2") and peer != role:
+            if roster.is_agent(peer) and peer != role:
                 with inbox.cond:
                     if sample.kind == zenoh.SampleKind.DELETE:
-                        agent.peer_gone(int(peer))
-                        log.warning("agent %s gone (liveliness)", peer)
+                        if agent.peer_gone(peer):
+                            log.warning("%s gone (liveliness)", roster.name(peer))
+                        else:
+                            log.info("%s finished (liveliness)", roster.name(peer))
                     else:
-                        agent.peer_back(int(peer))
+                        agent.peer_back(peer)
                     inbox.cond.notify_all()
 
         peers_watch = session.liveliness().declare_subscriber(keys.all_alive(run_id), on_liveliness)
@@ -63,17 +62,18 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
                 return
             if isinstance(msg, messages.Control) and msg.command == "start" and not started.is_set():
                 with inbox.cond:
-                    agent.clock = WallClock(msg.start_wall, scenario.run.time_scale)
+                    agent.clock = transport.clock = WallClock(msg.start_wall, scenario.run.time_scale,
+                                                              f"{roster.process_name(role)}-clock")
                 started.set()
             elif isinstance(msg, messages.Control) and msg.command == "stop":
                 stop.set()
 
-        transport.subscribe(keys.control(run_id), on_control)
+        zenoh_transport.subscribe(keys.control(run_id), on_control)
         transport.declare_publisher(keys.state(run_id, role))
         transport.declare_publisher(keys.diag(run_id, role))
         transport.declare_publisher(keys.report(run_id, role))
         token = session.liveliness().declare_token(keys.alive(run_id, role))
-        peers = {"field"} | {str(j) for j in (0, 1, 2) if j != agent_id}
+        peers = roster.talks_to(role)
         watcher = TokenWatcher(session, keys.all_alive(run_id))
         missing = watcher.wait(peers, start_timeout, stop)
         watcher.close()
@@ -91,7 +91,7 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
         clock = agent.clock
         status = "ok"
         try:
-            drive(agent, inbox, transport, clock, stop, query=faulty.query)
+            drive(agent, inbox, transport, clock, stop)
         except Interrupted:
             status = "interrupted"
         with inbox.cond:
@@ -108,22 +108,22 @@ def main(agent_id: int, scenario_path: str, run_id: str, zenoh_args, start_timeo
                 peers_watch.undeclare()
             except Exception as err:  # the session is closing anyway
                 log.warning("undeclare failed: %s", err)
-        if delay_line is not None:
-            delay_line.close()
+        if transport.clock is not None:
+            transport.clock.close()
         for t in (ready, token):
             if t is not None:
                 try:
                     t.undeclare()
                 except Exception as err:  # closing the session below still matters most
                     log.warning("undeclare failed: %s", err)
-        transport.undeclare_all()
+        zenoh_transport.undeclare_all()
         if not close_session(session, log):
             hard_exit(code)
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(prog="python -m agents", description=__doc__.splitlines()[0])
-    parser.add_argument("--id", type=int, choices=[0, 1, 2], required=True)
+    parser.add_argument("--id", choices=roster.AGENTS, required=True, help="the agent's role (0: the leader)")
     parser.add_argument("--scenario", required=True, help="scenario TOML file")
     parser.add_argument("--run", required=True, help="run id (one key chunk)")
     parser.add_argument("--start-timeout", type=float, default=60.0, help="wall seconds to wait for the start")

@@ -27,11 +27,10 @@ import math
 
 import numpy as np
 
-from common import keys, messages
+from common import keys, messages, roster
 from common.law import SingularFormationError, gradient_estimate_3, sine_of, velocity_of
 from common.scenario import Scenario
 
-AGENTS = (0, 1, 2)
 #: Steps of each peer's states an agent keeps.
 HISTORY_STEPS = 64
 #: Steps between an agent's receive reports (at dt = 0.1 s: one every 5 simulated seconds).
@@ -96,20 +95,18 @@ class AgentStats:
 
 
 class Agent:
-    """Agent ``agent_id`` (0 = leader) of ``scenario`` in run ``run_id``.
+    """Agent ``role`` (``"0"`` = the leader; :mod:`common.roster`) of ``scenario`` in run ``run_id``.
 
-    ``publish(key, payload)`` sends on the bus (a :class:`~common.transport.Transport`'s
-    ``publish``). ``clock`` (a :mod:`common.clock` clock, settable later: the distributed agent
-    only has one once the start time is known) gives simulated time (to count late steps and
-    stamp receive reports) and the ``wall`` stamp of outgoing messages.
+    ``publish(key, payload)`` sends on the bus (a :class:`~common.io.transport.Transport`'s
+    ``publish``). ``clock`` (a :class:`~common.io.clock.Clock`, settable later: the distributed
+    agent only has one once the start time is known) gives simulated time (to count late steps
+    and stamp receive reports) and the ``wall`` stamp of outgoing messages.
     """
 
-    def __init__(self, agent_id: int, scenario: Scenario, run_id: str,
+    def __init__(self, role: str, scenario: Scenario, run_id: str,
                  publish: Callable[[str, bytes], None] | None, clock=None):
-        if agent_id not in AGENTS:
-            raise ValueError(f"agent id must be 0, 1 or 2, got {agent_id!r}")
-        self.id = agent_id
-        self.role = str(agent_id)
+        self.id = agent_id = roster.index(role)  # raises ValueError for a role that is no agent
+        self.role = role
         self.publish = publish
         self.scenario = scenario
         self.run_id = run_id
@@ -119,7 +116,7 @@ class Agent:
         self.position = np.array(scenario.initial[agent_id], dtype=float)
         # Per sender, the states held by step (a bounded window): a fast peer's step k+1 must
         # not leak into our step k, and time-aligned estimators need the history.
-        self.history: dict[int, dict[int, messages.State]] = {j: {} for j in AGENTS}
+        self.history: dict[int, dict[int, messages.State]] = {j: {} for j in range(len(roster.AGENTS))}
         self.estimator = scenario.estimator
         self.staleness = scenario.staleness
         self.min_sine = scenario.min_sine
@@ -133,8 +130,8 @@ class Agent:
         self.clock = clock
         self._query_seq = 0
         self._report_seq = 0
-        self._received: list[list] = []  # receive-report rows not yet published
-        self._steps: list[list] = []  # step-report rows not yet published
+        self._received: list[messages.ReceivedRow] = []  # not yet published
+        self._steps: list[messages.StepRow] = []  # not yet published
         self.errors: list[str] = []
 
     def _now(self) -> float:
@@ -149,13 +146,13 @@ class Agent:
     # -- inputs ----------------------------------------------------------------------------
     def subscriptions(self) -> list[str]:
         """Key expressions this agent listens to: the other agents' states."""
-        return [keys.state(self.run_id, j) for j in AGENTS if j != self.id]
+        return [keys.state(self.run_id, j) for j in roster.AGENTS if j != self.role]
 
     def on_message(self, key: str, payload: bytes, recv_wall: float = 0.0) -> None:
         """Take a state from the bus: decode, validate, keep the newest per sender."""
         try:
             msg = messages.decode(payload)
-            if not isinstance(msg, messages.State) or msg.sender not in ("0", "1", "2"):
+            if not isinstance(msg, messages.State) or msg.sender not in roster.AGENTS:
                 raise messages.MessageError(f"expected a state from an agent on {key}")
             if keys.state(self.run_id, msg.sender) != key:
                 raise messages.MessageError(f"state from {msg.sender} arrived on {key}")
@@ -164,14 +161,14 @@ class Agent:
             if len(self.errors) < 20:
                 self.errors.append(f"dropped message on {key}: {err}")
             return
-        j = int(msg.sender)
-        if j == self.id:
+        if msg.sender == self.role:
             return  # our own publication echoed back
+        j = roster.index(msg.sender)
         self.stats.received += 1
         if recv_wall and msg.wall:
             self.stats.latencies_s.append(recv_wall - msg.wall)
         recv_s = self._sim_of_wall(recv_wall) if recv_wall else self._now()
-        self._received.append([msg.sender, msg.seq, self._sim_of_wall(msg.wall), recv_s])
+        self._received.append(messages.ReceivedRow(msg.sender, msg.seq, self._sim_of_wall(msg.wall), recv_s))
         self._hold(j, msg)
 
     def _hold(self, j: int, msg: messages.State) -> None:
@@ -186,21 +183,24 @@ class Agent:
             for step in [s for s in hist if s < newest - self.window]:
                 del hist[step]
 
-    def peer_gone(self, j: int) -> None:
-        """Peer ``j``'s liveliness ended: stop waiting for it and stop using its data.
+    def peer_gone(self, role: str) -> bool:
+        """Agent ``role``'s liveliness ended: stop waiting for it and stop using its data.
+        Returns whether that is a failure.
 
         From the last step but one on, a peer's token going is a peer that finished, not one
-        that failed (agents finish a few milliseconds apart): ignored."""
-        if self._now() >= (self.n_steps - 1) * self.dt - 1e-9:
-            return
-        if j != self.id and j not in self.gone:
+        that failed (agents finish a few milliseconds apart): ignored, ``False``."""
+        if self._now() >= (self.n_steps - 1) * self.dt - 1e-9 or role == self.role:
+            return False
+        j = roster.index(role)
+        if j not in self.gone:
             self.gone.add(j)
             self.stats.peers_gone += 1
             if len(self.errors) < 20:
-                self.errors.append(f"agent {j} gone at t={self._now():.1f} s")
+                self.errors.append(f"{roster.name(role)} gone at t={self._now():.1f} s")
+        return True
 
-    def peer_back(self, j: int) -> None:
-        self.gone.discard(j)
+    def peer_back(self, role: str) -> None:
+        self.gone.discard(roster.index(role))
 
     def state_at(self, j: int, k: int) -> messages.State | None:
         """Agent ``j``'s state for our step ``k``: its step-``k`` state if held, else the newest
@@ -219,9 +219,8 @@ class Agent:
 
     # -- what a step needs -----------------------------------------------------------------
     def needed(self) -> tuple[int, ...]:
-        if self.mode == "local":
-            return tuple(j for j in AGENTS if j != self.id)
-        return (1, 2) if self.id == 0 else (0,)
+        """Indices of the agents whose step states this one needs (:func:`common.roster.needs`)."""
+        return tuple(roster.index(r) for r in roster.needs(self.role, self.mode))
 
     def _waits_for(self, k: int) -> list[int]:
         """Peers worth waiting for at step ``k``: needed, not gone, and on time last step (a
@@ -266,8 +265,8 @@ class Agent:
             if k == self.n_steps:
                 if own is not None and self.mode == "leader" and self.id == 0:
                     self._publish(own)
-                self._steps.append([k, float(self.position[0]), float(self.position[1]), None, None, None,
-                                    int(own is not None), self._query_seq])
+                self._steps.append(messages.StepRow(k, float(self.position[0]), float(self.position[1]), None, None,
+                                                    None, int(own is not None), self._query_seq))
                 self.flush_report(t_k)
                 break
             peers = self._waits_for(k)
@@ -275,10 +274,10 @@ class Agent:
             if not on_time:
                 self.stats.wait_timeouts += 1
             velocity, gradient, age = self._velocity(k)
-            self._steps.append([k, float(self.position[0]), float(self.position[1]),
-                                None if gradient is None else float(gradient[0]),
-                                None if gradient is None else float(gradient[1]), age,
-                                int(own is not None), self._query_seq])
+            self._steps.append(messages.StepRow(k, float(self.position[0]), float(self.position[1]),
+                                                None if gradient is None else float(gradient[0]),
+                                                None if gradient is None else float(gradient[1]), age,
+                                                int(own is not None), self._query_seq))
             if self.mode == "leader" and self.id == 0 and own is not None:
                 g = None if gradient is None else (float(gradient[0]), float(gradient[1]))
                 self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall()))
@@ -326,7 +325,7 @@ class Agent:
             if len(self.errors) < 20:
                 self.errors.append(f"field query failed: {err}")
             return None
-        self._received.append(["field", sample.seq, self._sim_of_wall(sample.wall), self._now()])
+        self._received.append(messages.ReceivedRow(roster.FIELD, sample.seq, self._sim_of_wall(sample.wall), self._now()))
         return sample.value
 
     def _fresh(self, j: int, k: int) -> messages.State | None:
@@ -345,17 +344,17 @@ class Agent:
         its measurement). ``aligned``: the samples of the newest step ``m <= k`` for which all
         three are held (our own from our history), so the triangle in R is one instant's."""
         if self.estimator == "latest":
-            held = {j: (self.state_at(j, k) if j == self.id else self._fresh(j, k)) for j in AGENTS}
+            held = {j: (self.state_at(j, k) if j == self.id else self._fresh(j, k)) for j in self.history}
             if any(v is None for v in held.values()):
                 return None, None
-            return held, max(k * self.dt - held[j].stamp for j in AGENTS if j != self.id)
-        if any(j in self.gone for j in AGENTS):
+            return held, max(k * self.dt - held[j].stamp for j in self.history if j != self.id)
+        if self.gone:
             return None, None
         h = self.history
         oldest = k - int(self.staleness / self.dt + 1e-9)
         for m in range(k, max(oldest, min(h[0], default=k), min(h[1], default=k), min(h[2], default=k)) - 1, -1):
             if m in h[0] and m in h[1] and m in h[2]:
-                return {j: h[j][m] for j in AGENTS}, (k - m) * self.dt
+                return {j: h[j][m] for j in h}, (k - m) * self.dt
         return None, None
 
     def _velocity(self, k: int) -> tuple[np.ndarray, np.ndarray | None, float | None]:

@@ -1,6 +1,7 @@
-"""Fault injection: one model of what the network and the processes do wrong, shared by the
-in-process world (:mod:`agents.inproc`) and the distributed one (receivers apply it to what
-they take off Zenoh, the launcher signals processes).
+"""Fault models: what the network and the processes do wrong, and the decision for each message.
+
+This module only models and decides; the one network layer (:mod:`common.io.netem`) applies the
+link decisions in every world, and the supervisor (or the in-process world) the process faults.
 
 A scenario's ``[faults]`` section (README, *Faults*) becomes a :class:`FaultPlan`:
 
@@ -30,7 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-ROLES = ("0", "1", "2", "field")
+from common.roster import LINK_ENDS
+
 ACTIONS = ("crash", "pause")
 #: Sequence numbers per block of pre-drawn random numbers.
 BLOCK = 4096
@@ -207,8 +209,8 @@ class Links:
     _links: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        for a in ROLES:
-            for b in ROLES:
+        for a in LINK_ENDS:
+            for b in LINK_ENDS:
                 if a != b and not (a == "field" and b == "field"):
                     self._links[(a, b)] = self.plan.link(a, b, self.seed)
 
@@ -256,8 +258,8 @@ def parse_faults(r, data: dict, duration: float) -> FaultPlan:
             r.fail(f"{key}.links", f"expected a list of [from, to] pairs, got {pairs!r}")
         for n, (a, b) in enumerate(pairs):
             for v in (a, b):
-                if v not in ROLES + ("*",):
-                    r.fail(f"{key}.links[{n}]", f"unknown role {v!r} (expected one of {', '.join(ROLES)} or *)")
+                if v not in LINK_ENDS + ("*",):
+                    r.fail(f"{key}.links[{n}]", f"unknown role {v!r} (expected one of {', '.join(LINK_ENDS)} or *)")
             if a == b and a != "*":
                 r.fail(f"{key}.links[{n}]", f"a link goes between two different roles, got [{a!r}, {b!r}]")
         start, end = _nonneg(r, t, "start", key), _nonneg(r, t, "end", key)
@@ -308,7 +310,7 @@ def _tables(r, data: dict, key: str) -> list:
 
 def _role(r, t: dict, key: str, where: str, star: bool) -> str:
     v = t[key]
-    allowed = ROLES + (("*",) if star else ())
+    allowed = LINK_ENDS + (("*",) if star else ())
     if v not in allowed:
         r.fail(f"{where}.{key}", f"unknown role {v!r} (expected one of {', '.join(map(repr, allowed))})")
     return v
@@ -330,71 +332,3 @@ def _prob(r, t: dict, key: str, where: str, default: float = 0.0) -> float:
     if not 0.0 <= v <= 1.0:
         r.fail(f"{where}.{key}", f"expected a probability in [0, 1], got {v:g}")
     return v
-
-
-# -- the distributed world: applying the decisions on the wall clock ------------------------------
-
-
-def peek(payload: bytes) -> tuple[str, int, float]:
-    """``(sender, seq, wall)`` of a wire message, without validating the rest (the receiver
-    does that); ``("", 0, 0.0)`` for garbage, which then goes through faultless to be rejected."""
-    import msgpack
-
-    try:
-        d = msgpack.unpackb(payload)
-        sender, seq, wall = d.get("sender"), d.get("seq"), d.get("wall", 0.0)
-        if isinstance(sender, str) and isinstance(seq, int) and seq >= 0 and isinstance(wall, (int, float)):
-            return sender, seq, float(wall)
-    except Exception:  # not msgpack, not a map: the receiver will count and drop it
-        pass
-    return "", 0, 0.0
-
-
-class DelayLine:
-    """Runs callables at given wall times: one thread and a heap, no periodic wake-ups (each
-    wake-up of any process measurably delayed the agents on this VM)."""
-
-    def __init__(self, name: str = "delay-line"):
-        import heapq
-        import itertools
-        import threading
-
-        self._heapq, self._n = heapq, itertools.count()
-        self._heap: list = []
-        self._cond = threading.Condition()
-        self._closed = False
-        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
-        self._thread.start()
-
-    def at(self, wall: float, fn, *args) -> None:
-        with self._cond:
-            self._heapq.heappush(self._heap, (wall, next(self._n), fn, args))
-            self._cond.notify()
-
-    def _loop(self) -> None:
-        import time
-
-        while True:
-            with self._cond:
-                while not self._closed and (not self._heap or self._heap[0][0] > time.time()):
-                    self._cond.wait(None if not self._heap else self._heap[0][0] - time.time())
-                if self._closed:
-                    return
-                _t, _n, fn, args = self._heapq.heappop(self._heap)
-            try:
-                fn(*args)
-            except Exception:  # a late delivery that fails must not stop the others
-                pass
-
-    def close(self, run_pending: bool = False) -> None:
-        """Stop the thread; with ``run_pending``, first run what is still queued (now)."""
-        with self._cond:
-            self._closed = True
-            pending = [self._heapq.heappop(self._heap) for _ in range(len(self._heap))] if run_pending else []
-            self._cond.notify()
-        self._thread.join(5.0)  # let a call already running finish
-        for _t, _n, fn, args in pending:
-            try:
-                fn(*args)
-            except Exception:  # as in the loop: one failing call must not stop the others
-                pass

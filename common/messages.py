@@ -13,6 +13,7 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import msgpack
 
@@ -100,24 +101,47 @@ class Log:
     text: str
 
 
+class ReceivedRow(NamedTuple):
+    """A message taken off a link: who sent it, its ``seq``, the sender's publish time and the
+    receiver's receive time (simulated seconds). On the wire: an array of four cells."""
+
+    sender: str
+    seq: int
+    sent_s: float
+    recv_s: float
+
+
+class StepRow(NamedTuple):
+    """What an agent did at one step. On the wire: an array of eight cells.
+
+    ``x, y``: its position at the step (m); ``gx, gy``: the gradient estimate it used (``None``
+    when it had none); ``age_s``: the age of the oldest neighbour data it used (simulated s,
+    ``None`` without data); ``published``: 1 if its step state was published (0 after a failed
+    field query); ``queries``: field queries issued so far."""
+
+    step: int
+    x: float
+    y: float
+    gx: float | None
+    gy: float | None
+    age_s: float | None
+    published: int
+    queries: int
+
+
 @dataclass(frozen=True)
 class Report:
     """What a process received and what it did, in batches (agents every few steps, the field
     service every few queries, and once more at the end).
 
-    ``received``: ``[from_role, seq, sent_s, recv_s]`` per message taken off a link, times in
-    simulated seconds (the sender's publish time and the receiver's receive time).
-    ``steps`` (agents): ``[step, x, y, gx, gy, age_s, published, queries]`` per step -- the
-    position at the step, the gradient estimate it used (``None`` when it had none), the age of
-    the oldest neighbour data it used (simulated seconds, ``None`` without data), whether its
-    step state was published (1/0: not after a failed field query), and how many field queries
-    it had issued."""
+    ``received``: a :class:`ReceivedRow` per message taken off a link; ``steps`` (agents): a
+    :class:`StepRow` per step."""
 
     sender: str
     seq: int
     stamp: float
-    received: list
-    steps: list
+    received: list[ReceivedRow]
+    steps: list[StepRow]
 
 
 #: The schema name of each message class.
@@ -144,6 +168,21 @@ def encode(msg) -> bytes:
 @functools.cache
 def _field_names(cls) -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def peek(payload: bytes) -> tuple[str, int, float]:
+    """``(sender, seq, wall)`` of a wire message, without validating the rest (the receiver does
+    that); ``("", 0, 0.0)`` for garbage, which the network layer passes on faultless to be
+    counted and dropped by the receiver."""
+    try:
+        d = msgpack.unpackb(payload)
+        sender, seq, wall = d.get("sender"), d.get("seq"), d.get("wall", 0.0)
+        if (type(sender) is str and type(seq) is int and seq >= 0 and type(wall) in (int, float)
+                and math.isfinite(wall)):
+            return sender, seq, float(wall)
+    except Exception:  # not msgpack, not a map: the receiver will count and drop it
+        pass
+    return "", 0, 0.0
 
 
 def encode_field_error(seq: int, stamp: float, error: str) -> bytes:
@@ -211,7 +250,8 @@ def _decode(payload: bytes):
         steps = _rows(d, "steps", _STEP_ROW)
         if any((row[3] is None) != (row[4] is None) for row in steps):
             raise MessageError("steps: gx and gy must both be numbers or both null")
-        return Report(sender, seq, stamp, _rows(d, "received", _RECEIVED_ROW), steps)
+        return Report(sender, seq, stamp, [ReceivedRow(*row) for row in _rows(d, "received", _RECEIVED_ROW)],
+                      [StepRow(*row) for row in steps])
     return Log(sender, seq, stamp, _str(d, "level"), _str(d, "text"))
 
 

@@ -11,7 +11,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -137,18 +137,23 @@ class Scenario:
         }
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file. Raises :class:`ScenarioError`."""
+def read_toml(path: str | Path) -> dict:
+    """The TOML document in ``path``: the one reader of scenario, fault and sweep files. Raises
+    :class:`ScenarioError` naming the file and what was wrong."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ScenarioError(path, "", f"cannot read: {err.strerror or err}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(path, "", f"not valid TOML: {err}") from None
-    return parse_scenario(data, path)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file. Raises :class:`ScenarioError`."""
+    return parse_scenario(read_toml(path), Path(path))
 
 
 def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
@@ -290,16 +295,30 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     )
 
 
-def with_overrides(scenario: Scenario, **changes) -> Scenario:
-    """``scenario`` with ``table.key`` values replaced, e.g. ``with_overrides(s, run__duration=100)``
-    (``None`` values are ignored); re-validated like a file."""
-    doc = scenario.resolved()
-    for name, value in changes.items():
+def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario:
+    """``scenario`` with values replaced by dotted key, e.g. ``{"run.duration": 100.0,
+    "network.gradient": "leader"}`` (``None`` values are ignored), re-validated like a file:
+    an error names the scenario's file and the overridden keys. The one way to change a scenario."""
+    doc = override_doc(scenario.resolved(), overrides)
+    given = ", ".join(f"{k} = {v!r}" for k, v in overrides.items() if v is not None)
+    return parse_scenario(doc, f"{scenario.path} (with {given})" if given else scenario.path)
+
+
+def override_doc(doc: dict, overrides: Mapping[str, Any]) -> dict:
+    """``doc`` (a TOML-shaped scenario dict) with dotted keys set, in place; returns it."""
+    for dotted, value in overrides.items():
         if value is None:
             continue
-        table, key = name.split("__", 1)
-        doc.setdefault(table, {})[key] = value
-    return parse_scenario(doc, scenario.path)
+        *tables, key = dotted.split(".")
+        if not tables or not all(tables) or not key:
+            raise ValueError(f"an override key is 'table.key', got {dotted!r}")
+        t = doc
+        for name in tables:
+            t = t.setdefault(name, {})
+            if not isinstance(t, dict):
+                raise ValueError(f"override {dotted!r}: {name} is not a table")
+        t[key] = value
+    return doc
 
 
 def to_toml(doc: dict) -> str:

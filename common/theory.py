@@ -361,11 +361,11 @@ def bound_report(
     # alpha2* must be an upper bound: use the certified M_H bound, not the attained estimate
     alpha2 = alpha2_star_bound(scenario, consts.M_H_analytic_upper)
 
-    def bound_of(res: LmiResult, lam_: float) -> float:
+    def bound_at(res: LmiResult, lam_: float) -> float:
         return alpha2 * float(np.sqrt(res.gamma1 / (lam_ * res.p_min_eig)))
 
     if best_lambda:
-        lam, res = _best_lambda(solver, alpha1, bound_of)
+        lam, res = _best_lambda(solver, alpha1, bound_at)
     else:
         res = solver.solve(alpha1, lam)
 
@@ -393,7 +393,7 @@ def bound_report(
             sigma_min_over_gamma1=res.p_min_eig / res.gamma1,
             tau_over_gamma1=res.tau / res.gamma1,
             gamma2_over_gamma1=res.gamma2 / res.gamma1,
-            bound_m=bound_of(res, lam),
+            bound_m=bound_at(res, lam),
         )
         return out
     a1_max = solver.max_feasible_alpha1(lam) if lam is not None else None
@@ -424,14 +424,14 @@ def _infeasibility_reason(solver: LmiSolver, res: LmiResult, alpha1: float, lam:
     return msg
 
 
-def _best_lambda(solver: LmiSolver, alpha1: float, bound_of) -> tuple[float | None, LmiResult]:
+def _best_lambda(solver: LmiSolver, alpha1: float, bound_at) -> tuple[float | None, LmiResult]:
     """Search lambda in (0, 2 min(k1, k2, s)) for the smallest bound: log grid, then bounded Brent."""
     lam_max = 2.0 * min(solver.k1, solver.k2, solver.scale)
     cache: dict[float, LmiResult] = {}
 
     def objective(lam):
         res = cache.setdefault(lam, solver.solve(alpha1, lam))
-        return bound_of(res, lam) if res.feasible else np.inf
+        return bound_at(res, lam) if res.feasible else np.inf
 
     grid = lam_max * np.geomspace(1e-4, 0.999, 25)
     values = np.array([objective(l) for l in grid])
@@ -442,3 +442,11 @@ def _best_lambda(solver: LmiSolver, alpha1: float, bound_of) -> tuple[float | No
     optimize.minimize_scalar(objective, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6 * lam_max})
     best = min(cache, key=lambda l: objective(l))
     return float(best), cache[best]
+
+
+def bound_of(scenario) -> dict:
+    """``bound_m``, ``status``, ``reason`` of ``triseek bound`` at its default lambda: what a
+    trace caches and a review compares a run with."""
+    rep = bound_report(scenario)
+    return {"bound_m": rep["bound_m"], "status": rep["status"], "reason": rep["reason"],
+            "lambda": rep["lambda"], "max_feasible_gh": rep["max_feasible_gh"]}

@@ -9,7 +9,9 @@ topic                      schema                       content
 ``/triseek/fixtures``      ``foxglove.SceneUpdate``     once: the robots (spheres and labels locked to
                                                         their frames ``robot0..2``) and the source
 ``/tf``                    ``foxglove.FrameTransforms`` ``world`` -> ``robot0`` .. ``robot2``, once per
-                                                        step whose three states arrived: moves the robots
+                                                        step, for the robots whose state of that step
+                                                        arrived: a pose is always the robot's position
+                                                        at the stamped step
 ``/triseek/scene``         ``foxglove.SceneUpdate``     the formation triangle as flown and as desired,
                                                         every :data:`SCENE_EVERY_S` simulated seconds
 ``/triseek/trails``        ``foxglove.SceneUpdate``     each robot's path over the last :data:`TRAIL_S`
@@ -39,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common import messages
+from common import messages, roster
 from common.scenario import Scenario
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "foxglove_schemas"
@@ -49,7 +51,7 @@ AGENT_PLOT = "triseek.agent_plot/1"
 #: Simulated seconds of path shown behind each robot, the spacing of its points, and how often
 #: the trails and the triangle are redrawn (views are decimated to keep a 500 s trace ~15 MB).
 TRAIL_S, TRAIL_POINT_S, TRAIL_EVERY_S, SCENE_EVERY_S = 100.0, 1.0, 5.0, 0.5
-#: States of a step still incomplete this many steps later are shown with the positions held.
+#: A step still incomplete this many steps later is drawn with the states of it that arrived.
 STALE_STEPS = 10
 GRID_CELLS = 120
 
@@ -142,8 +144,7 @@ class ViewBuilder:
         self.dt = scenario.run.dt
         self.positions: dict[int, dict[str, tuple[float, float]]] = {}  # step -> sender -> position
         self.leader_at: dict[int, tuple[float, float]] = {}  # step -> leader position (for plots)
-        self.latest: dict[str, tuple[float, float]] = {}
-        self.trails: dict[str, list[tuple[float, float]]] = {"0": [], "1": [], "2": []}
+        self.trails: dict[str, list[tuple[float, float]]] = {r: [] for r in roster.AGENTS}
         self.last_scene_step = -1
         self.last_triangle_t = self.last_trail_t = self.last_trail_point_t = -np.inf
         self.robot_size = max(0.05, 0.15 * float(np.linalg.norm(self.formation, axis=1).max()))
@@ -180,7 +181,7 @@ class ViewBuilder:
     def on_message(self, topic: str, msg, log_ns: int) -> list[tuple]:
         if isinstance(msg, messages.State):
             return self._on_state(msg, log_ns)
-        if isinstance(msg, messages.Report) and msg.sender in ("0", "1", "2") and msg.steps:
+        if isinstance(msg, messages.Report) and msg.sender in roster.AGENTS and msg.steps:
             return self._plots(msg.sender, msg.steps, log_ns)
         if isinstance(msg, messages.Log):
             return [(LOG, "foxglove.Log", log_ns, {
@@ -191,8 +192,7 @@ class ViewBuilder:
     def _on_state(self, st: messages.State, log_ns: int) -> list[tuple]:
         if st.sender not in self.trails:
             return []
-        self.latest[st.sender] = st.position
-        if st.sender == "0":
+        if st.sender == roster.LEADER:
             self.leader_at[st.step] = st.position
             if len(self.leader_at) > 4 * STALE_STEPS + 1000:
                 for k in sorted(self.leader_at)[:1000]:
@@ -203,22 +203,26 @@ class ViewBuilder:
         out = []
         for k in sorted(self.positions):
             held = self.positions[k]
-            if len(held) < 3 and k > st.step - STALE_STEPS:
+            if len(held) < len(roster.AGENTS) and k > st.step - STALE_STEPS:
                 break
             del self.positions[k]
-            if len(self.latest) == 3:
-                out += self._scene(k, {**self.latest, **held}, log_ns)
+            out += self._scene(k, held)
             self.last_scene_step = k
         return out
 
-    def _scene(self, k: int, pos: dict, _log_ns: int) -> list[tuple]:
+    def _scene(self, k: int, pos: dict) -> list[tuple]:
+        """The views of step ``k`` from the states of that step that arrived (``pos``: sender ->
+        position): ``/tf`` moves exactly those robots -- a pose is always where the robot was at
+        the stamped step, never a stand-in -- and the triangle and trails need all three."""
         t_ns = log_ns = int(round(k * self.dt * 1e9))  # logged at the step's time, like the plots
         t = k * self.dt
-        p = [pos[r] for r in ("0", "1", "2")]
         stamp = _stamp_json(t_ns)
-        tf = ('{"transforms":[' + ",".join(_TF_ITEM % (stamp, i, _num(p[i][0]), _num(p[i][1])) for i in range(3))
-              + "]}").encode()
+        tf = ('{"transforms":[' + ",".join(_TF_ITEM % (stamp, i, _num(pos[r][0]), _num(pos[r][1]))
+                                           for i, r in enumerate(roster.AGENTS) if r in pos) + "]}").encode()
         out = [(TF, "foxglove.FrameTransforms", log_ns, tf)]
+        if len(pos) < len(roster.AGENTS):
+            return out
+        p = [pos[r] for r in roster.AGENTS]
         if t - self.last_triangle_t >= SCENE_EVERY_S - 1e-9:
             self.last_triangle_t = t
             desired = [(p[0][0] + r[0], p[0][1] + r[1]) for r in self.formation]
@@ -229,13 +233,13 @@ class ViewBuilder:
         if t - self.last_trail_point_t >= TRAIL_POINT_S - 1e-9:
             self.last_trail_point_t = t
             keep = int(TRAIL_S / TRAIL_POINT_S)
-            for r in ("0", "1", "2"):
+            for r in roster.AGENTS:
                 self.trails[r] = (self.trails[r] + [pos[r]])[-keep:]
         if t - self.last_trail_t >= TRAIL_EVERY_S - 1e-9:
             self.last_trail_t = t
             out.append((TRAILS, "foxglove.SceneUpdate", log_ns, {"deletions": [], "entities": [
-                _entity(t_ns, f"trail{r}", lines=[_line(self.trails[r], _COLORS[int(r)], kind=0, thickness=1.5)])
-                for r in ("0", "1", "2") if len(self.trails[r]) >= 2]}))
+                _entity(t_ns, f"trail{r}", lines=[_line(self.trails[r], _COLORS[roster.index(r)], kind=0, thickness=1.5)])
+                for r in roster.AGENTS if len(self.trails[r]) >= 2]}))
         return out
 
     def _plots(self, agent: str, rows: list, log_ns: int) -> list[tuple]:
@@ -245,7 +249,7 @@ class ViewBuilder:
         if known:  # one vectorised gradient evaluation per report
             grads = self.scenario.field.gradient(np.array([x0[i] for i in known], dtype=float))
             true_g = dict(zip(known, grads.tolist()))
-        r_star = self.formation[int(agent) - 1] if agent != "0" else None
+        r_star = self.formation[roster.index(agent) - 1] if agent != roster.LEADER else None
         topic = plot_topic(agent)
         out = []
         for i, (k, x, y, gx, gy, age, *_rest) in enumerate(rows):

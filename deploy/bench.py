@@ -56,7 +56,8 @@ def run_core(quick: bool = False) -> dict:
         solver = theory.LmiSolver(hess, k.k0, k.k1, k.k2)
         res = solver.solve(2 * 0.01 * k.k0, 0.01)
         clarabel.append(solver.last_solver_s)
-        assert res.feasible, res.status
+        if not res.feasible:
+            raise RuntimeError(f"the benchmark's LMI should be feasible; the solver says {res.status}")
 
     lmi_s = _median_time(one_solve, 5 if quick else 21)
     return {
@@ -83,8 +84,8 @@ def _pong_main(argv: list[str]) -> int:
 
     import zenoh
 
-    from common.proc import close_session
-    from common.transport import ZenohTransport, zenoh_config
+    from common.io.proc import close_session
+    from common.io.transport import ZenohTransport, zenoh_config
 
     ping_key, pong_key, endpoint = argv
     session = zenoh.open(zenoh_config(None, "peer", [endpoint], []))
@@ -110,9 +111,9 @@ def ping_pong(samples: int = 2000) -> dict:
     import zenoh
 
     from common import messages
-    from common.proc import close_session
-    from common.transport import ZenohTransport, zenoh_config
-    from deploy.launcher import free_port
+    from common.io.proc import close_session
+    from common.io.transport import ZenohTransport, zenoh_config
+    from deploy.topology import free_port
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -180,8 +181,8 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         for ts in (time_scales[2:] if quick else time_scales):
             out = Path(tmp) / f"ts{ts:g}"
-            sc, path = prepare(scenario, out, ts, duration, None)
-            summary = Launcher(sc, path, out, log=lambda m: None).run()
+            sc, path = prepare(scenario, out, {"run.time_scale": ts, "run.duration": duration})
+            summary = Launcher(sc, path, out, log=lambda m: None).run().summary
             steps = summary["steps"] or 0
             lat = [v["latency_p50_s"] for v in summary["state_latency_s"].values() if v.get("latency_p50_s")]
             lat99 = [v["latency_p99_s"] for v in summary["state_latency_s"].values() if v.get("latency_p99_s")]
@@ -242,17 +243,17 @@ def run_trace(quick: bool = False) -> dict:
 
     from mcap.writer import CompressionType, Writer
 
-    from common.review import bound_of
-    from common.trace import TraceWriter
+    from common.theory import bound_of
+    from common.io.trace import TraceWriter
 
     scenario = load("paper-field1")
     if quick:
         from common.scenario import with_overrides
 
-        scenario = with_overrides(scenario, run__duration=100.0)
+        scenario = with_overrides(scenario, {"run.duration": 100.0})
     traffic = _bus_traffic(scenario)
     t0 = time.perf_counter()
-    bound = bound_of(scenario)  # computed once per trace, at its finish (cached for review)
+    bound = bound_of(scenario)  # computed once, by whoever starts the run (cached in the trace for review)
     bound_s = time.perf_counter() - t0
     repeats = 1 if quick else 3
     with tempfile.TemporaryDirectory() as tmp:

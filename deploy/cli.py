@@ -17,7 +17,7 @@ import numpy as np
 from common import keys
 from common.law import SingularFormationError
 from common.scenario import ScenarioError
-from common.trace import TraceError
+from common.io.trace import TraceError
 from deploy.catalog import DEFAULT_SCENARIO, load
 
 
@@ -47,16 +47,25 @@ class UsageError(Exception):
     """Arguments that are each valid but do not fit together; exit code 2."""
 
 
+def _text(value) -> str:
+    """A value as text output shows it: ``-`` where there is none (never Python's ``None``)."""
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, dict):
+        return ", ".join(f"{k}={_text(v)}" for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_text(v) for v in value) + "]"
+    return str(value)
+
+
 def _print(result: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(result, indent=2))
         return
     for key, value in result.items():
-        if isinstance(value, float):
-            value = f"{value:.6g}"
-        elif isinstance(value, dict):
-            value = ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}" for k, v in value.items())
-        print(f"{key:24s} {value}")
+        print(f"{key:24s} {_text(value)}")
 
 
 # -- triseek ideal ---------------------------------------------------------------------------
@@ -79,7 +88,7 @@ def cmd_ideal(args) -> int:
     x_ss = ideal.steady_state(scenario)
     result = ideal.report(scenario, run, x_ss)
     if args.plot:
-        from common.plotting import plot_ideal
+        from common.io.plotting import plot_ideal
 
         plot_ideal(scenario, run, result["steady_state_error_m"], args.plot)
     _print(result, args.json)
@@ -129,8 +138,8 @@ def cmd_bound(args) -> int:
 def _scenario_from_trace(path: str):
     from pathlib import Path
 
-    from common.review import scenario_of
-    from common.trace import read_trace
+    from common.io.review import scenario_of
+    from common.io.trace import read_trace
 
     return scenario_of(read_trace(path), Path(path))
 
@@ -139,7 +148,7 @@ def cmd_run(args) -> int:
     import signal
     from pathlib import Path
 
-    from deploy.launcher import Launcher, prepare
+    from deploy.launcher import Launcher, prepare, run_id_for
 
     def sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -148,32 +157,32 @@ def cmd_run(args) -> int:
     if args.from_trace and args.scenario is not None:
         raise UsageError("give a scenario or --from-trace, not both")
     scenario = _scenario_from_trace(args.from_trace) if args.from_trace else load(args.scenario or DEFAULT_SCENARIO)
-    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-{time.strftime('%Y%m%dT%H%M%S')}"
-    scenario, path = prepare(scenario, out, args.time_scale, args.duration, args.gradient)
-    launcher = Launcher(scenario, path, out, layout=args.layout,
+    run_id = run_id_for(scenario.name)
+    out = Path(args.out) if args.out else Path("runs") / run_id
+    scenario, path = prepare(scenario, out, {"run.time_scale": args.time_scale, "run.duration": args.duration,
+                                             "network.gradient": args.gradient})
+    launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run_id,
                         log=(lambda m: print(m, file=sys.stderr)) if args.json else print)
-    summary = launcher.run()
-    code = summary.pop("_exit", None)
+    result = launcher.run()
+    summary = result.summary
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         _print({k: v for k, v in summary.items() if k not in ("processes", "state_latency_s")}, False)
         print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
-    if code is not None:
-        return code
-    return 0 if summary["status"] in ("ok", "degraded") else 1
+    return result.exit_code
 
 
 # -- triseek review / trace -----------------------------------------------------------------
 
 
 def cmd_review(args) -> int:
-    from common.review import review
+    from common.io.review import review
 
     result = review(args.trace, with_series=bool(args.plots))
     series = result.pop("series", None)
     if args.plots:
-        from common.plotting import plot_review
+        from common.io.plotting import plot_review
 
         result["plots"] = [str(p) for p in plot_review(result, series, args.plots)]
     if args.json:
@@ -206,7 +215,7 @@ def cmd_review(args) -> int:
 
 
 def cmd_trace_recover(args) -> int:
-    from common.trace import read_trace, recover
+    from common.io.trace import read_trace, recover
 
     counts = recover(args.trace, args.out, compress=args.compress)
     tr = read_trace(counts["path"])  # the result must read back as a complete trace
@@ -253,7 +262,7 @@ def _sweep_code(summary: dict) -> int:
 
 
 def cmd_start(args) -> int:
-    from common.proc import SessionError, close_session, open_session
+    from common.io.proc import SessionError, close_session, open_session
     from deploy.launcher import LaunchError, start_external
 
     scenario = load(args.scenario)
@@ -306,7 +315,7 @@ def cmd_bench(args) -> int:
             print(f"[{part}]")
             _print({k: v for k, v in values.items() if k != "runs"}, False)
             for r in values.get("runs", []):
-                print("  run " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
+                print("  run " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={_text(v)}" for k, v in r.items()))
     return 0
 
 
@@ -351,7 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", required=True, help="the run id every process was given")
     p.add_argument("--timeout", type=_positive, default=60.0, help="wall seconds to wait for all processes")
     p.add_argument("--json", action="store_true", help="print JSON")
-    from common.proc import add_zenoh_arguments
+    from common.io.proc import add_zenoh_arguments
 
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_start)

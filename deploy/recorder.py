@@ -1,7 +1,7 @@
 """``python -m deploy.recorder --run R --scenario S --out TRACE [zenoh flags]``: the recorder.
 
 Subscribes to the run's whole key space and writes every sample as received into an MCAP trace
-(format in :mod:`common.trace`). Flushes a chunk at least once a second, so a crash loses at
+(format in :mod:`common.io.trace`). Flushes a chunk at least once a second, so a crash loses at
 most the last second; finishes the file (summary, metadata, attachment) on SIGTERM/SIGINT, or
 after the run's ``stop`` control message once the agents (and their final reports) are gone.
 """
@@ -15,10 +15,10 @@ import sys
 import time
 from pathlib import Path
 
-from common import keys
-from common.proc import (SessionError, TokenWatcher, add_zenoh_arguments, attach_bus_log, close_session, hard_exit,
-                         open_session, start)
-from common.trace import TraceWriter
+from common import keys, roster
+from common.io.proc import (SessionError, TokenWatcher, add_zenoh_arguments, attach_bus_log, close_session,
+                            detach_bus_log, hard_exit, open_session, start)
+from common.io.trace import TraceError, TraceWriter
 
 FLUSH_EVERY_S = 1.0
 LINK_TIMEOUT_S = 30.0
@@ -28,7 +28,7 @@ AGENTS_GONE_S = 10.0
 
 
 def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Path | None = None) -> int:
-    log, stop, scenario, _, code = start("recorder", scenario_path, zenoh_args, connect=False)
+    log, stop, scenario, _, code = start(roster.RECORDER, scenario_path, zenoh_args, connect=False)
     if code:
         return code
     inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -38,16 +38,24 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         try:
             bound = json.loads(bound_file.read_text())
         except (OSError, ValueError) as err:
-            log.warning("--bound %s unreadable (%s); computing the bound at the end", bound_file, err)
-    writer = TraceWriter(out, run_id, scenario, bound=bound)
-    # the recorder's own log records go into the trace like everyone else's
-    attach_bus_log(lambda key, payload: inbox.put((key, payload, time.time())), run_id, "recorder")
+            log.warning("--bound %s unreadable (%s); the trace will not cache the bound (review computes it)",
+                        bound_file, err)
+    try:
+        writer = TraceWriter(out, run_id, scenario, bound=bound)
+    except TraceError as err:
+        log.error("%s", err)
+        return 2
+    # The recorder's own log records go over Zenoh like everyone else's (it hears its own
+    # puts): held until its session is open, sent then.
+    held: list[tuple[str, bytes]] = []
+    bus_log = attach_bus_log(lambda key, payload: held.append((key, payload)), run_id, roster.RECORDER)
     log.info("trace %s started; opening the Zenoh session", out)
     try:
         session = open_session(zenoh_args)
     except SessionError as err:
         log.error("%s", err)
-        _drain(writer, inbox)
+        for key, payload in held:  # never on the wire: written as they are, the trace says why
+            writer.add_wire(key, payload, time.time())
         writer.finish()  # a complete trace with the reason in its log, not a torn file
         return 1
     sub = token = ready = agents = None
@@ -55,14 +63,17 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         sub = session.declare_subscriber(
             keys.everything(run_id),
             lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
-        token = session.liveliness().declare_token(keys.alive(run_id, "recorder"))
+        bus_log.send = session.put
+        for key, payload in held:
+            session.put(key, payload)
+        token = session.liveliness().declare_token(keys.alive(run_id, roster.RECORDER))
         log.info("session open, subscribed; waiting for the others' liveliness")
         agents = TokenWatcher(session, keys.all_alive(run_id))
-        missing = agents.wait({"0", "1", "2", "field"}, LINK_TIMEOUT_S, stop)
+        missing = agents.wait(roster.talks_to(roster.RECORDER), LINK_TIMEOUT_S, stop)
         if missing:
             log.error("no link to %s after %.0f s; recording what arrives", ", ".join(sorted(missing)), LINK_TIMEOUT_S)
         else:
-            ready = session.liveliness().declare_token(keys.ready(run_id, "recorder"))
+            ready = session.liveliness().declare_token(keys.ready(run_id, roster.RECORDER))
         log.info("alive; recording %s to %s", keys.everything(run_id), out)
         next_flush = time.monotonic() + FLUSH_EVERY_S
         stop_by = None  # after the run's stop message: until the agents are gone, at most AGENTS_GONE_S
@@ -75,7 +86,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
                 stop_by = time.monotonic() + AGENTS_GONE_S
             if stop_by is not None:
                 with agents.cond:
-                    gone = not (agents.roles & {"0", "1", "2", "field"})  # and their last reports
+                    gone = not (agents.roles & roster.talks_to(roster.RECORDER))  # and their last reports
                 if (gone and inbox.empty()) or time.monotonic() > stop_by:
                     break
             if time.monotonic() >= next_flush:
@@ -85,6 +96,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
     finally:
         # finish the trace whatever happens while letting go of Zenoh
         try:
+            detach_bus_log()  # from here on the recorder hears nothing: its last lines go to its log file
             for entity in (agents, ready, token, sub):
                 if entity is not None:
                     try:
@@ -114,8 +126,8 @@ if __name__ == "__main__":
     parser.add_argument("--run", required=True, help="run id (one key chunk)")
     parser.add_argument("--out", required=True, type=Path, help="MCAP file to write")
     parser.add_argument("--bound", type=Path, metavar="FILE",
-                        help="Theorem 1's bound as JSON (common.review.bound_of), cached in the trace's metadata; "
-                             "without it the recorder computes it when it finishes")
+                        help="Theorem 1's bound as JSON (common.theory.bound_of), cached in the trace's metadata; "
+                             "without it the trace has none and review computes it")
     add_zenoh_arguments(parser)
     args = parser.parse_args()
     sys.exit(main(args.scenario, keys.check_run_id(args.run), args.out, args, args.bound))

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from common.proc import SessionError, add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common.io.proc import SessionError, add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
 
 ROUTER_CONFIG = Path(__file__).resolve().parent / "zenoh" / "router.json5"
 

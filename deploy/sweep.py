@@ -29,17 +29,17 @@ import json
 import math
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from common.faults import ROLES
+from common import keys, roster
+from common.roster import AGENTS, LINK_ENDS
 from common.keys import check_run_id
-from common.scenario import ESTIMATORS, Scenario, ScenarioError, parse_scenario
+from common.scenario import ESTIMATORS, Scenario, ScenarioError, override_doc, parse_scenario, read_toml
 
-AGENT_LINKS = [[a, b] for a in "012" for b in "012" if a != b]
+AGENT_LINKS = [[a, b] for a in AGENTS for b in AGENTS if a != b]
 WITHIN_M = 1.0
 
 
@@ -64,14 +64,11 @@ class Sweep:
 
     def scenario_doc(self, point: dict, engine: str) -> dict:
         """The base scenario with this point's faults, estimator and seed (a TOML-shaped dict)."""
-        doc = self.base.resolved()
+        doc = override_doc(self.base.resolved(), {
+            "run.duration": self.duration, "run.seed": point["seed"], "network.estimator": point["estimator"],
+            "run.time_scale": self.zenoh_time_scale if engine == "zenoh" else None})
         doc["name"] = (f"{self.name}-d{_safe(point['delay'])}-l{_safe(point['loss'])}-{point['estimator']}"
                        f"-s{point['seed']}")
-        doc["run"]["duration"] = self.duration
-        doc["run"]["seed"] = point["seed"]
-        if engine == "zenoh" and self.zenoh_time_scale is not None:
-            doc["run"]["time_scale"] = self.zenoh_time_scale
-        doc["network"]["estimator"] = point["estimator"]
         if point["delay"] or point["loss"]:
             doc["faults"] = {"links": [{"from": a, "to": b, "delay": point["delay"],
                                         "jitter": self.jitter_fraction * point["delay"], "loss": point["loss"]}
@@ -91,12 +88,7 @@ def load_sweep(path: str | Path) -> Sweep:
     from deploy.catalog import load
 
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as err:
-        raise ScenarioError(path, "", f"cannot read the sweep file: {err.strerror}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(path, "", f"not valid TOML: {err}") from None
+    data = read_toml(path)
 
     def fail(key, msg):
         raise ScenarioError(path, key, msg)
@@ -162,8 +154,8 @@ def load_sweep(path: str | Path) -> Sweep:
     elif isinstance(between, list) and between and all(isinstance(p, list) and len(p) == 2 for p in between):
         pairs = between
         for a, b in pairs:
-            if a not in ROLES + ("*",) or b not in ROLES + ("*",) or a == b:
-                fail("links.between", f"expected [from, to] pairs of different roles ({', '.join(ROLES)}, *), got {[a, b]!r}")
+            if a not in LINK_ENDS + ("*",) or b not in LINK_ENDS + ("*",) or a == b:
+                fail("links.between", f"expected [from, to] pairs of different roles ({', '.join(LINK_ENDS)}, *), got {[a, b]!r}")
     else:
         fail("links.between", f'expected "agents" or a list of [from, to] pairs, got {between!r}')
     jitter = links_t.get("jitter_fraction", 0.0)
@@ -199,8 +191,8 @@ def _metrics(scenario: Scenario, leader: np.ndarray, steps: np.ndarray, grad_row
     within = np.nonzero(err <= WITHIN_M)[0]
     peak = median = None
     if grad_rows:  # rows of the leader: its position at the step, the g it used
-        pos = np.array([[r[1], r[2]] for r in grad_rows])
-        g = np.array([[r[3], r[4]] for r in grad_rows])
+        pos = np.array([[r.x, r.y] for r in grad_rows])
+        g = np.array([[r.gx, r.gy] for r in grad_rows])
         e = np.linalg.norm(g - scenario.field.gradient(pos), axis=1)
         peak, median = float(e.max()), float(np.median(e))
     return {"time_to_1m_s": float(steps[within[0]] * dt) if within.size else None,
@@ -229,11 +221,12 @@ def _run_point(args: tuple) -> dict:
         from common import messages
 
         rows: list = []
+        leader_reports = keys.report(doc["name"], roster.LEADER)
 
         def tap(key, payload, _t):
-            if key.endswith("/report/0"):
+            if key == leader_reports:
                 msg = messages.decode(payload)
-                rows.extend(r for r in msg.steps if r[3] is not None)
+                rows.extend(r for r in msg.steps if r.gx is not None)
 
         run = run_inproc(scenario, doc["name"], trace=Path(trace) if trace else None, tap=tap, bound=bound)
         a0 = run.agents[0]
@@ -244,13 +237,12 @@ def _run_point(args: tuple) -> dict:
                   "no_gradient_steps_leader": a0.stats.no_gradient_steps,
                   **_metrics(scenario, leader, steps, rows)}
     else:
-        from common.review import review
+        from common.io.review import review
         from deploy.launcher import Launcher, prepare
 
         run_dir = Path(out_dir) / "runs" / doc["name"]
-        sc, path = prepare(scenario, run_dir, None, None, None)
-        summary = Launcher(sc, path, run_dir, log=lambda _m: None).run()
-        summary.pop("_exit", None)
+        sc, path = prepare(scenario, run_dir)
+        summary = Launcher(sc, path, run_dir, log=lambda _m: None).run().summary
         result = {"final_error_m": summary["final_error_m"], "status": summary["status"],
                   "deadline_misses": summary["deadline_misses"]}
         if (run_dir / "trace.mcap").exists() and summary["final_error_m"] is not None:
@@ -269,7 +261,7 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
               progress=None) -> dict:
     """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``."""
     from common import ideal
-    from common.review import bound_of
+    from common.theory import bound_of
 
     out = out or Path("runs") / f"sweep-{sweep.name}-{time.strftime('%Y%m%dT%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
@@ -328,7 +320,7 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
         w.writerows(results)
-    from common.plotting import plot_sweep
+    from common.io.plotting import plot_sweep
 
     summary["plots"] = [str(p) for p in plot_sweep(summary, out)]
     (out / "results.json").write_text(json.dumps(summary, indent=2))

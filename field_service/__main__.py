@@ -13,20 +13,21 @@ import sys
 import threading
 import time
 
-from common import keys, messages
-from common.proc import add_zenoh_arguments, close_session, hard_exit, start
+from common import keys, messages, roster
+from common.io.proc import add_zenoh_arguments, close_session, hard_exit, start
 
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
-    from common.clock import WallClock
-    from common.faults import DelayLine, Links, peek
-    from common.transport import ZenohTransport
+    from common.io.clock import WallClock
+    from common.io.netem import FaultyTransport, LinkLayer
+    from common.io.transport import ZenohTransport
     from field_service.service import FieldService
 
-    log, stop, scenario, session, code = start("field", scenario_path, zenoh_args)
+    log, stop, scenario, session, code = start(roster.FIELD, scenario_path, zenoh_args)
     if code:
         return code
     transport = ZenohTransport(session)
+    faulty = FaultyTransport(transport, roster.FIELD, LinkLayer(scenario.faults, scenario.run.seed), stop=stop)
     # Reports are sent by a thread of their own: a publication that blocks (congestion control)
     # must never hold up the query callback, and so the agents' measurements.
     outbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -47,52 +48,31 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         with lock:
             return service.reply(payload)
 
-    links = Links(scenario.faults, scenario.run.seed)
-    delays = DelayLine("field-delays")
-    hold_s = 2 * scenario.run.dt / scenario.run.time_scale  # a lost query: the querier has given up by then
-
-    def reply_faulty(payload: bytes, respond) -> None:
-        """The agent -> field link's faults, applied where the queries arrive."""
-        sender, seq, wall = peek(payload)
-        link = links.get(sender, "field") if sender else None
-        if link is None:
-            respond(reply(payload))
-            return
-        clock = service.clock
-        got = link.decide(seq, clock.sim_of_wall(wall) if clock is not None else 0.0)
-        now = time.time()
-        if not got:
-            delays.at(now + hold_s, respond, None)
-        elif min(got) == 0.0:
-            respond(reply(payload))
-        else:
-            delays.at(now + min(got) / scenario.run.time_scale, lambda: respond(reply(payload)))
-
     def on_control(_key, payload: bytes) -> None:
         msg = _control(payload)
         if msg is None:
             return
         if msg.command == "start" and service.clock is None:
             with lock:
-                service.clock = WallClock(msg.start_wall, scenario.run.time_scale)
+                service.clock = faulty.clock = WallClock(msg.start_wall, scenario.run.time_scale, "field-clock")
         elif msg.command == "stop":
             stop.set()
 
     token = None
     try:
-        transport.declare_publisher(keys.report(run_id, "field"))
-        if any(links.get(a, "field") is not None for a in ("0", "1", "2")):
-            transport.serve_deferred(keys.field_sample(run_id), reply_faulty)
-        else:
-            transport.serve(keys.field_sample(run_id), reply)
+        transport.declare_publisher(keys.report(run_id, roster.FIELD))
+        # the agent -> field links' faults, applied where the queries arrive; a lost query is
+        # ended without a reply two steps later (the querier has given up by then)
+        faulty.serve(keys.field_sample(run_id), reply, lost_after_s=2 * scenario.run.dt)
         transport.subscribe(keys.control(run_id), on_control)
-        token = session.liveliness().declare_token(keys.alive(run_id, "field"))
+        token = session.liveliness().declare_token(keys.alive(run_id, roster.FIELD))
         log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)
         # block until told to stop; no periodic wake-ups (each one measurably delayed the agents'
         # queries on this VM)
         while not stop.wait(3600):
             pass
-        delays.close(run_pending=True)  # answer what is still delayed: the report covers every query taken
+        if faulty.clock is not None:
+            faulty.clock.run_pending()  # answer what is still delayed: the report covers every query taken
         with lock:
             service.flush_report()
         outbox.put(None)

@@ -16,7 +16,7 @@ import zlib
 
 import numpy as np
 
-from common import keys, messages
+from common import keys, messages, roster
 from common.scenario import Scenario
 
 #: Queries between the field service's receive reports.
@@ -72,7 +72,7 @@ class FieldService:
         seq = self._replies[query.sender] = self._replies.get(query.sender, 0) + 1
         if len(self._received) >= REPORT_EVERY_QUERIES:
             self.flush_report()
-        return messages.encode(messages.FieldSample("field", seq, query.stamp, query.position, value, wall))
+        return messages.encode(messages.FieldSample(roster.FIELD, seq, query.stamp, query.position, value, wall))
 
     def flush_report(self) -> None:
         """Publish the receipts since the last report (nothing if none, or nowhere to send)."""
@@ -83,6 +83,6 @@ class FieldService:
         self._report_seq += 1
         rows, self._received = self._received, []
         sim = self.clock.sim_of_wall
-        rows = [[frm, seq, sim(sent), sim(recv)] for frm, seq, sent, recv in rows]
-        report = messages.Report("field", self._report_seq, self._now(), rows, [])
-        self.publish(keys.report(self.run_id, "field"), messages.encode(report))
+        rows = [messages.ReceivedRow(frm, seq, sim(sent), sim(recv)) for frm, seq, sent, recv in rows]
+        report = messages.Report(roster.FIELD, self._report_seq, self._now(), rows, [])
+        self.publish(keys.report(self.run_id, roster.FIELD), messages.encode(report))

@@ -78,3 +78,35 @@ def test_lemma1_bound_is_null_without_assumption2(tmp_path, field1_doc):
     assert not s.assumption2_holds
     rep = ideal.report(s, ideal.simulate(s, duration=20.0), ideal.steady_state(s))
     assert rep["lemma1_lower_bound"] is None
+
+
+def test_text_output_never_prints_python_none(triseek_cmd):
+    # 20 s: never within 0.3 m of the source, so time_to_within has an absent value
+    out = _run(triseek_cmd, "ideal", "paper-field1", "--duration", "20")
+    assert "None" not in out and "0.3=-" in out, out
+
+
+def test_run_ids_are_unique_per_process_in_the_same_second():
+    import sys
+
+    code = "from deploy.launcher import run_id_for; print(run_id_for('paper-field1'))"
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+             for _ in range(2)]
+    try:
+        ids = [p.communicate(timeout=60)[0].strip() for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    assert len(set(ids)) == 2 and all(i.startswith("paper-field1-") for i in ids), ids
+
+
+def test_run_refuses_a_folder_that_holds_a_trace(triseek_cmd, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "trace.mcap").write_bytes(b"another run's trace")
+    proc = subprocess.run(triseek_cmd + ["run", "--out", str(out), "--duration", "1"], capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert "already there" in proc.stderr and (out / "trace.mcap").read_bytes() == b"another run's trace"
+    assert not (out / "processes.json").exists()  # nothing was started

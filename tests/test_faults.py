@@ -12,7 +12,7 @@ import pytest
 from agents.inproc import run_inproc
 from common import ideal
 from common.faults import Burst, LinkFaults, LinkSpec, Partition
-from common.review import review
+from common.io.review import review
 from common.scenario import ScenarioError, parse_scenario, to_toml
 from deploy.catalog import load
 from tests.conftest import ROOT

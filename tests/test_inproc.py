@@ -8,10 +8,10 @@ import pytest
 
 from agents.inproc import run_inproc, schedule
 from agents.step import Agent
-from common import ideal, keys, messages
-from common.clock import VirtualClock
+from common import ideal, keys, messages, roster
+from common.io.clock import VirtualClock
 from common.scenario import parse_scenario
-from common.transport import InMemoryBus, InMemoryTransport
+from common.io.transport import InMemoryBus, InMemoryTransport
 from field_service.service import FieldService
 
 
@@ -47,9 +47,9 @@ def _world(scenario, field_handler=None):
     service = FieldService(scenario)
     InMemoryTransport(bus).serve(keys.field_sample("t"), field_handler or service.reply)
     agents = []
-    for i in (0, 1, 2):
-        tr = InMemoryTransport(bus, str(i))
-        agent = Agent(i, scenario, "t", publish=tr.publish, clock=clock)
+    for role in roster.AGENTS:
+        tr = InMemoryTransport(bus, role)
+        agent = Agent(role, scenario, "t", publish=tr.publish, clock=clock)
         for expr in agent.subscriptions():
             tr.subscribe(expr, agent.on_message)
         agents.append((agent, tr))

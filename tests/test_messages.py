@@ -6,7 +6,7 @@ import msgpack
 import pytest
 
 from common import keys, messages
-from common.transport import key_matches
+from common.io.transport import key_matches
 
 
 @pytest.mark.parametrize("msg", [
@@ -63,9 +63,11 @@ def test_keys_are_built_in_one_place():
 
 
 def test_reports_round_trip_and_bad_rows_are_rejected():
-    rep = messages.Report("1", 3, 5.0, [["0", 7, 0.7, 0.71], ["field", 8, 0.8, 0.8]],
-                          [[7, 1.0, 2.0, 0.1, -0.2, 0.0, 1, 8], [8, 1.0, 2.0, None, None, None, 0, 9]])
-    assert messages.decode(messages.encode(rep)) == rep
+    rep = messages.Report("1", 3, 5.0, [messages.ReceivedRow("0", 7, 0.7, 0.71), messages.ReceivedRow("field", 8, 0.8, 0.8)],
+                          [messages.StepRow(7, 1.0, 2.0, 0.1, -0.2, 0.0, 1, 8),
+                           messages.StepRow(8, 1.0, 2.0, None, None, None, 0, 9)])
+    back = messages.decode(messages.encode(rep))
+    assert back == rep and back.steps[1].gx is None and back.received[0].sender == "0"  # typed rows
     for received, steps in (([["0", -1, 0.0, 0.0]], []), ([["0", 1, float("nan"), 0.0]], []),
                             ([[0, 1, 0.0, 0.0]], []), ([["0", 1, 0.0]], []), ([], [[1, None, 2.0, 0.1, 0.1, 0.0, 1, 1]]),
                             ([], [[1, 1.0, 2.0, 0.1, None, 0.0, 1, 1]]), ([], [[1, 1.0, 2.0, 0.1, 0.1, 0.0]]),

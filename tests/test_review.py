@@ -4,6 +4,7 @@ against the run itself and against the mcap package's own reader, torn traces an
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import jsonschema
 import msgpack
@@ -14,9 +15,10 @@ from mcap.writer import Writer
 
 from agents.inproc import run_inproc
 from common import views
-from common.review import bound_of, review
+from common.io.review import review
+from common.theory import bound_of
 from common.scenario import with_overrides
-from common.trace import TraceError, read_trace, recover
+from common.io.trace import TraceError, read_trace, recover
 from deploy.catalog import load
 from tests.conftest import ROOT
 
@@ -25,7 +27,7 @@ TRISEEK = [sys.executable, "-m", "deploy.cli"]
 
 @pytest.fixture(scope="module")
 def short():
-    return with_overrides(load("paper-field1"), run__duration=40.0)
+    return with_overrides(load("paper-field1"), {"run.duration": 40.0})
 
 
 @pytest.fixture(scope="module")
@@ -73,11 +75,11 @@ def test_a_view_that_breaks_the_schema_is_caught():
 
 def test_log_views_validate(short, tmp_path):
     from common import messages
-    from common.trace import TraceWriter
+    from common.io.trace import TraceWriter
 
     w = TraceWriter(tmp_path / "log.mcap", "t", short, engine="inproc")
     w.add("triseek/t/log/0", messages.encode(messages.Log("0", 1, 0.0, "WARNING", "late step 4")), 0.4)
-    w.finish(compute_bound=False)
+    w.finish()
     logs = [(s, m) for s, c, m in _messages(tmp_path / "log.mcap") if c.topic == views.LOG]
     assert len(logs) == 1
     schema, msg = logs[0]
@@ -211,3 +213,54 @@ def test_layout_shows_topics_the_trace_has(traced):
     assert used <= topics, used - topics
     plot_fields = {p["value"].split(".", 1)[1] for c in layout["configById"].values() for p in c.get("paths", [])}
     assert plot_fields <= set(views.PLOT_JSON_SCHEMA["properties"])
+
+
+def test_tf_poses_are_where_each_robot_was_at_the_stamped_step(short, tmp_path):
+    """Under loss some steps arrive incomplete; a pose in /tf is never another step's position."""
+    lossy = with_overrides(short, {"faults.links": [{"from": "*", "to": "*", "loss": 0.3}]})
+    path = tmp_path / "lossy.mcap"
+    run_inproc(lossy, "tf", trace=path)
+    tr = read_trace(path)
+    checked = partial = 0
+    for _s, channel, msg in _messages(path):
+        if channel.topic != "/tf":
+            continue
+        transforms = json.loads(msg.data)["transforms"]
+        partial += len(transforms) < 3
+        for t in transforms:
+            step = int(round((t["timestamp"]["sec"] + t["timestamp"]["nsec"] * 1e-9) / short.run.dt))
+            robot = t["child_frame_id"].removeprefix("robot")
+            assert (t["translation"]["x"], t["translation"]["y"]) == tr.states[robot][step].position, (robot, step)
+            checked += 1
+    assert checked > 300 and partial > 0  # the lossy steps were drawn with what arrived, no more
+
+
+def test_review_rates_are_over_the_whole_trace(short, tmp_path):
+    from common import messages
+    from common.io.trace import TraceWriter
+
+    path = tmp_path / "rates.mcap"
+    w = TraceWriter(path, "t", short, engine="inproc")
+    for k in range(101):  # the leader's states over 10 s
+        w.add("triseek/t/agent/0/state", messages.encode(messages.State("0", k, k, k * 0.1, (0.0, 0.0), 1.0)), k * 0.1)
+    for n, t in enumerate((5.0, 5.001)):  # two log lines a millisecond apart
+        w.add("triseek/t/log/0", messages.encode(messages.Log("0", n + 1, t, "INFO", "x")), t)
+    w.finish()
+    info = review(path)["channel_info"]
+    assert info["triseek/t/log/0"]["rate_hz"] == pytest.approx(2 / 10.0)  # not 1000/s
+    assert info["triseek/t/agent/0/state"]["rate_hz"] == pytest.approx(101 / 10.0)
+
+
+def test_review_plots_label_their_axes_and_say_when_there_is_no_bound(traced, tmp_path, monkeypatch):
+    from common.io import plotting
+
+    run, path = traced
+    res = review(path, with_series=True)
+    series = res.pop("series")
+    res["bound_m"], res["bound_reason"] = None, "LMI infeasible at lambda 0.01"
+    figures = {}
+    monkeypatch.setattr(plotting, "_save", lambda fig, p, plt: figures.setdefault(Path(p).name, fig) and p)
+    plotting.plot_review(res, series, tmp_path)
+    assert all(a.get_ylabel() for a in figures["link_delays.png"].axes if a.axison)
+    texts = [t.get_text() for a in figures["error.png"].axes for t in a.texts]
+    assert any("no Theorem 1 bound" in t and "LMI infeasible" in t for t in texts), texts

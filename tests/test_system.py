@@ -19,7 +19,7 @@ import pytest
 from agents.inproc import run_inproc
 from common import ideal
 from common.scenario import load_scenario, parse_scenario, to_toml
-from common.trace import read_trace
+from common.io.trace import read_trace
 from tests.conftest import ROOT
 from tests.zenoh_util import kill_run, wait_for
 
@@ -144,7 +144,7 @@ def test_ctrl_c_stops_everything_and_leaves_a_finished_trace(tmp_path):
 def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
     """The multi-host recipe of README, on loopback: a router, each process started on its own
     with --connect to it, and `triseek start` to coordinate; field and recorder stop by themselves."""
-    from deploy.launcher import free_port
+    from deploy.topology import free_port
 
     port = free_port()
     router = f"tcp/127.0.0.1:{port}"
@@ -166,7 +166,8 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
         start = subprocess.run(TRISEEK + ["start", str(sc_path), "--run", "handmade", "--json", *client],
                                cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert start.returncode == 0, start.stderr
-        assert json.loads(start.stdout)["status"] == "ok"
+        report = json.loads(start.stdout)
+        assert report["status"] == "ok" and report["steps"] == 20 and 0 < report["final_error_m"] < 1000, report
         for p in procs[1:]:
             assert p.wait(30) == 0  # agents finished; field and recorder stopped on "stop"
         tr = read_trace(trace)
@@ -226,7 +227,7 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
         assert 0 < st["delay_p50_s"] <= st["delay_p99_s"] <= st["delay_max_s"], (link, st)
     # the links' delays (receive reports -> trace -> review) against the agents' own latency
     # counters (kept in the agent, sent in its final diag): same deliveries, other code paths
-    from common.review import link_stats
+    from common.io.review import link_stats
 
     _links, delays = link_stats(read_trace(out / "trace.mcap"))
     for i, peers in (("0", "12"), ("1", "02"), ("2", "01")):
@@ -235,6 +236,15 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
     # every process's log is in the trace, Foxglove-ready
     logs = {t.rsplit("/", 1)[-1] for t in res["channels"] if "/log/" in t}
     assert logs >= {"0", "1", "2", "field", "recorder", "launcher"} and res["channels"]["/triseek/log"] >= 6
+    # from their first lines on: the recorder is up before the others start (the field
+    # service's start-up line was missing when it started first)
+    texts = {(sender, text) for _ns, sender, _level, text in tr.logs}
+    assert any(s == "field" and t.startswith("alive; serving") for s, t in texts), sorted(texts)
+    assert any(s == "recorder" and t.startswith("trace ") for s, t in texts), sorted(texts)
+    # a clean end is not a warning: agents finishing a few ms apart is no peer "gone"
+    for i in "012":
+        text = (out / f"agent{i}.log").read_text()
+        assert "gone (liveliness)" not in text, text
 
     again = tmp_path / "again"
     code, stdout, stderr = _run(again, "--from-trace", str(out / "trace.mcap"), "--duration", "5")
@@ -313,7 +323,7 @@ def test_distributed_run_with_delay_and_loss_stays_close_to_the_inproc_run(tmp_p
     this VM over two seeds: loss counts equal to within 1 %, delay p50 within 10 ms, final
     errors within 0.32 m in two runs, 1.55 m in a third on a loaded host (49 m from the source
     after 60 s and ~92 m travelled). Tolerances: 3 %, 50 ms, 3 m (~3 % of the path)."""
-    from common.review import review
+    from common.io.review import review
 
     links = [{"from": a, "to": b, "delay": 1.0, "jitter": 0.2, "loss": 0.3} for a in "012" for b in "012" if a != b]
     gaps = []
@@ -351,7 +361,7 @@ def test_distributed_run_with_delay_and_loss_stays_close_to_the_inproc_run(tmp_p
 
 
 def test_a_crashed_follower_ends_a_distributed_run_degraded_with_a_readable_trace(tmp_path, field1_doc):
-    from common.review import review
+    from common.io.review import review
 
     doc = _faulty_doc(field1_doc, 1, processes=[{"role": "2", "action": "crash", "at": 20.0}])
     doc["run"]["duration"] = 40.0

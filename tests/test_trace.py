@@ -4,7 +4,7 @@ import pytest
 from mcap.reader import make_reader
 
 from common import keys, messages
-from common.trace import TraceError, TraceWriter, read_trace
+from common.io.trace import TraceError, TraceWriter, read_trace
 from deploy.catalog import load
 
 
@@ -60,3 +60,12 @@ def test_not_a_trace(tmp_path):
     path.write_bytes(b"hello, not mcap")
     with pytest.raises(TraceError, match="not a readable MCAP trace"):
         read_trace(path)
+
+
+def test_a_trace_is_never_written_over(tmp_path):
+    path = tmp_path / "t.mcap"
+    _write(path, n=10)
+    before = path.read_bytes()
+    with pytest.raises(TraceError, match="never written over"):
+        TraceWriter(path, "t2", load("paper-field1"), with_views=False)
+    assert path.read_bytes() == before

@@ -5,7 +5,7 @@ import threading
 import pytest
 
 from common import keys, messages
-from common.transport import ZenohTransport
+from common.io.transport import ZenohTransport
 from deploy.catalog import load
 from field_service.service import FieldService
 from tests.zenoh_util import loopback_pair

@@ -7,8 +7,8 @@ import subprocess
 import time
 from pathlib import Path
 
-from common.transport import zenoh_config
-from deploy.launcher import free_port
+from common.io.transport import zenoh_config
+from deploy.topology import free_port
 
 
 def loopback_pair():

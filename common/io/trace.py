@@ -27,8 +27,11 @@ from pathlib import Path
 from mcap.exceptions import McapError
 
 from common import messages, views
+from common.io.clock import WallClock
 
 TRACE_FORMAT = "triseek.trace/1"
+#: A run folder's trace.
+TRACE_FILE = "trace.mcap"
 MESSAGE_ENCODING = "msgpack"
 #: Payloads that do not decode are kept on the channel ``<key>#invalid`` (no schema).
 INVALID_SUFFIX = "#invalid"
@@ -101,7 +104,10 @@ class TraceWriter:
         from common.scenario import to_toml
 
         self.path = Path(path)
-        self.file = self.path.open("wb")
+        try:
+            self.file = self.path.open("xb")  # never over another run's trace
+        except FileExistsError:
+            raise TraceError(f"{self.path}: a file is already there; a trace is never written over") from None
         # Uncompressed on purpose: zstd compression of a chunk holds the GIL, which stalls this
         # process's Zenoh callbacks, and with the low-latency transport that back-pressure
         # reached the agents' publishers (measured: 23 deadline misses in a 40 s run at
@@ -112,6 +118,7 @@ class TraceWriter:
         self.time_scale = float(time_scale if time_scale is not None else scenario.run.time_scale)
         self.scenario_toml = to_toml(scenario.resolved())
         self.start_wall: float | None = None
+        self._clock: WallClock | None = None  # the run's clock, once its start message is seen
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
         self.written = 0
@@ -151,7 +158,7 @@ class TraceWriter:
         return ch
 
     def sim_of_wall(self, wall: float) -> float:
-        return 0.0 if self.start_wall is None else (wall - self.start_wall) * self.time_scale
+        return 0.0 if self._clock is None else self._clock.sim_of_wall(wall)
 
     def add_wire(self, key: str, payload: bytes, recv_wall: float) -> None:
         self.add(key, payload, None, recv_wall)
@@ -168,6 +175,7 @@ class TraceWriter:
         if isinstance(msg, messages.Control):
             if msg.command == "start" and self.start_wall is None:
                 self.start_wall = msg.start_wall
+                self._clock = WallClock(msg.start_wall, self.time_scale)
             elif msg.command == "stop":
                 self.stopped = True
         if log_s is None:
@@ -201,24 +209,17 @@ class TraceWriter:
         self.writer.flush()  # ends the open chunk (mcap's Writer)
         self.file.flush()
 
-    def finish(self, bound: dict | None = None, compute_bound: bool = True) -> None:
-        """End the file: summary, index, and metadata ``triseek.end``, which caches Theorem 1's
-        bound for the scenario (``bound``, or computed here: ~1 s, after the run) for review."""
+    def finish(self, bound: dict | None = None) -> None:
+        """End the file: summary, index, and metadata ``triseek.end``; ``bound`` (Theorem 1's, from
+        :func:`common.theory.bound_of`), when the writer was not given it up front, is cached
+        there for review. The writer never computes it: without one, review does."""
         end = {"start_wall": repr(self.start_wall) if self.start_wall is not None else "",
                "messages": str(self.written), "invalid_messages": str(self.invalid),
                "view_messages": str(self.view_messages), "view_errors": str(self.view_errors)}
         if self.view_errors:
             end["view_error_first"] = self.view_error_text
-        if self.bound is None:
-            if bound is None and compute_bound:
-                from common.review import bound_of
-
-                try:
-                    bound = bound_of(self.scenario)
-                except Exception as err:  # the trace matters more than the cache; review recomputes
-                    end["bound_error"] = f"{type(err).__name__}: {err}"
-            if bound is not None:
-                end["bound_json"] = json.dumps(bound)
+        if self.bound is None and bound is not None:
+            end["bound_json"] = json.dumps(bound)
         self.writer.add_metadata("triseek.end", end)
         self.writer.finish()
         self.file.close()
@@ -386,7 +387,7 @@ def _take(out: TraceContents, topic: str, msg) -> None:
     elif isinstance(decoded, messages.Report):
         out.received[decoded.sender].extend(decoded.received)
         for row in decoded.steps:
-            out.steps[decoded.sender][row[0]] = row
+            out.steps[decoded.sender][row.step] = row
     elif isinstance(decoded, messages.Diag):
         out.diags[decoded.sender] = decoded.stats
     elif isinstance(decoded, messages.Log):

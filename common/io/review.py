@@ -1,6 +1,6 @@
 """``triseek review``: what happened in a run and how far it was from the proof, from its trace alone.
 
-:func:`review` reads a trace (:func:`common.trace.read_trace`) and returns a JSON-ready dict:
+:func:`review` reads a trace (:func:`common.io.trace.read_trace`) and returns a JSON-ready dict:
 
 - ``summary``: like ``mcap info`` -- per channel its schema, encoding, message count, rate
   (per simulated second) and time range; the run's metadata.
@@ -24,10 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common.trace import TraceContents, TraceError, read_trace
+from common import roster
+from common.io.trace import TraceContents, TraceError, read_trace
+from common.theory import bound_of
 
 WITHIN_RADII = (1.0, 0.3)
-AGENT_ROLES = ("0", "1", "2")
 
 
 def scenario_of(tr: TraceContents, path: Path):
@@ -75,9 +76,9 @@ def _summary(tr: TraceContents) -> dict:
     for topic in sorted(tr.counts):
         schema, encoding = tr.channels.get(topic, ("", ""))
         a, b = tr.time_range[topic]
-        span = (b - a) / 1e9
+        # over the whole trace's span: two messages a millisecond apart are not "1000/s"
         info[topic] = {"schema": schema, "encoding": encoding, "messages": tr.counts[topic],
-                       "rate_hz": (tr.counts[topic] - 1) / span if span > 0 else None,
+                       "rate_hz": tr.counts[topic] / duration if duration > 0 else None,
                        "first_s": a / 1e9, "last_s": b / 1e9}
     meta = {k: v for k, v in tr.metadata.items() if k not in ("scenario_toml", "bound_json")}
     return {
@@ -107,12 +108,12 @@ def link_stats(tr: TraceContents) -> tuple[dict, dict]:
     rows_by_link: dict[str, list] = {}
     for receiver, rows in tr.received.items():
         for row in rows:
-            rows_by_link.setdefault(f"{row[0]}->{receiver}", []).append(row)
+            rows_by_link.setdefault(f"{row.sender}->{receiver}", []).append(row)
     field_got: dict[str, set] = {}
-    for row in tr.received.get("field", []):
-        field_got.setdefault(row[0], set()).add(row[1])
-    published = {r: {k for k, row in steps.items() if row[6]} for r, steps in tr.steps.items()}
-    queries = {r: max((row[7] for row in steps.values()), default=0) for r, steps in tr.steps.items()}
+    for row in tr.received.get(roster.FIELD, []):
+        field_got.setdefault(row.sender, set()).add(row.seq)
+    published = {r: {k for k, row in steps.items() if row.published} for r, steps in tr.steps.items()}
+    queries = {r: max((row.queries for row in steps.values()), default=0) for r, steps in tr.steps.items()}
     last_step = {r: max(steps) for r, steps in tr.steps.items() if steps}
     links, delays = {}, {}
     for link in sorted(rows_by_link):
@@ -123,9 +124,9 @@ def link_stats(tr: TraceContents) -> tuple[dict, dict]:
             if seq not in first:
                 first[seq] = recv - sent
         got = set(first)
-        if receiver == "field":
+        if receiver == roster.FIELD:
             expected = set(range(1, max(max(got), queries.get(sender, 0)) + 1))
-        elif sender == "field":
+        elif sender == roster.FIELD:
             expected = set(range(1, max(max(got), len(field_got.get(receiver, ()))) + 1))
         else:
             sent_steps = published.get(sender) or set(tr.states.get(sender, {}))
@@ -164,7 +165,7 @@ def _metrics(tr: TraceContents, scenario) -> tuple[dict, dict]:
     from common import ideal
 
     dt, source = scenario.run.dt, scenario.source
-    steps0, x0 = _positions(tr, "0")
+    steps0, x0 = _positions(tr, roster.LEADER)
     if not steps0.size:
         raise TraceError("the trace holds no state of the leader (agent 0)")
     t0 = steps0 * dt
@@ -175,31 +176,31 @@ def _metrics(tr: TraceContents, scenario) -> tuple[dict, dict]:
     deviation = np.linalg.norm(x0 - ideal_x0, axis=1)
 
     # formation error at the steps where all three states are in the trace
-    common_steps = sorted(set(tr.states.get("0", {})) & set(tr.states.get("1", {})) & set(tr.states.get("2", {})))
+    common_steps = sorted(set.intersection(*(set(tr.states.get(r, {})) for r in roster.AGENTS)))
     formation = np.asarray(scenario.formation)
     f_err = np.full(len(common_steps), np.nan)
     for n, k in enumerate(common_steps):
-        p = [np.array(tr.states[r][k].position) for r in AGENT_ROLES]
+        p = [np.array(tr.states[r][k].position) for r in roster.AGENTS]
         f_err[n] = np.linalg.norm(np.concatenate([p[1] - p[0] - formation[0], p[2] - p[0] - formation[1]]))
 
     grad_series, grad_stats = {}, {}
     last_step = {r: max(steps) for r, steps in tr.steps.items() if steps}  # only measures: never a g
     leader_at = dict(zip(steps0.tolist(), x0))
-    for role in AGENT_ROLES:
-        rows = [r for k, r in sorted(tr.steps.get(role, {}).items()) if r[3] is not None and k in leader_at]
+    for role in roster.AGENTS:
+        rows = [r for k, r in sorted(tr.steps.get(role, {}).items()) if r.gx is not None and k in leader_at]
         if not rows:
             grad_stats[role] = {"peak": None, "median": None, "final": None, "steps_without_estimate":
                                 sum(1 for k, r in tr.steps.get(role, {}).items()
-                                    if r[3] is None and k != last_step.get(role))}
+                                    if r.gx is None and k != last_step.get(role))}
             continue
-        k = np.array([r[0] for r in rows])
-        g = np.array([[r[3], r[4]] for r in rows], dtype=float)
+        k = np.array([r.step for r in rows])
+        g = np.array([[r.gx, r.gy] for r in rows], dtype=float)
         true_g = scenario.field.gradient(np.array([leader_at[s] for s in k]))
         e = np.linalg.norm(g - true_g, axis=1)
         grad_series[role] = (k * dt, e, np.linalg.norm(true_g, axis=1))
         grad_stats[role] = {"peak": float(e.max()), "median": float(np.median(e)), "final": float(e[-1]),
                             "steps_without_estimate": sum(1 for k, r in tr.steps[role].items()
-                                                          if r[3] is None and k != last_step.get(role))}
+                                                          if r.gx is None and k != last_step.get(role))}
 
     bound = _bound(tr, scenario)
     misses = [d.get("deadline_misses") for d in tr.diags.values() if d.get("deadline_misses") is not None]
@@ -224,7 +225,7 @@ def _metrics(tr: TraceContents, scenario) -> tuple[dict, dict]:
     }
     series = {"t": t0, "error": err, "x0": x0, "ideal": ref, "formation_t": np.array(common_steps) * dt,
               "formation_error": f_err, "gradient": grad_series,
-              "positions": {r: _positions(tr, r) for r in AGENT_ROLES}}
+              "positions": {r: _positions(tr, r) for r in roster.AGENTS}}
     return metrics, series
 
 
@@ -233,7 +234,7 @@ def _status(tr: TraceContents, scenario) -> str:
         return "truncated"
     crashed = {p.role for p in scenario.faults.processes if p.action == "crash"}
     statuses = {d.get("status") for d in tr.diags.values()}
-    missing = {"0", "1", "2"} - set(tr.diags)
+    missing = set(roster.AGENTS) - set(tr.diags)
     if missing - crashed:
         return "incomplete: no final report from agent " + ", ".join(sorted(missing - crashed))
     if statuses - {"ok"}:
@@ -251,12 +252,3 @@ def _bound(tr: TraceContents, scenario) -> dict:
         except ValueError:
             pass
     return bound_of(scenario)
-
-
-def bound_of(scenario) -> dict:
-    """``bound_m``, ``status``, ``reason`` of ``triseek bound`` at its default lambda."""
-    from common.theory import bound_report
-
-    rep = bound_report(scenario)
-    return {"bound_m": rep["bound_m"], "status": rep["status"], "reason": rep["reason"],
-            "lambda": rep["lambda"], "max_feasible_gh": rep["max_feasible_gh"]}

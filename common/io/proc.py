@@ -17,7 +17,8 @@ import sys
 import threading
 import time
 
-from common.transport import zenoh_config
+from common import roster
+from common.io.transport import zenoh_config
 
 #: Wall seconds a session's close() may take before the process exits without it.
 CLOSE_TIMEOUT_S = 3.0
@@ -59,7 +60,7 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True):
     """
     from common.scenario import ScenarioError, load_scenario
 
-    log = setup_logging(role)
+    log = setup_logging(roster.process_name(role))
     stop = stop_event()
     try:
         scenario = load_scenario(scenario_path)
@@ -88,6 +89,7 @@ class BusLogHandler(logging.Handler):
         super().__init__(level=logging.INFO)
         self.send, self.key, self.role = send, key, role
         self.seq = 0
+        self.dropped = 0  # records that could not be sent (the stderr log has them)
         self._local = threading.local()
 
     def emit(self, record: logging.LogRecord) -> None:
@@ -100,18 +102,17 @@ class BusLogHandler(logging.Handler):
             self.seq += 1
             text = record.getMessage()
             self.send(self.key, messages.encode(messages.Log(self.role, self.seq, 0.0, record.levelname, text)))
-        except Exception:  # the bus copy of a log line is best effort
-            pass
+        except Exception:  # the bus copy of a log line is best effort: counted, never raised
+            self.dropped += 1
         finally:
             self._local.busy = False
 
 
 def attach_bus_log(send, run_id: str, role: str) -> BusLogHandler:
-    """Copy this process's log records to the run's bus (``role``: ``agent0`` is sent as ``0``)."""
+    """Copy this process's log records to the run's bus, as ``role`` (:mod:`common.roster`)."""
     from common import keys
 
-    bus_role = role[len("agent"):] if role.startswith("agent") else role
-    handler = BusLogHandler(send, keys.log(run_id, bus_role), bus_role)
+    handler = BusLogHandler(send, keys.log(run_id, role), role)
     logging.getLogger("triseek").addHandler(handler)
     return handler
 

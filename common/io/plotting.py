@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
+
+from common import roster
 
 
 def _pyplot():
@@ -93,7 +96,7 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
         # formation snapshots: the triangle at a few steps held by all three
         common = sorted(set(pos["0"][0].tolist()) & set(pos["1"][0].tolist()) & set(pos["2"][0].tolist()))
         for k in (common[:: max(1, len(common) // 6)] + common[-1:]) if common else []:
-            tri = np.array([pos[r][1][np.searchsorted(pos[r][0], k)] for r in ("0", "1", "2", "0")])
+            tri = np.array([pos[r][1][np.searchsorted(pos[r][0], k)] for r in roster.AGENTS + (roster.LEADER,)])
             a.plot(tri[:, 0], tri[:, 1], color="0.35", lw=0.8)
         if bound is not None:
             a.add_patch(plt.Circle(src, bound, fill=False, color="tab:purple", ls="-.", lw=1.2,
@@ -105,8 +108,6 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
     fig.suptitle(title + ": trajectories and formation (grey triangles: snapshots)")
     fig.tight_layout(rect=(0, 0.06 if bound is None else 0, 1, 1))
     if bound is None:
-        import textwrap
-
         fig.text(0.01, 0.01, "\n".join(textwrap.wrap("No Theorem 1 bound (LMI): " + (result.get("bound_reason") or ""),
                                                      180)), fontsize=7, color="tab:purple")
     written.append(_save(fig, out / "trajectories.png", plt))
@@ -117,6 +118,9 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
     ax.semilogy(ideal.t, ideal.error, color="k", ls="--", lw=1, label="ideal system, same start")
     if bound is not None:
         ax.axhline(bound, color="tab:purple", ls="-.", label=f"Theorem 1 bound (limsup) {bound:.3g} m")
+    else:  # say so: a missing line must not read as a bound too large to draw
+        ax.text(0.01, 0.02, "\n".join(textwrap.wrap("no Theorem 1 bound (LMI): " + (result.get("bound_reason") or "-"),
+                                                     110)), transform=ax.transAxes, fontsize=7, color="tab:purple")
     for r in (1.0, 0.3):
         ax.axhline(r, color="grey", ls=":", lw=0.8)
         t = result["time_to_within_s"].get(str(r))
@@ -131,13 +135,13 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
 
     # 3. gradient-estimate error vs time
     fig, ax = plt.subplots(figsize=(10, 5))
-    for i, role in enumerate(("0", "1", "2")):
+    for i, role in enumerate(roster.AGENTS):
         if role in series["gradient"]:
             t, e, true_norm = series["gradient"][role]
             ax.semilogy(t, np.maximum(e, 1e-16), color=_AGENT_COLORS[i], lw=(2.6, 1.4, 0.8)[i], ls=("-", "--", ":")[i],
                         label=f"‖g − ∇f(x0)‖, {_AGENT_NAMES[i]}")
-    if "0" in series["gradient"]:
-        t, _e, true_norm = series["gradient"]["0"]
+    if roster.LEADER in series["gradient"]:
+        t, _e, true_norm = series["gradient"][roster.LEADER]
         ax.semilogy(t, true_norm, color="k", lw=0.8, ls="--", label="‖∇f(x0)‖ (for scale)")
     ax.set_xlabel("t (simulated s)"); ax.set_ylabel("gradient-estimate error")
     ax.set_title(f"{title}\nerror of the gradient estimate (eq. g) each agent used, against the true gradient at the "
@@ -162,6 +166,7 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
                         f"p50 {st['delay_p50_s']:.3g} s, p99 {st['delay_p99_s']:.3g} s, max {st['delay_max_s']:.3g} s",
                         fontsize=8)
             a.set_xlabel("delay publish → receive (simulated s)", fontsize=8)
+            a.set_ylabel("messages (log)", fontsize=8)
             a.tick_params(labelsize=7)
         for a in list(axes.flat)[len(links):]:
             a.axis("off")

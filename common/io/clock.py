@@ -1,0 +1,250 @@
+"""Clocks: the one owner of a run's time.
+
+Simulated time ``t`` counts from the run's common start. Everything that waits, schedules or
+converts between wall and simulated time asks a :class:`Clock`:
+
+- :meth:`Clock.now` -- simulated seconds since the start;
+- :meth:`Clock.at` -- run a callable at a simulated time (delayed deliveries, process faults);
+- :meth:`Clock.wait` -- block until a condition holds, a simulated time passes, or a stop event.
+
+:class:`WallClock` maps simulated time to the wall through ``time_scale`` (simulated seconds per
+wall second); it is the only place in triseek that divides or multiplies by ``time_scale``.
+:class:`VirtualClock` only moves when the in-process scheduler moves it (it owns that
+scheduler's event heap), so a run takes no wall time. A third clock -- virtual time agreed over
+Zenoh -- is one more subclass.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import math
+import threading
+import time
+from abc import ABC, abstractmethod
+from typing import Callable
+
+log = logging.getLogger("triseek.clock")
+
+#: Longest single wall wait (s) inside :meth:`WallClock.wait`: how soon a stop event set by
+#: another thread is noticed by a waiter that nothing else wakes.
+STOP_POLL_S = 0.1
+
+
+class Interrupted(Exception):
+    """A wait ended because the process was asked to stop (SIGTERM/SIGINT, or the run's stop)."""
+
+
+class Clock(ABC):
+    """Simulated time of one run."""
+
+    @abstractmethod
+    def now(self) -> float:
+        """Simulated seconds since the run's start."""
+
+    @abstractmethod
+    def at(self, t: float, fn: Callable, *args) -> None:
+        """Call ``fn(*args)`` at simulated time ``t`` (as soon as possible if ``t`` has passed)."""
+
+    @abstractmethod
+    def wait(self, ready: Callable[[], bool] | None, until: float, stop: threading.Event | None = None,
+             cond: threading.Condition | None = None) -> bool:
+        """Block until ``ready()`` holds (``True``) or simulated time ``until`` comes (``False``).
+
+        ``cond``: the condition variable whose ``notify`` signals that ``ready`` may have changed
+        (held by the caller when given). Raises :class:`Interrupted` when ``stop`` is set."""
+
+    @abstractmethod
+    def wall(self) -> float:
+        """The stamp a sender puts in a message's ``wall`` field."""
+
+    @abstractmethod
+    def sim_of_wall(self, wall: float) -> float:
+        """Simulated time of a message's ``wall`` stamp."""
+
+    def close(self) -> None:
+        """Release what the clock holds (threads); pending calls are dropped."""
+
+
+class WallClock(Clock):
+    """Simulated time ``(wall - start) * time_scale``; ``start_wall`` is a Unix time (s).
+
+    The start is converted once to the monotonic clock, so later steps of the system clock do
+    not move the run's grid. :meth:`at` runs its calls on one thread of its own, started on
+    first use (no periodic wake-ups: it sleeps until the next call is due); a call that raises
+    is counted in :attr:`errors` and logged, never silently lost, and never stops the others.
+    """
+
+    def __init__(self, start_wall: float, time_scale: float, name: str = "clock"):
+        if not (isinstance(time_scale, (int, float)) and math.isfinite(time_scale) and time_scale > 0):
+            raise ValueError(f"time_scale must be a positive finite number, got {time_scale!r}")
+        self.time_scale = float(time_scale)
+        self.start_wall = float(start_wall)
+        self.name = name
+        self._start_mono = time.monotonic() + (self.start_wall - time.time())
+        self.errors = 0
+        self._timers: _Timers | None = None
+        self._lock = threading.Lock()
+
+    # -- conversions: the only place time_scale is applied --------------------------------
+    def now(self) -> float:
+        return (time.monotonic() - self._start_mono) * self.time_scale
+
+    def wall_seconds(self, sim_seconds: float) -> float:
+        """Wall seconds that ``sim_seconds`` of simulated time take."""
+        return sim_seconds / self.time_scale
+
+    def sim_seconds(self, wall_seconds: float) -> float:
+        """Simulated seconds that pass in ``wall_seconds``."""
+        return wall_seconds * self.time_scale
+
+    def wall_remaining(self, t: float) -> float:
+        """Wall seconds from now until simulated time ``t`` (negative if past)."""
+        return self._start_mono + t / self.time_scale - time.monotonic()
+
+    def to_wall(self, t: float) -> float:
+        """Unix time of simulated time ``t``."""
+        return self.start_wall + t / self.time_scale
+
+    def sim_of_wall(self, wall: float) -> float:
+        return (wall - self.start_wall) * self.time_scale
+
+    def wall(self) -> float:
+        return time.time()
+
+    # -- waiting and scheduling ---------------------------------------------------------------
+    def wait(self, ready, until, stop=None, cond=None) -> bool:
+        while True:
+            if ready is not None and ready():
+                return True
+            if stop is not None and stop.is_set():
+                raise Interrupted()
+            remaining = self.wall_remaining(until)
+            if remaining <= 0:
+                return bool(ready is not None and ready())
+            slice_s = min(remaining, STOP_POLL_S) if stop is not None else remaining
+            if cond is not None:
+                cond.wait(slice_s)
+            elif stop is not None:
+                stop.wait(slice_s)
+            else:
+                time.sleep(slice_s)
+
+    def sleep_until(self, t: float, stop: threading.Event | None = None) -> None:
+        self.wait(None, t, stop)
+
+    def at(self, t: float, fn, *args) -> None:
+        with self._lock:
+            if self._timers is None:
+                self._timers = _Timers(self, f"{self.name}-timers")
+        self._timers.push(self._start_mono + t / self.time_scale, fn, args)
+
+    def run_pending(self) -> None:
+        """Run every call still scheduled, now (a service's last answers before it reports)."""
+        if self._timers is not None:
+            self._timers.close(run_pending=True)
+            self._timers = None
+
+    def close(self) -> None:
+        if self._timers is not None:
+            self._timers.close()
+            self._timers = None
+
+    def _failed(self, fn, err: Exception) -> None:
+        self.errors += 1
+        log.error("%s: a scheduled call %s failed: %s: %s", self.name, getattr(fn, "__qualname__", fn),
+                  type(err).__name__, err)
+
+
+class _Timers:
+    """One thread and a heap of (monotonic time, call): the wall clock's :meth:`WallClock.at`."""
+
+    def __init__(self, clock: WallClock, name: str):
+        self._clock = clock
+        self._n = itertools.count()
+        self._heap: list = []
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def push(self, mono: float, fn, args) -> None:
+        with self._cond:
+            heapq.heappush(self._heap, (mono, next(self._n), fn, args))
+            self._cond.notify()
+
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._closed and (not self._heap or self._heap[0][0] > time.monotonic()):
+                    self._cond.wait(None if not self._heap else self._heap[0][0] - time.monotonic())
+                if self._closed:
+                    return
+                _t, _n, fn, args = heapq.heappop(self._heap)
+            self._call(fn, args)
+
+    def _call(self, fn, args) -> None:
+        try:
+            fn(*args)
+        except Exception as err:  # counted and logged; one failing call must not stop the others
+            self._clock._failed(fn, err)
+
+    def close(self, run_pending: bool = False) -> None:
+        with self._cond:
+            self._closed = True
+            pending = [heapq.heappop(self._heap) for _ in range(len(self._heap))] if run_pending else []
+            self._cond.notify()
+        self._thread.join(5.0)  # let a call already running finish
+        for _t, _n, fn, args in pending:
+            self._call(fn, args)
+
+
+class VirtualClock(Clock):
+    """Simulated time that only the in-process scheduler advances; it owns the scheduler's
+    events (:meth:`at`), run in time order, ties in the order they were scheduled."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self._events: list = []
+        self._n = itertools.count()
+
+    def now(self) -> float:
+        return self.t
+
+    def wall(self) -> float:
+        """In the virtual world a message's ``wall`` stamp is simulated time itself."""
+        return self.t
+
+    def sim_of_wall(self, wall: float) -> float:
+        return wall
+
+    def at(self, t: float, fn, *args) -> None:
+        heapq.heappush(self._events, (max(t, self.t), next(self._n), fn, args))
+
+    def next_event(self) -> float:
+        """Simulated time of the earliest scheduled call (``inf`` if none)."""
+        return self._events[0][0] if self._events else math.inf
+
+    def run_events(self, until: float) -> None:
+        """Run, in order, every call due by ``until``, moving time to each one's."""
+        while self._events and self._events[0][0] <= until:
+            t, _n, fn, args = heapq.heappop(self._events)
+            self.advance_to(t)
+            fn(*args)
+
+    def advance_to(self, t: float) -> None:
+        if t > self.t:
+            self.t = t
+
+    def wait(self, ready, until, stop=None, cond=None) -> bool:
+        """Run the scheduled calls in order until ``ready()`` holds or ``until`` comes: a single
+        thread cannot block, so waiting is letting the world happen."""
+        while not (ready is not None and ready()):
+            if self.next_event() > until:
+                self.advance_to(until)
+                return bool(ready is not None and ready())
+            t, _n, fn, args = heapq.heappop(self._events)
+            self.advance_to(t)
+            fn(*args)
+        return True

@@ -1,0 +1,195 @@
+"""The one network layer: where the scenario's link faults are applied, in every world.
+
+:class:`LinkLayer` holds a run's link decisions (:mod:`common.faults`, pure functions of seed,
+link, sequence number and send time) and the one switch for *who* applies them:
+
+- ``"app"`` -- the application: receivers delay, drop and duplicate what they take off the
+  transport (this module);
+- ``"packet"`` -- the network underneath (a packet-level emulator between network
+  namespaces): this layer then applies nothing, so a fault is never applied twice.
+
+:class:`FaultyTransport` wraps any :class:`~common.io.transport.Transport` of one role and a
+:class:`~common.io.clock.Clock`: what it receives is delivered through the layer's decisions
+on that clock (virtual in-process, wall in a process), its field queries follow the one rule of
+both worlds (:meth:`LinkLayer.query_arrival`, :meth:`LinkLayer.reply_arrival`), and the field
+service's queryable applies the query links' faults where the queries arrive. Process faults
+(crash, pause) are not links: the supervisor signals processes, the in-process world stops
+scheduling them.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Callable
+
+from common import messages
+from common.faults import FaultPlan, LinkFaults, Links
+from common.roster import AGENTS, FIELD
+
+APPLIERS = ("app", "packet")
+
+Deliver = Callable[[Callable[[str, bytes], None], str, bytes], None]
+
+
+def _call(callback, key: str, payload: bytes) -> None:
+    callback(key, payload)
+
+
+class LinkLayer:
+    """The link faults of one run (``plan`` with ``seed``), applied by ``applies``."""
+
+    def __init__(self, plan: FaultPlan, seed: int, applies: str = "app"):
+        if applies not in APPLIERS:
+            raise ValueError(f"link faults are applied by one of {APPLIERS}, got {applies!r}")
+        self.plan, self.applies = plan, applies
+        self._links = Links(plan, seed) if applies == "app" else None
+
+    def link(self, src: str, dst: str) -> LinkFaults | None:
+        """The faults this layer applies on ``src -> dst`` (``None``: it passes messages as they are)."""
+        return self._links.get(src, dst) if self._links is not None else None
+
+    def fates(self, src: str, dst: str, seq: int, t_send: float) -> list[float]:
+        """Delays (simulated s) of the copies of message ``seq`` sent at ``t_send`` that arrive."""
+        link = self.link(src, dst)
+        return [0.0] if link is None else link.decide(seq, t_send)
+
+    # -- the field query's rule, the same in both worlds -------------------------------------
+    def touches_queries(self, agent: str) -> bool:
+        """Whether anything can delay or lose agent ``agent``'s field queries or their replies."""
+        plan = self.plan
+        return (self.link(agent, FIELD) is not None or self.link(FIELD, agent) is not None
+                or bool(plan.pauses(FIELD)) or plan.crash_time(FIELD) < float("inf"))
+
+    def query_arrival(self, agent: str, seq: int, t_send: float, now: float) -> float | None:
+        """Simulated time agent ``agent``'s query ``seq`` (sent at ``t_send``, handled from ``now``)
+        is taken by the field service: after the query link's delay and any pause of the service;
+        ``None`` if it is lost, or the service has crashed by then."""
+        delays = self.fates(agent, FIELD, seq, t_send)
+        if not delays:
+            return None
+        t_arr = now + min(delays)
+        for p in self.plan.pauses(FIELD):
+            if p.at <= t_arr < p.end:
+                t_arr = p.end  # answered when the service resumes
+        return None if t_arr >= self.plan.crash_time(FIELD) else t_arr
+
+    def reply_delay(self, agent: str, seq: int, t_send: float) -> float | None:
+        """Delay (simulated s) of the field's reply ``seq`` to ``agent``, sent at ``t_send``; ``None`` if lost."""
+        delays = self.fates(FIELD, agent, seq, t_send)
+        return min(delays) if delays else None
+
+    def faults_queries_to_field(self) -> bool:
+        return any(self.link(a, FIELD) is not None for a in AGENTS)
+
+
+class FaultyTransport:
+    """Role ``role``'s view of the network: ``inner`` with the layer's link faults applied on ``clock``.
+
+    ``deliver(callback, key, payload)`` hands a message that survived the link to its receiver
+    (by default it calls ``callback``; the in-process world holds messages for a paused or
+    crashed receiver). ``clock`` may be set later (a process only has its run clock once the
+    start message has come); until then messages pass unfaulted and are counted in
+    :attr:`unfaulted`. ``stop`` ends the waits of :meth:`query`.
+    """
+
+    def __init__(self, inner, role: str, layer: LinkLayer, clock=None, deliver: Deliver | None = None,
+                 stop: threading.Event | None = None):
+        self.inner, self.role, self.layer, self.clock = inner, role, layer, clock
+        self.deliver = deliver or _call
+        self.stop = stop
+        self.unfaulted = 0
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.inner.publish(key, payload)
+
+    def declare_publisher(self, key: str) -> None:
+        declare = getattr(self.inner, "declare_publisher", None)
+        if declare is not None:
+            declare(key)
+
+    def subscribe(self, key_expr: str, callback) -> None:
+        def on_message(key: str, payload: bytes) -> None:
+            sender, seq, wall = messages.peek(payload)
+            clock = self.clock
+            if not sender or self.layer.link(sender, self.role) is None:
+                self.deliver(callback, key, payload)
+                return
+            if clock is None:
+                self.unfaulted += 1
+                self.deliver(callback, key, payload)
+                return
+            now = clock.now()
+            for delay in self.layer.fates(sender, self.role, seq, clock.sim_of_wall(wall)):
+                if delay == 0.0:
+                    self.deliver(callback, key, payload)
+                else:
+                    clock.at(now + delay, self.deliver, callback, key, payload)
+
+        self.inner.subscribe(key_expr, on_message)
+
+    # -- the field service's side: the query links' faults where the queries arrive ------------
+    def serve(self, key: str, handler, lost_after_s: float = 0.0) -> None:
+        """Answer queries on ``key`` with ``handler``, each after its query link's delay; a lost
+        query is ended without a reply ``lost_after_s`` simulated seconds later (the querier has
+        given up by then)."""
+        if not self.layer.faults_queries_to_field():
+            self.inner.serve(key, handler)
+            return
+
+        def on_query(payload: bytes, respond) -> None:
+            sender, seq, wall = messages.peek(payload)
+            clock = self.clock
+            if not sender or self.layer.link(sender, self.role) is None or clock is None:
+                self.unfaulted += int(clock is None and bool(sender))
+                respond(handler(payload))
+                return
+            now = clock.now()
+            delays = self.layer.fates(sender, self.role, seq, clock.sim_of_wall(wall))
+            if not delays:
+                clock.at(now + lost_after_s, respond, None)
+            elif min(delays) == 0.0:
+                respond(handler(payload))
+            else:
+                clock.at(now + min(delays), lambda: respond(handler(payload)))
+
+        self.inner.serve_deferred(key, on_query)
+
+    # -- an agent's side -----------------------------------------------------------------------
+    def query(self, key: str, payload: bytes, timeout: float, deadline: float | None = None) -> bytes | None:
+        """The field query under the layer's faults (``deadline``: simulated time after which the
+        reply cannot count; ``timeout``: wall seconds to wait for the real reply).
+
+        The rule of both worlds (:meth:`LinkLayer.query_arrival`): the reply counts if the
+        injected delays -- query link, a pause of the field service, reply link -- end by the
+        deadline (for a late agent: only without injected delay). The field service applies the
+        query link's delay (a pause is a real SIGSTOP); the same decisions, made here, tell the
+        agent when the reply would count, so it never waits for one that cannot."""
+        clock = self.clock
+        if deadline is None or clock is None or not self.layer.touches_queries(self.role):
+            return self.inner.query(key, payload, timeout)
+        now = clock.now()
+        budget = max(deadline - now, 0.0)  # simulated seconds of injected delay allowed
+
+        def give_up():  # the agent waits in vain until its deadline, as in-process
+            clock.wait(None, max(deadline, now), self.stop)
+            return None
+
+        _me, qseq, qwall = messages.peek(payload)
+        t_arr = self.layer.query_arrival(self.role, qseq, clock.sim_of_wall(qwall), now)
+        if t_arr is None:
+            return give_up()  # lost on the way, or the service is gone by then
+        if t_arr - now > budget + 1e-9:
+            # the field service still takes and answers it (its reply numbers advance, as
+            # in-process), but the answer cannot count: do not wait for it
+            threading.Thread(target=self.inner.query, args=(key, payload, timeout), daemon=True).start()
+            return give_up()
+        reply = self.inner.query(key, payload, timeout)
+        if reply is None:
+            return give_up()
+        _sender, rseq, rwall = messages.peek(reply)
+        back = self.layer.reply_delay(self.role, rseq, clock.sim_of_wall(rwall))
+        if back is None or t_arr - now + back > budget + 1e-9:
+            return give_up()
+        if back > 0:
+            clock.wait(None, clock.now() + back, self.stop)
+        return reply

@@ -1,0 +1,150 @@
+"""The supervisor: a run's child processes -- spawning, watching, the process faults, stopping.
+
+Children are started with ``subprocess`` (a fresh interpreter each: never ``fork`` around Zenoh),
+each in its own session with its own log file in the run folder. A child that exits when it
+should not is a :class:`ChildFailed` naming it, its PID, exit code and last log lines. Process
+faults (``[[faults.processes]]``) are signals at their simulated times on the run's clock:
+SIGKILL for a crash, SIGSTOP then SIGCONT for a pause.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+from common import roster
+from common.faults import FaultPlan
+from common.io.clock import Clock
+
+STOP_TIMEOUT_S = 5.0
+
+
+class ChildFailed(RuntimeError):
+    """A child process exited when it should not have; the text names it and says how."""
+
+
+@dataclass
+class Child:
+    role: str
+    proc: subprocess.Popen
+    log_path: Path
+
+    @property
+    def exit_code(self):
+        return self.proc.poll()
+
+
+class Supervisor:
+    """The children of one run, started into ``out_dir`` (their logs, ``processes.json``)."""
+
+    def __init__(self, out_dir: Path):
+        self.out_dir = out_dir
+        self.children: list[Child] = []
+        self.crashed: set[str] = set()  # roles we SIGKILLed on purpose (faults.processes)
+        self.injected: list[str] = []  # what the injected process faults did, for the summary
+        self._exited = threading.Condition()
+
+    def spawn(self, role: str, module: str, args: list[str]) -> Child:
+        log_path = self.out_dir / f"{roster.process_name(role)}.log"
+        with log_path.open("wb") as logf:
+            proc = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd())
+        child = Child(role, proc, log_path)
+        self.children.append(child)
+        threading.Thread(target=self._watch, args=(child,), daemon=True, name=f"watch-{role}").start()
+        (self.out_dir / "processes.json").write_text(json.dumps(
+            [{"role": c.role, "pid": c.proc.pid, "log": str(c.log_path)} for c in self.children], indent=2))
+        return child
+
+    def _watch(self, child: Child) -> None:
+        child.proc.wait()
+        with self._exited:
+            self._exited.notify_all()
+
+    def child(self, role: str) -> Child | None:
+        return next((c for c in self.children if c.role == role), None)
+
+    def check(self, finished_ok: frozenset[str] = frozenset()) -> None:
+        """Raise :class:`ChildFailed` for a child that exited, unless it is one we crashed or one
+        in ``finished_ok`` that exited with code 0."""
+        for c in self.children:
+            code = c.exit_code
+            if c.role in self.crashed and code == -signal.SIGKILL:
+                continue  # the crash we injected
+            if code is not None and not (c.role in finished_ok and code == 0):
+                tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+                raise ChildFailed(f"{roster.name(c.role)} (pid {c.proc.pid}) exited with code {code}"
+                                  + (f": {' | '.join(tail)}" if tail else "") + f" (log: {c.log_path})")
+
+    def wait_finished(self, roles: frozenset[str], timeout: float) -> set[str]:
+        """Block until every child in ``roles`` has exited with 0 or was crashed on purpose,
+        or ``timeout`` wall seconds pass (returns those still running). No polling: the
+        children's exits wake it. Raises :class:`ChildFailed` as :meth:`check` does."""
+        import time
+
+        deadline = time.monotonic() + timeout
+        with self._exited:
+            while True:
+                self.check(finished_ok=roles)
+                running = {c.role for c in self.children
+                           if c.role in roles and not (c.exit_code == 0 or c.role in self.crashed)}
+                remaining = deadline - time.monotonic()
+                if not running or remaining <= 0:
+                    return running
+                self._exited.wait(remaining)
+
+    def schedule_process_faults(self, plan: FaultPlan, clock: Clock, say) -> None:
+        """The plan's process faults as signals at their simulated times on ``clock``;
+        ``say(text, level)`` tells the run's log."""
+
+        def fire(child: Child, sig: int, text: str) -> None:
+            if child.exit_code is not None:
+                return
+            if sig == signal.SIGKILL:  # before the kill: the exit watcher must know it was us
+                self.crashed.add(child.role)
+            try:
+                os.kill(child.proc.pid, sig)
+            except ProcessLookupError:  # it exited on its own just now
+                return
+            if sig != signal.SIGCONT:
+                self.injected.append(text)
+                say(f"fault injected: {text} (pid {child.proc.pid}, signal {signal.Signals(sig).name})", "WARNING")
+
+        for p in plan.processes:
+            child = self.child(p.role)
+            if child is None:
+                raise ValueError(f"a process fault names {roster.name(p.role)}, which this run did not start")
+            if p.action == "crash":
+                clock.at(p.at, fire, child, signal.SIGKILL, p.describe())
+            else:
+                clock.at(p.at, fire, child, signal.SIGSTOP, p.describe())
+                clock.at(p.end, fire, child, signal.SIGCONT, "")
+
+    def stop_all(self) -> None:
+        """SIGTERM by :data:`common.roster.STOP_RANK` (agents, field, recorder, router: so the
+        trace sees the end); SIGKILL whatever has not exited after :data:`STOP_TIMEOUT_S`."""
+        for c in self.children:  # a paused process cannot take SIGTERM
+            if c.exit_code is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(c.proc.pid, signal.SIGCONT)
+        ranks = sorted({roster.STOP_RANK.get(c.role, 9) for c in self.children})
+        for rank in ranks:
+            group = [c for c in self.children if roster.STOP_RANK.get(c.role, 9) == rank and c.exit_code is None]
+            for c in group:
+                c.proc.send_signal(signal.SIGTERM)
+            for c in group:
+                try:
+                    c.proc.wait(STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    c.proc.kill()
+                    c.proc.wait(STOP_TIMEOUT_S)
+
+    def processes(self) -> list[dict]:
+        return [{"role": c.role, "pid": c.proc.pid, "exit_code": c.exit_code} for c in self.children]

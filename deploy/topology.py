@@ -1,0 +1,118 @@
+"""Where a run's processes listen and whom they connect to: the Zenoh topology of one machine.
+
+:func:`plan` gives each role (:mod:`common.roster`) an :class:`Endpoint`: a peer mesh on
+loopback (the default) or a router with clients. The packet-level emulator's network namespaces
+plug in here: a topology is the one place that knows addresses.
+"""
+
+from __future__ import annotations
+
+import random
+import socket
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from common import roster
+
+ZENOH_DIR = Path(__file__).resolve().parent / "zenoh"
+LAYOUTS = ("peer", "router")
+
+#: Listen ports are drawn below the kernel's ephemeral range (32768-60999 here): a port the OS
+#: hands out for bind(0) is also what it hands out as the source port of outgoing connections,
+#: and during a launch five processes open a dozen of those; and successive bind(0) calls can
+#: return the same port (5 of 3000 sets of six did here).
+_PORTS = (20000, 32000)
+_random = random.Random()
+
+
+class TopologyError(RuntimeError):
+    """No topology could be set up (no free ports, a router that does not listen)."""
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """One process's Zenoh session: config file, mode, listen and connect endpoints."""
+
+    zenoh_config: Path
+    mode: str
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+
+    def flags(self) -> list[str]:
+        """The process's command-line flags (:func:`common.io.proc.add_zenoh_arguments`)."""
+        out = ["--zenoh-config", str(self.zenoh_config), "--mode", self.mode]
+        for e in self.listen:
+            out += ["--listen", e]
+        for e in self.connect:
+            out += ["--connect", e]
+        return out
+
+
+@dataclass(frozen=True)
+class Topology:
+    layout: str
+    endpoints: dict[str, Endpoint]
+    router_listen: str | None = None
+
+    @property
+    def router_port(self) -> int | None:
+        return None if self.router_listen is None else int(self.router_listen.rsplit(":", 1)[1])
+
+
+def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN) -> Topology:
+    """Endpoints for ``roles`` (in start order) in ``layout``, on fresh loopback ports.
+
+    Peer mesh: every process listens on its own port and connects to every process started
+    before it (the launcher first, which listens before any child starts), so each pair is
+    linked by one explicit connect -- the mesh does not depend on gossip alone, which once left
+    two agents unlinked here -- and no pair dials each other at once: with everyone connecting
+    to everyone, a simultaneous open now and then never completed. Connections to processes
+    not listening yet are retried every 20-200 ms (``peer.json5``)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "router":
+        router = f"tcp/127.0.0.1:{free_port()}"
+        client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,))
+        return Topology(layout, {r: client for r in roles}, router)
+    ep = {r: f"tcp/127.0.0.1:{port}" for r, port in zip(roles, free_ports(len(roles)))}
+    return Topology(layout, {r: Endpoint(ZENOH_DIR / "peer.json5", "peer", (ep[r],), tuple(ep[o] for o in roles[:n]))
+                             for n, r in enumerate(roles)})
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now, outside the ephemeral range."""
+    return free_ports(1)[0]
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct TCP ports on 127.0.0.1, each free (bindable) now, outside the ephemeral range."""
+    chosen: list[int] = []
+    for _ in range(200 * n):
+        port = _random.randrange(*_PORTS)
+        if port in chosen:
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        chosen.append(port)
+        if len(chosen) == n:
+            return chosen
+    raise TopologyError(f"no {n} free TCP ports in {_PORTS[0]}-{_PORTS[1]} on 127.0.0.1")
+
+
+def wait_listening(port: int, timeout: float, proc: subprocess.Popen) -> None:
+    """Block until ``proc`` (a router) accepts connections on ``port`` of 127.0.0.1."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise TopologyError(f"router exited with code {proc.returncode} before listening")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.02)
+    raise TopologyError(f"router not listening on port {port} after {timeout:.0f} s")
