@@ -19,6 +19,7 @@ from common.io.proc import TokenWatcher, add_zenoh_arguments, close_session, har
 def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
     import zenoh
 
+    from agents.lockstep import LockstepAgent, LockstepError
     from agents.runtime import Inbox, Interrupted, drive
     from agents.step import Agent
     from common.io.clock import WallClock
@@ -29,18 +30,30 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
     if code:
         return code
     zenoh_transport = ZenohTransport(session)
-    transport = FaultyTransport(zenoh_transport, role, LinkLayer(scenario.faults, scenario.run.seed), stop=stop)
+    layer = LinkLayer(scenario.faults, scenario.run.seed)
+    transport = FaultyTransport(zenoh_transport, role, layer, stop=stop)
+    lockstep = scenario.run.clock == "lockstep"
     token = ready = peers_watch = None
     started = threading.Event()
     code = 1
     try:
         agent = Agent(role, scenario, run_id, publish=None)
-        inbox = Inbox(agent)  # also takes over agent.publish: sends happen outside its lock
-        for expr in agent.subscriptions():
-            transport.subscribe(expr, inbox.deliver)
+        if lockstep:  # time, deliveries and process faults come with the coordinator's ticks
+            stepper = LockstepAgent(agent, zenoh_transport, layer, run_id, stop)
+            stepper.listen()
+            lock = threading.RLock()
+        else:
+            inbox = Inbox(agent)  # also takes over agent.publish: sends happen outside its lock
+            for expr in agent.subscriptions():
+                transport.subscribe(expr, inbox.deliver)
+            lock = inbox.cond
 
         def on_liveliness(sample) -> None:  # a peer's token went (crashed, cut off, finished) or came back
             peer = keys.role_of(str(sample.key_expr))
+            if lockstep:
+                if sample.kind == zenoh.SampleKind.DELETE and roster.is_agent(peer) and peer != role:
+                    log.info("%s's token went (on the lockstep clock, crashes come with the ticks)", roster.name(peer))
+                return
             if roster.is_agent(peer) and peer != role:
                 with inbox.cond:
                     if sample.kind == zenoh.SampleKind.DELETE:
@@ -61,9 +74,10 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
                 log.warning("dropped control message: %s", err)
                 return
             if isinstance(msg, messages.Control) and msg.command == "start" and not started.is_set():
-                with inbox.cond:
-                    agent.clock = transport.clock = WallClock(msg.start_wall, scenario.run.time_scale,
-                                                              f"{roster.process_name(role)}-clock")
+                if not lockstep:
+                    with lock:
+                        agent.clock = transport.clock = WallClock(msg.start_wall, scenario.run.time_scale,
+                                                                  f"{roster.process_name(role)}-clock")
                 started.set()
             elif isinstance(msg, messages.Control) and msg.command == "stop":
                 stop.set()
@@ -81,8 +95,8 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
             log.error("no link to %s after %.0f s", ", ".join(sorted(missing)), start_timeout)
             return 130 if stop.is_set() else 1
         ready = session.liveliness().declare_token(keys.ready(run_id, role))
-        log.info("alive and linked to %s; waiting for start (run %s, mode %s)", ", ".join(sorted(peers)),
-                 run_id, scenario.gradient_mode)
+        log.info("alive and linked to %s; waiting for start (run %s, mode %s, clock %s)", ", ".join(sorted(peers)),
+                 run_id, scenario.gradient_mode, scenario.run.clock)
         deadline = time.monotonic() + start_timeout
         while not started.wait(0.05):
             if stop.is_set() or time.monotonic() > deadline:
@@ -91,16 +105,23 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
         clock = agent.clock
         status = "ok"
         try:
-            drive(agent, inbox, transport, clock, stop)
+            if lockstep:
+                stepper.run()
+            else:
+                drive(agent, inbox, transport, clock, stop)
         except Interrupted:
             status = "interrupted"
-        with inbox.cond:
+        except LockstepError as err:
+            log.error("lockstep clock: %s", err)
+            status = "failed"
+        with lock:
             agent.flush_report(clock.now())  # what arrived after the last step's report
             diag = agent.diag(status, clock.now())
-        inbox.flush(transport)
+        if not lockstep:
+            inbox.flush(transport)
         transport.publish(keys.diag(run_id, role), messages.encode(diag))
         log.info("finished: %s %s", status, diag.stats)
-        code = 0 if status == "ok" else 130
+        code = {"ok": 0, "interrupted": 130}.get(status, 1)
         return code
     finally:
         if peers_watch is not None:

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.step import Agent, Query, SleepUntil, WaitFor
+from agents.step import Agent
+from agents.virtual import Runner
 from common import keys, messages, roster
 from common.io.clock import VirtualClock
 from common.io.netem import FaultyTransport, LinkLayer
@@ -94,21 +95,10 @@ class World(InMemoryBus):
         callback(key, payload)
 
     def query(self, agent: str, field: FieldService, payload: bytes, deadline: float) -> tuple[float, bytes | None]:
-        """``(t, reply)``: when agent ``agent``'s query is answered (``reply``), or gives up at
-        its ``deadline`` (``None``), by the rule of both worlds (:meth:`LinkLayer.query_arrival`):
-        a reply counts if the injected delays end by the step's deadline -- for a query issued
-        after its deadline (an agent catching up), only a reply without injected delay counts."""
-        now = self.clock.now()
-        deadline = max(deadline, now)
-        give_up = (deadline, None)
-        t_arr = self.layer.query_arrival(agent, messages.peek(payload)[1], now, now)
-        if t_arr is None:
-            return give_up
-        reply = field.reply(payload, at=t_arr)
-        back = self.layer.reply_delay(agent, messages.peek(reply)[1], t_arr)
-        if back is None or t_arr + back > deadline + 1e-12:
-            return give_up
-        return t_arr + back, reply
+        """``(t, reply)``: when agent ``agent``'s query is answered, or gives up at its
+        ``deadline`` (``None``), by the rule of both worlds (:meth:`LinkLayer.answer`)."""
+        return self.layer.answer(agent, payload, self.clock.now(), deadline,
+                                 lambda query, t_arr: field.reply(query, at=t_arr))
 
 
 def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = None, tap=None,
@@ -141,7 +131,7 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
         agents.append((agent, transport))
         world.agents[role] = agent
     try:
-        schedule(agents, clock, world, field)
+        schedule(agents, clock, world, world, field)
         for agent, transport in agents:
             if agent.role in world.crashed:
                 continue  # a crashed process reports nothing more
@@ -166,68 +156,45 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     return InprocRun([a for a, _ in agents], positions, error, status)
 
 
-def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, world: World | None = None,
+def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, bus: InMemoryBus, world: World | None = None,
              field: FieldService | None = None) -> None:
-    """Run the agents' operation generators to completion in virtual time.
+    """Run the agents' operation generators to completion in virtual time, in supersteps
+    (:mod:`agents.virtual`).
 
-    Each round resumes, in agent order, every active agent whose operation can complete now
+    A superstep resumes every active agent as far as its operations go at the current instant
     (a sleep that is due, a query whose answer -- or give-up time -- has come, a wait whose
-    condition holds or whose deadline has come); when none can, virtual time jumps to the
-    earliest of those times and of the clock's events (deliveries, crashes, pauses), which run
-    first. Without a ``world`` (tests), queries are answered at once by the bus's server.
+    condition holds or whose deadline has come); what they publish reaches the receivers when
+    the superstep ends. Supersteps repeat while they deliver something or move an agent; then
+    virtual time jumps to the earliest of the agents' wake times and the clock's events
+    (deliveries, crashes, pauses), which run first. Without a ``world`` (tests), queries are
+    answered at once by the bus's server.
     """
-    gens = {a.role: a.run() for a, _ in agents}
     transports = {a.role: t for a, t in agents}
-    pending = {i: next(g) for i, g in gens.items()}
-    answers: dict[str, tuple[float, bytes | None]] = {}
-    while pending:
+
+    def answer_for(role: str):
+        if world is not None:
+            return lambda op: world.query(role, field, op.payload, op.deadline)
+        return lambda op: (clock.now(), transports[role].query(op.key, op.payload, timeout=0.0))
+
+    runners = {a.role: Runner(a, answer_for(a.role)) for a, _ in agents}
+    while any(not r.finished for r in runners.values()):
         progressed = False
-        for i in sorted(pending):
-            if world is not None and i in world.crashed:
-                gens[i].close()
-                del pending[i]
-                answers.pop(i, None)
+        bus.hold()
+        for role in sorted(runners):
+            runner = runners[role]
+            if runner.finished:
                 continue
-            if world is not None and i in world.paused:
+            if world is not None and role in world.crashed:
+                runner.close()
                 continue
-            op = pending[i]
-            while True:
-                now = clock.now()
-                if isinstance(op, SleepUntil) and op.t <= now:
-                    result = None
-                elif isinstance(op, Query):
-                    if i not in answers:
-                        answers[i] = (world.query(i, field, op.payload, op.deadline) if world is not None
-                                      else (now, transports[i].query(op.key, op.payload, timeout=0.0)))
-                    t_ready, result = answers[i]
-                    if t_ready > now:
-                        break
-                    del answers[i]
-                elif isinstance(op, WaitFor) and (op.ready() or op.deadline <= now):
-                    result = op.ready()
-                else:
-                    break
-                progressed = True
-                try:
-                    op = gens[i].send(result)
-                except StopIteration:
-                    op = None
-                    break
-            if op is None:
-                del pending[i]
-            else:
-                pending[i] = op
-        if pending and not progressed:
-            times = []
-            for i, op in pending.items():
-                if world is not None and i in world.paused:
-                    continue
-                if isinstance(op, Query):
-                    times.append(answers[i][0] if i in answers else clock.now())
-                else:
-                    times.append(op.t if isinstance(op, SleepUntil) else op.deadline)
-            nxt = min(min(times, default=math.inf), clock.next_event())
-            if not math.isfinite(nxt) or nxt < clock.now() or (nxt == clock.now() and world is None):
-                raise RuntimeError("in-process scheduler is stuck: no operation can complete")
-            clock.run_events(nxt)
-            clock.advance_to(nxt)
+            if world is not None and role in world.paused:
+                continue
+            progressed |= runner.run(clock.now())
+        if bus.release() or progressed:
+            continue
+        active = [r for role, r in runners.items() if not r.finished and not (world is not None and role in world.paused)]
+        nxt = min(min((r.wake_time(clock.now()) for r in active), default=math.inf), clock.next_event())
+        if not math.isfinite(nxt) or nxt < clock.now() or (nxt == clock.now() and world is None):
+            raise RuntimeError("in-process scheduler is stuck: no operation can complete")
+        clock.run_events(nxt)
+        clock.advance_to(nxt)

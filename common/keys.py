@@ -2,7 +2,7 @@
 
 ``triseek/<run>/agent/<i>/state``, ``.../agent/<i>/diag``, ``.../field/sample`` (queryable),
 ``.../control``, ``.../log/<role>``, ``.../report/<role>``, liveliness ``triseek/<run>/alive/<role>`` and
-``triseek/<run>/ready/<role>``.
+``triseek/<run>/ready/<role>``; the lockstep clock's ``.../@clock/tick`` and ``.../@clock/done/<role>``.
 """
 
 from __future__ import annotations
@@ -84,6 +84,26 @@ def ready(run: str, role: str) -> str:
 
 def all_ready(run: str) -> str:
     return f"{run_root(run)}/ready/*"
+
+
+# The lockstep clock's keys sit in a verbatim chunk (``@clock``): Zenoh's ``**`` does not match
+# it, so the recorder's ``triseek/<run>/**`` never records the protocol, only the run.
+
+
+@functools.lru_cache(maxsize=1024)
+def clock_tick(run: str) -> str:
+    """The lockstep coordinator's ticks (:class:`common.messages.Tick`)."""
+    return f"{run_root(run)}/@clock/tick"
+
+
+@functools.lru_cache(maxsize=1024)
+def clock_done(run: str, role: str) -> str:
+    """A process's answers to the ticks (:class:`common.messages.Done`)."""
+    return f"{run_root(run)}/@clock/done/{role}"
+
+
+def all_clock_done(run: str) -> str:
+    return f"{run_root(run)}/@clock/done/*"
 
 
 def role_of(key: str) -> str:

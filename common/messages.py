@@ -25,8 +25,10 @@ CONTROL = "triseek.control/1"
 DIAG = "triseek.diag/1"
 LOG = "triseek.log/1"
 REPORT = "triseek.report/1"
+TICK = "triseek.tick/1"
+DONE = "triseek.done/1"
 
-SCHEMAS = (STATE, FIELD_QUERY, FIELD_SAMPLE, FIELD_ERROR, CONTROL, DIAG, LOG, REPORT)
+SCHEMAS = (STATE, FIELD_QUERY, FIELD_SAMPLE, FIELD_ERROR, CONTROL, DIAG, LOG, REPORT, TICK, DONE)
 
 
 class MessageError(ValueError):
@@ -144,9 +146,41 @@ class Report:
     steps: list[StepRow]
 
 
+@dataclass(frozen=True)
+class Tick:
+    """The lockstep coordinator's word: run superstep ``seq`` at simulated time ``stamp``.
+
+    ``sent``: per agent, how many states it has published up to the end of the last superstep
+    (a receiver takes exactly those before it runs: termination detection by counts, no
+    timeouts); ``crashed``: agents crashed at this instant; ``paused``: ``[role, until]`` of
+    agents paused from this instant; ``final``: the run is over (take what was sent, report, exit)."""
+
+    sender: str
+    seq: int
+    stamp: float
+    sent: dict
+    crashed: list
+    paused: list
+    final: bool = False
+
+
+@dataclass(frozen=True)
+class Done:
+    """A process's answer to tick ``seq``: it ran as far as it could at ``stamp``. ``sent``: its
+    states published so far; ``wake``: the earliest simulated time it has anything to do
+    (``None``: never); ``finished``: its steps are done."""
+
+    sender: str
+    seq: int
+    stamp: float
+    sent: int
+    wake: float | None
+    finished: bool
+
+
 #: The schema name of each message class.
 SCHEMA_OF = {State: STATE, FieldQuery: FIELD_QUERY, FieldSample: FIELD_SAMPLE, Control: CONTROL,
-             Diag: DIAG, Log: LOG, Report: REPORT}
+             Diag: DIAG, Log: LOG, Report: REPORT, Tick: TICK, Done: DONE}
 
 
 # -- encoding -------------------------------------------------------------------------------------
@@ -252,6 +286,23 @@ def _decode(payload: bytes):
             raise MessageError("steps: gx and gy must both be numbers or both null")
         return Report(sender, seq, stamp, [ReceivedRow(*row) for row in _rows(d, "received", _RECEIVED_ROW)],
                       [StepRow(*row) for row in steps])
+    if schema == TICK:
+        sent, crashed, paused, final = d.get("sent"), d.get("crashed"), d.get("paused"), d.get("final")
+        if not (isinstance(sent, dict) and all(type(k) is str and type(v) is int and v >= 0 for k, v in sent.items())):
+            raise MessageError("sent: expected a map of role -> count")
+        if not (isinstance(crashed, list) and all(type(r) is str for r in crashed)):
+            raise MessageError("crashed: expected a list of roles")
+        if not (isinstance(paused, list) and all(type(p) is list and len(p) == 2 and type(p[0]) is str and _ok(p[1])
+                                                 for p in paused)):
+            raise MessageError("paused: expected [role, until] pairs")
+        if type(final) is not bool:
+            raise MessageError("final: expected true or false")
+        return Tick(sender, seq, stamp, sent, crashed, paused, final)
+    if schema == DONE:
+        wake, finished = d.get("wake"), d.get("finished")
+        if type(finished) is not bool:
+            raise MessageError("finished: expected true or false")
+        return Done(sender, seq, stamp, _int(d, "sent"), None if wake is None else _num(d, "wake"), finished)
     return Log(sender, seq, stamp, _str(d, "level"), _str(d, "text"))
 
 

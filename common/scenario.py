@@ -28,6 +28,9 @@ SOURCE_TOLERANCE_M = 1e-6
 ORIENTATIONS = ("assumption2", "as_given")
 GRADIENT_MODES = ("local", "leader")
 ESTIMATORS = ("latest", "aligned")
+#: ``[run] clock``: virtual time agreed over Zenoh (exact whatever the host does), or the wall
+#: scaled by ``time_scale`` (real-time emulation).
+CLOCKS = ("lockstep", "wall")
 #: Default ``[network] staleness``: neighbour data older than this (simulated s) is not used.
 DEFAULT_STALENESS_S = 30.0
 
@@ -42,12 +45,14 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class RunSpec:
-    """``[run]``: simulated duration and control period (s), wall-time scale, seed."""
+    """``[run]``: simulated duration and control period (s), wall-time scale, seed, and the clock
+    of a distributed run (``time_scale`` only matters on the ``wall`` clock)."""
 
     duration: float
     dt: float
     time_scale: float
     seed: int
+    clock: str = "lockstep"
 
 
 @dataclass(frozen=True)
@@ -133,6 +138,7 @@ class Scenario:
                 "dt": self.run.dt,
                 "time_scale": self.run.time_scale,
                 "seed": self.run.seed,
+                "clock": self.run.clock,
             },
         }
 
@@ -221,12 +227,16 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         raise ScenarioError(path, "initial", f"expected non-collinear initial positions (sin theta_12(0) = {sin0:.3g})")
 
     run_t = r.table(data, "run")
-    r.keys(run_t, "run", required={"duration", "dt", "time_scale", "seed"})
+    r.keys(run_t, "run", required={"duration", "dt", "time_scale", "seed"}, optional={"clock"})
+    clock = run_t.get("clock", "lockstep")
+    if clock not in CLOCKS:
+        raise ScenarioError(path, "run.clock", f"expected one of {', '.join(map(repr, CLOCKS))}, got {clock!r}")
     run = RunSpec(
         duration=r.positive(run_t, "duration", "run"),
         dt=r.positive(run_t, "dt", "run"),
         time_scale=r.positive(run_t, "time_scale", "run"),
         seed=r.integer(run_t, "seed", "run", minimum=0),
+        clock=clock,
     )
     gradient_mode, estimator, staleness, min_sine = "local", "latest", DEFAULT_STALENESS_S, 0.0
     if "network" in data:

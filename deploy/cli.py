@@ -16,7 +16,7 @@ import numpy as np
 
 from common import keys
 from common.law import SingularFormationError
-from common.scenario import ScenarioError
+from common.scenario import CLOCKS, ScenarioError
 from common.io.trace import TraceError
 from deploy.catalog import DEFAULT_SCENARIO, load
 
@@ -160,7 +160,7 @@ def cmd_run(args) -> int:
     run_id = run_id_for(scenario.name)
     out = Path(args.out) if args.out else Path("runs") / run_id
     scenario, path = prepare(scenario, out, {"run.time_scale": args.time_scale, "run.duration": args.duration,
-                                             "network.gradient": args.gradient})
+                                             "network.gradient": args.gradient, "run.clock": args.clock})
     launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run_id,
                         log=(lambda m: print(m, file=sys.stderr)) if args.json else print)
     result = launcher.run()
@@ -349,7 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from-trace", metavar="TRACE", help="re-run the experiment of a trace (its stored scenario)")
     p.add_argument("--out", metavar="DIR", help="run folder (default runs/<name>-<time>/)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--time-scale", type=_positive, help="simulated seconds per wall second")
+    p.add_argument("--clock", choices=CLOCKS, help="lockstep: virtual time agreed over Zenoh, exact whatever the "
+                   "host's load (the default); wall: real time x --time-scale (default: the scenario's)")
+    p.add_argument("--time-scale", type=_positive, help="simulated seconds per wall second (wall clock)")
     p.add_argument("--duration", type=_positive, help="simulated seconds")
     p.add_argument("--layout", choices=["peer", "router"], default="peer", help="Zenoh layout (default peer mesh)")
     p.add_argument("--gradient", choices=["local", "leader"], help="where g is formed (default: the scenario's)")

@@ -30,11 +30,15 @@ from common.io.trace import TRACE_FILE, TraceError, read_trace
 from common.io.transport import zenoh_config
 from common.scenario import Scenario, load_scenario, to_toml, with_overrides
 from deploy import topology
+from deploy.lockstep import Coordinator, LockstepFailed
 from deploy.supervisor import ChildFailed, Supervisor
 
 ALIVE_TIMEOUT_S = 30.0
 #: Wall seconds between the start broadcast and the common start time t = 0.
 START_LEAD_S = 0.5
+#: Wall-time limit of a lockstep run: this plus so much per simulated second (a run far slower
+#: than this machine's ~1 ms per step is stuck, not slow).
+LOCKSTEP_WALL_LIMIT_S, LOCKSTEP_WALL_PER_SIM_S = 60.0, 0.5
 
 
 class LaunchError(RuntimeError):
@@ -90,6 +94,7 @@ class Launcher:
         self.trace = out_dir / TRACE_FILE
         self._log_seq = 0
         self._session = None
+        self.lockstep: dict | None = None  # the coordinator's counts, on the lockstep clock
 
     # -- the run --------------------------------------------------------------------------
     def run(self) -> RunResult:
@@ -109,7 +114,7 @@ class Launcher:
         status, reason = "ok", None
         start_wall = launch_to_alive = None
         interrupted = False
-        control = clock = None
+        control = clock = coordinator = None
         watchers: list[TokenWatcher] = []
         sup = self.supervisor
         try:
@@ -137,11 +142,18 @@ class Launcher:
                 self._wait_tokens(ready, set(roster.LINKED), "linked to their peers")
                 launch_to_alive = time.monotonic() - t_launch
                 start_wall = time.time() + START_LEAD_S
+                if self.scenario.run.clock == "lockstep":
+                    coordinator = Coordinator(self._session, self.run_id, self.scenario.faults, sup, self._say_safely)
                 control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", start_wall)))
-                clock = WallClock(start_wall, self.scenario.run.time_scale, "launcher-clock")
-                self._say(f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started")
-                sup.schedule_process_faults(self.scenario.faults, clock, self._say_safely)
-                limit = 2 * clock.wall_remaining(self.scenario.run.duration) + 30.0
+                self._say(f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started "
+                          f"({self.scenario.run.clock} clock)")
+                if coordinator is not None:
+                    self.lockstep = coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * self.scenario.run.duration)
+                    limit = 30.0  # the agents only report and exit after the final tick
+                else:
+                    clock = WallClock(start_wall, self.scenario.run.time_scale, "launcher-clock")
+                    sup.schedule_process_faults(self.scenario.faults, clock, self._say_safely)
+                    limit = 2 * clock.wall_remaining(self.scenario.run.duration) + 30.0
                 running = sup.wait_finished(frozenset(roster.AGENTS), limit)
                 if running:
                     raise LaunchError(f"{', '.join(roster.name(r) for r in sorted(running))} still running "
@@ -153,7 +165,7 @@ class Launcher:
                     with contextlib.suppress(Exception):  # the session may be going down; SIGTERM follows
                         self._say("interrupted (Ctrl-C or SIGTERM): stopping the run", "WARNING")
                         control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
-            except (LaunchError, ChildFailed, topology.TopologyError) as err:
+            except (LaunchError, ChildFailed, topology.TopologyError, LockstepFailed) as err:
                 status, reason = "failed", str(err)
                 self._say_safely(f"run failed: {err}", "ERROR")
             except zenoh.ZError as err:
@@ -161,6 +173,9 @@ class Launcher:
         finally:
             if clock is not None:
                 clock.close()  # process faults not yet due are not injected
+            if coordinator is not None:
+                with contextlib.suppress(Exception):  # the session may be going down
+                    coordinator.close()
             with _signals_deferred():  # a second Ctrl-C must not abandon children mid-stop
                 sup.stop_all()
                 for w in watchers:
@@ -171,8 +186,11 @@ class Launcher:
                     close_session(self._session)
                     self._session = None
         wall_s = time.time() - start_wall if start_wall else None
-        if status == "ok" and sup.injected:
-            status, reason = "degraded", "; ".join(sup.injected)
+        if self.lockstep is not None:
+            wall_s = self.lockstep["lockstep_wall_s"]
+        injected = sup.injected + (coordinator.injected if coordinator is not None else [])
+        if status == "ok" and injected:
+            status, reason = "degraded", "; ".join(injected)
         summary = self.summarise(status, reason, wall_s, launch_to_alive)
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         code = 130 if interrupted else (0 if status in ("ok", "degraded") else 1)
@@ -230,7 +248,9 @@ class Launcher:
             "steps": steps,
             "deadline_misses": misses,
             "wall_s": wall_s,
-            "time_scale": sc.run.time_scale,
+            "clock": sc.run.clock,
+            "time_scale": sc.run.time_scale if sc.run.clock == "wall" else None,
+            **({"lockstep": self.lockstep} if self.lockstep is not None else {}),
             "status": status,
             "reason": reason,
             "layout": self.layout,
@@ -273,9 +293,9 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
         except messages.MessageError:
             return
         if isinstance(msg, messages.State) and msg.sender == roster.LEADER:
-            held = last_state.get("0")
+            held = last_state.get(roster.LEADER)
             if held is None or msg.step >= held.step:
-                last_state["0"] = msg
+                last_state[roster.LEADER] = msg
 
     leader_sub = session.declare_subscriber(keys.state(run_id, roster.LEADER), on_leader)
     try:
@@ -285,18 +305,31 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
             if missing:
                 raise LaunchError(f"not {what} after {timeout:.0f} s: " + ", ".join(roster.name(r) for r in sorted(missing)))
         start_wall = time.time() + START_LEAD_S
+        lockstep = None
+        if scenario.run.clock == "lockstep":
+            coordinator = Coordinator(session, run_id, scenario.faults, None, lambda text, _level="INFO": log(text))
         control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", start_wall)))
-        clock = WallClock(start_wall, scenario.run.time_scale)
-        log(f"run {run_id}: all alive after {time.monotonic() - t0:.2f} s; started")
-        limit = 2 * clock.wall_remaining(scenario.run.duration) + 30.0
+        log(f"run {run_id}: all alive after {time.monotonic() - t0:.2f} s; started ({scenario.run.clock} clock)")
+        if scenario.run.clock == "lockstep":
+            try:
+                lockstep = coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * scenario.run.duration)
+            except LockstepFailed as err:
+                raise LaunchError(str(err)) from None
+            finally:
+                coordinator.close()
+            limit = 30.0
+        else:
+            limit = 2 * WallClock(start_wall, scenario.run.time_scale).wall_remaining(scenario.run.duration) + 30.0
         deadline = time.monotonic() + limit
         with alive.cond:
             while alive.roles & set(roster.AGENTS):
                 if time.monotonic() > deadline:
                     raise LaunchError(f"agents still running {limit:.0f} s after the start")
                 alive.cond.wait(0.1)
-        final = last_state.get("0")
-        return {"run_id": run_id, "status": "ok", "wall_s": time.time() - start_wall,
+        final = last_state.get(roster.LEADER)
+        injected = coordinator.injected if lockstep is not None else []
+        return {"run_id": run_id, "status": "degraded" if injected else "ok", "reason": "; ".join(injected) or None,
+                "clock": scenario.run.clock, "wall_s": time.time() - start_wall,
                 "steps": None if final is None else final.step,
                 "final_error_m": None if final is None else float(np.linalg.norm(np.array(final.position) - scenario.source))}
     finally:

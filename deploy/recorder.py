@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import keys, roster
+from common import keys, messages, roster
 from common.io.proc import (SessionError, TokenWatcher, add_zenoh_arguments, attach_bus_log, close_session,
                             detach_bus_log, hard_exit, open_session, start)
 from common.io.trace import TraceError, TraceWriter
@@ -40,8 +40,10 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         except (OSError, ValueError) as err:
             log.warning("--bound %s unreadable (%s); the trace will not cache the bound (review computes it)",
                         bound_file, err)
+    lockstep = scenario.run.clock == "lockstep"
     try:
-        writer = TraceWriter(out, run_id, scenario, bound=bound)
+        writer = TraceWriter(out, run_id, scenario, bound=bound, not_before_stamp=lockstep)
+        take = writer.add if lockstep else writer.add_wire  # (key, payload, virtual s | Unix time received)
     except TraceError as err:
         log.error("%s", err)
         return 2
@@ -58,11 +60,25 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
             writer.add_wire(key, payload, time.time())
         writer.finish()  # a complete trace with the reason in its log, not a torn file
         return 1
-    sub = token = ready = agents = None
+    sub = token = ready = agents = ticks = None
     try:
-        sub = session.declare_subscriber(
-            keys.everything(run_id),
-            lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
+        if lockstep:  # simulated time is the coordinator's: the instant of the latest tick
+            virtual_now = [0.0]
+
+            def on_tick(sample) -> None:
+                try:
+                    tick = messages.decode(sample.payload.to_bytes())
+                except messages.MessageError:
+                    return
+                if isinstance(tick, messages.Tick) and tick.stamp > virtual_now[0]:
+                    virtual_now[0] = tick.stamp
+
+            ticks = session.declare_subscriber(keys.clock_tick(run_id), on_tick)
+            sub = session.declare_subscriber(
+                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), virtual_now[0])))
+        else:
+            sub = session.declare_subscriber(
+                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
         bus_log.send = session.put
         for key, payload in held:
             session.put(key, payload)
@@ -79,7 +95,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         stop_by = None  # after the run's stop message: until the agents are gone, at most AGENTS_GONE_S
         while not stop.is_set():
             try:
-                writer.add_wire(*inbox.get(timeout=0.1))
+                take(*inbox.get(timeout=0.1))
             except queue.Empty:
                 pass
             if writer.stopped and stop_by is None:
@@ -97,7 +113,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # finish the trace whatever happens while letting go of Zenoh
         try:
             detach_bus_log()  # from here on the recorder hears nothing: its last lines go to its log file
-            for entity in (agents, ready, token, sub):
+            for entity in (agents, ready, token, sub, ticks):
                 if entity is not None:
                     try:
                         entity.close() if isinstance(entity, TokenWatcher) else entity.undeclare()
@@ -105,17 +121,17 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
                         log.warning("undeclare failed: %s", err)
             log.info("finishing the trace: %d messages (%d invalid), %d view messages", writer.written,
                      writer.invalid, writer.view_messages)
-            _drain(writer, inbox)  # what arrived before the subscriber went away
+            _drain(take, inbox)  # what arrived before the subscriber went away
         finally:
             writer.finish()
         if not close_session(session, log):
             hard_exit(0)
 
 
-def _drain(writer: TraceWriter, inbox: queue.SimpleQueue) -> None:
+def _drain(take, inbox: queue.SimpleQueue) -> None:
     while True:
         try:
-            writer.add_wire(*inbox.get_nowait())
+            take(*inbox.get_nowait())
         except queue.Empty:
             return
 

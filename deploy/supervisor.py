@@ -127,6 +127,16 @@ class Supervisor:
                 clock.at(p.at, fire, child, signal.SIGSTOP, p.describe())
                 clock.at(p.end, fire, child, signal.SIGCONT, "")
 
+    def kill(self, role: str, text: str) -> None:
+        """Crash ``role`` now (SIGKILL), on purpose (``text``: which fault of the plan it is)."""
+        child = self.child(role)
+        if child is None or child.exit_code is not None:
+            return
+        self.crashed.add(role)  # before the kill: the exit watcher must know it was us
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(child.proc.pid, signal.SIGKILL)
+        child.proc.wait()
+
     def stop_all(self) -> None:
         """SIGTERM by :data:`common.roster.STOP_RANK` (agents, field, recorder, router: so the
         trace sees the end); SIGKILL whatever has not exited after :data:`STOP_TIMEOUT_S`."""

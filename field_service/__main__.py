@@ -8,6 +8,7 @@ or the run's ``stop`` control message.
 from __future__ import annotations
 
 import argparse
+import os
 import queue
 import sys
 import threading
@@ -18,7 +19,7 @@ from common.io.proc import add_zenoh_arguments, close_session, hard_exit, start
 
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
-    from common.io.clock import WallClock
+    from common.io.clock import LockstepClock, WallClock
     from common.io.netem import FaultyTransport, LinkLayer
     from common.io.transport import ZenohTransport
     from field_service.service import FieldService
@@ -27,7 +28,9 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     if code:
         return code
     transport = ZenohTransport(session)
-    faulty = FaultyTransport(transport, roster.FIELD, LinkLayer(scenario.faults, scenario.run.seed), stop=stop)
+    layer = LinkLayer(scenario.faults, scenario.run.seed)
+    faulty = FaultyTransport(transport, roster.FIELD, layer, stop=stop)
+    lockstep = scenario.run.clock == "lockstep"
     # Reports are sent by a thread of their own: a publication that blocks (congestion control)
     # must never hold up the query callback, and so the agents' measurements.
     outbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -48,11 +51,32 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         with lock:
             return service.reply(payload)
 
+    def reply_in_virtual_time(payload: bytes) -> bytes:
+        """On the lockstep clock: taken at the time the network layer says the query arrives
+        (issued at its ``wall`` stamp, which is virtual time), answered at once -- the agent's
+        time does not move while it waits."""
+        sender, seq, issued = messages.peek(payload)
+        with lock:
+            service.clock.follow(issued)
+            t_arr = layer.query_arrival(sender, seq, issued, issued) if sender else None
+            return service.reply(payload, at=issued if t_arr is None else t_arr)
+
+    def on_tick(_key, payload: bytes) -> None:
+        try:
+            tick = messages.decode(payload)
+        except messages.MessageError:
+            return
+        if isinstance(tick, messages.Tick):
+            if roster.FIELD in tick.crashed:
+                os._exit(137)  # started by hand, it crashes itself (the launcher's children are SIGKILLed)
+            with lock:
+                service.clock.follow(tick.stamp)
+
     def on_control(_key, payload: bytes) -> None:
         msg = _control(payload)
         if msg is None:
             return
-        if msg.command == "start" and service.clock is None:
+        if msg.command == "start" and service.clock is None and not lockstep:
             with lock:
                 service.clock = faulty.clock = WallClock(msg.start_wall, scenario.run.time_scale, "field-clock")
         elif msg.command == "stop":
@@ -63,7 +87,12 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         transport.declare_publisher(keys.report(run_id, roster.FIELD))
         # the agent -> field links' faults, applied where the queries arrive; a lost query is
         # ended without a reply two steps later (the querier has given up by then)
-        faulty.serve(keys.field_sample(run_id), reply, lost_after_s=2 * scenario.run.dt)
+        if lockstep:
+            service.clock = LockstepClock()
+            transport.serve(keys.field_sample(run_id), reply_in_virtual_time)
+            transport.subscribe(keys.clock_tick(run_id), on_tick)
+        else:
+            faulty.serve(keys.field_sample(run_id), reply, lost_after_s=2 * scenario.run.dt)
         transport.subscribe(keys.control(run_id), on_control)
         token = session.liveliness().declare_token(keys.alive(run_id, roster.FIELD))
         log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)

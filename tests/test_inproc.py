@@ -60,7 +60,7 @@ def test_a_silent_peer_stops_nobody_and_makes_no_nan(short):
     bus, clock, agents = _world(short)
     # agent 2 is deaf and mute: its publications go nowhere
     agents[2][0].publish = lambda key, payload: None
-    schedule(agents, clock)
+    schedule(agents, clock, bus)
     a0, a1 = agents[0][0], agents[1][0]
     # waited for it once (step 0), then not again: a peer behind is not waited for
     assert a0.stats.wait_timeouts == 1 and a0.stats.steps == 600
@@ -77,7 +77,7 @@ def test_garbage_on_the_bus_is_counted_and_dropped(short):
     a1.on_message(keys.state("t", 0), b"\x00garbage")
     a1.on_message(keys.state("t", 0), messages.encode(messages.State("2", 1, 1, 0.1, (0.0, 0.0), 1.0)))
     assert a1.stats.bad_messages == 2 and "arrived on" in a1.errors[1]
-    schedule(agents, clock)
+    schedule(agents, clock, bus)
     assert np.all(np.isfinite(a1.position)) and a1.stats.deadline_misses == 0
 
 
@@ -90,7 +90,7 @@ def test_field_errors_are_counted_never_fatal(short):
         return b"\xc1" if calls["n"] % 7 == 0 else service.reply(payload)
 
     bus, clock, agents = _world(short, flaky)
-    schedule(agents, clock)
+    schedule(agents, clock, bus)
     fails = sum(a.stats.field_failures for a, _ in agents)
     assert fails == calls["n"] // 7 and all(np.all(np.isfinite(a.position)) for a, _ in agents)
 
@@ -115,7 +115,7 @@ def test_a_lost_measurement_does_not_corrupt_the_gradient(short):
         return b"\xc1" if 29.75 < q.stamp < 29.95 else service.reply(payload)
 
     bus, clock, agents = _world(short, lossy)
-    schedule(agents, clock)
+    schedule(agents, clock, bus)
     a0 = agents[0][0]
     got = {k: (x, y) for k, x, y in a0.trajectory}
     assert sorted(set(range(601)) - set(got)) == [298, 299]

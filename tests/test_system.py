@@ -1,9 +1,10 @@
 """Whole-system runs: `triseek run` starting real OS processes over real Zenoh on loopback.
 
-Exactness runs use time_scale 0.25 (400 ms of wall time per 0.1 s step): this VM stalls every
-process for up to ~175 ms every second or so (a plain 1 ms sleep loop shows it, see README),
-and the step-by-step equality below is only promised when no deadline is missed — which these
-tests assert rather than assume.
+Runs on the lockstep clock (the default) are exact: tests/test_lockstep.py proves them equal to
+the in-process run. The runs here on the wall clock test what only real time has: latency,
+signals, a recorder killed mid-run. The wall exactness runs use time_scale 0.25 (400 ms of wall
+time per 0.1 s step), and the step-by-step equality is only promised when no deadline is missed
+-- which these tests assert rather than assume.
 """
 
 import copy
@@ -38,15 +39,15 @@ def _run(out, *args, timeout=120):
         kill_run(proc, out)
 
 
-@pytest.mark.parametrize("layout,mode", [("peer", "local"), ("peer", "leader"), ("router", "local"), ("router", "leader")])
-def test_distributed_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, mode):
+@pytest.mark.parametrize("layout,mode", [("peer", "local"), ("router", "leader")])
+def test_wall_clock_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, mode):
     # The equality is promised only for runs without a missed deadline. A host stall longer
     # than a step (400 ms) is rare here but not impossible, so a run that reports misses is
     # repeated once; two in a row fail the test.
     for attempt in range(2):
         out = tmp_path / f"run{attempt}"
         code, stdout, stderr = _run(out, "paper-field1", "--duration", "2", "--time-scale", "0.25",
-                                    "--layout", layout, "--gradient", mode)
+                                    "--layout", layout, "--gradient", mode, "--clock", "wall")
         assert code == 0, stdout + stderr
         summary = json.loads(stdout)
         assert SUMMARY_KEYS <= set(summary) and summary["status"] == "ok"
@@ -103,7 +104,7 @@ def _wait_started(out):
 
 def test_a_crashed_agent_ends_the_run_with_a_clear_status(tmp_path):
     out = tmp_path / "run"
-    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2")
+    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2", "--clock", "wall")
     try:
         _wait_started(out)
         pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
@@ -123,7 +124,7 @@ def test_a_crashed_agent_ends_the_run_with_a_clear_status(tmp_path):
 
 def test_ctrl_c_stops_everything_and_leaves_a_finished_trace(tmp_path):
     out = tmp_path / "run"
-    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2")
+    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2", "--clock", "wall")
     try:
         _wait_started(out)
         t0 = time.monotonic()
@@ -185,7 +186,7 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
 
 def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its_trace(tmp_path):
     out = tmp_path / "run"
-    code, stdout, stderr = _run(out, "paper-field1", "--duration", "20", "--time-scale", "5")
+    code, stdout, stderr = _run(out, "paper-field1", "--duration", "20", "--time-scale", "5", "--clock", "wall")
     assert code == 0, stdout + stderr
     summary = json.loads(stdout)
     rev = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT, capture_output=True,
@@ -259,7 +260,7 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
 def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_completes(tmp_path):
     out = tmp_path / "run"
     ts = 10.0
-    proc = _start_background(out, "paper-field1", "--duration", "300", "--time-scale", str(ts))
+    proc = _start_background(out, "paper-field1", "--duration", "300", "--time-scale", str(ts), "--clock", "wall")
     try:
         _wait_started(out)
         time.sleep(3.0)
@@ -316,50 +317,6 @@ def _faulty_doc(field1_doc, seed, **faults):
     return doc
 
 
-def test_distributed_run_with_delay_and_loss_stays_close_to_the_inproc_run(tmp_path, field1_doc):
-    """Both worlds make the same per-message fault decisions (seed, link, seq), so they differ
-    only by the real network's latency (~1 ms wall = 5 ms simulated here) and the VM's missed
-    deadlines, which move a state that arrives near a step boundary by one step. Measured on
-    this VM over two seeds: loss counts equal to within 1 %, delay p50 within 10 ms, final
-    errors within 0.32 m in two runs, 1.55 m in a third on a loaded host (49 m from the source
-    after 60 s and ~92 m travelled). Tolerances: 3 %, 50 ms, 3 m (~3 % of the path)."""
-    from common.io.review import review
-
-    links = [{"from": a, "to": b, "delay": 1.0, "jitter": 0.2, "loss": 0.3} for a in "012" for b in "012" if a != b]
-    gaps = []
-    for seed in (1, 2):
-        doc = _faulty_doc(field1_doc, seed, links=links)
-        path = tmp_path / f"s{seed}.toml"
-        path.write_text(to_toml(doc))
-        out = tmp_path / f"run{seed}"
-        code, stdout, stderr = _run(out, str(path))
-        assert code == 0, stdout + stderr
-        dist = review(out / "trace.mcap")
-        inproc_trace = tmp_path / f"inproc{seed}.mcap"
-        run_inproc(parse_scenario(doc), trace=inproc_trace)
-        ref = review(inproc_trace)
-        # the same messages were lost: for every state both worlds' senders published (and the
-        # receiver still needed), delivered in one world <=> delivered in the other
-        t_d, t_r = read_trace(out / "trace.mcap"), read_trace(inproc_trace)
-        for src, dst in (("1", "0"), ("0", "1"), ("2", "1")):
-            pub = {k for k, row in t_d.steps[src].items() if row[6]} & {k for k, row in t_r.steps[src].items() if row[6]}
-            # a state sent in the last delay + jitter (1.2 s) may arrive after the receiver's end,
-            # which timing decides differently in the two worlds: compare up to 2 s before it
-            last = min(max(t_d.steps[dst]), max(t_r.steps[dst])) - 20
-            got_d = {row[1] for row in t_d.received[dst] if row[0] == src}
-            got_r = {row[1] for row in t_r.received[dst] if row[0] == src}
-            both = {k for k in pub if k <= last}
-            assert both & got_d == both & got_r, (src, dst, sorted((both & got_d) ^ (both & got_r))[:10])
-            assert len(both) > 500
-        for link in ("1->0", "0->1", "2->1"):
-            d, r = dist["links"][link], ref["links"][link]
-            assert abs(d["lost"] / d["expected"] - r["lost"] / r["expected"]) < 0.03, (link, d, r)
-            assert abs(d["delay_p50_s"] - r["delay_p50_s"]) < 0.05, (link, d, r)
-            assert abs(d["lost"] / d["expected"] - 0.3) < 0.06, (link, d)  # and both near the injected 0.3
-        gaps.append(abs(dist["final_error_m"] - ref["final_error_m"]))
-    assert max(gaps) < 3.0, gaps
-
-
 def test_a_crashed_follower_ends_a_distributed_run_degraded_with_a_readable_trace(tmp_path, field1_doc):
     from common.io.review import review
 
@@ -375,7 +332,7 @@ def test_a_crashed_follower_ends_a_distributed_run_degraded_with_a_readable_trac
     assert {p["role"]: p["exit_code"] for p in summary["processes"]} == {"field": 0, "recorder": 0, "0": 0, "1": 0, "2": -9}
     res = review(out / "trace.mcap")
     assert res["status"] == "degraded: agent 2 crashed at t=20 s (injected)" and set(res["agents"]) == {"0", "1"}
-    # the leader saw agent 2 go (liveliness) and held position: no gradient after the crash
+    # the leader saw agent 2 go (the tick that crashed it) and held position: no gradient after the crash
     tr = read_trace(out / "trace.mcap")
     late = [row for k, row in tr.steps["0"].items() if k > 230]
     assert late and all(row[3] is None for row in late)

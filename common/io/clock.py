@@ -10,8 +10,8 @@ converts between wall and simulated time asks a :class:`Clock`:
 :class:`WallClock` maps simulated time to the wall through ``time_scale`` (simulated seconds per
 wall second); it is the only place in triseek that divides or multiplies by ``time_scale``.
 :class:`VirtualClock` only moves when the in-process scheduler moves it (it owns that
-scheduler's event heap), so a run takes no wall time. A third clock -- virtual time agreed over
-Zenoh -- is one more subclass.
+scheduler's event heap), so a run takes no wall time. :class:`LockstepClock` is virtual time
+agreed over Zenoh: it moves when the run's coordinator says so.
 """
 
 from __future__ import annotations
@@ -248,3 +248,18 @@ class VirtualClock(Clock):
             self.advance_to(t)
             fn(*args)
         return True
+
+
+class LockstepClock(VirtualClock):
+    """Virtual time agreed over Zenoh: this process's simulated time moves only when the
+    coordinator's tick says so (:mod:`deploy.lockstep`, :mod:`agents.lockstep`). Like the
+    in-process clock it owns this process's scheduled calls (delayed deliveries), which the
+    driver runs when a tick reaches their time; nothing here reads the wall."""
+
+    def follow(self, t: float) -> None:
+        """Time is now ``t`` (a tick, or a message stamped later than the last tick seen)."""
+        self.advance_to(t)
+
+    def wait(self, ready, until, stop=None, cond=None) -> bool:
+        raise RuntimeError("a process on the lockstep clock does not wait: it reports done and the "
+                           "coordinator moves time (agents.lockstep)")

@@ -78,6 +78,27 @@ class LinkLayer:
         delays = self.fates(FIELD, agent, seq, t_send)
         return min(delays) if delays else None
 
+    def answer(self, agent: str, payload: bytes, now: float, deadline: float,
+               ask: Callable[[bytes, float], bytes | None]) -> tuple[float, bytes | None]:
+        """``(t, reply)`` for a query agent ``agent`` issues at ``now`` in virtual time: when the
+        reply is in hand, or ``(deadline, None)`` when it gives up. ``ask(payload, t_arr)`` is the
+        field service answering, having taken the query at ``t_arr``.
+
+        The rule of both worlds: a reply counts if the injected delays (both links, a pause of
+        the field service) end by the step's deadline -- for a query issued after its deadline
+        (an agent catching up), only a reply without injected delay counts."""
+        deadline = max(deadline, now)
+        t_arr = self.query_arrival(agent, messages.peek(payload)[1], now, now)
+        if t_arr is None:
+            return deadline, None
+        reply = ask(payload, t_arr)
+        if reply is None:
+            return deadline, None
+        back = self.reply_delay(agent, messages.peek(reply)[1], t_arr)
+        if back is None or t_arr + back > deadline + 1e-12:
+            return deadline, None
+        return t_arr + back, reply
+
     def faults_queries_to_field(self) -> bool:
         return any(self.link(a, FIELD) is not None for a in AGENTS)
 

@@ -61,6 +61,11 @@ JSON_SCHEMAS = {
     messages.FIELD_QUERY: {**_COMMON, "position": _VEC, "wall": _NUM},
     messages.FIELD_SAMPLE: {**_COMMON, "position": _VEC, "value": _NUM, "wall": _NUM},
     messages.REPORT: {**_COMMON, "received": _ROWS, "steps": _ROWS},
+    # the lockstep clock's protocol is never on a recorded key; kept if it is put on one
+    messages.TICK: {**_COMMON, "sent": {"type": "object"}, "crashed": {"type": "array"}, "paused": _ROWS,
+                    "final": {"type": "boolean"}},
+    messages.DONE: {**_COMMON, "sent": _INT, "wake": {"anyOf": [_NUM, {"type": "null"}]},
+                    "finished": {"type": "boolean"}},
 }
 
 
@@ -98,7 +103,7 @@ class TraceWriter:
 
     def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
                  engine: str = "zenoh", with_views: bool = True, flush_every_sim_s: float | None = None,
-                 bound: dict | None = None):
+                 bound: dict | None = None, not_before_stamp: bool = False):
         from mcap.writer import CompressionType, Writer
 
         from common.scenario import to_toml
@@ -126,8 +131,12 @@ class TraceWriter:
         self.view_messages = 0
         self.stopped = False
         self.flush_every_sim_s = flush_every_sim_s  # in-process runs: flush on simulated time
+        # on the lockstep clock the recorder knows the instant only from the ticks, which may
+        # come after a message sent at that instant: a message is never logged before its stamp
+        self.not_before_stamp = not_before_stamp
         self._next_flush_s = flush_every_sim_s
         meta = run_metadata(run_id, self.scenario_toml, self.time_scale, scenario.run.seed, engine)
+        meta["clock"] = "virtual" if engine == "inproc" else scenario.run.clock
         self.bound = bound
         if bound is not None:  # known up front (the launcher computes it): even a torn trace has it
             meta["bound_json"] = json.dumps(bound)
@@ -178,10 +187,12 @@ class TraceWriter:
                 self._clock = WallClock(msg.start_wall, self.time_scale)
             elif msg.command == "stop":
                 self.stopped = True
+        stamp = getattr(msg, "stamp", 0.0) if msg is not None else 0.0
         if log_s is None:
             log_s = self.sim_of_wall(recv_wall)
+        elif self.not_before_stamp and stamp > log_s:
+            log_s = stamp
         log_ns = _ns(log_s)
-        stamp = getattr(msg, "stamp", 0.0) if msg is not None else 0.0
         seq = getattr(msg, "seq", 0) if msg is not None else 0
         self.writer.add_message(self._channel(channel_key, schema), log_time=log_ns, data=payload,
                                 publish_time=_ns(stamp), sequence=int(seq) & 0xFFFFFFFF)

@@ -48,14 +48,30 @@ def key_matches(expr: str, key: str) -> bool:
 
 class InMemoryBus:
     """Shared by the in-memory transports of one in-process run. :meth:`route` hands a
-    publication to a subscriber; the in-process world overrides it to inject faults."""
+    publication to a subscriber -- at once, or, between :meth:`hold` and :meth:`release`, when
+    the superstep ends (:mod:`agents.virtual`)."""
 
     def __init__(self) -> None:
         self.subscribers: list[tuple[str, Callback, str]] = []  # (key expr, callback, subscriber's name)
         self.servers: dict[str, Handler] = {}
+        self._held: list[tuple[Callback, str, bytes]] | None = None
 
     def route(self, sender: str, receiver: str, key: str, payload: bytes, callback: Callback) -> None:
-        callback(key, payload)
+        if self._held is not None:
+            self._held.append((callback, key, payload))
+        else:
+            callback(key, payload)
+
+    def hold(self) -> None:
+        """From now on keep publications, in order, until :meth:`release`."""
+        self._held = []
+
+    def release(self) -> int:
+        """Deliver what was kept since :meth:`hold`, in publication order; how many deliveries."""
+        held, self._held = self._held or [], None
+        for callback, key, payload in held:
+            callback(key, payload)
+        return len(held)
 
 
 class InMemoryTransport:

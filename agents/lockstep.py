@@ -1,0 +1,201 @@
+"""An agent process on the lockstep clock: supersteps on the coordinator's ticks.
+
+The same :class:`~agents.step.Agent`, the same Zenoh messages and the same network layer as a
+wall-clock run -- but time is the coordinator's (:mod:`deploy.lockstep`). For each tick
+(:class:`~common.messages.Tick`, superstep ``seq`` at simulated time ``stamp``) the process:
+
+1. applies the process faults of this instant (a peer crashed: ``peer_gone``; itself paused:
+   deliveries are held until the pause ends);
+2. runs its scheduled calls due by ``stamp`` (delayed deliveries, the end of its pause);
+3. takes, from each peer, exactly the states the tick says that peer had published before
+   this superstep -- waiting for any still on the wire -- and passes them through the
+   network layer at ``stamp`` (delivered now, delayed, dropped, duplicated);
+4. runs the agent as far as its operations go at ``stamp`` (:class:`~agents.virtual.Runner`);
+   a field query is a real Zenoh query, answered by the field service in virtual time;
+5. answers with a :class:`~common.messages.Done`: states published so far, the earliest time
+   it has anything to do, whether its steps are done.
+
+Step 3 is the in-process world's end of a superstep, so a lockstep run is the in-process run,
+bit for bit, whatever the host's load.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import os
+import queue
+import threading
+
+from agents.step import Agent
+from agents.virtual import Runner
+from common import keys, messages, roster
+from common.io.clock import Interrupted, LockstepClock
+from common.io.netem import FaultyTransport
+
+#: Wall seconds a field query may take before the run is declared broken (not a fault of the
+#: plan: in virtual time the field service answers at once).
+QUERY_TIMEOUT_S = 30.0
+#: How often (wall s) a blocked wait looks at the stop event.
+STOP_POLL_S = 0.5
+
+
+class LockstepError(RuntimeError):
+    """The lockstep protocol cannot go on (a reply that never came, a tick out of order)."""
+
+
+class Arrivals:
+    """The peers' states as they come off Zenoh, in order per peer, until a tick takes them.
+
+    It is the ``inner`` transport of the agent's :class:`~common.io.netem.FaultyTransport`, so
+    what a tick takes goes through the network layer on the main thread, at the tick's time."""
+
+    def __init__(self, stop: threading.Event):
+        self.stop = stop
+        self.cond = threading.Condition()
+        self.queues: dict[str, collections.deque] = {r: collections.deque() for r in roster.AGENTS}
+        self.arrived = {r: 0 for r in roster.AGENTS}
+        self.taken = {r: 0 for r in roster.AGENTS}
+        self.others: collections.deque = collections.deque()  # on the state keys, from no known agent
+        self._callbacks: list[tuple[str, object]] = []
+
+    # -- the Transport side the network layer sees ----------------------------------------
+    def subscribe(self, key_expr: str, callback) -> None:
+        self._callbacks.append((key_expr, callback))
+
+    def on_sample(self, peer: str, key: str, payload: bytes) -> None:
+        """A Zenoh callback: ``payload`` came on ``peer``'s state key."""
+        with self.cond:
+            if messages.peek(payload)[0] == peer:
+                self.queues[peer].append((key, payload))
+                self.arrived[peer] += 1
+            else:  # garbage or a forgery: taken with the next tick, never counted as the peer's
+                self.others.append((key, payload))
+            self.cond.notify_all()
+
+    def take(self, sent: dict) -> None:
+        """Hand on, per peer, the states up to count ``sent[peer]`` (waiting for those still on
+        the wire), in role order, then whatever came from no known agent."""
+        with self.cond:
+            while any(self.arrived[r] < n for r, n in sent.items() if r in self.arrived):
+                if self.stop.is_set():
+                    raise Interrupted()
+                self.cond.wait(STOP_POLL_S)
+            batch = []
+            for r in roster.AGENTS:
+                for _ in range(max(0, sent.get(r, self.taken[r]) - self.taken[r])):
+                    batch.append(self.queues[r].popleft())
+                self.taken[r] = max(self.taken[r], sent.get(r, self.taken[r]))
+            batch.extend(self.others)
+            self.others.clear()
+        for key, payload in batch:
+            for expr, callback in self._callbacks:
+                if expr == key:
+                    callback(key, payload)
+
+
+class LockstepAgent:
+    """Agent ``agent`` driven by ticks; ``zenoh`` is its :class:`~common.io.transport.ZenohTransport`,
+    ``layer`` the run's :class:`~common.io.netem.LinkLayer`."""
+
+    def __init__(self, agent: Agent, zenoh, layer, run_id: str, stop: threading.Event):
+        self.agent, self.zenoh, self.layer, self.run_id, self.stop = agent, zenoh, layer, run_id, stop
+        self.role = agent.role
+        self.clock = LockstepClock()
+        agent.clock = self.clock
+        self.arrivals = Arrivals(stop)
+        self.net = FaultyTransport(self.arrivals, self.role, layer, self.clock, deliver=self._deliver)
+        for expr in agent.subscriptions():
+            self.net.subscribe(expr, agent.on_message)
+        self.sent = 0
+        self._state_key = keys.state(run_id, self.role)
+        agent.publish = self._publish
+        self.paused = False
+        self._held: list = []
+        self.ticks: queue.SimpleQueue = queue.SimpleQueue()
+        self.supersteps = 0
+
+    def listen(self) -> None:
+        """Subscribe to the peers' states and to the ticks (before the process says it is ready)."""
+        for peer in roster.AGENTS:
+            if peer != self.role:
+                self.zenoh.subscribe(keys.state(self.run_id, peer),
+                                     lambda key, payload, peer=peer: self.arrivals.on_sample(peer, key, payload))
+        self.zenoh.subscribe(keys.clock_tick(self.run_id), self._on_tick)
+        self.zenoh.declare_publisher(keys.clock_done(self.run_id, self.role))
+
+    def _on_tick(self, _key: str, payload: bytes) -> None:
+        try:
+            tick = messages.decode(payload)
+        except messages.MessageError:
+            return  # not a tick: nothing to do with it (the coordinator's are well formed)
+        if isinstance(tick, messages.Tick):
+            self.ticks.put(tick)
+
+    def _publish(self, key: str, payload: bytes) -> None:
+        if key == self._state_key:
+            self.sent += 1
+        self.zenoh.publish(key, payload)
+
+    def _deliver(self, callback, key: str, payload: bytes) -> None:
+        if self.paused:
+            self._held.append((callback, key, payload))
+        else:
+            callback(key, payload)
+
+    def _resume(self) -> None:
+        self.paused = False
+        held, self._held = self._held, []
+        for callback, key, payload in held:
+            callback(key, payload)
+
+    def _answer(self, op):
+        def ask(payload: bytes, _t_arr: float) -> bytes:
+            reply = self.zenoh.query(op.key, payload, QUERY_TIMEOUT_S)
+            if reply is None:
+                raise LockstepError(f"the field service did not answer a query within {QUERY_TIMEOUT_S:.0f} s")
+            return reply
+
+        return self.layer.answer(self.role, op.payload, self.clock.now(), op.deadline, ask)
+
+    def _next_tick(self) -> messages.Tick:
+        while True:
+            try:
+                return self.ticks.get(timeout=STOP_POLL_S)
+            except queue.Empty:
+                if self.stop.is_set():
+                    raise Interrupted() from None
+
+    def run(self) -> None:
+        """Supersteps until the final tick; raises :class:`~common.io.clock.Interrupted` on stop."""
+        runner = Runner(self.agent, self._answer)
+        epoch = 0
+        while True:
+            tick = self._next_tick()
+            if tick.seq <= epoch:
+                continue  # a repeat: already answered
+            if tick.seq != epoch + 1:
+                raise LockstepError(f"tick {tick.seq} after tick {epoch}: the coordinator skipped one")
+            epoch = tick.seq
+            if self.role in tick.crashed:
+                os._exit(137)  # started by hand, it crashes itself (the launcher's children are SIGKILLed)
+            for r in tick.crashed:
+                if roster.is_agent(r):
+                    self.agent.peer_gone(r)
+            for r, until in tick.paused:
+                if r == self.role and not self.paused:
+                    self.paused = True
+                    self.clock.at(until, self._resume)
+            self.clock.run_events(tick.stamp)
+            self.clock.advance_to(tick.stamp)
+            self.arrivals.take({r: n for r, n in tick.sent.items() if r != self.role})
+            if tick.final:
+                return
+            if not self.paused and not runner.finished:
+                runner.run(self.clock.now())
+            self.supersteps += 1
+            wake = min(math.inf if (self.paused or runner.finished) else runner.wake_time(self.clock.now()),
+                       self.clock.next_event())
+            done = messages.Done(self.role, epoch, self.clock.now(), self.sent,
+                                 None if math.isinf(wake) else wake, runner.finished)
+            self.zenoh.publish(keys.clock_done(self.run_id, self.role), messages.encode(done))

@@ -1,0 +1,138 @@
+"""The lockstep clock: real processes over real Zenoh, in virtual time agreed by messages.
+
+The proof the trustworthy-instrument issue asks for: with no faults every position of every
+step is the forward-Euler recursion (both gradient modes, both layouts); under fault plans --
+the shipped sweep's corner points, a crash and pauses -- positions and delivered message sets
+equal the in-process run bit for bit; and two CPU-burning processes beside it change nothing.
+"""
+
+import copy
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agents.inproc import run_inproc
+from common import ideal, roster
+from common.io.trace import read_trace
+from common.scenario import load_scenario, to_toml
+from deploy.sweep import load_sweep
+from tests.conftest import ROOT
+from tests.zenoh_util import kill_run
+
+TRISEEK = [sys.executable, "-m", "deploy.cli"]
+
+
+def _run(out, *args, timeout=180):
+    proc = subprocess.Popen(TRISEEK + ["run", *args, "--out", str(out), "--json"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    finally:
+        kill_run(proc, out)
+    assert proc.returncode == 0, stdout + stderr
+    return json.loads(stdout)
+
+
+def _positions(trace, steps):
+    """``(steps + 1, 3, 2)`` positions from a trace's states, NaN where an agent published none."""
+    out = np.full((steps + 1, 3, 2), np.nan)
+    for i, role in enumerate(roster.AGENTS):
+        for k, st in trace.states.get(role, {}).items():
+            out[k, i] = st.position
+    return out
+
+
+def _delivered(trace):
+    """Per receiver, the set of (sender, seq) it took off a link."""
+    return {r: {(row.sender, row.seq) for row in rows} for r, rows in trace.received.items()}
+
+
+def _assert_same_as_inproc(out, tmp_path):
+    scenario = load_scenario(out / "scenario.toml")
+    inproc_trace = tmp_path / f"{out.name}-inproc.mcap"
+    run = run_inproc(scenario, trace=inproc_trace)
+    dist, ref = read_trace(out / "trace.mcap"), read_trace(inproc_trace)
+    steps = run.positions.shape[0] - 1
+    np.testing.assert_array_equal(_positions(dist, steps), run.positions)  # bit for bit, NaN where none
+    assert _delivered(dist) == _delivered(ref)
+    for role in roster.AGENTS:
+        if role in ref.diags:
+            for key in ("steps", "deadline_misses", "wait_timeouts", "field_failures", "no_gradient_steps", "received"):
+                assert dist.diags[role][key] == ref.diags[role][key], (role, key)
+    return scenario, run
+
+
+@pytest.mark.parametrize("layout,mode", [("peer", "local"), ("peer", "leader"), ("router", "local"), ("router", "leader")])
+def test_a_fault_free_lockstep_run_is_the_euler_recursion(tmp_path, layout, mode):
+    out = tmp_path / "run"
+    summary = _run(out, "paper-field1", "--duration", "30", "--layout", layout, "--gradient", mode)
+    assert summary["status"] == "ok" and summary["clock"] == "lockstep" and summary["deadline_misses"] == 0
+    scenario, run = _assert_same_as_inproc(out, tmp_path)
+    dist = _positions(read_trace(out / "trace.mcap"), 300)
+    np.testing.assert_allclose(dist, ideal.euler(scenario), rtol=0, atol=1e-9)
+
+
+def _corner_docs(field1_doc):
+    """The shipped sweep's corner points (smallest and largest delay x loss), on a shorter run."""
+    sweep = load_sweep(ROOT / "deploy" / "sweeps" / "delay-loss.toml")
+    for delay in (min(sweep.delays), max(sweep.delays)):
+        for loss in (min(sweep.losses), max(sweep.losses)):
+            point = {"delay": delay, "loss": loss, "estimator": sweep.estimators[-1], "seed": sweep.seeds[0]}
+            doc = sweep.scenario_doc(point, "zenoh")
+            doc["run"]["duration"] = 60.0
+            yield f"d{delay:g}-l{loss:g}", doc
+
+
+def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, field1_doc):
+    for name, doc in _corner_docs(field1_doc):
+        path = tmp_path / f"{name}.toml"
+        path.write_text(to_toml(doc))
+        out = tmp_path / name
+        summary = _run(out, str(path))
+        assert summary["clock"] == "lockstep", summary
+        _assert_same_as_inproc(out, tmp_path)
+
+
+def _crash_and_pause_doc(field1_doc):
+    doc = copy.deepcopy(field1_doc)
+    doc["run"].update(duration=60.0, seed=4)
+    links = [{"from": a, "to": b, "delay": 0.7, "jitter": 0.3, "loss": 0.2, "duplicate": 0.1}
+             for a in roster.AGENTS for b in roster.AGENTS if a != b]
+    links.append({"from": "1", "to": "field", "delay": 0.05, "loss": 0.1})
+    doc["faults"] = {
+        "links": links,
+        "partitions": [{"links": [["0", "2"], ["2", "0"]], "start": 5.0, "end": 9.0}],
+        "processes": [{"role": "2", "action": "pause", "at": 12.0, "duration": 4.0},
+                      {"role": "field", "action": "pause", "at": 20.0, "duration": 1.5},
+                      {"role": "1", "action": "crash", "at": 40.0}],
+    }
+    return doc
+
+
+def test_a_lockstep_run_with_crash_and_pauses_equals_the_inproc_run(tmp_path, field1_doc):
+    path = tmp_path / "crash-pause.toml"
+    path.write_text(to_toml(_crash_and_pause_doc(field1_doc)))
+    out = tmp_path / "crash-pause"
+    summary = _run(out, str(path))
+    assert summary["status"] == "degraded" and "agent 1 crashed at t=40 s" in summary["reason"]
+    assert "agent 2 paused for 4 s at t=12 s" in summary["reason"]
+    assert {p["role"]: p["exit_code"] for p in summary["processes"]}["1"] == -9
+    _assert_same_as_inproc(out, tmp_path)
+
+
+def test_two_cpu_hogs_beside_a_lockstep_run_change_nothing(tmp_path, field1_doc):
+    hog = "import time\nend = time.monotonic() + 120\nwhile time.monotonic() < end:\n    pass\n"
+    hogs = [subprocess.Popen([sys.executable, "-c", hog]) for _ in range(2)]
+    try:
+        path = tmp_path / "loaded.toml"
+        path.write_text(to_toml(_crash_and_pause_doc(field1_doc)))
+        out = tmp_path / "loaded"
+        _run(out, str(path))
+        _assert_same_as_inproc(out, tmp_path)
+    finally:
+        for p in hogs:
+            p.kill()
+            p.wait(10)
