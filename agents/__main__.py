@@ -13,7 +13,7 @@ import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import TokenWatcher, add_zenoh_arguments, close_session, hard_exit, start
+from common.io.proc import TokenWatcher, add_zenoh_arguments, ask_realtime, close_session, hard_exit, start
 
 
 def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
@@ -103,7 +103,11 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
                 log.error("no start message within %.0f s" % start_timeout if not stop.is_set() else "stopped before start")
                 return 130 if stop.is_set() else 1
         clock = agent.clock
+        if not lockstep:  # the wall clock's deadlines are the host's to keep: ask for a real-time thread
+            agent.stats.realtime = ask_realtime()
+            log.info("real-time scheduling: %s", agent.stats.realtime)
         status = "ok"
+        cpu0 = time.process_time()
         try:
             if lockstep:
                 stepper.run()
@@ -114,8 +118,10 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
         except LockstepError as err:
             log.error("lockstep clock: %s", err)
             status = "failed"
+        agent.stats.cpu_s = time.process_time() - cpu0
         with lock:
             agent.flush_report(clock.now())  # what arrived after the last step's report
+            agent.stats.unfaulted = transport.unfaulted  # before the start message: no link faults applied
             diag = agent.diag(status, clock.now())
         if not lockstep:
             inbox.flush(transport)
@@ -129,8 +135,6 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
                 peers_watch.undeclare()
             except Exception as err:  # the session is closing anyway
                 log.warning("undeclare failed: %s", err)
-        if transport.clock is not None:
-            transport.clock.close()
         for t in (ready, token):
             if t is not None:
                 try:
@@ -138,6 +142,8 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
                 except Exception as err:  # closing the session below still matters most
                     log.warning("undeclare failed: %s", err)
         zenoh_transport.undeclare_all()
+        if transport.clock is not None:
+            transport.clock.close()  # after the subscribers: nothing is scheduled on a closed clock
         if not close_session(session, log):
             hard_exit(code)
 

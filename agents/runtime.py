@@ -55,6 +55,7 @@ def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threadi
             raise Interrupted()
         if isinstance(op, SleepUntil):
             clock.wait(None, op.t, stop)
+            agent.stats.wake_lateness_s.append(-clock.wall_remaining(op.t))  # the host, measured beside the run
             result = None
         elif isinstance(op, Query):
             # A late agent still wants its measurement: give the query at least QUERY_MIN_WAIT_S

@@ -82,15 +82,25 @@ class AgentStats:
     peers_gone: int = 0
     bad_messages: int = 0
     received: int = 0
+    unfaulted: int = 0  # messages taken before the run's clock existed: no link fault applied
+    realtime: str = "-"  # the scheduling the wall driver got (common.io.proc.ask_realtime)
+    cpu_s: float = 0.0  # the process's CPU time (all threads) from the start to its last step
     latencies_s: list = field(default_factory=list)
+    #: wall seconds each wake-up came after the time it was due (the wall driver's; the host's
+    #: scheduling, measured in the run itself)
+    wake_lateness_s: list = field(default_factory=list)
     first_misses: list = field(default_factory=list)  # [step, seconds late, data complete]
 
     def as_dict(self) -> dict:
         lat = np.array(self.latencies_s) if self.latencies_s else np.zeros(0)
-        out = {k: v for k, v in self.__dict__.items() if k != "latencies_s"}
+        wake = np.array(self.wake_lateness_s) * 1e3 if self.wake_lateness_s else np.zeros(0)
+        out = {k: v for k, v in self.__dict__.items() if k not in ("latencies_s", "wake_lateness_s")}
         out["latency_p50_s"] = float(np.percentile(lat, 50)) if lat.size else None
         out["latency_p99_s"] = float(np.percentile(lat, 99)) if lat.size else None
         out["latency_max_s"] = float(lat.max()) if lat.size else None
+        out["wake_lateness_p50_ms"] = float(np.percentile(wake, 50)) if wake.size else None
+        out["wake_lateness_p99_ms"] = float(np.percentile(wake, 99)) if wake.size else None
+        out["wake_lateness_max_ms"] = float(wake.max()) if wake.size else None
         return out
 
 

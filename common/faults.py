@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.roster import LINK_ENDS
+from common.roster import FIELD, LINK_ENDS, name
 
 ACTIONS = ("crash", "pause")
 #: Sequence numbers per block of pre-drawn random numbers.
@@ -90,7 +90,7 @@ class ProcessFault:
         return math.inf if self.action == "crash" else self.at + self.duration
 
     def describe(self) -> str:
-        who = "the field service" if self.role == "field" else f"agent {self.role}"
+        who = "the field service" if self.role == FIELD else name(self.role)
         if self.action == "crash":
             return f"{who} crashed at t={self.at:g} s (injected)"
         return f"{who} paused for {self.duration:g} s at t={self.at:g} s (injected)"
@@ -211,7 +211,7 @@ class Links:
     def __post_init__(self):
         for a in LINK_ENDS:
             for b in LINK_ENDS:
-                if a != b and not (a == "field" and b == "field"):
+                if a != b:
                     self._links[(a, b)] = self.plan.link(a, b, self.seed)
 
     def get(self, src: str, dst: str) -> LinkFaults | None:

@@ -17,6 +17,8 @@ from typing import NamedTuple
 
 import msgpack
 
+from common import roster
+
 STATE = "triseek.state/1"
 FIELD_QUERY = "triseek.field_query/1"
 FIELD_SAMPLE = "triseek.field_sample/1"
@@ -220,7 +222,7 @@ def peek(payload: bytes) -> tuple[str, int, float]:
 
 
 def encode_field_error(seq: int, stamp: float, error: str) -> bytes:
-    return _pack({"schema": FIELD_ERROR, "sender": "field", "seq": seq, "stamp": stamp, "error": error})
+    return _pack({"schema": FIELD_ERROR, "sender": roster.FIELD, "seq": seq, "stamp": stamp, "error": error})
 
 
 # -- decoding -------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ from common.field import GaussianField, GaussianTerm
 from common.faults import FaultPlan, parse_faults
 from common.formation import cross2, orient_assumption2, sine_between
 from common.law import Gains
+from common.roster import GRADIENT_MODES
 
 #: |sin| of the angle between two vectors below which they count as parallel / collinear.
 PARALLEL_SINE = 1e-6
@@ -26,7 +27,6 @@ PARALLEL_SINE = 1e-6
 SOURCE_TOLERANCE_M = 1e-6
 
 ORIENTATIONS = ("assumption2", "as_given")
-GRADIENT_MODES = ("local", "leader")
 ESTIMATORS = ("latest", "aligned")
 #: ``[run] clock``: virtual time agreed over Zenoh (exact whatever the host does), or the wall
 #: scaled by ``time_scale`` (real-time emulation).

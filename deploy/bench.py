@@ -10,7 +10,8 @@ import time
 
 import numpy as np
 
-from common import keys
+from common import keys, roster
+from common.scenario import with_overrides
 from deploy.catalog import load
 
 
@@ -128,7 +129,7 @@ def ping_pong(samples: int = 2000) -> dict:
     try:
         if not alive.wait(30):
             raise RuntimeError("pong process not alive after 30 s")
-        payload = messages.encode(messages.State("0", 1, 1, 0.1, (100.0, 100.0), 999.0, None, time.time()))
+        payload = messages.encode(messages.State(roster.LEADER, 1, 1, 0.1, (100.0, 100.0), 999.0, None, time.time()))
         transport.declare_publisher(keys.bench("ping"))
         rtts = []
         for i in range(samples + 50):
@@ -165,9 +166,44 @@ def sleep_stalls(seconds: float = 10.0) -> dict:
     return {"seconds": seconds, "stalls_over_10ms": int((over > 0.01).sum()), "max_stall_s": float(over.max())}
 
 
+def run_lockstep(quick: bool = False) -> dict:
+    """The lockstep clock's speed: paper-field1 (500 s; 100 s with ``quick``) as real processes on
+    virtual time, against the in-process engine running the same scenario in the same benchmark;
+    the agents' CPU per step; and whether the two agree (they must, bit for bit)."""
+    import tempfile
+    from pathlib import Path
+
+    from agents.inproc import run_inproc
+    from common.io.trace import read_trace
+    from deploy.launcher import Launcher, prepare
+
+    scenario = load("paper-field1")
+    duration = 100.0 if quick else scenario.run.duration
+    t0 = time.perf_counter()
+    ref = run_inproc(with_overrides(scenario, {"run.duration": duration}))
+    inproc_s = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
+        out = Path(tmp) / "lockstep"
+        sc, path = prepare(scenario, out, {"run.clock": "lockstep", "run.duration": duration})
+        summary = Launcher(sc, path, out, log=lambda m: None).run().summary
+        trace = read_trace(out / "trace.mcap")
+        same = all(np.array_equal(np.array(st.position), ref.positions[k, i])
+                   for i, r in enumerate(roster.AGENTS) for k, st in trace.states[r].items())
+    steps = int(round(duration / scenario.run.dt))
+    wall = summary["lockstep"]["lockstep_wall_s"]
+    return {
+        "duration_s": duration, "steps": steps, "status": summary["status"],
+        "lockstep_wall_s": wall, "lockstep_real_time_factor": duration / wall, "lockstep_steps_per_s": steps / wall,
+        "inproc_wall_s": inproc_s, "inproc_steps_per_s": steps / inproc_s, "lockstep_over_inproc_time": wall / inproc_s,
+        "supersteps": summary["lockstep"]["supersteps"], "launch_to_alive_s": summary["launch_to_alive_s"],
+        "agent_cpu_ms_per_step": summary["cpu_ms_per_step"], "bit_identical_to_inproc": bool(same),
+    }
+
+
 def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0, 100.0)) -> dict:
-    """Ping-pong baseline vs state delivery in a run; launch-to-alive; largest time_scale within
-    the deadline-miss budget (0.1 %) for paper-field1, 500 s at dt 0.1."""
+    """Wall-clock runs: ping-pong baseline vs state delivery in a run; launch-to-alive; the miss
+    rate, the agents' CPU per step and the host's wake-up lateness by time_scale; the largest
+    time_scale within the deadline-miss budget (0.1 %) for paper-field1, 500 s at dt 0.1."""
     import tempfile
     from pathlib import Path
 
@@ -181,7 +217,7 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         for ts in (time_scales[2:] if quick else time_scales):
             out = Path(tmp) / f"ts{ts:g}"
-            sc, path = prepare(scenario, out, {"run.time_scale": ts, "run.duration": duration})
+            sc, path = prepare(scenario, out, {"run.clock": "wall", "run.time_scale": ts, "run.duration": duration})
             summary = Launcher(sc, path, out, log=lambda m: None).run().summary
             steps = summary["steps"] or 0
             lat = [v["latency_p50_s"] for v in summary["state_latency_s"].values() if v.get("latency_p50_s")]
@@ -195,6 +231,10 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
                 "state_latency_p50_s": float(np.median(lat)) if lat else None,
                 "state_latency_p99_s": float(np.median(lat99)) if lat99 else None,
                 "final_error_m": summary["final_error_m"],
+                "agent_cpu_ms_per_step": float(np.median(list(summary["cpu_ms_per_step"].values())))
+                if summary["cpu_ms_per_step"] else None,
+                "host_lateness_p99_ms": summary["host_lateness_ms"].get("p99"),
+                "host_lateness_max_ms": summary["host_lateness_ms"].get("max"),
             })
     ok = [r["time_scale"] for r in runs if r["miss_fraction"] is not None and r["miss_fraction"] <= 1e-3]
     lat50 = float(np.median([r["state_latency_p50_s"] for r in runs if r["state_latency_p50_s"]]))
@@ -248,8 +288,6 @@ def run_trace(quick: bool = False) -> dict:
 
     scenario = load("paper-field1")
     if quick:
-        from common.scenario import with_overrides
-
         scenario = with_overrides(scenario, {"run.duration": 100.0})
     traffic = _bus_traffic(scenario)
     t0 = time.perf_counter()

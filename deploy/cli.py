@@ -49,7 +49,7 @@ class UsageError(Exception):
 
 def _text(value) -> str:
     """A value as text output shows it: ``-`` where there is none (never Python's ``None``)."""
-    if value is None:
+    if value is None or value == {} or value == []:
         return "-"
     if isinstance(value, float):
         return f"{value:.6g}"
@@ -302,6 +302,10 @@ def cmd_bench(args) -> int:
         from deploy.bench import run_trace
 
         result["trace"] = run_trace(quick=args.quick)
+    if args.part in ("all", "lockstep"):
+        from deploy.bench import run_lockstep
+
+        result["lockstep"] = run_lockstep(quick=args.quick)
     if args.part in ("all", "zenoh"):
         result["zenoh"] = run_distributed(quick=args.quick)
     if args.part in ("all", "sweep"):
@@ -376,9 +380,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: the core and the distributed runtime")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
-    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "zenoh", "sweep"], default="all",
-                   help="core (ideal, batch, LMI), trace (recorder throughput, review time), zenoh "
-                        "(latency, launch, time_scale) or sweep (5x5x3 in-process, 3x3 Zenoh); default all")
+    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "sweep"], default="all",
+                   help="core (ideal, batch, LMI), trace (recorder throughput, review time), lockstep (virtual "
+                        "time over Zenoh against the in-process engine), zenoh (wall clock: latency, launch, "
+                        "misses, CPU and host lateness by time_scale) or sweep (5x5x3 in-process, 3x3 Zenoh); "
+                        "default all")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("sweep", help="the degradation study: a grid of link faults x estimators x seeds")

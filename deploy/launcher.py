@@ -16,6 +16,7 @@ import contextlib
 import json
 import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ import numpy as np
 from common import keys, messages, roster
 from common.io.clock import WallClock
 from common.io.proc import TokenWatcher, close_session
-from common.io.trace import TRACE_FILE, TraceError, read_trace
+from common.io.trace import TRACE_FILE, TraceError, host_lateness, read_trace
 from common.io.transport import zenoh_config
 from common.scenario import Scenario, load_scenario, to_toml, with_overrides
 from deploy import topology
@@ -39,6 +40,8 @@ START_LEAD_S = 0.5
 #: Wall-time limit of a lockstep run: this plus so much per simulated second (a run far slower
 #: than this machine's ~1 ms per step is stuck, not slow).
 LOCKSTEP_WALL_LIMIT_S, LOCKSTEP_WALL_PER_SIM_S = 60.0, 0.5
+#: A wall-clock run whose unexplained deadline misses exceed this fraction of agent-steps is degraded.
+MISS_BUDGET = 1e-3
 
 
 class LaunchError(RuntimeError):
@@ -104,6 +107,8 @@ class Launcher:
 
         # Theorem 1's bound (~1 s, mostly importing cvxpy) before anything runs: the recorder
         # caches it in the trace, so neither the run nor the recorder's shutdown pays for it
+        if self.trace.exists():  # never another run's folder (prepare() says so to the command line)
+            raise TraceError(f"{self.trace}: a trace is already there; a run never writes into another run's folder")
         bound_args = []
         try:
             (self.out_dir / "bound.json").write_text(json.dumps(bound_of(self.scenario)))
@@ -224,7 +229,7 @@ class Launcher:
 
         sc = self.scenario
         final_error = steps = misses = None
-        latency = {}
+        latency, host, realtime, cpu = {}, {}, {}, {}
         if self.trace.exists():
             try:
                 tr = read_trace(self.trace)
@@ -235,10 +240,30 @@ class Launcher:
                     final_error = float(np.linalg.norm(np.array(leader[last].position) - sc.source))
                 if tr.diags:
                     misses = int(sum(d.get("deadline_misses", 0) for d in tr.diags.values()))
+                    host = host_lateness(tr.diags)
+                    realtime = {r: d.get("realtime") for r, d in sorted(tr.diags.items())}
+                    cpu = {r: 1e3 * d["cpu_s"] / d["steps"] for r, d in sorted(tr.diags.items())
+                           if isinstance(d.get("cpu_s"), float) and isinstance(d.get("steps"), int) and d["steps"] > 0}
+                    unfaulted = {r: d["unfaulted"] for r, d in sorted(tr.diags.items()) if d.get("unfaulted")}
+                    if unfaulted and status == "ok":  # the plan was not applied to those: not what was asked
+                        status = "degraded"
+                        reason = "; ".join(f"{n} messages reached {roster.name(r)} before the start and met no "
+                                           "link fault" for r, n in unfaulted.items())
                     latency = {r: {k: d.get(k) for k in ("latency_p50_s", "latency_p99_s", "latency_max_s")}
                                for r, d in sorted(tr.diags.items())}
             except TraceError as err:  # a damaged trace is reported, not fatal to the summary
                 reason = (reason + "; " if reason else "") + f"trace unreadable: {err}"
+        if sc.run.clock == "wall" and steps and misses is not None and status in ("ok", "degraded"):
+            # on the wall clock a miss the plan does not explain is the host's, not the network's
+            expected = _misses_the_plan_explains(sc)
+            excess, agent_steps = max(0, misses - expected), len(roster.AGENTS) * steps
+            if excess > MISS_BUDGET * agent_steps:
+                text = (f"{excess} of {agent_steps} agent-steps missed their deadline beyond the {expected} the "
+                        f"fault plan explains, at time_scale {sc.run.time_scale:g} (host wake-up lateness p99 "
+                        f"{_ms(host.get('p99'))} ms, max {_ms(host.get('max'))} ms): the run measured the host, "
+                        "not only the network; use --clock lockstep or a smaller --time-scale")
+                status, reason = "degraded", (reason + "; " if reason else "") + text
+                print(f"triseek: warning: {text}", file=sys.stderr)
         return {
             "scenario": sc.name,
             "run_id": self.run_id,
@@ -256,9 +281,25 @@ class Launcher:
             "layout": self.layout,
             "gradient": sc.gradient_mode,
             "launch_to_alive_s": launch_to_alive,
+            "host_lateness_ms": host,
+            "realtime": realtime,
+            "cpu_ms_per_step": cpu,
             "state_latency_s": latency,
             "processes": self.supervisor.processes(),
         }
+
+
+def _misses_the_plan_explains(scenario: Scenario) -> int:
+    """The deadline misses of the same scenario in virtual time: those the faults cause."""
+    if scenario.faults.empty:
+        return 0
+    from agents.inproc import run_inproc
+
+    return int(sum(a.stats.deadline_misses for a in run_inproc(scenario).agents))
+
+
+def _ms(v) -> str:
+    return "-" if v is None else f"{v:.3g}"
 
 
 @contextlib.contextmanager

@@ -37,7 +37,11 @@ class LockstepFailed(RuntimeError):
 
 
 class Coordinator:
-    """Moves a run's virtual time (``session``: the launcher's Zenoh session)."""
+    """Moves a run's virtual time (``session``: the launcher's Zenoh session).
+
+    The next tick is decided and published in the callback that takes the last answer of a
+    superstep (one thread hop fewer per superstep than handing over to a waiting thread);
+    :meth:`run` only starts it, watches the children and the wall-time limit, and waits."""
 
     def __init__(self, session, run_id: str, plan: FaultPlan, supervisor=None, say=lambda text, level="INFO": None):
         import zenoh
@@ -47,10 +51,26 @@ class Coordinator:
                                               reliability=zenoh.Reliability.RELIABLE)
         self._cond = threading.Condition()
         self._done: dict[str, messages.Done] = {}
-        self._sub = session.declare_subscriber(keys.all_clock_done(run_id), self._on_done)
         self.supersteps = 0
         self.instants = 0
         self.injected: list[str] = []  # the process faults it applied, for the run's status
+        self._live = set(roster.AGENTS)
+        self._sent = {r: 0 for r in roster.AGENTS}
+        # the plan's process faults, by time: (t, role, action, until, description)
+        self._faults = sorted((p.at, p.role, p.action, p.end, p.describe()) for p in plan.processes)
+        self._t, self._epoch = 0.0, 0
+        self._over = False
+        self._error: Exception | None = None
+        self._sub = session.declare_subscriber(keys.all_clock_done(run_id), self._on_done)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._pub.undeclare()
+
+    def _tick(self, crashed: list, paused: list, final: bool = False) -> None:
+        self._epoch += 1
+        self._pub.put(messages.encode(messages.Tick(roster.LAUNCHER, self._epoch, self._t, dict(self._sent),
+                                                    crashed, paused, final)))
 
     def _on_done(self, sample) -> None:
         role = keys.role_of(str(sample.key_expr))
@@ -58,79 +78,79 @@ class Coordinator:
             done = messages.decode(sample.payload.to_bytes())
         except messages.MessageError:
             return  # not the protocol's: ignored (only agents answer ticks)
-        if isinstance(done, messages.Done) and done.sender == role and roster.is_agent(role):
-            with self._cond:
-                held = self._done.get(role)
-                if held is None or done.seq > held.seq:
-                    self._done[role] = done
-                    self._cond.notify_all()
-
-    def close(self) -> None:
-        self._sub.undeclare()
-        self._pub.undeclare()
-
-    def _tick(self, epoch: int, t: float, sent: dict, crashed: list, paused: list, final: bool = False) -> None:
-        self._pub.put(messages.encode(messages.Tick(roster.LAUNCHER, epoch, t, sent, crashed, paused, final)))
-
-    def _answers(self, epoch: int, live: set[str], deadline: float) -> dict[str, messages.Done]:
+        if not (isinstance(done, messages.Done) and done.sender == role and roster.is_agent(role)):
+            return
         with self._cond:
-            while not all(r in self._done and self._done[r].seq >= epoch for r in live):
+            held = self._done.get(role)
+            if held is not None and done.seq <= held.seq:
+                return
+            self._done[role] = done
+            if self._over or not all(r in self._done and self._done[r].seq >= self._epoch for r in self._live):
+                return
+            try:
+                self._next()
+            except Exception as err:  # the run cannot go on: the waiting thread says why
+                self._error, self._over = err, True
+            self._cond.notify_all()
+
+    def _next(self) -> None:
+        """Every live agent answered the current tick: decide and publish the next (lock held)."""
+        self.supersteps += 1
+        answers = {r: self._done[r] for r in self._live}
+        before = dict(self._sent)
+        for r, done in answers.items():
+            self._sent[r] = done.sent
+        if self._sent != before:
+            self._tick([], [])  # what was published is taken at the same instant
+            return
+        if all(d.finished for d in answers.values()):
+            self._finish()
+            return
+        wake = min((d.wake for d in answers.values() if d.wake is not None), default=math.inf)
+        nxt = min(wake, self._faults[0][0] if self._faults else math.inf)
+        if not math.isfinite(nxt) or nxt < self._t:
+            raise LockstepFailed(f"virtual time cannot move on from t={self._t:g} s: no agent has anything to do")
+        self._t = nxt
+        self.instants += 1
+        crashed, paused = [], []
+        while self._faults and self._faults[0][0] <= nxt:
+            _at, role, action, until, text = self._faults.pop(0)
+            self.injected.append(text)
+            if action == "crash":
+                # our children are SIGKILLed now; an agent started by hand ends itself on the
+                # tick that names it (a field service started by hand keeps running, but the
+                # query rule already sends it nothing from its crash on)
                 if self.supervisor is not None:
-                    self.supervisor.check()
-                if time.monotonic() > deadline:
-                    waiting = sorted(r for r in live if r not in self._done or self._done[r].seq < epoch)
-                    raise LockstepFailed(f"no answer to tick {epoch} from {', '.join(map(roster.name, waiting))} "
-                                         "before the run's wall-time limit")
-                self._cond.wait(WATCH_S)
-            return {r: self._done[r] for r in live}
+                    self.supervisor.kill(role, text)
+                self._live.discard(role)
+                crashed.append(role)
+            elif roster.is_agent(role):
+                paused.append([role, until])
+            self.say(f"fault injected at t={nxt:g} s (virtual): {text}", "WARNING")
+        if not self._live:
+            self._finish()
+            return
+        self._tick(crashed, paused)
+
+    def _finish(self) -> None:
+        self._tick([], [], final=True)
+        self._over = True
 
     def run(self, wall_limit_s: float) -> dict:
         """Tick until every live agent's steps are done; returns counts for the summary."""
         deadline = time.monotonic() + wall_limit_s
-        live = set(roster.AGENTS)
-        sent = {r: 0 for r in roster.AGENTS}
-        # the plan's process faults, by time: (t, role, action, until)
-        faults = sorted((p.at, p.role, p.action, p.end) for p in self.plan.processes)
-        t, epoch = 0.0, 0
-        crashed_now: list[str] = []
-        paused_now: list[list] = []
         t0 = time.perf_counter()
-        while True:
-            epoch += 1
-            self._tick(epoch, t, dict(sent), crashed_now, paused_now)
-            crashed_now, paused_now = [], []
-            answers = self._answers(epoch, live, deadline)
-            self.supersteps += 1
-            before = dict(sent)
-            for r, done in answers.items():
-                sent[r] = done.sent
-            if sent != before:
-                continue  # what was published is taken at the same instant
-            if all(d.finished for d in answers.values()):
-                break
-            wake = min((d.wake for d in answers.values() if d.wake is not None), default=math.inf)
-            nxt = min(wake, faults[0][0] if faults else math.inf)
-            if not math.isfinite(nxt) or nxt < t:
-                raise LockstepFailed(f"virtual time cannot move on from t={t:g} s: no agent has anything to do")
-            t = nxt
-            self.instants += 1
-            while faults and faults[0][0] <= t:
-                _at, role, action, until = faults.pop(0)
-                text = next(p.describe() for p in self.plan.processes if (p.at, p.role, p.action) == (_at, role, action))
-                self.injected.append(text)
-                if action == "crash":
-                    # our children are SIGKILLed now; a process started by hand ends itself on
-                    # the tick that names it
-                    if self.supervisor is not None:
-                        self.supervisor.kill(role, text)
-                    live.discard(role)
-                    crashed_now.append(role)
-                elif roster.is_agent(role):
-                    paused_now.append([role, until])
-                self.say(f"fault injected at t={t:g} s (virtual): {text}", "WARNING")
-            if not live:
-                break
-        epoch += 1
-        self._tick(epoch, t, dict(sent), [], [], final=True)
-        return {"supersteps": self.supersteps, "instants": self.instants, "virtual_end_s": t,
+        with self._cond:
+            self._tick([], [])
+            while not self._over:
+                if self.supervisor is not None:
+                    self.supervisor.check()
+                if time.monotonic() > deadline:
+                    waiting = sorted(r for r in self._live if r not in self._done or self._done[r].seq < self._epoch)
+                    raise LockstepFailed(f"no answer to tick {self._epoch} from {', '.join(map(roster.name, waiting))} "
+                                         f"within the run's wall-time limit ({wall_limit_s:.0f} s)")
+                self._cond.wait(WATCH_S)
+        if self._error is not None:
+            raise self._error if isinstance(self._error, LockstepFailed) else LockstepFailed(str(self._error))
+        return {"supersteps": self.supersteps, "instants": self.instants, "virtual_end_s": self._t,
                 "lockstep_wall_s": time.perf_counter() - t0}

@@ -15,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from common import keys, messages, roster
+from common import keys, roster
 from common.io.proc import (SessionError, TokenWatcher, add_zenoh_arguments, attach_bus_log, close_session,
                             detach_bus_log, hard_exit, open_session, start)
 from common.io.trace import TraceError, TraceWriter
@@ -42,7 +42,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
                         bound_file, err)
     lockstep = scenario.run.clock == "lockstep"
     try:
-        writer = TraceWriter(out, run_id, scenario, bound=bound, not_before_stamp=lockstep)
+        writer = TraceWriter(out, run_id, scenario, bound=bound, stamp_time=lockstep, views_at_finish=True)
         take = writer.add if lockstep else writer.add_wire  # (key, payload, virtual s | Unix time received)
     except TraceError as err:
         log.error("%s", err)
@@ -60,22 +60,11 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
             writer.add_wire(key, payload, time.time())
         writer.finish()  # a complete trace with the reason in its log, not a torn file
         return 1
-    sub = token = ready = agents = ticks = None
+    sub = token = ready = agents = None
     try:
-        if lockstep:  # simulated time is the coordinator's: the instant of the latest tick
-            virtual_now = [0.0]
-
-            def on_tick(sample) -> None:
-                try:
-                    tick = messages.decode(sample.payload.to_bytes())
-                except messages.MessageError:
-                    return
-                if isinstance(tick, messages.Tick) and tick.stamp > virtual_now[0]:
-                    virtual_now[0] = tick.stamp
-
-            ticks = session.declare_subscriber(keys.clock_tick(run_id), on_tick)
+        if lockstep:  # no wall to read: the writer logs at the stamps (stamp_time)
             sub = session.declare_subscriber(
-                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), virtual_now[0])))
+                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), None)))
         else:
             sub = session.declare_subscriber(
                 keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
@@ -113,7 +102,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # finish the trace whatever happens while letting go of Zenoh
         try:
             detach_bus_log()  # from here on the recorder hears nothing: its last lines go to its log file
-            for entity in (agents, ready, token, sub, ticks):
+            for entity in (agents, ready, token, sub):
                 if entity is not None:
                     try:
                         entity.close() if isinstance(entity, TokenWatcher) else entity.undeclare()

@@ -10,13 +10,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from common import roster
 from common.io.proc import SessionError, add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
 
 ROUTER_CONFIG = Path(__file__).resolve().parent / "zenoh" / "router.json5"
 
 
 def main(zenoh_args) -> int:
-    log = setup_logging("router")
+    log = setup_logging(roster.ROUTER)
     stop = stop_event()
     zenoh_args.mode = "router"
     zenoh_args.zenoh_config = zenoh_args.zenoh_config or str(ROUTER_CONFIG)

@@ -247,10 +247,10 @@ def _run_point(args: tuple) -> dict:
                   "deadline_misses": summary["deadline_misses"]}
         if (run_dir / "trace.mcap").exists() and summary["final_error_m"] is not None:
             rev = review(run_dir / "trace.mcap")
-            result.update(time_to_1m_s=rev["time_to_within_s"]["1.0"],
-                          peak_gradient_error=rev["gradient_error"]["0"]["peak"],
-                          median_gradient_error=rev["gradient_error"]["0"]["median"],
-                          no_gradient_steps_leader=rev["gradient_error"]["0"]["steps_without_estimate"])
+            leader = rev["gradient_error"][roster.LEADER]
+            result.update(time_to_1m_s=rev["time_to_within_s"]["1.0"], peak_gradient_error=leader["peak"],
+                          median_gradient_error=leader["median"],
+                          no_gradient_steps_leader=leader["steps_without_estimate"])
     return {**point, **result, "wall_s": time.perf_counter() - t0}
 
 
@@ -262,8 +262,9 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
     """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``."""
     from common import ideal
     from common.theory import bound_of
+    from deploy.launcher import run_id_for
 
-    out = out or Path("runs") / f"sweep-{sweep.name}-{time.strftime('%Y%m%dT%H%M%S')}"
+    out = out or Path("runs") / f"sweep-{run_id_for(sweep.name)}"
     out.mkdir(parents=True, exist_ok=True)
     base = parse_scenario(sweep.scenario_doc({"delay": 0.0, "loss": 0.0, "estimator": sweep.estimators[0],
                                               "seed": sweep.seeds[0]}, engine), sweep.path)

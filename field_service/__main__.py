@@ -8,7 +8,6 @@ or the run's ``stop`` control message.
 from __future__ import annotations
 
 import argparse
-import os
 import queue
 import sys
 import threading
@@ -61,16 +60,6 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
             t_arr = layer.query_arrival(sender, seq, issued, issued) if sender else None
             return service.reply(payload, at=issued if t_arr is None else t_arr)
 
-    def on_tick(_key, payload: bytes) -> None:
-        try:
-            tick = messages.decode(payload)
-        except messages.MessageError:
-            return
-        if isinstance(tick, messages.Tick):
-            if roster.FIELD in tick.crashed:
-                os._exit(137)  # started by hand, it crashes itself (the launcher's children are SIGKILLed)
-            with lock:
-                service.clock.follow(tick.stamp)
 
     def on_control(_key, payload: bytes) -> None:
         msg = _control(payload)
@@ -90,7 +79,6 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         if lockstep:
             service.clock = LockstepClock()
             transport.serve(keys.field_sample(run_id), reply_in_virtual_time)
-            transport.subscribe(keys.clock_tick(run_id), on_tick)
         else:
             faulty.serve(keys.field_sample(run_id), reply, lost_after_s=2 * scenario.run.dt)
         transport.subscribe(keys.control(run_id), on_control)
@@ -100,6 +88,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         # queries on this VM)
         while not stop.wait(3600):
             pass
+        transport.undeclare_all()  # no new queries from here on (publishers come back on use)
         if faulty.clock is not None:
             faulty.clock.run_pending()  # answer what is still delayed: the report covers every query taken
         with lock:
@@ -108,6 +97,8 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         sender.join(3.0)
         log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,
                  f" ({'; '.join(service.errors[:3])})" if service.errors else "")
+        if faulty.unfaulted:
+            log.warning("%d queries came before the start message and met no link fault", faulty.unfaulted)
         return 0
     finally:
         if token is not None:

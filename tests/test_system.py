@@ -337,3 +337,33 @@ def test_a_crashed_follower_ends_a_distributed_run_degraded_with_a_readable_trac
     late = [row for k, row in tr.steps["0"].items() if k > 230]
     assert late and all(row[3] is None for row in late)
     assert tr.diags["0"]["peers_gone"] == 1
+
+
+def test_a_wall_run_that_misses_its_deadlines_says_degraded(tmp_path):
+    """Two CPU hogs and a pace no host keeps (0.2 ms of wall per step): the run measured the
+    host, so it must not say ok; the host's lateness measured in the run is in the summary."""
+    hog = "import time\nend = time.monotonic() + 120\nwhile time.monotonic() < end:\n    pass\n"
+    hogs = [subprocess.Popen([sys.executable, "-c", hog]) for _ in range(2)]
+    out = tmp_path / "run"
+    try:
+        proc = subprocess.Popen(TRISEEK + ["run", "paper-field1", "--duration", "100", "--clock", "wall",
+                                           "--time-scale", "500", "--out", str(out), "--json"], cwd=ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            stdout, stderr = proc.communicate(timeout=120)
+        finally:
+            kill_run(proc, out)
+    finally:
+        for p in hogs:
+            p.kill()
+            p.wait(10)
+    assert proc.returncode == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["deadline_misses"] > 0.001 * 3 * summary["steps"], summary  # the premise
+    assert summary["status"] == "degraded" and "time_scale 500" in summary["reason"], summary
+    assert "warning" in stderr and "missed their deadline" in stderr
+    host = summary["host_lateness_ms"]
+    assert 0 <= host["p50"] <= host["p99"] <= host["max"], host
+    assert set(summary["realtime"]) == {"0", "1", "2"} and all(summary["realtime"].values())
+    trace_end = read_trace(out / "trace.mcap").metadata
+    assert json.loads(trace_end["host_lateness_ms"]) == host

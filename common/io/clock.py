@@ -83,29 +83,19 @@ class WallClock(Clock):
         self.start_wall = float(start_wall)
         self.name = name
         self._start_mono = time.monotonic() + (self.start_wall - time.time())
-        self.errors = 0
+        self.errors = 0  # scheduled calls that raised
+        self.late_calls = 0  # calls scheduled after close (dropped)
         self._timers: _Timers | None = None
+        self._closed = False
         self._lock = threading.Lock()
 
     # -- conversions: the only place time_scale is applied --------------------------------
     def now(self) -> float:
         return (time.monotonic() - self._start_mono) * self.time_scale
 
-    def wall_seconds(self, sim_seconds: float) -> float:
-        """Wall seconds that ``sim_seconds`` of simulated time take."""
-        return sim_seconds / self.time_scale
-
-    def sim_seconds(self, wall_seconds: float) -> float:
-        """Simulated seconds that pass in ``wall_seconds``."""
-        return wall_seconds * self.time_scale
-
     def wall_remaining(self, t: float) -> float:
         """Wall seconds from now until simulated time ``t`` (negative if past)."""
         return self._start_mono + t / self.time_scale - time.monotonic()
-
-    def to_wall(self, t: float) -> float:
-        """Unix time of simulated time ``t``."""
-        return self.start_wall + t / self.time_scale
 
     def sim_of_wall(self, wall: float) -> float:
         return (wall - self.start_wall) * self.time_scale
@@ -123,33 +113,36 @@ class WallClock(Clock):
             remaining = self.wall_remaining(until)
             if remaining <= 0:
                 return bool(ready is not None and ready())
-            slice_s = min(remaining, STOP_POLL_S) if stop is not None else remaining
-            if cond is not None:
-                cond.wait(slice_s)
+            if cond is not None:  # a stop does not notify cond: look at it now and then
+                cond.wait(min(remaining, STOP_POLL_S) if stop is not None else remaining)
             elif stop is not None:
-                stop.wait(slice_s)
+                stop.wait(remaining)  # returns at once when stop is set: no periodic wake-up
             else:
-                time.sleep(slice_s)
-
-    def sleep_until(self, t: float, stop: threading.Event | None = None) -> None:
-        self.wait(None, t, stop)
+                time.sleep(remaining)
 
     def at(self, t: float, fn, *args) -> None:
         with self._lock:
+            if self._closed:  # a delivery after the end: counted and logged, never run
+                self.late_calls += 1
+                log.info("%s: closed; a call scheduled for t=%.3f s is dropped", self.name, t)
+                return
             if self._timers is None:
                 self._timers = _Timers(self, f"{self.name}-timers")
-        self._timers.push(self._start_mono + t / self.time_scale, fn, args)
+            self._timers.push(self._start_mono + t / self.time_scale, fn, args)
 
     def run_pending(self) -> None:
-        """Run every call still scheduled, now (a service's last answers before it reports)."""
-        if self._timers is not None:
-            self._timers.close(run_pending=True)
-            self._timers = None
+        """Close, running every call still scheduled now (a service's last answers before it reports)."""
+        self._close(run_pending=True)
 
     def close(self) -> None:
-        if self._timers is not None:
-            self._timers.close()
-            self._timers = None
+        self._close(run_pending=False)
+
+    def _close(self, run_pending: bool) -> None:
+        with self._lock:
+            self._closed = True
+            timers, self._timers = self._timers, None
+        if timers is not None:
+            timers.close(run_pending=run_pending)
 
     def _failed(self, fn, err: Exception) -> None:
         self.errors += 1

@@ -57,7 +57,7 @@ def plot_ideal(scenario, run, steady_state_error: float, path: str | Path) -> No
 
 
 _AGENT_COLORS = ("tab:red", "tab:blue", "tab:green")
-_AGENT_NAMES = ("agent 0 (leader)", "agent 1", "agent 2")
+_AGENT_NAMES = tuple(roster.name(r) + (" (leader)" if r == roster.LEADER else "") for r in roster.AGENTS)
 
 
 def _contours(ax, field, lo, hi, n=200, levels=14):
@@ -94,7 +94,7 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
             if len(p):
                 a.plot(p[:, 0], p[:, 1], color=_AGENT_COLORS[i], lw=1.1, label=_AGENT_NAMES[i] + ", this run")
         # formation snapshots: the triangle at a few steps held by all three
-        common = sorted(set(pos["0"][0].tolist()) & set(pos["1"][0].tolist()) & set(pos["2"][0].tolist()))
+        common = sorted(set.intersection(*(set(pos[r][0].tolist()) for r in roster.AGENTS)))
         for k in (common[:: max(1, len(common) // 6)] + common[-1:]) if common else []:
             tri = np.array([pos[r][1][np.searchsorted(pos[r][0], k)] for r in roster.AGENTS + (roster.LEADER,)])
             a.plot(tri[:, 0], tri[:, 1], color="0.35", lw=0.8)

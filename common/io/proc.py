@@ -154,6 +154,16 @@ def hard_exit(code: int) -> None:
     os._exit(code)
 
 
+def ask_realtime(priority: int = 1) -> str:
+    """Ask for real-time scheduling (SCHED_FIFO, lowest priority) for the calling thread -- the
+    one that waits for the wall clock's deadlines; what was granted, as text for the summary."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as err:  # not Linux, or not permitted (no CAP_SYS_NICE)
+        return f"no ({getattr(err, 'strerror', None) or type(err).__name__})"
+    return f"SCHED_FIFO {priority}"
+
+
 def stop_event() -> threading.Event:
     """An event set by SIGTERM or SIGINT, so loops can stop cleanly."""
     ev = threading.Event()

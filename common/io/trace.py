@@ -103,7 +103,7 @@ class TraceWriter:
 
     def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
                  engine: str = "zenoh", with_views: bool = True, flush_every_sim_s: float | None = None,
-                 bound: dict | None = None, not_before_stamp: bool = False):
+                 bound: dict | None = None, stamp_time: bool = False, views_at_finish: bool = False):
         from mcap.writer import CompressionType, Writer
 
         from common.scenario import to_toml
@@ -124,6 +124,7 @@ class TraceWriter:
         self.scenario_toml = to_toml(scenario.resolved())
         self.start_wall: float | None = None
         self._clock: WallClock | None = None  # the run's clock, once its start message is seen
+        self._diags: dict[str, dict] = {}  # the agents' final reports, for the host's lateness
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
         self.written = 0
@@ -131,9 +132,10 @@ class TraceWriter:
         self.view_messages = 0
         self.stopped = False
         self.flush_every_sim_s = flush_every_sim_s  # in-process runs: flush on simulated time
-        # on the lockstep clock the recorder knows the instant only from the ticks, which may
-        # come after a message sent at that instant: a message is never logged before its stamp
-        self.not_before_stamp = not_before_stamp
+        # on the lockstep clock there is no wall to read: a message is logged at the latest
+        # simulated stamp seen so far (its own, or a later one's already received)
+        self.stamp_time = stamp_time
+        self._latest_stamp = 0.0
         self._next_flush_s = flush_every_sim_s
         meta = run_metadata(run_id, self.scenario_toml, self.time_scale, scenario.run.seed, engine)
         meta["clock"] = "virtual" if engine == "inproc" else scenario.run.clock
@@ -144,6 +146,10 @@ class TraceWriter:
         self.view_errors = 0
         self.writer.add_attachment(0, 0, "scenario.toml", "application/toml", self.scenario_toml.encode())
         self.views = views.ViewBuilder(scenario) if with_views else None
+        # the recorder's case: during the run only the raw channels are written (the views cost
+        # more CPU than the rest of recording, and the recorder must not compete with the
+        # agents); the views are built from the same messages, in the same order, at finish
+        self._views_later: list | None = [] if (with_views and views_at_finish) else None
         if self.views is not None:
             self._write_view(*self.views.field_grid())
             self._write_view(*self.views.fixtures())
@@ -181,6 +187,8 @@ class TraceWriter:
             msg, schema = None, None
             channel_key = key + INVALID_SUFFIX
             self.invalid += 1
+        if isinstance(msg, messages.Diag):
+            self._diags[msg.sender] = msg.stats
         if isinstance(msg, messages.Control):
             if msg.command == "start" and self.start_wall is None:
                 self.start_wall = msg.start_wall
@@ -188,27 +196,33 @@ class TraceWriter:
             elif msg.command == "stop":
                 self.stopped = True
         stamp = getattr(msg, "stamp", 0.0) if msg is not None else 0.0
-        if log_s is None:
+        if self.stamp_time:
+            self._latest_stamp = log_s = max(self._latest_stamp, stamp)
+        elif log_s is None:
             log_s = self.sim_of_wall(recv_wall)
-        elif self.not_before_stamp and stamp > log_s:
-            log_s = stamp
         log_ns = _ns(log_s)
         seq = getattr(msg, "seq", 0) if msg is not None else 0
         self.writer.add_message(self._channel(channel_key, schema), log_time=log_ns, data=payload,
                                 publish_time=_ns(stamp), sequence=int(seq) & 0xFFFFFFFF)
         self.written += 1
         if msg is not None and self.views is not None:
-            try:
-                for view in self.views.on_message(key, msg, log_ns):
-                    self._write_view(*view)
-            except (ValueError, TypeError, KeyError, IndexError, OverflowError) as err:
-                # a valid message the views cannot draw (absurd values): counted, never fatal
-                self.view_errors += 1
-                if self.view_errors <= 5:
-                    self.view_error_text = f"{key}: {type(err).__name__}: {err}"
+            if self._views_later is not None:
+                self._views_later.append((key, msg, log_ns))
+            else:
+                self._view(key, msg, log_ns)
         if self._next_flush_s is not None and log_s >= self._next_flush_s:
             self.flush()
             self._next_flush_s = log_s + self.flush_every_sim_s
+
+    def _view(self, key: str, msg, log_ns: int) -> None:
+        try:
+            for view in self.views.on_message(key, msg, log_ns):
+                self._write_view(*view)
+        except (ValueError, TypeError, KeyError, IndexError, OverflowError) as err:
+            # a valid message the views cannot draw (absurd values): counted, never fatal
+            self.view_errors += 1
+            if self.view_errors <= 5:
+                self.view_error_text = f"{key}: {type(err).__name__}: {err}"
 
     def _write_view(self, topic: str, schema: str, log_ns: int, msg: dict) -> None:
         log_ns = min(max(0, log_ns), _NS_MAX)
@@ -224,16 +238,34 @@ class TraceWriter:
         """End the file: summary, index, and metadata ``triseek.end``; ``bound`` (Theorem 1's, from
         :func:`common.theory.bound_of`), when the writer was not given it up front, is cached
         there for review. The writer never computes it: without one, review does."""
+        if self._views_later:
+            later, self._views_later = self._views_later, []
+            for key, msg, log_ns in later:
+                self._view(key, msg, log_ns)
         end = {"start_wall": repr(self.start_wall) if self.start_wall is not None else "",
                "messages": str(self.written), "invalid_messages": str(self.invalid),
                "view_messages": str(self.view_messages), "view_errors": str(self.view_errors)}
         if self.view_errors:
             end["view_error_first"] = self.view_error_text
+        lateness = host_lateness(self._diags)
+        if lateness:
+            end["host_lateness_ms"] = json.dumps(lateness)
         if self.bound is None and bound is not None:
             end["bound_json"] = json.dumps(bound)
         self.writer.add_metadata("triseek.end", end)
         self.writer.finish()
         self.file.close()
+
+
+def host_lateness(diags: dict) -> dict:
+    """The agents' wake-up lateness on the wall clock (ms), from their final reports: the median
+    of their p50s, the worst p99 and the max (``{}`` off the wall clock)."""
+    keys = ("wake_lateness_p50_ms", "wake_lateness_p99_ms", "wake_lateness_max_ms")
+    got = [d for d in diags.values() if all(isinstance(d.get(k), (int, float)) for k in keys)]
+    if not got:
+        return {}
+    return {"p50": float(sorted(d["wake_lateness_p50_ms"] for d in got)[len(got) // 2]),
+            "p99": max(d["wake_lateness_p99_ms"] for d in got), "max": max(d["wake_lateness_max_ms"] for d in got)}
 
 
 def _git_revision() -> str:
