@@ -113,7 +113,6 @@ class LockstepAgent:
         self.paused = False
         self._held: list = []
         self.ticks: queue.SimpleQueue = queue.SimpleQueue()
-        self.supersteps = 0
 
     def listen(self) -> None:
         """Subscribe to the peers' states and to the ticks (before the process says it is ready)."""
@@ -193,7 +192,6 @@ class LockstepAgent:
                 return
             if not self.paused and not runner.finished:
                 runner.run(self.clock.now())
-            self.supersteps += 1
             wake = min(math.inf if (self.paused or runner.finished) else runner.wake_time(self.clock.now()),
                        self.clock.next_event())
             done = messages.Done(self.role, epoch, self.clock.now(), self.sent,

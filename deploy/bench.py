@@ -370,9 +370,8 @@ def run_sweeps(quick: bool = False, zenoh: bool = True) -> dict:
                          "simulated_s_per_wall_s_2_jobs": two["simulated_s_per_wall_s"],
                          "simulated_s_per_wall_s_per_run_1_job": grid.duration / (one["wall_s"] / one["runs"])}
         if zenoh:
-            # time_scale 50, the main job's: at the sweep file's 25 the nine runs took 208.7 s here
-            z = dataclasses.replace(grid, delays=(0.0, 5.0, 20.0), losses=(0.0, 0.5, 0.9), seeds=grid.seeds[:1],
-                                    zenoh_time_scale=50.0)
+            # on the base scenario's clock: lockstep
+            z = dataclasses.replace(grid, delays=(0.0, 5.0, 20.0), losses=(0.0, 0.5, 0.9), seeds=grid.seeds[:1])
             if quick:
                 z = dataclasses.replace(z, delays=(0.0, 5.0), losses=(0.0,), duration=50.0)
             zr = run_sweep(z, "zenoh", jobs=1, out=tmp / "zenoh")

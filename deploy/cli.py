@@ -232,7 +232,10 @@ def cmd_sweep(args) -> int:
     sweep = load_sweep(args.sweep)
     if args.jobs > 1 and args.engine == "zenoh":
         raise UsageError("--engine zenoh runs one grid point at a time (six processes each on this machine)")
+    if args.clock is not None and args.engine != "zenoh":
+        raise UsageError("--clock is for --engine zenoh (the in-process engine runs in virtual time)")
     summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
+                        clock=args.clock,
                         progress=progress_printer())
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -392,6 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=["inproc", "zenoh"], default="inproc",
                    help="in-process (default) or real processes over Zenoh")
     p.add_argument("--jobs", type=_count, default=1, help="grid points run in parallel (in-process only)")
+    p.add_argument("--clock", choices=CLOCKS, help="the Zenoh engine's clock (default: the base scenario's, "
+                   "lockstep); wall runs at the sweep file's [zenoh] time_scale")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/)")
     p.set_defaults(func=cmd_sweep)

@@ -18,7 +18,7 @@ A sweep file (format in README, *Sweeps*; ``deploy/sweeps/delay-loss.toml`` is s
     [run]
     duration = 500.0     # optional: override the base scenario's
     [zenoh]
-    time_scale = 25.0    # optional: the time_scale of --engine zenoh runs
+    time_scale = 10.0    # optional: the time_scale of --engine zenoh --clock wall runs
 """
 
 from __future__ import annotations
@@ -258,8 +258,9 @@ def _run_point(args: tuple) -> dict:
 
 
 def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
-              progress=None) -> dict:
-    """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``."""
+              progress=None, clock: str | None = None) -> dict:
+    """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``.
+    ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall)."""
     from common import ideal
     from common.theory import bound_of
     from deploy.launcher import run_id_for
@@ -274,6 +275,8 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
     tasks = []
     for n, p in enumerate(points):
         doc = sweep.scenario_doc(p, engine)
+        if engine == "zenoh" and clock is not None:
+            doc["run"]["clock"] = clock
         trace = str(out / "traces" / f"{doc['name']}.mcap") if sweep.traces else None
         if trace:
             (out / "traces").mkdir(exist_ok=True)
@@ -302,6 +305,7 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         "sweep": sweep.name,
         "file": sweep.path,
         "engine": engine,
+        "clock": ("virtual" if engine == "inproc" else clock or sweep.base.run.clock),
         "jobs": jobs,
         "runs": len(results),
         "duration_s": sweep.duration,

@@ -23,7 +23,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     from common.io.transport import ZenohTransport
     from field_service.service import FieldService
 
-    log, stop, scenario, session, code = start(roster.FIELD, scenario_path, zenoh_args)
+    log, stop, scenario, session, code = start(roster.FIELD, scenario_path, zenoh_args, realtime=True)
     if code:
         return code
     transport = ZenohTransport(session)

@@ -51,9 +51,10 @@ def open_session(args):
                            f"{', config ' + str(args.zenoh_config) if args.zenoh_config else ''}): {err}") from None
 
 
-def start(role: str, scenario_path: str, zenoh_args, connect: bool = True):
+def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realtime: bool = False):
     """What every triseek process does first: logging, stop signals, its scenario, its session.
 
+    ``realtime``: on the wall clock, ask for real-time scheduling first (:func:`ask_realtime`).
     Returns ``(log, stop, scenario, session, code)``: ``code`` is 0 on success, else the exit
     code to return (2: bad scenario, 1: no session), with the reason already logged; ``session``
     is ``None`` when not connected (``connect=False`` leaves the opening to the caller).
@@ -67,6 +68,9 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True):
     except ScenarioError as err:
         log.error("%s", err)
         return log, stop, None, None, 2
+    if realtime and scenario.run.clock == "wall":
+        # before the session: Zenoh's threads, which run the query callbacks, inherit it
+        log.info("real-time scheduling: %s", ask_realtime())
     if not connect:
         return log, stop, scenario, None, 0
     try:
