@@ -8,6 +8,7 @@ command line can print it as one line and exit with code 2.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
@@ -31,6 +32,9 @@ ESTIMATORS = ("latest", "aligned")
 #: ``[run] clock``: virtual time agreed over Zenoh (exact whatever the host does), or the wall
 #: scaled by ``time_scale`` (real-time emulation).
 CLOCKS = ("lockstep", "wall")
+#: A scenario's name: it names run folders and Zenoh key chunks, so one rule, checked at load time.
+NAME_MAX = 64
+NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,%d}" % (NAME_MAX - 1))
 #: Default ``[network] staleness``: neighbour data older than this (simulated s) is not used.
 DEFAULT_STALENESS_S = 30.0
 
@@ -167,6 +171,9 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     r = _Reader(path)
     r.keys(data, "", required={"name", "field", "gains", "formation", "initial", "run"}, optional={"network", "faults"})
     name = r.string(data, "name")
+    if not NAME.fullmatch(name):
+        r.fail("name", f"expected 1 to {NAME_MAX} letters, digits, '_', '.' or '-' not starting with '.' "
+                       f"(it names run folders and Zenoh keys), got {name[:80]!r}")
 
     fld = r.table(data, "field")
     r.keys(fld, "field", required={"terms"}, optional={"source", "noise"})

@@ -105,10 +105,10 @@ class Launcher:
 
         from common.theory import bound_of
 
-        # Theorem 1's bound (~1 s, mostly importing cvxpy) before anything runs: the recorder
-        # caches it in the trace, so neither the run nor the recorder's shutdown pays for it
         if self.trace.exists():  # never another run's folder (prepare() says so to the command line)
             raise TraceError(f"{self.trace}: a trace is already there; a run never writes into another run's folder")
+        # Theorem 1's bound (~1 s, mostly importing cvxpy) before anything runs: the recorder
+        # caches it in the trace, so neither the run nor the recorder's shutdown pays for it
         bound_args = []
         try:
             (self.out_dir / "bound.json").write_text(json.dumps(bound_of(self.scenario)))

@@ -115,3 +115,12 @@ def test_cli_reports_invalid_toml_and_missing_files(tmp_path, triseek_cmd):
     assert proc.returncode == 2 and "not valid TOML" in proc.stderr and str(bad) in proc.stderr
     proc = subprocess.run(triseek_cmd + ["ideal", "no-such-scenario"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "paper-field1" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("name", ["../../../x", "a b", "a/b", "*", "#", ".hidden", "x" * 65, ""])
+def test_a_name_that_cannot_name_a_run_folder_is_refused_at_load(field1_doc, name):
+    """One name rule, at load time: `run` once built a folder outside runs/ from "../../../x"."""
+    field1_doc["name"] = name
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "bad.toml")
+    assert err.value.key == "name"
