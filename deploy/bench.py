@@ -375,7 +375,7 @@ def run_sweeps(quick: bool = False, zenoh: bool = True) -> dict:
             if quick:
                 z = dataclasses.replace(z, delays=(0.0, 5.0), losses=(0.0,), duration=50.0)
             zr = run_sweep(z, "zenoh", jobs=1, out=tmp / "zenoh")
-            out["zenoh"] = {"runs": zr["runs"], "duration_s": z.duration, "time_scale": z.zenoh_time_scale,
+            out["zenoh"] = {"runs": zr["runs"], "duration_s": z.duration, "clock": zr["clock"],
                             "wall_s": zr["wall_s"],
                             "deadline_misses": [r["deadline_misses"] for r in zr["results"]],
                             "final_error_m": [r["final_error_m"] for r in zr["results"]]}
