@@ -35,6 +35,8 @@ CLOCKS = ("lockstep", "wall")
 #: A scenario's name: it names run folders and Zenoh key chunks, so one rule, checked at load time.
 NAME_MAX = 64
 NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,%d}" % (NAME_MAX - 1))
+#: A scenario, fault or sweep file larger than this is refused unread.
+MAX_FILE_BYTES = 1 << 20
 #: Default ``[network] staleness``: neighbour data older than this (simulated s) is not used.
 DEFAULT_STALENESS_S = 30.0
 
@@ -152,13 +154,21 @@ def read_toml(path: str | Path) -> dict:
     :class:`ScenarioError` naming the file and what was wrong."""
     path = Path(path)
     try:
+        if path.exists() and not path.is_file():  # a directory, a FIFO (reading one would block): never read
+            raise ScenarioError(path, "", "not a regular file")
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ScenarioError(path, "", f"larger than {MAX_FILE_BYTES // 1024} KiB: not a scenario")
         text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ScenarioError(path, "", f"cannot read: {err.strerror or err}") from None
+    except UnicodeDecodeError as err:
+        raise ScenarioError(path, "", f"not UTF-8 text (byte {err.start}): not a TOML file") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(path, "", f"not valid TOML: {err}") from None
+    except RecursionError:
+        raise ScenarioError(path, "", "not valid TOML: nested too deeply") from None
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -455,8 +465,8 @@ class _Reader:
 
     def number(self, data: dict, key: str, where: str) -> float:
         v = data[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            self.fail(f"{where}.{key}", f"expected a finite number, got {v!r}")
+        if not _is_finite_number(v):
+            self.fail(f"{where}.{key}", f"expected a finite number, got {_short(v)}")
         return float(v)
 
     def positive(self, data: dict, key: str, where: str) -> float:
@@ -488,4 +498,18 @@ class _Reader:
 
 
 def _is_finite_number(v) -> bool:
-    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    """A TOML number a float holds: not a bool, finite, and (an integer) within float range."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    if isinstance(v, int):
+        return abs(v) <= _FLOAT_INT_MAX  # math.isfinite(10**400) raises OverflowError
+    return math.isfinite(v)
+
+
+_FLOAT_INT_MAX = int(1.7976931348623157e308)
+
+
+def _short(v) -> str:
+    """``repr(v)``, cut to 60 characters (a 400-digit integer is not an error message)."""
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."

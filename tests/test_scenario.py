@@ -124,3 +124,23 @@ def test_a_name_that_cannot_name_a_run_folder_is_refused_at_load(field1_doc, nam
     with pytest.raises(ScenarioError) as err:
         parse_scenario(field1_doc, "bad.toml")
     assert err.value.key == "name"
+
+
+@pytest.mark.parametrize("content,expected", [
+    (b"name = \"x\"\n\xff\xfe garbage", "not UTF-8"),
+    (b"a = " + b"[" * 2000 + b"]" * 2000, "nested too deeply"),
+])
+def test_unreadable_files_are_one_clear_error(tmp_path, content, expected):
+    path = tmp_path / "bad.toml"
+    path.write_bytes(content)
+    with pytest.raises(ScenarioError, match=expected):
+        load_scenario(path)
+    with pytest.raises(ScenarioError, match="not a regular file"):
+        load_scenario(tmp_path)  # a directory
+
+
+def test_an_integer_beyond_float_range_is_a_clear_error(field1_doc):
+    field1_doc["gains"]["k0"] = 10**400
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "big.toml")
+    assert err.value.key == "gains.k0" and len(str(err.value)) < 200
