@@ -10,6 +10,7 @@ SIGKILL for a crash, SIGSTOP then SIGCONT for a pause.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
 import signal
@@ -24,6 +25,20 @@ from common.faults import FaultPlan
 from common.io.clock import Clock
 
 STOP_TIMEOUT_S = 5.0
+
+
+def _die_with_parent(parent: int) -> None:
+    """In the child, between fork and exec (nothing of Zenoh exists yet): SIGTERM when the
+    launcher dies, however it dies -- a SIGKILLed launcher leaves no orphans, and the recorder
+    still finishes its trace on that SIGTERM (Linux ``PR_SET_PDEATHSIG``; elsewhere a no-op)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        return  # not Linux: the launcher's own stop_all is all there is
+    if os.getppid() != parent:  # the launcher died before the request took effect
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class ChildFailed(RuntimeError):
@@ -55,7 +70,8 @@ class Supervisor:
         log_path = self.out_dir / f"{roster.process_name(role)}.log"
         with log_path.open("wb") as logf:
             proc = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd())
+                                    stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd(),
+                                    preexec_fn=functools.partial(_die_with_parent, os.getpid()))
         child = Child(role, proc, log_path)
         self.children.append(child)
         threading.Thread(target=self._watch, args=(child,), daemon=True, name=f"watch-{role}").start()

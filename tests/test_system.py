@@ -367,3 +367,39 @@ def test_a_wall_run_that_misses_its_deadlines_says_degraded(tmp_path):
     assert set(summary["realtime"]) == {"0", "1", "2"} and all(summary["realtime"].values())
     trace_end = read_trace(out / "trace.mcap").metadata
     assert json.loads(trace_end["host_lateness_ms"]) == host
+
+
+def test_a_sigkilled_launcher_leaves_no_orphans_and_a_finished_trace(tmp_path):
+    """The children die with their launcher (PR_SET_PDEATHSIG: SIGTERM), and the recorder
+    still finishes the trace on that SIGTERM."""
+    import os
+
+    out = tmp_path / "run"
+    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2", "--clock", "wall")
+    pids = {}
+    try:
+        _wait_started(out)
+        pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+
+        def all_gone():
+            alive = []
+            for pid in pids.values():
+                try:
+                    os.kill(pid, 0)
+                except ProcessLookupError:
+                    continue
+                try:  # a zombie is gone too (its parent, the launcher, is dead: init reaps it)
+                    with open(f"/proc/{pid}/stat") as f:
+                        if f.read().split(")")[1].split()[0] != "Z":
+                            alive.append(pid)
+                except FileNotFoundError:
+                    continue
+            return not alive
+
+        wait_for(all_gone, 30, "every child of the killed launcher to exit")
+        trace = read_trace(out / "trace.mcap")
+        assert not trace.truncated and len(trace.states["0"]) > 0
+    finally:
+        kill_run(proc, out)
