@@ -27,16 +27,28 @@ from common.io.clock import Clock
 STOP_TIMEOUT_S = 5.0
 
 
-def _die_with_parent(parent: int) -> None:
-    """In the child, between fork and exec (nothing of Zenoh exists yet): SIGTERM when the
-    launcher dies, however it dies -- a SIGKILLed launcher leaves no orphans, and the recorder
-    still finishes its trace on that SIGTERM (Linux ``PR_SET_PDEATHSIG``; elsewhere a no-op)."""
+def _libc_prctl():
+    """libc's ``prctl``, looked up here in the parent: the child, forked from a process with
+    Zenoh's threads running, must only make system calls before exec (no import, no dlopen)."""
     try:
         import ctypes
 
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
     except (OSError, AttributeError):
-        return  # not Linux: the launcher's own stop_all is all there is
+        return None  # not Linux: the launcher's own stop_all is all there is
+
+
+_PRCTL = _libc_prctl()
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent: int) -> None:
+    """In the child, between fork and exec (nothing of Zenoh exists in it yet): SIGTERM when
+    the launcher dies, however it dies -- a SIGKILLed launcher leaves no orphans, and the
+    recorder still finishes its trace on that SIGTERM (Linux ``PR_SET_PDEATHSIG``)."""
+    if _PRCTL is None:
+        return
+    _PRCTL(_PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() != parent:  # the launcher died before the request took effect
         os.kill(os.getpid(), signal.SIGTERM)
 
