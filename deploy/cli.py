@@ -217,7 +217,7 @@ def cmd_review(args) -> int:
 def cmd_trace_recover(args) -> int:
     from common.io.trace import read_trace, recover
 
-    counts = recover(args.trace, args.out, compress=args.compress)
+    counts = recover(args.trace, args.out, compress=args.compress, in_place=args.in_place)
     tr = read_trace(counts["path"])  # the result must read back as a complete trace
     counts["complete"] = not tr.truncated
     _print(counts, args.json)
@@ -411,7 +411,9 @@ def build_parser() -> argparse.ArgumentParser:
     tsub = p.add_subparsers(dest="trace_command", required=True)
     q = tsub.add_parser("recover", help="rewrite a torn trace (recorder killed) as a complete, indexed MCAP")
     q.add_argument("trace", help="the MCAP file")
-    q.add_argument("--out", metavar="FILE", help="write here instead of in place")
+    where = q.add_mutually_exclusive_group()
+    where.add_argument("--out", metavar="FILE", help="write here (default: <name>.recovered.mcap beside it)")
+    where.add_argument("--in-place", action="store_true", help="rewrite the trace itself (through a temporary file)")
     q.add_argument("--compress", action="store_true", help="zstd-compress the chunks")
     q.add_argument("--json", action="store_true", help="print JSON")
     q.set_defaults(func=cmd_trace_recover)

@@ -35,6 +35,8 @@ from deploy.lockstep import Coordinator, LockstepFailed
 from deploy.supervisor import ChildFailed, Supervisor
 
 ALIVE_TIMEOUT_S = 30.0
+#: A child not alive this long after it was started is started once more (see Launcher._wait_alive).
+RESPAWN_AFTER_S = 10.0
 #: Wall seconds between the start broadcast and the common start time t = 0.
 START_LEAD_S = 0.5
 #: Wall-time limit of a lockstep run: this plus so much per simulated second (a run far slower
@@ -98,6 +100,7 @@ class Launcher:
         self._log_seq = 0
         self._session = None
         self.lockstep: dict | None = None  # the coordinator's counts, on the lockstep clock
+        self.respawned: list[str] = []  # children started a second time (never came alive)
 
     # -- the run --------------------------------------------------------------------------
     def run(self) -> RunResult:
@@ -143,7 +146,7 @@ class Launcher:
                 sup.spawn(roster.FIELD, "field_service", common + topo.endpoints[roster.FIELD].flags())
                 for a in roster.AGENTS:
                     sup.spawn(a, "agents", ["--id", a] + common + topo.endpoints[a].flags())
-                self._wait_tokens(alive, set(roster.CHILDREN), "alive")
+                self._wait_alive(alive)
                 self._wait_tokens(ready, set(roster.LINKED), "linked to their peers")
                 launch_to_alive = time.monotonic() - t_launch
                 start_wall = time.time() + START_LEAD_S
@@ -200,6 +203,19 @@ class Launcher:
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         code = 130 if interrupted else (0 if status in ("ok", "degraded") else 1)
         return RunResult(summary, code)
+
+    def _wait_alive(self, alive: TokenWatcher) -> None:
+        """Every child alive. Now and then (3 times in ~15 full test runs here) a freshly started
+        agent printed nothing and never declared its token: its Zenoh open() never returned. A
+        child not alive after :data:`RESPAWN_AFTER_S` has done nothing yet -- no token, no start
+        -- so it is started once more (its first log kept as ``<role>.stuck.log``), and the run
+        says so in its summary (``respawned``)."""
+        missing = alive.wait(set(roster.CHILDREN), RESPAWN_AFTER_S, check=self.supervisor.check)
+        for role in sorted(missing):
+            self._say(f"{roster.name(role)} not alive after {RESPAWN_AFTER_S:.0f} s: started once more", "WARNING")
+            self.supervisor.respawn(role)
+            self.respawned.append(role)
+        self._wait_tokens(alive, set(roster.CHILDREN), "alive")
 
     def _wait_tokens(self, watcher: TokenWatcher, roles: set[str], what: str) -> None:
         missing = watcher.wait(roles, ALIVE_TIMEOUT_S, check=self.supervisor.check)
@@ -281,6 +297,7 @@ class Launcher:
             "layout": self.layout,
             "gradient": sc.gradient_mode,
             "launch_to_alive_s": launch_to_alive,
+            "respawned": self.respawned,
             "host_lateness_ms": host,
             "realtime": realtime,
             "cpu_ms_per_step": cpu,

@@ -17,7 +17,7 @@ import signal
 import subprocess
 import sys
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from common import roster
@@ -62,6 +62,8 @@ class Child:
     role: str
     proc: subprocess.Popen
     log_path: Path
+    module: str = ""
+    args: list = field(default_factory=list)
 
     @property
     def exit_code(self):
@@ -78,13 +80,24 @@ class Supervisor:
         self.injected: list[str] = []  # what the injected process faults did, for the summary
         self._exited = threading.Condition()
 
+    def respawn(self, role: str) -> Child:
+        """Start ``role`` again with the same arguments, after SIGKILLing the stuck first try (a
+        process that never came alive: it has no state, and its log is kept beside the new one)."""
+        old = self.child(role)
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(old.proc.pid, signal.SIGKILL)
+        old.proc.wait()
+        self.children.remove(old)
+        old.log_path.rename(old.log_path.with_name(old.log_path.stem + ".stuck.log"))
+        return self.spawn(role, old.module, old.args)
+
     def spawn(self, role: str, module: str, args: list[str]) -> Child:
         log_path = self.out_dir / f"{roster.process_name(role)}.log"
         with log_path.open("wb") as logf:
             proc = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd(),
                                     preexec_fn=functools.partial(_die_with_parent, os.getpid()))
-        child = Child(role, proc, log_path)
+        child = Child(role, proc, log_path, module, args)
         self.children.append(child)
         threading.Thread(target=self._watch, args=(child,), daemon=True, name=f"watch-{role}").start()
         (self.out_dir / "processes.json").write_text(json.dumps(

@@ -187,6 +187,17 @@ def test_bad_traces_exit_2_with_a_message(tmp_path, traced):
     assert out.returncode == 2 and "no such file" in out.stderr
     out = _cli("trace", "recover", str(not_mcap))
     assert out.returncode == 2 and "not an MCAP file" in out.stderr
+    # another tool's valid MCAP is neither rewritten nor copied (it once was, in place)
+    foreign = tmp_path / "foreign.mcap"
+    with foreign.open("wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="another tool")
+        w.add_message(w.register_channel("/chatter", "cdr", 0), 0, b"\x00\x01", 0)
+        w.finish()
+    before = foreign.read_bytes()
+    out = _cli("trace", "recover", str(foreign))
+    assert out.returncode == 2 and "not a triseek trace" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert foreign.read_bytes() == before and not (tmp_path / "foreign.recovered.mcap").exists()
     assert _cli("review", str(good), "--json").returncode == 0
 
 

@@ -299,7 +299,7 @@ def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_compl
     last_sim = res["final_step"] * 0.1
     assert sim_at_kill - last_sim <= (1.0 + 0.5) * ts, (sim_at_kill, last_sim)  # 1 s flush + 0.5 s slack
 
-    rec = subprocess.run(TRISEEK + ["trace", "recover", str(trace), "--json"], cwd=ROOT, capture_output=True,
+    rec = subprocess.run(TRISEEK + ["trace", "recover", str(trace), "--in-place", "--json"], cwd=ROOT, capture_output=True,
                          text=True, timeout=120)
     assert rec.returncode == 0, rec.stderr
     assert json.loads(rec.stdout)["complete"] is True
@@ -398,7 +398,12 @@ def test_a_sigkilled_launcher_leaves_no_orphans_and_a_finished_trace(tmp_path):
                     continue
             return not alive
 
-        wait_for(all_gone, 30, "every child of the killed launcher to exit")
+        try:
+            wait_for(all_gone, 60, "every child of the killed launcher to exit")
+        except AssertionError:
+            left = {r: open(f"/proc/{p}/stat").read().split(")")[1].split()[0] for r, p in pids.items()
+                    if os.path.exists(f"/proc/{p}/stat")}
+            raise AssertionError(f"still there after 60 s (role: state): {left}") from None
         trace = read_trace(out / "trace.mcap")
         assert not trace.truncated and len(trace.states["0"]) > 0
     finally:

@@ -376,6 +376,21 @@ def _meta(out: TraceContents, meta) -> None:
         out.metadata.update(meta.metadata)
 
 
+def _check_triseek(path: Path) -> None:
+    """Raise :class:`TraceError` unless ``path`` is an MCAP file with triseek's metadata record."""
+    with path.open("rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise TraceError(f"{path}: not an MCAP file (bad magic)")
+        f.seek(0)
+        for kind, a, _b in _records(f):
+            if kind == "metadata" and a.name == "triseek":
+                fmt = dict(a.metadata).get("format")
+                if fmt == TRACE_FORMAT:
+                    return
+                raise TraceError(f"{path}: trace format {fmt!r}; this triseek recovers {TRACE_FORMAT!r}: nothing written")
+    raise TraceError(f"{path}: not a triseek trace (no 'triseek' metadata record): nothing written")
+
+
 def _records(f):
     """``(kind, ...)`` for every record of a possibly torn MCAP stream, stopping quietly at the
     first torn record: ``("schema", Schema, None)``, ``("channel", Channel, Schema|None)``,
@@ -437,16 +452,24 @@ def _take(out: TraceContents, topic: str, msg) -> None:
         out.logs.append((msg.log_time, decoded.sender, decoded.level, decoded.text))
 
 
-def recover(path: str | Path, out_path: str | Path | None = None, compress: bool = False) -> dict:
-    """Rewrite a (possibly torn) trace as a complete, indexed MCAP: every schema, channel,
-    message, metadata record and attachment up to the first torn record. In place (through a
-    temporary file) unless ``out_path`` is given; zstd chunks with ``compress``. Returns counts."""
+def recover(path: str | Path, out_path: str | Path | None = None, compress: bool = False,
+            in_place: bool = False) -> dict:
+    """Rewrite a (possibly torn) triseek trace as a complete, indexed MCAP: every schema,
+    channel, message, metadata record and attachment up to the first torn record. Into
+    ``out_path``, or ``<name>.recovered.mcap`` beside it; over the input (through a temporary
+    file) only with ``in_place``. zstd chunks with ``compress``. Returns counts.
+
+    Another tool's MCAP is refused unread beyond its records (nothing is written): a file is a
+    triseek trace when it has the ``triseek`` metadata record of this format."""
     from mcap.writer import CompressionType, Writer
 
     path = Path(path)
     if not path.is_file():
         raise TraceError(f"{path}: no such file")
-    dest = Path(out_path) if out_path is not None else path
+    if out_path is not None and in_place:
+        raise TraceError(f"{path}: give an output file or in place, not both")
+    dest = path if in_place else Path(out_path) if out_path is not None else path.with_name(path.stem + ".recovered.mcap")
+    _check_triseek(path)
     tmp = dest.with_name(dest.name + ".recovering")
     counts = {"messages": 0, "channels": 0, "metadata": 0, "attachments": 0}
     with path.open("rb") as f:
