@@ -205,7 +205,7 @@ class Launcher:
         return RunResult(summary, code)
 
     def _wait_alive(self, alive: TokenWatcher) -> None:
-        """Every child alive. Now and then (3 times in ~15 full test runs here) a freshly started
+        """Every child alive. Now and then (seen twice in ~15 full test runs here) a freshly started
         agent printed nothing and never declared its token: its Zenoh open() never returned. A
         child not alive after :data:`RESPAWN_AFTER_S` has done nothing yet -- no token, no start
         -- so it is started once more (its first log kept as ``<role>.stuck.log``), and the run
