@@ -24,7 +24,7 @@ from typing import Callable
 
 from common import messages
 from common.faults import FaultPlan, LinkFaults, Links
-from common.roster import AGENTS, FIELD
+from common.roster import FIELD, LINK_ENDS
 
 APPLIERS = ("app", "packet")
 
@@ -99,8 +99,9 @@ class LinkLayer:
             return deadline, None
         return t_arr + back, reply
 
-    def faults_queries_to_field(self) -> bool:
-        return any(self.link(a, FIELD) is not None for a in AGENTS)
+    def faults_into(self, dst: str) -> bool:
+        """Whether this layer applies a fault on any link into ``dst``."""
+        return any(self.link(src, dst) is not None for src in LINK_ENDS if src != dst)
 
 
 class FaultyTransport:
@@ -129,6 +130,10 @@ class FaultyTransport:
             declare(key)
 
     def subscribe(self, key_expr: str, callback) -> None:
+        if not self.layer.faults_into(self.role):  # the fault-free default: no peek per message
+            self.inner.subscribe(key_expr, lambda key, payload: self.deliver(callback, key, payload))
+            return
+
         def on_message(key: str, payload: bytes) -> None:
             sender, seq, wall = messages.peek(payload)
             clock = self.clock
@@ -153,7 +158,7 @@ class FaultyTransport:
         """Answer queries on ``key`` with ``handler``, each after its query link's delay; a lost
         query is ended without a reply ``lost_after_s`` simulated seconds later (the querier has
         given up by then)."""
-        if not self.layer.faults_queries_to_field():
+        if not self.layer.faults_into(self.role):
             self.inner.serve(key, handler)
             return
 
