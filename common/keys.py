@@ -1,6 +1,6 @@
 """Zenoh key expressions of a run. Nothing else in triseek spells a key.
 
-``triseek/<run>/agent/<i>/state``, ``.../agent/<i>/diag``, ``.../field/sample`` (queryable),
+``triseek/<run>/agent/<i>/state``, ``.../agent/<i>/diag``, ``.../field/sample`` (queryable), ``.../field/diag``,
 ``.../control``, ``.../log/<role>``, ``.../report/<role>``, liveliness ``triseek/<run>/alive/<role>`` and
 ``triseek/<run>/ready/<role>``; the lockstep clock's ``.../@clock/tick`` and ``.../@clock/done/<role>``.
 """
@@ -43,8 +43,11 @@ def all_states(run: str) -> str:
 
 
 @functools.lru_cache(maxsize=1024)
-def diag(run: str, agent: int | str) -> str:
-    return f"{run_root(run)}/agent/{agent}/diag"
+def diag(run: str, role: int | str) -> str:
+    """A process's end-of-run :class:`common.messages.Diag`: an agent's, or the field service's."""
+    if str(role) == "field":
+        return f"{run_root(run)}/field/diag"
+    return f"{run_root(run)}/agent/{role}/diag"
 
 
 @functools.lru_cache(maxsize=1024)

@@ -104,7 +104,9 @@ def _pong_main(argv: list[str]) -> int:
 
 
 def ping_pong(samples: int = 2000) -> dict:
-    """One-way latency (RTT / 2) of Zenoh pub/sub between two processes, state-sized payloads."""
+    """One-way latency (RTT / 2) of Zenoh pub/sub between two processes, state-sized payloads,
+    and the pinging process's CPU per round trip (one put and one received sample, each with its
+    thread wake-up: the least a message can cost a triseek process on this host)."""
     import subprocess
     import sys
     import threading
@@ -132,7 +134,10 @@ def ping_pong(samples: int = 2000) -> dict:
         payload = messages.encode(messages.State(roster.LEADER, 1, 1, 0.1, (100.0, 100.0), 999.0, None, time.time()))
         transport.declare_publisher(keys.bench("ping"))
         rtts = []
+        cpu0 = None
         for i in range(samples + 50):
+            if i == 50:  # warm-up over
+                cpu0 = time.process_time()
             got.clear()
             t0 = time.perf_counter()
             transport.publish(keys.bench("ping"), payload)
@@ -140,6 +145,7 @@ def ping_pong(samples: int = 2000) -> dict:
                 continue
             if i >= 50:  # warm-up
                 rtts.append(time.perf_counter() - t0)
+        cpu_s = time.process_time() - cpu0
         transport.publish(keys.bench("stop"), b"")
         proc.wait(10)
     finally:
@@ -151,7 +157,7 @@ def ping_pong(samples: int = 2000) -> dict:
         close_session(session)
     one_way = np.array(rtts) / 2
     return {"p50_s": float(np.percentile(one_way, 50)), "p99_s": float(np.percentile(one_way, 99)),
-            "samples": len(rtts)}
+            "samples": len(rtts), "cpu_ms_per_round_trip": 1e3 * cpu_s / samples}
 
 
 def sleep_stalls(seconds: float = 10.0) -> dict:
@@ -177,6 +183,7 @@ def run_lockstep(quick: bool = False) -> dict:
     from common.io.trace import read_trace
     from deploy.launcher import Launcher, prepare
 
+    baseline = ping_pong(500 if quick else 2000)
     scenario = load("paper-field1")
     duration = 100.0 if quick else scenario.run.duration
     t0 = time.perf_counter()
@@ -196,8 +203,17 @@ def run_lockstep(quick: bool = False) -> dict:
         "lockstep_wall_s": wall, "lockstep_real_time_factor": duration / wall, "lockstep_steps_per_s": steps / wall,
         "inproc_wall_s": inproc_s, "inproc_steps_per_s": steps / inproc_s, "lockstep_over_inproc_time": wall / inproc_s,
         "supersteps": summary["lockstep"]["supersteps"], "launch_to_alive_s": summary["launch_to_alive_s"],
-        "agent_cpu_ms_per_step": summary["cpu_ms_per_step"], "bit_identical_to_inproc": bool(same),
+        "agent_cpu_ms_per_step": summary["cpu_ms_per_step"],
+        "field_cpu_ms_per_query": summary["field_cpu_ms_per_query"],
+        "raw_pingpong_cpu_ms_per_round_trip": baseline["cpu_ms_per_round_trip"],
+        "agent_step_over_round_trip_cpu": _median_cpu(summary) / baseline["cpu_ms_per_round_trip"],
+        "bit_identical_to_inproc": bool(same),
     }
+
+
+def _median_cpu(summary: dict) -> float:
+    cpu = summary["cpu_ms_per_step"]
+    return float(np.median(list(cpu.values()))) if cpu else float("nan")
 
 
 def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0, 100.0)) -> dict:
@@ -231,8 +247,8 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
                 "state_latency_p50_s": float(np.median(lat)) if lat else None,
                 "state_latency_p99_s": float(np.median(lat99)) if lat99 else None,
                 "final_error_m": summary["final_error_m"],
-                "agent_cpu_ms_per_step": float(np.median(list(summary["cpu_ms_per_step"].values())))
-                if summary["cpu_ms_per_step"] else None,
+                "agent_cpu_ms_per_step": _median_cpu(summary) if summary["cpu_ms_per_step"] else None,
+                "field_cpu_ms_per_query": summary["field_cpu_ms_per_query"],
                 "host_lateness_p99_ms": summary["host_lateness_ms"].get("p99"),
                 "host_lateness_max_ms": summary["host_lateness_ms"].get("max"),
             })
@@ -244,6 +260,7 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
         "state_delivery_p50_s": lat50,
         "state_delivery_p99_s": float(np.median([r["state_latency_p99_s"] for r in runs if r["state_latency_p99_s"]])),
         "state_over_raw_p50": lat50 / baseline["p50_s"],
+        "raw_pingpong_cpu_ms_per_round_trip": baseline["cpu_ms_per_round_trip"],
         "launch_to_alive_s_median": float(np.median([r["launch_to_alive_s"] for r in runs])),
         "largest_time_scale_within_budget": max(ok) if ok else None,
         "duration_s": duration,

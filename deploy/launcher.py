@@ -245,7 +245,7 @@ class Launcher:
 
         sc = self.scenario
         final_error = steps = misses = None
-        latency, host, realtime, cpu = {}, {}, {}, {}
+        latency, host, realtime, cpu, field_cpu = {}, {}, {}, {}, None
         if self.trace.exists():
             try:
                 tr = read_trace(self.trace)
@@ -257,9 +257,12 @@ class Launcher:
                 if tr.diags:
                     misses = int(sum(d.get("deadline_misses", 0) for d in tr.diags.values()))
                     host = host_lateness(tr.diags)
-                    realtime = {r: d.get("realtime") for r, d in sorted(tr.diags.items())}
+                    realtime = {r: d.get("realtime") for r, d in sorted({**tr.diags, **tr.service_diags}.items())}
                     cpu = {r: 1e3 * d["cpu_s"] / d["steps"] for r, d in sorted(tr.diags.items())
                            if isinstance(d.get("cpu_s"), float) and isinstance(d.get("steps"), int) and d["steps"] > 0}
+                    fd = tr.service_diags.get(roster.FIELD, {})
+                    if isinstance(fd.get("cpu_s"), float) and isinstance(fd.get("answered"), int) and fd["answered"] > 0:
+                        field_cpu = 1e3 * fd["cpu_s"] / fd["answered"]
                     unfaulted = {r: d["unfaulted"] for r, d in sorted(tr.diags.items()) if d.get("unfaulted")}
                     if unfaulted and status == "ok":  # the plan was not applied to those: not what was asked
                         status = "degraded"
@@ -301,6 +304,7 @@ class Launcher:
             "host_lateness_ms": host,
             "realtime": realtime,
             "cpu_ms_per_step": cpu,
+            "field_cpu_ms_per_query": field_cpu,
             "state_latency_s": latency,
             "processes": self.supervisor.processes(),
         }

@@ -14,7 +14,7 @@ import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import add_zenoh_arguments, close_session, hard_exit, start
+from common.io.proc import add_zenoh_arguments, close_session, current_scheduling, hard_exit, start
 
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
@@ -26,6 +26,8 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     log, stop, scenario, session, code = start(roster.FIELD, scenario_path, zenoh_args, realtime=True)
     if code:
         return code
+    cpu0 = time.process_time()
+    realtime = current_scheduling()
     transport = ZenohTransport(session)
     layer = LinkLayer(scenario.faults, scenario.run.seed)
     faulty = FaultyTransport(transport, roster.FIELD, layer, stop=stop)
@@ -93,6 +95,10 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
             faulty.clock.run_pending()  # answer what is still delayed: the report covers every query taken
         with lock:
             service.flush_report()
+            stats = {"status": "ok", "answered": service.answered, "rejected": service.rejected,
+                     "realtime": realtime, "cpu_s": time.process_time() - cpu0}
+            outbox.put((keys.diag(run_id, roster.FIELD),
+                        messages.encode(messages.Diag(roster.FIELD, 1, service.clock.now() if service.clock else 0.0, stats))))
         outbox.put(None)
         sender.join(3.0)
         log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,

@@ -9,6 +9,7 @@ time per 0.1 s step), and the step-by-step equality is only promised when no dea
 
 import copy
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -364,7 +365,11 @@ def test_a_wall_run_that_misses_its_deadlines_says_degraded(tmp_path):
     assert "warning" in stderr and "missed their deadline" in stderr
     host = summary["host_lateness_ms"]
     assert 0 <= host["p50"] <= host["p99"] <= host["max"], host
-    assert set(summary["realtime"]) == {"0", "1", "2"} and all(summary["realtime"].values())
+    # every agent and the field service say what scheduling they got (as root: what they asked for)
+    assert set(summary["realtime"]) == {"0", "1", "2", "field"} and all(summary["realtime"].values()), summary
+    if os.geteuid() == 0:
+        assert all(v.startswith("SCHED_FIFO") for v in summary["realtime"].values()), summary["realtime"]
+    assert summary["field_cpu_ms_per_query"] > 0
     trace_end = read_trace(out / "trace.mcap").metadata
     assert json.loads(trace_end["host_lateness_ms"]) == host
 

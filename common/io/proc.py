@@ -168,6 +168,18 @@ def ask_realtime(priority: int = 1) -> str:
     return f"SCHED_FIFO {priority}"
 
 
+def current_scheduling() -> str:
+    """The calling thread's scheduling policy as :func:`ask_realtime` words it (``SCHED_OTHER``
+    when it was not asked for or not granted)."""
+    try:
+        policy = os.sched_getscheduler(0)
+    except (AttributeError, OSError) as err:
+        return f"unknown ({type(err).__name__})"
+    if policy == getattr(os, "SCHED_FIFO", None):
+        return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+    return "SCHED_OTHER"
+
+
 def stop_event() -> threading.Event:
     """An event set by SIGTERM or SIGINT, so loops can stop cleanly."""
     ev = threading.Event()

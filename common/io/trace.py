@@ -26,7 +26,7 @@ from pathlib import Path
 
 from mcap.exceptions import McapError
 
-from common import messages, views
+from common import messages, roster, views
 from common.io.clock import WallClock
 
 TRACE_FORMAT = "triseek.trace/1"
@@ -301,7 +301,8 @@ class TraceContents:
 
     metadata: dict = field(default_factory=dict)  # ``triseek`` and ``triseek.end`` merged
     states: dict = field(default_factory=lambda: defaultdict(dict))  # sender -> step -> State
-    diags: dict = field(default_factory=dict)  # sender -> stats
+    diags: dict = field(default_factory=dict)  # agent -> stats
+    service_diags: dict = field(default_factory=dict)  # another process (the field service) -> stats
     received: dict = field(default_factory=lambda: defaultdict(list))  # receiver -> [from, seq, sent_s, recv_s]
     steps: dict = field(default_factory=lambda: defaultdict(dict))  # agent -> step -> [k, x, y, gx, gy, age]
     logs: list = field(default_factory=list)  # (log_ns, sender, level, text)
@@ -447,7 +448,7 @@ def _take(out: TraceContents, topic: str, msg) -> None:
         for row in decoded.steps:
             out.steps[decoded.sender][row.step] = row
     elif isinstance(decoded, messages.Diag):
-        out.diags[decoded.sender] = decoded.stats
+        (out.diags if roster.is_agent(decoded.sender) else out.service_diags)[decoded.sender] = decoded.stats
     elif isinstance(decoded, messages.Log):
         out.logs.append((msg.log_time, decoded.sender, decoded.level, decoded.text))
 
