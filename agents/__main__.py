@@ -30,7 +30,7 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
     if code:
         return code
     zenoh_transport = ZenohTransport(session)
-    layer = LinkLayer(scenario.faults, scenario.run.seed)
+    layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.emulation)
     transport = FaultyTransport(zenoh_transport, role, layer, stop=stop)
     lockstep = scenario.run.clock == "lockstep"
     token = ready = peers_watch = None

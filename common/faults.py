@@ -10,7 +10,8 @@ A scenario's ``[faults]`` section (README, *Faults*) becomes a :class:`FaultPlan
   message is ``delay + U(-jitter, +jitter)``, at least 0, so messages reorder), Bernoulli
   ``loss`` or a bursty ``[faults.links.burst]`` (Gilbert-Elliott: good/bad states switching per
   message with ``p_enter``/``p_exit``, losing with ``loss_good``/``loss_bad``), and
-  ``duplicate`` (probability that a second copy arrives, with its own jitter). The link
+  ``duplicate`` (probability that a second copy arrives, with its own jitter); with packet
+  emulation only, ``rate_kbit`` (a rate limit) and ``queue`` (its queue in packets). The link
   ``i -> field`` carries agent i's queries, ``field -> i`` the replies. Where several entries
   match a link, the last one wins.
 - ``[[faults.partitions]]``: the listed links are cut for messages sent in ``[start, end)``.
@@ -36,6 +37,8 @@ from common.roster import FIELD, LINK_ENDS, name
 ACTIONS = ("crash", "pause")
 #: Sequence numbers per block of pre-drawn random numbers.
 BLOCK = 4096
+#: Packets a rate-limited link queues when the scenario does not say (tail drop beyond).
+DEFAULT_QUEUE = 64
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,8 @@ class LinkSpec:
     loss: float = 0.0
     burst: Burst | None = None
     duplicate: float = 0.0
+    rate_kbit: float = 0.0  # packet emulation only: a rate limit (kbit/s; 0: none) ...
+    queue: int = 0  # ... with a queue of this many packets (tail drop)
 
     def matches(self, src: str, dst: str) -> bool:
         return self.src in ("*", src) and self.dst in ("*", dst)
@@ -134,6 +139,8 @@ class FaultPlan:
             rows = []
             for s in self.links:
                 row = {"from": s.src, "to": s.dst, "delay": s.delay, "jitter": s.jitter, "duplicate": s.duplicate}
+                if s.rate_kbit:
+                    row.update(rate_kbit=s.rate_kbit, queue=s.queue)
                 if s.burst is not None:
                     row["burst"] = {"p_enter": s.burst.p_enter, "p_exit": s.burst.p_exit,
                                     "loss_good": s.burst.loss_good, "loss_bad": s.burst.loss_bad}
@@ -227,7 +234,8 @@ def parse_faults(r, data: dict, duration: float) -> FaultPlan:
     links = []
     for k, t in enumerate(_tables(r, data, "links")):
         key = f"faults.links[{k}]"
-        r.keys(t, key, required={"from", "to"}, optional={"delay", "jitter", "loss", "burst", "duplicate"})
+        r.keys(t, key, required={"from", "to"},
+               optional={"delay", "jitter", "loss", "burst", "duplicate", "rate_kbit", "queue"})
         src, dst = _role(r, t, "from", key, star=True), _role(r, t, "to", key, star=True)
         if src == dst and src != "*":
             r.fail(f"{key}.to", f"a link goes between two different roles, got from = to = {src!r}")
@@ -248,7 +256,13 @@ def parse_faults(r, data: dict, duration: float) -> FaultPlan:
             if p_enter + p_exit == 0:
                 r.fail(f"{bkey}.p_exit", "p_enter and p_exit cannot both be 0")
             burst = Burst(p_enter, p_exit, _prob(r, b, "loss_good", bkey, 0.0), _prob(r, b, "loss_bad", bkey, 1.0))
-        links.append(LinkSpec(src, dst, delay, jitter, loss, burst, dup))
+        rate = _nonneg(r, t, "rate_kbit", key)
+        if "queue" in t and not rate:
+            r.fail(f"{key}.queue", "a queue goes with a rate limit (rate_kbit > 0)")
+        queue = r.integer(t, "queue", key, 1) if "queue" in t else (DEFAULT_QUEUE if rate else 0)
+        if queue > 1_000_000:
+            r.fail(f"{key}.queue", f"expected at most 1000000 packets, got {queue}")
+        links.append(LinkSpec(src, dst, delay, jitter, loss, burst, dup, rate, queue))
     partitions = []
     for k, t in enumerate(_tables(r, data, "partitions")):
         key = f"faults.partitions[{k}]"

@@ -67,6 +67,12 @@ def control(run: str) -> str:
 
 
 @functools.lru_cache(maxsize=1024)
+def netem(run: str) -> str:
+    """The packet-level emulator's counters (:class:`common.messages.Netem`)."""
+    return f"{run_root(run)}/netem/stats"
+
+
+@functools.lru_cache(maxsize=1024)
 def log(run: str, role: str) -> str:
     return f"{run_root(run)}/log/{role}"
 

@@ -29,8 +29,9 @@ LOG = "triseek.log/1"
 REPORT = "triseek.report/1"
 TICK = "triseek.tick/1"
 DONE = "triseek.done/1"
+NETEM = "triseek.netem/1"
 
-SCHEMAS = (STATE, FIELD_QUERY, FIELD_SAMPLE, FIELD_ERROR, CONTROL, DIAG, LOG, REPORT, TICK, DONE)
+SCHEMAS = (STATE, FIELD_QUERY, FIELD_SAMPLE, FIELD_ERROR, CONTROL, DIAG, LOG, REPORT, TICK, DONE, NETEM)
 
 
 class MessageError(ValueError):
@@ -180,9 +181,22 @@ class Done:
     finished: bool
 
 
+@dataclass(frozen=True)
+class Netem:
+    """The packet-level link emulator's counters (:mod:`deploy.emulator`), relayed by the
+    launcher about once a second; ``stats["links"]`` maps ``"src->dst"`` to that directed
+    link's packets, bytes, delivered, lost, partitioned, queue drops, duplicated, queued now and
+    emulated delay p50/p99/max (ms); ``stats["final"]`` marks the last."""
+
+    sender: str
+    seq: int
+    stamp: float
+    stats: dict
+
+
 #: The schema name of each message class.
 SCHEMA_OF = {State: STATE, FieldQuery: FIELD_QUERY, FieldSample: FIELD_SAMPLE, Control: CONTROL,
-             Diag: DIAG, Log: LOG, Report: REPORT, Tick: TICK, Done: DONE}
+             Diag: DIAG, Log: LOG, Report: REPORT, Tick: TICK, Done: DONE, Netem: NETEM}
 
 
 # -- encoding -------------------------------------------------------------------------------------
@@ -282,6 +296,12 @@ def _decode(payload: bytes):
         if not isinstance(stats, dict):
             raise MessageError("stats: expected a map")
         return Diag(sender, seq, stamp, stats)
+    if schema == NETEM:
+        stats = d.get("stats")
+        links = stats.get("links") if isinstance(stats, dict) else None
+        if not (isinstance(links, dict) and all(type(k) is str and isinstance(v, dict) for k, v in links.items())):
+            raise MessageError("stats: expected a map with links: a map of link -> counters")
+        return Netem(sender, seq, stamp, stats)
     if schema == REPORT:
         steps = _rows(d, "steps", _STEP_ROW)
         if any((row[3] is None) != (row[4] is None) for row in steps):

@@ -32,6 +32,9 @@ ESTIMATORS = ("latest", "aligned")
 #: ``[run] clock``: virtual time agreed over Zenoh (exact whatever the host does), or the wall
 #: scaled by ``time_scale`` (real-time emulation).
 CLOCKS = ("lockstep", "wall")
+#: ``[network] emulation``: where link faults are applied (deploy/emulator.py for "packet").
+EMULATIONS = ("app", "packet")
+TRANSPORTS = ("tcp", "udp")
 #: A scenario's name: it names run folders and Zenoh key chunks, so one rule, checked at load time.
 NAME_MAX = 64
 NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,%d}" % (NAME_MAX - 1))
@@ -94,6 +97,8 @@ class Scenario:
     estimator: str = "latest"
     staleness: float = DEFAULT_STALENESS_S
     min_sine: float = 0.0
+    emulation: str = "app"
+    transport: str = "tcp"
     faults: FaultPlan = dc_field(default_factory=FaultPlan)
     raw: dict = dc_field(default_factory=dict, repr=False, compare=False)
 
@@ -137,7 +142,7 @@ class Scenario:
             },
             "initial": {f"x{i}": self.initial[i].tolist() for i in range(3)},
             "network": {"gradient": self.gradient_mode, "estimator": self.estimator, "staleness": self.staleness,
-                        "min_sine": self.min_sine},
+                        "min_sine": self.min_sine, "emulation": self.emulation, "transport": self.transport},
             **({"faults": self.faults.to_doc()} if not self.faults.empty else {}),
             "run": {
                 "duration": self.run.duration,
@@ -256,9 +261,18 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         clock=clock,
     )
     gradient_mode, estimator, staleness, min_sine = "local", "latest", DEFAULT_STALENESS_S, 0.0
+    emulation, transport = "app", "tcp"
     if "network" in data:
         net = r.table(data, "network")
-        r.keys(net, "network", required=set(), optional={"gradient", "estimator", "staleness", "min_sine"})
+        r.keys(net, "network", required=set(),
+               optional={"gradient", "estimator", "staleness", "min_sine", "emulation", "transport"})
+        emulation, transport = net.get("emulation", "app"), net.get("transport", "tcp")
+        if emulation not in EMULATIONS:
+            raise ScenarioError(path, "network.emulation",
+                                f"expected one of {', '.join(map(repr, EMULATIONS))}, got {emulation!r}")
+        if transport not in TRANSPORTS:
+            raise ScenarioError(path, "network.transport",
+                                f"expected one of {', '.join(map(repr, TRANSPORTS))}, got {transport!r}")
         gradient_mode = net.get("gradient", "local")
         if gradient_mode not in GRADIENT_MODES:
             raise ScenarioError(path, "network.gradient",
@@ -274,6 +288,18 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
             if not 0.0 <= min_sine < 1.0:
                 raise ScenarioError(path, "network.min_sine", f"expected a number in [0, 1), got {min_sine:g}")
     faults = parse_faults(r, r.table(data, "faults"), run.duration) if "faults" in data else FaultPlan()
+    if emulation == "app":
+        for k, spec in enumerate(faults.links):
+            if spec.rate_kbit:
+                raise ScenarioError(path, f"faults.links[{k}].rate_kbit",
+                                    'a rate limit acts on packets: set [network] emulation = "packet"')
+        if transport != "tcp":
+            raise ScenarioError(path, "network.transport",
+                                'the application-level network layer runs over TCP; "udp" needs emulation = "packet"')
+    elif clock != "wall":
+        raise ScenarioError(path, "run.clock",
+                            'packet emulation runs on the wall clock (kernel and Zenoh timers do not follow '
+                            'virtual time): set clock = "wall"')
 
     if run.dt > run.duration:
         raise ScenarioError(path, "run.dt", f"expected dt <= duration ({run.duration}), got {run.dt}")
@@ -317,6 +343,8 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         estimator=estimator,
         staleness=staleness,
         min_sine=min_sine,
+        emulation=emulation,
+        transport=transport,
         faults=faults,
         raw=data,
     )

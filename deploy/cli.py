@@ -159,8 +159,16 @@ def cmd_run(args) -> int:
     scenario = _scenario_from_trace(args.from_trace) if args.from_trace else load(args.scenario or DEFAULT_SCENARIO)
     run_id = run_id_for(scenario.name)
     out = Path(args.out) if args.out else Path("runs") / run_id
-    scenario, path = prepare(scenario, out, {"run.time_scale": args.time_scale, "run.duration": args.duration,
-                                             "network.gradient": args.gradient, "run.clock": args.clock})
+    overrides = {"run.time_scale": args.time_scale, "run.duration": args.duration,
+                 "network.gradient": args.gradient, "run.clock": args.clock, **_network_overrides(scenario, args)}
+    if (args.emulation or scenario.emulation) == "packet":
+        from deploy.netns import missing_privilege
+
+        missing = missing_privilege()
+        if missing:
+            raise UsageError(missing)
+    scenario, path = prepare(scenario, out, overrides)
+    _warn_packet_time_scale(scenario)
     launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run_id,
                         log=(lambda m: print(m, file=sys.stderr)) if args.json else print)
     result = launcher.run()
@@ -168,9 +176,64 @@ def cmd_run(args) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        _print({k: v for k, v in summary.items() if k not in ("processes", "state_latency_s")}, False)
+        _print({k: v for k, v in summary.items() if k not in ("processes", "state_latency_s", "netem")}, False)
         print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
+        if summary.get("netem"):
+            print_packet_links(summary["netem"])
     return result.exit_code
+
+
+def print_packet_links(netem: dict) -> None:
+    """The emulator's counters on the links between agents and the field service (all links: --json)."""
+    from common.roster import LINK_ENDS
+
+    print(f"\n{'link (packets)':18s} {'packets':>8s} {'lost':>6s} {'cut':>6s} {'q-drop':>6s} {'dup':>5s} "
+          f"{'delay p50':>10s} {'p99':>8s} {'max':>8s}  (emulated, wall ms)")
+    for name, c in sorted(netem.get("links", {}).items()):
+        src, _, dst = name.partition("->")
+        if src in LINK_ENDS and dst in LINK_ENDS:
+            ms = [("-" if c.get(k) is None else f"{c[k]:.1f}") for k in ("delay_p50_ms", "delay_p99_ms", "delay_max_ms")]
+            print(f"{name:18s} {c.get('packets', 0):8d} {c.get('lost', 0):6d} {c.get('partitioned', 0):6d} "
+                  f"{c.get('queue_drops', 0):6d} {c.get('duplicated', 0):5d} {ms[0]:>10s} {ms[1]:>8s} {ms[2]:>8s}")
+
+
+def _network_overrides(scenario, args) -> dict:
+    """``--emulation`` / ``--transport`` as overrides. A scenario made for virtual time asked to
+    run on real packets runs on the wall clock in real time unless told otherwise: the kernel's
+    and Zenoh's timers (TCP retransmission, lease) do not follow a clock."""
+    over = {"network.emulation": args.emulation, "network.transport": args.transport}
+    if args.emulation == "packet" and scenario.emulation != "packet":
+        over["run.clock"] = args.clock or "wall"
+        over["run.time_scale"] = args.time_scale or 1.0
+    return over
+
+
+def _warn_packet_time_scale(scenario) -> None:
+    if scenario.emulation == "packet" and scenario.run.time_scale != 1.0:
+        print(f"triseek: warning: packet emulation at time_scale {scenario.run.time_scale:g}: the link faults are "
+              "scaled, but the kernel's and Zenoh's own timers (TCP retransmission, keep-alive, lease) run in real "
+              f"time, i.e. {scenario.run.time_scale:g}x longer in simulated time than on a real network",
+              file=sys.stderr)
+
+
+def cmd_netem(args) -> int:
+    from deploy import netns
+
+    if args.netem_command == "serve":
+        from deploy.emulator import serve
+
+        return serve(args.spec)
+    missing = netns.missing_privilege()
+    if missing:
+        raise UsageError(missing.replace("packet emulation needs", "removing network namespaces needs"))
+    removed, errors = netns.cleanup(everything=args.all)
+    for name in removed:
+        print(f"removed {name}")
+    for e in errors:
+        print(f"triseek: not removed: {e}", file=sys.stderr)
+    if not removed and not errors:
+        print("no network namespaces of triseek runs" + ("" if args.all else " whose launcher is gone"))
+    return 1 if errors else 0
 
 
 # -- triseek review / trace -----------------------------------------------------------------
@@ -234,8 +297,16 @@ def cmd_sweep(args) -> int:
         raise UsageError("--engine zenoh runs one grid point at a time (six processes each on this machine)")
     if args.clock is not None and args.engine != "zenoh":
         raise UsageError("--clock is for --engine zenoh (the in-process engine runs in virtual time)")
+    if (args.emulation or args.transport) and args.engine != "zenoh":
+        raise UsageError("--emulation and --transport are for --engine zenoh (the in-process engine has no packets)")
+    if args.emulation == "packet":
+        from deploy.netns import missing_privilege
+
+        missing = missing_privilege()
+        if missing:
+            raise UsageError(missing)
     summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
-                        clock=args.clock,
+                        clock=args.clock, emulation=args.emulation, transport=args.transport,
                         progress=progress_printer())
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -362,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds")
     p.add_argument("--layout", choices=["peer", "router"], default="peer", help="Zenoh layout (default peer mesh)")
     p.add_argument("--gradient", choices=["local", "leader"], help="where g is formed (default: the scenario's)")
+    _network_arguments(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("start", help="start a run whose processes were launched by hand (several hosts)")
@@ -399,7 +471,16 @@ def build_parser() -> argparse.ArgumentParser:
                    "lockstep); wall runs at the sweep file's [zenoh] time_scale")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/)")
+    _network_arguments(p)
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("netem", help="packet-level emulation: remove network namespaces left by killed runs")
+    nsub = p.add_subparsers(dest="netem_command", required=True)
+    q = nsub.add_parser("cleanup", help="remove the namespaces of runs whose launcher is gone (root)")
+    q.add_argument("--all", action="store_true", help="also those of runs still going")
+    q = nsub.add_parser("serve", help="the link emulator process (started by triseek run; internal)")
+    q.add_argument("spec", help="its JSON spec, written by the launcher")
+    p.set_defaults(func=cmd_netem)
 
     p = sub.add_parser("review", help="what happened in a run and how far from the proof, from its trace")
     p.add_argument("trace", help="an MCAP trace (runs/<run>/trace.mcap)")
@@ -418,6 +499,16 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--json", action="store_true", help="print JSON")
     q.set_defaults(func=cmd_trace_recover)
     return parser
+
+
+def _network_arguments(p) -> None:
+    from common.scenario import EMULATIONS, TRANSPORTS
+
+    p.add_argument("--emulation", choices=EMULATIONS, help="where link faults act: app (the receiving process "
+                   "drops and holds messages; the default) or packet (every process in a network namespace, "
+                   "faults on its packets; root; wall clock, real time unless --time-scale)")
+    p.add_argument("--transport", choices=TRANSPORTS, help="Zenoh's links: tcp (reliable, the default) or udp "
+                   "(best effort; packet emulation)")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,7 +30,7 @@ from common.io.proc import TokenWatcher, close_session
 from common.io.trace import TRACE_FILE, TraceError, host_lateness, read_trace
 from common.io.transport import zenoh_config
 from common.scenario import Scenario, load_scenario, to_toml, with_overrides
-from deploy import topology
+from deploy import netns, topology
 from deploy.lockstep import Coordinator, LockstepFailed
 from deploy.supervisor import ChildFailed, Supervisor
 
@@ -100,6 +100,8 @@ class Launcher:
         self._log_seq = 0
         self._session = None
         self.lockstep: dict | None = None  # the coordinator's counts, on the lockstep clock
+        self.netem: dict | None = None  # the link emulator's final counters (packet emulation)
+        self._netem_seq = 0
         self.respawned: list[str] = []  # children started a second time (never came alive)
 
     # -- the run --------------------------------------------------------------------------
@@ -122,16 +124,23 @@ class Launcher:
         status, reason = "ok", None
         start_wall = launch_to_alive = None
         interrupted = False
-        control = clock = coordinator = None
+        control = clock = coordinator = emulator = None
+        nodes: dict = {}
         watchers: list[TokenWatcher] = []
         sup = self.supervisor
         try:
             try:
-                topo = topology.plan(self.layout)
+                if self.scenario.emulation == "packet":
+                    nodes, emulator = self._start_emulator()
+                    topo = topology.plan_packet(self.layout, {r: n.address for r, n in nodes.items()},
+                                                self.scenario.transport)
+                    sup.prefix = {r: n.exec_prefix() for r, n in nodes.items()}
+                else:
+                    topo = topology.plan(self.layout)
                 common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
                 if topo.router_listen is not None:
                     router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen])
-                    topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc)
+                    topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
                 le = topo.endpoints[roster.LAUNCHER]
                 self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen)))
                 alive = TokenWatcher(self._session, keys.all_alive(self.run_id))
@@ -152,6 +161,8 @@ class Launcher:
                 start_wall = time.time() + START_LEAD_S
                 if self.scenario.run.clock == "lockstep":
                     coordinator = Coordinator(self._session, self.run_id, self.scenario.faults, sup, self._say_safely)
+                if emulator is not None:
+                    emulator.start_at(start_wall)
                 control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", start_wall)))
                 self._say(f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started "
                           f"({self.scenario.run.clock} clock)")
@@ -173,7 +184,7 @@ class Launcher:
                     with contextlib.suppress(Exception):  # the session may be going down; SIGTERM follows
                         self._say("interrupted (Ctrl-C or SIGTERM): stopping the run", "WARNING")
                         control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
-            except (LaunchError, ChildFailed, topology.TopologyError, LockstepFailed) as err:
+            except (LaunchError, ChildFailed, topology.TopologyError, LockstepFailed, netns.NetnsError) as err:
                 status, reason = "failed", str(err)
                 self._say_safely(f"run failed: {err}", "ERROR")
             except zenoh.ZError as err:
@@ -185,6 +196,8 @@ class Launcher:
                 with contextlib.suppress(Exception):  # the session may be going down
                     coordinator.close()
             with _signals_deferred():  # a second Ctrl-C must not abandon children mid-stop
+                if emulator is not None and self._session is not None:
+                    emulator.snapshot(2.0)  # the counters up to now, into the trace before the recorder stops
                 sup.stop_all()
                 for w in watchers:
                     w.close()
@@ -193,6 +206,13 @@ class Launcher:
                 if self._session is not None:
                     close_session(self._session)
                     self._session = None
+                if emulator is not None:
+                    self.netem = emulator.stop()
+                if nodes:
+                    errors = netns.remove(nodes)
+                    if errors:
+                        self.log("warning: network namespaces not removed (triseek netem cleanup removes them): "
+                                 + "; ".join(errors))
         wall_s = time.time() - start_wall if start_wall else None
         if self.lockstep is not None:
             wall_s = self.lockstep["lockstep_wall_s"]
@@ -203,6 +223,42 @@ class Launcher:
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         code = 130 if interrupted else (0 if status in ("ok", "degraded") else 1)
         return RunResult(summary, code)
+
+    def _start_emulator(self):
+        """Packet emulation: a namespace per child, the link emulator between them (the launcher
+        stays on the host, behind a TUN device of its own). Stale namespaces of killed runs go first."""
+        from deploy.emulator import EmulatorProcess
+
+        missing = netns.missing_privilege()
+        if missing:
+            raise LaunchError(missing)
+        removed, _errors = netns.cleanup()
+        if removed:
+            self.log(f"removed {len(removed)} network namespaces left by killed runs: {', '.join(removed)}")
+        roles = [roster.LAUNCHER, *roster.CHILDREN] + ([roster.ROUTER] if self.layout == "router" else [])
+        net = netns.choose_subnet(os.getpid())
+        nodes = netns.plan_nodes(roles, os.getpid(), net)
+        emulator = None
+        try:
+            netns.create(nodes)
+            spec = {"scenario": str(self.scenario_file), "prefix_len": net.prefixlen,
+                    "nodes": [vars(n) for n in nodes.values()]}
+            emulator = EmulatorProcess(spec, self.out_dir, self._publish_netem)
+            emulator.wait_ready(ALIVE_TIMEOUT_S)
+        except BaseException:
+            if emulator is not None:
+                emulator.stop()
+            netns.remove(nodes)
+            raise
+        return nodes, emulator
+
+    def _publish_netem(self, stats: dict) -> None:
+        """The emulator's counters, into the trace (``netem/stats``); from its reader thread."""
+        if self._session is None:
+            return
+        self._netem_seq += 1
+        self._session.put(keys.netem(self.run_id), messages.encode(
+            messages.Netem("netem", self._netem_seq, float(stats.get("sim", 0.0)), stats)))
 
     def _wait_alive(self, alive: TokenWatcher) -> None:
         """Every child alive. Now and then (seen twice in ~15 full test runs here) a freshly started
@@ -272,7 +328,10 @@ class Launcher:
                                for r, d in sorted(tr.diags.items())}
             except TraceError as err:  # a damaged trace is reported, not fatal to the summary
                 reason = (reason + "; " if reason else "") + f"trace unreadable: {err}"
-        if sc.run.clock == "wall" and steps and misses is not None and status in ("ok", "degraded"):
+        # with packet-level link faults, TCP turns losses into delays the in-process world cannot
+        # predict: misses are then what the run measures, not the host's
+        packet_faults = sc.emulation == "packet" and bool(sc.faults.links or sc.faults.partitions)
+        if sc.run.clock == "wall" and not packet_faults and steps and misses is not None and status in ("ok", "degraded"):
             # on the wall clock a miss the plan does not explain is the host's, not the network's
             expected = _misses_the_plan_explains(sc)
             excess, agent_steps = max(0, misses - expected), len(roster.AGENTS) * steps
@@ -298,6 +357,9 @@ class Launcher:
             "status": status,
             "reason": reason,
             "layout": self.layout,
+            "emulation": sc.emulation,
+            "transport": sc.transport,
+            **({"netem": self.netem} if self.netem is not None else {}),
             "gradient": sc.gradient_mode,
             "launch_to_alive_s": launch_to_alive,
             "respawned": self.respawned,

@@ -78,6 +78,9 @@ class Supervisor:
         self.children: list[Child] = []
         self.crashed: set[str] = set()  # roles we SIGKILLed on purpose (faults.processes)
         self.injected: list[str] = []  # what the injected process faults did, for the summary
+        #: per role, what its command starts with (``ip netns exec NS`` in packet mode, which
+        #: execs in place: the PID we signal is still the Python process's)
+        self.prefix: dict[str, list[str]] = {}
         self._exited = threading.Condition()
 
     def respawn(self, role: str) -> Child:
@@ -94,7 +97,8 @@ class Supervisor:
     def spawn(self, role: str, module: str, args: list[str]) -> Child:
         log_path = self.out_dir / f"{roster.process_name(role)}.log"
         with log_path.open("wb") as logf:
-            proc = subprocess.Popen([sys.executable, "-u", "-m", module, *args], stdout=logf, stderr=subprocess.STDOUT,
+            proc = subprocess.Popen([*self.prefix.get(role, []), sys.executable, "-u", "-m", module, *args],
+                                    stdout=logf, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd(),
                                     preexec_fn=functools.partial(_die_with_parent, os.getpid()))
         child = Child(role, proc, log_path, module, args)

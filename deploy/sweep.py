@@ -258,9 +258,12 @@ def _run_point(args: tuple) -> dict:
 
 
 def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
-              progress=None, clock: str | None = None) -> dict:
+              progress=None, clock: str | None = None, emulation: str | None = None,
+              transport: str | None = None) -> dict:
     """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``.
-    ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall)."""
+    ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall).
+    ``emulation``/``transport``: the Zenoh engine's ``[network]`` keys; packet emulation runs on
+    the wall clock in real time (time_scale 1)."""
     from common import ideal
     from common.theory import bound_of
     from deploy.launcher import run_id_for
@@ -277,6 +280,11 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         doc = sweep.scenario_doc(p, engine)
         if engine == "zenoh" and clock is not None:
             doc["run"]["clock"] = clock
+        if engine == "zenoh" and (emulation or transport):
+            net = doc.setdefault("network", {})
+            net.update({k: v for k, v in (("emulation", emulation), ("transport", transport)) if v})
+            if net.get("emulation") == "packet":
+                doc["run"].update(clock=clock or "wall", time_scale=1.0)
         trace = str(out / "traces" / f"{doc['name']}.mcap") if sweep.traces else None
         if trace:
             (out / "traces").mkdir(exist_ok=True)
@@ -305,7 +313,8 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         "sweep": sweep.name,
         "file": sweep.path,
         "engine": engine,
-        "clock": ("virtual" if engine == "inproc" else clock or sweep.base.run.clock),
+        "clock": ("virtual" if engine == "inproc" else clock or ("wall" if emulation == "packet" else sweep.base.run.clock)),
+        **({"emulation": emulation or "app", "transport": transport or "tcp"} if engine == "zenoh" else {}),
         "jobs": jobs,
         "runs": len(results),
         "duration_s": sweep.duration,

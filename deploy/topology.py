@@ -60,6 +60,10 @@ class Topology:
     def router_port(self) -> int | None:
         return None if self.router_listen is None else int(self.router_listen.rsplit(":", 1)[1])
 
+    @property
+    def router_host(self) -> str:
+        return "127.0.0.1" if self.router_listen is None else self.router_listen.split("/", 1)[1].rsplit(":", 1)[0]
+
 
 def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN) -> Topology:
     """Endpoints for ``roles`` (in start order) in ``layout``, on fresh loopback ports.
@@ -77,6 +81,25 @@ def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILD
         client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,))
         return Topology(layout, {r: client for r in roles}, router)
     ep = {r: f"tcp/127.0.0.1:{port}" for r, port in zip(roles, free_ports(len(roles)))}
+    return Topology(layout, {r: Endpoint(ZENOH_DIR / "peer.json5", "peer", (ep[r],), tuple(ep[o] for o in roles[:n]))
+                             for n, r in enumerate(roles)})
+
+
+#: The Zenoh port every process listens on in packet mode (each has an address of its own).
+PACKET_PORT = 7447
+
+
+def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
+                roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN) -> Topology:
+    """Like :func:`plan`, on the emulated network (:mod:`deploy.netns`): each role listens on
+    its own address (``addresses``), over ``transport`` (``"tcp"`` or ``"udp"``)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    if layout == "router":
+        router = f"{transport}/{addresses[roster.ROUTER]}:{PACKET_PORT}"
+        client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,))
+        return Topology(layout, {r: client for r in roles}, router)
+    ep = {r: f"{transport}/{addresses[r]}:{PACKET_PORT}" for r in roles}
     return Topology(layout, {r: Endpoint(ZENOH_DIR / "peer.json5", "peer", (ep[r],), tuple(ep[o] for o in roles[:n]))
                              for n, r in enumerate(roles)})
 
@@ -104,14 +127,14 @@ def free_ports(n: int) -> list[int]:
     raise TopologyError(f"no {n} free TCP ports in {_PORTS[0]}-{_PORTS[1]} on 127.0.0.1")
 
 
-def wait_listening(port: int, timeout: float, proc: subprocess.Popen) -> None:
-    """Block until ``proc`` (a router) accepts connections on ``port`` of 127.0.0.1."""
+def wait_listening(port: int, timeout: float, proc: subprocess.Popen, host: str = "127.0.0.1") -> None:
+    """Block until ``proc`` (a router) accepts TCP connections on ``host:port``."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise TopologyError(f"router exited with code {proc.returncode} before listening")
         try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            with socket.create_connection((host, port), timeout=0.2):
                 return
         except OSError:
             time.sleep(0.02)

@@ -29,7 +29,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     cpu0 = time.process_time()
     realtime = current_scheduling()
     transport = ZenohTransport(session)
-    layer = LinkLayer(scenario.faults, scenario.run.seed)
+    layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.emulation)
     faulty = FaultyTransport(transport, roster.FIELD, layer, stop=stop)
     lockstep = scenario.run.clock == "lockstep"
     # Reports are sent by a thread of their own: a publication that blocks (congestion control)

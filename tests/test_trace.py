@@ -69,3 +69,10 @@ def test_a_trace_is_never_written_over(tmp_path):
     with pytest.raises(TraceError, match="never written over"):
         TraceWriter(path, "t2", load("paper-field1"), with_views=False)
     assert path.read_bytes() == before
+
+
+def test_every_message_schema_has_its_json_schema_record():
+    from common.io.trace import JSON_SCHEMAS
+
+    assert set(messages.SCHEMAS) - {messages.FIELD_ERROR} <= set(JSON_SCHEMAS), \
+        set(messages.SCHEMAS) - set(JSON_SCHEMAS)

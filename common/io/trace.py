@@ -66,11 +66,12 @@ JSON_SCHEMAS = {
                     "final": {"type": "boolean"}},
     messages.DONE: {**_COMMON, "sent": _INT, "wake": {"anyOf": [_NUM, {"type": "null"}]},
                     "finished": {"type": "boolean"}},
+    messages.NETEM: {**_COMMON, "stats": {"type": "object", "properties": {"links": {"type": "object"}}}},
 }
 
 
 def json_schema(name: str) -> bytes:
-    props = JSON_SCHEMAS[name]
+    props = JSON_SCHEMAS.get(name, _COMMON)  # every schema has its entry (a test says so); never a crash
     return json.dumps({"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name,
                        "type": "object", "properties": props, "required": sorted(_COMMON)}).encode()
 
@@ -303,6 +304,7 @@ class TraceContents:
     states: dict = field(default_factory=lambda: defaultdict(dict))  # sender -> step -> State
     diags: dict = field(default_factory=dict)  # agent -> stats
     service_diags: dict = field(default_factory=dict)  # another process (the field service) -> stats
+    netem: dict | None = None  # the link emulator's last counters (packet emulation)
     received: dict = field(default_factory=lambda: defaultdict(list))  # receiver -> [from, seq, sent_s, recv_s]
     steps: dict = field(default_factory=lambda: defaultdict(dict))  # agent -> step -> [k, x, y, gx, gy, age]
     logs: list = field(default_factory=list)  # (log_ns, sender, level, text)
@@ -449,6 +451,9 @@ def _take(out: TraceContents, topic: str, msg) -> None:
             out.steps[decoded.sender][row.step] = row
     elif isinstance(decoded, messages.Diag):
         (out.diags if roster.is_agent(decoded.sender) else out.service_diags)[decoded.sender] = decoded.stats
+    elif isinstance(decoded, messages.Netem):
+        if out.netem is None or not out.netem.get("final"):
+            out.netem = decoded.stats
     elif isinstance(decoded, messages.Log):
         out.logs.append((msg.log_time, decoded.sender, decoded.level, decoded.text))
 

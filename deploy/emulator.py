@@ -1,0 +1,426 @@
+"""The packet-level link emulator: one TUN device per node, faults on real packets.
+
+``triseek netem serve SPEC`` (started and stopped by the launcher in a packet-mode run) opens a
+TUN device in each node's network namespace (:mod:`deploy.netns`), gives it its address, and
+forwards every IPv4 packet to the node that owns its destination address, through the directed
+link ``src -> dst`` of the scenario's ``[faults]`` (:mod:`common.faults`): partitions, Bernoulli
+or Gilbert-Elliott loss, a rate limit with a bounded queue (``rate_kbit``, ``queue``), delay and
+jitter (packets reorder, as with netem), duplication. The k-th packet after the run's start on a
+directed link meets the fate :meth:`~common.faults.LinkFaults.decide` gives sequence number k,
+so a seed fixes every packet's fate; packets before the start (the sessions' handshakes) pass
+unfaulted and uncounted in k. Times in the plan are simulated seconds; here they become wall
+seconds through the run's ``time_scale`` (packet mode runs in real time by default).
+
+Protocol with the launcher, over pipes: the emulator prints one JSON line ``{"ready": true}``
+once every device is up, then one stats line a second (``{"stats": {...}}``: per directed link
+packets, bytes, delivered, lost, partitioned, queue drops, duplicated, queued now, emulated delay
+p50/p99/max in ms) and a last one with ``"final": true`` when stdin says ``stop`` or closes, or
+on SIGTERM. The launcher sends ``start <unix wall time of t=0>`` when the run starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import fcntl
+import heapq
+import json
+import os
+import select
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from common import roster
+from common.faults import LinkFaults
+
+TUNSETIFF = 0x400454CA
+IFF_TUN, IFF_NO_PI = 0x0001, 0x1000
+CLONE_NEWNET = 0x40000000
+#: Packets read from one device before looking at the others and the timers.
+READ_BURST = 64
+STATS_EVERY_S = 1.0
+MTU = 65535
+
+
+@dataclass
+class LinkState:
+    """One directed link's faults, queue and counters."""
+
+    name: str
+    faults: LinkFaults | None
+    rate_bytes_s: float = 0.0  # 0: no rate limit
+    queue_limit: int = 0
+    k: int = 0  # packets seen since the start (the fate's sequence number)
+    packets: int = 0
+    bytes: int = 0
+    delivered: int = 0
+    lost: int = 0
+    partitioned: int = 0
+    queue_drops: int = 0
+    duplicated: int = 0
+    unfaulted: int = 0  # before the start
+    write_drops: int = 0  # the destination device's queue was full
+    busy_until: float = 0.0
+    in_queue: deque = field(default_factory=deque)  # transmission finish times not yet passed
+    delays_ms: list = field(default_factory=list)
+
+    def stats(self, now: float) -> dict:
+        while self.in_queue and self.in_queue[0] <= now:
+            self.in_queue.popleft()
+        d = sorted(self.delays_ms)
+
+        def pct(q: float):
+            return round(d[min(len(d) - 1, int(q * len(d)))], 3) if d else None
+
+        return {"packets": self.packets, "bytes": self.bytes, "delivered": self.delivered, "lost": self.lost,
+                "partitioned": self.partitioned, "queue_drops": self.queue_drops, "duplicated": self.duplicated,
+                "unfaulted": self.unfaulted, "write_drops": self.write_drops, "queued": len(self.in_queue),
+                "delay_p50_ms": pct(0.5), "delay_p99_ms": pct(0.99), "delay_max_ms": round(d[-1], 3) if d else None}
+
+
+class Emulator:
+    """Forwards packets between ``devices`` (role -> open TUN fd) by destination address."""
+
+    def __init__(self, devices: dict[str, int], addresses: dict[str, str], links: dict[tuple[str, str], LinkState],
+                 time_scale: float, out=sys.stdout):
+        self.devices, self.time_scale, self.out = devices, time_scale, out
+        self.by_fd = {fd: role for role, fd in devices.items()}
+        self.by_addr = {socket.inet_aton(a): role for role, a in addresses.items()}
+        self.links = links
+        self.t0_mono: float | None = None  # monotonic time of simulated t = 0
+        self.other_packets = 0  # not IPv4, or to no node
+        self._timers: list = []  # (due monotonic, n, fd, packet, link)
+        self._n = 0
+        self.want_stats = False
+        self.stop = threading.Event()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+
+    def start_at(self, start_wall: float) -> None:
+        self.t0_mono = time.monotonic() - (time.time() - start_wall)
+
+    def wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    def link(self, src: str, dst: str) -> LinkState:
+        ls = self.links.get((src, dst))
+        if ls is None:
+            ls = self.links[(src, dst)] = LinkState(f"{src}->{dst}", None)
+        return ls
+
+    # -- the packet path ---------------------------------------------------------------------
+    def _forward(self, src: str, pkt: bytes, now: float) -> None:
+        if len(pkt) < 20 or pkt[0] >> 4 != 4:
+            self.other_packets += 1
+            return
+        dst = self.by_addr.get(pkt[16:20])
+        if dst is None or dst == src:
+            self.other_packets += 1
+            return
+        ls = self.link(src, dst)
+        ls.packets += 1
+        ls.bytes += len(pkt)
+        fd = self.devices[dst]
+        if self.t0_mono is None or ls.faults is None and not ls.rate_bytes_s:
+            if self.t0_mono is None:
+                ls.unfaulted += 1
+            self._send(fd, pkt, ls, now, now)
+            return
+        t_sim = (now - self.t0_mono) * self.time_scale
+        k = ls.k
+        ls.k += 1
+        delays = [0.0]
+        if ls.faults is not None:
+            if any(p.start <= t_sim < p.end for p in ls.faults.partitions):
+                ls.partitioned += 1
+                return
+            delays = ls.faults.decide(k, t_sim)
+            if not delays:
+                ls.lost += 1
+                return
+        depart = now
+        if ls.rate_bytes_s:
+            while ls.in_queue and ls.in_queue[0] <= now:
+                ls.in_queue.popleft()
+            if len(ls.in_queue) >= ls.queue_limit:
+                ls.queue_drops += 1
+                return
+            depart = max(now, ls.busy_until) + len(pkt) / ls.rate_bytes_s
+            ls.busy_until = depart
+            ls.in_queue.append(depart)
+        if len(delays) > 1:
+            ls.duplicated += 1
+        for d in delays:
+            due = depart + d / self.time_scale
+            if due <= now:
+                self._send(fd, pkt, ls, now, now)
+            else:
+                self._n += 1
+                heapq.heappush(self._timers, (due, self._n, fd, pkt, ls, now))
+
+    def _send(self, fd: int, pkt: bytes, ls: LinkState, sent: float, now: float) -> None:
+        try:
+            os.write(fd, pkt)
+        except (BlockingIOError, OSError):
+            ls.write_drops += 1
+            return
+        ls.delivered += 1
+        if self.t0_mono is not None:
+            ls.delays_ms.append((now - sent) * 1e3)
+
+    def _due(self, now: float) -> None:
+        while self._timers and self._timers[0][0] <= now:
+            _due, _n, fd, pkt, ls, sent = heapq.heappop(self._timers)
+            self._send(fd, pkt, ls, sent, now)
+
+    def stats(self, final: bool = False) -> dict:
+        now = time.monotonic()
+        out = {"wall": time.time(), "links": {ls.name: ls.stats(now) for ls in self.links.values() if ls.packets},
+               "other_packets": self.other_packets, "in_flight": len(self._timers)}
+        if self.t0_mono is not None:
+            out["sim"] = (now - self.t0_mono) * self.time_scale
+        if final:
+            out["final"] = True
+        return out
+
+    def _emit(self, obj: dict) -> None:
+        try:
+            self.out.write(json.dumps(obj) + "\n")
+            self.out.flush()
+        except (BrokenPipeError, ValueError):
+            self.stop.set()  # the launcher is gone
+
+    def run(self) -> None:
+        """Forward until :attr:`stop` is set; prints stats every second and a final line."""
+        fds = list(self.by_fd) + [self._wake_r]
+        next_stats = time.monotonic() + STATS_EVERY_S
+        while not self.stop.is_set():
+            now = time.monotonic()
+            timeout = min(next_stats, self._timers[0][0] if self._timers else next_stats) - now
+            readable, _, _ = select.select(fds, [], [], max(0.0, timeout))
+            now = time.monotonic()
+            for fd in readable:
+                if fd == self._wake_r:
+                    try:
+                        os.read(fd, 4096)
+                    except BlockingIOError:
+                        pass
+                    continue
+                src = self.by_fd[fd]
+                for _ in range(READ_BURST):
+                    try:
+                        pkt = os.read(fd, MTU)
+                    except BlockingIOError:
+                        break
+                    self._forward(src, pkt, now)
+            self._due(time.monotonic())
+            if now >= next_stats or self.want_stats:
+                self.want_stats = False
+                self._emit({"stats": self.stats()})
+                next_stats = now + STATS_EVERY_S
+        self._emit({"stats": self.stats(final=True)})
+
+
+# -- devices ----------------------------------------------------------------------------------
+
+
+def _setns(fd: int) -> None:
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.setns(fd, CLONE_NEWNET) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, f"setns: {os.strerror(err)}")
+
+
+def open_tun(name: str, netns: str | None) -> int:
+    """Create TUN device ``name`` in namespace ``netns`` (``None``: this one); its fd, non-blocking.
+    The device lives as long as the fd (and so as long as this process)."""
+    home = os.open("/proc/thread-self/ns/net", os.O_RDONLY)
+    try:
+        if netns is not None:
+            target = os.open(f"/run/netns/{netns}", os.O_RDONLY)
+            try:
+                _setns(target)
+            finally:
+                os.close(target)
+        try:
+            fd = os.open("/dev/net/tun", os.O_RDWR | os.O_CLOEXEC)
+            fcntl.ioctl(fd, TUNSETIFF, struct.pack("16sH", name.encode(), IFF_TUN | IFF_NO_PI))
+        finally:
+            if netns is not None:
+                _setns(home)
+    finally:
+        os.close(home)
+    os.set_blocking(fd, False)
+    return fd
+
+
+def serve(spec_path: str) -> int:
+    """``triseek netem serve SPEC``: the launcher's emulator process."""
+    from common.faults import Links
+    from common.scenario import ScenarioError, load_scenario
+    from deploy import netns
+
+    spec = json.loads(open(spec_path).read())
+    try:
+        scenario = load_scenario(spec["scenario"])
+    except ScenarioError as err:
+        print(f"triseek netem: {err}", file=sys.stderr)
+        return 2
+    nodes = [netns.Node(**n) for n in spec["nodes"]]
+    devices = {}
+    for n in nodes:
+        devices[n.role] = open_tun(n.dev, n.netns)
+        netns.configure(n, spec["prefix_len"])
+    plan = Links(scenario.faults, scenario.run.seed)
+    links = {}
+    for a in devices:
+        for b in devices:
+            if a == b:
+                continue
+            faults = plan.get(a, b) if a in roster.LINK_ENDS and b in roster.LINK_ENDS else None
+            spec_ab = scenario.faults.spec(a, b) if a in roster.LINK_ENDS and b in roster.LINK_ENDS else None
+            rate = getattr(spec_ab, "rate_kbit", 0.0) or 0.0
+            links[(a, b)] = LinkState(f"{a}->{b}", faults, rate * 1000 / 8, getattr(spec_ab, "queue", 0) or 0)
+    emu = Emulator(devices, {n.role: n.address for n in nodes}, links, scenario.run.time_scale)
+
+    def on_signal(_sig, _frame):
+        emu.stop.set()
+        emu.wake()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    def control() -> None:
+        for line in sys.stdin:
+            words = line.split()
+            if words[:1] == ["start"] and len(words) == 2:
+                emu.start_at(float(words[1]))
+            elif words[:1] == ["stats"]:
+                emu.want_stats = True
+                emu.wake()
+            elif words[:1] == ["stop"]:
+                break
+        emu.stop.set()  # "stop", or the launcher closed the pipe (it is gone)
+        emu.wake()
+
+    threading.Thread(target=control, daemon=True, name="control").start()
+    launcher = os.getppid()
+    emu._emit({"ready": True, "devices": {n.role: n.address for n in nodes}})
+    emu.run()
+    if os.getppid() != launcher:  # the launcher died (we got its death signal): nobody else cleans up
+        _remove_orphaned(nodes)
+    return 0
+
+
+def _remove_orphaned(nodes) -> None:
+    """After a killed launcher: wait (bounded) for the processes in the run's namespaces, which
+    got the same death signal, then remove the namespaces."""
+    from deploy import netns
+
+    deadline = time.monotonic() + 15.0
+    named = {n.role: n for n in nodes if n.netns}
+    while time.monotonic() < deadline and any(netns.pids(n.netns) for n in named.values()):
+        time.sleep(0.2)
+    netns.remove(named)
+
+
+class EmulatorProcess:
+    """The launcher's handle on ``triseek netem serve``: start it, tell it the start time, take
+    its stats lines (``on_stats(dict)``, from a reader thread), stop it (its final stats)."""
+
+    def __init__(self, spec: dict, out_dir, on_stats=lambda stats: None):
+        import functools
+        import subprocess
+        from pathlib import Path
+
+        from deploy.supervisor import _die_with_parent
+
+        self.spec_path = Path(out_dir) / "netem-spec.json"
+        self.spec_path.write_text(json.dumps(spec, indent=2))
+        self.log_path = Path(out_dir) / "netem.log"
+        self.on_stats = on_stats
+        self.final: dict | None = None
+        self.last: dict | None = None
+        self._ready = threading.Event()
+        self._fresh = threading.Event()  # a stats line was handed on
+        self._ready_msg: dict | None = None
+        with self.log_path.open("wb") as logf:
+            self.proc = subprocess.Popen([sys.executable, "-u", "-m", "deploy.emulator", str(self.spec_path)],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logf, text=True,
+                                         start_new_session=True, preexec_fn=functools.partial(_die_with_parent, os.getpid()))
+        self._reader = threading.Thread(target=self._read, daemon=True, name="netem-reader")
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if msg.get("ready"):
+                self._ready_msg = msg
+                self._ready.set()
+            elif "stats" in msg:
+                self.last = msg["stats"]
+                if msg["stats"].get("final"):
+                    self.final = msg["stats"]
+                try:
+                    self.on_stats(msg["stats"])
+                except Exception:  # the session may be going down: the stats are still kept here
+                    pass
+                self._fresh.set()
+        self._ready.set()
+
+    def wait_ready(self, timeout: float) -> None:
+        if not self._ready.wait(timeout) or self._ready_msg is None:
+            tail = self.log_path.read_text(errors="replace").strip().splitlines()[-3:]
+            code = self.proc.poll()
+            raise RuntimeError("the link emulator did not come up" + (f" (exit code {code})" if code is not None else "")
+                               + (": " + " | ".join(tail) if tail else "") + f" (log: {self.log_path})")
+
+    def _send(self, line: str) -> None:
+        try:
+            self.proc.stdin.write(line + "\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError, OSError):
+            pass
+
+    def start_at(self, start_wall: float) -> None:
+        self._send(f"start {start_wall!r}")
+
+    def snapshot(self, timeout: float) -> None:
+        """Ask for a stats line now and wait (at most ``timeout`` s) until ``on_stats`` has had it."""
+        self._fresh.clear()
+        self._send("stats")
+        self._fresh.wait(timeout)
+
+    def stop(self, timeout: float = 10.0) -> dict | None:
+        """Stop forwarding; the final stats (``None`` if it died without them)."""
+        self._send("stop")
+        try:
+            self.proc.wait(timeout)
+        except Exception:
+            self.proc.kill()
+            self.proc.wait(5)
+        self._reader.join(5)
+        return self.final
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m deploy.emulator")
+    parser.add_argument("spec")
+    args = parser.parse_args(argv)
+    return serve(args.spec)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
