@@ -148,7 +148,7 @@ def cmd_run(args) -> int:
     import signal
     from pathlib import Path
 
-    from deploy.launcher import Launcher, prepare, run_id_for
+    from deploy.launcher import Launcher, prepare, router_with_link_faults, run_id_for
 
     def sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -168,6 +168,8 @@ def cmd_run(args) -> int:
         if missing:
             raise UsageError(missing)
     scenario, path = prepare(scenario, out, overrides)
+    if router_with_link_faults(scenario, args.layout):
+        raise UsageError(router_with_link_faults(scenario, args.layout))
     _warn_packet_time_scale(scenario)
     launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run_id,
                         log=(lambda m: print(m, file=sys.stderr)) if args.json else print)
@@ -266,6 +268,8 @@ def cmd_review(args) -> int:
     for link, l in result["links"].items():
         print(f"{link:18s} {l['delivered']:9d} {l['lost']:6d} {l['duplicates']:5d} {l['delay_p50_s']:10.4g} "
               f"{l['delay_p99_s']:10.4g} {l['delay_max_s']:10.4g}")
+    if result.get("packets"):
+        print_packet_links(result["packets"])
     print()
     _print({k: result[k] for k in ("scenario", "status", "final_error_m", "ideal_final_error_m",
                                    "max_deviation_from_ideal_m", "time_to_within_s", "ideal_time_to_within_s",

@@ -98,12 +98,19 @@ class Emulator:
         self._timers: list = []  # (due monotonic, n, fd, packet, link)
         self._n = 0
         self.want_stats = False
-        self.stop = threading.Event()
+        # a plain flag and a self-pipe, not a threading.Event: the SIGTERM handler sets it, and
+        # an Event's lock taken in a handler that interrupted Event.set deadlocks (it did here)
+        self.stopping = False
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
 
     def start_at(self, start_wall: float) -> None:
         self.t0_mono = time.monotonic() - (time.time() - start_wall)
+
+    def stop(self) -> None:
+        """Stop forwarding (safe from a signal handler and from any thread)."""
+        self.stopping = True
+        self.wake()
 
     def wake(self) -> None:
         try:
@@ -197,13 +204,13 @@ class Emulator:
             self.out.write(json.dumps(obj) + "\n")
             self.out.flush()
         except (BrokenPipeError, ValueError):
-            self.stop.set()  # the launcher is gone
+            self.stopping = True  # the launcher is gone
 
     def run(self) -> None:
-        """Forward until :attr:`stop` is set; prints stats every second and a final line."""
+        """Forward until :meth:`stop`; prints stats every second and a final line."""
         fds = list(self.by_fd) + [self._wake_r]
         next_stats = time.monotonic() + STATS_EVERY_S
-        while not self.stop.is_set():
+        while not self.stopping:
             now = time.monotonic()
             timeout = min(next_stats, self._timers[0][0] if self._timers else next_stats) - now
             readable, _, _ = select.select(fds, [], [], max(0.0, timeout))
@@ -293,11 +300,12 @@ def serve(spec_path: str) -> int:
     emu = Emulator(devices, {n.role: n.address for n in nodes}, links, scenario.run.time_scale)
 
     def on_signal(_sig, _frame):
-        emu.stop.set()
-        emu.wake()
+        emu.stop()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+
+    told_to_stop: list = []
 
     def control() -> None:
         for line in sys.stdin:
@@ -308,20 +316,23 @@ def serve(spec_path: str) -> int:
                 emu.want_stats = True
                 emu.wake()
             elif words[:1] == ["stop"]:
+                told_to_stop.append(True)
                 break
-        emu.stop.set()  # "stop", or the launcher closed the pipe (it is gone)
-        emu.wake()
+        emu.stop()  # "stop", or the launcher closed the pipe (it is gone)
 
     threading.Thread(target=control, daemon=True, name="control").start()
-    launcher = os.getppid()
     emu._emit({"ready": True, "devices": {n.role: n.address for n in nodes}})
     emu.run()
-    if os.getppid() != launcher:  # the launcher died (we got its death signal): nobody else cleans up
-        _remove_orphaned(nodes)
+    if not told_to_stop:
+        # a signal (the launcher's death signal) or the launcher's end of the pipe closing: it
+        # is gone, nobody else cleans up (getppid() may not have changed yet when the signal comes)
+        print("triseek netem: the launcher is gone; removing the run's namespaces", file=sys.stderr, flush=True)
+        errors = _remove_orphaned(nodes)
+        print("triseek netem: " + ("; ".join(errors) if errors else "namespaces removed"), file=sys.stderr, flush=True)
     return 0
 
 
-def _remove_orphaned(nodes) -> None:
+def _remove_orphaned(nodes) -> list[str]:
     """After a killed launcher: wait (bounded) for the processes in the run's namespaces, which
     got the same death signal, then remove the namespaces."""
     from deploy import netns
@@ -330,7 +341,7 @@ def _remove_orphaned(nodes) -> None:
     named = {n.role: n for n in nodes if n.netns}
     while time.monotonic() < deadline and any(netns.pids(n.netns) for n in named.values()):
         time.sleep(0.2)
-    netns.remove(named)
+    return netns.remove(named)
 
 
 class EmulatorProcess:
@@ -357,6 +368,7 @@ class EmulatorProcess:
             self.proc = subprocess.Popen([sys.executable, "-u", "-m", "deploy.emulator", str(self.spec_path)],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logf, text=True,
                                          start_new_session=True, preexec_fn=functools.partial(_die_with_parent, os.getpid()))
+        (Path(out_dir) / "netem.pid").write_text(f"{self.proc.pid}\n")  # for whoever must clean up by PID
         self._reader = threading.Thread(target=self._read, daemon=True, name="netem-reader")
         self._reader.start()
 

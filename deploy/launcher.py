@@ -229,7 +229,7 @@ class Launcher:
         stays on the host, behind a TUN device of its own). Stale namespaces of killed runs go first."""
         from deploy.emulator import EmulatorProcess
 
-        missing = netns.missing_privilege()
+        missing = netns.missing_privilege() or router_with_link_faults(self.scenario, self.layout)
         if missing:
             raise LaunchError(missing)
         removed, _errors = netns.cleanup()
@@ -370,6 +370,14 @@ class Launcher:
             "state_latency_s": latency,
             "processes": self.supervisor.processes(),
         }
+
+
+def router_with_link_faults(scenario: Scenario, layout: str) -> str | None:
+    """Why a packet-mode run in ``layout`` cannot apply the plan's link faults, or ``None``."""
+    if layout == "router" and scenario.emulation == "packet" and (scenario.faults.links or scenario.faults.partitions):
+        return ("packet-level link faults need the peer layout: through a router every message crosses the "
+                "agent-router and router-agent links, not the agent-to-agent link the plan names")
+    return None
 
 
 def _misses_the_plan_explains(scenario: Scenario) -> int:

@@ -81,6 +81,14 @@ def _mutations():
         ("bad gradient mode", set_(["network"], {"gradient": "everyone"}), "network.gradient", "local"),
         ("network not a table", set_(["network"], 3), "network", "table"),
         ("source slightly off", set_(["field", "source"], [100.0, 100.01]), "field.source", "strict local maximum"),
+        ("unknown emulation", set_(["network"], {"emulation": "kernel"}), "network.emulation", "packet"),
+        ("udp without packets", set_(["network"], {"transport": "udp"}), "network.transport", "packet"),
+        ("packets on virtual time", set_(["network"], {"emulation": "packet"}), "run.clock", "wall"),
+        ("rate limit without packets",
+         lambda d: d.update(faults={"links": [{"from": "0", "to": "1", "rate_kbit": 100.0}]}),
+         "faults.links[0].rate_kbit", "packet"),
+        ("queue without a rate",
+         lambda d: d.update(faults={"links": [{"from": "0", "to": "1", "queue": 10}]}), "faults.links[0].queue", "rate"),
     ]
 
 

@@ -23,7 +23,7 @@ from common import ideal
 from common.scenario import load_scenario, parse_scenario, to_toml
 from common.io.trace import read_trace
 from tests.conftest import ROOT
-from tests.zenoh_util import kill_run, wait_for
+from tests.zenoh_util import kill_run, still_running, wait_for
 
 TRISEEK = [sys.executable, "-m", "deploy.cli"]
 SUMMARY_KEYS = {"scenario", "run_id", "trace", "final_error_m", "ideal_final_error_m", "steps",
@@ -389,19 +389,7 @@ def test_a_sigkilled_launcher_leaves_no_orphans_and_a_finished_trace(tmp_path):
         proc.wait(10)
 
         def all_gone():
-            alive = []
-            for pid in pids.values():
-                try:
-                    os.kill(pid, 0)
-                except ProcessLookupError:
-                    continue
-                try:  # a zombie is gone too (its parent, the launcher, is dead: init reaps it)
-                    with open(f"/proc/{pid}/stat") as f:
-                        if f.read().split(")")[1].split()[0] != "Z":
-                            alive.append(pid)
-                except FileNotFoundError:
-                    continue
-            return not alive
+            return not still_running(pids.values())
 
         try:
             wait_for(all_gone, 60, "every child of the killed launcher to exit")

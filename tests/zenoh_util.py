@@ -29,6 +29,8 @@ def kill_run(proc: subprocess.Popen | None, out: Path | None) -> None:
             pids = [p["pid"] for p in json.loads((out / "processes.json").read_text())]
         except (ValueError, KeyError):
             pids = []
+    if out is not None and (out / "netem.pid").exists():  # the packet-level link emulator
+        pids += [int(p) for p in (out / "netem.pid").read_text().split() if p.isdigit()]
     if proc is not None and proc.poll() is None:
         proc.kill()
         proc.wait(10)
@@ -37,6 +39,19 @@ def kill_run(proc: subprocess.Popen | None, out: Path | None) -> None:
             os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+def still_running(pids) -> list[int]:
+    """Those of ``pids`` that still run (a zombie does not: its parent is gone, init reaps it)."""
+    alive = []
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().split(")")[1].split()[0] != "Z":
+                    alive.append(pid)
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+    return alive
 
 
 def wait_for(predicate, timeout: float, what: str):

@@ -55,6 +55,7 @@ def review(path: str | Path, with_series: bool = False) -> dict:
     metrics, series = _metrics(tr, scenario)
     out.update(metrics)
     out["links"] = links
+    out["packets"] = tr.netem  # packet emulation: the link emulator's last counters (None otherwise)
     out["agents"] = {r: {k: d.get(k) for k in ("status", "steps", "deadline_misses", "wait_timeouts", "late_steps",
                                                "field_failures", "no_data_steps", "bad_messages")}
                      for r, d in sorted(tr.diags.items())}

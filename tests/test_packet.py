@@ -1,0 +1,226 @@
+"""Packet-level emulation: the link emulator's logic (no privilege needed) and whole packet-mode
+runs with every process in a network namespace of its own (root: CI runs as root, so these run
+there; elsewhere they are skipped unless CI is set, when they fail)."""
+
+import json
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common.faults import FaultPlan, LinkSpec, Links
+from common.io.trace import read_trace
+from deploy import netns
+from deploy.emulator import Emulator, LinkState
+from tests.conftest import ROOT
+from tests.zenoh_util import kill_run, still_running, wait_for
+
+TRISEEK = [sys.executable, "-m", "deploy.cli"]
+
+
+def _needs_root():
+    missing = netns.missing_privilege()
+    if missing:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI runs as root: {missing}")
+        pytest.skip(missing)
+
+
+# -- the emulator's logic, on socket pairs in place of TUN devices ---------------------------------
+
+
+def _ipv4(src: str, dst: str, n: int) -> bytes:
+    """A minimal IPv4 packet (the emulator reads only the version and the addresses)."""
+    return struct.pack("!BBHHHBBH4s4s", 0x45, 0, 28, n & 0xFFFF, 0, 64, 17, 0,
+                       socket.inet_aton(src), socket.inet_aton(dst)) + struct.pack("!Q", n)
+
+
+def _emulator(spec: LinkSpec, seed: int):
+    pairs = {r: socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM) for r in ("0", "1")}
+    for a, b in pairs.values():
+        b.setblocking(False)
+    addrs = {"0": "10.9.9.10", "1": "10.9.9.11"}
+    links = Links(FaultPlan(links=(spec,)), seed)
+    states = {("0", "1"): LinkState("0->1", links.get("0", "1"), spec.rate_kbit * 125, spec.queue)}
+    emu = Emulator({r: p[0].fileno() for r, p in pairs.items()}, addrs, states, time_scale=1.0, out=open(os.devnull, "w"))
+    emu.start_at(time.time())
+    return emu, pairs, addrs
+
+
+def _delivered(pairs, role) -> list[int]:
+    got = []
+    while True:
+        try:
+            got.append(struct.unpack("!Q", pairs[role][1].recv(2048)[20:28])[0])
+        except BlockingIOError:
+            return got
+
+
+def _close(pairs):
+    for a, b in pairs.values():
+        a.close()
+        b.close()
+
+
+def test_the_kth_packet_on_a_link_meets_the_same_fate_for_a_seed():
+    runs = []
+    for seed in (7, 7, 8):
+        emu, pairs, addrs = _emulator(LinkSpec("0", "1", loss=0.3), seed)
+        try:
+            now = time.monotonic()
+            for n in range(400):
+                emu._forward("0", _ipv4(addrs["0"], addrs["1"], n), now)
+            runs.append(_delivered(pairs, "1"))
+            assert emu.links[("0", "1")].lost == 400 - len(runs[-1])
+        finally:
+            _close(pairs)
+    assert runs[0] == runs[1] and runs[0] != runs[2]
+    assert 0.2 < 1 - len(runs[0]) / 400 < 0.4  # Bernoulli 0.3
+
+
+def test_delayed_packets_wait_and_a_rate_limit_drops_beyond_its_queue():
+    emu, pairs, addrs = _emulator(LinkSpec("0", "1", delay=0.2, rate_kbit=80.0, queue=5), 1)
+    try:
+        now = time.monotonic()
+        for n in range(20):  # a burst of 20 x 28 bytes at 10 kB/s: 5 queued, the rest dropped
+            emu._forward("0", _ipv4(addrs["0"], addrs["1"], n), now)
+        link = emu.links[("0", "1")]
+        assert link.queue_drops == 15 and _delivered(pairs, "1") == []
+        emu._due(now + 0.19)
+        assert _delivered(pairs, "1") == []  # 0.2 s of delay after its transmission time
+        emu._due(now + 0.2 + 5 * 28 / 10_000 + 1e-6)
+        assert _delivered(pairs, "1") == [0, 1, 2, 3, 4]
+        emu._forward("1", _ipv4(addrs["1"], "10.9.9.99", 99), now)  # to no node: counted, not sent
+        assert emu.other_packets == 1
+    finally:
+        _close(pairs)
+
+
+# -- whole runs -----------------------------------------------------------------------------------
+
+
+def _ours(pid: int) -> list[str]:
+    return [p.name for p in netns.NETNS_DIR.glob(f"{netns.PREFIX}{pid}-*")] if netns.NETNS_DIR.is_dir() else []
+
+
+def _run(tmp_path: Path, name: str, *flags: str) -> tuple[dict, Path]:
+    out = tmp_path / name
+    proc = subprocess.Popen(TRISEEK + ["run", *flags, "--out", str(out), "--json"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=180)
+    finally:
+        kill_run(proc, out)
+    assert proc.returncode == 0, stderr[-2000:]
+    assert _ours(proc.pid) == [], "a namespace outlived its run"
+    return json.loads(stdout), out
+
+
+def _agent_links(trace_path: Path):
+    """Per agent-to-agent link: (sent, received seqs, delays in s) from the trace."""
+    tr = read_trace(trace_path)
+    out = {}
+    for dst, rows in tr.received.items():
+        for row in rows:
+            if row.sender in "012" and dst in "012" and row.sender != dst:
+                out.setdefault((row.sender, dst), []).append(row)
+    return tr, out
+
+
+def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path):
+    """The issue's check: 50 ms + 10 % packet loss each way on the agents' links."""
+    _needs_root()
+    duration, last = 15.0, 150
+    tcp, tcp_out = _run(tmp_path, "tcp", "packet-lossy", "--duration", str(duration))
+    udp, udp_out = _run(tmp_path, "udp", "packet-lossy", "--duration", str(duration), "--transport", "udp")
+    for summary in (tcp, udp):
+        assert summary["status"] == "ok" and summary["emulation"] == "packet", summary["reason"]
+        lost_packets = [summary["netem"]["links"][f"{a}->{b}"]["lost"] for a in "012" for b in "012" if a != b]
+        assert all(n > 0 for n in lost_packets), lost_packets  # the emulator dropped packets on every agent link
+    _tr, links = _agent_links(tcp_out / "trace.mcap")
+    for (a, b), rows in links.items():
+        seqs = {r.seq for r in rows}
+        # over TCP no message is lost, only those still being retransmitted when the run ended
+        assert set(range(last - 5)) <= seqs, (a, b, sorted(set(range(last - 5)) - seqs))
+    delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
+    assert delays[len(delays) // 2] > 0.045 and delays[int(0.99 * len(delays))] > 0.1  # retransmissions: far above 50 ms
+    _tr, links = _agent_links(udp_out / "trace.mcap")
+    got = sum(len({r.seq for r in rows}) for rows in links.values())
+    loss = 1 - got / (6 * (last + 1))
+    assert 0.03 < loss < 0.25, loss  # ~10 % of the packets, i.e. of the (one-packet) states
+    delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
+    assert 0.045 < delays[len(delays) // 2] < 0.08  # near 50 ms: nothing retransmitted
+
+
+def test_router_and_clients_each_in_their_own_namespace(tmp_path):
+    """The several-hosts layout on emulated links: router, field, recorder and agents each in a
+    namespace, every message through the emulator."""
+    _needs_root()
+    summary, out = _run(tmp_path, "router", "paper-field1", "--emulation", "packet", "--layout", "router",
+                        "--duration", "3")
+    assert summary["status"] == "ok" and summary["steps"] == 30, summary
+    links = summary["netem"]["links"]
+    assert {"0->router", "router->1", "field->router"} <= set(links)
+    assert not any(a in "012" and b in "012" for a, _, b in (k.partition("->") for k in links))  # all via the router
+
+
+def test_a_sigkilled_packet_mode_launcher_leaves_no_namespace_or_process(tmp_path):
+    _needs_root()
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(TRISEEK + ["run", "packet-lossy", "--duration", "60", "--out", str(out)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    pids = []
+    try:
+        wait_for(lambda: (out / "processes.json").exists() and len(json.loads((out / "processes.json").read_text())) == 5
+                 and (out / "netem.pid").exists(), 60, "the run's processes")
+        wait_for(lambda: len(_ours(proc.pid)) == 5, 30, "the namespaces")
+        time.sleep(2.0)
+        pids = [p["pid"] for p in json.loads((out / "processes.json").read_text())]
+        pids.append(int((out / "netem.pid").read_text()))
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+
+        def gone():
+            return not _ours(proc.pid) and not still_running(pids)
+
+        try:
+            wait_for(gone, 60, "namespaces and processes of the killed run to go")
+        except AssertionError:
+            raise AssertionError(f"left after 60 s: namespaces {_ours(proc.pid)}, processes {still_running(pids)} of "
+                                 f"{pids}") from None
+    finally:
+        kill_run(proc, out)
+        for name in _ours(proc.pid):
+            subprocess.run(["ip", "netns", "del", name], timeout=30)
+    assert read_trace(out / "trace.mcap").states["0"], "the recorder finished its trace"
+
+
+def test_netem_cleanup_removes_what_a_dead_launcher_left(tmp_path):
+    _needs_root()
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    name = f"{netns.PREFIX}{dead.pid}-0"
+    subprocess.run(["ip", "netns", "add", name], check=True, timeout=30)
+    try:
+        done = subprocess.run(TRISEEK + ["netem", "cleanup"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert done.returncode == 0, done.stderr
+        assert f"removed {name}" in done.stdout and not (netns.NETNS_DIR / name).exists()
+    finally:
+        if (netns.NETNS_DIR / name).exists():
+            subprocess.run(["ip", "netns", "del", name], timeout=30)
+
+
+def test_without_the_privilege_packet_mode_exits_2_with_one_line(tmp_path):
+    _needs_root()  # as root, drop the two capabilities for the child
+    done = subprocess.run(["setpriv", "--bounding-set", "-net_admin,-sys_admin", "--inh-caps", "-net_admin,-sys_admin",
+                           *TRISEEK, "run", "packet-lossy", "--out", str(tmp_path / "x")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "CAP_NET_ADMIN" in lines[0] and "root" in lines[0], lines
