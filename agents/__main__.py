@@ -29,7 +29,7 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
     log, stop, scenario, session, code = start(role, scenario_path, zenoh_args)
     if code:
         return code
-    zenoh_transport = ZenohTransport(session)
+    zenoh_transport = ZenohTransport(session, scenario.congestion)
     layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.emulation)
     transport = FaultyTransport(zenoh_transport, role, layer, stop=stop)
     lockstep = scenario.run.clock == "lockstep"

@@ -35,6 +35,8 @@ CLOCKS = ("lockstep", "wall")
 #: ``[network] emulation``: where link faults are applied (deploy/emulator.py for "packet").
 EMULATIONS = ("app", "packet")
 TRANSPORTS = ("tcp", "udp")
+#: ``[network] congestion``: what a put does when Zenoh's queue to a peer is full (a slow link).
+CONGESTION = ("block", "drop")
 #: A scenario's name: it names run folders and Zenoh key chunks, so one rule, checked at load time.
 NAME_MAX = 64
 NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,%d}" % (NAME_MAX - 1))
@@ -99,6 +101,7 @@ class Scenario:
     min_sine: float = 0.0
     emulation: str = "app"
     transport: str = "tcp"
+    congestion: str = "block"
     faults: FaultPlan = dc_field(default_factory=FaultPlan)
     raw: dict = dc_field(default_factory=dict, repr=False, compare=False)
 
@@ -142,7 +145,8 @@ class Scenario:
             },
             "initial": {f"x{i}": self.initial[i].tolist() for i in range(3)},
             "network": {"gradient": self.gradient_mode, "estimator": self.estimator, "staleness": self.staleness,
-                        "min_sine": self.min_sine, "emulation": self.emulation, "transport": self.transport},
+                        "min_sine": self.min_sine, "emulation": self.emulation, "transport": self.transport,
+                        "congestion": self.congestion},
             **({"faults": self.faults.to_doc()} if not self.faults.empty else {}),
             "run": {
                 "duration": self.run.duration,
@@ -261,15 +265,19 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         clock=clock,
     )
     gradient_mode, estimator, staleness, min_sine = "local", "latest", DEFAULT_STALENESS_S, 0.0
-    emulation, transport = "app", "tcp"
+    emulation, transport, congestion = "app", "tcp", "block"
     if "network" in data:
         net = r.table(data, "network")
         r.keys(net, "network", required=set(),
-               optional={"gradient", "estimator", "staleness", "min_sine", "emulation", "transport"})
+               optional={"gradient", "estimator", "staleness", "min_sine", "emulation", "transport", "congestion"})
         emulation, transport = net.get("emulation", "app"), net.get("transport", "tcp")
         if emulation not in EMULATIONS:
             raise ScenarioError(path, "network.emulation",
                                 f"expected one of {', '.join(map(repr, EMULATIONS))}, got {emulation!r}")
+        congestion = net.get("congestion", "block")
+        if congestion not in CONGESTION:
+            raise ScenarioError(path, "network.congestion",
+                                f"expected one of {', '.join(map(repr, CONGESTION))}, got {congestion!r}")
         if transport not in TRANSPORTS:
             raise ScenarioError(path, "network.transport",
                                 f"expected one of {', '.join(map(repr, TRANSPORTS))}, got {transport!r}")
@@ -300,6 +308,10 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         raise ScenarioError(path, "run.clock",
                             'packet emulation runs on the wall clock (kernel and Zenoh timers do not follow '
                             'virtual time): set clock = "wall"')
+    if congestion == "drop" and clock == "lockstep":
+        raise ScenarioError(path, "network.congestion",
+                            'a dropped put would never arrive, and the lockstep clock waits for every message '
+                            'sent: "drop" needs clock = "wall"')
 
     if run.dt > run.duration:
         raise ScenarioError(path, "run.dt", f"expected dt <= duration ({run.duration}), got {run.dt}")
@@ -345,6 +357,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         min_sine=min_sine,
         emulation=emulation,
         transport=transport,
+        congestion=congestion,
         faults=faults,
         raw=data,
     )

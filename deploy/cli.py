@@ -203,7 +203,8 @@ def _network_overrides(scenario, args) -> dict:
     """``--emulation`` / ``--transport`` as overrides. A scenario made for virtual time asked to
     run on real packets runs on the wall clock in real time unless told otherwise: the kernel's
     and Zenoh's timers (TCP retransmission, lease) do not follow a clock."""
-    over = {"network.emulation": args.emulation, "network.transport": args.transport}
+    over = {"network.emulation": args.emulation, "network.transport": args.transport,
+            "network.congestion": args.congestion}
     if args.emulation == "packet" and scenario.emulation != "packet":
         over["run.clock"] = args.clock or "wall"
         over["run.time_scale"] = args.time_scale or 1.0
@@ -301,8 +302,9 @@ def cmd_sweep(args) -> int:
         raise UsageError("--engine zenoh runs one grid point at a time (six processes each on this machine)")
     if args.clock is not None and args.engine != "zenoh":
         raise UsageError("--clock is for --engine zenoh (the in-process engine runs in virtual time)")
-    if (args.emulation or args.transport) and args.engine != "zenoh":
-        raise UsageError("--emulation and --transport are for --engine zenoh (the in-process engine has no packets)")
+    if (args.emulation or args.transport or args.congestion) and args.engine != "zenoh":
+        raise UsageError("--emulation, --transport and --congestion are for --engine zenoh (the in-process engine "
+                         "has no packets)")
     if args.emulation == "packet":
         from deploy.netns import missing_privilege
 
@@ -311,6 +313,7 @@ def cmd_sweep(args) -> int:
             raise UsageError(missing)
     summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
                         clock=args.clock, emulation=args.emulation, transport=args.transport,
+                        congestion=args.congestion,
                         progress=progress_printer())
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -328,6 +331,57 @@ def cmd_sweep(args) -> int:
     print(f"{summary['runs']} runs in {summary['wall_s']:.1f} s ({summary['simulated_s_per_wall_s']:.0f} simulated s "
           f"per wall s); results and plots in {summary['out']}")
     return _sweep_code(summary)
+
+
+def cmd_compare(args) -> int:
+    """Sweeps of one grid run different ways, side by side (a table, a CSV and a plot)."""
+    import csv
+    from pathlib import Path
+
+    from common.io.plotting import plot_comparison
+
+    summaries = {}
+    for item in args.sweeps:
+        label, sep, path = item.partition("=")
+        if not sep or not label:
+            raise UsageError(f"{item!r}: expected LABEL=RESULTS.json (e.g. tcp=runs/sweep-x/results.json)")
+        try:
+            summaries[label] = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as err:
+            raise UsageError(f"{path}: not a sweep's results.json ({err})") from None
+        if not isinstance(summaries[label], dict) or "results" not in summaries[label]:
+            raise UsageError(f"{path}: not a sweep's results.json (no results)")
+    grids = {label: sorted((r["delay"], r["loss"]) for r in s["results"]) for label, s in summaries.items()}
+    if len({tuple(g) for g in grids.values()}) != 1:
+        raise UsageError("the sweeps do not have the same grid: " + "; ".join(f"{k}: {v}" for k, v in grids.items()))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    keys = ("delivered_fraction", "delay_p50_s", "delay_p99_s", "packet_loss_fraction", "peak_gradient_error",
+            "final_error_m", "deadline_misses", "status")
+    rows = [{"delay": r["delay"], "loss": r["loss"], "seed": r["seed"], "estimator": r["estimator"], "run": label,
+             **{k: r.get(k) for k in keys}} for label, s in summaries.items() for r in s["results"]]
+    rows.sort(key=lambda r: (r["delay"], r["loss"], r["seed"], list(summaries).index(r["run"])))
+    with (out / "comparison.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["run"])
+        w.writeheader()
+        w.writerows(rows)
+    plot = plot_comparison(summaries, out / "comparison.png")
+    if args.json:
+        print(json.dumps({"rows": rows, "plot": str(plot)}, indent=2))
+        return 0
+    print(f"{'delay':>6s} {'loss':>5s} {'run':8s} {'delivered':>9s} {'p50 s':>8s} {'p99 s':>8s} {'pkt loss':>8s} "
+          f"{'peak g err':>10s} {'final m':>8s} {'misses':>6s}")
+
+    def f(v, spec):
+        return format(v, spec) if isinstance(v, (int, float)) else "-"
+
+    for r in rows:
+        print(f"{r['delay']:6g} {r['loss']:5g} {r['run']:8s} {f(r['delivered_fraction'], '9.3f')} "
+              f"{f(r['delay_p50_s'], '8.4f')} {f(r['delay_p99_s'], '8.4f')} {f(r['packet_loss_fraction'], '8.3f')} "
+              f"{f(r['peak_gradient_error'], '10.3g')} {f(r['final_error_m'], '8.4f')} {f(r['deadline_misses'], '6d')}")
+    ideal = next(iter(summaries.values()))["ideal"]["final_error_m"]
+    print(f"ideal final error {ideal:.4f} m; {out / 'comparison.csv'}, {plot}")
+    return 0
 
 
 def _sweep_code(summary: dict) -> int:
@@ -386,6 +440,10 @@ def cmd_bench(args) -> int:
         result["lockstep"] = run_lockstep(quick=args.quick)
     if args.part in ("all", "zenoh"):
         result["zenoh"] = run_distributed(quick=args.quick)
+    if args.part in ("all", "netem"):
+        from deploy.bench_netem import run_netem
+
+        result["netem"] = run_netem(quick=args.quick)
     if args.part in ("all", "sweep"):
         from deploy.bench import run_sweeps
 
@@ -459,10 +517,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: the core and the distributed runtime")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
-    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "sweep"], default="all",
+    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "netem", "sweep"],
+                   default="all",
                    help="core (ideal, batch, LMI), trace (recorder throughput, review time), lockstep (virtual "
                         "time over Zenoh against the in-process engine), zenoh (wall clock: latency, launch, "
-                        "misses, CPU and host lateness by time_scale) or sweep (5x5x3 in-process, 3x3 Zenoh); "
+                        "misses, CPU and host lateness by time_scale), netem (the packet emulator against a veth "
+                        "pair; root) or sweep (5x5x3 in-process, 3x3 Zenoh); "
                         "default all")
     p.set_defaults(func=cmd_bench)
 
@@ -477,6 +537,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/)")
     _network_arguments(p)
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("compare", help="sweeps of one grid run different ways (app, TCP, UDP), side by side")
+    p.add_argument("sweeps", nargs="+", metavar="LABEL=RESULTS.json", help="each sweep's results.json, labelled")
+    p.add_argument("--out", required=True, metavar="DIR", help="where comparison.csv and comparison.png go")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("netem", help="packet-level emulation: remove network namespaces left by killed runs")
     nsub = p.add_subparsers(dest="netem_command", required=True)
@@ -506,13 +572,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _network_arguments(p) -> None:
-    from common.scenario import EMULATIONS, TRANSPORTS
+    from common.scenario import CONGESTION, EMULATIONS, TRANSPORTS
 
     p.add_argument("--emulation", choices=EMULATIONS, help="where link faults act: app (the receiving process "
                    "drops and holds messages; the default) or packet (every process in a network namespace, "
                    "faults on its packets; root; wall clock, real time unless --time-scale)")
     p.add_argument("--transport", choices=TRANSPORTS, help="Zenoh's links: tcp (reliable, the default) or udp "
                    "(best effort; packet emulation)")
+    p.add_argument("--congestion", choices=CONGESTION, help="a put to a full queue: block (the default: nothing "
+                   "lost, the publisher waits) or drop (wall clock)")
 
 
 def main(argv: list[str] | None = None) -> int:

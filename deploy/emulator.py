@@ -25,6 +25,7 @@ import ctypes
 import fcntl
 import heapq
 import json
+import math
 import os
 import select
 import signal
@@ -48,6 +49,41 @@ STATS_EVERY_S = 1.0
 MTU = 65535
 
 
+class DelayHistogram:
+    """Emulated delays in logarithmic bins (1 us to ~100 s, 1 % wide): quantiles to within 1 %
+    in constant memory and time, however long the run (the maximum is exact)."""
+
+    FLOOR_S, RATIO = 1e-6, 1.01
+
+    def __init__(self):
+        self.counts: dict[int, int] = {}
+        self.zero = 0  # delays below the floor (an unfaulted link forwards at once)
+        self.n = 0
+        self.max_s = 0.0
+
+    def add(self, seconds: float) -> None:
+        self.n += 1
+        self.max_s = max(self.max_s, seconds)
+        if seconds < self.FLOOR_S:
+            self.zero += 1
+            return
+        b = int(math.log(seconds / self.FLOOR_S, self.RATIO))
+        self.counts[b] = self.counts.get(b, 0) + 1
+
+    def quantile_ms(self, q: float) -> float | None:
+        if self.n == 0:
+            return None
+        rank = q * (self.n - 1)
+        seen = self.zero
+        if rank < seen:
+            return 0.0
+        for b in sorted(self.counts):
+            seen += self.counts[b]
+            if rank < seen:  # the bin's geometric middle
+                return round(1e3 * self.FLOOR_S * self.RATIO ** (b + 0.5), 3)
+        return round(self.max_s * 1e3, 3)
+
+
 @dataclass
 class LinkState:
     """One directed link's faults, queue and counters."""
@@ -68,20 +104,17 @@ class LinkState:
     write_drops: int = 0  # the destination device's queue was full
     busy_until: float = 0.0
     in_queue: deque = field(default_factory=deque)  # transmission finish times not yet passed
-    delays_ms: list = field(default_factory=list)
+    delays: "DelayHistogram" = field(default_factory=lambda: DelayHistogram())
 
     def stats(self, now: float) -> dict:
         while self.in_queue and self.in_queue[0] <= now:
             self.in_queue.popleft()
-        d = sorted(self.delays_ms)
-
-        def pct(q: float):
-            return round(d[min(len(d) - 1, int(q * len(d)))], 3) if d else None
-
+        d = self.delays
         return {"packets": self.packets, "bytes": self.bytes, "delivered": self.delivered, "lost": self.lost,
                 "partitioned": self.partitioned, "queue_drops": self.queue_drops, "duplicated": self.duplicated,
                 "unfaulted": self.unfaulted, "write_drops": self.write_drops, "queued": len(self.in_queue),
-                "delay_p50_ms": pct(0.5), "delay_p99_ms": pct(0.99), "delay_max_ms": round(d[-1], 3) if d else None}
+                "delay_p50_ms": d.quantile_ms(0.5), "delay_p99_ms": d.quantile_ms(0.99),
+                "delay_max_ms": None if d.n == 0 else round(d.max_s * 1e3, 3)}
 
 
 class Emulator:
@@ -182,7 +215,7 @@ class Emulator:
             return
         ls.delivered += 1
         if self.t0_mono is not None:
-            ls.delays_ms.append((now - sent) * 1e3)
+            ls.delays.add(now - sent)
 
     def _due(self, now: float) -> None:
         while self._timers and self._timers[0][0] <= now:
@@ -247,6 +280,14 @@ def _setns(fd: int) -> None:
         raise OSError(err, f"setns: {os.strerror(err)}")
 
 
+def _tight_timers() -> None:
+    """Ask the kernel to fire our timers on time (``PR_SET_TIMERSLACK`` 1 ns; default 50 us)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
 def open_tun(name: str, netns: str | None) -> int:
     """Create TUN device ``name`` in namespace ``netns`` (``None``: this one); its fd, non-blocking.
     The device lives as long as the fd (and so as long as this process)."""
@@ -277,6 +318,7 @@ def serve(spec_path: str) -> int:
     from deploy import netns
 
     spec = json.loads(open(spec_path).read())
+    _tight_timers()
     try:
         scenario = load_scenario(spec["scenario"])
     except ScenarioError as err:

@@ -251,7 +251,25 @@ def _run_point(args: tuple) -> dict:
             result.update(time_to_1m_s=rev["time_to_within_s"]["1.0"], peak_gradient_error=leader["peak"],
                           median_gradient_error=leader["median"],
                           no_gradient_steps_leader=leader["steps_without_estimate"])
+            result.update(_agent_link_stats(rev["links"], summary.get("netem")))
     return {**point, **result, "wall_s": time.perf_counter() - t0}
+
+
+def _agent_link_stats(links: dict, netem: dict | None) -> dict:
+    """The agent-to-agent links, as the agents saw them (delivered fraction, delay p50 as the
+    median over links, p99 as the largest) and, with packet emulation, as the emulator did."""
+    ours = {k: v for k, v in links.items() if all(roster.is_agent(r) for r in k.split("->"))}
+    out: dict = {}
+    if ours:
+        delivered = sum(v["delivered"] for v in ours.values())
+        out.update(delivered_fraction=delivered / max(1, delivered + sum(v["lost"] for v in ours.values())),
+                   delay_p50_s=float(np.median([v["delay_p50_s"] for v in ours.values()])),
+                   delay_p99_s=max(v["delay_p99_s"] for v in ours.values()))
+    if netem:
+        pk = [v for k, v in netem.get("links", {}).items() if all(roster.is_agent(r) for r in k.split("->"))]
+        if pk:
+            out["packet_loss_fraction"] = sum(v["lost"] + v["partitioned"] for v in pk) / max(1, sum(v["packets"] for v in pk))
+    return out
 
 
 # -- the sweep ------------------------------------------------------------------------------------
@@ -259,7 +277,7 @@ def _run_point(args: tuple) -> dict:
 
 def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
               progress=None, clock: str | None = None, emulation: str | None = None,
-              transport: str | None = None) -> dict:
+              transport: str | None = None, congestion: str | None = None) -> dict:
     """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``.
     ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall).
     ``emulation``/``transport``: the Zenoh engine's ``[network]`` keys; packet emulation runs on
@@ -280,9 +298,10 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         doc = sweep.scenario_doc(p, engine)
         if engine == "zenoh" and clock is not None:
             doc["run"]["clock"] = clock
-        if engine == "zenoh" and (emulation or transport):
+        if engine == "zenoh" and (emulation or transport or congestion):
             net = doc.setdefault("network", {})
-            net.update({k: v for k, v in (("emulation", emulation), ("transport", transport)) if v})
+            net.update({k: v for k, v in (("emulation", emulation), ("transport", transport),
+                                          ("congestion", congestion)) if v})
             if net.get("emulation") == "packet":
                 doc["run"].update(clock=clock or "wall", time_scale=1.0)
         trace = str(out / "traces" / f"{doc['name']}.mcap") if sweep.traces else None
@@ -313,8 +332,10 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         "sweep": sweep.name,
         "file": sweep.path,
         "engine": engine,
-        "clock": ("virtual" if engine == "inproc" else clock or ("wall" if emulation == "packet" else sweep.base.run.clock)),
-        **({"emulation": emulation or "app", "transport": transport or "tcp"} if engine == "zenoh" else {}),
+        "clock": ("virtual" if engine == "inproc"
+                  else clock or ("wall" if emulation == "packet" else sweep.base.run.clock)),
+        **({"emulation": emulation or sweep.base.emulation, "transport": transport or sweep.base.transport,
+            "congestion": congestion or sweep.base.congestion} if engine == "zenoh" else {}),
         "jobs": jobs,
         "runs": len(results),
         "duration_s": sweep.duration,
@@ -329,7 +350,8 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
     }
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     fields = ["delay", "loss", "estimator", "seed", "final_error_m", "time_to_1m_s", "peak_gradient_error",
-              "median_gradient_error", "no_gradient_steps_leader", "deadline_misses", "status", "wall_s"]
+              "median_gradient_error", "no_gradient_steps_leader", "deadline_misses", "delivered_fraction",
+              "delay_p50_s", "delay_p99_s", "packet_loss_fraction", "status", "wall_s"]
     with (out / "results.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()

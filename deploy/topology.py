@@ -77,12 +77,18 @@ def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILD
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if layout == "router":
-        router = f"tcp/127.0.0.1:{free_port()}"
+        return _wire(layout, roles, {}, f"tcp/127.0.0.1:{free_port()}")
+    return _wire(layout, roles, {r: f"tcp/127.0.0.1:{port}" for r, port in zip(roles, free_ports(len(roles)))})
+
+
+def _wire(layout: str, roles: tuple[str, ...], listen: dict[str, str], router: str | None = None) -> Topology:
+    """Clients of ``router``, or a peer mesh where each role listens on ``listen[role]`` and
+    connects to the roles before it."""
+    if router is not None:
         client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,))
         return Topology(layout, {r: client for r in roles}, router)
-    ep = {r: f"tcp/127.0.0.1:{port}" for r, port in zip(roles, free_ports(len(roles)))}
-    return Topology(layout, {r: Endpoint(ZENOH_DIR / "peer.json5", "peer", (ep[r],), tuple(ep[o] for o in roles[:n]))
-                             for n, r in enumerate(roles)})
+    return Topology(layout, {r: Endpoint(ZENOH_DIR / "peer.json5", "peer", (listen[r],),
+                                         tuple(listen[o] for o in roles[:n])) for n, r in enumerate(roles)})
 
 
 #: The Zenoh port every process listens on in packet mode (each has an address of its own).
@@ -96,12 +102,8 @@ def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if layout == "router":
-        router = f"{transport}/{addresses[roster.ROUTER]}:{PACKET_PORT}"
-        client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,))
-        return Topology(layout, {r: client for r in roles}, router)
-    ep = {r: f"{transport}/{addresses[r]}:{PACKET_PORT}" for r in roles}
-    return Topology(layout, {r: Endpoint(ZENOH_DIR / "peer.json5", "peer", (ep[r],), tuple(ep[o] for o in roles[:n]))
-                             for n, r in enumerate(roles)})
+        return _wire(layout, roles, {}, f"{transport}/{addresses[roster.ROUTER]}:{PACKET_PORT}")
+    return _wire(layout, roles, {r: f"{transport}/{addresses[r]}:{PACKET_PORT}" for r in roles})
 
 
 def free_port() -> int:

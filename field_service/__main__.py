@@ -28,7 +28,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         return code
     cpu0 = time.process_time()
     realtime = current_scheduling()
-    transport = ZenohTransport(session)
+    transport = ZenohTransport(session, scenario.congestion)
     layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.emulation)
     faulty = FaultyTransport(transport, roster.FIELD, layer, stop=stop)
     lockstep = scenario.run.clock == "lockstep"

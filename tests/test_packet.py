@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from common.faults import FaultPlan, LinkSpec, Links
@@ -100,6 +101,20 @@ def test_delayed_packets_wait_and_a_rate_limit_drops_beyond_its_queue():
         assert emu.other_packets == 1
     finally:
         _close(pairs)
+
+
+def test_delay_quantiles_are_within_one_percent_in_constant_memory():
+    from deploy.emulator import DelayHistogram
+
+    rng = np.random.default_rng(3)
+    xs = np.concatenate([0.05 + 0.2 * rng.random(20000) ** 4, np.zeros(500)])
+    h = DelayHistogram()
+    for x in xs:
+        h.add(float(x))
+    for q in (0.5, 0.9, 0.99):
+        exact = 1e3 * float(np.quantile(xs, q, method="lower"))
+        assert abs(h.quantile_ms(q) - exact) <= 0.011 * exact, (q, h.quantile_ms(q), exact)
+    assert h.quantile_ms(0.01) == 0.0 and h.max_s == xs.max() and len(h.counts) < 200
 
 
 # -- whole runs -----------------------------------------------------------------------------------

@@ -87,6 +87,8 @@ def _mutations():
         ("rate limit without packets",
          lambda d: d.update(faults={"links": [{"from": "0", "to": "1", "rate_kbit": 100.0}]}),
          "faults.links[0].rate_kbit", "packet"),
+        ("drop on virtual time", set_(["network"], {"congestion": "drop"}), "network.congestion", "wall"),
+        ("unknown congestion", set_(["network"], {"congestion": "wait"}), "network.congestion", "block"),
         ("queue without a rate",
          lambda d: d.update(faults={"links": [{"from": "0", "to": "1", "queue": 10}]}), "faults.links[0].queue", "rate"),
     ]

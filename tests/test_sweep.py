@@ -81,3 +81,15 @@ def test_a_small_sweep_end_to_end(tmp_path):
     again = subprocess.run(TRISEEK + ["sweep", str(path), "--json", "--out", str(tmp_path / "again")], cwd=ROOT,
                            capture_output=True, text=True, timeout=300)
     assert [r["final_error_m"] for r in json.loads(again.stdout)["results"]] == [r["final_error_m"] for r in summary["results"]]
+    # two sweeps of the same grid side by side; another grid is refused
+    cmp = subprocess.run(TRISEEK + ["compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'again' / 'results.json'}",
+                                    "--out", str(tmp_path / "cmp")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert cmp.returncode == 0, cmp.stderr
+    lines = (tmp_path / "cmp" / "comparison.csv").read_text().splitlines()
+    assert len(lines) == 1 + 16 and (tmp_path / "cmp" / "comparison.png").stat().st_size > 500
+    other = json.loads((out_dir / "results.json").read_text())
+    other["results"] = other["results"][:3]
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    bad = subprocess.run(TRISEEK + ["compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'other.json'}",
+                                    "--out", str(tmp_path / "cmp2")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "same grid" in bad.stderr

@@ -238,3 +238,41 @@ def plot_sweep(summary: dict, outdir: str | Path) -> list[Path]:
         fig.tight_layout()
         written.append(_save(fig, out / f"{key.replace('_m', '').replace('_s', '')}.png", plt))
     return written
+
+
+def plot_comparison(summaries: dict, path: str | Path) -> Path:
+    """Sweeps of the same grid run different ways (``label -> summary``, e.g. app, TCP, UDP),
+    side by side per grid cell: delivered fraction, state delay p99, the leader's peak gradient
+    error and the final error against the ideal system's."""
+    plt = _pyplot()
+    labels = list(summaries)
+    cells = sorted({(r["delay"], r["loss"]) for s in summaries.values() for r in s["results"]})
+    metrics = (("delivered_fraction", "states delivered (agent links)", False),
+               ("delay_p99_s", "state delay p99 (s)", True),
+               ("peak_gradient_error", "peak ‖g − ∇f(x0)‖ (leader)", True),
+               ("final_error_m", "final error ‖x0(T) − x*‖ (m)", False))
+    fig, axes = plt.subplots(len(metrics), 1, figsize=(max(7.0, 1.3 * len(cells) * len(labels) / 2), 10.5), sharex=True)
+    width = 0.8 / len(labels)
+    x = np.arange(len(cells))
+    for ax, (key, title, log) in zip(axes, metrics):
+        for n, label in enumerate(labels):
+            vals = []
+            for d, l in cells:
+                got = [r.get(key) for r in summaries[label]["results"] if r["delay"] == d and r["loss"] == l]
+                got = [v for v in got if v is not None and np.isfinite(v)]
+                vals.append(np.median(got) if got else np.nan)
+            ax.bar(x + (n - (len(labels) - 1) / 2) * width, vals, width, label=label)
+        if key == "final_error_m":
+            ax.axhline(next(iter(summaries.values()))["ideal"]["final_error_m"], color="k", ls="--", lw=1,
+                       label="ideal system")
+        if log:
+            ax.set_yscale("log")
+        ax.set_ylabel(title, fontsize=8)
+        ax.grid(True, axis="y", which="both", alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=len(labels) + 1)
+    axes[-1].set_xticks(x, [f"{d:g} s\nloss {l:g}" for d, l in cells], fontsize=8)
+    axes[-1].set_xlabel("delay (one way) and loss on each agent-to-agent link")
+    first = next(iter(summaries.values()))
+    fig.suptitle(f"{first['sweep']}: " + " vs ".join(labels) + f" ({first['duration_s']:g} s per run)", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, Path(path), plt)

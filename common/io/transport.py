@@ -118,11 +118,14 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
 class ZenohTransport:
     """:class:`Transport` over an open ``zenoh.Session`` (which the caller owns and closes)."""
 
-    def __init__(self, session):
+    def __init__(self, session, congestion: str = "block"):
         import zenoh
 
         self._zenoh = zenoh
         self.session = session
+        # "block": a put waits while the link's queue is full (nothing lost, the publisher
+        # stalls); "drop": the put is dropped instead ([network] congestion)
+        self._congestion = zenoh.CongestionControl.DROP if congestion == "drop" else zenoh.CongestionControl.BLOCK
         self._publishers: dict[str, object] = {}
         self._entities: list[object] = []
         self._lock = threading.Lock()
@@ -132,7 +135,7 @@ class ZenohTransport:
             pub = self._publishers.get(key)
             if pub is None:
                 pub = self.session.declare_publisher(
-                    key, congestion_control=self._zenoh.CongestionControl.BLOCK,
+                    key, congestion_control=self._congestion,
                     reliability=self._zenoh.Reliability.RELIABLE)
                 self._publishers[key] = pub
             return pub
