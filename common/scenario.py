@@ -254,9 +254,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
 
     run_t = r.table(data, "run")
     r.keys(run_t, "run", required={"duration", "dt", "time_scale", "seed"}, optional={"clock"})
-    clock = run_t.get("clock", "lockstep")
-    if clock not in CLOCKS:
-        raise ScenarioError(path, "run.clock", f"expected one of {', '.join(map(repr, CLOCKS))}, got {clock!r}")
+    clock = r.choice(run_t, "clock", "run", CLOCKS)
     run = RunSpec(
         duration=r.positive(run_t, "duration", "run"),
         dt=r.positive(run_t, "dt", "run"),
@@ -270,25 +268,11 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         net = r.table(data, "network")
         r.keys(net, "network", required=set(),
                optional={"gradient", "estimator", "staleness", "min_sine", "emulation", "transport", "congestion"})
-        emulation, transport = net.get("emulation", "app"), net.get("transport", "tcp")
-        if emulation not in EMULATIONS:
-            raise ScenarioError(path, "network.emulation",
-                                f"expected one of {', '.join(map(repr, EMULATIONS))}, got {emulation!r}")
-        congestion = net.get("congestion", "block")
-        if congestion not in CONGESTION:
-            raise ScenarioError(path, "network.congestion",
-                                f"expected one of {', '.join(map(repr, CONGESTION))}, got {congestion!r}")
-        if transport not in TRANSPORTS:
-            raise ScenarioError(path, "network.transport",
-                                f"expected one of {', '.join(map(repr, TRANSPORTS))}, got {transport!r}")
-        gradient_mode = net.get("gradient", "local")
-        if gradient_mode not in GRADIENT_MODES:
-            raise ScenarioError(path, "network.gradient",
-                                f"expected one of {', '.join(map(repr, GRADIENT_MODES))}, got {gradient_mode!r}")
-        estimator = net.get("estimator", "latest")
-        if estimator not in ESTIMATORS:
-            raise ScenarioError(path, "network.estimator",
-                                f"expected one of {', '.join(map(repr, ESTIMATORS))}, got {estimator!r}")
+        emulation = r.choice(net, "emulation", "network", EMULATIONS)
+        transport = r.choice(net, "transport", "network", TRANSPORTS)
+        congestion = r.choice(net, "congestion", "network", CONGESTION)
+        gradient_mode = r.choice(net, "gradient", "network", GRADIENT_MODES)
+        estimator = r.choice(net, "estimator", "network", ESTIMATORS)
         if "staleness" in net:
             staleness = r.positive(net, "staleness", "network")
         if "min_sine" in net:
@@ -509,6 +493,13 @@ class _Reader:
         if not _is_finite_number(v):
             self.fail(f"{where}.{key}", f"expected a finite number, got {_short(v)}")
         return float(v)
+
+    def choice(self, data: dict, key: str, where: str, allowed: tuple[str, ...]) -> str:
+        """``data[key]``, one of ``allowed`` (the first when absent)."""
+        v = data.get(key, allowed[0])
+        if v not in allowed:
+            self.fail(f"{where}.{key}", f"expected one of {', '.join(map(repr, allowed))}, got {v!r}")
+        return v
 
     def positive(self, data: dict, key: str, where: str) -> float:
         v = self.number(data, key, where)
