@@ -33,6 +33,9 @@ from common.scenario import Scenario
 
 #: Steps of each peer's states an agent keeps.
 HISTORY_STEPS = 64
+#: Metres beyond the farthest field centre or start position from the source where a state is
+#: implausible (no robot of the scenario gets there; a forged 1e300 m does).
+REACH_M = 10_000.0
 #: Steps between an agent's receive reports (at dt = 0.1 s: one every 5 simulated seconds).
 REPORT_EVERY_STEPS = 50
 
@@ -81,6 +84,11 @@ class AgentStats:
     ill_conditioned_steps: int = 0
     peers_gone: int = 0
     bad_messages: int = 0
+    #: well-formed states that cannot be true (defence in depth: even an authorised peer may be
+    #: buggy): a step beyond the run's last, a position out of reach ...
+    implausible: int = 0
+    #: ... or a second, different state for a (sender, step) already held (the first is kept)
+    conflicts: int = 0
     received: int = 0
     unfaulted: int = 0  # messages taken before the run's clock existed: no link fault applied
     realtime: str = "-"  # the scheduling the wall driver got (common.io.proc.ask_realtime)
@@ -132,6 +140,11 @@ class Agent:
         self.min_sine = scenario.min_sine
         # steps kept per peer: enough for the aligned estimator to look back `staleness` s
         self.window = max(HISTORY_STEPS, int(math.ceil(self.staleness / self.dt)) + 2)
+        # where no robot of this scenario can be: farther from the source than every field
+        # centre and start position by REACH_M (a state there is implausible, not data)
+        far = max(float(np.linalg.norm(p - scenario.source))
+                  for p in [*scenario.initial, *(np.asarray(t.center) for t in scenario.field.terms)])
+        self.reach_m = far + REACH_M
         self.gone: set[int] = set()  # peers whose liveliness ended (crashed, or cut off)
         self._newest: dict[int, int] = {}  # per peer: the newest step held
         self._formation = tuple((float(r[0]), float(r[1])) for r in scenario.formation)
@@ -173,6 +186,12 @@ class Agent:
             return
         if msg.sender == self.role:
             return  # our own publication echoed back
+        why = self._implausible(msg)
+        if why:
+            self.stats.implausible += 1
+            if len(self.errors) < 20:
+                self.errors.append(f"implausible state from {roster.name(msg.sender)} dropped: {why}")
+            return
         j = roster.index(msg.sender)
         self.stats.received += 1
         if recv_wall and msg.wall:
@@ -181,9 +200,25 @@ class Agent:
         self._received.append(messages.ReceivedRow(msg.sender, msg.seq, self._sim_of_wall(msg.wall), recv_s))
         self._hold(j, msg)
 
+    def _implausible(self, msg: messages.State) -> str | None:
+        """Why a well-formed state cannot be a peer's (``None``: plausible)."""
+        if msg.step > self.n_steps:
+            return f"step {msg.step} beyond the run's last ({self.n_steps})"
+        dist = math.hypot(msg.position[0] - self.scenario.source[0], msg.position[1] - self.scenario.source[1])
+        if not dist <= self.reach_m:
+            return f"position {msg.position} is {dist:.3g} m from the source (reach {self.reach_m:.3g} m)"
+        return None
+
     def _hold(self, j: int, msg: messages.State) -> None:
         hist = self.history[j]
         old = hist.get(msg.step)
+        if old is not None and (old.position != msg.position or old.measurement != msg.measurement
+                                or (old.gradient is not None and old.gradient != msg.gradient)):
+            self.stats.conflicts += 1  # never silently preferred to the first
+            if len(self.errors) < 20:
+                self.errors.append(f"conflicting states from {roster.name(msg.sender)} for step {msg.step}: "
+                                   "the first kept")
+            return
         if old is None or (old.gradient is None and msg.gradient is not None):
             hist[msg.step] = msg
             if msg.step > self._newest.get(j, -1):

@@ -216,6 +216,49 @@ def _median_cpu(summary: dict) -> float:
     return float(np.median(list(cpu.values()))) if cpu else float("nan")
 
 
+def run_security(quick: bool = False) -> dict:
+    """What mutual TLS and the ACL cost: the same runs secured (the default) and ``--insecure``,
+    alternating, in this benchmark: paper-field1 on the lockstep clock (wall time, CPU per step)
+    and on the wall clock at time_scale 10 (state delivery p50/p99, CPU per step), each with its
+    launch time."""
+    import tempfile
+    from pathlib import Path
+
+    from deploy.launcher import Launcher, prepare
+
+    scenario = load("paper-field1")
+    duration = 50.0 if quick else 200.0
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
+        for clock in ("lockstep", "wall"):
+            for secure in (True, False, True, False):
+                out = Path(tmp) / f"{clock}-{secure}-{len(rows)}"
+                sc, path = prepare(scenario, out, {"run.clock": clock, "run.time_scale": 10.0, "run.duration": duration})
+                summary = Launcher(sc, path, out, log=lambda m: None, secure=secure).run().summary
+                lat = [v["latency_p50_s"] for v in summary["state_latency_s"].values() if v.get("latency_p50_s")]
+                lat99 = [v["latency_p99_s"] for v in summary["state_latency_s"].values() if v.get("latency_p99_s")]
+                rows.append({"clock": clock, "secure": secure, "status": summary["status"],
+                             "wall_s": summary["wall_s"], "launch_to_alive_s": summary["launch_to_alive_s"],
+                             "agent_cpu_ms_per_step": _median_cpu(summary),
+                             "state_latency_p50_ms": 1e3 * float(np.median(lat)) if lat else None,
+                             "state_latency_p99_ms": 1e3 * float(np.median(lat99)) if lat99 else None})
+
+    def med(clock, secure, key):
+        vals = [r[key] for r in rows if r["clock"] == clock and r["secure"] == secure and r[key] is not None]
+        return float(np.median(vals)) if vals else None
+
+    out = {"duration_s": duration, "runs": rows}
+    for clock, keys_ in (("lockstep", ("wall_s", "agent_cpu_ms_per_step", "launch_to_alive_s")),
+                         ("wall", ("state_latency_p50_ms", "state_latency_p99_ms", "agent_cpu_ms_per_step",
+                                   "launch_to_alive_s"))):
+        for key in keys_:
+            sec, ins = med(clock, True, key), med(clock, False, key)
+            out[f"{clock}_{key}_secure"] = sec
+            out[f"{clock}_{key}_insecure"] = ins
+            out[f"{clock}_{key}_secure_over_insecure"] = sec / ins if sec and ins else None
+    return out
+
+
 def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0, 100.0)) -> dict:
     """Wall-clock runs: ping-pong baseline vs state delivery in a run; launch-to-alive; the miss
     rate, the agents' CPU per step and the host's wake-up lateness by time_scale; the largest

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from common import keys
+from common import keys, roster
 from common.law import SingularFormationError
 from common.scenario import CLOCKS, ScenarioError
 from common.io.trace import TraceError
@@ -148,7 +148,7 @@ def cmd_run(args) -> int:
     import signal
     from pathlib import Path
 
-    from deploy.launcher import Launcher, prepare, router_with_link_faults, run_id_for
+    from deploy.launcher import Launcher, insecure_transport, prepare, router_with_link_faults, run_id_for
 
     def sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -157,7 +157,17 @@ def cmd_run(args) -> int:
     if args.from_trace and args.scenario is not None:
         raise UsageError("give a scenario or --from-trace, not both")
     scenario = _scenario_from_trace(args.from_trace) if args.from_trace else load(args.scenario or DEFAULT_SCENARIO)
-    run_id = run_id_for(scenario.name)
+    if args.keystore and args.insecure:
+        raise UsageError("--keystore and --insecure contradict each other")
+    if args.keystore:
+        from common.io.security import SecurityError, keystore_run
+
+        try:
+            run_id = keystore_run(args.keystore)
+        except SecurityError as err:
+            raise UsageError(str(err)) from None
+    else:
+        run_id = run_id_for(scenario.name)
     out = Path(args.out) if args.out else Path("runs") / run_id
     overrides = {"run.time_scale": args.time_scale, "run.duration": args.duration,
                  "network.gradient": args.gradient, "run.clock": args.clock, **_network_overrides(scenario, args)}
@@ -168,11 +178,16 @@ def cmd_run(args) -> int:
         if missing:
             raise UsageError(missing)
     scenario, path = prepare(scenario, out, overrides)
-    if router_with_link_faults(scenario, args.layout):
-        raise UsageError(router_with_link_faults(scenario, args.layout))
+    refused = router_with_link_faults(scenario, args.layout) or insecure_transport(scenario, not args.insecure)
+    if refused:
+        raise UsageError(refused)
+    if args.insecure:
+        print("triseek: warning: --insecure: plain TCP, no authentication, no access control: any process that "
+              "reaches a port of this run can read it and change its result", file=sys.stderr)
     _warn_packet_time_scale(scenario)
     launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run_id,
-                        log=(lambda m: print(m, file=sys.stderr)) if args.json else print)
+                        log=(lambda m: print(m, file=sys.stderr)) if args.json else print, secure=not args.insecure,
+                        keystore=Path(args.keystore) if args.keystore else None)
     result = launcher.run()
     summary = result.summary
     if args.json:
@@ -217,6 +232,29 @@ def _warn_packet_time_scale(scenario) -> None:
               "scaled, but the kernel's and Zenoh's own timers (TCP retransmission, keep-alive, lease) run in real "
               f"time, i.e. {scenario.run.time_scale:g}x longer in simulated time than on a real network",
               file=sys.stderr)
+
+
+def cmd_keystore(args) -> int:
+    """``triseek keystore DIR --run ID``: a run's CA, certificates, keys and ACL, for several hosts."""
+    from pathlib import Path
+
+    from common.io.security import ROLES, make_keystore
+
+    out = Path(args.dir)
+    if out.exists() and any(out.iterdir()):
+        raise UsageError(f"{out}: not empty; a keystore is made in a new or empty folder")
+    hosts: dict[str, list[str]] = {}
+    for item in args.host:
+        role, sep, host = item.partition("=")
+        if not sep or role not in ROLES or not host:
+            raise UsageError(f"--host {item!r}: expected ROLE=ADDRESS with ROLE one of {', '.join(ROLES)}")
+        hosts.setdefault(role, []).append(host)
+    run_id = keys.check_run_id(args.run)
+    make_keystore(out, run_id, args.layout, hosts)
+    print(f"keystore for run {run_id} in {out} (mode 0700; keys 0600): ca.pem, <role>.pem and <role>.key for "
+          f"{', '.join(ROLES)}, acl.json. Copy to each host only its role's .key, every .pem and acl.json; "
+          f"start each process with --keystore DIR --run {run_id}.")
+    return 0
 
 
 def cmd_netem(args) -> int:
@@ -313,7 +351,7 @@ def cmd_sweep(args) -> int:
             raise UsageError(missing)
     summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
                         clock=args.clock, emulation=args.emulation, transport=args.transport,
-                        congestion=args.congestion,
+                        congestion=args.congestion, secure=not args.insecure,
                         progress=progress_printer())
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -399,7 +437,7 @@ def cmd_start(args) -> int:
 
     scenario = load(args.scenario)
     try:
-        session = open_session(args)
+        session = open_session(args, roster.LAUNCHER)
     except SessionError as err:
         print(f"triseek: {err}", file=sys.stderr)
         return 1
@@ -440,6 +478,10 @@ def cmd_bench(args) -> int:
         result["lockstep"] = run_lockstep(quick=args.quick)
     if args.part in ("all", "zenoh"):
         result["zenoh"] = run_distributed(quick=args.quick)
+    if args.part in ("all", "security"):
+        from deploy.bench import run_security
+
+        result["security"] = run_security(quick=args.quick)
     if args.part in ("all", "netem"):
         from deploy.bench_netem import run_netem
 
@@ -496,6 +538,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layout", choices=["peer", "router"], default="peer", help="Zenoh layout (default peer mesh)")
     p.add_argument("--gradient", choices=["local", "leader"], help="where g is formed (default: the scenario's)")
     _network_arguments(p)
+    p.add_argument("--keystore", metavar="DIR", help="use this keystore (triseek keystore) and its run id instead "
+                   "of making one for the run")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("start", help="start a run whose processes were launched by hand (several hosts)")
@@ -517,11 +561,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks: the core and the distributed runtime")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
-    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "netem", "sweep"],
+    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "security", "netem", "sweep"],
                    default="all",
                    help="core (ideal, batch, LMI), trace (recorder throughput, review time), lockstep (virtual "
                         "time over Zenoh against the in-process engine), zenoh (wall clock: latency, launch, "
-                        "misses, CPU and host lateness by time_scale), netem (the packet emulator against a veth "
+                        "misses, CPU and host lateness by time_scale), security (mutual TLS and the ACL against "
+                        "--insecure), netem (the packet emulator against a veth "
                         "pair; root) or sweep (5x5x3 in-process, 3x3 Zenoh); "
                         "default all")
     p.set_defaults(func=cmd_bench)
@@ -537,6 +582,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/)")
     _network_arguments(p)
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("keystore", help="a run's keys and access control for several hosts (mutual TLS)")
+    p.add_argument("dir", help="a new or empty folder")
+    p.add_argument("--run", required=True, help="the run id every process will be given")
+    p.add_argument("--layout", choices=["peer", "router"], default="router", help="the Zenoh layout (default router)")
+    p.add_argument("--host", action="append", default=[], metavar="ROLE=ADDRESS",
+                   help="an address or host name ROLE is dialled at, for its certificate (repeatable)")
+    p.set_defaults(func=cmd_keystore)
 
     p = sub.add_parser("compare", help="sweeps of one grid run different ways (app, TCP, UDP), side by side")
     p.add_argument("sweeps", nargs="+", metavar="LABEL=RESULTS.json", help="each sweep's results.json, labelled")
@@ -579,6 +632,8 @@ def _network_arguments(p) -> None:
                    "faults on its packets; root; wall clock, real time unless --time-scale)")
     p.add_argument("--transport", choices=TRANSPORTS, help="Zenoh's links: tcp (reliable, the default) or udp "
                    "(best effort; packet emulation)")
+    p.add_argument("--insecure", action="store_true", help="plain TCP with no authentication or access control "
+                   "(the default is mutual TLS with a per-run CA and an ACL per role); needed for --transport udp")
     p.add_argument("--congestion", choices=CONGESTION, help="a put to a full queue: block (the default: nothing "
                    "lost, the publisher waits) or drop (wall clock)")
 

@@ -15,8 +15,10 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -89,10 +91,17 @@ class Launcher:
     """One distributed run of ``scenario`` (its file ``scenario_file``) into ``out_dir``."""
 
     def __init__(self, scenario: Scenario, scenario_file: Path, out_dir: Path, layout: str = "peer",
-                 run_id: str | None = None, log=print):
+                 run_id: str | None = None, log=print, secure: bool = True, keystore: Path | None = None):
         if layout not in topology.LAYOUTS:
             raise ValueError(f"layout must be one of {topology.LAYOUTS}, got {layout!r}")
         self.scenario, self.scenario_file, self.out_dir, self.layout = scenario, scenario_file, out_dir, layout
+        if keystore is not None:  # its ACL is for one run id: that is this run's
+            from common.io.security import keystore_run
+
+            made_for = keystore_run(keystore)
+            if run_id is not None and run_id != made_for:
+                raise ValueError(f"the keystore {keystore} was made for run {made_for!r}, not {run_id!r}")
+            run_id = made_for
         self.run_id = keys.check_run_id(run_id or run_id_for(scenario.name))
         self.supervisor = Supervisor(out_dir)
         self.log = log
@@ -103,6 +112,10 @@ class Launcher:
         self.netem: dict | None = None  # the link emulator's final counters (packet emulation)
         self._netem_seq = 0
         self.respawned: list[str] = []  # children started a second time (never came alive)
+        #: mutual TLS with a per-run CA and the run's ACL (common.io.security); False: plain TCP
+        self.secure = secure or keystore is not None
+        self._given_keystore = keystore  # made ahead (triseek keystore): used as it is, kept
+        self._keys_dir: Path | None = None
 
     # -- the run --------------------------------------------------------------------------
     def run(self) -> RunResult:
@@ -130,19 +143,26 @@ class Launcher:
         sup = self.supervisor
         try:
             try:
+                refused = insecure_transport(self.scenario, self.secure)
+                if refused:
+                    raise LaunchError(refused)
                 if self.scenario.emulation == "packet":
                     nodes, emulator = self._start_emulator()
+                    keystore = self._make_keystore({r: [n.address] for r, n in nodes.items()})
                     topo = topology.plan_packet(self.layout, {r: n.address for r, n in nodes.items()},
-                                                self.scenario.transport)
+                                                self.scenario.transport, keystore=keystore)
                     sup.prefix = {r: n.exec_prefix() for r, n in nodes.items()}
                 else:
-                    topo = topology.plan(self.layout)
+                    topo = topology.plan(self.layout, keystore=self._make_keystore())
                 common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
                 if topo.router_listen is not None:
-                    router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen])
+                    ks = topo.endpoints[roster.LAUNCHER].keystore
+                    router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen]
+                                       + (["--keystore", str(ks)] if ks else []))
                     topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
                 le = topo.endpoints[roster.LAUNCHER]
-                self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen)))
+                self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen),
+                                                        le.keystore, roster.LAUNCHER))
                 alive = TokenWatcher(self._session, keys.all_alive(self.run_id))
                 ready = TokenWatcher(self._session, keys.all_ready(self.run_id))
                 watchers = [alive, ready]
@@ -208,6 +228,8 @@ class Launcher:
                     self._session = None
                 if emulator is not None:
                     self.netem = emulator.stop()
+                if self._keys_dir is not None:
+                    shutil.rmtree(self._keys_dir, ignore_errors=True)  # the run's keys die with it
                 if nodes:
                     errors = netns.remove(nodes)
                     if errors:
@@ -223,6 +245,18 @@ class Launcher:
         (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         code = 130 if interrupted else (0 if status in ("ok", "degraded") else 1)
         return RunResult(summary, code)
+
+    def _make_keystore(self, hosts: dict | None = None) -> Path | None:
+        """A secure run's keystore, in a private temporary folder removed when the run ends
+        (never in the run folder: the keys are secrets, the folder is shared)."""
+        from common.io.security import make_keystore
+
+        if not self.secure:
+            return None
+        if self._given_keystore is not None:
+            return Path(self._given_keystore)
+        self._keys_dir = Path(tempfile.mkdtemp(prefix="triseek-keys-"))  # mode 0700
+        return make_keystore(self._keys_dir, self.run_id, self.layout, hosts)
 
     def _start_emulator(self):
         """Packet emulation: a namespace per child, the link emulator between them (the launcher
@@ -319,6 +353,12 @@ class Launcher:
                     fd = tr.service_diags.get(roster.FIELD, {})
                     if isinstance(fd.get("cpu_s"), float) and isinstance(fd.get("answered"), int) and fd["answered"] > 0:
                         field_cpu = 1e3 * fd["cpu_s"] / fd["answered"]
+                    suspect = {r: (d.get("implausible") or 0, d.get("conflicts") or 0) for r, d in sorted(tr.diags.items())
+                               if d.get("implausible") or d.get("conflicts")}
+                    if suspect and status in ("ok", "degraded"):  # the run's data was not all its own
+                        status = "degraded"
+                        reason = (reason + "; " if reason else "") + "; ".join(
+                            f"{roster.name(r)} dropped {n} implausible and {c} conflicting states" for r, (n, c) in suspect.items())
                     unfaulted = {r: d["unfaulted"] for r, d in sorted(tr.diags.items()) if d.get("unfaulted")}
                     if unfaulted and status == "ok":  # the plan was not applied to those: not what was asked
                         status = "degraded"
@@ -357,6 +397,7 @@ class Launcher:
             "status": status,
             "reason": reason,
             "layout": self.layout,
+            "security": "mutual TLS + ACL" if self.secure else "none (--insecure)",
             "emulation": sc.emulation,
             "transport": sc.transport,
             **({"netem": self.netem} if self.netem is not None else {}),
@@ -370,6 +411,14 @@ class Launcher:
             "state_latency_s": latency,
             "processes": self.supervisor.processes(),
         }
+
+
+def insecure_transport(scenario: Scenario, secure: bool) -> str | None:
+    """Why a secure run of ``scenario`` cannot be made, or ``None``."""
+    if secure and scenario.transport == "udp":
+        return ("Zenoh has no TLS over UDP, so a UDP run cannot authenticate its processes: run it with "
+                "--insecure to accept that")
+    return None
 
 
 def router_with_link_faults(scenario: Scenario, layout: str) -> str | None:

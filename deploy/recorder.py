@@ -53,7 +53,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
     bus_log = attach_bus_log(lambda key, payload: held.append((key, payload)), run_id, roster.RECORDER)
     log.info("trace %s started; opening the Zenoh session", out)
     try:
-        session = open_session(zenoh_args)
+        session = open_session(zenoh_args, roster.RECORDER)
     except SessionError as err:
         log.error("%s", err)
         for key, payload in held:  # never on the wire: written as they are, the trace says why

@@ -1,7 +1,9 @@
-"""``triseek router [--listen ENDPOINT] [--zenoh-config FILE]``: a Zenoh router run from Python.
+"""``triseek router [--listen ENDPOINT] [--keystore DIR] [--insecure]``: a Zenoh router run from Python.
 
 For the router + clients layout (several hosts): run one router, point every process at it with
-``--connect``. No ``zenohd`` binary is needed. Runs until SIGTERM/SIGINT.
+``--connect``. No ``zenohd`` binary is needed. Runs until SIGTERM/SIGINT. With ``--keystore``
+it speaks mutual TLS and carries the run's access control (its clients' only link is to it);
+it refuses to listen on plain TCP beyond loopback unless told ``--insecure``.
 """
 
 from __future__ import annotations
@@ -22,9 +24,16 @@ def main(zenoh_args) -> int:
     zenoh_args.mode = "router"
     zenoh_args.zenoh_config = zenoh_args.zenoh_config or str(ROUTER_CONFIG)
     if not zenoh_args.listen:
-        zenoh_args.listen = ["tcp/127.0.0.1:7447"]
+        zenoh_args.listen = ["tls/127.0.0.1:7447" if zenoh_args.keystore else "tcp/127.0.0.1:7447"]
+    exposed = [e for e in zenoh_args.listen if not e.startswith("tls/") and not _loopback(e)]
+    if exposed and not zenoh_args.insecure:
+        log.error("refusing to listen on %s: plain TCP beyond loopback lets anyone who reaches the port into the "
+                  "run; give --keystore DIR and tls/ endpoints (triseek keystore), or --insecure", ", ".join(exposed))
+        return 2
+    if exposed:
+        log.warning("--insecure: listening on %s with no authentication and no access control", ", ".join(exposed))
     try:
-        session = open_session(zenoh_args)
+        session = open_session(zenoh_args, roster.ROUTER)
     except SessionError as err:
         log.error("%s", err)
         return 1
@@ -38,9 +47,24 @@ def main(zenoh_args) -> int:
             hard_exit(0)
 
 
+def _loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (``proto/host:port``) listens on loopback only."""
+    import ipaddress
+
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or argparse.ArgumentParser(prog="triseek router", description=__doc__.splitlines()[0])
     add_zenoh_arguments(parser)
+    parser.add_argument("--insecure", action="store_true",
+                        help="allow plain TCP beyond loopback (no authentication, no access control)")
     return parser
 
 

@@ -213,7 +213,7 @@ def run_point(args: tuple) -> dict:
 
 
 def _run_point(args: tuple) -> dict:
-    doc, point, engine, trace, bound, out_dir = args
+    doc, point, engine, trace, bound, out_dir, secure = args
     scenario = parse_scenario(doc, f"<sweep point {doc['name']}>")
     t0 = time.perf_counter()
     if engine == "inproc":
@@ -242,7 +242,7 @@ def _run_point(args: tuple) -> dict:
 
         run_dir = Path(out_dir) / "runs" / doc["name"]
         sc, path = prepare(scenario, run_dir)
-        summary = Launcher(sc, path, run_dir, log=lambda _m: None).run().summary
+        summary = Launcher(sc, path, run_dir, log=lambda _m: None, secure=secure).run().summary
         result = {"final_error_m": summary["final_error_m"], "status": summary["status"],
                   "deadline_misses": summary["deadline_misses"]}
         if (run_dir / "trace.mcap").exists() and summary["final_error_m"] is not None:
@@ -277,7 +277,7 @@ def _agent_link_stats(links: dict, netem: dict | None) -> dict:
 
 def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
               progress=None, clock: str | None = None, emulation: str | None = None,
-              transport: str | None = None, congestion: str | None = None) -> dict:
+              transport: str | None = None, congestion: str | None = None, secure: bool = True) -> dict:
     """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``.
     ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall).
     ``emulation``/``transport``: the Zenoh engine's ``[network]`` keys; packet emulation runs on
@@ -307,7 +307,7 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         trace = str(out / "traces" / f"{doc['name']}.mcap") if sweep.traces else None
         if trace:
             (out / "traces").mkdir(exist_ok=True)
-        tasks.append((doc, p, engine, trace, bound, str(out)))
+        tasks.append((doc, p, engine, trace, bound, str(out), secure))
     results: list[dict] = []
     t0 = time.perf_counter()
     report = progress or (lambda done, total, elapsed, r: None)

@@ -39,10 +39,13 @@ class Endpoint:
     mode: str
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
+    keystore: Path | None = None  # the run's keys and ACL (secure runs): mutual TLS as the role
 
     def flags(self) -> list[str]:
         """The process's command-line flags (:func:`common.io.proc.add_zenoh_arguments`)."""
         out = ["--zenoh-config", str(self.zenoh_config), "--mode", self.mode]
+        if self.keystore is not None:
+            out += ["--keystore", str(self.keystore)]
         for e in self.listen:
             out += ["--listen", e]
         for e in self.connect:
@@ -65,7 +68,8 @@ class Topology:
         return "127.0.0.1" if self.router_listen is None else self.router_listen.split("/", 1)[1].rsplit(":", 1)[0]
 
 
-def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN) -> Topology:
+def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN,
+         keystore: Path | None = None) -> Topology:
     """Endpoints for ``roles`` (in start order) in ``layout``, on fresh loopback ports.
 
     Peer mesh: every process listens on its own port and connects to every process started
@@ -73,22 +77,26 @@ def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILD
     linked by one explicit connect -- the mesh does not depend on gossip alone, which once left
     two agents unlinked here -- and no pair dials each other at once: with everyone connecting
     to everyone, a simultaneous open now and then never completed. Connections to processes
-    not listening yet are retried every 20-200 ms (``peer.json5``)."""
+    not listening yet are retried every 20-200 ms (``peer.json5``). With ``keystore`` the links
+    are mutual TLS (``tls/``), else plain TCP."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    proto = "tls" if keystore is not None else "tcp"
     if layout == "router":
-        return _wire(layout, roles, {}, f"tcp/127.0.0.1:{free_port()}")
-    return _wire(layout, roles, {r: f"tcp/127.0.0.1:{port}" for r, port in zip(roles, free_ports(len(roles)))})
+        return _wire(layout, roles, {}, f"{proto}/127.0.0.1:{free_port()}", keystore)
+    return _wire(layout, roles, {r: f"{proto}/127.0.0.1:{port}" for r, port in zip(roles, free_ports(len(roles)))},
+                 keystore=keystore)
 
 
-def _wire(layout: str, roles: tuple[str, ...], listen: dict[str, str], router: str | None = None) -> Topology:
+def _wire(layout: str, roles: tuple[str, ...], listen: dict[str, str], router: str | None = None,
+          keystore: Path | None = None) -> Topology:
     """Clients of ``router``, or a peer mesh where each role listens on ``listen[role]`` and
     connects to the roles before it."""
     if router is not None:
-        client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,))
+        client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,), keystore)
         return Topology(layout, {r: client for r in roles}, router)
     return Topology(layout, {r: Endpoint(ZENOH_DIR / "peer.json5", "peer", (listen[r],),
-                                         tuple(listen[o] for o in roles[:n])) for n, r in enumerate(roles)})
+                                         tuple(listen[o] for o in roles[:n]), keystore) for n, r in enumerate(roles)})
 
 
 #: The Zenoh port every process listens on in packet mode (each has an address of its own).
@@ -96,14 +104,16 @@ PACKET_PORT = 7447
 
 
 def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
-                roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN) -> Topology:
+                roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN, keystore: Path | None = None) -> Topology:
     """Like :func:`plan`, on the emulated network (:mod:`deploy.netns`): each role listens on
-    its own address (``addresses``), over ``transport`` (``"tcp"`` or ``"udp"``)."""
+    its own address (``addresses``), over ``transport`` (``"tcp"``, as TLS with ``keystore``,
+    or ``"udp"``, which Zenoh cannot secure)."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    proto = "tls" if keystore is not None and transport == "tcp" else transport
     if layout == "router":
-        return _wire(layout, roles, {}, f"{transport}/{addresses[roster.ROUTER]}:{PACKET_PORT}")
-    return _wire(layout, roles, {r: f"{transport}/{addresses[r]}:{PACKET_PORT}" for r in roles})
+        return _wire(layout, roles, {}, f"{proto}/{addresses[roster.ROUTER]}:{PACKET_PORT}", keystore)
+    return _wire(layout, roles, {r: f"{proto}/{addresses[r]}:{PACKET_PORT}" for r in roles}, keystore=keystore)
 
 
 def free_port() -> int:

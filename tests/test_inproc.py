@@ -122,3 +122,27 @@ def test_a_lost_measurement_does_not_corrupt_the_gradient(short):
     euler = ideal.euler(short)
     assert np.linalg.norm(np.array(got[600]) - euler[600, 0]) < 0.02
     assert a0.stats.field_failures == 2
+
+
+def test_implausible_and_conflicting_states_are_counted_and_never_used():
+    """Defence in depth: a well-formed state from a (buggy) peer that cannot be true is dropped
+    and counted; a second, different state for a step already held never replaces the first."""
+    from agents.step import Agent
+    from common import keys, messages
+    from deploy.catalog import load
+
+    sc = load("paper-field1")
+    a = Agent("1", sc, "r", publish=None)
+    key = keys.state("r", "0")
+
+    def state(step, pos, meas=1.0):
+        return messages.encode(messages.State("0", step + 1, step, 0.1 * step, pos, meas, None, 0.0))
+
+    a.on_message(key, state(3, (0.0, 0.0)))
+    a.on_message(key, state(3, (0.0, 0.0)))  # the same again (a duplicate): fine
+    a.on_message(key, state(3, (5.0, 5.0)))  # a different one for step 3: a conflict
+    a.on_message(key, state(2 ** 62, (0.0, 0.0)))  # far beyond the run
+    a.on_message(key, state(4, (1e300, 0.0)))  # finite, but out of reach
+    assert a.stats.conflicts == 1 and a.stats.implausible == 2 and a.stats.bad_messages == 0
+    assert a.history[0][3].position == (0.0, 0.0) and set(a.history[0]) == {3}
+    assert len(a.errors) == 3 and "first kept" in a.errors[0]

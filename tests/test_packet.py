@@ -153,7 +153,7 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
     _needs_root()
     duration, last = 15.0, 150
     tcp, tcp_out = _run(tmp_path, "tcp", "packet-lossy", "--duration", str(duration))
-    udp, udp_out = _run(tmp_path, "udp", "packet-lossy", "--duration", str(duration), "--transport", "udp")
+    udp, udp_out = _run(tmp_path, "udp", "packet-lossy", "--duration", str(duration), "--transport", "udp", "--insecure")
     for summary in (tcp, udp):
         assert summary["status"] == "ok" and summary["emulation"] == "packet", summary["reason"]
         lost_packets = [summary["netem"]["links"][f"{a}->{b}"]["lost"] for a in "012" for b in "012" if a != b]

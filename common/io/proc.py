@@ -31,20 +31,28 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--mode", choices=["peer", "client", "router"], help="the Zenoh session mode")
     g.add_argument("--connect", metavar="ENDPOINT", action="append", default=[], help="endpoint to connect to (repeatable)")
     g.add_argument("--listen", metavar="ENDPOINT", action="append", default=[], help="endpoint to listen on (repeatable)")
+    g.add_argument("--keystore", metavar="DIR", help="the run's keystore (triseek keystore): mutual TLS as this "
+                   "process's role and the run's access control")
 
 
 class SessionError(RuntimeError):
     """A Zenoh session could not be opened (bad config file, unreachable router, port in use)."""
 
 
-def open_session(args):
-    """Open a Zenoh session from the parsed flags; multicast scouting is always off.
+def open_session(args, role: str | None = None):
+    """Open a Zenoh session from the parsed flags as ``role`` (its certificate, with
+    ``--keystore``); multicast scouting is always off.
 
     Raises :class:`SessionError` with the endpoints involved instead of Zenoh's own error."""
     import zenoh
 
+    from common.io.security import SecurityError
+
     try:
-        return zenoh.open(zenoh_config(args.zenoh_config, args.mode, args.connect, args.listen))
+        return zenoh.open(zenoh_config(args.zenoh_config, args.mode, args.connect, args.listen,
+                                       getattr(args, "keystore", None), role))
+    except SecurityError as err:
+        raise SessionError(str(err)) from None
     except zenoh.ZError as err:
         where = ", ".join(f"{k} {' '.join(v)}" for k, v in (("connect", args.connect), ("listen", args.listen)) if v)
         raise SessionError(f"cannot open a Zenoh session ({where or 'defaults'}"
@@ -74,7 +82,7 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
     if not connect:
         return log, stop, scenario, None, 0
     try:
-        session = open_session(zenoh_args)
+        session = open_session(zenoh_args, role)
     except SessionError as err:
         log.error("%s", err)
         return log, stop, scenario, None, 1

@@ -57,7 +57,8 @@ def review(path: str | Path, with_series: bool = False) -> dict:
     out["links"] = links
     out["packets"] = tr.netem  # packet emulation: the link emulator's last counters (None otherwise)
     out["agents"] = {r: {k: d.get(k) for k in ("status", "steps", "deadline_misses", "wait_timeouts", "late_steps",
-                                               "field_failures", "no_data_steps", "bad_messages")}
+                                               "field_failures", "no_data_steps", "bad_messages", "implausible",
+                                               "conflicts")}
                      for r, d in sorted(tr.diags.items())}
     if with_series:
         series["delays"] = delays
@@ -240,6 +241,10 @@ def _status(tr: TraceContents, scenario) -> str:
         return "incomplete: no final report from agent " + ", ".join(sorted(missing - crashed))
     if statuses - {"ok"}:
         return ",".join(sorted(str(s) for s in statuses))
+    suspect = sum(int(d.get("implausible") or 0) + int(d.get("conflicts") or 0) for d in tr.diags.values()
+                  if isinstance(d.get("implausible", 0), int) and isinstance(d.get("conflicts", 0), int))
+    if suspect:
+        return f"degraded: {suspect} implausible or conflicting states dropped by the agents"
     injected = [p.describe() for p in scenario.faults.processes]
     return "degraded: " + "; ".join(injected) if injected else "ok"
 

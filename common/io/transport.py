@@ -100,8 +100,11 @@ class InMemoryTransport:
 
 
 def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
-                 connect: list[str] | None = None, listen: list[str] | None = None):
-    """A ``zenoh.Config`` from an optional JSON5 file plus flags; multicast scouting is always off."""
+                 connect: list[str] | None = None, listen: list[str] | None = None,
+                 keystore: str | Path | None = None, role: str | None = None):
+    """A ``zenoh.Config`` from an optional JSON5 file plus flags; multicast scouting is always off.
+    With ``keystore``: mutual TLS as ``role`` and the run's ACL (:mod:`common.io.security`;
+    clients of a router leave the ACL to the router)."""
     import zenoh
 
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
@@ -112,6 +115,12 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if keystore is not None:
+        from common.io.security import secure
+
+        if not listen:  # Zenoh's default listens on plain TCP on every interface: not here
+            conf.insert_json5("listen/endpoints", "[]")
+        secure(conf, keystore, role, carries_acl=mode != "client")
     return conf
 
 

@@ -1,0 +1,178 @@
+"""A run's credentials and permissions: mutual TLS per role from a per-run CA, and Zenoh's
+access control, so a run accepts messages only from its own authenticated roles.
+
+:func:`make_keystore` writes a keystore directory (mode 0700; every key 0600): the run's CA
+certificate ``ca.pem``, one certificate and key per role (``<role>.pem``, ``<role>.key``; the
+certificate's common name is the role, as spelled in :mod:`common.roster`) and ``acl.json``,
+the run's access-control section. :func:`secure` puts a role's TLS files and the ACL into its
+``zenoh.Config``: links are TLS only (``transport/link/protocols = ["tls"]``: a plain TCP
+endpoint is refused), both ends present a certificate of the run's CA (``enable_mtls``), and
+with ``default_permission = "deny"`` each process admits, from each authenticated peer, only
+what that peer's role needs (:func:`access_control`). In a peer mesh every process carries the
+ACL and checks its ingress, so no router is needed; in the router layout the router carries it
+(every client's only link is the router's).
+
+What Zenoh 1.10.2 needs here (measured, see docs/security.md): the listening side's
+certificate must name the address it is dialled at (an IP SAN for ``tls/127.0.0.1:…``); keys
+are PKCS8 PEM; a subscriber's ``declare_subscriber`` must be admitted at the publisher.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import json
+import os
+from pathlib import Path
+
+from common import keys, roster
+
+#: The roles that get a certificate.
+ROLES = (roster.LAUNCHER, roster.RECORDER, roster.FIELD, *roster.AGENTS, roster.ROUTER)
+CA_FILE, ACL_FILE = "ca.pem", "acl.json"
+#: Certificates outlive a run by this much at most.
+VALID_DAYS = 7
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
+                 "liveliness_query", "declare_liveliness_subscriber"]
+
+
+class SecurityError(RuntimeError):
+    """The keystore is missing, unreadable or not this role's; the text says which file."""
+
+
+def _write_secret(path: Path, data: bytes) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+
+
+def make_keystore(directory: str | Path, run_id: str, layout: str = "peer",
+                  hosts: dict[str, list[str]] | None = None) -> Path:
+    """Write a run's keystore into ``directory`` (made 0700). ``hosts``: per role, the
+    addresses or names it is dialled at besides 127.0.0.1 and localhost (other hosts, network
+    namespaces). Returns the directory."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    os.chmod(out, 0o700)
+    now = datetime.datetime.now(datetime.timezone.utc)
+    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=VALID_DAYS)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"triseek run {run_id}")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                       content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                       key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    (out / CA_FILE).write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    for role in ROLES:
+        key = ec.generate_private_key(ec.SECP256R1())
+        names: list = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+        for h in (hosts or {}).get(role, []):
+            try:
+                names.append(x509.IPAddress(ipaddress.ip_address(h)))
+            except ValueError:
+                names.append(x509.DNSName(h))
+        cert = (x509.CertificateBuilder()
+                .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, role)]))
+                .issuer_name(ca.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                .not_valid_before(start).not_valid_after(end)
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.SubjectAlternativeName(names), critical=False)
+                .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                               critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        _write_secret(out / f"{role}.key", key.private_bytes(serialization.Encoding.PEM,
+                                                             serialization.PrivateFormat.PKCS8,
+                                                             serialization.NoEncryption()))
+        (out / f"{role}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    # the CA's key is not kept: nobody can make another certificate for this run
+    _write_secret(out / ACL_FILE, json.dumps({"run": run_id, "layout": layout,
+                                              "access_control": access_control(run_id)}, indent=1).encode())
+    return out
+
+
+def access_control(run_id: str) -> dict:
+    """The ACL every process of run ``run_id`` carries: per role, what it may send in (ingress);
+    a process's own output (egress) is its own business."""
+    root = keys.run_root(run_id)
+    agents = {a: {"put": [keys.state(run_id, a), keys.diag(run_id, a), keys.report(run_id, a), keys.log(run_id, a),
+                          keys.clock_done(run_id, a)],
+                  "declare_subscriber": [keys.all_states(run_id), keys.control(run_id), keys.clock_tick(run_id)],
+                  "query": [keys.field_sample(run_id)],
+                  "liveliness_token": [keys.alive(run_id, a), keys.ready(run_id, a)]}
+              for a in roster.AGENTS}
+    watch = [keys.all_alive(run_id), keys.all_ready(run_id)]
+    perms = {
+        **agents,
+        roster.FIELD: {"declare_queryable": [keys.field_sample(run_id)], "reply": [keys.field_sample(run_id)],
+                       "put": [keys.report(run_id, roster.FIELD), keys.log(run_id, roster.FIELD),
+                               keys.diag(run_id, roster.FIELD)],
+                       "declare_subscriber": [keys.control(run_id)],
+                       "liveliness_token": [keys.alive(run_id, roster.FIELD)]},
+        roster.RECORDER: {"declare_subscriber": [f"{root}/**"], "put": [keys.log(run_id, roster.RECORDER)],
+                          "liveliness_token": [keys.alive(run_id, roster.RECORDER), keys.ready(run_id, roster.RECORDER)]},
+        roster.LAUNCHER: {"put": [keys.control(run_id), keys.log(run_id, roster.LAUNCHER), keys.netem(run_id),
+                                  keys.clock_tick(run_id)],
+                          "declare_subscriber": [keys.state(run_id, roster.LEADER), keys.all_clock_done(run_id)]},
+    }
+    rules, policies, subjects = [], [], []
+    for role, allowed in perms.items():
+        ids = []
+        for message, exprs in allowed.items():
+            rid = f"{role}-{message}"
+            rules.append({"id": rid, "messages": [message], "flows": ["ingress"], "permission": "allow",
+                          "key_exprs": exprs})
+            ids.append(rid)
+        subjects.append({"id": f"role-{role}", "cert_common_names": [role]})
+        policies.append({"id": f"policy-{role}", "rules": ids, "subjects": [f"role-{role}"]})
+    # everyone may watch who is alive and ready (the readiness protocol), and our own egress is free
+    rules.append({"id": "watch", "messages": ["declare_liveliness_subscriber", "liveliness_query"],
+                  "flows": ["ingress"], "permission": "allow", "key_exprs": watch})
+    # ("**" does not match a verbatim chunk: the lockstep clock's keys are named too)
+    rules.append({"id": "egress", "messages": _ALL_MESSAGES, "flows": ["egress"], "permission": "allow",
+                  "key_exprs": ["**", f"{root}/@clock/**"]})
+    subjects.append({"id": "run", "cert_common_names": list(ROLES)})
+    policies.append({"id": "policy-run", "rules": ["watch", "egress"], "subjects": ["run"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def keystore_run(keystore: str | Path) -> str:
+    """The run id a keystore was made for (its ACL names that run's keys only)."""
+    path = Path(keystore) / ACL_FILE
+    try:
+        return str(json.loads(path.read_text())["run"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise SecurityError(f"{path}: not a triseek keystore's ACL ({err})") from None
+
+
+def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True) -> None:
+    """Make ``conf`` (a ``zenoh.Config``) speak only mutual TLS as ``role`` with the keys of
+    ``keystore``, and (``carries_acl``) enforce the run's ACL on its ingress."""
+    ks = Path(keystore)
+    files = {"ca": ks / CA_FILE, "cert": ks / f"{role}.pem", "key": ks / f"{role}.key", "acl": ks / ACL_FILE}
+    for what, path in files.items():
+        if not path.is_file():
+            raise SecurityError(f"{path}: missing from the keystore ({what} of role {role!r}); make one with "
+                                "triseek keystore")
+    key_mode = files["key"].stat().st_mode & 0o077
+    if key_mode:
+        raise SecurityError(f"{files['key']}: a private key readable by others (mode {oct(files['key'].stat().st_mode & 0o777)}); "
+                            "chmod 600 it")
+    try:
+        acl = json.loads(files["acl"].read_text())["access_control"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise SecurityError(f"{files['acl']}: not a triseek ACL ({err})") from None
+    tls = {"root_ca_certificate": str(files["ca"]), "listen_private_key": str(files["key"]),
+           "listen_certificate": str(files["cert"]), "connect_private_key": str(files["key"]),
+           "connect_certificate": str(files["cert"]), "enable_mtls": True, "verify_name_on_connect": True}
+    conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if carries_acl:
+        conf.insert_json5("access_control", json.dumps(acl))

@@ -1,0 +1,243 @@
+"""Security on the wire: real Zenoh sessions on loopback with a run's keystore (mutual TLS,
+per-role certificates, the run's ACL in every process), and what an outsider or a process with
+another role's credentials can and cannot do."""
+
+import os
+import threading
+import time
+
+import pytest
+
+from common import keys, messages
+from common.io.security import SecurityError, make_keystore
+from common.io.transport import zenoh_config
+from deploy.topology import free_ports
+
+RUN = "sec1"
+
+
+@pytest.fixture(scope="module")
+def keystore(tmp_path_factory):
+    return make_keystore(tmp_path_factory.mktemp("ks"), RUN)
+
+
+class Mesh:
+    """Sessions of the given roles in a peer mesh over TLS, each listening on its own port."""
+
+    def __init__(self, ks, roles):
+        import zenoh
+
+        self.ports = free_ports(len(roles))
+        self.sessions = {}
+        try:
+            for n, role in enumerate(roles):
+                listen = [f"tls/127.0.0.1:{self.ports[n]}"]
+                connect = [f"tls/127.0.0.1:{p}" for p in self.ports[:n]]
+                self.sessions[role] = zenoh.open(zenoh_config(None, "peer", connect, listen, ks, role))
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self):
+        for s in self.sessions.values():
+            s.close()
+
+
+class Inbox:
+    def __init__(self, session, expr):
+        self.got: list[tuple[str, bytes]] = []
+        self.cond = threading.Condition()
+        self.sub = session.declare_subscriber(expr, self._on)
+
+    def _on(self, sample):
+        with self.cond:
+            self.got.append((str(sample.key_expr), sample.payload.to_bytes()))
+            self.cond.notify_all()
+
+    def wait_for(self, key, timeout=3.0) -> bool:
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not any(k == key for k, _ in self.got):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.cond.wait(left)
+        return True
+
+
+def _state(sender: str) -> bytes:
+    return messages.encode(messages.State(sender, 1, 1, 0.1, (1.0, 2.0), 3.0, None, 0.0))
+
+
+def _settle(inbox, session, key, what):
+    """Publish on ``key`` until ``inbox`` has it: the mesh and the subscription are up."""
+    for _ in range(40):
+        session.put(key, _state(what))
+        if inbox.wait_for(key, 0.25):
+            return
+    raise AssertionError(f"{key} never arrived: the mesh did not form")
+
+
+def test_keys_are_private_and_the_ca_key_is_not_kept(keystore):
+    assert oct(os.stat(keystore).st_mode & 0o777) == "0o700"
+    assert all(oct(os.stat(p).st_mode & 0o777) == "0o600" for p in keystore.glob("*.key"))
+    assert not any("CA" in p.name.upper() and p.suffix == ".key" for p in keystore.iterdir())
+    assert "PRIVATE KEY" not in (keystore / "ca.pem").read_text()
+
+
+def test_each_role_may_put_only_its_own_keys(keystore):
+    mesh = Mesh(keystore, ["recorder", "0", "2", "field"])
+    try:
+        rec = Inbox(mesh.sessions["recorder"], keys.run_root(RUN) + "/**")
+        s2 = mesh.sessions["2"]
+        _settle(rec, s2, keys.state(RUN, "2"), "2")  # its own state: through
+        s2.put(keys.state(RUN, "1"), _state("1"))  # agent 1's state, with agent 2's credentials
+        s2.put(keys.control(RUN), messages.encode(messages.Control("launcher", 9, 0.0, "stop", 0.0)))
+        s2.put(keys.log(RUN, "0"), b"forged")
+        mesh.sessions["0"].put(keys.state(RUN, "0"), _state("0"))  # a legitimate one after them
+        assert rec.wait_for(keys.state(RUN, "0"))
+        time.sleep(0.3)
+        got = {k for k, _ in rec.got}
+        assert keys.state(RUN, "1") not in got and keys.control(RUN) not in got and keys.log(RUN, "0") not in got, got
+    finally:
+        mesh.close()
+
+
+def test_only_the_field_service_answers_field_queries(keystore):
+    mesh = Mesh(keystore, ["0", "2", "field"])
+    try:
+        key = keys.field_sample(RUN)
+        # agent 2 declares a queryable on field/sample first: agent 0 must never hear from it
+        mesh.sessions["2"].declare_queryable(key, lambda q: q.reply(q.key_expr, b"forged"))
+        mesh.sessions["field"].declare_queryable(key, lambda q: q.reply(q.key_expr, b"real"))
+        replies = []
+        for _ in range(40):
+            replies = [r.ok.payload.to_bytes() for r in mesh.sessions["0"].get(key, timeout=1.0) if r.ok is not None]
+            if replies:
+                break
+            time.sleep(0.1)
+        assert replies == [b"real"], replies
+        for _ in range(5):
+            replies = [r.ok.payload.to_bytes() for r in mesh.sessions["0"].get(key, timeout=1.0) if r.ok is not None]
+            assert replies == [b"real"], replies
+    finally:
+        mesh.close()
+
+
+def test_an_outsider_cannot_link_without_the_runs_certificate(keystore, tmp_path):
+    import zenoh
+
+    mesh = Mesh(keystore, ["recorder", "0"])
+    other = make_keystore(tmp_path / "other", RUN)  # same run id, another CA
+    outsiders = []
+    try:
+        rec = Inbox(mesh.sessions["recorder"], keys.run_root(RUN) + "/**")
+        _settle(rec, mesh.sessions["0"], keys.state(RUN, "0"), "0")
+        port = mesh.ports[0]
+        # plain TCP to the run's TLS port, and TLS with a certificate of another CA ("0", even)
+        outsiders.append(zenoh.open(zenoh_config(None, "peer", [f"tcp/127.0.0.1:{port}"], [])))
+        outsiders.append(zenoh.open(zenoh_config(None, "peer", [f"tls/127.0.0.1:{port}"], [], other, "0")))
+        for n, s in enumerate(outsiders):
+            for _ in range(10):
+                s.put(keys.state(RUN, "1"), _state("1"))
+                time.sleep(0.05)
+        time.sleep(0.5)
+        assert keys.state(RUN, "1") not in {k for k, _ in rec.got}
+        assert all(list(s.info.peers_zid()) == [] for s in outsiders)
+    finally:
+        for s in outsiders:
+            s.close()
+        mesh.close()
+
+
+def test_a_keystore_with_a_readable_key_or_a_missing_file_is_refused(keystore, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(keystore, bad)
+    os.chmod(bad / "1.key", 0o644)
+    with pytest.raises(SecurityError, match="readable by others"):
+        zenoh_config(None, "peer", [], [], bad, "1")
+    (bad / "2.pem").unlink()
+    with pytest.raises(SecurityError, match="2.pem: missing"):
+        zenoh_config(None, "peer", [], [], bad, "2")
+
+
+def test_the_lockstep_clocks_verbatim_keys_pass_between_their_roles(keystore):
+    """`**` matches no verbatim chunk: the ACL names the `@clock` keys (a run hung on them once)."""
+    mesh = Mesh(keystore, ["launcher", "0", "2"])
+    try:
+        ticks = Inbox(mesh.sessions["0"], keys.clock_tick(RUN))
+        done = Inbox(mesh.sessions["launcher"], keys.all_clock_done(RUN))
+        _settle(ticks, mesh.sessions["launcher"], keys.clock_tick(RUN), "launcher")
+        _settle(done, mesh.sessions["0"], keys.clock_done(RUN, "0"), "0")
+        mesh.sessions["2"].put(keys.clock_tick(RUN), b"forged tick")  # another agent cannot move the clock
+        time.sleep(0.3)
+        assert b"forged tick" not in {p for _, p in ticks.got}
+    finally:
+        mesh.close()
+
+
+def test_attacks_on_a_running_run_change_nothing(tmp_path):
+    """The issue's attacks against a real run (six processes, lockstep clock, made with a
+    keystore the test holds): from a plain-TCP outsider and from a session holding agent 2's
+    credentials -- forged agent-1 states, a forged stop and start, a second field queryable --
+    and every position of every step still equals the in-process run's, bit for bit."""
+    import json
+    import subprocess
+    import sys
+
+    import numpy as np
+    import zenoh
+
+    from agents.inproc import run_inproc
+    from common.io.trace import read_trace
+    from common.scenario import with_overrides
+    from deploy.catalog import load
+    from tests.conftest import ROOT
+    from tests.zenoh_util import kill_run, wait_for
+
+    run_id = "attacked-1"
+    ks = make_keystore(tmp_path / "ks", run_id)
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "paper-field1", "--duration", "400",
+                             "--keystore", str(ks), "--out", str(out), "--json"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    attackers = []
+    try:
+        wait_for(lambda: (out / "agent0.log").exists() and "alive" in (out / "agent0.log").read_text(), 60, "agent 0")
+        pid = next(p["pid"] for p in json.loads((out / "processes.json").read_text()) if p["role"] == "0")
+        argv = open(f"/proc/{pid}/cmdline").read().split("\0")
+        endpoint = argv[argv.index("--listen") + 1]
+        attackers.append(zenoh.open(zenoh_config(None, "peer", [endpoint.replace("tls/", "tcp/")], [])))
+        attackers.append(zenoh.open(zenoh_config(None, "peer", [endpoint], [], ks, "2")))
+        for s in attackers:
+            s.declare_queryable(keys.field_sample(run_id), lambda q: q.reply(q.key_expr, b"forged"))
+        stop = messages.encode(messages.Control("launcher", 99, 0.0, "stop", 0.0))
+        start = messages.encode(messages.Control("launcher", 98, 0.0, "start", time.time() + 3600))
+        deadline = time.monotonic() + 60
+        step = 0
+        while proc.poll() is None and time.monotonic() < deadline:
+            for s in attackers:
+                for k in range(step, step + 50):
+                    s.put(keys.state(run_id, "1"), messages.encode(
+                        messages.State("1", k + 1, k, 0.1 * k, (500.0, -500.0), 1.0, None, 0.0)))
+                s.put(keys.control(run_id), stop)
+                s.put(keys.control(run_id), start)
+            step += 50
+            time.sleep(0.01)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        for s in attackers:
+            s.close()
+        kill_run(proc, out)
+    assert proc.returncode == 0, stderr[-2000:]
+    summary = json.loads(stdout)
+    assert summary["status"] == "ok" and summary["security"] == "mutual TLS + ACL", summary["reason"]
+    assert step > 0, "the attack never ran"
+    ref = run_inproc(with_overrides(load("paper-field1"), {"run.duration": 400.0}))
+    trace = read_trace(out / "trace.mcap")
+    for i, r in enumerate("012"):
+        assert len(trace.states[r]) == 4001
+        for k, st in trace.states[r].items():
+            assert np.array_equal(np.array(st.position), ref.positions[k, i]), (r, k)
