@@ -241,3 +241,18 @@ def test_attacks_on_a_running_run_change_nothing(tmp_path):
         assert len(trace.states[r]) == 4001
         for k, st in trace.states[r].items():
             assert np.array_equal(np.array(st.position), ref.positions[k, i]), (r, k)
+
+
+def test_the_router_refuses_plain_tcp_beyond_loopback(tmp_path):
+    """(Nothing is bound: the refusal comes before the session. `--insecure` lifts it; not run
+    here, since it would listen on every interface.)"""
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    port = free_ports(1)[0]
+    done = subprocess.run([sys.executable, "-m", "deploy.cli", "router", "--listen", f"tcp/0.0.0.0:{port}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "refusing to listen" in done.stderr + done.stdout
+    assert "--insecure" in done.stderr + done.stdout

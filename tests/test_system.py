@@ -149,18 +149,23 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
     from deploy.topology import free_port
 
     port = free_port()
-    router = f"tcp/127.0.0.1:{port}"
+    router = f"tls/127.0.0.1:{port}"
+    keystore = tmp_path / "keys"
+    made = subprocess.run(TRISEEK + ["keystore", str(keystore), "--run", "handmade"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr
     scenario = ROOT / "deploy" / "scenarios" / "paper-field1.toml"
     sc_path = tmp_path / "short.toml"
     doc = __import__("tomllib").loads(scenario.read_text())
     doc["run"].update(duration=2.0, time_scale=1.0)
     sc_path.write_text(to_toml(doc))
-    client = ["--zenoh-config", str(ROOT / "deploy" / "zenoh" / "client.json5"), "--mode", "client", "--connect", router]
+    client = ["--zenoh-config", str(ROOT / "deploy" / "zenoh" / "client.json5"), "--mode", "client", "--connect", router,
+              "--keystore", str(keystore)]
     common = ["--scenario", str(sc_path), "--run", "handmade"]
     trace = tmp_path / "trace.mcap"
     procs = []
     try:
-        procs.append(subprocess.Popen(TRISEEK + ["router", "--listen", router], cwd=ROOT))
+        procs.append(subprocess.Popen(TRISEEK + ["router", "--listen", router, "--keystore", str(keystore)], cwd=ROOT))
         procs.append(subprocess.Popen([sys.executable, "-m", "field_service", *common, *client], cwd=ROOT))
         procs.append(subprocess.Popen([sys.executable, "-m", "deploy.recorder", *common, "--out", str(trace), *client], cwd=ROOT))
         for i in "012":
