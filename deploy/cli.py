@@ -309,6 +309,8 @@ def cmd_review(args) -> int:
               f"{l['delay_p99_s']:10.4g} {l['delay_max_s']:10.4g}")
     if result.get("packets"):
         print_packet_links(result["packets"])
+    for topic, roles in result.get("sources", {}).get("foreign", {}).items():
+        print(f"FOREIGN SOURCE: {topic} was published by {', '.join(roles)}")
     print()
     _print({k: result[k] for k in ("scenario", "status", "final_error_m", "ideal_final_error_m",
                                    "max_deviation_from_ideal_m", "time_to_within_s", "ideal_time_to_within_s",

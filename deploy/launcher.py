@@ -186,6 +186,7 @@ class Launcher:
                 control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", start_wall)))
                 self._say(f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started "
                           f"({self.scenario.run.clock} clock)")
+                self._trace_log(f"Zenoh session {self._session.zid()}")
                 if coordinator is not None:
                     self.lockstep = coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * self.scenario.run.duration)
                     limit = 30.0  # the agents only report and exit after the final tick
@@ -316,6 +317,10 @@ class Launcher:
     def _say(self, text: str, level: str = "INFO") -> None:
         """Print ``text`` and put it in the trace's log (``log/launcher``)."""
         self.log(text)
+        self._trace_log(text, level)
+
+    def _trace_log(self, text: str, level: str = "INFO") -> None:
+        """Put ``text`` in the trace's log only."""
         self._log_seq += 1
         self._session.put(keys.log(self.run_id, roster.LAUNCHER),
                           messages.encode(messages.Log(roster.LAUNCHER, self._log_seq, 0.0, level, text)))
@@ -359,6 +364,13 @@ class Launcher:
                         status = "degraded"
                         reason = (reason + "; " if reason else "") + "; ".join(
                             f"{roster.name(r)} dropped {n} implausible and {c} conflicting states" for r, (n, c) in suspect.items())
+                    from common.io.review import sources
+
+                    foreign = sources(tr)["foreign"]
+                    if foreign and status in ("ok", "degraded"):  # someone else published on a role's keys
+                        status = "degraded"
+                        reason = (reason + "; " if reason else "") + "messages from a session that is not the role's on " + \
+                            ", ".join(t.rsplit("/", 2)[-2] + "/" + t.rsplit("/", 1)[-1] for t in sorted(foreign))
                     unfaulted = {r: d["unfaulted"] for r, d in sorted(tr.diags.items()) if d.get("unfaulted")}
                     if unfaulted and status == "ok":  # the plan was not applied to those: not what was asked
                         status = "degraded"

@@ -43,7 +43,13 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
     lockstep = scenario.run.clock == "lockstep"
     try:
         writer = TraceWriter(out, run_id, scenario, bound=bound, stamp_time=lockstep, views_at_finish=True)
-        take = writer.add if lockstep else writer.add_wire  # (key, payload, virtual s | Unix time received)
+        # (key, payload, Unix time received or None on the lockstep clock, the sending session)
+        if lockstep:
+            def take(key, payload, _t, source):
+                writer.add(key, payload, None, source=source)
+        else:
+            def take(key, payload, t, source):
+                writer.add_wire(key, payload, t, source)
     except TraceError as err:
         log.error("%s", err)
         return 2
@@ -64,15 +70,15 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
     try:
         if lockstep:  # no wall to read: the writer logs at the stamps (stamp_time)
             sub = session.declare_subscriber(
-                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), None)))
+                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), None, _source(s))))
         else:
             sub = session.declare_subscriber(
-                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time())))
+                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time(), _source(s))))
         bus_log.send = session.put
         for key, payload in held:
             session.put(key, payload)
         token = session.liveliness().declare_token(keys.alive(run_id, roster.RECORDER))
-        log.info("session open, subscribed; waiting for the others' liveliness")
+        log.info("session open (Zenoh session %s), subscribed; waiting for the others' liveliness", session.zid())
         agents = TokenWatcher(session, keys.all_alive(run_id))
         missing = agents.wait(roster.talks_to(roster.RECORDER), LINK_TIMEOUT_S, stop)
         if missing:
@@ -125,6 +131,13 @@ def _drain(take, inbox: queue.SimpleQueue) -> None:
             return
 
 
+def _source(sample) -> str | None:
+    """The Zenoh session that published ``sample``: the id in its timestamp (every triseek
+    session timestamps what it sends)."""
+    ts = sample.timestamp
+    return str(ts.get_id()) if ts is not None else None
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(prog="python -m deploy.recorder", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", required=True, help="scenario TOML file")
@@ -136,3 +149,4 @@ if __name__ == "__main__":
     add_zenoh_arguments(parser)
     args = parser.parse_args()
     sys.exit(main(args.scenario, keys.check_run_id(args.run), args.out, args, args.bound))
+

@@ -235,6 +235,9 @@ def test_attacks_on_a_running_run_change_nothing(tmp_path):
     summary = json.loads(stdout)
     assert summary["status"] == "ok" and summary["security"] == "mutual TLS + ACL", summary["reason"]
     assert step > 0, "the attack never ran"
+    from common.io.review import review
+
+    assert review(out / "trace.mcap")["sources"]["foreign"] == {}  # every topic only from its own role
     ref = run_inproc(with_overrides(load("paper-field1"), {"run.duration": 400.0}))
     trace = read_trace(out / "trace.mcap")
     for i, r in enumerate("012"):

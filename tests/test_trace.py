@@ -76,3 +76,29 @@ def test_every_message_schema_has_its_json_schema_record():
 
     assert set(messages.SCHEMAS) - {messages.FIELD_ERROR} <= set(JSON_SCHEMAS), \
         set(messages.SCHEMAS) - set(JSON_SCHEMAS)
+
+
+def test_a_trace_says_who_sent_what_and_flags_a_foreign_sender(tmp_path):
+    """Each raw channel keeps its publishing Zenoh session (``zenoh_source``); review maps the
+    sessions to roles from the processes' own log lines and flags a topic another session used."""
+    from common.io.review import review
+
+    sc = load("paper-field1")
+    w = TraceWriter(tmp_path / "t.mcap", "r1", sc, engine="zenoh", stamp_time=True)
+    w.add(keys.log("r1", "1"), messages.encode(messages.Log("1", 1, 0.0, "INFO", "Zenoh session aa11")), None,
+          source="aa11")
+    w.add(keys.log("r1", "0"), messages.encode(messages.Log("0", 1, 0.0, "INFO", "Zenoh session bb22")), None,
+          source="bb22")
+    for step in range(3):
+        for r, zid in (("0", "bb22"), ("1", "aa11")):
+            w.add(keys.state("r1", r), messages.encode(messages.State(r, step + 1, step, 0.1 * step, (1.0, 0.0), 1.0,
+                                                                      None, 0.0)), None, source=zid)
+    w.add(keys.state("r1", "1"), messages.encode(messages.State("1", 9, 3, 0.3, (500.0, -500.0), 1.0, None, 0.0)),
+          None, source="ff99")
+    w.finish()
+    tr = read_trace(tmp_path / "t.mcap")
+    assert tr.sources[keys.state("r1", "1")] == {"aa11", "ff99"}
+    r = review(tmp_path / "t.mcap")
+    assert r["sources"]["by_topic"][keys.state("r1", "1")] == ["1", "ff99"]
+    assert r["sources"]["foreign"] == {keys.state("r1", "1"): ["1", "ff99"]}
+    assert "not their role's" in r["status"]

@@ -89,6 +89,7 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
     run_id = getattr(zenoh_args, "run", None)
     if run_id:
         attach_bus_log(lambda key, payload: session.put(key, payload), run_id, role)
+    log.info("Zenoh session %s", session.zid())  # the id the recorder keeps as each message's source
     return log, stop, scenario, session, 0
 
 

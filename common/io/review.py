@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,7 @@ def review(path: str | Path, with_series: bool = False) -> dict:
     out.update(metrics)
     out["links"] = links
     out["packets"] = tr.netem  # packet emulation: the link emulator's last counters (None otherwise)
+    out["sources"] = sources(tr)
     out["agents"] = {r: {k: d.get(k) for k in ("status", "steps", "deadline_misses", "wait_timeouts", "late_steps",
                                                "field_failures", "no_data_steps", "bad_messages", "implausible",
                                                "conflicts")}
@@ -231,9 +233,47 @@ def _metrics(tr: TraceContents, scenario) -> tuple[dict, dict]:
     return metrics, series
 
 
+_SESSION = re.compile(r"Zenoh session ([0-9a-f]+)")
+
+
+def sources(tr: TraceContents) -> dict:
+    """Who published on each raw channel: per topic, the roles whose Zenoh session sent on it
+    (each process logs its session id when it opens; an id no process of the run logged is
+    given as it is), and ``foreign``: topics with a sender that is not the topic's own role."""
+    role_of = {}
+    for _t, sender, _level, text in tr.logs:
+        m = _SESSION.search(text)
+        if m:
+            role_of[m.group(1)] = sender
+    by_topic = {t: sorted(role_of.get(z, z) for z in zids) for t, zids in sorted(tr.sources.items())}
+    foreign = {}
+    for topic, roles in by_topic.items():
+        owner = _owner(topic)
+        if owner is not None and any(r != owner for r in roles):
+            foreign[topic] = roles
+    return {"by_topic": by_topic, "foreign": foreign}
+
+
+def _owner(topic: str) -> str | None:
+    """The role that alone publishes on a run's topic (``None``: not one role's)."""
+    parts = topic.split("/")
+    if len(parts) >= 4 and parts[2] == "agent":
+        return parts[3]
+    if len(parts) >= 4 and parts[2] in ("report", "log"):
+        return parts[3]
+    if len(parts) >= 3 and parts[2] == "control":
+        return roster.LAUNCHER
+    if len(parts) >= 3 and parts[2] == "field":
+        return roster.FIELD
+    return None
+
+
 def _status(tr: TraceContents, scenario) -> str:
     if tr.truncated:
         return "truncated"
+    foreign = sources(tr)["foreign"]
+    if foreign:
+        return f"degraded: {len(foreign)} topics carry messages from a session that is not their role's"
     crashed = {p.role for p in scenario.faults.processes if p.action == "crash"}
     statuses = {d.get("status") for d in tr.diags.values()}
     missing = set(roster.AGENTS) - set(tr.diags)

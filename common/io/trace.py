@@ -156,8 +156,8 @@ class TraceWriter:
             self._write_view(*self.views.fixtures())
         self.flush()
 
-    def _channel(self, key: str, schema: str | None, encoding: str = MESSAGE_ENCODING) -> int:
-        ch = self.channels.get(key)
+    def _channel(self, key: str, schema: str | None, encoding: str = MESSAGE_ENCODING, source: str | None = None) -> int:
+        ch = self.channels.get((key, source))
         if ch is None:
             sid = 0
             if schema is not None:
@@ -169,17 +169,22 @@ class TraceWriter:
                         sid = self.writer.register_schema(schema, "jsonschema", views.schema_bytes(schema))
                     self.schemas[schema] = sid
             meta = {"zenoh_key": key} if encoding == MESSAGE_ENCODING else {}
+            if source:  # one channel per sending session: a trace shows who sent what
+                meta["zenoh_source"] = source
             ch = self.writer.register_channel(key, encoding, sid, meta)
-            self.channels[key] = ch
+            self.channels[(key, source)] = ch
         return ch
 
     def sim_of_wall(self, wall: float) -> float:
         return 0.0 if self._clock is None else self._clock.sim_of_wall(wall)
 
-    def add_wire(self, key: str, payload: bytes, recv_wall: float) -> None:
-        self.add(key, payload, None, recv_wall)
+    def add_wire(self, key: str, payload: bytes, recv_wall: float, source: str | None = None) -> None:
+        self.add(key, payload, None, recv_wall, source)
 
-    def add(self, key: str, payload: bytes, log_s: float | None, recv_wall: float | None = None) -> None:
+    def add(self, key: str, payload: bytes, log_s: float | None, recv_wall: float | None = None,
+            source: str | None = None) -> None:
+        """One message received on ``key``; ``source``: the Zenoh session that published it (the
+        id in its timestamp), kept as the channel's ``zenoh_source``."""
         channel_key = key
         try:
             msg = messages.decode(payload)
@@ -203,7 +208,7 @@ class TraceWriter:
             log_s = self.sim_of_wall(recv_wall)
         log_ns = _ns(log_s)
         seq = getattr(msg, "seq", 0) if msg is not None else 0
-        self.writer.add_message(self._channel(channel_key, schema), log_time=log_ns, data=payload,
+        self.writer.add_message(self._channel(channel_key, schema, source=source), log_time=log_ns, data=payload,
                                 publish_time=_ns(stamp), sequence=int(seq) & 0xFFFFFFFF)
         self.written += 1
         if msg is not None and self.views is not None:
@@ -311,6 +316,7 @@ class TraceContents:
     counts: dict = field(default_factory=lambda: defaultdict(int))  # topic -> messages
     time_range: dict = field(default_factory=dict)  # topic -> [first, last] log_time ns
     channels: dict = field(default_factory=dict)  # topic -> (schema name, message encoding)
+    sources: dict = field(default_factory=lambda: defaultdict(set))  # topic -> Zenoh sessions that published on it
     invalid: int = 0
     truncated: bool = False  # an unfinished file, read up to its last complete record
 
@@ -357,6 +363,7 @@ def _read(path: Path, tolerant: bool) -> TraceContents:
                     _take(out, a, b)
                 elif kind == "channel":
                     out.channels[a.topic] = (b.name if b is not None else "", a.message_encoding)
+                    _source(out, a)
                 elif kind == "metadata":
                     _meta(out, a)
             return out
@@ -369,9 +376,16 @@ def _read(path: Path, tolerant: bool) -> TraceContents:
         for ch in summary.channels.values():
             schema = summary.schemas.get(ch.schema_id)
             out.channels[ch.topic] = (schema.name if schema is not None else "", ch.message_encoding)
+            _source(out, ch)
         for _schema, channel, msg in reader.iter_messages(log_time_order=False):
             _take(out, channel.topic, msg)
     return out
+
+
+def _source(out: TraceContents, channel) -> None:
+    src = (channel.metadata or {}).get("zenoh_source")
+    if src:
+        out.sources[channel.topic].add(src)
 
 
 def _meta(out: TraceContents, meta) -> None:
