@@ -148,7 +148,8 @@ def cmd_run(args) -> int:
     import signal
     from pathlib import Path
 
-    from deploy.launcher import Launcher, insecure_transport, prepare, router_with_link_faults, run_id_for
+    from deploy.launcher import (Launcher, insecure_transport, password_needs_router, prepare, router_with_link_faults,
+                                 run_id_for)
 
     def sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -178,7 +179,8 @@ def cmd_run(args) -> int:
         if missing:
             raise UsageError(missing)
     scenario, path = prepare(scenario, out, overrides)
-    refused = router_with_link_faults(scenario, args.layout) or insecure_transport(scenario, not args.insecure)
+    refused = (router_with_link_faults(scenario, args.layout) or insecure_transport(scenario, not args.insecure)
+               or password_needs_router(args.auth, args.layout))
     if refused:
         raise UsageError(refused)
     if args.insecure:
@@ -187,7 +189,7 @@ def cmd_run(args) -> int:
     _warn_packet_time_scale(scenario)
     launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run_id,
                         log=(lambda m: print(m, file=sys.stderr)) if args.json else print, secure=not args.insecure,
-                        keystore=Path(args.keystore) if args.keystore else None)
+                        keystore=Path(args.keystore) if args.keystore else None, auth=args.auth)
     result = launcher.run()
     summary = result.summary
     if args.json:
@@ -542,6 +544,8 @@ def build_parser() -> argparse.ArgumentParser:
     _network_arguments(p)
     p.add_argument("--keystore", metavar="DIR", help="use this keystore (triseek keystore) and its run id instead "
                    "of making one for the run")
+    p.add_argument("--auth", choices=["tls", "password"], default="tls", help="how processes prove their role: "
+                   "mutual TLS (the default) or, where TLS is not wanted, a per-run password (--layout router)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("start", help="start a run whose processes were launched by hand (several hosts)")

@@ -91,7 +91,8 @@ class Launcher:
     """One distributed run of ``scenario`` (its file ``scenario_file``) into ``out_dir``."""
 
     def __init__(self, scenario: Scenario, scenario_file: Path, out_dir: Path, layout: str = "peer",
-                 run_id: str | None = None, log=print, secure: bool = True, keystore: Path | None = None):
+                 run_id: str | None = None, log=print, secure: bool = True, keystore: Path | None = None,
+                 auth: str = "tls"):
         if layout not in topology.LAYOUTS:
             raise ValueError(f"layout must be one of {topology.LAYOUTS}, got {layout!r}")
         self.scenario, self.scenario_file, self.out_dir, self.layout = scenario, scenario_file, out_dir, layout
@@ -115,6 +116,7 @@ class Launcher:
         #: mutual TLS with a per-run CA and the run's ACL (common.io.security); False: plain TCP
         self.secure = secure or keystore is not None
         self._given_keystore = keystore  # made ahead (triseek keystore): used as it is, kept
+        self.auth = auth  # "tls" (mutual TLS) or "password" (the fallback, router layout)
         self._keys_dir: Path | None = None
 
     # -- the run --------------------------------------------------------------------------
@@ -143,7 +145,7 @@ class Launcher:
         sup = self.supervisor
         try:
             try:
-                refused = insecure_transport(self.scenario, self.secure)
+                refused = insecure_transport(self.scenario, self.secure) or password_needs_router(self.auth, self.layout)
                 if refused:
                     raise LaunchError(refused)
                 if self.scenario.emulation == "packet":
@@ -153,16 +155,16 @@ class Launcher:
                                                 self.scenario.transport, keystore=keystore)
                     sup.prefix = {r: n.exec_prefix() for r, n in nodes.items()}
                 else:
-                    topo = topology.plan(self.layout, keystore=self._make_keystore())
+                    topo = topology.plan(self.layout, keystore=self._make_keystore(), auth=self.auth)
                 common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
                 if topo.router_listen is not None:
                     ks = topo.endpoints[roster.LAUNCHER].keystore
                     router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen]
-                                       + (["--keystore", str(ks)] if ks else []))
+                                       + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
                     topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
                 le = topo.endpoints[roster.LAUNCHER]
                 self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen),
-                                                        le.keystore, roster.LAUNCHER))
+                                                        le.keystore, roster.LAUNCHER, self.auth))
                 alive = TokenWatcher(self._session, keys.all_alive(self.run_id))
                 ready = TokenWatcher(self._session, keys.all_ready(self.run_id))
                 watchers = [alive, ready]
@@ -409,7 +411,8 @@ class Launcher:
             "status": status,
             "reason": reason,
             "layout": self.layout,
-            "security": "mutual TLS + ACL" if self.secure else "none (--insecure)",
+            "security": ("none (--insecure)" if not self.secure
+                         else "user/password + ACL at the router" if self.auth == "password" else "mutual TLS + ACL"),
             "emulation": sc.emulation,
             "transport": sc.transport,
             **({"netem": self.netem} if self.netem is not None else {}),
@@ -430,6 +433,14 @@ def insecure_transport(scenario: Scenario, secure: bool) -> str | None:
     if secure and scenario.transport == "udp":
         return ("Zenoh has no TLS over UDP, so a UDP run cannot authenticate its processes: run it with "
                 "--insecure to accept that")
+    return None
+
+
+def password_needs_router(auth: str, layout: str) -> str | None:
+    """Why ``auth`` cannot secure ``layout``, or ``None``."""
+    if auth == "password" and layout != "router":
+        return ("user/password authentication (--auth password) is checked only on the listening side of a link, so "
+                "in a peer mesh half the links would not know who is at the other end: it needs --layout router")
     return None
 
 

@@ -24,7 +24,8 @@ def main(zenoh_args) -> int:
     zenoh_args.mode = "router"
     zenoh_args.zenoh_config = zenoh_args.zenoh_config or str(ROUTER_CONFIG)
     if not zenoh_args.listen:
-        zenoh_args.listen = ["tls/127.0.0.1:7447" if zenoh_args.keystore else "tcp/127.0.0.1:7447"]
+        tls = zenoh_args.keystore and getattr(zenoh_args, "auth", "tls") == "tls"
+        zenoh_args.listen = ["tls/127.0.0.1:7447" if tls else "tcp/127.0.0.1:7447"]
     exposed = [e for e in zenoh_args.listen if not e.startswith("tls/") and not _loopback(e)]
     if exposed and not zenoh_args.insecure:
         log.error("refusing to listen on %s: plain TCP beyond loopback lets anyone who reaches the port into the "

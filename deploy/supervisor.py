@@ -104,8 +104,10 @@ class Supervisor:
         child = Child(role, proc, log_path, module, args)
         self.children.append(child)
         threading.Thread(target=self._watch, args=(child,), daemon=True, name=f"watch-{role}").start()
-        (self.out_dir / "processes.json").write_text(json.dumps(
-            [{"role": c.role, "pid": c.proc.pid, "log": str(c.log_path)} for c in self.children], indent=2))
+        tmp = self.out_dir / "processes.json.tmp"  # replaced whole: a reader never sees half a file
+        tmp.write_text(json.dumps([{"role": c.role, "pid": c.proc.pid, "log": str(c.log_path)} for c in self.children],
+                                  indent=2))
+        tmp.replace(self.out_dir / "processes.json")
         return child
 
     def _watch(self, child: Child) -> None:

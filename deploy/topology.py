@@ -40,12 +40,13 @@ class Endpoint:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     keystore: Path | None = None  # the run's keys and ACL (secure runs): mutual TLS as the role
+    auth: str = "tls"  # or "password" (the fallback: the role's password over TCP, router layout)
 
     def flags(self) -> list[str]:
         """The process's command-line flags (:func:`common.io.proc.add_zenoh_arguments`)."""
         out = ["--zenoh-config", str(self.zenoh_config), "--mode", self.mode]
         if self.keystore is not None:
-            out += ["--keystore", str(self.keystore)]
+            out += ["--keystore", str(self.keystore), "--auth", self.auth]
         for e in self.listen:
             out += ["--listen", e]
         for e in self.connect:
@@ -69,7 +70,7 @@ class Topology:
 
 
 def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN,
-         keystore: Path | None = None) -> Topology:
+         keystore: Path | None = None, auth: str = "tls") -> Topology:
     """Endpoints for ``roles`` (in start order) in ``layout``, on fresh loopback ports.
 
     Peer mesh: every process listens on its own port and connects to every process started
@@ -81,22 +82,22 @@ def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILD
     are mutual TLS (``tls/``), else plain TCP."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-    proto = "tls" if keystore is not None else "tcp"
+    proto = "tls" if keystore is not None and auth == "tls" else "tcp"
     if layout == "router":
-        return _wire(layout, roles, {}, f"{proto}/127.0.0.1:{free_port()}", keystore)
+        return _wire(layout, roles, {}, f"{proto}/127.0.0.1:{free_port()}", keystore, auth)
     return _wire(layout, roles, {r: f"{proto}/127.0.0.1:{port}" for r, port in zip(roles, free_ports(len(roles)))},
-                 keystore=keystore)
+                 keystore=keystore, auth=auth)
 
 
 def _wire(layout: str, roles: tuple[str, ...], listen: dict[str, str], router: str | None = None,
-          keystore: Path | None = None) -> Topology:
+          keystore: Path | None = None, auth: str = "tls") -> Topology:
     """Clients of ``router``, or a peer mesh where each role listens on ``listen[role]`` and
     connects to the roles before it."""
     if router is not None:
-        client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,), keystore)
+        client = Endpoint(ZENOH_DIR / "client.json5", "client", (), (router,), keystore, auth)
         return Topology(layout, {r: client for r in roles}, router)
     return Topology(layout, {r: Endpoint(ZENOH_DIR / "peer.json5", "peer", (listen[r],),
-                                         tuple(listen[o] for o in roles[:n]), keystore) for n, r in enumerate(roles)})
+                                         tuple(listen[o] for o in roles[:n]), keystore, auth) for n, r in enumerate(roles)})
 
 
 #: The Zenoh port every process listens on in packet mode (each has an address of its own).

@@ -259,3 +259,69 @@ def test_the_router_refuses_plain_tcp_beyond_loopback(tmp_path):
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "refusing to listen" in done.stderr + done.stdout
     assert "--insecure" in done.stderr + done.stdout
+
+
+def test_the_password_fallback_admits_only_the_runs_roles_and_their_own_keys(keystore, tmp_path):
+    """Where TLS is not wanted: each role's password over TCP, the router checking passwords and
+    the ACL (by user name) for all its clients."""
+    import shutil
+
+    import zenoh
+
+    port = free_ports(1)[0]
+    router = zenoh.open(zenoh_config(None, "router", [], [f"tcp/127.0.0.1:{port}"], keystore, "router", "password"))
+    clients = {}
+    try:
+        for role in ("recorder", "0", "2"):
+            clients[role] = zenoh.open(zenoh_config(None, "client", [f"tcp/127.0.0.1:{port}"], [], keystore, role,
+                                                    "password"))
+        rec = Inbox(clients["recorder"], keys.run_root(RUN) + "/**")
+        _settle(rec, clients["2"], keys.state(RUN, "2"), "2")
+        clients["2"].put(keys.state(RUN, "1"), _state("1"))  # another agent's key: refused at the router
+        clients["0"].put(keys.state(RUN, "0"), _state("0"))
+        assert rec.wait_for(keys.state(RUN, "0"))
+        time.sleep(0.3)
+        assert keys.state(RUN, "1") not in {k for k, _ in rec.got}
+        # a wrong password (another keystore's, same role) and no password at all: not admitted
+        other = make_keystore(tmp_path / "other", RUN)
+        bad = tmp_path / "bad"
+        shutil.copytree(keystore, bad)
+        (bad / "1.password").write_text((other / "1.password").read_text())
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(zenoh_config(None, "client", [f"tcp/127.0.0.1:{port}"], [], bad, "1", "password"))
+        conf = zenoh_config(None, "client", [f"tcp/127.0.0.1:{port}"], [])
+        conf.insert_json5("connect/timeout_ms", "1000")
+        conf.insert_json5("connect/exit_on_failure", "true")
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(conf)
+    finally:
+        for s in clients.values():
+            s.close()
+        router.close()
+
+
+def test_a_run_with_the_password_fallback_is_exact_and_a_peer_mesh_is_refused(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from agents.inproc import run_inproc
+    from common.io.trace import read_trace
+    from common.scenario import with_overrides
+    from deploy.catalog import load
+    from tests.conftest import ROOT
+
+    cmd = [sys.executable, "-m", "deploy.cli", "run", "paper-field1", "--duration", "30", "--auth", "password", "--json"]
+    done = subprocess.run(cmd + ["--layout", "router", "--out", str(tmp_path / "r")], cwd=ROOT, capture_output=True,
+                          text=True, timeout=180)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads(done.stdout)
+    assert summary["status"] == "ok" and summary["security"] == "user/password + ACL at the router"
+    ref = run_inproc(with_overrides(load("paper-field1"), {"run.duration": 30.0}))
+    states = read_trace(tmp_path / "r" / "trace.mcap").states
+    assert all(np.array_equal(np.array(st.position), ref.positions[k, i])
+               for i, r in enumerate("012") for k, st in states[r].items())
+    mesh = subprocess.run(cmd + ["--out", str(tmp_path / "m")], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert mesh.returncode == 2 and "--layout router" in mesh.stderr

@@ -33,6 +33,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--listen", metavar="ENDPOINT", action="append", default=[], help="endpoint to listen on (repeatable)")
     g.add_argument("--keystore", metavar="DIR", help="the run's keystore (triseek keystore): mutual TLS as this "
                    "process's role and the run's access control")
+    g.add_argument("--auth", choices=["tls", "password"], default="tls",
+                   help="with --keystore: a certificate (the default) or the role's password (router layout)")
 
 
 class SessionError(RuntimeError):
@@ -50,7 +52,7 @@ def open_session(args, role: str | None = None):
 
     try:
         return zenoh.open(zenoh_config(args.zenoh_config, args.mode, args.connect, args.listen,
-                                       getattr(args, "keystore", None), role))
+                                       getattr(args, "keystore", None), role, getattr(args, "auth", "tls")))
     except SecurityError as err:
         raise SessionError(str(err)) from None
     except zenoh.ZError as err:

@@ -29,7 +29,11 @@ from common import keys, roster
 
 #: The roles that get a certificate.
 ROLES = (roster.LAUNCHER, roster.RECORDER, roster.FIELD, *roster.AGENTS, roster.ROUTER)
-CA_FILE, ACL_FILE = "ca.pem", "acl.json"
+CA_FILE, ACL_FILE, PASSWORDS_FILE = "ca.pem", "acl.json", "passwords.txt"
+#: How processes prove their role: a certificate (mutual TLS), or a user name and password
+#: (the fallback where TLS is not wanted; Zenoh checks it on the listening side of a link only,
+#: so it needs the router layout, where the router listens and knows every client).
+AUTHS = ("tls", "password")
 #: Certificates outlive a run by this much at most.
 VALID_DAYS = 7
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
@@ -92,13 +96,20 @@ def make_keystore(directory: str | Path, run_id: str, layout: str = "peer",
                                                              serialization.PrivateFormat.PKCS8,
                                                              serialization.NoEncryption()))
         (out / f"{role}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    # the fallback's credentials: a random password per role, and the dictionary the router checks
+    import secrets
+
+    passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
+    for role, pw in passwords.items():
+        _write_secret(out / f"{role}.password", pw.encode())
+    _write_secret(out / PASSWORDS_FILE, "".join(f"{r}:{pw}\n" for r, pw in passwords.items()).encode())
     # the CA's key is not kept: nobody can make another certificate for this run
     _write_secret(out / ACL_FILE, json.dumps({"run": run_id, "layout": layout,
                                               "access_control": access_control(run_id)}, indent=1).encode())
     return out
 
 
-def access_control(run_id: str) -> dict:
+def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
     """The ACL every process of run ``run_id`` carries: per role, what it may send in (ingress);
     a process's own output (egress) is its own business."""
     root = keys.run_root(run_id)
@@ -130,7 +141,7 @@ def access_control(run_id: str) -> dict:
             rules.append({"id": rid, "messages": [message], "flows": ["ingress"], "permission": "allow",
                           "key_exprs": exprs})
             ids.append(rid)
-        subjects.append({"id": f"role-{role}", "cert_common_names": [role]})
+        subjects.append({"id": f"role-{role}", subject_key: [role]})
         policies.append({"id": f"policy-{role}", "rules": ids, "subjects": [f"role-{role}"]})
     # everyone may watch who is alive and ready (the readiness protocol), and our own egress is free
     rules.append({"id": "watch", "messages": ["declare_liveliness_subscriber", "liveliness_query"],
@@ -138,7 +149,7 @@ def access_control(run_id: str) -> dict:
     # ("**" does not match a verbatim chunk: the lockstep clock's keys are named too)
     rules.append({"id": "egress", "messages": _ALL_MESSAGES, "flows": ["egress"], "permission": "allow",
                   "key_exprs": ["**", f"{root}/@clock/**"]})
-    subjects.append({"id": "run", "cert_common_names": list(ROLES)})
+    subjects.append({"id": "run", subject_key: list(ROLES)})
     policies.append({"id": "policy-run", "rules": ["watch", "egress"], "subjects": ["run"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
@@ -152,23 +163,35 @@ def keystore_run(keystore: str | Path) -> str:
         raise SecurityError(f"{path}: not a triseek keystore's ACL ({err})") from None
 
 
-def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True) -> None:
+def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth: str = "tls") -> None:
     """Make ``conf`` (a ``zenoh.Config``) speak only mutual TLS as ``role`` with the keys of
-    ``keystore``, and (``carries_acl``) enforce the run's ACL on its ingress."""
+    ``keystore`` (or, ``auth = "password"``, authenticate with the role's password over TCP),
+    and (``carries_acl``) enforce the run's ACL on its ingress."""
     ks = Path(keystore)
-    files = {"ca": ks / CA_FILE, "cert": ks / f"{role}.pem", "key": ks / f"{role}.key", "acl": ks / ACL_FILE}
+    if auth == "password":
+        files = {"password": ks / f"{role}.password", "dictionary": ks / PASSWORDS_FILE, "acl": ks / ACL_FILE}
+    else:
+        files = {"ca": ks / CA_FILE, "cert": ks / f"{role}.pem", "key": ks / f"{role}.key", "acl": ks / ACL_FILE}
     for what, path in files.items():
         if not path.is_file():
             raise SecurityError(f"{path}: missing from the keystore ({what} of role {role!r}); make one with "
                                 "triseek keystore")
-    key_mode = files["key"].stat().st_mode & 0o077
-    if key_mode:
-        raise SecurityError(f"{files['key']}: a private key readable by others (mode {oct(files['key'].stat().st_mode & 0o777)}); "
+    secret = files.get("key") or files["password"]
+    if secret.stat().st_mode & 0o077:
+        raise SecurityError(f"{secret}: a secret readable by others (mode {oct(secret.stat().st_mode & 0o777)}); "
                             "chmod 600 it")
     try:
-        acl = json.loads(files["acl"].read_text())["access_control"]
+        doc = json.loads(files["acl"].read_text())
+        acl = access_control(doc["run"], "usernames") if auth == "password" else doc["access_control"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise SecurityError(f"{files['acl']}: not a triseek ACL ({err})") from None
+    if auth == "password":
+        conf.insert_json5("transport/link/protocols", json.dumps(["tcp"]))
+        conf.insert_json5("transport/auth/usrpwd", json.dumps({
+            "user": role, "password": files["password"].read_text().strip(), "dictionary_file": str(files["dictionary"])}))
+        if carries_acl:
+            conf.insert_json5("access_control", json.dumps(acl))
+        return
     tls = {"root_ca_certificate": str(files["ca"]), "listen_private_key": str(files["key"]),
            "listen_certificate": str(files["cert"]), "connect_private_key": str(files["key"]),
            "connect_certificate": str(files["cert"]), "enable_mtls": True, "verify_name_on_connect": True}

@@ -101,7 +101,7 @@ class InMemoryTransport:
 
 def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
-                 keystore: str | Path | None = None, role: str | None = None):
+                 keystore: str | Path | None = None, role: str | None = None, auth: str = "tls"):
     """A ``zenoh.Config`` from an optional JSON5 file plus flags; multicast scouting is always off.
     With ``keystore``: mutual TLS as ``role`` and the run's ACL (:mod:`common.io.security`;
     clients of a router leave the ACL to the router)."""
@@ -120,7 +120,7 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
 
         if not listen:  # Zenoh's default listens on plain TCP on every interface: not here
             conf.insert_json5("listen/endpoints", "[]")
-        secure(conf, keystore, role, carries_acl=mode != "client")
+        secure(conf, keystore, role, carries_acl=mode != "client", auth=auth)
     return conf
 
 
