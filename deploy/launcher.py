@@ -258,7 +258,8 @@ class Launcher:
             return None
         if self._given_keystore is not None:
             return Path(self._given_keystore)
-        self._keys_dir = Path(tempfile.mkdtemp(prefix="triseek-keys-"))  # mode 0700
+        remove_stale_keystores()
+        self._keys_dir = Path(tempfile.mkdtemp(prefix=f"{KEYS_PREFIX}{os.getpid()}-"))  # mode 0700
         return make_keystore(self._keys_dir, self.run_id, self.layout, hosts)
 
     def _start_emulator(self):
@@ -426,6 +427,22 @@ class Launcher:
             "state_latency_s": latency,
             "processes": self.supervisor.processes(),
         }
+
+
+#: A run's own keystore: ``<tmp>/triseek-keys-<launcher pid>-<random>``, removed when it ends.
+KEYS_PREFIX = "triseek-keys-"
+
+
+def remove_stale_keystores() -> list[str]:
+    """Remove the keystores of runs whose launcher is gone (a SIGKILLed launcher cannot)."""
+    removed = []
+    for d in Path(tempfile.gettempdir()).glob(f"{KEYS_PREFIX}*-*"):
+        pid = d.name[len(KEYS_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit() or Path(f"/proc/{pid}").exists():
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(str(d))
+    return removed
 
 
 def insecure_transport(scenario: Scenario, secure: bool) -> str | None:

@@ -213,6 +213,9 @@ def test_a_sigkilled_packet_mode_launcher_leaves_no_namespace_or_process(tmp_pat
         kill_run(proc, out)
         for name in _ours(proc.pid):
             subprocess.run(["ip", "netns", "del", name], timeout=30)
+        from deploy.launcher import remove_stale_keystores
+
+        remove_stale_keystores()  # the killed launcher's (a next run would remove it too)
     assert read_trace(out / "trace.mcap").states["0"], "the recorder finished its trace"
 
 

@@ -325,3 +325,20 @@ def test_a_run_with_the_password_fallback_is_exact_and_a_peer_mesh_is_refused(tm
                for i, r in enumerate("012") for k, st in states[r].items())
     mesh = subprocess.run(cmd + ["--out", str(tmp_path / "m")], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert mesh.returncode == 2 and "--layout router" in mesh.stderr
+
+
+def test_a_killed_runs_keystore_is_removed_by_the_next_run_not_a_live_ones():
+    import subprocess
+    import tempfile
+
+    from deploy.launcher import KEYS_PREFIX, remove_stale_keystores
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = tempfile.mkdtemp(prefix=f"{KEYS_PREFIX}{dead.pid}-")
+    live = tempfile.mkdtemp(prefix=f"{KEYS_PREFIX}{os.getpid()}-")
+    try:
+        assert stale in remove_stale_keystores()
+        assert not os.path.exists(stale) and os.path.exists(live)
+    finally:
+        os.rmdir(live)

@@ -406,3 +406,6 @@ def test_a_sigkilled_launcher_leaves_no_orphans_and_a_finished_trace(tmp_path):
         assert not trace.truncated and len(trace.states["0"]) > 0
     finally:
         kill_run(proc, out)
+        from deploy.launcher import remove_stale_keystores
+
+        remove_stale_keystores()  # the killed launcher's (a next run would remove it too)
