@@ -244,6 +244,19 @@ def test_attacks_on_a_running_run_change_nothing(tmp_path):
         assert len(trace.states[r]) == 4001
         for k, st in trace.states[r].items():
             assert np.array_equal(np.array(st.position), ref.positions[k, i]), (r, k)
+    # and the trace holds what a clean run's holds: the same states, the same receipts
+    clean = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "paper-field1", "--duration", "400",
+                            "--out", str(tmp_path / "clean"), "--json"], cwd=ROOT, capture_output=True, text=True,
+                           timeout=180)
+    assert clean.returncode == 0, clean.stderr[-2000:]
+    other = read_trace(tmp_path / "clean" / "trace.mcap")
+
+    def content(tr):
+        states = {(r, k, st.position, st.measurement, st.gradient) for r, by in tr.states.items() for k, st in by.items()}
+        receipts = {(dst, row.sender, row.seq) for dst, rows in tr.received.items() for row in rows}
+        return states, receipts
+
+    assert content(trace) == content(other)
 
 
 def test_the_router_refuses_plain_tcp_beyond_loopback(tmp_path):
