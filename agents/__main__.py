@@ -103,6 +103,7 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
                 log.error("no start message within %.0f s" % start_timeout if not stop.is_set() else "stopped before start")
                 return 130 if stop.is_set() else 1
         clock = agent.clock
+        log.info("started (%s clock)", "lockstep" if lockstep else "wall")
         if not lockstep:  # the wall clock's deadlines are the host's to keep: ask for a real-time thread
             agent.stats.realtime = ask_realtime()
             log.info("real-time scheduling: %s", agent.stats.realtime)

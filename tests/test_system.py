@@ -92,20 +92,20 @@ def _start_background(out, *args):
 
 
 def _wait_started(out):
-    wait_for(lambda: (out / "processes.json").exists() and (out / "agent2.log").exists()
-             and "alive" in (out / "agent2.log").read_text(), 60, "agent 2 alive")
-    def leader_recorded():
-        try:
-            return len(read_trace(out / "trace.mcap").states.get("0", {})) > 0
-        except Exception:  # not there yet, or not a first complete chunk yet
-            return False
+    """Until every agent has its start (its log says so), then 1.5 s more: the run is stepping.
+    (Not from the trace: reading it mid-run once showed no state for a whole 30 s run here.)"""
+    def started():
+        logs = [out / f"agent{i}.log" for i in "012"]
+        return all(p.exists() and "started (" in p.read_text() for p in logs)
 
-    wait_for(leader_recorded, 60, "the leader's states in the trace")
+    wait_for(started, 60, "the agents' start")
+    time.sleep(1.5)
 
 
 def test_a_crashed_agent_ends_the_run_with_a_clear_status(tmp_path):
     out = tmp_path / "run"
-    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2", "--clock", "wall")
+    # 100 s of wall time: the test acts long before the end, even when the host is slow to show the start
+    proc = _start_background(out, "paper-field1", "--duration", "200", "--time-scale", "2", "--clock", "wall")
     try:
         _wait_started(out)
         pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
@@ -125,7 +125,8 @@ def test_a_crashed_agent_ends_the_run_with_a_clear_status(tmp_path):
 
 def test_ctrl_c_stops_everything_and_leaves_a_finished_trace(tmp_path):
     out = tmp_path / "run"
-    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2", "--clock", "wall")
+    # 100 s of wall time: the test acts long before the end, even when the host is slow to show the start
+    proc = _start_background(out, "paper-field1", "--duration", "200", "--time-scale", "2", "--clock", "wall")
     try:
         _wait_started(out)
         t0 = time.monotonic()
@@ -385,7 +386,8 @@ def test_a_sigkilled_launcher_leaves_no_orphans_and_a_finished_trace(tmp_path):
     import os
 
     out = tmp_path / "run"
-    proc = _start_background(out, "paper-field1", "--duration", "60", "--time-scale", "2", "--clock", "wall")
+    # 100 s of wall time: the test acts long before the end, even when the host is slow to show the start
+    proc = _start_background(out, "paper-field1", "--duration", "200", "--time-scale", "2", "--clock", "wall")
     pids = {}
     try:
         _wait_started(out)
