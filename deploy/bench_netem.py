@@ -150,12 +150,12 @@ def run_netem(quick: bool = False) -> dict:
     out: dict = {}
     netns.cleanup()
     try:
-        netns._ip_batch([f"netns add {veth['a']}", f"netns add {veth['b']}",
+        netns.ip_batch([f"netns add {veth['a']}", f"netns add {veth['b']}",
                          f"link add tskva{pid % 10000} netns {veth['a']} type veth peer name tskvb{pid % 10000} "
                          f"netns {veth['b']}"], "making the veth baseline")
         for side, host in (("a", 1), ("b", 2)):
             dev = f"tskv{side}{pid % 10000}"
-            netns._ip_batch(["link set lo up", f"addr add 10.199.0.{host}/24 dev {dev}", f"link set {dev} up"],
+            netns.ip_batch(["link set lo up", f"addr add 10.199.0.{host}/24 dev {dev}", f"link set {dev} up"],
                             "configuring the veth baseline", veth[side])
         out["veth"] = _measure(veth["a"], veth["b"], "10.199.0.2", samples, flood_s)
         base = load("paper-field1").raw

@@ -280,14 +280,6 @@ def _setns(fd: int) -> None:
         raise OSError(err, f"setns: {os.strerror(err)}")
 
 
-def _tight_timers() -> None:
-    """Ask the kernel to fire our timers on time (``PR_SET_TIMERSLACK`` 1 ns; default 50 us)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(29, 1, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
-
-
 def open_tun(name: str, netns: str | None) -> int:
     """Create TUN device ``name`` in namespace ``netns`` (``None``: this one); its fd, non-blocking.
     The device lives as long as the fd (and so as long as this process)."""
@@ -318,7 +310,6 @@ def serve(spec_path: str) -> int:
     from deploy import netns
 
     spec = json.loads(open(spec_path).read())
-    _tight_timers()
     try:
         scenario = load_scenario(spec["scenario"])
     except ScenarioError as err:
@@ -335,10 +326,11 @@ def serve(spec_path: str) -> int:
         for b in devices:
             if a == b:
                 continue
-            faults = plan.get(a, b) if a in roster.LINK_ENDS and b in roster.LINK_ENDS else None
-            spec_ab = scenario.faults.spec(a, b) if a in roster.LINK_ENDS and b in roster.LINK_ENDS else None
-            rate = getattr(spec_ab, "rate_kbit", 0.0) or 0.0
-            links[(a, b)] = LinkState(f"{a}->{b}", faults, rate * 1000 / 8, getattr(spec_ab, "queue", 0) or 0)
+            planned = a in roster.LINK_ENDS and b in roster.LINK_ENDS  # the launcher's and recorder's: never
+            faults = plan.get(a, b) if planned else None
+            spec_ab = scenario.faults.spec(a, b) if planned else None
+            rate, queue = (spec_ab.rate_kbit, spec_ab.queue) if spec_ab is not None else (0.0, 0)
+            links[(a, b)] = LinkState(f"{a}->{b}", faults, rate * 1000 / 8, queue)
     emu = Emulator(devices, {n.role: n.address for n in nodes}, links, scenario.run.time_scale)
 
     def on_signal(_sig, _frame):
@@ -402,7 +394,6 @@ class EmulatorProcess:
         self.log_path = Path(out_dir) / "netem.log"
         self.on_stats = on_stats
         self.final: dict | None = None
-        self.last: dict | None = None
         self._ready = threading.Event()
         self._fresh = threading.Event()  # a stats line was handed on
         self._ready_msg: dict | None = None
@@ -424,7 +415,6 @@ class EmulatorProcess:
                 self._ready_msg = msg
                 self._ready.set()
             elif "stats" in msg:
-                self.last = msg["stats"]
                 if msg["stats"].get("final"):
                     self.final = msg["stats"]
                 try:

@@ -67,7 +67,7 @@ def missing_privilege() -> str | None:
     return None
 
 
-def _ip_batch(commands: list[str], what: str, netns: str | None = None) -> None:
+def ip_batch(commands: list[str], what: str, netns: str | None = None) -> None:
     """Run ``ip`` commands (one ``ip -batch``), inside ``netns`` when given."""
     if not commands:
         return
@@ -117,14 +117,14 @@ def plan_nodes(roles: list[str], owner: int, net: ipaddress.IPv4Network) -> dict
 def create(nodes: dict[str, Node]) -> None:
     """Make the namespaces (loopback up); the emulator adds the TUN devices and addresses."""
     inside = [n.netns for n in nodes.values() if n.netns is not None]
-    _ip_batch([f"netns add {ns}" for ns in inside], "making the network namespaces")
+    ip_batch([f"netns add {ns}" for ns in inside], "making the network namespaces")
     for ns in inside:
-        _ip_batch(["link set lo up"], f"bringing up loopback in {ns}", ns)
+        ip_batch(["link set lo up"], f"bringing up loopback in {ns}", ns)
 
 
 def configure(node: Node, prefix_len: int) -> None:
     """Give ``node``'s TUN device (opened by the emulator) its address and bring it up."""
-    _ip_batch([f"addr add {node.address}/{prefix_len} dev {node.dev}", f"link set {node.dev} up"],
+    ip_batch([f"addr add {node.address}/{prefix_len} dev {node.dev}", f"link set {node.dev} up"],
               f"configuring {node.dev} of {node.netns or 'the host'}", node.netns)
 
 
