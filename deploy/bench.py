@@ -172,6 +172,65 @@ def sleep_stalls(seconds: float = 10.0) -> dict:
     return {"seconds": seconds, "stalls_over_10ms": int((over > 0.01).sum()), "max_stall_s": float(over.max())}
 
 
+class ThreadCPU:
+    """Samples the CPU time of every thread of a run's children (``processes.json`` in
+    ``out``) twice a second while the run goes, keeping each thread's last reading: where an
+    agent's CPU goes -- its Python main thread, its other Python threads (zenoh-python's callback
+    dispatch, ours) and Zenoh's own Rust threads (named ``rx-*``, ``net-*``, ``acc-*``, ``tx-*``)."""
+
+    def __init__(self, out):
+        import threading
+
+        self.out = out
+        self.last: dict[tuple[str, int], tuple[str, bool, float]] = {}  # (role, tid) -> (name, main, cpu s)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="thread-cpu")
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(5.0)
+
+    def _loop(self) -> None:
+        import json
+        import os
+
+        tick = os.sysconf("SC_CLK_TCK")
+        while not self._stop.wait(0.5):
+            try:
+                children = json.loads((self.out / "processes.json").read_text())
+            except (OSError, ValueError):
+                continue
+            for c in children:
+                pid = c["pid"]
+                try:
+                    tids = os.listdir(f"/proc/{pid}/task")
+                except OSError:
+                    continue
+                for tid in tids:
+                    try:
+                        stat = open(f"/proc/{pid}/task/{tid}/stat").read()
+                    except OSError:
+                        continue
+                    name = stat[stat.index("(") + 1:stat.rindex(")")]
+                    fields = stat[stat.rindex(")") + 2:].split()
+                    self.last[(c["role"], int(tid))] = (name, int(tid) == pid, (int(fields[11]) + int(fields[12])) / tick)
+
+    def by_role(self, steps: int) -> dict:
+        """Per agent, ms of CPU per step in each group of threads."""
+        out: dict = {}
+        for (role, _tid), (name, main, cpu) in self.last.items():
+            if not roster.is_agent(role):
+                continue
+            group = "main" if main else ("python" if name.startswith("python") else "zenoh")
+            row = out.setdefault(role, {"main": 0.0, "python": 0.0, "zenoh": 0.0})
+            row[group] += 1e3 * cpu / steps
+        return {r: {k: round(v, 3) for k, v in row.items()} for r, row in sorted(out.items())}
+
+
 def run_lockstep(quick: bool = False) -> dict:
     """The lockstep clock's speed: paper-field1 (500 s; 100 s with ``quick``) as real processes on
     virtual time, against the in-process engine running the same scenario in the same benchmark;
@@ -192,7 +251,8 @@ def run_lockstep(quick: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         out = Path(tmp) / "lockstep"
         sc, path = prepare(scenario, out, {"run.clock": "lockstep", "run.duration": duration})
-        summary = Launcher(sc, path, out, log=lambda m: None).run().summary
+        with ThreadCPU(out) as threads:
+            summary = Launcher(sc, path, out, log=lambda m: None).run().summary
         trace = read_trace(out / "trace.mcap")
         same = all(np.array_equal(np.array(st.position), ref.positions[k, i])
                    for i, r in enumerate(roster.AGENTS) for k, st in trace.states[r].items())
@@ -204,6 +264,9 @@ def run_lockstep(quick: bool = False) -> dict:
         "inproc_wall_s": inproc_s, "inproc_steps_per_s": steps / inproc_s, "lockstep_over_inproc_time": wall / inproc_s,
         "supersteps": summary["lockstep"]["supersteps"], "launch_to_alive_s": summary["launch_to_alive_s"],
         "agent_cpu_ms_per_step": summary["cpu_ms_per_step"],
+        # the same CPU by thread group (sampled, so a little under the total): the Python main
+        # thread, the other Python threads, and Zenoh's own (Rust) threads
+        "agent_cpu_ms_per_step_by_thread": threads.by_role(steps),
         "field_cpu_ms_per_query": summary["field_cpu_ms_per_query"],
         "raw_pingpong_cpu_ms_per_round_trip": baseline["cpu_ms_per_round_trip"],
         "agent_step_over_round_trip_cpu": _median_cpu(summary) / baseline["cpu_ms_per_round_trip"],
