@@ -26,6 +26,7 @@ import math
 import os
 import queue
 import threading
+import time
 
 from agents.step import Agent
 from agents.virtual import Runner
@@ -36,6 +37,8 @@ from common.io.netem import FaultyTransport
 #: Wall seconds a field query may take before the run is declared broken (not a fault of the
 #: plan: in virtual time the field service answers at once).
 QUERY_TIMEOUT_S = 30.0
+#: Wall seconds between asking again a query that found no field service.
+QUERY_RETRY_S = 0.2
 #: How often (wall s) a blocked wait looks at the stop event.
 STOP_POLL_S = 0.5
 
@@ -150,10 +153,23 @@ class LockstepAgent:
 
     def _answer(self, op):
         def ask(payload: bytes, _t_arr: float) -> bytes:
-            reply = self.zenoh.query(op.key, payload, QUERY_TIMEOUT_S)
-            if reply is None:
-                raise LockstepError(f"the field service did not answer a query within {QUERY_TIMEOUT_S:.0f} s")
-            return reply
+            # In virtual time the field service answers whenever it can: a query that finds no
+            # field service (its links were down: a process stopped for longer than the links'
+            # patience) is asked again until QUERY_TIMEOUT_S of wall time have passed. Retrying
+            # changes no result -- the answer is the field at the query's position -- only
+            # whether the run can go on.
+            t0 = time.monotonic()
+            while True:
+                remaining = QUERY_TIMEOUT_S - (time.monotonic() - t0)
+                reply = self.zenoh.query(op.key, payload, max(remaining, 0.1))
+                if reply is not None:
+                    return reply
+                if self.stop.is_set():
+                    raise Interrupted()
+                if time.monotonic() - t0 >= QUERY_TIMEOUT_S:
+                    raise LockstepError(f"no answer from the field service to a query for {QUERY_TIMEOUT_S:.0f} s "
+                                        "(is it running, and linked to this agent?)")
+                self.stop.wait(QUERY_RETRY_S)
 
         return self.layer.answer(self.role, op.payload, self.clock.now(), op.deadline, ask)
 

@@ -90,6 +90,11 @@ class AgentStats:
     #: ... or a second, different state for a (sender, step) already held (the first is kept)
     conflicts: int = 0
     received: int = 0
+    #: what it sent, so a reader of the trace can tell a complete record from a partial one:
+    #: states published, step rows and reports sent (:mod:`common.io.audit`)
+    states_published: int = 0
+    step_rows: int = 0
+    reports: int = 0
     unfaulted: int = 0  # messages taken before the run's clock existed: no link fault applied
     realtime: str = "-"  # the scheduling the wall driver got (common.io.proc.ask_realtime)
     cpu_s: float = 0.0  # the process's CPU time (all threads) from the start to its last step
@@ -342,6 +347,8 @@ class Agent:
         if not (self._received or self._steps):
             return
         self._report_seq += 1
+        self.stats.reports += 1
+        self.stats.step_rows += len(self._steps)
         report = messages.Report(self.role, self._report_seq, stamp, self._received, self._steps)
         self._received, self._steps = [], []
         self.publish(keys.report(self.run_id, self.role), messages.encode(report))
@@ -355,6 +362,7 @@ class Agent:
         return self._measurement(reply)
 
     def _publish(self, state: messages.State) -> None:
+        self.stats.states_published += 1
         self.publish(keys.state(self.run_id, self.role), messages.encode(state))
 
     def _measurement(self, reply: bytes | None) -> float | None:

@@ -148,8 +148,8 @@ def cmd_run(args) -> int:
     import signal
     from pathlib import Path
 
-    from deploy.launcher import (Launcher, insecure_transport, password_needs_router, prepare, router_with_link_faults,
-                                 run_id_for)
+    from deploy.launcher import (Launcher, finite, insecure_transport, password_needs_router, prepare,
+                                 router_with_link_faults, run_id_for)
 
     def sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -191,9 +191,9 @@ def cmd_run(args) -> int:
                         log=(lambda m: print(m, file=sys.stderr)) if args.json else print, secure=not args.insecure,
                         keystore=Path(args.keystore) if args.keystore else None, auth=args.auth)
     result = launcher.run()
-    summary = result.summary
+    summary = finite(result.summary)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(json.dumps(summary, indent=2, allow_nan=False))
     else:
         _print({k: v for k, v in summary.items() if k not in ("processes", "state_latency_s", "netem")}, False)
         print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
@@ -441,7 +441,7 @@ def cmd_start(args) -> int:
 
     scenario = load(args.scenario)
     try:
-        session = open_session(args, roster.LAUNCHER)
+        session = open_session(args, roster.LAUNCHER, scenario.run.clock)
     except SessionError as err:
         print(f"triseek: {err}", file=sys.stderr)
         return 1

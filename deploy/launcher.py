@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -27,10 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from common import keys, messages, roster
+from common.io import audit
 from common.io.clock import WallClock
 from common.io.proc import TokenWatcher, close_session
 from common.io.trace import TRACE_FILE, TraceError, host_lateness, read_trace
-from common.io.transport import zenoh_config
+from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 from common.scenario import Scenario, load_scenario, to_toml, with_overrides
 from deploy import netns, topology
 from deploy.lockstep import Coordinator, LockstepFailed
@@ -46,6 +48,10 @@ START_LEAD_S = 0.5
 LOCKSTEP_WALL_LIMIT_S, LOCKSTEP_WALL_PER_SIM_S = 60.0, 0.5
 #: A wall-clock run whose unexplained deadline misses exceed this fraction of agent-steps is degraded.
 MISS_BUDGET = 1e-3
+#: After the agents: wall seconds the field service and the recorder have, once told ``stop``,
+#: to send their last words and finish the trace by themselves (a recorder that fell behind --
+#: stopped, starved -- catches up here); then SIGTERM.
+FINISH_TIMEOUT_S = 20.0
 
 
 class LaunchError(RuntimeError):
@@ -159,12 +165,14 @@ class Launcher:
                 common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
                 if topo.router_listen is not None:
                     ks = topo.endpoints[roster.LAUNCHER].keystore
-                    router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen]
+                    router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen,
+                                                                        "--clock", self.scenario.run.clock]
                                        + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
                     topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
                 le = topo.endpoints[roster.LAUNCHER]
                 self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen),
-                                                        le.keystore, roster.LAUNCHER, self.auth))
+                                                        le.keystore, roster.LAUNCHER, self.auth,
+                                                        LOCKSTEP_PATIENCE_S if self.scenario.run.clock == "lockstep" else None))
                 alive = TokenWatcher(self._session, keys.all_alive(self.run_id))
                 ready = TokenWatcher(self._session, keys.all_ready(self.run_id))
                 watchers = [alive, ready]
@@ -200,6 +208,12 @@ class Launcher:
                 if running:
                     raise LaunchError(f"{', '.join(roster.name(r) for r in sorted(running))} still running "
                                       f"{limit:.0f} s after the start")
+                control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
+                behind = sup.wait_finished(frozenset({roster.FIELD, roster.RECORDER}), FINISH_TIMEOUT_S,
+                                           done=frozenset(roster.AGENTS))
+                if behind:
+                    self.log(f"warning: {', '.join(roster.name(r) for r in sorted(behind))} still running "
+                             f"{FINISH_TIMEOUT_S:.0f} s after the run's stop message: ended by SIGTERM")
             except KeyboardInterrupt:
                 interrupted = True
                 status, reason = "interrupted", "stopped by Ctrl-C"
@@ -245,7 +259,7 @@ class Launcher:
         if status == "ok" and injected:
             status, reason = "degraded", "; ".join(injected)
         summary = self.summarise(status, reason, wall_s, launch_to_alive)
-        (self.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        write_summary(self.out_dir / "summary.json", summary)
         code = 130 if interrupted else (0 if status in ("ok", "degraded") else 1)
         return RunResult(summary, code)
 
@@ -381,6 +395,16 @@ class Launcher:
                                            "link fault" for r, n in unfaulted.items())
                     latency = {r: {k: d.get(k) for k in ("latency_p50_s", "latency_p99_s", "latency_max_s")}
                                for r, d in sorted(tr.diags.items())}
+                # a record with less than its senders sent, or agents that could not measure or
+                # step, is not the run the numbers above claim to describe
+                lacks = audit.missing(tr, sc)
+                if lacks:
+                    incomplete = "trace incomplete: " + "; ".join(lacks)
+                    print(f"triseek: warning: {incomplete}", file=sys.stderr)
+                short = audit.shortfalls(tr, sc)
+                if status in ("ok", "degraded") and (lacks or short):
+                    status = "degraded"
+                    reason = "; ".join([*([reason] if reason else []), *([incomplete] if lacks else []), *short])
             except TraceError as err:  # a damaged trace is reported, not fatal to the summary
                 reason = (reason + "; " if reason else "") + f"trace unreadable: {err}"
         # with packet-level link faults, TCP turns losses into delays the in-process world cannot
@@ -427,6 +451,32 @@ class Launcher:
             "state_latency_s": latency,
             "processes": self.supervisor.processes(),
         }
+
+
+def finite(value):
+    """``value`` with every NaN or infinite float replaced by ``None`` (JSON has neither)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite(v) for v in value]
+    return value
+
+
+def write_summary(path: Path, summary: dict) -> bool:
+    """Write ``summary`` as JSON to ``path`` whole or not at all (a reader never sees half a
+    file); when the disk refuses, say so on stderr -- the command prints the summary anyway."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(json.dumps(finite(summary), indent=2, allow_nan=False))
+        tmp.replace(path)
+        return True
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        print(f"triseek: error: cannot write {path}: {err.strerror or err}; the summary is only printed", file=sys.stderr)
+        return False
 
 
 #: A run's own keystore: ``<tmp>/triseek-keys-<launcher pid>-<random>``, removed when it ends.

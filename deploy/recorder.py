@@ -59,14 +59,14 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
     bus_log = attach_bus_log(lambda key, payload: held.append((key, payload)), run_id, roster.RECORDER)
     log.info("trace %s started; opening the Zenoh session", out)
     try:
-        session = open_session(zenoh_args, roster.RECORDER)
+        session = open_session(zenoh_args, roster.RECORDER, scenario.run.clock)
     except SessionError as err:
         log.error("%s", err)
         for key, payload in held:  # never on the wire: written as they are, the trace says why
             writer.add_wire(key, payload, time.time())
         writer.finish()  # a complete trace with the reason in its log, not a torn file
         return 1
-    sub = token = ready = agents = None
+    sub = token = ready = agents = write_error = None
     try:
         if lockstep:  # no wall to read: the writer logs at the stamps (stamp_time)
             sub = session.declare_subscriber(
@@ -103,7 +103,10 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
             if time.monotonic() >= next_flush:
                 writer.flush()
                 next_flush = time.monotonic() + FLUSH_EVERY_S
-        return 0
+    except OSError as err:  # the disk is full, or gone: keep what is on it, say so, end
+        write_error = err
+        log.error("cannot write the trace %s: %s; it keeps what was written before (%d messages taken); "
+                  "`triseek trace recover %s` makes that a complete file", out, err.strerror or err, writer.written, out)
     finally:
         # finish the trace whatever happens while letting go of Zenoh
         try:
@@ -116,11 +119,22 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
                         log.warning("undeclare failed: %s", err)
             log.info("finishing the trace: %d messages (%d invalid), %d view messages", writer.written,
                      writer.invalid, writer.view_messages)
-            _drain(take, inbox)  # what arrived before the subscriber went away
+            if write_error is None:
+                _drain(take, inbox)  # what arrived before the subscriber went away
+        except OSError as err:
+            write_error = err
+            log.error("cannot write the trace %s: %s", out, err.strerror or err)
         finally:
-            writer.finish()
+            if write_error is None:
+                try:
+                    writer.finish()
+                except OSError as err:
+                    write_error = err
+                    log.error("cannot finish the trace %s: %s; it keeps what was written before", out, err.strerror or err)
+        code = 0 if write_error is None else 1
         if not close_session(session, log):
-            hard_exit(0)
+            hard_exit(code)
+    return code
 
 
 def _drain(take, inbox: queue.SimpleQueue) -> None:

@@ -34,7 +34,7 @@ def main(zenoh_args) -> int:
     if exposed:
         log.warning("--insecure: listening on %s with no authentication and no access control", ", ".join(exposed))
     try:
-        session = open_session(zenoh_args, roster.ROUTER)
+        session = open_session(zenoh_args, roster.ROUTER, getattr(zenoh_args, "clock", "wall"))
     except SessionError as err:
         log.error("%s", err)
         return 1
@@ -66,6 +66,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     add_zenoh_arguments(parser)
     parser.add_argument("--insecure", action="store_true",
                         help="allow plain TCP beyond loopback (no authentication, no access control)")
+    parser.add_argument("--clock", choices=("wall", "lockstep"), default="wall",
+                        help="the runs' clock: on lockstep, links outlast a process stopped for up to a minute "
+                             "(default wall: Zenoh's 10 s lease, how a crash or a partition is seen)")
     return parser
 
 

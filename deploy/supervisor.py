@@ -130,16 +130,17 @@ class Supervisor:
                 raise ChildFailed(f"{roster.name(c.role)} (pid {c.proc.pid}) exited with code {code}"
                                   + (f": {' | '.join(tail)}" if tail else "") + f" (log: {c.log_path})")
 
-    def wait_finished(self, roles: frozenset[str], timeout: float) -> set[str]:
+    def wait_finished(self, roles: frozenset[str], timeout: float, done: frozenset[str] = frozenset()) -> set[str]:
         """Block until every child in ``roles`` has exited with 0 or was crashed on purpose,
-        or ``timeout`` wall seconds pass (returns those still running). No polling: the
+        or ``timeout`` wall seconds pass (returns those still running); ``done``: children that
+        already finished, for whom exit code 0 is no failure either. No polling: the
         children's exits wake it. Raises :class:`ChildFailed` as :meth:`check` does."""
         import time
 
         deadline = time.monotonic() + timeout
         with self._exited:
             while True:
-                self.check(finished_ok=roles)
+                self.check(finished_ok=roles | done)
                 running = {c.role for c in self.children
                            if c.role in roles and not (c.exit_code == 0 or c.role in self.crashed)}
                 remaining = deadline - time.monotonic()

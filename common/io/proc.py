@@ -18,7 +18,7 @@ import threading
 import time
 
 from common import roster
-from common.io.transport import zenoh_config
+from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 
 #: Wall seconds a session's close() may take before the process exits without it.
 CLOSE_TIMEOUT_S = 3.0
@@ -41,9 +41,10 @@ class SessionError(RuntimeError):
     """A Zenoh session could not be opened (bad config file, unreachable router, port in use)."""
 
 
-def open_session(args, role: str | None = None):
+def open_session(args, role: str | None = None, clock: str = "wall"):
     """Open a Zenoh session from the parsed flags as ``role`` (its certificate, with
-    ``--keystore``); multicast scouting is always off.
+    ``--keystore``); multicast scouting is always off; on the ``lockstep`` clock, links that
+    outlast a stopped process (:data:`~common.io.transport.LOCKSTEP_PATIENCE_S`).
 
     Raises :class:`SessionError` with the endpoints involved instead of Zenoh's own error."""
     import zenoh
@@ -52,7 +53,8 @@ def open_session(args, role: str | None = None):
 
     try:
         return zenoh.open(zenoh_config(args.zenoh_config, args.mode, args.connect, args.listen,
-                                       getattr(args, "keystore", None), role, getattr(args, "auth", "tls")))
+                                       getattr(args, "keystore", None), role, getattr(args, "auth", "tls"),
+                                       LOCKSTEP_PATIENCE_S if clock == "lockstep" else None))
     except SecurityError as err:
         raise SessionError(str(err)) from None
     except zenoh.ZError as err:
@@ -84,7 +86,7 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
     if not connect:
         return log, stop, scenario, None, 0
     try:
-        session = open_session(zenoh_args, role)
+        session = open_session(zenoh_args, role, scenario.run.clock)
     except SessionError as err:
         log.error("%s", err)
         return log, stop, scenario, None, 1

@@ -99,12 +99,23 @@ class InMemoryTransport:
 # -- Zenoh ------------------------------------------------------------------------------------------
 
 
+#: On the lockstep clock, how long (s) a process may be stopped -- SIGSTOP, a debugger, a host
+#: swapping -- and only delay the run: its links stay up that long. Zenoh's defaults (a 10 s
+#: lease; a put blocked on a full queue closes the link after 5 s) would tear a stalled
+#: process's links down and lose the messages in flight, which on virtual time means a run that
+#: cannot go on. On the wall clock the defaults stay: there the lease is how a peer's crash or
+#: partition is seen (docs/step-semantics.md).
+LOCKSTEP_PATIENCE_S = 60.0
+
+
 def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
-                 keystore: str | Path | None = None, role: str | None = None, auth: str = "tls"):
+                 keystore: str | Path | None = None, role: str | None = None, auth: str = "tls",
+                 patience_s: float | None = None):
     """A ``zenoh.Config`` from an optional JSON5 file plus flags; multicast scouting is always off.
     With ``keystore``: mutual TLS as ``role`` and the run's ACL (:mod:`common.io.security`;
-    clients of a router leave the ACL to the router)."""
+    clients of a router leave the ACL to the router). ``patience_s``: the link lease and how
+    long a blocked put waits before the link is closed (:data:`LOCKSTEP_PATIENCE_S`)."""
     import zenoh
 
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
@@ -115,6 +126,10 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if patience_s is not None:
+        conf.insert_json5("transport/link/tx/lease", str(int(patience_s * 1000)))
+        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                          str(int(patience_s * 1e6)))
     if keystore is not None:
         from common.io.security import secure
 

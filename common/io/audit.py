@@ -1,0 +1,57 @@
+"""What a finished run's trace lacks, and what its processes could not do: the reasons a run
+that otherwise went to plan is not ``ok``.
+
+Every agent says in its final diag what it sent -- states published, step rows and reports
+(:class:`agents.step.AgentStats`) -- so the trace can be checked against the senders' own
+counts: a recorder that was stopped, starved or killed leaves a record with fewer messages than
+were sent, and a run reviewed from such a record would report a wrong final error as if it were
+the run's. The diags also say what the agents could not do (measure, step), which the plan may
+or may not explain; either way a run where it happened did not measure what a clean one does.
+"""
+
+from __future__ import annotations
+
+from common import roster
+from common.io.trace import TraceContents
+from common.scenario import Scenario
+
+
+def crashed_by_plan(scenario: Scenario) -> set[str]:
+    """Roles the scenario's fault plan crashes (they send no final diag)."""
+    return {p.role for p in scenario.faults.processes if p.action == "crash"}
+
+
+def missing(tr: TraceContents, scenario: Scenario) -> list[str]:
+    """What the trace lacks against its senders' own counts, one sentence each (empty: complete)."""
+    out = []
+    crashed = crashed_by_plan(scenario)
+    for r in roster.AGENTS:
+        if r in crashed:
+            continue
+        d = tr.diags.get(r)
+        if d is None:
+            out.append(f"the trace has no final diag from {roster.name(r)}")
+            continue
+        for what, count, held in (("states", d.get("states_published"), len(tr.states.get(r, {}))),
+                                  ("step rows", d.get("step_rows"), len(tr.steps.get(r, {})))):
+            if type(count) is int and held < count:
+                out.append(f"the trace holds {held} of the {count} {what} {roster.name(r)} sent")
+    if roster.FIELD not in crashed and roster.FIELD not in tr.service_diags:
+        out.append(f"the trace has no final diag from the {roster.name(roster.FIELD)}")
+    return out
+
+
+def shortfalls(tr: TraceContents, scenario: Scenario) -> list[str]:
+    """What the agents could not do, from their diags: failed measurements, steps not made."""
+    out = []
+    crashed = crashed_by_plan(scenario)
+    n_steps = int(round(scenario.run.duration / scenario.run.dt))
+    for r, d in sorted(tr.diags.items()):
+        if not roster.is_agent(r):
+            continue
+        failed, steps = d.get("field_failures"), d.get("steps")
+        if type(failed) is int and failed > 0:
+            out.append(f"{roster.name(r)} could not measure {failed} times (field queries failed)")
+        if r not in crashed and type(steps) is int and steps < n_steps:
+            out.append(f"{roster.name(r)} made {steps} of its {n_steps} steps")
+    return out
