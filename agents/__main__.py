@@ -145,7 +145,7 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
         zenoh_transport.undeclare_all()
         if transport.clock is not None:
             transport.clock.close()  # after the subscribers: nothing is scheduled on a closed clock
-        if not close_session(session, log):
+        if not close_session(session, log, scenario.run.clock):
             hard_exit(code)
 
 

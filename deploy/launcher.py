@@ -199,7 +199,9 @@ class Launcher:
                 self._trace_log(f"Zenoh session {self._session.zid()}")
                 if coordinator is not None:
                     self.lockstep = coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * self.scenario.run.duration)
-                    limit = 30.0  # the agents only report and exit after the final tick
+                    # the agents only report and exit after the final tick -- once what they
+                    # queued for a process that fell behind is sent (LOCKSTEP_PATIENCE_S)
+                    limit = 30.0 + LOCKSTEP_PATIENCE_S
                 else:
                     clock = WallClock(start_wall, self.scenario.run.time_scale, "launcher-clock")
                     sup.schedule_process_faults(self.scenario.faults, clock, self._say_safely)

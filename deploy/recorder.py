@@ -3,7 +3,7 @@
 Subscribes to the run's whole key space and writes every sample as received into an MCAP trace
 (format in :mod:`common.io.trace`). Flushes a chunk at least once a second, so a crash loses at
 most the last second; finishes the file (summary, metadata, attachment) on SIGTERM/SIGINT, or
-after the run's ``stop`` control message once the agents (and their final reports) are gone.
+after the run's ``stop`` control message once every process's final diag is in (or nothing more comes).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from common import keys, roster
+from common.io.audit import crashed_by_plan
 from common.io.proc import (SessionError, TokenWatcher, add_zenoh_arguments, attach_bus_log, close_session,
                             detach_bus_log, hard_exit, open_session, start)
 from common.io.trace import TraceError, TraceWriter
@@ -25,6 +26,8 @@ LINK_TIMEOUT_S = 30.0
 #: After the run's stop message, how long the recorder waits for the agents' and the field
 #: service's final reports (until their liveliness tokens are gone).
 AGENTS_GONE_S = 10.0
+#: ... and at most this long after it, whatever still comes.
+FINISH_CAP_S = 60.0
 
 
 def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Path | None = None) -> int:
@@ -87,19 +90,27 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
             ready = session.liveliness().declare_token(keys.ready(run_id, roster.RECORDER))
         log.info("alive; recording %s to %s", keys.everything(run_id), out)
         next_flush = time.monotonic() + FLUSH_EVERY_S
-        stop_by = None  # after the run's stop message: until the agents are gone, at most AGENTS_GONE_S
+        # After the run's stop message: until every process the plan does not crash has sent its
+        # final diag -- its last message, so everything it sent before is in (one session's
+        # messages arrive in order; its liveliness token may go before them) -- or nothing has
+        # come for AGENTS_GONE_S (a process that died without one), at most FINISH_CAP_S.
+        finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in crashed_by_plan(scenario)}
+        stop_seen = None
+        last_message = time.monotonic()
         while not stop.is_set():
             try:
-                take(*inbox.get(timeout=0.1))
+                key, payload, t, source = inbox.get(timeout=0.1)
+                take(key, payload, t, source)
+                finals.discard(key)
+                last_message = time.monotonic()
             except queue.Empty:
                 pass
-            if writer.stopped and stop_by is None:
-                stop_by = time.monotonic() + AGENTS_GONE_S
-            if stop_by is not None:
-                with agents.cond:
-                    gone = not (agents.roles & roster.talks_to(roster.RECORDER))  # and their last reports
-                if (gone and inbox.empty()) or time.monotonic() > stop_by:
-                    break
+            now = time.monotonic()
+            if writer.stopped and stop_seen is None:
+                stop_seen = now
+            if stop_seen is not None and ((not finals and inbox.empty()) or now - last_message > AGENTS_GONE_S
+                                          or now - stop_seen > FINISH_CAP_S):
+                break
             if time.monotonic() >= next_flush:
                 writer.flush()
                 next_flush = time.monotonic() + FLUSH_EVERY_S

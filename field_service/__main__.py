@@ -110,7 +110,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         if token is not None:
             token.undeclare()
         transport.undeclare_all()
-        if not close_session(session, log):
+        if not close_session(session, log, scenario.run.clock):
             hard_exit(0)
 
 

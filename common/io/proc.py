@@ -141,8 +141,10 @@ def detach_bus_log() -> None:
             logger.removeHandler(h)
 
 
-def close_session(session, log: logging.Logger | None = None) -> bool:
-    """Close ``session`` within :data:`CLOSE_TIMEOUT_S`; ``False`` if it had to be abandoned."""
+def close_session(session, log: logging.Logger | None = None, clock: str = "wall") -> bool:
+    """Close ``session`` within :data:`CLOSE_TIMEOUT_S` -- on the ``lockstep`` clock within
+    :data:`~common.io.transport.LOCKSTEP_PATIENCE_S`: what is still queued for a stopped peer (a
+    recorder that fell behind) is sent when it continues -- ; ``False`` if it had to be abandoned."""
     detach_bus_log()
     done = threading.Event()
 
@@ -156,9 +158,10 @@ def close_session(session, log: logging.Logger | None = None) -> bool:
             done.set()
 
     threading.Thread(target=close, daemon=True, name="zenoh-close").start()
-    if not done.wait(CLOSE_TIMEOUT_S):
+    timeout = LOCKSTEP_PATIENCE_S if clock == "lockstep" else CLOSE_TIMEOUT_S
+    if not done.wait(timeout):
         if log:
-            log.warning("zenoh close did not finish in %.1f s; exiting without it", CLOSE_TIMEOUT_S)
+            log.warning("zenoh close did not finish in %.1f s; exiting without it", timeout)
         return False
     return True
 
@@ -194,12 +197,28 @@ def current_scheduling() -> str:
 
 
 def stop_event() -> threading.Event:
-    """An event set by SIGTERM or SIGINT, so loops can stop cleanly."""
-    ev = threading.Event()
+    """An event set soon after SIGTERM or SIGINT, so loops can stop cleanly.
 
-    def handler(signum, _frame):
+    The handler never touches the event itself: Python runs it on the main thread between two
+    bytecodes, possibly inside ``Event.set``/``wait`` holding the event's lock, and a second
+    ``set`` there deadlocks the process for good (seen: an agent hung on three nested SIGTERMs
+    after its launcher was SIGKILLed). It only writes a byte to a pipe; a thread of its own
+    reads it and sets the event."""
+    ev = threading.Event()
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+
+    def handler(_signum, _frame):
+        try:
+            os.write(w, b"s")
+        except OSError:  # the pipe is full: a stop is already on its way
+            pass
+
+    def relay():
+        os.read(r, 1)
         ev.set()
 
+    threading.Thread(target=relay, daemon=True, name="stop-signal").start()
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
     return ev

@@ -1,0 +1,159 @@
+"""A fault campaign: SIGKILL and SIGSTOP of each role of a real run, the launcher included.
+
+Every case is a `triseek run` (real processes, real Zenoh on loopback, the lockstep clock) with
+one process killed, or stopped for longer than Zenoh's default 10 s lease and then continued,
+while the agents are stepping. Asserted for each: the run's status and reason say what happened
+(a stopped process on virtual time only delays the run, so its result must be exactly the
+in-process run's), no process of the run and no port it listened on is left after a bounded
+wait, and `triseek review` reads the trace.
+
+The cases run three at a time: a stopped process costs no CPU, and on the lockstep clock the
+other run's load changes nothing.
+"""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+from agents.inproc import run_inproc
+from common.io.trace import read_trace
+from common.scenario import load_scenario
+from deploy.launcher import remove_stale_keystores
+from tests.conftest import ROOT
+from tests.zenoh_util import kill_run, still_running, wait_for
+
+TRISEEK = [sys.executable, "-m", "deploy.cli"]
+DURATION = 200.0  # simulated s: ~7 s of wall time on the lockstep clock here
+#: Wall seconds from the agents' start to the fault: past the recorder's first flush (1 s), so a
+#: killed recorder has left a trace with messages in it.
+ACT_AFTER_S = 2.0
+STEPS = 2000  # DURATION / dt
+#: Longer than Zenoh's default lease (10 s): without the lockstep clock's patience the stopped
+#: process's links would be torn down and the run lost.
+STOP_S = 11.0
+CASES = [(role, sig) for sig in ("SIGKILL", "SIGSTOP") for role in ("launcher", "recorder", "field", "1")]
+
+
+def _started(out: Path) -> bool:
+    logs = [out / f"agent{i}.log" for i in "012"]
+    return all(p.exists() and "started (" in p.read_text() for p in logs)
+
+
+def _ports(pids) -> set[int]:
+    """The ports the processes were told to listen on (their command lines)."""
+    ports = set()
+    for pid in pids:
+        try:
+            args = open(f"/proc/{pid}/cmdline").read().split("\0")
+        except OSError:
+            continue
+        for flag, value in zip(args, args[1:]):
+            if flag == "--listen":
+                ports.update(int(p) for p in re.findall(r":(\d+)$", value))
+    return ports
+
+
+def _listening(ports: set[int]) -> set[int]:
+    """Those of ``ports`` that something on this host listens on (TCP, IPv4 and IPv6)."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            if fields[3] == "0A":  # LISTEN
+                found.add(int(fields[1].rsplit(":", 1)[1], 16))
+    return found & ports
+
+
+def _case(tmp: Path, role: str, sig: str) -> dict:
+    out = tmp / f"{role}-{sig}"
+    proc = subprocess.Popen(TRISEEK + ["run", "paper-field1", "--duration", str(DURATION), "--out", str(out), "--json"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pids: dict = {}
+    try:
+        wait_for(lambda: _started(out), 60, "the agents' start")
+        time.sleep(ACT_AFTER_S)
+        pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
+        ports = _ports(pids.values())
+        target = proc.pid if role == "launcher" else pids[role]
+        os.kill(target, getattr(signal, sig))
+        if sig == "SIGSTOP":
+            time.sleep(STOP_S)
+            os.kill(target, signal.SIGCONT)
+        try:
+            stdout, stderr = proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            stdout, stderr = "", "(still running 120 s after the fault)"
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (still_running(pids.values()) or _listening(ports)):
+            time.sleep(0.2)
+        review = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT,
+                                capture_output=True, text=True, timeout=120)
+        return {"rc": proc.returncode, "stdout": stdout, "stderr": stderr, "left": still_running(pids.values()),
+                "ports_left": _listening(ports), "ports": ports, "review": review, "out": out}
+    finally:
+        kill_run(proc, out)
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("campaign")
+    try:
+        with ThreadPoolExecutor(3) as pool:
+            futures = {case: pool.submit(_case, tmp, *case) for case in CASES}
+            return {case: f.result() for case, f in futures.items()}
+    finally:
+        remove_stale_keystores()  # the killed launcher's
+
+
+@pytest.fixture(scope="module")
+def exact_error():
+    """The leader's final error of the same run in-process: on the lockstep clock, the run's."""
+    doc = load_scenario(ROOT / "deploy" / "scenarios" / "paper-field1.toml")
+    from common.scenario import with_overrides
+
+    return run_inproc(with_overrides(doc, {"run.duration": DURATION})).final_error_m
+
+
+@pytest.mark.parametrize("role,sig", CASES)
+def test_fault_campaign(campaign, exact_error, role, sig):
+    r = campaign[(role, sig)]
+    where = f"{sig} of {role}: rc {r['rc']}, stderr {r['stderr'][-600:]!r}"
+    assert not r["left"], f"{where}: processes left: {r['left']}"
+    assert r["ports"] and not r["ports_left"], f"{where}: ports still listened on: {r['ports_left']}"
+    assert r["review"].returncode == 0 and "Traceback" not in r["review"].stderr, (where, r["review"].stderr[-600:])
+    review = json.loads(r["review"].stdout)
+    if role == "launcher" and sig == "SIGKILL":
+        # no launcher, no summary: the children died with it and the recorder finished the trace
+        assert r["rc"] == -9 and not (r["out"] / "summary.json").exists(), where
+        assert review["truncated"] is False, where
+        return
+    summary = json.loads(r["stdout"])
+    if sig == "SIGSTOP":
+        # On virtual time a stopped process only delays the run: the result is the run's own.
+        assert r["rc"] == 0 and summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error)
+        # The status is ok exactly when the trace is complete, counted here from the trace itself
+        # (every step's row from every agent). A stopped recorder can miss some: the agents'
+        # reports sent while it was stopped were lost by Zenoh here (their states were not).
+        trace = read_trace(r["out"] / "trace.mcap")
+        complete = all(len(trace.steps[a]) == STEPS + 1 and len(trace.states[a]) == STEPS + 1 for a in "012")
+        if role != "recorder" or complete:
+            assert complete and summary["status"] == "ok", (where, summary["status"], summary["reason"])
+            assert review["final_error_m"] == exact_error and review["status"] == "ok", (where, review["status"])
+        else:
+            assert summary["status"] == "degraded" and "trace incomplete" in summary["reason"], (where, summary["reason"])
+        return
+    name = {"recorder": "recorder", "field": "field", "1": "agent 1"}[role]
+    assert r["rc"] == 1 and summary["status"] == "failed", (where, summary["status"])
+    assert name in summary["reason"] and "-9" in summary["reason"], (where, summary["reason"])
