@@ -208,13 +208,13 @@ class Launcher:
                     limit = 2 * clock.wall_remaining(self.scenario.run.duration) + 30.0
                 running = sup.wait_finished(frozenset(roster.AGENTS), limit)
                 if running:
-                    raise LaunchError(f"{', '.join(roster.name(r) for r in sorted(running))} still running "
+                    raise LaunchError(f"{', '.join(sup.describe(r) for r in sorted(running))} still running "
                                       f"{limit:.0f} s after the start")
                 control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
                 behind = sup.wait_finished(frozenset({roster.FIELD, roster.RECORDER}), FINISH_TIMEOUT_S,
                                            done=frozenset(roster.AGENTS))
                 if behind:
-                    self.log(f"warning: {', '.join(roster.name(r) for r in sorted(behind))} still running "
+                    self.log(f"warning: {', '.join(sup.describe(r) for r in sorted(behind))} still running "
                              f"{FINISH_TIMEOUT_S:.0f} s after the run's stop message: ended by SIGTERM")
             except KeyboardInterrupt:
                 interrupted = True
@@ -597,7 +597,8 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
         with alive.cond:
             while alive.roles & set(roster.AGENTS):
                 if time.monotonic() > deadline:
-                    raise LaunchError(f"agents still running {limit:.0f} s after the start")
+                    left = ", ".join(roster.name(r) for r in sorted(alive.roles & set(roster.AGENTS)))
+                    raise LaunchError(f"{left} still alive (liveliness) {limit:.0f} s after the start")
                 alive.cond.wait(0.1)
         final = last_state.get(roster.LEADER)
         injected = coordinator.injected if lockstep is not None else []

@@ -147,7 +147,8 @@ class Coordinator:
                     self.supervisor.check()
                 if time.monotonic() > deadline:
                     waiting = sorted(r for r in self._live if r not in self._done or self._done[r].seq < self._epoch)
-                    raise LockstepFailed(f"no answer to tick {self._epoch} from {', '.join(map(roster.name, waiting))} "
+                    who = [self.supervisor.describe(r) if self.supervisor is not None else roster.name(r) for r in waiting]
+                    raise LockstepFailed(f"no answer to tick {self._epoch} from {', '.join(who)} "
                                          f"within the run's wall-time limit ({wall_limit_s:.0f} s)")
                 self._cond.wait(WATCH_S)
         if self._error is not None:

@@ -53,6 +53,15 @@ def _die_with_parent(parent: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
+def _proc_state(pid: int) -> str | None:
+    """The one-letter state of process ``pid`` (``/proc/<pid>/stat``), ``None`` if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
 class ChildFailed(RuntimeError):
     """A child process exited when it should not have; the text names it and says how."""
 
@@ -174,6 +183,17 @@ class Supervisor:
             else:
                 clock.at(p.at, fire, child, signal.SIGSTOP, p.describe())
                 clock.at(p.end, fire, child, signal.SIGCONT, "")
+
+    def describe(self, role: str) -> str:
+        """``role``'s name with its PID and, when it is not simply running, its state (a process
+        stopped by SIGSTOP or a debugger is the usual reason a run waits for it)."""
+        child = self.child(role)
+        if child is None:
+            return roster.name(role)
+        state = _proc_state(child.proc.pid)
+        note = {"T": ", stopped (SIGSTOP?)", "t": ", stopped by a debugger", "D": ", in uninterruptible I/O",
+                "Z": ", exited"}.get(state, "")
+        return f"{roster.name(role)} (pid {child.proc.pid}{note})"
 
     def kill(self, role: str, text: str) -> None:
         """Crash ``role`` now (SIGKILL), on purpose (``text``: which fault of the plan it is)."""

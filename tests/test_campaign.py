@@ -157,3 +157,19 @@ def test_fault_campaign(campaign, exact_error, role, sig):
     name = {"recorder": "recorder", "field": "field", "1": "agent 1"}[role]
     assert r["rc"] == 1 and summary["status"] == "failed", (where, summary["status"])
     assert name in summary["reason"] and "-9" in summary["reason"], (where, summary["reason"])
+
+
+def test_a_stopped_child_is_named_as_stopped(tmp_path):
+    """What a run says about a process it waits for: a SIGSTOPped one is named as stopped."""
+    from deploy.supervisor import Supervisor
+
+    sup = Supervisor(tmp_path)
+    child = sup.spawn("1", "timeit", ["-n", "1000000000", "pass"])  # busy for minutes, no network
+    try:
+        assert sup.describe("1") == f"agent 1 (pid {child.proc.pid})"
+        os.kill(child.proc.pid, signal.SIGSTOP)
+        wait_for(lambda: "stopped" in sup.describe("1"), 10, "the child to show as stopped")
+        assert sup.describe("1") == f"agent 1 (pid {child.proc.pid}, stopped (SIGSTOP?))"
+    finally:
+        child.proc.kill()
+        child.proc.wait(10)
