@@ -40,6 +40,7 @@ STEPS = 2000  # DURATION / dt
 #: process's links would be torn down and the run lost.
 STOP_S = 11.0
 CASES = [(role, sig) for sig in ("SIGKILL", "SIGSTOP") for role in ("launcher", "recorder", "field", "1")]
+CASES.append(("launcher-at-launch", "SIGKILL"))  # as soon as it has started its first children
 
 
 def _started(out: Path) -> bool:
@@ -82,11 +83,14 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pids: dict = {}
     try:
-        wait_for(lambda: _started(out), 60, "the agents' start")
-        time.sleep(ACT_AFTER_S)
+        if role == "launcher-at-launch":
+            wait_for(lambda: (out / "processes.json").exists(), 60, "the launcher's first child")
+        else:
+            wait_for(lambda: _started(out), 60, "the agents' start")
+            time.sleep(ACT_AFTER_S)
         pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
         ports = _ports(pids.values())
-        target = proc.pid if role == "launcher" else pids[role]
+        target = proc.pid if role.startswith("launcher") else pids[role]
         os.kill(target, getattr(signal, sig))
         if sig == "SIGSTOP":
             time.sleep(STOP_S)
@@ -132,6 +136,15 @@ def test_fault_campaign(campaign, exact_error, role, sig):
     where = f"{sig} of {role}: rc {r['rc']}, stderr {r['stderr'][-600:]!r}"
     assert not r["left"], f"{where}: processes left: {r['left']}"
     assert r["ports"] and not r["ports_left"], f"{where}: ports still listened on: {r['ports_left']}"
+    if role == "launcher-at-launch":
+        # killed before the run began: every child gone with it; the recorder's trace holds at
+        # most the start-up, and review reads it or says in one line that it holds no run
+        rev = r["review"]
+        assert r["rc"] == -9 and not (r["out"] / "summary.json").exists(), where
+        assert "Traceback" not in rev.stderr and (rev.returncode == 0 or (rev.returncode == 2 and
+                                                                         len(rev.stderr.strip().splitlines()) == 1)), \
+            (where, rev.returncode, rev.stderr[-600:])
+        return
     assert r["review"].returncode == 0 and "Traceback" not in r["review"].stderr, (where, r["review"].stderr[-600:])
     review = json.loads(r["review"].stdout)
     if role == "launcher" and sig == "SIGKILL":
@@ -173,3 +186,32 @@ def test_a_stopped_child_is_named_as_stopped(tmp_path):
     finally:
         child.proc.kill()
         child.proc.wait(10)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="mounting a small tmpfs needs root (CI runs as root)")
+def test_a_full_disk_is_a_clear_error_and_leaves_a_readable_trace(tmp_path):
+    """--out on a 1 MiB tmpfs: the recorder runs out of space mid-run. Expected: exit 1, the
+    reason names the recorder and the full disk, no traceback, no half-written summary, and a
+    trace that review reads up to the failure."""
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], check=True, timeout=30)
+    out = mnt / "run"
+    proc = None
+    try:
+        proc = subprocess.Popen(TRISEEK + ["run", "paper-field1", "--duration", "500", "--out", str(out), "--json"],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout, stderr = proc.communicate(timeout=180)
+        assert proc.returncode == 1 and "Traceback" not in stderr, stderr[-2000:]
+        summary = json.loads(stdout)  # printed whole even though it cannot be written
+        assert summary["status"] == "failed", summary
+        assert "recorder" in summary["reason"] and "No space left on device" in summary["reason"], summary["reason"]
+        assert not (out / "summary.json").exists() or json.loads((out / "summary.json").read_text())
+        assert "cannot write" in stderr and "summary" in stderr, stderr[-2000:]
+        review = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT,
+                                capture_output=True, text=True, timeout=120)
+        assert review.returncode == 0, review.stderr[-2000:]
+        assert json.loads(review.stdout)["truncated"] is True
+    finally:
+        kill_run(proc, out)
+        subprocess.run(["umount", "-l", str(mnt)], timeout=30)
