@@ -142,6 +142,9 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
             for agent, transport in agents:
                 if agent.role not in world.crashed:
                     transport.publish(keys.diag(run_id, agent.role), messages.encode(agent.diag("ok", clock.now())))
+            if roster.FIELD not in world.crashed:  # as the field service process does
+                field_transport.publish(keys.diag(run_id, roster.FIELD), messages.encode(messages.Diag(
+                    roster.FIELD, 1, clock.now(), {"status": "ok", "answered": field.answered, "rejected": field.rejected})))
     finally:
         if writer is not None:
             writer.finish(bound)
