@@ -8,7 +8,9 @@ command line can print it as one line and exit with code 2.
 from __future__ import annotations
 
 import math
+import os
 import re
+import stat
 import tomllib
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
@@ -37,21 +39,70 @@ EMULATIONS = ("app", "packet")
 TRANSPORTS = ("tcp", "udp")
 #: ``[network] congestion``: what a put does when Zenoh's queue to a peer is full (a slow link).
 CONGESTION = ("block", "drop")
-#: A scenario's name: it names run folders and Zenoh key chunks, so one rule, checked at load time.
+#: A scenario's name: it names run folders (``runs/<name>-<time>-<pid>``) and Zenoh key chunks, so
+#: one rule, checked at load time: 1 to 64 ASCII letters, digits, ``_``, ``.`` or ``-``, the first
+#: not ``.`` (no hidden folder, no ``..``) nor ``-`` (a folder name that reads as an option).
 NAME_MAX = 64
-NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,%d}" % (NAME_MAX - 1))
+NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,%d}" % (NAME_MAX - 1))
 #: A scenario, fault or sweep file larger than this is refused unread.
 MAX_FILE_BYTES = 1 << 20
+#: Nesting of arrays and tables, and parts of a dotted key, beyond which a file is refused before
+#: it is parsed: tomllib recurses on nesting and takes time quadratic in a dotted key's length
+#: (a 20000-part key in 40 kB takes it minutes). A scenario needs 3.
+MAX_TOML_DEPTH = 16
+#: Terms of a field: finding the source polishes from every centre (work quadratic in the terms)
+#: and the field constants of ``triseek bound`` sample every term against every other. The
+#: paper's fields have 1 and 3.
+MAX_TERMS = 16
+#: Steps of a run (``duration / dt``): the work of every agent and of the in-process world.
+MAX_STEPS = 1_000_000
+#: Simulated (and, on the wall clock, wall) seconds of a run: trace times are signed 64-bit
+#: nanoseconds (at most 9.2e9 s), and so are fault times.
+MAX_DURATION_S = 1e9
+#: Shortest control period: trace stamps are nanoseconds, and ``staleness / dt`` must stay a
+#: countable number of steps.
+MIN_DT_S = 1e-6
+#: ``[run] time_scale``, simulated seconds per wall second.
+TIME_SCALE_RANGE = (1e-3, 1e3)
+#: Largest coordinate (m) of a centre, source, position or formation vector, and shortest
+#: formation side and initial distance between agents: squares and products of distances stay far
+#: inside float range, and the formation is resolved to 1e-6 of its size at every position.
+MAX_COORDINATE_M = 1e7
+MIN_LENGTH_M = 1e-3
+#: Eigenvalues of a term's ``q`` (1/m^2): Gaussian half-widths from 0.1 mm to 1e8 m.
+Q_EIGENVALUE_RANGE = (1e-16, 1e8)
+#: Amplitudes (signal units): the field, its derivatives and the gradient estimate (a difference
+#: of values over the formation's size) stay normal floats (subnormal arithmetic is ~100x slower:
+#: the field constants of an amplitude of 1e-300 took seconds per term) and finite.
+AMPLITUDE_RANGE = (1e-100, 1e100)
+#: Largest noise std (signal units), for the same reason.
+MAX_SIGNAL = 1e100
+#: One step of size ``dt`` multiplies a mode decaying like :math:`e^{-\lambda t}` by
+#: :math:`1 - \lambda dt` (forward Euler, the agents' step, :func:`common.ideal.euler`) or by
+#: :math:`1 - z + z^2/2 - z^3/6 + z^4/24` with :math:`z = \lambda dt` (classic RK4, ``triseek ideal
+#: --batch``). Euler's factor is in [0, 1) for :math:`z \le 1`, negative beyond (the mode
+#: overshoots) and at most -1 from 2 on (it diverges); RK4's is positive for every z and below 1
+#: up to :math:`z = 2.7853` (the real root of :math:`z^3 - 4 z^2 + 12 z - 24`).
+RK4_REAL_STABILITY = 2.785293563405282
+#: TOML integers are 64-bit (tomllib reads any length; beyond this range a file is not TOML).
+_INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
 #: Default ``[network] staleness``: neighbour data older than this (simulated s) is not used.
 DEFAULT_STALENESS_S = 30.0
 
 
 class ScenarioError(ValueError):
-    """A scenario file is malformed; ``str(err)`` is ``"<file>: <key>: <what was expected>"``."""
+    """A scenario file is malformed; ``str(err)`` is ``"<file>: <key>: <what was expected>"``, one
+    line (a character that would break it, from the file name or a key, is escaped)."""
 
     def __init__(self, file: str | Path, key: str, message: str):
         self.file, self.key = str(file), key
-        super().__init__(f"{file}: {key}: {message}" if key else f"{file}: {message}")
+        text = f"{file}: {_cut(key, 120)}: {message}" if key else f"{file}: {message}"
+        super().__init__(_one_line(text))
+
+
+def _one_line(text: str, limit: int = 2000) -> str:
+    """``text`` with every character that is not printable escaped (newlines, U+2028, controls), cut to ``limit``."""
+    return _cut("".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in text), limit)
 
 
 @dataclass(frozen=True)
@@ -160,24 +211,84 @@ class Scenario:
 
 def read_toml(path: str | Path) -> dict:
     """The TOML document in ``path``: the one reader of scenario, fault and sweep files. Raises
-    :class:`ScenarioError` naming the file and what was wrong."""
+    :class:`ScenarioError` naming the file and what was wrong.
+
+    Only a regular file is read (opened without blocking, so a FIFO is refused, not waited on), at
+    most :data:`MAX_FILE_BYTES` of it; its nesting and dotted keys are checked before tomllib sees
+    it (:data:`MAX_TOML_DEPTH`)."""
     path = Path(path)
     try:
-        if path.exists() and not path.is_file():  # a directory, a FIFO (reading one would block): never read
-            raise ScenarioError(path, "", "not a regular file")
-        if path.stat().st_size > MAX_FILE_BYTES:
-            raise ScenarioError(path, "", f"larger than {MAX_FILE_BYTES // 1024} KiB: not a scenario")
-        text = path.read_text(encoding="utf-8")
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as err:
         raise ScenarioError(path, "", f"cannot read: {err.strerror or err}") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise ScenarioError(path, "", f"not a regular file ({_file_kind(mode)}): not a scenario")
+        chunks, size = [], 0
+        while size <= MAX_FILE_BYTES:  # one byte more than allowed says it is too large
+            chunk = os.read(fd, MAX_FILE_BYTES + 1 - size)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+        data = b"".join(chunks)
+    except OSError as err:
+        raise ScenarioError(path, "", f"cannot read: {err.strerror or err}") from None
+    finally:
+        os.close(fd)
+    if len(data) > MAX_FILE_BYTES:
+        raise ScenarioError(path, "", f"larger than {MAX_FILE_BYTES // 1024} KiB: not a scenario")
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError as err:
         raise ScenarioError(path, "", f"not UTF-8 text (byte {err.start}): not a TOML file") from None
+    too_deep = _toml_too_deep(text)
+    if too_deep:
+        raise ScenarioError(path, "", f"not a scenario: {too_deep}")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(path, "", f"not valid TOML: {err}") from None
-    except RecursionError:
+    except RecursionError:  # not reached after _toml_too_deep; kept so that no input gives a traceback
         raise ScenarioError(path, "", "not valid TOML: nested too deeply") from None
+
+
+def _file_kind(mode: int) -> str:
+    for test, kind in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+#: What the nesting check of a TOML text looks at: strings and comments (skipped whole; an
+#: unterminated one runs to the end of its line or of the text, so every character is scanned
+#: once), brackets and braces, dots, and what ends a key (``=``, ``,``, a newline).
+_TOML_TOKEN = re.compile(r'''"""(?:[^\\]|\\.)*?(?:"""|\Z)|\'\'\'.*?(?:\'\'\'|\Z)|"(?:[^"\\\n]|\\.)*(?:"|$)|\'[^\'\n]*(?:\'|$)|#[^\n]*|[\[\]{}.=,\n]''',
+                         re.S | re.M)
+
+
+def _toml_too_deep(text: str) -> str | None:
+    """Why ``text`` nests arrays or tables more than :data:`MAX_TOML_DEPTH` deep, or has a dotted key
+    of more parts, or ``None``. Outside strings a dot is a dotted key's separator, or the one dot
+    of a float or a time, so more than one between two key ends is a dotted key (or not TOML)."""
+    depth = dots = 0
+    for m in _TOML_TOKEN.finditer(text):
+        c = m.group()
+        if c in ("[", "{"):
+            depth, dots = depth + 1, 0
+            if depth > MAX_TOML_DEPTH:
+                return f"nested too deeply: arrays or tables more than {MAX_TOML_DEPTH} levels (line {text.count(chr(10), 0, m.start()) + 1})"
+        elif c in ("]", "}"):
+            depth, dots = depth - 1, 0
+        elif c == ".":
+            dots += 1
+            if dots >= MAX_TOML_DEPTH:
+                return f"a dotted key of more than {MAX_TOML_DEPTH} parts (line {text.count(chr(10), 0, m.start()) + 1})"
+        elif c in ("=", ",", "\n"):
+            dots = 0
+    return None
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -189,10 +300,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     """Validate an already-parsed TOML document (``dict``) as a scenario."""
     r = _Reader(path)
     r.keys(data, "", required={"name", "field", "gains", "formation", "initial", "run"}, optional={"network", "faults"})
-    name = r.string(data, "name")
-    if not NAME.fullmatch(name):
-        r.fail("name", f"expected 1 to {NAME_MAX} letters, digits, '_', '.' or '-' not starting with '.' "
-                       f"(it names run folders and Zenoh keys), got {name[:80]!r}")
+    name = check_name(r, data)
 
     fld = r.table(data, "field")
     r.keys(fld, "field", required={"terms"}, optional={"source", "noise"})
@@ -200,25 +308,32 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     if "noise" in fld:
         noise = r.table(fld, "noise", "field.noise")
         r.keys(noise, "field.noise", required={"std"})
-        noise_std = r.number(noise, "std", "field.noise")
-        if noise_std < 0:
-            raise ScenarioError(path, "field.noise.std", f"expected a number >= 0, got {noise_std!r}")
+        noise_std = r.bounded(noise, "std", "field.noise", 0.0, MAX_SIGNAL, "signal units")
     terms_raw = fld["terms"]
     if not isinstance(terms_raw, list) or not terms_raw or not all(isinstance(t, dict) for t in terms_raw):
         raise ScenarioError(path, "field.terms", "expected one or more [[field.terms]] tables")
+    if len(terms_raw) > MAX_TERMS:
+        raise ScenarioError(path, "field.terms", f"expected at most {MAX_TERMS} terms, got {len(terms_raw)} (finding "
+                                                 "the source and the field constants take time quadratic in the terms)")
     terms = []
     for k, t in enumerate(terms_raw):
         key = f"field.terms[{k}]"
         r.keys(t, key, required={"amplitude", "center", "q"})
         amp = r.positive(t, "amplitude", key)
+        if not AMPLITUDE_RANGE[0] <= amp <= AMPLITUDE_RANGE[1]:
+            r.fail(f"{key}.amplitude", f"expected an amplitude in [{AMPLITUDE_RANGE[0]:g}, {AMPLITUDE_RANGE[1]:g}] "
+                                      f"(signal units), got {amp:g}")
         center = r.vector(t, "center", key)
         q = r.matrix(t, "q", key)
         if not np.allclose(q, q.T, rtol=1e-12, atol=0.0):
             raise ScenarioError(path, f"{key}.q", f"expected a symmetric matrix, got {q.tolist()}")
-        if np.linalg.eigvalsh(q)[0] <= 0:
-            raise ScenarioError(
-                path, f"{key}.q", f"expected a positive definite matrix, eigenvalues are {np.linalg.eigvalsh(q).tolist()}"
-            )
+        eig = np.linalg.eigvalsh(q)
+        if eig[0] <= 0:
+            raise ScenarioError(path, f"{key}.q", f"expected a positive definite matrix, eigenvalues are {eig.tolist()}")
+        lo, hi = Q_EIGENVALUE_RANGE
+        if not (lo <= eig[0] and eig[-1] <= hi):
+            raise ScenarioError(path, f"{key}.q", f"expected eigenvalues in [{lo:g}, {hi:g}] 1/m^2 (Gaussian half-widths "
+                                                  f"from {hi ** -0.5:g} to {lo ** -0.5:g} m), eigenvalues are {eig.tolist()}")
         terms.append(GaussianTerm(amp, tuple(center.tolist()), tuple(map(tuple, q.tolist()))))
     gfield = GaussianField(tuple(terms))
 
@@ -233,8 +348,8 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     if orientation not in ORIENTATIONS:
         raise ScenarioError(path, "formation.orientation", f"expected one of {', '.join(map(repr, ORIENTATIONS))}, got {orientation!r}")
     for key, v in (("r1", r1), ("r2", r2)):
-        if not np.linalg.norm(v) > 0:
-            raise ScenarioError(path, f"formation.{key}", "expected a non-zero vector")
+        if not np.linalg.norm(v) >= MIN_LENGTH_M:
+            raise ScenarioError(path, f"formation.{key}", f"expected a non-zero vector of at least {MIN_LENGTH_M:g} m, got {v.tolist()}")
     formation_given = np.stack([r1, r2])
     rho_star = float(sine_between(r1, r2))
     if abs(rho_star) < PARALLEL_SINE:
@@ -246,8 +361,8 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     r.keys(init, "initial", required={"x0", "x1", "x2"})
     initial = np.stack([r.vector(init, f"x{i}", "initial") for i in range(3)])
     r01, r02 = initial[1] - initial[0], initial[2] - initial[0]
-    if not (np.linalg.norm(r01) > 0 and np.linalg.norm(r02) > 0):
-        raise ScenarioError(path, "initial", "expected x1 and x2 to differ from x0")
+    if not (np.linalg.norm(r01) >= MIN_LENGTH_M and np.linalg.norm(r02) >= MIN_LENGTH_M):
+        raise ScenarioError(path, "initial", f"expected x1 and x2 to differ from x0 by at least {MIN_LENGTH_M:g} m")
     sin0 = float(sine_between(r01, r02))
     if abs(sin0) < PARALLEL_SINE:
         raise ScenarioError(path, "initial", f"expected non-collinear initial positions (sin theta_12(0) = {sin0:.3g})")
@@ -262,6 +377,13 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         seed=r.integer(run_t, "seed", "run", minimum=0),
         clock=clock,
     )
+    check_schedule(path, run, gains, gfield)
+    lo, hi = TIME_SCALE_RANGE
+    if not lo <= run.time_scale <= hi:
+        r.fail("run.time_scale", f"expected simulated seconds per wall second in [{lo:g}, {hi:g}], got {run.time_scale:g}")
+    if clock == "wall" and run.duration / run.time_scale > MAX_DURATION_S:
+        r.fail("run.time_scale", f"a wall-clock run of {run.duration:g} simulated s at time_scale {run.time_scale:g} "
+                                 f"lasts more than {MAX_DURATION_S:g} wall seconds")
     gradient_mode, estimator, staleness, min_sine = "local", "latest", DEFAULT_STALENESS_S, 0.0
     emulation, transport, congestion = "app", "tcp", "block"
     if "network" in data:
@@ -275,11 +397,14 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         estimator = r.choice(net, "estimator", "network", ESTIMATORS)
         if "staleness" in net:
             staleness = r.positive(net, "staleness", "network")
+            if staleness > MAX_DURATION_S:
+                r.fail("network.staleness", f"expected at most {MAX_DURATION_S:g} s, got {staleness:g}")
         if "min_sine" in net:
             min_sine = r.number(net, "min_sine", "network")
             if not 0.0 <= min_sine < 1.0:
                 raise ScenarioError(path, "network.min_sine", f"expected a number in [0, 1), got {min_sine:g}")
     faults = parse_faults(r, r.table(data, "faults"), run.duration) if "faults" in data else FaultPlan()
+    _check_fault_times(r, faults)
     if emulation == "app":
         for k, spec in enumerate(faults.links):
             if spec.rate_kbit:
@@ -296,9 +421,6 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         raise ScenarioError(path, "network.congestion",
                             'a dropped put would never arrive, and the lockstep clock waits for every message '
                             'sent: "drop" needs clock = "wall"')
-
-    if run.dt > run.duration:
-        raise ScenarioError(path, "run.dt", f"expected dt <= duration ({run.duration}), got {run.dt}")
 
     if "source" in fld:
         declared = r.vector(fld, "source", "field")
@@ -347,6 +469,89 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     )
 
 
+def check_name(r: "_Reader", data: dict) -> str:
+    """``data["name"]`` if it follows :data:`NAME` (the one rule for names of runs and Zenoh keys)."""
+    name = r.string(data, "name")
+    if not NAME.fullmatch(name):
+        r.fail("name", f"expected 1 to {NAME_MAX} ASCII letters, digits, '_', '.' or '-', not starting with '.' or "
+                       f"'-' (it names run folders and Zenoh keys), got {_short(name)}")
+    return name
+
+
+def check_schedule(path: str | Path, run: RunSpec, gains: Gains, gfield: GaussianField, scheme: str = "euler",
+                   duration_key: str = "run.duration", dt_key: str = "run.dt") -> None:
+    r"""Refuse a run's length and step that its computations cannot carry out; raises :class:`ScenarioError`.
+
+    At most :data:`MAX_DURATION_S` and :data:`MAX_STEPS` steps of at least :data:`MIN_DT_S`, and a
+    step inside the stability region of ``scheme`` ("euler": the agents' step and
+    :func:`common.ideal.euler`; "rk4": ``triseek ideal --batch``) for the closed loop's rates:
+
+    - Eq. (vi) gives each follower :math:`\dot r_i = v_i - v_0 = -k_i (r_i - r_i^*)` exactly,
+      whatever ``g`` is. A forward-Euler step multiplies :math:`r_i - r_i^*` by :math:`1 - k_i dt`:
+      for :math:`k_i dt \le 1` it shrinks along the segment from :math:`r_i(0)` to :math:`r_i^*` as
+      in continuous time, so :math:`\det R`, bilinear in the two factors, stays between its values
+      at the four corners, which Assumption 2 gives one sign (Lemma 1's non-singularity carries
+      over). Above 1 the follower overshoots :math:`r_i^*` and ``R`` can become singular
+      (:math:`r_i(0) = 2.5 r_i^*` and :math:`k_i dt = 5/3` put agent i on the leader); from 2 on
+      it diverges. RK4's factor is positive for every :math:`k_i dt` and below 1 up to
+      :data:`RK4_REAL_STABILITY`.
+    - The leader's error obeys :math:`\dot z = k_0 g pprox k_0 
+abla^2 f\, z` near the source,
+      with rates up to :math:`k_0 M_H`, :math:`M_H = \sup\|
+abla^2 f\| \le \sum_k 2 A_k \|Q_k\|`
+      (:meth:`~common.field.GaussianField.hessian_norm_upper_bound`). Euler's factor
+      :math:`I + k_0 dt 
+abla^2 f` keeps every decaying mode inside (-1, 1) when
+      :math:`k_0 M_H dt < 2` (RK4: below :data:`RK4_REAL_STABILITY`); beyond it the leader
+      oscillates away from the source instead of climbing to it.
+    """
+    duration, dt = run.duration, run.dt
+    if duration > MAX_DURATION_S:
+        raise ScenarioError(path, duration_key, f"expected at most {MAX_DURATION_S:g} simulated s (trace times are "
+                                                f"64-bit nanoseconds), got {duration:g}")
+    if dt < MIN_DT_S:
+        raise ScenarioError(path, dt_key, f"expected a control period of at least {MIN_DT_S:g} s, got {dt:g}")
+    if dt > duration:
+        raise ScenarioError(path, dt_key, f"expected dt <= duration ({duration:g}), got {dt:g}")
+    steps = duration / dt
+    if steps > MAX_STEPS + 0.5:
+        raise ScenarioError(path, dt_key, f"expected at most {MAX_STEPS} steps, i.e. dt >= duration / {MAX_STEPS} = "
+                                          f"{duration / MAX_STEPS:g} s, got {steps:.3g} steps of {dt:g} s")
+    if scheme == "euler":
+        follower_limit, leader_limit, what = 1.0, 2.0, "a forward-Euler step (the agents')"
+    elif scheme == "rk4":
+        follower_limit = leader_limit = RK4_REAL_STABILITY
+        what = "an RK4 step"
+    else:
+        raise ValueError(f"scheme must be 'euler' or 'rk4', got {scheme!r}")
+    for i, k in ((1, gains.k1), (2, gains.k2)):
+        if not k * dt <= follower_limit:
+            raise ScenarioError(
+                path, f"gains.k{i}",
+                f"expected k{i} dt <= {follower_limit:.4g} (dt = {dt:g} s), got k{i} dt = {k * dt:.3g}: {what} "
+                f"multiplies r{i} - r{i}* by {'1 - k dt' if scheme == 'euler' else 'R4(k dt)'} (eq. vi: r{i}' = "
+                f"-k{i} (r{i} - r{i}*)), which must stay in [0, 1); lower k{i} or dt")
+    m_h = gfield.hessian_norm_upper_bound()
+    if not gains.k0 * m_h * dt < leader_limit:
+        raise ScenarioError(
+            path, "gains.k0",
+            f"expected k0 M_H dt < {leader_limit:.4g} (dt = {dt:g} s, M_H <= sum 2 A_k |Q_k| = {m_h:.3g}), got "
+            f"{gains.k0 * m_h * dt:.3g}: {what} multiplies the leader's distance to the source by I + k0 dt "
+            "grad^2 f (eq. vi, v0 = k0 g), whose decaying modes must stay inside (-1, 1); lower k0 or dt")
+
+
+def _check_fault_times(r: "_Reader", faults: FaultPlan) -> None:
+    """Every time of a fault plan within :data:`MAX_DURATION_S` (trace times are 64-bit nanoseconds)."""
+    items = [(f"faults.links[{k}].{a}", getattr(l, a)) for k, l in enumerate(faults.links) for a in ("delay", "jitter")]
+    items += [(f"faults.partitions[{k}].{a}", getattr(p, a)) for k, p in enumerate(faults.partitions)
+              for a in ("start", "end")]
+    items += [(f"faults.processes[{k}].{a}", getattr(p, a)) for k, p in enumerate(faults.processes)
+              for a in ("at", "duration")]
+    for key, v in items:
+        if v > MAX_DURATION_S:
+            r.fail(key, f"expected at most {MAX_DURATION_S:g} simulated s, got {v:g}")
+
+
 def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario:
     """``scenario`` with values replaced by dotted key, e.g. ``{"run.duration": 100.0,
     "network.gradient": "leader"}`` (``None`` values are ignored), re-validated like a file:
@@ -354,6 +559,18 @@ def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario
     doc = override_doc(scenario.resolved(), overrides)
     given = ", ".join(f"{k} = {v!r}" for k, v in overrides.items() if v is not None)
     return parse_scenario(doc, f"{scenario.path} (with {given})" if given else scenario.path)
+
+
+def as_run_reads_it(scenario: Scenario) -> Scenario:
+    """``scenario`` as every process of a run reads it: its resolved TOML (:func:`to_toml`, what
+    ``deploy.launcher.prepare`` writes) parsed again, an error naming ``scenario.path`` -- the
+    user's file, before the run's folder exists."""
+    text = to_toml(scenario.resolved())
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(scenario.path, "", f"the resolved scenario does not read back as TOML: {err}") from None
+    return parse_scenario(doc, scenario.path)
 
 
 def override_doc(doc: dict, overrides: Mapping[str, Any]) -> dict:
@@ -485,20 +702,29 @@ class _Reader:
     def string(self, data: dict, key: str) -> str:
         v = data[key]
         if not isinstance(v, str) or not v:
-            self.fail(key, f"expected a non-empty string, got {v!r}")
+            self.fail(key, f"expected a non-empty string, got {_short(v)}")
         return v
 
     def number(self, data: dict, key: str, where: str) -> float:
         v = data[key]
+        if isinstance(v, int) and not isinstance(v, bool) and not _INT64_MIN <= v <= _INT64_MAX:
+            self.fail(f"{where}.{key}", f"expected a finite number, got an integer beyond TOML's 64-bit range ({_short(v)})")
         if not _is_finite_number(v):
             self.fail(f"{where}.{key}", f"expected a finite number, got {_short(v)}")
         return float(v)
 
+    def bounded(self, data: dict, key: str, where: str, low: float, high: float, unit: str) -> float:
+        """``data[key]``, a number in ``[low, high]``."""
+        v = self.number(data, key, where)
+        if not low <= v <= high:
+            self.fail(f"{where}.{key}", f"expected a number >= {low:g} and <= {high:g} ({unit}), got {v:g}")
+        return v
+
     def choice(self, data: dict, key: str, where: str, allowed: tuple[str, ...]) -> str:
         """``data[key]``, one of ``allowed`` (the first when absent)."""
         v = data.get(key, allowed[0])
-        if v not in allowed:
-            self.fail(f"{where}.{key}", f"expected one of {', '.join(map(repr, allowed))}, got {v!r}")
+        if not isinstance(v, str) or v not in allowed:
+            self.fail(f"{where}.{key}", f"expected one of {', '.join(map(repr, allowed))}, got {_short(v)}")
         return v
 
     def positive(self, data: dict, key: str, where: str) -> float:
@@ -507,16 +733,19 @@ class _Reader:
             self.fail(f"{where}.{key}", f"expected a positive number, got {v!r}")
         return v
 
-    def integer(self, data: dict, key: str, where: str, minimum: int) -> int:
+    def integer(self, data: dict, key: str, where: str, minimum: int, maximum: int = _INT64_MAX) -> int:
         v = data[key]
-        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-            self.fail(f"{where}.{key}", f"expected an integer >= {minimum}, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, int) or not minimum <= v <= maximum:
+            self.fail(f"{where}.{key}", f"expected an integer in [{minimum}, {maximum}], got {_short(v)}")
         return v
 
     def vector(self, data: dict, key: str, where: str) -> np.ndarray:
+        """``[x, y]`` in metres, each within :data:`MAX_COORDINATE_M`."""
         v = data[key]
         if not (isinstance(v, list) and len(v) == 2 and all(_is_finite_number(e) for e in v)):
-            self.fail(f"{where}.{key}", f"expected [x, y], two finite numbers in metres, got {v!r}")
+            self.fail(f"{where}.{key}", f"expected [x, y], two finite numbers in metres, got {_short(v)}")
+        if not all(abs(e) <= MAX_COORDINATE_M for e in v):
+            self.fail(f"{where}.{key}", f"expected coordinates within +-{MAX_COORDINATE_M:g} m, got {_short(v)}")
         return np.array(v, dtype=float)
 
     def matrix(self, data: dict, key: str, where: str) -> np.ndarray:
@@ -525,23 +754,28 @@ class _Reader:
             isinstance(row, list) and len(row) == 2 and all(_is_finite_number(e) for e in row) for row in v
         )
         if not ok:
-            self.fail(f"{where}.{key}", f"expected a 2x2 matrix [[a, b], [c, d]] of finite numbers, got {v!r}")
+            self.fail(f"{where}.{key}", f"expected a 2x2 matrix [[a, b], [c, d]] of finite numbers, got {_short(v)}")
         return np.array(v, dtype=float)
 
 
 def _is_finite_number(v) -> bool:
-    """A TOML number a float holds: not a bool, finite, and (an integer) within float range."""
+    """A TOML number: not a bool, a 64-bit integer or a finite float."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return False
     if isinstance(v, int):
-        return abs(v) <= _FLOAT_INT_MAX  # math.isfinite(10**400) raises OverflowError
+        return _INT64_MIN <= v <= _INT64_MAX  # and math.isfinite(10**400) would raise OverflowError
     return math.isfinite(v)
 
 
-_FLOAT_INT_MAX = int(1.7976931348623157e308)
+def _short(v, limit: int = 60) -> str:
+    """``repr(v)`` (a string as itself), cut to ``limit`` characters: a 400-digit integer, a 300 kB
+    list or a deeply nested one is not an error message."""
+    try:
+        text = repr(v)
+    except RecursionError:
+        text = f"<a {type(v).__name__} nested too deeply>"
+    return _cut(text, limit)
 
 
-def _short(v) -> str:
-    """``repr(v)``, cut to 60 characters (a 400-digit integer is not an error message)."""
-    text = repr(v)
-    return text if len(text) <= 60 else text[:57] + "..."
+def _cut(text: str, limit: int) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from common.scenario import Scenario, ScenarioError, load_scenario
@@ -16,13 +17,19 @@ def shipped_scenarios() -> dict[str, Path]:
 
 
 def scenario_path(name_or_path: str) -> Path:
-    """``name_or_path`` if it is a file, else the shipped scenario of that name."""
+    """``name_or_path`` if it is a file, else the shipped scenario of that name, else the path if
+    there is anything there (reading it says what is wrong: a directory, a FIFO, a symlink loop)."""
     path = Path(name_or_path)
-    if path.is_file():
-        return path
+    try:
+        if path.is_file():
+            return path
+    except OSError:  # a name too long for the file system: not a file
+        pass
     shipped = shipped_scenarios()
     if name_or_path in shipped:
         return shipped[name_or_path]
+    if name_or_path and os.path.lexists(path):  # False, not an error, for a name too long
+        return path
     raise ScenarioError(
         name_or_path, "",
         f"no such file, and not a shipped scenario (shipped: {', '.join(sorted(shipped))})",

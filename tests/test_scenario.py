@@ -154,3 +154,215 @@ def test_an_integer_beyond_float_range_is_a_clear_error(field1_doc):
     with pytest.raises(ScenarioError) as err:
         parse_scenario(field1_doc, "big.toml")
     assert err.value.key == "gains.k0" and len(str(err.value)) < 200
+
+
+# -- files that are not scenarios, and limits -------------------------------------------------------
+
+
+def test_a_fifo_is_refused_without_being_read(tmp_path, triseek_cmd):
+    """Opening a FIFO to read blocks until a writer comes: the reader must not wait for one."""
+    import os
+
+    fifo = tmp_path / "scenario.toml"
+    os.mkfifo(fifo)
+    proc = subprocess.Popen(triseek_cmd + ["ideal", str(fifo)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 2 and err.strip().splitlines() == [f"triseek: {fifo}: not a regular file (a FIFO): "
+                                                                 "not a scenario"]
+
+
+@pytest.mark.parametrize("make,expected", [
+    (lambda p: p.write_bytes(b""), "missing required key"),
+    (lambda p: p.write_bytes(b"name = \"x\"\n" + b"#" * (1 << 20)), "larger than 1024 KiB"),
+    (lambda p: p.write_bytes(bytes(range(256)) * 8), "not UTF-8"),
+    (lambda p: (p.with_suffix(".b").symlink_to(p), p.symlink_to(p.with_suffix(".b"))), "symbolic links"),
+    (lambda p: p.write_text(".".join(["a"] * 20000) + " = 1\n[run]\nx = 1\n"), "dotted key of more than 16 parts"),
+    (lambda p: p.write_text("x = " + "{a = " * 17 + "1" + "}" * 17), "nested too deeply"),
+    (lambda p: p.write_text("x = " + "[" * 16 + "]" * 16 + "\n"), "x: unknown key"),  # 16 levels parse
+])
+def test_files_that_are_not_scenarios_are_one_line_errors_at_once(tmp_path, make, expected):
+    import time
+
+    path = tmp_path / "bad.toml"
+    make(path)
+    start = time.monotonic()
+    with pytest.raises(ScenarioError, match=expected) as err:
+        load_scenario(path)
+    assert time.monotonic() - start < 5 and str(err.value).startswith(str(path))
+    assert len(str(err.value).splitlines()) == 1
+
+
+def test_an_error_is_one_line_whatever_the_key(field1_doc):
+    field1_doc["gains"]["k\n3\u2028"] = 1.0
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "odd\nname.toml")
+    assert str(err.value).splitlines() == [str(err.value)] and "k\\n3\\u2028" in str(err.value)
+
+
+@pytest.mark.parametrize("value", [2**63, -2**63 - 1, 10**400])
+def test_integers_beyond_64_bits_are_not_toml(field1_doc, value):
+    field1_doc["run"]["seed"] = value
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "big.toml")
+    assert err.value.key == "run.seed" and len(str(err.value)) < 200
+
+
+@pytest.mark.parametrize("name", ["-x", "-", "x" * 300, "a\nb", "é"])
+def test_more_names_that_cannot_name_a_folder(field1_doc, name):
+    field1_doc["name"] = name
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "bad.toml")
+    assert err.value.key == "name" and len(str(err.value)) < 300
+
+
+@pytest.mark.parametrize("name", ["a", "_x", "A-1_b.c", "x" * 64, "paper-field1.v2"])
+def test_names_that_follow_the_rule_load(field1_doc, name):
+    field1_doc["name"] = name
+    assert parse_scenario(field1_doc, "ok.toml").name == name
+
+
+def _random_terms(n, seed):
+    rng = np.random.default_rng(seed)
+    return [{"amplitude": float(rng.uniform(0.5, 2)), "center": rng.uniform(-300, 300, 2).tolist(),
+             "q": [[1e-3, 0.0], [0.0, 2e-3]]} for _ in range(n)]
+
+
+def test_fields_of_too_many_terms_are_refused_before_any_work(field1_doc):
+    import time
+
+    from common.scenario import MAX_TERMS
+
+    del field1_doc["field"]["source"]
+    field1_doc["field"]["terms"] = _random_terms(2000, 0)
+    start = time.monotonic()
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "many.toml")
+    assert time.monotonic() - start < 1 and err.value.key == "field.terms" and str(MAX_TERMS) in str(err.value)
+    field1_doc["field"]["terms"] = _random_terms(MAX_TERMS, 0)
+    parse_scenario(field1_doc, "enough.toml")
+
+
+@pytest.mark.parametrize("mutate,key,expected", [
+    (lambda d: d["run"].update(duration=1e300), "run.duration", "at most 1e+09"),
+    (lambda d: d["run"].update(dt=1e-9), "run.dt", "at least 1e-06"),
+    (lambda d: d["run"].update(dt=1e-5), "run.dt", "at most 1000000 steps"),
+    (lambda d: d["run"].update(time_scale=1e-300), "run.time_scale", "in [0.001, 1000]"),
+    (lambda d: d["run"].update(time_scale=0.001, clock="wall", duration=1e7, dt=10.0), "run.time_scale",
+     "wall seconds"),
+    (lambda d: d.update(network={"staleness": 1e308}), "network.staleness", "at most 1e+09"),
+    (lambda d: d["initial"].update(x0=[1e300, 0.0]), "initial.x0", "within +-1e+07"),
+    (lambda d: d["formation"].update(r1=[1e-4, 0.0]), "formation.r1", "at least 0.001"),
+    (lambda d: d["field"]["terms"][0].update(q=[[1e-3, 0.0], [0.0, 5e-324]]), "field.terms[0].q", "eigenvalues in"),
+    (lambda d: d["field"]["terms"][0].update(amplitude=1e-300), "field.terms[0].amplitude", "amplitude in"),
+    (lambda d: d["field"].update(noise={"std": 1e300}), "field.noise.std", "<= 1e+100"),
+    (lambda d: d.update(faults={"links": [{"from": "0", "to": "1", "delay": 1e300}]}), "faults.links[0].delay",
+     "at most 1e+09"),
+])
+def test_values_no_computation_can_carry_out_are_refused(field1_doc, mutate, key, expected):
+    mutate(field1_doc)
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "bad.toml")
+    assert err.value.key == key and expected in str(err.value), str(err.value)
+
+
+# -- the step against the closed loop's rates (common.scenario.check_schedule) ----------------------
+
+
+def _with_gains(s, **gains):
+    """``s`` with other gains, past validation: what the recursion does where the check refuses."""
+    import dataclasses
+
+    return dataclasses.replace(s, gains=dataclasses.replace(s.gains, **gains))
+
+
+@pytest.mark.parametrize("k1,ok", [(10.0, True), (10.001, False), (25.0, False), (1e6, False)])
+def test_follower_gain_and_step_on_both_sides_of_k_dt_1(field1_doc, k1, ok):
+    field1_doc["gains"]["k1"] = k1  # dt = 0.1
+    if ok:
+        parse_scenario(field1_doc, "ok.toml")
+        return
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "stiff.toml")
+    assert err.value.key == "gains.k1" and "k1 dt <= 1" in str(err.value)
+
+
+def test_why_k_dt_1_euler_overshoot_makes_R_singular(field1_doc):
+    """r1(0) = 2.5 r1* in paper-field1: at k1 dt = 5/3 the first Euler step puts agent 1 on the leader
+    (R singular, up to rounding); at k1 dt = 1 it lands on r1* and R stays regular; at 2.1 the
+    formation error grows."""
+    from common import ideal
+    from common.law import relative_positions
+
+    s = parse_scenario(field1_doc, "f1.toml")
+    np.testing.assert_allclose(s.initial[1] - s.initial[0], 2.5 * s.formation[0], rtol=1e-12)
+    x = ideal.euler(_with_gains(s, k1=(5 / 3) / s.run.dt), steps=1)
+    assert np.linalg.norm(x[1, 1] - x[1, 0]) < 1e-12
+    x = ideal.euler(_with_gains(s, k1=1 / s.run.dt, k2=1 / s.run.dt), steps=3)
+    np.testing.assert_allclose(relative_positions(x[1:]), np.broadcast_to(s.formation, (3, 2, 2)), atol=1e-12)
+    x = ideal.euler(_with_gains(s, k1=2.1 / s.run.dt), steps=20)
+    err = np.linalg.norm(relative_positions(x)[:, 0] - s.formation[0], axis=-1)
+    assert err[-1] > 5 * err[0]  # |1 - 2.1|^20 = 6.7
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0.01, 1.0), st.floats(0.01, 1.0), st.floats(0.2, 5.0), st.floats(-3.0, 3.0), st.floats(0.2, 5.0),
+       st.floats(0.3, 2.8), st.floats(0.2, 3.0), st.floats(0.3, 2.8))
+def test_below_k_dt_1_det_R_keeps_its_sign_along_the_euler_recursion(z1, z2, a, b, c, t1, rho, t2):
+    """The derivation of the follower condition: with Assumption 2 and 0 < k_i dt <= 1, det R of the
+    forward-Euler recursion stays on the side of its corners (here: never changes sign)."""
+    from common.formation import orient_assumption2
+
+    initial = np.array([[0.0, 0.0], [a, 0.0], [b, c]])  # x2 above the x0 x1 line
+    given_formation = np.array([[rho * np.cos(t1), rho * np.sin(t1)], [0.5 * np.cos(t2), 0.5 * np.sin(t2)]])
+    formation, _ = orient_assumption2(given_formation, initial)
+    det_star = formation[0, 0] * formation[1, 1] - formation[0, 1] * formation[1, 0]
+    if abs(det_star) < 1e-6:
+        return
+    x = initial.copy()
+    for _ in range(30):
+        r = x[1:] - x[0]
+        assert (r[0, 0] * r[1, 1] - r[0, 1] * r[1, 0]) * c > 0
+        x[1] += -z1 * (r[0] - formation[0])  # k_i dt = z_i; the common k0 g term moves all three alike
+        x[2] += -z2 * (r[1] - formation[1])
+
+
+@pytest.mark.parametrize("k0,ok", [(665.0, True), (700.5, False), (1e6, False)])
+def test_leader_gain_and_step_on_both_sides_of_k0_M_H_dt_2(field1_doc, k0, ok):
+    field1_doc["gains"]["k0"] = k0  # M_H = 2 A q = 0.02857, dt = 0.1: the boundary is k0 = 700
+    if ok:
+        parse_scenario(field1_doc, "ok.toml")
+        return
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(field1_doc, "stiff.toml")
+    assert err.value.key == "gains.k0" and "k0 M_H dt < 2" in str(err.value)
+
+
+@pytest.mark.parametrize("k0_m_h_dt,converges", [(1.5, True), (1.95, True), (2.1, False)])
+def test_why_k0_M_H_dt_2_the_leader_climbs_or_oscillates_away(field1_doc, k0_m_h_dt, converges):
+    """Started 1 m from the source, where grad^2 f ~ -M_H I: the leader's Euler factor is 1 - k0 M_H dt."""
+    from common import ideal
+
+    field1_doc["initial"] = {"x0": [101.0, 100.0], "x1": [101.4, 100.0], "x2": [101.2, 100.3464101615137755]}
+    s = parse_scenario(field1_doc, "near.toml")
+    m_h = s.field.hessian_norm_upper_bound()
+    x = ideal.euler(_with_gains(s, k0=k0_m_h_dt / (m_h * s.run.dt)), steps=40)
+    dist = np.linalg.norm(x[:, 0] - s.source, axis=-1)
+    assert (dist[-1] < 0.5 * dist[0]) == converges, dist[[0, -1]]
+
+
+def test_a_scenario_reads_back_as_the_run_writes_it(field1_doc):
+    from common.scenario import as_run_reads_it
+
+    for path in sorted(SCENARIOS.glob("*.toml")):
+        s = load_scenario(path)
+        again = as_run_reads_it(s)
+        assert again.resolved() == s.resolved() and again.path == s.path
