@@ -34,6 +34,8 @@ LMI_MARGIN = 1e-5
 #: sometimes stops at "almost solved" on this degenerate problem; an equivalent problem with
 #: another cap usually solves cleanly, so the next cap is tried before giving up.
 GAMMA2_CAPS = (1e2, 1e3, 1e1)
+#: How far past the small-gain condition alpha1 + lambda/2 < s an LMI is refused unsolved.
+FAR_OUTSIDE = 1e3
 
 
 # -- field constants ----------------------------------------------------------------------------
@@ -77,6 +79,39 @@ def _sample_points(field: GaussianField, source: np.ndarray, disc_radius: float 
     return pts
 
 
+#: Sample points evaluated at once by :func:`_sample_maxima` (its memory: about 10 kB per point and term).
+SAMPLE_CHUNK = 4096
+
+
+def _sample_maxima(field: GaussianField, pts: np.ndarray, u: np.ndarray) -> dict:
+    """Over the points ``pts`` (N, 2) and directions ``u`` (K, 2): the largest Hessian norm and where,
+    the largest norm of the Hessian's derivative along a direction and where (direction, point),
+    and per direction the extremes of :math:`u^T H u` and where. Evaluated in chunks of
+    :data:`SAMPLE_CHUNK` points, so memory does not grow with the number of terms times points."""
+    m_h, m_h_at, l_h, l_h_at = -np.inf, 0, -np.inf, (0, 0)
+    quad_max, quad_min = np.full(len(u), -np.inf), np.full(len(u), np.inf)
+    quad_max_at, quad_min_at = np.zeros(len(u), int), np.zeros(len(u), int)
+    for start in range(0, len(pts), SAMPLE_CHUNK):
+        chunk = pts[start:start + SAMPLE_CHUNK]
+        hess = field.hessian(chunk)
+        norms = _sym_norm(hess)
+        i = int(np.argmax(norms))
+        if norms[i] > m_h:
+            m_h, m_h_at = float(norms[i]), start + i
+        dn = _sym_norm(np.einsum("kc,nabc->knab", u, field.third_derivative(chunk)))  # (K, n)
+        k, i = np.unravel_index(int(np.argmax(dn)), dn.shape)
+        if dn[k, i] > l_h:
+            l_h, l_h_at = float(dn[k, i]), (int(k), start + int(i))
+        quad = np.einsum("ka,nab,kb->kn", u, hess, u)
+        hi, lo = quad.argmax(axis=1), quad.argmin(axis=1)
+        rows = np.arange(len(u))
+        up, down = quad[rows, hi] > quad_max, quad[rows, lo] < quad_min
+        quad_max[up], quad_max_at[up] = quad[rows, hi][up], start + hi[up]
+        quad_min[down], quad_min_at[down] = quad[rows, lo][down], start + lo[down]
+    return {"m_h": m_h, "m_h_at": m_h_at, "l_h": l_h, "l_h_at": l_h_at, "quad_max": quad_max,
+            "quad_min": quad_min, "quad_max_at": quad_max_at, "quad_min_at": quad_min_at}
+
+
 def field_constants(field: GaussianField, source: np.ndarray, disc_radius: float | None = None) -> FieldConstants:
     r"""Estimate :math:`M_H`, :math:`L_H`, :math:`G_H` of Assumption 1 (iii), (v), (vi).
 
@@ -107,22 +142,18 @@ def field_constants(field: GaussianField, source: np.ndarray, disc_radius: float
         return x if n <= disc_radius else source + d * (disc_radius / n)
 
     pts = _sample_points(field, source, disc_radius)
-    hess = field.hessian(pts)
-    third = field.third_derivative(pts)
     theta = np.linspace(0.0, np.pi, 181)[:-1]
     u = np.stack([np.cos(theta), np.sin(theta)], -1)  # (K, 2)
+    best = _sample_maxima(field, pts, u)
 
     # M_H
-    norms = _sym_norm(hess)
-    i = int(np.argmax(norms))
+    i = best["m_h_at"]
     res = optimize.minimize(lambda x: -_sym_norm(field.hessian(project(x))), pts[i], method="Nelder-Mead",
                             options={"xatol": 1e-9, "fatol": 1e-15, "maxiter": 2000})
-    m_h = max(float(norms[i]), -float(res.fun))
+    m_h = max(best["m_h"], -float(res.fun))
 
-    # L_H: directional derivative of the Hessian along u, (K, N, 2, 2)
-    dir_deriv = np.einsum("kc,nabc->knab", u, third)
-    dn = _sym_norm(dir_deriv)
-    k, i = np.unravel_index(int(np.argmax(dn)), dn.shape)
+    # L_H: the largest norm of the Hessian's derivative along a direction u
+    k, i = best["l_h_at"]
 
     def neg_lh(p):
         c, s = np.cos(p[2]), np.sin(p[2])
@@ -131,13 +162,12 @@ def field_constants(field: GaussianField, source: np.ndarray, disc_radius: float
 
     res = optimize.minimize(neg_lh, np.r_[pts[i], theta[k]], method="Nelder-Mead",
                             options={"xatol": 1e-9, "fatol": 1e-15, "maxiter": 4000})
-    l_h = max(float(dn[k, i]), -float(res.fun))
+    l_h = max(best["l_h"], -float(res.fun))
 
-    # G_H
-    quad = np.einsum("ka,nab,kb->kn", u, hess, u)
-    spread = quad.max(axis=1) - quad.min(axis=1)
+    # G_H: the largest spread of u^T H u over the points, for a direction u
+    spread = best["quad_max"] - best["quad_min"]
     k = int(np.argmax(spread))
-    x_hi, x_lo = pts[int(np.argmax(quad[k]))], pts[int(np.argmin(quad[k]))]
+    x_hi, x_lo = pts[best["quad_max_at"][k]], pts[best["quad_min_at"][k]]
 
     def neg_gh(p):
         return -float(_sym_norm(field.hessian(project(p[:2])) - field.hessian(project(p[2:]))))
@@ -270,7 +300,7 @@ class LmiSolver:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # inaccuracy is reported through the status
                 problem.solve(solver=cp.CLARABEL)
-        except cp.error.SolverError as err:
+        except (cp.error.SolverError, ValueError) as err:  # ValueError: data cvxpy refuses (not finite)
             return f"solver_error: {err}"
         finally:
             stats = problem.solver_stats
@@ -291,6 +321,8 @@ class LmiSolver:
         ``feasible`` is true only for solver status ``optimal`` *and* a certificate whose
         eigenvalues pass the re-check in the paper's units; anything else is reported by status.
         """
+        if self.far_outside(alpha1, lam):
+            return LmiResult(False, "infeasible")
         self._set(alpha1, lam)
         first = None
         for cap in GAMMA2_CAPS:
@@ -309,8 +341,19 @@ class LmiSolver:
             first = first or result
         return first
 
+    def far_outside(self, alpha1: float, lam: float) -> bool:
+        r"""Whether the necessary condition :math:`\alpha_1 + \lambda/2 < s` (small gain:
+        :math:`w = \alpha_1 z` is an admissible uncertainty, and it leaves the leader's slowest
+        rate :math:`s - \alpha_1`) fails by more than :data:`FAR_OUTSIDE`: then the LMI is
+        infeasible without a solve, whose scaled data :math:`\alpha_1/s`, :math:`\lambda/s`
+        could overflow (a field of tiny amplitude). Near the boundary the SDP decides (tests check
+        it there against closed forms)."""
+        return not alpha1 + lam / 2 < FAR_OUTSIDE * self.scale
+
     def is_feasible(self, alpha1: float, lam: float) -> bool:
         """Whether eq. (LMI) has a strictly feasible point, proven by a numpy-checked certificate."""
+        if self.far_outside(alpha1, lam):
+            return False
         self._set(alpha1, lam)
         status = self._run(self._margin_problem)
         Pf, tf, g1f, g2f, mu = self._margin_vars
@@ -340,7 +383,7 @@ class LmiSolver:
 def alpha2_star_bound(scenario: Scenario, m_h: float) -> float:
     r""":math:`\frac{k_0 M_H}{2} \|R^{*-1}\| (\|r_1^*\|^2 + \|r_2^*\|^2)` (Lemma 2, eq. constraints1)."""
     r = scenario.formation
-    inv_norm = 1.0 / np.linalg.svd(r, compute_uv=False)[-1]
+    inv_norm = 1.0 / float(np.linalg.svd(r, compute_uv=False)[-1])
     return 0.5 * scenario.gains.k0 * m_h * inv_norm * float(np.sum(r * r))
 
 
@@ -356,10 +399,35 @@ def bound_report(
     g_h = consts.G_H if gh is None else float(gh)
     k0, k1, k2 = scenario.gains.k0, scenario.gains.k1, scenario.gains.k2
     hess_star = scenario.field.hessian(scenario.source)
-    solver = LmiSolver(hess_star, k0, k1, k2)
     alpha1 = 2.0 * g_h * k0
     # alpha2* must be an upper bound: use the certified M_H bound, not the attained estimate
     alpha2 = alpha2_star_bound(scenario, consts.M_H_analytic_upper)
+    constants = {"M_H": consts.M_H, "L_H": consts.L_H, "G_H": g_h, "region": consts.region,
+                 "M_H_analytic_upper": consts.M_H_analytic_upper,
+                 "G_H_source": "--gh" if gh is not None else "computed"}
+    out = {
+        "feasible": False,
+        "lambda": None if best_lambda else lam,
+        "constants": constants,
+        "alpha1": alpha1,
+        "alpha2_star": alpha2,
+        "sigma_min_over_gamma1": None,
+        "tau_over_gamma1": None,
+        "gamma2_over_gamma1": None,
+        "bound_m": None,
+        "certificate": {"lmi_max_eig": None, "p_min_eig": None},
+        "max_feasible_gh": None,
+        "solver": "CLARABEL",
+        "status": None,
+        "reason": None,
+    }
+    eig = np.linalg.eigvalsh(hess_star)
+    if not eig[-1] < 0:  # a scenario's source is a strict maximum, unless it is one only to rounding
+        out.update(status="not_a_strict_maximum",
+                   reason=f"the Hessian at the source is not negative definite (eigenvalues {eig.tolist()}): "
+                          "Theorem 1 does not apply")
+        return _json_ready(out)
+    solver = LmiSolver(hess_star, k0, k1, k2)
 
     def bound_at(res: LmiResult, lam_: float) -> float:
         return alpha2 * float(np.sqrt(res.gamma1 / (lam_ * res.p_min_eig)))
@@ -369,25 +437,9 @@ def bound_report(
     else:
         res = solver.solve(alpha1, lam)
 
-    constants = {"M_H": consts.M_H, "L_H": consts.L_H, "G_H": g_h, "region": consts.region,
-                 "M_H_analytic_upper": consts.M_H_analytic_upper,
-                 "G_H_source": "--gh" if gh is not None else "computed"}
-    out = {
-        "feasible": res.feasible,
-        "lambda": lam,
-        "constants": constants,
-        "alpha1": alpha1,
-        "alpha2_star": alpha2,
-        "sigma_min_over_gamma1": None,
-        "tau_over_gamma1": None,
-        "gamma2_over_gamma1": None,
-        "bound_m": None,
-        "certificate": {"lmi_max_eig": res.lmi_max_eig, "p_min_eig": res.p_min_eig},
-        "max_feasible_gh": None,
-        "solver": "CLARABEL",
-        "status": res.status,
-        "reason": None,
-    }
+    out.update(feasible=res.feasible, status=res.status, certificate={"lmi_max_eig": res.lmi_max_eig,
+                                                                      "p_min_eig": res.p_min_eig})
+    out["lambda"] = lam
     if res.feasible:
         out.update(
             sigma_min_over_gamma1=res.p_min_eig / res.gamma1,
@@ -395,10 +447,30 @@ def bound_report(
             gamma2_over_gamma1=res.gamma2 / res.gamma1,
             bound_m=bound_at(res, lam),
         )
-        return out
+        return _json_ready(out)
     a1_max = solver.max_feasible_alpha1(lam) if lam is not None else None
     out["max_feasible_gh"] = None if a1_max is None else a1_max / (2.0 * k0)
     out["reason"] = _infeasibility_reason(solver, res, alpha1, lam, a1_max)
+    return _json_ready(out)
+
+
+def _json_ready(out: dict) -> dict:
+    """``out`` with every non-finite number replaced by ``None`` (JSON has no NaN or infinity) and
+    the reason saying which: extreme scenarios can push a constant or the bound out of float range."""
+    nulled = []
+
+    def clean(d: dict, prefix: str) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                clean(v, f"{prefix}{k}.")
+            elif isinstance(v, float) and not np.isfinite(v):
+                d[k] = None
+                nulled.append(f"{prefix}{k}")
+
+    clean(out, "")
+    if nulled:
+        note = f"not finite, reported as null: {', '.join(nulled)}"
+        out["reason"] = f"{out['reason']}; {note}" if out.get("reason") else note
     return out
 
 

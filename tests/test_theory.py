@@ -128,3 +128,47 @@ def test_best_lambda_is_no_worse_than_the_default(field1):
 def test_lambda_beyond_the_formation_rate_is_explained(field1):
     rep = theory.bound_report(field1, lam=0.2, gh=0.001)
     assert not rep["feasible"] and "min(k1, k2)" in rep["reason"]
+
+
+# -- what bound reports for extreme scenarios ----------------------------------------------------
+
+
+def _json_strict(rep):
+    import json
+
+    return json.loads(json.dumps(rep, allow_nan=False))
+
+
+def test_the_report_is_plain_json_numbers(field1):
+    """alpha2_star was a numpy float64, on which the text output's `value == []` raised."""
+    for rep in (theory.bound_report(field1), theory.bound_report(field1, gh=0.01)):
+        assert type(rep["alpha2_star"]) is float and _json_strict(rep) == rep
+
+
+def test_far_outside_the_small_gain_condition_no_sdp_is_solved(field1_doc):
+    """A field of amplitude 1e-100: s = k0 |eig H*| ~ 1e-107, so alpha1/s and lambda/s would be
+    ~1e105 in the scaled SDP; the necessary condition decides, with a reason, in valid JSON."""
+    field1_doc["field"]["terms"][0]["amplitude"] = 1e-100
+    s = parse_scenario(field1_doc, "flat.toml")
+    solver = theory.LmiSolver(s.field.hessian(s.source), 0.7, 0.05, 0.05)
+    assert solver.far_outside(0.0, 0.01) and solver.solve(0.0, 0.01).status == "infeasible"
+    for rep in (theory.bound_report(s), theory.bound_report(s, gh=0.0), theory.bound_report(s, lam=1e-300)):
+        _json_strict(rep)
+        assert not rep["feasible"] and rep["reason"], rep
+
+
+def test_sampling_in_chunks_finds_the_same_constants(monkeypatch):
+    f = GaussianField((
+        GaussianTerm(2.0, (0.0, 0.0), ((0.02, 0.005), (0.005, 0.01))),
+        GaussianTerm(1.0, (8.0, -3.0), ((0.05, 0.0), (0.0, 0.08))),
+    ))
+    monkeypatch.setattr(theory, "SAMPLE_CHUNK", 10**9)
+    whole = theory.field_constants(f, np.zeros(2))
+    monkeypatch.setattr(theory, "SAMPLE_CHUNK", 997)  # not a divisor of the 2 x 121^2 points
+    assert theory.field_constants(f, np.zeros(2)) == whole
+
+
+def test_non_finite_values_become_null_with_the_reason():
+    rep = theory._json_ready({"bound_m": float("inf"), "certificate": {"p_min_eig": float("nan")}, "reason": None})
+    assert rep["bound_m"] is None and rep["certificate"]["p_min_eig"] is None
+    assert "bound_m" in rep["reason"] and "certificate.p_min_eig" in rep["reason"]
