@@ -21,6 +21,18 @@ from common.scenario import Scenario
 
 #: Radii (m) for the "time to within" metrics, keyed in JSON by their ``str``.
 WITHIN_RADII = (1.0, 0.3)
+#: Wall seconds one ideal computation (:func:`simulate`, :func:`simulate_batch`) may take. A
+#: scenario's steps and stiffness are capped at load time (:func:`common.scenario.check_schedule`),
+#: which bounds the work; this bounds the time whatever the host does.
+TIME_LIMIT_S = 120.0
+
+
+class IdealError(RuntimeError):
+    """The ideal system could not be computed (integration or root finding failed)."""
+
+
+class IdealTimeLimit(IdealError):
+    """An ideal computation went past its wall-time limit; the message says how far it got."""
 
 
 @dataclass(frozen=True)
@@ -66,13 +78,24 @@ def simulate(
     samples: int = 2001,
     rtol: float = 1e-10,
     atol: float = 1e-10,
+    time_limit: float | None = TIME_LIMIT_S,
 ) -> IdealRun:
-    """Integrate the ideal closed loop from ``initial`` (default: the scenario's) for ``duration`` s."""
+    """Integrate the ideal closed loop from ``initial`` (default: the scenario's) for ``duration`` s.
+
+    Raises :class:`IdealTimeLimit` after ``time_limit`` wall seconds (``None``: no limit) and
+    :class:`IdealError` if the integrator fails."""
     duration = scenario.run.duration if duration is None else float(duration)
     x_init = scenario.initial if initial is None else np.asarray(initial, float)
     formation = scenario.formation if initial is None else scenario.formation_for(x_init)
     source = scenario.source
-    rhs = closed_loop_rhs(scenario.field, formation, scenario.gains)
+    law = closed_loop_rhs(scenario.field, formation, scenario.gains)
+    deadline = None if time_limit is None else time.perf_counter() + time_limit
+
+    def rhs(t, state):
+        if deadline is not None and time.perf_counter() > deadline:
+            raise IdealTimeLimit(f"the ideal system (DOP853) was not solved within {time_limit:g} s of wall time: "
+                                 f"it reached t = {t:.6g} of {duration:g} s")
+        return law(t, state)
 
     def within(radius):
         def event(_t, state):
@@ -89,7 +112,7 @@ def simulate(
     )
     solve_s = time.perf_counter() - t0
     if not sol.success:
-        raise RuntimeError(f"ideal integration failed: {sol.message}")
+        raise IdealError(f"ideal integration failed: {sol.message}")
     t = np.union1d(np.linspace(0.0, duration, samples), sol.t)
     positions = sol.sol(t).T.reshape(-1, 3, 2)
     error = np.linalg.norm(positions[:, 0] - source, axis=-1)
@@ -114,7 +137,7 @@ def steady_state(scenario: Scenario) -> np.ndarray:
 
     In the closed loop :math:`r_i \to r_i^*` exponentially (eq. deltaioft), so the leader's
     equilibrium solves :math:`f(x_0 + r_i^*) = f(x_0)`, :math:`i = 1, 2` (eq. g). Newton-type
-    root finding (``scipy.optimize.root``) from the source. Raises ``RuntimeError`` if it fails.
+    root finding (``scipy.optimize.root``) from the source. Raises :class:`IdealError` if it fails.
     """
     f, form = scenario.field, scenario.formation
 
@@ -131,7 +154,7 @@ def steady_state(scenario: Scenario) -> np.ndarray:
     sol = optimize.root(residual, np.array(scenario.source), jac=jac, method="hybr", options={"xtol": 1e-14})
     scale = abs(float(f.value(scenario.source))) or 1.0
     if not sol.success or np.max(np.abs(residual(sol.x))) > 1e-10 * scale:
-        raise RuntimeError(f"steady state not found: {sol.message}")
+        raise IdealError(f"steady state not found: {sol.message}")
     return sol.x
 
 
@@ -182,15 +205,16 @@ def random_initial_conditions(scenario: Scenario, n: int, seed: int, spread: flo
         if not bad.any():
             return out
         out[bad] = scenario.initial + spread * rng.standard_normal((int(bad.sum()), 3, 2))
-    raise RuntimeError("could not draw non-collinear initial conditions")
+    raise IdealError("could not draw non-collinear initial conditions")
 
 
 def simulate_batch(
-    scenario: Scenario, initial: np.ndarray, duration: float, dt: float
+    scenario: Scenario, initial: np.ndarray, duration: float, dt: float, time_limit: float | None = TIME_LIMIT_S
 ) -> BatchResult:
     """Fixed-step RK4 of the ideal closed loop for ``initial`` of shape ``(n, 3, 2)``, all at once.
 
-    The formation is oriented per run (Assumption 2 depends on the initial positions).
+    The formation is oriented per run (Assumption 2 depends on the initial positions). Raises
+    :class:`IdealTimeLimit` after ``time_limit`` wall seconds (``None``: no limit).
     """
     initial = np.asarray(initial, float)
     formation = scenario.formation_for(initial)
@@ -208,7 +232,11 @@ def simulate_batch(
     inside = np.linalg.norm(x[:, 0] - source, axis=-1) <= 1.0
     t_to_1m[inside] = 0.0
     start = time.perf_counter()
+    deadline = None if time_limit is None else start + time_limit
     for k in range(n_steps):
+        if deadline is not None and time.perf_counter() > deadline:
+            raise IdealTimeLimit(f"the batch ({x.shape[0]} runs, RK4) was not done within {time_limit:g} s of wall "
+                                 f"time: it reached step {k} of {n_steps}")
         k1 = rhs(x)
         k2 = rhs(x + (0.5 * dt) * k1)
         k3 = rhs(x + (0.5 * dt) * k2)

@@ -67,3 +67,16 @@ def test_report_keys(field1):
                         "min_abs_det_R", "lemma1_lower_bound", "formation", "duration_s"}
     assert set(rep["time_to_within_s"]) == {"1.0", "0.3"}
     assert rep["time_to_within_s"]["1.0"] is None  # 141 m away after 50 s
+
+
+def test_every_ideal_computation_has_a_time_limit(field1):
+    import time
+
+    start = time.monotonic()
+    with pytest.raises(ideal.IdealTimeLimit, match="reached t = "):
+        ideal.simulate(field1, duration=1e6, time_limit=0.2)
+    initial = ideal.random_initial_conditions(field1, 100, 0, 1.0)
+    with pytest.raises(ideal.IdealTimeLimit, match="reached step "):
+        ideal.simulate_batch(field1, initial, duration=1e5, dt=0.1, time_limit=0.2)
+    assert time.monotonic() - start < 10
+    assert issubclass(ideal.IdealTimeLimit, ideal.IdealError) and issubclass(ideal.IdealError, RuntimeError)
