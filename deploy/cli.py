@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from common import keys, roster
 from common.law import SingularFormationError
-from common.scenario import CLOCKS, ScenarioError
+from common.scenario import CLOCKS, MAX_COORDINATE_M, ScenarioError, as_run_reads_it, with_overrides
 from common.io.trace import TraceError
 from deploy.catalog import DEFAULT_SCENARIO, load
 
@@ -47,9 +48,13 @@ class UsageError(Exception):
     """Arguments that are each valid but do not fit together; exit code 2."""
 
 
+#: Largest ``triseek ideal --batch``: its arrays are about 1 kB per run.
+MAX_BATCH = 1_000_000
+
+
 def _text(value) -> str:
     """A value as text output shows it: ``-`` where there is none (never Python's ``None``)."""
-    if value is None or value == {} or value == []:
+    if value is None or (isinstance(value, (dict, list, tuple)) and not value):
         return "-"
     if isinstance(value, float):
         return f"{value:.6g}"
@@ -60,9 +65,25 @@ def _text(value) -> str:
     return str(value)
 
 
+def _json(result) -> str:
+    """``result`` as strict JSON (no ``NaN`` or ``Infinity``, which JSON does not have): a number
+    that is not finite is ``null``, as for a value there is none of."""
+
+    def finite(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: finite(e) for k, e in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [finite(e) for e in v]
+        return v
+
+    return json.dumps(finite(result), indent=2, allow_nan=False)
+
+
 def _print(result: dict, as_json: bool) -> None:
     if as_json:
-        print(json.dumps(result, indent=2))
+        print(_json(result))
         return
     for key, value in result.items():
         print(f"{key:24s} {_text(value)}")
@@ -73,19 +94,32 @@ def _print(result: dict, as_json: bool) -> None:
 
 def cmd_ideal(args) -> int:
     from common import ideal
+    from common.scenario import RunSpec, check_schedule
 
     scenario = load(args.scenario)
-    if args.batch:
-        duration = args.duration or scenario.run.duration
-        dt = args.dt or scenario.run.dt
-        if dt > duration:
-            raise UsageError(f"--dt {dt:g} is longer than the duration {duration:g} s")
-        initial = ideal.random_initial_conditions(scenario, args.batch, args.seed, args.spread)
-        res = ideal.simulate_batch(scenario, initial, duration, dt)
-        _print(batch_report(scenario, res, args), args.json)
-        return 0
-    run = ideal.simulate(scenario, duration=args.duration)
-    x_ss = ideal.steady_state(scenario)
+    given = _given(scenario, ("--duration", args.duration), ("--dt", args.dt))
+    duration = args.duration or scenario.run.duration
+    try:
+        if args.batch:
+            dt = args.dt or scenario.run.dt
+            if args.batch > MAX_BATCH:
+                raise UsageError(f"--batch {args.batch}: at most {MAX_BATCH} runs")
+            if args.spread > MAX_COORDINATE_M:
+                raise UsageError(f"--spread {args.spread:g}: at most {MAX_COORDINATE_M:g} m")
+            check_schedule(given, RunSpec(duration, dt, scenario.run.time_scale, scenario.run.seed), scenario.gains,
+                           scenario.field, scheme="rk4")
+            initial = ideal.random_initial_conditions(scenario, args.batch, args.seed, args.spread)
+            res = ideal.simulate_batch(scenario, initial, duration, dt, time_limit=ideal.TIME_LIMIT_S)
+            _print(batch_report(scenario, res, args), args.json)
+            return 0
+        check_schedule(given, RunSpec(duration, min(scenario.run.dt, duration), scenario.run.time_scale,
+                                      scenario.run.seed), scenario.gains, scenario.field)
+        run = ideal.simulate(scenario, duration=duration, time_limit=ideal.TIME_LIMIT_S)
+        x_ss = ideal.steady_state(scenario)
+    except ideal.IdealTimeLimit as err:
+        raise ScenarioError(given, "run.duration", f"{err}; give a shorter --duration") from None
+    except ideal.IdealError as err:
+        raise ScenarioError(given, "", str(err)) from None
     result = ideal.report(scenario, run, x_ss)
     if args.plot:
         from common.io.plotting import plot_ideal
@@ -93,6 +127,12 @@ def cmd_ideal(args) -> int:
         plot_ideal(scenario, run, result["steady_state_error_m"], args.plot)
     _print(result, args.json)
     return 0
+
+
+def _given(scenario, *arguments) -> str:
+    """The scenario's file as an error names it, with the arguments given that change its values."""
+    given = ", ".join(f"{flag} {value:g}" for flag, value in arguments if value is not None)
+    return f"{scenario.path} (with {given})" if given else scenario.path
 
 
 def batch_report(scenario, res, args) -> dict:
@@ -124,6 +164,8 @@ def cmd_bound(args) -> int:
     from common.theory import bound_report
 
     scenario = load(args.scenario)
+    if args.disc_radius is not None and args.disc_radius > MAX_COORDINATE_M:
+        raise UsageError(f"--disc-radius {args.disc_radius:g}: at most {MAX_COORDINATE_M:g} m")
     result = bound_report(
         scenario, lam=None if args.best_lambda else args.lam, best_lambda=args.best_lambda,
         disc_radius=args.disc_radius, gh=args.gh,
@@ -169,16 +211,18 @@ def cmd_run(args) -> int:
             raise UsageError(str(err)) from None
     else:
         run_id = run_id_for(scenario.name)
-    out = Path(args.out) if args.out else Path("runs") / run_id
+    out = Path(args.out) if args.out else _run_folder(run_id)
     overrides = {"run.time_scale": args.time_scale, "run.duration": args.duration,
                  "network.gradient": args.gradient, "run.clock": args.clock, **_network_overrides(scenario, args)}
+    # validated here, naming the user's file, before anything is written: what prepare writes then reads back
+    scenario = as_run_reads_it(with_overrides(scenario, overrides))
     if (args.emulation or scenario.emulation) == "packet":
         from deploy.netns import missing_privilege
 
         missing = missing_privilege()
         if missing:
             raise UsageError(missing)
-    scenario, path = prepare(scenario, out, overrides)
+    scenario, path = prepare(scenario, out)
     refused = (router_with_link_faults(scenario, args.layout) or insecure_transport(scenario, not args.insecure)
                or password_needs_router(args.auth, args.layout))
     if refused:
@@ -193,13 +237,24 @@ def cmd_run(args) -> int:
     result = launcher.run()
     summary = result.summary
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(_json(summary))
     else:
         _print({k: v for k, v in summary.items() if k not in ("processes", "state_latency_s", "netem")}, False)
         print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
         if summary.get("netem"):
             print_packet_links(summary["netem"])
     return result.exit_code
+
+
+def _run_folder(run_id: str):
+    """``runs/<run id>``, for a run id that is one plain path component (a keystore's run id is
+    checked as a Zenoh key chunk only, which allows ``..``)."""
+    from pathlib import Path
+
+    if not run_id or run_id.startswith((".", "-")) or "/" in run_id or "\\" in run_id:
+        raise UsageError(f"run id {run_id!r} cannot name a folder under runs/ (it starts with '.' or '-', or holds "
+                         "a separator); give --out")
+    return Path("runs") / run_id
 
 
 def print_packet_links(netem: dict) -> None:

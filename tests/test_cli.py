@@ -1,6 +1,7 @@
 """The ``triseek`` command as a user runs it: real processes, JSON out."""
 
 import json
+import os
 import subprocess
 
 import pytest
@@ -110,3 +111,85 @@ def test_run_refuses_a_folder_that_holds_a_trace(triseek_cmd, tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert "already there" in proc.stderr and (out / "trace.mcap").read_bytes() == b"another run's trace"
     assert not (out / "processes.json").exists()  # nothing was started
+
+
+def _strict(text):
+    def refuse(name):
+        raise ValueError(f"{name} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_bound_text_and_json(triseek_cmd):
+    """The text output once raised on a numpy float64 (`value == []`); JSON is strict."""
+    out = _run(triseek_cmd, "bound", "paper-field1", "--gh", "0.01")
+    assert "bound_m" in out and "alpha2_star" in out
+    rep = _strict(_run(triseek_cmd, "bound", "paper-field1", "--json"))
+    assert rep["bound_m"] is None and rep["reason"]
+
+
+def _one_error_line(proc, path):
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert str(path) in lines[0] and "runs/" not in lines[0].replace(str(path), ""), lines[0]
+    return lines[0]
+
+
+def _tree(root):
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+def test_run_refuses_before_it_writes_anything(triseek_cmd, tmp_path, field1_doc):
+    """A bad name, and a value made invalid by an override: exit 2 naming the user's file (not the
+    run folder's scenario.toml), and nothing written, in the run folder or outside runs/."""
+    from tests.test_scenario import _dump
+
+    cwd = tmp_path / "a" / "b" / "c"
+    cwd.mkdir(parents=True)
+    (tmp_path / "bad-name.toml").write_text(_dump({**field1_doc, "name": "../../../x"}))
+    (tmp_path / "ok.toml").write_text(_dump(field1_doc))
+    before = _tree(tmp_path)
+    proc = subprocess.run(triseek_cmd + ["run", str(tmp_path / "bad-name.toml")], capture_output=True, text=True,
+                          timeout=120, cwd=cwd, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert "name" in _one_error_line(proc, tmp_path / "bad-name.toml")
+    for args, key in ((["--duration", "1e12"], "run.duration"), (["--duration", "0.01"], "run.dt"),
+                      (["--time-scale", "1e-9", "--clock", "wall"], "run.time_scale")):
+        proc = subprocess.run(triseek_cmd + ["run", str(tmp_path / "ok.toml"), *args], capture_output=True, text=True,
+                              timeout=120, cwd=cwd, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        line = _one_error_line(proc, tmp_path / "ok.toml")
+        assert f": {key}: " in line and "(with " in line, line
+    assert _tree(tmp_path) == before
+
+
+def test_a_run_folder_is_one_plain_path_component():
+    from deploy.cli import UsageError, _run_folder
+
+    assert str(_run_folder("paper-field1-20261215T181922-12949")) == "runs/paper-field1-20261215T181922-12949"
+    for run_id in ("..", ".", ".x", "-x", "a/b", ""):
+        with pytest.raises(UsageError):
+            _run_folder(run_id)
+
+
+def test_the_batch_step_is_checked_against_rk4(triseek_cmd, tmp_path, field1_doc):
+    from tests.test_scenario import _dump
+
+    field1_doc["gains"]["k1"] = 10.0  # k1 dt = 1 at the file's dt: valid
+    path = tmp_path / "stiff.toml"
+    path.write_text(_dump(field1_doc))
+    proc = subprocess.run(triseek_cmd + ["ideal", str(path), "--batch", "4", "--duration", "5", "--dt", "0.3"],
+                          capture_output=True, text=True, timeout=120)
+    line = _one_error_line(proc, path)
+    assert "(with --duration 5, --dt 0.3): gains.k1: expected k1 dt <= 2.785" in line, line
+    assert _strict(_run(triseek_cmd, "ideal", str(path), "--batch", "4", "--duration", "5", "--dt", "0.2",
+                        "--json"))["runs"] == 4
+
+
+def test_an_ideal_past_its_time_limit_is_one_line(monkeypatch, capsys):
+    from common import ideal
+    from deploy.cli import main
+
+    monkeypatch.setattr(ideal, "TIME_LIMIT_S", 0.01)  # 1e5 s of DOP853 take ~1e4 evaluations of the law
+    assert main(["ideal", "paper-field1", "--duration", "1e5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "paper-field1.toml (with --duration 100000): run.duration: " in err[0], err
+    assert "within 0.01 s of wall time" in err[0]
