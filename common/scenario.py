@@ -44,12 +44,13 @@ CONGESTION = ("block", "drop")
 #: not ``.`` (no hidden folder, no ``..``) nor ``-`` (a folder name that reads as an option).
 NAME_MAX = 64
 NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,%d}" % (NAME_MAX - 1))
-#: A scenario, fault or sweep file larger than this is refused unread.
-MAX_FILE_BYTES = 1 << 20
+#: A scenario, fault or sweep file larger than this is refused unread (one of 16 terms and a
+#: fault plan is a few kB; tomllib takes about a second on 256 KiB of tables and dotted keys).
+MAX_FILE_BYTES = 256 << 10
 #: Nesting of arrays and tables, and parts of a dotted key, beyond which a file is refused before
-#: it is parsed: tomllib recurses on nesting and takes time quadratic in a dotted key's length
-#: (a 20000-part key in 40 kB takes it minutes). A scenario needs 3.
-MAX_TOML_DEPTH = 16
+#: it is parsed: tomllib recurses on nesting and takes time quadratic in a dotted key's parts
+#: at every table header (a 20000-part key in 40 kB took it minutes). A scenario needs 5.
+MAX_TOML_DEPTH = 8
 #: Terms of a field: finding the source polishes from every centre (work quadratic in the terms)
 #: and the field constants of ``triseek bound`` sample every term against every other. The
 #: paper's fields have 1 and 3.

@@ -179,12 +179,12 @@ def test_a_fifo_is_refused_without_being_read(tmp_path, triseek_cmd):
 
 @pytest.mark.parametrize("make,expected", [
     (lambda p: p.write_bytes(b""), "missing required key"),
-    (lambda p: p.write_bytes(b"name = \"x\"\n" + b"#" * (1 << 20)), "larger than 1024 KiB"),
+    (lambda p: p.write_bytes(b"name = \"x\"\n" + b"#" * (1 << 20)), "larger than 256 KiB"),
     (lambda p: p.write_bytes(bytes(range(256)) * 8), "not UTF-8"),
     (lambda p: (p.with_suffix(".b").symlink_to(p), p.symlink_to(p.with_suffix(".b"))), "symbolic links"),
-    (lambda p: p.write_text(".".join(["a"] * 20000) + " = 1\n[run]\nx = 1\n"), "dotted key of more than 16 parts"),
-    (lambda p: p.write_text("x = " + "{a = " * 17 + "1" + "}" * 17), "nested too deeply"),
-    (lambda p: p.write_text("x = " + "[" * 16 + "]" * 16 + "\n"), "x: unknown key"),  # 16 levels parse
+    (lambda p: p.write_text(".".join(["a"] * 20000) + " = 1\n[run]\nx = 1\n"), "dotted key of more than 8 parts"),
+    (lambda p: p.write_text("x = " + "{a = " * 9 + "1" + "}" * 9), "nested too deeply"),
+    (lambda p: p.write_text("x = " + "[" * 8 + "]" * 8 + "\n"), "x: unknown key"),  # 8 levels parse
 ])
 def test_files_that_are_not_scenarios_are_one_line_errors_at_once(tmp_path, make, expected):
     import time
