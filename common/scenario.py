@@ -496,13 +496,10 @@ def check_schedule(path: str | Path, run: RunSpec, gains: Gains, gfield: Gaussia
       (:math:`r_i(0) = 2.5 r_i^*` and :math:`k_i dt = 5/3` put agent i on the leader); from 2 on
       it diverges. RK4's factor is positive for every :math:`k_i dt` and below 1 up to
       :data:`RK4_REAL_STABILITY`.
-    - The leader's error obeys :math:`\dot z = k_0 g pprox k_0 
-abla^2 f\, z` near the source,
-      with rates up to :math:`k_0 M_H`, :math:`M_H = \sup\|
-abla^2 f\| \le \sum_k 2 A_k \|Q_k\|`
+    - The leader's error obeys :math:`\dot z = k_0 g \approx k_0 \nabla^2 f\, z` near the source,
+      with rates up to :math:`k_0 M_H`, :math:`M_H = \sup\|\nabla^2 f\| \le \sum_k 2 A_k \|Q_k\|`
       (:meth:`~common.field.GaussianField.hessian_norm_upper_bound`). Euler's factor
-      :math:`I + k_0 dt 
-abla^2 f` keeps every decaying mode inside (-1, 1) when
+      :math:`I + k_0 dt \nabla^2 f` keeps every decaying mode inside (-1, 1) when
       :math:`k_0 M_H dt < 2` (RK4: below :data:`RK4_REAL_STABILITY`); beyond it the leader
       oscillates away from the source instead of climbing to it.
     """

@@ -79,7 +79,8 @@ def _sample_points(field: GaussianField, source: np.ndarray, disc_radius: float 
     return pts
 
 
-#: Sample points evaluated at once by :func:`_sample_maxima` (its memory: about 10 kB per point and term).
+#: Sample points evaluated at once by :func:`_sample_maxima`: about 6 kB each for the 180 directions and
+#: 0.4 kB each per term, so some 50 MB for 16 terms.
 SAMPLE_CHUNK = 4096
 
 
