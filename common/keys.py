@@ -15,9 +15,11 @@ _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
 def check_run_id(run: str) -> str:
-    """A run id is one key chunk: letters, digits, ``_ . -`` (no ``/``, ``*``, ``$``, ``?``, ``#``)."""
-    if not _RUN_ID.match(run or ""):
-        raise ValueError(f"run id must match [A-Za-z0-9_.-]+, got {run!r}")
+    """A run id is one key chunk: letters, digits, ``_ . -`` (no ``/``, ``*``, ``$``, ``?``, ``#``),
+    not starting with ``.`` or ``-`` (it also names a folder and a command-line value: never
+    ``..``, never an option)."""
+    if not _RUN_ID.match(run or "") or run.startswith((".", "-")):
+        raise ValueError(f"run id must match [A-Za-z0-9_][A-Za-z0-9_.-]*, got {run!r}")
     return run
 
 

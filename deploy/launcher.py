@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import shutil
 import signal
@@ -29,11 +28,12 @@ import numpy as np
 
 from common import keys, messages, roster
 from common.io import audit
+from common.io.jsonout import dumps
 from common.io.clock import WallClock
 from common.io.proc import TokenWatcher, close_session
 from common.io.trace import TRACE_FILE, TraceError, host_lateness, read_trace
 from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
-from common.scenario import Scenario, load_scenario, to_toml, with_overrides
+from common.scenario import Scenario, as_run_reads_it, load_scenario, to_toml, with_overrides
 from deploy import netns, topology
 from deploy.lockstep import Coordinator, LockstepFailed
 from deploy.supervisor import ChildFailed, Supervisor
@@ -85,8 +85,9 @@ def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None) ->
     if (out_dir / TRACE_FILE).exists():
         raise TraceError(f"{out_dir / TRACE_FILE}: a trace is already there; a run never writes into "
                          "another run's folder (give another --out)")
-    if overrides:
-        scenario = with_overrides(scenario, overrides)
+    # validated as the run's processes will read it, before the folder exists: an error names
+    # the user's file (and the overrides), never a half-made run folder
+    scenario = as_run_reads_it(with_overrides(scenario, overrides or {}))
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "scenario.toml"
     path.write_text(to_toml(scenario.resolved()))
@@ -409,6 +410,11 @@ class Launcher:
                     reason = "; ".join([*([reason] if reason else []), *([incomplete] if lacks else []), *short])
             except TraceError as err:  # a damaged trace is reported, not fatal to the summary
                 reason = (reason + "; " if reason else "") + f"trace unreadable: {err}"
+        try:  # bounded in time (ideal.TIME_LIMIT_S): a stiff but valid scenario gets no number, and says why
+            ideal_error = float(ideal.simulate(sc).error[-1])
+        except ideal.IdealError as err:
+            ideal_error = None
+            reason = (reason + "; " if reason else "") + f"no ideal run to compare with: {err}"
         # with packet-level link faults, TCP turns losses into delays the in-process world cannot
         # predict: misses are then what the run measures, not the host's
         packet_faults = sc.emulation == "packet" and bool(sc.faults.links or sc.faults.partitions)
@@ -428,7 +434,7 @@ class Launcher:
             "run_id": self.run_id,
             "trace": str(self.trace),
             "final_error_m": final_error,
-            "ideal_final_error_m": float(ideal.simulate(sc).error[-1]),
+            "ideal_final_error_m": ideal_error,
             "steps": steps,
             "deadline_misses": misses,
             "wall_s": wall_s,
@@ -455,23 +461,12 @@ class Launcher:
         }
 
 
-def finite(value):
-    """``value`` with every NaN or infinite float replaced by ``None`` (JSON has neither)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [finite(v) for v in value]
-    return value
-
-
 def write_summary(path: Path, summary: dict) -> bool:
     """Write ``summary`` as JSON to ``path`` whole or not at all (a reader never sees half a
     file); when the disk refuses, say so on stderr -- the command prints the summary anyway."""
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(json.dumps(finite(summary), indent=2, allow_nan=False))
+        tmp.write_text(dumps(summary))
         tmp.replace(path)
         return True
     except OSError as err:

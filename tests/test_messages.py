@@ -57,7 +57,7 @@ def test_keys_are_built_in_one_place():
     assert key_matches(keys.all_states("r1"), keys.state("r1", 1))
     assert not key_matches(keys.all_states("r1"), keys.diag("r1", 1))
     assert not key_matches(keys.everything("r1"), keys.state("r2", 1))
-    for bad in ("a/b", "x*", "", "r$1"):
+    for bad in ("a/b", "x*", "", "r$1", ".", "..", "-run", ".hidden"):  # also a folder name, never an option
         with pytest.raises(ValueError, match="run id"):
             keys.state(bad, 0)
 
