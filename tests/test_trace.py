@@ -1,5 +1,7 @@
 """The trace format: what TraceWriter writes, read back by the mcap package's own reader."""
 
+import struct
+
 import pytest
 from mcap.reader import make_reader
 
@@ -102,3 +104,117 @@ def test_a_trace_says_who_sent_what_and_flags_a_foreign_sender(tmp_path):
     assert r["sources"]["by_topic"][keys.state("r1", "1")] == ["1", "ff99"]
     assert r["sources"]["foreign"] == {keys.state("r1", "1"): ["1", "ff99"]}
     assert "not their role's" in r["status"]
+
+
+# -- integrity: every check the format allows, and what is said when one fails --------------------
+
+
+def _chunks(path):
+    """``[(offset, start_ns, end_ns, topics)]`` of a finished trace's chunks, from the mcap package's
+    own reading of its summary (independent of triseek's reader)."""
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    return [(ci.chunk_start_offset, ci.message_start_time, ci.message_end_time,
+             {summary.channels[c].topic for c in ci.message_index_offsets}) for ci in summary.chunk_indexes]
+
+
+def test_metadata_is_sealed_and_the_data_section_has_its_crc(tmp_path):
+    import json
+    import zlib
+
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "t.mcap"
+    _write(path)
+    with path.open("rb") as f:
+        metas = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    for name, values in metas.items():  # docs/traces.md's rule, computed here
+        body = json.dumps([name, sorted((k, v) for k, v in values.items() if k != "checksum")],
+                          ensure_ascii=False, separators=(",", ":"))
+        assert values["checksum"] == f"crc32:{zlib.crc32(body.encode()):08x}", name
+    with path.open("rb") as f:  # the mcap package checks the chunks' and the data section's CRCs
+        assert sum(1 for _ in StreamReader(f, validate_crcs=True).records) > 0
+    assert read_trace(path).integrity.as_dict()["status"] == "intact"
+
+
+def test_a_bad_chunk_is_named_with_its_channels_and_times_and_not_read(tmp_path):
+    path = tmp_path / "t.mcap"
+    _write(path)
+    good = read_trace(path)
+    data = bytearray(path.read_bytes())
+    offset, start, end, topics = _chunks(path)[1]
+    data[offset + 200] ^= 0x04  # one bit, in the middle of the chunk's records
+    path.write_bytes(bytes(data))
+    tr = read_trace(path)
+    integ = tr.integrity
+    assert integ.status == "damaged" and not integ.complete and not tr.truncated
+    [bad] = integ.bad_chunks
+    assert (bad.offset, bad.start_ns, bad.end_ns, set(bad.channels)) == (offset, start, end, topics)
+    assert bad.reason == "CRC mismatch" and bad.messages == 100
+    assert len(tr.states["0"]) == len(good.states["0"]) - 100  # what is intact, nothing from the bad chunk
+    assert all(good.states["0"][k] == s for k, s in tr.states["0"].items())
+    assert "1 bad chunk covering" in integ.headline() and "what is intact only" in integ.headline()
+
+
+def test_damage_outside_the_data_is_read_around_and_the_data_still_complete(tmp_path):
+    path = tmp_path / "t.mcap"
+    _write(path)
+    good = read_trace(path)
+    data = path.read_bytes()
+    summary_start = struct.unpack_from("<Q", data, len(data) - 8 - 20)[0]  # the footer's first field
+    cases = {"summary": data[:summary_start + 40] + bytes([data[summary_start + 40] ^ 1]) + data[summary_start + 41:],
+             "appended": data + b"\x00" * 50, "cut after the data": data[:summary_start]}
+    for name, content in cases.items():
+        path.write_bytes(content)
+        tr = read_trace(path)
+        assert tr.integrity.complete and tr.states == good.states and tr.counts == good.counts, name
+        assert tr.integrity.status == ("truncated" if name.startswith("cut") else "damaged"), name
+        assert not tr.truncated, name  # no data is missing
+
+
+def test_an_older_triseeks_trace_says_what_it_could_not_check(tmp_path):
+    from mcap.writer import Writer
+
+    new = tmp_path / "new.mcap"
+    _write(new, n=20)
+    old = tmp_path / "old.mcap"  # as triseek wrote before its metadata had checksums
+    with new.open("rb") as f, old.open("wb") as g:
+        reader, w = make_reader(f), Writer(g)
+        w.start(library="triseek 0.0 (older)")
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, {k: v for k, v in m.metadata.items() if k != "checksum"})
+        ids = {}
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if channel.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data) if schema else 0
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid, channel.metadata)
+            w.add_message(ids[channel.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+        w.finish()
+    tr = read_trace(old)
+    assert tr.integrity.status == "intact" and tr.integrity.complete
+    assert any("no checksum" in u for u in tr.integrity.unverified) and any("no CRC" in u for u in tr.integrity.unverified)
+    assert tr.states == read_trace(new).states
+
+
+def test_recover_keeps_its_input_and_never_launders_damage(tmp_path):
+    from common.io.trace import recover
+
+    path = tmp_path / "t.mcap"
+    _write(path)
+    data = bytearray(path.read_bytes())
+    offset = _chunks(path)[2][0]
+    data[offset + 100] ^= 0x80
+    path.write_bytes(bytes(data))
+    with pytest.raises(TraceError, match="in place would drop"):
+        recover(path, in_place=True)
+    assert path.read_bytes() == bytes(data)
+    counts = recover(path)
+    assert counts["dropped_chunks"] == 1 and counts["input_status"] == "damaged"
+    fixed = read_trace(tmp_path / "t.recovered.mcap")
+    assert fixed.integrity.status == "damaged" and not fixed.integrity.complete  # still says what is missing
+    assert fixed.recovered["from"] == str(path) and fixed.states == read_trace(path).states
+    with pytest.raises(TraceError, match="already there"):  # never over a file
+        recover(path)
+    with pytest.raises(TraceError, match="that is the input"):
+        recover(path, out_path=path)
+    assert path.read_bytes() == bytes(data)
