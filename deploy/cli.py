@@ -283,6 +283,8 @@ def cmd_netem(args) -> int:
 
 
 def cmd_review(args) -> int:
+    """The review on stdout; a damaged trace's (what is intact, the damage named) exits 2 with one
+    line on stderr saying what is damaged and whether the review is of all the run's data."""
     from common.io.review import review
 
     result = review(args.trace, with_series=bool(args.plots))
@@ -291,20 +293,40 @@ def cmd_review(args) -> int:
         from common.io.plotting import plot_review
 
         result["plots"] = [str(p) for p in plot_review(result, series, args.plots)]
+    integrity = result["integrity"]
     if args.json:
         print(json.dumps(result, indent=2))
-        return 0
-    print(f"trace {result['trace']}{'  (TRUNCATED: read up to its last complete record)' if result['truncated'] else ''}")
+    else:
+        _print_review(result)
+    if integrity["status"] == "damaged":
+        print(f"triseek: {result['trace']}: {integrity['headline']}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _print_review(result: dict) -> None:
+    integrity = result["integrity"]
+    note = {"truncated": "  (TRUNCATED: read up to its last complete record)",
+            "damaged": f"  (DAMAGED: {integrity['headline'].removeprefix('damaged: ')})"}.get(integrity["status"], "")
+    print(f"trace {result['trace']}{note}")
     meta = result["metadata"]
     print(f"run {meta.get('run_id')}  engine {meta.get('engine')}  time_scale {meta.get('time_scale')}  seed "
           f"{meta.get('seed')}  triseek {meta.get('triseek_version')}  zenoh {meta.get('zenoh_version')}  "
-          f"git {meta.get('git_revision', '')[:12]}  host {meta.get('host')}")
+          f"git {str(meta.get('git_revision', ''))[:12]}  host {meta.get('host')}")
     print(f"time {result['start_s']:.3f} .. {result['end_s']:.3f} s (simulated; {result['duration_s']:.1f} s)  "
           f"messages {result['messages']}  invalid {result['invalid_messages']}")
     print(f"{'channel':44s} {'schema':28s} {'enc':8s} {'msgs':>7s} {'rate/s':>8s}")
     for topic, c in result["channel_info"].items():
         rate = f"{c['rate_hz']:.2f}" if c["rate_hz"] is not None else "-"
         print(f"{topic:44s} {c['schema']:28s} {c['encoding']:8s} {c['messages']:7d} {rate:>8s}")
+    for bad in integrity["bad_chunks"]:
+        span = "" if bad["start_s"] is None else f"{bad['start_s']:.6g}-{bad['end_s']:.6g} s, "
+        print(f"BAD CHUNK at byte {bad['offset']} ({span}{bad['messages'] if bad['messages'] is not None else '?'} "
+              f"messages): {bad['reason']}; channels {', '.join(bad['channels']) or '?'}")
+    for problem in integrity["problems"]:
+        print(f"DAMAGE: {problem}")
+    for part in integrity["unverified"]:
+        print(f"unverified: {part}")
     print(f"\n{'link (as received)':18s} {'delivered':>9s} {'lost':>6s} {'dup':>5s} {'delay p50':>10s} {'p99':>10s} {'max':>10s}  (simulated s)")
     for link, l in result["links"].items():
         print(f"{link:18s} {l['delivered']:9d} {l['lost']:6d} {l['duplicates']:5d} {l['delay_p50_s']:10.4g} "
@@ -313,22 +335,26 @@ def cmd_review(args) -> int:
         print_packet_links(result["packets"])
     for topic, roles in result.get("sources", {}).get("foreign", {}).items():
         print(f"FOREIGN SOURCE: {topic} was published by {', '.join(roles)}")
+    for finding in result.get("findings", []):
+        print(f"FINDING: {finding}")
+    if result.get("recovered"):
+        print(f"recovered from {result['recovered'].get('from')} (then {result['recovered'].get('status')})")
     print()
-    _print({k: result[k] for k in ("scenario", "status", "final_error_m", "ideal_final_error_m",
+    _print({k: result[k] for k in ("scenario", "status", "final_error_m", "ideal_final_error_m", "ideal_reason",
                                    "max_deviation_from_ideal_m", "time_to_within_s", "ideal_time_to_within_s",
                                    "formation_error_m", "deadline_misses", "bound_m", "bound_reason")}, False)
     for role, g in result["gradient_error"].items():
         _print({f"gradient_error agent {role}": g}, False)
     for p in result.get("plots", []):
         print(f"plot                     {p}")
-    return 0
 
 
 def cmd_trace_recover(args) -> int:
+    """The input is never written unless ``--in-place``; another tool's MCAP is refused (exit 2)."""
     from common.io.trace import read_trace, recover
 
     counts = recover(args.trace, args.out, compress=args.compress, in_place=args.in_place)
-    tr = read_trace(counts["path"])  # the result must read back as a complete trace
+    tr = read_trace(counts["path"])  # the result must read back as a whole MCAP file
     counts["complete"] = not tr.truncated
     _print(counts, args.json)
     return 0

@@ -275,3 +275,55 @@ def test_review_plots_label_their_axes_and_say_when_there_is_no_bound(traced, tm
     assert all(a.get_ylabel() for a in figures["link_delays.png"].axes if a.axison)
     texts = [t.get_text() for a in figures["error.png"].axes for t in a.texts]
     assert any("no Theorem 1 bound" in t and "LMI infeasible" in t for t in texts), texts
+
+
+def _trace(path, scenario, states, extra=(), bound=None):
+    """A trace of ``states`` (``(sender, step, position)``) and ``extra`` ``(key, payload)`` messages."""
+    from common import keys, messages
+    from common.io.trace import TraceWriter
+
+    w = TraceWriter(path, "t", scenario, engine="inproc", bound=bound)
+    for sender, step, pos in states:
+        w.add(keys.state("t", sender), messages.encode(messages.State(sender, step, step, step * 0.1, pos, 1.0)),
+              step * 0.1)
+    for key, payload in extra:
+        w.add(key, payload, 1.0)
+    w.finish()
+    return path
+
+
+def test_a_stiff_stored_scenario_is_reviewed_quickly_and_says_what_it_could_not_compute(short, bound, tmp_path):
+    import time
+
+    stiff = with_overrides(short, {"gains.k1": 1e6})
+    path = _trace(tmp_path / "stiff.mcap", stiff, [(r, k, (float(k), 0.0)) for k in range(50) for r in "012"],
+                  bound=bound)
+    t0 = time.perf_counter()
+    res = review(path)
+    assert time.perf_counter() - t0 < 5.0
+    assert res["ideal_final_error_m"] is None and "stiff" in res["ideal_reason"]
+    assert res["final_error_m"] == pytest.approx(np.linalg.norm(np.array([49.0, 0.0]) - stiff.source))
+    out = subprocess.run(TRISEEK + ["review", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and not out.stderr and "stiff" in out.stdout
+
+
+def test_a_state_beyond_the_runs_last_step_is_a_finding_not_a_horizon(short, bound, tmp_path):
+    import time
+
+    from common import keys, messages
+
+    states = [(r, k, (float(k), 1.0)) for k in range(20) for r in "012"] + [("0", 2**62, (5.0, 5.0))]
+    odd_row = messages.Report("0", 1, 1.0, [messages.ReceivedRow("1->x", 3, 0.3, 0.3)], [])
+    diag = messages.Diag("1", 1, 2.0, {"status": {"ok": True}, "steps": 19})
+    path = _trace(tmp_path / "odd.mcap", short, states, bound=bound,
+                  extra=[(keys.report("t", "0"), messages.encode(odd_row)),
+                         (keys.diag("t", "1"), messages.encode(diag))])
+    t0 = time.perf_counter()
+    res = review(path)
+    assert time.perf_counter() - t0 < 5.0  # the ideal run is integrated over the run, not to 4.6e17 s
+    assert res["final_step"] == 19 and res["final_error_m"] == pytest.approx(np.linalg.norm([19.0 - 100, 1.0 - 100]))
+    findings = " | ".join(res["findings"])
+    assert "beyond the run's last (400), the first for step 4611686018427387904" in findings
+    assert "'1->x'" in findings and "agent 1's final report" in findings
+    assert not any("x" in link for link in res["links"]) and res["agents"]["1"]["status"] is None
+    assert res["status"].startswith("degraded: ") and res["complete"] and res["integrity"]["status"] == "intact"

@@ -84,12 +84,13 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
     ideal = series["ideal"]
     allpts = np.vstack([p for _, p in pos.values() if len(p)] + [src[None, :]])
     lo, hi = allpts.min(0) - 10, allpts.max(0) + 10
-    zr = max(1.5, 1.3 * (bound or 0), 4 * result["final_error_m"])
+    zr = max(1.5, 1.3 * (bound or 0), 4 * (result["final_error_m"] or 0))
     for a, (l, h), name in ((ax, (lo, hi), "trajectories over the field f(x)"),
                             (zoom, (src - zr, src + zr), f"near the source (±{zr:.3g} m)")):
         _contours(a, sc.field, l, h)
-        a.plot(ideal.positions[:, 0, 0], ideal.positions[:, 0, 1], color="k", ls="--", lw=1,
-               label="leader, ideal system")
+        if ideal is not None:  # None: not computed (review's ideal_reason says why)
+            a.plot(ideal.positions[:, 0, 0], ideal.positions[:, 0, 1], color="k", ls="--", lw=1,
+                   label="leader, ideal system")
         for i, (role, (steps, p)) in enumerate(pos.items()):
             if len(p):
                 a.plot(p[:, 0], p[:, 1], color=_AGENT_COLORS[i], lw=1.1, label=_AGENT_NAMES[i] + ", this run")
@@ -115,7 +116,8 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
     # 2. error vs time: run, ideal, bound
     fig, ax = plt.subplots(figsize=(10, 5))
     ax.semilogy(series["t"], series["error"], color="tab:red", label="this run: ‖x0 − x*‖")
-    ax.semilogy(ideal.t, ideal.error, color="k", ls="--", lw=1, label="ideal system, same start")
+    if ideal is not None:
+        ax.semilogy(ideal.t, ideal.error, color="k", ls="--", lw=1, label="ideal system, same start")
     if bound is not None:
         ax.axhline(bound, color="tab:purple", ls="-.", label=f"Theorem 1 bound (limsup) {bound:.3g} m")
     else:  # say so: a missing line must not read as a bound too large to draw
@@ -127,8 +129,13 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
         if t is not None:
             ax.annotate(f"within {r} m at {t:.0f} s", (t, r), fontsize=8, xytext=(5, 5), textcoords="offset points")
     ax.set_xlabel("t (simulated s)"); ax.set_ylabel("leader's distance to the source (m)")
-    ax.set_title(f"{title}\nfinal error {result['final_error_m']:.4g} m (ideal {result['ideal_final_error_m']:.4g} m), "
-                 f"largest deviation from the ideal leader {result['max_deviation_from_ideal_m']:.3g} m", fontsize=10)
+    if ideal is not None:
+        against = (f"(ideal {result['ideal_final_error_m']:.4g} m), largest deviation from the ideal leader "
+                   f"{result['max_deviation_from_ideal_m']:.3g} m")
+    else:
+        against = f"(ideal system {result.get('ideal_reason') or 'not computed'})"
+    ax.set_title("\n".join([title] + textwrap.wrap(f"final error {_g(result['final_error_m'])} m {against}", 120)),
+                 fontsize=10)
     ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=8)
     fig.tight_layout()
     written.append(_save(fig, out / "error.png", plt))
@@ -174,6 +181,10 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
         fig.tight_layout()
         written.append(_save(fig, out / "link_delays.png", plt))
     return written
+
+
+def _g(value) -> str:
+    return "-" if value is None else f"{value:.4g}"
 
 
 def _save(fig, path: Path, plt) -> Path:
