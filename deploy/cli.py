@@ -324,7 +324,7 @@ def _print_review(result: dict) -> None:
         print(f"BAD CHUNK at byte {bad['offset']} ({span}{bad['messages'] if bad['messages'] is not None else '?'} "
               f"messages): {bad['reason']}; channels {', '.join(bad['channels']) or '?'}")
     for problem in integrity["problems"]:
-        print(f"DAMAGE: {problem}")
+        print(f"{integrity['status'].upper()}: {problem}")
     for part in integrity["unverified"]:
         print(f"unverified: {part}")
     print(f"\n{'link (as received)':18s} {'delivered':>9s} {'lost':>6s} {'dup':>5s} {'delay p50':>10s} {'p99':>10s} {'max':>10s}  (simulated s)")

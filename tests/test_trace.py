@@ -218,3 +218,19 @@ def test_recover_keeps_its_input_and_never_launders_damage(tmp_path):
     with pytest.raises(TraceError, match="that is the input"):
         recover(path, out_path=path)
     assert path.read_bytes() == bytes(data)
+
+
+def test_a_trace_whose_first_metadata_record_is_damaged_is_still_ours_to_read_and_recover(tmp_path):
+    from common.io.trace import recover
+
+    path = tmp_path / "t.mcap"
+    _write(path)
+    data = bytearray(path.read_bytes())
+    at = data.index(b"paper-field1")  # inside the scenario the 'triseek' record holds
+    data[at] ^= 0x20
+    path.write_bytes(bytes(data))
+    tr = read_trace(path)  # the scenario from the attachment, the record's other values not used
+    assert tr.integrity.status == "damaged" and not tr.integrity.complete and "run_id" not in tr.metadata
+    assert any("fails its checksum" in p for p in tr.integrity.problems) and len(tr.states["0"]) == 300
+    recover(path)
+    assert not read_trace(tmp_path / "t.recovered.mcap").integrity.complete

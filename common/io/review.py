@@ -424,8 +424,8 @@ def ideal_run(scenario, horizon: float):
     needed = 4.0 * horizon * stiffness(scenario)
     if not needed <= IDEAL_MAX_RHS:
         return None, (f"not computed: the closed loop is stiff (fastest rate ~{stiffness(scenario):.3g} /s from the "
-                      f"gains; over {horizon:.6g} s an explicit integrator needs ~{needed:.2g} evaluations, the "
-                      f"review's budget is {IDEAL_MAX_RHS})")
+                      f"gains and the field's curvature; over {horizon:.6g} s an explicit integrator needs "
+                      f"~{needed:.2g} evaluations, the review's budget is {IDEAL_MAX_RHS})")
     try:
         run = ideal.simulate(replace(scenario, field=_Budgeted(scenario.field, 2 * IDEAL_MAX_RHS)), duration=horizon)
     except _OverBudget:

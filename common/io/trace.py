@@ -1265,8 +1265,8 @@ def _check_triseek(path: Path, scan: _Scan, records: dict) -> None:
         raise TraceError(f"{path}: not a triseek trace (MCAP profile {_short(scan.profile)}): nothing written")
     values, verified = records.get("triseek", ({}, None))
     fmt = values.get("format")
-    if fmt == TRACE_FORMAT and verified is not False:
-        return
+    if fmt == TRACE_FORMAT and (verified is not False or (scan.library or "").startswith("triseek")):
+        return  # (a record that fails its checksum in a file triseek wrote: ours, damaged)
     if verified is False:
         raise TraceError(f"{path}: its 'triseek' metadata record fails its checksum, so it cannot be told a "
                          "triseek trace: nothing written")
