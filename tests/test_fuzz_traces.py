@@ -291,6 +291,7 @@ def _scenario_edits(toml_text: str) -> dict:
         "4000-digit seed": toml_text.replace("seed = 1", "seed = " + "9" * 4000),
         "deep nesting": toml_text + "\nextra = " + _deep(5000) + "\n",
         "not TOML": toml_text[: len(toml_text) // 2] + "\n[[[",
+        "2 MiB": toml_text + "# padding\n" * ((2 << 20) // 10),
     }
     assert all(text != toml_text for text in edits.values())
     return edits

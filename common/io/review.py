@@ -53,11 +53,13 @@ def scenario_of(tr: TraceContents, path: Path):
     """The scenario stored in a trace's metadata (or a :class:`TraceError` saying why not)."""
     import tomllib
 
-    from common.scenario import parse_scenario
+    from common.scenario import MAX_FILE_BYTES, parse_scenario
 
     text = tr.metadata.get("scenario_toml")
     if not text:
         raise TraceError(f"{path}: the trace's metadata has no scenario")
+    if len(text) > MAX_FILE_BYTES:  # the limit a scenario file has
+        raise TraceError(f"{path}: the trace's scenario is larger than {MAX_FILE_BYTES // 1024} KiB: not a scenario")
     try:
         return parse_scenario(tomllib.loads(text), f"{path} (metadata scenario_toml)")
     # the stored scenario is data from a file: whatever it holds (a 5000-digit integer, arrays
