@@ -92,7 +92,9 @@ class Worker:
     def _start(self):
         self.proc = subprocess.Popen([sys.executable, "-c", _WORKER], cwd=ROOT, stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, bufsize=1)
-        assert self._line(60.0) == "ready\n"
+        if self._line(60.0) != "ready\n":
+            self.stop()
+            raise RuntimeError("the fuzz worker did not start within 60 s")
 
     def _line(self, timeout: float) -> str | None:
         ready, _, _ = select.select([self.proc.stdout], [], [], timeout)
