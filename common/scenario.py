@@ -249,7 +249,7 @@ def read_toml(path: str | Path) -> dict:
         raise ScenarioError(path, "", f"not a scenario: {too_deep}")
     try:
         return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
+    except ValueError as err:  # TOMLDecodeError, and Python's own limit on an integer's digits
         raise ScenarioError(path, "", f"not valid TOML: {err}") from None
     except RecursionError:  # not reached after _toml_too_deep; kept so that no input gives a traceback
         raise ScenarioError(path, "", "not valid TOML: nested too deeply") from None

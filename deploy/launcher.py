@@ -365,12 +365,15 @@ class Launcher:
             try:
                 tr = read_trace(self.trace)
                 leader = tr.states.get(roster.LEADER, {})
-                if leader:
-                    last = max(leader)
+                n_steps = int(round(sc.run.duration / sc.run.dt))
+                held = [k for k in leader if 0 <= k <= n_steps]  # a state beyond the run's last step is no end of it
+                if held:
+                    last = max(held)
                     steps = last
                     final_error = float(np.linalg.norm(np.array(leader[last].position) - sc.source))
                 if tr.diags:
-                    misses = int(sum(d.get("deadline_misses", 0) for d in tr.diags.values()))
+                    misses = int(sum(v for d in tr.diags.values() if isinstance(d, dict)
+                                     for v in [d.get("deadline_misses")] if type(v) is int and v >= 0))
                     host = host_lateness(tr.diags)
                     realtime = {r: d.get("realtime") for r, d in sorted({**tr.diags, **tr.service_diags}.items())}
                     cpu = {r: 1e3 * d["cpu_s"] / d["steps"] for r, d in sorted(tr.diags.items())
@@ -400,6 +403,11 @@ class Launcher:
                                for r, d in sorted(tr.diags.items())}
                 # a record with less than its senders sent, or agents that could not measure or
                 # step, is not the run the numbers above claim to describe
+                if tr.integrity.status == "damaged":  # what the numbers above were read from is not whole
+                    damaged = f"trace {tr.integrity.headline()}"
+                    print(f"triseek: warning: {damaged}", file=sys.stderr)
+                    if status in ("ok", "degraded"):
+                        status, reason = "degraded", (reason + "; " if reason else "") + damaged
                 lacks = audit.missing(tr, sc)
                 if lacks:
                     incomplete = "trace incomplete: " + "; ".join(lacks)

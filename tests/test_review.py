@@ -292,19 +292,21 @@ def _trace(path, scenario, states, extra=(), bound=None):
     return path
 
 
-def test_a_stiff_stored_scenario_is_reviewed_quickly_and_says_what_it_could_not_compute(short, bound, tmp_path):
+def test_a_stiff_stored_scenario_is_refused_quickly_in_one_line(short, bound, tmp_path):
+    """A stored scenario no run accepts (k1 dt = 1e5: outside the agents' Euler step condition,
+    common.scenario) -- a trace from an older triseek, or forged -- is refused, fast, never
+    integrated."""
+    import dataclasses
     import time
 
-    stiff = with_overrides(short, {"gains.k1": 1e6})
+    stiff = dataclasses.replace(short, gains=dataclasses.replace(short.gains, k1=1e6))  # past validation
     path = _trace(tmp_path / "stiff.mcap", stiff, [(r, k, (float(k), 0.0)) for k in range(50) for r in "012"],
                   bound=bound)
     t0 = time.perf_counter()
-    res = review(path)
-    assert time.perf_counter() - t0 < 5.0
-    assert res["ideal_final_error_m"] is None and "stiff" in res["ideal_reason"]
-    assert res["final_error_m"] == pytest.approx(np.linalg.norm(np.array([49.0, 0.0]) - stiff.source))
     out = subprocess.run(TRISEEK + ["review", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and not out.stderr and "stiff" in out.stdout
+    assert time.perf_counter() - t0 < 30.0
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and "k1" in out.stderr, out.stderr
 
 
 def test_a_state_beyond_the_runs_last_step_is_a_finding_not_a_horizon(short, bound, tmp_path):

@@ -366,3 +366,10 @@ def test_a_scenario_reads_back_as_the_run_writes_it(field1_doc):
         s = load_scenario(path)
         again = as_run_reads_it(s)
         assert again.resolved() == s.resolved() and again.path == s.path
+
+
+def test_an_integer_longer_than_python_converts_is_a_scenario_error(tmp_path):
+    path = tmp_path / "big.toml"
+    path.write_text('name = "x"\nn = ' + "9" * 4400 + "\n")  # beyond sys.get_int_max_str_digits(): a ValueError
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(path)

@@ -29,14 +29,17 @@ def missing(tr: TraceContents, scenario: Scenario) -> list[str]:
         if r in crashed:
             continue
         d = tr.diags.get(r)
-        if d is None:
+        if not isinstance(d, dict):
             out.append(f"the trace has no final diag from {roster.name(r)}")
             continue
         for what, count, held in (("states", d.get("states_published"), len(tr.states.get(r, {}))),
                                   ("step rows", d.get("step_rows"), len(tr.steps.get(r, {})))):
             if type(count) is int and held < count:
                 out.append(f"the trace holds {held} of the {count} {what} {roster.name(r)} sent")
-    if roster.FIELD not in crashed and roster.FIELD not in tr.service_diags:
+    # the field service's diag is owed by traces whose agents count what they sent (written by
+    # this version on; older ones had no field diag in-process)
+    counted = any("states_published" in d for d in tr.diags.values() if isinstance(d, dict))
+    if counted and roster.FIELD not in crashed and roster.FIELD not in tr.service_diags:
         out.append(f"the trace has no final diag from the {roster.name(roster.FIELD)}")
     return out
 
@@ -47,7 +50,7 @@ def shortfalls(tr: TraceContents, scenario: Scenario) -> list[str]:
     crashed = crashed_by_plan(scenario)
     n_steps = int(round(scenario.run.duration / scenario.run.dt))
     for r, d in sorted(tr.diags.items()):
-        if not roster.is_agent(r):
+        if not (roster.is_agent(r) and isinstance(d, dict)):
             continue
         failed, steps = d.get("field_failures"), d.get("steps")
         if type(failed) is int and failed > 0:

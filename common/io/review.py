@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from common import roster
+from common.io import audit
 from common.io.trace import TraceContents, TraceError, read_trace
 
 WITHIN_RADII = (1.0, 0.3)
@@ -545,6 +546,10 @@ def _status(tr: TraceContents, scenario, checked: dict, findings: list[str]) -> 
         return "incomplete: no final report from agent " + ", ".join(sorted(missing - crashed))
     if statuses - {"ok"}:
         return ",".join(sorted(str(s) for s in statuses))
+    gaps = audit.missing(tr, scenario) + audit.shortfalls(tr, scenario)  # what the senders say they sent, could not do
+    if gaps:
+        more = f" (and {len(gaps) - 1} more)" if len(gaps) > 1 else ""
+        return f"degraded: {gaps[0]}{more}"
     suspect = sum((d.get("implausible") or 0) + (d.get("conflicts") or 0) for d in agents.values())
     if suspect:
         return f"degraded: {suspect} implausible or conflicting states dropped by the agents"
