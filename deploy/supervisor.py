@@ -62,6 +62,10 @@ def _proc_state(pid: int) -> str | None:
         return None
 
 
+#: Longest single wait of the launcher's main thread (s): how soon it sees a signal another thread took.
+SIGNAL_POLL_S = 0.2
+
+
 class ChildFailed(RuntimeError):
     """A child process exited when it should not have; the text names it and says how."""
 
@@ -143,7 +147,8 @@ class Supervisor:
         """Block until every child in ``roles`` has exited with 0 or was crashed on purpose,
         or ``timeout`` wall seconds pass (returns those still running); ``done``: children that
         already finished, for whom exit code 0 is no failure either. No polling: the
-        children's exits wake it. Raises :class:`ChildFailed` as :meth:`check` does."""
+        children's exits wake it (and it looks for signals every :data:`SIGNAL_POLL_S`). Raises
+        :class:`ChildFailed` as :meth:`check` does."""
         import time
 
         deadline = time.monotonic() + timeout
@@ -155,7 +160,11 @@ class Supervisor:
                 remaining = deadline - time.monotonic()
                 if not running or remaining <= 0:
                     return running
-                self._exited.wait(remaining)
+                # in slices: a Ctrl-C that the kernel hands to another thread (one of Zenoh's)
+                # only sets Python's flag, and the main thread runs its handler -- the
+                # KeyboardInterrupt that stops the run -- only when it wakes (seen: a run that
+                # ignored Ctrl-C for a minute)
+                self._exited.wait(min(remaining, SIGNAL_POLL_S))
 
     def schedule_process_faults(self, plan: FaultPlan, clock: Clock, say) -> None:
         """The plan's process faults as signals at their simulated times on ``clock``;

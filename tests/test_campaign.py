@@ -215,3 +215,33 @@ def test_a_full_disk_is_a_clear_error_and_leaves_a_readable_trace(tmp_path):
     finally:
         kill_run(proc, out)
         subprocess.run(["umount", "-l", str(mnt)], timeout=30)
+
+
+def test_the_launchers_wait_sees_a_signal_another_thread_took(tmp_path):
+    """A Ctrl-C the kernel hands to another thread (Zenoh's, in a real launcher) only sets
+    Python's flag; the main thread must still run its handler soon, not when its wait ends."""
+    import threading
+
+    from deploy.supervisor import Supervisor
+
+    class Poked(Exception):
+        pass
+
+    def handler(_signum, _frame):
+        raise Poked
+
+    old = signal.signal(signal.SIGUSR1, handler)
+    sup = Supervisor(tmp_path)
+    child = sup.spawn("1", "timeit", ["-n", "1000000000", "pass"])
+    poker = threading.Thread(target=lambda: (time.sleep(0.3), signal.pthread_kill(threading.get_ident(), signal.SIGUSR1)))
+    try:
+        t0 = time.monotonic()
+        poker.start()
+        with pytest.raises(Poked):
+            sup.wait_finished(frozenset({"1"}), 60)
+        assert time.monotonic() - t0 < 5
+    finally:
+        poker.join(5)
+        signal.signal(signal.SIGUSR1, old)
+        child.proc.kill()
+        child.proc.wait(10)
