@@ -4,6 +4,7 @@ there; elsewhere they are skipped unless CI is set, when they fail)."""
 
 import json
 import os
+import re
 import signal
 import socket
 import struct
@@ -154,8 +155,15 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
     duration, last = 15.0, 150
     tcp, tcp_out = _run(tmp_path, "tcp", "packet-lossy", "--duration", str(duration))
     udp, udp_out = _run(tmp_path, "udp", "packet-lossy", "--duration", str(duration), "--transport", "udp", "--insecure")
+    assert tcp["status"] == "ok" and tcp["emulation"] == "packet", tcp["reason"]
+    # over UDP (best effort) the recorder itself may miss a message, e.g. a report (seen now and
+    # then, on unfaulted links): then the run says so, and that is all it may say
+    missed = (udp["reason"] or "").removeprefix("trace incomplete: ").split("; ")
+    assert udp["emulation"] == "packet" and (udp["status"] == "ok" or (
+        udp["status"] == "degraded" and udp["reason"].startswith("trace incomplete: ")
+        and all(re.fullmatch(r"the trace holds \d+ of the \d+ step rows agent [012] sent", m) for m in missed))), \
+        udp["reason"]
     for summary in (tcp, udp):
-        assert summary["status"] == "ok" and summary["emulation"] == "packet", summary["reason"]
         lost_packets = [summary["netem"]["links"][f"{a}->{b}"]["lost"] for a in "012" for b in "012" if a != b]
         assert all(n > 0 for n in lost_packets), lost_packets  # the emulator dropped packets on every agent link
     _tr, links = _agent_links(tcp_out / "trace.mcap")
