@@ -383,11 +383,10 @@ class EmulatorProcess:
     its stats lines (``on_stats(dict)``, from a reader thread), stop it (its final stats)."""
 
     def __init__(self, spec: dict, out_dir, on_stats=lambda stats: None):
-        import functools
         import subprocess
         from pathlib import Path
 
-        from deploy.supervisor import _die_with_parent
+        from common.io.proc import launcher_env
 
         self.spec_path = Path(out_dir) / "netem-spec.json"
         self.spec_path.write_text(json.dumps(spec, indent=2))
@@ -400,7 +399,7 @@ class EmulatorProcess:
         with self.log_path.open("wb") as logf:
             self.proc = subprocess.Popen([sys.executable, "-u", "-m", "deploy.emulator", str(self.spec_path)],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logf, text=True,
-                                         start_new_session=True, preexec_fn=functools.partial(_die_with_parent, os.getpid()))
+                                         start_new_session=True, env=launcher_env())  # dies with us: die_with_parent
         (Path(out_dir) / "netem.pid").write_text(f"{self.proc.pid}\n")  # for whoever must clean up by PID
         self._reader = threading.Thread(target=self._read, daemon=True, name="netem-reader")
         self._reader.start()
@@ -460,6 +459,9 @@ class EmulatorProcess:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from common.io.proc import die_with_parent
+
+    die_with_parent()  # its death signal is how it learns of a killed launcher (then it cleans up)
     parser = argparse.ArgumentParser(prog="python -m deploy.emulator")
     parser.add_argument("spec")
     args = parser.parse_args(argv)

@@ -13,12 +13,14 @@ import sys
 from pathlib import Path
 
 from common import roster
-from common.io.proc import SessionError, add_zenoh_arguments, close_session, hard_exit, open_session, setup_logging, stop_event
+from common.io.proc import (SessionError, add_zenoh_arguments, close_session, die_with_parent, hard_exit, open_session,
+                             setup_logging, stop_event)
 
 ROUTER_CONFIG = Path(__file__).resolve().parent / "zenoh" / "router.json5"
 
 
 def main(zenoh_args) -> int:
+    die_with_parent()
     log = setup_logging(roster.ROUTER)
     stop = stop_event()
     zenoh_args.mode = "router"

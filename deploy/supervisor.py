@@ -10,7 +10,6 @@ SIGKILL for a crash, SIGSTOP then SIGCONT for a pause.
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import os
 import signal
@@ -23,34 +22,9 @@ from pathlib import Path
 from common import roster
 from common.faults import FaultPlan
 from common.io.clock import Clock
+from common.io.proc import launcher_env
 
 STOP_TIMEOUT_S = 5.0
-
-
-def _libc_prctl():
-    """libc's ``prctl``, looked up here in the parent: the child, forked from a process with
-    Zenoh's threads running, must only make system calls before exec (no import, no dlopen)."""
-    try:
-        import ctypes
-
-        return ctypes.CDLL("libc.so.6", use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None  # not Linux: the launcher's own stop_all is all there is
-
-
-_PRCTL = _libc_prctl()
-_PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent(parent: int) -> None:
-    """In the child, between fork and exec (nothing of Zenoh exists in it yet): SIGTERM when
-    the launcher dies, however it dies -- a SIGKILLed launcher leaves no orphans, and the
-    recorder still finishes its trace on that SIGTERM (Linux ``PR_SET_PDEATHSIG``)."""
-    if _PRCTL is None:
-        return
-    _PRCTL(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    if os.getppid() != parent:  # the launcher died before the request took effect
-        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def _proc_state(pid: int) -> str | None:
@@ -113,7 +87,7 @@ class Supervisor:
             proc = subprocess.Popen([*self.prefix.get(role, []), sys.executable, "-u", "-m", module, *args],
                                     stdout=logf, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd(),
-                                    preexec_fn=functools.partial(_die_with_parent, os.getpid()))
+                                    env=launcher_env())  # the child dies with us: common.io.proc.die_with_parent
         child = Child(role, proc, log_path, module, args)
         self.children.append(child)
         threading.Thread(target=self._watch, args=(child,), daemon=True, name=f"watch-{role}").start()

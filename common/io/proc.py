@@ -63,6 +63,36 @@ def open_session(args, role: str | None = None, clock: str = "wall"):
                            f"{', config ' + str(args.zenoh_config) if args.zenoh_config else ''}): {err}") from None
 
 
+#: Set by the launcher in its children's environment: its PID (see :func:`die_with_parent`).
+PARENT_ENV = "TRISEEK_LAUNCHER_PID"
+_PR_SET_PDEATHSIG = 1
+
+
+def launcher_env() -> dict:
+    """The environment a launcher gives a child: its own, plus :data:`PARENT_ENV`."""
+    return {**os.environ, PARENT_ENV: str(os.getpid())}
+
+
+def die_with_parent() -> None:
+    """Called first thing in a child of a launcher: SIGTERM when the launcher dies, however it
+    dies (Linux ``PR_SET_PDEATHSIG``) -- a SIGKILLed launcher leaves no orphans, and the
+    recorder still finishes its trace on that SIGTERM. Asked here, in the child, rather than
+    between fork and exec: the launcher spawns with Zenoh's threads running, and a child of a
+    threaded parent must run no Python before exec. If the launcher is already gone (it died
+    before the request took effect), the child stops now. No-op for a process started by hand."""
+    parent = os.environ.get(PARENT_ENV, "")
+    if not parent.isdigit():
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the launcher's own stop_all is all there is
+        return
+    if os.getppid() != int(parent):
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realtime: bool = False):
     """What every triseek process does first: logging, stop signals, its scenario, its session.
 
@@ -73,6 +103,7 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
     """
     from common.scenario import ScenarioError, load_scenario
 
+    die_with_parent()
     log = setup_logging(roster.process_name(role))
     stop = stop_event()
     try:
