@@ -505,27 +505,21 @@ class _Cursor:
             raise _Malformed("a string that is not UTF-8") from None
 
     def str_map(self) -> dict:
-        n = self.u32()
-        end = self.pos + n
-        if end > self.end:
-            raise _Malformed("a map runs past its record")
-        out = {}
-        while self.pos < end:
-            k = self.string()
-            out[k] = self.string()
-        if self.pos != end:
-            raise _Malformed("a map's length does not match its entries")
-        return out
+        return self._map(self.string, self.string)
 
     def u16_u64_map(self) -> dict:
+        return self._map(self.u16, self.u64)
+
+    def _map(self, key, value) -> dict:
+        """An MCAP map: its byte length, then ``key()``/``value()`` pairs filling it exactly."""
         n = self.u32()
-        end = self.pos + n
+        end = self.pos + n  # from after the length
         if end > self.end:
             raise _Malformed("a map runs past its record")
         out = {}
         while self.pos < end:
-            k = self.u16()
-            out[k] = self.u64()
+            k = key()
+            out[k] = value()
         if self.pos != end:
             raise _Malformed("a map's length does not match its entries")
         return out
