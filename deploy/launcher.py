@@ -416,8 +416,10 @@ class Launcher:
                 if status in ("ok", "degraded") and (lacks or short):
                     status = "degraded"
                     reason = "; ".join([*([reason] if reason else []), *([incomplete] if lacks else []), *short])
-            except TraceError as err:  # a damaged trace is reported, not fatal to the summary
+            except TraceError as err:  # a damaged trace is reported, not fatal to the summary -- nor ok
                 reason = (reason + "; " if reason else "") + f"trace unreadable: {err}"
+                if status == "ok":
+                    status = "degraded"
         try:  # bounded in time (ideal.TIME_LIMIT_S): a stiff but valid scenario gets no number, and says why
             ideal_error = float(ideal.simulate(sc).error[-1])
         except ideal.IdealError as err:

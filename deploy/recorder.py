@@ -23,10 +23,10 @@ from common.io.trace import TraceError, TraceWriter
 
 FLUSH_EVERY_S = 1.0
 LINK_TIMEOUT_S = 30.0
-#: After the run's stop message, how long the recorder waits for the agents' and the field
-#: service's final reports (until their liveliness tokens are gone).
-AGENTS_GONE_S = 10.0
-#: ... and at most this long after it, whatever still comes.
+#: After the run's stop message the recorder waits for every process's final diag; it gives up
+#: on one that died without it once nothing has come for this long (s) ...
+QUIET_S = 10.0
+#: ... and at most this long after the stop message, whatever still comes.
 FINISH_CAP_S = 60.0
 
 
@@ -93,7 +93,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # After the run's stop message: until every process the plan does not crash has sent its
         # final diag -- its last message, so everything it sent before is in (one session's
         # messages arrive in order; its liveliness token may go before them) -- or nothing has
-        # come for AGENTS_GONE_S (a process that died without one), at most FINISH_CAP_S.
+        # come for QUIET_S (a process that died without one), at most FINISH_CAP_S.
         finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in crashed_by_plan(scenario)}
         stop_seen = None
         last_message = time.monotonic()
@@ -108,7 +108,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
             now = time.monotonic()
             if writer.stopped and stop_seen is None:
                 stop_seen = now
-            if stop_seen is not None and ((not finals and inbox.empty()) or now - last_message > AGENTS_GONE_S
+            if stop_seen is not None and ((not finals and inbox.empty()) or now - last_message > QUIET_S
                                           or now - stop_seen > FINISH_CAP_S):
                 break
             if time.monotonic() >= next_flush:
