@@ -343,7 +343,7 @@ def cmd_review(args) -> int:
         result["plots"] = [str(p) for p in plot_review(result, series, args.plots)]
     integrity = result["integrity"]
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(_json(result))
     else:
         _print_review(result)
     if integrity["status"] == "damaged":
