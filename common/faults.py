@@ -126,6 +126,11 @@ class FaultPlan:
             return None
         return LinkFaults(src, dst, seed, spec or LinkSpec(src, dst), parts)
 
+    @property
+    def crashed(self) -> set[str]:
+        """The roles this plan crashes (they send no final report)."""
+        return {p.role for p in self.processes if p.action == "crash"}
+
     def crash_time(self, role: str) -> float:
         return min((p.at for p in self.processes if p.role == role and p.action == "crash"), default=math.inf)
 

@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 from common import keys, roster
-from common.io.audit import crashed_by_plan
 from common.io.proc import (SessionError, TokenWatcher, add_zenoh_arguments, attach_bus_log, close_session,
                             detach_bus_log, hard_exit, open_session, start)
 from common.io.trace import TraceError, TraceWriter
@@ -94,7 +93,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # final diag -- its last message, so everything it sent before is in (one session's
         # messages arrive in order; its liveliness token may go before them) -- or nothing has
         # come for QUIET_S (a process that died without one), at most FINISH_CAP_S.
-        finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in crashed_by_plan(scenario)}
+        finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in scenario.faults.crashed}
         stop_seen = None
         last_message = time.monotonic()
         while not stop.is_set():

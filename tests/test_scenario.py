@@ -281,15 +281,19 @@ def _with_gains(s, **gains):
     return dataclasses.replace(s, gains=dataclasses.replace(s.gains, **gains))
 
 
-@pytest.mark.parametrize("k1,ok", [(10.0, True), (10.001, False), (25.0, False), (1e6, False)])
-def test_follower_gain_and_step_on_both_sides_of_k_dt_1(field1_doc, k1, ok):
-    field1_doc["gains"]["k1"] = k1  # dt = 0.1
+@pytest.mark.parametrize("gain,value,ok,rule", [
+    ("k1", 10.0, True, "k1 dt <= 1"), ("k1", 10.001, False, "k1 dt <= 1"), ("k1", 25.0, False, "k1 dt <= 1"),
+    ("k1", 1e6, False, "k1 dt <= 1"),  # dt = 0.1
+    # M_H = 2 A q = 0.02857, dt = 0.1: the boundary is k0 = 700
+    ("k0", 665.0, True, "k0 M_H dt < 2"), ("k0", 700.5, False, "k0 M_H dt < 2"), ("k0", 1e6, False, "k0 M_H dt < 2")])
+def test_gains_and_step_on_both_sides_of_the_euler_conditions(field1_doc, gain, value, ok, rule):
+    field1_doc["gains"][gain] = value
     if ok:
         parse_scenario(field1_doc, "ok.toml")
         return
     with pytest.raises(ScenarioError) as err:
         parse_scenario(field1_doc, "stiff.toml")
-    assert err.value.key == "gains.k1" and "k1 dt <= 1" in str(err.value)
+    assert err.value.key == f"gains.{gain}" and rule in str(err.value)
 
 
 def test_why_k_dt_1_euler_overshoot_makes_R_singular(field1_doc):
@@ -333,17 +337,6 @@ def test_below_k_dt_1_det_R_keeps_its_sign_along_the_euler_recursion(z1, z2, a, 
         assert (r[0, 0] * r[1, 1] - r[0, 1] * r[1, 0]) * c > 0
         x[1] += -z1 * (r[0] - formation[0])  # k_i dt = z_i; the common k0 g term moves all three alike
         x[2] += -z2 * (r[1] - formation[1])
-
-
-@pytest.mark.parametrize("k0,ok", [(665.0, True), (700.5, False), (1e6, False)])
-def test_leader_gain_and_step_on_both_sides_of_k0_M_H_dt_2(field1_doc, k0, ok):
-    field1_doc["gains"]["k0"] = k0  # M_H = 2 A q = 0.02857, dt = 0.1: the boundary is k0 = 700
-    if ok:
-        parse_scenario(field1_doc, "ok.toml")
-        return
-    with pytest.raises(ScenarioError) as err:
-        parse_scenario(field1_doc, "stiff.toml")
-    assert err.value.key == "gains.k0" and "k0 M_H dt < 2" in str(err.value)
 
 
 @pytest.mark.parametrize("k0_m_h_dt,converges", [(1.5, True), (1.95, True), (2.1, False)])

@@ -16,15 +16,10 @@ from common.io.trace import TraceContents
 from common.scenario import Scenario
 
 
-def crashed_by_plan(scenario: Scenario) -> set[str]:
-    """Roles the scenario's fault plan crashes (they send no final diag)."""
-    return {p.role for p in scenario.faults.processes if p.action == "crash"}
-
-
 def missing(tr: TraceContents, scenario: Scenario) -> list[str]:
     """What the trace lacks against its senders' own counts, one sentence each (empty: complete)."""
     out = []
-    crashed = crashed_by_plan(scenario)
+    crashed = scenario.faults.crashed
     for r in roster.AGENTS:
         if r in crashed:
             continue
@@ -47,7 +42,7 @@ def missing(tr: TraceContents, scenario: Scenario) -> list[str]:
 def shortfalls(tr: TraceContents, scenario: Scenario) -> list[str]:
     """What the agents could not do, from their diags: failed measurements, steps not made."""
     out = []
-    crashed = crashed_by_plan(scenario)
+    crashed = scenario.faults.crashed
     n_steps = int(round(scenario.run.duration / scenario.run.dt))
     for r, d in sorted(tr.diags.items()):
         if not (roster.is_agent(r) and isinstance(d, dict)):

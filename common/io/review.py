@@ -539,7 +539,7 @@ def _status(tr: TraceContents, scenario, checked: dict, findings: list[str]) -> 
         more = f" (and {len(findings) - 1} more findings)" if len(findings) > 1 else ""
         return f"degraded: {findings[0]}{more}"
     agents = checked["agents"]
-    crashed = {p.role for p in scenario.faults.processes if p.action == "crash"}
+    crashed = scenario.faults.crashed
     statuses = {d.get("status") for d in agents.values()}
     missing = set(roster.AGENTS) - set(agents)
     if missing - crashed:
