@@ -143,6 +143,9 @@ class Agent:
         self.estimator = scenario.estimator
         self.staleness = scenario.staleness
         self.min_sine = scenario.min_sine
+        self.predict = scenario.compensation == "predict"
+        #: the velocity of our last move (sent with our next state; None before the first)
+        self.last_velocity: tuple[float, float] | None = None
         # steps kept per peer: enough for the aligned estimator to look back `staleness` s
         self.window = max(HISTORY_STEPS, int(math.ceil(self.staleness / self.dt)) + 2)
         # where no robot of this scenario can be: farther from the source than every field
@@ -212,6 +215,8 @@ class Agent:
         dist = math.hypot(msg.position[0] - self.scenario.source[0], msg.position[1] - self.scenario.source[1])
         if not dist <= self.reach_m:
             return f"position {msg.position} is {dist:.3g} m from the source (reach {self.reach_m:.3g} m)"
+        if msg.velocity is not None and not math.hypot(*msg.velocity) * self.dt <= self.reach_m:
+            return f"velocity {msg.velocity} moves it beyond reach ({self.reach_m:.3g} m) in one step"
         return None
 
     def _hold(self, j: int, msg: messages.State) -> None:
@@ -307,7 +312,7 @@ class Agent:
             own = None
             if measurement is not None:
                 own = messages.State(self.role, k, k, t_k, (float(self.position[0]), float(self.position[1])),
-                                     measurement, None, self._wall())
+                                     measurement, None, self._wall(), self.last_velocity)
                 self._hold(self.id, own)
                 self.trajectory.append((k, own.position[0], own.position[1]))
                 if not (self.mode == "leader" and self.id == 0):
@@ -330,8 +335,10 @@ class Agent:
                                                 int(own is not None), self._query_seq))
             if self.mode == "leader" and self.id == 0 and own is not None:
                 g = None if gradient is None else (float(gradient[0]), float(gradient[1]))
-                self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall()))
+                self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall(),
+                                             own.velocity))
             self.position = self.position + self.dt * velocity
+            self.last_velocity = (float(velocity[0]), float(velocity[1]))
             self.stats.steps += 1
             late = self._now() > deadline + 1e-9
             measurement = yield from self._measure(k + 1, deadline + self.dt)
@@ -389,6 +396,35 @@ class Agent:
         st = self.state_at(j, k)
         return st if st is not None and k * self.dt - st.stamp <= self.staleness + 1e-9 else None
 
+    def _aim(self, leader: messages.State, k: int) -> tuple[float, float]:
+        """Where a follower takes the leader to be at step ``k``: the position of ``leader`` (a
+        state of step ``k`` or older), or with ``[network] compensation = "predict"`` that
+        position carried forward over its age ``a``: ``x0(t_s) + v0 a``, the same on time.
+
+        ``v0`` is the leader's mean velocity over the ``a`` seconds before ``t_s``, from the
+        states held (:meth:`_trend`); the velocity the leader sent only until there is such a
+        history. The instantaneous velocity times ``a`` amplifies every jump of the leader's
+        g by ``a`` (at 20 s of delay and 90 % loss runs diverged to 5 km with it); the mean
+        velocity is the displacement over the same span, as smooth as the motion itself."""
+        age = k * self.dt - leader.stamp
+        if not self.predict or age <= 0.0:
+            return leader.position
+        v = self._trend(leader, age) or leader.velocity
+        if v is None:
+            return leader.position
+        return (leader.position[0] + v[0] * age, leader.position[1] + v[1] * age)
+
+    def _trend(self, leader: messages.State, span: float) -> tuple[float, float] | None:
+        """The leader's mean velocity over about ``span`` s before ``leader``: its displacement
+        from the newest held state at least ``span`` older (looking back at most ``2 span``)."""
+        hist, n = self.history[0], max(1, int(round(span / self.dt)))
+        for m in range(leader.step - n, max(leader.step - 2 * n, -1), -1):
+            old = hist.get(m)
+            if old is not None and leader.stamp > old.stamp:
+                dt = leader.stamp - old.stamp
+                return ((leader.position[0] - old.position[0]) / dt, (leader.position[1] - old.position[1]) / dt)
+        return None
+
     def _estimate(self, k: int) -> tuple[dict | None, float | None]:
         """The three samples g is formed from, per the estimator, and their age; ``(None, None)``
         when there are not three usable ones.
@@ -427,10 +463,11 @@ class Agent:
             if leader is None or self.state_at(self.id, k) is None:
                 self.stats.no_data_steps += 1
                 return np.zeros(2), None, None
+            x0 = self._aim(leader, k)
             if leader.gradient is None:
                 self.stats.no_gradient_steps += 1
-                return np.array(velocity_of(self.id, leader.position, me, (0.0, 0.0), formation, gains)), None, None
-            v = velocity_of(self.id, leader.position, me, leader.gradient, formation, gains)
+                return np.array(velocity_of(self.id, x0, me, (0.0, 0.0), formation, gains)), None, None
+            v = velocity_of(self.id, x0, me, leader.gradient, formation, gains)
             return np.array(v), np.array(leader.gradient), k * self.dt - leader.stamp
         leader = None if self.id == 0 else self._fresh(0, k)
         if self.id != 0 and leader is None:
@@ -454,9 +491,11 @@ class Agent:
         if g is None:
             self.stats.no_gradient_steps += 1
         # the formation term: where we are now, relative to the leader's position -- the
-        # sample's under `latest` (eq. vi on the same states as eq. g), else the newest usable
-        x0 = me if self.id == 0 else (samples[0].position if samples is not None and self.estimator == "latest"
-                                      else leader.position)
+        # sample's under `latest` (eq. vi on the same states as eq. g), else the newest usable;
+        # predicted to now with compensation (g keeps the measured positions: a predicted
+        # position paired with a measurement taken elsewhere would corrupt eq. g)
+        x0 = me if self.id == 0 else self._aim(samples[0] if samples is not None and self.estimator == "latest"
+                                               else leader, k)
         v = velocity_of(self.id, x0, me, (0.0, 0.0) if g is None else g, formation, gains)
         return np.array(v), (None if g is None else np.array(g)), (age if g is not None else None)
 

@@ -41,7 +41,9 @@ class MessageError(ValueError):
 @dataclass(frozen=True)
 class State:
     """Agent ``sender``'s state at step ``step``: position ``(x, y)`` m and the measurement taken
-    there; ``gradient`` is the sender's estimate g (eq. g) when it has one (leader mode)."""
+    there; ``gradient`` is the sender's estimate g (eq. g) when it has one (leader mode);
+    ``velocity`` the velocity it moved with to get there (m/s, ``None`` before its first move),
+    from which a receiver predicts where it is now (``[network] compensation = "predict"``)."""
 
     sender: str
     seq: int
@@ -51,6 +53,7 @@ class State:
     measurement: float
     gradient: tuple[float, float] | None = None
     wall: float = 0.0
+    velocity: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -277,9 +280,10 @@ def _decode(payload: bytes):
     seq = _int(d, "seq")
     stamp = _num(d, "stamp")
     if schema == STATE:
-        grad = d.get("gradient")
+        grad, vel = d.get("gradient"), d.get("velocity")
         return State(sender, seq, _int(d, "step"), stamp, _vec(d, "position"), _num(d, "measurement"),
-                     None if grad is None else _vec(d, "gradient"), _num(d, "wall"))
+                     None if grad is None else _vec(d, "gradient"), _num(d, "wall"),
+                     None if vel is None else _vec(d, "velocity"))
     if schema == FIELD_QUERY:
         return FieldQuery(sender, seq, stamp, _vec(d, "position"), _num(d, "wall", 0.0))
     if schema == FIELD_SAMPLE:
@@ -343,10 +347,12 @@ def _head_ok(d) -> bool:
 
 def _fast_state(d):
     p, g, step, m, w = d.get("position"), d.get("gradient"), d.get("step"), d.get("measurement"), d.get("wall")
+    v = d.get("velocity")  # absent in traces from before it was sent
     if (_head_ok(d) and type(step) is int and step >= 0 and _ok_vec(p) and _ok(m) and _ok(w)
-            and (g is None or _ok_vec(g))):
+            and (g is None or _ok_vec(g)) and (v is None or _ok_vec(v))):
         return State(d["sender"], d["seq"], step, float(d["stamp"]), (float(p[0]), float(p[1])), float(m),
-                     None if g is None else (float(g[0]), float(g[1])), float(w))
+                     None if g is None else (float(g[0]), float(g[1])), float(w),
+                     None if v is None else (float(v[0]), float(v[1])))
     return None
 
 

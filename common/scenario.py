@@ -31,6 +31,9 @@ SOURCE_TOLERANCE_M = 1e-6
 
 ORIENTATIONS = ("assumption2", "as_given")
 ESTIMATORS = ("latest", "aligned")
+#: ``[network] compensation``: the paper's law as written, or followers aiming at the leader's
+#: position predicted from its last state (``x0(t_s) + v0(t_s) (t - t_s)``) to beat the delay.
+COMPENSATIONS = ("none", "predict")
 #: ``[run] clock``: virtual time agreed over Zenoh (exact whatever the host does), or the wall
 #: scaled by ``time_scale`` (real-time emulation).
 CLOCKS = ("lockstep", "wall")
@@ -151,6 +154,7 @@ class Scenario:
     estimator: str = "latest"
     staleness: float = DEFAULT_STALENESS_S
     min_sine: float = 0.0
+    compensation: str = "none"
     emulation: str = "app"
     transport: str = "tcp"
     congestion: str = "block"
@@ -197,8 +201,8 @@ class Scenario:
             },
             "initial": {f"x{i}": self.initial[i].tolist() for i in range(3)},
             "network": {"gradient": self.gradient_mode, "estimator": self.estimator, "staleness": self.staleness,
-                        "min_sine": self.min_sine, "emulation": self.emulation, "transport": self.transport,
-                        "congestion": self.congestion},
+                        "min_sine": self.min_sine, "compensation": self.compensation, "emulation": self.emulation,
+                        "transport": self.transport, "congestion": self.congestion},
             **({"faults": self.faults.to_doc()} if not self.faults.empty else {}),
             "run": {
                 "duration": self.run.duration,
@@ -385,17 +389,19 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     if clock == "wall" and run.duration / run.time_scale > MAX_DURATION_S:
         r.fail("run.time_scale", f"a wall-clock run of {run.duration:g} simulated s at time_scale {run.time_scale:g} "
                                  f"lasts more than {MAX_DURATION_S:g} wall seconds")
-    gradient_mode, estimator, staleness, min_sine = "local", "latest", DEFAULT_STALENESS_S, 0.0
+    gradient_mode, estimator, staleness, min_sine, compensation = "local", "latest", DEFAULT_STALENESS_S, 0.0, "none"
     emulation, transport, congestion = "app", "tcp", "block"
     if "network" in data:
         net = r.table(data, "network")
         r.keys(net, "network", required=set(),
-               optional={"gradient", "estimator", "staleness", "min_sine", "emulation", "transport", "congestion"})
+               optional={"gradient", "estimator", "staleness", "min_sine", "compensation", "emulation", "transport",
+                         "congestion"})
         emulation = r.choice(net, "emulation", "network", EMULATIONS)
         transport = r.choice(net, "transport", "network", TRANSPORTS)
         congestion = r.choice(net, "congestion", "network", CONGESTION)
         gradient_mode = r.choice(net, "gradient", "network", GRADIENT_MODES)
         estimator = r.choice(net, "estimator", "network", ESTIMATORS)
+        compensation = r.choice(net, "compensation", "network", COMPENSATIONS)
         if "staleness" in net:
             staleness = r.positive(net, "staleness", "network")
             if staleness > MAX_DURATION_S:
@@ -462,6 +468,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         estimator=estimator,
         staleness=staleness,
         min_sine=min_sine,
+        compensation=compensation,
         emulation=emulation,
         transport=transport,
         congestion=congestion,

@@ -146,3 +146,44 @@ def test_implausible_and_conflicting_states_are_counted_and_never_used():
     assert a.stats.conflicts == 1 and a.stats.implausible == 2 and a.stats.bad_messages == 0
     assert a.history[0][3].position == (0.0, 0.0) and set(a.history[0]) == {3}
     assert len(a.errors) == 3 and "first kept" in a.errors[0]
+
+
+def _with(doc, **network):
+    doc = copy.deepcopy(doc)
+    doc.setdefault("network", {}).update(network)
+    return doc
+
+
+@pytest.mark.parametrize("mode", ["local", "leader"])
+def test_prediction_changes_nothing_when_states_are_on_time(field1_doc, mode):
+    doc = _with(field1_doc, compensation="predict", gradient=mode)
+    doc["run"]["duration"] = 60.0
+    s = parse_scenario(doc, "predict.toml")
+    np.testing.assert_allclose(run_inproc(s).positions, ideal.euler(s), rtol=0, atol=1e-12)
+
+
+def _formation_error(scenario, positions):
+    """Per step, the larger follower's distance from its place relative to the leader (m)."""
+    r = positions[:, 1:] - positions[:, :1]
+    return np.nanmax(np.linalg.norm(r - scenario.formation, axis=-1), axis=1)
+
+
+def test_prediction_keeps_the_followers_on_station_under_delay(field1_doc):
+    """10 s of delay on every agent link: followers aiming at the stale leader trail it by
+    speed x delay; aiming at its predicted position, they stay close to their places."""
+    doc = _with(field1_doc, estimator="aligned")
+    doc["run"]["duration"] = 120.0
+    doc["faults"] = {"links": [{"from": a, "to": b, "delay": 10.0} for a in roster.AGENTS for b in roster.AGENTS
+                               if a != b]}
+    err = {}
+    for comp in ("none", "predict"):
+        s = parse_scenario(_with(doc, compensation=comp), f"{comp}.toml")
+        err[comp] = float(np.nanmedian(_formation_error(s, run_inproc(s).positions)[300:]))
+    assert err["predict"] < err["none"] / 3, err
+
+
+def test_a_velocity_beyond_reach_is_implausible(short):
+    a = Agent("1", short, "t", publish=lambda k, p: None)
+    a.on_message(keys.state("t", 0), messages.encode(messages.State("0", 1, 1, 0.1, (0.0, 0.0), 1.0, None, 0.0,
+                                                                    (1e300, 0.0))))
+    assert a.stats.implausible == 1 and not a.history[0]

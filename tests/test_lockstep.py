@@ -76,7 +76,8 @@ def test_a_fault_free_lockstep_run_is_the_euler_recursion(tmp_path, layout, mode
 
 
 def _corner_docs(field1_doc):
-    """The shipped sweep's corner points (smallest and largest delay x loss), on a shorter run."""
+    """The shipped sweep's corner points (smallest and largest delay x loss), on a shorter run,
+    and the largest with the delay compensation (the states' velocities cross Zenoh too)."""
     sweep = load_sweep(ROOT / "deploy" / "sweeps" / "delay-loss.toml")
     for delay in (min(sweep.delays), max(sweep.delays)):
         for loss in (min(sweep.losses), max(sweep.losses)):
@@ -84,6 +85,9 @@ def _corner_docs(field1_doc):
             doc = sweep.scenario_doc(point, "zenoh")
             doc["run"]["duration"] = 60.0
             yield f"d{delay:g}-l{loss:g}", doc
+    doc = copy.deepcopy(doc)
+    doc["network"]["compensation"] = "predict"
+    yield f"d{delay:g}-l{loss:g}-predict", doc
 
 
 def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, field1_doc):

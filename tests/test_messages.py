@@ -12,6 +12,7 @@ from common.io.transport import key_matches
 @pytest.mark.parametrize("msg", [
     messages.State("1", 7, 7, 0.7, (1.0, -2.5), 998.2, None, 1700000000.5),
     messages.State("0", 3, 3, 0.3, (1.0, 2.0), 3.0, (0.1, -0.2), 0.0),
+    messages.State("2", 4, 4, 0.4, (1.0, 2.0), 3.0, None, 0.0, (-0.5, 1.25)),
     messages.FieldQuery("2", 1, 0.0, (3.0, 4.0)),
     messages.FieldSample("field", 9, 0.9, (3.0, 4.0), 12.5),
     messages.Control("launcher", 1, 0.0, "start", 1700000000.25),
@@ -36,6 +37,8 @@ def _state(**over):
     (_state(position=[0.0]), "position"),
     (_state(position=[0.0, math.nan]), "finite"),
     (_state(measurement=math.inf), "measurement"),
+    (_state(velocity=[1.0, math.inf]), "velocity"),
+    (_state(velocity="fast"), "velocity"),
     (_state(seq=-1), "seq"),
     (_state(step=True), "step"),
     (_state(sender=1), "sender"),

@@ -366,3 +366,13 @@ def test_an_integer_longer_than_python_converts_is_a_scenario_error(tmp_path):
     path.write_text('name = "x"\nn = ' + "9" * 4400 + "\n")  # beyond sys.get_int_max_str_digits(): a ValueError
     with pytest.raises(ScenarioError, match="not valid TOML"):
         load_scenario(path)
+
+
+def test_compensation_is_none_or_predict(tmp_path, field1_doc):
+    from common.scenario import parse_scenario
+
+    assert parse_scenario(field1_doc, "f.toml").compensation == "none"
+    doc = {**field1_doc, "network": {"compensation": "predict"}}
+    assert parse_scenario(doc, "f.toml").compensation == "predict"
+    with pytest.raises(Exception, match=r"f.toml: network.compensation: expected one of 'none', 'predict'"):
+        parse_scenario({**field1_doc, "network": {"compensation": "smith"}}, "f.toml")

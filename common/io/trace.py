@@ -61,7 +61,8 @@ _ROWS = {"type": "array", "items": {"type": "array"}}
 #: JSON Schemas (of the msgpack maps) for the schema records of the raw channels.
 JSON_SCHEMAS = {
     messages.STATE: {**_COMMON, "step": _INT, "position": _VEC, "measurement": _NUM,
-                     "gradient": {"anyOf": [_VEC, {"type": "null"}]}, "wall": _NUM},
+                     "gradient": {"anyOf": [_VEC, {"type": "null"}]}, "wall": _NUM,
+                     "velocity": {"anyOf": [_VEC, {"type": "null"}]}},
     messages.CONTROL: {**_COMMON, "command": {"enum": ["start", "stop"]}, "start_wall": _NUM},
     messages.DIAG: {**_COMMON, "stats": {"type": "object"}},
     messages.LOG: {**_COMMON, "level": _STR, "text": _STR},
