@@ -408,6 +408,7 @@ def bound_report(
                  "G_H_source": "--gh" if gh is not None else "computed"}
     out = {
         "feasible": False,
+        "disc_radius_m": disc_radius,
         "lambda": None if best_lambda else lam,
         "constants": constants,
         "alpha1": alpha1,
@@ -523,3 +524,139 @@ def bound_of(scenario) -> dict:
     rep = bound_report(scenario)
     return {"bound_m": rep["bound_m"], "status": rep["status"], "reason": rep["reason"],
             "lambda": rep["lambda"], "max_feasible_gh": rep["max_feasible_gh"]}
+
+
+# -- Theorem 1 with delayed information (docs/delay-bound.md) ----------------------------------
+
+#: Iterations of the settling fixed point (it converges geometrically where it converges).
+DELAY_FIXED_POINT_ITERATIONS = 10_000
+#: The fixed point is taken as converged when no quantity moves by more than this, relatively.
+DELAY_FIXED_POINT_RTOL = 1e-12
+#: Speeds (m/s) beyond which the fixed point is taken to have no solution.
+DELAY_FIXED_POINT_MAX_SPEED = 1e6
+
+
+def delay_bound(scenario: Scenario, delay: float, compensation: str | None = None, *, base: dict | None = None,
+                estimator: str | None = None) -> dict:
+    r"""Theorem 1's bound when every sample an agent uses is up to ``delay`` s old.
+
+    The derivation, each assumption named (D1-D6), is docs/delay-bound.md; in short, with
+    :math:`\kappa = \sqrt{\gamma_1/(\lambda\,\sigma_{min}(P))}` from the paper's LMI (``base``:
+    a :func:`bound_report`, whose region, lambda and G_H are used), the smallest solution of
+
+    - stretch of the sample triangle: :math:`\rho_i = \bar\Delta + \bar v\, d` (``latest``; the
+      leader's own sample is current, the others' up to ``d`` old) or :math:`\bar\Delta`
+      (``aligned``: one instant's triangle); :math:`\sigma = \sigma_{min}(R^*) - |\rho| > 0`
+      (the non-degeneracy that replaces Lemma 1), :math:`\bar r_i = |r_i^*| + \rho_i`;
+    - remainder of eq. (g): :math:`\epsilon = \tfrac{M_H}{2\sigma} \sum_i \bar r_i^2`, and its
+      Lipschitz constant in the samples :math:`L_b`;
+    - :math:`\alpha_2(d) = k_0 (\epsilon + M_H \bar v d_b)`, :math:`d_b` = 0 (``latest``) or
+      ``d`` (``aligned``: g is the gradient at the leader's position of that instant);
+      :math:`b = \kappa\, \alpha_2(d)`;
+    - the followers' aim error :math:`e = \bar v d` (stale leader) or, with ``predict``,
+      :math:`\min(2 \bar v d,\ k_0 \bar v d^2 (3 M_H + 5 L_b))`; their formation error
+      :math:`\bar\Delta = e + \tfrac{k_0}{k_{min}} (M_H + L_b) \bar v d`;
+    - the speeds :math:`\bar v = \max(k_0(M_H(b + \bar v d_b) + \epsilon),\
+      k_{max}(\bar\Delta + e) + k_0(M_H(b + \bar v d) + \epsilon))`
+
+    gives :math:`\limsup \|x_0 - x^*\| \le b`. At ``d = 0`` it is Theorem 1's bound exactly. No
+    solution (the triangle can degenerate, the speeds have no fixed point) or no LMI: ``bound_m``
+    is ``None`` and ``reason`` says why."""
+    compensation = compensation or scenario.compensation
+    estimator = estimator or scenario.estimator
+    if compensation not in ("none", "predict"):
+        raise ValueError(f"compensation: expected 'none' or 'predict', got {compensation!r}")
+    if not (delay >= 0 and np.isfinite(delay)):
+        raise ValueError(f"delay: expected a finite number >= 0, got {delay!r}")
+    base = base if base is not None else bound_report(scenario)
+    out = {"delay_s": float(delay), "compensation": compensation, "estimator": estimator,
+           "theorem1_bound_m": base["bound_m"], "region": base["constants"]["region"], "lambda": base["lambda"],
+           "bound_m": None, "kappa": None, "alpha2": None, "speed_bound_mps": None, "formation_error_bound_m": None,
+           "sigma_min_R": None, "sigma_min_R_star": None, "min_sine": None, "iterations": 0,
+           "status": None, "reason": None}
+    if base["bound_m"] is None:
+        out.update(status="no_theorem1_bound", reason=f"Theorem 1 gives no bound here: {base['reason']}")
+        return out
+    if scenario.noise_std:
+        out.update(status="noise", reason="measurement noise is not in the derivation (D6): no bound is claimed")
+        return out
+    consts = base["constants"]
+    m_h, l_h = consts["M_H_analytic_upper"], consts["L_H"]
+    k0, k1, k2 = scenario.gains.k0, scenario.gains.k1, scenario.gains.k2
+    k_min, k_max = min(k1, k2), max(k1, k2)
+    r_star = np.linalg.norm(scenario.formation, axis=1)
+    sigma_star = float(np.linalg.svd(scenario.formation, compute_uv=False)[-1])
+    kappa = base["bound_m"] / base["alpha2_star"]
+    d = float(delay)
+    d_b = 0.0 if estimator == "latest" else d
+    out.update(kappa=kappa, sigma_min_R_star=sigma_star)
+    v = delta = b = 0.0
+    for n in range(1, DELAY_FIXED_POINT_ITERATIONS + 1):
+        rho = delta + (v * d if estimator == "latest" else 0.0)
+        sigma = sigma_star - float(np.sqrt(2.0)) * rho
+        if not sigma > 0:
+            out.update(status="degenerate", iterations=n,
+                       reason=f"the sample triangle can degenerate: its rows can be {rho:.3g} m off the design "
+                              f"formation's, and sigma_min(R*) = {sigma_star:.3g} m (Lemma 1 is lost)")
+            return out
+        r_bar = r_star + rho
+        w = 0.5 * m_h * float(np.sum(r_bar**2))
+        eps = w / sigma
+        l_b = (float(np.sum(2 * m_h * r_bar + (5 / 6) * l_h * r_bar**2)) / sigma
+               + 2 * float(np.sqrt(2.0)) * w / sigma**2)
+        alpha2 = k0 * (eps + m_h * v * d_b)
+        b_new = kappa * alpha2
+        e_aim = v * d if compensation == "none" else min(2 * v * d, k0 * v * d * d * (3 * m_h + 5 * l_b))
+        delta_new = e_aim + (k0 / k_min) * (m_h + l_b) * v * d
+        v_new = max(k0 * (m_h * (b_new + v * d_b) + eps), k_max * (delta_new + e_aim) + k0 * (m_h * (b_new + v * d) + eps))
+        if not v_new < DELAY_FIXED_POINT_MAX_SPEED:
+            out.update(status="no_fixed_point", iterations=n,
+                       reason="the speeds the settled run needs grow without bound: no settled run is consistent "
+                              "with this delay")
+            return out
+        moved = max(abs(v_new - v), abs(delta_new - delta), abs(b_new - b))
+        v, delta, b = v_new, delta_new, b_new
+        if moved <= DELAY_FIXED_POINT_RTOL * max(v, delta, b, 1e-300):
+            break
+    else:
+        out.update(status="no_fixed_point", iterations=n, reason="the settling fixed point did not converge")
+        return out
+    r_bar = r_star + rho
+    reach = b + float(r_bar.max()) + v * d  # how far from x* the samples it uses can be (D1)
+    out.update(bound_m=b, alpha2=alpha2, speed_bound_mps=v, formation_error_bound_m=delta, sigma_min_R=sigma,
+               min_sine=float(sigma**2 / (r_bar[0] * r_bar[1])), samples_within_m=reach, iterations=n,
+               status="optimal")
+    radius = base.get("disc_radius_m")
+    if radius is not None and reach > radius:
+        out.update(bound_m=None, status="region",
+                   reason=f"the samples can be {reach:.3g} m from the source, beyond the disc of radius {radius:g} m "
+                          "the field constants hold on (D1)")
+        return out
+    if scenario.min_sine > out["min_sine"]:
+        out.update(bound_m=None, status="gate",
+                   reason=f"[network] min_sine = {scenario.min_sine:g} may refuse g from a triangle the derivation "
+                          f"allows (|sin θ12| >= {out['min_sine']:.3g}): a held leader is not in the derivation")
+    return out
+
+
+def delay_margin(scenario: Scenario, compensation: str | None = None, *, base: dict | None = None,
+                 estimator: str | None = None, hi: float = 3600.0, tol: float = 1e-4) -> dict:
+    """The largest delay (s, to ``tol``) with a finite :func:`delay_bound`, by bisection, and the
+    bound there; ``delay_margin_s`` is ``None`` when there is none even at no delay."""
+    base = base if base is not None else bound_report(scenario)
+
+    def finite(d):
+        return delay_bound(scenario, d, compensation, base=base, estimator=estimator)["bound_m"] is not None
+
+    at0 = delay_bound(scenario, 0.0, compensation, base=base, estimator=estimator)
+    if at0["bound_m"] is None:
+        return {"delay_margin_s": None, "reason": at0["reason"], "at_margin": at0}
+    lo = 0.0
+    if finite(hi):
+        lo = hi
+    else:
+        while hi - lo > tol:
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if finite(mid) else (lo, mid)
+    return {"delay_margin_s": lo, "reason": None,
+            "at_margin": delay_bound(scenario, lo, compensation, base=base, estimator=estimator)}

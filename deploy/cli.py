@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 import numpy as np
 
 from common import keys, roster
 from common.law import SingularFormationError
-from common.scenario import CLOCKS, MAX_COORDINATE_M, ScenarioError, as_run_reads_it, with_overrides
+from common.scenario import CLOCKS, MAX_COORDINATE_M, MAX_DURATION_S, ScenarioError, as_run_reads_it, with_overrides
 from common.io.trace import TraceError
 from deploy.catalog import DEFAULT_SCENARIO, load
 
@@ -150,15 +151,25 @@ def batch_report(scenario, res, args) -> dict:
 
 
 def cmd_bound(args) -> int:
-    from common.theory import bound_report
+    from common.theory import bound_report, delay_bound, delay_margin
 
     scenario = load(args.scenario)
     if args.disc_radius is not None and args.disc_radius > MAX_COORDINATE_M:
         raise UsageError(f"--disc-radius {args.disc_radius:g}: at most {MAX_COORDINATE_M:g} m")
+    if (args.compensation or args.estimator) and args.delay is None and not args.delay_margin:
+        raise UsageError("--compensation and --estimator go with --delay or --delay-margin")
+    if args.delay is not None and args.delay_margin:
+        raise UsageError("--delay and --delay-margin: one at a time")
+    if args.delay is not None and not (math.isfinite(args.delay) and 0 <= args.delay <= MAX_DURATION_S):
+        raise UsageError(f"--delay {args.delay:g}: expected simulated seconds in [0, {MAX_DURATION_S:g}]")
     result = bound_report(
         scenario, lam=None if args.best_lambda else args.lam, best_lambda=args.best_lambda,
         disc_radius=args.disc_radius, gh=args.gh,
     )
+    if args.delay is not None:
+        result = delay_bound(scenario, args.delay, args.compensation, base=result, estimator=args.estimator)
+    elif args.delay_margin:
+        result = delay_margin(scenario, args.compensation, base=result, estimator=args.estimator)
     _print(result, args.json)
     return 0
 
@@ -602,6 +613,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--best-lambda", action="store_true", help="search lambda for the tightest bound")
     p.add_argument("--disc-radius", type=_positive, metavar="RHO", help="field constants on the disc |x - x*| <= RHO")
     p.add_argument("--gh", type=_positive, metavar="G", help="override G_H")
+    p.add_argument("--delay", type=float, metavar="D", help="the bound when the information agents use is up to D "
+                   "simulated s old (docs/delay-bound.md)")
+    p.add_argument("--delay-margin", action="store_true", help="the largest D with a finite --delay bound")
+    p.add_argument("--compensation", choices=["none", "predict"], help="with --delay: the followers' aim "
+                   "(default: the scenario's [network] compensation)")
+    p.add_argument("--estimator", choices=["latest", "aligned"], help="with --delay: the estimator (default: the "
+                   "scenario's)")
     p.set_defaults(func=cmd_bound)
 
     p = sub.add_parser("run", help="the distributed system: field service, recorder, three agents over Zenoh")

@@ -193,3 +193,20 @@ def test_an_ideal_past_its_time_limit_is_one_line(monkeypatch, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "paper-field1.toml (with --duration 100000): run.duration: " in err[0], err
     assert "within 0.01 s of wall time" in err[0]
+
+
+def test_bound_with_delay_and_margin(triseek_cmd):
+    def run(*args):
+        p = subprocess.run(triseek_cmd + ["bound", "paper-field1", "--disc-radius", "20", "--json", *args],
+                           capture_output=True, text=True, timeout=120)
+        return p.returncode, p.stdout, p.stderr
+
+    code, out, _ = run("--delay", "0.05", "--compensation", "predict", "--estimator", "aligned")
+    r = json.loads(out)
+    assert code == 0 and r["compensation"] == "predict" and r["estimator"] == "aligned"
+    assert r["theorem1_bound_m"] < r["bound_m"] < 10 * r["theorem1_bound_m"]
+    code, out, _ = run("--delay-margin")
+    m = json.loads(out)
+    assert code == 0 and m["delay_margin_s"] > 0 and m["at_margin"]["bound_m"] is not None
+    code, out, err = run("--delay", "-1")
+    assert code == 2 and "--delay -1" in err

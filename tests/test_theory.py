@@ -7,6 +7,8 @@ sigma_min(P)/gamma1 = 2 k0 h - lambda - 4 k0 G_H at the optimum. These are deriv
 (Schur complement, then minimising over tau), independently of the SDP.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -172,3 +174,41 @@ def test_non_finite_values_become_null_with_the_reason():
     rep = theory._json_ready({"bound_m": float("inf"), "certificate": {"p_min_eig": float("nan")}, "reason": None})
     assert rep["bound_m"] is None and rep["certificate"]["p_min_eig"] is None
     assert "bound_m" in rep["reason"] and "certificate.p_min_eig" in rep["reason"]
+
+
+@pytest.fixture(scope="module")
+def field1_disc():
+    from deploy.catalog import load
+
+    s = load("paper-field1")
+    return s, theory.bound_report(s, disc_radius=20.0)
+
+
+def test_the_delay_bound_at_no_delay_is_theorem_1s(field1_disc):
+    s, base = field1_disc
+    for est in ("latest", "aligned"):
+        for comp in ("none", "predict"):
+            r = theory.delay_bound(s, 0.0, comp, base=base, estimator=est)
+            assert r["bound_m"] == pytest.approx(base["bound_m"], rel=1e-12), (est, comp)
+
+
+def test_the_delay_bound_grows_with_delay_until_the_triangle_can_degenerate(field1_disc):
+    s, base = field1_disc
+    for est in ("latest", "aligned"):
+        for comp in ("none", "predict"):
+            m = theory.delay_margin(s, comp, base=base, estimator=est)
+            d_max = m["delay_margin_s"]
+            assert 0 < d_max < 10, (est, comp, m)
+            ds = np.linspace(0, d_max, 6)
+            b = [theory.delay_bound(s, d, comp, base=base, estimator=est)["bound_m"] for d in ds]
+            assert all(x is not None for x in b) and np.all(np.diff(b) > 0), (est, comp, b)
+            beyond = theory.delay_bound(s, d_max * 1.01 + 1e-3, comp, base=base, estimator=est)
+            assert beyond["bound_m"] is None and beyond["reason"], beyond
+
+
+def test_no_delay_bound_without_theorem_1s_or_with_noise(field1_disc):
+    s, base = field1_disc
+    glob = theory.delay_bound(s, 0.0, "none")  # global constants: the LMI is infeasible for field 1
+    assert glob["bound_m"] is None and glob["status"] == "no_theorem1_bound" and "S-procedure" in glob["reason"]
+    noisy = theory.delay_bound(dataclasses.replace(s, noise_std=0.1), 0.0, "none", base=base)
+    assert noisy["bound_m"] is None and "noise" in noisy["reason"]
