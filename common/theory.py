@@ -537,7 +537,7 @@ DELAY_FIXED_POINT_MAX_SPEED = 1e6
 
 
 def delay_bound(scenario: Scenario, delay: float, compensation: str | None = None, *, base: dict | None = None,
-                estimator: str | None = None) -> dict:
+                estimator: str | None = None, speed: float | None = None) -> dict:
     r"""Theorem 1's bound when every sample an agent uses is up to ``delay`` s old.
 
     The derivation, each assumption named (D1-D6), is docs/delay-bound.md; in short, with
@@ -554,14 +554,18 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
       ``d`` (``aligned``: g is the gradient at the leader's position of that instant);
       :math:`b = \kappa\, \alpha_2(d)`;
     - the followers' aim error :math:`e = \bar v d` (stale leader) or, with ``predict``,
-      :math:`\min(2 \bar v d,\ k_0 \bar v d^2 (3 M_H + 5 L_b))`; their formation error
+      :math:`\min(2 \bar v d,\ k_0 \bar v d^2 (3 M_H + 4 L_b))`; their formation error
       :math:`\bar\Delta = e + \tfrac{k_0}{k_{min}} (M_H + L_b) \bar v d`;
     - the speeds :math:`\bar v = \max(k_0(M_H(b + \bar v d_b) + \epsilon),\
       k_{max}(\bar\Delta + e) + k_0(M_H(b + \bar v d) + \epsilon))`
 
     gives :math:`\limsup \|x_0 - x^*\| \le b`. At ``d = 0`` it is Theorem 1's bound exactly. No
     solution (the triangle can degenerate, the speeds have no fixed point) or no LMI: ``bound_m``
-    is ``None`` and ``reason`` says why."""
+    is ``None`` and ``reason`` says why.
+
+    With ``speed``, assumption D3 is given rather than solved for: :math:`\bar v` = ``speed``
+    (m/s, e.g. the speeds a run measured once settled) and only the rest is iterated -- the
+    bound the derivation promises a run that settled at that speed."""
     compensation = compensation or scenario.compensation
     estimator = estimator or scenario.estimator
     if compensation not in ("none", "predict"):
@@ -589,8 +593,10 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
     kappa = base["bound_m"] / base["alpha2_star"]
     d = float(delay)
     d_b = 0.0 if estimator == "latest" else d
-    out.update(kappa=kappa, sigma_min_R_star=sigma_star)
-    v = delta = b = 0.0
+    out.update(kappa=kappa, sigma_min_R_star=sigma_star, conditional_on_speed_mps=speed)
+    if speed is not None and not (speed >= 0 and np.isfinite(speed)):
+        raise ValueError(f"speed: expected a finite number >= 0, got {speed!r}")
+    v, delta, b = (0.0 if speed is None else float(speed)), 0.0, 0.0
     for n in range(1, DELAY_FIXED_POINT_ITERATIONS + 1):
         rho = delta + (v * d if estimator == "latest" else 0.0)
         sigma = sigma_star - float(np.sqrt(2.0)) * rho
@@ -606,9 +612,10 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
                + 2 * float(np.sqrt(2.0)) * w / sigma**2)
         alpha2 = k0 * (eps + m_h * v * d_b)
         b_new = kappa * alpha2
-        e_aim = v * d if compensation == "none" else min(2 * v * d, k0 * v * d * d * (3 * m_h + 5 * l_b))
+        e_aim = v * d if compensation == "none" else min(2 * v * d, k0 * v * d * d * (3 * m_h + 4 * l_b))
         delta_new = e_aim + (k0 / k_min) * (m_h + l_b) * v * d
-        v_new = max(k0 * (m_h * (b_new + v * d_b) + eps), k_max * (delta_new + e_aim) + k0 * (m_h * (b_new + v * d) + eps))
+        v_new = v if speed is not None else max(k0 * (m_h * (b_new + v * d_b) + eps),
+                                                k_max * (delta_new + e_aim) + k0 * (m_h * (b_new + v * d) + eps))
         if not v_new < DELAY_FIXED_POINT_MAX_SPEED:
             out.update(status="no_fixed_point", iterations=n,
                        reason="the speeds the settled run needs grow without bound: no settled run is consistent "

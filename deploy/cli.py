@@ -158,8 +158,14 @@ def cmd_bound(args) -> int:
         raise UsageError(f"--disc-radius {args.disc_radius:g}: at most {MAX_COORDINATE_M:g} m")
     if (args.compensation or args.estimator) and args.delay is None and not args.delay_margin:
         raise UsageError("--compensation and --estimator go with --delay or --delay-margin")
-    if args.delay is not None and args.delay_margin:
-        raise UsageError("--delay and --delay-margin: one at a time")
+    if sum((args.delay is not None, args.delay_margin, args.check is not None)) > 1:
+        raise UsageError("--delay, --delay-margin and --check: one at a time")
+    if args.plot and not args.check:
+        raise UsageError("--plot goes with --check")
+    if args.speed is not None and args.delay is None:
+        raise UsageError("--speed goes with --delay")
+    if args.speed is not None and not (math.isfinite(args.speed) and args.speed >= 0):
+        raise UsageError(f"--speed {args.speed:g}: expected a speed >= 0 (m/s)")
     if args.delay is not None and not (math.isfinite(args.delay) and 0 <= args.delay <= MAX_DURATION_S):
         raise UsageError(f"--delay {args.delay:g}: expected simulated seconds in [0, {MAX_DURATION_S:g}]")
     result = bound_report(
@@ -167,9 +173,26 @@ def cmd_bound(args) -> int:
         disc_radius=args.disc_radius, gh=args.gh,
     )
     if args.delay is not None:
-        result = delay_bound(scenario, args.delay, args.compensation, base=result, estimator=args.estimator)
+        result = delay_bound(scenario, args.delay, args.compensation, base=result, estimator=args.estimator,
+                             speed=args.speed)
     elif args.delay_margin:
         result = delay_margin(scenario, args.compensation, base=result, estimator=args.estimator)
+    elif args.check:
+        from deploy.boundcheck import check_runs, load_rows, plot_bound_vs_delay
+
+        try:
+            rows = load_rows(args.check)
+        except (OSError, ValueError) as err:
+            raise UsageError(str(err)) from None
+        base = result
+        result = check_runs(scenario, base, rows)
+        if args.plot:
+            result["plot"] = str(plot_bound_vs_delay(scenario, base, rows, args.plot))
+        if not args.json:
+            result = {k: ({kk: vv for kk, vv in v.items() if kk != "covered_runs"} if isinstance(v, dict) else v)
+                      for k, v in result.items()}
+        _print(result, args.json)
+        return 1 if result["outside"] else 0
     _print(result, args.json)
     return 0
 
@@ -620,6 +643,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: the scenario's [network] compensation)")
     p.add_argument("--estimator", choices=["latest", "aligned"], help="with --delay: the estimator (default: the "
                    "scenario's)")
+    p.add_argument("--speed", type=float, metavar="V", help="with --delay: the bound for a run that settled at "
+                   "speeds <= V m/s (assumption D3 given, not solved for)")
+    p.add_argument("--check", metavar="RESULTS.json", help="every run of a sweep of SCENARIO against the --delay "
+                   "bound at the information age it saw (exit 1 if a covered run ends outside)")
+    p.add_argument("--plot", metavar="PNG", help="with --check: the bound vs delay over the runs' final errors")
     p.set_defaults(func=cmd_bound)
 
     p = sub.add_parser("run", help="the distributed system: field service, recorder, three agents over Zenoh")
