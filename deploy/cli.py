@@ -434,14 +434,16 @@ def cmd_sweep(args) -> int:
     if args.json:
         print(_json(summary))
         return _sweep_code(summary)
+    extra = [c for c in summary["axes"] if c not in ("delay", "loss", "estimator")]
     print(f"{'delay':>6s} {'loss':>5s} {'estimator':9s} {'seed':>4s} {'final_error_m':>13s} {'to_1m_s':>8s} "
-          f"{'peak_g_err':>10s} {'no_g':>5s} {'misses':>6s}  status")
+          f"{'peak_g_err':>10s} {'no_g':>5s} {'misses':>6s}  status" + "".join(f"  {c}" for c in extra))
     for r in summary["results"]:
         t1 = f"{r['time_to_1m_s']:.1f}" if r.get("time_to_1m_s") is not None else "never"
         pg = f"{r['peak_gradient_error']:.3g}" if r.get("peak_gradient_error") is not None else "-"
         fe = f"{r['final_error_m']:.4g}" if r.get("final_error_m") is not None else "-"
         print(f"{r['delay']:6g} {r['loss']:5g} {r['estimator']:9s} {r['seed']:4d} {fe:>13s} {t1:>8s} {pg:>10s} "
-              f"{r.get('no_gradient_steps_leader', '-')!s:>5s} {r['deadline_misses']!s:>6s}  {r['status']}")
+              f"{r.get('no_gradient_steps_leader', '-')!s:>5s} {r['deadline_misses']!s:>6s}  {r['status']}"
+              + "".join(f"  {r[c]}" for c in extra))
     print(f"ideal: final error {summary['ideal']['final_error_m']:.4g} m, within 1 m at "
           f"{summary['ideal']['time_to_1m_s']} s; bound: {summary['bound'].get('bound_m')}")
     print(f"{summary['runs']} runs in {summary['wall_s']:.1f} s ({summary['simulated_s_per_wall_s']:.0f} simulated s "
@@ -502,10 +504,11 @@ def cmd_compare(args) -> int:
 
 def _sweep_code(summary: dict) -> int:
     """1 when a grid point could not run or its run failed (its row says why), else 0."""
+    from deploy.sweep import point_label
+
     failed = [r for r in summary["results"] if not (r.get("status") == "ok" or str(r.get("status")).startswith("degraded"))]
     for r in failed:
-        print(f"triseek: sweep point delay {r['delay']:g} loss {r['loss']:g} {r['estimator']} seed {r['seed']}: "
-              f"{r['status']}", file=sys.stderr)
+        print(f"triseek: sweep point {point_label(r)}: {r['status']}", file=sys.stderr)
     return 1 if failed else 0
 
 
@@ -651,7 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "default all")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("sweep", help="the degradation study: a grid of link faults x estimators x seeds")
+    p = sub.add_parser("sweep", help="the degradation study: a grid of link faults x scenario keys x seeds")
     p.add_argument("sweep", help="a sweep file (deploy/sweeps/delay-loss.toml)")
     p.add_argument("--engine", choices=["inproc", "zenoh"], default="inproc",
                    help="in-process (default) or real processes over Zenoh")

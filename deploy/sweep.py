@@ -1,6 +1,7 @@
-"""``triseek sweep SWEEP.toml``: the degradation study -- a grid of link faults x estimators x
-seeds, each point one run (in-process by default, real processes with ``--engine zenoh``),
-compared with the ideal system and the LMI bound.
+"""``triseek sweep SWEEP.toml``: the degradation study -- a grid of link faults x any scenario keys
+x estimators x seeds, each point one run (in-process by default, on a Dask cluster with
+``--cluster``, real processes with ``--engine zenoh``), compared with the ideal system and the
+LMI bound.
 
 A sweep file (format in README, *Sweeps*; ``deploy/sweeps/delay-loss.toml`` is shipped)::
 
@@ -12,6 +13,9 @@ A sweep file (format in README, *Sweeps*; ``deploy/sweeps/delay-loss.toml`` is s
     [grid]
     delay = [0.0, 2.0, 5.0, 10.0, 20.0]   # simulated s, on every link of [links]
     loss = [0.0, 0.3, 0.5, 0.7, 0.9]      # Bernoulli probability
+    "network.min_sine" = [0.0, 0.3]       # any scenario key, dotted (quoted: one TOML key)
+    [grid.gains]                          # or as a nested table: the axis gains.k1
+    k1 = [0.05, 0.1]
     [links]
     between = "agents"   # the six agent-to-agent links; or a list of [from, to] pairs
     jitter_fraction = 0.1  # jitter = this x delay (0 by default): delay 10 s -> 10 +- 1 s
@@ -23,10 +27,12 @@ A sweep file (format in README, *Sweeps*; ``deploy/sweeps/delay-loss.toml`` is s
 
 from __future__ import annotations
 
+import copy
 import csv
 import itertools
 import json
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -45,6 +51,15 @@ WITHIN_M = 1.0
 
 @dataclass(frozen=True)
 class Sweep:
+    """A validated sweep file. The axes are ``delay`` and ``loss`` (link faults on ``links``),
+    ``estimator`` (the scenario key ``network.estimator``) and ``extra``: any other scenario
+    keys, dotted, each with its values as written in the file.
+
+    ``columns`` is the axes' order in every result row and table: the grid's keys in file order,
+    ``delay``/``loss`` first when the grid does not give them (one value, 0), the top-level
+    ``estimators`` last. Points nest in that order, seeds innermost, except that top-level
+    ``estimators`` are outermost (``estimator_outer``), as sweeps always ran."""
+
     path: str
     name: str
     base: Scenario
@@ -57,18 +72,37 @@ class Sweep:
     duration: float
     zenoh_time_scale: float | None
     traces: bool
+    extra: tuple[tuple[str, tuple], ...] = ()
+    columns: tuple[str, ...] = ("delay", "loss", "estimator")
+    estimator_outer: bool = True
+
+    def axes(self) -> dict[str, tuple]:
+        """Each axis's values, in :attr:`columns` order."""
+        values = {"delay": self.delays, "loss": self.losses, "estimator": self.estimators, **dict(self.extra)}
+        return {c: values[c] for c in self.columns}
 
     def points(self) -> list[dict]:
-        return [{"delay": d, "loss": l, "estimator": e, "seed": s}
-                for e, d, l, s in itertools.product(self.estimators, self.delays, self.losses, self.seeds)]
+        """Every point as ``{axis: value, ..., "seed": s}`` (keys in :attr:`columns` order)."""
+        axes = self.axes()
+        nesting = ([ESTIMATOR] + [c for c in self.columns if c != ESTIMATOR] if self.estimator_outer
+                   else list(self.columns))
+        return [{**{c: combo[nesting.index(c)] for c in self.columns}, "seed": seed}
+                for *combo, seed in itertools.product(*(axes[c] for c in nesting), self.seeds)]
 
     def scenario_doc(self, point: dict, engine: str) -> dict:
-        """The base scenario with this point's faults, estimator and seed (a TOML-shaped dict)."""
+        """The base scenario with this point's faults, estimator, other axes and seed (a TOML-shaped dict)."""
         doc = override_doc(self.base.resolved(), {
             "run.duration": self.duration, "run.seed": point["seed"], "network.estimator": point["estimator"],
             "run.time_scale": self.zenoh_time_scale if engine == "zenoh" else None})
+        given = {key: copy.deepcopy(point[key]) for key, _values in self.extra if key in point}
+        if any(k.split(".")[0] in ("formation", "initial") for k in given):
+            # resolved() pins the formation as oriented for the base's initial positions; a point
+            # that moves either orients it again, as the file says
+            doc["formation"] = {"r1": self.base.formation_as_given[0].tolist(),
+                                "r2": self.base.formation_as_given[1].tolist(), "orientation": self.base.orientation}
+        override_doc(doc, given)
         doc["name"] = (f"{self.name}-d{_safe(point['delay'])}-l{_safe(point['loss'])}-{point['estimator']}"
-                       f"-s{point['seed']}")
+                       + "".join(f"-{self._chunk(k, point[k])}" for k in given) + f"-s{point['seed']}")
         if point["delay"] or point["loss"]:
             doc["faults"] = {"links": [{"from": a, "to": b, "delay": point["delay"],
                                         "jitter": self.jitter_fraction * point["delay"], "loss": point["loss"]}
@@ -77,10 +111,49 @@ class Sweep:
             doc.pop("faults", None)
         return doc
 
+    def _chunk(self, key: str, value) -> str:
+        """``key = value`` as a run-id chunk (``k1_0.05``); by the value's index when two of the
+        axis's values would read the same."""
+        values = dict(self.extra)[key]
+        short = key.rsplit(".", 1)[-1]
+        chunks = [_value_chunk(v) for v in values]
+        if len(set(chunks)) == len(chunks):
+            return f"{short}_{_value_chunk(value)}"
+        return f"{short}_v{values.index(value)}"
+
+
+ESTIMATOR = "estimator"
+FAULT_AXES = ("delay", "loss")
+NOT_AN_AXIS = {"name": "the runs are named by the sweep", "run.seed": "give the seeds as seeds = [...]",
+               "faults": "link faults are the delay and loss axes on [links]"}
+
 
 def _safe(x: float) -> str:
     """A number as a run-id chunk (``1e+06`` has a ``+``, which a run id may not)."""
     return f"{x:.10g}".replace("+", "")
+
+
+def _value_chunk(v) -> str:
+    """Any TOML value as run-id characters."""
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, (int, float)):
+        return _safe(v)
+    if isinstance(v, list):
+        return "_".join(_value_chunk(e) for e in v)
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", str(v)) or "_"
+
+
+def _flatten(table: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """``[grid]``'s entries as ``(dotted key, values)``: a nested table (``[grid.network]``, or an
+    unquoted dotted key) is its keys under its name."""
+    out = []
+    for k, v in table.items():
+        if isinstance(v, dict):
+            out.extend(_flatten(v, f"{prefix}{k}."))
+        else:
+            out.append((f"{prefix}{k}", v))
+    return out
 
 
 def load_sweep(path: str | Path) -> Sweep:
@@ -125,19 +198,51 @@ def load_sweep(path: str | Path) -> Sweep:
     grid = data["grid"]
     if not isinstance(grid, dict):
         fail("grid", "expected a [grid] table")
-    for k in grid:
-        if k not in ("delay", "loss"):
-            fail(f"grid.{k}", "unknown key (expected one of: delay, loss)")
+    entries = _flatten(grid)
+    if not entries:
+        fail("grid", "expected at least one axis (delay, loss or a dotted scenario key)")
+    names = []
+    extra = []
+    for key, values in entries:
+        column = ESTIMATOR if key == "network.estimator" else key
+        if column in names:
+            fail(f"grid.{key}", "given twice")
+        if key in FAULT_AXES:
+            names.append(key)
+            continue
+        if "." not in key:
+            fail(f"grid.{key}", "unknown key (expected delay, loss or a scenario key in dotted form, quoted: "
+                                '"network.min_sine" = [...])')
+        why = NOT_AN_AXIS.get(key) or NOT_AN_AXIS.get(key.split(".")[0])
+        if why:
+            fail(f"grid.{key}", f"not a sweep axis ({why})")
+        if not isinstance(values, list) or not values:
+            fail(f"grid.{key}", f"expected a non-empty list of values, got {values!r}")
+        if any(values[i] == values[j] for i in range(len(values)) for j in range(i)):
+            fail(f"grid.{key}", f"expected distinct values, got {values!r}")
+        names.append(column)
+        if column != ESTIMATOR:
+            extra.append((key, tuple(values)))
     delays = numbers("grid.delay", "grid", grid.get("delay", [0.0]), 0.0, math.inf, "a delay >= 0 (simulated s)")
     losses = numbers("grid.loss", "grid", grid.get("loss", [0.0]), 0.0, 1.0, "a probability in [0, 1]")
+    for key, values in (("delay", delays), ("loss", losses)):
+        if len(set(values)) != len(values):
+            fail(f"grid.{key}", f"expected distinct values, got {list(values)!r}")
+    columns = [a for a in FAULT_AXES if a not in names] + names
 
     seeds = data.get("seeds", [base.run.seed])
     if not (isinstance(seeds, list) and seeds and all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
                                                       for s in seeds)):
         fail("seeds", f"expected a non-empty list of integers >= 0, got {seeds!r}")
-    estimators = data.get("estimators", [base.estimator])
+    in_grid = ESTIMATOR in columns
+    if in_grid and "estimators" in data:
+        fail("estimators", "given twice: as estimators and as grid.network.estimator (keep one)")
+    estimators = next(v for k, v in entries if k == "network.estimator") if in_grid else data.get("estimators", [base.estimator])
     if not (isinstance(estimators, list) and estimators and all(e in ESTIMATORS for e in estimators)):
-        fail("estimators", f"expected a list of {', '.join(map(repr, ESTIMATORS))}, got {estimators!r}")
+        fail("grid.network.estimator" if in_grid else "estimators",
+             f"expected a list of {', '.join(map(repr, ESTIMATORS))}, got {estimators!r}")
+    if not in_grid:
+        columns.append(ESTIMATOR)
     traces = data.get("traces", False)
     if not isinstance(traces, bool):
         fail("traces", f"expected true or false, got {traces!r}")
@@ -176,9 +281,32 @@ def load_sweep(path: str | Path) -> Sweep:
         fail("zenoh.time_scale", f"expected a positive number, got {zts!r}")
     sweep = Sweep(str(path), name, base, tuple(seeds), tuple(estimators), delays, losses,
                   tuple((a, b) for a, b in pairs), float(jitter), float(duration),
-                  None if zts is None else float(zts), traces)
+                  None if zts is None else float(zts), traces, tuple(extra), tuple(columns), not in_grid)
+    _check_axes(sweep, {k: k for k, _v in entries} | {ESTIMATOR: "network.estimator" if in_grid else ""})
     parse_scenario(sweep.scenario_doc(sweep.points()[-1], "inproc"), f"{path} (a grid point)")  # fails early
     return sweep
+
+
+def _check_axes(sweep: Sweep, keys: dict[str, str]) -> None:
+    """Every value of every axis in a scenario that parses: the base scenario with that value (and
+    the first delay, loss and estimator), not the whole product; a bad one is a
+    :class:`ScenarioError` naming the grid key."""
+    axes = sweep.axes()
+    first = {c: axes[c][0] for c in ("delay", "loss", ESTIMATOR)}
+    for column, values in axes.items():
+        for value in values:
+            doc = sweep.scenario_doc({**first, column: value, "seed": sweep.seeds[0]}, "inproc")
+            try:
+                parse_scenario(doc, "<point>")
+            except ScenarioError as err:
+                what = str(err).removeprefix("<point>: ")
+                where = f"grid.{keys[column]}" if keys.get(column) else "estimators"
+                raise ScenarioError(sweep.path, where, f"{value!r} makes a bad scenario: {what}") from None
+    for point in (sweep.points()[0], sweep.points()[-1]):
+        try:
+            check_run_id(sweep.scenario_doc(point, "inproc")["name"])
+        except ValueError as err:
+            raise ScenarioError(sweep.path, "grid", f"the points' run names: {err}") from None
 
 
 # -- one point ----------------------------------------------------------------------------------
@@ -206,7 +334,7 @@ def run_point(args: tuple) -> dict:
     try:
         return _run_point(args)
     except Exception as err:  # one bad point must not lose the others' results
-        _doc, point = args[0], args[1]
+        point = args[1]
         return {**point, "final_error_m": None, "time_to_1m_s": None, "peak_gradient_error": None,
                 "median_gradient_error": None, "deadline_misses": None,
                 "status": f"error: {type(err).__name__}: {err}", "wall_s": time.perf_counter() - t0}
@@ -275,26 +403,30 @@ def _agent_link_stats(links: dict, netem: dict | None) -> dict:
 # -- the sweep ------------------------------------------------------------------------------------
 
 
-def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
-              progress=None, clock: str | None = None, emulation: str | None = None,
-              transport: str | None = None, congestion: str | None = None, secure: bool = True) -> dict:
-    """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``.
-    ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall).
-    ``emulation``/``transport``: the Zenoh engine's ``[network]`` keys; packet emulation runs on
-    the wall clock in real time (time_scale 1)."""
+def sweep_tasks(sweep: Sweep, out: Path, engine: str = "inproc", clock: str | None = None,
+                emulation: str | None = None, transport: str | None = None, congestion: str | None = None,
+                secure: bool = True) -> tuple[list[dict], list[tuple], dict[str, dict]]:
+    """The points, each one's :func:`run_point` argument, and the ideal run and bound of each
+    distinct scenario the non-fault axes make (by :func:`_combo_key`)."""
     from common import ideal
     from common.theory import bound_of
-    from deploy.launcher import run_id_for
 
-    out = out or Path("runs") / f"sweep-{run_id_for(sweep.name)}"
-    out.mkdir(parents=True, exist_ok=True)
-    base = parse_scenario(sweep.scenario_doc({"delay": 0.0, "loss": 0.0, "estimator": sweep.estimators[0],
-                                              "seed": sweep.seeds[0]}, engine), sweep.path)
-    ref = ideal.simulate(base)
-    bound = bound_of(base)
     points = sweep.points()
+    references: dict[str, dict] = {}
+    by_dynamics: dict[str, dict] = {}
+    for p in points:
+        combo = _combo_key(sweep, p)
+        if combo not in references:
+            sc = parse_scenario(sweep.scenario_doc({**p, "delay": 0.0, "loss": 0.0, "seed": sweep.seeds[0]}, engine),
+                                sweep.path)
+            dyn = _dynamics_key(sc)
+            if dyn not in by_dynamics:
+                ref = ideal.simulate(sc)
+                by_dynamics[dyn] = {"final_error_m": float(ref.error[-1]), "time_to_1m_s": ref.time_to_within[1.0],
+                                    "bound": bound_of(sc)}
+            references[combo] = {**{k: p[k] for k, _v in sweep.extra}, **by_dynamics[dyn]}
     tasks = []
-    for n, p in enumerate(points):
+    for p in points:
         doc = sweep.scenario_doc(p, engine)
         if engine == "zenoh" and clock is not None:
             doc["run"]["clock"] = clock
@@ -307,27 +439,45 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         trace = str(out / "traces" / f"{doc['name']}.mcap") if sweep.traces else None
         if trace:
             (out / "traces").mkdir(exist_ok=True)
-        tasks.append((doc, p, engine, trace, bound, str(out), secure))
-    results: list[dict] = []
+        tasks.append((doc, p, engine, trace, references[_combo_key(sweep, p)]["bound"], str(out), secure))
+    return points, tasks, references
+
+
+def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
+              progress=None, clock: str | None = None, emulation: str | None = None,
+              transport: str | None = None, congestion: str | None = None, secure: bool = True) -> dict:
+    """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``.
+    ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall).
+    ``emulation``/``transport``: the Zenoh engine's ``[network]`` keys; packet emulation runs on
+    the wall clock in real time (time_scale 1)."""
+    from deploy.launcher import run_id_for
+
+    out = out or Path("runs") / f"sweep-{run_id_for(sweep.name)}"
+    out.mkdir(parents=True, exist_ok=True)
+    points, tasks, references = sweep_tasks(sweep, out, engine, clock=clock, emulation=emulation,
+                                            transport=transport, congestion=congestion, secure=secure)
     t0 = time.perf_counter()
     report = progress or (lambda done, total, elapsed, r: None)
+    results: list[dict | None] = [None] * len(tasks)
+
+    def done(n: int, row: dict) -> None:
+        results[n] = row
+        report(sum(r is not None for r in results), len(tasks), time.perf_counter() - t0, row)
+
     if jobs > 1:
         import concurrent.futures
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")  # never fork (Zenoh, and threads)
         with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futures = [pool.submit(run_point, t) for t in tasks]
+            futures = {pool.submit(run_point, t): n for n, t in enumerate(tasks)}
             for f in concurrent.futures.as_completed(futures):
-                results.append(f.result())
-                report(len(results), len(tasks), time.perf_counter() - t0, results[-1])
+                done(futures[f], f.result())
     else:
-        for t in tasks:
-            results.append(run_point(t))
-            report(len(results), len(tasks), time.perf_counter() - t0, results[-1])
+        for n, t in enumerate(tasks):
+            done(n, run_point(t))
     wall = time.perf_counter() - t0
-    order = {tuple(p.values()): n for n, p in enumerate(points)}
-    results.sort(key=lambda r: order[(r["delay"], r["loss"], r["estimator"], r["seed"])])
+    first = references[_combo_key(sweep, points[0])]
     summary = {
         "sweep": sweep.name,
         "file": sweep.path,
@@ -343,15 +493,16 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         "jitter_fraction": sweep.jitter_fraction,
         "wall_s": wall,
         "simulated_s_per_wall_s": len(results) * sweep.duration / wall,
-        "ideal": {"final_error_m": float(ref.error[-1]), "time_to_1m_s": ref.time_to_within[1.0]},
-        "bound": bound,
+        "axes": list(sweep.columns),
+        "ideal": {"final_error_m": first["final_error_m"], "time_to_1m_s": first["time_to_1m_s"]},
+        "bound": first["bound"],
+        "references": [{k: v for k, v in r.items() if k != "bound"} | {"bound_m": r["bound"].get("bound_m")}
+                       for r in references.values()],
         "out": str(out),
         "results": results,
     }
     (out / "results.json").write_text(json.dumps(summary, indent=2))
-    fields = ["delay", "loss", "estimator", "seed", "final_error_m", "time_to_1m_s", "peak_gradient_error",
-              "median_gradient_error", "no_gradient_steps_leader", "deadline_misses", "delivered_fraction",
-              "delay_p50_s", "delay_p99_s", "packet_loss_fraction", "status", "wall_s"]
+    fields = [*sweep.columns, "seed", *METRICS]
     with (out / "results.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
@@ -363,6 +514,30 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
     return summary
 
 
+def _combo_key(sweep: Sweep, point: dict) -> str:
+    """The point's values of the axes other than delay, loss, estimator and seed (one scenario)."""
+    return json.dumps([point[k] for k, _v in sweep.extra])
+
+
+def _dynamics_key(scenario: Scenario) -> str:
+    """What the ideal closed loop and the LMI read of a scenario: two scenarios with the same key
+    have the same ideal run and bound."""
+    return json.dumps([[(t.amplitude, list(t.center), np.asarray(t.q).tolist()) for t in scenario.field.terms],
+                       scenario.source.tolist(), [scenario.gains.k0, scenario.gains.k1, scenario.gains.k2],
+                       scenario.formation.tolist(), scenario.initial.tolist(), scenario.run.duration, scenario.run.dt])
+
+
+def point_label(row: dict) -> str:
+    """A point in words: ``delay 5 loss 0.3 latest gains.k1=0.1 seed 2``."""
+    extra = "".join(f" {k}={v}" for k, v in row.items() if "." in k and k not in METRICS)
+    return f"delay {row['delay']:g} loss {row['loss']:g} {row['estimator']}{extra} seed {row['seed']}"
+
+
+METRICS = ("final_error_m", "time_to_1m_s", "peak_gradient_error", "median_gradient_error",
+           "no_gradient_steps_leader", "deadline_misses", "delivered_fraction", "delay_p50_s", "delay_p99_s",
+           "packet_loss_fraction", "status", "wall_s")
+
+
 def progress_printer(stream=sys.stderr):
     """A progress line with an ETA: rewritten in place on a terminal, one line per run otherwise."""
     tty = stream.isatty()
@@ -371,8 +546,7 @@ def progress_printer(stream=sys.stderr):
         eta = elapsed / done * (total - done)
         bar = "#" * int(30 * done / total)
         err = f"{r['final_error_m']:.3g} m" if r.get("final_error_m") is not None else "-"
-        line = (f"[{bar:<30s}] {done}/{total} {elapsed:5.1f} s, ETA {eta:5.1f} s | delay {r['delay']:g} loss "
-                f"{r['loss']:g} {r['estimator']} seed {r['seed']}: final error {err}")
+        line = f"[{bar:<30s}] {done}/{total} {elapsed:5.1f} s, ETA {eta:5.1f} s | {point_label(r)}: final error {err}"
         stream.write(("\r" + line + " " * 8) if tty else line + "\n")
         if tty and done == total:
             stream.write("\n")

@@ -7,6 +7,7 @@ import sys
 import pytest
 
 from common.scenario import ScenarioError
+from common.scenario import parse_scenario
 from deploy.sweep import load_sweep
 from tests.conftest import ROOT
 
@@ -93,3 +94,84 @@ def test_a_small_sweep_end_to_end(tmp_path):
     bad = subprocess.run(TRISEEK + ["compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'other.json'}",
                                     "--out", str(tmp_path / "cmp2")], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "same grid" in bad.stderr
+
+
+AXES = """name = "axes"
+base = "paper-field1"
+seeds = [1, 2]
+[grid]
+delay = [0.0, 3.0]
+"network.min_sine" = [0.0, 0.3]
+[grid.gains]
+k1 = [0.05, 0.1]
+[links]
+jitter_fraction = 0.1
+[run]
+duration = 30.0
+"""
+
+
+def test_any_scenario_key_is_an_axis(tmp_path):
+    sweep = load_sweep(_write(tmp_path, AXES))
+    assert sweep.columns == ("loss", "delay", "network.min_sine", "gains.k1", "estimator")
+    points = sweep.points()
+    assert len(points) == 2 * 2 * 2 * 2 and len({json.dumps(p) for p in points}) == len(points)
+    assert all(list(p) == [*sweep.columns, "seed"] for p in points)
+    names = [sweep.scenario_doc(p, "inproc")["name"] for p in points]
+    assert len(set(names)) == len(names)
+    for p in points:  # each point's scenario has its values, and parses
+        sc = parse_scenario(sweep.scenario_doc(p, "inproc"))
+        assert (sc.min_sine, sc.gains.k1, sc.run.seed) == (p["network.min_sine"], p["gains.k1"], p["seed"])
+        assert sc.faults.empty == (p["delay"] == 0.0)
+    # the same axes as quoted keys, a nested table or an unquoted dotted key: the same points
+    other = AXES.replace('"network.min_sine" = [0.0, 0.3]\n[grid.gains]\nk1', 'network.min_sine = [0.0, 0.3]\n"gains.k1"')
+    assert load_sweep(_write(tmp_path, other)).points() == points
+    # the estimator as a grid axis is the same as the top-level list
+    est = load_sweep(_write(tmp_path, GOOD.replace('estimators = ["latest", "aligned"]\n', "")
+                            .replace("loss = [0.5]", 'loss = [0.5]\n"network.estimator" = ["latest", "aligned"]')))
+    old = load_sweep(_write(tmp_path, GOOD))
+    assert est.columns == old.columns and sorted(map(json.dumps, est.points())) == sorted(map(json.dumps, old.points()))
+
+
+def test_a_formation_axis_is_oriented_as_the_file_says(tmp_path):
+    sweep = load_sweep(_write(tmp_path, GOOD.replace("loss = [0.5]", 'loss = [0.5]\n"formation.r1" = [[0.4, 0.0], [0.0, 0.4]]')))
+    base = sweep.base
+    for p in sweep.points():
+        sc = parse_scenario(sweep.scenario_doc(p, "inproc"))
+        assert sc.orientation == base.orientation and sc.formation_as_given[0].tolist() == p["formation.r1"]
+        if p["formation.r1"] == base.formation_as_given[0].tolist():
+            assert sc.formation.tolist() == base.formation.tolist()
+
+
+@pytest.mark.parametrize("grid,key", [
+    ('"gains.k1" = [0.05, -1.0]', "grid.gains.k1"),
+    ('"network.min_sine" = [1.5]', "grid.network.min_sine"),
+    ('"network.nope" = [1]', "grid.network.nope"),
+    ('"gains.k1" = 0.05', "grid.gains.k1"),
+    ('"gains.k1" = [0.05, 0.05]', "grid.gains.k1"),
+    ('"run.seed" = [1, 2]', "grid.run.seed"),
+    ('"faults.links" = [[]]', "grid.faults.links"),
+    ('speed = [1]', "grid.speed"),
+    ('"network.estimator" = ["latest"]', "estimators"),  # given twice
+    ('"formation.r1" = [0.4, 0.0]', "grid.formation.r1"),  # one r1 written as two values
+])
+def test_a_bad_axis_names_the_file_and_the_grid_key(tmp_path, grid, key):
+    path = _write(tmp_path, GOOD.replace("loss = [0.5]", "loss = [0.5]\n" + grid))
+    with pytest.raises(ScenarioError) as err:
+        load_sweep(path)
+    assert str(err.value).startswith(f"{path}: {key}: "), str(err.value)
+
+
+@pytest.mark.parametrize("name", ["delay-loss", "delay-loss-gated"])
+def test_the_shipped_sweeps_give_their_committed_rows(tmp_path, name):
+    """The committed results are the reference: the same points give the same final errors, bit for bit."""
+    from deploy.sweep import run_point, sweep_tasks
+
+    sweep = load_sweep(ROOT / "deploy" / "sweeps" / f"{name}.toml")
+    committed = json.loads((ROOT / "deploy" / "sweeps" / f"{name}-results" / "results.json").read_text())
+    points, tasks, _refs = sweep_tasks(sweep, tmp_path)
+    assert [{k: r[k] for k in ("delay", "loss", "estimator", "seed")} for r in committed["results"]] == points
+    for n in (0, 61, len(points) - 1):  # no faults; delay 1 s loss 0.5; delay 20 s loss 0.9
+        row = run_point(tasks[n])
+        ref = committed["results"][n]
+        assert {k: v for k, v in row.items() if k != "wall_s"} == {k: v for k, v in ref.items() if k != "wall_s"}
