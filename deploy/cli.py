@@ -502,6 +502,69 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_sweep_stats(args) -> int:
+    """A sweep's cells (median final error with its bootstrap 95 % interval, divergence, time to
+    1 m) and, with ``--compare AXIS=A,B``, B against A in every pair of cells that differ only there."""
+    from pathlib import Path
+
+    from deploy.sweep_stats import StatsError, axes_of, cells, compare, level_of, resolve_axis, write_cells_csv
+
+    try:
+        summary = json.loads(Path(args.results).read_text())
+        table = cells(summary)
+        comparison = None
+        if args.compare:
+            axis, sep, levels = args.compare.partition("=")
+            try:
+                pair = json.loads(levels) if levels.startswith("[") else levels.split(",")
+            except ValueError:
+                pair = None
+            if not sep or not isinstance(pair, list) or len(pair) != 2:
+                raise StatsError(f"--compare {args.compare!r}: expected AXIS=A,B (e.g. network.estimator=latest,aligned; "
+                                 "list values as AXIS=[A,B] in JSON)")
+            axis = resolve_axis(summary, axis)
+            a, b = (level_of(summary, axis, p if isinstance(p, str) else json.dumps(p)) for p in pair)
+            comparison = compare(summary, axis, a, b)
+    except (OSError, ValueError) as err:  # StatsError is a ValueError, as is a JSON error
+        raise UsageError(f"{args.results}: {err}") from None
+    plots = []
+    if args.out:
+        from common.io.plotting import plot_sweep_bands
+
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_cells_csv(summary, table, out / "cells.csv")
+        plots = [str(p) for p in plot_sweep_bands({**summary, "cells": table}, out, by=args.by)]
+    if args.json:
+        print(_json({"cells": table, **({"comparison": comparison} if comparison is not None else {}),
+                     **({"plots": plots} if args.out else {})}))
+        return 0
+    axes = axes_of(summary)
+
+    def f(v, spec):
+        return format(v, spec) if isinstance(v, (int, float)) else "-"
+
+    print("  ".join(f"{a:>10s}" for a in axes) + f" {'n':>3s} {'median m':>9s} {'95 % interval':>21s} {'diverged':>8s} "
+          f"{'never 1m':>8s} {'to 1m s':>8s}")
+    for c in table:
+        print("  ".join(f"{json.dumps(c[a]) if not isinstance(c[a], str) else c[a]:>10s}" for a in axes)
+              + f" {c['n']:3d} {f(c['median_final_error_m'], '9.4g')} [{f(c['ci_low'], '9.4g')}, {f(c['ci_high'], '9.4g')}]"
+              f" {c['diverged_fraction']:8.2f} {c['never_within_1m_fraction']:8.2f} {f(c['median_time_to_1m_s'], '8.1f')}")
+    if comparison is not None:
+        print(f"\n{comparison[0]['axis'] if comparison else args.compare}: {b!r} minus {a!r} (median final error, m)")
+        others = [k for k in (comparison[0] if comparison else {}) if k not in
+                  ("axis", "a", "b", "n_a", "n_b", "paired", "median_a", "median_b", "difference", "ci_low", "ci_high",
+                   "excludes_zero")]
+        for c in comparison:
+            print("  ".join(f"{o} {c[o]}" for o in others) + f": {f(c['difference'], '+.4g')} "
+                  f"[{f(c['ci_low'], '+.4g')}, {f(c['ci_high'], '+.4g')}]"
+                  f"{' paired' if c['paired'] else ''}{' *' if c['excludes_zero'] else ''}")
+        print("*: the 95 % interval excludes 0")
+    if plots:
+        print("plots: " + ", ".join(plots))
+    return 0
+
+
 def _sweep_code(summary: dict) -> int:
     """1 when a grid point could not run or its run failed (its row says why), else 0."""
     from deploy.sweep import point_label
@@ -665,6 +728,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/)")
     _network_arguments(p)
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("sweep-stats", help="a sweep's cells with bootstrap intervals; two levels of an axis compared")
+    p.add_argument("results", help="a sweep's results.json")
+    p.add_argument("--compare", metavar="AXIS=A,B", help="B minus A in every pair of cells differing only in AXIS "
+                   "(e.g. network.estimator=latest,aligned or delay=0,5)")
+    p.add_argument("--out", metavar="DIR", help="write cells.csv and the band plots into DIR")
+    p.add_argument("--by", metavar="AXIS", help="the band plots' lines: one per level of AXIS (default: the "
+                   "estimator if it has two levels, else the first other axis that does, else loss)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_sweep_stats)
 
     p = sub.add_parser("keystore", help="a run's keys and access control for several hosts (mutual TLS)")
     p.add_argument("dir", help="a new or empty folder")

@@ -446,7 +446,8 @@ def sweep_tasks(sweep: Sweep, out: Path, engine: str = "inproc", clock: str | No
 def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
               progress=None, clock: str | None = None, emulation: str | None = None,
               transport: str | None = None, congestion: str | None = None, secure: bool = True) -> dict:
-    """Run every point; write ``results.csv``, ``results.json`` and the plots into ``out``.
+    """Run every point; write ``results.csv``, ``cells.csv`` (:mod:`deploy.sweep_stats`),
+    ``results.json`` and the plots into ``out``.
     ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall).
     ``emulation``/``transport``: the Zenoh engine's ``[network]`` keys; packet emulation runs on
     the wall clock in real time (time_scale 1)."""
@@ -507,9 +508,12 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
         w.writerows(results)
-    from common.io.plotting import plot_sweep
+    from common.io.plotting import plot_sweep, plot_sweep_bands
+    from deploy.sweep_stats import cells, write_cells_csv
 
-    summary["plots"] = [str(p) for p in plot_sweep(summary, out)]
+    summary["cells"] = cells(summary)
+    write_cells_csv(summary, summary["cells"], out / "cells.csv")
+    summary["plots"] = [str(p) for p in plot_sweep(summary, out) + plot_sweep_bands(summary, out)]
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     return summary
 

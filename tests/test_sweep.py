@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from common.scenario import ScenarioError
@@ -74,7 +75,8 @@ def test_a_small_sweep_end_to_end(tmp_path):
     assert all(r["final_error_m"] < 140 and r["status"] == "ok" for r in summary["results"])
     # the seeds change the losses, hence the runs
     assert by[("latest", 3.0, 1)]["final_error_m"] != by[("latest", 3.0, 2)]["final_error_m"]
-    for name in ("results.csv", "results.json", "final_error.png", "time_to_1m.png", "peak_gradient_error.png"):
+    for name in ("results.csv", "results.json", "cells.csv", "final_error.png", "time_to_1m.png",
+                 "peak_gradient_error.png", "final_error_bands.png"):
         assert (out_dir / name).stat().st_size > 500, name
     header = (out_dir / "results.csv").read_text().splitlines()[0].split(",")
     assert header[:6] == ["delay", "loss", "estimator", "seed", "final_error_m", "time_to_1m_s"]
@@ -175,3 +177,82 @@ def test_the_shipped_sweeps_give_their_committed_rows(tmp_path, name):
         row = run_point(tasks[n])
         ref = committed["results"][n]
         assert {k: v for k, v in row.items() if k != "wall_s"} == {k: v for k, v in ref.items() if k != "wall_s"}
+
+
+def test_the_bootstrap_interval_of_the_median_matches_its_large_sample_width():
+    """Independent check: for n normal samples the median's standard error is sigma sqrt(pi / 2n)."""
+    from deploy.sweep_stats import median_interval
+
+    rng = np.random.default_rng(7)
+    widths = []
+    for _ in range(20):  # one sample's bootstrap width is itself noisy (~ n^-1/4): their mean
+        values = rng.normal(3.0, 1.0, 400)
+        med, lo, hi = median_interval(values)
+        assert lo < med < hi and med == np.median(values)
+        widths.append((hi - lo) / 2)
+    assert np.mean(widths) == pytest.approx(1.96 * np.sqrt(np.pi / 2 / 400), rel=0.1)
+    assert median_interval(values) == (med, lo, hi)  # seeded: the same numbers every time
+    assert median_interval([2.5, 2.5, 2.5]) == (2.5, 2.5, 2.5) and median_interval([]) is None
+    with pytest.raises(ValueError, match="finite"):
+        median_interval([1.0, float("nan")])
+
+
+def _summary(rows):
+    return {"sweep": "t", "axes": ["delay", "loss", "estimator"], "ideal": {"final_error_m": 0.2}, "results": rows}
+
+
+def test_cells_count_divergence_and_never_within_1m():
+    from deploy.sweep_stats import cells
+
+    rows = [{"delay": 1.0, "loss": 0.0, "estimator": "latest", "seed": s, "final_error_m": e, "time_to_1m_s": t,
+             "status": st} for s, e, t, st in ((1, 0.3, 100.0, "ok"), (2, 50.0, None, "ok"), (3, None, None, "error: X"),
+                                                (4, 0.5, 300.0, "ok"))]
+    (cell,) = cells(_summary(rows))
+    assert (cell["n"], cell["n_final"], cell["seeds"]) == (4, 3, [1, 2, 3, 4])
+    assert cell["median_final_error_m"] == 0.5 and cell["ci_low"] <= 0.5 <= cell["ci_high"]
+    assert cell["diverged_fraction"] == 0.5 and cell["never_within_1m_fraction"] == 0.5
+    assert cell["median_time_to_1m_s"] == 200.0 and cell["ideal_final_error_m"] == 0.2
+
+
+def test_compare_pairs_cells_by_seed_and_says_when_the_interval_excludes_zero():
+    from deploy.sweep_stats import compare
+
+    rng = np.random.default_rng(3)
+    rows = []
+    for delay in (0.0, 5.0):
+        for seed in range(8):
+            base = float(rng.uniform(0.2, 0.4))
+            shift = 1.0 if delay else 0.0  # aligned is worse by 1 m at delay 5, the same at 0
+            rows += [{"delay": delay, "loss": 0.0, "estimator": "latest", "seed": seed, "final_error_m": base},
+                     {"delay": delay, "loss": 0.0, "estimator": "aligned", "seed": seed, "final_error_m": base + shift}]
+    got = {c["delay"]: c for c in compare(_summary(rows), "network.estimator", "latest", "aligned")}
+    assert set(got) == {0.0, 5.0} and all(c["paired"] for c in got.values())
+    assert got[5.0]["difference"] == pytest.approx(1.0) and got[5.0]["ci_low"] == pytest.approx(1.0)
+    assert got[5.0]["excludes_zero"] and not got[0.0]["excludes_zero"] and got[0.0]["difference"] == 0.0
+    # other seeds in one cell: resampled on their own, the shift still found
+    for r in rows:
+        if r["estimator"] == "aligned":
+            r["seed"] += 100
+    unpaired = {c["delay"]: c for c in compare(_summary(rows), "estimator", "latest", "aligned")}
+    assert not unpaired[5.0]["paired"] and unpaired[5.0]["excludes_zero"] and not unpaired[0.0]["excludes_zero"]
+
+
+def test_sweep_stats_reads_the_committed_results(tmp_path):
+    path = ROOT / "deploy" / "sweeps" / "delay-loss-results" / "results.json"
+    committed = json.loads(path.read_text())
+    out = subprocess.run(TRISEEK + ["sweep-stats", str(path), "--compare", "network.estimator=latest,aligned", "--json",
+                                    "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    assert len(got["cells"]) == 2 * 5 * 5 and all(c["n"] == 3 for c in got["cells"])
+    for c in got["cells"]:
+        runs = [r for r in committed["results"] if (r["delay"], r["loss"], r["estimator"]) == (c["delay"], c["loss"], c["estimator"])]
+        assert c["median_final_error_m"] == np.median([r["final_error_m"] for r in runs])
+        assert c["diverged_fraction"] == np.mean([r["final_error_m"] > 10 for r in runs])
+    assert len(got["comparison"]) == 25 and all(c["paired"] for c in got["comparison"])
+    assert (tmp_path / "cells.csv").read_text().splitlines()[0].startswith("delay,loss,estimator,n,")
+    assert (tmp_path / "final_error_bands.png").stat().st_size > 500
+    for bad, key in (("gains.k9=1,2", "gains.k9"), ("estimator=latest,newest", "newest"), ("estimator", "AXIS=A,B")):
+        r = subprocess.run(TRISEEK + ["sweep-stats", str(path), "--compare", bad], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2 and str(path) in r.stderr and key in r.stderr, r.stderr

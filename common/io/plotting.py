@@ -287,3 +287,81 @@ def plot_comparison(summaries: dict, path: str | Path) -> Path:
     fig.suptitle(f"{first['sweep']}: " + " vs ".join(labels) + f" ({first['duration_s']:g} s per run)", fontsize=9)
     fig.tight_layout()
     return _save(fig, Path(path), plt)
+
+
+BAND_PANELS = 6
+
+
+def plot_sweep_bands(summary: dict, outdir: str | Path, by: str | None = None) -> list[Path]:
+    """From ``summary["cells"]`` (:func:`deploy.sweep_stats.cells`): the median final error
+    against the delay with its bootstrap 95 % band (log y when the medians span more than a
+    decade) over the fraction of runs that diverged, one line per level of ``by``, one panel per
+    combination of the other axes -- at most :data:`BAND_PANELS` to a file
+    (``final_error_bands.png``, ``final_error_bands-2.png``, ...) -- with the ideal run's final
+    error of each line's scenario as a dashed reference."""
+    import json
+
+    plt = _pyplot()
+    out = Path(outdir)
+    table = summary["cells"]
+    axes = [a for a in summary.get("axes", ["delay", "loss", "estimator"]) if a != "delay"]
+    levels = {a: list(dict.fromkeys(json.dumps(c[a]) for c in table)) for a in axes}
+    if by is None:
+        varied = [a for a in axes if len(levels[a]) > 1]
+        by = "estimator" if "estimator" in varied else (varied[0] if varied else "loss")
+    elif by not in levels:
+        by = {"network.estimator": "estimator"}.get(by, by)
+        if by not in levels:
+            raise ValueError(f"--by {by!r}: not an axis of these results (axes: {', '.join(axes)})")
+    rest = [a for a in axes if a != by]
+    panels = list(dict.fromkeys(json.dumps([c[a] for a in rest]) for c in table))
+    delays = sorted({c["delay"] for c in table})
+    cmap = plt.get_cmap("viridis")
+    written = []
+    for page in range(0, len(panels), BAND_PANELS):
+        chunk = panels[page:page + BAND_PANELS]
+        fig, grid = plt.subplots(2, len(chunk), figsize=(4.4 * len(chunk) + 0.8, 7.2), squeeze=False,
+                                 sharex=True, gridspec_kw={"height_ratios": [2.2, 1]})
+        for col, panel in enumerate(chunk):
+            err_ax, div_ax = grid[0][col], grid[1][col]
+            medians = []
+            for n, level in enumerate(levels[by]):
+                rows = {c["delay"]: c for c in table
+                        if json.dumps([c[a] for a in rest]) == panel and json.dumps(c[by]) == level}
+                if not rows:
+                    continue
+                color = (plt.get_cmap("tab10")(n) if len(levels[by]) <= 10
+                         else cmap(n / max(1, len(levels[by]) - 1)))
+                xs = [d for d in delays if d in rows]
+                med = [_nan(rows[d]["median_final_error_m"]) for d in xs]
+                medians.extend(m for m in med if np.isfinite(m))
+                err_ax.plot(xs, med, "o-", color=color, ms=4, label=f"{by} {json.loads(level)}")
+                err_ax.fill_between(xs, [_nan(rows[d]["ci_low"]) for d in xs], [_nan(rows[d]["ci_high"]) for d in xs],
+                                    color=color, alpha=0.18)
+                for ideal in {rows[d].get("ideal_final_error_m") for d in xs} - {None}:
+                    err_ax.axhline(ideal, color=color, ls="--", lw=0.9, alpha=0.8)
+                div_ax.plot(xs, [rows[d]["diverged_fraction"] for d in xs], "o-", color=color, ms=4)
+            positive = [m for m in medians if m > 0]
+            if positive and max(positive) > 10 * min(positive):
+                err_ax.set_yscale("log")
+            err_ax.plot([], [], "k--", lw=0.9, label="ideal system")
+            values = json.loads(panel)
+            err_ax.set_title(", ".join(f"{a} {v}" for a, v in zip(rest, values)) or summary["sweep"], fontsize=9)
+            err_ax.grid(True, which="both", alpha=0.3)
+            div_ax.set_ylim(-0.05, 1.05)
+            div_ax.grid(True, alpha=0.3)
+            div_ax.set_xlabel("delay on each faulty link (simulated s)")
+        grid[0][0].set_ylabel("median final error ‖x0(T) − x*‖ (m)")
+        grid[1][0].set_ylabel("fraction diverged (> 10 m)")
+        grid[0][-1].legend(fontsize=7, loc="best")
+        n = max(c["n"] for c in table)
+        fig.suptitle(f"{summary['sweep']}: median over ≤ {n} seeds per cell, band: bootstrap 95 % interval of the "
+                     f"median; {summary.get('duration_s', 0):g} s runs", fontsize=9)
+        fig.tight_layout()
+        suffix = "" if page == 0 else f"-{page // BAND_PANELS + 1}"
+        written.append(_save(fig, out / f"final_error_bands{suffix}.png", plt))
+    return written
+
+
+def _nan(v) -> float:
+    return float(v) if v is not None else np.nan
