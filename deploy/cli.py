@@ -414,6 +414,8 @@ def cmd_sweep(args) -> int:
     from deploy.sweep import load_sweep, progress_printer, run_sweep
 
     sweep = load_sweep(args.sweep)
+    if args.cluster is not None and args.engine == "zenoh":
+        raise UsageError("--cluster runs in-process points (--engine zenoh runs six processes a point, on this host)")
     if args.jobs > 1 and args.engine == "zenoh":
         raise UsageError("--engine zenoh runs one grid point at a time (six processes each on this machine)")
     if args.clock is not None and args.engine != "zenoh":
@@ -429,7 +431,7 @@ def cmd_sweep(args) -> int:
             raise UsageError(missing)
     summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
                         clock=args.clock, emulation=args.emulation, transport=args.transport,
-                        congestion=args.congestion, secure=not args.insecure,
+                        congestion=args.congestion, secure=not args.insecure, cluster=args.cluster,
                         progress=progress_printer())
     if args.json:
         print(_json(summary))
@@ -721,7 +723,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("sweep", help="a sweep file (deploy/sweeps/delay-loss.toml)")
     p.add_argument("--engine", choices=["inproc", "zenoh"], default="inproc",
                    help="in-process (default) or real processes over Zenoh")
-    p.add_argument("--jobs", type=_count, default=1, help="grid points run in parallel (in-process only)")
+    p.add_argument("--jobs", type=_count, default=1, help="grid points run in parallel (in-process only; with "
+                   "--cluster local: the worker processes)")
+    p.add_argument("--cluster", metavar="ADDRESS|local", help="send the points to a Dask scheduler "
+                   "(tcp://host:8786), or to a local cluster of --jobs worker processes (local)")
     p.add_argument("--clock", choices=CLOCKS, help="the Zenoh engine's clock (default: the base scenario's, "
                    "lockstep); wall runs at the sweep file's [zenoh] time_scale")
     p.add_argument("--json", action="store_true", help="print the results as JSON")

@@ -334,10 +334,13 @@ def run_point(args: tuple) -> dict:
     try:
         return _run_point(args)
     except Exception as err:  # one bad point must not lose the others' results
-        point = args[1]
-        return {**point, "final_error_m": None, "time_to_1m_s": None, "peak_gradient_error": None,
-                "median_gradient_error": None, "deadline_misses": None,
-                "status": f"error: {type(err).__name__}: {err}", "wall_s": time.perf_counter() - t0}
+        return _error_row(args[1], err, time.perf_counter() - t0)
+
+
+def _error_row(point: dict, err: BaseException, wall: float | None) -> dict:
+    return {**point, "final_error_m": None, "time_to_1m_s": None, "peak_gradient_error": None,
+            "median_gradient_error": None, "deadline_misses": None,
+            "status": f"error: {type(err).__name__}: {err}", "wall_s": wall}
 
 
 def _run_point(args: tuple) -> dict:
@@ -445,12 +448,14 @@ def sweep_tasks(sweep: Sweep, out: Path, engine: str = "inproc", clock: str | No
 
 def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
               progress=None, clock: str | None = None, emulation: str | None = None,
-              transport: str | None = None, congestion: str | None = None, secure: bool = True) -> dict:
+              transport: str | None = None, congestion: str | None = None, secure: bool = True,
+              cluster: str | None = None, cluster_timeout: float | None = None) -> dict:
     """Run every point; write ``results.csv``, ``cells.csv`` (:mod:`deploy.sweep_stats`),
     ``results.json`` and the plots into ``out``.
     ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall).
     ``emulation``/``transport``: the Zenoh engine's ``[network]`` keys; packet emulation runs on
-    the wall clock in real time (time_scale 1)."""
+    the wall clock in real time (time_scale 1). ``cluster``: run the points on a Dask scheduler
+    at this address, or ``"local"`` (:func:`run_on_cluster`) -- the same rows, but ``wall_s``."""
     from deploy.launcher import run_id_for
 
     out = out or Path("runs") / f"sweep-{run_id_for(sweep.name)}"
@@ -465,7 +470,9 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         results[n] = row
         report(sum(r is not None for r in results), len(tasks), time.perf_counter() - t0, row)
 
-    if jobs > 1:
+    if cluster is not None:
+        run_on_cluster(tasks, cluster, jobs, done, timeout=cluster_timeout)
+    elif jobs > 1:
         import concurrent.futures
         import multiprocessing
 
@@ -488,6 +495,7 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         **({"emulation": emulation or sweep.base.emulation, "transport": transport or sweep.base.transport,
             "congestion": congestion or sweep.base.congestion} if engine == "zenoh" else {}),
         "jobs": jobs,
+        **({"cluster": cluster} if cluster is not None else {}),
         "runs": len(results),
         "duration_s": sweep.duration,
         "links": [list(l) for l in sweep.links],
@@ -516,6 +524,51 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
     summary["plots"] = [str(p) for p in plot_sweep(summary, out) + plot_sweep_bands(summary, out)]
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+CLUSTER_RESUBMITS = 3  # a point whose worker died more often than the scheduler allows is sent again this often
+
+
+def run_on_cluster(tasks: list[tuple], address: str, jobs: int, done, timeout: float | None = None) -> None:
+    """:func:`run_point` for every task on a Dask distributed scheduler at ``address``
+    (``tcp://host:8786``), or on a :class:`~dask.distributed.LocalCluster` of ``jobs`` worker
+    processes (one thread each, on 127.0.0.1, closed after) for ``"local"``; ``done(n, row)`` as
+    each point ends, in the order they end.
+
+    A worker lost mid-run: the scheduler runs its points again elsewhere (up to its
+    ``distributed.scheduler.allowed-failures``); a point that still comes back ``KilledWorker``
+    or cancelled is submitted again, at most :data:`CLUSTER_RESUBMITS` times, then recorded as
+    an error row. Worker processes are spawned, never forked (``multiprocessing-method``).
+    ``timeout``: wall seconds for all the points (``TimeoutError`` past it; ``None``: no limit)."""
+    import dask
+    from dask.distributed import Client, KilledWorker, LocalCluster, as_completed
+    from distributed.client import FutureCancelledError
+
+    with dask.config.set({"distributed.worker.multiprocessing-method": "spawn"}):
+        local = (LocalCluster(n_workers=jobs, processes=True, threads_per_worker=1, host="127.0.0.1",
+                              dashboard_address=None, protocol="tcp")
+                 if address == "local" else None)
+        try:
+            with Client(local if local is not None else address) as client:
+                futures = {client.submit(run_point, t, pure=False): n for n, t in enumerate(tasks)}
+                tries = dict.fromkeys(futures.values(), 0)
+                pending = as_completed(futures, timeout=timeout)
+                for future in pending:
+                    n = futures.pop(future)
+                    try:
+                        row = future.result()
+                    except (KilledWorker, FutureCancelledError) as err:
+                        if tries[n] < CLUSTER_RESUBMITS:
+                            tries[n] += 1
+                            again = client.submit(run_point, tasks[n], pure=False)
+                            futures[again] = n
+                            pending.add(again)
+                            continue
+                        row = _error_row(tasks[n][1], err, None)
+                    done(n, row)
+        finally:
+            if local is not None:
+                local.close()
 
 
 def _combo_key(sweep: Sweep, point: dict) -> str:
