@@ -96,41 +96,54 @@ def load_rows(path: str | Path) -> list[dict]:
     return data["results"]
 
 
-def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], out: str | Path,
-                        delays: np.ndarray | None = None) -> Path:
-    """The bound against delay (per estimator and compensation) over the measured final errors
-    (every run, at its nominal link delay; log scales)."""
+def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], out: str | Path) -> Path:
+    """The a-priori bound against the information age (per estimator and compensation) over every
+    run's final error at the oldest information its final window used (log scales; filled: a run
+    the bound covers, hollow: one it does not -- no finite bound at its age, or g refused)."""
     from common.io.plotting import _pyplot
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 5))
     colors = {("latest", "none"): "tab:red", ("latest", "predict"): "tab:orange",
               ("aligned", "none"): "tab:blue", ("aligned", "predict"): "tab:green"}
-    d_max = max([float(r.get("delay") or 0.0) for r in rows] + [1.0])
+    covered = {(r["delay"], r["loss"], r["seed"], r["estimator"], r["compensation"], r["min_sine"])
+               for r in check_runs(scenario, base, rows)["a_priori"]["covered_runs"]}
+    ages = [r.get("info_age_final_s") or 0.0 for r in rows]
+    x_max = max(ages + [1.0]) * 1.5
+    floor = 0.01
     for (est, comp), color in colors.items():
         mine = [r for r in rows if _get(r, "estimator", scenario.estimator) == est
                 and _get(r, "compensation", scenario.compensation) == comp and r.get("final_error_m") is not None]
-        if mine:
-            x = np.array([float(r.get("delay") or 0.0) for r in mine])
-            jitter = 1.0 + 0.04 * (np.arange(len(x)) % 5 - 2)  # spread the seeds of a cell apart
-            ax.scatter(np.maximum(x, 0.02) * jitter, [r["final_error_m"] for r in mine], s=6, alpha=0.35,
-                       color=color, label=f"runs: {est}, {comp}")
-        ds = delays if delays is not None else np.linspace(0.0, 0.2, 81)
-        b = [delay_bound(scenario, d, comp, base=base, estimator=est)["bound_m"] for d in ds]
-        ok = [(d, v) for d, v in zip(ds, b) if v is not None]
-        if ok:
-            ax.plot([max(d, 0.02) for d, _ in ok], [v for _, v in ok], color=color, lw=2,
-                    label=f"bound: {est}, {comp} (finite to {ok[-1][0]:.3g} s)")
+        for filled in (True, False):
+            pts = [(max(r.get("info_age_final_s") or 0.0, floor), r["final_error_m"]) for r in mine
+                   if ((r.get("delay"), r.get("loss"), r.get("seed"), est, comp,
+                        float(_get(r, "min_sine", scenario.min_sine))) in covered) == filled]
+            if pts:
+                ax.scatter(*zip(*pts), s=8 if filled else 10, alpha=0.5, color=color if filled else "none",
+                           edgecolors=color, linewidths=0.6,
+                           label=f"runs: {est}, {comp}" + ("" if filled else " (not covered)"))
+        margin = delay_margin_of(scenario, base, est, comp)
+        if margin:
+            ds = np.geomspace(floor, margin, 60)
+            b = [delay_bound(scenario, d, comp, base=base, estimator=est)["bound_m"] for d in ds]
+            ok = [(d, v) for d, v in zip(ds, b) if v is not None]
+            ax.plot(*zip(*ok), color=color, lw=2, label=f"bound: {est}, {comp} (finite to {margin:.3g} s)")
     ax.axhline(base["bound_m"], color="k", ls=":", lw=1, label="Theorem 1 (no delay)")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlim(0.015, d_max * 1.5)
-    ax.set_xlabel("link delay (simulated s; 0 drawn at 0.02)")
+    ax.set_xlim(floor * 0.8, x_max)
+    ax.set_xlabel(f"oldest information used in the final window (simulated s; 0 drawn at {floor:g})")
     ax.set_ylabel("final error ‖x0 − x*‖ (m)")
-    ax.set_title(f"{scenario.name}: delay-aware bound ({base['constants']['region']}) vs measured runs")
-    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title(f"{scenario.name}: delay-aware bound ({base['constants']['region']}) vs measured runs", fontsize=10)
+    ax.legend(fontsize=6, loc="upper left", ncol=2)
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def delay_margin_of(scenario: Scenario, base: dict, estimator: str, compensation: str) -> float | None:
+    from common.theory import delay_margin
+
+    return delay_margin(scenario, compensation, base=base, estimator=estimator)["delay_margin_s"]

@@ -351,22 +351,26 @@ def _run_point(args: tuple) -> dict:
         from agents.inproc import run_inproc
         from common import messages
 
-        rows: list = []
-        leader_reports = keys.report(doc["name"], roster.LEADER)
+        from common.settling import final_window
+
+        steps_of: dict[str, list] = {r: [] for r in roster.AGENTS}
+        reports = {keys.report(doc["name"], r): r for r in roster.AGENTS}
 
         def tap(key, payload, _t):
-            if key == leader_reports:
-                msg = messages.decode(payload)
-                rows.extend(r for r in msg.steps if r.gx is not None)
+            if key in reports:
+                steps_of[reports[key]].extend(messages.decode(payload).steps)
 
         run = run_inproc(scenario, doc["name"], trace=Path(trace) if trace else None, tap=tap, bound=bound)
+        rows = [r for r in steps_of[roster.LEADER] if r.gx is not None]
         a0 = run.agents[0]
         steps = np.array([k for k, _x, _y in a0.trajectory]) if a0.trajectory else np.zeros(1, int)
         leader = np.array([[x, y] for _k, x, y in a0.trajectory]) if a0.trajectory else scenario.initial[:1]
         result = {"final_error_m": run.final_error_m, "status": run.status,
                   "deadline_misses": int(sum(a.stats.deadline_misses for a in run.agents)),
                   "no_gradient_steps_leader": a0.stats.no_gradient_steps,
-                  **_metrics(scenario, leader, steps, rows)}
+                  **_metrics(scenario, leader, steps, rows),
+                  # what the delay-aware bound assumes, measured (triseek bound --check)
+                  **final_window(run.positions, steps_of, scenario.source, scenario.run.dt)}
     else:
         from common.io.review import review
         from deploy.launcher import Launcher, prepare
@@ -592,7 +596,8 @@ def point_label(row: dict) -> str:
 
 METRICS = ("final_error_m", "time_to_1m_s", "peak_gradient_error", "median_gradient_error",
            "no_gradient_steps_leader", "deadline_misses", "delivered_fraction", "delay_p50_s", "delay_p99_s",
-           "packet_loss_fraction", "status", "wall_s")
+           "packet_loss_fraction", "info_age_final_s", "speed_final_mps", "no_gradient_final_steps",
+           "max_error_final_m", "status", "wall_s")
 
 
 def progress_printer(stream=sys.stderr):

@@ -176,7 +176,8 @@ def test_the_shipped_sweeps_give_their_committed_rows(tmp_path, name):
     for n in (0, 61, len(points) - 1):  # no faults; delay 1 s loss 0.5; delay 20 s loss 0.9
         row = run_point(tasks[n])
         ref = committed["results"][n]
-        assert {k: v for k, v in row.items() if k != "wall_s"} == {k: v for k, v in ref.items() if k != "wall_s"}
+        # every column the committed rows have (later versions add columns, never change one)
+        assert {k: row.get(k, "missing") for k in ref if k != "wall_s"} == {k: v for k, v in ref.items() if k != "wall_s"}
 
 
 def test_the_bootstrap_interval_of_the_median_matches_its_large_sample_width():
