@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import hashlib
 import itertools
 import json
 import math
@@ -43,7 +44,7 @@ import numpy as np
 from common import keys, roster
 from common.roster import AGENTS, LINK_ENDS
 from common.keys import check_run_id
-from common.scenario import ESTIMATORS, Scenario, ScenarioError, override_doc, parse_scenario, read_toml
+from common.scenario import ESTIMATORS, NAME_MAX, Scenario, ScenarioError, override_doc, parse_scenario, read_toml
 
 AGENT_LINKS = [[a, b] for a in AGENTS for b in AGENTS if a != b]
 WITHIN_M = 1.0
@@ -101,8 +102,8 @@ class Sweep:
             doc["formation"] = {"r1": self.base.formation_as_given[0].tolist(),
                                 "r2": self.base.formation_as_given[1].tolist(), "orientation": self.base.orientation}
         override_doc(doc, given)
-        doc["name"] = (f"{self.name}-d{_safe(point['delay'])}-l{_safe(point['loss'])}-{point['estimator']}"
-                       + "".join(f"-{self._chunk(k, point[k])}" for k in given) + f"-s{point['seed']}")
+        doc["name"] = _fit_name(f"{self.name}-d{_safe(point['delay'])}-l{_safe(point['loss'])}-{point['estimator']}"
+                                + "".join(f"-{self._chunk(k, point[k])}" for k in given), f"-s{point['seed']}")
         if point["delay"] or point["loss"]:
             doc["faults"] = {"links": [{"from": a, "to": b, "delay": point["delay"],
                                         "jitter": self.jitter_fraction * point["delay"], "loss": point["loss"]}
@@ -126,6 +127,15 @@ ESTIMATOR = "estimator"
 FAULT_AXES = ("delay", "loss")
 NOT_AN_AXIS = {"name": "the runs are named by the sweep", "run.seed": "give the seeds as seeds = [...]",
                "faults": "link faults are the delay and loss axes on [links]"}
+
+
+def _fit_name(stem: str, tail: str) -> str:
+    """``stem + tail`` as a run id of at most NAME_MAX characters: a stem too long for it (a sweep
+    of many axes) is cut and given 8 hex digits of its hash, so distinct points keep distinct names."""
+    if len(stem) + len(tail) <= NAME_MAX:
+        return stem + tail
+    digest = hashlib.sha256(stem.encode()).hexdigest()[:8]
+    return f"{stem[:NAME_MAX - len(tail) - 9]}-{digest}{tail}"
 
 
 def _safe(x: float) -> str:

@@ -257,3 +257,19 @@ def test_sweep_stats_reads_the_committed_results(tmp_path):
         r = subprocess.run(TRISEEK + ["sweep-stats", str(path), "--compare", bad], cwd=ROOT, capture_output=True,
                            text=True, timeout=60)
         assert r.returncode == 2 and str(path) in r.stderr and key in r.stderr, r.stderr
+
+
+def test_points_of_many_axes_get_distinct_run_ids_within_the_limit(tmp_path):
+    from common.keys import check_run_id
+    from common.scenario import NAME_MAX
+
+    f = tmp_path / "a-sweep-with-a-rather-long-name.toml"
+    f.write_text('name = "a-sweep-with-a-rather-long-name"\nbase = "paper-field1"\nseeds = [1, 2]\n'
+                 '[grid]\ndelay = [0.0, 12.5]\n"network.min_sine" = [0.0, 0.25]\n'
+                 '"network.compensation" = ["none", "predict"]\n"gains.k1" = [0.05, 0.0625]\n')
+    sweep = load_sweep(f)
+    names = [sweep.scenario_doc(p, "inproc")["name"] for p in sweep.points()]
+    assert len(set(names)) == len(names) == 32
+    for n in names:
+        check_run_id(n)
+        assert len(n) <= NAME_MAX
