@@ -584,6 +584,10 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
     if scenario.noise_std:
         out.update(status="noise", reason="measurement noise is not in the derivation (D6): no bound is claimed")
         return out
+    if scenario.gradient_mode != "local":
+        out.update(status="gradient_mode", reason=f'[network] gradient = "{scenario.gradient_mode}": the derivation '
+                                                   'is for every agent forming its own g ("local")')
+        return out
     consts = base["constants"]
     m_h, l_h = consts["M_H_analytic_upper"], consts["L_H"]
     k0, k1, k2 = scenario.gains.k0, scenario.gains.k1, scenario.gains.k2

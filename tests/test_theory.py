@@ -206,9 +206,11 @@ def test_the_delay_bound_grows_with_delay_until_the_triangle_can_degenerate(fiel
             assert beyond["bound_m"] is None and beyond["reason"], beyond
 
 
-def test_no_delay_bound_without_theorem_1s_or_with_noise(field1_disc):
+def test_no_delay_bound_without_theorem_1s_or_outside_the_derivation(field1_disc):
     s, base = field1_disc
     glob = theory.delay_bound(s, 0.0, "none")  # global constants: the LMI is infeasible for field 1
     assert glob["bound_m"] is None and glob["status"] == "no_theorem1_bound" and "S-procedure" in glob["reason"]
     noisy = theory.delay_bound(dataclasses.replace(s, noise_std=0.1), 0.0, "none", base=base)
     assert noisy["bound_m"] is None and "noise" in noisy["reason"]
+    led = theory.delay_bound(dataclasses.replace(s, gradient_mode="leader"), 0.0, "none", base=base)
+    assert led["bound_m"] is None and led["status"] == "gradient_mode"
