@@ -223,7 +223,8 @@ class Agent:
         hist = self.history[j]
         old = hist.get(msg.step)
         if old is not None and (old.position != msg.position or old.measurement != msg.measurement
-                                or (old.gradient is not None and old.gradient != msg.gradient)):
+                                or (old.gradient is not None and old.gradient != msg.gradient)
+                                or old.velocity != msg.velocity):
             self.stats.conflicts += 1  # never silently preferred to the first
             if len(self.errors) < 20:
                 self.errors.append(f"conflicting states from {roster.name(msg.sender)} for step {msg.step}: "
@@ -402,8 +403,8 @@ class Agent:
         position carried forward over its age ``a``: ``x0(t_s) + v0 a``, the same on time.
 
         ``v0`` is the leader's mean velocity over the ``a`` seconds before ``t_s``, from the
-        states held (:meth:`_trend`); the velocity the leader sent only until there is such a
-        history. The instantaneous velocity times ``a`` amplifies every jump of the leader's
+        states held (:meth:`_trend`); where none is held that far back (early on, after a loss
+        gap), the velocity the leader sent (that of its last move). The instantaneous velocity times ``a`` amplifies every jump of the leader's
         g by ``a`` (at 20 s of delay and 90 % loss runs diverged to 5 km with it); the mean
         velocity is the displacement over the same span, as smooth as the motion itself."""
         age = k * self.dt - leader.stamp

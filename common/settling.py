@@ -1,9 +1,10 @@
 """What a run did once it settled: the quantities the delay-aware bound assumes (docs/delay-bound.md).
 
 Over the final window of a run (the last :data:`FINAL_WINDOW_S` simulated seconds): the oldest
-information any agent used (D2), the fastest any agent moved (D3), the steps without a gradient
-estimate (D6), and how far the leader was from the source. A sweep row carries them, so every
-run can be set against :func:`common.theory.delay_bound` at the age it actually saw.
+information any agent's g was formed from (D2), the fastest any agent moved and the largest
+formation error (D3), the steps without a gradient estimate or without a measurement (D6), and
+the leader's largest distance from the source. A sweep row carries them, so every run can be
+set against :func:`common.theory.delay_bound` at the age it actually saw.
 """
 
 from __future__ import annotations
@@ -14,28 +15,34 @@ import numpy as np
 FINAL_WINDOW_S = 100.0
 
 
-def final_window(positions: np.ndarray, rows: dict, source: np.ndarray, dt: float) -> dict:
+def final_window(positions: np.ndarray, rows: dict, source: np.ndarray, formation: np.ndarray, dt: float) -> dict:
     """``positions`` (N + 1, 3, 2) at each step (NaN where an agent published none), ``rows``:
-    per agent, its :class:`~common.messages.StepRow` list. Ages are ``None`` where no step in
-    the window formed a g; the speed is over steps where both ends are known."""
+    per agent, its :class:`~common.messages.StepRow` list, ``formation`` the design rows (2, 2).
+    The age is ``None`` where no step in the window formed a g; speed and formation error are
+    ``None`` when a position in the window is unknown (a step without a measurement)."""
     n = positions.shape[0] - 1
     first = max(0, n - int(round(FINAL_WINDOW_S / dt)))
-    ages, without = [], 0
+    ages, without, unmeasured = [], 0, 0
     for agent_rows in rows.values():
         for r in agent_rows:
             if r.step < first or r.step >= n:
                 continue
+            unmeasured += int(not r.published)
             if r.gx is None:
                 without += 1
             elif r.age_s is not None:
                 ages.append(r.age_s)
     window = positions[first:]
-    speed = np.linalg.norm(np.diff(window, axis=0), axis=-1) / dt
-    speed = speed[np.isfinite(speed)]
+    known = bool(np.isfinite(window).all())
+    speed = float((np.linalg.norm(np.diff(window, axis=0), axis=-1) / dt).max()) if known and len(window) > 1 else None
+    formation_error = (float(np.linalg.norm(window[:, 1:] - window[:, :1] - formation, axis=-1).max())
+                       if known else None)
     err = np.linalg.norm(window[:, 0] - source, axis=-1)
     err = err[np.isfinite(err)]
     return {"info_age_final_s": max(ages) if ages else None,
-            "speed_final_mps": float(speed.max()) if speed.size else None,
+            "speed_final_mps": speed,
+            "formation_error_final_m": formation_error,
             "no_gradient_final_steps": without,
+            "unmeasured_final_steps": unmeasured,
             "max_error_final_m": float(err.max()) if err.size else None,
             "final_window_s": (n - first) * dt}

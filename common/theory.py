@@ -537,47 +537,47 @@ DELAY_FIXED_POINT_MAX_SPEED = 1e6
 
 
 def delay_bound(scenario: Scenario, delay: float, compensation: str | None = None, *, base: dict | None = None,
-                estimator: str | None = None, speed: float | None = None) -> dict:
-    r"""Theorem 1's bound when every sample an agent uses is up to ``delay`` s old.
+                estimator: str | None = None, speed: float | None = None, hold: float | None = None) -> dict:
+    r"""Theorem 1's bound when every sample an agent uses is up to ``delay`` s old when it is used.
 
-    The derivation, each assumption named (D1-D6), is docs/delay-bound.md; in short, with
-    :math:`\kappa = \sqrt{\gamma_1/(\lambda\,\sigma_{min}(P))}` from the paper's LMI (``base``:
-    a :func:`bound_report`, whose region, lambda and G_H are used), the smallest solution of
+    The derivation, each assumption named (D1-D6), is docs/delay-bound.md. ``hold`` is how long
+    each step's decision is held (the sample-and-hold of a discrete run: the scenario's ``dt`` by
+    default; 0 for the continuous law of the paper): information is then up to
+    :math:`D = d + h` old at any instant, and the leader's own base point up to ``h`` (``latest``)
+    or ``d + h`` (``aligned``). With :math:`\kappa = \sqrt{\gamma_1/(\lambda\,\sigma_{min}(P))}`
+    from the paper's LMI (``base``: a :func:`bound_report`, whose region, lambda and G_H are
+    used), iterate from zero to the least fixed point:
 
-    - stretch of the sample triangle: :math:`\rho_i = \bar\Delta + \bar v\, d` (``latest``; the
-      leader's own sample is current, the others' up to ``d`` old) or :math:`\bar\Delta`
-      (``aligned``: one instant's triangle); :math:`\sigma = \sigma_{min}(R^*) - |\rho| > 0`
-      (the non-degeneracy that replaces Lemma 1), :math:`\bar r_i = |r_i^*| + \rho_i`;
-    - remainder of eq. (g): :math:`\epsilon = \tfrac{M_H}{2\sigma} \sum_i \bar r_i^2`, and its
+    - the triangle's rows are at most :math:`ho = ar\Delta + ar v\, d` (``latest``) or
+      :math:`ar\Delta` (``aligned``) off the design rows; :math:`\sigma = \sigma_{min}(R^*) -
+      \sqrt 2 ho > 0` (the non-degeneracy that replaces Lemma 1), :math:`ar r_i = |r_i^*| + ho`;
+    - the remainder of eq. (g): :math:`\epsilon = 	frac{M_H}{2\sigma} \sum_i ar r_i^2`, its
       Lipschitz constant in the samples :math:`L_b`;
-    - :math:`\alpha_2(d) = k_0 (\epsilon + M_H \bar v d_b)`, :math:`d_b` = 0 (``latest``) or
-      ``d`` (``aligned``: g is the gradient at the leader's position of that instant);
-      :math:`b = \kappa\, \alpha_2(d)`;
-    - the followers' aim error :math:`e = \bar v d` (stale leader) or, with ``predict``,
-      :math:`\min(2 \bar v d,\ k_0 \bar v d^2 (3 M_H + 4 L_b))`; their formation error
-      :math:`\bar\Delta = e + \tfrac{k_0}{k_{min}} (M_H + L_b) \bar v d`;
-    - the speeds :math:`\bar v = \max(k_0(M_H(b + \bar v d_b) + \epsilon),\
-      k_{max}(\bar\Delta + e) + k_0(M_H(b + \bar v d) + \epsilon))`
+    - :math:`lpha_2 = k_0 (\epsilon + M_H ar v d_b)`, :math:`b = \kappa\, lpha_2`;
+    - the followers' aim error :math:`e = ar v D` (stale leader) or, with ``predict``,
+      :math:`\min(2 ar v d,\ k_0 ar v d (M_H c_b + L_b c_s)) + ar v h`; their formation
+      error :math:`ar\Delta = e + ar v h + 	frac{k_0}{k_{min}} (M_H + L_b) ar v d`;
+    - the speeds :math:`ar v = \max(k_0(M_H(b + ar v d_b) + \epsilon),      k_{max}(ar\Delta + e) + k_0(M_H(b + ar v D) + \epsilon))`,
 
-    gives :math:`\limsup \|x_0 - x^*\| \le b`. At ``d = 0`` it is Theorem 1's bound exactly. No
-    solution (the triangle can degenerate, the speeds have no fixed point) or no LMI: ``bound_m``
-    is ``None`` and ``reason`` says why.
-
-    With ``speed``, assumption D3 is given rather than solved for: :math:`\bar v` = ``speed``
-    (m/s, e.g. the speeds a run measured once settled) and only the rest is iterated -- the
-    bound the derivation promises a run that settled at that speed."""
+    which gives :math:`\limsup \|x_0 - x^*\| \le b` for a run whose settled speeds and formation
+    errors are at most the fixed point's (D3). At ``delay = hold = 0`` it is Theorem 1's bound
+    exactly. With ``speed``, D3's speed is given (e.g. what a run measured once settled) and only
+    the rest is iterated. Where the iteration finds no bound (the triangle can degenerate, the
+    speeds grow without limit) or Theorem 1 has none: ``bound_m`` is ``None`` and ``reason`` says why."""
     compensation = compensation or scenario.compensation
     estimator = estimator or scenario.estimator
+    hold = scenario.run.dt if hold is None else float(hold)
     if compensation not in ("none", "predict"):
         raise ValueError(f"compensation: expected 'none' or 'predict', got {compensation!r}")
-    if not (delay >= 0 and np.isfinite(delay)):
-        raise ValueError(f"delay: expected a finite number >= 0, got {delay!r}")
+    for name, value in (("delay", delay), ("hold", hold), ("speed", 0.0 if speed is None else speed)):
+        if not (value >= 0 and np.isfinite(value)):
+            raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
     base = base if base is not None else bound_report(scenario)
-    out = {"delay_s": float(delay), "compensation": compensation, "estimator": estimator,
+    out = {"delay_s": float(delay), "hold_s": hold, "compensation": compensation, "estimator": estimator,
            "theorem1_bound_m": base["bound_m"], "region": base["constants"]["region"], "lambda": base["lambda"],
            "bound_m": None, "kappa": None, "alpha2": None, "speed_bound_mps": None, "formation_error_bound_m": None,
-           "sigma_min_R": None, "sigma_min_R_star": None, "min_sine": None, "iterations": 0,
-           "status": None, "reason": None}
+           "sigma_min_R": None, "sigma_min_R_star": None, "min_sine": None, "samples_within_m": None,
+           "conditional_on_speed_mps": speed, "iterations": 0, "status": None, "reason": None}
     if base["bound_m"] is None:
         out.update(status="no_theorem1_bound", reason=f"Theorem 1 gives no bound here: {base['reason']}")
         return out
@@ -595,19 +595,19 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
     r_star = np.linalg.norm(scenario.formation, axis=1)
     sigma_star = float(np.linalg.svd(scenario.formation, compute_uv=False)[-1])
     kappa = base["bound_m"] / base["alpha2_star"]
-    d = float(delay)
-    d_b = 0.0 if estimator == "latest" else d
-    out.update(kappa=kappa, sigma_min_R_star=sigma_star, conditional_on_speed_mps=speed)
-    if speed is not None and not (speed >= 0 and np.isfinite(speed)):
-        raise ValueError(f"speed: expected a finite number >= 0, got {speed!r}")
+    d, h = float(delay), hold
+    latest = estimator == "latest"
+    d_b = h if latest else d + h  # how old the leader's base point can be
+    c_b, c_s = 3 * d + h + (0.0 if latest else d), 4 * d + h  # predictor: base and sample movement per v
+    out.update(kappa=kappa, sigma_min_R_star=sigma_star)
     v, delta, b = (0.0 if speed is None else float(speed)), 0.0, 0.0
     for n in range(1, DELAY_FIXED_POINT_ITERATIONS + 1):
-        rho = delta + (v * d if estimator == "latest" else 0.0)
+        rho = delta + (v * d if latest else 0.0)
         sigma = sigma_star - float(np.sqrt(2.0)) * rho
         if not sigma > 0:
             out.update(status="degenerate", iterations=n,
-                       reason=f"the sample triangle can degenerate: its rows can be {rho:.3g} m off the design "
-                              f"formation's, and sigma_min(R*) = {sigma_star:.3g} m (Lemma 1 is lost)")
+                       reason=f"the derivation gives no bound here: the sample triangle's rows can be {rho:.3g} m "
+                              f"off the design formation's, and sigma_min(R*) = {sigma_star:.3g} m (Lemma 1 is lost)")
             return out
         r_bar = r_star + rho
         w = 0.5 * m_h * float(np.sum(r_bar**2))
@@ -616,26 +616,31 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
                + 2 * float(np.sqrt(2.0)) * w / sigma**2)
         alpha2 = k0 * (eps + m_h * v * d_b)
         b_new = kappa * alpha2
-        e_aim = v * d if compensation == "none" else min(2 * v * d, k0 * v * d * d * (3 * m_h + 4 * l_b))
-        delta_new = e_aim + (k0 / k_min) * (m_h + l_b) * v * d
+        if compensation == "none":
+            e_aim = v * (d + h)
+        else:
+            e_aim = min(2 * v * d, k0 * v * d * (m_h * c_b + l_b * c_s)) + v * h
+        delta_new = e_aim + v * h + (k0 / k_min) * (m_h + l_b) * v * d
         v_new = v if speed is not None else max(k0 * (m_h * (b_new + v * d_b) + eps),
-                                                k_max * (delta_new + e_aim) + k0 * (m_h * (b_new + v * d) + eps))
+                                                k_max * (delta_new + e_aim) + k0 * (m_h * (b_new + v * (d + h)) + eps))
         if not v_new < DELAY_FIXED_POINT_MAX_SPEED:
             out.update(status="no_fixed_point", iterations=n,
-                       reason="the speeds the settled run needs grow without bound: no settled run is consistent "
-                              "with this delay")
+                       reason="the derivation gives no bound here: its speeds grow without limit")
             return out
         moved = max(abs(v_new - v), abs(delta_new - delta), abs(b_new - b))
         v, delta, b = v_new, delta_new, b_new
         if moved <= DELAY_FIXED_POINT_RTOL * max(v, delta, b, 1e-300):
             break
     else:
-        out.update(status="no_fixed_point", iterations=n, reason="the settling fixed point did not converge")
+        out.update(status="no_fixed_point", iterations=n,
+                   reason=f"the derivation gives no bound here: no fixed point within {n} iterations")
         return out
+    rho = delta + (v * d if latest else 0.0)
     r_bar = r_star + rho
-    reach = b + float(r_bar.max()) + v * d  # how far from x* the samples it uses can be (D1)
-    out.update(bound_m=b, alpha2=alpha2, speed_bound_mps=v, formation_error_bound_m=delta, sigma_min_R=sigma,
-               min_sine=float(sigma**2 / (r_bar[0] * r_bar[1])), samples_within_m=reach, iterations=n,
+    reach = b + float(r_bar.max()) + v * (d + h)  # how far from x* the samples it uses can be (D1)
+    out.update(bound_m=b, alpha2=alpha2, speed_bound_mps=v, formation_error_bound_m=delta,
+               sigma_min_R=sigma_star - float(np.sqrt(2.0)) * rho, samples_within_m=reach, iterations=n,
+               min_sine=float((sigma_star - float(np.sqrt(2.0)) * rho) ** 2 / (r_bar[0] * r_bar[1])),
                status="optimal")
     radius = base.get("disc_radius_m")
     if radius is not None and reach > radius:
@@ -651,23 +656,25 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
 
 
 def delay_margin(scenario: Scenario, compensation: str | None = None, *, base: dict | None = None,
-                 estimator: str | None = None, hi: float = 3600.0, tol: float = 1e-4) -> dict:
-    """The largest delay (s, to ``tol``) with a finite :func:`delay_bound`, by bisection, and the
-    bound there; ``delay_margin_s`` is ``None`` when there is none even at no delay."""
+                 estimator: str | None = None, hold: float | None = None, hi: float = 3600.0,
+                 tol: float = 1e-4) -> dict:
+    """The largest delay (s, to ``tol``) with a finite :func:`delay_bound`, by bisection (the
+    bound's finiteness is monotone in the delay: every term grows with it), and the bound there;
+    ``delay_margin_s`` is ``None`` when there is none even at no delay. Near the margin the
+    iteration converges slowly, and one that hits its cap counts as no bound: the margin found
+    errs low, never high."""
     base = base if base is not None else bound_report(scenario)
 
-    def finite(d):
-        return delay_bound(scenario, d, compensation, base=base, estimator=estimator)["bound_m"] is not None
+    def at(d):
+        return delay_bound(scenario, d, compensation, base=base, estimator=estimator, hold=hold)
 
-    at0 = delay_bound(scenario, 0.0, compensation, base=base, estimator=estimator)
+    at0 = at(0.0)
     if at0["bound_m"] is None:
         return {"delay_margin_s": None, "reason": at0["reason"], "at_margin": at0}
+    if at(hi)["bound_m"] is not None:
+        return {"delay_margin_s": hi, "reason": f"finite at least up to {hi:g} s (the search's end)", "at_margin": at(hi)}
     lo = 0.0
-    if finite(hi):
-        lo = hi
-    else:
-        while hi - lo > tol:
-            mid = (lo + hi) / 2
-            lo, hi = (mid, hi) if finite(mid) else (lo, mid)
-    return {"delay_margin_s": lo, "reason": None,
-            "at_margin": delay_bound(scenario, lo, compensation, base=base, estimator=estimator)}
+    while hi - lo > tol:
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if at(mid)["bound_m"] is not None else (lo, mid)
+    return {"delay_margin_s": lo, "reason": None, "at_margin": at(lo)}

@@ -5,8 +5,9 @@ final window (:mod:`common.settling`); the bound of :func:`common.theory.delay_b
 age (the run's estimator, compensation and gate) is what the derivation promises for it
 (docs/delay-bound.md). A run that ends outside a finite bound while its final window satisfies
 the derivation's assumptions is a bug in the derivation or the code -- the check names it. Runs
-the derivation does not cover (no finite bound at their age, a gate that refused g, a settled
-speed above the bound's) are counted by reason.
+the derivation does not cover (no finite bound at their age, a g refused or a measurement
+missing in the final window, a settled speed or formation error above the bound's) are counted
+by reason.
 """
 
 from __future__ import annotations
@@ -29,58 +30,85 @@ def _get(row: dict, key: str, default=None):
     return default
 
 
+#: The columns a row of a sweep of SCENARIO may vary and still be checked against its bound: the
+#: link faults, the seed and the three keys the bound reads from the row (another axis -- gains,
+#: the field, noise -- makes another scenario, which the check does not rebuild).
+CHECKED_AXES = {"delay", "loss", "seed", "estimator", "network.estimator", "network.min_sine", "network.compensation"}
+#: What a covered row must carry (measured over its final window, common.settling).
+NEEDED = ("max_error_final_m", "info_age_final_s", "speed_final_mps", "formation_error_final_m",
+          "no_gradient_final_steps", "unmeasured_final_steps")
+
+
+def _why_not(row: dict) -> str | None:
+    """Why the derivation's assumptions exclude ``row`` before any bound is computed, or ``None``."""
+    other = sorted(k for k in row if "." in k and k not in CHECKED_AXES)
+    if other:
+        return f"the axis {other[0]} changes the scenario (the check does not rebuild it)"
+    if any(k not in row for k in NEEDED) or row.get("max_error_final_m") is None:
+        return "no final-window measurements (not an in-process run of this version)"
+    if row["unmeasured_final_steps"]:
+        return "steps without a measurement in the final window (outside D6)"
+    if row["no_gradient_final_steps"]:
+        return "steps without g in the final window (the leader held: outside D6)"
+    if row["info_age_final_s"] is None or row["speed_final_mps"] is None or row["formation_error_final_m"] is None:
+        return "no information age, speed or formation error measured in the final window"
+    return None
+
+
 def check_runs(scenario: Scenario, base: dict, rows: list[dict]) -> dict:
     """Each row of a sweep of ``scenario`` (``base``: its :func:`~common.theory.bound_report`)
-    against the bound at its final-window information age: ``a_priori`` (the settling speed
-    solved for, D3) and ``given_speed`` (at the speed the run measured in its final window)."""
+    against the bound at its final-window information age, with the scenario's ``dt`` as the
+    hold: ``a_priori`` (D3's speeds and formation errors those of the fixed point: a run that
+    settled faster or farther from its places is not covered) and ``given_speed`` (the bound for
+    the speed the run settled at; a formation error beyond that bound's is not covered). A
+    covered run is inside when the leader's largest error over the final window is within."""
     cache: dict = {}
-    # the bound with D3 solved for (a_priori) and with the speed the run measured once settled
     forms = {"a_priori": {"covered_runs": [], "not_covered": {}}, "given_speed": {"covered_runs": [], "not_covered": {}}}
+
+    def skip(form, why):
+        form["not_covered"][why] = form["not_covered"].get(why, 0) + 1
+
     for row in rows:
+        why = _why_not(row)
+        if why is not None:
+            for form in forms.values():
+                skip(form, why)
+            continue
         est = _get(row, "estimator", scenario.estimator)
         comp = _get(row, "compensation", scenario.compensation)
         gate = float(_get(row, "min_sine", scenario.min_sine))
-        age = row.get("info_age_final_s")
-        err = row.get("final_error_m")
-        why = None
-        if err is None or "info_age_final_s" not in row:
-            why = "no final-window measurements (not an in-process run of this version)"
-        elif row.get("no_gradient_final_steps"):
-            why = "steps without g in the final window (the leader held: outside D6)"
-        elif age is None:
-            why = "no information age measured in the final window"
-        if why is not None:
-            for form in forms.values():
-                form["not_covered"][why] = form["not_covered"].get(why, 0) + 1
-            continue
-        age, speed = float(age), row.get("speed_final_mps")
-        sc = dataclasses.replace(scenario, min_sine=gate)
+        age, speed, formation = float(row["info_age_final_s"]), row["speed_final_mps"], row["formation_error_final_m"]
+        sc = dataclasses.replace(scenario, min_sine=gate, estimator=est, compensation=comp)
         for name, form in forms.items():
-            key = (name, est, comp, gate, round(age, 9), None if name == "a_priori" else speed)
+            given = None if name == "a_priori" else speed
+            key = (est, comp, gate, round(age, 9), given)
             if key not in cache:
-                cache[key] = delay_bound(sc, age, comp, base=base, estimator=est,
-                                         speed=None if name == "a_priori" else speed)
+                cache[key] = delay_bound(sc, age, comp, base=base, estimator=est, speed=given)
             b = cache[key]
             if b["bound_m"] is None:
-                why = f"no finite bound at its age ({b['status']})"
-            elif name == "a_priori" and speed is not None and speed > b["speed_bound_mps"]:
-                why = "settled faster than the bound's speed (outside D3)"
+                skip(form, f"no finite bound at its age ({b['status']})")
+            elif speed > b["speed_bound_mps"] * (1 + 1e-9):
+                skip(form, "settled faster than the bound's speed (outside D3)")
+            elif formation > b["formation_error_bound_m"]:
+                skip(form, "settled farther from its places than the bound's formation error (outside D3)")
             else:
-                why = None
-            if why is not None:
-                form["not_covered"][why] = form["not_covered"].get(why, 0) + 1
-                continue
-            form["covered_runs"].append({
-                **{k: row.get(k) for k in ("delay", "loss", "seed")}, "estimator": est, "compensation": comp,
-                "min_sine": gate, "info_age_final_s": age, "final_error_m": err, "bound_m": b["bound_m"],
-                "speed_final_mps": speed, "speed_bound_mps": b["speed_bound_mps"], "inside": bool(err <= b["bound_m"])})
+                form["covered_runs"].append({
+                    **{k: row.get(k) for k in ("delay", "loss", "seed")}, "estimator": est, "compensation": comp,
+                    "min_sine": gate, "info_age_final_s": age, "max_error_final_m": row["max_error_final_m"],
+                    "final_error_m": row.get("final_error_m"), "bound_m": b["bound_m"], "speed_final_mps": speed,
+                    "speed_bound_mps": b["speed_bound_mps"], "formation_error_final_m": formation,
+                    "formation_error_bound_m": b["formation_error_bound_m"],
+                    "inside": bool(row["max_error_final_m"] <= b["bound_m"])})
     out = {"runs": len(rows)}
     for name, form in forms.items():
         runs = form["covered_runs"]
-        ratio = [r["final_error_m"] / r["bound_m"] for r in runs]
+        ratio = [r["max_error_final_m"] / r["bound_m"] for r in runs]
+        by_age: dict[str, int] = {}
+        for r in runs:
+            by_age[f"{r['info_age_final_s']:g}"] = by_age.get(f"{r['info_age_final_s']:g}", 0) + 1
         outside = [r for r in runs if not r["inside"]]
         out[name] = {"covered": len(runs), "inside": len(runs) - len(outside), "outside": outside,
-                     "not_covered": form["not_covered"],
+                     "not_covered": form["not_covered"], "covered_by_age_s": by_age,
                      "largest_error_over_bound": max(ratio) if ratio else None,
                      "median_error_over_bound": float(np.median(ratio)) if ratio else None,
                      "largest_age_covered_s": max((r["info_age_final_s"] for r in runs), default=None),

@@ -164,6 +164,10 @@ def cmd_bound(args) -> int:
         raise UsageError("--plot goes with --check")
     if args.speed is not None and args.delay is None:
         raise UsageError("--speed goes with --delay")
+    if args.hold is not None and args.delay is None and not args.delay_margin:
+        raise UsageError("--hold goes with --delay or --delay-margin")
+    if args.hold is not None and not (math.isfinite(args.hold) and 0 <= args.hold <= MAX_DURATION_S):
+        raise UsageError(f"--hold {args.hold:g}: expected simulated seconds >= 0")
     if args.speed is not None and not (math.isfinite(args.speed) and args.speed >= 0):
         raise UsageError(f"--speed {args.speed:g}: expected a speed >= 0 (m/s)")
     if args.delay is not None and not (math.isfinite(args.delay) and 0 <= args.delay <= MAX_DURATION_S):
@@ -174,9 +178,9 @@ def cmd_bound(args) -> int:
     )
     if args.delay is not None:
         result = delay_bound(scenario, args.delay, args.compensation, base=result, estimator=args.estimator,
-                             speed=args.speed)
+                             speed=args.speed, hold=args.hold)
     elif args.delay_margin:
-        result = delay_margin(scenario, args.compensation, base=result, estimator=args.estimator)
+        result = delay_margin(scenario, args.compensation, base=result, estimator=args.estimator, hold=args.hold)
     elif args.check:
         from deploy.boundcheck import check_runs, load_rows, plot_bound_vs_delay
 
@@ -711,6 +715,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: the scenario's [network] compensation)")
     p.add_argument("--estimator", choices=["latest", "aligned"], help="with --delay: the estimator (default: the "
                    "scenario's)")
+    p.add_argument("--hold", type=float, metavar="H", help="with --delay/--delay-margin: how long each decision "
+                   "is held (default: the scenario's dt, as a run does; 0: the paper's continuous law)")
     p.add_argument("--speed", type=float, metavar="V", help="with --delay: the bound for a run that settled at "
                    "speeds <= V m/s (assumption D3 given, not solved for)")
     p.add_argument("--check", metavar="RESULTS.json", help="every run of a sweep of SCENARIO against the --delay "
@@ -864,6 +870,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `triseek ... | head`: the reader left; say nothing more
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 0
 
 
 if __name__ == "__main__":

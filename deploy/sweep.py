@@ -380,7 +380,7 @@ def _run_point(args: tuple) -> dict:
                   "no_gradient_steps_leader": a0.stats.no_gradient_steps,
                   **_metrics(scenario, leader, steps, rows),
                   # what the delay-aware bound assumes, measured (triseek bound --check)
-                  **final_window(run.positions, steps_of, scenario.source, scenario.run.dt)}
+                  **final_window(run.positions, steps_of, scenario.source, scenario.formation, scenario.run.dt)}
     else:
         from common.io.review import review
         from deploy.launcher import Launcher, prepare
@@ -606,8 +606,8 @@ def point_label(row: dict) -> str:
 
 METRICS = ("final_error_m", "time_to_1m_s", "peak_gradient_error", "median_gradient_error",
            "no_gradient_steps_leader", "deadline_misses", "delivered_fraction", "delay_p50_s", "delay_p99_s",
-           "packet_loss_fraction", "info_age_final_s", "speed_final_mps", "no_gradient_final_steps",
-           "max_error_final_m", "status", "wall_s")
+           "packet_loss_fraction", "info_age_final_s", "speed_final_mps", "formation_error_final_m",
+           "no_gradient_final_steps", "unmeasured_final_steps", "max_error_final_m", "status", "wall_s")
 
 
 def progress_printer(stream=sys.stderr):

@@ -188,22 +188,32 @@ def test_the_delay_bound_at_no_delay_is_theorem_1s(field1_disc):
     s, base = field1_disc
     for est in ("latest", "aligned"):
         for comp in ("none", "predict"):
-            r = theory.delay_bound(s, 0.0, comp, base=base, estimator=est)
+            r = theory.delay_bound(s, 0.0, comp, base=base, estimator=est, hold=0.0)
             assert r["bound_m"] == pytest.approx(base["bound_m"], rel=1e-12), (est, comp)
+            held = theory.delay_bound(s, 0.0, comp, base=base, estimator=est)  # a run's: each step held dt
+            assert held["hold_s"] == s.run.dt and base["bound_m"] < held["bound_m"] < 1.2 * base["bound_m"]
 
 
-def test_the_delay_bound_grows_with_delay_until_the_triangle_can_degenerate(field1_disc):
+@pytest.mark.parametrize("hold", [0.0, 0.1])
+def test_the_delay_bound_grows_with_delay_until_the_triangle_can_degenerate(field1_disc, hold):
     s, base = field1_disc
     for est in ("latest", "aligned"):
         for comp in ("none", "predict"):
-            m = theory.delay_margin(s, comp, base=base, estimator=est)
+            m = theory.delay_margin(s, comp, base=base, estimator=est, hold=hold)
             d_max = m["delay_margin_s"]
             assert 0 < d_max < 10, (est, comp, m)
             ds = np.linspace(0, d_max, 6)
-            b = [theory.delay_bound(s, d, comp, base=base, estimator=est)["bound_m"] for d in ds]
+            b = [theory.delay_bound(s, d, comp, base=base, estimator=est, hold=hold)["bound_m"] for d in ds]
             assert all(x is not None for x in b) and np.all(np.diff(b) > 0), (est, comp, b)
-            beyond = theory.delay_bound(s, d_max * 1.01 + 1e-3, comp, base=base, estimator=est)
+            beyond = theory.delay_bound(s, d_max * 1.01 + 1e-3, comp, base=base, estimator=est, hold=hold)
             assert beyond["bound_m"] is None and beyond["reason"], beyond
+            # a given settled speed: slower gives a smaller bound, and the fixed point's own speed gives it back
+            at = theory.delay_bound(s, d_max / 2, comp, base=base, estimator=est, hold=hold)
+            again = theory.delay_bound(s, d_max / 2, comp, base=base, estimator=est, hold=hold,
+                                       speed=at["speed_bound_mps"])
+            slow = theory.delay_bound(s, d_max / 2, comp, base=base, estimator=est, hold=hold,
+                                      speed=at["speed_bound_mps"] / 10)
+            assert again["bound_m"] == pytest.approx(at["bound_m"], rel=1e-9) and slow["bound_m"] < at["bound_m"]
 
 
 def test_no_delay_bound_without_theorem_1s_or_outside_the_derivation(field1_disc):
