@@ -404,9 +404,10 @@ class Agent:
 
         ``v0`` is the leader's mean velocity over the ``a`` seconds before ``t_s``, from the
         states held (:meth:`_trend`); where none is held that far back (early on, after a loss
-        gap), the velocity the leader sent (that of its last move). The instantaneous velocity times ``a`` amplifies every jump of the leader's
-        g by ``a`` (at 20 s of delay and 90 % loss runs diverged to 5 km with it); the mean
-        velocity is the displacement over the same span, as smooth as the motion itself."""
+        gap), the velocity the leader sent (that of its last move). The instantaneous velocity
+        times ``a`` amplifies every jump of the leader's g by ``a`` (at 20 s of delay and 90 %
+        loss runs diverged to 5 km with it); the mean velocity is the displacement over the same
+        span, as smooth as the motion itself."""
         age = k * self.dt - leader.stamp
         if not self.predict or age <= 0.0:
             return leader.position
