@@ -60,9 +60,12 @@ def check_runs(scenario: Scenario, base: dict, rows: list[dict]) -> dict:
     against the bound at its final-window information age, with the scenario's ``dt`` as the
     hold: ``a_priori`` (D3's speeds and formation errors those of the fixed point: a run that
     settled faster or farther from its places is not covered) and ``given_speed`` (the bound for
-    the speed the run settled at; a formation error beyond that bound's is not covered). A
-    covered run is inside when the leader's largest error over the final window is within."""
+    the speed the run settled at; a formation error beyond that bound's is not covered), for a
+    run that stayed in the disc the constants hold on (D1). A covered run is inside when the
+    leader's largest error over the final window is within."""
     cache: dict = {}
+    radius = base.get("disc_radius_m")
+    r_star = float(np.linalg.norm(scenario.formation, axis=1).max())
     forms = {"a_priori": {"covered_runs": [], "not_covered": {}}, "given_speed": {"covered_runs": [], "not_covered": {}}}
 
     def skip(form, why):
@@ -78,6 +81,12 @@ def check_runs(scenario: Scenario, base: dict, rows: list[dict]) -> dict:
         comp = _get(row, "compensation", scenario.compensation)
         gate = float(_get(row, "min_sine", scenario.min_sine))
         age, speed, formation = float(row["info_age_final_s"]), row["speed_final_mps"], row["formation_error_final_m"]
+        # D1: the leader and the samples it used stayed where the field constants hold
+        reach = row["max_error_final_m"] + r_star + formation + speed * (age + scenario.run.dt)
+        if radius is not None and reach > radius:
+            for form in forms.values():
+                skip(form, f"left the disc of {radius:g} m the constants hold on (outside D1)")
+            continue
         sc = dataclasses.replace(scenario, min_sine=gate, estimator=est, compensation=comp)
         for name, form in forms.items():
             given = None if name == "a_priori" else speed
