@@ -56,8 +56,8 @@ def test_the_smallest_delays_rerun_now_give_the_committed_rows_and_stay_inside(s
     committed = {_key(r): r for r in load_rows(RESULTS)}
     points, tasks, _refs = sweep_tasks(sweep, tmp_path)
     chosen = [t for p, t in zip(points, tasks) if p["delay"] in (0.05, 0.1) and p["loss"] in (0.0, 0.9)
-              and p["seed"] == sweep.seeds[0]]
-    assert len(chosen) == 32
+              and p["seed"] == sweep.seeds[0] and p["network.min_sine"] == 0.0]  # the gate: in the committed check
+    assert len(chosen) == 16
     with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         rows = list(pool.map(run_point, chosen))
     for row in rows:
