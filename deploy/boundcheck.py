@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from common.scenario import Scenario
-from common.theory import delay_bound
+from common.theory import delay_bound, delay_margin
 
 
 def _get(row: dict, key: str, default=None):
@@ -133,10 +133,11 @@ def load_rows(path: str | Path) -> list[dict]:
     return data["results"]
 
 
-def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], out: str | Path) -> Path:
+def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], check: dict, out: str | Path) -> Path:
     """The a-priori bound against the information age (per estimator and compensation) over every
     run's final error at the oldest information its final window used (log scales; filled: a run
-    the bound covers, hollow: one it does not -- no finite bound at its age, or g refused)."""
+    the bound covers, hollow: one it does not -- no finite bound at its age, or g refused);
+    ``check``: :func:`check_runs` of those rows."""
     from common.io.plotting import _pyplot
 
     plt = _pyplot()
@@ -144,7 +145,7 @@ def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], out: s
     colors = {("latest", "none"): "tab:red", ("latest", "predict"): "tab:orange",
               ("aligned", "none"): "tab:blue", ("aligned", "predict"): "tab:green"}
     covered = {(r["delay"], r["loss"], r["seed"], r["estimator"], r["compensation"], r["min_sine"])
-               for r in check_runs(scenario, base, rows)["a_priori"]["covered_runs"]}
+               for r in check["a_priori"]["covered_runs"]}
     ages = [r.get("info_age_final_s") or 0.0 for r in rows]
     x_max = max(ages + [1.0]) * 1.5
     floor = 0.01
@@ -159,7 +160,7 @@ def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], out: s
                 ax.scatter(*zip(*pts), s=8 if filled else 10, alpha=0.5, color=color if filled else "none",
                            edgecolors=color, linewidths=0.6,
                            label=f"runs: {est}, {comp}" + ("" if filled else " (not covered)"))
-        margin = delay_margin_of(scenario, base, est, comp)
+        margin = delay_margin(scenario, comp, base=base, estimator=est)["delay_margin_s"]
         if margin:
             ds = np.geomspace(floor, margin, 60)
             b = [delay_bound(scenario, d, comp, base=base, estimator=est)["bound_m"] for d in ds]
@@ -179,8 +180,3 @@ def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], out: s
     plt.close(fig)
     return out
 
-
-def delay_margin_of(scenario: Scenario, base: dict, estimator: str, compensation: str) -> float | None:
-    from common.theory import delay_margin
-
-    return delay_margin(scenario, compensation, base=base, estimator=estimator)["delay_margin_s"]

@@ -191,7 +191,7 @@ def cmd_bound(args) -> int:
         base = result
         result = check_runs(scenario, base, rows)
         if args.plot:
-            result["plot"] = str(plot_bound_vs_delay(scenario, base, rows, args.plot))
+            result["plot"] = str(plot_bound_vs_delay(scenario, base, rows, result, args.plot))
         if not args.json:
             result = {k: ({kk: vv for kk, vv in v.items() if kk != "covered_runs"} if isinstance(v, dict) else v)
                       for k, v in result.items()}

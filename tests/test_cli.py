@@ -210,3 +210,18 @@ def test_bound_with_delay_and_margin(triseek_cmd):
     assert code == 0 and m["delay_margin_s"] > 0 and m["at_margin"]["bound_m"] is not None
     code, out, err = run("--delay", "-1")
     assert code == 2 and "--delay -1" in err
+
+
+def test_bound_check_of_a_sweep_and_its_plot(triseek_cmd, tmp_path):
+    from tests.conftest import ROOT
+
+    results = ROOT / "deploy" / "sweeps" / "delay-compensation-results" / "results.json"
+    p = subprocess.run(triseek_cmd + ["bound", "paper-field1", "--disc-radius", "20", "--check", str(results),
+                                      "--plot", str(tmp_path / "b.png"), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    r = json.loads(p.stdout)
+    assert p.returncode == 0 and r["outside"] == [] and r["a_priori"]["covered"] > 0, p.stderr
+    assert (tmp_path / "b.png").stat().st_size > 10_000
+    bad = subprocess.run(triseek_cmd + ["bound", "paper-field1", "--check", str(tmp_path / "none.json")],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "none.json" in bad.stderr

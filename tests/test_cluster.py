@@ -9,8 +9,6 @@ import pytest
 
 from deploy.sweep import load_sweep, run_sweep
 
-pytest.importorskip("distributed")
-
 SWEEP = """name = "cl"
 base = "paper-field1"
 seeds = [1, 2]
