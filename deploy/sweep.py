@@ -33,6 +33,7 @@ import hashlib
 import itertools
 import json
 import math
+import os
 import re
 import sys
 import time
@@ -490,8 +491,12 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         import concurrent.futures
         import multiprocessing
 
+        from common.io.proc import die_with
+
         ctx = multiprocessing.get_context("spawn")  # never fork (Zenoh, and threads)
-        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        # a sweep killed by a signal must not leave its workers running its points on
+        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=die_with,
+                                                    initargs=(os.getpid(),)) as pool:
             futures = {pool.submit(run_point, t): n for n, t in enumerate(tasks)}
             for f in concurrent.futures.as_completed(futures):
                 done(futures[f], f.result())

@@ -273,3 +273,53 @@ def test_points_of_many_axes_get_distinct_run_ids_within_the_limit(tmp_path):
     for n in names:
         check_run_id(n)
         assert len(n) <= NAME_MAX
+
+
+def test_a_killed_sweep_leaves_no_worker_running(tmp_path, triseek_cmd):
+    """SIGKILL the sweep while its two workers run points: they end with it (they used to run
+    their queued points on as orphans)."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    f = tmp_path / "long.toml"
+    f.write_text('name = "long"\nbase = "paper-field1"\nseeds = [1, 2, 3, 4, 5, 6, 7, 8]\n'
+                 '[grid]\ndelay = [0.0, 1.0]\nloss = [0.0, 0.5]\n')
+    proc = subprocess.Popen(triseek_cmd + ["sweep", str(f), "--jobs", "2", "--out", str(tmp_path / "out")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def children():
+        out = []
+        for pid in os.listdir("/proc"):
+            try:
+                with open(f"/proc/{pid}/stat") as st:
+                    fields = st.read().rsplit(")", 1)[1].split()
+                if int(fields[1]) == proc.pid and fields[0] != "Z":
+                    out.append(int(pid))
+            except (OSError, ValueError, IndexError):
+                continue
+        return out
+
+    workers: list[int] = []
+    try:
+        assert proc.stderr.readline()  # the first point is done: the workers are running
+        workers = children()
+        assert len(workers) >= 2, workers
+        proc.kill()
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        alive = workers
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.2)
+            alive = [w for w in alive if os.path.exists(f"/proc/{w}") and
+                     open(f"/proc/{w}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]
+        assert not alive, alive
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for w in set(workers + children()):
+            try:
+                os.kill(w, signal.SIGKILL)
+            except ProcessLookupError:
+                pass

@@ -81,15 +81,21 @@ def die_with_parent() -> None:
     threaded parent must run no Python before exec. If the launcher is already gone (it died
     before the request took effect), the child stops now. No-op for a process started by hand."""
     parent = os.environ.get(PARENT_ENV, "")
-    if not parent.isdigit():
-        return
+    if parent.isdigit():
+        die_with(int(parent))
+
+
+def die_with(parent: int) -> None:
+    """SIGTERM to this process when its parent, ``parent`` (a PID), dies (Linux
+    ``PR_SET_PDEATHSIG``); at once if it is already gone. Also the initializer of a sweep's
+    worker processes: a killed ``triseek sweep`` leaves no worker running its points."""
     try:
         import ctypes
 
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):  # not Linux: the launcher's own stop_all is all there is
+    except (OSError, AttributeError):  # not Linux: the parent's own cleanup is all there is
         return
-    if os.getppid() != int(parent):
+    if os.getppid() != parent:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
