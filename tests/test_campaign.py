@@ -155,17 +155,21 @@ def test_fault_campaign(campaign, exact_error, role, sig):
     summary = json.loads(r["stdout"])
     if sig == "SIGSTOP":
         # On virtual time a stopped process only delays the run: the result is the run's own.
-        assert r["rc"] == 0 and summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error)
         # The status is ok exactly when the trace is complete, counted here from the trace itself
         # (every step's row from every agent). A stopped recorder can miss some: the agents'
-        # reports sent while it was stopped were lost by Zenoh here (their states were not).
+        # reports sent while it was stopped were lost by Zenoh here (their states, usually, not);
+        # the summary's final error is then the last leader state the trace holds, at the step
+        # it names, and the run says degraded.
+        assert r["rc"] == 0, where
         trace = read_trace(r["out"] / "trace.mcap")
         complete = all(len(trace.steps[a]) == STEPS + 1 and len(trace.states[a]) == STEPS + 1 for a in "012")
         if role != "recorder" or complete:
+            assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error)
             assert complete and summary["status"] == "ok", (where, summary["status"], summary["reason"])
             assert review["final_error_m"] == exact_error and review["status"] == "ok", (where, review["status"])
         else:
             assert summary["status"] == "degraded" and "trace incomplete" in summary["reason"], (where, summary["reason"])
+            assert summary["final_error_m"] == exact_error or summary["steps"] < STEPS, (where, summary["steps"])
         return
     name = {"recorder": "recorder", "field": "field", "1": "agent 1"}[role]
     assert r["rc"] == 1 and summary["status"] == "failed", (where, summary["status"])
