@@ -408,8 +408,10 @@ class Agent:
         times ``a`` amplifies every jump of the leader's g by ``a`` (at 20 s of delay and 90 %
         loss runs diverged to 5 km with it); the mean velocity is the displacement over the same
         span, as smooth as the motion itself."""
+        if not self.predict:
+            return leader.position
         age = k * self.dt - leader.stamp
-        if not self.predict or age <= 0.0:
+        if age <= 0.0:
             return leader.position
         v = self._trend(leader, age) or leader.velocity
         if v is None:
