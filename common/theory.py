@@ -319,8 +319,11 @@ class LmiSolver:
     def solve(self, alpha1: float, lam: float) -> LmiResult:
         """Tightest-bound certificate for ``alpha1`` and ``lambda``, re-checked with numpy.
 
-        ``feasible`` is true only for solver status ``optimal`` *and* a certificate whose
-        eigenvalues pass the re-check in the paper's units; anything else is reported by status.
+        ``feasible`` is true only for a certificate whose eigenvalues pass the re-check in the
+        paper's units, from solver status ``optimal``, or ``optimal_inaccurate`` when no cap gives
+        ``optimal`` (the re-check, not the solver's tolerance, is the proof; Clarabel's last
+        digits, and so which of the two it says near a boundary, vary with the CPU's instruction
+        set); anything else is reported by status.
         """
         if self.far_outside(alpha1, lam):
             return LmiResult(False, "infeasible")
@@ -329,17 +332,18 @@ class LmiSolver:
         for cap in GAMMA2_CAPS:
             problem, (P, tau, g2) = self._bound_problem(cap)
             status = self._run(problem)
-            if status != self.cp.OPTIMAL or P.value is None:
+            if status not in (self.cp.OPTIMAL, self.cp.OPTIMAL_INACCURATE) or P.value is None:
                 result = LmiResult(False, status)
             else:
                 tau_v, g2_v = float(tau.value), float(g2.value)
                 p, lmi_max, p_min, ok = self._certify(alpha1, lam, P.value, tau_v, 1.0, g2_v)
                 result = LmiResult(ok, status if ok else "certificate_failed", p, tau_v, 1.0, g2_v, lmi_max, p_min)
-            if result.feasible:
+            if result.feasible and status == self.cp.OPTIMAL:
                 return result
             if result.status in ("infeasible", "infeasible_inaccurate"):
                 return result  # infeasibility does not depend on the cap
-            first = first or result
+            if first is None or (result.feasible and not first.feasible):
+                first = result  # an inaccurate optimum is a valid, maybe looser, bound: kept only if no cap gives better
         return first
 
     def far_outside(self, alpha1: float, lam: float) -> bool:
@@ -548,9 +552,12 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
     from the paper's LMI (``base``: a :func:`bound_report`, whose region, lambda and G_H are
     used), iterate from zero to the least fixed point:
 
-    - the triangle's rows are at most :math:`ho = ar\Delta + ar v\, d` (``latest``) or
+    - the triangle's rows are at most :math:`
+ho = ar\Delta + ar v\, d` (``latest``) or
       :math:`ar\Delta` (``aligned``) off the design rows; :math:`\sigma = \sigma_{min}(R^*) -
-      \sqrt 2 ho > 0` (the non-degeneracy that replaces Lemma 1), :math:`ar r_i = |r_i^*| + ho`;
+      \sqrt 2 
+ho > 0` (the non-degeneracy that replaces Lemma 1), :math:`ar r_i = |r_i^*| + 
+ho`;
     - the remainder of eq. (g): :math:`\epsilon = 	frac{M_H}{2\sigma} \sum_i ar r_i^2`, its
       Lipschitz constant in the samples :math:`L_b`;
     - :math:`lpha_2 = k_0 (\epsilon + M_H ar v d_b)`, :math:`b = \kappa\, lpha_2`;

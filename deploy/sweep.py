@@ -338,6 +338,38 @@ def _metrics(scenario: Scenario, leader: np.ndarray, steps: np.ndarray, grad_row
             "peak_gradient_error": peak, "median_gradient_error": median}
 
 
+
+def arithmetic() -> dict:
+    """Which floating-point results this machine gives, as a fingerprint, with the CPU and numpy.
+
+    A run under faults carries a change in the last bit of one ``exp`` into a final error that
+    differs by percent (measured: the delay-loss sweep re-run on another CPU matched its committed
+    final errors to 1e-9 in 61 of 150 rows; glibc's FMA and non-FMA ``exp`` alone move a lossy
+    run's final error by 3 %). So committed rows are reproduced bit for bit only where this
+    fingerprint is the same: libm's and numpy's ``exp``, ``log``, trigonometry and a small solve
+    over fixed inputs (tests/reference.py)."""
+    import platform
+
+    import numpy as np
+
+    x = np.linspace(-30.0, 3.0, 997)
+    m = np.array([[3.0, 1.0 / 3.0], [2.0 / 7.0, 5.0]])
+    parts = [np.exp(x), np.log1p(np.abs(x)), np.sin(x), np.cos(x), np.arctan2(x, 1.0 + x * x), np.hypot(x, 0.1),
+             np.array([math.exp(v) for v in x]), np.linalg.solve(m, np.array([1.0, 1.0 / 9.0])), np.linalg.svd(m)[1]]
+    digest = hashlib.sha256(b"".join(np.ascontiguousarray(p, dtype=float).tobytes() for p in parts)).hexdigest()
+    cpu = next((line.split(":", 1)[1].strip() for line in _read_lines("/proc/cpuinfo") if line.startswith("model name")),
+               platform.processor() or platform.machine())
+    return {"fingerprint": digest[:16], "cpu": cpu, "numpy": np.__version__}
+
+
+def _read_lines(path: str) -> list[str]:
+    try:
+        with open(path) as f:
+            return f.read().splitlines()
+    except OSError:
+        return []
+
+
 def run_point(args: tuple) -> dict:
     """One grid point (in a worker process for ``--jobs``); a point that fails is recorded with
     ``status = "error: ..."``, never the end of the sweep."""
@@ -521,6 +553,7 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         "jitter_fraction": sweep.jitter_fraction,
         "wall_s": wall,
         "simulated_s_per_wall_s": len(results) * sweep.duration / wall,
+        "arithmetic": arithmetic(),
         "axes": list(sweep.columns),
         "ideal": {"final_error_m": first["final_error_m"], "time_to_1m_s": first["time_to_1m_s"]},
         "bound": first["bound"],

@@ -4,10 +4,12 @@ Every run of deploy/sweeps/delay-compensation.toml that the derivation covers --
 window's information age has a finite bound, it formed g at every step there -- must end inside
 the bound at that age: a run outside is a bug in the derivation or the code. Checked on the
 committed results (all 2800 runs) and on the study's points at the smallest delays re-run now
-(which must also reproduce the committed rows, so the committed results are this code's).
+(which must also reproduce the committed rows, so the committed results are this code's: bit for
+bit on the arithmetic that wrote them, else as tests/reference.py says).
 """
 
 import concurrent.futures
+import json
 import multiprocessing
 
 import pytest
@@ -16,6 +18,7 @@ from common.theory import bound_report, delay_margin
 from deploy.boundcheck import check_runs, load_rows
 from deploy.sweep import load_sweep, run_point, sweep_tasks
 from tests.conftest import ROOT
+from tests.reference import differing, same_arithmetic
 
 STUDY = ROOT / "deploy" / "sweeps" / "delay-compensation.toml"
 RESULTS = ROOT / "deploy" / "sweeps" / "delay-compensation-results" / "results.json"
@@ -62,9 +65,13 @@ def test_the_smallest_delays_rerun_now_give_the_committed_rows_and_stay_inside(s
     assert len(chosen) == 8
     with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         rows = list(pool.map(run_point, chosen))
+    # bit for bit where this machine computes as the one that wrote them (tests/reference.py);
+    # elsewhere the on-time rows' floats to 1e-9 and the lossy rows' network columns exactly
+    on_time = [r for r in rows if r["loss"] == 0.0]
+    same = same_arithmetic(json.loads(RESULTS.read_text()), on_time[0], committed[_key(on_time[0])])
     for row in rows:
-        ref = committed[_key(row)]
-        assert {k: row[k] for k in ref if k != "wall_s"} == {k: v for k, v in ref.items() if k != "wall_s"}
+        floats = "exact" if same else ("close" if row["loss"] == 0.0 else "skip")
+        assert not differing(row, committed[_key(row)], floats), (_key(row), differing(row, committed[_key(row)], floats))
     check = check_runs(sweep.base, base, rows)
     assert not check["outside"], check["outside"]
     assert check["a_priori"]["covered"] >= 4  # delay 0.05, no loss, no gate: both estimators and compensations

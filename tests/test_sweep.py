@@ -11,6 +11,7 @@ from common.scenario import ScenarioError
 from common.scenario import parse_scenario
 from deploy.sweep import load_sweep
 from tests.conftest import ROOT
+from tests.reference import differing, same_arithmetic
 
 TRISEEK = [sys.executable, "-m", "deploy.cli"]
 
@@ -166,18 +167,23 @@ def test_a_bad_axis_names_the_file_and_the_grid_key(tmp_path, grid, key):
 
 @pytest.mark.parametrize("name", ["delay-loss", "delay-loss-gated"])
 def test_the_shipped_sweeps_give_their_committed_rows(tmp_path, name):
-    """The committed results are the reference: the same points give the same final errors, bit for bit."""
+    """The committed results are the reference: the same points give the same rows -- bit for bit
+    where this machine's arithmetic is the one that wrote them, else as tests/reference.py says."""
     from deploy.sweep import run_point, sweep_tasks
 
     sweep = load_sweep(ROOT / "deploy" / "sweeps" / f"{name}.toml")
-    committed = json.loads((ROOT / "deploy" / "sweeps" / f"{name}-results" / "results.json").read_text())
+    doc = json.loads((ROOT / "deploy" / "sweeps" / f"{name}-results" / "results.json").read_text())
+    committed = doc["results"]
     points, tasks, _refs = sweep_tasks(sweep, tmp_path)
-    assert [{k: r[k] for k in ("delay", "loss", "estimator", "seed")} for r in committed["results"]] == points
-    for n in (0, 61, len(points) - 1):  # no faults; delay 1 s loss 0.5; delay 20 s loss 0.9
-        row = run_point(tasks[n])
-        ref = committed["results"][n]
+    assert [{k: r[k] for k in ("delay", "loss", "estimator", "seed")} for r in committed] == points
+    chosen = (0, 61, len(points) - 1)  # no faults; delay 20 s, no loss; delay 20 s, loss 0.9
+    assert [(points[n]["delay"], points[n]["loss"]) for n in chosen] == [(0.0, 0.0), (20.0, 0.0), (20.0, 0.9)]
+    rows = {n: run_point(tasks[n]) for n in chosen}
+    same = same_arithmetic(doc, rows[0], committed[0])
+    for n in chosen:
         # every column the committed rows have (later versions add columns, never change one)
-        assert {k: row.get(k, "missing") for k in ref if k != "wall_s"} == {k: v for k, v in ref.items() if k != "wall_s"}
+        floats = "exact" if same else ("close" if n == 0 else "skip")
+        assert not differing(rows[n], committed[n], floats), (n, floats, differing(rows[n], committed[n], floats))
 
 
 def test_the_bootstrap_interval_of_the_median_matches_its_large_sample_width():

@@ -73,7 +73,7 @@ def test_lmi_on_both_sides_of_the_isotropic_boundary(field1, lam):
     solver = theory.LmiSolver(field1.field.hessian(field1.source), k.k0, k.k1, k.k2)
     inside = solver.solve(2 * 0.95 * gh_star * k.k0, lam)
     outside = solver.solve(2 * 1.05 * gh_star * k.k0, lam)
-    assert inside.feasible and inside.status == "optimal"
+    assert inside.feasible and inside.status in ("optimal", "optimal_inaccurate")
     assert inside.lmi_max_eig < 0 and inside.p_min_eig > 0
     assert not outside.feasible
     expected = (2 * k.k0 * h - lam - 4 * k.k0 * 0.95 * gh_star)

@@ -1,0 +1,66 @@
+"""Rows computed now against the rows committed with a study.
+
+Within one machine a run is reproduced bit for bit (a lockstep run against the in-process one,
+one seed twice: those tests compare with ``==``). A committed row may come from another CPU,
+whose ``exp`` differs in the last bit (numpy's AVX-512 kernels, glibc's FMA variant), and a run
+under faults carries that into its final error: re-run on an AVX2-only AMD EPYC, the delay-loss
+sweep matched its committed final errors to 1e-9 in 61 of 150 rows, and differed by up to 280x
+in one at 20 s of delay. What does not depend on the arithmetic -- the network's behaviour, drawn
+from the run's seed: status, deadline misses, steps without a gradient in an ungated run -- is
+the same in every row (150 of 150 there).
+
+So against a committed study: the columns that are not floats exactly, always; the floats bit
+for bit where the arithmetic is the same (the results' ``arithmetic`` fingerprint, or, for results
+written before it existed, the fault-free row reproduced bit for bit); elsewhere only a fault-free
+row's floats, to :data:`REL` or :data:`ABS`.
+"""
+
+import math
+
+from deploy.sweep import arithmetic
+
+#: relative agreement of a fault-free row's float across arithmetics
+REL = 1e-9
+#: absolute agreement, for floats near zero (a settled formation error of 1e-9 m)
+ABS = 1e-9
+#: never compared: the host's time
+SKIP = ("wall_s",)
+
+
+def _is_float(v) -> bool:
+    return isinstance(v, float)
+
+
+def _close(a, b) -> bool:
+    if not (isinstance(a, (int, float)) and not isinstance(a, bool)):
+        return False
+    if math.isnan(b) or math.isinf(b):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    return math.isclose(a, b, rel_tol=REL, abs_tol=ABS)
+
+
+def same_arithmetic(doc: dict, fault_free_now: dict, fault_free_ref: dict) -> bool:
+    """Whether this machine computes as the one that wrote ``doc`` (a sweep's results.json)."""
+    fingerprint = (doc.get("arithmetic") or {}).get("fingerprint")
+    if fingerprint is not None:
+        return fingerprint == arithmetic()["fingerprint"]
+    return not differing(fault_free_now, fault_free_ref, floats="exact")
+
+
+def differing(row: dict, ref: dict, floats: str = "exact") -> dict:
+    """The committed columns where ``row`` disagrees with ``ref``: key -> (now, committed).
+
+    ``floats``: ``"exact"`` (bit for bit), ``"close"`` (to REL/ABS) or ``"skip"``; every other
+    column is compared exactly."""
+    out = {}
+    for k, v in ref.items():
+        if k in SKIP:
+            continue
+        now = row.get(k, "missing")
+        if (_is_float(v) or _is_float(now)) and floats != "exact":
+            ok = floats == "skip" or _close(now, v)
+        else:
+            ok = now == v
+        if not ok:
+            out[k] = (now, v)
+    return out
