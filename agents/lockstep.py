@@ -12,15 +12,29 @@ wall-clock run -- but time is the coordinator's (:mod:`deploy.lockstep`). For ea
    network layer at ``stamp`` (delivered now, delayed, dropped, duplicated);
 4. runs the agent as far as its operations go at ``stamp`` (:class:`~agents.virtual.Runner`);
    a field query is a real Zenoh query, answered by the field service in virtual time;
-5. answers with a :class:`~common.messages.Done`: states published so far, the earliest time
+5. if the tick has ``early`` counts, takes those states too and runs the agent again (below);
+6. answers with a :class:`~common.messages.Done`: states published so far, the earliest time
    it has anything to do, whether its steps are done.
 
 Step 3 is the in-process world's end of a superstep, so a lockstep run is the in-process run,
 bit for bit, whatever the host's load.
+
+**Ahead of time.** A step's first superstep only publishes the agents' states, and the second
+delivers them. In ``local`` gradient mode, an agent whose next operation is a
+:class:`~agents.step.StepStart` at ``t`` -- with no process fault of the plan in ``(now, t]`` --
+publishes its state for ``t`` at once, ahead of time, and says so in its Done (``ahead``); the
+state depends on its own position, measurement and velocity only. When every agent that wakes
+at ``t`` did so, the coordinator's tick for ``t`` carries their counts as ``early``: each agent
+runs what the first superstep would have run, takes the early states where that superstep would
+have ended, and runs again -- the same operations on the same messages in the same order, in one
+superstep instead of two (half the ticks and answers of a fault-free run). Otherwise the states
+published ahead are taken as if published at ``t``, in the superstep after it. ``leader`` mode,
+where a superstep's first run can publish (the leader's g), never runs ahead.
 """
 
 from __future__ import annotations
 
+import bisect
 import collections
 import math
 import os
@@ -28,7 +42,7 @@ import queue
 import threading
 import time
 
-from agents.step import Agent
+from agents.step import Agent, StepStart
 from agents.virtual import Runner
 from common import keys, messages, roster
 from common.io.clock import Interrupted, LockstepClock
@@ -116,6 +130,9 @@ class LockstepAgent:
         self.paused = False
         self._held: list = []
         self.ticks: queue.SimpleQueue = queue.SimpleQueue()
+        self._ahead: list | None = None  # [t, n]: the last n states sent are for time t, sent ahead of it
+        self._runs_ahead = agent.mode == "local"
+        self._fault_times = sorted(p.at for p in agent.scenario.faults.processes)
 
     def listen(self) -> None:
         """Subscribe to the peers' states and to the ticks (before the process says it is ready)."""
@@ -181,6 +198,22 @@ class LockstepAgent:
                 if self.stop.is_set():
                     raise Interrupted() from None
 
+    def _run_ahead(self, runner: Runner) -> None:
+        """Publish the next step's state now if that cannot change what it is (module docstring)."""
+        op, now = runner.op, self.clock.now()
+        if not (self._runs_ahead and type(op) is StepStart and op.t > now):
+            return
+        i = bisect.bisect_right(self._fault_times, now)
+        if i < len(self._fault_times) and self._fault_times[i] <= op.t:
+            return  # a crash or pause in between: the step runs in its time
+        sent = self.sent
+        self.clock.t = op.t  # what the agent reads meanwhile (its state's stamp) is the step's time
+        try:
+            runner.run_ahead()
+        finally:
+            self.clock.t = now
+        self._ahead = [op.t, self.sent - sent]
+
     def run(self) -> None:
         """Supersteps until the final tick; raises :class:`~common.io.clock.Interrupted` on stop."""
         runner = Runner(self.agent, self._answer)
@@ -206,10 +239,19 @@ class LockstepAgent:
             self.arrivals.take({r: n for r, n in tick.sent.items() if r != self.role})
             if tick.final:
                 return
+            now = self.clock.now()
+            if self._ahead is not None and self._ahead[0] <= now:
+                self._ahead = None  # what was sent ahead is for now: taken as published now
             if not self.paused and not runner.finished:
-                runner.run(self.clock.now())
-            wake = min(math.inf if (self.paused or runner.finished) else runner.wake_time(self.clock.now()),
+                runner.run(now)
+            if tick.early is not None:  # where the superstep that published them would have ended
+                self.arrivals.take({r: n for r, n in tick.early.items() if r != self.role})
+                if not self.paused and not runner.finished:
+                    runner.run(now)
+            if not self.paused and not runner.finished:
+                self._run_ahead(runner)
+            wake = min(math.inf if (self.paused or runner.finished) else runner.wake_time(now),
                        self.clock.next_event())
-            done = messages.Done(self.role, epoch, self.clock.now(), self.sent,
-                                 None if math.isinf(wake) else wake, runner.finished)
+            done = messages.Done(self.role, epoch, now, self.sent, None if math.isinf(wake) else wake,
+                                 runner.finished, self._ahead)
             self.zenoh.publish(keys.clock_done(self.run_id, self.role), messages.encode(done))

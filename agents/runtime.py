@@ -6,7 +6,7 @@ from __future__ import annotations
 import threading
 import time
 
-from agents.step import Agent, Query, SleepUntil, WaitFor
+from agents.step import Agent, Published, Query, SleepUntil, WaitFor
 from common.io.clock import Interrupted, WallClock
 
 #: Wall seconds a field query may always wait, even when its step is already late.
@@ -53,7 +53,9 @@ def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threadi
     while True:
         if stop.is_set():
             raise Interrupted()
-        if isinstance(op, SleepUntil):
+        if isinstance(op, Published):
+            result = None  # the same instant: no wait, no wake-up to measure
+        elif isinstance(op, SleepUntil):
             clock.wait(None, op.t, stop)
             agent.stats.wake_lateness_s.append(-clock.wall_remaining(op.t))  # the host, measured beside the run
             result = None

@@ -48,6 +48,20 @@ class SleepUntil:
 
 
 @dataclass(frozen=True)
+class StepStart(SleepUntil):
+    """Resume at step time ``t`` and publish the step's state. What the agent does from here to
+    the :class:`Published` that follows depends on its own position, measurement and velocity
+    only -- nothing delivered meanwhile changes it -- so a process on the lockstep clock may do
+    it ahead of ``t`` (:mod:`agents.lockstep`). Every other driver treats it as a SleepUntil."""
+
+
+@dataclass(frozen=True)
+class Published(SleepUntil):
+    """The step's publication at ``t`` is done; the agent goes on at the same instant (every
+    driver passes it at once: its ``t`` is now)."""
+
+
+@dataclass(frozen=True)
 class Query:
     """Send ``payload`` to the queryable ``key``; resume with the reply bytes or ``None``.
 
@@ -308,7 +322,7 @@ class Agent:
         measurement = yield from self._measure(0, self.dt)
         for k in range(self.n_steps + 1):
             t_k = k * self.dt
-            yield SleepUntil(t_k)
+            yield StepStart(t_k) if k < self.n_steps else SleepUntil(t_k)
             deadline = t_k + self.dt
             own = None
             if measurement is not None:
@@ -325,6 +339,7 @@ class Agent:
                                                     None, int(own is not None), self._query_seq))
                 self.flush_report(t_k)
                 break
+            yield Published(t_k)  # the peers' on-time states of step k-1 may still come before t_k: ask now
             peers = self._waits_for(k)
             on_time = yield WaitFor(lambda k=k, peers=peers: self._have_step(k, peers), deadline)
             if not on_time:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from typing import Callable
 
-from agents.step import Agent, Query, SleepUntil, WaitFor
+from agents.step import Agent, Published, Query, SleepUntil, StepStart, WaitFor
 
 #: ``answer(op) -> (t, reply)``: when a field query is answered (or given up: reply ``None``).
 Answer = Callable[[Query], tuple[float, "bytes | None"]]
@@ -60,6 +60,19 @@ class Runner:
                 op = None
         self.op = op
         return progressed
+
+    def run_ahead(self) -> bool:
+        """If the pending operation is a :class:`~agents.step.StepStart`, carry out the step's
+        publication now, ahead of its time, up to the :class:`~agents.step.Published` that follows
+        (the caller shows the agent the step's time meanwhile). Whether it did."""
+        op = self.op
+        if type(op) is not StepStart:
+            return False
+        nxt = self._gen.send(None)
+        if not (type(nxt) is Published and nxt.t == op.t):
+            raise RuntimeError(f"the agent's {op!r} was followed by {nxt!r}, not by its Published")
+        self.op = nxt
+        return True
 
     def wake_time(self, now: float) -> float:
         """The earliest simulated time the pending operation can complete (``inf`` when finished)."""

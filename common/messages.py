@@ -159,7 +159,10 @@ class Tick:
     ``sent``: per agent, how many states it has published up to the end of the last superstep
     (a receiver takes exactly those before it runs: termination detection by counts, no
     timeouts); ``crashed``: agents crashed at this instant; ``paused``: ``[role, until]`` of
-    agents paused from this instant; ``final``: the run is over (take what was sent, report, exit)."""
+    agents paused from this instant; ``final``: the run is over (take what was sent, report, exit);
+    ``early``: ``None``, or per agent the count to take after a first run at this instant -- the
+    states published ahead for it (:class:`Done` ``ahead``), taken where the superstep they
+    stand for would have ended, then the agents run again: one superstep for two."""
 
     sender: str
     seq: int
@@ -168,13 +171,16 @@ class Tick:
     crashed: list
     paused: list
     final: bool = False
+    early: dict | None = None
 
 
 @dataclass(frozen=True)
 class Done:
     """A process's answer to tick ``seq``: it ran as far as it could at ``stamp``. ``sent``: its
     states published so far; ``wake``: the earliest simulated time it has anything to do
-    (``None``: never); ``finished``: its steps are done."""
+    (``None``: never); ``finished``: its steps are done; ``ahead``: ``None``, or ``[t, n]``: the
+    last ``n`` of ``sent`` are its publication for time ``t``, made ahead of it
+    (:mod:`agents.lockstep`) and not to be taken before ``t``."""
 
     sender: str
     seq: int
@@ -182,6 +188,7 @@ class Done:
     sent: int
     wake: float | None
     finished: bool
+    ahead: list | None = None
 
 
 @dataclass(frozen=True)
@@ -323,12 +330,20 @@ def _decode(payload: bytes):
             raise MessageError("paused: expected [role, until] pairs")
         if type(final) is not bool:
             raise MessageError("final: expected true or false")
-        return Tick(sender, seq, stamp, sent, crashed, paused, final)
+        early = d.get("early")
+        if not (early is None or (isinstance(early, dict)
+                                  and all(type(k) is str and type(v) is int and v >= 0 for k, v in early.items()))):
+            raise MessageError("early: expected null or a map of role -> count")
+        return Tick(sender, seq, stamp, sent, crashed, paused, final, early)
     if schema == DONE:
-        wake, finished = d.get("wake"), d.get("finished")
+        wake, finished, ahead = d.get("wake"), d.get("finished"), d.get("ahead")
         if type(finished) is not bool:
             raise MessageError("finished: expected true or false")
-        return Done(sender, seq, stamp, _int(d, "sent"), None if wake is None else _num(d, "wake"), finished)
+        sent = _int(d, "sent")
+        if not (ahead is None or (type(ahead) is list and len(ahead) == 2 and _ok(ahead[0]) and type(ahead[1]) is int
+                                  and 0 <= ahead[1] <= sent)):
+            raise MessageError("ahead: expected null or [time, count] with 0 <= count <= sent")
+        return Done(sender, seq, stamp, sent, None if wake is None else _num(d, "wake"), finished, ahead)
     return Log(sender, seq, stamp, _str(d, "level"), _str(d, "text"))
 
 

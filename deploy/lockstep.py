@@ -13,7 +13,12 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
   delayed delivery, the end of a pause) and of the plan's process faults, which are applied
   there: a crash is a SIGKILL by the supervisor and a notice in the tick, a pause a notice (the
   paused agent holds its deliveries and does not step, as in-process); a pause or crash of the
-  field service is in the network layer's query rule, and a crash also kills the process.
+  field service is in the network layer's query rule, and a crash also kills the process;
+- states an agent published ahead of time (:mod:`agents.lockstep`, Done ``ahead``) are not
+  counted before their time; at their time, if every agent that wakes then published ahead,
+  the tick carries them as ``early`` (taken after a first run: the two supersteps of a step's
+  instant in one), else they count as published at that instant and the next superstep
+  takes them.
 
 No sleeps and no timeouts decide anything: the waits only watch for a child that died and for
 an overall wall-time limit, either of which fails the run.
@@ -53,6 +58,7 @@ class Coordinator:
         self._done: dict[str, messages.Done] = {}
         self.supersteps = 0
         self.instants = 0
+        self.early_ticks = 0  # instants whose two supersteps ran as one (states published ahead)
         self.injected: list[str] = []  # the process faults it applied, for the run's status
         self._live = set(roster.AGENTS)
         self._sent = {r: 0 for r in roster.AGENTS}
@@ -67,10 +73,12 @@ class Coordinator:
         self._sub.undeclare()
         self._pub.undeclare()
 
-    def _tick(self, crashed: list, paused: list, final: bool = False) -> None:
+    def _tick(self, crashed: list, paused: list, final: bool = False, sent: dict | None = None,
+              early: dict | None = None) -> None:
         self._epoch += 1
-        self._pub.put(messages.encode(messages.Tick(roster.LAUNCHER, self._epoch, self._t, dict(self._sent),
-                                                    crashed, paused, final)))
+        self._pub.put(messages.encode(messages.Tick(roster.LAUNCHER, self._epoch, self._t,
+                                                    dict(self._sent) if sent is None else sent,
+                                                    crashed, paused, final, early)))
 
     def _on_done(self, sample) -> None:
         role = keys.role_of(str(sample.key_expr))
@@ -99,7 +107,8 @@ class Coordinator:
         answers = {r: self._done[r] for r in self._live}
         before = dict(self._sent)
         for r, done in answers.items():
-            self._sent[r] = done.sent
+            # what was published ahead of its time is not published yet
+            self._sent[r] = done.sent - (done.ahead[1] if done.ahead is not None else 0)
         if self._sent != before:
             self._tick([], [])  # what was published is taken at the same instant
             return
@@ -130,6 +139,15 @@ class Coordinator:
         if not self._live:
             self._finish()
             return
+        due = [r for r in self._live if answers[r].wake == nxt]
+        if due and not (crashed or paused) and all(answers[r].ahead is not None and answers[r].ahead[0] == nxt
+                                                   for r in due):
+            sent = dict(self._sent)
+            for r in due:
+                self._sent[r] = answers[r].sent
+            self.early_ticks += 1
+            self._tick(crashed, paused, sent=sent, early=dict(self._sent))
+            return
         self._tick(crashed, paused)
 
     def _finish(self) -> None:
@@ -153,5 +171,6 @@ class Coordinator:
                 self._cond.wait(WATCH_S)
         if self._error is not None:
             raise self._error if isinstance(self._error, LockstepFailed) else LockstepFailed(str(self._error))
-        return {"supersteps": self.supersteps, "instants": self.instants, "virtual_end_s": self._t,
+        return {"supersteps": self.supersteps, "instants": self.instants, "early_ticks": self.early_ticks,
+                "virtual_end_s": self._t,
                 "lockstep_wall_s": time.perf_counter() - t0}

@@ -70,6 +70,9 @@ def test_a_fault_free_lockstep_run_is_the_euler_recursion(tmp_path, layout, mode
     out = tmp_path / "run"
     summary = _run(out, "paper-field1", "--duration", "30", "--layout", layout, "--gradient", mode)
     assert summary["status"] == "ok" and summary["clock"] == "lockstep" and summary["deadline_misses"] == 0
+    # in local mode every step's instant but the first and the last is one superstep (states
+    # published ahead); in leader mode, where the leader publishes after computing g, none is
+    assert summary["lockstep"]["early_ticks"] == (299 if mode == "local" else 0), summary["lockstep"]
     scenario, run = _assert_same_as_inproc(out, tmp_path)
     dist = _positions(read_trace(out / "trace.mcap"), 300)
     np.testing.assert_allclose(dist, ideal.euler(scenario), rtol=0, atol=1e-9)
@@ -97,6 +100,7 @@ def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, fie
         out = tmp_path / name
         summary = _run(out, str(path))
         assert summary["clock"] == "lockstep", summary
+        assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], (name, summary["lockstep"])
         _assert_same_as_inproc(out, tmp_path)
 
 
@@ -124,6 +128,9 @@ def test_a_lockstep_run_with_crash_and_pauses_equals_the_inproc_run(tmp_path, fi
     assert summary["status"] == "degraded" and "agent 1 crashed at t=40 s" in summary["reason"]
     assert "agent 2 paused for 4 s at t=12 s" in summary["reason"]
     assert {p["role"]: p["exit_code"] for p in summary["processes"]}["1"] == -9
+    # both ways through an instant: one superstep where every waking agent published ahead, two
+    # around the faults, where no agent publishes ahead
+    assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], summary["lockstep"]
     _assert_same_as_inproc(out, tmp_path)
 
 

@@ -18,6 +18,10 @@ from common.io.transport import key_matches
     messages.Control("launcher", 1, 0.0, "start", 1700000000.25),
     messages.Diag("0", 1, 50.0, {"steps": 500, "status": "ok"}),
     messages.Log("field", 4, 1.0, "info", "hello"),
+    messages.Tick("launcher", 5, 0.4, {"0": 3, "1": 3, "2": 2}, [], [["2", 1.5]]),
+    messages.Tick("launcher", 6, 0.5, {"0": 3, "1": 3, "2": 3}, [], [], False, {"0": 4, "1": 4, "2": 4}),
+    messages.Done("1", 6, 0.5, 4, 0.6, False, [0.6, 1]),
+    messages.Done("2", 7, 0.5, 4, None, True),
 ])
 def test_round_trip(msg):
     assert messages.decode(messages.encode(msg)) == msg
@@ -46,6 +50,12 @@ def _state(**over):
     (msgpack.packb({"schema": messages.CONTROL, "sender": "l", "seq": 1, "stamp": 0.0, "command": "explode",
                     "start_wall": 0.0}), "control command"),
     (messages.encode_field_error(1, 0.0, "bad query"), "field service error"),
+    (msgpack.packb({"schema": messages.TICK, "sender": "l", "seq": 1, "stamp": 0.0, "sent": {}, "crashed": [],
+                    "paused": [], "final": False, "early": {"0": -1}}), "early"),
+    (msgpack.packb({"schema": messages.DONE, "sender": "0", "seq": 1, "stamp": 0.0, "sent": 2, "wake": 0.1,
+                    "finished": False, "ahead": [0.1, 3]}), "ahead"),
+    (msgpack.packb({"schema": messages.DONE, "sender": "0", "seq": 1, "stamp": 0.0, "sent": 2, "wake": 0.1,
+                    "finished": False, "ahead": [math.inf, 1]}), "ahead"),
 ])
 def test_malformed_payloads_are_rejected_with_a_reason(payload, expected):
     with pytest.raises(messages.MessageError, match=expected):
