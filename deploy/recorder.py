@@ -9,13 +9,14 @@ after the run's ``stop`` control message once every process's final diag is in (
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import queue
 import sys
 import time
 from pathlib import Path
 
-from common import keys, roster
+from common import keys, messages, roster
 from common.io.proc import (SessionError, TokenWatcher, add_zenoh_arguments, attach_bus_log, close_session,
                             detach_bus_log, hard_exit, open_session, start)
 from common.io.trace import TraceError, TraceWriter
@@ -93,22 +94,40 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # final diag -- its last message, so everything it sent before is in (one session's
         # messages arrive in order; its liveliness token may go before them) -- or nothing has
         # come for QUIET_S (a process that died without one), at most FINISH_CAP_S.
+        # On the lockstep clock nothing is ever lost, so an agent's diag, which counts the states
+        # and reports it sent, is also awaited for: the recorder ends once it holds them all
+        # (Zenoh delivers one link's messages in order, but a message can take another route).
         finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in scenario.faults.crashed}
-        stop_seen = None
+        agent_diags = {keys.diag(run_id, r): r for r in roster.AGENTS}
+        expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent
+        taken: collections.Counter = collections.Counter()
+        stop_seen = finals_seen = None
         last_message = time.monotonic()
         while not stop.is_set():
             try:
                 key, payload, t, source = inbox.get(timeout=0.1)
                 take(key, payload, t, source)
+                taken[key] += 1
                 finals.discard(key)
+                if lockstep and key in agent_diags:
+                    expected.update(_sent_by(agent_diags[key], run_id, payload))
                 last_message = time.monotonic()
             except queue.Empty:
                 pass
             now = time.monotonic()
             if writer.stopped and stop_seen is None:
                 stop_seen = now
-            if stop_seen is not None and ((not finals and inbox.empty()) or now - last_message > QUIET_S
+            short = {k: n - taken[k] for k, n in expected.items() if taken[k] < n}
+            if short and not finals and inbox.empty() and finals_seen is None:
+                finals_seen = (now, sum(short.values()))  # every diag in, yet messages they count are not
+            if stop_seen is not None and ((not finals and inbox.empty() and not short) or now - last_message > QUIET_S
                                           or now - stop_seen > FINISH_CAP_S):
+                if short:
+                    log.warning("ending the trace without %d messages the senders' diags count (%s): never received",
+                                sum(short.values()), ", ".join(f"{k.split('/', 2)[-1]}: {n}" for k, n in sorted(short.items())))
+                elif finals_seen is not None:
+                    log.warning("%d messages came %.0f ms after their senders' final diags (out of order)",
+                                finals_seen[1], 1e3 * (now - finals_seen[0]))
                 break
             if time.monotonic() >= next_flush:
                 writer.flush()
@@ -145,6 +164,21 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         if not close_session(session, log):
             hard_exit(code)
     return code
+
+
+def _sent_by(role: str, run_id: str, payload: bytes) -> dict[str, int]:
+    """From agent ``role``'s final diag: key -> how many states and reports it says it sent."""
+    try:
+        msg = messages.decode(payload)
+    except messages.MessageError:
+        return {}
+    stats = msg.stats if isinstance(msg, messages.Diag) else {}
+    out = {}
+    for key, stat in ((keys.state(run_id, role), "states_published"), (keys.report(run_id, role), "reports")):
+        n = stats.get(stat)
+        if type(n) is int and n >= 0:
+            out[key] = n
+    return out
 
 
 def _drain(take, inbox: queue.SimpleQueue) -> None:

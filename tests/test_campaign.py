@@ -163,9 +163,11 @@ def test_fault_campaign(campaign, exact_error, role, sig):
         assert r["rc"] == 0, where
         trace = read_trace(r["out"] / "trace.mcap")
         complete = all(len(trace.steps[a]) == STEPS + 1 and len(trace.states[a]) == STEPS + 1 for a in "012")
+        # what the recorder says it waited for, or never received (deploy/recorder.py)
+        said = [line for line in (r["out"] / "recorder.log").read_text().splitlines() if "WARNING" in line]
         if role != "recorder" or complete:
-            assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error)
-            assert complete and summary["status"] == "ok", (where, summary["status"], summary["reason"])
+            assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error, said)
+            assert complete and summary["status"] == "ok", (where, summary["status"], summary["reason"], said)
             assert review["final_error_m"] == exact_error and review["status"] == "ok", (where, review["status"])
         else:
             assert summary["status"] == "degraded" and "trace incomplete" in summary["reason"], (where, summary["reason"])

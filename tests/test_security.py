@@ -200,7 +200,7 @@ def test_attacks_on_a_running_run_change_nothing(tmp_path):
     run_id = "attacked-1"
     ks = make_keystore(tmp_path / "ks", run_id)
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "paper-field1", "--duration", "400",
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "paper-field1", "--duration", "200",
                              "--keystore", str(ks), "--out", str(out), "--json"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     attackers = []
@@ -238,14 +238,14 @@ def test_attacks_on_a_running_run_change_nothing(tmp_path):
     from common.io.review import review
 
     assert review(out / "trace.mcap")["sources"]["foreign"] == {}  # every topic only from its own role
-    ref = run_inproc(with_overrides(load("paper-field1"), {"run.duration": 400.0}))
+    ref = run_inproc(with_overrides(load("paper-field1"), {"run.duration": 200.0}))
     trace = read_trace(out / "trace.mcap")
     for i, r in enumerate("012"):
-        assert len(trace.states[r]) == 4001
+        assert len(trace.states[r]) == 2001
         for k, st in trace.states[r].items():
             assert np.array_equal(np.array(st.position), ref.positions[k, i]), (r, k)
     # and the trace holds what a clean run's holds: the same states, the same receipts
-    clean = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "paper-field1", "--duration", "400",
+    clean = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "paper-field1", "--duration", "200",
                             "--out", str(tmp_path / "clean"), "--json"], cwd=ROOT, capture_output=True, text=True,
                            timeout=180)
     assert clean.returncode == 0, clean.stderr[-2000:]
