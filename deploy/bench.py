@@ -5,12 +5,15 @@ The machines are shared and noisy, so these are reported, never asserted in test
 
 from __future__ import annotations
 
+import json
+import math
+import queue
 import statistics
 import time
 
 import numpy as np
 
-from common import keys, roster
+from common import keys, messages, roster
 from common.scenario import with_overrides
 from deploy.catalog import load
 
@@ -93,10 +96,26 @@ def _pong_main(argv: list[str]) -> int:
     transport = ZenohTransport(session)
     transport.declare_publisher(pong_key)
     transport.subscribe(ping_key, lambda _k, payload: transport.publish(pong_key, payload))
+    # a bare queryable, as the field service's (a sample-sized reply): its CPU from the first
+    # query answered to the last
+    reply = messages.encode(messages.FieldSample(roster.FIELD, 1, 0.1, (100.0, 100.0), 999.0, time.time()))
+    served = {"n": 0, "first": None, "last": None}
+
+    def on_query(query) -> None:
+        served["first"] = served["first"] or time.process_time()
+        query.reply(query.key_expr, reply)
+        served["n"] += 1
+        served["last"] = time.process_time()
+
+    queryable = session.declare_queryable(keys.bench("query"), on_query)
     token = session.liveliness().declare_token(keys.bench("alive/pong"))
     done = threading.Event()
     transport.subscribe(keys.bench("stop"), lambda _k, _p: done.set())
     done.wait(120)
+    if served["n"] > 1:
+        transport.publish(keys.bench("served"), json.dumps(
+            {"queries": served["n"], "cpu_s": served["last"] - served["first"]}).encode())
+    queryable.undeclare()
     token.undeclare()
     transport.undeclare_all()
     close_session(session)
@@ -106,14 +125,15 @@ def _pong_main(argv: list[str]) -> int:
 def ping_pong(samples: int = 2000) -> dict:
     """One-way latency (RTT / 2) of Zenoh pub/sub between two processes, state-sized payloads,
     and the pinging process's CPU per round trip (one put and one received sample, each with its
-    thread wake-up: the least a message can cost a triseek process on this host)."""
+    thread wake-up: the least a message can cost a triseek process on this host); then as many
+    queries to a bare queryable in the other process, and the CPU per query on either side (the
+    least a field query can cost the agent and the field service)."""
     import subprocess
     import sys
     import threading
 
     import zenoh
 
-    from common import messages
     from common.io.proc import close_session
     from common.io.transport import ZenohTransport, zenoh_config
     from deploy.topology import free_port
@@ -146,7 +166,18 @@ def ping_pong(samples: int = 2000) -> dict:
             if i >= 50:  # warm-up
                 rtts.append(time.perf_counter() - t0)
         cpu_s = time.process_time() - cpu0
+        served = queue.SimpleQueue()
+        transport.subscribe(keys.bench("served"), lambda _k, payload: served.put(json.loads(payload)))
+        query = messages.encode(messages.FieldQuery(roster.LEADER, 1, 0.1, (100.0, 100.0), time.time()))
+        for _ in range(50):  # warm-up
+            transport.query(keys.bench("query"), query, 5.0)
+        q0 = time.process_time()
+        for _ in range(samples):
+            if transport.query(keys.bench("query"), query, 5.0) is None:
+                raise RuntimeError("the bench queryable did not answer within 5 s")
+        query_cpu_s = time.process_time() - q0
         transport.publish(keys.bench("stop"), b"")
+        answer = served.get(timeout=10)
         proc.wait(10)
     finally:
         if proc.poll() is None:
@@ -157,7 +188,10 @@ def ping_pong(samples: int = 2000) -> dict:
         close_session(session)
     one_way = np.array(rtts) / 2
     return {"p50_s": float(np.percentile(one_way, 50)), "p99_s": float(np.percentile(one_way, 99)),
-            "samples": len(rtts), "cpu_ms_per_round_trip": 1e3 * cpu_s / samples}
+            "samples": len(rtts), "cpu_ms_per_round_trip": 1e3 * cpu_s / samples,
+            "query_cpu_ms_querier": 1e3 * query_cpu_s / samples,
+            # from the first answer to the last: one query fewer than answered
+            "query_cpu_ms_queryable": 1e3 * answer["cpu_s"] / (answer["queries"] - 1)}
 
 
 def sleep_stalls(seconds: float = 10.0) -> dict:
@@ -270,6 +304,12 @@ def run_lockstep(quick: bool = False) -> dict:
         "field_cpu_ms_per_query": summary["field_cpu_ms_per_query"],
         "raw_pingpong_cpu_ms_per_round_trip": baseline["cpu_ms_per_round_trip"],
         "agent_step_over_round_trip_cpu": _median_cpu(summary) / baseline["cpu_ms_per_round_trip"],
+        # a bare Zenoh query between two processes, as the agents' field query: the querier's and
+        # the queryable's CPU, and the field service's CPU per query against the bare queryable's
+        "raw_query_cpu_ms_querier": baseline["query_cpu_ms_querier"],
+        "raw_query_cpu_ms_queryable": baseline["query_cpu_ms_queryable"],
+        "field_query_over_raw_queryable_cpu": (summary["field_cpu_ms_per_query"] or math.nan)
+                                              / baseline["query_cpu_ms_queryable"],
         "bit_identical_to_inproc": bool(same),
     }
 
@@ -398,7 +438,6 @@ def _bus_traffic(scenario, run_id: str = "bench") -> list[tuple[str, bytes, floa
 def run_trace(quick: bool = False) -> dict:
     """Recorder throughput (TraceWriter: decode, raw channels, Foxglove views) against the mcap
     writer writing the same payloads directly, and ``review --json`` on a 500 s paper-field1 trace."""
-    import json
     import subprocess
     import sys
     import tempfile
