@@ -207,11 +207,8 @@ class LockstepAgent:
         if i < len(self._fault_times) and self._fault_times[i] <= op.t:
             return  # a crash or pause in between: the step runs in its time
         sent = self.sent
-        self.clock.t = op.t  # what the agent reads meanwhile (its state's stamp) is the step's time
-        try:
+        with self.clock.showing(op.t):  # what the agent reads meanwhile (its state's stamp) is the step's time
             runner.run_ahead()
-        finally:
-            self.clock.t = now
         self._ahead = [op.t, self.sent - sent]
 
     def run(self) -> None:

@@ -94,9 +94,9 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # final diag -- its last message, so everything it sent before is in (one session's
         # messages arrive in order; its liveliness token may go before them) -- or nothing has
         # come for QUIET_S (a process that died without one), at most FINISH_CAP_S.
-        # On the lockstep clock nothing is ever lost, so an agent's diag, which counts the states
-        # and reports it sent, is also awaited for: the recorder ends once it holds them all
-        # (Zenoh delivers one link's messages in order, but a message can take another route).
+        # On the lockstep clock nothing may be lost, so what an agent's diag counts -- the states
+        # and reports it sent -- is awaited too: the recorder ends once it holds them all, or says
+        # which never came (docs/robustness.md: Zenoh has lost reports here).
         finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in scenario.faults.crashed}
         agent_diags = {keys.diag(run_id, r): r for r in roster.AGENTS}
         expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent

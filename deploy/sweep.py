@@ -338,7 +338,6 @@ def _metrics(scenario: Scenario, leader: np.ndarray, steps: np.ndarray, grad_row
             "peak_gradient_error": peak, "median_gradient_error": median}
 
 
-
 def arithmetic() -> dict:
     """Which floating-point results this machine gives, as a fingerprint, with the CPU and numpy.
 

@@ -168,8 +168,8 @@ def test_fault_campaign(campaign, exact_error, role, sig):
         states_whole = all(len(trace.states[a]) == STEPS + 1 for a in "012")
         if role != "recorder" and not complete and states_whole and any("never received" in line for line in said):
             # The known loss (docs/robustness.md): Zenoh lost a report on its way to the running
-            # recorder (2 of ~9 full-suite runs). Allowed only as that: every state in the trace,
-            # the result exact, the run degraded saying so, the recorder naming what never came.
+            # recorder (seen once, launcher stopped). Allowed only as that: every state in the
+            # trace, the result exact, the run degraded saying so, the recorder naming what never came.
             assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error, said)
             assert summary["status"] == "degraded" and "trace incomplete" in summary["reason"], (where, summary["reason"])
             return

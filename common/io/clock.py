@@ -16,6 +16,7 @@ agreed over Zenoh: it moves when the run's coordinator says so.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import itertools
 import logging
@@ -252,6 +253,16 @@ class LockstepClock(VirtualClock):
     def follow(self, t: float) -> None:
         """Time is now ``t`` (a tick, or a message stamped later than the last tick seen)."""
         self.advance_to(t)
+
+    @contextlib.contextmanager
+    def showing(self, t: float):
+        """Inside the ``with``, :meth:`now` and :meth:`wall` say ``t``; after it, the time again
+        (a step's publication run ahead of its time, :mod:`agents.lockstep`)."""
+        saved, self.t = self.t, t
+        try:
+            yield
+        finally:
+            self.t = saved
 
     def wait(self, ready, until, stop=None, cond=None) -> bool:
         raise RuntimeError("a process on the lockstep clock does not wait: it reports done and the "
