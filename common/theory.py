@@ -552,19 +552,17 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
     from the paper's LMI (``base``: a :func:`bound_report`, whose region, lambda and G_H are
     used), iterate from zero to the least fixed point:
 
-    - the triangle's rows are at most :math:`
-ho = ar\Delta + ar v\, d` (``latest``) or
-      :math:`ar\Delta` (``aligned``) off the design rows; :math:`\sigma = \sigma_{min}(R^*) -
-      \sqrt 2 
-ho > 0` (the non-degeneracy that replaces Lemma 1), :math:`ar r_i = |r_i^*| + 
-ho`;
-    - the remainder of eq. (g): :math:`\epsilon = 	frac{M_H}{2\sigma} \sum_i ar r_i^2`, its
+    - the triangle's rows are at most :math:`\rho = \bar\Delta + \bar v\, d` (``latest``) or
+      :math:`\bar\Delta` (``aligned``) off the design rows; :math:`\sigma = \sigma_{min}(R^*) -
+      \sqrt 2 \rho > 0` (the non-degeneracy that replaces Lemma 1), :math:`\bar r_i = |r_i^*| + \rho`;
+    - the remainder of eq. (g): :math:`\epsilon = \frac{M_H}{2\sigma} \sum_i \bar r_i^2`, its
       Lipschitz constant in the samples :math:`L_b`;
-    - :math:`lpha_2 = k_0 (\epsilon + M_H ar v d_b)`, :math:`b = \kappa\, lpha_2`;
-    - the followers' aim error :math:`e = ar v D` (stale leader) or, with ``predict``,
-      :math:`\min(2 ar v d,\ k_0 ar v d (M_H c_b + L_b c_s)) + ar v h`; their formation
-      error :math:`ar\Delta = e + ar v h + 	frac{k_0}{k_{min}} (M_H + L_b) ar v d`;
-    - the speeds :math:`ar v = \max(k_0(M_H(b + ar v d_b) + \epsilon),      k_{max}(ar\Delta + e) + k_0(M_H(b + ar v D) + \epsilon))`,
+    - :math:`\alpha_2 = k_0 (\epsilon + M_H \bar v d_b)`, :math:`b = \kappa\, \alpha_2`;
+    - the followers' aim error :math:`e = \bar v D` (stale leader) or, with ``predict``,
+      :math:`\min(2 \bar v d,\ k_0 \bar v d (M_H c_b + L_b c_s)) + \bar v h`; their formation
+      error :math:`\bar\Delta = e + \bar v h + \frac{k_0}{k_{min}} (M_H + L_b) \bar v d`;
+    - the speeds :math:`\bar v = \max(k_0(M_H(b + \bar v d_b) + \epsilon),
+      k_{max}(\bar\Delta + e) + k_0(M_H(b + \bar v D) + \epsilon))`,
 
     which gives :math:`\limsup \|x_0 - x^*\| \le b` for a run whose settled speeds and formation
     errors are at most the fixed point's (D3). At ``delay = hold = 0`` it is Theorem 1's bound
