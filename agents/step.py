@@ -339,7 +339,9 @@ class Agent:
                                                     None, int(own is not None), self._query_seq))
                 self.flush_report(t_k)
                 break
-            yield Published(t_k)  # the peers' on-time states of step k-1 may still come before t_k: ask now
+            # run ahead of t_k (agents.lockstep) stops here: whom to wait for depends on which
+            # step-(k-1) states came before t_k
+            yield Published(t_k)
             peers = self._waits_for(k)
             on_time = yield WaitFor(lambda k=k, peers=peers: self._have_step(k, peers), deadline)
             if not on_time:

@@ -101,7 +101,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         agent_diags = {keys.diag(run_id, r): r for r in roster.AGENTS}
         expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent
         taken: collections.Counter = collections.Counter()
-        stop_seen = finals_seen = None
+        stop_seen = late_since = None
         last_message = time.monotonic()
         while not stop.is_set():
             try:
@@ -118,16 +118,16 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
             if writer.stopped and stop_seen is None:
                 stop_seen = now
             short = {k: n - taken[k] for k, n in expected.items() if taken[k] < n}
-            if short and not finals and inbox.empty() and finals_seen is None:
-                finals_seen = (now, sum(short.values()))  # every diag in, yet messages they count are not
+            if short and not finals and inbox.empty() and late_since is None:
+                late_since = (now, sum(short.values()))  # every diag in, yet messages they count are not
             if stop_seen is not None and ((not finals and inbox.empty() and not short) or now - last_message > QUIET_S
                                           or now - stop_seen > FINISH_CAP_S):
                 if short:
                     log.warning("ending the trace without %d messages the senders' diags count (%s): never received",
                                 sum(short.values()), ", ".join(f"{k.split('/', 2)[-1]}: {n}" for k, n in sorted(short.items())))
-                elif finals_seen is not None:
+                elif late_since is not None:
                     log.warning("%d messages came %.0f ms after their senders' final diags (out of order)",
-                                finals_seen[1], 1e3 * (now - finals_seen[0]))
+                                late_since[1], 1e3 * (now - late_since[0]))
                 break
             if time.monotonic() >= next_flush:
                 writer.flush()

@@ -356,17 +356,17 @@ def arithmetic() -> dict:
     parts = [np.exp(x), np.log1p(np.abs(x)), np.sin(x), np.cos(x), np.arctan2(x, 1.0 + x * x), np.hypot(x, 0.1),
              np.array([math.exp(v) for v in x]), np.linalg.solve(m, np.array([1.0, 1.0 / 9.0])), np.linalg.svd(m)[1]]
     digest = hashlib.sha256(b"".join(np.ascontiguousarray(p, dtype=float).tobytes() for p in parts)).hexdigest()
-    cpu = next((line.split(":", 1)[1].strip() for line in _read_lines("/proc/cpuinfo") if line.startswith("model name")),
-               platform.processor() or platform.machine())
-    return {"fingerprint": digest[:16], "cpu": cpu, "numpy": np.__version__}
+    return {"fingerprint": digest[:16], "cpu": _cpu_model() or platform.processor() or platform.machine(),
+            "numpy": np.__version__}
 
 
-def _read_lines(path: str) -> list[str]:
+def _cpu_model() -> str | None:
+    """The CPU's model name as Linux gives it (``None`` elsewhere)."""
     try:
-        with open(path) as f:
-            return f.read().splitlines()
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
     except OSError:
-        return []
+        return None
 
 
 def run_point(args: tuple) -> dict:
