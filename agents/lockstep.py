@@ -133,6 +133,7 @@ class LockstepAgent:
         self._ahead: list | None = None  # [t, n]: the last n states sent are for time t, sent ahead of it
         self._runs_ahead = agent.mode == "local"
         self._fault_times = sorted(p.at for p in agent.scenario.faults.processes)
+        self._gone: set[str] = set()  # peers crashed (the ticks say so)
 
     def listen(self) -> None:
         """Subscribe to the peers' states and to the ticks (before the process says it is ready)."""
@@ -211,6 +212,38 @@ class LockstepAgent:
             runner.run_ahead()
         self._ahead = [op.t, self.sent - sent]
 
+    def _instant(self, runner: Runner, early: dict | None) -> None:
+        """Run the agent at the clock's instant, its deliveries taken (the body of a tick)."""
+        now = self.clock.now()
+        if self._ahead is not None and self._ahead[0] <= now:
+            self._ahead = None  # what was sent ahead is for now: taken as published now
+        if not self.paused and not runner.finished:
+            runner.run(now)
+        if early is not None:  # where the superstep that published them would have ended
+            self.arrivals.take({r: n for r, n in early.items() if r != self.role})
+            if not self.paused and not runner.finished:
+                runner.run(now)
+        if not self.paused and not runner.finished:
+            self._run_ahead(runner)
+
+    def _run_free(self, runner: Runner, until: float) -> int:
+        """Go on through the instants before ``until`` on our own (module docstring); how many.
+
+        Each is the early tick the coordinator would have sent: every live peer has published
+        one state ahead for it, as this agent has; the counts follow from the last ones taken."""
+        n = 0
+        while self._ahead is not None and self._ahead[0] < until and not runner.finished:
+            t, count = self._ahead
+            if count != 1 or self.paused:  # cannot happen in a window the coordinator frees
+                raise LockstepError(f"running free at t={t:g} s: {count} states published ahead "
+                                    f"({'paused' if self.paused else 'not one'}), the peers wait for one")
+            self.clock.run_events(t)
+            self.clock.advance_to(t)
+            self._instant(runner, {r: self.arrivals.taken[r] + 1 for r in roster.AGENTS
+                                   if r != self.role and r not in self._gone})
+            n += 1
+        return n
+
     def run(self) -> None:
         """Supersteps until the final tick; raises :class:`~common.io.clock.Interrupted` on stop."""
         runner = Runner(self.agent, self._answer)
@@ -226,6 +259,7 @@ class LockstepAgent:
                 os._exit(137)  # started by hand, it crashes itself (the launcher's children are SIGKILLed)
             for r in tick.crashed:
                 if roster.is_agent(r):
+                    self._gone.add(r)
                     self.agent.peer_gone(r)
             for r, until in tick.paused:
                 if r == self.role and not self.paused:
@@ -236,19 +270,11 @@ class LockstepAgent:
             self.arrivals.take({r: n for r, n in tick.sent.items() if r != self.role})
             if tick.final:
                 return
+            self._instant(runner, tick.early)
+            free = self._run_free(runner, tick.free_until) if tick.free_until is not None else 0
             now = self.clock.now()
-            if self._ahead is not None and self._ahead[0] <= now:
-                self._ahead = None  # what was sent ahead is for now: taken as published now
-            if not self.paused and not runner.finished:
-                runner.run(now)
-            if tick.early is not None:  # where the superstep that published them would have ended
-                self.arrivals.take({r: n for r, n in tick.early.items() if r != self.role})
-                if not self.paused and not runner.finished:
-                    runner.run(now)
-            if not self.paused and not runner.finished:
-                self._run_ahead(runner)
             wake = min(math.inf if (self.paused or runner.finished) else runner.wake_time(now),
                        self.clock.next_event())
             done = messages.Done(self.role, epoch, now, self.sent, None if math.isinf(wake) else wake,
-                                 runner.finished, self._ahead)
+                                 runner.finished, self._ahead, free)
             self.zenoh.publish(keys.clock_done(self.run_id, self.role), messages.encode(done))

@@ -162,7 +162,10 @@ class Tick:
     agents paused from this instant; ``final``: the run is over (take what was sent, report, exit);
     ``early``: ``None``, or per agent the count to take after a first run at this instant -- the
     states published ahead for it (:class:`Done` ``ahead``), taken where the superstep they
-    stand for would have ended, then the agents run again: one superstep for two."""
+    stand for would have ended, then the agents run again: one superstep for two;
+    ``free_until``: ``None``, or (with ``early``) a time (``inf``: none) before which the agents
+    go on through the following instants on their own, each one superstep like this one, taking
+    one state per live peer per instant, and answer once (:class:`Done` ``free``)."""
 
     sender: str
     seq: int
@@ -172,6 +175,7 @@ class Tick:
     paused: list
     final: bool = False
     early: dict | None = None
+    free_until: float | None = None
 
 
 @dataclass(frozen=True)
@@ -180,7 +184,8 @@ class Done:
     states published so far; ``wake``: the earliest simulated time it has anything to do
     (``None``: never); ``finished``: its steps are done; ``ahead``: ``None``, or ``[t, n]``: the
     last ``n`` of ``sent`` are its publication for time ``t``, made ahead of it
-    (:mod:`agents.lockstep`) and not to be taken before ``t``."""
+    (:mod:`agents.lockstep`) and not to be taken before ``t``; ``free``: how many instants after
+    the tick's it went through on its own (:class:`Tick` ``free_until``), ``stamp`` the last."""
 
     sender: str
     seq: int
@@ -189,6 +194,7 @@ class Done:
     wake: float | None
     finished: bool
     ahead: list | None = None
+    free: int = 0
 
 
 @dataclass(frozen=True)
@@ -334,7 +340,12 @@ def _decode(payload: bytes):
         if not (early is None or (isinstance(early, dict)
                                   and all(type(k) is str and type(v) is int and v >= 0 for k, v in early.items()))):
             raise MessageError("early: expected null or a map of role -> count")
-        return Tick(sender, seq, stamp, sent, crashed, paused, final, early)
+        free_until = d.get("free_until")
+        if not (free_until is None or (early is not None and type(free_until) in (int, float)
+                                       and free_until > stamp)):  # inf: no end but the steps'
+            raise MessageError("free_until: expected null, or with early a time after the stamp")
+        return Tick(sender, seq, stamp, sent, crashed, paused, final, early,
+                    None if free_until is None else float(free_until))
     if schema == DONE:
         wake, finished, ahead = d.get("wake"), d.get("finished"), d.get("ahead")
         if type(finished) is not bool:
@@ -343,7 +354,10 @@ def _decode(payload: bytes):
         if not (ahead is None or (type(ahead) is list and len(ahead) == 2 and _ok(ahead[0]) and type(ahead[1]) is int
                                   and 0 <= ahead[1] <= sent)):
             raise MessageError("ahead: expected null or [time, count] with 0 <= count <= sent")
-        return Done(sender, seq, stamp, sent, None if wake is None else _num(d, "wake"), finished, ahead)
+        free = d.get("free", 0)
+        if not (type(free) is int and free >= 0):
+            raise MessageError("free: expected a count of instants >= 0")
+        return Done(sender, seq, stamp, sent, None if wake is None else _num(d, "wake"), finished, ahead, free)
     return Log(sender, seq, stamp, _str(d, "level"), _str(d, "text"))
 
 

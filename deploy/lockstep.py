@@ -32,6 +32,7 @@ import time
 
 from common import keys, messages, roster
 from common.faults import FaultPlan
+from common.roster import LINK_ENDS
 
 #: Wall seconds between looks at the children while waiting for answers (a dead child fails the run).
 WATCH_S = 1.0
@@ -59,12 +60,19 @@ class Coordinator:
         self.supersteps = 0
         self.instants = 0
         self.early_ticks = 0  # instants whose two supersteps ran as one (states published ahead)
+        self.free_instants = 0  # of those, the ones the agents went through on their own
         self.injected: list[str] = []  # the process faults it applied, for the run's status
         self._live = set(roster.AGENTS)
         self._sent = {r: 0 for r in roster.AGENTS}
         # the plan's process faults, by time: (t, role, action, until, description)
         self._faults = sorted((p.at, p.role, p.action, p.end, p.describe()) for p in plan.processes)
         self._t, self._epoch = 0.0, 0
+        # the agents may run free only where the network layer delays, drops and duplicates nothing
+        self._links_clean = all(plan.link(a, b, 0) is None for a in LINK_ENDS for b in LINK_ENDS
+                                if a != b and (roster.is_agent(a) or roster.is_agent(b)))
+        self._paused_until = -math.inf  # the end of the last pause injected
+        self._field_crashed = False
+        self._freed = False  # the current tick let the agents run free
         self._over = False
         self._error: Exception | None = None
         self._sub = session.declare_subscriber(keys.all_clock_done(run_id), self._on_done)
@@ -74,11 +82,12 @@ class Coordinator:
         self._pub.undeclare()
 
     def _tick(self, crashed: list, paused: list, final: bool = False, sent: dict | None = None,
-              early: dict | None = None) -> None:
+              early: dict | None = None, free_until: float | None = None) -> None:
         self._epoch += 1
+        self._freed = free_until is not None
         self._pub.put(messages.encode(messages.Tick(roster.LAUNCHER, self._epoch, self._t,
                                                     dict(self._sent) if sent is None else sent,
-                                                    crashed, paused, final, early)))
+                                                    crashed, paused, final, early, free_until)))
 
     def _on_done(self, sample) -> None:
         role = keys.role_of(str(sample.key_expr))
@@ -105,7 +114,10 @@ class Coordinator:
         """Every live agent answered the current tick: decide and publish the next (lock held)."""
         self.supersteps += 1
         answers = {r: self._done[r] for r in self._live}
-        before = dict(self._sent)
+        if self._freed:
+            before = self._ran_free(answers)
+        else:
+            before = dict(self._sent)
         for r, done in answers.items():
             # what was published ahead of its time is not published yet
             self._sent[r] = done.sent - (done.ahead[1] if done.ahead is not None else 0)
@@ -135,6 +147,9 @@ class Coordinator:
                 crashed.append(role)
             elif roster.is_agent(role):
                 paused.append([role, until])
+            if action == "crash" and role == roster.FIELD:
+                self._field_crashed = True
+            self._paused_until = max(self._paused_until, until if action == "pause" else -math.inf)
             self.say(f"fault injected at t={nxt:g} s (virtual): {text}", "WARNING")
         if not self._live:
             self._finish()
@@ -146,9 +161,40 @@ class Coordinator:
             for r in due:
                 self._sent[r] = answers[r].sent
             self.early_ticks += 1
-            self._tick(crashed, paused, sent=sent, early=dict(self._sent))
+            self._tick(crashed, paused, sent=sent, early=dict(self._sent), free_until=self._free_until(due))
             return
         self._tick(crashed, paused)
+
+    def _free_until(self, due: list) -> float | None:
+        """How far the agents may run on their own from an early tick at ``self._t``: up to the
+        next process fault, if every live agent wakes now, none is paused or has deliveries
+        scheduled (the network layer applies no link fault) and the field service answers at
+        once; else ``None``."""
+        if not (self._links_clean and not self._field_crashed and self._paused_until < self._t
+                and set(due) == self._live):
+            return None
+        return self._faults[0][0] if self._faults else math.inf
+
+    def _ran_free(self, answers: dict) -> dict:
+        """The answers to a tick that let the agents run free: move to the instant they reached
+        and check they agree; returns their counts as they must be (one state per instant each)."""
+        free = {d.free for d in answers.values()}
+        stamps = {d.stamp for d in answers.values()}
+        if len(free) != 1 or len(stamps) != 1:
+            raise LockstepFailed("the agents ran free to different instants: "
+                                 + ", ".join(f"{roster.name(r)} {d.free} to t={d.stamp:g} s" for r, d in answers.items()))
+        n = free.pop()
+        self._t = stamps.pop()
+        self.instants += n
+        self.early_ticks += n
+        self.free_instants += n
+        expected = {r: self._sent[r] + n for r in self._live}
+        for r, done in answers.items():
+            got = done.sent - (done.ahead[1] if done.ahead is not None else 0)
+            if got != expected[r]:
+                raise LockstepFailed(f"{roster.name(r)} published {got - self._sent[r]} states in {n} instants "
+                                     "run free (one each expected)")
+        return {**self._sent, **expected}
 
     def _finish(self) -> None:
         self._tick([], [], final=True)
@@ -172,5 +218,6 @@ class Coordinator:
         if self._error is not None:
             raise self._error if isinstance(self._error, LockstepFailed) else LockstepFailed(str(self._error))
         return {"supersteps": self.supersteps, "instants": self.instants, "early_ticks": self.early_ticks,
+                "free_instants": self.free_instants,
                 "virtual_end_s": self._t,
                 "lockstep_wall_s": time.perf_counter() - t0}

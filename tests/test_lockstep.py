@@ -73,6 +73,8 @@ def test_a_fault_free_lockstep_run_is_the_euler_recursion(tmp_path, layout, mode
     # in local mode every step's instant but the first and the last is one superstep (states
     # published ahead); in leader mode, where the leader publishes after computing g, none is
     assert summary["lockstep"]["early_ticks"] == (299 if mode == "local" else 0), summary["lockstep"]
+    # ... and all of those but the first the agents went through on their own (no fault to stop them)
+    assert summary["lockstep"]["free_instants"] == (298 if mode == "local" else 0), summary["lockstep"]
     scenario, run = _assert_same_as_inproc(out, tmp_path)
     dist = _positions(read_trace(out / "trace.mcap"), 300)
     np.testing.assert_allclose(dist, ideal.euler(scenario), rtol=0, atol=1e-9)
@@ -131,17 +133,25 @@ def test_a_lockstep_run_with_crash_and_pauses_equals_the_inproc_run(tmp_path, fi
     # both ways through an instant: one superstep where every waking agent published ahead, two
     # around the faults, where no agent publishes ahead
     assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], summary["lockstep"]
+    assert summary["lockstep"]["free_instants"] == 0, summary["lockstep"]  # link faults: never on their own
     _assert_same_as_inproc(out, tmp_path)
 
 
 def test_two_cpu_hogs_beside_a_lockstep_run_change_nothing(tmp_path, field1_doc):
+    """Under load, and with process faults only: between the faults the agents go through the
+    instants on their own (no tick per step), and still see what the in-process agents see."""
     hog = "import time\nend = time.monotonic() + 120\nwhile time.monotonic() < end:\n    pass\n"
     hogs = [subprocess.Popen([sys.executable, "-c", hog]) for _ in range(2)]
     try:
+        doc = _crash_and_pause_doc(field1_doc)
+        del doc["faults"]["links"], doc["faults"]["partitions"]
         path = tmp_path / "loaded.toml"
-        path.write_text(to_toml(_crash_and_pause_doc(field1_doc)))
+        path.write_text(to_toml(doc))
         out = tmp_path / "loaded"
-        _run(out, str(path))
+        summary = _run(out, str(path))
+        assert summary["status"] == "degraded" and "agent 1 crashed at t=40 s" in summary["reason"]
+        # free from the first early instant to each fault, after each pause has ended, and after the crash
+        assert 0 < summary["lockstep"]["free_instants"] < summary["lockstep"]["early_ticks"], summary["lockstep"]
         _assert_same_as_inproc(out, tmp_path)
     finally:
         for p in hogs:

@@ -22,6 +22,9 @@ from common.io.transport import key_matches
     messages.Tick("launcher", 6, 0.5, {"0": 3, "1": 3, "2": 3}, [], [], False, {"0": 4, "1": 4, "2": 4}),
     messages.Done("1", 6, 0.5, 4, 0.6, False, [0.6, 1]),
     messages.Done("2", 7, 0.5, 4, None, True),
+    messages.Tick("launcher", 7, 0.6, {"0": 4, "1": 4, "2": 4}, [], [], False, {"0": 5, "1": 5, "2": 5}, 12.0),
+    messages.Tick("launcher", 8, 0.6, {"0": 4}, [], [], False, {"0": 5}, math.inf),  # free to the steps' end
+    messages.Done("0", 8, 11.9, 123, 12.0, False, [12.0, 1], 113),
 ])
 def test_round_trip(msg):
     assert messages.decode(messages.encode(msg)) == msg
@@ -52,6 +55,14 @@ def _state(**over):
     (messages.encode_field_error(1, 0.0, "bad query"), "field service error"),
     (msgpack.packb({"schema": messages.TICK, "sender": "l", "seq": 1, "stamp": 0.0, "sent": {}, "crashed": [],
                     "paused": [], "final": False, "early": {"0": -1}}), "early"),
+    (msgpack.packb({"schema": messages.TICK, "sender": "l", "seq": 1, "stamp": 1.0, "sent": {}, "crashed": [],
+                    "paused": [], "final": False, "early": {"0": 1}, "free_until": 0.5}), "free_until"),
+    (msgpack.packb({"schema": messages.TICK, "sender": "l", "seq": 1, "stamp": 1.0, "sent": {}, "crashed": [],
+                    "paused": [], "final": False, "early": None, "free_until": 5.0}), "free_until"),
+    (msgpack.packb({"schema": messages.TICK, "sender": "l", "seq": 1, "stamp": 1.0, "sent": {}, "crashed": [],
+                    "paused": [], "final": False, "early": {}, "free_until": math.nan}), "free_until"),
+    (msgpack.packb({"schema": messages.DONE, "sender": "0", "seq": 1, "stamp": 0.0, "sent": 2, "wake": 0.1,
+                    "finished": False, "ahead": None, "free": -2}), "free"),
     (msgpack.packb({"schema": messages.DONE, "sender": "0", "seq": 1, "stamp": 0.0, "sent": 2, "wake": 0.1,
                     "finished": False, "ahead": [0.1, 3]}), "ahead"),
     (msgpack.packb({"schema": messages.DONE, "sender": "0", "seq": 1, "stamp": 0.0, "sent": 2, "wake": 0.1,

@@ -71,9 +71,11 @@ JSON_SCHEMAS = {
     messages.REPORT: {**_COMMON, "received": _ROWS, "steps": _ROWS},
     # the lockstep clock's protocol is never on a recorded key; kept if it is put on one
     messages.TICK: {**_COMMON, "sent": {"type": "object"}, "crashed": {"type": "array"}, "paused": _ROWS,
-                    "final": {"type": "boolean"}, "early": {"anyOf": [{"type": "object"}, {"type": "null"}]}},
+                    "final": {"type": "boolean"}, "early": {"anyOf": [{"type": "object"}, {"type": "null"}]},
+                    "free_until": {"anyOf": [_NUM, {"type": "null"}]}},
     messages.DONE: {**_COMMON, "sent": _INT, "wake": {"anyOf": [_NUM, {"type": "null"}]},
-                    "finished": {"type": "boolean"}, "ahead": {"anyOf": [{"type": "array", "minItems": 2, "maxItems": 2}, {"type": "null"}]}},
+                    "finished": {"type": "boolean"}, "ahead": {"anyOf": [{"type": "array", "minItems": 2, "maxItems": 2}, {"type": "null"}]},
+                    "free": _INT},
     messages.NETEM: {**_COMMON, "stats": {"type": "object", "properties": {"links": {"type": "object"}}}},
 }
 
