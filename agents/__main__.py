@@ -13,7 +13,7 @@ import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import TokenWatcher, add_zenoh_arguments, ask_realtime, close_session, hard_exit, start
+from common.io.proc import TokenWatcher, add_zenoh_arguments, ask_realtime, close_session, current_scheduling, hard_exit, start
 
 
 def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
@@ -107,6 +107,8 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
         if not lockstep:  # the wall clock's deadlines are the host's to keep: ask for a real-time thread
             agent.stats.realtime = ask_realtime()
             log.info("real-time scheduling: %s", agent.stats.realtime)
+        else:  # asked for before the session (common.io.proc.start)
+            agent.stats.realtime = current_scheduling()
         status = "ok"
         cpu0 = time.process_time()
         try:

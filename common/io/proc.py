@@ -102,7 +102,8 @@ def die_with(parent: int) -> None:
 def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realtime: bool = False):
     """What every triseek process does first: logging, stop signals, its scenario, its session.
 
-    ``realtime``: on the wall clock, ask for real-time scheduling first (:func:`ask_realtime`).
+    ``realtime``: on the wall clock, ask for real-time scheduling first (:func:`ask_realtime`);
+    on the lockstep clock every process asks.
     Returns ``(log, stop, scenario, session, code)``: ``code`` is 0 on success, else the exit
     code to return (2: bad scenario, 1: no session), with the reason already logged; ``session``
     is ``None`` when not connected (``connect=False`` leaves the opening to the caller).
@@ -117,8 +118,11 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
     except ScenarioError as err:
         log.error("%s", err)
         return log, stop, None, None, 2
-    if realtime and scenario.run.clock == "wall":
-        # before the session: Zenoh's threads, which run the query callbacks, inherit it
+    if (realtime and scenario.run.clock == "wall") or scenario.run.clock == "lockstep":
+        # before the session: Zenoh's threads, which run the callbacks, inherit it. On the
+        # lockstep clock every process asks: nothing there waits for the wall, so priority
+        # changes no result, only how soon the run's processes get a core on a busy host (a
+        # recorder left behind the real-time agents lost messages: docs/robustness.md)
         log.info("real-time scheduling: %s", ask_realtime())
     if not connect:
         return log, stop, scenario, None, 0
