@@ -13,7 +13,7 @@ import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import TokenWatcher, add_zenoh_arguments, ask_realtime, close_session, current_scheduling, hard_exit, start
+from common.io.proc import TokenWatcher, add_zenoh_arguments, close_session, current_scheduling, hard_exit, start
 
 
 def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
@@ -26,7 +26,9 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
     from common.io.netem import FaultyTransport, LinkLayer
     from common.io.transport import ZenohTransport
 
-    log, stop, scenario, session, code = start(role, scenario_path, zenoh_args)
+    # real-time scheduling for every thread (asked before the session, so Zenoh's and
+    # zenoh-python's threads, through which each state and reply comes, inherit it)
+    log, stop, scenario, session, code = start(role, scenario_path, zenoh_args, realtime=True)
     if code:
         return code
     zenoh_transport = ZenohTransport(session, scenario.congestion)
@@ -104,11 +106,7 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
                 return 130 if stop.is_set() else 1
         clock = agent.clock
         log.info("started (%s clock)", "lockstep" if lockstep else "wall")
-        if not lockstep:  # the wall clock's deadlines are the host's to keep: ask for a real-time thread
-            agent.stats.realtime = ask_realtime()
-            log.info("real-time scheduling: %s", agent.stats.realtime)
-        else:  # asked for before the session (common.io.proc.start)
-            agent.stats.realtime = current_scheduling()
+        agent.stats.realtime = current_scheduling()  # asked for by start(), before the session
         status = "ok"
         cpu0 = time.process_time()
         try:

@@ -102,8 +102,9 @@ def die_with(parent: int) -> None:
 def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realtime: bool = False):
     """What every triseek process does first: logging, stop signals, its scenario, its session.
 
-    ``realtime``: on the wall clock, ask for real-time scheduling first (:func:`ask_realtime`);
-    on the lockstep clock every process asks.
+    ``realtime``: on the wall clock, ask for real-time scheduling first (:func:`ask_realtime`; the
+    agents and the field service do, the recorder does not: it must not compete with them); on
+    the lockstep clock every process asks.
     Returns ``(log, stop, scenario, session, code)``: ``code`` is 0 on success, else the exit
     code to return (2: bad scenario, 1: no session), with the reason already logged; ``session``
     is ``None`` when not connected (``connect=False`` leaves the opening to the caller).
@@ -216,8 +217,8 @@ def hard_exit(code: int) -> None:
 
 
 def ask_realtime(priority: int = 1) -> str:
-    """Ask for real-time scheduling (SCHED_FIFO, lowest priority) for the calling thread -- the
-    one that waits for the wall clock's deadlines; what was granted, as text for the summary."""
+    """Ask for real-time scheduling (SCHED_FIFO, lowest priority) for the calling thread and the
+    threads it starts from then on; what was granted, as text for the summary."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (AttributeError, OSError) as err:  # not Linux, or not permitted (no CAP_SYS_NICE)
