@@ -30,6 +30,14 @@ have ended, and runs again -- the same operations on the same messages in the sa
 superstep instead of two (half the ticks and answers of a fault-free run). Otherwise the states
 published ahead are taken as if published at ``t``, in the superstep after it. ``leader`` mode,
 where a superstep's first run can publish (the leader's g), never runs ahead.
+
+**Running free.** An early tick may also carry ``free_until`` (the coordinator decides where:
+:mod:`deploy.lockstep`). The agent then goes on by itself through every instant before it for
+which it published ahead: each is the early tick the coordinator would have sent -- nothing
+else can happen there, so the counts to take follow from the last ones taken, one more state
+per live peer -- and it answers once, at the last, with how many it went through (Done
+``free``). An agent that finds it did not publish exactly one state ahead fails at once (its
+peers would wait for it for ever): that cannot happen where the coordinator frees.
 """
 
 from __future__ import annotations

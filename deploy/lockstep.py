@@ -18,7 +18,13 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
   counted before their time; at their time, if every agent that wakes then published ahead,
   the tick carries them as ``early`` (taken after a first run: the two supersteps of a step's
   instant in one), else they count as published at that instant and the next superstep
-  takes them.
+  takes them;
+- where nothing but the agents' steps can happen -- every live agent wakes at the early tick's
+  instant, the network layer applies no link fault (no delivery is ever scheduled), no pause is
+  still to end, the field service has not crashed -- the early tick also carries
+  ``free_until``, the next process fault's time: the agents go on through the instants before
+  it by themselves (:mod:`agents.lockstep`) and answer once; the coordinator checks that they
+  all reached the same instant with one state per instant each, and goes on from there.
 
 No sleeps and no timeouts decide anything: the waits only watch for a child that died and for
 an overall wall-time limit, either of which fails the run.

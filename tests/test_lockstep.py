@@ -8,6 +8,7 @@ equal the in-process run bit for bit; and two CPU-burning processes beside it ch
 
 import copy
 import json
+import math
 import subprocess
 import sys
 
@@ -15,9 +16,10 @@ import numpy as np
 import pytest
 
 from agents.inproc import run_inproc
-from common import ideal, roster
+from common import ideal, keys, messages, roster
 from common.io.trace import read_trace
 from common.scenario import load_scenario, to_toml
+from deploy.lockstep import Coordinator
 from deploy.sweep import load_sweep
 from tests.conftest import ROOT
 from tests.zenoh_util import kill_run
@@ -157,3 +159,117 @@ def test_two_cpu_hogs_beside_a_lockstep_run_change_nothing(tmp_path, field1_doc)
         for p in hogs:
             p.kill()
             p.wait(10)
+
+
+# -- the coordinator's decisions, without processes (a stand-in session) ----------------------------
+
+
+class _Session:
+    """Just what :class:`deploy.lockstep.Coordinator` uses of a Zenoh session: one publisher
+    (its ticks, decoded into ``ticks``) and one subscriber (answers are handed in by the test)."""
+
+    def __init__(self):
+        self.ticks = []
+        session = self
+
+        class _Pub:
+            def put(self, payload):
+                session.ticks.append(messages.decode(payload))
+
+            def undeclare(self):
+                pass
+
+        self._pub = _Pub()
+
+    def declare_publisher(self, _key, **_qos):
+        return self._pub
+
+    def declare_subscriber(self, _key, _callback):
+        return self._pub
+
+
+class _Sample:
+    def __init__(self, run_id, done):
+        self.key_expr = keys.clock_done(run_id, done.sender)
+        self._payload = messages.encode(done)
+
+    @property
+    def payload(self):
+        payload = self._payload
+        return type("P", (), {"to_bytes": lambda _self: payload})()
+
+
+def _answer_all(coordinator, session, run_id, at, sent, ahead_t=None, free=0, sent_by=None):
+    """Every agent answers the last tick: ``sent`` states each (``sent_by`` per agent overrides),
+    the last one for ``ahead_t`` published ahead of it, after ``free`` instants run free."""
+    tick = session.ticks[-1]
+    for r in roster.AGENTS:
+        n = (sent_by or {}).get(r, sent)
+        coordinator._on_done(_Sample(run_id, messages.Done(r, tick.seq, at, n, ahead_t, False,
+                                                           None if ahead_t is None else [ahead_t, 1], free)))
+    return session.ticks[-1]
+
+
+def _plan(doc_faults):
+    from common.faults import FaultPlan, LinkSpec, Partition, ProcessFault
+    return FaultPlan(links=tuple(LinkSpec(**s) for s in doc_faults.get("links", ())),
+                     partitions=tuple(Partition(**p) for p in doc_faults.get("partitions", ())),
+                     processes=tuple(ProcessFault(**p) for p in doc_faults.get("processes", ())))
+
+
+@pytest.mark.parametrize("faults,free_until", [
+    ({}, math.inf),  # nothing in the plan: free to the steps' end
+    ({"processes": [{"role": "2", "action": "crash", "at": 5.0}]}, 5.0),  # up to the next fault
+    ({"processes": [{"role": "field", "action": "pause", "at": 0.05, "duration": 1.0}]}, None),  # a pause to end
+    ({"links": [{"src": "0", "dst": "1", "loss": 0.1}]}, None),  # the network layer drops: never free
+    ({"links": [{"src": "field", "dst": "1", "delay": 0.05}]}, None),  # a field reply delayed
+    ({"partitions": [{"links": (("0", "2"),), "start": 50.0, "end": 60.0}]}, None),
+])
+def test_the_coordinator_lets_the_agents_run_free_only_where_nothing_else_can_happen(faults, free_until):
+    run_id, session = "unit", _Session()
+    coordinator = Coordinator(session, run_id, _plan(faults))
+    _start(coordinator, session, run_id)
+    tick = session.ticks[-1]
+    if faults.get("processes", [{}])[0].get("at") == 0.05:  # the pause comes first: its tick, then 0.1
+        assert tick.stamp == 0.05 and tick.early is None and tick.free_until is None
+        tick = _answer_all(coordinator, session, run_id, 0.05, 2, ahead_t=0.1)
+    assert tick.stamp == 0.1 and tick.early == {r: 2 for r in roster.AGENTS}
+    assert tick.free_until == free_until, tick
+
+
+def _start(coordinator, session, run_id):
+    """The first instant, t = 0: each agent publishes its step-0 state (one superstep), then
+    takes the others', steps and publishes its state for t = 0.1 ahead (a second): the
+    coordinator's next tick is the early one for 0.1 (or a fault's before it)."""
+    coordinator._tick([], [])
+    assert session.ticks[-1].stamp == 0.0
+    _answer_all(coordinator, session, run_id, 0.0, 1)
+    assert session.ticks[-1].stamp == 0.0  # what was published is taken at the same instant
+    _answer_all(coordinator, session, run_id, 0.0, 2, ahead_t=0.1)
+
+
+def test_the_coordinator_fails_a_run_whose_agents_ran_free_unevenly():
+    run_id, session = "unit", _Session()
+    coordinator = Coordinator(session, run_id, _plan({}))
+    _start(coordinator, session, run_id)
+    assert session.ticks[-1].free_until == math.inf
+    # after 10 instants run free (0.2 ... 1.1) each agent has published 10 more and one ahead for
+    # 1.2, 13 in all -- but agent 2 one fewer: the run cannot go on, and says who
+    _answer_all(coordinator, session, run_id, 1.1, 13, ahead_t=1.2, free=10, sent_by={"2": 12})
+    assert coordinator._over and "agent 2 published 9 states in 10 instants" in str(coordinator._error)
+
+    run_id, session = "unit", _Session()
+    coordinator = Coordinator(session, run_id, _plan({}))
+    _start(coordinator, session, run_id)
+    tick = session.ticks[-1]
+    for r, free in zip(roster.AGENTS, (10, 10, 9)):  # one stopped an instant short
+        coordinator._on_done(_Sample(run_id, messages.Done(r, tick.seq, round(0.1 + 0.1 * free, 9), 3 + free,
+                                                           None, False, None, free)))
+    assert coordinator._over and "ran free to different instants" in str(coordinator._error)
+
+    run_id, session = "unit", _Session()  # and the even case goes on: to the next instant
+    coordinator = Coordinator(session, run_id, _plan({}))
+    _start(coordinator, session, run_id)
+    tick = _answer_all(coordinator, session, run_id, 1.1, 13, ahead_t=1.2, free=10)
+    assert coordinator._error is None and coordinator.free_instants == 10 and coordinator.early_ticks == 12
+    assert tick.stamp == 1.2 and tick.early == {r: 13 for r in roster.AGENTS} and tick.free_until == math.inf
