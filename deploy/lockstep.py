@@ -38,6 +38,7 @@ import time
 
 from common import keys, messages, roster
 from common.faults import FaultPlan
+from common.io.netem import LinkLayer
 from common.roster import LINK_ENDS
 
 #: Wall seconds between looks at the children while waiting for answers (a dead child fails the run).
@@ -73,9 +74,10 @@ class Coordinator:
         # the plan's process faults, by time: (t, role, action, until, description)
         self._faults = sorted((p.at, p.role, p.action, p.end, p.describe()) for p in plan.processes)
         self._t, self._epoch = 0.0, 0
-        # the agents may run free only where the network layer delays, drops and duplicates nothing
-        self._links_clean = all(plan.link(a, b, 0) is None for a in LINK_ENDS for b in LINK_ENDS
-                                if a != b and (roster.is_agent(a) or roster.is_agent(b)))
+        # the agents may run free only where the network layer delays, drops and duplicates
+        # nothing (between agents, nor on the field queries)
+        layer = LinkLayer(plan, seed=0)  # whether a link is faulted does not depend on the seed
+        self._links_clean = not any(layer.faults_into(r) for r in LINK_ENDS)
         self._paused_until = -math.inf  # the end of the last pause injected
         self._field_crashed = False
         self._freed = False  # the current tick let the agents run free
@@ -151,11 +153,11 @@ class Coordinator:
                     self.supervisor.kill(role, text)
                 self._live.discard(role)
                 crashed.append(role)
-            elif roster.is_agent(role):
-                paused.append([role, until])
-            if action == "crash" and role == roster.FIELD:
-                self._field_crashed = True
-            self._paused_until = max(self._paused_until, until if action == "pause" else -math.inf)
+                self._field_crashed = self._field_crashed or role == roster.FIELD
+            else:
+                self._paused_until = max(self._paused_until, until)
+                if roster.is_agent(role):
+                    paused.append([role, until])
             self.say(f"fault injected at t={nxt:g} s (virtual): {text}", "WARNING")
         if not self._live:
             self._finish()

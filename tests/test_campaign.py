@@ -31,7 +31,7 @@ from tests.conftest import ROOT
 from tests.zenoh_util import kill_run, still_running, wait_for
 
 TRISEEK = [sys.executable, "-m", "deploy.cli"]
-DURATION = 200.0  # simulated s: ~7 s of wall time on the lockstep clock here
+DURATION = 200.0  # simulated s: 3.9-4.9 s of wall time on the lockstep clock here (2026-12-18)
 #: Wall seconds from the agents' start to the fault: past the recorder's first flush (1 s), so a
 #: killed recorder has left a trace with messages in it.
 ACT_AFTER_S = 2.0

@@ -188,15 +188,18 @@ class _Session:
         return self._pub
 
 
+class _Payload:
+    def __init__(self, data: bytes):
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
 class _Sample:
     def __init__(self, run_id, done):
         self.key_expr = keys.clock_done(run_id, done.sender)
-        self._payload = messages.encode(done)
-
-    @property
-    def payload(self):
-        payload = self._payload
-        return type("P", (), {"to_bytes": lambda _self: payload})()
+        self.payload = _Payload(messages.encode(done))
 
 
 def _answer_all(coordinator, session, run_id, at, sent, ahead_t=None, free=0, sent_by=None):
@@ -230,9 +233,9 @@ def test_the_coordinator_lets_the_agents_run_free_only_where_nothing_else_can_ha
     coordinator = Coordinator(session, run_id, _plan(faults))
     _start(coordinator, session, run_id)
     tick = session.ticks[-1]
-    if faults.get("processes", [{}])[0].get("at") == 0.05:  # the pause comes first: its tick, then 0.1
-        assert tick.stamp == 0.05 and tick.early is None and tick.free_until is None
-        tick = _answer_all(coordinator, session, run_id, 0.05, 2, ahead_t=0.1)
+    if tick.stamp < 0.1:  # a fault's instant comes first (the field's pause): a plain tick, then 0.1
+        assert tick.early is None and tick.free_until is None
+        tick = _answer_all(coordinator, session, run_id, tick.stamp, 2, ahead_t=0.1)
     assert tick.stamp == 0.1 and tick.early == {r: 2 for r in roster.AGENTS}
     assert tick.free_until == free_until, tick
 
