@@ -154,32 +154,18 @@ def test_fault_campaign(campaign, exact_error, role, sig):
         return
     summary = json.loads(r["stdout"])
     if sig == "SIGSTOP":
-        # On virtual time a stopped process only delays the run: the result is the run's own.
-        # The status is ok exactly when the trace is complete, counted here from the trace itself
-        # (every step's row from every agent). A stopped recorder can miss some: the agents'
-        # reports sent while it was stopped were lost by Zenoh here (their states, usually, not);
-        # the summary's final error is then the last leader state the trace holds, at the step
-        # it names, and the run says degraded.
+        # On virtual time a stopped process only delays the run: the result is the run's own, and
+        # the trace holds every state and every step's row of every agent -- the recorder's too,
+        # once continued (before Zenoh's shared memory was turned off, a stopped recorder lost a
+        # third of the reports: common.io.transport).
         assert r["rc"] == 0, where
         trace = read_trace(r["out"] / "trace.mcap")
-        complete = all(len(trace.steps[a]) == STEPS + 1 and len(trace.states[a]) == STEPS + 1 for a in "012")
-        # what the recorder says it waited for, or never received (deploy/recorder.py)
         said = [line for line in (r["out"] / "recorder.log").read_text().splitlines() if "WARNING" in line]
-        states_whole = all(len(trace.states[a]) == STEPS + 1 for a in "012")
-        if role != "recorder" and not complete and states_whole and any("never received" in line for line in said):
-            # The known loss (docs/robustness.md): Zenoh lost a report on its way to the running
-            # recorder (seen once, launcher stopped). Allowed only as that: every state in the
-            # trace, the result exact, the run degraded saying so, the recorder naming what never came.
-            assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error, said)
-            assert summary["status"] == "degraded" and "trace incomplete" in summary["reason"], (where, summary["reason"])
-            return
-        if role != "recorder" or complete:
-            assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error, said)
-            assert complete and summary["status"] == "ok", (where, summary["status"], summary["reason"], said)
-            assert review["final_error_m"] == exact_error and review["status"] == "ok", (where, review["status"])
-        else:
-            assert summary["status"] == "degraded" and "trace incomplete" in summary["reason"], (where, summary["reason"])
-            assert summary["final_error_m"] == exact_error or summary["steps"] < STEPS, (where, summary["steps"])
+        held = {a: (len(trace.steps[a]), len(trace.states[a])) for a in "012"}
+        assert all(n == (STEPS + 1, STEPS + 1) for n in held.values()), (where, held, said)
+        assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error, said)
+        assert summary["status"] == "ok", (where, summary["status"], summary["reason"], said)
+        assert review["final_error_m"] == exact_error and review["status"] == "ok", (where, review["status"])
         return
     name = {"recorder": "recorder", "field": "field", "1": "agent 1"}[role]
     assert r["rc"] == 1 and summary["status"] == "failed", (where, summary["status"])

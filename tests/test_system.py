@@ -371,6 +371,9 @@ def test_a_wall_run_that_misses_its_deadlines_says_degraded(tmp_path):
     assert "warning" in stderr and "missed their deadline" in stderr
     host = summary["host_lateness_ms"]
     assert 0 <= host["p50"] <= host["p99"] <= host["max"], host
+    # the host was overrun, the record was not: every report and diag reached the (SCHED_OTHER)
+    # recorder -- Zenoh's shared-memory path lost most reports here (common.io.transport)
+    assert "trace incomplete" not in summary["reason"], summary["reason"]
     # every agent and the field service say what scheduling they got (as root: what they asked for)
     assert set(summary["realtime"]) == {"0", "1", "2", "field"} and all(summary["realtime"].values()), summary
     if os.geteuid() == 0:

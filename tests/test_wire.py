@@ -89,3 +89,14 @@ def test_liveliness_token_seen_and_withdrawn(pair):
     with cond:
         assert cond.wait_for(lambda: ("field", False) in seen, 5)
     sub.undeclare()
+
+
+def test_shared_memory_is_off_whatever_the_config_file_says(tmp_path):
+    """Zenoh's shared-memory path (on by default) lost reports to a recorder that fell behind:
+    every session triseek opens sends through its link, even if a config file turns it on."""
+    from common.io.transport import zenoh_config
+
+    conf_file = tmp_path / "zenoh.json5"
+    conf_file.write_text('{ transport: { shared_memory: { enabled: true } } }')
+    for conf in (zenoh_config(None, "peer"), zenoh_config(conf_file, "peer")):
+        assert conf.get_json("transport/shared_memory/enabled") == "false"

@@ -126,6 +126,14 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # Zenoh 1.x sends a put, query or reply of 3 KB or more between processes on one host
+    # through a shared-memory pool (on by default, allocated lazily), past the link and its TLS.
+    # Measured here: a report put from a SCHED_FIFO agent reached a recorder that had fallen
+    # behind in 7 of 7 runs only for the first few (the trace held 251-651 of 1001 step rows per
+    # agent, every small state arrived), and the first such put blocked 9-13 ms while the pool
+    # was made (the wall clock's misses at steps 50 and 100). Off, whatever a config file says:
+    # every message goes through the link (docs/robustness.md).
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     if patience_s is not None:
         conf.insert_json5("transport/link/tx/lease", str(int(patience_s * 1000)))
         conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
