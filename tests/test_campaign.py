@@ -7,8 +7,8 @@ while the agents are stepping. Asserted for each: the run's status and reason sa
 in-process run's), no process of the run and no port it listened on is left after a bounded
 wait, and `triseek review` reads the trace.
 
-The cases run three at a time: a stopped process costs no CPU, and on the lockstep clock the
-other run's load changes nothing.
+The cases run five at a time: a stopped process costs no CPU, and on the lockstep clock the
+other runs' load changes nothing.
 """
 
 import json
@@ -114,8 +114,9 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
 def campaign(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("campaign")
     try:
-        with ThreadPoolExecutor(3) as pool:
-            futures = {case: pool.submit(_case, tmp, *case) for case in CASES}
+        # the four stops (each 11 s of nothing) side by side, the kills one after another beside them
+        with ThreadPoolExecutor(5) as pool:
+            futures = {case: pool.submit(_case, tmp, *case) for case in sorted(CASES, key=lambda c: c[1] != "SIGSTOP")}
             return {case: f.result() for case, f in futures.items()}
     finally:
         remove_stale_keystores()  # the killed launcher's

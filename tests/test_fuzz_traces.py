@@ -17,14 +17,17 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import random
 import select
 import struct
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -444,44 +447,60 @@ def judge(out: dict, ref: dict | None, check=None) -> str | None:
 
 def test_damaged_and_odd_traces_get_a_review_or_one_line_never_a_wrong_answer(originals, tmp_path):
     rng = random.Random(SEED)
-    worker = Worker()
+    workers = queue.SimpleQueue()  # two worker processes, one per core, each case on whichever is free
     failures, tally, t0 = [], {"cases": 0, "clean": 0, "tracebacks": 0, "hangs": 0, "wrong answers": 0,
                                "other": 0}, time.perf_counter()
+    lock = threading.Lock()
 
-    def case(name, path, ref, check=None):
-        out = worker.run(["review", str(path), "--json"])
-        verdict = judge(out, ref, check)
-        tally["cases"] += 1
-        if verdict is None:
-            tally["clean"] += 1
-            return
-        kind = ("tracebacks" if verdict.startswith("traceback") else "hangs" if verdict == "hang"
-                else "wrong answers" if verdict.startswith("wrong answer") else "other")
-        tally[kind] += 1
-        failures.append(f"{name}: {verdict}")
+    def case(name, path, ref, check=None, data=None):
+        worker = workers.get()
+        try:
+            if data is not None:
+                path.write_bytes(data)
+            out = worker.run(["review", str(path), "--json"])
+            verdict = judge(out, ref, check)
+        finally:
+            workers.put(worker)
+            if data is not None:
+                path.unlink(missing_ok=True)
+        with lock:
+            tally["cases"] += 1
+            if verdict is None:
+                tally["clean"] += 1
+                return
+            kind = ("tracebacks" if verdict.startswith("traceback") else "hangs" if verdict == "hang"
+                    else "wrong answers" if verdict.startswith("wrong answer") else "other")
+            tally[kind] += 1
+            failures.append(f"{name}: {verdict}")
 
+    started = []
     try:
+        for _ in range(2):
+            started.append(Worker())
+            workers.put(started[-1])
         refs = {}
         for label, path in originals.items():
-            out = worker.run(["review", str(path), "--json"])
+            out = started[0].run(["review", str(path), "--json"])
             assert out["rc"] == 0 and not out["stderr"], out
             refs[label] = json.loads(out["stdout"])
             assert _claims_complete(refs[label]) and refs[label]["status"] == "ok"
+        jobs = []  # (name, path, reference review, check, bytes to write first)
         for label, path in originals.items():
             data = path.read_bytes()
             for n, (name, damaged) in enumerate(damaged_bytes(data, rng)):
-                p = tmp_path / f"{label}-{n}.mcap"
-                p.write_bytes(damaged)
-                case(f"{label}: {name}", p, refs[label])
-                p.unlink()
+                jobs.append((f"{label}: {name}", tmp_path / f"{label}-{n}.mcap", refs[label], None, damaged))
         plain, ref = originals["plain"], refs["plain"]
         for name, path, check in metadata_cases(plain, tmp_path):
-            case(name, path, ref, check)
+            jobs.append((name, path, ref, check, None))
         last_ns = int(ref["end_s"] * 1e9)
         for name, path, check in odd_cases(plain, tmp_path, last_ns):
-            case(name, path, ref, check)
+            jobs.append((name, path, ref, check, None))
+        with ThreadPoolExecutor(len(started)) as pool:
+            for f in [pool.submit(case, *job) for job in jobs]:
+                f.result()
     finally:
-        worker.stop()
+        for worker in started:
+            worker.stop()
     elapsed = time.perf_counter() - t0
     print(f"fuzz: {tally} in {elapsed:.1f} s")
     assert tally["cases"] > 300

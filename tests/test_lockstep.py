@@ -11,6 +11,7 @@ import json
 import math
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -98,11 +99,16 @@ def _corner_docs(field1_doc):
 
 
 def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, field1_doc):
-    for name, doc in _corner_docs(field1_doc):
+    """Two runs at a time: on virtual time the other run's load changes nothing."""
+    def corner(name, doc):
         path = tmp_path / f"{name}.toml"
         path.write_text(to_toml(doc))
         out = tmp_path / name
-        summary = _run(out, str(path))
+        return name, out, _run(out, str(path))
+
+    with ThreadPoolExecutor(2) as pool:
+        done = [f.result() for f in [pool.submit(corner, *c) for c in _corner_docs(field1_doc)]]
+    for name, out, summary in done:
         assert summary["clock"] == "lockstep", summary
         assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], (name, summary["lockstep"])
         _assert_same_as_inproc(out, tmp_path)

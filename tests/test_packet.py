@@ -11,6 +11,7 @@ import struct
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -153,8 +154,11 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
     """The issue's check: 50 ms + 10 % packet loss each way on the agents' links."""
     _needs_root()
     duration, last = 15.0, 150
-    tcp, tcp_out = _run(tmp_path, "tcp", "packet-lossy", "--duration", str(duration))
-    udp, udp_out = _run(tmp_path, "udp", "packet-lossy", "--duration", str(duration), "--transport", "udp", "--insecure")
+    with ThreadPoolExecutor(2) as pool:  # side by side: each run has namespaces and a subnet of its own
+        tcp_run = pool.submit(_run, tmp_path, "tcp", "packet-lossy", "--duration", str(duration))
+        udp_run = pool.submit(_run, tmp_path, "udp", "packet-lossy", "--duration", str(duration),
+                              "--transport", "udp", "--insecure")
+        (tcp, tcp_out), (udp, udp_out) = tcp_run.result(), udp_run.result()
     assert tcp["status"] == "ok" and tcp["emulation"] == "packet", tcp["reason"]
     # over UDP (best effort) the recorder itself may miss a message, e.g. a report (seen now and
     # then, on unfaulted links): then the run says so, and that is all it may say

@@ -43,11 +43,11 @@ def _run(out, *args, timeout=120):
 @pytest.mark.parametrize("layout,mode", [("peer", "local"), ("router", "leader")])
 def test_wall_clock_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, mode):
     # The equality is promised only for runs without a missed deadline. A host stall longer
-    # than a step (400 ms) is rare here but not impossible, so a run that reports misses is
+    # than a step (100 ms) is rare here but not impossible, so a run that reports misses is
     # repeated once; two in a row fail the test.
     for attempt in range(2):
         out = tmp_path / f"run{attempt}"
-        code, stdout, stderr = _run(out, "paper-field1", "--duration", "2", "--time-scale", "0.25",
+        code, stdout, stderr = _run(out, "paper-field1", "--duration", "2", "--time-scale", "1",
                                     "--layout", layout, "--gradient", mode, "--clock", "wall")
         assert code == 0, stdout + stderr
         summary = json.loads(stdout)
