@@ -13,7 +13,7 @@ import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import TokenWatcher, add_zenoh_arguments, close_session, current_scheduling, hard_exit, start
+from common.io.proc import TokenWatcher, add_zenoh_arguments, await_recorded, close_session, current_scheduling, hard_exit, start
 
 
 def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
@@ -128,6 +128,9 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
             inbox.flush(transport)
         transport.publish(keys.diag(run_id, role), messages.encode(diag))
         log.info("finished: %s %s", status, diag.stats)
+        held = await_recorded(session, run_id, role, scenario.run.clock, stop)
+        if held != "recorded":
+            log.warning("closing without the recorder's word that it holds this agent's messages: %s", held)
         code = {"ok": 0, "interrupted": 130}.get(status, 1)
         return code
     finally:

@@ -97,6 +97,16 @@ def all_ready(run: str) -> str:
     return f"{run_root(run)}/ready/*"
 
 
+def recorded(run: str, role: str) -> str:
+    """Declared by the recorder once it holds ``role``'s final diag -- and so, one session's
+    messages arriving in order, everything ``role`` sent: the sender may close its session."""
+    return f"{run_root(run)}/recorded/{role}"
+
+
+def all_recorded(run: str) -> str:
+    return f"{run_root(run)}/recorded/*"
+
+
 # The lockstep clock's keys sit in a verbatim chunk (``@clock``): Zenoh's ``**`` does not match
 # it, so the recorder's ``triseek/<run>/**`` never records the protocol, only the run.
 

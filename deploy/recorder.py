@@ -70,6 +70,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         writer.finish()  # a complete trace with the reason in its log, not a torn file
         return 1
     sub = token = ready = agents = write_error = None
+    recorded: dict[str, object] = {}  # role -> the token saying its final diag is here
     try:
         if lockstep:  # no wall to read: the writer logs at the stamps (stamp_time)
             sub = session.declare_subscriber(
@@ -98,6 +99,8 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # and reports it sent -- is awaited too: the recorder ends once it holds them all, or says
         # which never came (docs/robustness.md: Zenoh has lost reports here).
         finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in scenario.faults.crashed}
+        # a sender closes its session once told that its diag is here (common.io.proc.await_recorded)
+        diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD)}
         agent_diags = {keys.diag(run_id, r): r for r in roster.AGENTS}
         expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent
         taken: collections.Counter = collections.Counter()
@@ -109,6 +112,8 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
                 take(key, payload, t, source)
                 taken[key] += 1
                 finals.discard(key)
+                if key in diag_of and diag_of[key] not in recorded:
+                    recorded[diag_of[key]] = session.liveliness().declare_token(keys.recorded(run_id, diag_of[key]))
                 if lockstep and key in agent_diags:
                     expected.update(_sent_by(agent_diags[key], run_id, payload))
                 last_message = time.monotonic()
@@ -140,7 +145,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # finish the trace whatever happens while letting go of Zenoh
         try:
             detach_bus_log()  # from here on the recorder hears nothing: its last lines go to its log file
-            for entity in (agents, ready, token, sub):
+            for entity in (agents, ready, token, sub, *recorded.values()):
                 if entity is not None:
                     try:
                         entity.close() if isinstance(entity, TokenWatcher) else entity.undeclare()

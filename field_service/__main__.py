@@ -14,7 +14,7 @@ import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import add_zenoh_arguments, close_session, current_scheduling, hard_exit, start
+from common.io.proc import add_zenoh_arguments, await_recorded, close_session, current_scheduling, hard_exit, start
 
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
@@ -101,6 +101,9 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
                         messages.encode(messages.Diag(roster.FIELD, 1, service.clock.now() if service.clock else 0.0, stats))))
         outbox.put(None)
         sender.join(3.0)
+        held = await_recorded(session, run_id, roster.FIELD, scenario.run.clock)  # (stop is set: it is how it ends)
+        if held != "recorded":
+            log.warning("closing without the recorder's word that it holds the field service's messages: %s", held)
         log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,
                  f" ({'; '.join(service.errors[:3])})" if service.errors else "")
         if faulty.unfaulted:

@@ -41,6 +41,11 @@ STEPS = 2000  # DURATION / dt
 STOP_S = 11.0
 CASES = [(role, sig) for sig in ("SIGKILL", "SIGSTOP") for role in ("launcher", "recorder", "field", "1")]
 CASES.append(("launcher-at-launch", "SIGKILL"))  # as soon as it has started its first children
+#: The recorder stopped from the agents' start until well after they finished: Zenoh's close
+#: gives up after 10 s, so agents that closed without its word lost their last messages.
+OVER_THE_END = "recorder-over-the-end"
+CASES.append((OVER_THE_END, "SIGSTOP"))
+OVER_THE_END_DURATION, OVER_THE_END_STOP_S = 100.0, 16.0
 
 
 def _started(out: Path) -> bool:
@@ -79,7 +84,9 @@ def _listening(ports: set[int]) -> set[int]:
 
 def _case(tmp: Path, role: str, sig: str) -> dict:
     out = tmp / f"{role}-{sig}"
-    proc = subprocess.Popen(TRISEEK + ["run", "paper-field1", "--duration", str(DURATION), "--out", str(out), "--json"],
+    over = role == OVER_THE_END
+    duration = OVER_THE_END_DURATION if over else DURATION
+    proc = subprocess.Popen(TRISEEK + ["run", "paper-field1", "--duration", str(duration), "--out", str(out), "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pids: dict = {}
     try:
@@ -87,13 +94,15 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
             wait_for(lambda: (out / "processes.json").exists(), 60, "the launcher's first child")
         else:
             wait_for(lambda: _started(out), 60, "the agents' start")
-            time.sleep(ACT_AFTER_S)
+            time.sleep(0.0 if over else ACT_AFTER_S)
         pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
         ports = _ports(pids.values())
-        target = proc.pid if role.startswith("launcher") else pids[role]
+        target = proc.pid if role.startswith("launcher") else pids["recorder" if over else role]
         os.kill(target, getattr(signal, sig))
         if sig == "SIGSTOP":
-            time.sleep(STOP_S)
+            time.sleep(OVER_THE_END_STOP_S if over else STOP_S)
+            # (the premise of OVER_THE_END: the agents finished while it was stopped)
+            finished = all("finished:" in (out / f"agent{i}.log").read_text() for i in "012")
             os.kill(target, signal.SIGCONT)
         try:
             stdout, stderr = proc.communicate(timeout=120)
@@ -105,6 +114,7 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
         review = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT,
                                 capture_output=True, text=True, timeout=120)
         return {"rc": proc.returncode, "stdout": stdout, "stderr": stderr, "left": still_running(pids.values()),
+                "finished_while_stopped": sig == "SIGSTOP" and finished,
                 "ports_left": _listening(ports), "ports": ports, "review": review, "out": out}
     finally:
         kill_run(proc, out)
@@ -128,12 +138,14 @@ def exact_error():
     doc = load_scenario(ROOT / "deploy" / "scenarios" / "paper-field1.toml")
     from common.scenario import with_overrides
 
-    return run_inproc(with_overrides(doc, {"run.duration": DURATION})).final_error_m
+    return {d: run_inproc(with_overrides(doc, {"run.duration": d})).final_error_m
+            for d in (DURATION, OVER_THE_END_DURATION)}
 
 
 @pytest.mark.parametrize("role,sig", CASES)
 def test_fault_campaign(campaign, exact_error, role, sig):
     r = campaign[(role, sig)]
+    exact_error = exact_error[OVER_THE_END_DURATION if role == OVER_THE_END else DURATION]
     where = f"{sig} of {role}: rc {r['rc']}, stderr {r['stderr'][-600:]!r}"
     assert not r["left"], f"{where}: processes left: {r['left']}"
     assert r["ports"] and not r["ports_left"], f"{where}: ports still listened on: {r['ports_left']}"
@@ -160,10 +172,12 @@ def test_fault_campaign(campaign, exact_error, role, sig):
         # once continued (before Zenoh's shared memory was turned off, a stopped recorder lost a
         # third of the reports: common.io.transport).
         assert r["rc"] == 0, where
+        assert r["finished_while_stopped"] or role != OVER_THE_END, f"{where}: the agents had not finished"
         trace = read_trace(r["out"] / "trace.mcap")
         said = [line for line in (r["out"] / "recorder.log").read_text().splitlines() if "WARNING" in line]
+        steps = int(OVER_THE_END_DURATION * 10) if role == OVER_THE_END else STEPS
         held = {a: (len(trace.steps[a]), len(trace.states[a])) for a in "012"}
-        assert all(n == (STEPS + 1, STEPS + 1) for n in held.values()), (where, held, said)
+        assert all(n == (steps + 1, steps + 1) for n in held.values()), (where, held, said)
         assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error, said)
         assert summary["status"] == "ok", (where, summary["status"], summary["reason"], said)
         assert review["final_error_m"] == exact_error and review["status"] == "ok", (where, review["status"])

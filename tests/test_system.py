@@ -2,7 +2,7 @@
 
 Runs on the lockstep clock (the default) are exact: tests/test_lockstep.py proves them equal to
 the in-process run. The runs here on the wall clock test what only real time has: latency,
-signals, a recorder killed mid-run. The wall exactness runs use time_scale 0.25 (400 ms of wall
+signals, a recorder killed mid-run. The wall exactness runs use time_scale 1 (100 ms of wall
 time per 0.1 s step), and the step-by-step equality is only promised when no deadline is missed
 -- which these tests assert rather than assume.
 """

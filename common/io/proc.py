@@ -17,11 +17,16 @@ import sys
 import threading
 import time
 
-from common import roster
+from common import keys, roster
 from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 
 #: Wall seconds a session's close() may take before the process exits without it.
 CLOSE_TIMEOUT_S = 3.0
+#: On the wall clock, how long a process waits, after its final diag, for the recorder to say
+#: it holds it (:func:`await_recorded`; on the lockstep clock LOCKSTEP_PATIENCE_S).
+RECORDED_WAIT_S = 15.0
+#: A recorder whose liveliness token has not come this long after asking is taken for gone.
+RECORDER_SEEN_S = 2.0
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -206,6 +211,55 @@ def close_session(session, log: logging.Logger | None = None, clock: str = "wall
             log.warning("zenoh close did not finish in %.1f s; exiting without it", timeout)
         return False
     return True
+
+
+def await_recorded(session, run_id: str, role: str, clock: str = "wall",
+                   stop: threading.Event | None = None) -> str:
+    """After ``role``'s final diag: wait until the recorder holds it (its ``recorded/<role>``
+    token). Zenoh's close gives up after 10 s, dropping what is still queued, so a process that
+    closed while the recorder was behind (stopped, starved) lost its last states and its diag;
+    now it closes once the recorder has them, or the recorder is gone (finished or crashed), or
+    after :data:`RECORDED_WAIT_S` (``LOCKSTEP_PATIENCE_S`` on the lockstep clock), or on ``stop``.
+    Returns which: ``"recorded"``, ``"recorder gone"``, ``"timeout"``, ``"stopped"``."""
+    import zenoh
+
+    put = zenoh.SampleKind.PUT
+    cond = threading.Condition()
+    seen = {"recorded": False, "alive": None}  # alive: None (not heard yet), True, False (went)
+
+    def on_recorded(sample) -> None:
+        with cond:
+            seen["recorded"] = seen["recorded"] or sample.kind == put
+            cond.notify_all()
+
+    def on_alive(sample) -> None:
+        with cond:
+            seen["alive"] = sample.kind == put
+            cond.notify_all()
+
+    lv = session.liveliness()
+    subs = [lv.declare_subscriber(keys.recorded(run_id, role), on_recorded, history=True),
+            lv.declare_subscriber(keys.alive(run_id, roster.RECORDER), on_alive, history=True)]
+    t0 = time.monotonic()
+    deadline = t0 + (LOCKSTEP_PATIENCE_S if clock == "lockstep" else RECORDED_WAIT_S)
+    try:
+        with cond:
+            while True:
+                if seen["recorded"]:
+                    return "recorded"
+                if seen["alive"] is False or (seen["alive"] is None and time.monotonic() - t0 > RECORDER_SEEN_S):
+                    return "recorder gone"
+                if stop is not None and stop.is_set():
+                    return "stopped"
+                if time.monotonic() > deadline:
+                    return "timeout"
+                cond.wait(0.05)
+    finally:
+        for sub in subs:
+            try:
+                sub.undeclare()
+            except Exception:  # the session is about to close anyway
+                pass
 
 
 def hard_exit(code: int) -> None:

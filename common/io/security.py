@@ -119,7 +119,7 @@ def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
                   "query": [keys.field_sample(run_id)],
                   "liveliness_token": [keys.alive(run_id, a), keys.ready(run_id, a)]}
               for a in roster.AGENTS}
-    watch = [keys.all_alive(run_id), keys.all_ready(run_id)]
+    watch = [keys.all_alive(run_id), keys.all_ready(run_id), keys.all_recorded(run_id)]
     perms = {
         **agents,
         roster.FIELD: {"declare_queryable": [keys.field_sample(run_id)], "reply": [keys.field_sample(run_id)],
@@ -128,7 +128,8 @@ def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
                        "declare_subscriber": [keys.control(run_id)],
                        "liveliness_token": [keys.alive(run_id, roster.FIELD)]},
         roster.RECORDER: {"declare_subscriber": [f"{root}/**"], "put": [keys.log(run_id, roster.RECORDER)],
-                          "liveliness_token": [keys.alive(run_id, roster.RECORDER), keys.ready(run_id, roster.RECORDER)]},
+                          "liveliness_token": [keys.alive(run_id, roster.RECORDER), keys.ready(run_id, roster.RECORDER),
+                                               *(keys.recorded(run_id, r) for r in (*roster.AGENTS, roster.FIELD))]},
         roster.LAUNCHER: {"put": [keys.control(run_id), keys.log(run_id, roster.LAUNCHER), keys.netem(run_id),
                                   keys.clock_tick(run_id)],
                           "declare_subscriber": [keys.state(run_id, roster.LEADER), keys.all_clock_done(run_id)]},
