@@ -10,6 +10,7 @@ import math
 import queue
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -192,6 +193,113 @@ def ping_pong(samples: int = 2000) -> dict:
             "query_cpu_ms_querier": 1e3 * query_cpu_s / samples,
             # from the first answer to the last: one query fewer than answered
             "query_cpu_ms_queryable": 1e3 * answer["cpu_s"] / (answer["queries"] - 1)}
+
+
+PACED_RUN_ID = "bench-paced"
+
+
+def _sink_main(argv: list[str]) -> int:
+    """``python -m deploy.bench --sink ENDPOINT KEYSTORE COUNT``: as agent 1 of run
+    :data:`PACED_RUN_ID`, take COUNT of agent 0's states and print their delivery delays (JSON)."""
+    import threading
+
+    import zenoh
+
+    from common.io.proc import ask_realtime, close_session
+    from common.io.transport import zenoh_config
+
+    endpoint, keystore, count = argv[0], argv[1] or None, int(argv[2])
+    ask_realtime()  # as an agent does, before its session
+    session = zenoh.open(zenoh_config(None, "peer", [], [endpoint], keystore, "1"))
+    delays: list[float] = []
+    done = threading.Event()
+
+    def on_sample(sample) -> None:  # what an agent's receive costs before our code: a bare callback
+        recv = time.time()
+        _sender, _seq, wall = messages.peek(sample.payload.to_bytes())
+        delays.append(recv - wall)
+        if len(delays) >= count:
+            done.set()
+
+    sub = session.declare_subscriber(keys.state(PACED_RUN_ID, "0"), on_sample)
+    token = session.liveliness().declare_token(keys.alive(PACED_RUN_ID, "1"))
+    done.wait(count * 0.1 + 60)
+    print(json.dumps(delays), flush=True)
+    token.undeclare()
+    sub.undeclare()
+    close_session(session)
+    return 0
+
+
+def _source_main(argv: list[str]) -> int:
+    """``python -m deploy.bench --source ENDPOINT KEYSTORE PERIOD COUNT``: as agent 0 of run
+    :data:`PACED_RUN_ID`, once the sink is alive publish COUNT states, one every PERIOD s."""
+    import threading
+
+    import zenoh
+
+    from common.io.proc import ask_realtime, close_session, current_scheduling
+    from common.io.transport import zenoh_config
+
+    endpoint, keystore, period, count = argv[0], argv[1] or None, float(argv[2]), int(argv[3])
+    ask_realtime()
+    session = zenoh.open(zenoh_config(None, "peer", [endpoint], [], keystore, "0"))
+    alive = threading.Event()
+    watch = session.liveliness().declare_subscriber(keys.alive(PACED_RUN_ID, "1"), lambda s: alive.set(), history=True)
+    if alive.wait(30):
+        time.sleep(0.5)  # its subscription declared too
+        pub = session.declare_publisher(keys.state(PACED_RUN_ID, "0"), congestion_control=zenoh.CongestionControl.BLOCK,
+                                        reliability=zenoh.Reliability.RELIABLE)
+        t_next = time.monotonic()
+        for k in range(count):
+            t_next += period
+            pause = t_next - time.monotonic()
+            if pause > 0:
+                time.sleep(pause)
+            pub.put(messages.encode(messages.State(roster.LEADER, k, k, 0.1 * k, (100.0, 100.0), 999.0, None,
+                                                   time.time())))
+        pub.undeclare()
+    print(current_scheduling(), flush=True)
+    watch.undeclare()
+    close_session(session)
+    return 0 if alive.is_set() else 1
+
+
+def paced_delivery(period_s: float, samples: int = 1000, secure: bool = True) -> dict:
+    """Raw Zenoh delivering what a run delivers, as a run does: a state-sized message every
+    ``period_s`` from one process to a bare subscriber in another, both asking for SCHED_FIFO
+    as agents do, mutual TLS with a run's keystore (``secure``), the receiver asleep between
+    messages; delay = receive time minus the stamp taken before encoding, as the agents count
+    it. The baseline for a run's state delivery at the same pace."""
+    import subprocess
+    import sys
+    import tempfile
+
+    from common.io.security import make_keystore
+    from deploy.topology import free_port
+
+    count = samples + 50  # the first 50: warm-up
+    with tempfile.TemporaryDirectory(prefix="triseek-bench-keys-") as tmp:
+        keystore = str(make_keystore(Path(tmp) / "keys", PACED_RUN_ID)) if secure else ""
+        endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
+        procs = [subprocess.Popen([sys.executable, "-m", "deploy.bench", "--sink", endpoint, keystore, str(count)],
+                                  stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True),
+                 subprocess.Popen([sys.executable, "-m", "deploy.bench", "--source", endpoint, keystore,
+                                   repr(period_s), str(count + 20)], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                  text=True)]
+        try:
+            sink_out, _ = procs[0].communicate(timeout=count * period_s + 90)
+            source_out, _ = procs[1].communicate(timeout=30)
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+                    p.wait(5)
+    delays = np.array(json.loads(sink_out)[50:])
+    if not len(delays):
+        raise RuntimeError(f"the paced-delivery sink took nothing (source said {source_out.strip()!r})")
+    return {"period_s": period_s, "secure": secure, "samples": len(delays), "scheduling": source_out.strip(),
+            "p50_s": float(np.percentile(delays, 50)), "p99_s": float(np.percentile(delays, 99))}
 
 
 def sleep_stalls(seconds: float = 10.0) -> dict:
@@ -378,6 +486,9 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
     runs = []
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         for ts in (time_scales[2:] if quick else time_scales):
+            # raw Zenoh at the run's pace, just before it (at most 10 s of it)
+            period = scenario.run.dt / ts
+            paced = paced_delivery(period, max(200, min(1000, int((3.0 if quick else 10.0) / period))))
             out = Path(tmp) / f"ts{ts:g}"
             sc, path = prepare(scenario, out, {"run.clock": "wall", "run.time_scale": ts, "run.duration": duration})
             summary = Launcher(sc, path, out, log=lambda m: None).run().summary
@@ -392,6 +503,8 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
                 "wall_s": summary["wall_s"], "launch_to_alive_s": summary["launch_to_alive_s"],
                 "state_latency_p50_s": float(np.median(lat)) if lat else None,
                 "state_latency_p99_s": float(np.median(lat99)) if lat99 else None,
+                "raw_paced_p50_s": paced["p50_s"], "raw_paced_p99_s": paced["p99_s"],
+                "state_over_raw_paced_p50": float(np.median(lat)) / paced["p50_s"] if lat else None,
                 "final_error_m": summary["final_error_m"],
                 "agent_cpu_ms_per_step": _median_cpu(summary) if summary["cpu_ms_per_step"] else None,
                 "field_cpu_ms_per_query": summary["field_cpu_ms_per_query"],
@@ -406,6 +519,10 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
         "state_delivery_p50_s": lat50,
         "state_delivery_p99_s": float(np.median([r["state_latency_p99_s"] for r in runs if r["state_latency_p99_s"]])),
         "state_over_raw_p50": lat50 / baseline["p50_s"],
+        # the same, each run against raw Zenoh at its own pace, TLS and priority (paced_delivery)
+        "state_over_raw_paced_p50": float(np.median([r["state_over_raw_paced_p50"] for r in runs
+                                                     if r["state_over_raw_paced_p50"]])),
+        "raw_paced_scheduling": paced["scheduling"],
         "raw_pingpong_cpu_ms_per_round_trip": baseline["cpu_ms_per_round_trip"],
         "launch_to_alive_s_median": float(np.median([r["launch_to_alive_s"] for r in runs])),
         "largest_time_scale_within_budget": max(ok) if ok else None,
@@ -420,7 +537,12 @@ if __name__ == "__main__":
 
     if len(sys.argv) > 1 and sys.argv[1] == "--pong":
         sys.exit(_pong_main(sys.argv[2:]))
-    raise SystemExit("usage: python -m deploy.bench --pong PING PONG ENDPOINT (internal; see triseek bench)")
+    if len(sys.argv) > 1 and sys.argv[1] == "--sink":
+        sys.exit(_sink_main(sys.argv[2:]))
+    if len(sys.argv) > 1 and sys.argv[1] == "--source":
+        sys.exit(_source_main(sys.argv[2:]))
+    raise SystemExit("usage: python -m deploy.bench --pong PING PONG ENDPOINT | --sink ENDPOINT KEYSTORE COUNT "
+                     "(internal; see triseek bench)")
 
 
 # -- traces ---------------------------------------------------------------------------------
