@@ -101,7 +101,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in scenario.faults.crashed}
         # a sender closes its session once told that its diag is here (common.io.proc.await_recorded)
         diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD)}
-        agent_diags = {keys.diag(run_id, r): r for r in roster.AGENTS}
+        agent_diags = {k: r for k, r in diag_of.items() if roster.is_agent(r)}
         expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent
         taken: collections.Counter = collections.Counter()
         stop_seen = late_since = None
