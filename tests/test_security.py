@@ -178,6 +178,41 @@ def test_the_lockstep_clocks_verbatim_keys_pass_between_their_roles(keystore):
         mesh.close()
 
 
+def test_only_the_recorder_can_say_it_holds_a_senders_messages(keystore):
+    """A sender closes its session on the recorder's ``recorded/<role>`` token: another agent
+    that could declare one would make it close with its messages still queued."""
+    mesh = Mesh(keystore, ["recorder", "0", "1"])
+    tokens = []
+    try:
+        seen: set[str] = set()
+        cond = threading.Condition()
+
+        def on_token(sample):
+            with cond:
+                seen.add(str(sample.key_expr))
+                cond.notify_all()
+
+        watch = mesh.sessions["0"].liveliness().declare_subscriber(keys.all_recorded(RUN), on_token, history=True)
+        tokens.append(mesh.sessions["1"].liveliness().declare_token(keys.recorded(RUN, "0")))  # forged
+        tokens.append(mesh.sessions["1"].liveliness().declare_token(keys.alive(RUN, "recorder")))  # forged
+        tokens.append(mesh.sessions["recorder"].liveliness().declare_token(keys.recorded(RUN, "1")))
+        with cond:
+            assert cond.wait_for(lambda: keys.recorded(RUN, "1") in seen, 10.0), seen  # the mesh is up
+        time.sleep(0.5)
+        assert keys.recorded(RUN, "0") not in seen, seen
+        alive = []
+        probe = mesh.sessions["0"].liveliness().declare_subscriber(
+            keys.alive(RUN, "recorder"), lambda s: alive.append(str(s.key_expr)), history=True)
+        time.sleep(0.5)
+        assert not alive, alive  # nor can it stand in for the recorder
+        probe.undeclare()
+        watch.undeclare()
+    finally:
+        for t in tokens:
+            t.undeclare()
+        mesh.close()
+
+
 def test_attacks_on_a_running_run_change_nothing(tmp_path):
     """The issue's attacks against a real run (six processes, lockstep clock, made with a
     keystore the test holds): from a plain-TCP outsider and from a session holding agent 2's
