@@ -8,12 +8,15 @@ a diag report; exits 0 (130 if stopped by a signal, 2 for a bad scenario, 1 on o
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import TokenWatcher, add_zenoh_arguments, await_recorded, close_session, current_scheduling, hard_exit, start
+from common.io.proc import (RECORDED_WAIT_S, RecorderWatch, TokenWatcher, add_zenoh_arguments, close_session,
+                            current_scheduling, hard_exit, start)
+from common.io.transport import LOCKSTEP_PATIENCE_S
 
 
 def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
@@ -97,6 +100,7 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
             log.error("no link to %s after %.0f s", ", ".join(sorted(missing)), start_timeout)
             return 130 if stop.is_set() else 1
         ready = session.liveliness().declare_token(keys.ready(run_id, role))
+        recorder = RecorderWatch(session, run_id, role)  # before the diag: the recorder may take it and end at once
         log.info("alive and linked to %s; waiting for start (run %s, mode %s, clock %s)", ", ".join(sorted(peers)),
                  run_id, scenario.gradient_mode, scenario.run.clock)
         deadline = time.monotonic() + start_timeout
@@ -128,9 +132,10 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
             inbox.flush(transport)
         transport.publish(keys.diag(run_id, role), messages.encode(diag))
         log.info("finished: %s %s", status, diag.stats)
-        held = await_recorded(session, run_id, role, scenario.run.clock, stop)
-        if held != "recorded":
-            log.warning("closing without the recorder's word that it holds this agent's messages: %s", held)
+        held = recorder.wait(LOCKSTEP_PATIENCE_S if lockstep else RECORDED_WAIT_S, stop)
+        if held != "recorded":  # (on Ctrl-C, "stopped": the run is being ended anyway)
+            log.log(logging.INFO if held == "stopped" else logging.WARNING,
+                    "closing without the recorder's word that it holds this agent's messages: %s", held)
         code = {"ok": 0, "interrupted": 130}.get(status, 1)
         return code
     finally:

@@ -99,7 +99,8 @@ def all_ready(run: str) -> str:
 
 def recorded(run: str, role: str) -> str:
     """Declared by the recorder once it holds ``role``'s final diag -- and so, one session's
-    messages arriving in order, everything ``role`` sent: the sender may close its session."""
+    messages arriving in order, everything of ``role``'s that reached it (with congestion
+    ``drop`` or over UDP some may not have): the sender may close its session."""
     return f"{run_root(run)}/recorded/{role}"
 
 

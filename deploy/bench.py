@@ -290,12 +290,18 @@ def paced_delivery(period_s: float, samples: int = 1000, secure: bool = True) ->
         try:
             sink_out, _ = procs[0].communicate(timeout=count * period_s + 90)
             source_out, _ = procs[1].communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"the paced-delivery sink or source did not finish ({count} states every "
+                               f"{period_s:g} s)") from None
         finally:
             for p in procs:
                 if p.poll() is None:
                     p.kill()
                     p.wait(5)
-    delays = np.array(json.loads(sink_out)[50:])
+    try:
+        delays = np.array(json.loads(sink_out)[50:])
+    except ValueError:
+        raise RuntimeError(f"the paced-delivery sink ended without its delays (exit {procs[0].returncode})") from None
     if not len(delays):
         raise RuntimeError(f"the paced-delivery sink took nothing (source said {source_out.strip()!r})")
     return {"period_s": period_s, "secure": secure, "samples": len(delays), "scheduling": source_out.strip(),
@@ -486,7 +492,7 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
     runs = []
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         for ts in (time_scales[2:] if quick else time_scales):
-            # raw Zenoh at the run's pace, just before it (at most 10 s of it)
+            # raw Zenoh at the run's pace, just before it (about 10 s of it, 200 states at least)
             period = scenario.run.dt / ts
             paced = paced_delivery(period, max(200, min(1000, int((3.0 if quick else 10.0) / period))))
             out = Path(tmp) / f"ts{ts:g}"

@@ -200,9 +200,10 @@ class Launcher:
                 self._trace_log(f"Zenoh session {self._session.zid()}")
                 if coordinator is not None:
                     self.lockstep = coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * self.scenario.run.duration)
-                    # the agents only report and exit after the final tick -- once what they
-                    # queued for a process that fell behind is sent (LOCKSTEP_PATIENCE_S)
-                    limit = 30.0 + LOCKSTEP_PATIENCE_S
+                    # the agents only report and exit after the final tick -- once the recorder
+                    # holds their messages, then their close sends what they still queued for a
+                    # process that fell behind (LOCKSTEP_PATIENCE_S each)
+                    limit = 30.0 + 2 * LOCKSTEP_PATIENCE_S
                 else:
                     clock = WallClock(start_wall, self.scenario.run.time_scale, "launcher-clock")
                     sup.schedule_process_faults(self.scenario.faults, clock, self._say_safely)

@@ -99,7 +99,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # and reports it sent -- is awaited too: the recorder ends once it holds them all, or says
         # which never came (docs/robustness.md: Zenoh has lost reports here).
         finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in scenario.faults.crashed}
-        # a sender closes its session once told that its diag is here (common.io.proc.await_recorded)
+        # a sender closes its session once told that its diag is here (common.io.proc.RecorderWatch)
         diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD)}
         agent_diags = {k: r for k, r in diag_of.items() if roster.is_agent(r)}
         expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent
@@ -113,7 +113,11 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
                 taken[key] += 1
                 finals.discard(key)
                 if key in diag_of and diag_of[key] not in recorded:
-                    recorded[diag_of[key]] = session.liveliness().declare_token(keys.recorded(run_id, diag_of[key]))
+                    try:
+                        recorded[diag_of[key]] = session.liveliness().declare_token(keys.recorded(run_id, diag_of[key]))
+                    except Exception as err:  # its sender closes after its own wait instead; the trace goes on
+                        recorded[diag_of[key]] = None
+                        log.warning("cannot tell %s its diag is here: %s", roster.name(diag_of[key]), err)
                 if lockstep and key in agent_diags:
                     expected.update(_sent_by(agent_diags[key], run_id, payload))
                 last_message = time.monotonic()

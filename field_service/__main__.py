@@ -14,7 +14,7 @@ import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import add_zenoh_arguments, await_recorded, close_session, current_scheduling, hard_exit, start
+from common.io.proc import RECORDED_WAIT_S, RecorderWatch, add_zenoh_arguments, close_session, current_scheduling, hard_exit, start
 
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
@@ -85,6 +85,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
             faulty.serve(keys.field_sample(run_id), reply, lost_after_s=2 * scenario.run.dt)
         transport.subscribe(keys.control(run_id), on_control)
         token = session.liveliness().declare_token(keys.alive(run_id, roster.FIELD))
+        recorder = RecorderWatch(session, run_id, roster.FIELD)  # before the diag: the recorder ends on taking it
         log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)
         # block until told to stop; no periodic wake-ups (each one measurably delayed the agents'
         # queries on this VM)
@@ -101,7 +102,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
                         messages.encode(messages.Diag(roster.FIELD, 1, service.clock.now() if service.clock else 0.0, stats))))
         outbox.put(None)
         sender.join(3.0)
-        held = await_recorded(session, run_id, roster.FIELD, scenario.run.clock)  # (stop is set: it is how it ends)
+        held = recorder.wait(RECORDED_WAIT_S, stop.signalled)  # (stop is set: a stop message ends the service)
         if held != "recorded":
             log.warning("closing without the recorder's word that it holds the field service's messages: %s", held)
         log.info("stopping: answered %d queries, rejected %d%s", service.answered, service.rejected,

@@ -101,9 +101,10 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
         os.kill(target, getattr(signal, sig))
         if sig == "SIGSTOP":
             time.sleep(OVER_THE_END_STOP_S if over else STOP_S)
-            # (the premise of OVER_THE_END: the agents finished while it was stopped)
-            finished = all("finished:" in (out / f"agent{i}.log").read_text() for i in "012")
-            os.kill(target, signal.SIGCONT)
+            try:  # (the premise of OVER_THE_END: the agents finished while it was stopped)
+                finished = all("finished:" in (out / f"agent{i}.log").read_text() for i in "012")
+            finally:
+                os.kill(target, signal.SIGCONT)
         try:
             stdout, stderr = proc.communicate(timeout=120)
         except subprocess.TimeoutExpired:
@@ -124,7 +125,7 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
 def campaign(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("campaign")
     try:
-        # the four stops (each 11 s of nothing) side by side, the kills one after another beside them
+        # the five stops (11-16 s of nothing each) side by side first, then the kills
         with ThreadPoolExecutor(5) as pool:
             futures = {case: pool.submit(_case, tmp, *case) for case in sorted(CASES, key=lambda c: c[1] != "SIGSTOP")}
             return {case: f.result() for case, f in futures.items()}

@@ -495,9 +495,12 @@ def test_damaged_and_odd_traces_get_a_review_or_one_line_never_a_wrong_answer(or
         last_ns = int(ref["end_s"] * 1e9)
         for name, path, check in odd_cases(plain, tmp_path, last_ns):
             jobs.append((name, path, ref, check, None))
-        with ThreadPoolExecutor(len(started)) as pool:
+        pool = ThreadPoolExecutor(len(started))
+        try:
             for f in [pool.submit(case, *job) for job in jobs]:
                 f.result()
+        finally:
+            pool.shutdown(cancel_futures=True)  # a case that raised: the rest are not run
     finally:
         for worker in started:
             worker.stop()

@@ -22,10 +22,12 @@ from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 
 #: Wall seconds a session's close() may take before the process exits without it.
 CLOSE_TIMEOUT_S = 3.0
-#: On the wall clock, how long a process waits, after its final diag, for the recorder to say
-#: it holds it (:func:`await_recorded`; on the lockstep clock LOCKSTEP_PATIENCE_S).
-RECORDED_WAIT_S = 15.0
-#: A recorder whose liveliness token has not come this long after asking is taken for gone.
+#: How long a process waits, after its final diag, for the recorder to say it holds it
+#: (:class:`RecorderWatch`): an agent on the wall clock and the field service on either (the
+#: launcher gives it FINISH_TIMEOUT_S = 20 s for that, its report thread and its close); an
+#: agent on the lockstep clock waits LOCKSTEP_PATIENCE_S, as its links do.
+RECORDED_WAIT_S = 10.0
+#: A recorder whose liveliness token has not come this long after the watch began is gone.
 RECORDER_SEEN_S = 2.0
 
 
@@ -213,53 +215,68 @@ def close_session(session, log: logging.Logger | None = None, clock: str = "wall
     return True
 
 
-def await_recorded(session, run_id: str, role: str, clock: str = "wall",
-                   stop: threading.Event | None = None) -> str:
-    """After ``role``'s final diag: wait until the recorder holds it (its ``recorded/<role>``
-    token). Zenoh's close gives up after 10 s, dropping what is still queued, so a process that
-    closed while the recorder was behind (stopped, starved) lost its last states and its diag;
-    now it closes once the recorder has them, or the recorder is gone (finished or crashed), or
-    after :data:`RECORDED_WAIT_S` (``LOCKSTEP_PATIENCE_S`` on the lockstep clock), or on ``stop``.
-    Returns which: ``"recorded"``, ``"recorder gone"``, ``"timeout"``, ``"stopped"``."""
-    import zenoh
+class RecorderWatch:
+    """Whether the recorder holds ``role``'s final diag (its ``recorded/<role>`` token), and
+    whether the recorder is there at all (its ``alive`` token). Made before the diag is sent --
+    the recorder may take it and finish at once -- and waited on after.
 
-    put = zenoh.SampleKind.PUT
-    cond = threading.Condition()
-    seen = {"recorded": False, "alive": None}  # alive: None (not heard yet), True, False (went)
+    Zenoh's close gives up after 10 s, dropping what is still queued, so a process that closed
+    while the recorder was behind (stopped, starved) lost its last states and its diag
+    (docs/step-semantics.md, *After the last step*)."""
 
-    def on_recorded(sample) -> None:
-        with cond:
-            seen["recorded"] = seen["recorded"] or sample.kind == put
-            cond.notify_all()
+    def __init__(self, session, run_id: str, role: str):
+        import zenoh
 
-    def on_alive(sample) -> None:
-        with cond:
-            seen["alive"] = sample.kind == put
-            cond.notify_all()
+        self._put = zenoh.SampleKind.PUT
+        self._cond = threading.Condition()
+        self._recorded = False
+        self._alive: bool | None = None  # None: not heard yet
+        self._t0 = time.monotonic()
+        lv = session.liveliness()
+        self._subs = []
+        try:
+            self._subs.append(lv.declare_subscriber(keys.recorded(run_id, role), self._on_recorded, history=True))
+            self._subs.append(lv.declare_subscriber(keys.alive(run_id, roster.RECORDER), self._on_alive, history=True))
+        except Exception as err:  # cannot watch: the caller closes without the recorder's word
+            self.error = f"cannot watch the recorder's tokens: {err}"
+        else:
+            self.error = None
 
-    lv = session.liveliness()
-    subs = [lv.declare_subscriber(keys.recorded(run_id, role), on_recorded, history=True),
-            lv.declare_subscriber(keys.alive(run_id, roster.RECORDER), on_alive, history=True)]
-    t0 = time.monotonic()
-    deadline = t0 + (LOCKSTEP_PATIENCE_S if clock == "lockstep" else RECORDED_WAIT_S)
-    try:
-        with cond:
-            while True:
-                if seen["recorded"]:
-                    return "recorded"
-                if seen["alive"] is False or (seen["alive"] is None and time.monotonic() - t0 > RECORDER_SEEN_S):
-                    return "recorder gone"
-                if stop is not None and stop.is_set():
-                    return "stopped"
-                if time.monotonic() > deadline:
-                    return "timeout"
-                cond.wait(0.05)
-    finally:
-        for sub in subs:
-            try:
-                sub.undeclare()
-            except Exception:  # the session is about to close anyway
-                pass
+    def _on_recorded(self, sample) -> None:
+        with self._cond:
+            self._recorded = self._recorded or sample.kind == self._put
+            self._cond.notify_all()
+
+    def _on_alive(self, sample) -> None:
+        with self._cond:
+            self._alive = sample.kind == self._put
+            self._cond.notify_all()
+
+    def wait(self, timeout_s: float, stop: threading.Event | None = None) -> str:
+        """Until the recorder holds the diag (``"recorded"``), is gone -- finished, crashed, or
+        never heard within :data:`RECORDER_SEEN_S` of the watch's start (``"recorder gone"``) --,
+        ``timeout_s`` passed (``"timeout"``) or ``stop`` is set (``"stopped"``); then undeclares."""
+        deadline = time.monotonic() + timeout_s
+        try:
+            if self.error:
+                return self.error
+            with self._cond:
+                while True:
+                    if self._recorded:
+                        return "recorded"
+                    if self._alive is False or (self._alive is None and time.monotonic() - self._t0 > RECORDER_SEEN_S):
+                        return "recorder gone"
+                    if stop is not None and stop.is_set():
+                        return "stopped"
+                    if time.monotonic() > deadline:
+                        return "timeout"
+                    self._cond.wait(0.05)
+        finally:
+            for sub in self._subs:
+                try:
+                    sub.undeclare()
+                except Exception:  # the session is about to close anyway
+                    pass
 
 
 def hard_exit(code: int) -> None:
@@ -299,8 +316,10 @@ def stop_event() -> threading.Event:
     bytecodes, possibly inside ``Event.set``/``wait`` holding the event's lock, and a second
     ``set`` there deadlocks the process for good (seen: an agent hung on three nested SIGTERMs
     after its launcher was SIGKILLed). It only writes a byte to a pipe; a thread of its own
-    reads it and sets the event."""
+    reads it and sets the event. ``ev.signalled`` is set by a signal only, for a process whose
+    ``ev`` is also set by a stop message (the field service's final wait ends on a signal)."""
     ev = threading.Event()
+    ev.signalled = threading.Event()  # set by a signal only (``ev`` is also set by a stop message)
     r, w = os.pipe()
     os.set_blocking(w, False)
 
@@ -312,6 +331,7 @@ def stop_event() -> threading.Event:
 
     def relay():
         os.read(r, 1)
+        ev.signalled.set()
         ev.set()
 
     threading.Thread(target=relay, daemon=True, name="stop-signal").start()
