@@ -25,6 +25,12 @@ LAYOUTS = ("peer", "router")
 #: return the same port (5 of 3000 sets of six did here).
 _PORTS = (20000, 32000)
 _random = random.Random()
+#: A port this process chose is locked (``flock`` on ``<port>`` in here) until it exits -- the
+#: kernel lets go of the lock even on SIGKILL --, so two triseek processes choosing ports at
+#: the same moment (a sweep's parallel points, the tests' concurrent runs) never choose the same
+#: one: "free now" alone let two runs pick one port and the second's child fail to listen.
+PORT_LOCKS = Path("/tmp/triseek-ports")
+_held: dict[int, int] = {}  # port -> the descriptor holding its lock
 
 
 class TopologyError(RuntimeError):
@@ -127,17 +133,38 @@ def free_ports(n: int) -> list[int]:
     chosen: list[int] = []
     for _ in range(200 * n):
         port = _random.randrange(*_PORTS)
-        if port in chosen:
+        if port in chosen or port in _held:
             continue
+        if not _lock_port(port):
+            continue  # another triseek process has it
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
-                continue
+                continue  # (kept locked: in use by someone else, no use to us either)
         chosen.append(port)
         if len(chosen) == n:
             return chosen
     raise TopologyError(f"no {n} free TCP ports in {_PORTS[0]}-{_PORTS[1]} on 127.0.0.1")
+
+
+def _lock_port(port: int) -> bool:
+    """Lock ``port`` for this process (:data:`PORT_LOCKS`); whether it got the lock."""
+    import fcntl
+    import os
+
+    try:
+        PORT_LOCKS.mkdir(mode=0o777, exist_ok=True)
+        fd = os.open(PORT_LOCKS / str(port), os.O_CREAT | os.O_RDWR, 0o666)
+    except OSError:  # no lock directory to be had: fall back to "free now"
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return False
+    _held[port] = fd
+    return True
 
 
 def wait_listening(port: int, timeout: float, proc: subprocess.Popen, host: str = "127.0.0.1") -> None:

@@ -7,7 +7,7 @@ while the agents are stepping. Asserted for each: the run's status and reason sa
 in-process run's), no process of the run and no port it listened on is left after a bounded
 wait, and `triseek review` reads the trace.
 
-The cases run five at a time: a stopped process costs no CPU, and on the lockstep clock the
+The cases run three at a time: a stopped process costs no CPU, and on the lockstep clock the
 other runs' load changes nothing.
 """
 
@@ -125,8 +125,9 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
 def campaign(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("campaign")
     try:
-        # the five stops (11-16 s of nothing each) side by side first, then the kills
-        with ThreadPoolExecutor(5) as pool:
+        # the stops (11-16 s of nothing each) first; three at a time (five at once gained 4 s
+        # and, once in a clean-clone CI run, two runs chose the same free port: docs/robustness.md)
+        with ThreadPoolExecutor(3) as pool:
             futures = {case: pool.submit(_case, tmp, *case) for case in sorted(CASES, key=lambda c: c[1] != "SIGSTOP")}
             return {case: f.result() for case, f in futures.items()}
     finally:

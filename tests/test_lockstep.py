@@ -11,7 +11,6 @@ import json
 import math
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -99,16 +98,13 @@ def _corner_docs(field1_doc):
 
 
 def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, field1_doc):
-    """Two runs at a time: on virtual time the other run's load changes nothing."""
-    def corner(name, doc):
+    # one after another: two at a time gained 4 s and, once in a clean-clone CI run, hung a
+    # launcher (docs/robustness.md)
+    for name, doc in _corner_docs(field1_doc):
         path = tmp_path / f"{name}.toml"
         path.write_text(to_toml(doc))
         out = tmp_path / name
-        return name, out, _run(out, str(path))
-
-    with ThreadPoolExecutor(2) as pool:
-        done = [f.result() for f in [pool.submit(corner, *c) for c in _corner_docs(field1_doc)]]
-    for name, out, summary in done:
+        summary = _run(out, str(path))
         assert summary["clock"] == "lockstep", summary
         assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], (name, summary["lockstep"])
         _assert_same_as_inproc(out, tmp_path)

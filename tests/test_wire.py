@@ -100,3 +100,31 @@ def test_shared_memory_is_off_whatever_the_config_file_says(tmp_path):
     conf_file.write_text('{ transport: { shared_memory: { enabled: true } } }')
     for conf in (zenoh_config(None, "peer"), zenoh_config(conf_file, "peer")):
         assert conf.get_json("transport/shared_memory/enabled") == "false"
+
+
+def test_two_processes_choosing_ports_at_once_never_choose_the_same():
+    """Each triseek process locks the ports it chooses until it exits, so a sweep's parallel
+    points (or the tests' concurrent runs) cannot both take a port that was "free now". 400 of
+    the 12000 ports each: without the locks ~13 would be chosen by both."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+
+    chooser = ("import json, sys\nfrom deploy.topology import free_ports\n"
+               "print(json.dumps(free_ports(400)), flush=True)\nsys.stdin.read()\n")
+    procs = []
+    try:
+        chosen = []
+        for _ in range(2):  # the first still holds its ports while the second chooses
+            p = subprocess.Popen([sys.executable, "-c", chooser], cwd=ROOT, stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True)
+            procs.append(p)
+            chosen.append(set(json.loads(p.stdout.readline())))
+        assert len(chosen[0]) == len(chosen[1]) == 400
+        assert not chosen[0] & chosen[1], sorted(chosen[0] & chosen[1])
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait(10)
