@@ -97,10 +97,10 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # come for QUIET_S (a process that died without one), at most FINISH_CAP_S.
         # On the lockstep clock nothing may be lost, so what an agent's diag counts -- the states
         # and reports it sent -- is awaited too: the recorder ends once it holds them all, or says
-        # which never came (docs/robustness.md: Zenoh has lost reports here).
-        finals = {keys.diag(run_id, r) for r in (*roster.AGENTS, roster.FIELD) if r not in scenario.faults.crashed}
-        # a sender closes its session once told that its diag is here (common.io.proc.RecorderWatch)
+        # which never came (docs/robustness.md: Zenoh's shared memory, now off, lost reports here).
+        # A sender closes its session once told that its diag is here (common.io.proc.RecorderWatch).
         diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD)}
+        finals = {k for k, r in diag_of.items() if r not in scenario.faults.crashed}
         agent_diags = {k: r for k, r in diag_of.items() if roster.is_agent(r)}
         expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent
         taken: collections.Counter = collections.Counter()
