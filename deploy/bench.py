@@ -195,45 +195,18 @@ def ping_pong(samples: int = 2000) -> dict:
             "query_cpu_ms_queryable": 1e3 * answer["cpu_s"] / (answer["queries"] - 1)}
 
 
-PACED_RUN_ID = "bench-paced"
+#: The run id of the bare skeleton run (:func:`raw_run`): its keystore and ACL are a run's.
+RAW_RUN_ID = "bench-raw"
+#: The skeleton's processes, in start order (each connects to those before it, as in a run).
+RAW_ROLES = (roster.FIELD, roster.RECORDER, *roster.AGENTS)
 
 
-def _sink_main(argv: list[str]) -> int:
-    """``python -m deploy.bench --sink ENDPOINT KEYSTORE COUNT``: as agent 1 of run
-    :data:`PACED_RUN_ID`, take COUNT of agent 0's states and print their delivery delays (JSON)."""
-    import threading
-
-    import zenoh
-
-    from common.io.proc import ask_realtime, close_session
-    from common.io.transport import zenoh_config
-
-    endpoint, keystore, count = argv[0], argv[1] or None, int(argv[2])
-    ask_realtime()  # as an agent does, before its session
-    session = zenoh.open(zenoh_config(None, "peer", [], [endpoint], keystore, "1"))
-    delays: list[float] = []
-    done = threading.Event()
-
-    def on_sample(sample) -> None:  # what an agent's receive costs before our code: a bare callback
-        recv = time.time()
-        _sender, _seq, wall = messages.peek(sample.payload.to_bytes())
-        delays.append(recv - wall)
-        if len(delays) >= count:
-            done.set()
-
-    sub = session.declare_subscriber(keys.state(PACED_RUN_ID, "0"), on_sample)
-    token = session.liveliness().declare_token(keys.alive(PACED_RUN_ID, "1"))
-    done.wait(count * 0.1 + 60)
-    print(json.dumps(delays), flush=True)
-    token.undeclare()
-    sub.undeclare()
-    close_session(session)
-    return 0
-
-
-def _source_main(argv: list[str]) -> int:
-    """``python -m deploy.bench --source ENDPOINT KEYSTORE PERIOD COUNT``: as agent 0 of run
-    :data:`PACED_RUN_ID`, once the sink is alive publish COUNT states, one every PERIOD s."""
+def _raw_main(argv: list[str]) -> int:
+    """``python -m deploy.bench --raw ROLE SETUP_JSON``: one process of the bare skeleton run
+    (:func:`raw_run`). An agent steps on the wall grid: its state put, its peers' two states
+    taken by a bare callback (waited for until the next step), one field query; the field service
+    answers with a sample-sized reply; the recorder takes every state. Each prints what it
+    measured as JSON on stdout."""
     import threading
 
     import zenoh
@@ -241,71 +214,158 @@ def _source_main(argv: list[str]) -> int:
     from common.io.proc import ask_realtime, close_session, current_scheduling
     from common.io.transport import zenoh_config
 
-    endpoint, keystore, period, count = argv[0], argv[1] or None, float(argv[2]), int(argv[3])
-    ask_realtime()
-    session = zenoh.open(zenoh_config(None, "peer", [endpoint], [], keystore, "0"))
-    alive = threading.Event()
-    watch = session.liveliness().declare_subscriber(keys.alive(PACED_RUN_ID, "1"), lambda s: alive.set(), history=True)
-    if alive.wait(30):
-        time.sleep(0.5)  # its subscription declared too
-        pub = session.declare_publisher(keys.state(PACED_RUN_ID, "0"), congestion_control=zenoh.CongestionControl.BLOCK,
+    role, setup = argv[0], json.loads(argv[1])
+    start, period, steps, warm = setup["start_wall"], setup["period_s"], setup["steps"], setup["warm_up"]
+    if role != roster.RECORDER:  # as in a wall run: agents and field service ask, the recorder does not
+        ask_realtime()
+    session = zenoh.open(zenoh_config(setup["config"], "peer", setup["connect"][role], [setup["listen"][role]],
+                                      setup["keystore"] or None, role))
+    run, out = RAW_RUN_ID, {"role": role, "scheduling": current_scheduling()}
+    entities = [session.liveliness().declare_token(keys.alive(run, role))]
+    seen: set[str] = set()
+    linked = threading.Event()
+
+    def on_alive(sample) -> None:  # the others' tokens: every link of the mesh is up
+        seen.add(keys.role_of(str(sample.key_expr)))
+        if seen >= set(RAW_ROLES) - {role}:
+            linked.set()
+
+    entities.append(session.liveliness().declare_subscriber(keys.all_alive(run), on_alive, history=True))
+    end = start + (steps + 2) * period + 3.0  # the agents' last step, their last query and a margin
+
+    if role == roster.FIELD:
+        reply = messages.encode(messages.FieldSample(roster.FIELD, 1, 0.1, (100.0, 100.0), 999.0, time.time()))
+        served = {"n": 0, "first": 0.0, "last": 0.0}
+
+        def on_query(query) -> None:
+            query.reply(query.key_expr, reply)
+            served["n"] += 1
+            served["last"] = time.process_time()
+            if served["n"] == 1:
+                served["first"] = served["last"]
+
+        entities.append(session.declare_queryable(keys.field_sample(run), on_query))
+        time.sleep(max(0.0, end - time.time()))
+        # from the first answer to the last: one query fewer than answered
+        out.update(queries=served["n"], cpu_ms_per_query=1e3 * (served["last"] - served["first"]) / max(1, served["n"] - 1))
+    elif role == roster.RECORDER:
+        taken = [0]
+
+        def on_state(sample) -> None:
+            sample.payload.to_bytes()
+            taken[0] += 1
+
+        entities.append(session.declare_subscriber(keys.all_states(run), on_state))
+        time.sleep(max(0.0, end - time.time()))
+        out.update(states=taken[0])
+    else:
+        cond = threading.Condition()
+        held: dict[int, int] = {}  # step -> peer states taken
+        delays: list[float] = []
+
+        def on_state(sample) -> None:  # what an agent's receive costs before our code: a bare callback
+            recv = time.time()
+            sender, step, wall = messages.peek(sample.payload.to_bytes())
+            if sender == role:
+                return
+            with cond:
+                if step >= warm:
+                    delays.append(recv - wall)
+                held[step] = held.get(step, 0) + 1
+                cond.notify()
+
+        entities.append(session.declare_subscriber(keys.all_states(run), on_state))
+        pub = session.declare_publisher(keys.state(run, role), congestion_control=zenoh.CongestionControl.BLOCK,
                                         reliability=zenoh.Reliability.RELIABLE)
-        t_next = time.monotonic()
-        for k in range(count):
-            t_next += period
-            pause = t_next - time.monotonic()
+        entities.append(pub)
+        if not linked.wait(30.0):
+            raise SystemExit(f"agent {role}: no link to {sorted(set(RAW_ROLES) - {role} - seen)} within 30 s")
+        start_mono = time.monotonic() + (start - time.time())
+        late = cpu0 = 0
+        for k in range(steps):
+            if k == warm:
+                cpu0 = time.process_time()
+            pause = start_mono + k * period - time.monotonic()
             if pause > 0:
                 time.sleep(pause)
-            pub.put(messages.encode(messages.State(roster.LEADER, k, k, 0.1 * k, (100.0, 100.0), 999.0, None,
-                                                   time.time())))
-        pub.undeclare()
-    print(current_scheduling(), flush=True)
-    watch.undeclare()
+            pub.put(messages.encode(messages.State(role, k, k, 0.1 * k, (100.0, 100.0), 999.0, None, time.time())))
+            with cond:
+                on_time = cond.wait_for(lambda: held.get(k, 0) >= 2, max(0.0, start_mono + (k + 1) * period - time.monotonic()))
+            # late as an agent counts it: the step's states not all in, or its work not done, by
+            # its deadline (the next step's measurement may still come after it)
+            late += int(k >= warm and (not on_time or time.monotonic() > start_mono + (k + 1) * period))
+            query = messages.encode(messages.FieldQuery(role, k + 1, 0.1 * (k + 1), (100.0, 100.0), time.time()))
+            for r in session.get(keys.field_sample(run), payload=query, timeout=max(period, 0.1)):
+                if r.ok is not None:
+                    r.ok.payload.to_bytes()
+                    break
+        out.update(cpu_ms_per_step=1e3 * (time.process_time() - cpu0) / (steps - warm), late_steps=late, delays=delays)
+        time.sleep(max(0.0, start + (steps + 1) * period - time.time()))  # peers still taking our last state
+    print(json.dumps(out), flush=True)
+    for e in reversed(entities):
+        e.undeclare()
     close_session(session)
-    return 0 if alive.is_set() else 1
+    return 0
 
 
-def paced_delivery(period_s: float, samples: int = 1000, secure: bool = True) -> dict:
-    """Raw Zenoh delivering what a run delivers, as a run does: a state-sized message every
-    ``period_s`` from one process to a bare subscriber in another, both asking for SCHED_FIFO
-    as agents do, mutual TLS with a run's keystore (``secure``), the receiver asleep between
-    messages; delay = receive time minus the stamp taken before encoding, as the agents count
-    it. The baseline for a run's state delivery at the same pace."""
+def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: int = 50) -> dict:
+    """The baseline for a wall run's delivery and CPU: bare Zenoh doing a run's traffic at the
+    run's pace -- three agent processes that each put a state every ``period_s``, take their two
+    peers' with a bare callback and query a bare field-service process once per step, and a
+    recorder process taking every state -- with a run's Zenoh configuration (``peer.json5``, the
+    same mesh), mutual TLS with a run's keystore and ACL (``secure``) and the same scheduling,
+    and none of triseek's code. Delivery: receive time minus the sender's stamp, as the agents
+    count it; CPU: an agent process's per step and the field service's per query, after
+    ``warm_up`` steps."""
     import subprocess
     import sys
     import tempfile
 
     from common.io.security import make_keystore
-    from deploy.topology import free_port
+    from deploy.topology import plan
 
-    count = samples + 50  # the first 50: warm-up
     with tempfile.TemporaryDirectory(prefix="triseek-bench-keys-") as tmp:
-        keystore = str(make_keystore(Path(tmp) / "keys", PACED_RUN_ID)) if secure else ""
-        endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
-        procs = [subprocess.Popen([sys.executable, "-m", "deploy.bench", "--sink", endpoint, keystore, str(count)],
-                                  stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True),
-                 subprocess.Popen([sys.executable, "-m", "deploy.bench", "--source", endpoint, keystore,
-                                   repr(period_s), str(count + 20)], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                  text=True)]
+        keystore = make_keystore(Path(tmp) / "keys", RAW_RUN_ID) if secure else None
+        topo = plan("peer", RAW_ROLES, keystore)
+        eps = topo.endpoints
+        setup = {"config": str(eps[roster.FIELD].zenoh_config), "keystore": str(keystore or ""),
+                 "listen": {r: eps[r].listen[0] for r in RAW_ROLES}, "connect": {r: list(eps[r].connect) for r in RAW_ROLES},
+                 "period_s": period_s, "steps": steps + warm_up, "warm_up": warm_up,
+                 "start_wall": time.time() + 5.0}  # imports, sessions and the mesh's links first
+        procs = {r: subprocess.Popen([sys.executable, "-m", "deploy.bench", "--raw", r, json.dumps(setup)],
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True) for r in RAW_ROLES}
+        outs = {}
         try:
-            sink_out, _ = procs[0].communicate(timeout=count * period_s + 90)
-            source_out, _ = procs[1].communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            raise RuntimeError(f"the paced-delivery sink or source did not finish ({count} states every "
-                               f"{period_s:g} s)") from None
+            limit = time.monotonic() + 5.0 + (steps + warm_up) * period_s + 60
+            for r, p in procs.items():
+                try:
+                    outs[r] = p.communicate(timeout=max(1.0, limit - time.monotonic()))[0]
+                except subprocess.TimeoutExpired:
+                    raise RuntimeError(f"the bare skeleton run's {roster.process_name(r)} did not finish "
+                                       f"({steps + warm_up} steps every {period_s:g} s)") from None
         finally:
-            for p in procs:
+            for p in procs.values():
                 if p.poll() is None:
                     p.kill()
                     p.wait(5)
-    try:
-        delays = np.array(json.loads(sink_out)[50:])
-    except ValueError:
-        raise RuntimeError(f"the paced-delivery sink ended without its delays (exit {procs[0].returncode})") from None
-    if not len(delays):
-        raise RuntimeError(f"the paced-delivery sink took nothing (source said {source_out.strip()!r})")
-    return {"period_s": period_s, "secure": secure, "samples": len(delays), "scheduling": source_out.strip(),
-            "p50_s": float(np.percentile(delays, 50)), "p99_s": float(np.percentile(delays, 99))}
+    got = {}
+    for r, text in outs.items():
+        try:
+            got[r] = json.loads(text)
+        except ValueError:
+            raise RuntimeError(f"the bare skeleton run's {roster.process_name(r)} ended without its numbers "
+                               f"(exit {procs[r].returncode})") from None
+    delays = np.array([d for a in roster.AGENTS for d in got[a]["delays"]])
+    if not len(delays) or got[roster.FIELD]["queries"] < 2:
+        raise RuntimeError(f"the bare skeleton run delivered nothing: {got}")
+    return {"period_s": period_s, "secure": secure, "steps": steps, "samples": len(delays),
+            "scheduling": got[roster.AGENTS[0]]["scheduling"],
+            "p50_s": float(np.percentile(delays, 50)), "p99_s": float(np.percentile(delays, 99)),
+            "agent_cpu_ms_per_step": float(np.median([got[a]["cpu_ms_per_step"] for a in roster.AGENTS])),
+            "late_steps": sum(got[a]["late_steps"] for a in roster.AGENTS),
+            "field_queries": got[roster.FIELD]["queries"],
+            "field_cpu_ms_per_query": got[roster.FIELD]["cpu_ms_per_query"],
+            "recorder_states": got[roster.RECORDER]["states"]}
 
 
 def sleep_stalls(seconds: float = 10.0) -> dict:
@@ -428,6 +488,23 @@ def run_lockstep(quick: bool = False) -> dict:
     }
 
 
+def _median_of(runs: list[dict], key: str) -> float | None:
+    values = [r[key] for r in runs if r.get(key)]
+    return float(np.median(values)) if values else None
+
+
+def host_steal(since: tuple[int, int] | None = None):
+    """The hypervisor's share of this VM's CPU time (``steal`` in ``/proc/stat``): with no
+    argument, the counters now; with the counters of an earlier call, the fraction of CPU time
+    stolen since then (the host, measured beside a run: stolen time slows every process of it)."""
+    fields = [int(v) for v in open("/proc/stat").readline().split()[1:]]
+    now = (fields[7] if len(fields) > 7 else 0, sum(fields[:8]))
+    if since is None:
+        return now
+    total = now[1] - since[1]
+    return (now[0] - since[0]) / total if total > 0 else 0.0
+
+
 def _median_cpu(summary: dict) -> float:
     cpu = summary["cpu_ms_per_step"]
     return float(np.median(list(cpu.values()))) if cpu else float("nan")
@@ -477,9 +554,11 @@ def run_security(quick: bool = False) -> dict:
 
 
 def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0, 100.0)) -> dict:
-    """Wall-clock runs: ping-pong baseline vs state delivery in a run; launch-to-alive; the miss
-    rate, the agents' CPU per step and the host's wake-up lateness by time_scale; the largest
-    time_scale within the deadline-miss budget (0.1 %) for paper-field1, 500 s at dt 0.1."""
+    """Wall-clock runs of paper-field1, 500 s at dt 0.1, by time_scale: the miss rate, state
+    delivery, the agents' CPU per step and the field service's per query, each next to a bare
+    skeleton run at the same pace just before it (:func:`raw_run`), and the host's wake-up
+    lateness and stolen CPU during the run; a hot ping-pong baseline for delivery;
+    launch-to-alive; the largest time_scale within the deadline-miss budget (0.1 %)."""
     import tempfile
     from pathlib import Path
 
@@ -492,16 +571,20 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
     runs = []
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         for ts in (time_scales[2:] if quick else time_scales):
-            # raw Zenoh at the run's pace, just before it (about 10 s of it, 200 states at least)
+            # bare Zenoh doing the run's traffic at its pace, just before it (about 10 s of it)
             period = scenario.run.dt / ts
-            paced = paced_delivery(period, max(200, min(1000, int((3.0 if quick else 10.0) / period))))
+            raw = raw_run(period, max(200, min(1000, int((3.0 if quick else 10.0) / period))))
             out = Path(tmp) / f"ts{ts:g}"
             sc, path = prepare(scenario, out, {"run.clock": "wall", "run.time_scale": ts, "run.duration": duration})
+            steal0 = host_steal()
             summary = Launcher(sc, path, out, log=lambda m: None).run().summary
+            steal = host_steal(steal0)
             steps = summary["steps"] or 0
             lat = [v["latency_p50_s"] for v in summary["state_latency_s"].values() if v.get("latency_p50_s")]
             lat99 = [v["latency_p99_s"] for v in summary["state_latency_s"].values() if v.get("latency_p99_s")]
             misses = summary["deadline_misses"]
+            cpu = _median_cpu(summary) if summary["cpu_ms_per_step"] else None
+            field_cpu = summary["field_cpu_ms_per_query"]
             runs.append({
                 "time_scale": ts, "status": summary["status"], "steps": steps,
                 "deadline_misses": misses,
@@ -509,11 +592,17 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
                 "wall_s": summary["wall_s"], "launch_to_alive_s": summary["launch_to_alive_s"],
                 "state_latency_p50_s": float(np.median(lat)) if lat else None,
                 "state_latency_p99_s": float(np.median(lat99)) if lat99 else None,
-                "raw_paced_p50_s": paced["p50_s"], "raw_paced_p99_s": paced["p99_s"],
-                "state_over_raw_paced_p50": float(np.median(lat)) / paced["p50_s"] if lat else None,
+                "raw_run_p50_s": raw["p50_s"], "raw_run_p99_s": raw["p99_s"],
+                "state_over_raw_run_p50": float(np.median(lat)) / raw["p50_s"] if lat else None,
                 "final_error_m": summary["final_error_m"],
-                "agent_cpu_ms_per_step": _median_cpu(summary) if summary["cpu_ms_per_step"] else None,
-                "field_cpu_ms_per_query": summary["field_cpu_ms_per_query"],
+                "agent_cpu_ms_per_step": cpu,
+                "raw_run_agent_cpu_ms_per_step": raw["agent_cpu_ms_per_step"],
+                "agent_cpu_over_raw_run": cpu / raw["agent_cpu_ms_per_step"] if cpu else None,
+                "field_cpu_ms_per_query": field_cpu,
+                "raw_run_field_cpu_ms_per_query": raw["field_cpu_ms_per_query"],
+                "field_cpu_over_raw_run": field_cpu / raw["field_cpu_ms_per_query"] if field_cpu else None,
+                "raw_run_late_steps": raw["late_steps"],
+                "host_steal_fraction": steal,
                 "host_lateness_p99_ms": summary["host_lateness_ms"].get("p99"),
                 "host_lateness_max_ms": summary["host_lateness_ms"].get("max"),
             })
@@ -525,10 +614,11 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
         "state_delivery_p50_s": lat50,
         "state_delivery_p99_s": float(np.median([r["state_latency_p99_s"] for r in runs if r["state_latency_p99_s"]])),
         "state_over_raw_p50": lat50 / baseline["p50_s"],
-        # the same, each run against raw Zenoh at its own pace, TLS and priority (paced_delivery)
-        "state_over_raw_paced_p50": float(np.median([r["state_over_raw_paced_p50"] for r in runs
-                                                     if r["state_over_raw_paced_p50"]])),
-        "raw_paced_scheduling": paced["scheduling"],
+        # the same, each run against bare Zenoh doing its traffic at its pace (raw_run)
+        "state_over_raw_run_p50": _median_of(runs, "state_over_raw_run_p50"),
+        "agent_cpu_over_raw_run": _median_of(runs, "agent_cpu_over_raw_run"),
+        "field_cpu_over_raw_run": _median_of(runs, "field_cpu_over_raw_run"),
+        "raw_run_scheduling": raw["scheduling"],
         "raw_pingpong_cpu_ms_per_round_trip": baseline["cpu_ms_per_round_trip"],
         "launch_to_alive_s_median": float(np.median([r["launch_to_alive_s"] for r in runs])),
         "largest_time_scale_within_budget": max(ok) if ok else None,
@@ -543,11 +633,9 @@ if __name__ == "__main__":
 
     if len(sys.argv) > 1 and sys.argv[1] == "--pong":
         sys.exit(_pong_main(sys.argv[2:]))
-    if len(sys.argv) > 1 and sys.argv[1] == "--sink":
-        sys.exit(_sink_main(sys.argv[2:]))
-    if len(sys.argv) > 1 and sys.argv[1] == "--source":
-        sys.exit(_source_main(sys.argv[2:]))
-    raise SystemExit("usage: python -m deploy.bench --pong PING PONG ENDPOINT | --sink ENDPOINT KEYSTORE COUNT "
+    if len(sys.argv) > 1 and sys.argv[1] == "--raw":
+        sys.exit(_raw_main(sys.argv[2:]))
+    raise SystemExit("usage: python -m deploy.bench --pong PING PONG ENDPOINT | --raw ROLE SETUP_JSON "
                      "(internal; see triseek bench)")
 
 

@@ -17,13 +17,27 @@ def test_the_raw_baselines_come_from_a_second_process_and_are_per_message():
     assert out["query_cpu_ms_querier"] < 1000 and out["query_cpu_ms_queryable"] < 1000, out
 
 
-def test_the_paced_baseline_is_two_real_processes_over_a_runs_tls():
-    """Raw Zenoh at a run's pace: a sink in one process takes every state another sends over
-    mutual TLS with a run's keystore (the ACL lets agent 0 put and agent 1 take), and the delays
-    are stamps to receipt -- positive, ordered, and far below the period they were sent at."""
-    from deploy.bench import paced_delivery
+def test_the_skeleton_baseline_is_a_runs_processes_over_its_tls():
+    """Bare Zenoh doing a run's traffic: five real processes over mutual TLS with a run's
+    keystore and ACL (agents put states and query, the field service answers, the recorder
+    takes every state). Every state reaches both peers and the recorder, every step's query is
+    answered, the delays are stamps to receipt -- positive, ordered, below the period -- and the
+    CPU figures are per step and per query (more than nothing, far less than a period each)."""
+    from deploy.bench import raw_run
 
-    out = paced_delivery(0.01, 100)
-    assert out["samples"] == 100 and out["secure"] is True, out
-    assert 0 < out["p50_s"] < out["period_s"] and out["p50_s"] <= out["p99_s"], out
-    assert out["scheduling"].startswith("SCHED_"), out
+    steps, warm = 100, 20
+    out = raw_run(0.01, steps, warm_up=warm)
+    assert out["secure"] is True and out["scheduling"].startswith("SCHED_"), out
+    assert out["samples"] == 3 * 2 * steps, out  # after the warm-up: each agent takes its two peers' states
+    assert out["recorder_states"] == 3 * (steps + warm), out
+    assert out["field_queries"] == 3 * (steps + warm), out
+    assert 0 < out["p50_s"] <= out["p99_s"] and out["p50_s"] < out["period_s"], out
+    assert 0 < out["agent_cpu_ms_per_step"] < 10 and 0 < out["field_cpu_ms_per_query"] < 10, out
+
+
+def test_host_steal_is_a_fraction_of_the_cpu_time_between_two_readings():
+    from deploy.bench import host_steal
+
+    before = host_steal()
+    sum(i * i for i in range(200_000))  # some CPU time passes
+    assert 0.0 <= host_steal(before) <= 1.0
