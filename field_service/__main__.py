@@ -37,6 +37,14 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     outbox: queue.SimpleQueue = queue.SimpleQueue()
     service = FieldService(scenario, run_id, publish=lambda key, payload: outbox.put((key, payload)), wall=time.time)
     lock = threading.Lock()  # queries and the final report never interleave
+    # the process's CPU time at the first query answered and at the last: the CPU per query in
+    # the steady state, without the session's start-up and the run's end (as bench's baseline)
+    serving = {"first": None, "last": 0.0}
+
+    def served() -> None:
+        serving["last"] = time.process_time()
+        if serving["first"] is None:
+            serving["first"] = serving["last"]
 
     def send_reports() -> None:
         while (item := outbox.get()) is not None:
@@ -50,7 +58,9 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
 
     def reply(payload: bytes) -> bytes:
         with lock:
-            return service.reply(payload)
+            out = service.reply(payload)
+            served()
+            return out
 
     def reply_in_virtual_time(payload: bytes) -> bytes:
         """On the lockstep clock: taken at the time the network layer says the query arrives
@@ -60,7 +70,9 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         with lock:
             service.clock.follow(issued)
             t_arr = layer.query_arrival(sender, seq, issued, issued) if sender else None
-            return service.reply(payload, at=issued if t_arr is None else t_arr)
+            out = service.reply(payload, at=issued if t_arr is None else t_arr)
+            served()
+            return out
 
 
     def on_control(_key, payload: bytes) -> None:
@@ -97,7 +109,8 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         with lock:
             service.flush_report()
             stats = {"status": "ok", "answered": service.answered, "rejected": service.rejected,
-                     "realtime": realtime, "cpu_s": time.process_time() - cpu0}
+                     "realtime": realtime, "cpu_s": time.process_time() - cpu0,
+                     "serving_cpu_s": serving["last"] - (serving["first"] or serving["last"])}
             outbox.put((keys.diag(run_id, roster.FIELD),
                         messages.encode(messages.Diag(roster.FIELD, 1, service.clock.now() if service.clock else 0.0, stats))))
         outbox.put(None)
