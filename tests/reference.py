@@ -10,9 +10,10 @@ from the run's seed: status, deadline misses, steps without a gradient in an ung
 the same in every row (150 of 150 there).
 
 So against a committed study: the columns that are not floats exactly, always; the floats bit
-for bit where the arithmetic is the same (the results' ``arithmetic`` fingerprint, or, for results
-written before it existed, the fault-free row reproduced bit for bit); elsewhere only a fault-free
-row's floats, to :data:`REL` or :data:`ABS`.
+for bit where the arithmetic is the same (the results' ``arithmetic`` fingerprint), to
+:data:`REL` or :data:`ABS` where it is likely the same (results written before the fingerprint
+existed, whose fault-free row is reproduced bit for bit); elsewhere only a fault-free row's
+floats, to :data:`REL` or :data:`ABS`.
 """
 
 import math
@@ -39,12 +40,18 @@ def _close(a, b) -> bool:
     return math.isclose(a, b, rel_tol=REL, abs_tol=ABS)
 
 
-def same_arithmetic(doc: dict, fault_free_now: dict, fault_free_ref: dict) -> bool:
-    """Whether this machine computes as the one that wrote ``doc`` (a sweep's results.json)."""
+def faulted_floats(doc: dict, fault_free_now: dict, fault_free_ref: dict) -> str:
+    """How a faulted row's floats are compared with ``doc`` (a sweep's results.json): ``"exact"``
+    where this machine computes as the one that wrote it (the results' ``arithmetic``
+    fingerprint); ``"close"`` where that is only likely -- results written before the
+    fingerprint, whose fault-free row is reproduced bit for bit: an AVX-512 EPYC of this kind
+    did so and still differed in the last bit in one faulted row of 150 (40.68215947404094 m
+    against 40.68215947404093); ``"skip"`` otherwise. A fault-free row's floats: exactly where
+    this says ``"exact"``, else :func:`differing`'s ``"close"``."""
     fingerprint = (doc.get("arithmetic") or {}).get("fingerprint")
     if fingerprint is not None:
-        return fingerprint == arithmetic()["fingerprint"]
-    return not differing(fault_free_now, fault_free_ref, floats="exact")
+        return "exact" if fingerprint == arithmetic()["fingerprint"] else "skip"
+    return "close" if not differing(fault_free_now, fault_free_ref, floats="exact") else "skip"
 
 
 def differing(row: dict, ref: dict, floats: str = "exact") -> dict:

@@ -18,7 +18,7 @@ from common.theory import bound_report, delay_margin
 from deploy.boundcheck import check_runs, load_rows
 from deploy.sweep import load_sweep, run_point, sweep_tasks
 from tests.conftest import ROOT
-from tests.reference import differing, same_arithmetic
+from tests.reference import differing, faulted_floats
 
 STUDY = ROOT / "deploy" / "sweeps" / "delay-compensation.toml"
 RESULTS = ROOT / "deploy" / "sweeps" / "delay-compensation-results" / "results.json"
@@ -68,9 +68,9 @@ def test_the_smallest_delays_rerun_now_give_the_committed_rows_and_stay_inside(s
     # bit for bit where this machine computes as the one that wrote them (tests/reference.py);
     # elsewhere the on-time rows' floats to 1e-9 and the lossy rows' network columns exactly
     on_time = [r for r in rows if r["loss"] == 0.0]
-    same = same_arithmetic(json.loads(RESULTS.read_text()), on_time[0], committed[_key(on_time[0])])
+    rule = faulted_floats(json.loads(RESULTS.read_text()), on_time[0], committed[_key(on_time[0])])
     for row in rows:
-        floats = "exact" if same else ("close" if row["loss"] == 0.0 else "skip")
+        floats = rule if row["loss"] != 0.0 else ("exact" if rule == "exact" else "close")
         assert not differing(row, committed[_key(row)], floats), (_key(row), differing(row, committed[_key(row)], floats))
     check = check_runs(sweep.base, base, rows)
     assert not check["outside"], check["outside"]

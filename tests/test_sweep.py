@@ -11,7 +11,7 @@ from common.scenario import ScenarioError
 from common.scenario import parse_scenario
 from deploy.sweep import load_sweep
 from tests.conftest import ROOT
-from tests.reference import differing, same_arithmetic
+from tests.reference import differing, faulted_floats
 
 TRISEEK = [sys.executable, "-m", "deploy.cli"]
 
@@ -179,10 +179,10 @@ def test_the_shipped_sweeps_give_their_committed_rows(tmp_path, name):
     chosen = (0, 61, len(points) - 1)  # no faults; delay 20 s, no loss; delay 20 s, loss 0.9
     assert [(points[n]["delay"], points[n]["loss"]) for n in chosen] == [(0.0, 0.0), (20.0, 0.0), (20.0, 0.9)]
     rows = {n: run_point(tasks[n]) for n in chosen}
-    same = same_arithmetic(doc, rows[0], committed[0])
+    rule = faulted_floats(doc, rows[0], committed[0])
     for n in chosen:
         # every column the committed rows have (later versions add columns, never change one)
-        floats = "exact" if same else ("close" if n == 0 else "skip")
+        floats = rule if n != 0 else ("exact" if rule == "exact" else "close")
         assert not differing(rows[n], committed[n], floats), (n, floats, differing(rows[n], committed[n], floats))
 
 
