@@ -31,11 +31,13 @@ from tests.conftest import ROOT
 from tests.zenoh_util import kill_run, still_running, wait_for
 
 TRISEEK = [sys.executable, "-m", "deploy.cli"]
-DURATION = 200.0  # simulated s: 3.9-4.9 s of wall time on the lockstep clock here (2026-12-18)
+#: simulated s: long enough that the run still goes at ACT_AFTER_S (200 s took 3.9-4.9 s of wall
+#: time on the lockstep clock here on 2026-12-18, 2.3 s with one Zenoh runtime a process)
+DURATION = 500.0
 #: Wall seconds from the agents' start to the fault: past the recorder's first flush (1 s), so a
 #: killed recorder has left a trace with messages in it.
 ACT_AFTER_S = 2.0
-STEPS = 2000  # DURATION / dt
+STEPS = 5000  # DURATION / dt
 #: Longer than Zenoh's default lease (10 s): without the lockstep clock's patience the stopped
 #: process's links would be torn down and the run lost.
 STOP_S = 11.0

@@ -108,6 +108,24 @@ class InMemoryTransport:
 LOCKSTEP_PATIENCE_S = 60.0
 
 
+#: Zenoh's tokio runtimes (``ZENOH_RUNTIME``, RON): every one handed over to ``app``, one worker
+#: thread. By default a process runs five runtimes on six threads (``rx`` two, ``tx``, ``net``,
+#: ``acc``, ``app``) and a message crosses two or three of them; here, where every process
+#: sleeps between a few messages a step, each crossing is a thread wake-up. Measured in six
+#: pairs of alternating 200 s wall runs at time_scale 10 (`triseek run paper-field1 --clock wall
+#: --time-scale 10 --duration 200`), lower in every pair: CPU per agent step by 8-24 %, per field
+#: query by 10-26 %, state delivery p50 by 12-29 %.
+ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
+
+
+def use_one_runtime() -> None:
+    """Set :data:`ZENOH_RUNTIME` for this process unless the environment already sets it. Read
+    once, when Zenoh first starts a runtime (the first session opened): so before that."""
+    import os
+
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+
+
 def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
                  keystore: str | Path | None = None, role: str | None = None, auth: str = "tls",
@@ -118,6 +136,7 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
     long a blocked put waits before the link is closed (:data:`LOCKSTEP_PATIENCE_S`)."""
     import zenoh
 
+    use_one_runtime()  # every session is opened from a config made here
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
