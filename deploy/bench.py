@@ -380,6 +380,29 @@ def sleep_stalls(seconds: float = 10.0) -> dict:
     return {"seconds": seconds, "stalls_over_10ms": int((over > 0.01).sum()), "max_stall_s": float(over.max())}
 
 
+def wake_penalty(samples: int = 500) -> dict:
+    """What this host does to code that has just woken: thread CPU of one small call, hot (back to
+    back) and right after a 1 ms and a 3 ms sleep, for pure Python and for a tiny numpy call. On
+    a VM whose idle CPU halts, code woken from a sleep runs far slower than hot code -- every
+    message of a wall run wakes a sleeping process, so this is the host's share of its CPU."""
+    x = np.array((90.0, 95.0))
+    calls = {"python": lambda: sum(range(50)), "numpy": lambda: np.exp(-x * x)}
+    out = {}
+    for name, fn in calls.items():
+        row = {}
+        for label, pause in (("hot_us", 0.0), ("after_1ms_us", 0.001), ("after_3ms_us", 0.003)):
+            total = 0.0
+            for _ in range(samples):
+                if pause:
+                    time.sleep(pause)
+                t0 = time.thread_time()
+                fn()
+                total += time.thread_time() - t0
+            row[label] = 1e6 * total / samples
+        out[name] = row
+    return out
+
+
 class ThreadCPU:
     """Samples the CPU time of every thread of a run's children (``processes.json`` in
     ``out``) twice a second while the run goes, keeping each thread's last reading: where an
@@ -566,6 +589,7 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
 
     baseline = ping_pong(500 if quick else 2000)
     stalls = sleep_stalls(3.0 if quick else 10.0)
+    penalty = wake_penalty(200 if quick else 500)
     scenario = load("paper-field1")
     duration = 100.0 if quick else scenario.run.duration
     runs = []
@@ -624,6 +648,7 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
         "largest_time_scale_within_budget": max(ok) if ok else None,
         "duration_s": duration,
         "sleep_loop_stalls": stalls,
+        "host_wake_penalty": penalty,
         "runs": runs,
     }
 

@@ -41,3 +41,15 @@ def test_host_steal_is_a_fraction_of_the_cpu_time_between_two_readings():
     before = host_steal()
     sum(i * i for i in range(200_000))  # some CPU time passes
     assert 0.0 <= host_steal(before) <= 1.0
+
+
+def test_the_wake_penalty_is_per_call_cpu_hot_and_after_sleeps():
+    """Thread CPU per call, in microseconds, for each workload and each wait: positive and far
+    below the sleeps themselves (a per-call figure, not the sleep counted in)."""
+    from deploy.bench import wake_penalty
+
+    out = wake_penalty(50)
+    assert set(out) == {"python", "numpy"}, out
+    for row in out.values():
+        assert set(row) == {"hot_us", "after_1ms_us", "after_3ms_us"}, row
+        assert all(0 < v < 1000 for v in row.values()), row
