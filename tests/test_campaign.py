@@ -32,7 +32,7 @@ from tests.zenoh_util import kill_run, still_running, wait_for
 
 TRISEEK = [sys.executable, "-m", "deploy.cli"]
 #: simulated s: long enough that the run still goes at ACT_AFTER_S (200 s took 3.9-4.9 s of wall
-#: time on the lockstep clock here on 2026-12-18, 2.3 s with one Zenoh runtime a process)
+#: time on the lockstep clock here on 2026-12-18, 2.3 s on 2026-12-20)
 DURATION = 500.0
 #: Wall seconds from the agents' start to the fault: past the recorder's first flush (1 s), so a
 #: killed recorder has left a trace with messages in it.
