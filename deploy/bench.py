@@ -221,18 +221,16 @@ def _raw_main(argv: list[str]) -> int:
     session = zenoh.open(zenoh_config(setup["config"], "peer", setup["connect"][role], [setup["listen"][role]],
                                       setup["keystore"] or None, role))
     run, out = RAW_RUN_ID, {"role": role, "scheduling": current_scheduling()}
-    entities = [session.liveliness().declare_token(keys.alive(run, role))]
+    entities: list = []
     seen: set[str] = set()
     linked = threading.Event()
 
-    def on_alive(sample) -> None:  # the others' tokens: every link of the mesh is up
+    def on_alive(sample) -> None:  # the others' tokens: each declared once its entities were
         seen.add(keys.role_of(str(sample.key_expr)))
         if seen >= set(RAW_ROLES) - {role}:
             linked.set()
 
-    entities.append(session.liveliness().declare_subscriber(keys.all_alive(run), on_alive, history=True))
     end = start + (steps + 2) * period + 3.0  # the agents' last step, their last query and a margin
-
     if role == roster.FIELD:
         reply = messages.encode(messages.FieldSample(roster.FIELD, 1, 0.1, (100.0, 100.0), 999.0, time.time()))
         served = {"n": 0, "first": 0.0, "last": 0.0}
@@ -245,9 +243,6 @@ def _raw_main(argv: list[str]) -> int:
                 served["first"] = served["last"]
 
         entities.append(session.declare_queryable(keys.field_sample(run), on_query))
-        time.sleep(max(0.0, end - time.time()))
-        # from the first answer to the last: one query fewer than answered
-        out.update(queries=served["n"], cpu_ms_per_query=1e3 * (served["last"] - served["first"]) / max(1, served["n"] - 1))
     elif role == roster.RECORDER:
         taken = [0]
 
@@ -256,8 +251,6 @@ def _raw_main(argv: list[str]) -> int:
             taken[0] += 1
 
         entities.append(session.declare_subscriber(keys.all_states(run), on_state))
-        time.sleep(max(0.0, end - time.time()))
-        out.update(states=taken[0])
     else:
         cond = threading.Condition()
         held: dict[int, int] = {}  # step -> peer states taken
@@ -265,21 +258,32 @@ def _raw_main(argv: list[str]) -> int:
 
         def on_state(sample) -> None:  # what an agent's receive costs before our code: a bare callback
             recv = time.time()
-            sender, step, wall = messages.peek(sample.payload.to_bytes())
-            if sender == role:
-                return
+            _sender, step, wall = messages.peek(sample.payload.to_bytes())
             with cond:
                 if step >= warm:
                     delays.append(recv - wall)
                 held[step] = held.get(step, 0) + 1
                 cond.notify()
 
-        entities.append(session.declare_subscriber(keys.all_states(run), on_state))
+        for peer in roster.AGENTS:  # as an agent: its two peers' states, not its own
+            if peer != role:
+                entities.append(session.declare_subscriber(keys.state(run, peer), on_state))
         pub = session.declare_publisher(keys.state(run, role), congestion_control=zenoh.CongestionControl.BLOCK,
                                         reliability=zenoh.Reliability.RELIABLE)
         entities.append(pub)
-        if not linked.wait(30.0):
-            raise SystemExit(f"agent {role}: no link to {sorted(set(RAW_ROLES) - {role} - seen)} within 30 s")
+    # the token last, as in a run: a peer that sees it sees this process's subscribers and queryable
+    entities.append(session.liveliness().declare_subscriber(keys.all_alive(run), on_alive, history=True))
+    entities.append(session.liveliness().declare_token(keys.alive(run, role)))
+    if role == roster.FIELD:
+        time.sleep(max(0.0, end - time.time()))
+        # from the first answer to the last: one query fewer than answered
+        out.update(queries=served["n"], cpu_ms_per_query=1e3 * (served["last"] - served["first"]) / max(1, served["n"] - 1))
+    elif role == roster.RECORDER:
+        time.sleep(max(0.0, end - time.time()))
+        out.update(states=taken[0])
+    else:
+        if not linked.wait(max(0.0, start - time.time())):
+            raise SystemExit(f"agent {role}: not linked to {sorted(set(RAW_ROLES) - {role} - seen)} by the start")
         start_mono = time.monotonic() + (start - time.time())
         late = cpu0 = 0
         for k in range(steps):
@@ -299,7 +303,10 @@ def _raw_main(argv: list[str]) -> int:
                 if r.ok is not None:
                     r.ok.payload.to_bytes()
                     break
-        out.update(cpu_ms_per_step=1e3 * (time.process_time() - cpu0) / (steps - warm), late_steps=late, delays=delays)
+        cpu_ms = 1e3 * (time.process_time() - cpu0) / (steps - warm)
+        with cond:  # the peers' last states (a slow peer's are its slowest deliveries: kept)
+            cond.wait_for(lambda: held.get(steps - 1, 0) >= 2, 2.0)
+            out.update(cpu_ms_per_step=cpu_ms, late_steps=late, delays=list(delays))
         time.sleep(max(0.0, start + (steps + 1) * period - time.time()))  # peers still taking our last state
     print(json.dumps(out), flush=True)
     for e in reversed(entities):
@@ -315,8 +322,9 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
     recorder process taking every state -- with a run's Zenoh configuration (``peer.json5``, the
     same mesh), mutual TLS with a run's keystore and ACL (``secure``) and the same scheduling,
     and none of triseek's code. Delivery: receive time minus the sender's stamp, as the agents
-    count it; CPU: an agent process's per step and the field service's per query, after
-    ``warm_up`` steps."""
+    count it, after ``warm_up`` steps; CPU: an agent process's per step after ``warm_up`` steps
+    (a run's agents count from their first), the field service's per query from its first
+    answer to its last (as a run's)."""
     import subprocess
     import sys
     import tempfile
@@ -332,10 +340,12 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
                  "listen": {r: eps[r].listen[0] for r in RAW_ROLES}, "connect": {r: list(eps[r].connect) for r in RAW_ROLES},
                  "period_s": period_s, "steps": steps + warm_up, "warm_up": warm_up,
                  "start_wall": time.time() + 5.0}  # imports, sessions and the mesh's links first
-        procs = {r: subprocess.Popen([sys.executable, "-m", "deploy.bench", "--raw", r, json.dumps(setup)],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True) for r in RAW_ROLES}
+        procs: dict = {}
         outs = {}
         try:
+            for r in RAW_ROLES:
+                procs[r] = subprocess.Popen([sys.executable, "-m", "deploy.bench", "--raw", r, json.dumps(setup)],
+                                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
             limit = time.monotonic() + 5.0 + (steps + warm_up) * period_s + 60
             for r, p in procs.items():
                 try:
