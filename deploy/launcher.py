@@ -380,8 +380,8 @@ class Launcher:
                     cpu = {r: 1e3 * d["cpu_s"] / d["steps"] for r, d in sorted(tr.diags.items())
                            if isinstance(d.get("cpu_s"), float) and isinstance(d.get("steps"), int) and d["steps"] > 0}
                     fd = tr.service_diags.get(roster.FIELD, {})
-                    if isinstance(fd.get("serving_cpu_s"), float) and isinstance(fd.get("answered"), int) and fd["answered"] > 1:
-                        field_cpu = 1e3 * fd["serving_cpu_s"] / (fd["answered"] - 1)  # first answer to last
+                    if isinstance(fd.get("serving_cpu_s"), float) and isinstance(fd.get("served"), int) and fd["served"] > 1:
+                        field_cpu = 1e3 * fd["serving_cpu_s"] / (fd["served"] - 1)  # first reply to last
                     suspect = {r: (d.get("implausible") or 0, d.get("conflicts") or 0) for r, d in sorted(tr.diags.items())
                                if d.get("implausible") or d.get("conflicts")}
                     if suspect and status in ("ok", "degraded"):  # the run's data was not all its own

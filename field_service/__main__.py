@@ -39,10 +39,11 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     lock = threading.Lock()  # queries and the final report never interleave
     # the process's CPU time at the first query answered and at the last: the CPU per query in
     # the steady state, without the session's start-up and the run's end (as bench's baseline)
-    serving = {"first": None, "last": 0.0}
+    serving = {"first": None, "last": 0.0, "n": 0}  # (n: every reply, a rejected query's too)
 
     def served() -> None:
         serving["last"] = time.process_time()
+        serving["n"] += 1
         if serving["first"] is None:
             serving["first"] = serving["last"]
 
@@ -110,7 +111,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
             service.flush_report()
             stats = {"status": "ok", "answered": service.answered, "rejected": service.rejected,
                      "realtime": realtime, "cpu_s": time.process_time() - cpu0,
-                     "serving_cpu_s": serving["last"] - (serving["first"] or serving["last"])}
+                     "serving_cpu_s": serving["last"] - (serving["first"] or serving["last"]), "served": serving["n"]}
             outbox.put((keys.diag(run_id, roster.FIELD),
                         messages.encode(messages.Diag(roster.FIELD, 1, service.clock.now() if service.clock else 0.0, stats))))
         outbox.put(None)
