@@ -142,7 +142,8 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
     run_id = getattr(zenoh_args, "run", None)
     if run_id:
         attach_bus_log(lambda key, payload: session.put(key, payload), run_id, role)
-    log.info("Zenoh session %s", session.zid())  # the id the recorder keeps as each message's source
+    # the id the recorder keeps as each message's source, and Zenoh's threads (common.io.transport)
+    log.info("Zenoh session %s (ZENOH_RUNTIME=%s)", session.zid(), os.environ.get("ZENOH_RUNTIME", "-"))
     return log, stop, scenario, session, 0
 
 

@@ -114,7 +114,11 @@ LOCKSTEP_PATIENCE_S = 60.0
 #: sleeps between a few messages a step, each crossing is a thread wake-up. Measured in six
 #: pairs of alternating 200 s wall runs at time_scale 10 (`triseek run paper-field1 --clock wall
 #: --time-scale 10 --duration 200`), lower in every pair: CPU per agent step by 8-24 %, per field
-#: query by 10-26 %, state delivery p50 by 12-29 %.
+#: query by 10-26 %, state delivery p50 by 12-29 %. It relies on zenoh-python's default
+#: callbacks (``indirect=True``: each runs on a Python thread of its own): a callback on Zenoh's
+#: one thread that blocked -- a put waiting on a full queue -- would stop every link of the
+#: process. Each process logs the value it runs with (:func:`common.io.proc.start`). The router
+#: layout's router has it too (tested, not measured).
 ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
 
 
