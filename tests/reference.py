@@ -11,9 +11,9 @@ the same in every row (150 of 150 there).
 
 So against a committed study: the columns that are not floats exactly, always; the floats bit
 for bit where the arithmetic is the same (the results' ``arithmetic`` fingerprint), to
-:data:`REL` or :data:`ABS` where it is likely the same (results written before the fingerprint
-existed, whose fault-free row is reproduced bit for bit); elsewhere only a fault-free row's
-floats, to :data:`REL` or :data:`ABS`.
+:data:`ULPS` units in the last place where it is likely the same (results written before the
+fingerprint existed, whose fault-free row is reproduced bit for bit); elsewhere only a
+fault-free row's floats, to :data:`REL` or :data:`ABS`.
 """
 
 import math
@@ -24,6 +24,9 @@ from deploy.sweep import arithmetic
 REL = 1e-9
 #: absolute agreement, for floats near zero (a settled formation error of 1e-9 m)
 ABS = 1e-9
+#: units in the last place a faulted row's float may differ by where the arithmetic is likely,
+#: not known, to be the one that wrote it (:func:`faulted_floats`)
+ULPS = 4
 #: never compared: the host's time
 SKIP = ("wall_s",)
 
@@ -40,31 +43,42 @@ def _close(a, b) -> bool:
     return math.isclose(a, b, rel_tol=REL, abs_tol=ABS)
 
 
+def _within_ulps(a, b) -> bool:
+    if not (isinstance(a, (int, float)) and not isinstance(a, bool)):
+        return False
+    if not (math.isfinite(a) and math.isfinite(b)):
+        return a == b or (math.isnan(a) and math.isnan(b))
+    return abs(a - b) <= ULPS * math.ulp(max(abs(a), abs(b)))
+
+
 def faulted_floats(doc: dict, fault_free_now: dict, fault_free_ref: dict) -> str:
     """How a faulted row's floats are compared with ``doc`` (a sweep's results.json): ``"exact"``
     where this machine computes as the one that wrote it (the results' ``arithmetic``
-    fingerprint); ``"close"`` where that is only likely -- results written before the
-    fingerprint, whose fault-free row is reproduced bit for bit: an AVX-512 EPYC of this kind
-    did so and still differed in the last bit in one faulted row of 150 (40.68215947404094 m
-    against 40.68215947404093); ``"skip"`` otherwise. A fault-free row's floats: exactly where
-    this says ``"exact"``, else :func:`differing`'s ``"close"``."""
+    fingerprint); ``"ulps"`` (within :data:`ULPS` units in the last place) where that is only
+    likely -- results written before the fingerprint, whose fault-free row is reproduced bit
+    for bit: an AVX-512 EPYC of this kind did so and still differed in the last bit in one
+    faulted row of 150 (40.68215947404094 m against 40.68215947404093); ``"skip"`` otherwise.
+    A fault-free row's floats: exactly where this says ``"exact"``, else :func:`differing`'s
+    ``"close"``."""
     fingerprint = (doc.get("arithmetic") or {}).get("fingerprint")
     if fingerprint is not None:
         return "exact" if fingerprint == arithmetic()["fingerprint"] else "skip"
-    return "close" if not differing(fault_free_now, fault_free_ref, floats="exact") else "skip"
+    return "ulps" if not differing(fault_free_now, fault_free_ref, floats="exact") else "skip"
 
 
 def differing(row: dict, ref: dict, floats: str = "exact") -> dict:
     """The committed columns where ``row`` disagrees with ``ref``: key -> (now, committed).
 
-    ``floats``: ``"exact"`` (bit for bit), ``"close"`` (to REL/ABS) or ``"skip"``; every other
-    column is compared exactly."""
+    ``floats``: ``"exact"`` (bit for bit), ``"ulps"`` (within :data:`ULPS` units in the last
+    place), ``"close"`` (to REL/ABS) or ``"skip"``; every other column is compared exactly."""
     out = {}
     for k, v in ref.items():
         if k in SKIP:
             continue
         now = row.get(k, "missing")
-        if (_is_float(v) or _is_float(now)) and floats != "exact":
+        if (_is_float(v) or _is_float(now)) and floats == "ulps":
+            ok = _within_ulps(now, v)
+        elif (_is_float(v) or _is_float(now)) and floats != "exact":
             ok = floats == "skip" or _close(now, v)
         else:
             ok = now == v

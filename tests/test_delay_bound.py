@@ -65,8 +65,9 @@ def test_the_smallest_delays_rerun_now_give_the_committed_rows_and_stay_inside(s
     assert len(chosen) == 8
     with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         rows = list(pool.map(run_point, chosen))
-    # bit for bit where this machine computes as the one that wrote them (tests/reference.py);
-    # elsewhere the on-time rows' floats to 1e-9 and the lossy rows' network columns exactly
+    # bit for bit where this machine computes as the one that wrote them, to a few units in the
+    # last place where it likely does (tests/reference.py); elsewhere the on-time rows' floats
+    # to 1e-9 and the lossy rows' network columns exactly
     on_time = [r for r in rows if r["loss"] == 0.0]
     rule = faulted_floats(json.loads(RESULTS.read_text()), on_time[0], committed[_key(on_time[0])])
     for row in rows:
