@@ -130,9 +130,10 @@ class TraceWriter:
         # time_scale 2 with zstd, 0-6 without). `triseek trace recover --compress` compresses.
         # the data section's CRC (in DataEnd) covers what chunk CRCs do not: the header, the
         # metadata records and the chunks' own headers
-        # Chunks of 256 KiB: a crash or a full disk loses at most the open chunk (or the last
-        # second, `flush_every`). With 1 MiB, a lockstep run fast enough to write one before its
-        # first second was up (here, 3098 messages in 0.8 s) left nothing readable on a 1 MiB disk.
+        # Chunks of 256 KiB: a crash or a full disk loses at most the open chunk (the recorder
+        # also ends one every wall second: flush()). With 1 MiB, a lockstep run fast enough to
+        # write one before its first second was up (here, 3098 messages in 0.8 s) left nothing
+        # readable on a 1 MiB disk.
         self.writer = Writer(self.file, compression=CompressionType.NONE, chunk_size=1 << 18, enable_data_crcs=True)
         self.writer.start(profile="", library=f"triseek {version('triseek')}")
         self.run_id, self.scenario = run_id, scenario
