@@ -24,30 +24,44 @@ def fields(draw):
     return GaussianField(tuple(terms))
 
 
-def _fd(fn, x, h=1e-5):
+H = 1e-5  # the finite-difference step
+
+
+def _fd(fn, x, h=H):
     """Central differences of ``fn`` at ``x`` (2,), stacked on a new last axis."""
     e = np.eye(2) * h
     return np.stack([(fn(x + e[j]) - fn(x - e[j])) / (2 * h) for j in range(2)], -1)
 
 
+def _roundoff(fn, x, h=H):
+    """What rounding alone can make a central difference of ``fn`` at ``x`` wrong by: a few
+    ulps of ``fn``'s largest entry, divided by the step (where the derivative itself is tiny,
+    this dominates: a third derivative of -9.31322574601926e-09 came out of the differences of
+    a Hessian of entries ~0.01 as -9.313036e-09)."""
+    return 10 * np.finfo(float).eps * np.abs(fn(x)).max() / h
+
+
 @given(fields(), coords, coords)
 def test_gradient_matches_finite_differences(field, x, y):
     p = np.array([x, y])
-    np.testing.assert_allclose(field.gradient(p), _fd(field.value, p), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(field.gradient(p), _fd(field.value, p), rtol=1e-6, atol=1e-9 + _roundoff(field.value, p))
 
 
 @given(fields(), coords, coords)
 def test_hessian_matches_finite_differences_of_gradient(field, x, y):
     p = np.array([x, y])
-    np.testing.assert_allclose(field.hessian(p), _fd(field.gradient, p), rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(field.hessian(p), _fd(field.gradient, p), rtol=1e-6,
+                               atol=1e-10 + _roundoff(field.gradient, p))
 
 
 @given(fields(), coords, coords)
 def test_third_derivative_matches_finite_differences_of_hessian(field, x, y):
     p = np.array([x, y])
     fd = _fd(field.hessian, p)
-    # central differences lose ~1e-6 of the tensor's scale where entries nearly cancel
-    np.testing.assert_allclose(field.third_derivative(p), fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max() + 1e-14)
+    # central differences lose ~1e-6 of the tensor's scale where entries nearly cancel, and
+    # rounding's share where the tensor is tiny beside the Hessian
+    np.testing.assert_allclose(field.third_derivative(p), fd, rtol=1e-5,
+                               atol=1e-6 * np.abs(fd).max() + 1e-14 + _roundoff(field.hessian, p))
 
 
 @given(fields())
