@@ -101,6 +101,22 @@ class GaussianField:
                 total += dx
         return total[0] if single else total
 
+    def value_at(self, x: float, y: float) -> float:
+        """:math:`f` at one point, bit for bit :meth:`value`'s: the same operations in the same
+        order on Python floats (IEEE-754 double, as numpy's), and numpy's ``exp`` (``math.exp``
+        differs in the last bit for some arguments). The field service's hot path: one query,
+        one point, where :meth:`value`'s array machinery is most of the cost (11 µs back to back,
+        58-77 µs right after a sleep here: docs/benchmarks.md)."""
+        total = 0.0
+        for n, (amp, (cx, cy), (qxx, qxy2, qyy)) in enumerate(self._packed):
+            dx, dy = x - cx, y - cy
+            s = dx * dx * -qxx + dy * dy * -qyy
+            if qxy2:
+                s += dx * dy * -qxy2
+            e = float(np.exp(s)) * amp
+            total = e if n == 0 else total + e
+        return total
+
     def gradient(self, x: np.ndarray) -> np.ndarray:
         """:math:`\\nabla f(x) = -2 \\sum_k A_k e_k Q_k (x - c_k)`, shape ``(..., 2)``."""
         ae, w = self._parts(x)

@@ -63,7 +63,7 @@ class FieldService:
         else:
             wall = self.clock.wall() if self.clock is not None else 0.0
         self._received.append([query.sender, query.seq, query.wall, wall])  # walls; simulated at flush
-        value = float(self.scenario.field.value(np.array(query.position)))
+        value = self.scenario.field.value_at(*query.position)  # bit for bit field.value's
         std = self.scenario.noise_std
         if std > 0:
             rng = np.random.default_rng([self.scenario.run.seed, zlib.crc32(query.sender.encode()), query.seq])

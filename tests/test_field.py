@@ -78,6 +78,14 @@ def test_value_vectorised_matches_direct_formula(field):
     np.testing.assert_allclose(field.value(np.asfortranarray(pts)), field.value(pts), rtol=0, atol=0)
 
 
+@given(fields(), coords, coords)
+def test_value_at_one_point_is_the_vectorised_value_bit_for_bit(field, x, y):
+    """The field service's one-point path gives the batch path's bits (in-process, lockstep and
+    wall runs, and the committed studies, all rest on one f)."""
+    pts = np.array([[x, y], [x + 0.37, y - 1.1], [x * 0.5, -y]])
+    assert [field.value_at(float(a), float(b)) for a, b in pts] == field.value(pts).tolist()
+
+
 @given(fields())
 def test_hessian_norm_upper_bound_holds_on_samples(field):
     pts = np.random.default_rng(1).uniform(-80, 80, size=(2000, 2))
