@@ -89,7 +89,7 @@ def _pong_main(argv: list[str]) -> int:
 
     import zenoh
 
-    from common.io.proc import close_session
+    from common.io.proc import CpuSpan, close_session
     from common.io.transport import ZenohTransport, zenoh_config
 
     ping_key, pong_key, endpoint = argv
@@ -100,22 +100,19 @@ def _pong_main(argv: list[str]) -> int:
     # a bare queryable, as the field service's (a sample-sized reply): its CPU from the first
     # query answered to the last
     reply = messages.encode(messages.FieldSample(roster.FIELD, 1, 0.1, (100.0, 100.0), 999.0, time.time()))
-    served = {"n": 0, "first": None, "last": None}
+    served = CpuSpan()
 
     def on_query(query) -> None:
-        served["first"] = served["first"] or time.process_time()
         query.reply(query.key_expr, reply)
-        served["n"] += 1
-        served["last"] = time.process_time()
+        served.mark()
 
     queryable = session.declare_queryable(keys.bench("query"), on_query)
     token = session.liveliness().declare_token(keys.bench("alive/pong"))
     done = threading.Event()
     transport.subscribe(keys.bench("stop"), lambda _k, _p: done.set())
     done.wait(120)
-    if served["n"] > 1:
-        transport.publish(keys.bench("served"), json.dumps(
-            {"queries": served["n"], "cpu_s": served["last"] - served["first"]}).encode())
+    if served.n > 1:
+        transport.publish(keys.bench("served"), json.dumps({"queries": served.n, "cpu_s": served.cpu_s}).encode())
     queryable.undeclare()
     token.undeclare()
     transport.undeclare_all()
@@ -211,7 +208,7 @@ def _raw_main(argv: list[str]) -> int:
 
     import zenoh
 
-    from common.io.proc import ask_realtime, close_session, current_scheduling
+    from common.io.proc import CpuSpan, ask_realtime, close_session, current_scheduling
     from common.io.transport import zenoh_config
 
     role, setup = argv[0], json.loads(argv[1])
@@ -233,14 +230,11 @@ def _raw_main(argv: list[str]) -> int:
     end = start + (steps + 2) * period + 3.0  # the agents' last step, their last query and a margin
     if role == roster.FIELD:
         reply = messages.encode(messages.FieldSample(roster.FIELD, 1, 0.1, (100.0, 100.0), 999.0, time.time()))
-        served = {"n": 0, "first": 0.0, "last": 0.0}
+        served = CpuSpan()
 
         def on_query(query) -> None:
             query.reply(query.key_expr, reply)
-            served["n"] += 1
-            served["last"] = time.process_time()
-            if served["n"] == 1:
-                served["first"] = served["last"]
+            served.mark()
 
         entities.append(session.declare_queryable(keys.field_sample(run), on_query))
     elif role == roster.RECORDER:
@@ -276,8 +270,7 @@ def _raw_main(argv: list[str]) -> int:
     entities.append(session.liveliness().declare_token(keys.alive(run, role)))
     if role == roster.FIELD:
         time.sleep(max(0.0, end - time.time()))
-        # from the first answer to the last: one query fewer than answered
-        out.update(queries=served["n"], cpu_ms_per_query=1e3 * (served["last"] - served["first"]) / max(1, served["n"] - 1))
+        out.update(queries=served.n, cpu_ms_per_query=served.ms_per_call())
     elif role == roster.RECORDER:
         time.sleep(max(0.0, end - time.time()))
         out.update(states=taken[0])

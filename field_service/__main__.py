@@ -14,7 +14,8 @@ import threading
 import time
 
 from common import keys, messages, roster
-from common.io.proc import RECORDED_WAIT_S, RecorderWatch, add_zenoh_arguments, close_session, current_scheduling, hard_exit, start
+from common.io.proc import (RECORDED_WAIT_S, CpuSpan, RecorderWatch, add_zenoh_arguments, close_session,
+                            current_scheduling, hard_exit, start)
 
 
 def main(scenario_path: str, run_id: str, zenoh_args) -> int:
@@ -37,15 +38,9 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     outbox: queue.SimpleQueue = queue.SimpleQueue()
     service = FieldService(scenario, run_id, publish=lambda key, payload: outbox.put((key, payload)), wall=time.time)
     lock = threading.Lock()  # queries and the final report never interleave
-    # the process's CPU time at the first query answered and at the last: the CPU per query in
-    # the steady state, without the session's start-up and the run's end (as bench's baseline)
-    serving = {"first": None, "last": 0.0, "n": 0}  # (n: every reply, a rejected query's too)
-
-    def served() -> None:
-        serving["last"] = time.process_time()
-        serving["n"] += 1
-        if serving["first"] is None:
-            serving["first"] = serving["last"]
+    # the CPU per query from the first reply to the last (a rejected query's too), without the
+    # session's start-up and the run's end, as bench's baseline
+    serving = CpuSpan()
 
     def send_reports() -> None:
         while (item := outbox.get()) is not None:
@@ -60,7 +55,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
     def reply(payload: bytes) -> bytes:
         with lock:
             out = service.reply(payload)
-            served()
+            serving.mark()
             return out
 
     def reply_in_virtual_time(payload: bytes) -> bytes:
@@ -72,7 +67,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
             service.clock.follow(issued)
             t_arr = layer.query_arrival(sender, seq, issued, issued) if sender else None
             out = service.reply(payload, at=issued if t_arr is None else t_arr)
-            served()
+            serving.mark()
             return out
 
 
@@ -111,7 +106,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
             service.flush_report()
             stats = {"status": "ok", "answered": service.answered, "rejected": service.rejected,
                      "realtime": realtime, "cpu_s": time.process_time() - cpu0,
-                     "serving_cpu_s": serving["last"] - (serving["first"] or serving["last"]), "served": serving["n"]}
+                     "serving_cpu_s": serving.cpu_s, "served": serving.n}
             outbox.put((keys.diag(run_id, roster.FIELD),
                         messages.encode(messages.Diag(roster.FIELD, 1, service.clock.now() if service.clock else 0.0, stats))))
         outbox.put(None)

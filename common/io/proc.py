@@ -280,6 +280,31 @@ class RecorderWatch:
                     pass
 
 
+class CpuSpan:
+    """This process's CPU time from the first of a series of calls to the last (``mark()`` after
+    each): the CPU per call in the steady state, without start-up or the run's end -- the field
+    service's per query, and the benchmark's bare queryables'. Not locked: mark from one thread
+    at a time (the caller's lock, or zenoh-python's one callback thread)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.first = self.last = 0.0
+
+    def mark(self) -> None:
+        self.last = time.process_time()
+        self.n += 1
+        if self.n == 1:
+            self.first = self.last
+
+    @property
+    def cpu_s(self) -> float:
+        """CPU seconds from the first call's end to the last's: ``n - 1`` calls' worth."""
+        return self.last - self.first
+
+    def ms_per_call(self) -> float | None:
+        return 1e3 * self.cpu_s / (self.n - 1) if self.n > 1 else None
+
+
 def hard_exit(code: int) -> None:
     """Exit now, without interpreter teardown (used when a Zenoh session could not be closed)."""
     sys.stdout.flush()
