@@ -35,20 +35,16 @@ def _is_float(v) -> bool:
     return isinstance(v, float)
 
 
-def _close(a, b) -> bool:
-    if not (isinstance(a, (int, float)) and not isinstance(a, bool)):
-        return False
-    if math.isnan(b) or math.isinf(b):
-        return a == b or (math.isnan(a) and math.isnan(b))
-    return math.isclose(a, b, rel_tol=REL, abs_tol=ABS)
-
-
-def _within_ulps(a, b) -> bool:
+def _close(a, b, ulps: bool = False) -> bool:
+    """``a`` (now) agrees with ``b`` (committed): to REL/ABS, or with ``ulps`` to :data:`ULPS`
+    units in the last place; infinities and NaN only with themselves."""
     if not (isinstance(a, (int, float)) and not isinstance(a, bool)):
         return False
     if not (math.isfinite(a) and math.isfinite(b)):
         return a == b or (math.isnan(a) and math.isnan(b))
-    return abs(a - b) <= ULPS * math.ulp(max(abs(a), abs(b)))
+    if ulps:
+        return abs(a - b) <= ULPS * math.ulp(max(abs(a), abs(b)))
+    return math.isclose(a, b, rel_tol=REL, abs_tol=ABS)
 
 
 def faulted_floats(doc: dict, fault_free_now: dict, fault_free_ref: dict) -> str:
@@ -76,10 +72,8 @@ def differing(row: dict, ref: dict, floats: str = "exact") -> dict:
         if k in SKIP:
             continue
         now = row.get(k, "missing")
-        if (_is_float(v) or _is_float(now)) and floats == "ulps":
-            ok = _within_ulps(now, v)
-        elif (_is_float(v) or _is_float(now)) and floats != "exact":
-            ok = floats == "skip" or _close(now, v)
+        if (_is_float(v) or _is_float(now)) and floats != "exact":
+            ok = floats == "skip" or _close(now, v, ulps=floats == "ulps")
         else:
             ok = now == v
         if not ok:
