@@ -28,6 +28,7 @@ from common.io.clock import VirtualClock
 from common.io.netem import FaultyTransport, LinkLayer
 from common.io.trace import TraceWriter
 from common.io.transport import InMemoryBus, InMemoryTransport
+from common.process_faults import CRASH, Mailbox, ProcessEvent
 from common.scenario import Scenario
 from field_service.service import FieldService
 
@@ -44,55 +45,45 @@ class InprocRun:
 
 
 class World(InMemoryBus):
-    """The in-memory bus plus the processes' lives: crashes and pauses at their simulated times.
+    """The in-memory bus plus the processes' lives: the plan's crashes and pauses
+    (:class:`~common.process_faults.ProcessSchedule`) carried out at their simulated times.
 
     Link faults are not here: each agent's transport is a :class:`~common.io.netem.FaultyTransport`
     on the run's :class:`~common.io.netem.LinkLayer`, as in the distributed world, and deliveries
-    that survive it come to :meth:`deliver`, which holds them for a paused receiver and drops
-    them for a crashed one."""
+    that survive it come to :meth:`deliver`, into the receiver's
+    :class:`~common.process_faults.Mailbox` (held while it is paused, dropped once it crashed)."""
 
     def __init__(self, scenario: Scenario, clock: VirtualClock):
         super().__init__()
         self.clock = clock
         self.plan = scenario.faults
         self.layer = LinkLayer(self.plan, scenario.run.seed)
-        self.crashed: dict[str, float] = {}  # role -> time
-        self.paused: dict[str, float] = {}  # role -> resume time
-        self.held: dict[str, list] = {}  # deliveries to a paused role, in order
+        self.mailbox = {role: Mailbox() for role in roster.LINK_ENDS}
         self.agents: dict[str, Agent] = {}
-        for p in self.plan.processes:
-            if p.action == "crash":
-                clock.at(p.at, self._crash, p.role)
-            else:
-                clock.at(p.at, self._pause, p.role, p.end)
+        for event in self.layer.schedule.starts:
+            clock.at(event.t, self._inject, event)
 
     # -- process faults --------------------------------------------------------------------
-    def _crash(self, role: str) -> None:
-        self.crashed[role] = self.clock.now()
-        self.held.pop(role, None)
-        if role in self.agents:  # liveliness: the others see the token go
-            for other, agent in self.agents.items():
-                if other != role and other not in self.crashed:
-                    agent.peer_gone(role)
+    def crashed(self, role: str) -> bool:
+        return self.mailbox[role].crashed
 
-    def _pause(self, role: str, until: float) -> None:
-        if role not in self.crashed:
-            self.paused[role] = until
-            self.clock.at(until, self._resume, role)
+    def paused(self, role: str) -> bool:
+        return self.mailbox[role].paused
 
-    def _resume(self, role: str) -> None:
-        self.paused.pop(role, None)
-        for callback, key, payload in self.held.pop(role, []):
-            callback(key, payload)
+    def _inject(self, event: ProcessEvent) -> None:
+        role = event.role
+        if event.action == CRASH:
+            self.mailbox[role].crash()
+            if role in self.agents:  # liveliness: the others see the token go
+                for other, agent in self.agents.items():
+                    if other != role and not self.crashed(other):
+                        agent.peer_gone(role)
+        elif self.mailbox[role].pause():
+            self.clock.at(event.until, self.mailbox[role].resume)
 
     # -- deliveries ------------------------------------------------------------------------
     def deliver(self, receiver: str, callback, key: str, payload: bytes) -> None:
-        if receiver in self.crashed:
-            return
-        if receiver in self.paused:
-            self.held.setdefault(receiver, []).append((callback, key, payload))
-            return
-        callback(key, payload)
+        self.mailbox[receiver].deliver(callback, key, payload)
 
     def query(self, agent: str, field: FieldService, payload: bytes, deadline: float) -> tuple[float, bytes | None]:
         """``(t, reply)``: when agent ``agent``'s query is answered, or gives up at its
@@ -133,16 +124,16 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     try:
         schedule(agents, clock, world, world, field)
         for agent, transport in agents:
-            if agent.role in world.crashed:
+            if world.crashed(agent.role):
                 continue  # a crashed process reports nothing more
             agent.flush_report(clock.now())  # what arrived after its last step
-        if roster.FIELD not in world.crashed:
+        if not world.crashed(roster.FIELD):
             field.flush_report()
         if listeners:
             for agent, transport in agents:
-                if agent.role not in world.crashed:
+                if not world.crashed(agent.role):
                     transport.publish(keys.diag(run_id, agent.role), messages.encode(agent.diag("ok", clock.now())))
-            if roster.FIELD not in world.crashed:  # as the field service process does
+            if not world.crashed(roster.FIELD):  # as the field service process does
                 field_transport.publish(keys.diag(run_id, roster.FIELD), messages.encode(messages.Diag(
                     roster.FIELD, 1, clock.now(), {"status": "ok", "answered": field.answered, "rejected": field.rejected})))
     finally:
@@ -154,7 +145,7 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
         for k, x, y in agent.trajectory:
             positions[k, agent.id] = (x, y)
     error = float(np.linalg.norm(agents[0][0].position - scenario.source))  # where the leader ended
-    injected = [p.describe() for p in scenario.faults.processes]
+    injected = world.layer.schedule.injected
     status = "ok" if not injected else "degraded: " + "; ".join(injected)
     return InprocRun([a for a, _ in agents], positions, error, status)
 
@@ -187,15 +178,15 @@ def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, bus: InMem
             runner = runners[role]
             if runner.finished:
                 continue
-            if world is not None and role in world.crashed:
+            if world is not None and world.crashed(role):
                 runner.close()
                 continue
-            if world is not None and role in world.paused:
+            if world is not None and world.paused(role):
                 continue
             progressed |= runner.run(clock.now())
         if bus.release() or progressed:
             continue
-        active = [r for role, r in runners.items() if not r.finished and not (world is not None and role in world.paused)]
+        active = [r for role, r in runners.items() if not r.finished and not (world is not None and world.paused(role))]
         nxt = min(min((r.wake_time(clock.now()) for r in active), default=math.inf), clock.next_event())
         if not math.isfinite(nxt) or nxt < clock.now() or (nxt == clock.now() and world is None):
             raise RuntimeError("in-process scheduler is stuck: no operation can complete")

@@ -1,7 +1,8 @@
 """Fault models: what the network and the processes do wrong, and the decision for each message.
 
 This module only models and decides; the one network layer (:mod:`common.io.netem`) applies the
-link decisions in every world, and the supervisor (or the in-process world) the process faults.
+link decisions in every world, and the process faults have their one schedule in
+:mod:`common.process_faults`, which every world executes.
 
 A scenario's ``[faults]`` section (README, *Faults*) becomes a :class:`FaultPlan`:
 
@@ -130,12 +131,6 @@ class FaultPlan:
     def crashed(self) -> set[str]:
         """The roles this plan crashes (they send no final report)."""
         return {p.role for p in self.processes if p.action == "crash"}
-
-    def crash_time(self, role: str) -> float:
-        return min((p.at for p in self.processes if p.role == role and p.action == "crash"), default=math.inf)
-
-    def pauses(self, role: str) -> list[ProcessFault]:
-        return [p for p in self.processes if p.role == role and p.action == "pause"]
 
     def to_doc(self) -> dict:
         """The ``[faults]`` section as TOML-shaped data (for the resolved scenario)."""

@@ -13,8 +13,8 @@ link, sequence number and send time) and the one switch for *who* applies them:
 on that clock (virtual in-process, wall in a process), its field queries follow the one rule of
 both worlds (:meth:`LinkLayer.query_arrival`, :meth:`LinkLayer.reply_arrival`), and the field
 service's queryable applies the query links' faults where the queries arrive. Process faults
-(crash, pause) are not links: the supervisor signals processes, the in-process world stops
-scheduling them.
+(crash, pause) are not links: they have their own schedule (:mod:`common.process_faults`),
+which the field query's rule here reads for the field service's pauses and crash.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from typing import Callable
 
 from common import messages
 from common.faults import FaultPlan, LinkFaults, Links
+from common.process_faults import ProcessSchedule
 from common.roster import FIELD, LINK_ENDS
 
 APPLIERS = ("app", "packet")
@@ -42,6 +43,7 @@ class LinkLayer:
         if applies not in APPLIERS:
             raise ValueError(f"link faults are applied by one of {APPLIERS}, got {applies!r}")
         self.plan, self.applies = plan, applies
+        self.schedule = ProcessSchedule(plan)  # the process faults, whoever applies the link faults
         self._links = Links(plan, seed) if applies == "app" else None
 
     def link(self, src: str, dst: str) -> LinkFaults | None:
@@ -56,9 +58,8 @@ class LinkLayer:
     # -- the field query's rule, the same in both worlds -------------------------------------
     def touches_queries(self, agent: str) -> bool:
         """Whether anything can delay or lose agent ``agent``'s field queries or their replies."""
-        plan = self.plan
         return (self.link(agent, FIELD) is not None or self.link(FIELD, agent) is not None
-                or bool(plan.pauses(FIELD)) or plan.crash_time(FIELD) < float("inf"))
+                or self.schedule.concerns(FIELD))
 
     def query_arrival(self, agent: str, seq: int, t_send: float, now: float) -> float | None:
         """Simulated time agent ``agent``'s query ``seq`` (sent at ``t_send``, handled from ``now``)
@@ -67,11 +68,7 @@ class LinkLayer:
         delays = self.fates(agent, FIELD, seq, t_send)
         if not delays:
             return None
-        t_arr = now + min(delays)
-        for p in self.plan.pauses(FIELD):
-            if p.at <= t_arr < p.end:
-                t_arr = p.end  # answered when the service resumes
-        return None if t_arr >= self.plan.crash_time(FIELD) else t_arr
+        return self.schedule.taken_at(FIELD, now + min(delays))
 
     def reply_delay(self, agent: str, seq: int, t_send: float) -> float | None:
         """Delay (simulated s) of the field's reply ``seq`` to ``agent``, sent at ``t_send``; ``None`` if lost."""
