@@ -42,7 +42,6 @@ peers would wait for it for ever): that cannot happen where the coordinator free
 
 from __future__ import annotations
 
-import bisect
 import collections
 import math
 import os
@@ -55,6 +54,7 @@ from agents.virtual import Runner
 from common import keys, messages, roster
 from common.io.clock import Interrupted, LockstepClock
 from common.io.netem import FaultyTransport
+from common.process_faults import Mailbox
 
 #: Wall seconds a field query may take before the run is declared broken (not a fault of the
 #: plan: in virtual time the field service answers at once).
@@ -129,18 +129,16 @@ class LockstepAgent:
         self.clock = LockstepClock()
         agent.clock = self.clock
         self.arrivals = Arrivals(stop)
-        self.net = FaultyTransport(self.arrivals, self.role, layer, self.clock, deliver=self._deliver)
+        self.mailbox = Mailbox()  # held while the ticks say this agent is paused
+        self.net = FaultyTransport(self.arrivals, self.role, layer, self.clock, deliver=self.mailbox.deliver)
         for expr in agent.subscriptions():
             self.net.subscribe(expr, agent.on_message)
         self.sent = 0
         self._state_key = keys.state(run_id, self.role)
         agent.publish = self._publish
-        self.paused = False
-        self._held: list = []
         self.ticks: queue.SimpleQueue = queue.SimpleQueue()
         self._ahead: list | None = None  # [t, n]: the last n states sent are for time t, sent ahead of it
         self._runs_ahead = agent.mode == "local"
-        self._fault_times = sorted(p.at for p in agent.scenario.faults.processes)
         self._gone: set[str] = set()  # peers crashed (the ticks say so)
 
     def listen(self) -> None:
@@ -165,17 +163,9 @@ class LockstepAgent:
             self.sent += 1
         self.zenoh.publish(key, payload)
 
-    def _deliver(self, callback, key: str, payload: bytes) -> None:
-        if self.paused:
-            self._held.append((callback, key, payload))
-        else:
-            callback(key, payload)
-
-    def _resume(self) -> None:
-        self.paused = False
-        held, self._held = self._held, []
-        for callback, key, payload in held:
-            callback(key, payload)
+    @property
+    def paused(self) -> bool:
+        return self.mailbox.paused
 
     def _answer(self, op):
         def ask(payload: bytes, _t_arr: float) -> bytes:
@@ -212,8 +202,7 @@ class LockstepAgent:
         op, now = runner.op, self.clock.now()
         if not (self._runs_ahead and type(op) is StepStart and op.t > now):
             return
-        i = bisect.bisect_right(self._fault_times, now)
-        if i < len(self._fault_times) and self._fault_times[i] <= op.t:
+        if self.layer.schedule.next_start(now) <= op.t:
             return  # a crash or pause in between: the step runs in its time
         sent = self.sent
         with self.clock.showing(op.t):  # what the agent reads meanwhile (its state's stamp) is the step's time
@@ -270,9 +259,8 @@ class LockstepAgent:
                     self._gone.add(r)
                     self.agent.peer_gone(r)
             for r, until in tick.paused:
-                if r == self.role and not self.paused:
-                    self.paused = True
-                    self.clock.at(until, self._resume)
+                if r == self.role and self.mailbox.pause():
+                    self.clock.at(until, self.mailbox.resume)
             self.clock.run_events(tick.stamp)
             self.clock.advance_to(tick.stamp)
             self.arrivals.take({r: n for r, n in tick.sent.items() if r != self.role})

@@ -39,6 +39,7 @@ import time
 from common import keys, messages, roster
 from common.faults import FaultPlan
 from common.io.netem import LinkLayer
+from common.process_faults import CRASH, Cursor
 from common.roster import LINK_ENDS
 
 #: Wall seconds between looks at the children while waiting for answers (a dead child fails the run).
@@ -68,18 +69,16 @@ class Coordinator:
         self.instants = 0
         self.early_ticks = 0  # instants whose two supersteps ran as one (states published ahead)
         self.free_instants = 0  # of those, the ones the agents went through on their own
-        self.injected: list[str] = []  # the process faults it applied, for the run's status
         self._live = set(roster.AGENTS)
         self._sent = {r: 0 for r in roster.AGENTS}
-        # the plan's process faults, by time: (t, role, action, until, description)
-        self._faults = sorted((p.at, p.role, p.action, p.end, p.describe()) for p in plan.processes)
         self._t, self._epoch = 0.0, 0
         # the agents may run free only where the network layer delays, drops and duplicates
         # nothing (between agents, nor on the field queries)
         layer = LinkLayer(plan, seed=0)  # whether a link is faulted does not depend on the seed
         self._links_clean = not any(layer.faults_into(r) for r in LINK_ENDS)
-        self._paused_until = -math.inf  # the end of the last pause injected
-        self._field_crashed = False
+        self._schedule = layer.schedule
+        self._faults = Cursor(self._schedule)  # the process faults, taken at their instants
+        self.injected: list[str] = self._faults.injected  # the process faults it applied, for the run's status
         self._freed = False  # the current tick let the agents run free
         self._over = False
         self._error: Exception | None = None
@@ -136,29 +135,25 @@ class Coordinator:
             self._finish()
             return
         wake = min((d.wake for d in answers.values() if d.wake is not None), default=math.inf)
-        nxt = min(wake, self._faults[0][0] if self._faults else math.inf)
+        nxt = min(wake, self._faults.next_time)
         if not math.isfinite(nxt) or nxt < self._t:
             raise LockstepFailed(f"virtual time cannot move on from t={self._t:g} s: no agent has anything to do")
         self._t = nxt
         self.instants += 1
         crashed, paused = [], []
-        while self._faults and self._faults[0][0] <= nxt:
-            _at, role, action, until, text = self._faults.pop(0)
-            self.injected.append(text)
-            if action == "crash":
+        for event in self._faults.take(nxt):
+            role = event.role
+            if event.action == CRASH:
                 # our children are SIGKILLed now; an agent started by hand ends itself on the
                 # tick that names it (a field service started by hand keeps running, but the
                 # query rule already sends it nothing from its crash on)
                 if self.supervisor is not None:
-                    self.supervisor.kill(role, text)
+                    self.supervisor.kill(role, event.text)
                 self._live.discard(role)
                 crashed.append(role)
-                self._field_crashed = self._field_crashed or role == roster.FIELD
-            else:
-                self._paused_until = max(self._paused_until, until)
-                if roster.is_agent(role):
-                    paused.append([role, until])
-            self.say(f"fault injected at t={nxt:g} s (virtual): {text}", "WARNING")
+            elif roster.is_agent(role):
+                paused.append([role, event.until])
+            self.say(f"fault injected at t={nxt:g} s (virtual): {event.text}", "WARNING")
         if not self._live:
             self._finish()
             return
@@ -178,10 +173,11 @@ class Coordinator:
         next process fault, if every live agent wakes now, none is paused or has deliveries
         scheduled (the network layer applies no link fault) and the field service answers at
         once; else ``None``."""
-        if not (self._links_clean and not self._field_crashed and self._paused_until < self._t
-                and set(due) == self._live):
+        t = self._t
+        if not (self._links_clean and not self._schedule.crashed_by(roster.FIELD, t)
+                and not self._schedule.pause_open(t) and set(due) == self._live):
             return None
-        return self._faults[0][0] if self._faults else math.inf
+        return self._faults.next_time
 
     def _ran_free(self, answers: dict) -> dict:
         """The answers to a tick that let the agents run free: move to the instant they reached
