@@ -3,8 +3,8 @@
 Children are started with ``subprocess`` (a fresh interpreter each: never ``fork`` around Zenoh),
 each in its own session with its own log file in the run folder. A child that exits when it
 should not is a :class:`ChildFailed` naming it, its PID, exit code and last log lines. Process
-faults (``[[faults.processes]]``) are signals at their simulated times on the run's clock:
-SIGKILL for a crash, SIGSTOP then SIGCONT for a pause.
+faults (``[[faults.processes]]``, scheduled by :mod:`common.process_faults`) are signals at
+their simulated times on the run's clock: SIGKILL for a crash, SIGSTOP then SIGCONT for a pause.
 """
 
 from __future__ import annotations
@@ -23,8 +23,11 @@ from common import roster
 from common.faults import FaultPlan
 from common.io.clock import Clock
 from common.io.proc import launcher_env
+from common.process_faults import CRASH, PAUSE, RESUME, ProcessEvent, ProcessSchedule
 
 STOP_TIMEOUT_S = 5.0
+#: The signal that carries out each action of the process-fault schedule.
+SIGNAL_OF = {CRASH: signal.SIGKILL, PAUSE: signal.SIGSTOP, RESUME: signal.SIGCONT}
 
 
 def _proc_state(pid: int) -> str | None:
@@ -141,31 +144,30 @@ class Supervisor:
                 self._exited.wait(min(remaining, SIGNAL_POLL_S))
 
     def schedule_process_faults(self, plan: FaultPlan, clock: Clock, say) -> None:
-        """The plan's process faults as signals at their simulated times on ``clock``;
-        ``say(text, level)`` tells the run's log."""
+        """The events of the plan's process-fault schedule as signals at their simulated times
+        on ``clock`` (:data:`SIGNAL_OF`); ``say(text, level)`` tells the run's log."""
 
-        def fire(child: Child, sig: int, text: str) -> None:
+        def fire(child: Child, event: ProcessEvent) -> None:
             if child.exit_code is not None:
                 return
+            sig = SIGNAL_OF[event.action]
             if sig == signal.SIGKILL:  # before the kill: the exit watcher must know it was us
                 self.crashed.add(child.role)
             try:
                 os.kill(child.proc.pid, sig)
             except ProcessLookupError:  # it exited on its own just now
                 return
-            if sig != signal.SIGCONT:
-                self.injected.append(text)
-                say(f"fault injected: {text} (pid {child.proc.pid}, signal {signal.Signals(sig).name})", "WARNING")
+            if event.injects:
+                self.injected.append(event.text)
+                say(f"fault injected: {event.text} (pid {child.proc.pid}, signal {signal.Signals(sig).name})",
+                    "WARNING")
 
-        for p in plan.processes:
-            child = self.child(p.role)
-            if child is None:
-                raise ValueError(f"a process fault names {roster.name(p.role)}, which this run did not start")
-            if p.action == "crash":
-                clock.at(p.at, fire, child, signal.SIGKILL, p.describe())
-            else:
-                clock.at(p.at, fire, child, signal.SIGSTOP, p.describe())
-                clock.at(p.end, fire, child, signal.SIGCONT, "")
+        events = ProcessSchedule(plan).events
+        for event in events:
+            if self.child(event.role) is None:
+                raise ValueError(f"a process fault names {roster.name(event.role)}, which this run did not start")
+        for event in events:
+            clock.at(event.t, fire, self.child(event.role), event)
 
     def describe(self, role: str) -> str:
         """``role``'s name with its PID and, when it is not simply running, its state (a process
