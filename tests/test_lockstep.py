@@ -141,6 +141,25 @@ def test_a_lockstep_run_with_crash_and_pauses_equals_the_inproc_run(tmp_path, fi
     _assert_same_as_inproc(out, tmp_path)
 
 
+def test_faults_at_one_instant_are_applied_in_the_schedules_order_in_both_worlds(tmp_path, field1_doc):
+    """Two pauses and two crashes sharing their instants: the coordinator and the in-process
+    world take ties in the one schedule's order (common/process_faults.py)."""
+    doc = copy.deepcopy(field1_doc)
+    doc["run"].update(duration=30.0, seed=2)
+    doc["faults"] = {"processes": [{"role": "2", "action": "pause", "at": 8.0, "duration": 2.5},
+                                   {"role": "0", "action": "pause", "at": 8.0, "duration": 2.5},
+                                   {"role": "field", "action": "pause", "at": 8.0, "duration": 1.0},
+                                   {"role": "2", "action": "crash", "at": 20.0},
+                                   {"role": "1", "action": "crash", "at": 20.0}]}
+    path = tmp_path / "ties.toml"
+    path.write_text(to_toml(doc))
+    out = tmp_path / "ties"
+    summary = _run(out, str(path))
+    assert summary["status"] == "degraded", summary
+    assert {p["role"]: p["exit_code"] for p in summary["processes"]}["1"] == -9
+    _assert_same_as_inproc(out, tmp_path)
+
+
 def test_two_cpu_hogs_beside_a_lockstep_run_change_nothing(tmp_path, field1_doc):
     """Under load, and with process faults only: between the faults the agents go through the
     instants on their own (no tick per step), and still see what the in-process agents see."""

@@ -346,6 +346,26 @@ def test_a_crashed_follower_ends_a_distributed_run_degraded_with_a_readable_trac
     assert tr.diags["0"]["peers_gone"] == 1
 
 
+def test_a_wall_run_carries_out_the_process_fault_schedule_with_signals(tmp_path, field1_doc):
+    """The wall world executes the one schedule (common/process_faults.py) as timers on the run's
+    clock: SIGSTOP and SIGCONT for a pause, SIGKILL for a crash."""
+    doc = _faulty_doc(field1_doc, 1, processes=[{"role": "1", "action": "crash", "at": 12.0},
+                                                {"role": "2", "action": "pause", "at": 5.0, "duration": 2.0}])
+    doc["run"].update(duration=20.0, clock="wall")
+    path = tmp_path / "wall-faults.toml"
+    path.write_text(to_toml(doc))
+    out = tmp_path / "run"
+    code, stdout, stderr = _run(out, str(path))
+    summary = json.loads(stdout)
+    assert code == 0 and summary["status"] == "degraded" and summary["clock"] == "wall", summary
+    # in the order the signals went, which is the schedule's
+    assert summary["reason"].startswith("agent 2 paused for 2 s at t=5 s (injected); agent 1 crashed at t=12 s "
+                                        "(injected)"), summary["reason"]
+    assert {p["role"]: p["exit_code"] for p in summary["processes"]} == {"field": 0, "recorder": 0, "0": 0, "1": -9, "2": 0}
+    tr = read_trace(out / "trace.mcap")
+    assert max(tr.states["2"]) > 150 and max(tr.states["1"]) < 130  # agent 2 resumed; agent 1 is gone
+
+
 def test_a_wall_run_that_misses_its_deadlines_says_degraded(tmp_path):
     """Two CPU hogs and a pace no host keeps (0.2 ms of wall per step): the run measured the
     host, so it must not say ok; the host's lateness measured in the run is in the summary."""
