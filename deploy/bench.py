@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from common import keys, messages, roster
+from common.io.clock import wall_span
 from common.scenario import with_overrides
 from deploy.catalog import load
 
@@ -599,7 +600,7 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         for ts in (time_scales[2:] if quick else time_scales):
             # bare Zenoh doing the run's traffic at its pace, just before it (about 10 s of it)
-            period = scenario.run.dt / ts
+            period = wall_span(scenario.run.dt, ts)
             raw = raw_run(period, max(200, min(1000, int((3.0 if quick else 10.0) / period))))
             out = Path(tmp) / f"ts{ts:g}"
             sc, path = prepare(scenario, out, {"run.clock": "wall", "run.time_scale": ts, "run.duration": duration})

@@ -8,8 +8,9 @@ or Gilbert-Elliott loss, a rate limit with a bounded queue (``rate_kbit``, ``que
 jitter (packets reorder, as with netem), duplication. The k-th packet after the run's start on a
 directed link meets the fate :meth:`~common.faults.LinkFaults.decide` gives sequence number k,
 so a seed fixes every packet's fate; packets before the start (the sessions' handshakes) pass
-unfaulted and uncounted in k. Times in the plan are simulated seconds; here they become wall
-seconds through the run's ``time_scale`` (packet mode runs in real time by default).
+unfaulted and uncounted in k. Times in the plan are simulated seconds; the run's
+:class:`~common.io.clock.WallClock` turns them into wall seconds (packet mode runs in real time by
+default).
 
 Protocol with the launcher, over pipes: the emulator prints one JSON line ``{"ready": true}``
 once every device is up, then one stats line a second (``{"stats": {...}}``: per directed link
@@ -39,6 +40,7 @@ from dataclasses import dataclass, field
 
 from common import roster
 from common.faults import LinkFaults
+from common.io.clock import WallClock
 
 TUNSETIFF = 0x400454CA
 IFF_TUN, IFF_NO_PI = 0x0001, 0x1000
@@ -126,7 +128,7 @@ class Emulator:
         self.by_fd = {fd: role for role, fd in devices.items()}
         self.by_addr = {socket.inet_aton(a): role for role, a in addresses.items()}
         self.links = links
-        self.t0_mono: float | None = None  # monotonic time of simulated t = 0
+        self.clock: WallClock | None = None  # the run's time, from its start on (None before)
         self.other_packets = 0  # not IPv4, or to no node
         self._timers: list = []  # (due monotonic, n, fd, packet, link)
         self._n = 0
@@ -138,7 +140,7 @@ class Emulator:
         os.set_blocking(self._wake_r, False)
 
     def start_at(self, start_wall: float) -> None:
-        self.t0_mono = time.monotonic() - (time.time() - start_wall)
+        self.clock = WallClock(start_wall, self.time_scale, "netem-clock")
 
     def stop(self) -> None:
         """Stop forwarding (safe from a signal handler and from any thread)."""
@@ -170,12 +172,13 @@ class Emulator:
         ls.packets += 1
         ls.bytes += len(pkt)
         fd = self.devices[dst]
-        if self.t0_mono is None or ls.faults is None and not ls.rate_bytes_s:
-            if self.t0_mono is None:
+        clock = self.clock
+        if clock is None or ls.faults is None and not ls.rate_bytes_s:
+            if clock is None:
                 ls.unfaulted += 1
             self._send(fd, pkt, ls, now, now)
             return
-        t_sim = (now - self.t0_mono) * self.time_scale
+        t_sim = clock.sim_of_mono(now)
         k = ls.k
         ls.k += 1
         delays = [0.0]
@@ -200,7 +203,7 @@ class Emulator:
         if len(delays) > 1:
             ls.duplicated += 1
         for d in delays:
-            due = depart + d / self.time_scale
+            due = depart + clock.wall_span(d)
             if due <= now:
                 self._send(fd, pkt, ls, now, now)
             else:
@@ -214,7 +217,7 @@ class Emulator:
             ls.write_drops += 1
             return
         ls.delivered += 1
-        if self.t0_mono is not None:
+        if self.clock is not None:
             ls.delays.add(now - sent)
 
     def _due(self, now: float) -> None:
@@ -226,8 +229,8 @@ class Emulator:
         now = time.monotonic()
         out = {"wall": time.time(), "links": {ls.name: ls.stats(now) for ls in self.links.values() if ls.packets},
                "other_packets": self.other_packets, "in_flight": len(self._timers)}
-        if self.t0_mono is not None:
-            out["sim"] = (now - self.t0_mono) * self.time_scale
+        if self.clock is not None:
+            out["sim"] = self.clock.sim_of_mono(now)
         if final:
             out["final"] = True
         return out

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.faults import FaultPlan, LinkSpec, Links
+from common.faults import FaultPlan, LinkSpec, Links, Partition
 from common.io.trace import read_trace
 from deploy import netns
 from deploy.emulator import Emulator, LinkState
@@ -44,14 +44,15 @@ def _ipv4(src: str, dst: str, n: int) -> bytes:
                        socket.inet_aton(src), socket.inet_aton(dst)) + struct.pack("!Q", n)
 
 
-def _emulator(spec: LinkSpec, seed: int):
+def _emulator(spec: LinkSpec, seed: int, time_scale: float = 1.0, partitions=()):
     pairs = {r: socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM) for r in ("0", "1")}
     for a, b in pairs.values():
         b.setblocking(False)
     addrs = {"0": "10.9.9.10", "1": "10.9.9.11"}
-    links = Links(FaultPlan(links=(spec,)), seed)
+    links = Links(FaultPlan(links=(spec,), partitions=tuple(partitions)), seed)
     states = {("0", "1"): LinkState("0->1", links.get("0", "1"), spec.rate_kbit * 125, spec.queue)}
-    emu = Emulator({r: p[0].fileno() for r, p in pairs.items()}, addrs, states, time_scale=1.0, out=open(os.devnull, "w"))
+    emu = Emulator({r: p[0].fileno() for r, p in pairs.items()}, addrs, states, time_scale=time_scale,
+                   out=open(os.devnull, "w"))
     emu.start_at(time.time())
     return emu, pairs, addrs
 
@@ -101,6 +102,27 @@ def test_delayed_packets_wait_and_a_rate_limit_drops_beyond_its_queue():
         assert _delivered(pairs, "1") == [0, 1, 2, 3, 4]
         emu._forward("1", _ipv4(addrs["1"], "10.9.9.99", 99), now)  # to no node: counted, not sent
         assert emu.other_packets == 1
+    finally:
+        _close(pairs)
+
+
+def test_the_plan_s_simulated_seconds_are_wall_seconds_through_the_run_s_clock():
+    # at time_scale 10, 1 simulated s of delay is 0.1 wall s, and a partition over simulated
+    # [50, 60) s cuts wall [5, 6) s after the start
+    emu, pairs, addrs = _emulator(LinkSpec("0", "1", delay=1.0), 1, time_scale=10.0,
+                                  partitions=[Partition((("0", "1"),), 50.0, 60.0)])
+    try:
+        start = emu.clock.mono_of(0.0)
+        emu._forward("0", _ipv4(addrs["0"], addrs["1"], 0), start + 1.0)
+        emu._due(start + 1.0 + 0.099)
+        assert _delivered(pairs, "1") == []
+        emu._due(start + 1.0 + 0.101)
+        assert _delivered(pairs, "1") == [0]
+        emu._forward("0", _ipv4(addrs["0"], addrs["1"], 1), start + 5.5)
+        emu._forward("0", _ipv4(addrs["0"], addrs["1"], 2), start + 6.1)
+        emu._due(start + 7.0)
+        assert _delivered(pairs, "1") == [2] and emu.links[("0", "1")].partitioned == 1
+        assert emu.stats()["sim"] == pytest.approx(emu.clock.now(), abs=1.0)
     finally:
         _close(pairs)
 

@@ -8,7 +8,8 @@ converts between wall and simulated time asks a :class:`Clock`:
 - :meth:`Clock.wait` -- block until a condition holds, a simulated time passes, or a stop event.
 
 :class:`WallClock` maps simulated time to the wall through ``time_scale`` (simulated seconds per
-wall second); it is the only place in triseek that divides or multiplies by ``time_scale``.
+wall second); this module is the only place in triseek that divides or multiplies by
+``time_scale`` (the packet emulator too reads its times from a :class:`WallClock`).
 :class:`VirtualClock` only moves when the in-process scheduler moves it (it owns that
 scheduler's event heap), so a run takes no wall time. :class:`LockstepClock` is virtual time
 agreed over Zenoh: it moves when the run's coordinator says so.
@@ -31,6 +32,12 @@ log = logging.getLogger("triseek.clock")
 #: Longest single wall wait (s) inside :meth:`WallClock.wait`: how soon a stop event set by
 #: another thread is noticed by a waiter that nothing else wakes.
 STOP_POLL_S = 0.1
+
+
+def wall_span(sim_seconds: float, time_scale: float) -> float:
+    """Wall seconds that ``sim_seconds`` of simulated time last at ``time_scale``, for a run that
+    has no clock yet (a benchmark's pacing before the run)."""
+    return sim_seconds / time_scale
 
 
 class Interrupted(Exception):
@@ -92,11 +99,23 @@ class WallClock(Clock):
 
     # -- conversions: the only place time_scale is applied --------------------------------
     def now(self) -> float:
-        return (time.monotonic() - self._start_mono) * self.time_scale
+        return self.sim_of_mono(time.monotonic())
+
+    def mono_of(self, t: float) -> float:
+        """The :func:`time.monotonic` reading at simulated time ``t``."""
+        return self._start_mono + self.wall_span(t)
 
     def wall_remaining(self, t: float) -> float:
         """Wall seconds from now until simulated time ``t`` (negative if past)."""
-        return self._start_mono + t / self.time_scale - time.monotonic()
+        return self.mono_of(t) - time.monotonic()
+
+    def sim_of_mono(self, mono: float) -> float:
+        """Simulated time at ``mono``, a :func:`time.monotonic` reading (a packet's arrival)."""
+        return (mono - self._start_mono) * self.time_scale
+
+    def wall_span(self, sim_seconds: float) -> float:
+        """Wall seconds that ``sim_seconds`` of simulated time last (a link's emulated delay)."""
+        return wall_span(sim_seconds, self.time_scale)
 
     def sim_of_wall(self, wall: float) -> float:
         return (wall - self.start_wall) * self.time_scale
@@ -129,7 +148,7 @@ class WallClock(Clock):
                 return
             if self._timers is None:
                 self._timers = _Timers(self, f"{self.name}-timers")
-            self._timers.push(self._start_mono + t / self.time_scale, fn, args)
+            self._timers.push(self.mono_of(t), fn, args)
 
     def run_pending(self) -> None:
         """Close, running every call still scheduled now (a service's last answers before it reports)."""
