@@ -5,14 +5,21 @@ Every message has ``schema`` (name/version), ``sender`` (role: ``"0"``, ``"1"``,
 ``stamp`` (simulated seconds of the run); most also carry ``wall`` (the sender's Unix time, s)
 so that delivery latency can be measured on one machine. Decoding validates types, shapes and
 finiteness and raises :class:`MessageError`; receivers count and drop bad messages.
+
+The dataclasses are the one spelling of each message's fields: :func:`encode` writes their
+fields, the JSON Schemas of a trace's schema records (:func:`json_schema`) and the report rows'
+cell kinds are derived from them, and a test holds the decoders to them.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
-from dataclasses import dataclass
+import types
+import typing
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import msgpack
@@ -32,6 +39,16 @@ DONE = "triseek.done/1"
 NETEM = "triseek.netem/1"
 
 SCHEMAS = (STATE, FIELD_QUERY, FIELD_SAMPLE, FIELD_ERROR, CONTROL, DIAG, LOG, REPORT, TICK, DONE, NETEM)
+
+#: The fields every message starts with on the wire (after ``schema``).
+HEAD = ("sender", "seq", "stamp")
+#: What a :class:`Control` may command.
+CONTROL_COMMANDS = ("start", "stop")
+
+
+def _json(schema: dict, **kw):
+    """A dataclass field whose JSON Schema is ``schema``, where its type does not say enough."""
+    return field(metadata={"json": schema}, **kw)
 
 
 class MessageError(ValueError):
@@ -86,7 +103,7 @@ class Control:
     sender: str
     seq: int
     stamp: float
-    command: str
+    command: str = _json({"enum": list(CONTROL_COMMANDS)})
     start_wall: float = 0.0
 
 
@@ -172,7 +189,7 @@ class Tick:
     stamp: float
     sent: dict
     crashed: list
-    paused: list
+    paused: list[list]
     final: bool = False
     early: dict | None = None
     free_until: float | None = None
@@ -193,7 +210,8 @@ class Done:
     sent: int
     wake: float | None
     finished: bool
-    ahead: list | None = None
+    ahead: list | None = _json({"anyOf": [{"type": "array", "minItems": 2, "maxItems": 2}, {"type": "null"}]},
+                               default=None)
     free: int = 0
 
 
@@ -207,12 +225,57 @@ class Netem:
     sender: str
     seq: int
     stamp: float
-    stats: dict
+    stats: dict = _json({"type": "object", "properties": {"links": {"type": "object"}}})
 
 
 #: The schema name of each message class.
 SCHEMA_OF = {State: STATE, FieldQuery: FIELD_QUERY, FieldSample: FIELD_SAMPLE, Control: CONTROL,
              Diag: DIAG, Log: LOG, Report: REPORT, Tick: TICK, Done: DONE, Netem: NETEM}
+
+
+# -- JSON Schemas, derived from the dataclasses --------------------------------------------------
+
+_J_NUM = {"type": "number"}
+_J_STR = {"type": "string"}
+_J_INT = {"type": "integer", "minimum": 0}
+_J_VEC = {"type": "array", "items": _J_NUM, "minItems": 2, "maxItems": 2}
+_J_ROWS = {"type": "array", "items": {"type": "array"}}
+_J_PLAIN = {str: _J_STR, int: _J_INT, float: _J_NUM, bool: {"type": "boolean"}, dict: {"type": "object"},
+            list: {"type": "array"}}
+
+
+def _json_of(kind) -> dict:
+    """The JSON Schema of a field of Python type ``kind`` (a type hint of the dataclasses above)."""
+    if kind in _J_PLAIN:
+        return _J_PLAIN[kind]
+    if kind == tuple[float, float]:
+        return _J_VEC
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is list:  # a list of rows (report rows, [role, until] pairs)
+        return _J_ROWS
+    if origin in (types.UnionType, typing.Union) and len(args) == 2 and args[1] is type(None):
+        return {"anyOf": [_json_of(args[0]), {"type": "null"}]}
+    raise TypeError(f"no JSON Schema for a message field of type {kind!r}")
+
+
+def _json_properties(cls) -> dict:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    order = [*HEAD, *(name for name in fields if name not in HEAD)]  # the wire's head first
+    return {"schema": _J_STR, **{name: fields[name].metadata.get("json") or _json_of(hints[name]) for name in order}}
+
+
+#: The JSON Schema properties (of the msgpack map) of each message schema.
+JSON_SCHEMAS = {schema: _json_properties(cls) for cls, schema in SCHEMA_OF.items()}
+_J_HEAD = {"schema": _J_STR, "sender": _J_STR, "seq": _J_INT, "stamp": _J_NUM}
+
+
+def json_schema(name: str) -> bytes:
+    """The JSON Schema record (draft 2020-12) of message schema ``name`` for a trace's raw
+    channels; a schema without a dataclass (:data:`FIELD_ERROR`) gets the common head."""
+    props = JSON_SCHEMAS.get(name, _J_HEAD)  # never a crash: an unknown name gets the head
+    return json.dumps({"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name,
+                       "type": "object", "properties": props, "required": sorted(_J_HEAD)}).encode()
 
 
 # -- encoding -------------------------------------------------------------------------------------
@@ -305,7 +368,7 @@ def _decode(payload: bytes):
         raise MessageError(f"field service error: {_str(d, 'error')}")
     if schema == CONTROL:
         cmd = _str(d, "command")
-        if cmd not in ("start", "stop"):
+        if cmd not in CONTROL_COMMANDS:
             raise MessageError(f"unknown control command {cmd!r}")
         return Control(sender, seq, stamp, cmd, _num(d, "start_wall"))
     if schema == DIAG:
@@ -401,8 +464,9 @@ def _fast_sample(d):
 
 _FAST = {STATE: _fast_state, FIELD_QUERY: _fast_query, FIELD_SAMPLE: _fast_sample}
 _MISSING = object()
-_RECEIVED_ROW = (str, int, float, float)
-_STEP_ROW = (int, float, float, float | None, float | None, float | None, int, int)
+#: The cell kinds of the report rows, in order (``float | None``: nullable).
+_RECEIVED_ROW = tuple(typing.get_type_hints(ReceivedRow).values())
+_STEP_ROW = tuple(typing.get_type_hints(StepRow).values())
 
 
 def _rows(d, key, kinds) -> list:

@@ -1,6 +1,12 @@
 """Wire messages and keys: round trips, and every malformed payload named and rejected."""
 
+import dataclasses
+import hashlib
+import itertools
+import json
 import math
+import types
+import typing
 
 import msgpack
 import pytest
@@ -100,3 +106,82 @@ def test_reports_round_trip_and_bad_rows_are_rejected():
                                  "received": received, "steps": steps})
         with pytest.raises(messages.MessageError):
             messages.decode(payload)
+
+
+# -- one spelling of each message's fields: the dataclasses -----------------------------------------
+
+#: sha256 of the JSON Schema records of every message schema, in :data:`messages.SCHEMAS` order:
+#: the schema records every trace has carried (deriving them must not change a byte).
+SCHEMA_RECORDS_SHA256 = "49b79c8afda66d4d615178d9e8b7e7edfdb61df733fb01a1cd32edb1ed4fd151"
+
+#: Values the decoders' checks constrain beyond the field's type.
+_CONSTRAINED = {(messages.Control, "command"): "stop",
+                (messages.Netem, "stats"): {"links": {"0->1": {"lost": 1}}},
+                (messages.Done, "ahead"): [0.25, 1]}  # [t, n] with n <= sent
+
+
+def _full(cls, n=None):
+    """A ``cls`` with every field set to a value of its type, each different and none its default."""
+    n = itertools.count(1) if n is None else n
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)] if dataclasses.is_dataclass(cls) else list(cls._fields)
+    return cls(**{name: _CONSTRAINED[(cls, name)] if (cls, name) in _CONSTRAINED else _value(hints[name], n)
+                  for name in names})
+
+
+def _value(kind, n):
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (types.UnionType, typing.Union):
+        return _value(args[0], n)
+    if kind is bool:
+        return True
+    if kind is str:
+        return f"s{next(n)}"
+    if kind is int:
+        return next(n)
+    if kind is float:
+        return next(n) + 0.5  # increasing: a later field (free_until) is after the stamp
+    if kind == tuple[float, float]:
+        return (_value(float, n), _value(float, n))
+    if kind is dict:
+        return {_value(str, n): _value(int, n)}
+    if kind is list:
+        return [_value(str, n)]
+    if origin is list and args[0] is list:  # [role, until] pairs
+        return [[_value(str, n), _value(float, n)]]
+    if origin is list:  # rows
+        return [_full(args[0], n)]
+    raise TypeError(f"no sample value for {kind!r}")
+
+
+@pytest.mark.parametrize("cls", list(messages.SCHEMA_OF), ids=lambda c: c.__name__)
+def test_both_decoders_take_every_field_of_the_dataclass(cls, monkeypatch):
+    # a field added to a dataclass and not to a decoder (or put in another position) fails here
+    msg = _full(cls)
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            assert getattr(msg, f.name) != f.default, f"{cls.__name__}.{f.name}: the sample must not be the default"
+    schema = messages.SCHEMA_OF[cls]
+    fast = messages._FAST.get(schema)
+    if fast is not None:
+        assert fast(msgpack.unpackb(messages.encode(msg))) == msg  # the fast path, not its fallback
+    assert messages.decode(messages.encode(msg)) == msg
+    monkeypatch.setattr(messages, "_FAST", {})
+    assert messages.decode(messages.encode(msg)) == msg  # the slow decoder
+
+
+@pytest.mark.parametrize("cls", list(messages.SCHEMA_OF), ids=lambda c: c.__name__)
+def test_json_schemas_are_the_dataclass_fields_in_wire_order(cls):
+    props = messages.JSON_SCHEMAS[messages.SCHEMA_OF[cls]]
+    names = [f.name for f in dataclasses.fields(cls)]
+    assert list(props) == ["schema", *messages.HEAD, *(n for n in names if n not in messages.HEAD)]
+    assert set(msgpack.unpackb(messages.encode(_full(cls)))) == set(props)
+
+
+def test_the_schema_records_are_the_ones_traces_carry():
+    records = [messages.json_schema(name) for name in messages.SCHEMAS]
+    assert hashlib.sha256(b"".join(records)).hexdigest() == SCHEMA_RECORDS_SHA256
+    head = json.loads(messages.json_schema(messages.FIELD_ERROR))["properties"]
+    assert list(head) == ["schema", *messages.HEAD]
+    for record in records:
+        assert list(json.loads(record)["properties"])[:len(head)] == list(head)
