@@ -3,12 +3,19 @@
 ``triseek/<run>/agent/<i>/state``, ``.../agent/<i>/diag``, ``.../field/sample`` (queryable), ``.../field/diag``,
 ``.../control``, ``.../log/<role>``, ``.../report/<role>``, liveliness ``triseek/<run>/alive/<role>`` and
 ``triseek/<run>/ready/<role>``; the lockstep clock's ``.../@clock/tick`` and ``.../@clock/done/<role>``.
+
+:data:`PUBLICATIONS` says which role alone publishes on which of these keys; the run's access
+control (:mod:`common.io.security`) and the review's check of who sent what read it.
 """
 
 from __future__ import annotations
 
 import functools
 import re
+from dataclasses import dataclass
+from typing import Callable
+
+from common import roster
 
 PREFIX = "triseek"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -136,3 +143,87 @@ def role_of(key: str) -> str:
 def bench(name: str) -> str:
     """Keys of ``triseek bench``'s ping-pong, outside any run: ``triseek/bench/<name>``."""
     return f"{PREFIX}/bench/{name}"
+
+
+# -- who publishes what --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Publication:
+    """A family of a run's keys that one role alone publishes on.
+
+    ``key``: the builder, ``key(run)`` for one key of the run, ``key(run, role)`` for one key per
+    role of ``roles``; ``owner``: the role publishing on every key of the family (``None``: each
+    key's own role); ``how``: the Zenoh message that publishes it (``put``, ``liveliness_token``,
+    or ``declare_queryable``: answering queries on it)."""
+
+    key: Callable[..., str]
+    roles: tuple[str, ...] = ()
+    owner: str | None = None
+    how: str = "put"
+
+
+_AGENTS_AND_FIELD = (*roster.AGENTS, roster.FIELD)
+
+#: Every key of a run one role alone publishes on.
+PUBLICATIONS = (
+    Publication(state, roster.AGENTS),
+    Publication(diag, _AGENTS_AND_FIELD),
+    Publication(report, _AGENTS_AND_FIELD),
+    Publication(log, (*_AGENTS_AND_FIELD, roster.RECORDER, roster.LAUNCHER)),
+    Publication(clock_done, roster.AGENTS),
+    Publication(control, owner=roster.LAUNCHER),
+    Publication(netem, owner=roster.LAUNCHER),  # the emulator's counters, relayed by the launcher
+    Publication(clock_tick, owner=roster.LAUNCHER),
+    Publication(field_sample, owner=roster.FIELD, how="declare_queryable"),
+    Publication(alive, (*_AGENTS_AND_FIELD, roster.RECORDER), how="liveliness_token"),
+    Publication(ready, (*roster.AGENTS, roster.RECORDER), how="liveliness_token"),
+    Publication(recorded, _AGENTS_AND_FIELD, owner=roster.RECORDER, how="liveliness_token"),
+)
+
+
+def publications(run: str) -> dict[str, tuple[str, str]]:
+    """Every key of run ``run`` one role alone publishes on: key -> ``(role, how)``, in the order
+    of :data:`PUBLICATIONS`."""
+    out = {}
+    for p in PUBLICATIONS:
+        for role in p.roles or (None,):
+            out[p.key(run) if role is None else p.key(run, role)] = (p.owner or role, p.how)
+    return out
+
+
+_PLACE = "x"  # a run id, only to spell the part of a key after ``triseek/<run>/``
+_ANY = "\0"  # a role chunk no role has: marks where a family's keys name their role
+
+
+@functools.cache
+def _owners() -> tuple[dict[str, str], tuple[tuple[str, str, str | None], ...]]:
+    """The run-relative keys of :func:`publications` -> owner, and per family of one key per
+    role, ``(before, after, owner)`` around its role chunk (``None``: the role named)."""
+    cut = len(run_root(_PLACE)) + 1
+    exact = {key[cut:]: role for key, (role, _how) in publications(_PLACE).items()}
+    shapes = []
+    for p in PUBLICATIONS:
+        if p.roles:
+            before, _, after = p.key(_PLACE, _ANY)[cut:].partition(_ANY)
+            shapes.append((before, after, p.owner))
+    return exact, tuple(shapes)
+
+
+def owner(topic: str) -> str | None:
+    """The role that alone publishes on ``topic``, a key ``triseek/<run>/...`` of any run
+    (``None``: no one role's); a key of a per-role family names its owner whatever role it names
+    (``agent/7/state`` is agent 7's), so a stray role's key is still someone's."""
+    parts = topic.split("/", 2)
+    if len(parts) < 3:
+        return None
+    exact, shapes = _owners()
+    rel = parts[2]
+    if rel in exact:
+        return exact[rel]
+    for before, after, fixed in shapes:
+        if rel.startswith(before) and rel.endswith(after) and len(rel) > len(before) + len(after):
+            named = rel[len(before):len(rel) - len(after)]
+            if "/" not in named:
+                return fixed or named
+    return None

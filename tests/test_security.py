@@ -390,3 +390,35 @@ def test_a_killed_runs_keystore_is_removed_by_the_next_run_not_a_live_ones():
         assert not os.path.exists(stale) and os.path.exists(live)
     finally:
         os.rmdir(live)
+
+
+_PUBLISHING = {"put", "reply", "declare_queryable", "liveliness_token"}
+
+
+def _published_by_acl(acl: dict) -> dict[str, set[str]]:
+    """Per key, the roles the ACL lets publish on it (put, answer queries, hold a token)."""
+    rules = {r["id"]: r for r in acl["rules"]}
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    out: dict[str, set[str]] = {}
+    for policy in acl["policies"]:
+        roles = {r for s in policy["subjects"] for r in subjects[s]["cert_common_names"]}
+        for rid in policy["rules"]:
+            rule = rules[rid]
+            if rule["flows"] == ["ingress"] and _PUBLISHING & set(rule["messages"]):
+                for key in rule["key_exprs"]:
+                    out.setdefault(key, set()).update(roles)
+    return out
+
+
+def test_the_acl_and_the_review_agree_on_who_publishes_every_key_of_a_run():
+    from common.io.review import _owner
+    from common.io.security import access_control
+
+    published = _published_by_acl(access_control(RUN))
+    owners = keys.publications(RUN)
+    assert set(published) == set(owners)  # the ACL lets publish exactly the table's keys
+    for key, roles in published.items():
+        assert roles == {owners[key][0]} == {_owner(key)}, (key, roles, owners[key])
+    # one key per role in the table: a stray role's key is still that role's (review flags others on it)
+    assert _owner(keys.state(RUN, "7")) == "7" and _owner(keys.recorded(RUN, "7")) == "recorder"
+    assert _owner(f"{keys.run_root(RUN)}/elsewhere") is None and _owner("triseek") is None

@@ -516,16 +516,9 @@ def sources(tr: TraceContents) -> dict:
 
 def _owner(topic: str) -> str | None:
     """The role that alone publishes on a run's topic (``None``: not one role's)."""
-    parts = topic.split("/")
-    if len(parts) >= 4 and parts[2] == "agent":
-        return parts[3]
-    if len(parts) >= 4 and parts[2] in ("report", "log"):
-        return parts[3]
-    if len(parts) >= 3 and parts[2] == "control":
-        return roster.LAUNCHER
-    if len(parts) >= 3 and parts[2] == "field":
-        return roster.FIELD
-    return None
+    from common import keys
+
+    return keys.owner(topic)
 
 
 def _status(tr: TraceContents, scenario, checked: dict, findings: list[str]) -> str:

@@ -40,6 +40,11 @@ _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "decla
                  "liveliness_query", "declare_liveliness_subscriber"]
 
 
+#: The Zenoh messages a role sends to publish on a key, by :attr:`common.keys.Publication.how`.
+_PUBLISHED_WITH = {"put": ("put",), "liveliness_token": ("liveliness_token",),
+                   "declare_queryable": ("declare_queryable", "reply")}
+
+
 class SecurityError(RuntimeError):
     """The keystore is missing, unreadable or not this role's; the text says which file."""
 
@@ -111,29 +116,20 @@ def make_keystore(directory: str | Path, run_id: str, layout: str = "peer",
 
 def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
     """The ACL every process of run ``run_id`` carries: per role, what it may send in (ingress);
-    a process's own output (egress) is its own business."""
+    a process's own output (egress) is its own business. What a role may publish is
+    :data:`common.keys.PUBLICATIONS`; what it may listen to and ask is here."""
     root = keys.run_root(run_id)
-    agents = {a: {"put": [keys.state(run_id, a), keys.diag(run_id, a), keys.report(run_id, a), keys.log(run_id, a),
-                          keys.clock_done(run_id, a)],
-                  "declare_subscriber": [keys.all_states(run_id), keys.control(run_id), keys.clock_tick(run_id)],
-                  "query": [keys.field_sample(run_id)],
-                  "liveliness_token": [keys.alive(run_id, a), keys.ready(run_id, a)]}
-              for a in roster.AGENTS}
-    watch = [keys.all_alive(run_id), keys.all_ready(run_id), keys.all_recorded(run_id)]
-    perms = {
-        **agents,
-        roster.FIELD: {"declare_queryable": [keys.field_sample(run_id)], "reply": [keys.field_sample(run_id)],
-                       "put": [keys.report(run_id, roster.FIELD), keys.log(run_id, roster.FIELD),
-                               keys.diag(run_id, roster.FIELD)],
-                       "declare_subscriber": [keys.control(run_id)],
-                       "liveliness_token": [keys.alive(run_id, roster.FIELD)]},
-        roster.RECORDER: {"declare_subscriber": [f"{root}/**"], "put": [keys.log(run_id, roster.RECORDER)],
-                          "liveliness_token": [keys.alive(run_id, roster.RECORDER), keys.ready(run_id, roster.RECORDER),
-                                               *(keys.recorded(run_id, r) for r in (*roster.AGENTS, roster.FIELD))]},
-        roster.LAUNCHER: {"put": [keys.control(run_id), keys.log(run_id, roster.LAUNCHER), keys.netem(run_id),
-                                  keys.clock_tick(run_id)],
-                          "declare_subscriber": [keys.state(run_id, roster.LEADER), keys.all_clock_done(run_id)]},
+    perms: dict[str, dict[str, list[str]]] = {
+        **{a: {"declare_subscriber": [keys.all_states(run_id), keys.control(run_id), keys.clock_tick(run_id)],
+               "query": [keys.field_sample(run_id)]} for a in roster.AGENTS},
+        roster.FIELD: {"declare_subscriber": [keys.control(run_id)]},
+        roster.RECORDER: {"declare_subscriber": [f"{root}/**"]},
+        roster.LAUNCHER: {"declare_subscriber": [keys.state(run_id, roster.LEADER), keys.all_clock_done(run_id)]},
     }
+    for key, (role, how) in keys.publications(run_id).items():
+        for message in _PUBLISHED_WITH[how]:
+            perms[role].setdefault(message, []).append(key)
+    watch = [keys.all_alive(run_id), keys.all_ready(run_id), keys.all_recorded(run_id)]
     rules, policies, subjects = [], [], []
     for role, allowed in perms.items():
         ids = []
