@@ -15,7 +15,7 @@ import re
 from dataclasses import dataclass
 from typing import Callable
 
-from common import roster
+from common import messages, roster
 
 PREFIX = "triseek"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]+$")
@@ -155,27 +155,31 @@ class Publication:
     ``key``: the builder, ``key(run)`` for one key of the run, ``key(run, role)`` for one key per
     role of ``roles``; ``owner``: the role publishing on every key of the family (``None``: each
     key's own role); ``how``: the Zenoh message that publishes it (``put``, ``liveliness_token``,
-    or ``declare_queryable``: answering queries on it)."""
+    or ``declare_queryable``: answering queries on it); ``carries``: the message schemas sent on
+    it (the queries an agent sends on the field's key too)."""
 
     key: Callable[..., str]
     roles: tuple[str, ...] = ()
     owner: str | None = None
     how: str = "put"
+    carries: tuple[str, ...] = ()
 
 
 _AGENTS_AND_FIELD = (*roster.AGENTS, roster.FIELD)
 
 #: Every key of a run one role alone publishes on.
 PUBLICATIONS = (
-    Publication(state, roster.AGENTS),
-    Publication(diag, _AGENTS_AND_FIELD),
-    Publication(report, _AGENTS_AND_FIELD),
-    Publication(log, (*_AGENTS_AND_FIELD, roster.RECORDER, roster.LAUNCHER)),
-    Publication(clock_done, roster.AGENTS),
-    Publication(control, owner=roster.LAUNCHER),
-    Publication(netem, owner=roster.LAUNCHER),  # the emulator's counters, relayed by the launcher
-    Publication(clock_tick, owner=roster.LAUNCHER),
-    Publication(field_sample, owner=roster.FIELD, how="declare_queryable"),
+    Publication(state, roster.AGENTS, carries=(messages.STATE,)),
+    Publication(diag, _AGENTS_AND_FIELD, carries=(messages.DIAG,)),
+    Publication(report, _AGENTS_AND_FIELD, carries=(messages.REPORT,)),
+    Publication(log, (*_AGENTS_AND_FIELD, roster.RECORDER, roster.LAUNCHER), carries=(messages.LOG,)),
+    Publication(clock_done, roster.AGENTS, carries=(messages.DONE,)),
+    Publication(control, owner=roster.LAUNCHER, carries=(messages.CONTROL,)),
+    # the emulator's counters, relayed by the launcher
+    Publication(netem, owner=roster.LAUNCHER, carries=(messages.NETEM,)),
+    Publication(clock_tick, owner=roster.LAUNCHER, carries=(messages.TICK,)),
+    Publication(field_sample, owner=roster.FIELD, how="declare_queryable",
+                carries=(messages.FIELD_QUERY, messages.FIELD_SAMPLE, messages.FIELD_ERROR)),
     Publication(alive, (*_AGENTS_AND_FIELD, roster.RECORDER), how="liveliness_token"),
     Publication(ready, (*roster.AGENTS, roster.RECORDER), how="liveliness_token"),
     Publication(recorded, _AGENTS_AND_FIELD, owner=roster.RECORDER, how="liveliness_token"),
@@ -190,6 +194,18 @@ def publications(run: str) -> dict[str, tuple[str, str]]:
         for role in p.roles or (None,):
             out[p.key(run) if role is None else p.key(run, role)] = (p.owner or role, p.how)
     return out
+
+
+def expected_key(schema: str, sender: str) -> str | None:
+    """The key, after ``triseek/<run>/``, that a message of ``schema`` from role ``sender`` is
+    published on (``None``: no key of a run carries it from that sender)."""
+    cut = len(run_root(_PLACE)) + 1
+    for p in PUBLICATIONS:
+        if schema in p.carries:
+            if not p.roles:
+                return p.key(_PLACE)[cut:]
+            return p.key(_PLACE, sender)[cut:] if sender in p.roles else None
+    return None
 
 
 _PLACE = "x"  # a run id, only to spell the part of a key after ``triseek/<run>/``

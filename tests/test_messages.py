@@ -185,3 +185,19 @@ def test_the_schema_records_are_the_ones_traces_carry():
     assert list(head) == ["schema", *messages.HEAD]
     for record in records:
         assert list(json.loads(record)["properties"])[:len(head)] == list(head)
+
+
+def test_every_message_schema_has_one_key_family_and_its_sender_names_the_key():
+    carried = [s for p in keys.PUBLICATIONS for s in p.carries]
+    assert sorted(carried) == sorted(messages.SCHEMAS)  # each schema on one family of keys
+    assert keys.expected_key(messages.STATE, "1") == "agent/1/state"
+    assert keys.expected_key(messages.DIAG, "field") == "field/diag"
+    assert keys.expected_key(messages.FIELD_QUERY, "2") == keys.expected_key(messages.FIELD_SAMPLE, "field") \
+        == "field/sample"
+    assert keys.expected_key(messages.CONTROL, "launcher") == "control"
+    assert keys.expected_key(messages.STATE, "field") is None and keys.expected_key(messages.LOG, "router") is None
+    root = keys.run_root("r1") + "/"
+    for key, (role, _how) in keys.publications("r1").items():
+        for p in keys.PUBLICATIONS:
+            if p.roles and key in {p.key("r1", r) for r in p.roles} and p.owner is None:
+                assert all(keys.expected_key(s, role) == key[len(root):] for s in p.carries), key
