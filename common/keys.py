@@ -46,9 +46,12 @@ def all_states(run: str) -> str:
 
 @functools.lru_cache(maxsize=1024)
 def diag(run: str, role: int | str) -> str:
-    """A process's end-of-run :class:`common.messages.Diag`: an agent's, or the field service's."""
+    """A process's end-of-run :class:`common.messages.Diag`: an agent's, the field service's, or
+    the launcher's outcome of the run (:func:`common.io.judge.launch_outcome`)."""
     if str(role) == "field":
         return f"{run_root(run)}/field/diag"
+    if str(role) == "launcher":
+        return f"{run_root(run)}/launcher/diag"
     return f"{run_root(run)}/agent/{role}/diag"
 
 

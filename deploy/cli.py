@@ -79,6 +79,16 @@ def _print(result: dict, as_json: bool) -> None:
         print(f"{key:24s} {_text(value)}")
 
 
+def _print_present(result: dict) -> None:
+    """``result``'s rows that apply: a key with no value (``None``, empty) is left out."""
+    _print({k: v for k, v in result.items() if not (v is None or (isinstance(v, (dict, list, tuple)) and not v))},
+           False)
+
+
+#: What a verdict's one sentence (common.io.judge.sentence) already says, or a table shows.
+_IN_SENTENCE = ("status", "reasons", "reason", "final_error_m", "ideal_final_error_m", "simulated_s", "wall_s", "trace")
+
+
 # -- triseek ideal ---------------------------------------------------------------------------
 
 
@@ -270,7 +280,11 @@ def cmd_run(args) -> int:
     if args.json:
         print(_json(summary))
     else:
-        _print({k: v for k, v in summary.items() if k not in ("processes", "state_latency_s", "netem")}, False)
+        from common.io.judge import sentence
+
+        print(sentence(summary, summary["trace"]))
+        _print_present({k: v for k, v in summary.items()
+                        if k not in (*_IN_SENTENCE, "processes", "state_latency_s", "netem", "links")})
         print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
         if summary.get("netem"):
             print_packet_links(summary["netem"])
@@ -391,6 +405,9 @@ def cmd_review(args) -> int:
 
 
 def _print_review(result: dict) -> None:
+    from common.io.judge import sentence
+
+    print(sentence(result, result["trace"]))
     integrity = result["integrity"]
     note = {"truncated": "  (TRUNCATED: read up to its last complete record)",
             "damaged": f"  (DAMAGED: {integrity['headline'].removeprefix('damaged: ')})"}.get(integrity["status"], "")
@@ -426,9 +443,10 @@ def _print_review(result: dict) -> None:
     if result.get("recovered"):
         print(f"recovered from {result['recovered'].get('from')} (then {result['recovered'].get('status')})")
     print()
-    _print({k: result[k] for k in ("scenario", "status", "final_error_m", "ideal_final_error_m", "ideal_reason",
-                                   "max_deviation_from_ideal_m", "time_to_within_s", "ideal_time_to_within_s",
-                                   "formation_error_m", "deadline_misses", "bound_m", "bound_reason")}, False)
+    _print_present({k: result[k] for k in ("scenario", "final_error_m", "ideal_final_error_m", "ideal_reason",
+                                           "max_deviation_from_ideal_m", "time_to_within_s", "ideal_time_to_within_s",
+                                           "formation_error_m", "deadline_misses", "bound_m", "bound_reason",
+                                           "warnings")})
     for role, g in result["gradient_error"].items():
         _print({f"gradient_error agent {role}": g}, False)
     for p in result.get("plots", []):

@@ -27,11 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from common import keys, messages, roster
-from common.io import audit
 from common.io.jsonout import dumps
 from common.io.clock import WallClock
-from common.io.proc import TokenWatcher, close_session
-from common.io.trace import TRACE_FILE, TraceError, host_lateness, read_trace
+from common.io.proc import RecorderWatch, TokenWatcher, close_session
+from common.io.trace import TRACE_FILE, TraceError, read_trace
 from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 from common.scenario import Scenario, as_run_reads_it, load_scenario, to_toml, with_overrides
 from deploy import netns, topology
@@ -46,8 +45,9 @@ START_LEAD_S = 0.5
 #: Wall-time limit of a lockstep run: this plus so much per simulated second (a run far slower
 #: than this machine's ~1 ms per step is stuck, not slow).
 LOCKSTEP_WALL_LIMIT_S, LOCKSTEP_WALL_PER_SIM_S = 60.0, 0.5
-#: A wall-clock run whose unexplained deadline misses exceed this fraction of agent-steps is degraded.
-MISS_BUDGET = 1e-3
+#: After a run that did not finish: wall seconds the launcher waits for the recorder to hold its
+#: outcome before SIGTERM.
+OUTCOME_WAIT_S = 5.0
 #: After the agents: wall seconds the field service and the recorder have, once told ``stop``,
 #: to send their last words and finish the trace by themselves (a recorder that fell behind --
 #: stopped, starved -- catches up here); then SIGTERM.
@@ -125,147 +125,203 @@ class Launcher:
         self._given_keystore = keystore  # made ahead (triseek keystore): used as it is, kept
         self.auth = auth  # "tls" (mutual TLS) or "password" (the fallback, router layout)
         self._keys_dir: Path | None = None
+        # what the run's steps hand on to each other (Launcher.run)
+        self._bound_args: list[str] = []
+        self._t_launch = self._start_wall = self._launch_to_alive = self._ended_wall_s = None
+        self._session = self._control = self._clock = self._coordinator = self._emulator = None
+        self._nodes: dict = {}
+        self._watchers: list[TokenWatcher] = []
 
     # -- the run --------------------------------------------------------------------------
     def run(self) -> RunResult:
+        """Start, run and stop the run; its summary is judged from the trace (:meth:`summarise`)."""
         import zenoh
-
-        from common.theory import bound_of
 
         if self.trace.exists():  # never another run's folder (prepare() says so to the command line)
             raise TraceError(f"{self.trace}: a trace is already there; a run never writes into another run's folder")
-        # Theorem 1's bound (~1 s, mostly importing cvxpy) before anything runs: the recorder
-        # caches it in the trace, so neither the run nor the recorder's shutdown pays for it
-        bound_args = []
-        try:
-            (self.out_dir / "bound.json").write_text(json.dumps(bound_of(self.scenario)))
-            bound_args = ["--bound", str(self.out_dir / "bound.json")]
-        except Exception as err:  # no cache: review computes the bound from the trace's scenario
-            self.log(f"warning: Theorem 1's bound not computed ahead ({type(err).__name__}: {err})")
-        t_launch = time.monotonic()
-        status, reason = "ok", None
-        start_wall = launch_to_alive = None
-        interrupted = False
-        control = clock = coordinator = emulator = None
-        nodes: dict = {}
-        watchers: list[TokenWatcher] = []
-        sup = self.supervisor
+        self._bound_ahead()
+        self._t_launch = time.monotonic()
+        outcome, error = "finished", None
         try:
             try:
-                refused = insecure_transport(self.scenario, self.secure) or password_needs_router(self.auth, self.layout)
-                if refused:
-                    raise LaunchError(refused)
-                if self.scenario.emulation == "packet":
-                    nodes, emulator = self._start_emulator()
-                    keystore = self._make_keystore({r: [n.address] for r, n in nodes.items()})
-                    topo = topology.plan_packet(self.layout, {r: n.address for r, n in nodes.items()},
-                                                self.scenario.transport, keystore=keystore)
-                    sup.prefix = {r: n.exec_prefix() for r, n in nodes.items()}
-                else:
-                    topo = topology.plan(self.layout, keystore=self._make_keystore(), auth=self.auth)
-                common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
-                if topo.router_listen is not None:
-                    ks = topo.endpoints[roster.LAUNCHER].keystore
-                    router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen,
-                                                                        "--clock", self.scenario.run.clock]
-                                       + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
-                    topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
-                le = topo.endpoints[roster.LAUNCHER]
-                self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen),
-                                                        le.keystore, roster.LAUNCHER, self.auth,
-                                                        LOCKSTEP_PATIENCE_S if self.scenario.run.clock == "lockstep" else None))
-                alive = TokenWatcher(self._session, keys.all_alive(self.run_id))
-                ready = TokenWatcher(self._session, keys.all_ready(self.run_id))
-                watchers = [alive, ready]
-                control = self._session.declare_publisher(keys.control(self.run_id))
-                # the recorder first, alive (subscribed) before anyone else starts: the trace
-                # then has every process's log from its first line sent over Zenoh
-                sup.spawn(roster.RECORDER, "deploy.recorder",
-                          common + ["--out", str(self.trace), *bound_args] + topo.endpoints[roster.RECORDER].flags())
-                self._wait_tokens(alive, {roster.RECORDER}, "alive")
-                sup.spawn(roster.FIELD, "field_service", common + topo.endpoints[roster.FIELD].flags())
-                for a in roster.AGENTS:
-                    sup.spawn(a, "agents", ["--id", a] + common + topo.endpoints[a].flags())
-                self._wait_alive(alive)
-                self._wait_tokens(ready, set(roster.LINKED), "linked to their peers")
-                launch_to_alive = time.monotonic() - t_launch
-                start_wall = time.time() + START_LEAD_S
-                if self.scenario.run.clock == "lockstep":
-                    coordinator = Coordinator(self._session, self.run_id, self.scenario.faults, sup, self._say_safely)
-                if emulator is not None:
-                    emulator.start_at(start_wall)
-                control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", start_wall)))
-                self._say(f"run {self.run_id}: all alive after {launch_to_alive:.2f} s; started "
-                          f"({self.scenario.run.clock} clock)")
-                self._trace_log(f"Zenoh session {self._session.zid()}")
-                if coordinator is not None:
-                    self.lockstep = coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * self.scenario.run.duration)
-                    # the agents only report and exit after the final tick -- once the recorder
-                    # holds their messages, then their close sends what they still queued for a
-                    # process that fell behind (LOCKSTEP_PATIENCE_S each)
-                    limit = 30.0 + 2 * LOCKSTEP_PATIENCE_S
-                else:
-                    clock = WallClock(start_wall, self.scenario.run.time_scale, "launcher-clock")
-                    sup.schedule_process_faults(self.scenario.faults, clock, self._say_safely)
-                    limit = 2 * clock.wall_remaining(self.scenario.run.duration) + 30.0
-                running = sup.wait_finished(frozenset(roster.AGENTS), limit)
-                if running:
-                    raise LaunchError(f"{', '.join(sup.describe(r) for r in sorted(running))} still running "
-                                      f"{limit:.0f} s after the start")
-                control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
-                behind = sup.wait_finished(frozenset({roster.FIELD, roster.RECORDER}), FINISH_TIMEOUT_S,
-                                           done=frozenset(roster.AGENTS))
-                if behind:
-                    self.log(f"warning: {', '.join(sup.describe(r) for r in sorted(behind))} still running "
-                             f"{FINISH_TIMEOUT_S:.0f} s after the run's stop message: ended by SIGTERM")
+                self._start_processes()
+                self._start_clock()
+                self._follow()
             except KeyboardInterrupt:
-                interrupted = True
-                status, reason = "interrupted", "stopped by Ctrl-C"
-                if control is not None:
-                    with contextlib.suppress(Exception):  # the session may be going down; SIGTERM follows
-                        self._say("interrupted (Ctrl-C or SIGTERM): stopping the run", "WARNING")
-                        control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
+                outcome, error = "interrupted", "stopped by Ctrl-C"
             except (LaunchError, ChildFailed, topology.TopologyError, LockstepFailed, netns.NetnsError) as err:
-                status, reason = "failed", str(err)
+                outcome, error = "failed", str(err)
                 self._say_safely(f"run failed: {err}", "ERROR")
             except zenoh.ZError as err:
-                status, reason = "failed", f"cannot open the launcher's Zenoh session: {err}"
+                outcome, error = "failed", f"cannot open the launcher's Zenoh session: {err}"
+            self._end(outcome, error)
         finally:
-            if clock is not None:
-                clock.close()  # process faults not yet due are not injected
-            if coordinator is not None:
-                with contextlib.suppress(Exception):  # the session may be going down
-                    coordinator.close()
-            with _signals_deferred():  # a second Ctrl-C must not abandon children mid-stop
-                if emulator is not None and self._session is not None:
-                    emulator.snapshot(2.0)  # the counters up to now, into the trace before the recorder stops
-                sup.stop_all()
-                for w in watchers:
-                    w.close()
-                if control is not None:
-                    control.undeclare()
-                if self._session is not None:
-                    close_session(self._session)
-                    self._session = None
-                if emulator is not None:
-                    self.netem = emulator.stop()
-                if self._keys_dir is not None:
-                    shutil.rmtree(self._keys_dir, ignore_errors=True)  # the run's keys die with it
-                if nodes:
-                    errors = netns.remove(nodes)
-                    if errors:
-                        self.log("warning: network namespaces not removed (triseek netem cleanup removes them): "
-                                 + "; ".join(errors))
-        wall_s = time.time() - start_wall if start_wall else None
-        if self.lockstep is not None:
-            wall_s = self.lockstep["lockstep_wall_s"]
-        injected = sup.injected + (coordinator.injected if coordinator is not None else [])
-        if status == "ok" and injected:
-            status, reason = "degraded", "; ".join(injected)
-        summary = self.summarise(status, reason, wall_s, launch_to_alive)
+            self._tear_down()
+        summary = self.summarise(outcome, error, self._ended_wall_s, self._launch_to_alive)
         write_summary(self.out_dir / "summary.json", summary)
-        code = 130 if interrupted else (0 if status in ("ok", "degraded") else 1)
+        code = 130 if outcome == "interrupted" else (1 if summary["status"] == "failed" else 0)
         return RunResult(summary, code)
+
+    def _bound_ahead(self) -> None:
+        """Theorem 1's bound into ``bound.json`` before anything runs: the recorder caches it in
+        the trace, so neither the run nor the recorder's shutdown pays for it."""
+        from common.theory import bound_of
+
+        try:
+            (self.out_dir / "bound.json").write_text(json.dumps(bound_of(self.scenario)))
+            self._bound_args = ["--bound", str(self.out_dir / "bound.json")]
+        except Exception as err:  # no cache: review computes the bound from the trace's scenario
+            self.log(f"warning: Theorem 1's bound not computed ahead ({type(err).__name__}: {err})")
+
+    def _start_processes(self) -> None:
+        """The recorder, then the field service and the agents (and a router), each alive and
+        linked to its peers; the launcher's own session, its watchers and its control publisher."""
+        import zenoh
+
+        refused = insecure_transport(self.scenario, self.secure) or password_needs_router(self.auth, self.layout)
+        if refused:
+            raise LaunchError(refused)
+        sup = self.supervisor
+        if self.scenario.emulation == "packet":
+            self._nodes, self._emulator = self._start_emulator()
+            nodes = self._nodes
+            keystore = self._make_keystore({r: [n.address] for r, n in nodes.items()})
+            topo = topology.plan_packet(self.layout, {r: n.address for r, n in nodes.items()},
+                                        self.scenario.transport, keystore=keystore)
+            sup.prefix = {r: n.exec_prefix() for r, n in nodes.items()}
+        else:
+            topo = topology.plan(self.layout, keystore=self._make_keystore(), auth=self.auth)
+        common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
+        if topo.router_listen is not None:
+            ks = topo.endpoints[roster.LAUNCHER].keystore
+            router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen,
+                                                                "--clock", self.scenario.run.clock]
+                               + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
+            topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
+        le = topo.endpoints[roster.LAUNCHER]
+        self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen),
+                                                le.keystore, roster.LAUNCHER, self.auth,
+                                                LOCKSTEP_PATIENCE_S if self.scenario.run.clock == "lockstep" else None))
+        alive = TokenWatcher(self._session, keys.all_alive(self.run_id))
+        ready = TokenWatcher(self._session, keys.all_ready(self.run_id))
+        self._watchers = [alive, ready]
+        self._control = self._session.declare_publisher(keys.control(self.run_id))
+        # the recorder first, alive (subscribed) before anyone else starts: the trace then has
+        # every process's log from its first line sent over Zenoh
+        sup.spawn(roster.RECORDER, "deploy.recorder",
+                  common + ["--out", str(self.trace), *self._bound_args] + topo.endpoints[roster.RECORDER].flags())
+        self._wait_tokens(alive, {roster.RECORDER}, "alive")
+        sup.spawn(roster.FIELD, "field_service", common + topo.endpoints[roster.FIELD].flags())
+        for a in roster.AGENTS:
+            sup.spawn(a, "agents", ["--id", a] + common + topo.endpoints[a].flags())
+        self._wait_alive(alive)
+        self._wait_tokens(ready, set(roster.LINKED), "linked to their peers")
+        self._launch_to_alive = time.monotonic() - self._t_launch
+
+    def _start_clock(self) -> None:
+        """The common start time, broadcast (and the link emulator's clock set to it)."""
+        self._start_wall = time.time() + START_LEAD_S
+        if self.scenario.run.clock == "lockstep":
+            self._coordinator = Coordinator(self._session, self.run_id, self.scenario.faults, self.supervisor,
+                                            self._say_safely)
+        if self._emulator is not None:
+            self._emulator.start_at(self._start_wall)
+        self._control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", self._start_wall)))
+        self._say(f"run {self.run_id}: all alive after {self._launch_to_alive:.2f} s; started "
+                  f"({self.scenario.run.clock} clock)")
+        self._trace_log(f"Zenoh session {self._session.zid()}")
+
+    def _follow(self) -> None:
+        """The run's clock -- the lockstep coordinator, or the wall clock with the process faults
+        on it -- until every agent has finished."""
+        sup = self.supervisor
+        if self._coordinator is not None:
+            self.lockstep = self._coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * self.scenario.run.duration)
+            # the agents only report and exit after the final tick -- once the recorder holds
+            # their messages, then their close sends what they still queued for a process that
+            # fell behind (LOCKSTEP_PATIENCE_S each)
+            limit = 30.0 + 2 * LOCKSTEP_PATIENCE_S
+        else:
+            self._clock = WallClock(self._start_wall, self.scenario.run.time_scale, "launcher-clock")
+            sup.schedule_process_faults(self.scenario.faults, self._clock, self._say_safely)
+            limit = 2 * self._clock.wall_remaining(self.scenario.run.duration) + 30.0
+        running = sup.wait_finished(frozenset(roster.AGENTS), limit)
+        if running:
+            raise LaunchError(f"{', '.join(sup.describe(r) for r in sorted(running))} still running "
+                              f"{limit:.0f} s after the start")
+
+    def _end(self, outcome: str, error: str | None) -> None:
+        """The launcher's outcome into the trace, then ``stop``; after a run that finished, the
+        field service and the recorder are given :data:`FINISH_TIMEOUT_S` to end by themselves."""
+        self._ended_wall_s = self._wall_s()
+        if self._control is None:
+            return
+        sup = self.supervisor
+        try:
+            if outcome == "interrupted":
+                self._say_safely("interrupted (Ctrl-C or SIGTERM): stopping the run", "WARNING")
+            self._outcome_put = self._put_outcome(outcome, error)
+            self._control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
+            if outcome != "finished":
+                return  # SIGTERM follows (tear-down); the recorder finishes the file on it
+            behind = sup.wait_finished(frozenset({roster.FIELD, roster.RECORDER}), FINISH_TIMEOUT_S,
+                                       done=frozenset(roster.AGENTS))
+            if behind:
+                self.log(f"warning: {', '.join(sup.describe(r) for r in sorted(behind))} still running "
+                         f"{FINISH_TIMEOUT_S:.0f} s after the run's stop message: ended by SIGTERM")
+        except KeyboardInterrupt:  # a second Ctrl-C: the tear-down stops everything
+            pass
+        except Exception as err:  # the session is going down: the tear-down stops everything
+            self.log(f"warning: the run's end not told over Zenoh ({type(err).__name__}: {err})")
+
+    def _wall_s(self) -> float | None:
+        """The run's wall time so far: the lockstep coordinator's, else from the common start time."""
+        if self.lockstep is not None:
+            return self.lockstep["lockstep_wall_s"]
+        return time.time() - self._start_wall if self._start_wall else None
+
+    def _put_outcome(self, outcome: str, error: str | None) -> bool:
+        """The launcher's outcome (:func:`common.io.judge.launch_outcome`) on ``launcher/diag``.
+        After a run that did not finish, waits (at most :data:`OUTCOME_WAIT_S`) until the
+        recorder holds it, since SIGTERM follows at once. True when it was sent."""
+        from common.io.judge import launch_outcome
+
+        injected = self.supervisor.injected + (self._coordinator.injected if self._coordinator is not None else [])
+        watch = RecorderWatch(self._session, self.run_id, roster.LAUNCHER) if outcome != "finished" else None
+        self._session.put(keys.diag(self.run_id, roster.LAUNCHER), messages.encode(
+            messages.Diag(roster.LAUNCHER, 1, 0.0, launch_outcome(outcome, error, injected, self._ended_wall_s))))
+        if watch is not None:
+            watch.wait(OUTCOME_WAIT_S)
+        return True
+
+    def _tear_down(self) -> None:
+        """Stop every child, the clocks, the session, the emulator; remove the run's keys and
+        namespaces -- whatever state the run got to."""
+        if self._clock is not None:
+            self._clock.close()  # process faults not yet due are not injected
+        if self._coordinator is not None:
+            with contextlib.suppress(Exception):  # the session may be going down
+                self._coordinator.close()
+        with _signals_deferred():  # a second Ctrl-C must not abandon children mid-stop
+            if self._emulator is not None and self._session is not None:
+                self._emulator.snapshot(2.0)  # the counters up to now, into the trace before the recorder stops
+            self.supervisor.stop_all()
+            for w in self._watchers:
+                w.close()
+            if self._control is not None:
+                self._control.undeclare()
+            if self._session is not None:
+                close_session(self._session)
+                self._session = None
+            if self._emulator is not None:
+                self.netem = self._emulator.stop()
+            if self._keys_dir is not None:
+                shutil.rmtree(self._keys_dir, ignore_errors=True)  # the run's keys die with it
+            if self._nodes:
+                errors = netns.remove(self._nodes)
+                if errors:
+                    self.log("warning: network namespaces not removed (triseek netem cleanup removes them): "
+                             + "; ".join(errors))
 
     def _make_keystore(self, hosts: dict | None = None) -> Path | None:
         """A secure run's keystore, in a private temporary folder removed when the run ends
@@ -356,104 +412,39 @@ class Launcher:
             self.log(f"{text} (not in the trace: {type(err).__name__}: {err})")
 
     # -- summary --------------------------------------------------------------------------
-    def summarise(self, status: str, reason: str | None, wall_s: float | None, launch_to_alive: float | None) -> dict:
-        from common import ideal
+    def summarise(self, outcome: str, error: str | None, wall_s: float | None, launch_to_alive: float | None) -> dict:
+        """The run's verdict (:func:`common.io.judge.judge` of its trace) and what only the
+        launcher knows: how it was run, the wall time, the start-up, respawns, the processes'
+        exit codes, ``launch_wall_s`` (the wall time as the launcher measured it: the verdict's
+        ``wall_s`` is the same number when the launcher's outcome reached the trace), and
+        ``launch_error`` -- the launcher's error when its outcome did not reach the trace (the
+        recorder was gone), which ``reason`` then also gives."""
+        from common.io.judge import failed, judge
 
         sc = self.scenario
-        final_error = steps = misses = None
-        latency, host, realtime, cpu, field_cpu = {}, {}, {}, {}, None
-        if self.trace.exists():
+        if not self.trace.exists():
+            verdict = failed(error or "no trace was written")
+        else:
             try:
-                tr = read_trace(self.trace)
-                leader = tr.states.get(roster.LEADER, {})
-                n_steps = int(round(sc.run.duration / sc.run.dt))
-                held = [k for k in leader if 0 <= k <= n_steps]  # a state beyond the run's last step is no end of it
-                if held:
-                    last = max(held)
-                    steps = last
-                    final_error = float(np.linalg.norm(np.array(leader[last].position) - sc.source))
-                if tr.diags:
-                    misses = int(sum(v for d in tr.diags.values() if isinstance(d, dict)
-                                     for v in [d.get("deadline_misses")] if type(v) is int and v >= 0))
-                    host = host_lateness(tr.diags)
-                    realtime = {r: d.get("realtime") for r, d in sorted({**tr.diags, **tr.service_diags}.items())}
-                    cpu = {r: 1e3 * d["cpu_s"] / d["steps"] for r, d in sorted(tr.diags.items())
-                           if isinstance(d.get("cpu_s"), float) and isinstance(d.get("steps"), int) and d["steps"] > 0}
-                    fd = tr.service_diags.get(roster.FIELD, {})
-                    if isinstance(fd.get("serving_cpu_s"), float) and isinstance(fd.get("served"), int) and fd["served"] > 1:
-                        field_cpu = 1e3 * fd["serving_cpu_s"] / (fd["served"] - 1)  # first reply to last
-                    suspect = {r: (d.get("implausible") or 0, d.get("conflicts") or 0) for r, d in sorted(tr.diags.items())
-                               if d.get("implausible") or d.get("conflicts")}
-                    if suspect and status in ("ok", "degraded"):  # the run's data was not all its own
-                        status = "degraded"
-                        reason = (reason + "; " if reason else "") + "; ".join(
-                            f"{roster.name(r)} dropped {n} implausible and {c} conflicting states" for r, (n, c) in suspect.items())
-                    from common.io.review import sources
-
-                    foreign = sources(tr)["foreign"]
-                    if foreign and status in ("ok", "degraded"):  # someone else published on a role's keys
-                        status = "degraded"
-                        reason = (reason + "; " if reason else "") + "messages from a session that is not the role's on " + \
-                            ", ".join(t.rsplit("/", 2)[-2] + "/" + t.rsplit("/", 1)[-1] for t in sorted(foreign))
-                    unfaulted = {r: d["unfaulted"] for r, d in sorted(tr.diags.items()) if d.get("unfaulted")}
-                    if unfaulted and status == "ok":  # the plan was not applied to those: not what was asked
-                        status = "degraded"
-                        reason = "; ".join(f"{n} messages reached {roster.name(r)} before the start and met no "
-                                           "link fault" for r, n in unfaulted.items())
-                    latency = {r: {k: d.get(k) for k in ("latency_p50_s", "latency_p99_s", "latency_max_s")}
-                               for r, d in sorted(tr.diags.items())}
-                # a record with less than its senders sent, or agents that could not measure or
-                # step, is not the run the numbers above claim to describe
-                if tr.integrity.status == "damaged":  # what the numbers above were read from is not whole
-                    damaged = f"trace {tr.integrity.headline()}"
-                    print(f"triseek: warning: {damaged}", file=sys.stderr)
-                    if status in ("ok", "degraded"):
-                        status, reason = "degraded", (reason + "; " if reason else "") + damaged
-                lacks = audit.missing(tr, sc)
-                if lacks:
-                    incomplete = "trace incomplete: " + "; ".join(lacks)
-                    print(f"triseek: warning: {incomplete}", file=sys.stderr)
-                short = audit.shortfalls(tr, sc)
-                if status in ("ok", "degraded") and (lacks or short):
-                    status = "degraded"
-                    reason = "; ".join([*([reason] if reason else []), *([incomplete] if lacks else []), *short])
-            except TraceError as err:  # a damaged trace is reported, not fatal to the summary -- nor ok
-                reason = (reason + "; " if reason else "") + f"trace unreadable: {err}"
-                if status == "ok":
-                    status = "degraded"
-        try:  # bounded in time (ideal.TIME_LIMIT_S): a stiff but valid scenario gets no number, and says why
-            ideal_error = float(ideal.simulate(sc).error[-1])
-        except ideal.IdealError as err:
-            ideal_error = None
-            reason = (reason + "; " if reason else "") + f"no ideal run to compare with: {err}"
-        # with packet-level link faults, TCP turns losses into delays the in-process world cannot
-        # predict: misses are then what the run measures, not the host's
-        packet_faults = sc.emulation == "packet" and bool(sc.faults.links or sc.faults.partitions)
-        if sc.run.clock == "wall" and not packet_faults and steps and misses is not None and status in ("ok", "degraded"):
-            # on the wall clock a miss the plan does not explain is the host's, not the network's
-            expected = _misses_the_plan_explains(sc)
-            excess, agent_steps = max(0, misses - expected), len(roster.AGENTS) * steps
-            if excess > MISS_BUDGET * agent_steps:
-                text = (f"{excess} of {agent_steps} agent-steps missed their deadline beyond the {expected} the "
-                        f"fault plan explains, at time_scale {sc.run.time_scale:g} (host wake-up lateness p99 "
-                        f"{_ms(host.get('p99'))} ms, max {_ms(host.get('max'))} ms): the run measured the host, "
-                        "not only the network; use --clock lockstep or a smaller --time-scale")
-                status, reason = "degraded", (reason + "; " if reason else "") + text
+                verdict = judge(read_trace(self.trace), sc)
+            except TraceError as err:
+                verdict = failed(f"trace unreadable: {err}")
+        planned = {p.describe() for p in sc.faults.processes}
+        for text in verdict.reasons:  # what the plan asked for is no surprise; the rest is said
+            if text not in planned and verdict.status != "failed":
                 print(f"triseek: warning: {text}", file=sys.stderr)
+        launch_error = error if error and not any(error in r for r in verdict.reasons) else None
         return {
             "scenario": sc.name,
             "run_id": self.run_id,
             "trace": str(self.trace),
-            "final_error_m": final_error,
-            "ideal_final_error_m": ideal_error,
-            "steps": steps,
-            "deadline_misses": misses,
-            "wall_s": wall_s,
+            **verdict.as_dict(),
+            "reason": "; ".join([*verdict.reasons, *([launch_error] if launch_error else [])]) or None,
+            "launch_error": launch_error,
+            "launch_wall_s": wall_s,
             "clock": sc.run.clock,
             "time_scale": sc.run.time_scale if sc.run.clock == "wall" else None,
             **({"lockstep": self.lockstep} if self.lockstep is not None else {}),
-            "status": status,
-            "reason": reason,
             "layout": self.layout,
             "security": ("none (--insecure)" if not self.secure
                          else "user/password + ACL at the router" if self.auth == "password" else "mutual TLS + ACL"),
@@ -463,11 +454,6 @@ class Launcher:
             "gradient": sc.gradient_mode,
             "launch_to_alive_s": launch_to_alive,
             "respawned": self.respawned,
-            "host_lateness_ms": host,
-            "realtime": realtime,
-            "cpu_ms_per_step": cpu,
-            "field_cpu_ms_per_query": field_cpu,
-            "state_latency_s": latency,
             "processes": self.supervisor.processes(),
         }
 
@@ -527,19 +513,6 @@ def router_with_link_faults(scenario: Scenario, layout: str) -> str | None:
     return None
 
 
-def _misses_the_plan_explains(scenario: Scenario) -> int:
-    """The deadline misses of the same scenario in virtual time: those the faults cause."""
-    if scenario.faults.empty:
-        return 0
-    from agents.inproc import run_inproc
-
-    return int(sum(a.stats.deadline_misses for a in run_inproc(scenario).agents))
-
-
-def _ms(v) -> str:
-    return "-" if v is None else f"{v:.3g}"
-
-
 @contextlib.contextmanager
 def _signals_deferred():
     """Ignore SIGINT and SIGTERM inside the block (restored after), in the main thread only."""
@@ -559,8 +532,10 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
 
     Waits until the field service, the recorder and the three agents are alive and linked,
     broadcasts the start, follows the leader's states, waits until the agents' tokens go away
-    (they exit when done), then broadcasts ``stop`` so the field service and the recorder
-    finish. Returns a short report with the leader's final error."""
+    (they exit when done), then puts the launcher's outcome in the trace and broadcasts
+    ``stop`` so the field service and the recorder finish. Returns a short report: the outcome
+    and the leader's final error as seen here; the run's verdict is ``triseek review`` of the
+    recorder's trace."""
     alive = TokenWatcher(session, keys.all_alive(run_id))
     ready = TokenWatcher(session, keys.all_ready(run_id))
     control = session.declare_publisher(keys.control(run_id))
@@ -577,6 +552,8 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
                 last_state[roster.LEADER] = msg
 
     leader_sub = session.declare_subscriber(keys.state(run_id, roster.LEADER), on_leader)
+    outcome, error, coordinator, start_wall = "failed", "ended before the start", None, None
+    injected: list[str] = []
     try:
         t0 = time.monotonic()
         for watcher, roles, what in ((alive, set(roster.CHILDREN), "alive"), (ready, set(roster.LINKED), "linked to their peers")):
@@ -584,18 +561,20 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
             if missing:
                 raise LaunchError(f"not {what} after {timeout:.0f} s: " + ", ".join(roster.name(r) for r in sorted(missing)))
         start_wall = time.time() + START_LEAD_S
-        lockstep = None
         if scenario.run.clock == "lockstep":
             coordinator = Coordinator(session, run_id, scenario.faults, None, lambda text, _level="INFO": log(text))
         control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", start_wall)))
+        session.put(keys.log(run_id, roster.LAUNCHER), messages.encode(
+            messages.Log(roster.LAUNCHER, 1, 0.0, "INFO", f"Zenoh session {session.zid()}")))
         log(f"run {run_id}: all alive after {time.monotonic() - t0:.2f} s; started ({scenario.run.clock} clock)")
         if scenario.run.clock == "lockstep":
             try:
-                lockstep = coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * scenario.run.duration)
+                coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * scenario.run.duration)
             except LockstepFailed as err:
                 raise LaunchError(str(err)) from None
             finally:
                 coordinator.close()
+                injected = coordinator.injected
             limit = 30.0
         else:
             limit = 2 * WallClock(start_wall, scenario.run.time_scale).wall_remaining(scenario.run.duration) + 30.0
@@ -607,14 +586,21 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
                     raise LaunchError(f"{left} still alive (liveliness) {limit:.0f} s after the start")
                 alive.cond.wait(0.1)
         final = last_state.get(roster.LEADER)
-        injected = coordinator.injected if lockstep is not None else []
-        return {"run_id": run_id, "status": "degraded" if injected else "ok", "reason": "; ".join(injected) or None,
-                "clock": scenario.run.clock, "wall_s": time.time() - start_wall,
+        outcome, error = "finished", None
+        return {"run_id": run_id, "outcome": outcome, "clock": scenario.run.clock, "wall_s": time.time() - start_wall,
                 "steps": None if final is None else final.step,
                 "final_error_m": None if final is None else float(np.linalg.norm(np.array(final.position) - scenario.source))}
+    except BaseException as err:
+        outcome, error = ("interrupted", "stopped by Ctrl-C") if isinstance(err, KeyboardInterrupt) else ("failed", str(err))
+        raise
     finally:
-        # whatever happened, tell the hand-started processes that the run is over
+        # whatever happened, tell the hand-started processes that the run is over, and the
+        # trace how it went (the verdict is the recorder's trace's: triseek review)
+        from common.io.judge import launch_outcome
+
         try:
+            session.put(keys.diag(run_id, roster.LAUNCHER), messages.encode(messages.Diag(
+                roster.LAUNCHER, 1, 0.0, launch_outcome(outcome, error, injected, time.time() - start_wall if start_wall else None))))
             control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
         except Exception:  # the session may be going down: nothing more can be told
             pass

@@ -99,7 +99,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         # and reports it sent -- is awaited too: the recorder ends once it holds them all, or says
         # which never came (docs/robustness.md: Zenoh's shared memory, now off, lost reports here).
         # A sender closes its session once told that its diag is here (common.io.proc.RecorderWatch).
-        diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD)}
+        diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD, roster.LAUNCHER)}
         finals = {k for k, r in diag_of.items() if r not in scenario.faults.crashed}
         agent_diags = {k: r for k, r in diag_of.items() if roster.is_agent(r)}
         expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent

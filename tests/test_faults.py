@@ -161,7 +161,7 @@ def test_a_crashed_follower_ends_the_run_with_a_clear_status_and_a_readable_trac
     held = run.positions[520:, 0]
     assert np.ptp(held[~np.isnan(held[:, 0])], axis=0).max() < 1e-12
     res = review(tmp_path / "t.mcap")
-    assert res["status"] == "degraded: agent 2 crashed at t=50 s (injected)" and not res["truncated"]
+    assert res["status"] == "degraded" and res["reason"] == "agent 2 crashed at t=50 s (injected)" and not res["truncated"]
     assert set(res["agents"]) == {"0", "1"}
 
 

@@ -434,10 +434,10 @@ def judge(out: dict, ref: dict | None, check=None) -> str | None:
             diff = sorted(k for k in set(res) | set(ref) if k not in ("trace", "integrity") and res.get(k) != ref.get(k))
             return f"wrong answer: a complete review differs in {diff}"
         return None
-    status = str(res.get("status", ""))
-    if not status.startswith(("damaged", "truncated")):
-        return f"incomplete review with status {status!r}"
-    if status.startswith("damaged") and rc != 2:
+    status, why = str(res.get("status", "")), (res.get("reasons") or [""])[0]
+    if status == "ok" or not why.startswith(("trace damaged", "trace truncated")):
+        return f"incomplete review with status {status!r} ({why[:80]!r})"
+    if why.startswith("trace damaged") and rc != 2:
         return "a damaged review exits 0"
     more = {t: n for t, n in res.get("channels", {}).items() if n > ref["channels"].get(t, 0)}
     if more:

@@ -328,4 +328,4 @@ def test_a_state_beyond_the_runs_last_step_is_a_finding_not_a_horizon(short, bou
     assert "beyond the run's last (400), the first for step 4611686018427387904" in findings
     assert "'1->x'" in findings and "agent 1's final report" in findings
     assert not any("x" in link for link in res["links"]) and res["agents"]["1"]["status"] is None
-    assert res["status"].startswith("degraded: ") and res["complete"] and res["integrity"]["status"] == "intact"
+    assert res["status"] == "degraded" and res["reasons"] and res["complete"] and res["integrity"]["status"] == "intact"

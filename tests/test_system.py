@@ -22,6 +22,8 @@ from agents.inproc import run_inproc
 from common import ideal
 from common.scenario import load_scenario, parse_scenario, to_toml
 from common.io.trace import read_trace
+from common.io.judge import VERDICT_FIELDS
+from common.io.review import review
 from tests.conftest import ROOT
 from tests.zenoh_util import kill_run, still_running, wait_for
 
@@ -116,6 +118,9 @@ def test_a_crashed_agent_ends_the_run_with_a_clear_status(tmp_path):
         assert proc.returncode == 1
         summary = json.loads(stdout)
         assert summary["status"] == "failed" and "agent 2" in summary["reason"] and "-9" in summary["reason"]
+        assert summary["launch_error"] is None  # the launcher's word reached the trace: review says the same
+        res = review(out / "trace.mcap")
+        assert {k: res[k] for k in VERDICT_FIELDS} == {k: summary[k] for k in VERDICT_FIELDS}
         assert {p["role"]: p["exit_code"] for p in summary["processes"]}["2"] == -9
         trace = read_trace(out / "trace.mcap")  # finished and readable
         assert trace.metadata["run_id"] == summary["run_id"] and len(trace.states["0"]) > 0
@@ -175,7 +180,7 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
                                cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert start.returncode == 0, start.stderr
         report = json.loads(start.stdout)
-        assert report["status"] == "ok" and report["steps"] == 20 and 0 < report["final_error_m"] < 1000, report
+        assert report["outcome"] == "finished" and report["steps"] == 20 and 0 < report["final_error_m"] < 1000, report
         for p in procs[1:]:
             assert p.wait(30) == 0  # agents finished; field and recorder stopped on "stop"
         tr = read_trace(trace)
@@ -184,6 +189,9 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
         assert set(tr.diags) == {"0", "1", "2"} and all(d["steps"] == 20 for d in tr.diags.values())
         for i in "012":
             assert len(tr.states[i]) + tr.diags[i]["field_failures"] >= 21 - 1, tr.diags[i]
+        # the launcher's outcome is in the trace: its verdict is the run's, judged from it alone
+        assert tr.service_diags["launcher"]["status"] == "finished"
+        assert review(trace)["status"] != "failed"
     finally:
         for p in procs:
             if p.poll() is None:
@@ -205,7 +213,11 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
     assert res["final_step"] == summary["steps"] == 200
     assert res["deadline_misses"] == summary["deadline_misses"]
     assert res["ideal_final_error_m"] == pytest.approx(summary["ideal_final_error_m"], rel=1e-9)
-    assert res["status"] == "ok" and res["metadata"]["engine"] == "zenoh" and res["metadata"]["zenoh_version"] == "1.10.2"
+    assert {k: res[k] for k in VERDICT_FIELDS} == {k: summary[k] for k in VERDICT_FIELDS}  # one judge
+    # ok, or (on a loaded host) degraded by the host's deadline misses alone
+    assert res["status"] == "ok" or (res["status"] == "degraded" and len(res["reasons"]) == 1
+                                     and "missed their deadline" in res["reasons"][0]), res["reasons"]
+    assert res["metadata"]["engine"] == "zenoh" and res["metadata"]["zenoh_version"] == "1.10.2"
     # channel counts against the mcap package's own reader
     from mcap.reader import make_reader
 
@@ -235,7 +247,7 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
         assert 0 < st["delay_p50_s"] <= st["delay_p99_s"] <= st["delay_max_s"], (link, st)
     # the links' delays (receive reports -> trace -> review) against the agents' own latency
     # counters (kept in the agent, sent in its final diag): same deliveries, other code paths
-    from common.io.review import link_stats
+    from common.io.judge import link_stats
 
     _links, delays = link_stats(read_trace(out / "trace.mcap"))
     for i, peers in (("0", "12"), ("1", "02"), ("2", "01")):
@@ -285,7 +297,9 @@ def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_compl
                          timeout=120)
     assert rev.returncode == 0, rev.stderr
     res = json.loads(rev.stdout)
-    assert res["truncated"] is True and res["status"] == "truncated"
+    assert res["truncated"] is True and res["status"] == "failed" and res["reasons"][0].startswith("trace truncated")
+    summary = json.loads((out / "summary.json").read_text())
+    assert {k: res[k] for k in VERDICT_FIELDS} == {k: summary[k] for k in VERDICT_FIELDS}  # one judge
     # at most the last second (wall) of the run is lost: compare with the start time on the wire
     import msgpack
     from mcap.stream_reader import StreamReader
@@ -338,7 +352,8 @@ def test_a_crashed_follower_ends_a_distributed_run_degraded_with_a_readable_trac
     assert summary["reason"] == "agent 2 crashed at t=20 s (injected)"
     assert {p["role"]: p["exit_code"] for p in summary["processes"]} == {"field": 0, "recorder": 0, "0": 0, "1": 0, "2": -9}
     res = review(out / "trace.mcap")
-    assert res["status"] == "degraded: agent 2 crashed at t=20 s (injected)" and set(res["agents"]) == {"0", "1"}
+    assert res["status"] == "degraded" and res["reason"] == "agent 2 crashed at t=20 s (injected)"
+    assert set(res["agents"]) == {"0", "1"}
     # the leader saw agent 2 go (the tick that crashed it) and held position: no gradient after the crash
     tr = read_trace(out / "trace.mcap")
     late = [row for k, row in tr.steps["0"].items() if k > 230]

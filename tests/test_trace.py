@@ -103,7 +103,7 @@ def test_a_trace_says_who_sent_what_and_flags_a_foreign_sender(tmp_path):
     r = review(tmp_path / "t.mcap")
     assert r["sources"]["by_topic"][keys.state("r1", "1")] == ["1", "ff99"]
     assert r["sources"]["foreign"] == {keys.state("r1", "1"): ["1", "ff99"]}
-    assert "not their role's" in r["status"]
+    assert r["status"] != "ok" and "not their role's" in r["reason"]
 
 
 # -- integrity: every check the format allows, and what is said when one fails --------------------

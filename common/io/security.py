@@ -129,9 +129,9 @@ def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
                        "liveliness_token": [keys.alive(run_id, roster.FIELD)]},
         roster.RECORDER: {"declare_subscriber": [f"{root}/**"], "put": [keys.log(run_id, roster.RECORDER)],
                           "liveliness_token": [keys.alive(run_id, roster.RECORDER), keys.ready(run_id, roster.RECORDER),
-                                               *(keys.recorded(run_id, r) for r in (*roster.AGENTS, roster.FIELD))]},
+                                               *(keys.recorded(run_id, r) for r in (*roster.AGENTS, roster.FIELD, roster.LAUNCHER))]},
         roster.LAUNCHER: {"put": [keys.control(run_id), keys.log(run_id, roster.LAUNCHER), keys.netem(run_id),
-                                  keys.clock_tick(run_id)],
+                                  keys.diag(run_id, roster.LAUNCHER), keys.clock_tick(run_id)],
                           "declare_subscriber": [keys.state(run_id, roster.LEADER), keys.all_clock_done(run_id)]},
     }
     rules, policies, subjects = [], [], []

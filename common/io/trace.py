@@ -1197,7 +1197,7 @@ def _expected_key(msg) -> str | None:
         elif isinstance(msg, messages.Report):
             key = keys.report(_PLACE, sender) if sender in roster.LINK_ENDS else None
         elif isinstance(msg, messages.Diag):
-            key = keys.diag(_PLACE, sender) if sender in roster.LINK_ENDS else None
+            key = keys.diag(_PLACE, sender) if sender in (*roster.LINK_ENDS, roster.LAUNCHER) else None
         elif isinstance(msg, messages.Log):
             key = keys.log(_PLACE, sender)
         elif isinstance(msg, messages.Control):

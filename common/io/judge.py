@@ -1,0 +1,546 @@
+"""The one judge of a run: :func:`judge` reads what a trace holds and returns a :class:`Verdict`.
+
+Every place that says how a run went -- ``triseek run``'s summary, ``triseek review``, the
+engines of ``triseek sweep`` -- calls :func:`judge` on the run's trace, so they cannot disagree.
+A status is ``ok`` only when the run measured what it claims:
+
+- ``failed``: the run did not do what it was asked -- the launcher says so (a process died, a
+  start or a stop went wrong), or the trace ends before the recorder finished it;
+- ``interrupted``: stopped by Ctrl-C or SIGTERM;
+- ``degraded``: it ran to its end, but what it measured is not only the network under the plan:
+  a process fault was injected, the trace lacks what its senders sent, the agents dropped states,
+  another session spoke for a role, the host missed its deadlines on the wall clock, or content
+  of the trace cannot be the run's (``findings``);
+- ``ok``: none of these.
+
+What only the launcher knows (exit codes, the time to start, respawns) is not judged here: the
+launcher puts its outcome in the trace (:func:`launch_outcome`, on ``launcher/diag``) before it
+stops the recorder, and its summary adds those facts beside the verdict.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+
+from common import roster
+from common.io import audit
+from common.io.trace import TraceContents, host_lateness
+
+STATUSES = ("ok", "degraded", "interrupted", "failed")
+#: A wall-clock run whose unexplained deadline misses exceed this fraction of agent-steps is degraded.
+MISS_BUDGET = 1e-3
+#: Evaluations of the closed loop the ideal run may take: a stiff stored scenario is said to be
+#: stiff, not integrated for hours.
+IDEAL_MAX_RHS = 20_000
+#: Diagnostics counters that count steps: none can exceed the run's steps.
+_STEP_COUNTERS = ("steps", "deadline_misses", "wait_timeouts", "late_steps", "field_failures", "no_data_steps")
+_AGENT_KEYS = ("status", "steps", "deadline_misses", "wait_timeouts", "late_steps", "field_failures",
+               "no_data_steps", "bad_messages", "implausible", "conflicts")
+#: The launcher's outcomes, as it puts them in the trace.
+OUTCOMES = ("finished", "failed", "interrupted")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """How a run went, from its trace.
+
+    ``status`` is one of :data:`STATUSES`; ``reasons`` say why it is not ``ok`` (empty when it
+    is); ``warnings`` say what could not be computed without changing the status. Errors are
+    metres from the source; ``steps`` is the leader's last step in the trace; ``links`` the
+    per-link table of :func:`link_stats`; the host's figures come from the processes' final
+    diags (:func:`host_figures`): wake-up lateness (ms), scheduling, CPU per agent step and per
+    field query (ms), the agents' state delivery delays (s)."""
+
+    status: str
+    reasons: tuple[str, ...]
+    final_error_m: float | None
+    ideal_final_error_m: float | None
+    steps: int | None
+    deadline_misses: int | None
+    misses_explained: int | None = None
+    simulated_s: float | None = None
+    wall_s: float | None = None
+    links: dict = field(default_factory=dict)
+    host_lateness_ms: dict = field(default_factory=dict)
+    realtime: dict = field(default_factory=dict)
+    cpu_ms_per_step: dict = field(default_factory=dict)
+    field_cpu_ms_per_query: float | None = None
+    state_latency_s: dict = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+    findings: tuple[str, ...] = ()
+
+    @property
+    def reason(self) -> str | None:
+        """The reasons as one line (``None`` when ``ok``)."""
+        return "; ".join(self.reasons) or None
+
+    def as_dict(self) -> dict:
+        """The verdict's fields, JSON-ready: what ``summary.json`` and ``review --json`` both carry."""
+        d = asdict(self)
+        d["reasons"], d["warnings"], d["findings"] = list(self.reasons), list(self.warnings), list(self.findings)
+        d["reason"] = self.reason
+        return d
+
+    def sentence(self, trace: str | None = None) -> str:
+        """The verdict in one sentence: status, final error against the ideal, simulated time in
+        wall time, where the trace is."""
+        return sentence(self.as_dict(), trace)
+
+
+VERDICT_FIELDS = tuple(f for f in Verdict.__dataclass_fields__)
+
+
+def sentence(verdict: dict, trace: str | None = None) -> str:
+    """A verdict's fields (:meth:`Verdict.as_dict`, as a summary or review carries them) in one
+    sentence: status, final error against the ideal, simulated time in wall time, the trace."""
+    status = verdict.get("status")
+    why = "; ".join(verdict.get("reasons") or [])
+    head = f"{status}" + (f" ({why})" if why else "")
+    parts = []
+    err, ideal = verdict.get("final_error_m"), verdict.get("ideal_final_error_m")
+    if err is not None:
+        parts.append(f"final error {err:.4g} m" + (f" (ideal {ideal:.4g} m)" if ideal is not None else ""))
+    sim, wall = verdict.get("simulated_s"), verdict.get("wall_s")
+    if sim is not None:
+        parts.append(f"{sim:g} simulated s" + (f" in {wall:.3g} s of wall time" if wall is not None else ""))
+    text = head + (": " + ", ".join(parts) if parts else "")
+    return text + (f"; trace {trace}" if trace else "")
+
+
+def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s: float | None) -> dict:
+    """The launcher's word on the run, as it puts it in the trace (``launcher/diag``): whether
+    it saw the run to its end (``finished``), an error that ended it, the process faults it
+    injected, the run's wall time from the start (s; negative: not started)."""
+    if outcome not in OUTCOMES:
+        raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
+    return {"status": outcome, "error": error or "", "injected": "; ".join(injected),
+            "wall_s": float(wall_s) if wall_s is not None else -1.0}
+
+
+def failed(reason: str) -> Verdict:
+    """The verdict on a run that left no trace to judge."""
+    return Verdict("failed", (reason,), None, None, None, None)
+
+
+def judge(tr: TraceContents, scenario, *, ideal=None) -> Verdict:
+    """The verdict on the run recorded in ``tr``, whose stored scenario is ``scenario``.
+
+    Parameters
+    ----------
+    tr : TraceContents
+        The trace as :func:`common.io.trace.read_trace` gives it (any integrity).
+    scenario : Scenario
+        The run's scenario (the one stored in the trace).
+    ideal : tuple, optional
+        ``(IdealRun | None, reason | None)`` over the run's own length, when the caller has it
+        (:func:`ideal_run`); computed here otherwise.
+
+    Returns
+    -------
+    Verdict
+    """
+    return judged(tr, scenario, ideal=ideal)[0]
+
+
+def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
+    """:func:`judge`, and what it read on the way (``checked``: the content that can be the
+    run's; ``delays``: per link, the delays behind the table) for a review to go on from."""
+    findings: list[str] = []
+    checked = checked_content(tr, scenario, findings)
+    links, delays = link_stats(tr, scenario, findings)
+    packets = _packets(tr, findings)
+    reasons: list[str] = []
+    warnings: list[str] = []
+    status = "ok"
+
+    def worse(to: str, why: str) -> None:
+        nonlocal status
+        if STATUSES.index(to) > STATUSES.index(status):
+            status = to
+        reasons.append(why)
+
+    # the record: a trace the recorder did not finish ends before the run did
+    integ = tr.integrity
+    if tr.truncated:
+        worse("failed", "trace truncated: the recorder did not finish it (killed, or its disk refused); "
+                        "the numbers are of the part that was flushed")
+    elif not integ.complete:  # damage that was read around (a summary, an index) loses nothing
+        worse("degraded", f"trace {integ.headline()}")
+
+    # the launcher's word (runs of separate processes: the in-process world has none)
+    engine = tr.metadata.get("engine")
+    wall_s = None
+    said = tr.service_diags.get(roster.LAUNCHER)
+    injected = [p.describe() for p in scenario.faults.processes]
+    if isinstance(said, dict) and said.get("status") in OUTCOMES:
+        if said["status"] == "failed":
+            worse("failed", str(said.get("error") or "the launcher ended the run (no reason given)"))
+        elif said["status"] == "interrupted":
+            worse("interrupted", str(said.get("error") or "stopped by Ctrl-C"))
+        injected = [s for s in str(said.get("injected") or "").split("; ") if s]
+        w = said.get("wall_s")
+        wall_s = float(w) if type(w) in (int, float) and math.isfinite(w) and w >= 0 else None
+    elif engine == "zenoh" and not tr.truncated:
+        worse("failed", "the trace has no outcome from the launcher: the run was not seen to its end")
+
+    # what happened to the processes, by plan or not
+    if injected:
+        worse("degraded", "; ".join(injected))
+    agents = checked["agents"]
+    for role, d in sorted(agents.items()):
+        s = d.get("status")
+        if s not in (None, "ok") and not (s == "interrupted" and status == "interrupted"):
+            worse("degraded", f"{roster.name(role)} ended {str(s)[:80]!r}")
+
+    # the content: others' sessions, what cannot be the run's, what the senders sent and the trace lacks
+    foreign = sources(tr)["foreign"]
+    if foreign:
+        worse("degraded", f"{len(foreign)} topics carry messages from a session that is not their role's: " +
+              ", ".join(t.rsplit("/", 2)[-2] + "/" + t.rsplit("/", 1)[-1] for t in sorted(foreign)))
+    if findings:
+        more = f" (and {len(findings) - 1} more findings)" if len(findings) > 1 else ""
+        worse("degraded", f"{findings[0]}{more}")
+    if status != "failed" or not tr.truncated:  # a truncated trace lacks its tail: said once above
+        lacks = audit.missing(tr, scenario)
+        if lacks:
+            worse("degraded", "trace incomplete: " + "; ".join(lacks))
+    for short in audit.shortfalls(tr, scenario):
+        worse("degraded", short)
+    for role, d in sorted(agents.items()):
+        n, c = d.get("implausible") or 0, d.get("conflicts") or 0
+        if n or c:
+            worse("degraded", f"{roster.name(role)} dropped {n} implausible and {c} conflicting states")
+    for role, d in sorted(tr.diags.items()):
+        if isinstance(d, dict) and type(d.get("unfaulted")) is int and d["unfaulted"] > 0:
+            worse("degraded", f"{d['unfaulted']} messages reached {roster.name(role)} before the start and met "
+                              "no link fault")
+
+    # the numbers
+    states = checked["states"].get(roster.LEADER, {})
+    steps = max(states) if states else None
+    final_error = (float(np.linalg.norm(np.array(states[steps].position, dtype=float) - scenario.source))
+                   if steps is not None else None)
+    if final_error is not None and not math.isfinite(final_error):
+        final_error = None
+        worse("degraded", "the leader's last position is out of floating-point range: no final error")
+    horizon = max(min(steps * scenario.run.dt, scenario.run.duration), scenario.run.dt) if steps else scenario.run.duration
+    ref, ideal_reason = ideal if ideal is not None else ideal_run(scenario, horizon)
+    if ideal_reason:
+        warnings.append(f"no ideal run to compare with: {ideal_reason}")
+    misses_list = [d["deadline_misses"] for d in agents.values() if d.get("deadline_misses") is not None]
+    misses = int(sum(misses_list)) if misses_list else None
+    host = host_figures(tr)
+
+    # the host, on the wall clock: a miss the plan does not explain is the host's, not the network's
+    explained = None
+    packet_faults = scenario.emulation == "packet" and bool(scenario.faults.links or scenario.faults.partitions)
+    if scenario.run.clock == "wall" and not packet_faults and steps and misses is not None:
+        explained = misses_the_plan_explains(scenario)
+        excess, agent_steps = max(0, misses - explained), len(roster.AGENTS) * steps
+        if excess > MISS_BUDGET * agent_steps:
+            lat = host["host_lateness_ms"]
+            worse("degraded", f"{excess} of {agent_steps} agent-steps missed their deadline beyond the {explained} "
+                              f"the fault plan explains, at time_scale {scenario.run.time_scale:g} (host wake-up "
+                              f"lateness p99 {_ms(lat.get('p99'))} ms, max {_ms(lat.get('max'))} ms): the run "
+                              "measured the host, not only the network; use --clock lockstep or a smaller --time-scale")
+    verdict = Verdict(status, tuple(reasons), final_error, float(ref.error[-1]) if ref is not None else None,
+                      steps, misses, explained, steps * scenario.run.dt if steps is not None else None, wall_s,
+                      links, **host, warnings=tuple(warnings), findings=tuple(findings))
+    return verdict, {"checked": checked, "delays": delays, "ideal": (ref, ideal_reason), "packets": packets}
+
+
+def host_figures(tr: TraceContents) -> dict:
+    """The host's figures from the processes' final diags, as :class:`Verdict` names them."""
+    fd = tr.service_diags.get(roster.FIELD, {})
+    field_cpu = None
+    if isinstance(fd, dict) and isinstance(fd.get("serving_cpu_s"), float) and isinstance(fd.get("served"), int) \
+            and fd["served"] > 1:
+        field_cpu = 1e3 * fd["serving_cpu_s"] / (fd["served"] - 1)  # first reply to last
+    diags = {r: d for r, d in tr.diags.items() if isinstance(d, dict)}
+    return {
+        "host_lateness_ms": host_lateness(diags),
+        "realtime": {r: d.get("realtime") for r, d in sorted({**diags, **tr.service_diags}.items())
+                     if isinstance(d, dict) and r != roster.LAUNCHER},
+        "cpu_ms_per_step": {r: 1e3 * d["cpu_s"] / d["steps"] for r, d in sorted(diags.items())
+                            if isinstance(d.get("cpu_s"), float) and isinstance(d.get("steps"), int) and d["steps"] > 0},
+        "field_cpu_ms_per_query": field_cpu,
+        "state_latency_s": {r: {k: d.get(k) for k in ("latency_p50_s", "latency_p99_s", "latency_max_s")}
+                            for r, d in sorted(diags.items())},
+    }
+
+
+def misses_the_plan_explains(scenario) -> int:
+    """The deadline misses of the same scenario in virtual time: those the faults cause."""
+    if scenario.faults.empty:
+        return 0
+    from agents.inproc import run_inproc
+
+    return int(sum(a.stats.deadline_misses for a in run_inproc(scenario).agents))
+
+
+def _ms(v) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+# -- what of the content can be the run's ------------------------------------------------------
+
+
+def last_step(scenario) -> int:
+    """The run's last step ``N = duration / dt`` (its agents step ``0 .. N``)."""
+    ratio = scenario.run.duration / scenario.run.dt
+    return int(round(ratio)) if math.isfinite(ratio) else 2**63
+
+
+def _count(value, limit: int | None = None) -> bool:
+    return type(value) is int and value >= 0 and (limit is None or value <= limit)
+
+
+def checked_content(tr: TraceContents, scenario, findings: list[str]) -> dict:
+    """The states, step rows and final reports that can be the run's; ``findings`` says what
+    cannot (it is left out of every number)."""
+    n = last_step(scenario)
+    states, beyond = {}, {}
+    for role in roster.AGENTS:
+        held = tr.states.get(role, {})
+        states[role] = {k: s for k, s in held.items() if k <= n}
+        if len(states[role]) != len(held):
+            beyond[role] = min(k for k in held if k > n)
+    for role, first in beyond.items():
+        findings.append(f"{len(tr.states[role]) - len(states[role])} states of {roster.name(role)} for steps beyond "
+                        f"the run's last ({n}), the first for step {first}: not used")
+    for role, count in sorted(tr.conflicts.items()):
+        findings.append(f"{count} states of {roster.name(role)} differ from the one already in the trace for "
+                        "their step (the first is kept)")
+    for (topic, schema), count in sorted(tr.misplaced.items()):
+        findings.append(f"{count} messages {schema} on {topic}, which is not their sender's key: not used")
+    steps, odd_rows = {}, 0
+    for role, rows in tr.steps.items():
+        steps[role] = {k: r for k, r in rows.items() if k <= n and r.queries <= n + 1}
+        odd_rows += len(rows) - len(steps[role])
+    if odd_rows:
+        findings.append(f"{odd_rows} step rows of receive reports for steps beyond the run's last ({n}) or with more "
+                        "field queries than a run of that length makes: not used")
+    agents = {}
+    for role, d in sorted(tr.diags.items()):
+        shown, bad = {}, []
+        for key in _AGENT_KEYS:
+            v = d.get(key)
+            ok = v is None or (isinstance(v, str) if key == "status" else
+                               _count(v, n + 1 if key in _STEP_COUNTERS else None))
+            shown[key] = v if ok else None
+            if not ok:
+                bad.append(key)
+        if bad:
+            findings.append(f"{roster.name(role)}'s final report has values no agent of a {n}-step run reports "
+                            f"({', '.join(bad)}): not used")
+        agents[role] = shown
+    return {"states": states, "steps": steps, "agents": agents, "last_step": n}
+
+
+def _packets(tr: TraceContents, findings: list[str]) -> dict | None:
+    stats = tr.netem
+    if stats is None:
+        return None
+    counters = ("packets", "lost", "partitioned", "queue_drops", "duplicated")
+    for name, c in stats.get("links", {}).items():
+        if not (all(_count(c.get(k, 0)) for k in counters)
+                and all(c.get(k) is None or _number(c.get(k)) for k in ("delay_p50_ms", "delay_p99_ms", "delay_max_ms"))):
+            findings.append(f"the link emulator's counters for {name[:40]!r} are not counts: none of its counters shown")
+            return None
+    try:
+        json.dumps(stats, allow_nan=False)
+    except (TypeError, ValueError, RecursionError):
+        findings.append("the link emulator's report holds values that are not JSON numbers or text: not shown")
+        return None
+    return stats
+
+
+def _number(v) -> bool:
+    return type(v) in (int, float) and math.isfinite(v)
+
+
+# -- links -----------------------------------------------------------------------------------
+
+
+# -- links -----------------------------------------------------------------------------------
+
+
+def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = None) -> tuple[dict, dict]:
+    """``({"i->j": stats}, {"i->j": delays array})`` from the receivers' own reports.
+
+    Lost = messages the sender sent on the link that the receiver never got: for states, the
+    steps the sender reports as published (up to the receiver's own last step but one: the last
+    step only measures and publishes, nobody waits for the others' last states); for queries,
+    up to the number the agent reports having issued; for replies, one per query the field
+    service took from that agent.
+
+    A row that cannot be a message of the run -- from a sender that is no process of the run,
+    or (given the ``scenario``) with a sequence number or a time no run of its length has -- is
+    left out, and ``findings`` says how many."""
+    n = last_step(scenario) if scenario is not None else None
+    span = None
+    if scenario is not None:
+        d = scenario.run.duration
+        span = (-(d + 3600.0), 2 * d + 3600.0)  # generous: wall-clock runs stamp around their start
+    ends = set(roster.LINK_ENDS)
+    rows_by_link: dict[tuple[str, str], list] = {}
+    odd = {"sender": [], "seq": 0, "time": 0}
+    for receiver, rows in tr.received.items():
+        for row in rows:
+            if row.sender not in ends or row.sender == receiver:  # the receiver is one (the trace reader sees to it)
+                odd["sender"].append((row.sender, receiver))
+            elif n is not None and row.seq > n + 1:
+                odd["seq"] += 1
+            elif span is not None and not (span[0] <= row.sent_s <= span[1] and span[0] <= row.recv_s <= span[1]):
+                odd["time"] += 1
+            else:
+                rows_by_link.setdefault((row.sender, receiver), []).append(row)
+    if findings is not None:
+        if odd["sender"]:
+            sender, receiver = odd["sender"][0]
+            findings.append(f"{len(odd['sender'])} receive-report rows name a sender that is no link of the run "
+                            f"(e.g. {sender[:40]!r} in {roster.name(receiver)}'s): not used")
+        if odd["seq"]:
+            findings.append(f"{odd['seq']} receive-report rows have a sequence number beyond what a {n}-step run "
+                            "sends: not used")
+        if odd["time"]:
+            findings.append(f"{odd['time']} receive-report rows have times no message of the run can have: not used")
+    steps = {r: {k: row for k, row in s.items() if n is None or (k <= n and row.queries <= n + 1)}
+             for r, s in tr.steps.items()}
+    field_got: dict[str, set] = {}
+    for (sender, receiver), rows in rows_by_link.items():
+        if receiver == roster.FIELD:
+            field_got.setdefault(sender, set()).update(row.seq for row in rows)
+    published = {r: {k for k, row in s.items() if row.published} for r, s in steps.items()}
+    queries = {r: max((row.queries for row in s.values()), default=0) for r, s in steps.items()}
+    last = {r: max(s) for r, s in steps.items() if s}
+    states = {r: {k for k in held if n is None or k <= n} for r, held in tr.states.items()}
+    links, delays = {}, {}
+    for sender, receiver in sorted(rows_by_link):
+        rows = rows_by_link[(sender, receiver)]
+        first: dict[int, float] = {}
+        for _frm, seq, sent, recv in rows:
+            if seq not in first:
+                first[seq] = recv - sent
+        got = set(first)
+        if receiver == roster.FIELD or sender == roster.FIELD:
+            # queries and replies are numbered 1, 2, ...: the highest known count, counted not listed
+            known = queries.get(sender, 0) if receiver == roster.FIELD else len(field_got.get(receiver, ()))
+            top = max(max(got), known)
+            expected, lost = top, top - sum(1 for s in got if 1 <= s <= top)
+        else:
+            sent_steps = published.get(sender) or states.get(sender, set())
+            upto = last.get(receiver, max(sent_steps, default=0))
+            want = {k for k in sent_steps if k <= upto - 1} | got
+            expected, lost = len(want), len(want - got)
+        d = np.fromiter(first.values(), dtype=float)
+        link = f"{sender}->{receiver}"
+        delays[link] = d
+        links[link] = {
+            "expected": expected,
+            "delivered": len(got),
+            "lost": lost,
+            "duplicates": len(rows) - len(first),
+            "delay_p50_s": float(np.percentile(d, 50)),
+            "delay_p99_s": float(np.percentile(d, 99)),
+            "delay_max_s": float(d.max()),
+        }
+    return links, delays
+
+
+# -- who sent it ------------------------------------------------------------------------------
+
+_SESSION = re.compile(r"Zenoh session ([0-9a-f]+)")
+
+
+def sources(tr: TraceContents) -> dict:
+    """Who published on each raw channel: per topic, the roles whose Zenoh session sent on it
+    (each process logs its session id when it opens; an id no process of the run logged is
+    given as it is), and ``foreign``: topics with a sender that is not the topic's own role."""
+    role_of = {}
+    for _t, sender, _level, text in tr.logs:
+        m = _SESSION.search(text)
+        if m:
+            role_of[m.group(1)] = sender
+    by_topic = {t: sorted(role_of.get(z, z) for z in zids) for t, zids in sorted(tr.sources.items())}
+    foreign = {}
+    for topic, roles in by_topic.items():
+        owner = _owner(topic)
+        if owner is not None and any(r != owner for r in roles):
+            foreign[topic] = roles
+    return {"by_topic": by_topic, "foreign": foreign}
+
+
+def _owner(topic: str) -> str | None:
+    """The role that alone publishes on a run's topic (``None``: not one role's)."""
+    parts = topic.split("/")
+    if len(parts) >= 4 and parts[2] == "agent":
+        return parts[3]
+    if len(parts) >= 4 and parts[2] in ("report", "log"):
+        return parts[3]
+    if len(parts) >= 3 and parts[2] in ("control", "launcher"):
+        return roster.LAUNCHER
+    if len(parts) >= 3 and parts[2] == "field":
+        return roster.FIELD
+    return None
+
+
+# -- the ideal run, within a budget -------------------------------------------------------------
+
+
+class _Budgeted:
+    """The scenario's field, counting its evaluations: past ``limit`` the integration is stopped."""
+
+    def __init__(self, field, limit: int):
+        self._field, self._left = field, limit
+
+    def value(self, x):
+        self._left -= 1
+        if self._left < 0:
+            raise _OverBudget()
+        return self._field.value(x)
+
+    def __getattr__(self, name):
+        return getattr(self._field, name)
+
+
+class _OverBudget(Exception):
+    pass
+
+
+def stiffness(scenario) -> float:
+    """An upper estimate of the fastest rate (1/s) of the closed loop: the followers' formation
+    gains ``k_i`` (eq. vi) and the leader's ascent ``k0 |H|``, with the field's Hessian bounded by
+    ``2 A λ_max(Q)`` per term."""
+    hess = sum(2.0 * abs(t.amplitude) * float(np.abs(np.linalg.eigvalsh(np.asarray(t.q))).max())
+               for t in scenario.field.terms)
+    g = scenario.gains
+    return float(max(g.k1, g.k2, g.k0 * hess))
+
+
+def ideal_run(scenario, horizon: float):
+    """``(IdealRun, None)``, or ``(None, reason)`` when it cannot be computed within the budget
+    (:data:`IDEAL_MAX_RHS` evaluations) or leaves floating-point range."""
+    from common import ideal
+    from common.law import SingularFormationError
+
+    # DOP853's steps are bounded by stability to ~3.3/rate, 12 evaluations each: ~4 per rate-second
+    needed = 4.0 * horizon * stiffness(scenario)
+    if not needed <= IDEAL_MAX_RHS:
+        return None, (f"not computed: the closed loop is stiff (fastest rate ~{stiffness(scenario):.3g} /s from the "
+                      f"gains and the field's curvature; over {horizon:.6g} s an explicit integrator needs "
+                      f"~{needed:.2g} evaluations, the budget is {IDEAL_MAX_RHS})")
+    try:
+        run = ideal.simulate(replace(scenario, field=_Budgeted(scenario.field, 2 * IDEAL_MAX_RHS)), duration=horizon)
+    except _OverBudget:
+        return None, f"not computed: the integration needed more than {2 * IDEAL_MAX_RHS} evaluations (stiff)"
+    except (SingularFormationError, RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError) as err:
+        return None, f"not computed: {type(err).__name__}: {' '.join(str(err).split())[:200]}"
+    if not (np.all(np.isfinite(run.error)) and np.all(np.isfinite(run.positions))):
+        return None, "not computed: the ideal run leaves floating-point range"
+    return run, None

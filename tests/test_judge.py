@@ -1,0 +1,104 @@
+"""One judge: a run's summary and ``triseek review`` of its trace carry the same verdict.
+
+Whole-system runs (real processes, lockstep clock) with and without faults; the summary is what
+``triseek run`` printed, the review what ``triseek review`` printed for the trace it left. The
+unit tests below judge hand-written traces for the launcher's outcome."""
+
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+import sys
+
+import pytest
+
+from common import keys, messages, roster
+from common.io.judge import VERDICT_FIELDS, judge, launch_outcome
+from common.io.trace import TraceWriter, read_trace
+from common.scenario import load_scenario, to_toml
+from deploy import cli
+from tests.conftest import ROOT, SCENARIOS
+from tests.zenoh_util import kill_run
+
+TRISEEK = [sys.executable, "-m", "deploy.cli"]
+
+
+def _triseek(args: list[str], out=None, timeout: float = 180) -> tuple[int, str, str]:
+    proc = subprocess.Popen(TRISEEK + args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+        return proc.returncode, stdout, stderr
+    finally:
+        kill_run(proc, out)
+
+
+def _faults(kind: str) -> dict:
+    if kind == "crash":
+        return {"processes": [{"role": "2", "action": "crash", "at": 8.0}]}
+    if kind == "pause":
+        return {"processes": [{"role": "1", "action": "pause", "at": 5.0, "duration": 3.0},
+                              {"role": "field", "action": "pause", "at": 12.0, "duration": 1.5}]}
+    if kind == "loss":
+        return {"links": [{"from": a, "to": b, "loss": 0.3, "delay": 0.2}
+                          for a in roster.AGENTS for b in roster.AGENTS if a != b]}
+    return {}
+
+
+@pytest.mark.parametrize("kind", ["clean", "crash", "pause", "loss"])
+def test_summary_and_review_give_one_verdict(tmp_path, field1_doc, kind, capsys):
+    doc = copy.deepcopy(field1_doc)
+    doc["run"]["duration"] = 20.0
+    doc["faults"] = _faults(kind)
+    path = tmp_path / f"{kind}.toml"
+    path.write_text(to_toml(doc))
+    out = tmp_path / kind
+    code, stdout, stderr = _triseek(["run", str(path), "--out", str(out), "--json"], out)
+    assert code == 0, stderr[-2000:]
+    summary = json.loads(stdout)
+    capsys.readouterr()
+    assert cli.main(["review", str(out / "trace.mcap"), "--json"]) == 0
+    review = json.loads(capsys.readouterr().out)
+    assert {k: review[k] for k in VERDICT_FIELDS} == {k: summary[k] for k in VERDICT_FIELDS}
+    assert review["reason"] == summary["reason"] and summary["launch_error"] is None
+    expected = {"clean": "ok", "crash": "degraded", "pause": "degraded", "loss": "ok"}[kind]
+    assert summary["status"] == expected, summary["reasons"]
+    if kind == "crash":
+        assert summary["reasons"] == ["agent 2 crashed at t=8 s (injected)"]
+    if kind == "pause":
+        assert "agent 1 paused for 3 s at t=5 s (injected)" in summary["reason"]
+    if kind == "loss":
+        lost = sum(link["lost"] for name, link in summary["links"].items() if "field" not in name)
+        assert lost > 0, summary["links"]  # the plan's loss is in the per-link table, not in the status
+    # the text output opens with the verdict in one sentence
+    assert cli.main(["review", str(out / "trace.mcap")]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith(summary["status"]) and str(out / "trace.mcap") in first, first
+
+
+def _trace(path, scenario, outcome: dict | None, engine: str = "zenoh"):
+    w = TraceWriter(path, "r1", scenario, engine=engine)
+    for step in range(3):
+        for r in roster.AGENTS:
+            w.add(keys.state("r1", r), messages.encode(messages.State(r, step + 1, step, 0.1 * step, (1.0, float(r)),
+                                                                      1.0, None, 0.0)), None)
+    if outcome is not None:
+        w.add(keys.diag("r1", roster.LAUNCHER), messages.encode(messages.Diag(roster.LAUNCHER, 1, 0.0, outcome)), None)
+    w.finish()
+    return read_trace(path)
+
+
+def test_the_launchers_outcome_decides_failed_and_interrupted(tmp_path):
+    sc = load_scenario(SCENARIOS / "paper-field1.toml")
+    failed = judge(_trace(tmp_path / "f.mcap", sc, launch_outcome("failed", "agent 2 exited with code -9", [], 1.0)), sc)
+    assert failed.status == "failed" and failed.reasons[0] == "agent 2 exited with code -9" and failed.wall_s == 1.0
+    stopped = judge(_trace(tmp_path / "i.mcap", sc, launch_outcome("interrupted", "stopped by Ctrl-C", [], 0.5)), sc)
+    assert stopped.status == "interrupted"
+    # a trace of separate processes without the launcher's word was not seen to its end
+    silent = judge(_trace(tmp_path / "s.mcap", sc, None), sc)
+    assert silent.status == "failed" and "no outcome from the launcher" in silent.reasons[0]
+    # the in-process world has no launcher: its trace is judged on its content
+    inproc = judge(_trace(tmp_path / "p.mcap", sc, None, engine="inproc"), sc)
+    assert not any("launcher" in r for r in inproc.reasons), inproc.reasons
+    with pytest.raises(ValueError, match="outcome must be one of"):
+        launch_outcome("fine", None, [], None)
