@@ -53,9 +53,12 @@ def all_states(run: str) -> str:
 
 @functools.lru_cache(maxsize=1024)
 def diag(run: str, role: int | str) -> str:
-    """A process's end-of-run :class:`common.messages.Diag`: an agent's, or the field service's."""
+    """A process's end-of-run :class:`common.messages.Diag`: an agent's, the field service's, or
+    the launcher's outcome of the run (:func:`common.io.judge.launch_outcome`)."""
     if str(role) == "field":
         return f"{run_root(run)}/field/diag"
+    if str(role) == "launcher":
+        return f"{run_root(run)}/launcher/diag"
     return f"{run_root(run)}/agent/{role}/diag"
 
 
@@ -170,7 +173,7 @@ _AGENTS_AND_FIELD = (*roster.AGENTS, roster.FIELD)
 #: Every key of a run one role alone publishes on.
 PUBLICATIONS = (
     Publication(state, roster.AGENTS, carries=(messages.STATE,)),
-    Publication(diag, _AGENTS_AND_FIELD, carries=(messages.DIAG,)),
+    Publication(diag, (*_AGENTS_AND_FIELD, roster.LAUNCHER), carries=(messages.DIAG,)),
     Publication(report, _AGENTS_AND_FIELD, carries=(messages.REPORT,)),
     Publication(log, (*_AGENTS_AND_FIELD, roster.RECORDER, roster.LAUNCHER), carries=(messages.LOG,)),
     Publication(clock_done, roster.AGENTS, carries=(messages.DONE,)),
@@ -182,7 +185,7 @@ PUBLICATIONS = (
                 carries=(messages.FIELD_QUERY, messages.FIELD_SAMPLE, messages.FIELD_ERROR)),
     Publication(alive, (*_AGENTS_AND_FIELD, roster.RECORDER), how="liveliness_token"),
     Publication(ready, (*roster.AGENTS, roster.RECORDER), how="liveliness_token"),
-    Publication(recorded, _AGENTS_AND_FIELD, owner=roster.RECORDER, how="liveliness_token"),
+    Publication(recorded, (*_AGENTS_AND_FIELD, roster.LAUNCHER), owner=roster.RECORDER, how="liveliness_token"),
 )
 
 

@@ -411,7 +411,7 @@ def _published_by_acl(acl: dict) -> dict[str, set[str]]:
 
 
 def test_the_acl_and_the_review_agree_on_who_publishes_every_key_of_a_run():
-    from common.io.review import _owner
+    from common.keys import owner as _owner
     from common.io.security import access_control
 
     published = _published_by_acl(access_control(RUN))
