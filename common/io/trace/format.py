@@ -1,0 +1,152 @@
+"""What a triseek trace holds, as the writer writes it and the reader expects it.
+
+Raw channels (the ground truth): one per Zenoh key (topic = the key), message encoding
+``msgpack``, with a ``jsonschema`` schema record per message schema (``triseek.state/1``, ...)
+describing the map. ``log_time`` is the receive time and ``publish_time`` the sender's
+``stamp``, both in nanoseconds on the run's simulated timeline; ``sequence`` is the sender's
+``seq``. View channels (``json``, Foxglove schemas): see :mod:`common.views`.
+
+Metadata record ``triseek`` (written first, so a trace cut short still has it): ``format``, the
+run id, the resolved scenario (TOML), ``time_scale``, the seed, triseek's and Zenoh's versions,
+the git revision where known, the host, the ``engine`` (``zenoh`` or ``inproc``); the scenario
+file is attached as ``scenario.toml``. Metadata ``triseek.end`` (written by a clean finish):
+message counts and the wall start time. ``triseek trace recover`` adds ``triseek.recovered``.
+MCAP gives metadata records no CRC, so triseek seals each of its own with a ``checksum`` key
+(:func:`metadata_checksum`).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import zlib
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+from common import messages
+
+TRACE_FORMAT = "triseek.trace/1"
+#: A run folder's trace.
+TRACE_FILE = "trace.mcap"
+MESSAGE_ENCODING = "msgpack"
+#: Payloads that do not decode are kept on the channel ``<key>#invalid`` (no schema).
+INVALID_SUFFIX = "#invalid"
+NS_MAX = 2**63 - 1
+
+
+def ns(seconds: float) -> int:
+    """Nanoseconds for an MCAP time field (unsigned 64 bit): clamped, never an error."""
+    if not seconds > 0:
+        return 0
+    return min(int(round(seconds * 1e9)), NS_MAX) if seconds < 9.2e9 else NS_MAX
+
+
+_NUM = {"type": "number"}
+_STR = {"type": "string"}
+_INT = {"type": "integer", "minimum": 0}
+_VEC = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
+_COMMON = {"schema": _STR, "sender": _STR, "seq": _INT, "stamp": _NUM}
+_ROWS = {"type": "array", "items": {"type": "array"}}
+
+#: JSON Schemas (of the msgpack maps) for the schema records of the raw channels.
+JSON_SCHEMAS = {
+    messages.STATE: {**_COMMON, "step": _INT, "position": _VEC, "measurement": _NUM,
+                     "gradient": {"anyOf": [_VEC, {"type": "null"}]}, "wall": _NUM,
+                     "velocity": {"anyOf": [_VEC, {"type": "null"}]}},
+    messages.CONTROL: {**_COMMON, "command": {"enum": ["start", "stop"]}, "start_wall": _NUM},
+    messages.DIAG: {**_COMMON, "stats": {"type": "object"}},
+    messages.LOG: {**_COMMON, "level": _STR, "text": _STR},
+    messages.FIELD_QUERY: {**_COMMON, "position": _VEC, "wall": _NUM},
+    messages.FIELD_SAMPLE: {**_COMMON, "position": _VEC, "value": _NUM, "wall": _NUM},
+    messages.REPORT: {**_COMMON, "received": _ROWS, "steps": _ROWS},
+    # the lockstep clock's protocol is never on a recorded key; kept if it is put on one
+    messages.TICK: {**_COMMON, "sent": {"type": "object"}, "crashed": {"type": "array"}, "paused": _ROWS,
+                    "final": {"type": "boolean"}, "early": {"anyOf": [{"type": "object"}, {"type": "null"}]},
+                    "free_until": {"anyOf": [_NUM, {"type": "null"}]}},
+    messages.DONE: {**_COMMON, "sent": _INT, "wake": {"anyOf": [_NUM, {"type": "null"}]},
+                    "finished": {"type": "boolean"}, "ahead": {"anyOf": [{"type": "array", "minItems": 2, "maxItems": 2}, {"type": "null"}]},
+                    "free": _INT},
+    messages.NETEM: {**_COMMON, "stats": {"type": "object", "properties": {"links": {"type": "object"}}}},
+}
+
+
+def json_schema(name: str) -> bytes:
+    props = JSON_SCHEMAS.get(name, _COMMON)  # every schema has its entry (a test says so); never a crash
+    return json.dumps({"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name,
+                       "type": "object", "properties": props, "required": sorted(_COMMON)}).encode()
+
+
+def run_metadata(run_id: str, scenario_toml: str, time_scale: float, seed: int, engine: str) -> dict:
+    """The ``triseek`` metadata record of a trace (all values strings, as MCAP wants)."""
+    return {
+        "format": TRACE_FORMAT,
+        "run_id": run_id,
+        "engine": engine,
+        "time_scale": repr(float(time_scale)),
+        "scenario_toml": scenario_toml,
+        "seed": str(seed),
+        "git_revision": _git_revision(),
+        "triseek_version": version("triseek"),
+        "zenoh_version": version("eclipse-zenoh"),
+        "host": socket.gethostname(),
+    }
+
+
+def host_lateness(diags: dict) -> dict:
+    """The agents' wake-up lateness on the wall clock (ms), from their final reports: the median
+    of their p50s, the worst p99 and the max (``{}`` off the wall clock)."""
+    keys = ("wake_lateness_p50_ms", "wake_lateness_p99_ms", "wake_lateness_max_ms")
+    got = [d for d in diags.values() if all(isinstance(d.get(k), (int, float)) for k in keys)]
+    if not got:
+        return {}
+    return {"p50": float(sorted(d["wake_lateness_p50_ms"] for d in got)[len(got) // 2]),
+            "p99": max(d["wake_lateness_p99_ms"] for d in got), "max": max(d["wake_lateness_max_ms"] for d in got)}
+
+
+def _git_revision() -> str:
+    """The source tree's commit where triseek runs from a checkout, else ``unknown``."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=2)
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
+
+
+def version(dist: str) -> str:
+    """The installed version of a distribution, or ``unknown``."""
+    try:
+        return importlib_metadata.version(dist)
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+class TraceError(ValueError):
+    """A file that is not a readable triseek trace; the text says why."""
+
+
+#: Metadata records triseek writes (each sealed with a ``checksum``).
+OUR_METADATA = ("triseek", "triseek.end", "triseek.recovered")
+CHECKSUM_KEY = "checksum"
+
+
+def metadata_checksum(name: str, values: dict) -> str:
+    """The ``checksum`` value sealing a triseek metadata record: CRC-32 of the canonical JSON
+    ``[name, [[key, value], ...]]`` (keys sorted, the checksum itself left out)."""
+    body = json.dumps([name, sorted((k, v) for k, v in values.items() if k != CHECKSUM_KEY)],
+                      ensure_ascii=False, separators=(",", ":"))
+    return f"crc32:{zlib.crc32(body.encode()):08x}"
+
+
+def sealed(name: str, values: dict) -> dict:
+    """``values`` with the checksum a reader verifies (MCAP has no CRC on metadata records)."""
+    return {**values, CHECKSUM_KEY: metadata_checksum(name, values)}
+
+
+def short(value, n: int = 60) -> str:
+    """``repr(value)``, cut to ``n`` characters for an error message."""
+    text = repr(value)
+    return text if len(text) <= n else text[: n - 3] + "..."
+

@@ -1,0 +1,188 @@
+"""The trace writer: what the recorder and the in-process world record a run with."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from common import messages, views
+from common.io.clock import WallClock
+from common.io.trace.format import (INVALID_SUFFIX, MESSAGE_ENCODING, NS_MAX, TraceError, host_lateness, json_schema,
+                                    ns, run_metadata, sealed, version)
+
+
+class TraceWriter:
+    """Writes a run's trace: ``mcap.writer.Writer`` with schemas and channels registered on
+    first use, the raw messages, the Foxglove views made from them, and the metadata.
+
+    ``add(key, payload, log_s)`` takes a wire message received at simulated time ``log_s``;
+    ``add_wire`` one received at a Unix time (the recorder's case: converted with the start
+    time of the run's ``start`` control message). ``flush()`` ends the current chunk, so a crash
+    loses only what came after it.
+    """
+
+    def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
+                 engine: str = "zenoh", with_views: bool = True, flush_every_sim_s: float | None = None,
+                 bound: dict | None = None, stamp_time: bool = False, views_at_finish: bool = False):
+        from mcap.writer import CompressionType, Writer
+
+        from common.scenario import to_toml
+
+        self.path = Path(path)
+        try:
+            self.file = self.path.open("xb")  # never over another run's trace
+        except FileExistsError:
+            raise TraceError(f"{self.path}: a file is already there; a trace is never written over") from None
+        # Uncompressed on purpose: zstd compression of a chunk holds the GIL, which stalls this
+        # process's Zenoh callbacks, and with the low-latency transport that back-pressure
+        # reached the agents' publishers (measured: 23 deadline misses in a 40 s run at
+        # time_scale 2 with zstd, 0-6 without). `triseek trace recover --compress` compresses.
+        # the data section's CRC (in DataEnd) covers what chunk CRCs do not: the header, the
+        # metadata records and the chunks' own headers
+        # Chunks of 256 KiB: a crash or a full disk loses at most the open chunk (the recorder
+        # also ends one every wall second: flush()). With 1 MiB, a lockstep run fast enough to
+        # write one before its first second was up (here, 3098 messages in 0.8 s) left nothing
+        # readable on a 1 MiB disk.
+        self.writer = Writer(self.file, compression=CompressionType.NONE, chunk_size=1 << 18, enable_data_crcs=True)
+        self.writer.start(profile="", library=f"triseek {version('triseek')}")
+        self.run_id, self.scenario = run_id, scenario
+        self.time_scale = float(time_scale if time_scale is not None else scenario.run.time_scale)
+        self.scenario_toml = to_toml(scenario.resolved())
+        self.start_wall: float | None = None
+        self._clock: WallClock | None = None  # the run's clock, once its start message is seen
+        self._diags: dict[str, dict] = {}  # the agents' final reports, for the host's lateness
+        self.schemas: dict[str, int] = {}
+        self.channels: dict[str, int] = {}
+        self.written = 0
+        self.invalid = 0
+        self.view_messages = 0
+        self.stopped = False
+        self.flush_every_sim_s = flush_every_sim_s  # in-process runs: flush on simulated time
+        # on the lockstep clock there is no wall to read: a message is logged at the latest
+        # simulated stamp seen so far (its own, or a later one's already received)
+        self.stamp_time = stamp_time
+        self._latest_stamp = 0.0
+        self._next_flush_s = flush_every_sim_s
+        meta = run_metadata(run_id, self.scenario_toml, self.time_scale, scenario.run.seed, engine)
+        meta["clock"] = "virtual" if engine == "inproc" else scenario.run.clock
+        self.bound = bound
+        if bound is not None:  # known up front (the launcher computes it): even a torn trace has it
+            meta["bound_json"] = json.dumps(bound)
+        self.writer.add_metadata("triseek", sealed("triseek", meta))
+        self.view_errors = 0
+        self.writer.add_attachment(0, 0, "scenario.toml", "application/toml", self.scenario_toml.encode())
+        self.views = views.ViewBuilder(scenario) if with_views else None
+        # the recorder's case: during the run only the raw channels are written (the views cost
+        # more CPU than the rest of recording, and the recorder must not compete with the
+        # agents); the views are built from the same messages, in the same order, at finish
+        self._views_later: list | None = [] if (with_views and views_at_finish) else None
+        if self.views is not None:
+            self._write_view(*self.views.field_grid())
+            self._write_view(*self.views.fixtures())
+        self.flush()
+
+    def _channel(self, key: str, schema: str | None, encoding: str = MESSAGE_ENCODING, source: str | None = None) -> int:
+        ch = self.channels.get((key, source))
+        if ch is None:
+            sid = 0
+            if schema is not None:
+                sid = self.schemas.get(schema)
+                if sid is None:
+                    if encoding == MESSAGE_ENCODING:
+                        sid = self.writer.register_schema(schema, "jsonschema", json_schema(schema))
+                    else:
+                        sid = self.writer.register_schema(schema, "jsonschema", views.schema_bytes(schema))
+                    self.schemas[schema] = sid
+            meta = {"zenoh_key": key} if encoding == MESSAGE_ENCODING else {}
+            if source:  # one channel per sending session: a trace shows who sent what
+                meta["zenoh_source"] = source
+            ch = self.writer.register_channel(key, encoding, sid, meta)
+            self.channels[(key, source)] = ch
+        return ch
+
+    def sim_of_wall(self, wall: float) -> float:
+        return 0.0 if self._clock is None else self._clock.sim_of_wall(wall)
+
+    def add_wire(self, key: str, payload: bytes, recv_wall: float, source: str | None = None) -> None:
+        self.add(key, payload, None, recv_wall, source)
+
+    def add(self, key: str, payload: bytes, log_s: float | None, recv_wall: float | None = None,
+            source: str | None = None) -> None:
+        """One message received on ``key``; ``source``: the Zenoh session that published it (the
+        id in its timestamp), kept as the channel's ``zenoh_source``."""
+        channel_key = key
+        try:
+            msg = messages.decode(payload)
+            schema = messages.SCHEMA_OF[type(msg)]
+        except messages.MessageError:  # kept raw, on a channel of its own: what was on the wire
+            msg, schema = None, None
+            channel_key = key + INVALID_SUFFIX
+            self.invalid += 1
+        if isinstance(msg, messages.Diag):
+            self._diags[msg.sender] = msg.stats
+        if isinstance(msg, messages.Control):
+            if msg.command == "start" and self.start_wall is None:
+                self.start_wall = msg.start_wall
+                self._clock = WallClock(msg.start_wall, self.time_scale)
+            elif msg.command == "stop":
+                self.stopped = True
+        stamp = getattr(msg, "stamp", 0.0) if msg is not None else 0.0
+        if self.stamp_time:
+            self._latest_stamp = log_s = max(self._latest_stamp, stamp)
+        elif log_s is None:
+            log_s = self.sim_of_wall(recv_wall)
+        log_ns = ns(log_s)
+        seq = getattr(msg, "seq", 0) if msg is not None else 0
+        self.writer.add_message(self._channel(channel_key, schema, source=source), log_time=log_ns, data=payload,
+                                publish_time=ns(stamp), sequence=int(seq) & 0xFFFFFFFF)
+        self.written += 1
+        if msg is not None and self.views is not None:
+            if self._views_later is not None:
+                self._views_later.append((key, msg, log_ns))
+            else:
+                self._view(key, msg, log_ns)
+        if self._next_flush_s is not None and log_s >= self._next_flush_s:
+            self.flush()
+            self._next_flush_s = log_s + self.flush_every_sim_s
+
+    def _view(self, key: str, msg, log_ns: int) -> None:
+        try:
+            for view in self.views.on_message(key, msg, log_ns):
+                self._write_view(*view)
+        except (ValueError, TypeError, KeyError, IndexError, OverflowError) as err:
+            # a valid message the views cannot draw (absurd values): counted, never fatal
+            self.view_errors += 1
+            if self.view_errors <= 5:
+                self.view_error_text = f"{key}: {type(err).__name__}: {err}"
+
+    def _write_view(self, topic: str, schema: str, log_ns: int, msg: dict) -> None:
+        log_ns = min(max(0, log_ns), NS_MAX)
+        self.writer.add_message(self._channel(topic, schema, "json"), log_time=log_ns, data=views.encode(msg),
+                                publish_time=log_ns)
+        self.view_messages += 1
+
+    def flush(self) -> None:
+        self.writer.flush()  # ends the open chunk (mcap's Writer)
+        self.file.flush()
+
+    def finish(self, bound: dict | None = None) -> None:
+        """End the file: summary, index, and metadata ``triseek.end``; ``bound`` (Theorem 1's, from
+        :func:`common.theory.bound_of`), when the writer was not given it up front, is cached
+        there for review. The writer never computes it: without one, review does."""
+        if self._views_later:
+            later, self._views_later = self._views_later, []
+            for key, msg, log_ns in later:
+                self._view(key, msg, log_ns)
+        end = {"start_wall": repr(self.start_wall) if self.start_wall is not None else "",
+               "messages": str(self.written), "invalid_messages": str(self.invalid),
+               "view_messages": str(self.view_messages), "view_errors": str(self.view_errors)}
+        if self.view_errors:
+            end["view_error_first"] = self.view_error_text
+        lateness = host_lateness(self._diags)
+        if lateness:
+            end["host_lateness_ms"] = json.dumps(lateness)
+        if self.bound is None and bound is not None:
+            end["bound_json"] = json.dumps(bound)
+        self.writer.add_metadata("triseek.end", sealed("triseek.end", end))
+        self.writer.finish()
+        self.file.close()
