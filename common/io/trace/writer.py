@@ -19,6 +19,31 @@ class TraceWriter:
     ``add_wire`` one received at a Unix time (the recorder's case: converted with the start
     time of the run's ``start`` control message). ``flush()`` ends the current chunk, so a crash
     loses only what came after it.
+
+    Parameters
+    ----------
+    path : Path
+        The trace file to create; never one that exists.
+    run_id : str
+        The run's id, in the metadata.
+    scenario : Scenario
+        The run's scenario; its resolved TOML goes into the metadata and the attachment.
+    time_scale : float, optional
+        Simulated seconds per wall second (default: the scenario's).
+    engine : str
+        ``zenoh`` or ``inproc``, in the metadata (``inproc`` runs on the ``virtual`` clock).
+    with_views : bool
+        Write the Foxglove views too.
+    flush_every_sim_s : float, optional
+        End a chunk every this many simulated seconds (in-process runs, which have no wall second).
+    bound : dict, optional
+        Theorem 1's bound (:func:`common.theory.bound_of`), when known up front: then even a torn
+        trace has it.
+    stamp_time : bool
+        Log each message at the latest simulated stamp seen so far (the lockstep clock, which has
+        no wall time to read).
+    views_at_finish : bool
+        Build the views only in :meth:`finish`, from the same messages in the same order.
     """
 
     def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
@@ -33,16 +58,14 @@ class TraceWriter:
             self.file = self.path.open("xb")  # never over another run's trace
         except FileExistsError:
             raise TraceError(f"{self.path}: a file is already there; a trace is never written over") from None
-        # Uncompressed on purpose: zstd compression of a chunk holds the GIL, which stalls this
-        # process's Zenoh callbacks, and with the low-latency transport that back-pressure
-        # reached the agents' publishers (measured: 23 deadline misses in a 40 s run at
-        # time_scale 2 with zstd, 0-6 without). `triseek trace recover --compress` compresses.
-        # the data section's CRC (in DataEnd) covers what chunk CRCs do not: the header, the
-        # metadata records and the chunks' own headers
-        # Chunks of 256 KiB: a crash or a full disk loses at most the open chunk (the recorder
-        # also ends one every wall second: flush()). With 1 MiB, a lockstep run fast enough to
-        # write one before its first second was up (here, 3098 messages in 0.8 s) left nothing
-        # readable on a 1 MiB disk.
+        # Uncompressed: compressing a chunk holds the GIL, which stalls the recorder's Zenoh
+        # callbacks and, through back-pressure, the agents' publishers (docs/benchmarks.md);
+        # `triseek trace recover --compress` compresses afterwards.
+        # The data section's CRC (in DataEnd) covers what chunk CRCs do not: the header, the
+        # metadata records and the chunks' own headers.
+        # Small chunks: a crash or a full disk loses at most the open chunk, which must stay small
+        # even in a run fast enough to fill one before the recorder's first flush()
+        # (docs/robustness.md).
         self.writer = Writer(self.file, compression=CompressionType.NONE, chunk_size=1 << 18, enable_data_crcs=True)
         self.writer.start(profile="", library=f"triseek {version('triseek')}")
         self.run_id, self.scenario = run_id, scenario
