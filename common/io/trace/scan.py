@@ -68,19 +68,13 @@ class Scan:
         limit = self.index.summary_start if self.index is not None else self.n
         pos = 8
         while pos < limit:
-            if pos + 9 > limit:
+            end = pos + 9 + struct.unpack_from("<Q", self.buf, pos + 1)[0] if pos + 9 <= limit else None
+            if end is None or end > limit:  # its header or its body runs past the data section
                 pos = self._short(pos, limit)
                 if pos is None:
                     break
                 continue
             op = self.buf[pos]
-            length = struct.unpack_from("<Q", self.buf, pos + 1)[0]
-            end = pos + 9 + length
-            if end > limit:
-                pos = self._short(pos, limit)
-                if pos is None:
-                    break
-                continue
             try:
                 if op == CHUNK:
                     yield from self._chunk(pos, end)
