@@ -26,7 +26,8 @@ from agents.virtual import Runner
 from common import keys, messages, roster
 from common.io.clock import VirtualClock
 from common.io.netem import FaultyTransport, LinkLayer
-from common.io.trace import TraceWriter
+from common.io.judge import Verdict, judge
+from common.io.trace import Collector, TraceWriter
 from common.io.transport import InMemoryBus, InMemoryTransport
 from common.process_faults import CRASH, Mailbox, ProcessEvent
 from common.scenario import Scenario
@@ -41,7 +42,11 @@ class InprocRun:
     agents: list[Agent]
     positions: np.ndarray  # (N + 1, 3, 2): agent positions at each step's measurement (NaN: none)
     final_error_m: float
-    status: str  # "ok", or "degraded: ..." naming the injected process faults
+    verdict: Verdict  # the one judge's, of what the run published (common.io.judge)
+
+    @property
+    def status(self) -> str:
+        return self.verdict.status
 
 
 class World(InMemoryBus):
@@ -102,7 +107,8 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     clock = VirtualClock()
     world = World(scenario, clock)
     writer = None
-    listeners = [tap] if tap is not None else []
+    record = Collector("inproc")
+    listeners = [record.add] + ([tap] if tap is not None else [])
     if trace is not None:
         writer = TraceWriter(trace, run_id, scenario, engine="inproc", flush_every_sim_s=TRACE_FLUSH_EVERY_S)
         listeners.append(writer.add)
@@ -145,9 +151,7 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
         for k, x, y in agent.trajectory:
             positions[k, agent.id] = (x, y)
     error = float(np.linalg.norm(agents[0][0].position - scenario.source))  # where the leader ended
-    injected = world.layer.schedule.injected
-    status = "ok" if not injected else "degraded: " + "; ".join(injected)
-    return InprocRun([a for a, _ in agents], positions, error, status)
+    return InprocRun([a for a, _ in agents], positions, error, judge(record.contents, scenario, ideal=False))
 
 
 def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, bus: InMemoryBus, world: World | None = None,

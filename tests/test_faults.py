@@ -153,7 +153,7 @@ def test_a_partition_that_heals_lets_the_formation_recover():
 def test_a_crashed_follower_ends_the_run_with_a_clear_status_and_a_readable_trace(tmp_path):
     sc = _scenario(duration=100.0, processes=[{"role": "2", "action": "crash", "at": 50.0}])
     run = run_inproc(sc, trace=tmp_path / "t.mcap")
-    assert run.status == "degraded: agent 2 crashed at t=50 s (injected)"
+    assert run.status == "degraded" and run.verdict.reasons == ("agent 2 crashed at t=50 s (injected)",)
     a0 = run.agents[0]
     assert 2 in a0.gone and a0.stats.no_gradient_steps >= 490  # no triangle: the leader holds
     # the crash at t = 50 s comes before agent 2's step 500: its last state is step 499
@@ -170,7 +170,7 @@ def test_a_paused_field_service_costs_measurements_not_the_run():
     run = run_inproc(sc)
     fails = [a.stats.field_failures for a in run.agents]
     assert all(45 <= f <= 52 for f in fails), fails  # ~5 s of 0.1 s steps without a sample
-    assert np.isfinite(run.final_error_m) and run.status.startswith("degraded: the field service paused")
+    assert np.isfinite(run.final_error_m) and run.status == "degraded" and run.verdict.reasons[0].startswith("the field service paused")
 
 
 def test_review_shows_the_injected_faults_as_the_receivers_saw_them(tmp_path):

@@ -137,9 +137,10 @@ def judge(tr: TraceContents, scenario, *, ideal=None) -> Verdict:
         The trace as :func:`common.io.trace.read_trace` gives it (any integrity).
     scenario : Scenario
         The run's scenario (the one stored in the trace).
-    ideal : tuple, optional
+    ideal : tuple or False, optional
         ``(IdealRun | None, reason | None)`` over the run's own length, when the caller has it
-        (:func:`ideal_run`); computed here otherwise.
+        (:func:`ideal_run`); ``False``: not wanted (no ideal error, no warning); computed here
+        otherwise.
 
     Returns
     -------
@@ -230,7 +231,7 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
         final_error = None
         worse("degraded", "the leader's last position is out of floating-point range: no final error")
     horizon = max(min(steps * scenario.run.dt, scenario.run.duration), scenario.run.dt) if steps else scenario.run.duration
-    ref, ideal_reason = ideal if ideal is not None else ideal_run(scenario, horizon)
+    ref, ideal_reason = (None, None) if ideal is False else ideal if ideal is not None else ideal_run(scenario, horizon)
     if ideal_reason:
         warnings.append(f"no ideal run to compare with: {ideal_reason}")
     misses_list = [d["deadline_misses"] for d in agents.values() if d.get("deadline_misses") is not None]
@@ -240,7 +241,7 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
     # the host, on the wall clock: a miss the plan does not explain is the host's, not the network's
     explained = None
     packet_faults = scenario.emulation == "packet" and bool(scenario.faults.links or scenario.faults.partitions)
-    if scenario.run.clock == "wall" and not packet_faults and steps and misses is not None:
+    if scenario.run.clock == "wall" and engine != "inproc" and not packet_faults and steps and misses is not None:
         explained = misses_the_plan_explains(scenario)
         excess, agent_steps = max(0, misses - explained), len(roster.AGENTS) * steps
         if excess > MISS_BUDGET * agent_steps:

@@ -25,13 +25,13 @@ from common.io.trace.format import (CHECKSUM_KEY, INVALID_SUFFIX, JSON_SCHEMAS, 
                                     TRACE_FORMAT, TraceError, host_lateness, json_schema, metadata_checksum,
                                     run_metadata, sealed, version)
 from common.io.trace.integrity import BadChunk, Integrity
-from common.io.trace.read import TraceContents, read_trace
+from common.io.trace.read import Collector, TraceContents, read_trace
 from common.io.trace.records import MAGIC
 from common.io.trace.recovery import recover
 from common.io.trace.writer import TraceWriter
 
 __all__ = [
-    "CHECKSUM_KEY", "INVALID_SUFFIX", "JSON_SCHEMAS", "MAGIC", "MESSAGE_ENCODING", "TRACE_FILE", "TRACE_FORMAT",
+    "CHECKSUM_KEY", "Collector", "INVALID_SUFFIX", "JSON_SCHEMAS", "MAGIC", "MESSAGE_ENCODING", "TRACE_FILE", "TRACE_FORMAT",
     "BadChunk", "Integrity", "TraceContents", "TraceError", "TraceWriter",
     "host_lateness", "json_schema", "metadata_checksum", "read_trace", "recover", "run_metadata", "sealed", "version",
 ]

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common import keys, messages, roster
-from common.io.trace.format import TRACE_FORMAT, TraceError, short
+from common.io.trace.format import TRACE_FORMAT, TraceError, ns, short
 from common.io.trace.integrity import Integrity
 from common.io.trace.records import mapped
 from common.io.trace.scan import Scan
@@ -155,6 +155,25 @@ def _source(out: TraceContents, channel) -> None:
     src = (channel.metadata or {}).get("zenoh_source")
     if src:
         out.sources[channel.topic].add(src)
+
+
+class Collector:
+    """A run's record without a file: :class:`TraceContents` of messages as they are published
+    (``add(key, payload, t)``, ``t`` in simulated seconds), decoded as :func:`read_trace` decodes
+    a trace's -- what the in-process world hands to the judge."""
+
+    def __init__(self, engine: str):
+        self.contents = TraceContents(metadata={"engine": engine})
+
+    def add(self, key: str, payload: bytes, t: float) -> None:
+        _take(self.contents, key, _Message(ns(t), payload))
+
+
+class _Message:
+    __slots__ = ("log_time", "data")
+
+    def __init__(self, log_time: int, data: bytes):
+        self.log_time, self.data = log_time, data
 
 
 def _take(out: TraceContents, topic: str, msg) -> None:
