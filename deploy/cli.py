@@ -283,8 +283,11 @@ def cmd_run(args) -> int:
         from common.io.judge import sentence
 
         print(sentence(summary, summary["trace"]))
-        _print_present({k: v for k, v in summary.items()
-                        if k not in (*_IN_SENTENCE, "processes", "state_latency_s", "netem", "links")})
+        shown = {k: v for k, v in summary.items() if k not in (*_IN_SENTENCE, "processes", "state_latency_s", "netem",
+                                                                "links", "launch_wall_s")}
+        if summary["wall_s"] is None:  # the launcher's outcome is not in the trace: its own measure
+            shown["launch_wall_s"] = summary["launch_wall_s"]
+        _print_present(shown)
         print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
         if summary.get("netem"):
             print_packet_links(summary["netem"])
@@ -409,9 +412,10 @@ def _print_review(result: dict) -> None:
 
     print(sentence(result, result["trace"]))
     integrity = result["integrity"]
-    note = {"truncated": "  (TRUNCATED: read up to its last complete record)",
-            "damaged": f"  (DAMAGED: {integrity['headline'].removeprefix('damaged: ')})"}.get(integrity["status"], "")
-    print(f"trace {result['trace']}{note}")
+    note = {"truncated": "(TRUNCATED: read up to its last complete record)",
+            "damaged": f"(DAMAGED: {integrity['headline'].removeprefix('damaged: ')})"}.get(integrity["status"])
+    if note:
+        print(f"trace {note}")
     meta = result["metadata"]
     print(f"run {meta.get('run_id')}  engine {meta.get('engine')}  time_scale {meta.get('time_scale')}  seed "
           f"{meta.get('seed')}  triseek {meta.get('triseek_version')}  zenoh {meta.get('zenoh_version')}  "
