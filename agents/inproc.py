@@ -154,6 +154,14 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     return InprocRun([a for a, _ in agents], positions, error, judge(record.contents, scenario, ideal=False))
 
 
+def planned_misses(scenario: Scenario) -> int:
+    """The deadline misses of ``scenario`` in virtual time: those its faults cause, against
+    which a wall-clock run's misses are the host's (:mod:`common.io.judge`)."""
+    if scenario.faults.empty:
+        return 0
+    return int(sum(a.stats.deadline_misses for a in run_inproc(scenario).agents))
+
+
 def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, bus: InMemoryBus, world: World | None = None,
              field: FieldService | None = None) -> None:
     """Run the agents' operation generators to completion in virtual time, in supersteps

@@ -289,8 +289,9 @@ class Launcher:
 
         injected = self.supervisor.injected + (self._coordinator.injected if self._coordinator is not None else [])
         watch = RecorderWatch(self._session, self.run_id, roster.LAUNCHER) if outcome != "finished" else None
-        self._session.put(keys.diag(self.run_id, roster.LAUNCHER), messages.encode(
-            messages.Diag(roster.LAUNCHER, 1, 0.0, launch_outcome(outcome, error, injected, self._ended_wall_s))))
+        self._session.put(keys.diag(self.run_id, roster.LAUNCHER), messages.encode(messages.Diag(
+            roster.LAUNCHER, 1, 0.0,
+            launch_outcome(outcome, error, injected, self._ended_wall_s, wall_misses_explained(self.scenario)))))
         if watch is not None:
             watch.wait(OUTCOME_WAIT_S)
         return True
@@ -514,6 +515,15 @@ def router_with_link_faults(scenario: Scenario, layout: str) -> str | None:
     return None
 
 
+def wall_misses_explained(scenario: Scenario) -> int | None:
+    """On the wall clock, the deadline misses the fault plan explains (``None`` elsewhere)."""
+    if scenario.run.clock != "wall":
+        return None
+    from agents.inproc import planned_misses
+
+    return planned_misses(scenario)
+
+
 @contextlib.contextmanager
 def _signals_deferred():
     """Ignore SIGINT and SIGTERM inside the block (restored after), in the main thread only."""
@@ -601,7 +611,9 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
 
         try:
             session.put(keys.diag(run_id, roster.LAUNCHER), messages.encode(messages.Diag(
-                roster.LAUNCHER, 1, 0.0, launch_outcome(outcome, error, injected, time.time() - start_wall if start_wall else None))))
+                roster.LAUNCHER, 1, 0.0, launch_outcome(outcome, error, injected,
+                                                        time.time() - start_wall if start_wall else None,
+                                                        wall_misses_explained(scenario)))))
             control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
         except Exception:  # the session may be going down: nothing more can be told
             pass

@@ -113,14 +113,18 @@ def sentence(verdict: dict, trace: str | None = None) -> str:
     return text + (f"; trace {trace}" if trace else "")
 
 
-def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s: float | None) -> dict:
+def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s: float | None,
+                   planned_misses: int | None = None) -> dict:
     """The launcher's word on the run, as it puts it in the trace (``launcher/diag``): whether
     it saw the run to its end (``finished``), an error that ended it, the process faults it
-    injected, the run's wall time from the start (s; negative: not started)."""
+    injected, the run's wall time from the start (s; negative: not started) and, on the wall
+    clock, the deadline misses the fault plan explains (those of the same scenario in virtual
+    time, :func:`agents.inproc.planned_misses`; -1: not computed)."""
     if outcome not in OUTCOMES:
         raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
     return {"status": outcome, "error": error or "", "injected": "; ".join(injected),
-            "wall_s": float(wall_s) if wall_s is not None else -1.0}
+            "wall_s": float(wall_s) if wall_s is not None else -1.0,
+            "planned_misses": int(planned_misses) if planned_misses is not None else -1}
 
 
 def failed(reason: str) -> Verdict:
@@ -176,7 +180,7 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
 
     # the launcher's word (runs of separate processes: the in-process world has none)
     engine = tr.metadata.get("engine")
-    wall_s = None
+    wall_s = planned_misses = None
     said = tr.service_diags.get(roster.LAUNCHER)
     injected = ProcessSchedule(scenario.faults).injected
     if isinstance(said, dict) and said.get("status") in OUTCOMES:
@@ -185,6 +189,8 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
         elif said["status"] == "interrupted":
             worse("interrupted", str(said.get("error") or "stopped by Ctrl-C"))
         injected = [s for s in str(said.get("injected") or "").split("; ") if s]
+        m = said.get("planned_misses")
+        planned_misses = m if type(m) is int and m >= 0 else None
         w = said.get("wall_s")
         wall_s = float(w) if type(w) in (int, float) and math.isfinite(w) and w >= 0 else None
     elif engine == "zenoh" and not tr.truncated:
@@ -242,7 +248,11 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
     explained = None
     packet_faults = scenario.emulation == "packet" and bool(scenario.faults.links or scenario.faults.partitions)
     if scenario.run.clock == "wall" and engine != "inproc" and not packet_faults and steps and misses is not None:
-        explained = misses_the_plan_explains(scenario)
+        explained = planned_misses if planned_misses is not None else 0 if scenario.faults.empty else None
+        if explained is None:
+            explained = 0
+            worse("degraded", "the launcher did not say how many deadline misses the fault plan explains: the "
+                              "misses cannot be told from the host's")
         excess, agent_steps = max(0, misses - explained), len(roster.AGENTS) * steps
         if excess > MISS_BUDGET * agent_steps:
             lat = host["host_lateness_ms"]
@@ -274,15 +284,6 @@ def host_figures(tr: TraceContents) -> dict:
         "state_latency_s": {r: {k: d.get(k) for k in ("latency_p50_s", "latency_p99_s", "latency_max_s")}
                             for r, d in sorted(diags.items())},
     }
-
-
-def misses_the_plan_explains(scenario) -> int:
-    """The deadline misses of the same scenario in virtual time: those the faults cause."""
-    if scenario.faults.empty:
-        return 0
-    from agents.inproc import run_inproc
-
-    return int(sum(a.stats.deadline_misses for a in run_inproc(scenario).agents))
 
 
 def _ms(v) -> str:
