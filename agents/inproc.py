@@ -98,7 +98,7 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
 
     With ``trace``, the bus is recorded into an MCAP trace there, as the recorder would;
     ``tap(key, payload, t)`` sees every message on the bus too; ``bound`` (from
-    :func:`common.theory.bound_of`) saves the trace writer computing it."""
+    :func:`common.bound.bound_of`) saves the trace writer computing it."""
     clock = VirtualClock()
     world = World(scenario, clock)
     writer = None

@@ -4,7 +4,7 @@ Over the final window of a run (the last :data:`FINAL_WINDOW_S` simulated second
 information any agent's g was formed from (D2), the fastest any agent moved and the largest
 formation error (D3), the steps without a gradient estimate or without a measurement (D6), and
 the leader's largest distance from the source. A sweep row carries them, so every run can be
-set against :func:`common.theory.delay_bound` at the age it actually saw.
+set against :func:`common.delay_bound.delay_bound` at the age it actually saw.
 """
 
 from __future__ import annotations

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from common import theory
+from common.bound import _json_ready
 from common.field import GaussianField, GaussianTerm
 from common.scenario import parse_scenario
 
@@ -164,14 +165,14 @@ def test_sampling_in_chunks_finds_the_same_constants(monkeypatch):
         GaussianTerm(2.0, (0.0, 0.0), ((0.02, 0.005), (0.005, 0.01))),
         GaussianTerm(1.0, (8.0, -3.0), ((0.05, 0.0), (0.0, 0.08))),
     ))
-    monkeypatch.setattr(theory, "SAMPLE_CHUNK", 10**9)
+    monkeypatch.setattr("common.field_constants.SAMPLE_CHUNK", 10**9)
     whole = theory.field_constants(f, np.zeros(2))
-    monkeypatch.setattr(theory, "SAMPLE_CHUNK", 997)  # not a divisor of the 2 x 121^2 points
+    monkeypatch.setattr("common.field_constants.SAMPLE_CHUNK", 997)  # not a divisor of the 2 x 121^2 points
     assert theory.field_constants(f, np.zeros(2)) == whole
 
 
 def test_non_finite_values_become_null_with_the_reason():
-    rep = theory._json_ready({"bound_m": float("inf"), "certificate": {"p_min_eig": float("nan")}, "reason": None})
+    rep = _json_ready({"bound_m": float("inf"), "certificate": {"p_min_eig": float("nan")}, "reason": None})
     assert rep["bound_m"] is None and rep["certificate"]["p_min_eig"] is None
     assert "bound_m" in rep["reason"] and "certificate.p_min_eig" in rep["reason"]
 

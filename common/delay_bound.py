@@ -1,0 +1,165 @@
+r"""Theorem 1's bound when the information an agent uses is up to ``delay`` s old (docs/delay-bound.md).
+
+:func:`delay_bound` iterates the derivation's settling fixed point from Theorem 1's LMI
+certificate (:func:`common.bound.bound_report`); :func:`delay_margin` finds the largest delay
+with a finite bound.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.bound import bound_report
+from common.scenario import Scenario
+
+#: Iterations of the settling fixed point (it converges geometrically where it converges).
+DELAY_FIXED_POINT_ITERATIONS = 10_000
+#: The fixed point is taken as converged when no quantity moves by more than this, relatively.
+DELAY_FIXED_POINT_RTOL = 1e-12
+#: Speeds (m/s) beyond which the fixed point is taken to have no solution.
+DELAY_FIXED_POINT_MAX_SPEED = 1e6
+
+
+def delay_bound(scenario: Scenario, delay: float, compensation: str | None = None, *, base: dict | None = None,
+                estimator: str | None = None, speed: float | None = None, hold: float | None = None) -> dict:
+    r"""Theorem 1's bound when every sample an agent uses is up to ``delay`` s old when it is used.
+
+    The derivation, each assumption named (D1-D6), is docs/delay-bound.md. ``hold`` is how long
+    each step's decision is held (the sample-and-hold of a discrete run: the scenario's ``dt`` by
+    default; 0 for the continuous law of the paper): information is then up to
+    :math:`D = d + h` old at any instant, and the leader's own base point up to ``h`` (``latest``)
+    or ``d + h`` (``aligned``). With :math:`\kappa = \sqrt{\gamma_1/(\lambda\,\sigma_{min}(P))}`
+    from the paper's LMI (``base``: a :func:`bound_report`, whose region, lambda and G_H are
+    used), iterate from zero to the least fixed point:
+
+    - the triangle's rows are at most :math:`\rho = \bar\Delta + \bar v\, d` (``latest``) or
+      :math:`\bar\Delta` (``aligned``) off the design rows; :math:`\sigma = \sigma_{min}(R^*) -
+      \sqrt 2 \rho > 0` (the non-degeneracy that replaces Lemma 1), :math:`\bar r_i = |r_i^*| + \rho`;
+    - the remainder of eq. (g): :math:`\epsilon = \frac{M_H}{2\sigma} \sum_i \bar r_i^2`, its
+      Lipschitz constant in the samples :math:`L_b`;
+    - :math:`\alpha_2 = k_0 (\epsilon + M_H \bar v d_b)`, :math:`b = \kappa\, \alpha_2`;
+    - the followers' aim error :math:`e = \bar v D` (stale leader) or, with ``predict``,
+      :math:`\min(2 \bar v d,\ k_0 \bar v d (M_H c_b + L_b c_s)) + \bar v h`; their formation
+      error :math:`\bar\Delta = e + \bar v h + \frac{k_0}{k_{min}} (M_H + L_b) \bar v d`;
+    - the speeds :math:`\bar v = \max(k_0(M_H(b + \bar v d_b) + \epsilon),
+      k_{max}(\bar\Delta + e) + k_0(M_H(b + \bar v D) + \epsilon))`,
+
+    which gives :math:`\limsup \|x_0 - x^*\| \le b` for a run whose settled speeds and formation
+    errors are at most the fixed point's (D3). At ``delay = hold = 0`` it is Theorem 1's bound
+    exactly. With ``speed``, D3's speed is given (e.g. what a run measured once settled) and only
+    the rest is iterated. Where the iteration finds no bound (the triangle can degenerate, the
+    speeds grow without limit) or Theorem 1 has none: ``bound_m`` is ``None`` and ``reason`` says why."""
+    compensation = compensation or scenario.compensation
+    estimator = estimator or scenario.estimator
+    hold = scenario.run.dt if hold is None else float(hold)
+    if compensation not in ("none", "predict"):
+        raise ValueError(f"compensation: expected 'none' or 'predict', got {compensation!r}")
+    for name, value in (("delay", delay), ("hold", hold), ("speed", 0.0 if speed is None else speed)):
+        if not (value >= 0 and np.isfinite(value)):
+            raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+    base = base if base is not None else bound_report(scenario)
+    out = {"delay_s": float(delay), "hold_s": hold, "compensation": compensation, "estimator": estimator,
+           "theorem1_bound_m": base["bound_m"], "region": base["constants"]["region"], "lambda": base["lambda"],
+           "bound_m": None, "kappa": None, "alpha2": None, "speed_bound_mps": None, "formation_error_bound_m": None,
+           "sigma_min_R": None, "sigma_min_R_star": None, "min_sine": None, "samples_within_m": None,
+           "conditional_on_speed_mps": speed, "iterations": 0, "status": None, "reason": None}
+    if base["bound_m"] is None:
+        out.update(status="no_theorem1_bound", reason=f"Theorem 1 gives no bound here: {base['reason']}")
+        return out
+    if scenario.noise_std:
+        out.update(status="noise", reason="measurement noise is not in the derivation (D6): no bound is claimed")
+        return out
+    if scenario.gradient_mode != "local":
+        out.update(status="gradient_mode", reason=f'[network] gradient = "{scenario.gradient_mode}": the derivation '
+                                                   'is for every agent forming its own g ("local")')
+        return out
+    consts = base["constants"]
+    m_h, l_h = consts["M_H_analytic_upper"], consts["L_H"]
+    k0, k1, k2 = scenario.gains.k0, scenario.gains.k1, scenario.gains.k2
+    k_min, k_max = min(k1, k2), max(k1, k2)
+    r_star = np.linalg.norm(scenario.formation, axis=1)
+    sigma_star = float(np.linalg.svd(scenario.formation, compute_uv=False)[-1])
+    kappa = base["bound_m"] / base["alpha2_star"]
+    d, h = float(delay), hold
+    latest = estimator == "latest"
+    d_b = h if latest else d + h  # how old the leader's base point can be
+    c_b, c_s = 3 * d + h + (0.0 if latest else d), 4 * d + h  # predictor: base and sample movement per v
+    out.update(kappa=kappa, sigma_min_R_star=sigma_star)
+    v, delta, b = (0.0 if speed is None else float(speed)), 0.0, 0.0
+    for n in range(1, DELAY_FIXED_POINT_ITERATIONS + 1):
+        rho = delta + (v * d if latest else 0.0)
+        sigma = sigma_star - float(np.sqrt(2.0)) * rho
+        if not sigma > 0:
+            out.update(status="degenerate", iterations=n,
+                       reason=f"the derivation gives no bound here: the sample triangle's rows can be {rho:.3g} m "
+                              f"off the design formation's, and sigma_min(R*) = {sigma_star:.3g} m (Lemma 1 is lost)")
+            return out
+        r_bar = r_star + rho
+        w = 0.5 * m_h * float(np.sum(r_bar**2))
+        eps = w / sigma
+        l_b = (float(np.sum(2 * m_h * r_bar + (5 / 6) * l_h * r_bar**2)) / sigma
+               + 2 * float(np.sqrt(2.0)) * w / sigma**2)
+        alpha2 = k0 * (eps + m_h * v * d_b)
+        b_new = kappa * alpha2
+        if compensation == "none":
+            e_aim = v * (d + h)
+        else:
+            e_aim = min(2 * v * d, k0 * v * d * (m_h * c_b + l_b * c_s)) + v * h
+        delta_new = e_aim + v * h + (k0 / k_min) * (m_h + l_b) * v * d
+        v_new = v if speed is not None else max(k0 * (m_h * (b_new + v * d_b) + eps),
+                                                k_max * (delta_new + e_aim) + k0 * (m_h * (b_new + v * (d + h)) + eps))
+        if not v_new < DELAY_FIXED_POINT_MAX_SPEED:
+            out.update(status="no_fixed_point", iterations=n,
+                       reason="the derivation gives no bound here: its speeds grow without limit")
+            return out
+        moved = max(abs(v_new - v), abs(delta_new - delta), abs(b_new - b))
+        v, delta, b = v_new, delta_new, b_new
+        if moved <= DELAY_FIXED_POINT_RTOL * max(v, delta, b, 1e-300):
+            break
+    else:
+        out.update(status="no_fixed_point", iterations=n,
+                   reason=f"the derivation gives no bound here: no fixed point within {n} iterations")
+        return out
+    rho = delta + (v * d if latest else 0.0)
+    r_bar = r_star + rho
+    reach = b + float(r_bar.max()) + v * (d + h)  # how far from x* the samples it uses can be (D1)
+    out.update(bound_m=b, alpha2=alpha2, speed_bound_mps=v, formation_error_bound_m=delta,
+               sigma_min_R=sigma_star - float(np.sqrt(2.0)) * rho, samples_within_m=reach, iterations=n,
+               min_sine=float((sigma_star - float(np.sqrt(2.0)) * rho) ** 2 / (r_bar[0] * r_bar[1])),
+               status="optimal")
+    radius = base.get("disc_radius_m")
+    if radius is not None and reach > radius:
+        out.update(bound_m=None, status="region",
+                   reason=f"the samples can be {reach:.3g} m from the source, beyond the disc of radius {radius:g} m "
+                          "the field constants hold on (D1)")
+        return out
+    if scenario.min_sine > out["min_sine"]:
+        out.update(bound_m=None, status="gate",
+                   reason=f"[network] min_sine = {scenario.min_sine:g} may refuse g from a triangle the derivation "
+                          f"allows (|sin θ12| >= {out['min_sine']:.3g}): a held leader is not in the derivation")
+    return out
+
+
+def delay_margin(scenario: Scenario, compensation: str | None = None, *, base: dict | None = None,
+                 estimator: str | None = None, hold: float | None = None, hi: float = 3600.0,
+                 tol: float = 1e-4) -> dict:
+    """The largest delay (s, to ``tol``) with a finite :func:`delay_bound`, by bisection (the
+    bound's finiteness is monotone in the delay: every term grows with it), and the bound there;
+    ``delay_margin_s`` is ``None`` when there is none even at no delay. Near the margin the
+    iteration converges slowly, and one that hits its cap counts as no bound: the margin found
+    errs low, never high."""
+    base = base if base is not None else bound_report(scenario)
+
+    def at(d):
+        return delay_bound(scenario, d, compensation, base=base, estimator=estimator, hold=hold)
+
+    at0 = at(0.0)
+    if at0["bound_m"] is None:
+        return {"delay_margin_s": None, "reason": at0["reason"], "at_margin": at0}
+    if at(hi)["bound_m"] is not None:
+        return {"delay_margin_s": hi, "reason": f"finite at least up to {hi:g} s (the search's end)", "at_margin": at(hi)}
+    lo = 0.0
+    while hi - lo > tol:
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if at(mid)["bound_m"] is not None else (lo, mid)
+    return {"delay_margin_s": lo, "reason": None, "at_margin": at(lo)}
