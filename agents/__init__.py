@@ -1,1 +1,1 @@
-"""The robot process and its step logic (the distributed runtime; see ARCHITECTURE.md)."""
+"""The robot process and its step logic, and the drivers that run it in each world (docs/step-semantics.md)."""

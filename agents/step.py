@@ -6,7 +6,7 @@ Zenoh, or the in-process scheduler of :mod:`agents.inproc` with a virtual clock 
 delivery. Messages reach the agent through :meth:`Agent.on_message`. The agent never reads a
 clock, a socket or a random generator itself.
 
-Step semantics (issue 3), for step ``k`` at :math:`t_k = k\,dt`:
+Step semantics (docs/step-semantics.md), for step ``k`` at :math:`t_k = k\,dt`:
 
 1. measure at :math:`x_i(k)` (field query, issued as soon as :math:`x_i(k)` is known);
 2. publish the step-``k`` state (in ``leader`` mode the leader publishes after step 4, with g);
@@ -309,7 +309,7 @@ class Agent:
     def run(self) -> Generator[Operation, object, None]:
         """The agent's life: steps ``0 .. N`` (``N = duration/dt``); the last only measures and publishes.
 
-        Policy when data is missing (README, *Agents under faults*): a step waits for the
+        Policy when data is missing (docs/step-semantics.md, *Agents under faults*): a step waits for the
         step-``k`` states of the peers that were on time at step ``k - 1`` until the deadline
         (``wait_timeouts``), then uses what is usable (:meth:`_velocity`); a failed field query
         leaves the step unpublished, and g is formed from the last whole samples held
@@ -421,10 +421,9 @@ class Agent:
 
         ``v0`` is the leader's mean velocity over the ``a`` seconds before ``t_s``, from the
         states held (:meth:`_trend`); where none is held that far back (early on, after a loss
-        gap), the velocity the leader sent (that of its last move). The instantaneous velocity
-        times ``a`` amplifies every jump of the leader's g by ``a`` (at 20 s of delay and 90 %
-        loss runs diverged to 5 km with it); the mean velocity is the displacement over the same
-        span, as smooth as the motion itself."""
+        gap), the velocity the leader sent (that of its last move). Not the instantaneous velocity:
+        times ``a`` it amplifies every jump of the leader's g by ``a``, whereas the mean velocity
+        is the displacement over the same span, as smooth as the motion itself."""
         if not self.predict:
             return leader.position
         age = k * self.dt - leader.stamp

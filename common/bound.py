@@ -32,7 +32,7 @@ def bound_report(
     disc_radius: float | None = None,
     gh: float | None = None,
 ) -> dict:
-    """The JSON report of ``triseek bound`` (keys documented in README)."""
+    """The JSON report of ``triseek bound`` (its keys: docs/commands.md, *triseek bound*)."""
     consts = field_constants(scenario.field, scenario.source, disc_radius)
     g_h = consts.G_H if gh is None else float(gh)
     k0, k1, k2 = scenario.gains.k0, scenario.gains.k1, scenario.gains.k2

@@ -4,7 +4,7 @@ This module only models and decides; the one network layer (:mod:`common.io.nete
 link decisions in every world, and the process faults have their one schedule in
 :mod:`common.process_faults`, which every world executes.
 
-A scenario's ``[faults]`` section (README, *Faults*) becomes a :class:`FaultPlan`:
+A scenario's ``[faults]`` section (docs/scenarios.md, *Faults*) becomes a :class:`FaultPlan`:
 
 - ``[[faults.links]]``: on the directed links ``from -> to`` (roles ``"0" "1" "2" "field"``
   or ``"*"``): a constant ``delay`` and a random ``jitter`` (simulated seconds; the delay of a

@@ -72,7 +72,8 @@ class GaussianField:
         """:math:`f(x)`, shape ``x.shape[:-1]``.
 
         Written out per component rather than with ``einsum``: this is the hot path of the
-        batch simulator and of every agent step, and elementwise ufuncs are ~4x faster here.
+        batch simulator and of every agent step, where elementwise in-place ufuncs are faster
+        (docs/benchmarks.md, *Core*).
         """
         x = _as_points(x)
         single = x.ndim == 1
@@ -105,8 +106,8 @@ class GaussianField:
         """:math:`f` at one point, bit for bit :meth:`value`'s: the same operations in the same
         order on Python floats (IEEE-754 double, as numpy's), and numpy's ``exp`` (``math.exp``
         differs in the last bit for some arguments). The field service's hot path: one query,
-        one point, where :meth:`value`'s array machinery is most of the cost (11 µs back to back,
-        58-77 µs right after a sleep here: docs/benchmarks.md)."""
+        one point, where :meth:`value`'s array machinery would be most of the cost
+        (docs/benchmarks.md)."""
         total = 0.0
         for n, (amp, (cx, cy), (qxx, qxy2, qyy)) in enumerate(self._packed):
             dx, dy = x - cx, y - cy

@@ -159,7 +159,7 @@ def steady_state(scenario: Scenario) -> np.ndarray:
 
 
 def report(scenario: Scenario, run: IdealRun, x_ss: np.ndarray) -> dict:
-    """The JSON report of ``triseek ideal`` (keys documented in README)."""
+    """The JSON report of ``triseek ideal`` (its keys: docs/commands.md, *triseek ideal*)."""
     return {
         "scenario": scenario.name,
         "source": scenario.source.tolist(),
@@ -219,7 +219,7 @@ def simulate_batch(
     initial = np.asarray(initial, float)
     formation = scenario.formation_for(initial)
     # Fortran order puts the run axis innermost in memory, so each per-agent, per-coordinate
-    # slice the law takes is a contiguous vector over runs (about 3x faster than C order).
+    # slice the law takes is a contiguous vector over runs (docs/benchmarks.md, *Core*).
     formation = np.asfortranarray(formation)
     f, gains, source = scenario.field, scenario.gains, scenario.source
     n_steps = int(round(duration / dt))

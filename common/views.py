@@ -49,7 +49,7 @@ FIXTURES, SCENE, TRAILS, TF = "/triseek/fixtures", "/triseek/scene", "/triseek/t
 FIELD, LOG = "/triseek/field", "/triseek/log"
 AGENT_PLOT = "triseek.agent_plot/1"
 #: Simulated seconds of path shown behind each robot, the spacing of its points, and how often
-#: the trails and the triangle are redrawn (views are decimated to keep a 500 s trace ~15 MB).
+#: the trails and the triangle are redrawn (decimated, to keep a trace small: docs/traces.md).
 TRAIL_S, TRAIL_POINT_S, TRAIL_EVERY_S, SCENE_EVERY_S = 100.0, 1.0, 5.0, 0.5
 #: A step still incomplete this many steps later is drawn with the states of it that arrived.
 STALE_STEPS = 10
@@ -273,9 +273,10 @@ def encode(msg: dict | bytes) -> bytes:
     return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
 
 
-# The two per-step views (transforms and plots) are formatted from templates: json.dumps of the
-# nested dicts was most of the recorder's cost. Every message is validated against its schema
-# in tests/test_review.py, so the templates cannot drift from the schemas unnoticed.
+# The two per-step views (transforms and plots) are formatted from templates, because json.dumps
+# of the nested dicts would be most of the recorder's cost (docs/benchmarks.md, *Traces*). Every
+# message is validated against its schema in tests/test_review.py, so the templates cannot drift
+# from the schemas unnoticed.
 _TF_ITEM = ('{"timestamp":%s,"parent_frame_id":"world","child_frame_id":"robot%d",'
             '"translation":{"x":%s,"y":%s,"z":0.0},"rotation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}}')
 _PLOT = ('{"timestamp":%s,"step":%d,"distance_to_source_m":%s,"formation_error_m":%s,"gradient_estimate":%s,'

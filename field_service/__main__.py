@@ -95,8 +95,8 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
         token = session.liveliness().declare_token(keys.alive(run_id, roster.FIELD))
         recorder = RecorderWatch(session, run_id, roster.FIELD)  # before the diag: the recorder ends on taking it
         log.info("alive; serving %s (noise std %g)", keys.field_sample(run_id), scenario.noise_std)
-        # block until told to stop; no periodic wake-ups (each one measurably delayed the agents'
-        # queries on this VM)
+        # block until told to stop, with no periodic wake-up: on a loaded host each one takes a
+        # core from the agents' queries (docs/benchmarks.md)
         while not stop.wait(3600):
             pass
         transport.undeclare_all()  # no new queries from here on (publishers come back on use)

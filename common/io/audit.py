@@ -31,8 +31,8 @@ def missing(tr: TraceContents, scenario: Scenario) -> list[str]:
                                   ("step rows", d.get("step_rows"), len(tr.steps.get(r, {})))):
             if type(count) is int and held < count:
                 out.append(f"the trace holds {held} of the {count} {what} {roster.name(r)} sent")
-    # the field service's diag is owed by traces whose agents count what they sent (written by
-    # this version on; older ones had no field diag in-process)
+    # the field service's diag is owed only by traces whose agents count what they sent: the
+    # older traces without those counts may have no field diag from an in-process run
     counted = any("states_published" in d for d in tr.diags.values() if isinstance(d, dict))
     if counted and roster.FIELD not in crashed and roster.FIELD not in tr.service_diags:
         out.append(f"the trace has no final diag from the {roster.name(roster.FIELD)}")

@@ -23,8 +23,8 @@ from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 #: Wall seconds a session's close() may take before the process exits without it.
 CLOSE_TIMEOUT_S = 3.0
 #: How long a process waits, after its final diag, for the recorder to say it holds it
-#: (:class:`RecorderWatch`): an agent on the wall clock and the field service on either (the
-#: launcher gives it FINISH_TIMEOUT_S = 20 s for that, its report thread and its close); an
+#: (:class:`RecorderWatch`): an agent on the wall clock and the field service on either (short
+#: enough to fit, with its report thread and its close, in the launcher's FINISH_TIMEOUT_S); an
 #: agent on the lockstep clock waits LOCKSTEP_PATIENCE_S, as its links do.
 RECORDED_WAIT_S = 10.0
 #: A recorder whose liveliness token has not come this long after the watch began is gone.
@@ -130,7 +130,7 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
         # before the session: Zenoh's threads, which run the callbacks, inherit it. On the
         # lockstep clock every process asks: nothing there waits for the wall, so priority
         # changes no result, only how soon the run's processes get a core on a busy host (a
-        # recorder left behind the real-time agents lost messages: docs/robustness.md)
+        # recorder left behind real-time agents can lose messages: docs/robustness.md)
         log.info("real-time scheduling: %s", ask_realtime())
     if not connect:
         return log, stop, scenario, None, 0
@@ -221,8 +221,8 @@ class RecorderWatch:
     whether the recorder is there at all (its ``alive`` token). Made before the diag is sent --
     the recorder may take it and finish at once -- and waited on after.
 
-    Zenoh's close gives up after 10 s, dropping what is still queued, so a process that closed
-    while the recorder was behind (stopped, starved) lost its last states and its diag
+    Zenoh's close gives up after 10 s, dropping what is still queued: a process that closed
+    while the recorder was behind (stopped, starved) would lose its last states and its diag
     (docs/step-semantics.md, *After the last step*)."""
 
     def __init__(self, session, run_id: str, role: str):
@@ -340,8 +340,8 @@ def stop_event() -> threading.Event:
 
     The handler never touches the event itself: Python runs it on the main thread between two
     bytecodes, possibly inside ``Event.set``/``wait`` holding the event's lock, and a second
-    ``set`` there deadlocks the process for good (seen: an agent hung on three nested SIGTERMs
-    after its launcher was SIGKILLed). It only writes a byte to a pipe; a thread of its own
+    ``set`` there deadlocks the process for good (docs/robustness.md). It only writes a byte to
+    a pipe; a thread of its own
     reads it and sets the event. ``ev.signalled`` is set by a signal only, for a process whose
     ``ev`` is also set by a stop message (the field service's final wait ends on a signal)."""
     ev = threading.Event()

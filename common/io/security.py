@@ -12,7 +12,7 @@ what that peer's role needs (:func:`access_control`). In a peer mesh every proce
 ACL and checks its ingress, so no router is needed; in the router layout the router carries it
 (every client's only link is the router's).
 
-What Zenoh 1.10.2 needs here (measured, see docs/security.md): the listening side's
+What Zenoh 1.10.2 requires of them (docs/security.md): the listening side's
 certificate must name the address it is dialled at (an IP SAN for ``tls/127.0.0.1:…``); keys
 are PKCS8 PEM; a subscriber's ``declare_subscriber`` must be admitted at the publisher.
 """

@@ -110,15 +110,13 @@ LOCKSTEP_PATIENCE_S = 60.0
 
 #: Zenoh's tokio runtimes (``ZENOH_RUNTIME``, RON): every one handed over to ``app``, one worker
 #: thread. By default a process runs five runtimes on six threads (``rx`` two, ``tx``, ``net``,
-#: ``acc``, ``app``) and a message crosses two or three of them; here, where every process
-#: sleeps between a few messages a step, each crossing is a thread wake-up. Measured in six
-#: pairs of alternating 200 s wall runs at time_scale 10 (`triseek run paper-field1 --clock wall
-#: --time-scale 10 --duration 200`), lower in every pair: CPU per agent step by 8-24 %, per field
-#: query by 10-26 %, state delivery p50 by 12-29 %. It relies on zenoh-python's default
-#: callbacks (``indirect=True``: each runs on a Python thread of its own): a callback on Zenoh's
-#: one thread that blocked -- a put waiting on a full queue -- would stop every link of the
-#: process. Each process logs the value it runs with (:func:`common.io.proc.start`). The router
-#: layout's router has it too (tested, not measured).
+#: ``acc``, ``app``) and a message crosses two or three of them; where every process sleeps
+#: between a few messages a step, each crossing is a thread wake-up, so one runtime costs less
+#: CPU and delay per message (docs/benchmarks.md, *One Zenoh runtime thread a process*). It
+#: relies on zenoh-python's default callbacks (``indirect=True``: each runs on a Python thread
+#: of its own): a callback on Zenoh's one thread that blocked -- a put waiting on a full queue --
+#: would stop every link of the process. Each process logs the value it runs with
+#: (:func:`common.io.proc.start`); the router layout's router runs with it too.
 ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
 
 
@@ -150,12 +148,10 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     # Zenoh 1.x sends a put, query or reply of 3 KB or more between processes on one host
-    # through a shared-memory pool (on by default, allocated lazily), past the link and its TLS.
-    # Measured here: a report put from a SCHED_FIFO agent reached a recorder that had fallen
-    # behind in 7 of 7 runs only for the first few (the trace held 251-651 of 1001 step rows per
-    # agent, every small state arrived), and the first such put blocked 9-13 ms while the pool
-    # was made (the wall clock's misses at steps 50 and 100). Off, whatever a config file says:
-    # every message goes through the link (docs/robustness.md).
+    # through a shared-memory pool (on by default, allocated lazily), past the link and its TLS:
+    # a recorder that falls behind loses the large messages (the reports) that go that way, and
+    # the first one blocks while the pool is made. Off, whatever a config file says: every
+    # message goes through the link (docs/robustness.md).
     conf.insert_json5("transport/shared_memory/enabled", "false")
     if patience_s is not None:
         conf.insert_json5("transport/link/tx/lease", str(int(patience_s * 1000)))
