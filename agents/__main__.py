@@ -20,6 +20,22 @@ from common.io.transport import LOCKSTEP_PATIENCE_S
 
 
 def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: float) -> int:
+    """Run agent ``role`` of run ``run_id`` to its end; the process's exit code (module docstring).
+
+    Parameters
+    ----------
+    role : str
+        The agent's role, ``"0"`` (the leader), ``"1"`` or ``"2"`` (:mod:`common.roster`).
+    scenario_path : str
+        The scenario TOML file (the launcher's resolved copy in a launched run).
+    run_id : str
+        The run id, one key chunk (:func:`common.keys.check_run_id`).
+    zenoh_args : argparse.Namespace
+        The transport flags of :func:`common.io.proc.add_zenoh_arguments`.
+    start_timeout : float
+        Wall seconds to wait for the links to the peers and the field service, and again for
+        the launcher's start message.
+    """
     import zenoh
 
     from agents.lockstep import LockstepAgent, LockstepError

@@ -96,9 +96,26 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
                bound: dict | None = None) -> InprocRun:
     """Run ``scenario`` in the in-process world and return the agents and their trajectories.
 
-    With ``trace``, the bus is recorded into an MCAP trace there, as the recorder would;
-    ``tap(key, payload, t)`` sees every message on the bus too; ``bound`` (from
-    :func:`common.bound.bound_of`) saves the trace writer computing it."""
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's scenario, faults included.
+    run_id : str
+        The run id its keys are spelled with (:mod:`common.keys`).
+    trace : Path, optional
+        Record the bus into an MCAP trace there, as the recorder would.
+    tap : callable, optional
+        ``tap(key, payload, t)`` sees every message on the bus, at simulated time ``t`` (s).
+    bound : dict, optional
+        Theorem 1's bound for the trace's metadata (:func:`common.bound.bound_of`), which saves
+        the trace writer computing it.
+
+    Returns
+    -------
+    InprocRun
+        The agents, their positions ``(N + 1, 3, 2)`` m at each step, the leader's final
+        distance from the source (m) and the run's status.
+    """
     clock = VirtualClock()
     world = World(scenario, clock)
     writer = None
@@ -160,8 +177,26 @@ def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, bus: InMem
     condition holds or whose deadline has come); what they publish reaches the receivers when
     the superstep ends. Supersteps repeat while they deliver something or move an agent; then
     virtual time jumps to the earliest of the agents' wake times and the clock's events
-    (deliveries, crashes, pauses), which run first. Without a ``world`` (tests), queries are
-    answered at once by the bus's server.
+    (deliveries, crashes, pauses), which run first.
+
+    Parameters
+    ----------
+    agents : list of (Agent, transport)
+        Each agent with its transport (the transport answers its queries without a ``world``).
+    clock : VirtualClock
+        The run's clock; the scheduler moves it.
+    bus : InMemoryBus
+        The bus whose deliveries are held for the length of a superstep.
+    world : World, optional
+        The processes' lives and the field query's rule; without it (tests), queries are
+        answered at once by the bus's server.
+    field : FieldService, optional
+        The field service that answers the queries (with ``world``).
+
+    Raises
+    ------
+    RuntimeError
+        If no operation of any agent can ever complete (the scheduler is stuck).
     """
     transports = {a.role: t for a, t in agents}
 

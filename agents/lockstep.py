@@ -120,8 +120,22 @@ class Arrivals:
 
 
 class LockstepAgent:
-    """Agent ``agent`` driven by ticks; ``zenoh`` is its :class:`~common.io.transport.ZenohTransport`,
-    ``layer`` the run's :class:`~common.io.netem.LinkLayer`."""
+    """An agent driven by the lockstep coordinator's ticks.
+
+    Parameters
+    ----------
+    agent : Agent
+        The agent; its clock and ``publish`` are taken over here.
+    zenoh : ZenohTransport
+        The process's transport (:class:`~common.io.transport.ZenohTransport`), without faults:
+        the ticks say what to take, and the network layer is applied here.
+    layer : LinkLayer
+        The run's network layer (:class:`~common.io.netem.LinkLayer`) and process-fault schedule.
+    run_id : str
+        The run id its keys are spelled with.
+    stop : threading.Event
+        Set to end the run; every blocked wait then raises :class:`~common.io.clock.Interrupted`.
+    """
 
     def __init__(self, agent: Agent, zenoh, layer, run_id: str, stop: threading.Event):
         self.agent, self.zenoh, self.layer, self.run_id, self.stop = agent, zenoh, layer, run_id, stop

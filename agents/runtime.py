@@ -42,10 +42,27 @@ class Inbox:
 
 
 def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threading.Event) -> None:
-    """Run ``agent.run()`` to the end on ``clock``; raises :class:`Interrupted` if ``stop`` is set.
+    """Run ``agent.run()`` to the end on ``clock``.
 
-    ``transport`` is the agent's :class:`~common.io.netem.FaultyTransport`: its ``query`` takes
-    the step's deadline and applies the field links' faults."""
+    Parameters
+    ----------
+    agent : Agent
+        The agent whose operations are carried out.
+    inbox : Inbox
+        Serialises the agent with the transport's callbacks and sends its queued publications.
+    transport : FaultyTransport
+        The agent's :class:`~common.io.netem.FaultyTransport`: its ``query`` takes the step's
+        deadline and applies the field links' faults.
+    clock : WallClock
+        The run's clock, from the launcher's start time.
+    stop : threading.Event
+        Set to end the run early.
+
+    Raises
+    ------
+    Interrupted
+        If ``stop`` is set.
+    """
     gen = agent.run()
     with inbox.cond:
         op = next(gen)

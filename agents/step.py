@@ -132,12 +132,25 @@ class AgentStats:
 
 
 class Agent:
-    """Agent ``role`` (``"0"`` = the leader; :mod:`common.roster`) of ``scenario`` in run ``run_id``.
+    """Agent ``role`` of ``scenario`` in run ``run_id``.
 
-    ``publish(key, payload)`` sends on the bus (a :class:`~common.io.transport.Transport`'s
-    ``publish``). ``clock`` (a :class:`~common.io.clock.Clock`, settable later: the distributed
-    agent only has one once the start time is known) gives simulated time (to count late steps
-    and stamp receive reports) and the ``wall`` stamp of outgoing messages.
+    Parameters
+    ----------
+    role : str
+        ``"0"`` (the leader), ``"1"`` or ``"2"`` (:mod:`common.roster`); ``ValueError`` for
+        any other role.
+    scenario : Scenario
+        The run's scenario: initial position, formation, gains, ``dt``, duration and the
+        ``[network]`` policy (estimator, staleness, compensation, gate).
+    run_id : str
+        The run id its keys are spelled with.
+    publish : callable or None
+        ``publish(key, payload)`` sends on the bus (a :class:`~common.io.transport.Transport`'s
+        ``publish``); a driver may set it later.
+    clock : Clock, optional
+        Gives simulated time (to count late steps and stamp receive reports) and the ``wall``
+        stamp of outgoing messages (:class:`~common.io.clock.Clock`). Settable later: the
+        distributed agent only has one once the start time is known.
     """
 
     def __init__(self, role: str, scenario: Scenario, run_id: str,

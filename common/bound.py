@@ -32,7 +32,30 @@ def bound_report(
     disc_radius: float | None = None,
     gh: float | None = None,
 ) -> dict:
-    """The JSON report of ``triseek bound`` (its keys: docs/commands.md, *triseek bound*)."""
+    r"""The JSON report of ``triseek bound`` (its keys: docs/commands.md, *triseek bound*).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Field, source, formation and gains.
+    lam : float or None
+        The decay rate :math:`\lambda` of eq. (LMI), 1/s (ignored with ``best_lambda``).
+    best_lambda : bool
+        Search :math:`\lambda \in (0, 2\min(k_1, k_2, k_0 \min|\mathrm{eig}\,\nabla^2 f(x^*)|))`
+        for the smallest bound of eq. (thMain) instead.
+    disc_radius : float, optional
+        The field constants (Assumption 1) over the disc :math:`\|x - x^*\| \le` this, metres;
+        ``None``: over the plane.
+    gh : float, optional
+        :math:`G_H` given instead of computed (signal units per m^2).
+
+    Returns
+    -------
+    dict
+        ``bound_m`` (``None`` when there is none), ``status`` and ``reason``, the constants,
+        :math:`\alpha_1`, :math:`\alpha_2^*`, the certificate's figures and
+        ``max_feasible_gh``; every non-finite number as ``None``.
+    """
     consts = field_constants(scenario.field, scenario.source, disc_radius)
     g_h = consts.G_H if gh is None else float(gh)
     k0, k1, k2 = scenario.gains.k0, scenario.gains.k1, scenario.gains.k2

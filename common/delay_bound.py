@@ -24,13 +24,11 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
                 estimator: str | None = None, speed: float | None = None, hold: float | None = None) -> dict:
     r"""Theorem 1's bound when every sample an agent uses is up to ``delay`` s old when it is used.
 
-    The derivation, each assumption named (D1-D6), is docs/delay-bound.md. ``hold`` is how long
-    each step's decision is held (the sample-and-hold of a discrete run: the scenario's ``dt`` by
-    default; 0 for the continuous law of the paper): information is then up to
-    :math:`D = d + h` old at any instant, and the leader's own base point up to ``h`` (``latest``)
-    or ``d + h`` (``aligned``). With :math:`\kappa = \sqrt{\gamma_1/(\lambda\,\sigma_{min}(P))}`
-    from the paper's LMI (``base``: a :func:`bound_report`, whose region, lambda and G_H are
-    used), iterate from zero to the least fixed point:
+    The derivation, each assumption named (D1-D6), is docs/delay-bound.md. With a hold ``h``
+    information is up to :math:`D = d + h` old at any instant, and the leader's own base point
+    up to ``h`` (``latest``) or ``d + h`` (``aligned``). With
+    :math:`\kappa = \sqrt{\gamma_1/(\lambda\,\sigma_{min}(P))}` from the paper's LMI
+    (``base``), iterate from zero to the least fixed point:
 
     - the triangle's rows are at most :math:`\rho = \bar\Delta + \bar v\, d` (``latest``) or
       :math:`\bar\Delta` (``aligned``) off the design rows; :math:`\sigma = \sigma_{min}(R^*) -
@@ -46,9 +44,36 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
 
     which gives :math:`\limsup \|x_0 - x^*\| \le b` for a run whose settled speeds and formation
     errors are at most the fixed point's (D3). At ``delay = hold = 0`` it is Theorem 1's bound
-    exactly. With ``speed``, D3's speed is given (e.g. what a run measured once settled) and only
-    the rest is iterated. Where the iteration finds no bound (the triangle can degenerate, the
-    speeds grow without limit) or Theorem 1 has none: ``bound_m`` is ``None`` and ``reason`` says why."""
+    exactly. Where the iteration finds no bound (the triangle can degenerate, the speeds grow
+    without limit) or Theorem 1 has none: ``bound_m`` is ``None`` and ``reason`` says why.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Field, formation, gains, ``dt`` and the ``[network]`` policy.
+    delay : float
+        :math:`d`, the largest age (simulated s) of a sample when it is used (D2).
+    compensation : str, optional
+        ``"none"`` (followers aim at the stale leader) or ``"predict"``; default: the scenario's.
+    base : dict, optional
+        Theorem 1's :func:`~common.bound.bound_report` (its region, lambda and G_H are used);
+        default: computed for ``scenario`` over the plane.
+    estimator : str, optional
+        ``"latest"`` or ``"aligned"``; default: the scenario's.
+    speed : float, optional
+        D3's speed bound given (m/s: e.g. what a run was seen to move at once settled); only
+        the rest is iterated. Default: iterated too.
+    hold : float, optional
+        :math:`h`, how long each step's decision is held (simulated s; the sample-and-hold of a
+        discrete run): default the scenario's ``dt``; 0 for the continuous law of the paper.
+
+    Returns
+    -------
+    dict
+        ``bound_m`` (m, or ``None``), ``status``, ``reason``, the fixed point's speed and
+        formation-error bounds, :math:`\kappa`, :math:`\alpha_2`, ``iterations`` and the
+        inputs.
+    """
     compensation = compensation or scenario.compensation
     estimator = estimator or scenario.estimator
     hold = scenario.run.dt if hold is None else float(hold)
@@ -143,11 +168,29 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
 def delay_margin(scenario: Scenario, compensation: str | None = None, *, base: dict | None = None,
                  estimator: str | None = None, hold: float | None = None, hi: float = 3600.0,
                  tol: float = 1e-4) -> dict:
-    """The largest delay (s, to ``tol``) with a finite :func:`delay_bound`, by bisection (the
-    bound's finiteness is monotone in the delay: every term grows with it), and the bound there;
-    ``delay_margin_s`` is ``None`` when there is none even at no delay. Near the margin the
-    iteration converges slowly, and one that hits its cap counts as no bound: the margin found
-    errs low, never high."""
+    """The largest delay with a finite :func:`delay_bound`, by bisection, and the bound there.
+
+    The bound's finiteness is monotone in the delay (every term grows with it). Near the margin
+    the iteration converges slowly, and one that hits its cap counts as no bound: the margin
+    found errs low, never high.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        As for :func:`delay_bound`.
+    compensation, base, estimator, hold
+        As for :func:`delay_bound`.
+    hi : float
+        The end of the search, simulated seconds of delay.
+    tol : float
+        The bisection's tolerance, simulated seconds.
+
+    Returns
+    -------
+    dict
+        ``delay_margin_s`` (``None`` when there is no bound even at no delay; ``hi`` when the
+        bound is finite up to it), ``reason`` and ``at_margin``, the :func:`delay_bound` there.
+    """
     base = base if base is not None else bound_report(scenario)
 
     def at(d):

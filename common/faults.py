@@ -163,7 +163,19 @@ def _inert(spec: LinkSpec) -> bool:
 
 
 class LinkFaults:
-    """What happens to each message on one directed link: :meth:`decide`."""
+    """What happens to each message on one directed link: :meth:`decide`.
+
+    Parameters
+    ----------
+    src, dst : str
+        The link's ends (roles of :data:`common.roster.LINK_ENDS`).
+    seed : int
+        The scenario's seed; with the link's ends it seeds every decision.
+    spec : LinkSpec
+        Delay, jitter, loss (Bernoulli or bursty) and duplication of the link.
+    partitions : tuple of Partition
+        The partitions that cut this link.
+    """
 
     def __init__(self, src: str, dst: str, seed: int, spec: LinkSpec, partitions: tuple[Partition, ...] = ()):
         self.src, self.dst, self.seed, self.spec, self.partitions = src, dst, seed, spec, partitions

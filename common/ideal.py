@@ -80,10 +80,31 @@ def simulate(
     atol: float = 1e-10,
     time_limit: float | None = TIME_LIMIT_S,
 ) -> IdealRun:
-    """Integrate the ideal closed loop from ``initial`` (default: the scenario's) for ``duration`` s.
+    """Integrate the ideal closed loop (eqs. xiDot, vi, g) with DOP853.
 
-    Raises :class:`IdealTimeLimit` after ``time_limit`` wall seconds (``None``: no limit) and
-    :class:`IdealError` if the integrator fails."""
+    Parameters
+    ----------
+    scenario : Scenario
+        Field, formation, gains, initial positions and duration.
+    duration : float, optional
+        Simulated seconds (default: the scenario's).
+    initial : array ``(3, 2)``, optional
+        Initial positions, metres (default: the scenario's); the formation is then oriented
+        for them (Assumption 2).
+    samples : int
+        Points of the uniform output grid, to which the integrator's own steps are added.
+    rtol, atol : float
+        ``solve_ivp``'s tolerances (``atol`` in metres).
+    time_limit : float or None
+        Wall seconds the solve may take (``None``: no limit).
+
+    Raises
+    ------
+    IdealTimeLimit
+        After ``time_limit`` wall seconds.
+    IdealError
+        If the integrator fails.
+    """
     duration = scenario.run.duration if duration is None else float(duration)
     x_init = scenario.initial if initial is None else np.asarray(initial, float)
     formation = scenario.formation if initial is None else scenario.formation_for(x_init)
@@ -211,10 +232,27 @@ def random_initial_conditions(scenario: Scenario, n: int, seed: int, spread: flo
 def simulate_batch(
     scenario: Scenario, initial: np.ndarray, duration: float, dt: float, time_limit: float | None = TIME_LIMIT_S
 ) -> BatchResult:
-    """Fixed-step RK4 of the ideal closed loop for ``initial`` of shape ``(n, 3, 2)``, all at once.
+    """Fixed-step RK4 of the ideal closed loop for many initial conditions at once.
 
-    The formation is oriented per run (Assumption 2 depends on the initial positions). Raises
-    :class:`IdealTimeLimit` after ``time_limit`` wall seconds (``None``: no limit).
+    The formation is oriented per run (Assumption 2 depends on the initial positions).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        Field, formation and gains.
+    initial : array ``(n, 3, 2)``
+        Initial positions of the ``n`` runs, metres.
+    duration : float
+        Simulated seconds.
+    dt : float
+        RK4 step, simulated seconds.
+    time_limit : float or None
+        Wall seconds the batch may take (``None``: no limit).
+
+    Raises
+    ------
+    IdealTimeLimit
+        After ``time_limit`` wall seconds.
     """
     initial = np.asarray(initial, float)
     formation = scenario.formation_for(initial)

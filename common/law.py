@@ -149,7 +149,25 @@ def _check_positions(positions: np.ndarray) -> np.ndarray:
 
 
 def gradient_estimate_3(p0, p1, p2, f0: float, f1: float, f2: float) -> tuple[float, float]:
-    """:func:`gradient_estimate` for one triangle: positions ``(x, y)``, measurements; ``(gx, gy)``."""
+    r""":func:`gradient_estimate` for one triangle (eq. g), on floats, bit for bit its result.
+
+    Parameters
+    ----------
+    p0, p1, p2 : pair of float
+        Positions :math:`x_0, x_1, x_2` as ``(x, y)``, metres.
+    f0, f1, f2 : float
+        The measurements taken there, signal units.
+
+    Returns
+    -------
+    (gx, gy) : pair of float
+        Estimate of :math:`\nabla f(x_0)`, signal units per metre.
+
+    Raises
+    ------
+    SingularFormationError
+        If :math:`|\sin\theta_{12}| < 10^{-9}` (collinear or coincident agents).
+    """
     r1x = p1[0] - p0[0]
     r1y = p1[1] - p0[1]
     r2x = p2[0] - p0[0]
@@ -166,7 +184,25 @@ def gradient_estimate_3(p0, p1, p2, f0: float, f1: float, f2: float) -> tuple[fl
 
 
 def velocity_of(i: int, x0, xi, g, formation, gains: Gains) -> tuple[float, float]:
-    """Agent ``i``'s row of :func:`velocities`: leader position ``x0``, own ``xi``, estimate ``g``."""
+    r"""Agent ``i``'s row of :func:`velocities` (eq. vi), on floats, bit for bit its result.
+
+    Parameters
+    ----------
+    i : int
+        Agent index, 0 (the leader), 1 or 2.
+    x0, xi : pair of float
+        The leader's position and agent ``i``'s own, metres.
+    g : pair of float
+        The gradient estimate (eq. g), signal units per metre.
+    formation : sequence of 2 pairs of float
+        :math:`r_1^*, r_2^*`, metres (unused for the leader).
+    gains : Gains
+
+    Returns
+    -------
+    (vx, vy) : pair of float
+        Metres per second.
+    """
     cx, cy = gains.k0 * g[0], gains.k0 * g[1]
     if i == 0:
         return cx, cy

@@ -56,7 +56,26 @@ def system_matrices(hess_star: np.ndarray, k0: float, k1: float, k2: float):
 
 
 def lmi_matrix(a, b, c1, alpha1, lam, P, tau, gamma1, gamma2) -> np.ndarray:
-    """The 12x12 left-hand side of eq. (LMI) for numeric values (numpy)."""
+    r"""The 12x12 left-hand side of eq. (LMI) for numeric values (numpy).
+
+    Parameters
+    ----------
+    a, b, c1 : array ``(6, 6)``, ``(6, 2)``, ``(2, 6)``
+        :math:`A, B, C_1` of eq. (ChiDot) (:func:`system_matrices`).
+    alpha1 : float
+        :math:`\alpha_1 = 2 G_H k_0` of Lemma 2, 1/s.
+    lam : float
+        The decay rate :math:`\lambda > 0`, 1/s.
+    P : array ``(6, 6)``
+        The symmetric certificate :math:`P`.
+    tau, gamma1, gamma2 : float
+        The S-procedure multiplier :math:`\tau` and the weights :math:`\gamma_1, \gamma_2`.
+
+    Returns
+    -------
+    array ``(12, 12)``
+        Negative definite exactly when the certificate proves eq. (LMI).
+    """
     pb = P @ b
     z = np.zeros((2, 2))
     i2 = np.eye(2)

@@ -16,10 +16,29 @@ FINAL_WINDOW_S = 100.0
 
 
 def final_window(positions: np.ndarray, rows: dict, source: np.ndarray, formation: np.ndarray, dt: float) -> dict:
-    """``positions`` (N + 1, 3, 2) at each step (NaN where an agent published none), ``rows``:
-    per agent, its :class:`~common.messages.StepRow` list, ``formation`` the design rows (2, 2).
-    The age is ``None`` where no step in the window formed a g; speed and formation error are
-    ``None`` when a position in the window is unknown (a step without a measurement)."""
+    """The settled quantities of one run over its last :data:`FINAL_WINDOW_S` (module docstring).
+
+    Parameters
+    ----------
+    positions : array ``(N + 1, 3, 2)``
+        Every agent's position at each step, metres (NaN where an agent published none).
+    rows : dict
+        Per agent, its :class:`~common.messages.StepRow` list.
+    source : array ``(2,)``
+        :math:`x^*`, metres.
+    formation : array ``(2, 2)``
+        The design rows :math:`r_1^*, r_2^*`, metres.
+    dt : float
+        The control period, simulated seconds.
+
+    Returns
+    -------
+    dict
+        ``info_age_final_s`` (``None`` where no step in the window formed a g),
+        ``speed_final_mps`` and ``formation_error_final_m`` (``None`` when a position in the
+        window is unknown: a step without a measurement), ``no_gradient_final_steps``,
+        ``unmeasured_final_steps``, ``max_error_final_m``, ``final_window_s``.
+    """
     n = positions.shape[0] - 1
     first = max(0, n - int(round(FINAL_WINDOW_S / dt)))
     ages, without, unmeasured = [], 0, 0

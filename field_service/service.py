@@ -24,8 +24,23 @@ REPORT_EVERY_QUERIES = 150
 
 
 class FieldService:
-    """``clock`` (settable later, see :class:`agents.step.Agent`) stamps receipts and replies;
-    ``publish(key, payload)`` sends the receive reports of run ``run_id`` (none without it)."""
+    """The field service of one run: answers queries and notes what it took.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The field, the sensor noise's standard deviation and the seed.
+    run_id : str
+        The run id the report key is spelled with.
+    publish : callable, optional
+        ``publish(key, payload)`` sends the receive reports (none without it).
+    clock : Clock, optional
+        Stamps receipts and replies in simulated time; settable later, as
+        :class:`agents.step.Agent`'s.
+    wall : callable, optional
+        ``wall() -> float``: the Unix time (s) replies are stamped with, even before the run's
+        clock is known (a query can beat the start message); by default the clock's.
+    """
 
     def __init__(self, scenario: Scenario, run_id: str = "", publish=None, clock=None, wall=None):
         self.scenario = scenario

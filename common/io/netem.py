@@ -78,12 +78,26 @@ class LinkLayer:
     def answer(self, agent: str, payload: bytes, now: float, deadline: float,
                ask: Callable[[bytes, float], bytes | None]) -> tuple[float, bytes | None]:
         """``(t, reply)`` for a query agent ``agent`` issues at ``now`` in virtual time: when the
-        reply is in hand, or ``(deadline, None)`` when it gives up. ``ask(payload, t_arr)`` is the
-        field service answering, having taken the query at ``t_arr``.
+        reply is in hand, or ``(deadline, None)`` when it gives up.
 
         The rule of both worlds: a reply counts if the injected delays (both links, a pause of
         the field service) end by the step's deadline -- for a query issued after its deadline
-        (an agent catching up), only a reply without injected delay counts."""
+        (an agent catching up), only a reply without injected delay counts.
+
+        Parameters
+        ----------
+        agent : str
+            The querying agent's role.
+        payload : bytes
+            The encoded :class:`~common.messages.FieldQuery`.
+        now : float
+            Simulated time the query is issued, s.
+        deadline : float
+            Simulated time after which the reply cannot count, s.
+        ask : callable
+            ``ask(payload, t_arr) -> reply or None``: the field service answering, having taken
+            the query at simulated time ``t_arr``.
+        """
         deadline = max(deadline, now)
         t_arr = self.query_arrival(agent, messages.peek(payload)[1], now, now)
         if t_arr is None:
@@ -104,11 +118,24 @@ class LinkLayer:
 class FaultyTransport:
     """Role ``role``'s view of the network: ``inner`` with the layer's link faults applied on ``clock``.
 
-    ``deliver(callback, key, payload)`` hands a message that survived the link to its receiver
-    (by default it calls ``callback``; the in-process world holds messages for a paused or
-    crashed receiver). ``clock`` may be set later (a process only has its run clock once the
-    start message has come); until then messages pass unfaulted and are counted in
-    :attr:`unfaulted`. ``stop`` ends the waits of :meth:`query`.
+    Parameters
+    ----------
+    inner : Transport
+        The transport underneath (in memory, Zenoh, or the lockstep agent's arrivals).
+    role : str
+        The role whose receiving ends of the links are faulted here.
+    layer : LinkLayer
+        The run's link decisions and who applies them.
+    clock : Clock, optional
+        The run's clock the delays are waited on. May be set later (a process only has its run
+        clock once the start message has come); until then messages pass unfaulted and are
+        counted in :attr:`unfaulted`.
+    deliver : callable, optional
+        ``deliver(callback, key, payload)`` hands a message that survived the link to its
+        receiver (by default it calls ``callback``; the in-process world holds messages for a
+        paused or crashed receiver).
+    stop : threading.Event, optional
+        Ends the waits of :meth:`query`.
     """
 
     def __init__(self, inner, role: str, layer: LinkLayer, clock=None, deliver: Deliver | None = None,

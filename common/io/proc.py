@@ -109,12 +109,26 @@ def die_with(parent: int) -> None:
 def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realtime: bool = False):
     """What every triseek process does first: logging, stop signals, its scenario, its session.
 
-    ``realtime``: on the wall clock, ask for real-time scheduling first (:func:`ask_realtime`; the
-    agents and the field service do, the recorder does not: it must not compete with them); on
-    the lockstep clock every process asks.
-    Returns ``(log, stop, scenario, session, code)``: ``code`` is 0 on success, else the exit
-    code to return (2: bad scenario, 1: no session), with the reason already logged; ``session``
-    is ``None`` when not connected (``connect=False`` leaves the opening to the caller).
+    Parameters
+    ----------
+    role : str
+        The process's role (:mod:`common.roster`): its logger, certificate and log key.
+    scenario_path : str
+        The scenario TOML file.
+    zenoh_args : argparse.Namespace
+        The transport flags of :func:`add_zenoh_arguments` (and ``run``, for the bus log).
+    connect : bool
+        Open the session here; ``False`` leaves the opening to the caller.
+    realtime : bool
+        On the wall clock, ask for real-time scheduling first (:func:`ask_realtime`; the
+        agents and the field service do, the recorder does not: it must not compete with
+        them). On the lockstep clock every process asks.
+
+    Returns
+    -------
+    (log, stop, scenario, session, code)
+        ``code`` is 0 on success, else the exit code to return (2: bad scenario, 1: no
+        session), with the reason already logged; ``session`` is ``None`` when not connected.
     """
     from common.scenario import ScenarioError, load_scenario
 

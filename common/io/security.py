@@ -161,9 +161,26 @@ def keystore_run(keystore: str | Path) -> str:
 
 
 def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth: str = "tls") -> None:
-    """Make ``conf`` (a ``zenoh.Config``) speak only mutual TLS as ``role`` with the keys of
-    ``keystore`` (or, ``auth = "password"``, authenticate with the role's password over TCP),
-    and (``carries_acl``) enforce the run's ACL on its ingress."""
+    """Make ``conf`` speak only mutual TLS as ``role`` and enforce the run's ACL.
+
+    Parameters
+    ----------
+    conf : zenoh.Config
+        The configuration to change, in place.
+    keystore : str or Path
+        The run's keystore (:func:`make_keystore`).
+    role : str
+        The role whose certificate and key (or password) are used.
+    carries_acl : bool
+        Enforce the run's ACL on this process's ingress (not for a router's clients).
+    auth : str
+        ``"tls"`` (a certificate) or ``"password"`` (the role's password over TCP).
+
+    Raises
+    ------
+    SecurityError
+        If a file is missing, unreadable or readable by others.
+    """
     ks = Path(keystore)
     if auth == "password":
         files = {"password": ks / f"{role}.password", "dictionary": ks / PASSWORDS_FILE, "acl": ks / ACL_FILE}

@@ -57,6 +57,19 @@ class InMemoryBus:
         self._held: list[tuple[Callback, str, bytes]] | None = None
 
     def route(self, sender: str, receiver: str, key: str, payload: bytes, callback: Callback) -> None:
+        """Hand one publication to one subscriber: at once, or at the end of the superstep.
+
+        Parameters
+        ----------
+        sender, receiver : str
+            The link's ends: the publishing and the subscribing role (not used by the bus itself).
+        key : str
+            The key it was published on.
+        payload : bytes
+            The message.
+        callback : callable
+            The subscriber's ``callback(key, payload)``.
+        """
         if self._held is not None:
             self._held.append((callback, key, payload))
         else:
@@ -132,10 +145,28 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
                  keystore: str | Path | None = None, role: str | None = None, auth: str = "tls",
                  patience_s: float | None = None):
-    """A ``zenoh.Config`` from an optional JSON5 file plus flags; multicast scouting is always off.
-    With ``keystore``: mutual TLS as ``role`` and the run's ACL (:mod:`common.io.security`;
-    clients of a router leave the ACL to the router). ``patience_s``: the link lease and how
-    long a blocked put waits before the link is closed (:data:`LOCKSTEP_PATIENCE_S`)."""
+    """A ``zenoh.Config`` from an optional JSON5 file plus flags; multicast scouting and shared
+    memory are always off.
+
+    Parameters
+    ----------
+    config_file : str or Path, optional
+        A Zenoh JSON5 configuration file to start from.
+    mode : str, optional
+        ``"peer"``, ``"client"`` or ``"router"``.
+    connect, listen : list of str, optional
+        Endpoints to connect to and to listen on.
+    keystore : str or Path, optional
+        The run's keystore: mutual TLS (or a password) as ``role`` and the run's ACL
+        (:mod:`common.io.security`; clients of a router leave the ACL to the router).
+    role : str, optional
+        The process's role, whose credentials are used (with ``keystore``).
+    auth : str
+        ``"tls"`` or ``"password"`` (with ``keystore``).
+    patience_s : float, optional
+        Wall seconds of the link lease and of how long a blocked put waits before the link is
+        closed (:data:`LOCKSTEP_PATIENCE_S`); ``None`` keeps Zenoh's defaults.
+    """
     import zenoh
 
     use_one_runtime()  # every session is opened from a config made here
