@@ -23,8 +23,8 @@ from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 #: Wall seconds a session's close() may take before the process exits without it.
 CLOSE_TIMEOUT_S = 3.0
 #: How long a process waits, after its final diag, for the recorder to say it holds it
-#: (:class:`RecorderWatch`): an agent on the wall clock and the field service on either (the
-#: launcher gives it FINISH_TIMEOUT_S = 20 s for that, its report thread and its close); an
+#: (:class:`RecorderWatch`): an agent on the wall clock and the field service on either (short
+#: enough to fit, with its report thread and its close, in the launcher's FINISH_TIMEOUT_S); an
 #: agent on the lockstep clock waits LOCKSTEP_PATIENCE_S, as its links do.
 RECORDED_WAIT_S = 10.0
 #: A recorder whose liveliness token has not come this long after the watch began is gone.
@@ -109,12 +109,26 @@ def die_with(parent: int) -> None:
 def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realtime: bool = False):
     """What every triseek process does first: logging, stop signals, its scenario, its session.
 
-    ``realtime``: on the wall clock, ask for real-time scheduling first (:func:`ask_realtime`; the
-    agents and the field service do, the recorder does not: it must not compete with them); on
-    the lockstep clock every process asks.
-    Returns ``(log, stop, scenario, session, code)``: ``code`` is 0 on success, else the exit
-    code to return (2: bad scenario, 1: no session), with the reason already logged; ``session``
-    is ``None`` when not connected (``connect=False`` leaves the opening to the caller).
+    Parameters
+    ----------
+    role : str
+        The process's role (:mod:`common.roster`): its logger, certificate and log key.
+    scenario_path : str
+        The scenario TOML file.
+    zenoh_args : argparse.Namespace
+        The transport flags of :func:`add_zenoh_arguments` (and ``run``, for the bus log).
+    connect : bool
+        Open the session here; ``False`` leaves the opening to the caller.
+    realtime : bool
+        On the wall clock, ask for real-time scheduling first (:func:`ask_realtime`; the
+        agents and the field service do, the recorder does not: it must not compete with
+        them). On the lockstep clock every process asks.
+
+    Returns
+    -------
+    (log, stop, scenario, session, code)
+        ``code`` is 0 on success, else the exit code to return (2: bad scenario, 1: no
+        session), with the reason already logged; ``session`` is ``None`` when not connected.
     """
     from common.scenario import ScenarioError, load_scenario
 
@@ -130,7 +144,7 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
         # before the session: Zenoh's threads, which run the callbacks, inherit it. On the
         # lockstep clock every process asks: nothing there waits for the wall, so priority
         # changes no result, only how soon the run's processes get a core on a busy host (a
-        # recorder left behind the real-time agents lost messages: docs/robustness.md)
+        # recorder left behind real-time agents can lose messages: docs/robustness.md)
         log.info("real-time scheduling: %s", ask_realtime())
     if not connect:
         return log, stop, scenario, None, 0
@@ -221,8 +235,8 @@ class RecorderWatch:
     whether the recorder is there at all (its ``alive`` token). Made before the diag is sent --
     the recorder may take it and finish at once -- and waited on after.
 
-    Zenoh's close gives up after 10 s, dropping what is still queued, so a process that closed
-    while the recorder was behind (stopped, starved) lost its last states and its diag
+    Zenoh's close gives up after 10 s, dropping what is still queued: a process that closed
+    while the recorder was behind (stopped, starved) would lose its last states and its diag
     (docs/step-semantics.md, *After the last step*)."""
 
     def __init__(self, session, run_id: str, role: str):
@@ -340,8 +354,8 @@ def stop_event() -> threading.Event:
 
     The handler never touches the event itself: Python runs it on the main thread between two
     bytecodes, possibly inside ``Event.set``/``wait`` holding the event's lock, and a second
-    ``set`` there deadlocks the process for good (seen: an agent hung on three nested SIGTERMs
-    after its launcher was SIGKILLed). It only writes a byte to a pipe; a thread of its own
+    ``set`` there deadlocks the process for good (docs/robustness.md). It only writes a byte to
+    a pipe; a thread of its own
     reads it and sets the event. ``ev.signalled`` is set by a signal only, for a process whose
     ``ev`` is also set by a stop message (the field service's final wait ends on a signal)."""
     ev = threading.Event()
