@@ -561,21 +561,40 @@ def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario
     """``scenario`` with values replaced by dotted key, e.g. ``{"run.duration": 100.0,
     "network.gradient": "leader"}`` (``None`` values are ignored), re-validated like a file:
     an error names the scenario's file and the overridden keys. The one way to change a scenario."""
+    doc, label = _overridden(scenario, overrides)
+    return parse_scenario(doc, label)
+
+
+def as_run_reads_it(scenario: Scenario, overrides: Mapping[str, Any] | None = None) -> Scenario:
+    """``scenario`` with ``overrides`` (as :func:`with_overrides`) as every process of a run reads
+    it: its resolved TOML (:func:`to_toml` of :meth:`Scenario.resolved`, what
+    ``deploy.launcher.prepare`` writes) read back and validated, an error naming ``scenario.path``
+    and the overrides -- the user's file, before the run's folder exists.
+
+    The result's resolved TOML reads back as exactly the document it was parsed from, so a process
+    that reads that file gets this scenario. A scenario already in that form (one returned by this
+    function, or read from a run's file) is returned as it is, unparsed; otherwise the document is
+    parsed once, and once more only when that parse normalises what the overrides wrote (a fault
+    row's defaults filled in): a parsed scenario's resolved form reads back as itself."""
+    doc, label = _overridden(scenario, overrides or {})
+    for _ in range(3):
+        text = to_toml(doc)
+        try:
+            back = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as err:
+            raise ScenarioError(label, "", f"the resolved scenario does not read back as TOML: {err}") from None
+        if to_toml(back) == to_toml(scenario.raw):  # as text: 500 and 500.0 differ
+            return scenario
+        scenario = parse_scenario(back, label)
+        doc = scenario.resolved()
+    raise ScenarioError(label, "", "the resolved scenario does not read back as itself")
+
+
+def _overridden(scenario: Scenario, overrides: Mapping[str, Any]) -> tuple[dict, str]:
+    """``scenario``'s resolved document with ``overrides`` set, and the name an error gives it."""
     doc = override_doc(scenario.resolved(), overrides)
     given = ", ".join(f"{k} = {v!r}" for k, v in overrides.items() if v is not None)
-    return parse_scenario(doc, f"{scenario.path} (with {given})" if given else scenario.path)
-
-
-def as_run_reads_it(scenario: Scenario) -> Scenario:
-    """``scenario`` as every process of a run reads it: its resolved TOML (:func:`to_toml`, what
-    ``deploy.launcher.prepare`` writes) parsed again, an error naming ``scenario.path`` -- the
-    user's file, before the run's folder exists."""
-    text = to_toml(scenario.resolved())
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(scenario.path, "", f"the resolved scenario does not read back as TOML: {err}") from None
-    return parse_scenario(doc, scenario.path)
+    return doc, f"{scenario.path} (with {given})" if given else scenario.path
 
 
 def override_doc(doc: dict, overrides: Mapping[str, Any]) -> dict:

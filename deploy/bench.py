@@ -554,7 +554,8 @@ def run_security(quick: bool = False) -> dict:
         for clock in ("lockstep", "wall"):
             for secure in (True, False, True, False):
                 out = Path(tmp) / f"{clock}-{secure}-{len(rows)}"
-                sc, path = prepare(scenario, out, {"run.clock": clock, "run.time_scale": 10.0, "run.duration": duration})
+                sc, path = prepare(scenario, out, {"run.clock": clock, "run.time_scale": 10.0, "run.duration": duration},
+                                   secure=secure)
                 summary = Launcher(sc, path, out, log=lambda m: None, secure=secure).run().summary
                 lat = [v["latency_p50_s"] for v in summary["state_latency_s"].values() if v.get("latency_p50_s")]
                 lat99 = [v["latency_p99_s"] for v in summary["state_latency_s"].values() if v.get("latency_p99_s")]

@@ -16,7 +16,7 @@ import numpy as np
 
 from common import keys, roster
 from common.law import SingularFormationError
-from common.scenario import CLOCKS, MAX_COORDINATE_M, MAX_DURATION_S, ScenarioError, as_run_reads_it, with_overrides
+from common.scenario import CLOCKS, MAX_COORDINATE_M, MAX_DURATION_S, ScenarioError, as_run_reads_it
 from common.io.trace import TraceError
 from deploy.catalog import DEFAULT_SCENARIO, load
 
@@ -227,8 +227,7 @@ def cmd_run(args) -> int:
     import signal
     from pathlib import Path
 
-    from deploy.launcher import (Launcher, insecure_transport, password_needs_router, prepare,
-                                 router_with_link_faults, run_id_for)
+    from deploy.launcher import Launcher, RunRefused, prepare, run_id_for
 
     def sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -255,19 +254,19 @@ def cmd_run(args) -> int:
     out = Path(args.out) if args.out else _run_folder(run_id)
     overrides = {"run.time_scale": args.time_scale, "run.duration": args.duration,
                  "network.gradient": args.gradient, "run.clock": args.clock, **_network_overrides(scenario, args)}
-    # validated here, naming the user's file, before anything is written: what prepare writes then reads back
-    scenario = as_run_reads_it(with_overrides(scenario, overrides))
-    if (args.emulation or scenario.emulation) == "packet":
+    # the one parse of the scenario with its overrides, naming the user's file; prepare takes it
+    # as it is, refuses what a run refuses and writes it, all before anything is made
+    scenario = as_run_reads_it(scenario, overrides)
+    if scenario.emulation == "packet":
         from deploy.netns import missing_privilege
 
         missing = missing_privilege()
         if missing:
             raise UsageError(missing)
-    scenario, path = prepare(scenario, out)
-    refused = (router_with_link_faults(scenario, args.layout) or insecure_transport(scenario, not args.insecure)
-               or password_needs_router(args.auth, args.layout))
-    if refused:
-        raise UsageError(refused)
+    try:
+        scenario, path = prepare(scenario, out, layout=args.layout, secure=not args.insecure, auth=args.auth)
+    except RunRefused as err:
+        raise UsageError(str(err)) from None
     if args.insecure:
         print("triseek: warning: --insecure: plain TCP, no authentication, no access control: any process that "
               "reaches a port of this run can read it and change its result", file=sys.stderr)

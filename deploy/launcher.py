@@ -21,6 +21,7 @@ import sys
 import tempfile
 import threading
 import time
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,7 +34,7 @@ from common.io.proc import RecorderWatch, TokenWatcher, close_session
 from common.process_faults import ProcessSchedule
 from common.io.trace import TRACE_FILE, TraceError, read_trace
 from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
-from common.scenario import Scenario, as_run_reads_it, load_scenario, to_toml, with_overrides
+from common.scenario import Scenario, as_run_reads_it, to_toml
 from deploy import netns, topology
 from deploy.lockstep import Coordinator, LockstepFailed
 from deploy.supervisor import ChildFailed, Supervisor
@@ -77,22 +78,52 @@ def run_id_for(name: str) -> str:
     return keys.check_run_id(f"{name}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{os.getpid()}")
 
 
-def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None) -> tuple[Scenario, Path]:
-    """Write the resolved scenario (with ``overrides``, dotted keys, see
-    :func:`common.scenario.with_overrides`) to ``out_dir/scenario.toml`` and reload it.
+def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None, *, layout: str = "peer",
+            secure: bool = True, auth: str = "tls") -> tuple[Scenario, Path]:
+    """The one way into a run's folder: ``scenario`` with ``overrides`` as the run's processes will
+    read it, checked against what a run refuses, written once to ``out_dir/scenario.toml``.
 
-    Raises :class:`~common.io.trace.TraceError` if ``out_dir`` already holds a trace: a run never
-    writes into another run's folder."""
+    Nothing is written when it raises. ``layout``, ``secure`` and ``auth`` are the
+    :class:`Launcher`'s that will run it.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        As loaded (the user's file, a trace's scenario, a sweep point).
+    out_dir : Path
+        The run's folder; made here.
+    overrides : dict, optional
+        Dotted keys, see :func:`common.scenario.with_overrides`.
+    layout, secure, auth
+        As :func:`refusals` takes them.
+
+    Returns
+    -------
+    (Scenario, Path)
+        The scenario as the run's processes read it (its ``path`` the file written) and that file.
+
+    Raises
+    ------
+    ScenarioError
+        The scenario with its overrides is invalid; the error names the user's file.
+    TraceError
+        ``out_dir`` already holds a trace: a run never writes into another run's folder.
+    RunRefused
+        :func:`refusals` gives a reason.
+    """
     if (out_dir / TRACE_FILE).exists():
         raise TraceError(f"{out_dir / TRACE_FILE}: a trace is already there; a run never writes into "
                          "another run's folder (give another --out)")
     # validated as the run's processes will read it, before the folder exists: an error names
     # the user's file (and the overrides), never a half-made run folder
-    scenario = as_run_reads_it(with_overrides(scenario, overrides or {}))
+    scenario = as_run_reads_it(scenario, overrides)
+    refused = refusals(scenario, layout, secure, auth)
+    if refused:
+        raise RunRefused(refused)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / "scenario.toml"
     path.write_text(to_toml(scenario.resolved()))
-    return load_scenario(path), path
+    return dataclasses.replace(scenario, path=str(path)), path
 
 
 class Launcher:
@@ -179,9 +210,6 @@ class Launcher:
         linked to its peers; the launcher's own session, its watchers and its control publisher."""
         import zenoh
 
-        refused = insecure_transport(self.scenario, self.secure) or password_needs_router(self.auth, self.layout)
-        if refused:
-            raise LaunchError(refused)
         sup = self.supervisor
         if self.scenario.emulation == "packet":
             self._nodes, self._emulator = self._start_emulator()
@@ -342,7 +370,7 @@ class Launcher:
         stays on the host, behind a TUN device of its own). Stale namespaces of killed runs go first."""
         from deploy.emulator import EmulatorProcess
 
-        missing = netns.missing_privilege() or router_with_link_faults(self.scenario, self.layout)
+        missing = netns.missing_privilege()
         if missing:
             raise LaunchError(missing)
         removed, _errors = netns.cleanup()
@@ -490,27 +518,27 @@ def remove_stale_keystores() -> list[str]:
     return removed
 
 
-def insecure_transport(scenario: Scenario, secure: bool) -> str | None:
-    """Why a secure run of ``scenario`` cannot be made, or ``None``."""
-    if secure and scenario.transport == "udp":
-        return ("Zenoh has no TLS over UDP, so a UDP run cannot authenticate its processes: run it with "
-                "--insecure to accept that")
-    return None
+class RunRefused(LaunchError):
+    """A run that :func:`refusals` refuses; raised by :func:`prepare` before anything is made."""
 
 
-def password_needs_router(auth: str, layout: str) -> str | None:
-    """Why ``auth`` cannot secure ``layout``, or ``None``."""
-    if auth == "password" and layout != "router":
-        return ("user/password authentication (--auth password) is checked only on the listening side of a link, so "
-                "in a peer mesh half the links would not know who is at the other end: it needs --layout router")
-    return None
+def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | None:
+    """Why a run of ``scenario`` is refused, or ``None``: the one list of what a run refuses,
+    checked once (by :func:`prepare`) before anything is made. Whether this machine can make
+    network namespaces is the machine's question, asked where they are made (:mod:`deploy.netns`).
 
-
-def router_with_link_faults(scenario: Scenario, layout: str) -> str | None:
-    """Why a packet-mode run in ``layout`` cannot apply the plan's link faults, or ``None``."""
+    ``layout`` is one of :data:`deploy.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
+    ``auth`` ``"tls"`` or ``"password"``.
+    """
     if layout == "router" and scenario.emulation == "packet" and (scenario.faults.links or scenario.faults.partitions):
         return ("packet-level link faults need the peer layout: through a router every message crosses the "
                 "agent-router and router-agent links, not the agent-to-agent link the plan names")
+    if secure and scenario.transport == "udp":
+        return ("Zenoh has no TLS over UDP, so a UDP run cannot authenticate its processes: run it with "
+                "--insecure to accept that")
+    if auth == "password" and layout != "router":
+        return ("user/password authentication (--auth password) is checked only on the listening side of a link, so "
+                "in a peer mesh half the links would not know who is at the other end: it needs --layout router")
     return None
 
 

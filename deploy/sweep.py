@@ -418,7 +418,7 @@ def _run_point(args: tuple) -> dict:
         from deploy.launcher import Launcher, prepare
 
         run_dir = Path(out_dir) / "runs" / doc["name"]
-        sc, path = prepare(scenario, run_dir)
+        sc, path = prepare(scenario, run_dir, secure=secure)
         summary = Launcher(sc, path, run_dir, log=lambda _m: None, secure=secure).run().summary
         result = {"final_error_m": summary["final_error_m"], "status": summary["status"],
                   "deadline_misses": summary["deadline_misses"]}

@@ -161,6 +161,41 @@ def test_run_refuses_before_it_writes_anything(triseek_cmd, tmp_path, field1_doc
     assert _tree(tmp_path) == before
 
 
+def test_what_a_run_refuses_is_refused_before_anything_is_made(tmp_path):
+    """One list (deploy.launcher.refusals), checked by prepare before the run's folder exists;
+    a run it lets through is written once, as its processes read it."""
+    from common.scenario import load_scenario, to_toml
+    from deploy.catalog import load
+    from deploy.launcher import RunRefused, prepare, refusals
+
+    lossy = load("packet-lossy")  # packet emulation, link faults
+    out = tmp_path / "run"
+    for overrides, kwargs, words in (
+            ({}, {"layout": "router"}, "packet-level link faults need the peer layout"),
+            ({"network.transport": "udp"}, {}, "Zenoh has no TLS over UDP"),
+            ({}, {"auth": "password"}, "it needs --layout router")):
+        with pytest.raises(RunRefused, match=words):
+            prepare(lossy, out, overrides, **kwargs)
+        assert not out.exists()
+    udp = load("packet-lossy").raw | {"network": {"emulation": "packet", "transport": "udp"}}
+    from common.scenario import parse_scenario
+
+    assert refusals(parse_scenario(udp), "peer", False, "tls") is None
+    assert refusals(load("paper-field1"), "router", True, "password") is None
+    sc, path = prepare(lossy, out, {"run.duration": 30.0}, layout="peer")
+    assert path == out / "scenario.toml" and sc.path == str(path) and sc.run.duration == 30.0
+    again = load_scenario(path)
+    assert again.resolved() == sc.resolved() and to_toml(again.raw) == to_toml(sc.raw) and again.path == sc.path
+
+
+def test_run_refuses_a_password_mesh_before_it_makes_the_run_folder(triseek_cmd, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(triseek_cmd + ["run", "--auth", "password", "--out", str(out), "--duration", "1"],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert "--layout router" in proc.stderr and not out.exists()
+
+
 def test_a_run_folder_is_one_plain_path_component():
     from deploy.cli import UsageError, _run_folder
 

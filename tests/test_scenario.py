@@ -361,6 +361,53 @@ def test_a_scenario_reads_back_as_the_run_writes_it(field1_doc):
         assert again.resolved() == s.resolved() and again.path == s.path
 
 
+def _counting_parses(monkeypatch) -> list[str]:
+    """The name of each scenario parsed from now on (``parse_scenario`` counted where the
+    functions that change a scenario look it up)."""
+    import common.scenario as scenario_module
+
+    calls, real = [], scenario_module.parse_scenario
+
+    def counted(data, path="<scenario>"):
+        calls.append(str(path))
+        return real(data, path)
+
+    monkeypatch.setattr(scenario_module, "parse_scenario", counted)
+    return calls
+
+
+@pytest.mark.parametrize("overrides,parses", [
+    ({}, 1),
+    ({"run.duration": 30.0, "run.clock": "wall", "run.time_scale": 10.0, "network.gradient": "leader"}, 1),
+    ({"faults.links": [{"from": "*", "to": "*", "loss": 0.3}]}, 2),  # the parse fills in the row's defaults
+])
+def test_the_run_form_is_parsed_once_and_is_what_the_runs_file_reads_back_as(monkeypatch, overrides, parses):
+    from common.scenario import as_run_reads_it
+
+    user_file = SCENARIOS / "paper-field1.toml"
+    user = load_scenario(user_file)
+    calls = _counting_parses(monkeypatch)
+    run = as_run_reads_it(user, overrides)
+    assert len(calls) == parses and all(c.startswith(str(user_file)) for c in calls), calls
+    read = parse_scenario(tomllib.loads(to_toml(run.resolved())), "scenario.toml")  # as a run's process
+    assert to_toml(read.raw) == to_toml(run.raw) and read.resolved() == run.resolved()
+    for name in ("source_declared", "orientation", "mirrored", "faults", "run"):
+        assert getattr(read, name) == getattr(run, name), name
+    assert np.array_equal(read.formation_as_given, run.formation_as_given)
+    calls.clear()
+    # already as a run reads it: returned as it is, with an override that changes nothing too
+    assert as_run_reads_it(run) is run and as_run_reads_it(run, {"run.seed": run.run.seed}) is run
+    assert as_run_reads_it(read) is read and not calls
+
+
+def test_an_override_that_breaks_the_run_form_names_the_users_file_and_the_override():
+    from common.scenario import as_run_reads_it
+
+    user = load_scenario(SCENARIOS / "paper-field1.toml")
+    with pytest.raises(ScenarioError, match=r"paper-field1.toml \(with run.duration = 2000000000.0\): run.duration: "):
+        as_run_reads_it(user, {"run.duration": 2e9})
+
+
 def test_an_integer_longer_than_python_converts_is_a_scenario_error(tmp_path):
     path = tmp_path / "big.toml"
     path.write_text('name = "x"\nn = ' + "9" * 4400 + "\n")  # beyond sys.get_int_max_str_digits(): a ValueError
