@@ -1,16 +1,17 @@
-"""Scenario files: TOML in, a validated frozen :class:`Scenario` out.
+"""Scenario files: TOML in, a validated frozen :class:`Scenario` out, and the one way to change one.
 
 The format is a public contract documented in README.md. Every error raised while loading is a
 :class:`ScenarioError` whose message names the file, the key and what was expected, so the
 command line can print it as one line and exit with code 2.
+
+This module is the public API: the dataclasses, the parse, the run's schedule check and the
+overrides. :mod:`common.scenario_toml` reads and writes the TOML text (and defines
+:class:`ScenarioError`), :mod:`common.scenario_values` the limits and the typed reading of values;
+what they make public is imported from here.
 """
 
 from __future__ import annotations
 
-import math
-import os
-import re
-import stat
 import tomllib
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
@@ -23,11 +24,21 @@ from common.faults import FaultPlan, parse_faults
 from common.formation import cross2, orient_assumption2, sine_between
 from common.law import Gains
 from common.roster import GRADIENT_MODES
+from common.scenario_toml import MAX_FILE_BYTES, MAX_TOML_DEPTH, ScenarioError, read_toml, to_toml
+from common.scenario_values import (AMPLITUDE_RANGE, MAX_COORDINATE_M, MAX_DURATION_S, MAX_SIGNAL, MAX_STEPS,
+                                    MAX_TERMS, MIN_DT_S, MIN_LENGTH_M, NAME, NAME_MAX, PARALLEL_SINE,
+                                    Q_EIGENVALUE_RANGE, RK4_REAL_STABILITY, SOURCE_TOLERANCE_M, TIME_SCALE_RANGE,
+                                    _polish_maximum, _Reader, check_name, find_source)
 
-#: |sin| of the angle between two vectors below which they count as parallel / collinear.
-PARALLEL_SINE = 1e-6
-#: How far (m) a declared source may be from the maximum that Newton's method polishes it to.
-SOURCE_TOLERANCE_M = 1e-6
+__all__ = [
+    "AMPLITUDE_RANGE", "CLOCKS", "COMPENSATIONS", "CONGESTION", "DEFAULT_STALENESS_S", "EMULATIONS", "ESTIMATORS",
+    "MAX_COORDINATE_M", "MAX_DURATION_S", "MAX_FILE_BYTES", "MAX_SIGNAL", "MAX_STEPS", "MAX_TERMS", "MAX_TOML_DEPTH",
+    "MIN_DT_S", "MIN_LENGTH_M", "NAME", "NAME_MAX", "ORIENTATIONS", "PARALLEL_SINE", "Q_EIGENVALUE_RANGE",
+    "RK4_REAL_STABILITY", "SOURCE_TOLERANCE_M", "TIME_SCALE_RANGE", "TRANSPORTS",
+    "RunSpec", "Scenario", "ScenarioError",
+    "as_run_reads_it", "check_name", "check_schedule", "find_source", "load_scenario", "override_doc",
+    "parse_scenario", "read_toml", "to_toml", "with_overrides",
+]
 
 ORIENTATIONS = ("assumption2", "as_given")
 ESTIMATORS = ("latest", "aligned")
@@ -42,71 +53,10 @@ EMULATIONS = ("app", "packet")
 TRANSPORTS = ("tcp", "udp")
 #: ``[network] congestion``: what a put does when Zenoh's queue to a peer is full (a slow link).
 CONGESTION = ("block", "drop")
-#: A scenario's name: it names run folders (``runs/<name>-<time>-<pid>``) and Zenoh key chunks, so
-#: one rule, checked at load time: 1 to 64 ASCII letters, digits, ``_``, ``.`` or ``-``, the first
-#: not ``.`` (no hidden folder, no ``..``) nor ``-`` (a folder name that reads as an option).
-NAME_MAX = 64
-NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,%d}" % (NAME_MAX - 1))
-#: A scenario, fault or sweep file larger than this is refused unread (one of 16 terms and a
-#: fault plan is a few kB; tomllib takes about a second on 256 KiB of tables and dotted keys).
-MAX_FILE_BYTES = 256 << 10
-#: Nesting of arrays and tables, and parts of a dotted key, beyond which a file is refused before
-#: it is parsed: tomllib recurses on nesting and takes time quadratic in a dotted key's parts
-#: at every table header (a 20000-part key in 40 kB took it minutes). A scenario needs 5.
-MAX_TOML_DEPTH = 8
-#: Terms of a field: finding the source polishes from every centre (work quadratic in the terms)
-#: and the field constants of ``triseek bound`` sample every term against every other. The
-#: paper's fields have 1 and 3.
-MAX_TERMS = 16
-#: Steps of a run (``duration / dt``): the work of every agent and of the in-process world.
-MAX_STEPS = 1_000_000
-#: Simulated (and, on the wall clock, wall) seconds of a run: trace times are signed 64-bit
-#: nanoseconds (at most 9.2e9 s), and so are fault times.
-MAX_DURATION_S = 1e9
-#: Shortest control period: trace stamps are nanoseconds, and ``staleness / dt`` must stay a
-#: countable number of steps.
-MIN_DT_S = 1e-6
-#: ``[run] time_scale``, simulated seconds per wall second.
-TIME_SCALE_RANGE = (1e-3, 1e3)
-#: Largest coordinate (m) of a centre, source, position or formation vector, and shortest
-#: formation side and initial distance between agents: squares and products of distances stay far
-#: inside float range, and the formation is resolved to 1e-6 of its size at every position.
-MAX_COORDINATE_M = 1e7
-MIN_LENGTH_M = 1e-3
-#: Eigenvalues of a term's ``q`` (1/m^2): Gaussian half-widths from 0.1 mm to 1e8 m.
-Q_EIGENVALUE_RANGE = (1e-16, 1e8)
-#: Amplitudes (signal units): the field, its derivatives and the gradient estimate (a difference
-#: of values over the formation's size) stay normal floats (subnormal arithmetic is ~100x slower:
-#: the field constants of an amplitude of 1e-300 took seconds per term) and finite.
-AMPLITUDE_RANGE = (1e-100, 1e100)
-#: Largest noise std (signal units), for the same reason.
-MAX_SIGNAL = 1e100
-#: One step of size ``dt`` multiplies a mode decaying like :math:`e^{-\lambda t}` by
-#: :math:`1 - \lambda dt` (forward Euler, the agents' step, :func:`common.ideal.euler`) or by
-#: :math:`1 - z + z^2/2 - z^3/6 + z^4/24` with :math:`z = \lambda dt` (classic RK4, ``triseek ideal
-#: --batch``). Euler's factor is in [0, 1) for :math:`z \le 1`, negative beyond (the mode
-#: overshoots) and at most -1 from 2 on (it diverges); RK4's is positive for every z and below 1
-#: up to :math:`z = 2.7853` (the real root of :math:`z^3 - 4 z^2 + 12 z - 24`).
-RK4_REAL_STABILITY = 2.785293563405282
-#: TOML integers are 64-bit (tomllib reads any length; beyond this range a file is not TOML).
-_INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
 #: Default ``[network] staleness``: neighbour data older than this (simulated s) is not used.
 DEFAULT_STALENESS_S = 30.0
 
 
-class ScenarioError(ValueError):
-    """A scenario file is malformed; ``str(err)`` is ``"<file>: <key>: <what was expected>"``, one
-    line (a character that would break it, from the file name or a key, is escaped)."""
-
-    def __init__(self, file: str | Path, key: str, message: str):
-        self.file, self.key = str(file), key
-        text = f"{file}: {_cut(key, 120)}: {message}" if key else f"{file}: {message}"
-        super().__init__(_one_line(text))
-
-
-def _one_line(text: str, limit: int = 2000) -> str:
-    """``text`` with every character that is not printable escaped (newlines, U+2028, controls), cut to ``limit``."""
-    return _cut("".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in text), limit)
 
 
 @dataclass(frozen=True)
@@ -212,88 +162,6 @@ class Scenario:
                 "clock": self.run.clock,
             },
         }
-
-
-def read_toml(path: str | Path) -> dict:
-    """The TOML document in ``path``: the one reader of scenario, fault and sweep files. Raises
-    :class:`ScenarioError` naming the file and what was wrong.
-
-    Only a regular file is read (opened without blocking, so a FIFO is refused, not waited on), at
-    most :data:`MAX_FILE_BYTES` of it; its nesting and dotted keys are checked before tomllib sees
-    it (:data:`MAX_TOML_DEPTH`)."""
-    path = Path(path)
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
-    except OSError as err:
-        raise ScenarioError(path, "", f"cannot read: {err.strerror or err}") from None
-    try:
-        mode = os.fstat(fd).st_mode
-        if not stat.S_ISREG(mode):
-            raise ScenarioError(path, "", f"not a regular file ({_file_kind(mode)}): not a scenario")
-        chunks, size = [], 0
-        while size <= MAX_FILE_BYTES:  # one byte more than allowed says it is too large
-            chunk = os.read(fd, MAX_FILE_BYTES + 1 - size)
-            if not chunk:
-                break
-            chunks.append(chunk)
-            size += len(chunk)
-        data = b"".join(chunks)
-    except OSError as err:
-        raise ScenarioError(path, "", f"cannot read: {err.strerror or err}") from None
-    finally:
-        os.close(fd)
-    if len(data) > MAX_FILE_BYTES:
-        raise ScenarioError(path, "", f"larger than {MAX_FILE_BYTES // 1024} KiB: not a scenario")
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise ScenarioError(path, "", f"not UTF-8 text (byte {err.start}): not a TOML file") from None
-    too_deep = _toml_too_deep(text)
-    if too_deep:
-        raise ScenarioError(path, "", f"not a scenario: {too_deep}")
-    try:
-        return tomllib.loads(text)
-    except ValueError as err:  # TOMLDecodeError, and Python's own limit on an integer's digits
-        raise ScenarioError(path, "", f"not valid TOML: {err}") from None
-    except RecursionError:  # not reached after _toml_too_deep; kept so that no input gives a traceback
-        raise ScenarioError(path, "", "not valid TOML: nested too deeply") from None
-
-
-def _file_kind(mode: int) -> str:
-    for test, kind in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return kind
-    return "not a regular file"
-
-
-#: What the nesting check of a TOML text looks at: strings and comments (skipped whole; an
-#: unterminated one runs to the end of its line or of the text, so every character is scanned
-#: once), brackets and braces, dots, and what ends a key (``=``, ``,``, a newline).
-_TOML_TOKEN = re.compile(r'''"""(?:[^\\]|\\.)*?(?:"""|\Z)|\'\'\'.*?(?:\'\'\'|\Z)|"(?:[^"\\\n]|\\.)*(?:"|$)|\'[^\'\n]*(?:\'|$)|#[^\n]*|[\[\]{}.=,\n]''',
-                         re.S | re.M)
-
-
-def _toml_too_deep(text: str) -> str | None:
-    """Why ``text`` nests arrays or tables more than :data:`MAX_TOML_DEPTH` deep, or has a dotted key
-    of more parts, or ``None``. Outside strings a dot is a dotted key's separator, or the one dot
-    of a float or a time, so more than one between two key ends is a dotted key (or not TOML)."""
-    depth = dots = 0
-    for m in _TOML_TOKEN.finditer(text):
-        c = m.group()
-        if c in ("[", "{"):
-            depth, dots = depth + 1, 0
-            if depth > MAX_TOML_DEPTH:
-                return f"nested too deeply: arrays or tables more than {MAX_TOML_DEPTH} levels (line {text.count(chr(10), 0, m.start()) + 1})"
-        elif c in ("]", "}"):
-            depth, dots = depth - 1, 0
-        elif c == ".":
-            dots += 1
-            if dots >= MAX_TOML_DEPTH:
-                return f"a dotted key of more than {MAX_TOML_DEPTH} parts (line {text.count(chr(10), 0, m.start()) + 1})"
-        elif c in ("=", ",", "\n"):
-            dots = 0
-    return None
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -477,15 +345,6 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     )
 
 
-def check_name(r: "_Reader", data: dict) -> str:
-    """``data["name"]`` if it follows :data:`NAME` (the one rule for names of runs and Zenoh keys)."""
-    name = r.string(data, "name")
-    if not NAME.fullmatch(name):
-        r.fail("name", f"expected 1 to {NAME_MAX} ASCII letters, digits, '_', '.' or '-', not starting with '.' or "
-                       f"'-' (it names run folders and Zenoh keys), got {_short(name)}")
-    return name
-
-
 def check_schedule(path: str | Path, run: RunSpec, gains: Gains, gfield: GaussianField, scheme: str = "euler",
                    duration_key: str = "run.duration", dt_key: str = "run.dt") -> None:
     r"""Refuse a run's length and step that its computations cannot carry out; raises :class:`ScenarioError`.
@@ -614,192 +473,7 @@ def override_doc(doc: dict, overrides: Mapping[str, Any]) -> dict:
     return doc
 
 
-def to_toml(doc: dict) -> str:
-    """TOML text of a scenario-shaped dict (tables, arrays of tables, scalars, lists, ``None`` omitted)."""
-
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(val(e) for e in v) + "]"
-        if isinstance(v, float):
-            return repr(v)
-        if isinstance(v, dict):  # inline table (inside an array of tables)
-            return "{ " + ", ".join(f"{k} = {val(e)}" for k, e in v.items() if e is not None) + " }"
-        return str(v)
-
-    def table(name, t, out):
-        scalars = {k: v for k, v in t.items() if v is not None and not isinstance(v, dict)
-                   and not (isinstance(v, list) and v and all(isinstance(e, dict) for e in v))}
-        if name:
-            out.append(f"[{name}]")
-        out += [f"{k} = {val(v)}" for k, v in scalars.items()]
-        for k, v in t.items():
-            if isinstance(v, dict):
-                table(f"{name}.{k}" if name else k, v, out)
-            elif isinstance(v, list) and v and all(isinstance(e, dict) for e in v):
-                for item in v:
-                    out.append(f"[[{name}.{k}]]" if name else f"[[{k}]]")
-                    out += [f"{kk} = {val(vv)}" for kk, vv in item.items()]
-
-    out: list[str] = []
-    table("", doc, out)
-    return "\n".join(out) + "\n"
-
-
-def find_source(gfield: GaussianField) -> np.ndarray | None:
-    """Highest strict local maximum reached by Newton polishing from every term's centre."""
-    best, best_value = None, -math.inf
-    for c in gfield.centers:
-        x = _polish_maximum(gfield, c)
-        if x is not None and gfield.value(x) > best_value:
-            best, best_value = x, float(gfield.value(x))
-    return best
-
-
-def _polish_maximum(gfield: GaussianField, start: np.ndarray, iterations: int = 200) -> np.ndarray | None:
-    """Damped Newton ascent from ``start``; the maximiser if it is strict, else ``None``.
-
-    Newton steps where the Hessian is negative definite, gradient steps elsewhere, halved until
-    ``f`` increases. Written out (not scipy) so that loading a scenario stays light: every agent
-    process loads one at start-up.
-    """
-    x = np.array(start, dtype=float)
-    fx = float(gfield.value(x))
-    for _ in range(iterations):
-        g, h = gfield.gradient(x), gfield.hessian(x)
-        eig = np.linalg.eigvalsh(h)
-        if eig[-1] < 0:
-            step = -np.linalg.solve(h, g)
-        else:
-            step = g / max(abs(eig[0]), np.linalg.norm(g), 1e-300)
-        for _ in range(60):
-            trial = x + step
-            ft = float(gfield.value(trial))
-            if ft >= fx:
-                break
-            step = step / 2
-        else:
-            break
-        converged = np.linalg.norm(trial - x) <= 1e-13 * max(1.0, np.linalg.norm(x))
-        x, fx = trial, ft
-        if converged:
-            break
-    if np.linalg.eigvalsh(gfield.hessian(x))[-1] >= 0:
-        return None
-    return x
-
-
 def _frozen(a) -> np.ndarray:
     a = np.array(a, dtype=float)
     a.setflags(write=False)
     return a
-
-
-class _Reader:
-    """Typed access to TOML tables that raises :class:`ScenarioError` naming file and key."""
-
-    def __init__(self, path):
-        self.path = path
-
-    def fail(self, key: str, message: str):
-        raise ScenarioError(self.path, key, message)
-
-    def keys(self, table: dict, where: str, required: set[str], optional: set[str] = frozenset()) -> None:
-        prefix = f"{where}." if where else ""
-        for k in table:
-            if k not in required | optional:
-                allowed = ", ".join(sorted(required | optional))
-                self.fail(f"{prefix}{k}", f"unknown key (expected one of: {allowed})")
-        for k in sorted(required):
-            if k not in table:
-                self.fail(f"{prefix}{k}", "missing required key")
-
-    def table(self, data: dict, key: str, name: str | None = None) -> dict:
-        v = data[key]
-        if not isinstance(v, dict):
-            self.fail(name or key, f"expected a table [{name or key}], got {type(v).__name__}")
-        return v
-
-    def string(self, data: dict, key: str) -> str:
-        v = data[key]
-        if not isinstance(v, str) or not v:
-            self.fail(key, f"expected a non-empty string, got {_short(v)}")
-        return v
-
-    def number(self, data: dict, key: str, where: str) -> float:
-        v = data[key]
-        if isinstance(v, int) and not isinstance(v, bool) and not _INT64_MIN <= v <= _INT64_MAX:
-            self.fail(f"{where}.{key}", f"expected a finite number, got an integer beyond TOML's 64-bit range ({_short(v)})")
-        if not _is_finite_number(v):
-            self.fail(f"{where}.{key}", f"expected a finite number, got {_short(v)}")
-        return float(v)
-
-    def bounded(self, data: dict, key: str, where: str, low: float, high: float, unit: str) -> float:
-        """``data[key]``, a number in ``[low, high]``."""
-        v = self.number(data, key, where)
-        if not low <= v <= high:
-            self.fail(f"{where}.{key}", f"expected a number >= {low:g} and <= {high:g} ({unit}), got {v:g}")
-        return v
-
-    def choice(self, data: dict, key: str, where: str, allowed: tuple[str, ...]) -> str:
-        """``data[key]``, one of ``allowed`` (the first when absent)."""
-        v = data.get(key, allowed[0])
-        if not isinstance(v, str) or v not in allowed:
-            self.fail(f"{where}.{key}", f"expected one of {', '.join(map(repr, allowed))}, got {_short(v)}")
-        return v
-
-    def positive(self, data: dict, key: str, where: str) -> float:
-        v = self.number(data, key, where)
-        if not v > 0:
-            self.fail(f"{where}.{key}", f"expected a positive number, got {v!r}")
-        return v
-
-    def integer(self, data: dict, key: str, where: str, minimum: int, maximum: int = _INT64_MAX) -> int:
-        v = data[key]
-        if isinstance(v, bool) or not isinstance(v, int) or not minimum <= v <= maximum:
-            self.fail(f"{where}.{key}", f"expected an integer in [{minimum}, {maximum}], got {_short(v)}")
-        return v
-
-    def vector(self, data: dict, key: str, where: str) -> np.ndarray:
-        """``[x, y]`` in metres, each within :data:`MAX_COORDINATE_M`."""
-        v = data[key]
-        if not (isinstance(v, list) and len(v) == 2 and all(_is_finite_number(e) for e in v)):
-            self.fail(f"{where}.{key}", f"expected [x, y], two finite numbers in metres, got {_short(v)}")
-        if not all(abs(e) <= MAX_COORDINATE_M for e in v):
-            self.fail(f"{where}.{key}", f"expected coordinates within +-{MAX_COORDINATE_M:g} m, got {_short(v)}")
-        return np.array(v, dtype=float)
-
-    def matrix(self, data: dict, key: str, where: str) -> np.ndarray:
-        v = data[key]
-        ok = isinstance(v, list) and len(v) == 2 and all(
-            isinstance(row, list) and len(row) == 2 and all(_is_finite_number(e) for e in row) for row in v
-        )
-        if not ok:
-            self.fail(f"{where}.{key}", f"expected a 2x2 matrix [[a, b], [c, d]] of finite numbers, got {_short(v)}")
-        return np.array(v, dtype=float)
-
-
-def _is_finite_number(v) -> bool:
-    """A TOML number: not a bool, a 64-bit integer or a finite float."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return False
-    if isinstance(v, int):
-        return _INT64_MIN <= v <= _INT64_MAX  # and math.isfinite(10**400) would raise OverflowError
-    return math.isfinite(v)
-
-
-def _short(v, limit: int = 60) -> str:
-    """``repr(v)`` (a string as itself), cut to ``limit`` characters: a 400-digit integer, a 300 kB
-    list or a deeply nested one is not an error message."""
-    try:
-        text = repr(v)
-    except RecursionError:
-        text = f"<a {type(v).__name__} nested too deeply>"
-    return _cut(text, limit)
-
-
-def _cut(text: str, limit: int) -> str:
-    return text if len(text) <= limit else text[: limit - 3] + "..."
