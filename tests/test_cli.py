@@ -164,7 +164,7 @@ def test_run_refuses_before_it_writes_anything(triseek_cmd, tmp_path, field1_doc
 def test_what_a_run_refuses_is_refused_before_anything_is_made(tmp_path):
     """One list (deploy.launcher.refusals), checked by prepare before the run's folder exists;
     a run it lets through is written once, as its processes read it."""
-    from common.scenario import load_scenario, to_toml
+    from common.scenario import load_scenario, parse_scenario, to_toml
     from deploy.catalog import load
     from deploy.launcher import RunRefused, prepare, refusals
 
@@ -177,10 +177,8 @@ def test_what_a_run_refuses_is_refused_before_anything_is_made(tmp_path):
         with pytest.raises(RunRefused, match=words):
             prepare(lossy, out, overrides, **kwargs)
         assert not out.exists()
-    udp = load("packet-lossy").raw | {"network": {"emulation": "packet", "transport": "udp"}}
-    from common.scenario import parse_scenario
-
-    assert refusals(parse_scenario(udp), "peer", False, "tls") is None
+    udp = lossy.raw | {"network": {"emulation": "packet", "transport": "udp"}}
+    assert refusals(parse_scenario(udp), "peer", False, "tls") is None  # --insecure accepts it
     assert refusals(load("paper-field1"), "router", True, "password") is None
     sc, path = prepare(lossy, out, {"run.duration": 30.0}, layout="peer")
     assert path == out / "scenario.toml" and sc.path == str(path) and sc.run.duration == 30.0
