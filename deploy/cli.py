@@ -284,8 +284,8 @@ def cmd_run(args) -> int:
         print(sentence(summary, summary["trace"]))
         shown = {k: v for k, v in summary.items() if k not in (*_IN_SENTENCE, "processes", "state_latency_s", "netem",
                                                                 "links", "launch_wall_s")}
-        if summary["wall_s"] is None:  # the launcher's outcome is not in the trace: its own measure
-            shown["launch_wall_s"] = summary["launch_wall_s"]
+        if summary.get("wall_s") is None:  # the launcher's outcome is not in the trace: its own measure
+            shown["launch_wall_s"] = summary.get("launch_wall_s")
         _print_present(shown)
         print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
         if summary.get("netem"):

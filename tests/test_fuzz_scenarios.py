@@ -102,11 +102,13 @@ def _worker() -> None:
         reads it, and run for its (short) duration in the in-process world."""
 
         def __init__(self, scenario, scenario_file, out_dir, **_):
-            self.scenario_file = scenario_file
+            self.scenario_file, self.out_dir = scenario_file, out_dir
 
         def run(self):
             run = run_inproc(load_scenario(self.scenario_file))
-            summary = {"status": run.status, "final_error_m": run.final_error_m, "processes": []}
+            # the summary's shape: the run's verdict, then what only a launcher knows
+            summary = {"trace": str(self.out_dir / "trace.mcap"), **run.verdict.as_dict(),
+                       "final_error_m": run.final_error_m, "processes": []}
 
             class Result:
                 exit_code = 0
