@@ -38,8 +38,8 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
     """
     import zenoh
 
-    from agents.lockstep import LockstepAgent, LockstepError
-    from agents.runtime import Inbox, Interrupted, drive
+    from agents.drive.lockstep import LockstepAgent, LockstepError
+    from agents.drive.wall import Inbox, Interrupted, drive
     from agents.step import Agent
     from common.io.clock import WallClock
     from common.io.netem import FaultyTransport, LinkLayer

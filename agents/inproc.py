@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.step import Agent
-from agents.virtual import Runner
+from agents.drive.superstep import Runner
 from common import keys, messages, roster
 from common.io.clock import VirtualClock
 from common.io.netem import FaultyTransport, LinkLayer
@@ -182,7 +182,7 @@ def planned_misses(scenario: Scenario) -> int:
 def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, bus: InMemoryBus, world: World | None = None,
              field: FieldService | None = None) -> None:
     """Run the agents' operation generators to completion in virtual time, in supersteps
-    (:mod:`agents.virtual`).
+    (:mod:`agents.drive.superstep`).
 
     A superstep resumes every active agent as far as its operations go at the current instant
     (a sleep that is due, a query whose answer -- or give-up time -- has come, a wait whose

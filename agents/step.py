@@ -1,7 +1,7 @@
 r"""One agent's step logic, written once for every world.
 
 An :class:`Agent` is a generator of *operations* (:class:`SleepUntil`, :class:`Query`,
-:class:`WaitFor`) that a driver carries out: :func:`agents.runtime.drive` with a wall clock and
+:class:`WaitFor`) that a driver carries out: :func:`agents.drive.wall.drive` with a wall clock and
 Zenoh, or the in-process scheduler of :mod:`agents.inproc` with a virtual clock and in-memory
 delivery. Messages reach the agent through :meth:`Agent.on_message`. The agent never reads a
 clock, a socket or a random generator itself.
@@ -52,7 +52,7 @@ class StepStart(SleepUntil):
     """Resume at step time ``t`` and publish the step's state. What the agent does from here to
     the :class:`Published` that follows depends on its own position, measurement and velocity
     only -- nothing delivered meanwhile changes it -- so a process on the lockstep clock may do
-    it ahead of ``t`` (:mod:`agents.lockstep`). Every other driver treats it as a SleepUntil."""
+    it ahead of ``t`` (:mod:`agents.drive.lockstep`). Every other driver treats it as a SleepUntil."""
 
 
 @dataclass(frozen=True)
@@ -352,7 +352,7 @@ class Agent:
                                                     None, int(own is not None), self._query_seq))
                 self.flush_report(t_k)
                 break
-            # run ahead of t_k (agents.lockstep) stops here: whom to wait for depends on which
+            # run ahead of t_k (agents.drive.lockstep) stops here: whom to wait for depends on which
             # step-(k-1) states came before t_k
             yield Published(t_k)
             peers = self._waits_for(k)

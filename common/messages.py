@@ -201,7 +201,7 @@ class Done:
     states published so far; ``wake``: the earliest simulated time it has anything to do
     (``None``: never); ``finished``: its steps are done; ``ahead``: ``None``, or ``[t, n]``: the
     last ``n`` of ``sent`` are its publication for time ``t``, made ahead of it
-    (:mod:`agents.lockstep`) and not to be taken before ``t``; ``free``: how many instants after
+    (:mod:`agents.drive.lockstep`) and not to be taken before ``t``; ``free``: how many instants after
     the tick's it went through on its own (:class:`Tick` ``free_until``), ``stamp`` the last."""
 
     sender: str
@@ -217,7 +217,7 @@ class Done:
 
 @dataclass(frozen=True)
 class Netem:
-    """The packet-level link emulator's counters (:mod:`deploy.emulator`), relayed by the
+    """The packet-level link emulator's counters (:mod:`deploy.netem.emulator`), relayed by the
     launcher about once a second; ``stats["links"]`` maps ``"src->dst"`` to that directed
     link's packets, bytes, delivered, lost, partitioned, queue drops, duplicated, queued now and
     emulated delay p50/p99/max (ms); ``stats["final"]`` marks the last."""

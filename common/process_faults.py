@@ -10,11 +10,11 @@ its own mechanism:
 - in-process (:mod:`agents.inproc`): events on the virtual clock act on the in-memory agents --
   a crash ends the agent's generator and tells its peers, a pause stops scheduling it and holds
   its deliveries in its mailbox until the resume;
-- lockstep (:mod:`deploy.lockstep`): the coordinator stops virtual time at each fault's instant
+- lockstep (:mod:`deploy.run.coordinator`): the coordinator stops virtual time at each fault's instant
   (a :class:`Cursor` through the schedule), the supervisor SIGKILLs a crashed process, and the
-  tick tells the agents (:mod:`agents.lockstep`: a paused agent holds its deliveries in its
+  tick tells the agents (:mod:`agents.drive.lockstep`: a paused agent holds its deliveries in its
   mailbox, as in-process);
-- wall (:meth:`deploy.supervisor.Supervisor.schedule_process_faults`): timers on the run's clock
+- wall (:meth:`deploy.run.supervisor.Supervisor.schedule_process_faults`): timers on the run's clock
   send SIGKILL, SIGSTOP and SIGCONT at the events' times.
 
 The field service receives nothing but queries, so its pause and crash act in the field query's

@@ -48,7 +48,7 @@ COMPENSATIONS = ("none", "predict")
 #: ``[run] clock``: virtual time agreed over Zenoh (exact whatever the host does), or the wall
 #: scaled by ``time_scale`` (real-time emulation).
 CLOCKS = ("lockstep", "wall")
-#: ``[network] emulation``: where link faults are applied (deploy/emulator.py for "packet").
+#: ``[network] emulation``: where link faults are applied (deploy/netem/emulator.py for "packet").
 EMULATIONS = ("app", "packet")
 TRANSPORTS = ("tcp", "udp")
 #: ``[network] congestion``: what a put does when Zenoh's queue to a peer is full (a slow link).
@@ -427,7 +427,7 @@ def with_overrides(scenario: Scenario, overrides: Mapping[str, Any]) -> Scenario
 def as_run_reads_it(scenario: Scenario, overrides: Mapping[str, Any] | None = None) -> Scenario:
     """``scenario`` with ``overrides`` (as :func:`with_overrides`) as every process of a run reads
     it: its resolved TOML (:func:`to_toml` of :meth:`Scenario.resolved`, what
-    ``deploy.launcher.prepare`` writes) read back and validated, an error naming ``scenario.path``
+    ``deploy.run.launcher.prepare`` writes) read back and validated, an error naming ``scenario.path``
     and the overrides -- the user's file, before the run's folder exists.
 
     The result's resolved TOML reads back as exactly the document it was parsed from, so a process

@@ -1,4 +1,5 @@
-"""Find scenario files: a path on disk, or the name of one shipped in ``deploy/scenarios/``."""
+"""What ``deploy/`` ships as package data -- scenarios, sweeps, Zenoh configs, the Foxglove
+layout -- and finding a scenario file: a path on disk, or the name of a shipped one."""
 
 from __future__ import annotations
 
@@ -8,12 +9,14 @@ from pathlib import Path
 from common.scenario import Scenario, ScenarioError, load_scenario
 
 DEFAULT_SCENARIO = "paper-field1"
+#: The package data's folders (installed with the package).
+DATA_DIR = Path(__file__).resolve().parent
+SCENARIOS_DIR, SWEEPS_DIR, ZENOH_DIR = DATA_DIR / "scenarios", DATA_DIR / "sweeps", DATA_DIR / "zenoh"
 
 
 def shipped_scenarios() -> dict[str, Path]:
     """Names and paths of the scenarios shipped as package data."""
-    folder = Path(__file__).resolve().parent / "scenarios"  # installed as package data
-    return {p.stem: p for p in sorted(folder.glob("*.toml"))}
+    return {p.stem: p for p in sorted(SCENARIOS_DIR.glob("*.toml"))}
 
 
 def scenario_path(name_or_path: str) -> Path:

@@ -18,7 +18,7 @@ fault-free row's floats, to :data:`REL` or :data:`ABS`.
 
 import math
 
-from deploy.sweep import arithmetic
+from deploy.study.sweep import arithmetic
 
 #: relative agreement of a fault-free row's float across arithmetics
 REL = 1e-9

@@ -26,7 +26,7 @@ import pytest
 from agents.inproc import run_inproc
 from common.io.trace import read_trace
 from common.scenario import load_scenario
-from deploy.launcher import remove_stale_keystores
+from deploy.run.launcher import remove_stale_keystores
 from tests.conftest import ROOT
 from tests.zenoh_util import kill_run, still_running, wait_for
 
@@ -193,7 +193,7 @@ def test_fault_campaign(campaign, exact_error, role, sig):
 
 def test_a_stopped_child_is_named_as_stopped(tmp_path):
     """What a run says about a process it waits for: a SIGSTOPped one is named as stopped."""
-    from deploy.supervisor import Supervisor
+    from deploy.run.supervisor import Supervisor
 
     sup = Supervisor(tmp_path)
     child = sup.spawn("1", "timeit", ["-n", "1000000000", "pass"])  # busy for minutes, no network
@@ -241,7 +241,7 @@ def test_the_launchers_wait_sees_a_signal_another_thread_took(tmp_path):
     Python's flag; the main thread must still run its handler soon, not when its wait ends."""
     import threading
 
-    from deploy.supervisor import Supervisor
+    from deploy.run.supervisor import Supervisor
 
     class Poked(Exception):
         pass

@@ -90,7 +90,7 @@ def test_text_output_never_prints_python_none(triseek_cmd):
 def test_run_ids_are_unique_per_process_in_the_same_second():
     import sys
 
-    code = "from deploy.launcher import run_id_for; print(run_id_for('paper-field1'))"
+    code = "from deploy.run.launcher import run_id_for; print(run_id_for('paper-field1'))"
     procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=ROOT)
              for _ in range(2)]
     try:
@@ -162,11 +162,11 @@ def test_run_refuses_before_it_writes_anything(triseek_cmd, tmp_path, field1_doc
 
 
 def test_what_a_run_refuses_is_refused_before_anything_is_made(tmp_path):
-    """One list (deploy.launcher.refusals), checked by prepare before the run's folder exists;
+    """One list (deploy.run.launcher.refusals), checked by prepare before the run's folder exists;
     a run it lets through is written once, as its processes read it."""
     from common.scenario import load_scenario, parse_scenario, to_toml
     from deploy.catalog import load
-    from deploy.launcher import RunRefused, prepare, refusals
+    from deploy.run.launcher import RunRefused, prepare, refusals
 
     lossy = load("packet-lossy")  # packet emulation, link faults
     out = tmp_path / "run"

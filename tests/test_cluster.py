@@ -7,7 +7,7 @@ import signal
 import psutil
 import pytest
 
-from deploy.sweep import load_sweep, run_sweep
+from deploy.study.sweep import load_sweep, run_sweep
 
 SWEEP = """name = "cl"
 base = "paper-field1"

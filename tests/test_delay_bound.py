@@ -15,8 +15,8 @@ import multiprocessing
 import pytest
 
 from common.theory import bound_report, delay_margin
-from deploy.boundcheck import check_runs, load_rows
-from deploy.sweep import load_sweep, run_point, sweep_tasks
+from deploy.study.boundcheck import check_runs, load_rows
+from deploy.study.sweep import load_sweep, run_point, sweep_tasks
 from tests.conftest import ROOT
 from tests.reference import differing, faulted_floats
 

@@ -92,8 +92,8 @@ def _worker() -> None:
     import scipy.optimize  # noqa: F401
 
     import deploy.cli
-    import deploy.launcher
-    import deploy.netns
+    import deploy.run.launcher
+    import deploy.netem.netns
     from agents.inproc import run_inproc
     from common.scenario import load_scenario
 
@@ -116,8 +116,8 @@ def _worker() -> None:
             Result.summary = summary
             return Result
 
-    deploy.launcher.Launcher = FakeLauncher
-    deploy.netns.missing_privilege = lambda: None  # nothing is started: packet scenarios pass the launch check
+    deploy.run.launcher.Launcher = FakeLauncher
+    deploy.netem.netns.missing_privilege = lambda: None  # nothing is started: packet scenarios pass the launch check
     warnings.simplefilter("always", RuntimeWarning)  # as in a fresh process, every case shows its warnings
 
     def on_alarm(_signum, _frame):

@@ -19,8 +19,8 @@ from agents.inproc import run_inproc
 from common import ideal, keys, messages, roster
 from common.io.trace import read_trace
 from common.scenario import load_scenario, to_toml
-from deploy.lockstep import Coordinator
-from deploy.sweep import load_sweep
+from deploy.run.coordinator import Coordinator
+from deploy.study.sweep import load_sweep
 from tests.conftest import ROOT
 from tests.zenoh_util import kill_run
 
@@ -186,7 +186,7 @@ def test_two_cpu_hogs_beside_a_lockstep_run_change_nothing(tmp_path, field1_doc)
 
 
 class _Session:
-    """Just what :class:`deploy.lockstep.Coordinator` uses of a Zenoh session: one publisher
+    """Just what :class:`deploy.run.coordinator.Coordinator` uses of a Zenoh session: one publisher
     (its ticks, decoded into ``ticks``) and one subscriber (answers are handed in by the test)."""
 
     def __init__(self):

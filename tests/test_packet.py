@@ -19,8 +19,8 @@ import pytest
 
 from common.faults import FaultPlan, LinkSpec, Links, Partition
 from common.io.trace import read_trace
-from deploy import netns
-from deploy.emulator import Emulator, LinkState
+from deploy.netem import netns
+from deploy.netem.emulator import Emulator, LinkState
 from tests.conftest import ROOT
 from tests.zenoh_util import kill_run, still_running, wait_for
 
@@ -128,7 +128,7 @@ def test_the_plan_s_simulated_seconds_are_wall_seconds_through_the_run_s_clock()
 
 
 def test_delay_quantiles_are_within_one_percent_in_constant_memory():
-    from deploy.emulator import DelayHistogram
+    from deploy.netem.emulator import DelayHistogram
 
     rng = np.random.default_rng(3)
     xs = np.concatenate([0.05 + 0.2 * rng.random(20000) ** 4, np.zeros(500)])
@@ -247,7 +247,7 @@ def test_a_sigkilled_packet_mode_launcher_leaves_no_namespace_or_process(tmp_pat
         kill_run(proc, out)
         for name in _ours(proc.pid):
             subprocess.run(["ip", "netns", "del", name], timeout=30)
-        from deploy.launcher import remove_stale_keystores
+        from deploy.run.launcher import remove_stale_keystores
 
         remove_stale_keystores()  # the killed launcher's (a next run would remove it too)
     assert read_trace(out / "trace.mcap").states["0"], "the recorder finished its trace"

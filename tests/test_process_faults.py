@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from common.faults import FaultPlan, ProcessFault
 from common.io.clock import VirtualClock
 from common.process_faults import CRASH, PAUSE, RESUME, Cursor, Mailbox, ProcessSchedule
-from deploy.supervisor import Child, Supervisor
+from deploy.run.supervisor import Child, Supervisor
 
 PLAN = FaultPlan(processes=(
     ProcessFault("2", "pause", at=12.0, duration=4.0),

@@ -11,7 +11,7 @@ import pytest
 from common import keys, messages
 from common.io.security import SecurityError, make_keystore
 from common.io.transport import zenoh_config
-from deploy.topology import free_ports
+from deploy.run.topology import free_ports
 
 RUN = "sec1"
 
@@ -379,7 +379,7 @@ def test_a_killed_runs_keystore_is_removed_by_the_next_run_not_a_live_ones():
     import subprocess
     import tempfile
 
-    from deploy.launcher import KEYS_PREFIX, remove_stale_keystores
+    from deploy.run.launcher import KEYS_PREFIX, remove_stale_keystores
 
     dead = subprocess.Popen(["true"])
     dead.wait()

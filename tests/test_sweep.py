@@ -9,7 +9,7 @@ import pytest
 
 from common.scenario import ScenarioError
 from common.scenario import parse_scenario
-from deploy.sweep import load_sweep
+from deploy.study.sweep import load_sweep
 from tests.conftest import ROOT
 from tests.reference import differing, faulted_floats
 
@@ -169,7 +169,7 @@ def test_a_bad_axis_names_the_file_and_the_grid_key(tmp_path, grid, key):
 def test_the_shipped_sweeps_give_their_committed_rows(tmp_path, name):
     """The committed results are the reference: the same points give the same rows -- bit for bit
     where this machine's arithmetic is the one that wrote them, else as tests/reference.py says."""
-    from deploy.sweep import run_point, sweep_tasks
+    from deploy.study.sweep import run_point, sweep_tasks
 
     sweep = load_sweep(ROOT / "deploy" / "sweeps" / f"{name}.toml")
     doc = json.loads((ROOT / "deploy" / "sweeps" / f"{name}-results" / "results.json").read_text())
@@ -188,7 +188,7 @@ def test_the_shipped_sweeps_give_their_committed_rows(tmp_path, name):
 
 def test_the_bootstrap_interval_of_the_median_matches_its_large_sample_width():
     """Independent check: for n normal samples the median's standard error is sigma sqrt(pi / 2n)."""
-    from deploy.sweep_stats import median_interval
+    from deploy.study.stats import median_interval
 
     rng = np.random.default_rng(7)
     widths = []
@@ -209,7 +209,7 @@ def _summary(rows):
 
 
 def test_cells_count_divergence_and_never_within_1m():
-    from deploy.sweep_stats import cells
+    from deploy.study.stats import cells
 
     rows = [{"delay": 1.0, "loss": 0.0, "estimator": "latest", "seed": s, "final_error_m": e, "time_to_1m_s": t,
              "status": st} for s, e, t, st in ((1, 0.3, 100.0, "ok"), (2, 50.0, None, "ok"), (3, None, None, "error: X"),
@@ -222,7 +222,7 @@ def test_cells_count_divergence_and_never_within_1m():
 
 
 def test_compare_pairs_cells_by_seed_and_says_when_the_interval_excludes_zero():
-    from deploy.sweep_stats import compare
+    from deploy.study.stats import compare
 
     rng = np.random.default_rng(3)
     rows = []

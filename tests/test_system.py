@@ -152,7 +152,7 @@ def test_ctrl_c_stops_everything_and_leaves_a_finished_trace(tmp_path):
 def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
     """The multi-host recipe of README, on loopback: a router, each process started on its own
     with --connect to it, and `triseek start` to coordinate; field and recorder stop by themselves."""
-    from deploy.topology import free_port
+    from deploy.run.topology import free_port
 
     port = free_port()
     router = f"tls/127.0.0.1:{port}"
@@ -173,7 +173,7 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
     try:
         procs.append(subprocess.Popen(TRISEEK + ["router", "--listen", router, "--keystore", str(keystore)], cwd=ROOT))
         procs.append(subprocess.Popen([sys.executable, "-m", "field_service", *common, *client], cwd=ROOT))
-        procs.append(subprocess.Popen([sys.executable, "-m", "deploy.recorder", *common, "--out", str(trace), *client], cwd=ROOT))
+        procs.append(subprocess.Popen([sys.executable, "-m", "deploy.nodes.recorder", *common, "--out", str(trace), *client], cwd=ROOT))
         for i in "012":
             procs.append(subprocess.Popen([sys.executable, "-m", "agents", "--id", i, *common, *client], cwd=ROOT))
         start = subprocess.run(TRISEEK + ["start", str(sc_path), "--run", "handmade", "--json", *client],
@@ -446,6 +446,6 @@ def test_a_sigkilled_launcher_leaves_no_orphans_and_a_finished_trace(tmp_path):
         assert not trace.truncated and len(trace.states["0"]) > 0
     finally:
         kill_run(proc, out)
-        from deploy.launcher import remove_stale_keystores
+        from deploy.run.launcher import remove_stale_keystores
 
         remove_stale_keystores()  # the killed launcher's (a next run would remove it too)

@@ -112,7 +112,7 @@ def test_two_processes_choosing_ports_at_once_never_choose_the_same():
 
     from tests.conftest import ROOT
 
-    chooser = ("import json, sys\nfrom deploy.topology import free_ports\n"
+    chooser = ("import json, sys\nfrom deploy.run.topology import free_ports\n"
                "print(json.dumps(free_ports(400)), flush=True)\nsys.stdin.read()\n")
     procs = []
     try:

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 from common.io.transport import zenoh_config
-from deploy.topology import free_port
+from deploy.run.topology import free_port
 
 
 def loopback_pair():

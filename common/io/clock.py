@@ -265,7 +265,7 @@ class VirtualClock(Clock):
 
 class LockstepClock(VirtualClock):
     """Virtual time agreed over Zenoh: this process's simulated time moves only when the
-    coordinator's tick says so (:mod:`deploy.lockstep`, :mod:`agents.lockstep`). Like the
+    coordinator's tick says so (:mod:`deploy.run.coordinator`, :mod:`agents.drive.lockstep`). Like the
     in-process clock it owns this process's scheduled calls (delayed deliveries), which the
     driver runs when a tick reaches their time; nothing here reads the wall."""
 
@@ -276,7 +276,7 @@ class LockstepClock(VirtualClock):
     @contextlib.contextmanager
     def showing(self, t: float):
         """Inside the ``with``, :meth:`now` and :meth:`wall` say ``t``; after it, the time again
-        (a step's publication run ahead of its time, :mod:`agents.lockstep`)."""
+        (a step's publication run ahead of its time, :mod:`agents.drive.lockstep`)."""
         saved, self.t = self.t, t
         try:
             yield
@@ -285,4 +285,4 @@ class LockstepClock(VirtualClock):
 
     def wait(self, ready, until, stop=None, cond=None) -> bool:
         raise RuntimeError("a process on the lockstep clock does not wait: it reports done and the "
-                           "coordinator moves time (agents.lockstep)")
+                           "coordinator moves time (agents.drive.lockstep)")

@@ -293,7 +293,7 @@ BAND_PANELS = 6
 
 
 def plot_sweep_bands(summary: dict, outdir: str | Path, by: str | None = None) -> list[Path]:
-    """From ``summary["cells"]`` (:func:`deploy.sweep_stats.cells`): the median final error
+    """From ``summary["cells"]`` (:func:`deploy.study.stats.cells`): the median final error
     against the delay with its bootstrap 95 % band (log y when the medians span more than a
     decade) over the fraction of runs that diverged, one line per level of ``by``, one panel per
     combination of the other axes -- at most :data:`BAND_PANELS` to a file

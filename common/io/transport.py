@@ -49,7 +49,7 @@ def key_matches(expr: str, key: str) -> bool:
 class InMemoryBus:
     """Shared by the in-memory transports of one in-process run. :meth:`route` hands a
     publication to a subscriber -- at once, or, between :meth:`hold` and :meth:`release`, when
-    the superstep ends (:mod:`agents.virtual`)."""
+    the superstep ends (:mod:`agents.drive.superstep`)."""
 
     def __init__(self) -> None:
         self.subscribers: list[tuple[str, Callback, str]] = []  # (key expr, callback, subscriber's name)

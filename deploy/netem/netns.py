@@ -2,7 +2,7 @@
 
 A packet-mode run (``[network] emulation = "packet"``) puts every child process in a namespace
 of its own, ``tsk<launcher pid>-<role>``, whose only link is a TUN device ``tsk0`` owned by the
-emulator (:mod:`deploy.emulator`): every packet between two processes crosses it, where the
+emulator (:mod:`deploy.netem.emulator`): every packet between two processes crosses it, where the
 scenario's link faults are applied. The launcher itself stays in the host's namespace and is
 reached through one more TUN there, ``tsk<launcher pid>`` (its links are never faulted).
 

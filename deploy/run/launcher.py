@@ -1,7 +1,7 @@
 """``triseek run``: start the distributed system, run it, stop it, summarise it from its trace.
 
-Three parts, each with one concern: the :mod:`deploy.topology` (who listens where), the
-:mod:`deploy.supervisor` (the child processes, their signals and exits) and the
+Three parts, each with one concern: the :mod:`deploy.run.topology` (who listens where), the
+:mod:`deploy.run.supervisor` (the child processes, their signals and exits) and the
 :class:`Launcher` here: it starts the recorder, then the field service and the three agents
 (plus a router in the router layout), waits on liveliness until all are up and linked,
 broadcasts a common start time, injects the process faults on the run's clock, waits for the
@@ -35,9 +35,10 @@ from common.process_faults import ProcessSchedule
 from common.io.trace import TRACE_FILE, TraceError, read_trace
 from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 from common.scenario import Scenario, as_run_reads_it, to_toml
-from deploy import netns, topology
-from deploy.lockstep import Coordinator, LockstepFailed
-from deploy.supervisor import ChildFailed, Supervisor
+from deploy.netem import netns
+from deploy.run import topology
+from deploy.run.coordinator import Coordinator, LockstepFailed
+from deploy.run.supervisor import ChildFailed, Supervisor
 
 ALIVE_TIMEOUT_S = 30.0
 #: A child not alive this long after it was started is started once more (see Launcher._wait_alive).
@@ -223,7 +224,7 @@ class Launcher:
         common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
         if topo.router_listen is not None:
             ks = topo.endpoints[roster.LAUNCHER].keystore
-            router = sup.spawn(roster.ROUTER, "deploy.router", ["--listen", topo.router_listen,
+            router = sup.spawn(roster.ROUTER, "deploy.nodes.router", ["--listen", topo.router_listen,
                                                                 "--clock", self.scenario.run.clock]
                                + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
             topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
@@ -237,7 +238,7 @@ class Launcher:
         self._control = self._session.declare_publisher(keys.control(self.run_id))
         # the recorder first, alive (subscribed) before anyone else starts: the trace then has
         # every process's log from its first line sent over Zenoh
-        sup.spawn(roster.RECORDER, "deploy.recorder",
+        sup.spawn(roster.RECORDER, "deploy.nodes.recorder",
                   common + ["--out", str(self.trace), *self._bound_args] + topo.endpoints[roster.RECORDER].flags())
         self._wait_tokens(alive, {roster.RECORDER}, "alive")
         sup.spawn(roster.FIELD, "field_service", common + topo.endpoints[roster.FIELD].flags())
@@ -369,7 +370,7 @@ class Launcher:
     def _start_emulator(self):
         """Packet emulation: a namespace per child, the link emulator between them (the launcher
         stays on the host, behind a TUN device of its own). Stale namespaces of killed runs go first."""
-        from deploy.emulator import EmulatorProcess
+        from deploy.netem.emulator import EmulatorProcess
 
         missing = netns.missing_privilege()
         if missing:
@@ -526,9 +527,9 @@ class RunRefused(LaunchError):
 def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | None:
     """Why a run of ``scenario`` is refused, or ``None``: the one list of what a run refuses,
     checked once (by :func:`prepare`) before anything is made. Whether this machine can make
-    network namespaces is the machine's question, asked where they are made (:mod:`deploy.netns`).
+    network namespaces is the machine's question, asked where they are made (:mod:`deploy.netem.netns`).
 
-    ``layout`` is one of :data:`deploy.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
+    ``layout`` is one of :data:`deploy.run.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
     ``auth`` ``"tls"`` or ``"password"``.
     """
     if layout == "router" and scenario.emulation == "packet" and (scenario.faults.links or scenario.faults.partitions):

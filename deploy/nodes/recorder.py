@@ -1,4 +1,4 @@
-"""``python -m deploy.recorder --run R --scenario S --out TRACE [zenoh flags]``: the recorder.
+"""``python -m deploy.nodes.recorder --run R --scenario S --out TRACE [zenoh flags]``: the recorder.
 
 Subscribes to the run's whole key space and writes every sample as received into an MCAP trace
 (format in :mod:`common.io.trace`). Flushes a chunk at least once a second, so a crash loses at
@@ -206,7 +206,7 @@ def _source(sample) -> str | None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m deploy.recorder", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m deploy.nodes.recorder", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", required=True, help="scenario TOML file")
     parser.add_argument("--run", required=True, help="run id (one key chunk)")
     parser.add_argument("--out", required=True, type=Path, help="MCAP file to write")

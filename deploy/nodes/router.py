@@ -13,10 +13,11 @@ import sys
 from pathlib import Path
 
 from common import roster
+from deploy.catalog import ZENOH_DIR
 from common.io.proc import (SessionError, add_zenoh_arguments, close_session, die_with_parent, hard_exit, open_session,
                              setup_logging, stop_event)
 
-ROUTER_CONFIG = Path(__file__).resolve().parent / "zenoh" / "router.json5"
+ROUTER_CONFIG = ZENOH_DIR / "router.json5"
 
 
 def main(zenoh_args) -> int:

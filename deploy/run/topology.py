@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common import roster
+from deploy.catalog import ZENOH_DIR
 
-ZENOH_DIR = Path(__file__).resolve().parent / "zenoh"
 LAYOUTS = ("peer", "router")
 
 #: Listen ports are drawn below the kernel's ephemeral range (32768-60999 here): a port the OS
@@ -112,7 +112,7 @@ PACKET_PORT = 7447
 
 def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
                 roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN, keystore: Path | None = None) -> Topology:
-    """Like :func:`plan`, on the emulated network (:mod:`deploy.netns`): each role listens on
+    """Like :func:`plan`, on the emulated network (:mod:`deploy.netem.netns`): each role listens on
     its own address (``addresses``), over ``transport`` (``"tcp"``, as TLS with ``keystore``,
     or ``"udp"``, which Zenoh cannot secure)."""
     if layout not in LAYOUTS:

@@ -2,7 +2,7 @@
 plain veth pair measured in the same run (root).
 
 Two namespaces linked by a veth pair (the baseline) and two more linked through the emulator
-(:mod:`deploy.emulator`, one TUN device each); a UDP echo measures the round trip on each, a
+(:mod:`deploy.netem.emulator`, one TUN device each); a UDP echo measures the round trip on each, a
 UDP flood the packets per second each carries and the emulator's CPU per packet, and a link with
 a 50 ms delay how close the emulated delay is to what was asked.
 """
@@ -95,7 +95,7 @@ def _flood(addr: str, seconds: float) -> int:
 
 
 def _in(ns: str, *args: str) -> list[str]:
-    return ["ip", "netns", "exec", ns, sys.executable, "-m", "deploy.bench_netem", *args]
+    return ["ip", "netns", "exec", ns, sys.executable, "-m", "deploy.bench.netem", *args]
 
 
 def _measure(ns_a: str, ns_b: str, addr_b: str, samples: int, flood_s: float, cpu_pid: int | None = None) -> dict:
@@ -137,9 +137,9 @@ def _cpu(pid: int | None) -> float:
 
 def run_netem(quick: bool = False) -> dict:
     from common.scenario import to_toml
-    from deploy import netns
+    from deploy.netem import netns
     from deploy.catalog import load
-    from deploy.emulator import EmulatorProcess
+    from deploy.netem.emulator import EmulatorProcess
 
     missing = netns.missing_privilege()
     if missing:

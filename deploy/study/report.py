@@ -1,10 +1,10 @@
 """The tables of docs/degradation-study.md, "Beating the delay", from the study's results.
 
-    python -m deploy.study_report deploy/sweeps/delay-compensation-results/results.json
+    python -m deploy.study.report deploy/sweeps/delay-compensation-results/results.json
 
 prints them as Markdown: every number is computed here from the committed results (per-cell
 medians with bootstrap 95 % intervals, divergence fractions and the comparisons by
-:mod:`deploy.sweep_stats`), so the page can be checked against the file.
+:mod:`deploy.study.stats`), so the page can be checked against the file.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from deploy.sweep_stats import cells, compare
+from deploy.study.stats import cells, compare
 
 COMP, GATE = "network.compensation", "network.min_sine"
 
@@ -95,7 +95,7 @@ def report(summary: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1:
-        print("usage: python -m deploy.study_report RESULTS.json", file=sys.stderr)
+        print("usage: python -m deploy.study.report RESULTS.json", file=sys.stderr)
         return 2
     print(report(json.loads(Path(args[0]).read_text())))
     return 0

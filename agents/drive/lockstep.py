@@ -1,7 +1,7 @@
 """An agent process on the lockstep clock: supersteps on the coordinator's ticks.
 
 The same :class:`~agents.step.Agent`, the same Zenoh messages and the same network layer as a
-wall-clock run -- but time is the coordinator's (:mod:`deploy.lockstep`). For each tick
+wall-clock run -- but time is the coordinator's (:mod:`deploy.run.coordinator`). For each tick
 (:class:`~common.messages.Tick`, superstep ``seq`` at simulated time ``stamp``) the process:
 
 1. applies the process faults of this instant (a peer crashed: ``peer_gone``; itself paused:
@@ -10,7 +10,7 @@ wall-clock run -- but time is the coordinator's (:mod:`deploy.lockstep`). For ea
 3. takes, from each peer, exactly the states the tick says that peer had published before
    this superstep -- waiting for any still on the wire -- and passes them through the
    network layer at ``stamp`` (delivered now, delayed, dropped, duplicated);
-4. runs the agent as far as its operations go at ``stamp`` (:class:`~agents.virtual.Runner`);
+4. runs the agent as far as its operations go at ``stamp`` (:class:`~agents.drive.superstep.Runner`);
    a field query is a real Zenoh query, answered by the field service in virtual time;
 5. if the tick has ``early`` counts, takes those states too and runs the agent again (below);
 6. answers with a :class:`~common.messages.Done`: states published so far, the earliest time
@@ -32,7 +32,7 @@ published ahead are taken as if published at ``t``, in the superstep after it. `
 where a superstep's first run can publish (the leader's g), never runs ahead.
 
 **Running free.** An early tick may also carry ``free_until`` (the coordinator decides where:
-:mod:`deploy.lockstep`). The agent then goes on by itself through every instant before it for
+:mod:`deploy.run.coordinator`). The agent then goes on by itself through every instant before it for
 which it published ahead: each is the early tick the coordinator would have sent -- nothing
 else can happen there, so the counts to take follow from the last ones taken, one more state
 per live peer -- and it answers once, at the last, with how many it went through (Done
@@ -50,7 +50,7 @@ import threading
 import time
 
 from agents.step import Agent, StepStart
-from agents.virtual import Runner
+from agents.drive.superstep import Runner
 from common import keys, messages, roster
 from common.io.clock import Interrupted, LockstepClock
 from common.io.netem import FaultyTransport

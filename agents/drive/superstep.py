@@ -1,7 +1,7 @@
 """Driving an agent in virtual time: as far as its operations can go at one instant.
 
 Both virtual-time worlds -- the in-process scheduler (:func:`agents.inproc.schedule`) and a
-process on the lockstep clock (:mod:`agents.lockstep`) -- advance time in *supersteps*: at an
+process on the lockstep clock (:mod:`agents.drive.lockstep`) -- advance time in *supersteps*: at an
 instant ``t`` every agent runs its operations while they can complete at ``t``
 (:meth:`Runner.run`), with only the messages delivered before the superstep began; what they
 publish is delivered when the superstep ends. Supersteps repeat at ``t`` while they deliver

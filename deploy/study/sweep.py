@@ -415,7 +415,7 @@ def _run_point(args: tuple) -> dict:
                   **final_window(run.positions, steps_of, scenario.source, scenario.formation, scenario.run.dt)}
     else:
         from common.io.review import review
-        from deploy.launcher import Launcher, prepare
+        from deploy.run.launcher import Launcher, prepare
 
         run_dir = Path(out_dir) / "runs" / doc["name"]
         sc, path = prepare(scenario, run_dir, secure=secure)
@@ -496,13 +496,13 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
               progress=None, clock: str | None = None, emulation: str | None = None,
               transport: str | None = None, congestion: str | None = None, secure: bool = True,
               cluster: str | None = None, cluster_timeout: float | None = None) -> dict:
-    """Run every point; write ``results.csv``, ``cells.csv`` (:mod:`deploy.sweep_stats`),
+    """Run every point; write ``results.csv``, ``cells.csv`` (:mod:`deploy.study.stats`),
     ``results.json`` and the plots into ``out``.
     ``clock``: the Zenoh engine's (default: the base scenario's, lockstep unless it says wall).
     ``emulation``/``transport``: the Zenoh engine's ``[network]`` keys; packet emulation runs on
     the wall clock in real time (time_scale 1). ``cluster``: run the points on a Dask scheduler
     at this address, or ``"local"`` (:func:`run_on_cluster`) -- the same rows, but ``wall_s``."""
-    from deploy.launcher import run_id_for
+    from deploy.run.launcher import run_id_for
 
     out = out or Path("runs") / f"sweep-{run_id_for(sweep.name)}"
     out.mkdir(parents=True, exist_ok=True)
@@ -568,7 +568,7 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         w.writeheader()
         w.writerows(results)
     from common.io.plotting import plot_sweep, plot_sweep_bands
-    from deploy.sweep_stats import cells, write_cells_csv
+    from deploy.study.stats import cells, write_cells_csv
 
     summary["cells"] = cells(summary)
     write_cells_csv(summary, summary["cells"], out / "cells.csv")

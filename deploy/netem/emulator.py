@@ -1,7 +1,7 @@
 """The packet-level link emulator: one TUN device per node, faults on real packets.
 
 ``triseek netem serve SPEC`` (started and stopped by the launcher in a packet-mode run) opens a
-TUN device in each node's network namespace (:mod:`deploy.netns`), gives it its address, and
+TUN device in each node's network namespace (:mod:`deploy.netem.netns`), gives it its address, and
 forwards every IPv4 packet to the node that owns its destination address, through the directed
 link ``src -> dst`` of the scenario's ``[faults]`` (:mod:`common.faults`): partitions, Bernoulli
 or Gilbert-Elliott loss, a rate limit with a bounded queue (``rate_kbit``, ``queue``), delay and
@@ -310,7 +310,7 @@ def serve(spec_path: str) -> int:
     """``triseek netem serve SPEC``: the launcher's emulator process."""
     from common.faults import Links
     from common.scenario import ScenarioError, load_scenario
-    from deploy import netns
+    from deploy.netem import netns
 
     spec = json.loads(open(spec_path).read())
     try:
@@ -372,7 +372,7 @@ def serve(spec_path: str) -> int:
 def _remove_orphaned(nodes) -> list[str]:
     """After a killed launcher: wait (bounded) for the processes in the run's namespaces, which
     got the same death signal, then remove the namespaces."""
-    from deploy import netns
+    from deploy.netem import netns
 
     deadline = time.monotonic() + 15.0
     named = {n.role: n for n in nodes if n.netns}
@@ -400,7 +400,7 @@ class EmulatorProcess:
         self._fresh = threading.Event()  # a stats line was handed on
         self._ready_msg: dict | None = None
         with self.log_path.open("wb") as logf:
-            self.proc = subprocess.Popen([sys.executable, "-u", "-m", "deploy.emulator", str(self.spec_path)],
+            self.proc = subprocess.Popen([sys.executable, "-u", "-m", "deploy.netem.emulator", str(self.spec_path)],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logf, text=True,
                                          start_new_session=True, env=launcher_env())  # dies with us: die_with_parent
         (Path(out_dir) / "netem.pid").write_text(f"{self.proc.pid}\n")  # for whoever must clean up by PID
@@ -465,7 +465,7 @@ def main(argv: list[str] | None = None) -> int:
     from common.io.proc import die_with_parent
 
     die_with_parent()  # its death signal is how it learns of a killed launcher (then it cleans up)
-    parser = argparse.ArgumentParser(prog="python -m deploy.emulator")
+    parser = argparse.ArgumentParser(prog="python -m deploy.netem.emulator")
     parser.add_argument("spec")
     args = parser.parse_args(argv)
     return serve(args.spec)

@@ -192,7 +192,7 @@ def cmd_bound(args) -> int:
     elif args.delay_margin:
         result = delay_margin(scenario, args.compensation, base=result, estimator=args.estimator, hold=args.hold)
     elif args.check:
-        from deploy.boundcheck import check_runs, load_rows, plot_bound_vs_delay
+        from deploy.study.boundcheck import check_runs, load_rows, plot_bound_vs_delay
 
         try:
             rows = load_rows(args.check)
@@ -227,7 +227,7 @@ def cmd_run(args) -> int:
     import signal
     from pathlib import Path
 
-    from deploy.launcher import Launcher, RunRefused, prepare, run_id_for
+    from deploy.run.launcher import Launcher, RunRefused, prepare, run_id_for
 
     def sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -258,7 +258,7 @@ def cmd_run(args) -> int:
     # as it is, refuses what a run refuses and writes it, all before anything is made
     scenario = as_run_reads_it(scenario, overrides)
     if scenario.emulation == "packet":
-        from deploy.netns import missing_privilege
+        from deploy.netem.netns import missing_privilege
 
         missing = missing_privilege()
         if missing:
@@ -362,10 +362,10 @@ def cmd_keystore(args) -> int:
 
 
 def cmd_netem(args) -> int:
-    from deploy import netns
+    from deploy.netem import netns
 
     if args.netem_command == "serve":
-        from deploy.emulator import serve
+        from deploy.netem.emulator import serve
 
         return serve(args.spec)
     missing = netns.missing_privilege()
@@ -470,7 +470,7 @@ def cmd_trace_recover(args) -> int:
 def cmd_sweep(args) -> int:
     from pathlib import Path
 
-    from deploy.sweep import load_sweep, progress_printer, run_sweep
+    from deploy.study.sweep import load_sweep, progress_printer, run_sweep
 
     sweep = load_sweep(args.sweep)
     if args.cluster is not None and args.engine == "zenoh":
@@ -483,7 +483,7 @@ def cmd_sweep(args) -> int:
         raise UsageError("--emulation, --transport and --congestion are for --engine zenoh (the in-process engine "
                          "has no packets)")
     if args.emulation == "packet":
-        from deploy.netns import missing_privilege
+        from deploy.netem.netns import missing_privilege
 
         missing = missing_privilege()
         if missing:
@@ -568,7 +568,7 @@ def cmd_sweep_stats(args) -> int:
     1 m) and, with ``--compare AXIS=A,B``, B against A in every pair of cells that differ only there."""
     from pathlib import Path
 
-    from deploy.sweep_stats import StatsError, axes_of, cells, compare, level_of, resolve_axis, write_cells_csv
+    from deploy.study.stats import StatsError, axes_of, cells, compare, level_of, resolve_axis, write_cells_csv
 
     try:
         summary = json.loads(Path(args.results).read_text())
@@ -628,7 +628,7 @@ def cmd_sweep_stats(args) -> int:
 
 def _sweep_code(summary: dict) -> int:
     """1 when a grid point could not run or its run failed (its row says why), else 0."""
-    from deploy.sweep import point_label
+    from deploy.study.sweep import point_label
 
     failed = [r for r in summary["results"] if not (r.get("status") == "ok" or str(r.get("status")).startswith("degraded"))]
     for r in failed:
@@ -638,7 +638,7 @@ def _sweep_code(summary: dict) -> int:
 
 def cmd_start(args) -> int:
     from common.io.proc import SessionError, close_session, open_session
-    from deploy.launcher import LaunchError, start_external
+    from deploy.run.launcher import LaunchError, start_external
 
     scenario = load(args.scenario)
     try:
@@ -659,7 +659,7 @@ def cmd_start(args) -> int:
 
 
 def cmd_router(args) -> int:
-    from deploy.router import main as router_main
+    from deploy.nodes.router import main as router_main
 
     return router_main(args)
 
@@ -668,31 +668,31 @@ def cmd_router(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from deploy.bench import run_core, run_distributed
+    from deploy.bench.runs import run_core, run_distributed
 
     result = {}
     if args.part in ("all", "core"):
         result["core"] = run_core(quick=args.quick)
     if args.part in ("all", "trace"):
-        from deploy.bench import run_trace
+        from deploy.bench.runs import run_trace
 
         result["trace"] = run_trace(quick=args.quick)
     if args.part in ("all", "lockstep"):
-        from deploy.bench import run_lockstep
+        from deploy.bench.runs import run_lockstep
 
         result["lockstep"] = run_lockstep(quick=args.quick)
     if args.part in ("all", "zenoh"):
         result["zenoh"] = run_distributed(quick=args.quick)
     if args.part in ("all", "security"):
-        from deploy.bench import run_security
+        from deploy.bench.runs import run_security
 
         result["security"] = run_security(quick=args.quick)
     if args.part in ("all", "netem"):
-        from deploy.bench_netem import run_netem
+        from deploy.bench.netem import run_netem
 
         result["netem"] = run_netem(quick=args.quick)
     if args.part in ("all", "sweep"):
-        from deploy.bench import run_sweeps
+        from deploy.bench.runs import run_sweeps
 
         result["sweep"] = run_sweeps(quick=args.quick)
     if args.json:
@@ -773,7 +773,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_start)
 
-    from deploy.router import build_parser as router_parser
+    from deploy.nodes.router import build_parser as router_parser
 
     p = sub.add_parser("router", help="a Zenoh router (router + clients layout, several hosts)")
     router_parser(p)
@@ -896,7 +896,3 @@ def main(argv: list[str] | None = None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
         return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -17,7 +17,7 @@ import numpy as np
 from common import keys, messages, roster
 from common.io.clock import wall_span
 from common.scenario import with_overrides
-from deploy.catalog import load
+from deploy.catalog import SWEEPS_DIR, load
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -85,7 +85,7 @@ def run_core(quick: bool = False) -> dict:
 
 
 def _pong_main(argv: list[str]) -> int:
-    """``python -m deploy.bench --pong PING PONG ENDPOINT``: echo every sample on PING to PONG."""
+    """``python -m deploy.bench.runs --pong PING PONG ENDPOINT``: echo every sample on PING to PONG."""
     import threading
 
     import zenoh
@@ -135,7 +135,7 @@ def ping_pong(samples: int = 2000) -> dict:
 
     from common.io.proc import close_session
     from common.io.transport import ZenohTransport, zenoh_config
-    from deploy.topology import free_port
+    from deploy.run.topology import free_port
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -145,7 +145,7 @@ def ping_pong(samples: int = 2000) -> dict:
     alive = threading.Event()
     transport.subscribe(keys.bench("pong"), lambda _k, _p: got.set())
     sub = session.liveliness().declare_subscriber(keys.bench("alive/*"), lambda s: alive.set(), history=True)
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.bench", "--pong", keys.bench("ping"),
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.bench.runs", "--pong", keys.bench("ping"),
                              keys.bench("pong"), endpoint], stdin=subprocess.DEVNULL)
     try:
         if not alive.wait(30):
@@ -200,7 +200,7 @@ RAW_ROLES = (roster.FIELD, roster.RECORDER, *roster.AGENTS)
 
 
 def _raw_main(argv: list[str]) -> int:
-    """``python -m deploy.bench --raw ROLE SETUP_JSON``: one process of the bare skeleton run
+    """``python -m deploy.bench.runs --raw ROLE SETUP_JSON``: one process of the bare skeleton run
     (:func:`raw_run`). An agent steps on the wall grid: its state put, its peers' two states
     taken by a bare callback (waited for until the next step), one field query; the field service
     answers with a sample-sized reply; the recorder takes every state. Each prints what it
@@ -324,7 +324,7 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
     import tempfile
 
     from common.io.security import make_keystore
-    from deploy.topology import plan
+    from deploy.run.topology import plan
 
     with tempfile.TemporaryDirectory(prefix="triseek-bench-keys-") as tmp:
         keystore = make_keystore(Path(tmp) / "keys", RAW_RUN_ID) if secure else None
@@ -338,7 +338,7 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
         outs = {}
         try:
             for r in RAW_ROLES:
-                procs[r] = subprocess.Popen([sys.executable, "-m", "deploy.bench", "--raw", r, json.dumps(setup)],
+                procs[r] = subprocess.Popen([sys.executable, "-m", "deploy.bench.runs", "--raw", r, json.dumps(setup)],
                                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
             limit = time.monotonic() + 5.0 + (steps + warm_up) * period_s + 60
             for r, p in procs.items():
@@ -475,7 +475,7 @@ def run_lockstep(quick: bool = False) -> dict:
 
     from agents.inproc import run_inproc
     from common.io.trace import read_trace
-    from deploy.launcher import Launcher, prepare
+    from deploy.run.launcher import Launcher, prepare
 
     baseline = ping_pong(500 if quick else 2000)
     scenario = load("paper-field1")
@@ -545,7 +545,7 @@ def run_security(quick: bool = False) -> dict:
     import tempfile
     from pathlib import Path
 
-    from deploy.launcher import Launcher, prepare
+    from deploy.run.launcher import Launcher, prepare
 
     scenario = load("paper-field1")
     duration = 50.0 if quick else 200.0
@@ -590,7 +590,7 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
     import tempfile
     from pathlib import Path
 
-    from deploy.launcher import Launcher, prepare
+    from deploy.run.launcher import Launcher, prepare
 
     baseline = ping_pong(500 if quick else 2000)
     stalls = sleep_stalls(3.0 if quick else 10.0)
@@ -665,7 +665,7 @@ if __name__ == "__main__":
         sys.exit(_pong_main(sys.argv[2:]))
     if len(sys.argv) > 1 and sys.argv[1] == "--raw":
         sys.exit(_raw_main(sys.argv[2:]))
-    raise SystemExit("usage: python -m deploy.bench --pong PING PONG ENDPOINT | --raw ROLE SETUP_JSON "
+    raise SystemExit("usage: python -m deploy.bench.runs --pong PING PONG ENDPOINT | --raw ROLE SETUP_JSON "
                      "(internal; see triseek bench)")
 
 
@@ -761,9 +761,9 @@ def run_sweeps(quick: bool = False, zenoh: bool = True) -> dict:
     import tempfile
     from pathlib import Path
 
-    from deploy.sweep import load_sweep, run_sweep
+    from deploy.study.sweep import load_sweep, run_sweep
 
-    shipped = load_sweep(Path(__file__).resolve().parent / "sweeps" / "delay-loss.toml")
+    shipped = load_sweep(SWEEPS_DIR / "delay-loss.toml")
     grid = dataclasses.replace(shipped, estimators=("latest",))
     if quick:
         grid = dataclasses.replace(grid, delays=grid.delays[:2], losses=grid.losses[:2], seeds=grid.seeds[:1],

@@ -15,7 +15,7 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
   there: a crash is a SIGKILL by the supervisor and a notice in the tick, a pause a notice (the
   paused agent holds its deliveries and does not step, as in-process); a pause or crash of the
   field service is in the network layer's query rule, and a crash also kills the process;
-- states an agent published ahead of time (:mod:`agents.lockstep`, Done ``ahead``) are not
+- states an agent published ahead of time (:mod:`agents.drive.lockstep`, Done ``ahead``) are not
   counted before their time; at their time, if every agent that wakes then published ahead,
   the tick carries them as ``early`` (taken after a first run: the two supersteps of a step's
   instant in one), else they count as published at that instant and the next superstep
@@ -24,7 +24,7 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
   instant, the network layer applies no link fault (no delivery is ever scheduled), no pause is
   still to end, the field service has not crashed -- the early tick also carries
   ``free_until``, the next process fault's time: the agents go on through the instants before
-  it by themselves (:mod:`agents.lockstep`) and answer once; the coordinator checks that they
+  it by themselves (:mod:`agents.drive.lockstep`) and answer once; the coordinator checks that they
   all reached the same instant with one state per instant each, and goes on from there.
 
 No sleeps and no timeouts decide anything: the waits only watch for a child that died and for

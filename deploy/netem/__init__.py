@@ -1,0 +1,1 @@
+"""Packet-level emulation: network namespaces and the user-space link emulator between them."""

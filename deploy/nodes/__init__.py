@@ -1,0 +1,1 @@
+"""The run's service processes besides the agents and the field service: the recorder, the router."""

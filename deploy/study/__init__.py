@@ -1,0 +1,1 @@
+"""Studies of many runs: sweeps, their statistics, the bound checked against them, reports."""
