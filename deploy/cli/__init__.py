@@ -638,7 +638,8 @@ def _sweep_code(summary: dict) -> int:
 
 def cmd_start(args) -> int:
     from common.io.proc import SessionError, close_session, open_session
-    from deploy.run.launcher import LaunchError, start_external
+    from deploy.run.external import start_external
+    from deploy.run.protocol import LaunchError
 
     scenario = load(args.scenario)
     try:

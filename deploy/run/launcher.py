@@ -13,7 +13,6 @@ everything and leaves a finished trace.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import os
 import shutil
@@ -25,40 +24,26 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from common import keys, messages, roster
-from common.io.jsonout import dumps
 from common.io.clock import WallClock
-from common.io.proc import RecorderWatch, TokenWatcher, close_session
-from common.process_faults import ProcessSchedule
+from common.io.proc import close_session
 from common.io.trace import TRACE_FILE, TraceError, read_trace
 from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
-from common.scenario import Scenario, as_run_reads_it, to_toml
+from common.process_faults import ProcessSchedule
+from common.scenario import Scenario
 from deploy.netem import netns
 from deploy.run import topology
 from deploy.run.coordinator import Coordinator, LockstepFailed
+from deploy.run.prepare import RunRefused, prepare, refusals, run_id_for, write_summary  # noqa: F401 (the run's API)
+from deploy.run.protocol import ALIVE_TIMEOUT_S, LaunchError, RunControl, lockstep_limit
 from deploy.run.supervisor import ChildFailed, Supervisor
 
-ALIVE_TIMEOUT_S = 30.0
 #: A child not alive this long after it was started is started once more (see Launcher._wait_alive).
 RESPAWN_AFTER_S = 10.0
-#: Wall seconds between the start broadcast and the common start time t = 0.
-START_LEAD_S = 0.5
-#: Wall-time limit of a lockstep run: this plus so much per simulated second (a run far slower
-#: than this machine's ~1 ms per step is stuck, not slow).
-LOCKSTEP_WALL_LIMIT_S, LOCKSTEP_WALL_PER_SIM_S = 60.0, 0.5
-#: After a run that did not finish: wall seconds the launcher waits for the recorder to hold its
-#: outcome before SIGTERM.
-OUTCOME_WAIT_S = 5.0
 #: After the agents: wall seconds the field service and the recorder have, once told ``stop``,
 #: to send their last words and finish the trace by themselves (a recorder that fell behind --
 #: stopped, starved -- catches up here); then SIGTERM.
 FINISH_TIMEOUT_S = 20.0
-
-
-class LaunchError(RuntimeError):
-    """The run could not be started or did not finish; the text says which process and why."""
 
 
 @dataclass
@@ -72,59 +57,6 @@ class RunResult:
     @property
     def status(self) -> str:
         return self.summary["status"]
-
-
-def run_id_for(name: str) -> str:
-    """A run id unique on this host: the scenario's name, the UTC time and this process's PID."""
-    return keys.check_run_id(f"{name}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{os.getpid()}")
-
-
-def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None, *, layout: str = "peer",
-            secure: bool = True, auth: str = "tls") -> tuple[Scenario, Path]:
-    """The one way into a run's folder: ``scenario`` with ``overrides`` as the run's processes will
-    read it, checked against what a run refuses, written once to ``out_dir/scenario.toml``.
-
-    Nothing is written when it raises. ``layout``, ``secure`` and ``auth`` are the
-    :class:`Launcher`'s that will run it.
-
-    Parameters
-    ----------
-    scenario : Scenario
-        As loaded (the user's file, a trace's scenario, a sweep point).
-    out_dir : Path
-        The run's folder; made here.
-    overrides : dict, optional
-        Dotted keys, see :func:`common.scenario.with_overrides`.
-    layout, secure, auth
-        As :func:`refusals` takes them.
-
-    Returns
-    -------
-    (Scenario, Path)
-        The scenario as the run's processes read it (its ``path`` the file written) and that file.
-
-    Raises
-    ------
-    ScenarioError
-        The scenario with its overrides is invalid; the error names the user's file.
-    TraceError
-        ``out_dir`` already holds a trace: a run never writes into another run's folder.
-    RunRefused
-        :func:`refusals` gives a reason.
-    """
-    if (out_dir / TRACE_FILE).exists():
-        raise TraceError(f"{out_dir / TRACE_FILE}: a trace is already there; a run never writes into "
-                         "another run's folder (give another --out)")
-    # validated as the run's processes will read it, before the folder exists: an error names
-    # the user's file (and the overrides), never a half-made run folder
-    scenario = as_run_reads_it(scenario, overrides)
-    refused = refusals(scenario, layout, secure, auth)
-    if refused:
-        raise RunRefused(refused)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / "scenario.toml"
-    path.write_text(to_toml(scenario.resolved()))
-    return dataclasses.replace(scenario, path=str(path)), path
 
 
 class Launcher:
@@ -147,7 +79,6 @@ class Launcher:
         self.supervisor = Supervisor(out_dir)
         self.log = log
         self.trace = out_dir / TRACE_FILE
-        self._log_seq = 0
         self._session = None
         self.lockstep: dict | None = None  # the coordinator's counts, on the lockstep clock
         self.netem: dict | None = None  # the link emulator's final counters (packet emulation)
@@ -161,9 +92,9 @@ class Launcher:
         # what the run's steps hand on to each other (Launcher.run)
         self._bound_args: list[str] = []
         self._t_launch = self._start_wall = self._launch_to_alive = self._ended_wall_s = None
-        self._session = self._control = self._clock = self._coordinator = self._emulator = None
+        self._session = self._clock = self._coordinator = self._emulator = None
+        self._control: RunControl | None = None
         self._nodes: dict = {}
-        self._watchers: list[TokenWatcher] = []
 
     # -- the run --------------------------------------------------------------------------
     def run(self) -> RunResult:
@@ -232,41 +163,36 @@ class Launcher:
         self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen),
                                                 le.keystore, roster.LAUNCHER, self.auth,
                                                 LOCKSTEP_PATIENCE_S if self.scenario.run.clock == "lockstep" else None))
-        alive = TokenWatcher(self._session, keys.all_alive(self.run_id))
-        ready = TokenWatcher(self._session, keys.all_ready(self.run_id))
-        self._watchers = [alive, ready]
-        self._control = self._session.declare_publisher(keys.control(self.run_id))
+        self._control = control = RunControl(self._session, self.run_id)
         # the recorder first, alive (subscribed) before anyone else starts: the trace then has
         # every process's log from its first line sent over Zenoh
         sup.spawn(roster.RECORDER, "deploy.nodes.recorder",
                   common + ["--out", str(self.trace), *self._bound_args] + topo.endpoints[roster.RECORDER].flags())
-        self._wait_tokens(alive, {roster.RECORDER}, "alive")
+        control.wait(control.alive, {roster.RECORDER}, "alive", check=sup.check)
         sup.spawn(roster.FIELD, "field_service", common + topo.endpoints[roster.FIELD].flags())
         for a in roster.AGENTS:
             sup.spawn(a, "agents", ["--id", a] + common + topo.endpoints[a].flags())
-        self._wait_alive(alive)
-        self._wait_tokens(ready, set(roster.LINKED), "linked to their peers")
+        self._wait_alive()
+        control.wait_linked(check=sup.check)
         self._launch_to_alive = time.monotonic() - self._t_launch
 
     def _start_clock(self) -> None:
         """The common start time, broadcast (and the link emulator's clock set to it)."""
-        self._start_wall = time.time() + START_LEAD_S
         if self.scenario.run.clock == "lockstep":
             self._coordinator = Coordinator(self._session, self.run_id, self.scenario.faults, self.supervisor,
                                             self._say_safely)
+        self._start_wall = self._control.start()
         if self._emulator is not None:
             self._emulator.start_at(self._start_wall)
-        self._control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", self._start_wall)))
         self._say(f"run {self.run_id}: all alive after {self._launch_to_alive:.2f} s; started "
                   f"({self.scenario.run.clock} clock)")
-        self._trace_log(f"Zenoh session {self._session.zid()}")
 
     def _follow(self) -> None:
         """The run's clock -- the lockstep coordinator, or the wall clock with the process faults
         on it -- until every agent has finished."""
         sup = self.supervisor
         if self._coordinator is not None:
-            self.lockstep = self._coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * self.scenario.run.duration)
+            self.lockstep = self._coordinator.run(lockstep_limit(self.scenario))
             # the agents only report and exit after the final tick -- once the recorder holds
             # their messages, then their close sends what they still queued for a process that
             # fell behind (LOCKSTEP_PATIENCE_S each)
@@ -290,8 +216,10 @@ class Launcher:
         try:
             if outcome == "interrupted":
                 self._say_safely("interrupted (Ctrl-C or SIGTERM): stopping the run", "WARNING")
-            self._outcome_put = self._put_outcome(outcome, error)
-            self._control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
+            injected = self.supervisor.injected + (self._coordinator.injected if self._coordinator is not None else [])
+            # SIGTERM follows at once after a run that did not finish: the outcome must be in first
+            self._control.end(outcome, error, injected, self._ended_wall_s, self.scenario,
+                              wait_recorded=outcome != "finished")
             if outcome != "finished":
                 return  # SIGTERM follows (tear-down); the recorder finishes the file on it
             behind = sup.wait_finished(frozenset({roster.FIELD, roster.RECORDER}), FINISH_TIMEOUT_S,
@@ -310,21 +238,6 @@ class Launcher:
             return self.lockstep["lockstep_wall_s"]
         return time.time() - self._start_wall if self._start_wall else None
 
-    def _put_outcome(self, outcome: str, error: str | None) -> bool:
-        """The launcher's outcome (:func:`common.io.judge.launch_outcome`) on ``launcher/diag``.
-        After a run that did not finish, waits (at most :data:`OUTCOME_WAIT_S`) until the
-        recorder holds it, since SIGTERM follows at once. True when it was sent."""
-        from common.io.judge import launch_outcome
-
-        injected = self.supervisor.injected + (self._coordinator.injected if self._coordinator is not None else [])
-        watch = RecorderWatch(self._session, self.run_id, roster.LAUNCHER) if outcome != "finished" else None
-        self._session.put(keys.diag(self.run_id, roster.LAUNCHER), messages.encode(messages.Diag(
-            roster.LAUNCHER, 1, 0.0,
-            launch_outcome(outcome, error, injected, self._ended_wall_s, wall_misses_explained(self.scenario)))))
-        if watch is not None:
-            watch.wait(OUTCOME_WAIT_S)
-        return True
-
     def _tear_down(self) -> None:
         """Stop every child, the clocks, the session, the emulator; remove the run's keys and
         namespaces -- whatever state the run got to."""
@@ -337,10 +250,8 @@ class Launcher:
             if self._emulator is not None and self._session is not None:
                 self._emulator.snapshot(2.0)  # the counters up to now, into the trace before the recorder stops
             self.supervisor.stop_all()
-            for w in self._watchers:
-                w.close()
             if self._control is not None:
-                self._control.undeclare()
+                self._control.close()
             if self._session is not None:
                 close_session(self._session)
                 self._session = None
@@ -403,38 +314,26 @@ class Launcher:
         self._session.put(keys.netem(self.run_id), messages.encode(
             messages.Netem("netem", self._netem_seq, float(stats.get("sim", 0.0)), stats)))
 
-    def _wait_alive(self, alive: TokenWatcher) -> None:
-        """Every child alive. Now and then (seen twice in ~15 full test runs here) a freshly started
-        agent printed nothing and never declared its token: its Zenoh open() never returned. A
-        child not alive after :data:`RESPAWN_AFTER_S` has done nothing yet -- no token, no start
-        -- so it is started once more (its first log kept as ``<role>.stuck.log``), and the run
-        says so in its summary (``respawned``)."""
+    def _wait_alive(self) -> None:
+        """Every child alive. A child not alive after :data:`RESPAWN_AFTER_S` has done nothing
+        yet -- no token, no start -- so starting it once more loses nothing; its first log is kept
+        as ``<role>.stuck.log`` and the summary says so (``respawned``). Why a fresh process's
+        Zenoh ``open()`` can fail to return is not known: docs/robustness.md."""
+        alive = self._control.alive
         missing = alive.wait(set(roster.CHILDREN), RESPAWN_AFTER_S, check=self.supervisor.check)
         for role in sorted(missing):
             self._say(f"{roster.name(role)} not alive after {RESPAWN_AFTER_S:.0f} s: started once more", "WARNING")
             self.supervisor.respawn(role)
             self.respawned.append(role)
-        self._wait_tokens(alive, set(roster.CHILDREN), "alive")
-
-    def _wait_tokens(self, watcher: TokenWatcher, roles: set[str], what: str) -> None:
-        missing = watcher.wait(roles, ALIVE_TIMEOUT_S, check=self.supervisor.check)
-        if missing:
-            raise LaunchError(f"not {what} after {ALIVE_TIMEOUT_S:.0f} s: "
-                              + ", ".join(roster.name(r) for r in sorted(missing)))
+        self._control.wait(alive, set(roster.CHILDREN), "alive", check=self.supervisor.check)
 
     def _say(self, text: str, level: str = "INFO") -> None:
         """Print ``text`` and put it in the trace's log (``log/launcher``)."""
         self.log(text)
-        self._trace_log(text, level)
-
-    def _trace_log(self, text: str, level: str = "INFO") -> None:
-        """Put ``text`` in the trace's log only."""
-        self._log_seq += 1
-        self._session.put(keys.log(self.run_id, roster.LAUNCHER),
-                          messages.encode(messages.Log(roster.LAUNCHER, self._log_seq, 0.0, level, text)))
+        self._control.log(text, level)
 
     def _say_safely(self, text: str, level: str = "INFO") -> None:
-        if self._session is None:
+        if self._control is None:
             self.log(text)
             return
         try:
@@ -489,21 +388,6 @@ class Launcher:
         }
 
 
-def write_summary(path: Path, summary: dict) -> bool:
-    """Write ``summary`` as JSON to ``path`` whole or not at all (a reader never sees half a
-    file); when the disk refuses, say so on stderr -- the command prints the summary anyway."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(dumps(summary))
-        tmp.replace(path)
-        return True
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        print(f"triseek: error: cannot write {path}: {err.strerror or err}; the summary is only printed", file=sys.stderr)
-        return False
-
-
 #: A run's own keystore: ``<tmp>/triseek-keys-<launcher pid>-<random>``, removed when it ends.
 KEYS_PREFIX = "triseek-keys-"
 
@@ -520,39 +404,6 @@ def remove_stale_keystores() -> list[str]:
     return removed
 
 
-class RunRefused(LaunchError):
-    """A run that :func:`refusals` refuses; raised by :func:`prepare` before anything is made."""
-
-
-def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | None:
-    """Why a run of ``scenario`` is refused, or ``None``: the one list of what a run refuses,
-    checked once (by :func:`prepare`) before anything is made. Whether this machine can make
-    network namespaces is the machine's question, asked where they are made (:mod:`deploy.netem.netns`).
-
-    ``layout`` is one of :data:`deploy.run.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
-    ``auth`` ``"tls"`` or ``"password"``.
-    """
-    if layout == "router" and scenario.emulation == "packet" and (scenario.faults.links or scenario.faults.partitions):
-        return ("packet-level link faults need the peer layout: through a router every message crosses the "
-                "agent-router and router-agent links, not the agent-to-agent link the plan names")
-    if secure and scenario.transport == "udp":
-        return ("Zenoh has no TLS over UDP, so a UDP run cannot authenticate its processes: run it with "
-                "--insecure to accept that")
-    if auth == "password" and layout != "router":
-        return ("user/password authentication (--auth password) is checked only on the listening side of a link, so "
-                "in a peer mesh half the links would not know who is at the other end: it needs --layout router")
-    return None
-
-
-def wall_misses_explained(scenario: Scenario) -> int | None:
-    """On the wall clock, the deadline misses the fault plan explains (``None`` elsewhere)."""
-    if scenario.run.clock != "wall":
-        return None
-    from agents.inproc import planned_misses
-
-    return planned_misses(scenario)
-
-
 @contextlib.contextmanager
 def _signals_deferred():
     """Ignore SIGINT and SIGTERM inside the block (restored after), in the main thread only."""
@@ -565,88 +416,3 @@ def _signals_deferred():
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
-
-
-def start_external(session, run_id: str, scenario: Scenario, timeout: float = ALIVE_TIMEOUT_S, log=print) -> dict:
-    """Coordinate a run whose processes were started by hand (e.g. on several hosts).
-
-    Waits until the field service, the recorder and the three agents are alive and linked,
-    broadcasts the start, follows the leader's states, waits until the agents' tokens go away
-    (they exit when done), then puts the launcher's outcome in the trace and broadcasts
-    ``stop`` so the field service and the recorder finish. Returns a short report: the outcome
-    and the leader's final error as seen here; the run's verdict is ``triseek review`` of the
-    recorder's trace."""
-    alive = TokenWatcher(session, keys.all_alive(run_id))
-    ready = TokenWatcher(session, keys.all_ready(run_id))
-    control = session.declare_publisher(keys.control(run_id))
-    last_state: dict[str, messages.State] = {}
-
-    def on_leader(sample) -> None:
-        try:
-            msg = messages.decode(sample.payload.to_bytes())
-        except messages.MessageError:
-            return
-        if isinstance(msg, messages.State) and msg.sender == roster.LEADER:
-            held = last_state.get(roster.LEADER)
-            if held is None or msg.step >= held.step:
-                last_state[roster.LEADER] = msg
-
-    leader_sub = session.declare_subscriber(keys.state(run_id, roster.LEADER), on_leader)
-    outcome, error, coordinator, start_wall = "failed", "ended before the start", None, None
-    injected: list[str] = []
-    try:
-        t0 = time.monotonic()
-        for watcher, roles, what in ((alive, set(roster.CHILDREN), "alive"), (ready, set(roster.LINKED), "linked to their peers")):
-            missing = watcher.wait(roles, timeout)
-            if missing:
-                raise LaunchError(f"not {what} after {timeout:.0f} s: " + ", ".join(roster.name(r) for r in sorted(missing)))
-        start_wall = time.time() + START_LEAD_S
-        if scenario.run.clock == "lockstep":
-            coordinator = Coordinator(session, run_id, scenario.faults, None, lambda text, _level="INFO": log(text))
-        control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", start_wall)))
-        session.put(keys.log(run_id, roster.LAUNCHER), messages.encode(
-            messages.Log(roster.LAUNCHER, 1, 0.0, "INFO", f"Zenoh session {session.zid()}")))
-        log(f"run {run_id}: all alive after {time.monotonic() - t0:.2f} s; started ({scenario.run.clock} clock)")
-        if scenario.run.clock == "lockstep":
-            try:
-                coordinator.run(LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * scenario.run.duration)
-            except LockstepFailed as err:
-                raise LaunchError(str(err)) from None
-            finally:
-                coordinator.close()
-                injected = coordinator.injected
-            limit = 30.0
-        else:
-            limit = 2 * WallClock(start_wall, scenario.run.time_scale).wall_remaining(scenario.run.duration) + 30.0
-        deadline = time.monotonic() + limit
-        with alive.cond:
-            while alive.roles & set(roster.AGENTS):
-                if time.monotonic() > deadline:
-                    left = ", ".join(roster.name(r) for r in sorted(alive.roles & set(roster.AGENTS)))
-                    raise LaunchError(f"{left} still alive (liveliness) {limit:.0f} s after the start")
-                alive.cond.wait(0.1)
-        final = last_state.get(roster.LEADER)
-        outcome, error = "finished", None
-        return {"run_id": run_id, "outcome": outcome, "clock": scenario.run.clock, "wall_s": time.time() - start_wall,
-                "steps": None if final is None else final.step,
-                "final_error_m": None if final is None else float(np.linalg.norm(np.array(final.position) - scenario.source))}
-    except BaseException as err:
-        outcome, error = ("interrupted", "stopped by Ctrl-C") if isinstance(err, KeyboardInterrupt) else ("failed", str(err))
-        raise
-    finally:
-        # whatever happened, tell the hand-started processes that the run is over, and the
-        # trace how it went (the verdict is the recorder's trace's: triseek review)
-        from common.io.judge import launch_outcome
-
-        try:
-            session.put(keys.diag(run_id, roster.LAUNCHER), messages.encode(messages.Diag(
-                roster.LAUNCHER, 1, 0.0, launch_outcome(outcome, error, injected,
-                                                        time.time() - start_wall if start_wall else None,
-                                                        wall_misses_explained(scenario)))))
-            control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
-        except Exception:  # the session may be going down: nothing more can be told
-            pass
-        leader_sub.undeclare()
-        alive.close()
-        ready.close()
-        control.undeclare()

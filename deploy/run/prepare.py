@@ -1,0 +1,109 @@
+"""The one way into a run's folder: a run id, what a run refuses, the resolved scenario written
+once, the summary written whole."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+
+from common import keys
+from common.io.jsonout import dumps
+from common.io.trace import TRACE_FILE, TraceError
+from common.scenario import Scenario, as_run_reads_it, to_toml
+from deploy.run.protocol import LaunchError
+
+
+def run_id_for(name: str) -> str:
+    """A run id unique on this host: the scenario's name, the UTC time and this process's PID."""
+    return keys.check_run_id(f"{name}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{os.getpid()}")
+
+
+def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None, *, layout: str = "peer",
+            secure: bool = True, auth: str = "tls") -> tuple[Scenario, Path]:
+    """The one way into a run's folder: ``scenario`` with ``overrides`` as the run's processes will
+    read it, checked against what a run refuses, written once to ``out_dir/scenario.toml``.
+
+    Nothing is written when it raises. ``layout``, ``secure`` and ``auth`` are the
+    :class:`Launcher`'s that will run it.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        As loaded (the user's file, a trace's scenario, a sweep point).
+    out_dir : Path
+        The run's folder; made here.
+    overrides : dict, optional
+        Dotted keys, see :func:`common.scenario.with_overrides`.
+    layout, secure, auth
+        As :func:`refusals` takes them.
+
+    Returns
+    -------
+    (Scenario, Path)
+        The scenario as the run's processes read it (its ``path`` the file written) and that file.
+
+    Raises
+    ------
+    ScenarioError
+        The scenario with its overrides is invalid; the error names the user's file.
+    TraceError
+        ``out_dir`` already holds a trace: a run never writes into another run's folder.
+    RunRefused
+        :func:`refusals` gives a reason.
+    """
+    if (out_dir / TRACE_FILE).exists():
+        raise TraceError(f"{out_dir / TRACE_FILE}: a trace is already there; a run never writes into "
+                         "another run's folder (give another --out)")
+    # validated as the run's processes will read it, before the folder exists: an error names
+    # the user's file (and the overrides), never a half-made run folder
+    scenario = as_run_reads_it(scenario, overrides)
+    refused = refusals(scenario, layout, secure, auth)
+    if refused:
+        raise RunRefused(refused)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / "scenario.toml"
+    path.write_text(to_toml(scenario.resolved()))
+    return dataclasses.replace(scenario, path=str(path)), path
+
+
+class RunRefused(LaunchError):
+    """A run that :func:`refusals` refuses; raised by :func:`prepare` before anything is made."""
+
+
+def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | None:
+    """Why a run of ``scenario`` is refused, or ``None``: the one list of what a run refuses,
+    checked once (by :func:`prepare`) before anything is made. Whether this machine can make
+    network namespaces is the machine's question, asked where they are made (:mod:`deploy.netem.netns`).
+
+    ``layout`` is one of :data:`deploy.run.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
+    ``auth`` ``"tls"`` or ``"password"``.
+    """
+    if layout == "router" and scenario.emulation == "packet" and (scenario.faults.links or scenario.faults.partitions):
+        return ("packet-level link faults need the peer layout: through a router every message crosses the "
+                "agent-router and router-agent links, not the agent-to-agent link the plan names")
+    if secure and scenario.transport == "udp":
+        return ("Zenoh has no TLS over UDP, so a UDP run cannot authenticate its processes: run it with "
+                "--insecure to accept that")
+    if auth == "password" and layout != "router":
+        return ("user/password authentication (--auth password) is checked only on the listening side of a link, so "
+                "in a peer mesh half the links would not know who is at the other end: it needs --layout router")
+    return None
+
+
+def write_summary(path: Path, summary: dict) -> bool:
+    """Write ``summary`` as JSON to ``path`` whole or not at all (a reader never sees half a
+    file); when the disk refuses, say so on stderr -- the command prints the summary anyway."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(dumps(summary))
+        tmp.replace(path)
+        return True
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        print(f"triseek: error: cannot write {path}: {err.strerror or err}; the summary is only printed", file=sys.stderr)
+        return False

@@ -1,0 +1,105 @@
+"""The start and the end of a run over Zenoh, as any launcher says them.
+
+:class:`RunControl` is what ``triseek run``'s :class:`~deploy.run.launcher.Launcher` and
+``triseek start`` (:mod:`deploy.run.external`, processes started by hand) share: waiting on the
+liveliness tokens until every process is alive and linked, the common start time, the
+launcher's log in the trace, and at the end its outcome (:func:`common.io.judge.launch_outcome`
+on ``launcher/diag``) followed by ``stop``.
+"""
+
+from __future__ import annotations
+
+import time
+
+from common import keys, messages, roster
+from common.io.judge import launch_outcome
+from common.io.proc import RecorderWatch, TokenWatcher
+from common.scenario import Scenario
+
+#: Wall seconds a launcher waits for the processes' tokens (alive, then linked).
+ALIVE_TIMEOUT_S = 30.0
+#: Wall seconds between the start broadcast and the common start time t = 0.
+START_LEAD_S = 0.5
+#: Wall-time limit of a lockstep run: this plus so much per simulated second (a run far slower
+#: than a step's CPU is stuck, not slow).
+LOCKSTEP_WALL_LIMIT_S, LOCKSTEP_WALL_PER_SIM_S = 60.0, 0.5
+#: After a run that did not finish: wall seconds to wait for the recorder to hold the outcome
+#: before the processes are stopped.
+OUTCOME_WAIT_S = 5.0
+
+
+class LaunchError(RuntimeError):
+    """The run could not be started or did not finish; the text says which process and why."""
+
+
+def lockstep_limit(scenario: Scenario) -> float:
+    """The wall-time limit of a lockstep run of ``scenario`` (s)."""
+    return LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * scenario.run.duration
+
+
+def wall_misses_explained(scenario: Scenario) -> int | None:
+    """On the wall clock, the deadline misses the fault plan explains (``None`` elsewhere)."""
+    if scenario.run.clock != "wall":
+        return None
+    from agents.inproc import planned_misses
+
+    return planned_misses(scenario)
+
+
+class RunControl:
+    """A launcher's side of run ``run_id`` on ``session``: its watchers of the processes'
+    ``alive`` and ``ready`` tokens, its ``control`` publisher and its log in the trace."""
+
+    def __init__(self, session, run_id: str):
+        self.session, self.run_id = session, run_id
+        self.alive = TokenWatcher(session, keys.all_alive(run_id))
+        self.ready = TokenWatcher(session, keys.all_ready(run_id))
+        self._control = session.declare_publisher(keys.control(run_id))
+        self._log_seq = 0
+        self.start_wall: float | None = None
+
+    def wait(self, watcher: TokenWatcher, roles: set[str], what: str, timeout: float = ALIVE_TIMEOUT_S,
+             check=None) -> None:
+        """Until every one of ``roles`` holds its token on ``watcher``; else :class:`LaunchError`
+        naming those that do not, ``what`` saying what they are not (``check()`` may raise
+        first, e.g. for a child that died)."""
+        missing = watcher.wait(roles, timeout, check=check)
+        if missing:
+            raise LaunchError(f"not {what} after {timeout:.0f} s: " + ", ".join(roster.name(r) for r in sorted(missing)))
+
+    def wait_linked(self, timeout: float = ALIVE_TIMEOUT_S, check=None) -> None:
+        """Every process alive, then every process linked to its peers."""
+        self.wait(self.alive, set(roster.CHILDREN), "alive", timeout, check)
+        self.wait(self.ready, set(roster.LINKED), "linked to their peers", timeout, check)
+
+    def start(self) -> float:
+        """Broadcast the common start time (Unix s, :data:`START_LEAD_S` from now) and put the
+        launcher's session id in the trace; returns the start time."""
+        self.start_wall = time.time() + START_LEAD_S
+        self._control.put(messages.encode(messages.Control(roster.LAUNCHER, 1, 0.0, "start", self.start_wall)))
+        self.log(f"Zenoh session {self.session.zid()}")
+        return self.start_wall
+
+    def log(self, text: str, level: str = "INFO") -> None:
+        """``text`` in the trace's log (``log/launcher``)."""
+        self._log_seq += 1
+        self.session.put(keys.log(self.run_id, roster.LAUNCHER),
+                         messages.encode(messages.Log(roster.LAUNCHER, self._log_seq, 0.0, level, text)))
+
+    def end(self, outcome: str, error: str | None, injected: list[str], wall_s: float | None,
+            scenario: Scenario, wait_recorded: bool = False) -> None:
+        """The launcher's outcome into the trace, then ``stop``. With ``wait_recorded``, waits
+        (at most :data:`OUTCOME_WAIT_S`) until the recorder holds the outcome: for a run whose
+        processes are stopped right after."""
+        watch = RecorderWatch(self.session, self.run_id, roster.LAUNCHER) if wait_recorded else None
+        self.session.put(keys.diag(self.run_id, roster.LAUNCHER), messages.encode(messages.Diag(
+            roster.LAUNCHER, 1, 0.0,
+            launch_outcome(outcome, error, injected, wall_s, wall_misses_explained(scenario)))))
+        if watch is not None:
+            watch.wait(OUTCOME_WAIT_S)
+        self._control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
+
+    def close(self) -> None:
+        for w in (self.alive, self.ready):
+            w.close()
+        self._control.undeclare()
