@@ -22,6 +22,7 @@ import numpy as np
 from common.field import GaussianField, GaussianTerm
 from common.faults import FaultPlan, parse_faults
 from common.formation import cross2, orient_assumption2, sine_between
+from common.io.clock import wall_span
 from common.law import Gains
 from common.roster import GRADIENT_MODES
 from common.scenario_toml import MAX_FILE_BYTES, MAX_TOML_DEPTH, ScenarioError, read_toml, to_toml
@@ -254,7 +255,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     lo, hi = TIME_SCALE_RANGE
     if not lo <= run.time_scale <= hi:
         r.fail("run.time_scale", f"expected simulated seconds per wall second in [{lo:g}, {hi:g}], got {run.time_scale:g}")
-    if clock == "wall" and run.duration / run.time_scale > MAX_DURATION_S:
+    if clock == "wall" and wall_span(run.duration, run.time_scale) > MAX_DURATION_S:
         r.fail("run.time_scale", f"a wall-clock run of {run.duration:g} simulated s at time_scale {run.time_scale:g} "
                                  f"lasts more than {MAX_DURATION_S:g} wall seconds")
     gradient_mode, estimator, staleness, min_sine, compensation = "local", "latest", DEFAULT_STALENESS_S, 0.0, "none"
