@@ -2,7 +2,7 @@
 
 import math
 
-from deploy.bench.runs import ping_pong
+from deploy.bench import ping_pong
 
 
 def test_the_raw_baselines_come_from_a_second_process_and_are_per_message():
@@ -23,7 +23,7 @@ def test_the_skeleton_baseline_is_a_runs_processes_over_its_tls():
     takes every state). Every state reaches both peers and the recorder, every step's query is
     answered, the delays are stamps to receipt -- positive, ordered, below the period -- and the
     CPU figures are per step and per query (more than nothing, far less than a period each)."""
-    from deploy.bench.runs import raw_run
+    from deploy.bench import raw_run
 
     steps, warm = 100, 20
     out = raw_run(0.01, steps, warm_up=warm)
@@ -36,7 +36,7 @@ def test_the_skeleton_baseline_is_a_runs_processes_over_its_tls():
 
 
 def test_host_steal_is_a_fraction_of_the_cpu_time_between_two_readings():
-    from deploy.bench.runs import host_steal
+    from deploy.bench import host_steal
 
     before = host_steal()
     sum(i * i for i in range(200_000))  # some CPU time passes
@@ -46,7 +46,7 @@ def test_host_steal_is_a_fraction_of_the_cpu_time_between_two_readings():
 def test_the_wake_penalty_is_per_call_cpu_hot_and_after_sleeps():
     """Thread CPU per call, in microseconds, for each workload and each wait: positive and far
     below the sleeps themselves (a per-call figure, not the sleep counted in)."""
-    from deploy.bench.runs import wake_penalty
+    from deploy.bench import wake_penalty
 
     out = wake_penalty(50)
     assert set(out) == {"python", "numpy"}, out

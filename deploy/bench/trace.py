@@ -1,0 +1,89 @@
+"""``triseek bench trace``: the recorder's throughput against the mcap writer alone, and
+``review --json`` on a whole trace."""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from common.scenario import with_overrides
+from deploy.bench.core import median_time
+from deploy.catalog import load
+
+
+def _bus_traffic(scenario, run_id: str = "bench") -> list[tuple[str, bytes, float]]:
+    """Every message of an in-process run of ``scenario`` as the recorder would receive it."""
+    from agents import inproc
+
+    traffic: list[tuple[str, bytes, float]] = []
+    inproc.run_inproc(scenario, run_id, tap=lambda key, payload, t: traffic.append((key, payload, t)))
+    return traffic
+
+
+def run_trace(quick: bool = False) -> dict:
+    """Recorder throughput (TraceWriter: decode, raw channels, Foxglove views) against the mcap
+    writer writing the same payloads directly, and ``review --json`` on a 500 s paper-field1 trace."""
+    from mcap.writer import CompressionType, Writer
+
+    from common.theory import bound_of
+    from common.io.trace import TraceWriter
+
+    scenario = load("paper-field1")
+    if quick:
+        scenario = with_overrides(scenario, {"run.duration": 100.0})
+    traffic = _bus_traffic(scenario)
+    t0 = time.perf_counter()
+    bound = bound_of(scenario)  # computed once, by whoever starts the run (cached in the trace for review)
+    bound_s = time.perf_counter() - t0
+    repeats = 1 if quick else 3
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+
+        def recorder():
+            w = TraceWriter(tmp / "rec.mcap", "bench", scenario, engine="inproc")
+            for key, payload, t in traffic:
+                w.add(key, payload, t)
+            w.finish(bound)
+
+        def raw_mcap():
+            with (tmp / "raw.mcap").open("wb") as f:
+                w = Writer(f, compression=CompressionType.NONE)
+                w.start()
+                channels: dict[str, int] = {}
+                for key, payload, t in traffic:
+                    ch = channels.get(key)
+                    if ch is None:
+                        ch = channels[key] = w.register_channel(key, "msgpack", 0)
+                    ns = int(t * 1e9)
+                    w.add_message(ch, ns, payload, ns)
+                w.finish()
+
+        rec_s = median_time(recorder, repeats)
+        raw_s = median_time(raw_mcap, repeats)
+        review_s = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = subprocess.run([sys.executable, "-m", "deploy.cli", "review", str(tmp / "rec.mcap"), "--json"],
+                                 capture_output=True, text=True, timeout=120)
+            review_s.append(time.perf_counter() - t0)
+            if out.returncode != 0:
+                raise RuntimeError(f"review failed: {out.stderr.strip()}")
+        size = (tmp / "rec.mcap").stat().st_size
+        final = json.loads(out.stdout)["final_error_m"]
+    n = len(traffic)
+    return {
+        "messages": n,
+        "duration_s": scenario.run.duration,
+        "recorder_msgs_per_s": n / rec_s,
+        "mcap_writer_msgs_per_s": n / raw_s,
+        "recorder_over_mcap_time_ratio": rec_s / raw_s,
+        "trace_mb": size / 1e6,
+        "bound_at_finish_s": bound_s,
+        "review_json_s": statistics.median(review_s),
+        "review_final_error_m": final,
+    }
