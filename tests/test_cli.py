@@ -195,7 +195,8 @@ def test_run_refuses_a_password_mesh_before_it_makes_the_run_folder(triseek_cmd,
 
 
 def test_a_run_folder_is_one_plain_path_component():
-    from deploy.cli import UsageError, _run_folder
+    from deploy.cli import UsageError
+    from deploy.cli.run import _run_folder
 
     assert str(_run_folder("paper-field1-20261215T181922-12949")) == "runs/paper-field1-20261215T181922-12949"
     for run_id in ("..", ".", ".x", "-x", "a/b", ""):

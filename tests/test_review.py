@@ -202,7 +202,7 @@ def test_bad_traces_exit_2_with_a_message(tmp_path, traced):
 
 
 def test_from_trace_reads_the_stored_scenario(traced, tmp_path):
-    from deploy.cli import _scenario_from_trace
+    from deploy.cli.run import _scenario_from_trace
 
     _run, path = traced
     sc = _scenario_from_trace(str(path))

@@ -1,0 +1,64 @@
+"""``triseek bench``: the benchmarks of the core and the distributed runtime (docs/benchmarks.md)."""
+
+from __future__ import annotations
+
+from deploy.cli._common import print_result, to_json, to_text
+
+
+def cmd_bench(args) -> int:
+    from deploy.bench.runs import run_core, run_distributed
+
+    result = {}
+    if args.part in ("all", "core"):
+        result["core"] = run_core(quick=args.quick)
+    if args.part in ("all", "trace"):
+        from deploy.bench.runs import run_trace
+
+        result["trace"] = run_trace(quick=args.quick)
+    if args.part in ("all", "lockstep"):
+        from deploy.bench.runs import run_lockstep
+
+        result["lockstep"] = run_lockstep(quick=args.quick)
+    if args.part in ("all", "zenoh"):
+        result["zenoh"] = run_distributed(quick=args.quick)
+    if args.part in ("all", "security"):
+        from deploy.bench.runs import run_security
+
+        result["security"] = run_security(quick=args.quick)
+    if args.part in ("all", "netem"):
+        from deploy.bench.netem import run_netem
+
+        result["netem"] = run_netem(quick=args.quick)
+    if args.part in ("all", "sweep"):
+        from deploy.bench.runs import run_sweeps
+
+        result["sweep"] = run_sweeps(quick=args.quick)
+    if args.json:
+        print(to_json(result))
+    else:
+        for part, values in result.items():
+            print(f"[{part}]")
+            print_result({k: v for k, v in values.items() if k != "runs"}, False)
+            for r in values.get("runs", []):
+                print("  run " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={to_text(v)}" for k, v in r.items()))
+    return 0
+
+
+def _add_bench(subparsers) -> None:
+    """``triseek bench``."""
+    p = subparsers.add_parser("bench", help="benchmarks: the core and the distributed runtime")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
+    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "security", "netem", "sweep"],
+                   default="all",
+                   help="core (ideal, batch, LMI), trace (recorder throughput, review time), lockstep (virtual "
+                        "time over Zenoh against the in-process engine), zenoh (wall clock: latency, launch, "
+                        "misses, CPU and host lateness by time_scale), security (mutual TLS and the ACL against "
+                        "--insecure), netem (the packet emulator against a veth "
+                        "pair; root) or sweep (5x5x3 in-process, 3x3 Zenoh); "
+                        "default all")
+    p.set_defaults(func=cmd_bench)
+
+
+#: Its commands, each added with its arguments and its function by ``adder(subparsers)``.
+COMMANDS = {"bench": _add_bench}

@@ -1,0 +1,264 @@
+"""``triseek run``, ``start``, ``router``, ``keystore`` and ``netem``: a run's processes, on one host or several."""
+
+from __future__ import annotations
+
+import sys
+
+from common import keys, roster
+from common.scenario import CLOCKS, as_run_reads_it
+from deploy.catalog import DEFAULT_SCENARIO, load
+from deploy.cli._common import (UsageError, add_network_arguments, positive, print_packet_links, print_present,
+                                print_result, to_json)
+
+#: What a verdict's one sentence (common.io.judge.sentence) already says, or a table shows.
+_IN_SENTENCE = ("status", "reasons", "reason", "final_error_m", "ideal_final_error_m", "simulated_s", "wall_s", "trace")
+
+
+def _scenario_from_trace(path: str):
+    from pathlib import Path
+
+    from common.io.review import scenario_of
+    from common.io.trace import read_trace
+
+    return scenario_of(read_trace(path), Path(path))
+
+
+def cmd_run(args) -> int:
+    import signal
+    from pathlib import Path
+
+    from deploy.run.launcher import Launcher, RunRefused, prepare, run_id_for
+
+    def sigterm(_signum, _frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, sigterm)
+    # Ctrl-C stops a run cleanly even when the run was started with SIGINT ignored (a script's
+    # `cmd &` does that, and Python then installs no handler): never a launcher that shrugs off
+    # SIGINT while its children run on
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    if args.from_trace and args.scenario is not None:
+        raise UsageError("give a scenario or --from-trace, not both")
+    scenario = _scenario_from_trace(args.from_trace) if args.from_trace else load(args.scenario or DEFAULT_SCENARIO)
+    if args.keystore and args.insecure:
+        raise UsageError("--keystore and --insecure contradict each other")
+    if args.keystore:
+        from common.io.security import SecurityError, keystore_run
+
+        try:
+            run_id = keystore_run(args.keystore)
+        except SecurityError as err:
+            raise UsageError(str(err)) from None
+    else:
+        run_id = run_id_for(scenario.name)
+    out = Path(args.out) if args.out else _run_folder(run_id)
+    overrides = {"run.time_scale": args.time_scale, "run.duration": args.duration,
+                 "network.gradient": args.gradient, "run.clock": args.clock, **_network_overrides(scenario, args)}
+    # the one parse of the scenario with its overrides, naming the user's file; prepare takes it
+    # as it is, refuses what a run refuses and writes it, all before anything is made
+    scenario = as_run_reads_it(scenario, overrides)
+    if scenario.emulation == "packet":
+        from deploy.netem.netns import missing_privilege
+
+        missing = missing_privilege()
+        if missing:
+            raise UsageError(missing)
+    try:
+        scenario, path = prepare(scenario, out, layout=args.layout, secure=not args.insecure, auth=args.auth)
+    except RunRefused as err:
+        raise UsageError(str(err)) from None
+    if args.insecure:
+        print("triseek: warning: --insecure: plain TCP, no authentication, no access control: any process that "
+              "reaches a port of this run can read it and change its result", file=sys.stderr)
+    _warn_packet_time_scale(scenario)
+    launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run_id,
+                        log=(lambda m: print(m, file=sys.stderr)) if args.json else print, secure=not args.insecure,
+                        keystore=Path(args.keystore) if args.keystore else None, auth=args.auth)
+    result = launcher.run()
+    summary = result.summary
+    if args.json:
+        print(to_json(summary))
+    else:
+        from common.io.judge import sentence
+
+        print(sentence(summary, summary["trace"]))
+        shown = {k: v for k, v in summary.items() if k not in (*_IN_SENTENCE, "processes", "state_latency_s", "netem",
+                                                                "links", "launch_wall_s")}
+        if summary.get("wall_s") is None:  # the launcher's outcome is not in the trace: its own measure
+            shown["launch_wall_s"] = summary.get("launch_wall_s")
+        print_present(shown)
+        print(f"{'processes':24s} " + ", ".join(f"{p['role']}:{p['pid']}:{p['exit_code']}" for p in summary["processes"]))
+        if summary.get("netem"):
+            print_packet_links(summary["netem"])
+    return result.exit_code
+
+
+def _run_folder(run_id: str):
+    """``runs/<run id>``, for a run id that is one plain path component (a keystore's run id is
+    checked as a Zenoh key chunk only, which allows ``..``)."""
+    from pathlib import Path
+
+    if not run_id or run_id.startswith((".", "-")) or "/" in run_id or "\\" in run_id:
+        raise UsageError(f"run id {run_id!r} cannot name a folder under runs/ (it starts with '.' or '-', or holds "
+                         "a separator); give --out")
+    return Path("runs") / run_id
+
+
+def _network_overrides(scenario, args) -> dict:
+    """``--emulation`` / ``--transport`` as overrides. A scenario made for virtual time asked to
+    run on real packets runs on the wall clock in real time unless told otherwise: the kernel's
+    and Zenoh's timers (TCP retransmission, lease) do not follow a clock."""
+    over = {"network.emulation": args.emulation, "network.transport": args.transport,
+            "network.congestion": args.congestion}
+    if args.emulation == "packet" and scenario.emulation != "packet":
+        over["run.clock"] = args.clock or "wall"
+        over["run.time_scale"] = args.time_scale or 1.0
+    return over
+
+
+def _warn_packet_time_scale(scenario) -> None:
+    if scenario.emulation == "packet" and scenario.run.time_scale != 1.0:
+        print(f"triseek: warning: packet emulation at time_scale {scenario.run.time_scale:g}: the link faults are "
+              "scaled, but the kernel's and Zenoh's own timers (TCP retransmission, keep-alive, lease) run in real "
+              f"time, i.e. {scenario.run.time_scale:g}x longer in simulated time than on a real network",
+              file=sys.stderr)
+
+
+def cmd_keystore(args) -> int:
+    """``triseek keystore DIR --run ID``: a run's CA, certificates, keys and ACL, for several hosts."""
+    from pathlib import Path
+
+    from common.io.security import ROLES, make_keystore
+
+    out = Path(args.dir)
+    if out.exists() and any(out.iterdir()):
+        raise UsageError(f"{out}: not empty; a keystore is made in a new or empty folder")
+    hosts: dict[str, list[str]] = {}
+    for item in args.host:
+        role, sep, host = item.partition("=")
+        if not sep or role not in ROLES or not host:
+            raise UsageError(f"--host {item!r}: expected ROLE=ADDRESS with ROLE one of {', '.join(ROLES)}")
+        hosts.setdefault(role, []).append(host)
+    run_id = keys.check_run_id(args.run)
+    make_keystore(out, run_id, args.layout, hosts)
+    print(f"keystore for run {run_id} in {out} (mode 0700; keys 0600): ca.pem, <role>.pem and <role>.key for "
+          f"{', '.join(ROLES)}, acl.json. Copy to each host only its role's .key, every .pem and acl.json; "
+          f"start each process with --keystore DIR --run {run_id}.")
+    return 0
+
+
+def cmd_netem(args) -> int:
+    from deploy.netem import netns
+
+    if args.netem_command == "serve":
+        from deploy.netem.emulator import serve
+
+        return serve(args.spec)
+    missing = netns.missing_privilege()
+    if missing:
+        raise UsageError(missing.replace("packet emulation needs", "removing network namespaces needs"))
+    removed, errors = netns.cleanup(everything=args.all)
+    for name in removed:
+        print(f"removed {name}")
+    for e in errors:
+        print(f"triseek: not removed: {e}", file=sys.stderr)
+    if not removed and not errors:
+        print("no network namespaces of triseek runs" + ("" if args.all else " whose launcher is gone"))
+    return 1 if errors else 0
+
+
+def cmd_start(args) -> int:
+    from common.io.proc import SessionError, close_session, open_session
+    from deploy.run.launcher import LaunchError, start_external
+
+    scenario = load(args.scenario)
+    try:
+        session = open_session(args, roster.LAUNCHER, scenario.run.clock)
+    except SessionError as err:
+        print(f"triseek: {err}", file=sys.stderr)
+        return 1
+    try:
+        report = start_external(session, keys.check_run_id(args.run), scenario, args.timeout,
+                                log=lambda m: print(m, file=sys.stderr))
+    except LaunchError as err:
+        print(f"triseek: {err}", file=sys.stderr)
+        return 1
+    finally:
+        close_session(session)
+    print_result(report, args.json)
+    return 0
+
+
+def cmd_router(args) -> int:
+    from deploy.nodes.router import main as router_main
+
+    return router_main(args)
+
+
+def _add_run(subparsers) -> None:
+    """``triseek run``."""
+    p = subparsers.add_parser("run", help="the distributed system: field service, recorder, three agents over Zenoh")
+    p.add_argument("scenario", nargs="?", help=f"scenario file or shipped name (default {DEFAULT_SCENARIO})")
+    p.add_argument("--from-trace", metavar="TRACE", help="re-run the experiment of a trace (its stored scenario)")
+    p.add_argument("--out", metavar="DIR", help="run folder (default runs/<name>-<time>/)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--clock", choices=CLOCKS, help="lockstep: virtual time agreed over Zenoh, exact whatever the "
+                   "host's load (the default); wall: real time x --time-scale (default: the scenario's)")
+    p.add_argument("--time-scale", type=positive, help="simulated seconds per wall second (wall clock)")
+    p.add_argument("--duration", type=positive, help="simulated seconds")
+    p.add_argument("--layout", choices=["peer", "router"], default="peer", help="Zenoh layout (default peer mesh)")
+    p.add_argument("--gradient", choices=["local", "leader"], help="where g is formed (default: the scenario's)")
+    add_network_arguments(p)
+    p.add_argument("--keystore", metavar="DIR", help="use this keystore (triseek keystore) and its run id instead "
+                   "of making one for the run")
+    p.add_argument("--auth", choices=["tls", "password"], default="tls", help="how processes prove their role: "
+                   "mutual TLS (the default) or, where TLS is not wanted, a per-run password (--layout router)")
+    p.set_defaults(func=cmd_run)
+
+
+def _add_start(subparsers) -> None:
+    """``triseek start``."""
+    p = subparsers.add_parser("start", help="start a run whose processes were launched by hand (several hosts)")
+    p.add_argument("scenario", help="the scenario file every process was given")
+    p.add_argument("--run", required=True, help="the run id every process was given")
+    p.add_argument("--timeout", type=positive, default=60.0, help="wall seconds to wait for all processes")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    from common.io.proc import add_zenoh_arguments
+
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_start)
+
+
+def _add_router(subparsers) -> None:
+    """``triseek router``: the router process's own flags."""
+    from deploy.nodes.router import build_parser as router_parser
+
+    p = subparsers.add_parser("router", help="a Zenoh router (router + clients layout, several hosts)")
+    router_parser(p)
+    p.set_defaults(func=cmd_router)
+
+
+def _add_keystore(subparsers) -> None:
+    """``triseek keystore``."""
+    p = subparsers.add_parser("keystore", help="a run's keys and access control for several hosts (mutual TLS)")
+    p.add_argument("dir", help="a new or empty folder")
+    p.add_argument("--run", required=True, help="the run id every process will be given")
+    p.add_argument("--layout", choices=["peer", "router"], default="router", help="the Zenoh layout (default router)")
+    p.add_argument("--host", action="append", default=[], metavar="ROLE=ADDRESS",
+                   help="an address or host name ROLE is dialled at, for its certificate (repeatable)")
+    p.set_defaults(func=cmd_keystore)
+
+
+def _add_netem(subparsers) -> None:
+    """``triseek netem cleanup`` and ``netem serve``."""
+    p = subparsers.add_parser("netem", help="packet-level emulation: remove network namespaces left by killed runs")
+    nsub = p.add_subparsers(dest="netem_command", required=True)
+    q = nsub.add_parser("cleanup", help="remove the namespaces of runs whose launcher is gone (root)")
+    q.add_argument("--all", action="store_true", help="also those of runs still going")
+    q = nsub.add_parser("serve", help="the link emulator process (started by triseek run; internal)")
+    q.add_argument("spec", help="its JSON spec, written by the launcher")
+    p.set_defaults(func=cmd_netem)
+
+
+#: Its commands, each added with its arguments and its function by ``adder(subparsers)``.
+COMMANDS = {"run": _add_run, "start": _add_start, "router": _add_router, "keystore": _add_keystore, "netem": _add_netem}
