@@ -6,33 +6,12 @@ from deploy.cli._common import print_result, to_json, to_text
 
 
 def cmd_bench(args) -> int:
-    from deploy.bench.runs import run_core, run_distributed
+    from deploy.bench import netem, runs
 
-    result = {}
-    if args.part in ("all", "core"):
-        result["core"] = run_core(quick=args.quick)
-    if args.part in ("all", "trace"):
-        from deploy.bench.runs import run_trace
-
-        result["trace"] = run_trace(quick=args.quick)
-    if args.part in ("all", "lockstep"):
-        from deploy.bench.runs import run_lockstep
-
-        result["lockstep"] = run_lockstep(quick=args.quick)
-    if args.part in ("all", "zenoh"):
-        result["zenoh"] = run_distributed(quick=args.quick)
-    if args.part in ("all", "security"):
-        from deploy.bench.runs import run_security
-
-        result["security"] = run_security(quick=args.quick)
-    if args.part in ("all", "netem"):
-        from deploy.bench.netem import run_netem
-
-        result["netem"] = run_netem(quick=args.quick)
-    if args.part in ("all", "sweep"):
-        from deploy.bench.runs import run_sweeps
-
-        result["sweep"] = run_sweeps(quick=args.quick)
+    # in the order of the part argument's choices, which is the order results are printed in
+    parts = {"core": runs.run_core, "trace": runs.run_trace, "lockstep": runs.run_lockstep, "zenoh": runs.run_distributed,
+             "security": runs.run_security, "netem": netem.run_netem, "sweep": runs.run_sweeps}
+    result = {part: measure(quick=args.quick) for part, measure in parts.items() if args.part in ("all", part)}
     if args.json:
         print(to_json(result))
     else:
