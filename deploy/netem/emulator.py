@@ -306,9 +306,61 @@ def open_tun(name: str, netns: str | None) -> int:
     return fd
 
 
+def open_devices(nodes, prefix_len: int) -> dict[str, int]:
+    """Each node's TUN device (:func:`open_tun`), given its address and up: role -> fd."""
+    from deploy.netem import netns
+
+    devices = {}
+    for n in nodes:
+        devices[n.role] = open_tun(n.dev, n.netns)
+        netns.configure(n, prefix_len)
+    return devices
+
+
+def plan_links(scenario, roles) -> dict[tuple[str, str], LinkState]:
+    """Every directed link between ``roles``, with the scenario's faults and rate limit where
+    the plan has them; the launcher's and the recorder's links are never faulted."""
+    from common.faults import Links
+
+    plan = Links(scenario.faults, scenario.run.seed)
+    links = {}
+    for a in roles:
+        for b in roles:
+            if a == b:
+                continue
+            planned = a in roster.LINK_ENDS and b in roster.LINK_ENDS  # the launcher's and recorder's: never
+            faults = plan.get(a, b) if planned else None
+            spec_ab = scenario.faults.spec(a, b) if planned else None
+            rate, queue = (spec_ab.rate_kbit, spec_ab.queue) if spec_ab is not None else (0.0, 0)
+            links[(a, b)] = LinkState(f"{a}->{b}", faults, rate * 1000 / 8, queue)
+    return links
+
+
+def follow_launcher(emu: Emulator, lines=None) -> threading.Event:
+    """Carry out the launcher's commands (``start T``, ``stats``, ``stop``) from ``lines`` (by
+    default stdin) on a thread of its own; stops ``emu`` on ``stop`` or when the pipe closes. The event returned is
+    set when the launcher said ``stop`` (a closed pipe means it is gone)."""
+    told_to_stop = threading.Event()
+
+    def control() -> None:
+        for line in sys.stdin if lines is None else lines:
+            words = line.split()
+            if words[:1] == ["start"] and len(words) == 2:
+                emu.start_at(float(words[1]))
+            elif words[:1] == ["stats"]:
+                emu.want_stats = True
+                emu.wake()
+            elif words[:1] == ["stop"]:
+                told_to_stop.set()
+                break
+        emu.stop()  # "stop", or the launcher closed the pipe (it is gone)
+
+    threading.Thread(target=control, daemon=True, name="control").start()
+    return told_to_stop
+
+
 def serve(spec_path: str) -> int:
     """``triseek netem serve SPEC``: the launcher's emulator process."""
-    from common.faults import Links
     from common.scenario import ScenarioError, load_scenario
     from deploy.netem import netns
 
@@ -319,48 +371,18 @@ def serve(spec_path: str) -> int:
         print(f"triseek netem: {err}", file=sys.stderr)
         return 2
     nodes = [netns.Node(**n) for n in spec["nodes"]]
-    devices = {}
-    for n in nodes:
-        devices[n.role] = open_tun(n.dev, n.netns)
-        netns.configure(n, spec["prefix_len"])
-    plan = Links(scenario.faults, scenario.run.seed)
-    links = {}
-    for a in devices:
-        for b in devices:
-            if a == b:
-                continue
-            planned = a in roster.LINK_ENDS and b in roster.LINK_ENDS  # the launcher's and recorder's: never
-            faults = plan.get(a, b) if planned else None
-            spec_ab = scenario.faults.spec(a, b) if planned else None
-            rate, queue = (spec_ab.rate_kbit, spec_ab.queue) if spec_ab is not None else (0.0, 0)
-            links[(a, b)] = LinkState(f"{a}->{b}", faults, rate * 1000 / 8, queue)
-    emu = Emulator(devices, {n.role: n.address for n in nodes}, links, scenario.run.time_scale)
+    devices = open_devices(nodes, spec["prefix_len"])
+    emu = Emulator(devices, {n.role: n.address for n in nodes}, plan_links(scenario, devices), scenario.run.time_scale)
 
     def on_signal(_sig, _frame):
         emu.stop()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-
-    told_to_stop: list = []
-
-    def control() -> None:
-        for line in sys.stdin:
-            words = line.split()
-            if words[:1] == ["start"] and len(words) == 2:
-                emu.start_at(float(words[1]))
-            elif words[:1] == ["stats"]:
-                emu.want_stats = True
-                emu.wake()
-            elif words[:1] == ["stop"]:
-                told_to_stop.append(True)
-                break
-        emu.stop()  # "stop", or the launcher closed the pipe (it is gone)
-
-    threading.Thread(target=control, daemon=True, name="control").start()
+    told_to_stop = follow_launcher(emu)
     emu._emit({"ready": True, "devices": {n.role: n.address for n in nodes}})
     emu.run()
-    if not told_to_stop:
+    if not told_to_stop.is_set():
         # a signal (the launcher's death signal) or the launcher's end of the pipe closing: it
         # is gone, nobody else cleans up (getppid() may not have changed yet when the signal comes)
         print("triseek netem: the launcher is gone; removing the run's namespaces", file=sys.stderr, flush=True)
@@ -461,14 +483,17 @@ class EmulatorProcess:
         return self.final
 
 
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m deploy.netem.emulator")
+    parser.add_argument("spec")
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
     from common.io.proc import die_with_parent
 
     die_with_parent()  # its death signal is how it learns of a killed launcher (then it cleans up)
-    parser = argparse.ArgumentParser(prog="python -m deploy.netem.emulator")
-    parser.add_argument("spec")
-    args = parser.parse_args(argv)
-    return serve(args.spec)
+    return serve(build_parser().parse_args(argv).spec)
 
 
 if __name__ == "__main__":

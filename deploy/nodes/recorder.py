@@ -30,32 +30,190 @@ QUIET_S = 10.0
 FINISH_CAP_S = 60.0
 
 
+class RunEnd:
+    """When the recording may end, after the run's stop message: once every process the plan
+    does not crash has sent its final diag -- its last message, so everything it sent before is
+    in (one session's messages arrive in order; its liveliness token may go before them) -- or
+    nothing has come for :data:`QUIET_S` (a process that died without one), at most
+    :data:`FINISH_CAP_S` after the stop.
+
+    On the lockstep clock nothing may be lost, so what an agent's diag counts -- the states and
+    reports it sent -- is awaited too: the recording ends once it holds them all, or says which
+    never came (docs/robustness.md). Each final diag taken is answered with a ``recorded/<role>``
+    token: its sender closes its session only then (:class:`common.io.proc.RecorderWatch`).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The run's scenario (its clock, and the processes its fault plan crashes).
+    run_id : str
+        The run id the keys are spelled with.
+    session : zenoh.Session
+        Where the ``recorded`` tokens are declared.
+    recorded : dict
+        Role -> its ``recorded`` token (``None`` if it could not be declared), filled here; the
+        caller undeclares them.
+    log : logging.Logger
+        The recorder's logger.
+    """
+
+    def __init__(self, scenario, run_id: str, session, recorded: dict, log):
+        self.run_id, self.session, self.recorded, self.log = run_id, session, recorded, log
+        self.lockstep = scenario.run.clock == "lockstep"
+        self.diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD, roster.LAUNCHER)}
+        self.finals = {k for k, r in self.diag_of.items() if r not in scenario.faults.crashed}
+        self.agent_diags = {k: r for k, r in self.diag_of.items() if roster.is_agent(r)}
+        self.expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent
+        self.taken: collections.Counter = collections.Counter()
+        self.stop_seen = self.late_since = None
+        self.last_message = time.monotonic()
+
+    def took(self, key: str, payload: bytes) -> None:
+        """Note a message just written to the trace."""
+        self.taken[key] += 1
+        self.finals.discard(key)
+        role = self.diag_of.get(key)
+        if role is not None and role not in self.recorded:
+            try:
+                self.recorded[role] = self.session.liveliness().declare_token(keys.recorded(self.run_id, role))
+            except Exception as err:  # its sender closes after its own wait instead; the trace goes on
+                self.recorded[role] = None
+                self.log.warning("cannot tell %s its diag is here: %s", roster.name(role), err)
+        if self.lockstep and key in self.agent_diags:
+            self.expected.update(_sent_by(self.agent_diags[key], self.run_id, payload))
+        self.last_message = time.monotonic()
+
+    def over(self, stopped: bool, drained) -> bool:
+        """Whether to end now; ``stopped``: the stop message is in the trace; ``drained()``:
+        nothing is waiting to be written. Says what is missing or came late when it ends."""
+        now = time.monotonic()
+        if stopped and self.stop_seen is None:
+            self.stop_seen = now
+        taken = self.taken
+        short = {k: n - taken[k] for k, n in self.expected.items() if taken[k] < n}
+        if short and not self.finals and drained() and self.late_since is None:
+            self.late_since = (now, sum(short.values()))  # every diag in, yet messages they count are not
+        if self.stop_seen is None or not ((not self.finals and drained() and not short)
+                                          or now - self.last_message > QUIET_S or now - self.stop_seen > FINISH_CAP_S):
+            return False
+        if short:
+            self.log.warning("ending the trace without %d messages the senders' diags count (%s): never received",
+                             sum(short.values()), ", ".join(f"{k.split('/', 2)[-1]}: {n}" for k, n in sorted(short.items())))
+        elif self.late_since is not None:
+            self.log.warning("%d messages came %.0f ms after their senders' final diags (out of order)",
+                             self.late_since[1], 1e3 * (now - self.late_since[0]))
+        return True
+
+
+def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, stop) -> None:
+    """Write what arrives until ``stop`` or ``end`` says the run is over, flushing a chunk at
+    least every :data:`FLUSH_EVERY_S`."""
+    next_flush = time.monotonic() + FLUSH_EVERY_S
+    while not stop.is_set():
+        try:
+            key, payload, t, source = inbox.get(timeout=0.1)
+            take(key, payload, t, source)
+            end.took(key, payload)
+        except queue.Empty:
+            pass
+        if end.over(writer.stopped, inbox.empty):
+            break
+        if time.monotonic() >= next_flush:
+            writer.flush()
+            next_flush = time.monotonic() + FLUSH_EVERY_S
+
+
+def _read_bound(bound_file: Path | None, log) -> dict | None:
+    if bound_file is None:
+        return None
+    try:
+        return json.loads(bound_file.read_text())
+    except (OSError, ValueError) as err:
+        log.warning("--bound %s unreadable (%s); the trace will not cache the bound (review computes it)",
+                    bound_file, err)
+        return None
+
+
+def _taker(writer: TraceWriter, lockstep: bool):
+    """``take(key, payload, t, source)``: writes one sample (``t``: Unix time received, ``None``
+    on the lockstep clock, where the writer logs at the stamps; ``source``: the sending session)."""
+    if lockstep:
+        def take(key, payload, _t, source):
+            writer.add(key, payload, None, source=source)
+    else:
+        def take(key, payload, t, source):
+            writer.add_wire(key, payload, t, source)
+    return take
+
+
+def _subscribe(session, run_id: str, inbox: queue.SimpleQueue, lockstep: bool):
+    """The subscriber to the run's whole key space, queueing ``(key, payload, t, source)``."""
+    if lockstep:  # no wall to read: the writer logs at the stamps (stamp_time)
+        return session.declare_subscriber(
+            keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), None, _source(s))))
+    return session.declare_subscriber(
+        keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time(), _source(s))))
+
+
+def _finish_trace(writer: TraceWriter, take, inbox: queue.SimpleQueue, entities, write_error: OSError | None,
+                  out: Path, log) -> OSError | None:
+    """Let go of Zenoh (``entities``), write what is still queued and finish the trace, whatever
+    happens on the way; the write error that stopped it, if any."""
+    try:
+        detach_bus_log()  # from here on the recorder hears nothing: its last lines go to its log file
+        for entity in entities:
+            if entity is not None:
+                try:
+                    entity.close() if isinstance(entity, TokenWatcher) else entity.undeclare()
+                except Exception as err:  # the session may be going down; the trace matters more
+                    log.warning("undeclare failed: %s", err)
+        log.info("finishing the trace: %d messages (%d invalid), %d view messages", writer.written,
+                 writer.invalid, writer.view_messages)
+        if write_error is None:
+            _drain(take, inbox)  # what arrived before the subscriber went away
+    except OSError as err:
+        write_error = err
+        log.error("cannot write the trace %s: %s", out, err.strerror or err)
+    finally:
+        if write_error is None:
+            try:
+                writer.finish()
+            except OSError as err:
+                write_error = err
+                log.error("cannot finish the trace %s: %s; it keeps what was written before", out, err.strerror or err)
+    return write_error
+
+
 def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Path | None = None) -> int:
+    """Record run ``run_id`` into ``out`` until it ends; the exit code (0, 1 when the session
+    could not be opened or the trace not written, 2 for a bad scenario or a file already at ``out``).
+
+    Parameters
+    ----------
+    scenario_path : str
+        The scenario TOML file (kept in the trace).
+    run_id : str
+        The run id, one key chunk (:func:`common.keys.check_run_id`).
+    out : Path
+        The MCAP file to write (its folder is made).
+    zenoh_args : argparse.Namespace
+        The transport flags of :func:`common.io.proc.add_zenoh_arguments`.
+    bound_file : Path, optional
+        Theorem 1's bound as JSON, cached in the trace's metadata.
+    """
     log, stop, scenario, _, code = start(roster.RECORDER, scenario_path, zenoh_args, connect=False)
     if code:
         return code
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     out.parent.mkdir(parents=True, exist_ok=True)
-    bound = None
-    if bound_file is not None:
-        try:
-            bound = json.loads(bound_file.read_text())
-        except (OSError, ValueError) as err:
-            log.warning("--bound %s unreadable (%s); the trace will not cache the bound (review computes it)",
-                        bound_file, err)
+    bound = _read_bound(bound_file, log)
     lockstep = scenario.run.clock == "lockstep"
     try:
         writer = TraceWriter(out, run_id, scenario, bound=bound, stamp_time=lockstep, views_at_finish=True)
-        # (key, payload, Unix time received or None on the lockstep clock, the sending session)
-        if lockstep:
-            def take(key, payload, _t, source):
-                writer.add(key, payload, None, source=source)
-        else:
-            def take(key, payload, t, source):
-                writer.add_wire(key, payload, t, source)
     except TraceError as err:
         log.error("%s", err)
         return 2
+    take = _taker(writer, lockstep)
     # The recorder's own log records go over Zenoh like everyone else's (it hears its own
     # puts): held until its session is open, sent then.
     held: list[tuple[str, bytes]] = []
@@ -72,12 +230,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
     sub = token = ready = agents = write_error = None
     recorded: dict[str, object] = {}  # role -> the token saying its final diag is here
     try:
-        if lockstep:  # no wall to read: the writer logs at the stamps (stamp_time)
-            sub = session.declare_subscriber(
-                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), None, _source(s))))
-        else:
-            sub = session.declare_subscriber(
-                keys.everything(run_id), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes(), time.time(), _source(s))))
+        sub = _subscribe(session, run_id, inbox, lockstep)
         bus_log.send = session.put
         for key, payload in held:
             session.put(key, payload)
@@ -90,85 +243,14 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         else:
             ready = session.liveliness().declare_token(keys.ready(run_id, roster.RECORDER))
         log.info("alive; recording %s to %s", keys.everything(run_id), out)
-        next_flush = time.monotonic() + FLUSH_EVERY_S
-        # After the run's stop message: until every process the plan does not crash has sent its
-        # final diag -- its last message, so everything it sent before is in (one session's
-        # messages arrive in order; its liveliness token may go before them) -- or nothing has
-        # come for QUIET_S (a process that died without one), at most FINISH_CAP_S.
-        # On the lockstep clock nothing may be lost, so what an agent's diag counts -- the states
-        # and reports it sent -- is awaited too: the recorder ends once it holds them all, or says
-        # which never came (docs/robustness.md: Zenoh's shared memory, now off, lost reports here).
-        # A sender closes its session once told that its diag is here (common.io.proc.RecorderWatch).
-        diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD, roster.LAUNCHER)}
-        finals = {k for k, r in diag_of.items() if r not in scenario.faults.crashed}
-        agent_diags = {k: r for k, r in diag_of.items() if roster.is_agent(r)}
-        expected: dict[str, int] = {}  # key -> how many its sender's diag says it sent
-        taken: collections.Counter = collections.Counter()
-        stop_seen = late_since = None
-        last_message = time.monotonic()
-        while not stop.is_set():
-            try:
-                key, payload, t, source = inbox.get(timeout=0.1)
-                take(key, payload, t, source)
-                taken[key] += 1
-                finals.discard(key)
-                if key in diag_of and diag_of[key] not in recorded:
-                    try:
-                        recorded[diag_of[key]] = session.liveliness().declare_token(keys.recorded(run_id, diag_of[key]))
-                    except Exception as err:  # its sender closes after its own wait instead; the trace goes on
-                        recorded[diag_of[key]] = None
-                        log.warning("cannot tell %s its diag is here: %s", roster.name(diag_of[key]), err)
-                if lockstep and key in agent_diags:
-                    expected.update(_sent_by(agent_diags[key], run_id, payload))
-                last_message = time.monotonic()
-            except queue.Empty:
-                pass
-            now = time.monotonic()
-            if writer.stopped and stop_seen is None:
-                stop_seen = now
-            short = {k: n - taken[k] for k, n in expected.items() if taken[k] < n}
-            if short and not finals and inbox.empty() and late_since is None:
-                late_since = (now, sum(short.values()))  # every diag in, yet messages they count are not
-            if stop_seen is not None and ((not finals and inbox.empty() and not short) or now - last_message > QUIET_S
-                                          or now - stop_seen > FINISH_CAP_S):
-                if short:
-                    log.warning("ending the trace without %d messages the senders' diags count (%s): never received",
-                                sum(short.values()), ", ".join(f"{k.split('/', 2)[-1]}: {n}" for k, n in sorted(short.items())))
-                elif late_since is not None:
-                    log.warning("%d messages came %.0f ms after their senders' final diags (out of order)",
-                                late_since[1], 1e3 * (now - late_since[0]))
-                break
-            if time.monotonic() >= next_flush:
-                writer.flush()
-                next_flush = time.monotonic() + FLUSH_EVERY_S
+        record(inbox, take, writer, RunEnd(scenario, run_id, session, recorded, log), stop)
     except OSError as err:  # the disk is full, or gone: keep what is on it, say so, end
         write_error = err
         log.error("cannot write the trace %s: %s; it keeps what was written before (%d messages taken); "
                   "`triseek trace recover %s` makes that a complete file", out, err.strerror or err, writer.written, out)
     finally:
-        # finish the trace whatever happens while letting go of Zenoh
-        try:
-            detach_bus_log()  # from here on the recorder hears nothing: its last lines go to its log file
-            for entity in (agents, ready, token, sub, *recorded.values()):
-                if entity is not None:
-                    try:
-                        entity.close() if isinstance(entity, TokenWatcher) else entity.undeclare()
-                    except Exception as err:  # the session may be going down; the trace matters more
-                        log.warning("undeclare failed: %s", err)
-            log.info("finishing the trace: %d messages (%d invalid), %d view messages", writer.written,
-                     writer.invalid, writer.view_messages)
-            if write_error is None:
-                _drain(take, inbox)  # what arrived before the subscriber went away
-        except OSError as err:
-            write_error = err
-            log.error("cannot write the trace %s: %s", out, err.strerror or err)
-        finally:
-            if write_error is None:
-                try:
-                    writer.finish()
-                except OSError as err:
-                    write_error = err
-                    log.error("cannot finish the trace %s: %s; it keeps what was written before", out, err.strerror or err)
+        write_error = _finish_trace(writer, take, inbox, (agents, ready, token, sub, *recorded.values()), write_error,
+                                    out, log)
         code = 0 if write_error is None else 1
         if not close_session(session, log):
             hard_exit(code)
@@ -205,7 +287,7 @@ def _source(sample) -> str | None:
     return str(ts.get_id()) if ts is not None else None
 
 
-if __name__ == "__main__":
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m deploy.nodes.recorder", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", required=True, help="scenario TOML file")
     parser.add_argument("--run", required=True, help="run id (one key chunk)")
@@ -214,6 +296,9 @@ if __name__ == "__main__":
                         help="Theorem 1's bound as JSON (common.theory.bound_of), cached in the trace's metadata; "
                              "without it the trace has none and review computes it")
     add_zenoh_arguments(parser)
-    args = parser.parse_args()
-    sys.exit(main(args.scenario, keys.check_run_id(args.run), args.out, args, args.bound))
+    return parser
 
+
+if __name__ == "__main__":
+    args = build_parser().parse_args()
+    sys.exit(main(args.scenario, keys.check_run_id(args.run), args.out, args, args.bound))

@@ -13,17 +13,17 @@ import sys
 from pathlib import Path
 
 from common import roster
-from deploy.catalog import ZENOH_DIR
 from common.io.proc import (SessionError, add_zenoh_arguments, close_session, die_with_parent, hard_exit, open_session,
-                             setup_logging, stop_event)
+                            setup_logging, stop_event)
+from deploy.catalog import ZENOH_DIR
 
 ROUTER_CONFIG = ZENOH_DIR / "router.json5"
 
 
-def main(zenoh_args) -> int:
-    die_with_parent()
-    log = setup_logging(roster.ROUTER)
-    stop = stop_event()
+def as_router(zenoh_args, log) -> int:
+    """Make the parsed flags a router's: router mode, :data:`ROUTER_CONFIG` unless another is
+    given, loopback port 7447 unless told where to listen. 0, or 2 (said in the log) for plain
+    TCP beyond loopback without ``--insecure``: anyone who reaches the port would be in the run."""
     zenoh_args.mode = "router"
     zenoh_args.zenoh_config = zenoh_args.zenoh_config or str(ROUTER_CONFIG)
     if not zenoh_args.listen:
@@ -36,6 +36,16 @@ def main(zenoh_args) -> int:
         return 2
     if exposed:
         log.warning("--insecure: listening on %s with no authentication and no access control", ", ".join(exposed))
+    return 0
+
+
+def main(zenoh_args) -> int:
+    die_with_parent()
+    log = setup_logging(roster.ROUTER)
+    stop = stop_event()
+    code = as_router(zenoh_args, log)
+    if code:
+        return code
     try:
         session = open_session(zenoh_args, roster.ROUTER, getattr(zenoh_args, "clock", "wall"))
     except SessionError as err:
