@@ -45,9 +45,7 @@ class FieldService:
     def __init__(self, scenario: Scenario, run_id: str = "", publish=None, clock=None, wall=None):
         self.scenario = scenario
         self.run_id, self.publish, self.clock = run_id, publish, clock
-        # the wall stamp of replies; in the distributed world Unix time even before the run's
-        # clock is known (a query can beat the start message here)
-        self._wall_fn = wall
+        self._wall_fn = wall  # the wall stamp of replies (see ``wall`` above)
         self.answered = 0
         self.rejected = 0
         self.errors: list[str] = []

@@ -134,7 +134,7 @@ class Emulator:
         self._n = 0
         self.want_stats = False
         # a plain flag and a self-pipe, not a threading.Event: the SIGTERM handler sets it, and
-        # an Event's lock taken in a handler that interrupted Event.set deadlocks (it did here)
+        # an Event's lock taken in a handler that interrupted Event.set deadlocks
         self.stopping = False
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)

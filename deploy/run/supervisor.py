@@ -139,8 +139,7 @@ class Supervisor:
                     return running
                 # in slices: a Ctrl-C that the kernel hands to another thread (one of Zenoh's)
                 # only sets Python's flag, and the main thread runs its handler -- the
-                # KeyboardInterrupt that stops the run -- only when it wakes (a test sends the
-                # signal to another thread: without the slices the wait sits out its timeout)
+                # KeyboardInterrupt that stops the run -- only when it wakes
                 self._exited.wait(min(remaining, SIGNAL_POLL_S))
 
     def schedule_process_faults(self, plan: FaultPlan, clock: Clock, say) -> None:

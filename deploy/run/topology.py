@@ -19,16 +19,16 @@ from deploy.catalog import ZENOH_DIR
 
 LAYOUTS = ("peer", "router")
 
-#: Listen ports are drawn below the kernel's ephemeral range (32768-60999 here): a port the OS
-#: hands out for bind(0) is also what it hands out as the source port of outgoing connections,
-#: and during a launch five processes open a dozen of those; and successive bind(0) calls can
-#: return the same port (5 of 3000 sets of six did here).
+#: Listen ports are drawn below the kernel's ephemeral range (Linux's default 32768-60999): a
+#: port bind(0) hands out is also what outgoing connections get as their source port, which a
+#: launch opens a dozen of, and successive bind(0) calls can return the same port
+#: (docs/robustness.md, *Concurrent runs choose different ports*).
 _PORTS = (20000, 32000)
 _random = random.Random()
 #: A port this process chose is locked (``flock`` on ``<port>`` in here) until it exits -- the
 #: kernel lets go of the lock even on SIGKILL --, so two triseek processes choosing ports at
 #: the same moment (a sweep's parallel points, the tests' concurrent runs) never choose the same
-#: one: "free now" alone let two runs pick one port and the second's child fail to listen.
+#: one; "free now" alone cannot promise that.
 PORT_LOCKS = Path("/tmp/triseek-ports")
 _held: dict[int, int] = {}  # port -> the descriptor holding its lock
 
@@ -81,11 +81,10 @@ def plan(layout: str, roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILD
 
     Peer mesh: every process listens on its own port and connects to every process started
     before it (the launcher first, which listens before any child starts), so each pair is
-    linked by one explicit connect -- the mesh does not depend on gossip alone, which once left
-    two agents unlinked here -- and no pair dials each other at once: with everyone connecting
-    to everyone, a simultaneous open now and then never completed. Connections to processes
-    not listening yet are retried every 20-200 ms (``peer.json5``). With ``keystore`` the links
-    are mutual TLS (``tls/``), else plain TCP."""
+    linked by one explicit connect -- the mesh does not depend on gossip alone -- and no pair
+    dials each other at once, which can leave the link never established (docs/robustness.md).
+    Connections to processes not listening yet are retried every 20-200 ms (``peer.json5``).
+    With ``keystore`` the links are mutual TLS (``tls/``), else plain TCP."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     proto = "tls" if keystore is not None and auth == "tls" else "tcp"
