@@ -21,7 +21,7 @@ from agents.step import Agent
 from common import keys, messages, roster
 from common.io.clock import WallClock
 from common.io.netem import FaultyTransport, LinkLayer
-from common.io.proc import (RECORDED_WAIT_S, RecorderWatch, TokenWatcher, add_zenoh_arguments, close_session,
+from common.io.proc import (RECORDED_WAIT_S, RecorderWatch, TokenWatcher, add_run_arguments, add_zenoh_arguments, close_session,
                             current_scheduling, hard_exit, start)
 from common.io.transport import LOCKSTEP_PATIENCE_S, ZenohTransport
 
@@ -224,8 +224,7 @@ def main(role: str, scenario_path: str, run_id: str, zenoh_args, start_timeout: 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m agents", description=__doc__.splitlines()[0])
     parser.add_argument("--id", choices=roster.AGENTS, required=True, help="the agent's role (0: the leader)")
-    parser.add_argument("--scenario", required=True, help="scenario TOML file")
-    parser.add_argument("--run", required=True, help="run id (one key chunk)")
+    add_run_arguments(parser)
     parser.add_argument("--start-timeout", type=float, default=60.0, help="wall seconds to wait for the start")
     add_zenoh_arguments(parser)
     return parser

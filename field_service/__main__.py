@@ -17,7 +17,7 @@ import time
 from common import keys, messages, roster
 from common.io.clock import LockstepClock, WallClock
 from common.io.netem import FaultyTransport, LinkLayer
-from common.io.proc import (RECORDED_WAIT_S, CpuSpan, RecorderWatch, add_zenoh_arguments, close_session,
+from common.io.proc import (RECORDED_WAIT_S, CpuSpan, RecorderWatch, add_run_arguments, add_zenoh_arguments, close_session,
                             current_scheduling, hard_exit, start)
 from common.io.transport import ZenohTransport
 from field_service.service import FieldService
@@ -180,8 +180,7 @@ def main(scenario_path: str, run_id: str, zenoh_args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m field_service", description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", required=True, help="scenario TOML file")
-    parser.add_argument("--run", required=True, help="run id (one key chunk)")
+    add_run_arguments(parser)
     add_zenoh_arguments(parser)
     return parser
 

@@ -31,6 +31,12 @@ RECORDED_WAIT_S = 10.0
 RECORDER_SEEN_S = 2.0
 
 
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags every process of a run takes: its scenario file and its run id."""
+    parser.add_argument("--scenario", required=True, help="scenario TOML file")
+    parser.add_argument("--run", required=True, help="run id (one key chunk)")
+
+
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     """The transport flags of every process (as in zenoh-python's examples)."""
     g = parser.add_argument_group("zenoh")

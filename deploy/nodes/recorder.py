@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from common import keys, messages, roster
-from common.io.proc import (SessionError, TokenWatcher, add_zenoh_arguments, attach_bus_log, close_session,
+from common.io.proc import (SessionError, TokenWatcher, add_run_arguments, add_zenoh_arguments, attach_bus_log, close_session,
                             detach_bus_log, hard_exit, open_session, start)
 from common.io.trace import TraceError, TraceWriter
 
@@ -289,8 +289,7 @@ def _source(sample) -> str | None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m deploy.nodes.recorder", description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", required=True, help="scenario TOML file")
-    parser.add_argument("--run", required=True, help="run id (one key chunk)")
+    add_run_arguments(parser)
     parser.add_argument("--out", required=True, type=Path, help="MCAP file to write")
     parser.add_argument("--bound", type=Path, metavar="FILE",
                         help="Theorem 1's bound as JSON (common.theory.bound_of), cached in the trace's metadata; "
