@@ -350,6 +350,19 @@ def check_schedule(path: str | Path, run: RunSpec, gains: Gains, gfield: Gaussia
                    duration_key: str = "run.duration", dt_key: str = "run.dt") -> None:
     r"""Refuse a run's length and step that its computations cannot carry out; raises :class:`ScenarioError`.
 
+    Parameters
+    ----------
+    path : str or Path
+        The file the error names.
+    run : RunSpec
+        The run's length and step (simulated seconds).
+    gains, gfield : Gains, GaussianField
+        The closed loop's rates: the gains of eq. (vi) and the field's curvature.
+    scheme : str
+        ``"euler"`` or ``"rk4"`` (below).
+    duration_key, dt_key : str
+        The keys the error names (a command-line override names its own).
+
     At most :data:`MAX_DURATION_S` and :data:`MAX_STEPS` steps of at least :data:`MIN_DT_S`, and a
     step inside the stability region of ``scheme`` ("euler": the agents' step and
     :func:`common.ideal.euler`; "rk4": ``triseek ideal --batch``) for the closed loop's rates:

@@ -120,7 +120,21 @@ class LinkState:
 
 
 class Emulator:
-    """Forwards packets between ``devices`` (role -> open TUN fd) by destination address."""
+    """Forwards packets between ``devices`` (role -> open TUN fd) by destination address.
+
+    Parameters
+    ----------
+    devices : dict
+        Role -> the file descriptor of its open TUN device.
+    addresses : dict
+        Role -> its IPv4 address (dotted): where a packet is forwarded.
+    links : dict
+        ``(from, to)`` -> :class:`LinkState`, the directed link's faults and queue.
+    time_scale : float
+        The run's; the emulator's times come from a :class:`~common.io.clock.WallClock`.
+    out : file
+        Where its counters are written, one JSON line each.
+    """
 
     def __init__(self, devices: dict[str, int], addresses: dict[str, str], links: dict[tuple[str, str], LinkState],
                  time_scale: float, out=sys.stdout):

@@ -107,7 +107,21 @@ class RunEnd:
 
 def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, stop) -> None:
     """Write what arrives until ``stop`` or ``end`` says the run is over, flushing a chunk at
-    least every :data:`FLUSH_EVERY_S`."""
+    least every :data:`FLUSH_EVERY_S`.
+
+    Parameters
+    ----------
+    inbox : queue.SimpleQueue
+        ``(key, payload, t, source)`` as the subscription puts them.
+    take : callable
+        ``take(key, payload, t, source)``: one message into the trace.
+    writer : TraceWriter
+        The trace.
+    end : RunEnd
+        What is still owed before the trace may end.
+    stop : threading.Event
+        Set on SIGTERM/SIGINT.
+    """
     next_flush = time.monotonic() + FLUSH_EVERY_S
     while not stop.is_set():
         try:

@@ -56,7 +56,22 @@ class Coordinator:
 
     The next tick is decided and published in the callback that takes the last answer of a
     superstep (one thread hop fewer per superstep than handing over to a waiting thread);
-    :meth:`run` only starts it, watches the children and the wall-time limit, and waits."""
+    :meth:`run` only starts it, watches the children and the wall-time limit, and waits.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The launcher's.
+    run_id : str
+        The run's id (its ``@clock`` keys).
+    plan : FaultPlan
+        The scenario's faults: its process faults are applied at their instants
+        (:class:`~common.process_faults.ProcessSchedule`).
+    supervisor : Supervisor, optional
+        The launcher's children, to signal and watch; ``None`` for processes started by hand.
+    say : callable
+        ``say(text, level)``: the run's log.
+    """
 
     def __init__(self, session, run_id: str, plan: FaultPlan, supervisor=None, say=lambda text, level="INFO": None):
         import zenoh

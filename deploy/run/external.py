@@ -22,7 +22,21 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
     (they exit when done), then puts the launcher's outcome in the trace and broadcasts
     ``stop`` so the field service and the recorder finish. Returns a short report: the outcome
     and the leader's final error as seen here; the run's verdict is ``triseek review`` of the
-    recorder's trace."""
+    recorder's trace.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        The launcher's, linked to the run's processes.
+    run_id : str
+        The run's id, as the processes were started with.
+    scenario : Scenario
+        The run's resolved scenario.
+    timeout : float
+        Wall seconds to wait for the processes' tokens.
+    log : callable
+        Where progress lines go.
+    """
     run = RunControl(session, run_id)
     last_state: dict[str, messages.State] = {}
 

@@ -48,7 +48,21 @@ json_schema = messages.json_schema
 
 
 def run_metadata(run_id: str, scenario_toml: str, time_scale: float, seed: int, engine: str) -> dict:
-    """The ``triseek`` metadata record of a trace (all values strings, as MCAP wants)."""
+    """The ``triseek`` metadata record of a trace (all values strings, as MCAP wants).
+
+    Parameters
+    ----------
+    run_id : str
+        The run's id.
+    scenario_toml : str
+        The resolved scenario, as every process of the run read it.
+    time_scale : float
+        Simulated seconds per wall second (wall clock; recorded on any clock).
+    seed : int
+        The scenario's seed.
+    engine : str
+        ``"zenoh"`` (separate processes) or ``"inproc"`` (the in-process world).
+    """
     return {
         "format": TRACE_FORMAT,
         "run_id": run_id,

@@ -131,8 +131,22 @@ class TraceWriter:
 
     def add(self, key: str, payload: bytes, log_s: float | None, recv_wall: float | None = None,
             source: str | None = None) -> None:
-        """One message received on ``key``; ``source``: the Zenoh session that published it (the
-        id in its timestamp), kept as the channel's ``zenoh_source``."""
+        """One message received on ``key``.
+
+        Parameters
+        ----------
+        key : str
+            The Zenoh key it came on (its raw channel's topic).
+        payload : bytes
+            The wire payload, kept as it is (a malformed one on a channel of its own).
+        log_s : float or None
+            Its receive time in simulated seconds; ``None``: from the run's clock (``recv_wall``).
+        recv_wall : float, optional
+            Its receive time, Unix seconds.
+        source : str, optional
+            The Zenoh session that published it (the id in its timestamp), kept as the
+            channel's ``zenoh_source``.
+        """
         channel_key = key
         try:
             msg = messages.decode(payload)
