@@ -7,9 +7,14 @@ plug in here: a topology is the one place that knows addresses.
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import os
 import random
 import socket
+import stat
 import subprocess
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,16 +30,17 @@ LAYOUTS = ("peer", "router")
 #: (docs/robustness.md, *Concurrent runs choose different ports*).
 _PORTS = (20000, 32000)
 _random = random.Random()
-#: A port this process chose is locked (``flock`` on ``<port>`` in here) until it exits -- the
-#: kernel lets go of the lock even on SIGKILL --, so two triseek processes choosing ports at
-#: the same moment (a sweep's parallel points, the tests' concurrent runs) never choose the same
-#: one; "free now" alone cannot promise that.
-PORT_LOCKS = Path("/tmp/triseek-ports")
+#: A port this process chose is locked (``flock`` on ``<port>`` in :func:`lock_dir`) until it
+#: exits -- the kernel lets go of the lock even on SIGKILL --, so two triseek processes of one
+#: user choosing ports at the same moment (a sweep's parallel points, the tests' concurrent runs)
+#: never choose the same one; "free now" alone cannot promise that. The directory is the user's
+#: own and private, so another local user can neither hold these locks nor redirect the files.
 _held: dict[int, int] = {}  # port -> the descriptor holding its lock
+_lock_dir_fd: int | None = None  # the open lock directory, once per process (-1: none to be had)
 
 
 class TopologyError(RuntimeError):
-    """No topology could be set up (no free ports, a router that does not listen)."""
+    """No topology could be set up (no free ports, an unsafe port-lock directory, a router that does not listen)."""
 
 
 @dataclass(frozen=True)
@@ -147,16 +153,67 @@ def free_ports(n: int) -> list[int]:
     raise TopologyError(f"no {n} free TCP ports in {_PORTS[0]}-{_PORTS[1]} on 127.0.0.1")
 
 
-def _lock_port(port: int) -> bool:
-    """Lock ``port`` for this process (:data:`PORT_LOCKS`); whether it got the lock."""
-    import fcntl
-    import os
+def lock_dir() -> Path:
+    """This user's port-lock directory: ``$XDG_RUNTIME_DIR/triseek-ports`` when that runtime
+    directory is ours and writable by nobody else, else ``<temp dir>/triseek-ports-<uid>``
+    (``TMPDIR`` chooses the temp dir)."""
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime:
+        try:
+            st = os.stat(runtime)
+        except OSError:
+            st = None
+        if st is not None and stat.S_ISDIR(st.st_mode) and st.st_uid == os.geteuid() and not st.st_mode & 0o022:
+            return Path(runtime) / "triseek-ports"
+    return Path(tempfile.gettempdir()) / f"triseek-ports-{os.geteuid()}"
 
+
+def open_private_dir(path: Path) -> int | None:
+    """A descriptor of directory ``path``, made 0700 when missing; ``None`` when it cannot be made.
+
+    Raises :class:`TopologyError` when ``path`` is there but is a link, no directory, another
+    user's, or writable by group or others: whoever else can write it could plant links or
+    hold locks in it. The checks are on the opened descriptor, so the path cannot be swapped
+    between the check and the use."""
     try:
-        PORT_LOCKS.mkdir(mode=0o777, exist_ok=True)
-        fd = os.open(PORT_LOCKS / str(port), os.O_CREAT | os.O_RDWR, 0o666)
-    except OSError:  # no lock directory to be had: fall back to "free now"
+        os.mkdir(path, 0o700)
+    except FileExistsError:
+        pass
+    except OSError:
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+    except OSError as err:
+        link = False
+        with contextlib.suppress(OSError):
+            link = stat.S_ISLNK(os.lstat(path).st_mode)
+        why = "a symbolic link" if link else {errno.ENOTDIR: "not a directory",
+                                              errno.EACCES: "not this user's"}.get(err.errno, err.strerror)
+        raise TopologyError(f"{path}: refusing this port-lock directory: {why}; remove it, or set TMPDIR to "
+                            "a folder of your own") from None
+    st = os.fstat(fd)
+    if st.st_uid != os.geteuid() or st.st_mode & 0o022:
+        os.close(fd)
+        raise TopologyError(f"{path}: refusing this port-lock directory: owned by uid {st.st_uid} with mode "
+                            f"{stat.S_IMODE(st.st_mode):o}, it must be uid {os.geteuid()}'s and writable by nobody "
+                            "else; remove it, or set TMPDIR to a folder of your own")
+    return fd
+
+
+def _lock_port(port: int) -> bool:
+    """Lock ``port`` for this process (in :func:`lock_dir`); whether it got the lock."""
+    import fcntl
+
+    global _lock_dir_fd
+    if _lock_dir_fd is None:
+        fd = open_private_dir(lock_dir())
+        _lock_dir_fd = -1 if fd is None else fd
+    if _lock_dir_fd < 0:  # no lock directory to be had: fall back to "free now"
         return True
+    try:  # never through a link, even in our own directory
+        fd = os.open(str(port), os.O_CREAT | os.O_RDWR | os.O_NOFOLLOW, 0o600, dir_fd=_lock_dir_fd)
+    except OSError as err:
+        return err.errno != errno.ELOOP  # a link: not this port; else "free now"
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -164,7 +221,6 @@ def _lock_port(port: int) -> bool:
         return False
     _held[port] = fd
     return True
-
 
 def wait_listening(port: int, timeout: float, proc: subprocess.Popen, host: str = "127.0.0.1") -> None:
     """Block until ``proc`` (a router) accepts TCP connections on ``host:port``."""
