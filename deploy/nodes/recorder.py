@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import queue
 import sys
 import time
@@ -205,6 +206,9 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
     if code:
         return code
     inbox: queue.SimpleQueue = queue.SimpleQueue()
+    # the trace (and a folder made for it) readable by its owner only, however the recorder was
+    # started: a trace holds every message of the run, which another user could replay
+    os.umask(0o077)
     out.parent.mkdir(parents=True, exist_ok=True)
     bound = _read_bound(bound_file, log)
     lockstep = scenario.run.clock == "lockstep"

@@ -64,10 +64,18 @@ def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None, *,
     refused = refusals(scenario, layout, secure, auth)
     if refused:
         raise RunRefused(refused)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(mode=0o700, exist_ok=True)  # private, as every file in it (private_file)
     path = out_dir / "scenario.toml"
-    path.write_text(to_toml(scenario.resolved()))
+    with open(path, "w", opener=private_file) as f:
+        f.write(to_toml(scenario.resolved()))
     return dataclasses.replace(scenario, path=str(path)), path
+
+
+def private_file(path, flags: int) -> int:
+    """The ``opener`` (:func:`open`) of every file the launcher makes in a run's folder: created
+    0600, so another local user cannot read it even in a folder they can enter (docs/security.md)."""
+    return os.open(path, flags, 0o600)
 
 
 class RunRefused(LaunchError):
@@ -99,7 +107,8 @@ def write_summary(path: Path, summary: dict) -> bool:
     file); when the disk refuses, say so on stderr -- the command prints the summary anyway."""
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(dumps(summary))
+        with open(tmp, "w", opener=private_file) as f:
+            f.write(dumps(summary))
         tmp.replace(path)
         return True
     except OSError as err:

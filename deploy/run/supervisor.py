@@ -24,6 +24,7 @@ from common.faults import FaultPlan
 from common.io.clock import Clock
 from common.io.proc import launcher_env
 from common.process_faults import CRASH, PAUSE, RESUME, ProcessEvent, ProcessSchedule
+from deploy.run.prepare import private_file
 
 STOP_TIMEOUT_S = 5.0
 #: The signal that carries out each action of the process-fault schedule.
@@ -86,7 +87,7 @@ class Supervisor:
 
     def spawn(self, role: str, module: str, args: list[str]) -> Child:
         log_path = self.out_dir / f"{roster.process_name(role)}.log"
-        with log_path.open("wb") as logf:
+        with open(log_path, "wb", opener=private_file) as logf:
             proc = subprocess.Popen([*self.prefix.get(role, []), sys.executable, "-u", "-m", module, *args],
                                     stdout=logf, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd(),
@@ -95,8 +96,8 @@ class Supervisor:
         self.children.append(child)
         threading.Thread(target=self._watch, args=(child,), daemon=True, name=f"watch-{role}").start()
         tmp = self.out_dir / "processes.json.tmp"  # replaced whole: a reader never sees half a file
-        tmp.write_text(json.dumps([{"role": c.role, "pid": c.proc.pid, "log": str(c.log_path)} for c in self.children],
-                                  indent=2))
+        with open(tmp, "w", opener=private_file) as f:
+            json.dump([{"role": c.role, "pid": c.proc.pid, "log": str(c.log_path)} for c in self.children], f, indent=2)
         tmp.replace(self.out_dir / "processes.json")
         return child
 
