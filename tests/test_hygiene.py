@@ -67,8 +67,8 @@ def test_lock_files_are_never_opened_through_a_link(tmp_path):
 
 
 @pytest.mark.parametrize("make, why", [
-    (lambda p: (p.mkdir(), p.chmod(0o777)), "writable by nobody else"),
-    (lambda p: (p.mkdir(), p.chmod(0o730)), "writable by nobody else"),
+    (lambda p: (p.mkdir(), p.chmod(0o777)), "writable by group or others (mode 777)"),
+    (lambda p: (p.mkdir(), p.chmod(0o730)), "writable by group or others (mode 730)"),
     (lambda p: p.symlink_to(p.parent), "a symbolic link"),
     (lambda p: p.symlink_to(p.parent / "nowhere"), "a symbolic link"),
     (lambda p: p.write_text(""), "not a directory"),

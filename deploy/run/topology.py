@@ -192,11 +192,12 @@ def open_private_dir(path: Path) -> int | None:
         raise TopologyError(f"{path}: refusing this port-lock directory: {why}; remove it, or set TMPDIR to "
                             "a folder of your own") from None
     st = os.fstat(fd)
-    if st.st_uid != os.geteuid() or st.st_mode & 0o022:
+    why = (f"owned by uid {st.st_uid}, not this user (uid {os.geteuid()})" if st.st_uid != os.geteuid() else
+           f"writable by group or others (mode {stat.S_IMODE(st.st_mode):o})" if st.st_mode & 0o022 else None)
+    if why:
         os.close(fd)
-        raise TopologyError(f"{path}: refusing this port-lock directory: owned by uid {st.st_uid} with mode "
-                            f"{stat.S_IMODE(st.st_mode):o}, it must be uid {os.geteuid()}'s and writable by nobody "
-                            "else; remove it, or set TMPDIR to a folder of your own")
+        raise TopologyError(f"{path}: refusing this port-lock directory: {why}; remove it, or set TMPDIR to "
+                            "a folder of your own")
     return fd
 
 
