@@ -34,7 +34,7 @@ from common.scenario import Scenario
 from deploy.netem import netns
 from deploy.run import topology
 from deploy.run.coordinator import Coordinator, LockstepFailed
-from deploy.run.prepare import RunRefused, prepare, refusals, run_id_for, write_summary  # noqa: F401 (the run's API)
+from deploy.run.prepare import RunRefused, prepare, private_file, refusals, run_id_for, write_summary  # noqa: F401 (the run's API)
 from deploy.run.protocol import ALIVE_TIMEOUT_S, LaunchError, RunControl, lockstep_limit
 from deploy.run.supervisor import ChildFailed, Supervisor
 
@@ -132,7 +132,8 @@ class Launcher:
         from common.theory import bound_of
 
         try:
-            (self.out_dir / "bound.json").write_text(json.dumps(bound_of(self.scenario)))
+            with open(self.out_dir / "bound.json", "w", opener=private_file) as f:
+                f.write(json.dumps(bound_of(self.scenario)))
             self._bound_args = ["--bound", str(self.out_dir / "bound.json")]
         except Exception as err:  # no cache: review computes the bound from the trace's scenario
             self.log(f"warning: Theorem 1's bound not computed ahead ({type(err).__name__}: {err})")
