@@ -37,6 +37,10 @@ from common.keys import check_run_id
 from common.scenario import ESTIMATORS, NAME_MAX, Scenario, ScenarioError, override_doc, parse_scenario, read_toml
 
 AGENT_LINKS = [[a, b] for a in AGENTS for b in AGENTS if a != b]
+#: The most points a sweep file may ask for unless forced (``triseek sweep --force``): beyond it a
+#: mistyped axis would hold the machine for hours; counted from the lists' lengths before any
+#: point is built.
+MAX_POINTS = 10_000
 
 
 @dataclass(frozen=True)
@@ -155,8 +159,10 @@ def _flatten(table: dict, prefix: str = "") -> list[tuple[str, object]]:
     return out
 
 
-def load_sweep(path: str | Path) -> Sweep:
-    """Parse and validate a sweep file; errors are :class:`ScenarioError` naming file and key."""
+def load_sweep(path: str | Path, max_points: int | None = MAX_POINTS) -> Sweep:
+    """Parse and validate a sweep file; errors are :class:`ScenarioError` naming file and key.
+    A file asking for more than ``max_points`` points (``None``: no limit) is refused before any
+    point is built or checked."""
     from deploy.catalog import load
 
     path = Path(path)
@@ -200,6 +206,10 @@ def load_sweep(path: str | Path) -> Sweep:
     entries = _flatten(grid)
     if not entries:
         fail("grid", "expected at least one axis (delay, loss or a dotted scenario key)")
+    sizes = _sizes_as_written(entries, data)
+    if max_points is not None and math.prod(sizes.values()) > max_points:
+        fail("grid", f"{math.prod(sizes.values())} points ({' x '.join(f'{n} {k}' for k, n in sizes.items())}), "
+                     f"more than the limit of {max_points} (triseek sweep --force runs it anyway)")
     names = []
     extra = []
     for key, values in entries:
@@ -281,15 +291,31 @@ def load_sweep(path: str | Path) -> Sweep:
     sweep = Sweep(str(path), name, base, tuple(seeds), tuple(estimators), delays, losses,
                   tuple((a, b) for a, b in pairs), float(jitter), float(duration),
                   None if zts is None else float(zts), traces, tuple(extra), tuple(columns), not in_grid)
-    _check_axes(sweep, {k: k for k, _v in entries} | {ESTIMATOR: "network.estimator" if in_grid else ""})
-    parse_scenario(sweep.scenario_doc(sweep.points()[-1], "inproc"), f"{path} (a grid point)")  # fails early
+    points = sweep.points()
+    _check_axes(sweep, {k: k for k, _v in entries} | {ESTIMATOR: "network.estimator" if in_grid else ""},
+                (points[0], points[-1]))
+    parse_scenario(sweep.scenario_doc(points[-1], "inproc"), f"{path} (a grid point)")  # fails early
     return sweep
 
 
-def _check_axes(sweep: Sweep, keys: dict[str, str]) -> None:
+def _sizes_as_written(entries: list[tuple[str, object]], data: dict) -> dict[str, int]:
+    """How many values each axis and the seeds have, from the lengths of the file's lists alone (a
+    value that is not a list counts once: it is refused later); their product is the number of
+    points of a valid file, whose lists must hold distinct values."""
+    def size(v) -> int:
+        return len(v) if isinstance(v, list) else 1
+
+    sizes = {key: size(v) for key, v in entries}
+    if "network.estimator" not in sizes:
+        sizes["estimators"] = size(data.get("estimators"))
+    sizes["seeds"] = size(data.get("seeds"))
+    return sizes
+
+
+def _check_axes(sweep: Sweep, keys: dict[str, str], ends: tuple[dict, dict]) -> None:
     """Every value of every axis in a scenario that parses: the base scenario with that value (and
-    the first delay, loss and estimator), not the whole product; a bad one is a
-    :class:`ScenarioError` naming the grid key."""
+    the first delay, loss and estimator), not the whole product, and the run names of ``ends``
+    (the first and last points) valid; a bad one is a :class:`ScenarioError` naming the grid key."""
     axes = sweep.axes()
     first = {c: axes[c][0] for c in ("delay", "loss", ESTIMATOR)}
     for column, values in axes.items():
@@ -301,7 +327,7 @@ def _check_axes(sweep: Sweep, keys: dict[str, str]) -> None:
                 what = str(err).removeprefix("<point>: ")
                 where = f"grid.{keys[column]}" if keys.get(column) else "estimators"
                 raise ScenarioError(sweep.path, where, f"{value!r} makes a bad scenario: {what}") from None
-    for point in (sweep.points()[0], sweep.points()[-1]):
+    for point in ends:
         try:
             check_run_id(sweep.scenario_doc(point, "inproc")["name"])
         except ValueError as err:
