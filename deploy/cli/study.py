@@ -7,14 +7,21 @@ import sys
 
 from common.scenario import CLOCKS
 from deploy.cli._common import UsageError, add_network_arguments, count, to_json
+from deploy.study.sweep import JOBS_PER_CORE, MAX_POINTS
 
 
 def cmd_sweep(args) -> int:
+    import signal
     from pathlib import Path
 
-    from deploy.study.sweep import load_sweep, progress_printer, run_sweep
+    from deploy.study.sweep import (ResumeError, SweepInterrupted, check_jobs, load_sweep, progress_printer,
+                                    run_sweep)
 
-    sweep = load_sweep(args.sweep)
+    try:
+        check_jobs(args.jobs)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    sweep = load_sweep(args.sweep, max_points=None if args.force else MAX_POINTS)
     if args.cluster is not None and args.engine == "zenoh":
         raise UsageError("--cluster runs in-process points (--engine zenoh runs six processes a point, on this host)")
     if args.jobs > 1 and args.engine == "zenoh":
@@ -30,10 +37,30 @@ def cmd_sweep(args) -> int:
         missing = missing_privilege()
         if missing:
             raise UsageError(missing)
-    summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
-                        clock=args.clock, emulation=args.emulation, transport=args.transport,
-                        congestion=args.congestion, secure=not args.insecure, cluster=args.cluster,
-                        progress=progress_printer())
+
+    def sigterm(_signum, _frame):
+        raise KeyboardInterrupt
+
+    # SIGTERM stops a sweep as Ctrl-C does (its rows kept, a Zenoh point's processes stopped),
+    # and Ctrl-C works in a sweep started with SIGINT ignored (a script's `cmd &`)
+    old = {sig: signal.signal(sig, handler)
+           for sig, handler in ((signal.SIGTERM, sigterm), (signal.SIGINT, signal.default_int_handler))}
+    try:
+        summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
+                            clock=args.clock, emulation=args.emulation, transport=args.transport,
+                            congestion=args.congestion, secure=not args.insecure, cluster=args.cluster,
+                            progress=progress_printer(), fresh=args.fresh,
+                            log=lambda line: print(f"triseek: {line}", file=sys.stderr))
+    except ResumeError as err:
+        raise UsageError(str(err)) from None
+    except SweepInterrupted as stop:
+        print(("\n" if sys.stderr.isatty() else "") + f"triseek: sweep interrupted: {stop.done} of {stop.total} points "
+              f"done, their rows in {stop.rows}; the same command again resumes it (--fresh starts over)",
+              file=sys.stderr)
+        return 130
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     if args.json:
         print(to_json(summary))
         return _sweep_code(summary)
@@ -49,8 +76,9 @@ def cmd_sweep(args) -> int:
               + "".join(f"  {r[c]}" for c in extra))
     print(f"ideal: final error {summary['ideal']['final_error_m']:.4g} m, within 1 m at "
           f"{summary['ideal']['time_to_1m_s']} s; bound: {summary['bound'].get('bound_m')}")
-    print(f"{summary['runs']} runs in {summary['wall_s']:.1f} s ({summary['simulated_s_per_wall_s']:.0f} simulated s "
-          f"per wall s); results and plots in {summary['out']}")
+    kept = f" ({summary['resumed']} kept from an earlier run)" if summary.get("resumed") else ""
+    print(f"{summary['runs']} runs{kept} in {summary['wall_s']:.1f} s ({summary['simulated_s_per_wall_s']:.0f} "
+          f"simulated s per wall s); results and plots in {summary['out']}")
     return _sweep_code(summary)
 
 
@@ -185,13 +213,16 @@ def _add_sweep(subparsers) -> None:
     p.add_argument("--engine", choices=["inproc", "zenoh"], default="inproc",
                    help="in-process (default) or real processes over Zenoh")
     p.add_argument("--jobs", type=count, default=1, help="grid points run in parallel (in-process only; with "
-                   "--cluster local: the worker processes)")
+                   f"--cluster local: the worker processes); at most {JOBS_PER_CORE} per CPU core")
     p.add_argument("--cluster", metavar="ADDRESS|local", help="send the points to a Dask scheduler "
                    "(tcp://host:8786), or to a local cluster of --jobs worker processes (local)")
     p.add_argument("--clock", choices=CLOCKS, help="the Zenoh engine's clock (default: the base scenario's, "
                    "lockstep); wall runs at the sweep file's [zenoh] time_scale")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
-    p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/)")
+    p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/); a folder of "
+                   "an interrupted run of the same sweep is resumed")
+    p.add_argument("--fresh", action="store_true", help="start over in --out: drop its rows and what its points left")
+    p.add_argument("--force", action="store_true", help=f"run a grid of more than {MAX_POINTS} points")
     add_network_arguments(p)
     p.set_defaults(func=cmd_sweep)
 

@@ -112,7 +112,10 @@ def _run_point(args: tuple) -> dict:
 
         run_dir = Path(out_dir) / "runs" / doc["name"]
         sc, path = prepare(scenario, run_dir, secure=secure)
-        summary = Launcher(sc, path, run_dir, log=lambda _m: None, secure=secure).run().summary
+        ran = Launcher(sc, path, run_dir, log=lambda _m: None, secure=secure).run()
+        if ran.exit_code == 130:  # the launcher took the sweep's Ctrl-C: the point did not finish
+            raise KeyboardInterrupt
+        summary = ran.summary
         result = {"final_error_m": summary["final_error_m"], "status": summary["status"],
                   "deadline_misses": summary["deadline_misses"]}
         if (run_dir / "trace.mcap").exists() and summary["final_error_m"] is not None:

@@ -20,11 +20,34 @@ from pathlib import Path
 import numpy as np
 
 from common.scenario import Scenario, parse_scenario
+from deploy.study.journal import ROWS_FILE, ResumeError, RowsFile, leftovers, point_key, remove, setup_of
 from deploy.study.point import METRICS, arithmetic, error_row, point_label, run_point
-from deploy.study.sweepfile import Sweep, load_sweep
+from deploy.study.sweepfile import MAX_POINTS, Sweep, load_sweep
 
-__all__ = ["CLUSTER_RESUBMITS", "METRICS", "Sweep", "arithmetic", "load_sweep", "point_label", "progress_printer",
-           "run_on_cluster", "run_point", "run_sweep", "sweep_tasks"]
+__all__ = ["CLUSTER_RESUBMITS", "JOBS_PER_CORE", "MAX_POINTS", "METRICS", "ResumeError", "Sweep", "SweepInterrupted",
+           "arithmetic", "check_jobs", "load_sweep", "point_label", "progress_printer", "run_on_cluster", "run_point",
+           "run_sweep", "sweep_tasks"]
+
+#: Worker processes a sweep may start per CPU core: an in-process point keeps one core busy, so
+#: more only adds interpreters and memory.
+JOBS_PER_CORE = 2
+
+
+def check_jobs(jobs: int) -> None:
+    """``ValueError`` for more worker processes than :data:`JOBS_PER_CORE` per core of this machine."""
+    cores = os.cpu_count() or 1
+    if jobs > JOBS_PER_CORE * cores:
+        raise ValueError(f"--jobs {jobs}: at most {JOBS_PER_CORE * cores} ({JOBS_PER_CORE} per core, "
+                         f"{cores} cores here)")
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a sweep: ``done`` of its ``total`` points have their rows in ``rows`` (the
+    file a run of the same sweep into the same folder resumes from)."""
+
+    def __init__(self, done: int, total: int, rows: Path):
+        super().__init__(f"{done} of {total} points done")
+        self.done, self.total, self.rows = done, total, rows
 
 
 def sweep_tasks(sweep: Sweep, out: Path, engine: str = "inproc", clock: str | None = None,
@@ -97,9 +120,16 @@ def sweep_tasks(sweep: Sweep, out: Path, engine: str = "inproc", clock: str | No
 def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | None = None,
               progress=None, clock: str | None = None, emulation: str | None = None,
               transport: str | None = None, congestion: str | None = None, secure: bool = True,
-              cluster: str | None = None, cluster_timeout: float | None = None) -> dict:
-    """Run every point; write ``results.csv``, ``cells.csv`` (:mod:`deploy.study.stats`),
-    ``results.json`` and the plots into ``out``.
+              cluster: str | None = None, cluster_timeout: float | None = None, fresh: bool = False,
+              log=None) -> dict:
+    """Run every point not yet done; write ``results.csv``, ``cells.csv``
+    (:mod:`deploy.study.stats`), ``results.json`` and the plots into ``out``.
+
+    Each row is appended to ``out/results.jsonl`` (:mod:`deploy.study.journal`) as its point
+    ends. A folder holding that file from the same setup is resumed: its rows are kept, the
+    other points run, after what an unfinished point left there (its run folder, its trace) is
+    removed. The files written at the end hold every row in the points' order, as a sweep never
+    interrupted writes them.
 
     Parameters
     ----------
@@ -125,45 +155,78 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         (:func:`run_on_cluster`) -- the same rows, but ``wall_s``.
     cluster_timeout : float, optional
         Wall seconds for all the points on the cluster (``None``: no limit).
+    fresh : bool
+        Start over: the rows file's rows are dropped and every point's leftovers removed.
+    log : callable, optional
+        ``log(line)`` for what the sweep does besides running points (resuming, removing
+        leftovers).
 
     Returns
     -------
     dict
         What ``results.json`` holds: the sweep's settings, the references, the rows
-        (``results``), the cells and the plots' paths.
+        (``results``), the cells and the plots' paths; ``resumed``, the rows kept from an
+        earlier run, when there are any.
+
+    Raises
+    ------
+    ValueError
+        ``jobs`` above :func:`check_jobs`'s limit.
+    ResumeError
+        ``out`` holds another setup's rows, a damaged rows file, or a point's leftovers with no
+        rows file (without ``fresh``).
+    SweepInterrupted
+        Ctrl-C: the finished points' rows are in the rows file; the files of the end are not
+        written.
     """
     from deploy.run.launcher import run_id_for
 
+    check_jobs(jobs)
+    say = log or (lambda _line: None)
     out = out or Path("runs") / f"sweep-{run_id_for(sweep.name)}"
     out.mkdir(parents=True, exist_ok=True)
     points, tasks, references = sweep_tasks(sweep, out, engine, clock=clock, emulation=emulation,
                                             transport=transport, congestion=congestion, secure=secure)
+    fingerprint = arithmetic()
+    if not fresh and not (out / ROWS_FILE).exists():
+        # removed only when this folder's rows file says its point never finished
+        found = next((path for t in tasks for path in leftovers(out, t[0]["name"])), None)
+        if found is not None:
+            raise ResumeError(f"{out}: holds {found} of this sweep's points but no {ROWS_FILE} to resume from; "
+                              "give another --out, or --fresh to remove what its points left")
+    rows_file = RowsFile(out, setup_of(sweep.name, tasks, fingerprint["fingerprint"]), fresh=fresh)
+    results: list[dict | None] = [rows_file.rows.get(point_key(p)) for p in points]
+    pending = [n for n, r in enumerate(results) if r is None]
+    stale = [path for n in pending for path in leftovers(out, tasks[n][0]["name"])]
+    if len(pending) < len(points):
+        say(f"resuming {out}: {len(points) - len(pending)} of {len(points)} points done, {len(pending)} to run")
+    if stale:
+        for path in stale:
+            remove(path)
+        say(f"removed what {len(stale)} unfinished points' runs left in {out} (run folders, traces)")
     t0 = time.perf_counter()
     report = progress or (lambda done, total, elapsed, r: None)
-    results: list[dict | None] = [None] * len(tasks)
 
-    def done(n: int, row: dict) -> None:
-        results[n] = row
-        report(sum(r is not None for r in results), len(tasks), time.perf_counter() - t0, row)
+    kept = len(rows_file.rows)
 
-    if cluster is not None:
-        run_on_cluster(tasks, cluster, jobs, done, timeout=cluster_timeout)
-    elif jobs > 1:
-        import concurrent.futures
-        import multiprocessing
+    def done(i: int, row: dict) -> None:
+        results[pending[i]] = row
+        rows_file.append(points[pending[i]], row)
+        report(len(rows_file.rows) - kept, len(pending), time.perf_counter() - t0, row)
 
-        from common.io.proc import die_with
-
-        ctx = multiprocessing.get_context("spawn")  # never fork (Zenoh, and threads)
-        # a sweep killed by a signal must not leave its workers running its points on
-        with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=die_with,
-                                                    initargs=(os.getpid(),)) as pool:
-            futures = {pool.submit(run_point, t): n for n, t in enumerate(tasks)}
-            for f in concurrent.futures.as_completed(futures):
-                done(futures[f], f.result())
-    else:
-        for n, t in enumerate(tasks):
-            done(n, run_point(t))
+    todo = [tasks[n] for n in pending]
+    try:
+        if cluster is not None and todo:
+            run_on_cluster(todo, cluster, jobs, done, timeout=cluster_timeout)
+        elif jobs > 1 and todo:
+            _run_in_pool(todo, min(jobs, len(todo)), done, say)
+        else:
+            for i, t in enumerate(todo):
+                done(i, run_point(t))
+    except KeyboardInterrupt:
+        raise SweepInterrupted(len(rows_file.rows), len(points), rows_file.path) from None
+    finally:
+        rows_file.close()
     wall = time.perf_counter() - t0
     first = references[_combo_key(sweep, points[0])]
     summary = {
@@ -177,12 +240,13 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         "jobs": jobs,
         **({"cluster": cluster} if cluster is not None else {}),
         "runs": len(results),
+        **({"resumed": len(points) - len(pending)} if len(pending) < len(points) else {}),
         "duration_s": sweep.duration,
         "links": [list(l) for l in sweep.links],
         "jitter_fraction": sweep.jitter_fraction,
         "wall_s": wall,
-        "simulated_s_per_wall_s": len(results) * sweep.duration / wall,
-        "arithmetic": arithmetic(),
+        "simulated_s_per_wall_s": len(pending) * sweep.duration / wall if wall > 0 else 0.0,
+        "arithmetic": fingerprint,
         "axes": list(sweep.columns),
         "ideal": {"final_error_m": first["final_error_m"], "time_to_1m_s": first["time_to_1m_s"]},
         "bound": first["bound"],
@@ -205,6 +269,42 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
     summary["plots"] = [str(p) for p in plot_sweep(summary, out) + plot_sweep_bands(summary, out)]
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _run_in_pool(tasks: list[tuple], jobs: int, done, say) -> None:
+    """:func:`run_point` for every task in ``jobs`` spawned worker processes; ``done(n, row)`` as
+    each ends. On Ctrl-C no queued point starts and the running ones finish and are kept: the
+    workers ignore SIGINT, so a terminal's Ctrl-C (sent to them too) never cuts a point."""
+    import concurrent.futures
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # never fork (Zenoh, and threads)
+    with concurrent.futures.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_start,
+                                                initargs=(os.getpid(),)) as pool:
+        futures = {pool.submit(run_point, t): n for n, t in enumerate(tasks)}
+        reported = set()
+        try:
+            for f in concurrent.futures.as_completed(futures):
+                reported.add(f)
+                done(futures[f], f.result())
+        except KeyboardInterrupt:
+            say("Ctrl-C: no further point starts; waiting for the running ones")
+            pool.shutdown(wait=True, cancel_futures=True)
+            for f, n in futures.items():
+                if f not in reported and not f.cancelled() and f.exception() is None:
+                    done(n, f.result())
+            raise
+
+
+def _worker_start(parent: int) -> None:
+    """A sweep worker's first call: it dies with the sweep, whatever kills it
+    (:func:`~common.io.proc.die_with`), and leaves Ctrl-C to the sweep."""
+    import signal
+
+    from common.io.proc import die_with
+
+    die_with(parent)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 CLUSTER_RESUBMITS = 3  # a point whose worker died more often than the scheduler allows is sent again this often
