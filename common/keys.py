@@ -19,14 +19,18 @@ from common import messages, roster
 
 PREFIX = "triseek"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]+$")
+#: The longest run id: it names a folder (a file name is at most 255 bytes) with room to spare.
+MAX_RUN_ID = 200
 
 
 def check_run_id(run: str) -> str:
     """A run id is one key chunk: letters, digits, ``_ . -`` (no ``/``, ``*``, ``$``, ``?``, ``#``),
-    not starting with ``.`` or ``-`` (it also names a folder and a command-line value: never
-    ``..``, never an option)."""
-    if not _RUN_ID.match(run or "") or run.startswith((".", "-")):
-        raise ValueError(f"run id must match [A-Za-z0-9_][A-Za-z0-9_.-]*, got {run!r}")
+    not starting with ``.`` or ``-``, at most :data:`MAX_RUN_ID` characters (it also names a
+    folder and a command-line value: never ``..``, never an option)."""
+    if not isinstance(run, str) or not _RUN_ID.match(run) or run.startswith((".", "-")) or len(run) > MAX_RUN_ID:
+        shown = run if not isinstance(run, str) or len(run) <= 60 else run[:60] + "..."
+        raise ValueError(f"run id must match [A-Za-z0-9_][A-Za-z0-9_.-]* (at most {MAX_RUN_ID} characters), "
+                         f"got {shown!r}")
     return run
 
 

@@ -160,6 +160,7 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
     checked = checked_content(tr, scenario, findings)
     links, delays = link_stats(tr, scenario, findings)
     packets = _packets(tr, findings)
+    host = host_figures(tr, findings)
     reasons: list[str] = []
     warnings: list[str] = []
     status = "ok"
@@ -242,7 +243,6 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
         warnings.append(f"no ideal run to compare with: {ideal_reason}")
     misses_list = [d["deadline_misses"] for d in agents.values() if d.get("deadline_misses") is not None]
     misses = int(sum(misses_list)) if misses_list else None
-    host = host_figures(tr)
 
     # the host, on the wall clock: a miss the plan does not explain is the host's, not the network's
     explained = None
@@ -266,24 +266,52 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
     return verdict, {"checked": checked, "delays": delays, "ideal": (ref, ideal_reason), "packets": packets}
 
 
-def host_figures(tr: TraceContents) -> dict:
-    """The host's figures from the processes' final diags, as :class:`Verdict` names them."""
-    fd = tr.service_diags.get(roster.FIELD, {})
+def host_figures(tr: TraceContents, findings: list[str] | None = None) -> dict:
+    """The host's figures from the processes' final diags, as :class:`Verdict` names them.
+
+    A diag is data from the wire: a figure that is not what its sender reports (a finite number,
+    or the scheduling's text) is left out and said in ``findings``, never carried into a summary."""
+    diags = {r: _figures(r, d, findings) for r, d in tr.diags.items() if isinstance(d, dict)}
+    services = {r: _figures(r, d, findings) for r, d in tr.service_diags.items()
+                if isinstance(d, dict) and r != roster.LAUNCHER}
+    fd = services.get(roster.FIELD, {})
     field_cpu = None
-    if isinstance(fd, dict) and isinstance(fd.get("serving_cpu_s"), float) and isinstance(fd.get("served"), int) \
-            and fd["served"] > 1:
+    if isinstance(fd.get("serving_cpu_s"), float) and _count(fd.get("served")) and fd["served"] > 1:
         field_cpu = 1e3 * fd["serving_cpu_s"] / (fd["served"] - 1)  # first reply to last
-    diags = {r: d for r, d in tr.diags.items() if isinstance(d, dict)}
     return {
         "host_lateness_ms": host_lateness(diags),
-        "realtime": {r: d.get("realtime") for r, d in sorted({**diags, **tr.service_diags}.items())
-                     if isinstance(d, dict) and r != roster.LAUNCHER},
-        "cpu_ms_per_step": {r: 1e3 * d["cpu_s"] / d["steps"] for r, d in sorted(diags.items())
-                            if isinstance(d.get("cpu_s"), float) and isinstance(d.get("steps"), int) and d["steps"] > 0},
+        "realtime": {r: d.get("realtime") for r, d in sorted({**diags, **services}.items())},
+        "cpu_ms_per_step": {r: 1e3 * d["cpu_s"] / tr.diags[r]["steps"] for r, d in sorted(diags.items())
+                            if isinstance(d.get("cpu_s"), float) and _count(tr.diags[r].get("steps"))
+                            and tr.diags[r]["steps"] > 0},
         "field_cpu_ms_per_query": field_cpu,
         "state_latency_s": {r: {k: d.get(k) for k in ("latency_p50_s", "latency_p99_s", "latency_max_s")}
                             for r, d in sorted(diags.items())},
     }
+
+
+#: The diag figures :func:`host_figures` reads: the text ones; every other is a number (the
+#: counters, ``steps`` among them, are :func:`checked_content`'s).
+_TEXT_FIGURES = ("realtime",)
+_NUMBER_FIGURES = ("latency_p50_s", "latency_p99_s", "latency_max_s", "wake_lateness_p50_ms", "wake_lateness_p99_ms",
+                   "wake_lateness_max_ms", "cpu_s", "serving_cpu_s", "served")
+
+
+def _figures(role: str, d: dict, findings: list[str] | None) -> dict:
+    """``d``'s host figures that are what they should be (absent or ``None``: not reported)."""
+    good, bad = {}, []
+    for key in (*_TEXT_FIGURES, *_NUMBER_FIGURES):
+        v = d.get(key)
+        if v is None:
+            continue
+        if (isinstance(v, str) and len(v) <= 200) if key in _TEXT_FIGURES else _number(v) and abs(v) < 1e300:
+            good[key] = float(v) if type(v) is float else v
+        else:
+            bad.append(key)
+    if bad and findings is not None:
+        findings.append(f"{roster.name(role)}'s final report has host figures that are not finite numbers or "
+                        f"short text ({', '.join(bad)}): not used")
+    return good
 
 
 def _ms(v) -> str:

@@ -23,6 +23,7 @@ import datetime
 import ipaddress
 import json
 import os
+import re
 from pathlib import Path
 
 from common import keys, roster
@@ -49,6 +50,24 @@ class SecurityError(RuntimeError):
     """The keystore is missing, unreadable or not this role's; the text says which file."""
 
 
+#: A host name as a certificate can name it (RFC 1123 labels, dot-separated).
+_HOST_NAME = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+
+
+def check_host(address: str) -> str:
+    """``address`` as a certificate names it: an IP address or a host name (RFC 1123); else
+    ``ValueError`` saying what it is not. A name Zenoh could never be dialled at would make a
+    certificate no peer accepts."""
+    try:
+        return str(ipaddress.ip_address(address))
+    except ValueError:
+        pass
+    if not _HOST_NAME.match(address):
+        raise ValueError(f"{address!r} is neither an IP address nor a host name (letters, digits and '-' "
+                         "in dot-separated labels)")
+    return address
+
+
 def _write_secret(path: Path, data: bytes) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "wb") as f:
@@ -71,7 +90,8 @@ def make_keystore(directory: str | Path, run_id: str, layout: str = "peer",
     now = datetime.datetime.now(datetime.timezone.utc)
     start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=VALID_DAYS)
     ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"triseek run {run_id}")])
+    # (a common name is at most 64 characters; the CA's only names the run for a reader)
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"triseek run {keys.check_run_id(run_id)}"[:64])])
     ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name).public_key(ca_key.public_key())
           .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
           .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
@@ -84,6 +104,7 @@ def make_keystore(directory: str | Path, run_id: str, layout: str = "peer",
         key = ec.generate_private_key(ec.SECP256R1())
         names: list = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
         for h in (hosts or {}).get(role, []):
+            h = check_host(h)
             try:
                 names.append(x509.IPAddress(ipaddress.ip_address(h)))
             except ValueError:
@@ -154,10 +175,101 @@ def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
 def keystore_run(keystore: str | Path) -> str:
     """The run id a keystore was made for (its ACL names that run's keys only)."""
     path = Path(keystore) / ACL_FILE
+    if not Path(keystore).is_dir():
+        raise SecurityError(f"{keystore}: not a folder (a keystore is the folder triseek keystore made)")
     try:
-        return str(json.loads(path.read_text())["run"])
+        run = json.loads(path.read_text())["run"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise SecurityError(f"{path}: not a triseek keystore's ACL ({err})") from None
+    try:
+        if not isinstance(run, str):
+            raise ValueError(f"a run id is text, got {run!r}")
+        return keys.check_run_id(run)
+    except ValueError as err:
+        raise SecurityError(f"{path}: names a run id no run can have ({err})") from None
+
+
+def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=None) -> None:
+    """Refuse a keystore ``roles`` cannot use, with the file and the fault in one sentence.
+
+    Checked for each of ``roles``: its files are there and its secret is readable by this user
+    only; with ``auth="tls"`` also that its certificate is ``ca.pem``'s, valid now (``now``, UTC,
+    default the clock's), names the role as its common name, and matches its key; and, for the
+    certificates of the other roles that are present (a host holds every ``.pem``), the CA, the
+    validity and the name. A TLS handshake that fails says nothing a launcher can show: a peer
+    just never links, so these faults are named here, before a session is opened.
+
+    Raises
+    ------
+    SecurityError
+        The first fault found.
+    """
+    ks = Path(keystore)
+    if not ks.is_dir():
+        raise SecurityError(f"{ks}: not a folder (a keystore is the folder triseek keystore made)")
+    keystore_run(ks)
+    for role in roles:
+        files = _role_files(ks, role, auth)
+        for what, path in files.items():
+            if not path.is_file():
+                raise SecurityError(f"{path}: missing from the keystore ({what} of role {role!r}); make one with "
+                                    "triseek keystore")
+        secret = files.get("key") or files["password"]
+        mode = secret.stat().st_mode & 0o777
+        if mode & 0o077:
+            raise SecurityError(f"{secret}: a secret readable by others (mode {oct(mode)}); chmod 600 it")
+    if auth != "password":
+        _check_certificates(ks, set(roles), now)
+
+
+def _role_files(ks: Path, role: str, auth: str) -> dict[str, Path]:
+    """The files of ``ks`` that ``role`` proves itself with (by ``auth``), by what they are."""
+    if auth == "password":
+        return {"password": ks / f"{role}.password", "dictionary": ks / PASSWORDS_FILE, "acl": ks / ACL_FILE}
+    return {"ca": ks / CA_FILE, "cert": ks / f"{role}.pem", "key": ks / f"{role}.key", "acl": ks / ACL_FILE}
+
+
+def _load_pem(path: Path, load):
+    try:
+        return load(path.read_bytes())
+    except (OSError, ValueError, TypeError) as err:
+        raise SecurityError(f"{path}: not a PEM file this keystore can use ({err})") from None
+
+
+def _check_certificates(ks: Path, own: set[str], now) -> None:
+    """:func:`check_keystore`'s certificate checks: ``own`` roles' certificates against their keys."""
+    from cryptography import x509
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.x509.oid import NameOID
+
+    now = now or datetime.datetime.now(datetime.timezone.utc)
+    ca = _load_pem(ks / CA_FILE, x509.load_pem_x509_certificate)
+    for role in ROLES:
+        path = ks / f"{role}.pem"
+        if role not in own and not path.is_file():
+            continue  # another host's role: its certificate need not be here
+        cert = _load_pem(path, x509.load_pem_x509_certificate)
+        if now < cert.not_valid_before_utc:
+            raise SecurityError(f"{path}: not valid before {cert.not_valid_before_utc:%Y-%m-%d %H:%M} UTC "
+                                "(is this host's clock right?)")
+        if now > cert.not_valid_after_utc:
+            raise SecurityError(f"{path}: expired on {cert.not_valid_after_utc:%Y-%m-%d %H:%M} UTC; make a new "
+                                f"keystore (certificates are valid {VALID_DAYS} days)")
+        names = [a.value for a in cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)]
+        if names != [role]:
+            raise SecurityError(f"{path}: its common name is {', '.join(map(repr, names)) or 'missing'}, not "
+                                f"{role!r}: the certificate of another role; peers would refuse it")
+        try:
+            cert.verify_directly_issued_by(ca)
+        except (ValueError, TypeError, InvalidSignature):
+            raise SecurityError(f"{path}: not signed by this keystore's {CA_FILE} (a certificate of another "
+                                "keystore?); make the keystore again") from None
+        if role in own:
+            key_path = ks / f"{role}.key"
+            key = _load_pem(key_path, lambda data: serialization.load_pem_private_key(data, None))
+            if key.public_key().public_numbers() != cert.public_key().public_numbers():
+                raise SecurityError(f"{key_path}: not the key of {path} (the key of another role or keystore?)")
 
 
 def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth: str = "tls") -> None:
@@ -179,21 +291,12 @@ def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth
     Raises
     ------
     SecurityError
-        If a file is missing, unreadable or readable by others.
+        :func:`check_keystore`'s: a file missing, unreadable, readable by others, a certificate
+        expired, of another CA or role.
     """
     ks = Path(keystore)
-    if auth == "password":
-        files = {"password": ks / f"{role}.password", "dictionary": ks / PASSWORDS_FILE, "acl": ks / ACL_FILE}
-    else:
-        files = {"ca": ks / CA_FILE, "cert": ks / f"{role}.pem", "key": ks / f"{role}.key", "acl": ks / ACL_FILE}
-    for what, path in files.items():
-        if not path.is_file():
-            raise SecurityError(f"{path}: missing from the keystore ({what} of role {role!r}); make one with "
-                                "triseek keystore")
-    secret = files.get("key") or files["password"]
-    if secret.stat().st_mode & 0o077:
-        raise SecurityError(f"{secret}: a secret readable by others (mode {oct(secret.stat().st_mode & 0o777)}); "
-                            "chmod 600 it")
+    check_keystore(ks, (role,), auth)
+    files = _role_files(ks, role, auth)
     try:
         doc = json.loads(files["acl"].read_text())
         acl = access_control(doc["run"], "usernames") if auth == "password" else doc["access_control"]

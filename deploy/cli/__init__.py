@@ -1,25 +1,22 @@
 """The ``triseek`` command.
 
 Each subcommand parses its arguments, builds its inputs and calls a library function; results are
-data first (``--json``), and human output and pictures are made from that data. A malformed
-scenario exits with code 2 and one line naming the file, the key and what was expected.
+data first (``--json``), and human output and pictures are made from that data. A bad input --
+a malformed scenario, an argument, a path that cannot serve, a keystore a run cannot use --
+exits with code 2 and one line naming the file, the option or the key and what was expected.
 
 One module per command family adds its commands (its ``COMMANDS``): :mod:`.theory` (ideal,
 bound), :mod:`.run` (run, start, router, keystore, netem), :mod:`.study` (sweep, sweep-stats,
 compare), :mod:`.review` (review, trace recover) and :mod:`.bench`; :mod:`._common` holds what
 several share.
+
+This module imports nothing heavy at its top: ``main`` is in place before numpy, Zenoh and the
+command families are imported, so a Ctrl-C during those imports is one line too.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
-
-from common.law import SingularFormationError
-from common.scenario import ScenarioError
-from common.io.trace import TraceError
-from deploy.cli import bench, review, run, study, theory
-from deploy.cli._common import UsageError
 
 __all__ = ["UsageError", "build_parser", "main"]
 
@@ -29,8 +26,19 @@ _HELP_ORDER = ("ideal", "bound", "run", "start", "router", "bench", "sweep", "sw
                "netem", "review", "trace")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="triseek", description=__doc__.splitlines()[0])
+def __getattr__(name: str):
+    if name == "UsageError":  # imported when asked for: deploy.cli._common imports numpy
+        from deploy.cli._common import UsageError
+
+        return UsageError
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def build_parser():
+    from deploy.cli import bench, review, run, study, theory
+    from deploy.cli._common import Parser
+
+    parser = Parser(prog="triseek", description=__doc__.splitlines()[0])
     subparsers = parser.add_subparsers(dest="command", required=True)
     commands = {}
     for family in (theory, run, study, review, bench):
@@ -41,6 +49,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # at any point, the first imports included
+        print("triseek: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
+    from common.law import SingularFormationError
+    from common.scenario import ScenarioError
+    from common.io.trace import TraceError
+    from deploy.cli._common import UsageError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
@@ -57,10 +78,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"triseek: {args.scenario}: the control law failed: {err}; with formation.orientation = "
               f"\"as_given\" Assumption 2 may not hold, so R(t) can become singular", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return 130
     except BrokenPipeError:  # `triseek ... | head`: the reader left; say nothing more
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
         return 0
+    except OSError as err:  # a path the checks of deploy.cli._common could not foresee (a read-only mount)
+        print(f"triseek: {err.filename if err.filename is not None else args.command}: "
+              f"{err.strerror or err}", file=sys.stderr)
+        return 2

@@ -1,10 +1,13 @@
-"""What several ``triseek`` commands share: the usage error, the number argument types, the
-network flags (defined once, as zenoh-python's ``examples/common/common.py`` does the transport
-flags) and the text and JSON printers of a result."""
+"""What several ``triseek`` commands share: the usage error, the argument types (numbers, paths,
+run ids, hosts: every value a user gives is checked here, before anything is made), the parser
+that says a bad argument in one line, the network flags (defined once, as zenoh-python's
+``examples/common/common.py`` does the transport flags) and the text and JSON printers of a result."""
 
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 import numpy as np
 
@@ -33,7 +36,132 @@ seed = _number(int, 0, strict=False)
 
 
 class UsageError(Exception):
-    """Arguments that are each valid but do not fit together; exit code 2."""
+    """Arguments that are each valid but do not fit together, or a path that cannot serve; exit code 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose error is one line on stderr (the usage is ``--help``'s), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# -- paths: what each kind of path option must be, checked before anything is made ------------
+
+
+def _dangling(p: Path) -> bool:
+    return p.is_symlink() and not p.exists()
+
+
+def _makeable(p: Path) -> str | None:
+    """Why a missing ``p`` could not be made as a folder or a file by this user, or ``None``."""
+    up = Path(os.path.abspath(p)).parent
+    while not up.exists():
+        if _dangling(up):
+            return f"{up} is a symbolic link to nothing"
+        up = up.parent
+    if not up.is_dir():
+        return f"{up} is not a folder"
+    if not os.access(up, os.W_OK | os.X_OK):
+        return f"{up} is not writable"
+    return None
+
+
+def folder_problem(p: Path, *, empty: bool = False) -> str | None:
+    """Why ``p`` cannot be a folder to write into (made if missing; ``empty``: holding nothing
+    yet), or ``None``."""
+    if _dangling(p):
+        return "a symbolic link to nothing"
+    if p.exists():
+        if not p.is_dir():
+            return "exists and is not a folder"
+        if not os.access(p, os.W_OK | os.X_OK):
+            return "a folder this user cannot write"
+        if empty and any(p.iterdir()):
+            return "not empty; a keystore is made in a new or empty folder"
+        return None
+    return _makeable(p)
+
+
+def _kind(check):
+    """An argparse type from ``check(Path) -> problem or None``: the text as given, or the problem said."""
+
+    def parse(text: str) -> str:
+        if not text or "\0" in text:
+            raise argparse.ArgumentTypeError(f"expected a path, got {text!r}")
+        problem = check(Path(text))
+        if problem:
+            raise argparse.ArgumentTypeError(f"{text}: {problem}")
+        return text
+
+    return parse
+
+
+def _file_out_problem(p: Path) -> str | None:
+    if _dangling(p):
+        return "a symbolic link to nothing"
+    if p.exists():
+        if not p.is_file():
+            return "exists and is not a regular file"
+        return None if os.access(p, os.W_OK) else "a file this user cannot write"
+    return _makeable(p)
+
+
+def _file_in_problem(p: Path) -> str | None:
+    if not p.exists():
+        return "a symbolic link to nothing" if _dangling(p) else "no such file"
+    if not p.is_file():
+        return "a folder, not a file" if p.is_dir() else "not a regular file"
+    return None if os.access(p, os.R_OK) else "a file this user cannot read"
+
+
+def _folder_in_problem(p: Path) -> str | None:
+    if not p.exists():
+        return "a symbolic link to nothing" if _dangling(p) else "no such folder"
+    if not p.is_dir():
+        return "not a folder"
+    return None if os.access(p, os.R_OK | os.X_OK) else "a folder this user cannot read"
+
+
+#: The path argument types: a folder to write into (made if missing), a new or empty folder, a
+#: file to write (its folders made if missing), a file to read, a folder to read.
+out_folder = _kind(folder_problem)
+new_folder = _kind(lambda p: folder_problem(p, empty=True))
+out_file = _kind(_file_out_problem)
+in_file = _kind(_file_in_problem)
+in_folder = _kind(_folder_in_problem)
+
+
+def checked_folder(p: Path, what: str) -> Path:
+    """``p``, a folder to write into that no option named (a default), or :class:`UsageError`."""
+    problem = folder_problem(p)
+    if problem:
+        raise UsageError(f"{p}: {problem}; {what}")
+    return p
+
+
+def run_id(text: str) -> str:
+    """An argparse type: a run id (:func:`common.keys.check_run_id`)."""
+    from common import keys
+
+    try:
+        return keys.check_run_id(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def role_address(text: str) -> tuple[str, str]:
+    """An argparse type: ``ROLE=ADDRESS``, a role that gets a certificate and an address or host
+    name it names (:func:`common.io.security.check_host`)."""
+    from common.io.security import ROLES, check_host
+
+    role, sep, host = text.partition("=")
+    if not sep or role not in ROLES:
+        raise argparse.ArgumentTypeError(f"expected ROLE=ADDRESS with ROLE one of {', '.join(ROLES)}, got {text!r}")
+    try:
+        return role, check_host(host)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
 
 
 def to_text(value) -> str:

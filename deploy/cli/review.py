@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from deploy.cli._common import print_packet_links, print_present, print_result, to_json
+from deploy.cli._common import in_file, out_file, out_folder, print_packet_links, print_present, print_result, to_json
 
 
 def cmd_review(args) -> int:
@@ -93,9 +93,9 @@ def cmd_trace_recover(args) -> int:
 def _add_review(subparsers) -> None:
     """``triseek review``."""
     p = subparsers.add_parser("review", help="what happened in a run and how far from the proof, from its trace")
-    p.add_argument("trace", help="an MCAP trace (runs/<run>/trace.mcap)")
+    p.add_argument("trace", type=in_file, help="an MCAP trace (runs/<run>/trace.mcap)")
     p.add_argument("--json", action="store_true", help="print JSON")
-    p.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR")
+    p.add_argument("--plots", metavar="DIR", type=out_folder, help="write PNG plots into DIR")
     p.set_defaults(func=cmd_review)
 
 
@@ -104,9 +104,9 @@ def _add_trace(subparsers) -> None:
     p = subparsers.add_parser("trace", help="trace utilities")
     tsub = p.add_subparsers(dest="trace_command", required=True)
     q = tsub.add_parser("recover", help="rewrite a torn trace (recorder killed) as a complete, indexed MCAP")
-    q.add_argument("trace", help="the MCAP file")
+    q.add_argument("trace", type=in_file, help="the MCAP file")
     where = q.add_mutually_exclusive_group()
-    where.add_argument("--out", metavar="FILE", help="write here (default: <name>.recovered.mcap beside it)")
+    where.add_argument("--out", metavar="FILE", type=out_file, help="write here (default: <name>.recovered.mcap beside it)")
     where.add_argument("--in-place", action="store_true", help="rewrite the trace itself (through a temporary file)")
     q.add_argument("--compress", action="store_true", help="zstd-compress the chunks")
     q.add_argument("--json", action="store_true", help="print JSON")

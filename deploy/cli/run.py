@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 
 from common import keys, roster
 from common.scenario import CLOCKS, as_run_reads_it
 from deploy.catalog import DEFAULT_SCENARIO, load
-from deploy.cli._common import (UsageError, add_network_arguments, positive, print_packet_links, print_present,
-                                print_result, to_json)
+from deploy.cli._common import (UsageError, add_network_arguments, checked_folder, in_file, in_folder, new_folder,
+                                out_folder, positive, print_packet_links, print_present, print_result, role_address,
+                                run_id, to_json)
 
 #: What a verdict's one sentence (common.io.judge.sentence) already says, or a table shows.
 _IN_SENTENCE = ("status", "reasons", "reason", "final_error_m", "ideal_final_error_m", "simulated_s", "wall_s", "trace")
@@ -27,7 +29,7 @@ def cmd_run(args) -> int:
     import signal
     from pathlib import Path
 
-    from deploy.run.launcher import Launcher, RunRefused, prepare, run_id_for
+    from deploy.run.launcher import RunRefused, prepare, run_id_for
 
     def sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -43,15 +45,16 @@ def cmd_run(args) -> int:
     if args.keystore and args.insecure:
         raise UsageError("--keystore and --insecure contradict each other")
     if args.keystore:
-        from common.io.security import SecurityError, keystore_run
+        from common.io.security import SecurityError, check_keystore, keystore_run
 
         try:
-            run_id = keystore_run(args.keystore)
+            check_keystore(args.keystore, _keystore_roles(args.layout), args.auth)
+            run = keystore_run(args.keystore)
         except SecurityError as err:
             raise UsageError(str(err)) from None
     else:
-        run_id = run_id_for(scenario.name)
-    out = Path(args.out) if args.out else _run_folder(run_id)
+        run = run_id_for(scenario.name)
+    out = Path(args.out) if args.out else _run_folder(run)
     overrides = {"run.time_scale": args.time_scale, "run.duration": args.duration,
                  "network.gradient": args.gradient, "run.clock": args.clock, **_network_overrides(scenario, args)}
     # the one parse of the scenario with its overrides, naming the user's file; prepare takes it
@@ -63,17 +66,41 @@ def cmd_run(args) -> int:
         missing = missing_privilege()
         if missing:
             raise UsageError(missing)
+    made = not out.exists()
     try:
         scenario, path = prepare(scenario, out, layout=args.layout, secure=not args.insecure, auth=args.auth)
     except RunRefused as err:
         raise UsageError(str(err)) from None
-    if args.insecure:
-        print("triseek: warning: --insecure: plain TCP, no authentication, no access control: any process that "
-              "reaches a port of this run can read it and change its result", file=sys.stderr)
-    _warn_packet_time_scale(scenario)
-    launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run_id,
-                        log=(lambda m: print(m, file=sys.stderr)) if args.json else print, secure=not args.insecure,
-                        keystore=Path(args.keystore) if args.keystore else None, auth=args.auth)
+    try:
+        return _launch(args, scenario, path, out, run)
+    except _NotStarted:  # Ctrl-C before the run began: no folder of a run that never was
+        path.unlink(missing_ok=True)
+        if made:
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise KeyboardInterrupt from None
+
+
+class _NotStarted(Exception):
+    """A Ctrl-C before :meth:`Launcher.run` took charge of the run folder."""
+
+
+def _launch(args, scenario, path, out, run) -> int:
+    """``triseek run`` from its prepared folder on: the launcher, its summary printed."""
+    from pathlib import Path
+
+    from deploy.run.launcher import Launcher
+
+    try:
+        import zenoh  # noqa: F401 (imported here, where a Ctrl-C still leaves nothing behind)
+
+        _say_before_start(args, scenario)
+        launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run,
+                            log=(lambda m: print(m, file=sys.stderr)) if args.json else print,
+                            secure=not args.insecure, keystore=Path(args.keystore) if args.keystore else None,
+                            auth=args.auth)
+    except KeyboardInterrupt:
+        raise _NotStarted from None
     result = launcher.run()
     summary = result.summary
     if args.json:
@@ -93,15 +120,28 @@ def cmd_run(args) -> int:
     return result.exit_code
 
 
-def _run_folder(run_id: str):
-    """``runs/<run id>``, for a run id that is one plain path component (a keystore's run id is
-    checked as a Zenoh key chunk only, which allows ``..``)."""
+def _say_before_start(args, scenario) -> None:
+    if args.insecure:
+        print("triseek: warning: --insecure: plain TCP, no authentication, no access control: any process that "
+              "reaches a port of this run can read it and change its result", file=sys.stderr)
+    _warn_packet_time_scale(scenario)
+
+
+def _run_folder(run: str):
+    """``runs/<run id>``, the default run folder: a run id (:func:`common.keys.check_run_id`) is
+    one plain path component, and the folder must be one this user can make."""
     from pathlib import Path
 
-    if not run_id or run_id.startswith((".", "-")) or "/" in run_id or "\\" in run_id:
-        raise UsageError(f"run id {run_id!r} cannot name a folder under runs/ (it starts with '.' or '-', or holds "
-                         "a separator); give --out")
-    return Path("runs") / run_id
+    try:
+        run = keys.check_run_id(run)
+    except ValueError as err:
+        raise UsageError(f"{err}: it cannot name a folder under runs/; give --out") from None
+    return checked_folder(Path("runs") / run, "give --out")
+
+
+def _keystore_roles(layout: str) -> tuple[str, ...]:
+    """The roles whose credentials a run on this host uses from a given keystore."""
+    return (roster.LAUNCHER, *roster.CHILDREN) + ((roster.ROUTER,) if layout == "router" else ())
 
 
 def _network_overrides(scenario, args) -> dict:
@@ -131,19 +171,13 @@ def cmd_keystore(args) -> int:
     from common.io.security import ROLES, make_keystore
 
     out = Path(args.dir)
-    if out.exists() and any(out.iterdir()):
-        raise UsageError(f"{out}: not empty; a keystore is made in a new or empty folder")
     hosts: dict[str, list[str]] = {}
-    for item in args.host:
-        role, sep, host = item.partition("=")
-        if not sep or role not in ROLES or not host:
-            raise UsageError(f"--host {item!r}: expected ROLE=ADDRESS with ROLE one of {', '.join(ROLES)}")
+    for role, host in args.host:
         hosts.setdefault(role, []).append(host)
-    run_id = keys.check_run_id(args.run)
-    make_keystore(out, run_id, args.layout, hosts)
-    print(f"keystore for run {run_id} in {out} (mode 0700; keys 0600): ca.pem, <role>.pem and <role>.key for "
+    make_keystore(out, args.run, args.layout, hosts)
+    print(f"keystore for run {args.run} in {out} (mode 0700; keys 0600): ca.pem, <role>.pem and <role>.key for "
           f"{', '.join(ROLES)}, acl.json. Copy to each host only its role's .key, every .pem and acl.json; "
-          f"start each process with --keystore DIR --run {run_id}.")
+          f"start each process with --keystore DIR --run {args.run}.")
     return 0
 
 
@@ -173,13 +207,20 @@ def cmd_start(args) -> int:
     from deploy.run.protocol import LaunchError
 
     scenario = load(args.scenario)
+    if args.keystore:  # a fault of the keystore is the user's, and a failed handshake would not say it
+        from common.io.security import SecurityError, check_keystore
+
+        try:
+            check_keystore(args.keystore, (roster.LAUNCHER,), args.auth)
+        except SecurityError as err:
+            raise UsageError(str(err)) from None
     try:
         session = open_session(args, roster.LAUNCHER, scenario.run.clock)
     except SessionError as err:
         print(f"triseek: {err}", file=sys.stderr)
         return 1
     try:
-        report = start_external(session, keys.check_run_id(args.run), scenario, args.timeout,
+        report = start_external(session, args.run, scenario, args.timeout,
                                 log=lambda m: print(m, file=sys.stderr))
     except LaunchError as err:
         print(f"triseek: {err}", file=sys.stderr)
@@ -200,8 +241,8 @@ def _add_run(subparsers) -> None:
     """``triseek run``."""
     p = subparsers.add_parser("run", help="the distributed system: field service, recorder, three agents over Zenoh")
     p.add_argument("scenario", nargs="?", help=f"scenario file or shipped name (default {DEFAULT_SCENARIO})")
-    p.add_argument("--from-trace", metavar="TRACE", help="re-run the experiment of a trace (its stored scenario)")
-    p.add_argument("--out", metavar="DIR", help="run folder (default runs/<name>-<time>/)")
+    p.add_argument("--from-trace", metavar="TRACE", type=in_file, help="re-run the experiment of a trace (its stored scenario)")
+    p.add_argument("--out", metavar="DIR", type=out_folder, help="run folder (default runs/<name>-<time>/)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--clock", choices=CLOCKS, help="lockstep: virtual time agreed over Zenoh, exact whatever the "
                    "host's load (the default); wall: real time x --time-scale (default: the scenario's)")
@@ -210,7 +251,7 @@ def _add_run(subparsers) -> None:
     p.add_argument("--layout", choices=["peer", "router"], default="peer", help="Zenoh layout (default peer mesh)")
     p.add_argument("--gradient", choices=["local", "leader"], help="where g is formed (default: the scenario's)")
     add_network_arguments(p)
-    p.add_argument("--keystore", metavar="DIR", help="use this keystore (triseek keystore) and its run id instead "
+    p.add_argument("--keystore", metavar="DIR", type=in_folder, help="use this keystore (triseek keystore) and its run id instead "
                    "of making one for the run")
     p.add_argument("--auth", choices=["tls", "password"], default="tls", help="how processes prove their role: "
                    "mutual TLS (the default) or, where TLS is not wanted, a per-run password (--layout router)")
@@ -221,7 +262,7 @@ def _add_start(subparsers) -> None:
     """``triseek start``."""
     p = subparsers.add_parser("start", help="start a run whose processes were launched by hand (several hosts)")
     p.add_argument("scenario", help="the scenario file every process was given")
-    p.add_argument("--run", required=True, help="the run id every process was given")
+    p.add_argument("--run", required=True, type=run_id, help="the run id every process was given")
     p.add_argument("--timeout", type=positive, default=60.0, help="wall seconds to wait for all processes")
     p.add_argument("--json", action="store_true", help="print JSON")
     from common.io.proc import add_zenoh_arguments
@@ -242,10 +283,10 @@ def _add_router(subparsers) -> None:
 def _add_keystore(subparsers) -> None:
     """``triseek keystore``."""
     p = subparsers.add_parser("keystore", help="a run's keys and access control for several hosts (mutual TLS)")
-    p.add_argument("dir", help="a new or empty folder")
-    p.add_argument("--run", required=True, help="the run id every process will be given")
+    p.add_argument("dir", type=new_folder, help="a new or empty folder")
+    p.add_argument("--run", required=True, type=run_id, help="the run id every process will be given")
     p.add_argument("--layout", choices=["peer", "router"], default="router", help="the Zenoh layout (default router)")
-    p.add_argument("--host", action="append", default=[], metavar="ROLE=ADDRESS",
+    p.add_argument("--host", action="append", default=[], metavar="ROLE=ADDRESS", type=role_address,
                    help="an address or host name ROLE is dialled at, for its certificate (repeatable)")
     p.set_defaults(func=cmd_keystore)
 
@@ -257,7 +298,7 @@ def _add_netem(subparsers) -> None:
     q = nsub.add_parser("cleanup", help="remove the namespaces of runs whose launcher is gone (root)")
     q.add_argument("--all", action="store_true", help="also those of runs still going")
     q = nsub.add_parser("serve", help="the link emulator process (started by triseek run; internal)")
-    q.add_argument("spec", help="its JSON spec, written by the launcher")
+    q.add_argument("spec", type=in_file, help="its JSON spec, written by the launcher")
     p.set_defaults(func=cmd_netem)
 
 

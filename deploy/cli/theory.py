@@ -8,7 +8,7 @@ import numpy as np
 
 from common.scenario import MAX_COORDINATE_M, MAX_DURATION_S, ScenarioError
 from deploy.catalog import DEFAULT_SCENARIO, load
-from deploy.cli._common import UsageError, count, positive, print_result, seed
+from deploy.cli._common import UsageError, count, in_file, out_file, positive, print_result, seed
 
 #: Largest ``triseek ideal --batch``: its arrays are about 1 kB per run.
 MAX_BATCH = 1_000_000
@@ -136,7 +136,7 @@ def _add_ideal(subparsers) -> None:
     p = subparsers.add_parser("ideal", help="the ideal continuous-time closed loop of the paper")
     p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or shipped name")
     p.add_argument("--json", action="store_true", help="print JSON")
-    p.add_argument("--plot", metavar="FILE.png", help="trajectories over the field and error vs time")
+    p.add_argument("--plot", metavar="FILE.png", type=out_file, help="trajectories over the field and error vs time")
     p.add_argument("--duration", type=positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--batch", type=count, metavar="N", help="Monte Carlo over N random initial conditions (RK4)")
     p.add_argument("--seed", type=seed, default=0, help="seed of the batch's initial conditions")
@@ -166,9 +166,9 @@ def _add_bound(subparsers) -> None:
                    "is held (default: the scenario's dt, as a run does; 0: the paper's continuous law)")
     p.add_argument("--speed", type=float, metavar="V", help="with --delay: the bound for a run that settled at "
                    "speeds <= V m/s (assumption D3 given, not solved for)")
-    p.add_argument("--check", metavar="RESULTS.json", help="every run of a sweep of SCENARIO against the --delay "
+    p.add_argument("--check", metavar="RESULTS.json", type=in_file, help="every run of a sweep of SCENARIO against the --delay "
                    "bound at the information age it saw (exit 1 if a covered run ends outside)")
-    p.add_argument("--plot", metavar="PNG", help="with --check: the bound vs delay over the runs' final errors")
+    p.add_argument("--plot", metavar="PNG", type=out_file, help="with --check: the bound vs delay over the runs' final errors")
     p.set_defaults(func=cmd_bound)
 
 

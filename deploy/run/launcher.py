@@ -103,11 +103,11 @@ class Launcher:
 
         if self.trace.exists():  # never another run's folder (prepare() says so to the command line)
             raise TraceError(f"{self.trace}: a trace is already there; a run never writes into another run's folder")
-        self._bound_ahead()
-        self._t_launch = time.monotonic()
         outcome, error = "finished", None
         try:
             try:
+                self._bound_ahead()  # in the try: a Ctrl-C while it is computed ends a run that began
+                self._t_launch = time.monotonic()
                 self._start_processes()
                 self._start_clock()
                 self._follow()
