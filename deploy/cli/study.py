@@ -6,7 +6,7 @@ import json
 import sys
 
 from common.scenario import CLOCKS
-from deploy.cli._common import UsageError, add_network_arguments, count, to_json
+from deploy.cli._common import UsageError, add_network_arguments, count, in_file, out_folder, to_json
 from deploy.study.sweep import JOBS_PER_CORE, MAX_POINTS
 
 
@@ -209,7 +209,7 @@ def _sweep_code(summary: dict) -> int:
 def _add_sweep(subparsers) -> None:
     """``triseek sweep``."""
     p = subparsers.add_parser("sweep", help="the degradation study: a grid of link faults x scenario keys x seeds")
-    p.add_argument("sweep", help="a sweep file (deploy/sweeps/delay-loss.toml)")
+    p.add_argument("sweep", type=in_file, help="a sweep file (deploy/sweeps/delay-loss.toml)")
     p.add_argument("--engine", choices=["inproc", "zenoh"], default="inproc",
                    help="in-process (default) or real processes over Zenoh")
     p.add_argument("--jobs", type=count, default=1, help="grid points run in parallel (in-process only; with "
@@ -219,7 +219,7 @@ def _add_sweep(subparsers) -> None:
     p.add_argument("--clock", choices=CLOCKS, help="the Zenoh engine's clock (default: the base scenario's, "
                    "lockstep); wall runs at the sweep file's [zenoh] time_scale")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
-    p.add_argument("--out", metavar="DIR", help="results folder (default runs/sweep-<name>-<time>/); a folder of "
+    p.add_argument("--out", metavar="DIR", type=out_folder, help="results folder (default runs/sweep-<name>-<time>/); a folder of "
                    "an interrupted run of the same sweep is resumed")
     p.add_argument("--fresh", action="store_true", help="start over in --out: drop its rows and what its points left")
     p.add_argument("--force", action="store_true", help=f"run a grid of more than {MAX_POINTS} points")
@@ -230,10 +230,10 @@ def _add_sweep(subparsers) -> None:
 def _add_sweep_stats(subparsers) -> None:
     """``triseek sweep-stats``."""
     p = subparsers.add_parser("sweep-stats", help="a sweep's cells with bootstrap intervals; two levels of an axis compared")
-    p.add_argument("results", help="a sweep's results.json")
+    p.add_argument("results", type=in_file, help="a sweep's results.json")
     p.add_argument("--compare", metavar="AXIS=A,B", help="B minus A in every pair of cells differing only in AXIS "
                    "(e.g. network.estimator=latest,aligned or delay=0,5)")
-    p.add_argument("--out", metavar="DIR", help="write cells.csv and the band plots into DIR")
+    p.add_argument("--out", metavar="DIR", type=out_folder, help="write cells.csv and the band plots into DIR")
     p.add_argument("--by", metavar="AXIS", help="the band plots' lines: one per level of AXIS (default: the "
                    "estimator if it has two levels, else the first other axis that does, else loss)")
     p.add_argument("--json", action="store_true", help="print JSON")
@@ -244,7 +244,7 @@ def _add_compare(subparsers) -> None:
     """``triseek compare``."""
     p = subparsers.add_parser("compare", help="sweeps of one grid run different ways (app, TCP, UDP), side by side")
     p.add_argument("sweeps", nargs="+", metavar="LABEL=RESULTS.json", help="each sweep's results.json, labelled")
-    p.add_argument("--out", required=True, metavar="DIR", help="where comparison.csv and comparison.png go")
+    p.add_argument("--out", required=True, metavar="DIR", type=out_folder, help="where comparison.csv and comparison.png go")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_compare)
 
