@@ -80,30 +80,58 @@ def test_every_message_schema_has_its_json_schema_record():
         set(messages.SCHEMAS) - set(JSON_SCHEMAS)
 
 
-def test_a_trace_says_who_sent_what_and_flags_a_foreign_sender(tmp_path):
-    """Each raw channel keeps its publishing Zenoh session (``zenoh_source``); review maps the
-    sessions to roles from the processes' own log lines and flags a topic another session used."""
+def _sent_by(path, sessions):
+    """A trace of states and logs from ``sessions`` (zid -> the roles whose keys it puts on), with
+    no "Zenoh session" log line: the ACL, not a log line, says whose a session is."""
+    w = TraceWriter(path, "r1", load("paper-field1"), engine="zenoh", stamp_time=True)
+    for zid, roles in sessions.items():
+        for r in roles:
+            w.add(keys.log("r1", r), messages.encode(messages.Log(r, 1, 0.0, "INFO", "hello")), None, source=zid)
+            for step in range(3):
+                w.add(keys.state("r1", r), messages.encode(messages.State(r, step + 1, step, 0.1 * step, (1.0, 0.0),
+                                                                          1.0, None, 0.0)), None, source=zid)
+    w.finish()
+    return path
+
+
+def test_a_trace_says_who_sent_what_and_flags_a_second_session_for_a_role(tmp_path):
+    """Each raw channel keeps its publishing Zenoh session (``zenoh_source``); only a role's
+    authenticated session may publish on its keys, so review names the sessions by the keys they
+    used, and flags a role that two sessions spoke for and a session that spoke for two roles."""
     from common.io.review import review
 
-    sc = load("paper-field1")
-    w = TraceWriter(tmp_path / "t.mcap", "r1", sc, engine="zenoh", stamp_time=True)
-    w.add(keys.log("r1", "1"), messages.encode(messages.Log("1", 1, 0.0, "INFO", "Zenoh session aa11")), None,
-          source="aa11")
-    w.add(keys.log("r1", "0"), messages.encode(messages.Log("0", 1, 0.0, "INFO", "Zenoh session bb22")), None,
-          source="bb22")
+    path = _sent_by(tmp_path / "t.mcap", {"aa11": ["1"], "bb22": ["0"]})
+    assert read_trace(path).sources[keys.state("r1", "1")] == {"aa11"}
+    r = review(path)
+    assert r["sources"]["sessions"] == {"0": ["bb22"], "1": ["aa11"]}
+    assert r["sources"]["by_topic"][keys.state("r1", "1")] == ["1"]  # named with no log line
+    assert r["sources"]["foreign"] == {} and r["sources"]["shared"] == {}
+    assert not any("Zenoh session" in why for why in r["reasons"]), r["reasons"]
+
+    # a second session on agent 1's key (an insider with agent 1's credentials): both named, degraded
+    w = TraceWriter(tmp_path / "second.mcap", "r1", load("paper-field1"), engine="zenoh", stamp_time=True)
     for step in range(3):
-        for r, zid in (("0", "bb22"), ("1", "aa11")):
-            w.add(keys.state("r1", r), messages.encode(messages.State(r, step + 1, step, 0.1 * step, (1.0, 0.0), 1.0,
-                                                                      None, 0.0)), None, source=zid)
+        for role, zid in (("0", "bb22"), ("1", "aa11")):
+            w.add(keys.state("r1", role), messages.encode(messages.State(role, step + 1, step, 0.1 * step, (1.0, 0.0), 1.0,
+                                                                       None, 0.0)), None, source=zid)
     w.add(keys.state("r1", "1"), messages.encode(messages.State("1", 9, 3, 0.3, (500.0, -500.0), 1.0, None, 0.0)),
           None, source="ff99")
+    w.add(keys.log("r1", "1"), messages.encode(messages.Log("1", 1, 0.0, "INFO", "Zenoh session ff99")), None,
+          source="ff99")  # a line anyone with the key can write: it changes nothing
     w.finish()
-    tr = read_trace(tmp_path / "t.mcap")
-    assert tr.sources[keys.state("r1", "1")] == {"aa11", "ff99"}
-    r = review(tmp_path / "t.mcap")
-    assert r["sources"]["by_topic"][keys.state("r1", "1")] == ["1", "ff99"]
-    assert r["sources"]["foreign"] == {keys.state("r1", "1"): ["1", "ff99"]}
-    assert r["status"] != "ok" and "not their role's" in r["reason"]
+    assert read_trace(tmp_path / "second.mcap").sources[keys.state("r1", "1")] == {"aa11", "ff99"}
+    r = review(tmp_path / "second.mcap")
+    assert r["sources"]["sessions"]["1"] == ["aa11", "ff99"]
+    assert r["sources"]["by_topic"][keys.state("r1", "1")] == ["1 (aa11)", "1 (ff99)"]
+    assert set(r["sources"]["foreign"]) == {keys.state("r1", "1"), keys.log("r1", "1")}
+    assert keys.state("r1", "0") not in r["sources"]["foreign"]
+    assert r["status"] != "ok" and "2 Zenoh sessions published on agent 1's keys" in r["reason"], r["reason"]
+
+    # one session on two roles' keys: degraded, both roles named
+    r = review(_sent_by(tmp_path / "shared.mcap", {"aa11": ["1", "2"], "bb22": ["0"]}))
+    assert r["sources"]["shared"] == {"aa11": ["1", "2"]}
+    assert r["sources"]["by_topic"][keys.state("r1", "2")] == ["1+2 (aa11)"]
+    assert "one Zenoh session published on the keys of 2 roles: agent 1, agent 2" in r["reason"], r["reason"]
 
 
 # -- integrity: every check the format allows, and what is said when one fails --------------------

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
@@ -206,10 +205,8 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
             worse("degraded", f"{roster.name(role)} ended {str(s)[:80]!r}")
 
     # the content: others' sessions, what cannot be the run's, what the senders sent and the trace lacks
-    foreign = sources(tr)["foreign"]
-    if foreign:
-        worse("degraded", f"{len(foreign)} topics carry messages from a session that is not their role's: " +
-              ", ".join(t.rsplit("/", 2)[-2] + "/" + t.rsplit("/", 1)[-1] for t in sorted(foreign)))
+    for why in _session_reasons(sources(tr)):
+        worse("degraded", why)
     if findings:
         more = f" (and {len(findings) - 1} more findings)" if len(findings) > 1 else ""
         worse("degraded", f"{findings[0]}{more}")
@@ -458,25 +455,67 @@ def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = No
 
 # -- who sent it ------------------------------------------------------------------------------
 
-_SESSION = re.compile(r"Zenoh session ([0-9a-f]+)")
-
 
 def sources(tr: TraceContents) -> dict:
-    """Who published on each raw channel: per topic, the roles whose Zenoh session sent on it
-    (each process logs its session id when it opens; an id no process of the run logged is
-    given as it is), and ``foreign``: topics with a sender that is not the topic's own role."""
-    role_of = {}
-    for _t, sender, _level, text in tr.logs:
-        m = _SESSION.search(text)
-        if m:
-            role_of[m.group(1)] = sender
-    by_topic = {t: sorted(role_of.get(z, z) for z in zids) for t, zids in sorted(tr.sources.items())}
-    foreign = {}
-    for topic, roles in by_topic.items():
+    """Who published on each raw channel, from Zenoh's own session ids and the ACL.
+
+    A raw channel keeps the id in its samples' timestamps (``zenoh_source``). The ACL lets only
+    role R's authenticated session publish on R's keys (:data:`common.keys.PUBLICATIONS`), so
+    the sessions seen on R's keys are R's: no log line is needed to tell them, and none can
+    change them. Returns
+
+    - ``sessions``: role -> the session ids seen on its keys;
+    - ``shared``: session id -> the roles whose keys it published on, where more than one;
+    - ``by_topic``: topic -> its senders, each a role's name, with the session id beside it
+      where that role has several sessions or that session spoke for several roles (an id seen
+      only on keys no role owns is given as it is);
+    - ``foreign``: the topics of a role whose senders are not that role's one session, with
+      their ``by_topic`` entry.
+    """
+    sessions: dict[str, set[str]] = {}
+    roles_of: dict[str, set[str]] = {}
+    for topic, zids in tr.sources.items():
         owner = keys.owner(topic)
-        if owner is not None and any(r != owner for r in roles):
-            foreign[topic] = roles
-    return {"by_topic": by_topic, "foreign": foreign}
+        if owner is not None:
+            for zid in zids:
+                sessions.setdefault(owner, set()).add(zid)
+                roles_of.setdefault(zid, set()).add(owner)
+
+    def alone(zid: str) -> bool:  # the one session of the one role it published for
+        roles = roles_of.get(zid, set())
+        return len(roles) == 1 and len(sessions[next(iter(roles))]) == 1
+
+    def label(zid: str) -> str:
+        roles = roles_of.get(zid)
+        if not roles:
+            return zid
+        return next(iter(roles)) if alone(zid) else f"{'+'.join(sorted(roles))} ({zid})"
+
+    by_topic = {t: sorted(label(z) for z in zids) for t, zids in sorted(tr.sources.items())}
+    foreign = {t: by_topic[t] for t, zids in sorted(tr.sources.items())
+               if keys.owner(t) is not None and not all(alone(z) for z in zids)}
+    return {"sessions": {r: sorted(z) for r, z in sorted(sessions.items())},
+            "shared": {z: sorted(r) for z, r in sorted(roles_of.items()) if len(r) > 1},
+            "by_topic": by_topic, "foreign": foreign}
+
+
+def _session_reasons(src: dict) -> list[str]:
+    """Why the run's senders are not one session per role (:func:`sources`)."""
+    out = []
+    for role, zids in src["sessions"].items():
+        if len(zids) > 1:
+            both = [_short_topic(t) for t in src["foreign"] if keys.owner(t) == role and len(src["by_topic"][t]) > 1]
+            out.append(f"{len(zids)} Zenoh sessions published on {roster.name(role)}'s keys (one role, one "
+                       "session)" + (f", on {', '.join(both)} together" if both else ""))
+    for roles in src["shared"].values():
+        out.append(f"one Zenoh session published on the keys of {len(roles)} roles: "
+                   f"{', '.join(roster.name(r) for r in roles)}")
+    return out
+
+
+def _short_topic(topic: str) -> str:
+    """A run's key without ``triseek/<run>/``."""
+    return topic.split("/", 2)[-1]
 
 
 # -- the ideal run, within a budget -------------------------------------------------------------
