@@ -422,3 +422,148 @@ def test_the_acl_and_the_review_agree_on_who_publishes_every_key_of_a_run():
     # one key per role in the table: a stray role's key is still that role's (review flags others on it)
     assert _owner(keys.state(RUN, "7")) == "7" and _owner(keys.recorded(RUN, "7")) == "recorder"
     assert _owner(f"{keys.run_root(RUN)}/elsewhere") is None and _owner("triseek") is None
+
+
+# -- one session per role: the ACL names the sessions, a second one for a role is seen -------------
+
+
+def _run_argv(out, *args) -> list[str]:
+    import sys
+
+    return [sys.executable, "-m", "deploy.cli", "run", "paper-field1", *args, "--out", str(out), "--json"]
+
+
+def _logged_session(log_file) -> str:
+    """The session id a process wrote in its own log file (information only: the judge never reads it)."""
+    import re
+
+    return re.search(r"(?:Zenoh session|router) ([0-9a-f]+)", log_file.read_text()).group(1)
+
+
+def _rewritten_without(src, dst, drop) -> int:
+    """Rewrite trace ``src`` into ``dst`` with the repo's trace writer: every raw message with its
+    key, payload, receive time and publishing session, except the logs whose text ``drop(text)``
+    says; returns how many were left out."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from common.io.review import scenario_of
+    from common.io.trace import TraceWriter, read_trace
+
+    tr = read_trace(src)
+    bound = json.loads(tr.metadata["bound_json"]) if tr.metadata.get("bound_json") else None
+    w = TraceWriter(dst, tr.metadata["run_id"], scenario_of(tr, src), bound=bound, views_at_finish=True)
+    left_out = 0
+    with open(src, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            key = channel.metadata.get("zenoh_key")
+            if key is None:  # a Foxglove view: the writer makes its own
+                continue
+            try:
+                msg = messages.decode(message.data)
+            except messages.MessageError:
+                msg = None
+            if isinstance(msg, messages.Log) and drop(msg.text):
+                left_out += 1
+                continue
+            w.add(key, message.data, message.log_time / 1e9, source=channel.metadata.get("zenoh_source"))
+    w.finish()
+    return left_out
+
+
+@pytest.mark.parametrize("layout", ["peer", "router"])
+def test_each_roles_session_is_known_from_the_keys_it_used_with_no_log_line(tmp_path, layout):
+    """Each sample's timestamp carries its publisher's session id, also through the router (which
+    relays it, never stamps its own), so the ACL-owned keys give one session per role; a trace
+    that lost every "Zenoh session" log line (a recorder that subscribed after they were sent) is
+    still ``ok``."""
+    import json
+    import subprocess
+
+    from common.io.review import review
+    from common.io.trace import read_trace
+    from tests.conftest import ROOT
+
+    out = tmp_path / "run"
+    done = subprocess.run(_run_argv(out, "--duration", "5", "--layout", layout), cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads(done.stdout)
+    assert summary["status"] == "ok", summary["reasons"]
+    src = review(out / "trace.mcap")["sources"]
+    assert {r: len(z) for r, z in src["sessions"].items()} == dict.fromkeys(
+        ("0", "1", "2", "field", "launcher", "recorder"), 1)
+    assert src["foreign"] == {} and src["shared"] == {}
+    for role, name in (("0", "agent0"), ("1", "agent1"), ("2", "agent2"), ("field", "field"), ("recorder", "recorder")):
+        assert src["sessions"][role] == [_logged_session(out / f"{name}.log")], role  # the publisher's own id
+    if layout == "router":
+        router = _logged_session(out / "router.log")
+        assert all(router not in zids for zids in src["sessions"].values())
+
+    bare = tmp_path / "bare.mcap"
+    assert _rewritten_without(out / "trace.mcap", bare, lambda text: "Zenoh session" in text) >= 5
+    again = review(bare)
+    assert not any("Zenoh session" in text for _t, _sender, _level, text in read_trace(bare).logs)
+    assert again["status"] == "ok", again["reasons"]
+    assert again["sources"]["sessions"] == src["sessions"]
+    assert again["final_error_m"] == summary["final_error_m"]
+
+
+def test_an_insider_with_a_roles_key_and_a_second_session_is_seen(tmp_path):
+    """An insider holding agent 2's credentials opens a second Zenoh session and, during a real
+    run, publishes exact copies of agent 2's states (and a "Zenoh session" line mapping itself to
+    agent 2, which anyone with the key can write): the run is not ``ok``, and the reason names
+    agent 2 and its two sessions."""
+    import json
+    import subprocess
+
+    import zenoh
+
+    from agents.inproc import run_inproc
+    from common.io.review import review
+    from common.scenario import with_overrides
+    from deploy.catalog import load
+    from tests.conftest import ROOT
+    from tests.zenoh_util import kill_run, wait_for
+
+    run_id, duration = "insider-1", 100.0
+    copies = []  # agent 2's states, bit for bit: the lockstep run equals the in-process one
+    run_inproc(with_overrides(load("paper-field1"), {"run.duration": duration}), run_id=run_id,
+               tap=lambda key, payload, _t: copies.append(payload) if key == keys.state(run_id, "2") else None)
+    ks = make_keystore(tmp_path / "ks", run_id)
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_run_argv(out, "--duration", str(duration), "--keystore", str(ks)), cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    insider = None
+    sent = 0
+    try:
+        wait_for(lambda: (out / "agent2.log").exists() and "alive" in (out / "agent2.log").read_text(), 60, "agent 2")
+        endpoints = {}
+        for p in json.loads((out / "processes.json").read_text()):
+            argv = open(f"/proc/{p['pid']}/cmdline").read().split("\0")
+            endpoints[p["role"]] = argv[argv.index("--listen") + 1]
+        # linked to the recorder (and to agent 2, as agent 2's peers are): its puts reach the trace
+        insider = zenoh.open(zenoh_config(ROOT / "deploy" / "zenoh" / "peer.json5", "peer",
+                                          [endpoints["recorder"], endpoints["2"]], [], ks, "2"))
+        forged = messages.encode(messages.Log("2", 1, 0.0, "INFO", f"Zenoh session {insider.zid()}"))
+        while proc.poll() is None:
+            insider.put(keys.log(run_id, "2"), forged)
+            for payload in copies:
+                insider.put(keys.state(run_id, "2"), payload)
+                sent += 1
+            time.sleep(0.05)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if insider is not None:
+            insider.close()
+        kill_run(proc, out)
+    assert proc.returncode == 0, stderr[-2000:]
+    assert sent > 0, "the insider never published"
+    summary = json.loads(stdout)
+    assert summary["status"] != "ok"
+    assert any(r.startswith("2 Zenoh sessions published on agent 2's keys") for r in summary["reasons"]), summary["reasons"]
+    src = review(out / "trace.mcap")["sources"]
+    assert str(insider.zid()) in src["sessions"]["2"] and len(src["sessions"]["2"]) == 2
+    assert all(len(zids) == 1 for role, zids in src["sessions"].items() if role != "2")
+    assert keys.state(run_id, "2") in src["foreign"] and keys.state(run_id, "1") not in src["foreign"]
