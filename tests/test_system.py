@@ -191,7 +191,13 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
             assert len(tr.states[i]) + tr.diags[i]["field_failures"] >= 21 - 1, tr.diags[i]
         # the launcher's outcome is in the trace: its verdict is the run's, judged from it alone
         assert tr.service_diags["launcher"]["status"] == "finished"
-        assert review(trace)["status"] != "failed"
+        rev = review(trace)
+        assert rev["status"] != "failed"
+        # processes started by hand, in any order: one session per role, whatever log lines the
+        # recorder missed before it subscribed
+        assert {r: len(z) for r, z in rev["sources"]["sessions"].items()} == dict.fromkeys(
+            ("0", "1", "2", "field", "launcher", "recorder"), 1), rev["sources"]
+        assert not any("Zenoh session" in why for why in rev["reasons"]), rev["reasons"]
     finally:
         for p in procs:
             if p.poll() is None:
