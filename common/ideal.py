@@ -9,14 +9,14 @@ vectorised over runs. All three call the same :func:`common.law.control_law` as 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import integrate, optimize
 
 from common.field import GaussianField
 from common.formation import corollary1_bound, lemma1_lower_bound
-from common.law import Gains, control_law, relative_positions
+from common.law import Gains, SingularFormationError, control_law, relative_positions
 from common.scenario import Scenario
 
 #: Radii (m) for the "time to within" metrics, keyed in JSON by their ``str``.
@@ -305,3 +305,59 @@ def euler(scenario: Scenario, steps: int | None = None, dt: float | None = None)
         _, v = control_law(x[k], scenario.field.value(x[k]), scenario.formation, scenario.gains)
         x[k + 1] = x[k] + dt * v
     return x
+
+
+# -- the ideal run within a budget, for a judge of a stored run ------------------------------------
+
+#: Evaluations of the closed loop :func:`ideal_run` may take: a stiff stored scenario is said to be
+#: stiff, not integrated for hours.
+IDEAL_MAX_RHS = 20_000
+
+class _Budgeted:
+    """The scenario's field, counting its evaluations: past ``limit`` the integration is stopped."""
+
+    def __init__(self, field, limit: int):
+        self._field, self._left = field, limit
+
+    def value(self, x):
+        self._left -= 1
+        if self._left < 0:
+            raise _OverBudget()
+        return self._field.value(x)
+
+    def __getattr__(self, name):
+        return getattr(self._field, name)
+
+
+class _OverBudget(Exception):
+    pass
+
+
+def stiffness(scenario) -> float:
+    """An upper estimate of the fastest rate (1/s) of the closed loop: the followers' formation
+    gains ``k_i`` (eq. vi) and the leader's ascent ``k0 |H|``, with the field's Hessian bounded by
+    ``2 A λ_max(Q)`` per term."""
+    hess = sum(2.0 * abs(t.amplitude) * float(np.abs(np.linalg.eigvalsh(np.asarray(t.q))).max())
+               for t in scenario.field.terms)
+    g = scenario.gains
+    return float(max(g.k1, g.k2, g.k0 * hess))
+
+
+def ideal_run(scenario, horizon: float):
+    """``(IdealRun, None)``, or ``(None, reason)`` when it cannot be computed within the budget
+    (:data:`IDEAL_MAX_RHS` evaluations) or leaves floating-point range."""
+    # DOP853's steps are bounded by stability to ~3.3/rate, 12 evaluations each: ~4 per rate-second
+    needed = 4.0 * horizon * stiffness(scenario)
+    if not needed <= IDEAL_MAX_RHS:
+        return None, (f"not computed: the closed loop is stiff (fastest rate ~{stiffness(scenario):.3g} /s from the "
+                      f"gains and the field's curvature; over {horizon:.6g} s an explicit integrator needs "
+                      f"~{needed:.2g} evaluations, the budget is {IDEAL_MAX_RHS})")
+    try:
+        run = simulate(replace(scenario, field=_Budgeted(scenario.field, 2 * IDEAL_MAX_RHS)), duration=horizon)
+    except _OverBudget:
+        return None, f"not computed: the integration needed more than {2 * IDEAL_MAX_RHS} evaluations (stiff)"
+    except (SingularFormationError, RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError) as err:
+        return None, f"not computed: {type(err).__name__}: {' '.join(str(err).split())[:200]}"
+    if not (np.all(np.isfinite(run.error)) and np.all(np.isfinite(run.positions))):
+        return None, "not computed: the ideal run leaves floating-point range"
+    return run, None
