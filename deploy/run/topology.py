@@ -119,7 +119,21 @@ def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
                 roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN, keystore: Path | None = None) -> Topology:
     """Like :func:`plan`, on the emulated network (:mod:`deploy.netem.netns`): each role listens on
     its own address (``addresses``), over ``transport`` (``"tcp"``, as TLS with ``keystore``,
-    or ``"udp"``, which Zenoh cannot secure)."""
+    or ``"udp"``, which Zenoh cannot secure).
+
+    Parameters
+    ----------
+    layout : str
+        ``"peer"`` or ``"router"`` (:data:`LAYOUTS`).
+    addresses : dict
+        Role -> its IPv4 address inside its namespace.
+    transport : str
+        ``"tcp"`` or ``"udp"``.
+    roles : tuple of str
+        The roles that take part (the launcher and the children, by default).
+    keystore : Path, optional
+        The run's keystore (mutual TLS over TCP); ``None``: plain.
+    """
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     proto = "tls" if keystore is not None and transport == "tcp" else transport

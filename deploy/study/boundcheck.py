@@ -137,7 +137,21 @@ def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], check:
     """The a-priori bound against the information age (per estimator and compensation) over every
     run's final error at the oldest information its final window used (log scales; filled: a run
     the bound covers, hollow: one it does not -- no finite bound at its age, or g refused);
-    ``check``: :func:`check_runs` of those rows."""
+    ``check``: :func:`check_runs` of those rows.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The sweep's base scenario (its field and gains give the bound).
+    base : dict
+        The bound without delay (:func:`common.theory.bound_of`).
+    rows : list of dict
+        The sweep's rows.
+    check : dict
+        :func:`check_runs` of ``rows``.
+    out : str or Path
+        The figure's file.
+    """
     from common.io.plotting import _pyplot
 
     plt = _pyplot()

@@ -150,7 +150,19 @@ def compare(summary: dict, axis: str, a, b, resamples: int = RESAMPLES) -> list[
 
     Paired by seed when both cells have the same seeds (the seeds are resampled together, a
     seed whose run has no final error in either cell left out); otherwise each cell is resampled
-    on its own. ``excludes_zero``: the interval lies wholly on one side of 0."""
+    on its own. ``excludes_zero``: the interval lies wholly on one side of 0.
+
+    Parameters
+    ----------
+    summary : dict
+        A sweep's results (its ``results.json``).
+    axis : str
+        The axis the two cells differ in.
+    a, b
+        Its two values.
+    resamples : int
+        Bootstrap resamples per interval.
+    """
     axes = axes_of(summary)
     axis = resolve_axis(summary, axis)
     others = [x for x in axes if x != axis]
