@@ -53,10 +53,11 @@ def test_wall_clock_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, m
                                     "--layout", layout, "--gradient", mode, "--clock", "wall")
         assert code == 0, stdout + stderr
         summary = json.loads(stdout)
-        assert SUMMARY_KEYS <= set(summary) and summary["status"] == "ok"
+        assert SUMMARY_KEYS <= set(summary)
         if summary["deadline_misses"] == 0:
             break
-    assert summary["deadline_misses"] == 0, summary
+    # a miss is the host's (the judge then says degraded, naming the host's lateness): once is allowed
+    assert summary["deadline_misses"] == 0 and summary["status"] == "ok", summary["reasons"]
     assert {p["role"] for p in summary["processes"]} >= {"field", "recorder", "0", "1", "2"}
     assert all(p["exit_code"] == 0 for p in summary["processes"])
 
