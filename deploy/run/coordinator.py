@@ -29,10 +29,19 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
 
 No sleeps and no timeouts decide anything: the waits only watch for a child that died and for
 an overall wall-time limit, either of which fails the run.
+
+An answer is taken only if it can be its role's answer to the current tick (:meth:`Coordinator._admit`):
+from a live agent, for exactly the current tick's ``seq``, the first for it, its counts not
+going back, and from the one Zenoh session that gave the role's first answer taken. Every other
+answer is dropped and counted, and the counts and a digest of every tick sent and answer taken
+go into the launcher's outcome (:meth:`Coordinator.protocol`): an answer from someone else with a
+role's key can neither end, skip nor hold a wait, and the judge says it was there.
 """
 
 from __future__ import annotations
 
+import collections
+import hashlib
 import math
 import threading
 import time
@@ -45,6 +54,10 @@ from common.roster import LINK_ENDS
 
 #: Wall seconds between looks at the children while waiting for answers (a dead child fails the run).
 WATCH_S = 1.0
+#: The largest answer decoded (bytes): a Done is some hundred bytes; a larger one is dropped unread.
+DONE_MAX_BYTES = 4096
+#: Sessions told apart per role's key (bounded memory): answers from more are counted together.
+SOURCES_KEPT = 16
 
 
 class LockstepFailed(RuntimeError):
@@ -98,6 +111,12 @@ class Coordinator:
         self._freed = False  # the current tick let the agents run free
         self._over = False
         self._error: Exception | None = None
+        # the answers not taken, per role's key; the sessions answers came from, per role's key;
+        # the session of each agent's first answer taken; what was sent and taken, hashed
+        self.dropped: collections.Counter = collections.Counter()
+        self._sources: dict[str, collections.Counter] = {}
+        self._session_of: dict[str, str | None] = {}
+        self._digest, self._hashed = hashlib.sha256(), 0
         self._sub = session.declare_subscriber(keys.all_clock_done(run_id), self._on_done)
 
     def close(self) -> None:
@@ -108,22 +127,27 @@ class Coordinator:
               early: dict | None = None, free_until: float | None = None) -> None:
         self._epoch += 1
         self._freed = free_until is not None
-        self._pub.put(messages.encode(messages.Tick(roster.LAUNCHER, self._epoch, self._t,
-                                                    dict(self._sent) if sent is None else sent,
-                                                    crashed, paused, final, early, free_until)))
+        payload = messages.encode(messages.Tick(roster.LAUNCHER, self._epoch, self._t,
+                                                dict(self._sent) if sent is None else sent,
+                                                crashed, paused, final, early, free_until))
+        self._hash(payload)
+        self._pub.put(payload)
+
+    def _hash(self, payload: bytes) -> None:
+        """Into the digest of the protocol as the coordinator saw it (lock held)."""
+        self._digest.update(len(payload).to_bytes(8, "big") + payload)
+        self._hashed += 1
 
     def _on_done(self, sample) -> None:
         role = keys.role_of(str(sample.key_expr))
-        try:
-            done = messages.decode(sample.payload.to_bytes())
-        except messages.MessageError:
-            return  # not the protocol's: ignored (only agents answer ticks)
-        if not (isinstance(done, messages.Done) and done.sender == role and roster.is_agent(role)):
-            return
+        role = role if roster.is_agent(role) else "?"
+        payload = sample.payload.to_bytes()
         with self._cond:
-            held = self._done.get(role)
-            if held is not None and done.seq <= held.seq:
+            done = self._admit(role, payload, _source(sample))
+            if done is None:
+                self.dropped[role] += 1
                 return
+            self._hash(payload)
             self._done[role] = done
             if self._over or not all(r in self._done and self._done[r].seq >= self._epoch for r in self._live):
                 return
@@ -132,6 +156,46 @@ class Coordinator:
             except Exception as err:  # the run cannot go on: the waiting thread says why
                 self._error, self._over = err, True
             self._cond.notify_all()
+
+    def _admit(self, role: str, payload: bytes, source: str | None) -> messages.Done | None:
+        """The answer in ``payload`` on ``role``'s key from session ``source``, if it can be that
+        role's answer to the current tick; ``None`` (to be dropped) if not (lock held).
+
+        A live agent answers each tick once, with the tick's ``seq`` (its half never answers a
+        tick twice nor one it has not had: :mod:`agents.drive.lockstep`), and its counts of states
+        published never go back; the role's session is the one of its first answer taken."""
+        seen = self._sources.setdefault(role, collections.Counter())
+        seen[source if source in seen or len(seen) < SOURCES_KEPT else "..."] += 1
+        if role not in self._live or len(payload) > DONE_MAX_BYTES:
+            return None
+        if role in self._session_of and source != self._session_of[role]:
+            return None
+        try:
+            done = messages.decode(payload)
+        except messages.MessageError:
+            return None
+        held = self._done.get(role)
+        if not (isinstance(done, messages.Done) and done.sender == role and done.seq == self._epoch > 0
+                and not self._over and (held is None or (held.seq < done.seq and held.sent <= done.sent))
+                and done.stamp >= self._t):
+            return None
+        self._session_of.setdefault(role, source)
+        return done
+
+    def protocol(self) -> dict:
+        """The protocol as the coordinator saw it: ``dropped``, per role's key, the answers not
+        taken; ``foreign``, per role, the answers from a session not the one of its first answer
+        taken (dropped too); ``digest`` (SHA-256) of the ticks sent and answers taken, in order,
+        each preceded by its length (8 bytes, big-endian), and ``messages``, how many."""
+        with self._cond:
+            foreign = {}
+            for role, seen in self._sources.items():
+                own = self._session_of.get(role, max(seen, key=seen.get))
+                n = sum(c for s, c in seen.items() if s != own)
+                if n:
+                    foreign[role] = n
+            return {"dropped": dict(sorted(self.dropped.items())), "foreign": dict(sorted(foreign.items())),
+                    "digest": self._digest.hexdigest(), "messages": self._hashed}
 
     def _next(self) -> None:
         """Every live agent answered the current tick: decide and publish the next (lock held)."""
@@ -232,12 +296,22 @@ class Coordinator:
                 if time.monotonic() > deadline:
                     waiting = sorted(r for r in self._live if r not in self._done or self._done[r].seq < self._epoch)
                     who = [self.supervisor.describe(r) if self.supervisor is not None else roster.name(r) for r in waiting]
+                    dropped = [f"{n} on {roster.name(r)}'s key" for r, n in sorted(self.dropped.items()) if n]
                     raise LockstepFailed(f"no answer to tick {self._epoch} from {', '.join(who)} "
-                                         f"within the run's wall-time limit ({wall_limit_s:.0f} s)")
+                                         f"within the run's wall-time limit ({wall_limit_s:.0f} s)"
+                                         + (f"; answers dropped (not the current tick's, or from another "
+                                            f"session): {', '.join(dropped)}" if dropped else ""))
                 self._cond.wait(WATCH_S)
         if self._error is not None:
             raise self._error if isinstance(self._error, LockstepFailed) else LockstepFailed(str(self._error))
         return {"supersteps": self.supersteps, "instants": self.instants, "early_ticks": self.early_ticks,
                 "free_instants": self.free_instants,
                 "virtual_end_s": self._t,
-                "lockstep_wall_s": time.perf_counter() - t0}
+                "lockstep_wall_s": time.perf_counter() - t0, "protocol": self.protocol()}
+
+
+def _source(sample) -> str | None:
+    """The Zenoh session that published ``sample``: the id in its timestamp (every triseek session
+    timestamps what it sends); ``None`` for a sample without one."""
+    ts = getattr(sample, "timestamp", None)
+    return str(ts.get_id()) if ts is not None else None
