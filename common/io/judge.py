@@ -9,8 +9,9 @@ A status is ``ok`` only when the run measured what it claims:
 - ``interrupted``: stopped by Ctrl-C or SIGTERM;
 - ``degraded``: it ran to its end, but what it measured is not only the network under the plan:
   a process fault was injected, the trace lacks what its senders sent, the agents dropped states,
-  another session spoke for a role, the host missed its deadlines on the wall clock, or content
-  of the trace cannot be the run's (``findings``);
+  another session spoke for a role, the lockstep coordinator dropped answers to its ticks, the
+  host missed its deadlines on the wall clock, or content of the trace cannot be the run's
+  (``findings``);
 - ``ok``: none of these.
 
 What only the launcher knows (exit codes, the time to start, respawns) is not judged here: the
@@ -111,17 +112,29 @@ def sentence(verdict: dict, trace: str | None = None) -> str:
 
 
 def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s: float | None,
-                   planned_misses: int | None = None) -> dict:
+                   planned_misses: int | None = None, protocol: dict | None = None) -> dict:
     """The launcher's word on the run, as it puts it in the trace (``launcher/diag``): whether
     it saw the run to its end (``finished``), an error that ended it, the process faults it
-    injected, the run's wall time from the start (s; negative: not started) and, on the wall
-    clock, the deadline misses the fault plan explains (those of the same scenario in virtual
-    time, :func:`agents.inproc.planned_misses`; -1: not computed)."""
+    injected, the run's wall time from the start (s; negative: not started), on the wall
+    clock the deadline misses the fault plan explains (those of the same scenario in virtual
+    time, :func:`agents.inproc.planned_misses`; -1: not computed) and, on the lockstep clock,
+    the coordinator's ``protocol`` (:meth:`deploy.run.coordinator.Coordinator.protocol`): the
+    answers it dropped and those from a second session for a role (``protocol_dropped``,
+    ``protocol_foreign``, -1 with no coordinator; ``protocol_roles`` says whose), and the
+    digest of the ticks and answers it sent and took (``protocol_digest``, of
+    ``protocol_messages`` messages)."""
     if outcome not in OUTCOMES:
         raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
+    p = protocol if protocol is not None else {"dropped": {}, "foreign": {}, "digest": "", "messages": -1}
+    dropped, foreign = p["dropped"], p["foreign"]
     return {"status": outcome, "error": error or "", "injected": "; ".join(injected),
             "wall_s": float(wall_s) if wall_s is not None else -1.0,
-            "planned_misses": int(planned_misses) if planned_misses is not None else -1}
+            "planned_misses": int(planned_misses) if planned_misses is not None else -1,
+            "protocol_dropped": int(sum(dropped.values())) if protocol is not None else -1,
+            "protocol_foreign": int(sum(foreign.values())) if protocol is not None else -1,
+            "protocol_roles": ", ".join(f"{roster.name(r)} {dropped.get(r, 0)} ({foreign.get(r, 0)} from another "
+                                        "session)" for r in sorted({*dropped, *foreign})),
+            "protocol_digest": p["digest"], "protocol_messages": int(p["messages"])}
 
 
 def failed(reason: str) -> Verdict:
@@ -191,6 +204,9 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
         planned_misses = m if type(m) is int and m >= 0 else None
         w = said.get("wall_s")
         wall_s = float(w) if type(w) in (int, float) and math.isfinite(w) and w >= 0 else None
+        why = _protocol_reason(said)
+        if why:
+            worse("degraded", why)
     elif engine == "zenoh" and not tr.truncated:
         worse("failed", "the trace has no outcome from the launcher: the run was not seen to its end")
 
@@ -311,6 +327,23 @@ def _figures(role: str, d: dict, findings: list[str] | None) -> dict:
 
 def _ms(v) -> str:
     return "-" if v is None else f"{v:.3g}"
+
+
+def _protocol_reason(said: dict) -> str | None:
+    """Why the launcher's account of the lockstep protocol (:func:`launch_outcome`) makes the run
+    ``degraded``: answers dropped, a second session for a role, or counts that are not counts.
+    A launcher that gives no counts (a trace made before it did) is not judged on them."""
+    dropped, foreign = said.get("protocol_dropped"), said.get("protocol_foreign")
+    if dropped is None and foreign is None:
+        return None
+    if not (type(dropped) is int and type(foreign) is int and dropped >= -1 and foreign >= -1):
+        return "the launcher's counts of the lockstep protocol are not counts"
+    if dropped <= 0 and foreign <= 0:
+        return None
+    roles = said.get("protocol_roles")
+    return (f"the lockstep coordinator dropped {max(dropped, 0)} answers to its ticks that were not their role's "
+            f"answer to the current tick, {max(foreign, 0)} from a second Zenoh session for a role"
+            + (f" ({roles[:200]})" if isinstance(roles, str) and roles else ""))
 
 
 # -- what of the content can be the run's ------------------------------------------------------

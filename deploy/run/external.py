@@ -52,10 +52,10 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
 
     leader_sub = session.declare_subscriber(keys.state(run_id, roster.LEADER), on_leader)
     outcome, error, injected = "failed", "ended before the start", []
+    coordinator = None
     try:
         t0 = time.monotonic()
         run.wait_linked(timeout)
-        coordinator = None
         if scenario.run.clock == "lockstep":
             coordinator = Coordinator(session, run_id, scenario.faults, None, lambda text, _level="INFO": log(text))
         start_wall = run.start()
@@ -84,7 +84,8 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
         # whatever happened, tell the hand-started processes that the run is over, and the
         # trace how it went
         try:
-            run.end(outcome, error, injected, time.time() - run.start_wall if run.start_wall else None, scenario)
+            run.end(outcome, error, injected, time.time() - run.start_wall if run.start_wall else None, scenario,
+                    protocol=coordinator.protocol() if coordinator is not None else None)
         except Exception:  # the session may be going down: nothing more can be told
             pass
         leader_sub.undeclare()

@@ -220,7 +220,8 @@ class Launcher:
             injected = self.supervisor.injected + (self._coordinator.injected if self._coordinator is not None else [])
             # SIGTERM follows at once after a run that did not finish: the outcome must be in first
             self._control.end(outcome, error, injected, self._ended_wall_s, self.scenario,
-                              wait_recorded=outcome != "finished")
+                              wait_recorded=outcome != "finished",
+                              protocol=self._coordinator.protocol() if self._coordinator is not None else None)
             if outcome != "finished":
                 return  # SIGTERM follows (tear-down); the recorder finishes the file on it
             behind = sup.wait_finished(frozenset({roster.FIELD, roster.RECORDER}), FINISH_TIMEOUT_S,

@@ -87,14 +87,15 @@ class RunControl:
                          messages.encode(messages.Log(roster.LAUNCHER, self._log_seq, 0.0, level, text)))
 
     def end(self, outcome: str, error: str | None, injected: list[str], wall_s: float | None,
-            scenario: Scenario, wait_recorded: bool = False) -> None:
+            scenario: Scenario, wait_recorded: bool = False, protocol: dict | None = None) -> None:
         """The launcher's outcome into the trace, then ``stop``. With ``wait_recorded``, waits
         (at most :data:`OUTCOME_WAIT_S`) until the recorder holds the outcome: for a run whose
-        processes are stopped right after."""
+        processes are stopped right after. ``protocol``: the lockstep coordinator's
+        (:meth:`~deploy.run.coordinator.Coordinator.protocol`)."""
         watch = RecorderWatch(self.session, self.run_id, roster.LAUNCHER) if wait_recorded else None
         self.session.put(keys.diag(self.run_id, roster.LAUNCHER), messages.encode(messages.Diag(
             roster.LAUNCHER, 1, 0.0,
-            launch_outcome(outcome, error, injected, wall_s, wall_misses_explained(scenario)))))
+            launch_outcome(outcome, error, injected, wall_s, wall_misses_explained(scenario), protocol))))
         if watch is not None:
             watch.wait(OUTCOME_WAIT_S)
         self._control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
