@@ -132,8 +132,8 @@ def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s:
             "planned_misses": int(planned_misses) if planned_misses is not None else -1,
             "protocol_dropped": int(sum(dropped.values())) if protocol is not None else -1,
             "protocol_foreign": int(sum(foreign.values())) if protocol is not None else -1,
-            "protocol_roles": ", ".join(f"{roster.name(r)} {dropped.get(r, 0)} ({foreign.get(r, 0)} from another "
-                                        "session)" for r in sorted({*dropped, *foreign})),
+            "protocol_roles": "; ".join(f"{roster.name(r)}: {dropped.get(r, 0)}, {foreign.get(r, 0)} from another "
+                                        "session" for r in sorted({*dropped, *foreign})),
             "protocol_digest": p["digest"], "protocol_messages": int(p["messages"])}
 
 
