@@ -176,7 +176,10 @@ def test_a_forged_answer_from_a_second_session_with_agent_2s_key_changes_nothing
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     forger, forged, lock = None, [], threading.Lock()
     try:
-        wait_for(lambda: (out / "agent2.log").exists() and "alive" in (out / "agent2.log").read_text(), 60, "agent 2")
+        # the launcher's own limits (alive within 30 s, once respawned) end a run that cannot start
+        wait_for(lambda: proc.poll() is not None
+                 or (out / "agent2.log").exists() and "alive" in (out / "agent2.log").read_text(), 150, "agent 2")
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
         pid = next(p["pid"] for p in json.loads((out / "processes.json").read_text()) if p["role"] == "2")
         argv = open(f"/proc/{pid}/cmdline").read().split("\0")
         connect = [argv[i + 1] for i, a in enumerate(argv) if a == "--connect"]  # the launcher's among them
