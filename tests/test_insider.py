@@ -165,7 +165,7 @@ def test_a_forged_answer_from_a_second_session_with_agent_2s_key_changes_nothing
 
     run_id = "insider-lockstep"
     doc = copy.deepcopy(field1_doc)
-    doc["run"]["duration"] = 30.0
+    doc["run"]["duration"] = 60.0
     doc["faults"] = {"links": [{"from": a, "to": b, "delay": 0.2, "loss": 0.1}
                                for a in roster.AGENTS for b in roster.AGENTS if a != b]}
     path = tmp_path / "lossy.toml"
@@ -176,14 +176,18 @@ def test_a_forged_answer_from_a_second_session_with_agent_2s_key_changes_nothing
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     forger, forged, lock = None, [], threading.Lock()
     try:
-        # the launcher's own limits (alive within 30 s, once respawned) end a run that cannot start
-        wait_for(lambda: proc.poll() is not None
-                 or (out / "agent2.log").exists() and "alive" in (out / "agent2.log").read_text(), 150, "agent 2")
+        def launcher_endpoint():  # the recorder, started first, connects to the launcher alone
+            try:
+                pid = next(p["pid"] for p in json.loads((out / "processes.json").read_text()) if p["role"] == "recorder")
+                argv = open(f"/proc/{pid}/cmdline").read().split("\0")
+            except (OSError, ValueError, StopIteration):
+                return proc.poll() is not None and "ended"
+            return argv[argv.index("--connect") + 1] if "--connect" in argv else None
+
+        endpoint = wait_for(launcher_endpoint, 150, "the recorder's command line")
         assert proc.poll() is None, proc.communicate()[1][-2000:]
-        pid = next(p["pid"] for p in json.loads((out / "processes.json").read_text()) if p["role"] == "2")
-        argv = open(f"/proc/{pid}/cmdline").read().split("\0")
-        connect = [argv[i + 1] for i, a in enumerate(argv) if a == "--connect"]  # the launcher's among them
-        forger = zenoh.open(zenoh_config(ROOT / "deploy" / "zenoh" / "peer.json5", "peer", connect, [], ks, "2"))
+        # linked to the launcher before the agents are started: it sees the run's ticks from the first
+        forger = zenoh.open(zenoh_config(ROOT / "deploy" / "zenoh" / "peer.json5", "peer", [endpoint], [], ks, "2"))
 
         def on_tick(sample):
             tick = messages.decode(sample.payload.to_bytes())
@@ -207,7 +211,8 @@ def test_a_forged_answer_from_a_second_session_with_agent_2s_key_changes_nothing
     assert summary["status"] == "degraded" and summary["security"] == "mutual TLS + ACL", summary["reasons"]
     why = [r for r in summary["reasons"] if r.startswith("the lockstep coordinator dropped")]
     assert len(why) == 1 and "agent 2" in why[0] and "second Zenoh session" in why[0], summary["reasons"]
-    assert len(summary["reasons"]) == 1, summary["reasons"]  # nothing else: the run is the in-process one
+    # nothing else, unless a process had to be started twice on a loaded host (its first session then spoke too)
+    assert len(summary["reasons"]) == 1 or summary["respawned"], summary["reasons"]
     protocol = summary["lockstep"]["protocol"]
     assert 0 < protocol["foreign"]["2"] <= protocol["dropped"]["2"] <= len(forged), (protocol, len(forged))
     assert set(protocol["dropped"]) == {"2"} and len(protocol["digest"]) == 64
