@@ -122,7 +122,23 @@ def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s:
     answers it dropped and those from a second session for a role (``protocol_dropped``,
     ``protocol_foreign``, -1 with no coordinator; ``protocol_roles`` says whose), and the
     digest of the ticks and answers it sent and took (``protocol_digest``, of
-    ``protocol_messages`` messages)."""
+    ``protocol_messages`` messages).
+
+    Parameters
+    ----------
+    outcome : str
+        One of :data:`OUTCOMES`.
+    error : str or None
+        What ended a run that did not finish.
+    injected : list of str
+        The process faults injected, as the schedule describes them.
+    wall_s : float or None
+        The run's wall time from the start (s).
+    planned_misses : int, optional
+        Wall clock: the deadline misses the fault plan explains.
+    protocol : dict, optional
+        Lockstep clock: the coordinator's counts and digest.
+    """
     if outcome not in OUTCOMES:
         raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
     p = protocol if protocol is not None else {"dropped": {}, "foreign": {}, "digest": "", "messages": -1}

@@ -60,7 +60,29 @@ class RunResult:
 
 
 class Launcher:
-    """One distributed run of ``scenario`` (its file ``scenario_file``) into ``out_dir``."""
+    """One distributed run of ``scenario`` (its file ``scenario_file``) into ``out_dir``.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        As :func:`~deploy.run.prepare.prepare` returned it.
+    scenario_file : Path
+        The resolved file every process reads.
+    out_dir : Path
+        The run's folder.
+    layout : str
+        ``"peer"`` (a mesh) or ``"router"`` (:data:`deploy.run.topology.LAYOUTS`).
+    run_id : str, optional
+        Default: :func:`~deploy.run.prepare.run_id_for` the scenario (or the keystore's).
+    log : callable
+        Where progress lines go.
+    secure : bool
+        Mutual TLS and the run's ACL (False: ``--insecure``).
+    keystore : Path, optional
+        A keystore made ahead (``triseek keystore``), used as it is.
+    auth : str
+        ``"tls"`` or ``"password"`` (router layout only).
+    """
 
     def __init__(self, scenario: Scenario, scenario_file: Path, out_dir: Path, layout: str = "peer",
                  run_id: str | None = None, log=print, secure: bool = True, keystore: Path | None = None,

@@ -61,8 +61,21 @@ class RunControl:
     def wait(self, watcher: TokenWatcher, roles: set[str], what: str, timeout: float = ALIVE_TIMEOUT_S,
              check=None) -> None:
         """Until every one of ``roles`` holds its token on ``watcher``; else :class:`LaunchError`
-        naming those that do not, ``what`` saying what they are not (``check()`` may raise
-        first, e.g. for a child that died)."""
+        naming those that do not.
+
+        Parameters
+        ----------
+        watcher : TokenWatcher
+            :attr:`alive` or :attr:`ready`.
+        roles : set of str
+            The roles waited for.
+        what : str
+            What they are not, for the error (``"alive"``).
+        timeout : float
+            Wall seconds.
+        check : callable, optional
+            Called while waiting; may raise first (a child that died).
+        """
         missing = watcher.wait(roles, timeout, check=check)
         if missing:
             raise LaunchError(f"not {what} after {timeout:.0f} s: " + ", ".join(roster.name(r) for r in sorted(missing)))
@@ -90,8 +103,19 @@ class RunControl:
             scenario: Scenario, wait_recorded: bool = False, protocol: dict | None = None) -> None:
         """The launcher's outcome into the trace, then ``stop``. With ``wait_recorded``, waits
         (at most :data:`OUTCOME_WAIT_S`) until the recorder holds the outcome: for a run whose
-        processes are stopped right after. ``protocol``: the lockstep coordinator's
-        (:meth:`~deploy.run.coordinator.Coordinator.protocol`)."""
+        processes are stopped right after.
+
+        Parameters
+        ----------
+        outcome, error, injected, wall_s
+            As :func:`common.io.judge.launch_outcome` takes them.
+        scenario : Scenario
+            The run's (on the wall clock, the misses its plan explains are computed from it).
+        wait_recorded : bool
+            Wait until the recorder holds the outcome.
+        protocol : dict, optional
+            The lockstep coordinator's (:meth:`~deploy.run.coordinator.Coordinator.protocol`).
+        """
         watch = RecorderWatch(self.session, self.run_id, roster.LAUNCHER) if wait_recorded else None
         self.session.put(keys.diag(self.run_id, roster.LAUNCHER), messages.encode(messages.Diag(
             roster.LAUNCHER, 1, 0.0,
