@@ -29,6 +29,8 @@ LINK_TIMEOUT_S = 30.0
 QUIET_S = 10.0
 #: ... and at most this long after the stop message, whatever still comes.
 FINISH_CAP_S = 60.0
+#: While it builds the views at the finish, the recorder says how far it is this often (s).
+PROGRESS_EVERY_S = 5.0
 
 
 class RunEnd:
@@ -182,8 +184,8 @@ def _finish_trace(writer: TraceWriter, take, inbox: queue.SimpleQueue, entities,
                     entity.close() if isinstance(entity, TokenWatcher) else entity.undeclare()
                 except Exception as err:  # the session may be going down; the trace matters more
                     log.warning("undeclare failed: %s", err)
-        log.info("finishing the trace: %d messages (%d invalid), %d view messages", writer.written,
-                 writer.invalid, writer.view_messages)
+        log.info("finishing the trace: %d messages (%d invalid) so far, %d of them to build the views from",
+                 writer.written, writer.invalid, writer.spooled)
         if write_error is None:
             _drain(take, inbox)  # what arrived before the subscriber went away
     except OSError as err:
@@ -192,7 +194,7 @@ def _finish_trace(writer: TraceWriter, take, inbox: queue.SimpleQueue, entities,
     finally:
         if write_error is None:
             try:
-                writer.finish()
+                writer.finish(progress=_views_progress(log))
             except OSError as err:
                 write_error = err
                 log.error("cannot finish the trace %s: %s; it keeps what was written before", out, err.strerror or err)
@@ -288,6 +290,19 @@ def _sent_by(role: str, run_id: str, payload: bytes) -> dict[str, int]:
         if type(n) is int and n >= 0:
             out[key] = n
     return out
+
+
+def _views_progress(log):
+    """``progress(done, total)`` for :meth:`TraceWriter.finish`: a log line every
+    :data:`PROGRESS_EVERY_S` and at the end."""
+    last = time.monotonic()
+
+    def progress(done: int, total: int) -> None:
+        nonlocal last
+        if done == total or time.monotonic() - last >= PROGRESS_EVERY_S:
+            last = time.monotonic()
+            log.info("views built for %d of %d messages", done, total)
+    return progress
 
 
 def _drain(take, inbox: queue.SimpleQueue) -> None:

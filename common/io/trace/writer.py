@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 import json
+import struct
+import tempfile
 from pathlib import Path
 
 from common import messages, views
 from common.io.clock import WallClock
 from common.io.trace.format import (INVALID_SUFFIX, MESSAGE_ENCODING, NS_MAX, TraceError, host_lateness, json_schema,
                                     ns, run_metadata, sealed, version)
+
+#: A message kept for the views built at the finish: its log time (ns), its key's index, the
+#: payload's length; then the payload.
+_SPOOL_HEAD = struct.Struct("<qII")
+#: Views built at the finish are written in batches of this many messages, each ending a chunk:
+#: the trace grows while they are built (the launcher waits on that), and a kill loses one batch.
+VIEW_BATCH = 4096
 
 
 class TraceWriter:
@@ -43,7 +52,8 @@ class TraceWriter:
         Log each message at the latest simulated stamp seen so far (the lockstep clock, which has
         no wall time to read).
     views_at_finish : bool
-        Build the views only in :meth:`finish`, from the same messages in the same order.
+        Build the views only in :meth:`finish`, from the same messages in the same order, kept
+        until then in an unnamed file beside the trace (never in memory: a long run's would not fit).
     """
 
     def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
@@ -97,8 +107,13 @@ class TraceWriter:
         self.views = views.ViewBuilder(scenario) if with_views else None
         # the recorder's case: during the run only the raw channels are written (the views cost
         # more CPU than the rest of recording, and the recorder must not compete with the
-        # agents); the views are built from the same messages, in the same order, at finish
-        self._views_later: list | None = [] if (with_views and views_at_finish) else None
+        # agents); the views are built from the same messages, in the same order, at finish,
+        # read back from a spool on disk (unlinked from the start: a killed writer leaves none)
+        self._spool = None
+        self._spool_keys: dict[str, int] = {}
+        self.spooled = 0
+        if with_views and views_at_finish:
+            self._spool = tempfile.TemporaryFile(dir=self.path.parent)
         if self.views is not None:
             self._write_view(*self.views.field_grid())
             self._write_view(*self.views.fixtures())
@@ -174,13 +189,35 @@ class TraceWriter:
                                 publish_time=ns(stamp), sequence=int(seq) & 0xFFFFFFFF)
         self.written += 1
         if msg is not None and self.views is not None:
-            if self._views_later is not None:
-                self._views_later.append((key, msg, log_ns))
+            if self._spool is not None:
+                self._spool_message(key, payload, log_ns)
             else:
                 self._view(key, msg, log_ns)
         if self._next_flush_s is not None and log_s >= self._next_flush_s:
             self.flush()
             self._next_flush_s = log_s + self.flush_every_sim_s
+
+    def _spool_message(self, key: str, payload: bytes, log_ns: int) -> None:
+        k = self._spool_keys.setdefault(key, len(self._spool_keys))
+        self._spool.write(_SPOOL_HEAD.pack(log_ns, k, len(payload)) + payload)
+        self.spooled += 1
+
+    def _views_from_spool(self, progress) -> None:
+        """The views of the spooled messages, in the order they were added; a flush after every
+        :data:`VIEW_BATCH`, then ``progress(done, total)``."""
+        spool, self._spool = self._spool, None
+        key_of = list(self._spool_keys)  # index -> key (a dict keeps insertion order)
+        total = self.spooled
+        with spool:
+            spool.seek(0)
+            for done in range(1, total + 1):
+                log_ns, k, n = _SPOOL_HEAD.unpack(spool.read(_SPOOL_HEAD.size))
+                # decoded before it was spooled: the same bytes decode the same way
+                self._view(key_of[k], messages.decode(spool.read(n)), log_ns)
+                if done % VIEW_BATCH == 0 or done == total:
+                    self.flush()
+                    if progress is not None:
+                        progress(done, total)
 
     def _view(self, key: str, msg, log_ns: int) -> None:
         try:
@@ -202,14 +239,13 @@ class TraceWriter:
         self.writer.flush()  # ends the open chunk (mcap's Writer)
         self.file.flush()
 
-    def finish(self, bound: dict | None = None) -> None:
-        """End the file: summary, index, and metadata ``triseek.end``; ``bound`` (Theorem 1's, from
-        :func:`common.theory.bound_of`), when the writer was not given it up front, is cached
-        there for review. The writer never computes it: without one, review does."""
-        if self._views_later:
-            later, self._views_later = self._views_later, []
-            for key, msg, log_ns in later:
-                self._view(key, msg, log_ns)
+    def finish(self, bound: dict | None = None, progress=None) -> None:
+        """End the file: the views still to build (``views_at_finish``; ``progress(done, total)``
+        after each batch of them), summary, index, and metadata ``triseek.end``; ``bound``
+        (Theorem 1's, from :func:`common.theory.bound_of`), when the writer was not given it up
+        front, is cached there for review. The writer never computes it: without one, review does."""
+        if self._spool is not None:
+            self._views_from_spool(progress)
         end = {"start_wall": repr(self.start_wall) if self.start_wall is not None else "",
                "messages": str(self.written), "invalid_messages": str(self.invalid),
                "view_messages": str(self.view_messages), "view_errors": str(self.view_errors)}
