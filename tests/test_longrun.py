@@ -1,8 +1,9 @@
 """A long run ends as honestly as a short one: the recorder's memory does not grow with the run,
-its views built at the finish are those built as it goes, and a recorder killed while it
-finishes leaves a run that is not ``ok``."""
+its views built at the finish are those built as it goes, the launcher waits for a recorder
+whose trace still grows, and a recorder killed while it finishes leaves a run that is not ``ok``."""
 
 import shutil
+import time
 import tracemalloc
 from functools import cache
 
@@ -15,6 +16,7 @@ from common.io.trace import TraceWriter, read_trace
 from common.io.trace.writer import VIEW_BATCH
 from common.scenario import with_overrides
 from deploy.catalog import load
+from deploy.run.launcher import wait_finishing
 
 DURATION_S = 200.0
 
@@ -107,3 +109,44 @@ def test_a_recorder_killed_while_it_builds_the_views_leaves_a_failed_run(tmp_pat
     killed = judge(read_trace(cut), scenario)
     assert killed.status == "failed" and any("truncated" in r for r in killed.reasons), killed.reasons
     assert not read_trace(trace).truncated
+
+
+class _Recorder:
+    """The supervisor's ``wait_finished`` for a recorder that writes to its trace during each of
+    its first ``grows`` waits and then either exits or goes on without writing."""
+
+    def __init__(self, trace, grows: int, exits: bool, sleep: bool = False):
+        self.trace, self.grows, self.exits, self.sleep = trace, grows, exits, sleep
+        self.waits: list[float] = []
+        trace.write_bytes(b"x")
+
+    def wait_finished(self, roles, timeout, done=frozenset()):
+        assert roles == {roster.FIELD, roster.RECORDER} and set(roster.AGENTS) <= done
+        self.waits.append(timeout)
+        if self.sleep:
+            time.sleep(timeout)
+        if self.grows is None or self.grows > 0:
+            if self.grows is not None:
+                self.grows -= 1
+            with self.trace.open("ab") as f:
+                f.write(b"chunk")
+            return {roster.RECORDER}
+        return set() if self.exits else {roster.RECORDER}
+
+
+@pytest.mark.parametrize("grows, exits, behind, waits", [
+    (5, True, set(), 6),                 # busy past the first wait: waited for until it ends
+    (2, False, {roster.RECORDER}, 3),    # stopped making progress: one wait without growth, then SIGTERM
+    (0, True, set(), 1),                 # done in the first wait
+])
+def test_the_launcher_waits_for_a_recorder_while_its_trace_grows(tmp_path, grows, exits, behind, waits):
+    rec = _Recorder(tmp_path / "trace.mcap", grows, exits)
+    assert wait_finishing(rec, rec.trace, first_s=20.0, stall_s=10.0, limit_s=900.0) == behind
+    assert rec.waits == [20.0] + [10.0] * (waits - 1)
+
+
+def test_the_launchers_wait_for_a_progressing_recorder_is_bounded(tmp_path):
+    rec = _Recorder(tmp_path / "trace.mcap", None, False, sleep=True)
+    t0 = time.monotonic()
+    assert wait_finishing(rec, rec.trace, first_s=0.1, stall_s=0.05, limit_s=0.4) == {roster.RECORDER}
+    assert time.monotonic() - t0 < 1.0 and sum(rec.waits) == pytest.approx(0.4, abs=0.06)

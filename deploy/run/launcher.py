@@ -44,6 +44,11 @@ RESPAWN_AFTER_S = 10.0
 #: to send their last words and finish the trace by themselves (a recorder that fell behind --
 #: stopped, starved -- catches up here); then SIGTERM.
 FINISH_TIMEOUT_S = 20.0
+#: A recorder still at work then is waited for as long as its trace grows -- building the views
+#: at the finish, it ends a chunk every ``VIEW_BATCH`` messages -- until the trace has not grown
+#: for :data:`FINISH_STALL_S`, or :data:`FINISH_LIMIT_S` after the stop message; then SIGTERM.
+FINISH_STALL_S = 10.0
+FINISH_LIMIT_S = 900.0
 
 
 @dataclass
@@ -209,7 +214,7 @@ class Launcher:
 
     def _end(self, outcome: str, error: str | None) -> None:
         """The launcher's outcome into the trace, then ``stop``; after a run that finished, the
-        field service and the recorder are given :data:`FINISH_TIMEOUT_S` to end by themselves."""
+        field service and the recorder are given time to end by themselves (:func:`wait_finishing`)."""
         self._ended_wall_s = self._wall_s()
         if self._control is None:
             return
@@ -223,11 +228,11 @@ class Launcher:
                               wait_recorded=outcome != "finished")
             if outcome != "finished":
                 return  # SIGTERM follows (tear-down); the recorder finishes the file on it
-            behind = sup.wait_finished(frozenset({roster.FIELD, roster.RECORDER}), FINISH_TIMEOUT_S,
-                                       done=frozenset(roster.AGENTS))
+            t0 = time.monotonic()
+            behind = wait_finishing(sup, self.trace)
             if behind:
                 self.log(f"warning: {', '.join(sup.describe(r) for r in sorted(behind))} still running "
-                         f"{FINISH_TIMEOUT_S:.0f} s after the run's stop message: ended by SIGTERM")
+                         f"{time.monotonic() - t0:.0f} s after the run's stop message: ended by SIGTERM")
         except KeyboardInterrupt:  # a second Ctrl-C: the tear-down stops everything
             pass
         except Exception as err:  # the session is going down: the tear-down stops everything
@@ -387,6 +392,32 @@ class Launcher:
             "respawned": self.respawned,
             "processes": self.supervisor.processes(),
         }
+
+
+def wait_finishing(sup: Supervisor, trace: Path, first_s: float = FINISH_TIMEOUT_S, stall_s: float = FINISH_STALL_S,
+                   limit_s: float = FINISH_LIMIT_S) -> set[str]:
+    """Wait for the field service and the recorder to end by themselves after the stop message:
+    ``first_s``, then, while the recorder is still running, as long as ``trace`` grew in the last
+    wait (its own progress), in waits of ``stall_s``, at most ``limit_s`` in all. Returns the
+    roles still running."""
+    roles, done = frozenset({roster.FIELD, roster.RECORDER}), frozenset(roster.AGENTS)
+    deadline = time.monotonic() + limit_s
+    size = _size(trace)
+    behind = sup.wait_finished(roles, min(first_s, limit_s), done=done)
+    while roster.RECORDER in behind:
+        grown, left = _size(trace), deadline - time.monotonic()
+        if grown <= size or left <= 0:
+            break
+        size = grown
+        behind = sup.wait_finished(roles, min(stall_s, left), done=done)
+    return behind
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:  # not made (yet), or gone: no progress
+        return -1
 
 
 #: A run's own keystore: ``<tmp>/triseek-keys-<launcher pid>-<random>``, removed when it ends.
