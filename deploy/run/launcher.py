@@ -235,6 +235,8 @@ class Launcher:
                          f"{time.monotonic() - t0:.0f} s after the run's stop message: ended by SIGTERM")
         except KeyboardInterrupt:  # a second Ctrl-C: the tear-down stops everything
             pass
+        except ChildFailed as err:  # died while it finished (a killed recorder: the trace says so)
+            self.log(f"warning: {err}")
         except Exception as err:  # the session is going down: the tear-down stops everything
             self.log(f"warning: the run's end not told over Zenoh ({type(err).__name__}: {err})")
 
