@@ -60,7 +60,7 @@ def test_the_recorders_writer_holds_nothing_per_message(tmp_path):
     per_message = (held_late - held_early) / (len(traffic) - first)
     assert per_message < 0.05 * mean_payload, (per_message, mean_payload)
     w.finish()
-    assert w.spooled == w.written - w.invalid == len(traffic) and w.view_messages > w.spooled
+    assert w.views_owed == w.written - w.invalid == len(traffic) and w.view_messages > w.views_owed
     # the views' own state is bounded by construction, whatever the run's length
     assert len(w.views.positions) <= views.STALE_STEPS + 1
     assert len(w.views.leader_at) <= 4 * views.STALE_STEPS + 1001
@@ -105,7 +105,7 @@ def test_a_recorder_killed_while_it_builds_the_views_leaves_a_failed_run(tmp_pat
             shutil.copyfile(trace, cut)
 
     w.finish(progress=progress)
-    assert seen[0][0] == VIEW_BATCH and seen[-1][0] == seen[-1][1] == w.spooled
+    assert seen[0][0] == VIEW_BATCH and seen[-1][0] == seen[-1][1] == w.views_owed
     killed = judge(read_trace(cut), scenario)
     assert killed.status == "failed" and any("truncated" in r for r in killed.reasons), killed.reasons
     assert not read_trace(trace).truncated

@@ -185,7 +185,7 @@ def _finish_trace(writer: TraceWriter, take, inbox: queue.SimpleQueue, entities,
                 except Exception as err:  # the session may be going down; the trace matters more
                     log.warning("undeclare failed: %s", err)
         log.info("finishing the trace: %d messages (%d invalid) so far, %d of them to build the views from",
-                 writer.written, writer.invalid, writer.spooled)
+                 writer.written, writer.invalid, writer.views_owed)
         if write_error is None:
             _drain(take, inbox)  # what arrived before the subscriber went away
     except OSError as err:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import struct
-import tempfile
 from pathlib import Path
 
 from common import messages, views
@@ -12,9 +10,6 @@ from common.io.clock import WallClock
 from common.io.trace.format import (INVALID_SUFFIX, MESSAGE_ENCODING, NS_MAX, TraceError, host_lateness, json_schema,
                                     ns, run_metadata, sealed, version)
 
-#: A message kept for the views built at the finish: its log time (ns), its key's index, the
-#: payload's length; then the payload.
-_SPOOL_HEAD = struct.Struct("<qII")
 #: Views built at the finish are written in batches of this many messages, each ending a chunk:
 #: the trace grows while they are built (the launcher waits on that), and a kill loses one batch.
 VIEW_BATCH = 4096
@@ -52,8 +47,8 @@ class TraceWriter:
         Log each message at the latest simulated stamp seen so far (the lockstep clock, which has
         no wall time to read).
     views_at_finish : bool
-        Build the views only in :meth:`finish`, from the same messages in the same order, kept
-        until then in an unnamed file beside the trace (never in memory: a long run's would not fit).
+        Build the views only in :meth:`finish`, from the same messages in the same order, read
+        back from the trace's raw channels (never held in memory: a long run's would not fit).
     """
 
     def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
@@ -108,12 +103,9 @@ class TraceWriter:
         # the recorder's case: during the run only the raw channels are written (the views cost
         # more CPU than the rest of recording, and the recorder must not compete with the
         # agents); the views are built from the same messages, in the same order, at finish,
-        # read back from a spool on disk (unlinked from the start: a killed writer leaves none)
-        self._spool = None
-        self._spool_keys: dict[str, int] = {}
-        self.spooled = 0
-        if with_views and views_at_finish:
-            self._spool = tempfile.TemporaryFile(dir=self.path.parent)
+        # read back from the file (its chunks hold them in the order they were added)
+        self.views_later = with_views and views_at_finish
+        self.views_owed = 0  # messages whose views the finish builds
         if self.views is not None:
             self._write_view(*self.views.field_grid())
             self._write_view(*self.views.fixtures())
@@ -189,35 +181,45 @@ class TraceWriter:
                                 publish_time=ns(stamp), sequence=int(seq) & 0xFFFFFFFF)
         self.written += 1
         if msg is not None and self.views is not None:
-            if self._spool is not None:
-                self._spool_message(key, payload, log_ns)
+            if self.views_later:
+                self.views_owed += 1
             else:
                 self._view(key, msg, log_ns)
         if self._next_flush_s is not None and log_s >= self._next_flush_s:
             self.flush()
             self._next_flush_s = log_s + self.flush_every_sim_s
 
-    def _spool_message(self, key: str, payload: bytes, log_ns: int) -> None:
-        k = self._spool_keys.setdefault(key, len(self._spool_keys))
-        self._spool.write(_SPOOL_HEAD.pack(log_ns, k, len(payload)) + payload)
-        self.spooled += 1
+    def _views_from_file(self, progress) -> None:
+        """The views of the messages written so far, read back from the file in the order they were
+        written; a flush after every :data:`VIEW_BATCH` of them, then ``progress(done, total)``."""
+        from mcap.records import Channel, Message
+        from mcap.stream_reader import StreamReader
 
-    def _views_from_spool(self, progress) -> None:
-        """The views of the spooled messages, in the order they were added; a flush after every
-        :data:`VIEW_BATCH`, then ``progress(done, total)``."""
-        spool, self._spool = self._spool, None
-        key_of = list(self._spool_keys)  # index -> key (a dict keeps insertion order)
-        total = self.spooled
-        with spool:
-            spool.seek(0)
-            for done in range(1, total + 1):
-                log_ns, k, n = _SPOOL_HEAD.unpack(spool.read(_SPOOL_HEAD.size))
-                # decoded before it was spooled: the same bytes decode the same way
-                self._view(key_of[k], messages.decode(spool.read(n)), log_ns)
-                if done % VIEW_BATCH == 0 or done == total:
-                    self.flush()
-                    if progress is not None:
-                        progress(done, total)
+        self.views_later = False
+        self.flush()  # every raw message on disk; the views go after them
+        total, left, done = self.views_owed, self.written, 0
+        kind: dict[int, str] = {}  # channel id -> "raw", "invalid" or "view"
+        topic: dict[int, str] = {}
+        if not left:
+            return
+        with self.path.open("rb") as f:
+            for record in StreamReader(f).records:
+                if isinstance(record, Channel):
+                    kind[record.id] = ("view" if record.message_encoding != MESSAGE_ENCODING else
+                                       "invalid" if record.topic.endswith(INVALID_SUFFIX) else "raw")
+                    topic[record.id] = record.topic
+                elif isinstance(record, Message) and kind[record.channel_id] != "view":
+                    if kind[record.channel_id] == "raw":
+                        done += 1
+                        # it decoded when it was added: the same bytes decode the same way
+                        self._view(topic[record.channel_id], messages.decode(record.data), record.log_time)
+                        if done % VIEW_BATCH == 0 or done == total:
+                            self.flush()
+                            if progress is not None:
+                                progress(done, total)
+                    left -= 1
+                    if not left:  # what follows is the views being written now
+                        return
 
     def _view(self, key: str, msg, log_ns: int) -> None:
         try:
@@ -244,8 +246,8 @@ class TraceWriter:
         after each batch of them), summary, index, and metadata ``triseek.end``; ``bound``
         (Theorem 1's, from :func:`common.theory.bound_of`), when the writer was not given it up
         front, is cached there for review. The writer never computes it: without one, review does."""
-        if self._spool is not None:
-            self._views_from_spool(progress)
+        if self.views_later:
+            self._views_from_file(progress)
         end = {"start_wall": repr(self.start_wall) if self.start_wall is not None else "",
                "messages": str(self.written), "invalid_messages": str(self.invalid),
                "view_messages": str(self.view_messages), "view_errors": str(self.view_errors)}
