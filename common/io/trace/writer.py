@@ -10,6 +10,10 @@ from common.io.clock import WallClock
 from common.io.trace.format import (INVALID_SUFFIX, MESSAGE_ENCODING, NS_MAX, TraceError, host_lateness, json_schema,
                                     ns, run_metadata, sealed, version)
 
+#: Views built at the finish are written in batches of this many messages, each ending a chunk:
+#: the trace grows while they are built (the launcher waits on that), and a kill loses one batch.
+VIEW_BATCH = 4096
+
 
 class TraceWriter:
     """Writes a run's trace: ``mcap.writer.Writer`` with schemas and channels registered on
@@ -43,7 +47,8 @@ class TraceWriter:
         Log each message at the latest simulated stamp seen so far (the lockstep clock, which has
         no wall time to read).
     views_at_finish : bool
-        Build the views only in :meth:`finish`, from the same messages in the same order.
+        Build the views only in :meth:`finish`, from the same messages in the same order, read
+        back from the trace's raw channels (never held in memory: a long run's would not fit).
     """
 
     def __init__(self, path: Path, run_id: str, scenario, time_scale: float | None = None,
@@ -97,8 +102,10 @@ class TraceWriter:
         self.views = views.ViewBuilder(scenario) if with_views else None
         # the recorder's case: during the run only the raw channels are written (the views cost
         # more CPU than the rest of recording, and the recorder must not compete with the
-        # agents); the views are built from the same messages, in the same order, at finish
-        self._views_later: list | None = [] if (with_views and views_at_finish) else None
+        # agents); the views are built from the same messages, in the same order, at finish,
+        # read back from the file (its chunks hold them in the order they were added)
+        self.views_later = with_views and views_at_finish
+        self.views_owed = 0  # messages whose views the finish builds
         if self.views is not None:
             self._write_view(*self.views.field_grid())
             self._write_view(*self.views.fixtures())
@@ -174,13 +181,45 @@ class TraceWriter:
                                 publish_time=ns(stamp), sequence=int(seq) & 0xFFFFFFFF)
         self.written += 1
         if msg is not None and self.views is not None:
-            if self._views_later is not None:
-                self._views_later.append((key, msg, log_ns))
+            if self.views_later:
+                self.views_owed += 1
             else:
                 self._view(key, msg, log_ns)
         if self._next_flush_s is not None and log_s >= self._next_flush_s:
             self.flush()
             self._next_flush_s = log_s + self.flush_every_sim_s
+
+    def _views_from_file(self, progress) -> None:
+        """The views of the messages written so far, read back from the file in the order they were
+        written; a flush after every :data:`VIEW_BATCH` of them, then ``progress(done, total)``."""
+        from mcap.records import Channel, Message
+        from mcap.stream_reader import StreamReader
+
+        self.views_later = False
+        self.flush()  # every raw message on disk; the views go after them
+        total, left, done = self.views_owed, self.written, 0
+        kind: dict[int, str] = {}  # channel id -> "raw", "invalid" or "view"
+        topic: dict[int, str] = {}
+        if not left:
+            return
+        with self.path.open("rb") as f:
+            for record in StreamReader(f).records:
+                if isinstance(record, Channel):
+                    kind[record.id] = ("view" if record.message_encoding != MESSAGE_ENCODING else
+                                       "invalid" if record.topic.endswith(INVALID_SUFFIX) else "raw")
+                    topic[record.id] = record.topic
+                elif isinstance(record, Message) and kind[record.channel_id] != "view":
+                    if kind[record.channel_id] == "raw":
+                        done += 1
+                        # it decoded when it was added: the same bytes decode the same way
+                        self._view(topic[record.channel_id], messages.decode(record.data), record.log_time)
+                        if done % VIEW_BATCH == 0 or done == total:
+                            self.flush()
+                            if progress is not None:
+                                progress(done, total)
+                    left -= 1
+                    if not left:  # what follows is the views being written now
+                        return
 
     def _view(self, key: str, msg, log_ns: int) -> None:
         try:
@@ -202,14 +241,13 @@ class TraceWriter:
         self.writer.flush()  # ends the open chunk (mcap's Writer)
         self.file.flush()
 
-    def finish(self, bound: dict | None = None) -> None:
-        """End the file: summary, index, and metadata ``triseek.end``; ``bound`` (Theorem 1's, from
-        :func:`common.theory.bound_of`), when the writer was not given it up front, is cached
-        there for review. The writer never computes it: without one, review does."""
-        if self._views_later:
-            later, self._views_later = self._views_later, []
-            for key, msg, log_ns in later:
-                self._view(key, msg, log_ns)
+    def finish(self, bound: dict | None = None, progress=None) -> None:
+        """End the file: the views still to build (``views_at_finish``; ``progress(done, total)``
+        after each batch of them), summary, index, and metadata ``triseek.end``; ``bound``
+        (Theorem 1's, from :func:`common.theory.bound_of`), when the writer was not given it up
+        front, is cached there for review. The writer never computes it: without one, review does."""
+        if self.views_later:
+            self._views_from_file(progress)
         end = {"start_wall": repr(self.start_wall) if self.start_wall is not None else "",
                "messages": str(self.written), "invalid_messages": str(self.invalid),
                "view_messages": str(self.view_messages), "view_errors": str(self.view_errors)}
