@@ -85,11 +85,6 @@ class Verdict:
         d["reason"] = self.reason
         return d
 
-    def sentence(self, trace: str | None = None) -> str:
-        """The verdict in one sentence: status, final error against the ideal, simulated time in
-        wall time, where the trace is."""
-        return sentence(self.as_dict(), trace)
-
 
 VERDICT_FIELDS = tuple(f for f in Verdict.__dataclass_fields__)
 
@@ -241,7 +236,7 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
     if findings:
         more = f" (and {len(findings) - 1} more findings)" if len(findings) > 1 else ""
         worse("degraded", f"{findings[0]}{more}")
-    if status != "failed" or not tr.truncated:  # a truncated trace lacks its tail: said once above
+    if not tr.truncated:  # a truncated trace lacks its tail: said once above
         lacks = audit.missing(tr, scenario)
         if lacks:
             worse("degraded", "trace incomplete: " + "; ".join(lacks))

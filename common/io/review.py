@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -90,7 +89,11 @@ def _review(tr: TraceContents, scenario, path: Path, with_series: bool) -> dict:
     out["agents"] = checked["agents"]
     if tr.recovered is not None:
         out["recovered"] = {k: v for k, v in tr.recovered.items() if k != "integrity_json"}
-    out = _finite(out, [])  # the verdict's numbers are finite; these are the review's own
+    # the review's own metrics (the verdict's numbers are checked by the judge): out of range
+    # is said in review_findings, beside the verdict's findings
+    review_findings: list[str] = []
+    out = _finite(out, review_findings)
+    out["review_findings"] = review_findings
     out.update(verdict.as_dict())
     out["integrity"] = tr.integrity.as_dict()
     if with_series:
