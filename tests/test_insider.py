@@ -3,13 +3,13 @@
 The coordinator takes from ``@clock/done/<role>`` only what can be that role's answer to the
 current tick, counts the rest, and the judge makes a run with any such count ``degraded``: the
 acceptance rule on a stand-in session, the counts in the launcher's outcome as the judge reads
-them, and a real secured run with a forger holding agent 2's credentials.
+them, and a real secured run with a forger holding agent 2's credentials (under an id of its
+own, so that the ACL refuses it: :mod:`tests.test_insider_ids`).
 """
 
 import copy
 import json
 import subprocess
-import threading
 
 import pytest
 
@@ -148,16 +148,19 @@ def test_the_judge_makes_a_run_whose_coordinator_dropped_answers_degraded_naming
         assert verdict.status == "degraded" and "lockstep protocol are not counts" in verdict.reason, odd
 
 
-def test_a_forged_answer_from_a_second_session_with_agent_2s_key_changes_nothing_but_the_verdict(tmp_path, field1_doc,
-                                                                                               triseek_cmd):
+def test_answers_from_a_second_session_with_agent_2s_key_never_reach_the_coordinator(tmp_path, field1_doc,
+                                                                                     triseek_cmd):
     """A real secured lockstep run with link faults (every instant ticked); a second Zenoh session
-    holding agent 2's credentials, linked to the launcher, answers for agent 2 from the third
-    tick it sees on: a huge seq with ``finished``, and the seq of the tick it just saw. Every
-    position and delivery equals the in-process run's, and the verdict is ``degraded`` naming
-    the dropped answers."""
+    holding agent 2's credentials under an id of its own, linked to the launcher before the
+    agents start, answers for agent 2 blind (the ACL does not let it subscribe to the ticks):
+    ``finished`` with a huge seq and with every seq from 1, until the run ends. The launcher's
+    ACL refuses every one: the coordinator drops none (none reached it), every position and
+    delivery equals the in-process run's, and the verdict is ``ok``."""
+    import time
+
     import zenoh
 
-    from common.io.security import make_keystore
+    from common.io.security import make_keystore, new_zid, role_ids
     from common.io.transport import zenoh_config
     from common.scenario import to_toml
     from tests.conftest import ROOT
@@ -171,10 +174,11 @@ def test_a_forged_answer_from_a_second_session_with_agent_2s_key_changes_nothing
     path = tmp_path / "lossy.toml"
     path.write_text(to_toml(doc))
     ks = make_keystore(tmp_path / "ks", run_id)
+    ids = role_ids(ks)
     out = tmp_path / "run"
     proc = subprocess.Popen([*triseek_cmd, "run", str(path), "--keystore", str(ks), "--out", str(out), "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    forger, forged, lock = None, [], threading.Lock()
+    forger, forged, linked = None, 0, False
     try:
         def launcher_endpoint():  # the recorder, started first, connects to the launcher alone
             try:
@@ -186,36 +190,27 @@ def test_a_forged_answer_from_a_second_session_with_agent_2s_key_changes_nothing
 
         endpoint = wait_for(launcher_endpoint, 150, "the recorder's command line")
         assert proc.poll() is None, proc.communicate()[1][-2000:]
-        # linked to the launcher before the agents are started: it sees the run's ticks from the first
-        forger = zenoh.open(zenoh_config(ROOT / "deploy" / "zenoh" / "peer.json5", "peer", [endpoint], [], ks, "2"))
-
-        def on_tick(sample):
-            tick = messages.decode(sample.payload.to_bytes())
-            with lock:
-                if tick.seq < 3 or len(forged) >= 20 or tick.final:
-                    return
-                for seq in (10**9, tick.seq):
-                    forger.put(keys.clock_done(run_id, "2"),
-                               messages.encode(messages.Done("2", seq, 1e9, 10**6, None, True)))
-                    forged.append(seq)
-
-        forger.declare_subscriber(keys.clock_tick(run_id), on_tick)
+        conf = zenoh_config(ROOT / "deploy" / "zenoh" / "peer.json5", "peer", [endpoint], [], ks, "2")
+        conf.insert_json5("id", json.dumps(new_zid()))
+        forger = zenoh.open(conf)
+        seq = 0
+        while proc.poll() is None:
+            linked = linked or ids["launcher"] in {str(z) for z in forger.info.peers_zid()}
+            seq += 1
+            for n in (10**9, seq):
+                forger.put(keys.clock_done(run_id, "2"), messages.encode(messages.Done("2", n, 1e9, 10**6, None, True)))
+                forged += 1
+            time.sleep(0.01)
         stdout, stderr = proc.communicate(timeout=180)
     finally:
         if forger is not None:
             forger.close()
         kill_run(proc, out)
     assert proc.returncode == 0, stderr[-2000:]
-    assert forged, "the forger never saw a tick"
+    assert linked and forged > 0, "the forger never linked to the launcher"
     summary = json.loads(stdout)
-    assert summary["status"] == "degraded" and summary["security"] == "mutual TLS + ACL", summary["reasons"]
-    why = [r for r in summary["reasons"] if r.startswith("the lockstep coordinator dropped")]
-    assert len(why) == 1 and "agent 2" in why[0] and "second Zenoh session" in why[0], summary["reasons"]
-    # nothing else, unless a process had to be started twice on a loaded host (its first session then spoke too)
-    assert len(summary["reasons"]) == 1 or summary["respawned"], summary["reasons"]
+    assert summary["status"] == "ok" and summary["security"] == "mutual TLS + ACL", summary["reasons"]
     protocol = summary["lockstep"]["protocol"]
-    assert 0 < protocol["foreign"]["2"] <= protocol["dropped"]["2"] <= len(forged), (protocol, len(forged))
-    assert set(protocol["dropped"]) == {"2"} and len(protocol["digest"]) == 64
+    assert protocol["dropped"] == {} and protocol["foreign"] == {}, protocol
     _scenario, ref = _assert_same_as_inproc(out, tmp_path)  # every position, bit for bit
     assert summary["final_error_m"] == ref.verdict.final_error_m  # the judge of the in-process run's own messages
-

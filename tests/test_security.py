@@ -412,9 +412,9 @@ def _published_by_acl(acl: dict) -> dict[str, set[str]]:
 
 def test_the_acl_and_the_review_agree_on_who_publishes_every_key_of_a_run():
     from common.keys import owner as _owner
-    from common.io.security import access_control
+    from common.io.security import ROLES, access_control, new_zid
 
-    published = _published_by_acl(access_control(RUN))
+    published = _published_by_acl(access_control(RUN, {r: new_zid() for r in ROLES}))
     owners = keys.publications(RUN)
     assert set(published) == set(owners)  # the ACL lets publish exactly the table's keys
     for key, roles in published.items():
@@ -510,11 +510,13 @@ def test_each_roles_session_is_known_from_the_keys_it_used_with_no_log_line(tmp_
     assert again["final_error_m"] == summary["final_error_m"]
 
 
-def test_an_insider_with_a_roles_key_and_a_second_session_is_seen(tmp_path):
-    """An insider holding agent 2's credentials opens a second Zenoh session and, during a real
-    run, publishes exact copies of agent 2's states (and a "Zenoh session" line mapping itself to
-    agent 2, which anyone with the key can write): the run is not ``ok``, and the reason names
-    agent 2 and its two sessions."""
+def test_an_insider_with_a_roles_key_gets_nothing_into_a_run_under_its_own_id_or_the_roles(tmp_path):
+    """During a real run, an insider holding agent 2's credentials opens a session under an id of
+    its own and publishes exact copies of agent 2's states, the same stamped with agent 2's
+    genuine id, and a "Zenoh session" line on ``log/2``; a second one opens under agent 2's own
+    id and does the same. Neither gets anything in: the run is ``ok``, and every role's keys
+    carried exactly the one session id its keystore gave it."""
+    import datetime
     import json
     import subprocess
 
@@ -522,6 +524,7 @@ def test_an_insider_with_a_roles_key_and_a_second_session_is_seen(tmp_path):
 
     from agents.inproc import run_inproc
     from common.io.review import review
+    from common.io.security import new_zid, role_ids
     from common.scenario import with_overrides
     from deploy.catalog import load
     from tests.conftest import ROOT
@@ -532,10 +535,11 @@ def test_an_insider_with_a_roles_key_and_a_second_session_is_seen(tmp_path):
     run_inproc(with_overrides(load("paper-field1"), {"run.duration": duration}), run_id=run_id,
                tap=lambda key, payload, _t: copies.append(payload) if key == keys.state(run_id, "2") else None)
     ks = make_keystore(tmp_path / "ks", run_id)
+    ids = role_ids(ks)
     out = tmp_path / "run"
     proc = subprocess.Popen(_run_argv(out, "--duration", str(duration), "--keystore", str(ks)), cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    insider = None
+    insiders = []
     sent = 0
     try:
         wait_for(lambda: (out / "agent2.log").exists() and "alive" in (out / "agent2.log").read_text(), 60, "agent 2")
@@ -543,27 +547,33 @@ def test_an_insider_with_a_roles_key_and_a_second_session_is_seen(tmp_path):
         for p in json.loads((out / "processes.json").read_text()):
             argv = open(f"/proc/{p['pid']}/cmdline").read().split("\0")
             endpoints[p["role"]] = argv[argv.index("--listen") + 1]
-        # linked to the recorder (and to agent 2, as agent 2's peers are): its puts reach the trace
-        insider = zenoh.open(zenoh_config(ROOT / "deploy" / "zenoh" / "peer.json5", "peer",
-                                          [endpoints["recorder"], endpoints["2"]], [], ks, "2"))
-        forged = messages.encode(messages.Log("2", 1, 0.0, "INFO", f"Zenoh session {insider.zid()}"))
+        for zid in (new_zid(), ids["2"]):  # its own id, and agent 2's (while agent 2 is linked)
+            conf = zenoh_config(ROOT / "deploy" / "zenoh" / "peer.json5", "peer",
+                                [endpoints["recorder"], endpoints["2"]], [], ks, "2")
+            conf.insert_json5("id", json.dumps(zid))
+            insiders.append(zenoh.open(conf))
+        genuine = bytes.fromhex(ids["2"])[::-1]  # a timestamp id's bytes: the id's, little-endian
+        forged = messages.encode(messages.Log("2", 1, 0.0, "INFO", f"Zenoh session {insiders[0].zid()}"))
         while proc.poll() is None:
-            insider.put(keys.log(run_id, "2"), forged)
-            for payload in copies:
-                insider.put(keys.state(run_id, "2"), payload)
-                sent += 1
+            for insider in insiders:
+                insider.put(keys.log(run_id, "2"), forged)
+                for payload in copies[::10]:
+                    insider.put(keys.state(run_id, "2"), payload)
+                    insider.put(keys.state(run_id, "2"), payload,
+                                timestamp=zenoh.Timestamp(datetime.datetime.now(datetime.timezone.utc), genuine))
+                    sent += 2
             time.sleep(0.05)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
-        if insider is not None:
+        for insider in insiders:
             insider.close()
         kill_run(proc, out)
     assert proc.returncode == 0, stderr[-2000:]
-    assert sent > 0, "the insider never published"
+    assert sent > 0, "the insiders never published"
+    assert str(insiders[0].zid()) != ids["2"] == str(insiders[1].zid())
     summary = json.loads(stdout)
-    assert summary["status"] != "ok"
-    assert any(r.startswith("2 Zenoh sessions published on agent 2's keys") for r in summary["reasons"]), summary["reasons"]
+    assert summary["status"] == "ok", summary["reasons"]
     src = review(out / "trace.mcap")["sources"]
-    assert str(insider.zid()) in src["sessions"]["2"] and len(src["sessions"]["2"]) == 2
-    assert all(len(zids) == 1 for role, zids in src["sessions"].items() if role != "2")
-    assert keys.state(run_id, "2") in src["foreign"] and keys.state(run_id, "1") not in src["foreign"]
+    assert src["sessions"] == {r: [ids[r]] for r in src["sessions"]}, src["sessions"]
+    assert set(src["sessions"]) >= {"0", "1", "2", "field", "recorder", "launcher"}
+    assert src["foreign"] == {} and src["shared"] == {}

@@ -107,7 +107,8 @@ def sentence(verdict: dict, trace: str | None = None) -> str:
 
 
 def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s: float | None,
-                   planned_misses: int | None = None, protocol: dict | None = None) -> dict:
+                   planned_misses: int | None = None, protocol: dict | None = None,
+                   zids: dict[str, str] | None = None) -> dict:
     """The launcher's word on the run, as it puts it in the trace (``launcher/diag``): whether
     it saw the run to its end (``finished``), an error that ended it, the process faults it
     injected, the run's wall time from the start (s; negative: not started), on the wall
@@ -117,7 +118,8 @@ def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s:
     answers it dropped and those from a second session for a role (``protocol_dropped``,
     ``protocol_foreign``, -1 with no coordinator; ``protocol_roles`` says whose), and the
     digest of the ticks and answers it sent and took (``protocol_digest``, of
-    ``protocol_messages`` messages).
+    ``protocol_messages`` messages); on a secured run, the Zenoh session id each role was
+    given (``zenoh_ids``, ``role=id; ...``: :func:`common.io.security.role_ids`).
 
     Parameters
     ----------
@@ -133,6 +135,8 @@ def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s:
         Wall clock: the deadline misses the fault plan explains.
     protocol : dict, optional
         Lockstep clock: the coordinator's counts and digest.
+    zids : dict, optional
+        Secured run: role -> the Zenoh session id its keystore gave it.
     """
     if outcome not in OUTCOMES:
         raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
@@ -145,7 +149,8 @@ def launch_outcome(outcome: str, error: str | None, injected: list[str], wall_s:
             "protocol_foreign": int(sum(foreign.values())) if protocol is not None else -1,
             "protocol_roles": "; ".join(f"{roster.name(r)}: {dropped.get(r, 0)}, {foreign.get(r, 0)} from another "
                                         "session" for r in sorted({*dropped, *foreign})),
-            "protocol_digest": p["digest"], "protocol_messages": int(p["messages"])}
+            "protocol_digest": p["digest"], "protocol_messages": int(p["messages"]),
+            "zenoh_ids": "; ".join(f"{r}={z}" for r, z in sorted((zids or {}).items()))}
 
 
 def failed(reason: str) -> Verdict:
@@ -231,8 +236,9 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
             worse("degraded", f"{roster.name(role)} ended {str(s)[:80]!r}")
 
     # the content: others' sessions, what cannot be the run's, what the senders sent and the trace lacks
-    for why in _session_reasons(sources(tr)):
-        worse("degraded", why)
+    src = sources(tr)
+    for to, why in [*(("degraded", w) for w in _session_reasons(src)), *_stranger_reasons(src, said)]:
+        worse(to, why)
     if findings:
         more = f" (and {len(findings) - 1} more findings)" if len(findings) > 1 else ""
         worse("degraded", f"{findings[0]}{more}")
@@ -530,30 +536,24 @@ def sources(tr: TraceContents) -> dict:
     """Who published on each raw channel, from Zenoh's own session ids and the ACL.
 
     A raw channel keeps the id in its samples' timestamps (``zenoh_source``). The ACL lets only
-    role R's authenticated session publish on R's keys (:data:`common.keys.PUBLICATIONS`), so
-    the sessions seen on R's keys are R's: no log line is needed to tell them, and none can
-    change them. Returns
+    role R's session (R's key and R's id) publish on R's keys (:data:`common.keys.PUBLICATIONS`),
+    so the sessions seen on R's keys are R's; no log line enters the map. Returns
 
     - ``sessions``: role -> the session ids seen on its keys;
     - ``shared``: session id -> the roles whose keys it published on, where more than one;
-    - ``by_topic``: topic -> its senders, each a role's name, with the session id beside it
-      where that role has several sessions or that session spoke for several roles (an id seen
-      only on keys no role owns is given as it is);
-    - ``foreign``: the topics of a role whose senders are not that role's one session, with
-      their ``by_topic`` entry.
+    - ``by_topic``: topic -> its senders, each a role's name, with the session id beside it where
+      that role has several or it spoke for several roles (an id on no role's keys as it is);
+    - ``foreign``: a role's topics whose senders are not its one session (their ``by_topic``).
     """
     sessions: dict[str, set[str]] = {}
     roles_of: dict[str, set[str]] = {}
     for topic, zids in tr.sources.items():
-        owner = keys.owner(topic)
-        if owner is not None:
-            for zid in zids:
-                sessions.setdefault(owner, set()).add(zid)
-                roles_of.setdefault(zid, set()).add(owner)
+        for zid in zids if keys.owner(topic) is not None else ():
+            sessions.setdefault(keys.owner(topic), set()).add(zid)
+            roles_of.setdefault(zid, set()).add(keys.owner(topic))
 
     def alone(zid: str) -> bool:  # the one session of the one role it published for
-        roles = roles_of.get(zid, set())
-        return len(roles) == 1 and len(sessions[next(iter(roles))]) == 1
+        return len(roles_of.get(zid, ())) == 1 and len(sessions[next(iter(roles_of[zid]))]) == 1
 
     def label(zid: str) -> str:
         roles = roles_of.get(zid)
@@ -581,6 +581,16 @@ def _session_reasons(src: dict) -> list[str]:
         out.append(f"one Zenoh session published on the keys of {len(roles)} roles: "
                    f"{', '.join(roster.name(r) for r in roles)}")
     return out
+
+
+def _stranger_reasons(src: dict, said) -> list[tuple[str, str]]:
+    """``failed``, for each role whose keys carried a session other than the id the launcher says
+    the run gave it (``zenoh_ids``): the ACL admits no other, so it did not hold."""
+    given = said.get("zenoh_ids") if isinstance(said, dict) else None
+    ids = dict(p.split("=", 1) for p in given.split("; ") if "=" in p) if isinstance(given, str) else {}
+    return [("failed", f"a Zenoh session not {roster.name(r)}'s own (id {', '.join(sorted(set(z) - {ids[r]}))[:80]}, "
+                       f"not {ids[r]}) published on {roster.name(r)}'s keys")
+            for r, z in src["sessions"].items() if r in ids and set(z) - {ids[r]}]
 
 
 def _short_topic(topic: str) -> str:

@@ -4,11 +4,15 @@ access control, so a run accepts messages only from its own authenticated roles.
 :func:`make_keystore` writes a keystore directory (mode 0700; every key 0600): the run's CA
 certificate ``ca.pem``, one certificate and key per role (``<role>.pem``, ``<role>.key``; the
 certificate's common name is the role, as spelled in :mod:`common.roster`) and ``acl.json``,
-the run's access-control section. :func:`secure` puts a role's TLS files and the ACL into its
+the run's access-control section and each role's Zenoh session id, drawn at random
+(:func:`role_ids`). :func:`secure` puts a role's id, TLS files and the ACL into its
 ``zenoh.Config``: links are TLS only (``transport/link/protocols = ["tls"]``: a plain TCP
 endpoint is refused), both ends present a certificate of the run's CA (``enable_mtls``), and
 with ``default_permission = "deny"`` each process admits, from each authenticated peer, only
-what that peer's role needs (:func:`access_control`). In a peer mesh every process carries the
+what that peer's role needs (:func:`access_control`), and only from a peer that has both the
+role's certificate (or password) and the role's session id: another session with the role's key
+is refused at ingress, and a second one with the role's id too is refused its link (Zenoh keeps
+one transport per peer id). In a peer mesh every process carries the
 ACL and checks its ingress, so no router is needed; in the router layout the router carries it
 (every client's only link is the router's).
 
@@ -24,6 +28,7 @@ import ipaddress
 import json
 import os
 import re
+import secrets
 from pathlib import Path
 
 from common import keys, roster
@@ -72,6 +77,16 @@ def _write_secret(path: Path, data: bytes) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "wb") as f:
         f.write(data)
+
+
+def new_zid() -> str:
+    """A random Zenoh session id as Zenoh accepts it in a config's ``id``: 32 lower-case hex
+    digits (16 bytes), the first not 0 (Zenoh refuses leading zeros)."""
+    return secrets.choice("123456789abcdef") + secrets.token_hex(16)[1:]
+
+
+#: A Zenoh session id as :func:`new_zid` draws it (Zenoh's own rule: hex, at most 16 bytes, no leading 0).
+_ZID = re.compile(r"^[1-9a-f][0-9a-f]{0,31}$")
 
 
 def make_keystore(directory: str | Path, run_id: str, layout: str = "peer",
@@ -123,22 +138,25 @@ def make_keystore(directory: str | Path, run_id: str, layout: str = "peer",
                                                              serialization.NoEncryption()))
         (out / f"{role}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
     # the fallback's credentials: a random password per role, and the dictionary the router checks
-    import secrets
-
     passwords = {role: secrets.token_urlsafe(24) for role in ROLES}
     for role, pw in passwords.items():
         _write_secret(out / f"{role}.password", pw.encode())
     _write_secret(out / PASSWORDS_FILE, "".join(f"{r}:{pw}\n" for r, pw in passwords.items()).encode())
     # the CA's key is not kept: nobody can make another certificate for this run
-    _write_secret(out / ACL_FILE, json.dumps({"run": run_id, "layout": layout,
-                                              "access_control": access_control(run_id)}, indent=1).encode())
+    zids = {role: new_zid() for role in ROLES}
+    _write_secret(out / ACL_FILE, json.dumps({"run": run_id, "layout": layout, "zids": zids,
+                                              "access_control": access_control(run_id, zids)}, indent=1).encode())
     return out
 
 
-def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
+def access_control(run_id: str, zids: dict[str, str], subject_key: str = "cert_common_names") -> dict:
     """The ACL every process of run ``run_id`` carries: per role, what it may send in (ingress);
     a process's own output (egress) is its own business. What a role may publish is
-    :data:`common.keys.PUBLICATIONS`; what it may listen to and ask is here."""
+    :data:`common.keys.PUBLICATIONS`; what it may listen to and ask is here.
+
+    Each role's subject is its name (``subject_key``: certificate common name, or user name)
+    *and* its session id ``zids[role]``: Zenoh matches a subject only if all its fields match,
+    so a session holding a role's key under another id gets nothing in, not even the watch."""
     root = keys.run_root(run_id)
     perms: dict[str, dict[str, list[str]]] = {
         **{a: {"declare_subscriber": [keys.all_states(run_id), keys.control(run_id), keys.clock_tick(run_id)],
@@ -151,7 +169,7 @@ def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
         for message in _PUBLISHED_WITH[how]:
             perms[role].setdefault(message, []).append(key)
     watch = [keys.all_alive(run_id), keys.all_ready(run_id), keys.all_recorded(run_id)]
-    rules, policies, subjects = [], [], []
+    rules, policies = [], []
     for role, allowed in perms.items():
         ids = []
         for message, exprs in allowed.items():
@@ -159,7 +177,6 @@ def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
             rules.append({"id": rid, "messages": [message], "flows": ["ingress"], "permission": "allow",
                           "key_exprs": exprs})
             ids.append(rid)
-        subjects.append({"id": f"role-{role}", subject_key: [role]})
         policies.append({"id": f"policy-{role}", "rules": ids, "subjects": [f"role-{role}"]})
     # everyone may watch who is alive and ready (the readiness protocol), and our own egress is free
     rules.append({"id": "watch", "messages": ["declare_liveliness_subscriber", "liveliness_query"],
@@ -167,8 +184,8 @@ def access_control(run_id: str, subject_key: str = "cert_common_names") -> dict:
     # ("**" does not match a verbatim chunk: the lockstep clock's keys are named too)
     rules.append({"id": "egress", "messages": _ALL_MESSAGES, "flows": ["egress"], "permission": "allow",
                   "key_exprs": ["**", f"{root}/@clock/**"]})
-    subjects.append({"id": "run", subject_key: list(ROLES)})
-    policies.append({"id": "policy-run", "rules": ["watch", "egress"], "subjects": ["run"]})
+    subjects = [{"id": f"role-{role}", subject_key: [role], "zids": [zids[role]]} for role in ROLES]
+    policies.append({"id": "policy-run", "rules": ["watch", "egress"], "subjects": [s["id"] for s in subjects]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -189,10 +206,33 @@ def keystore_run(keystore: str | Path) -> str:
         raise SecurityError(f"{path}: names a run id no run can have ({err})") from None
 
 
+def role_ids(keystore: str | Path) -> dict[str, str]:
+    """The Zenoh session id of each role of a keystore's run (``acl.json``'s ``zids``).
+
+    Raises
+    ------
+    SecurityError
+        The ACL is unreadable or gives no valid id to a role.
+    """
+    path = Path(keystore) / ACL_FILE
+    try:
+        zids = json.loads(path.read_text())["zids"]
+        bad = [r for r in ROLES if not (isinstance(zids.get(r), str) and _ZID.match(zids[r]))]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+        raise SecurityError(f"{path}: gives the roles no Zenoh session ids ({err}); make the keystore again") from None
+    if bad:
+        raise SecurityError(f"{path}: no valid Zenoh session id (hex, no leading 0) for role {bad[0]!r}; make the "
+                            "keystore again")
+    if len(set(zids[r] for r in ROLES)) != len(ROLES):
+        raise SecurityError(f"{path}: two roles have the same Zenoh session id; make the keystore again")
+    return {r: zids[r] for r in ROLES}
+
+
 def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=None) -> None:
     """Refuse a keystore ``roles`` cannot use, with the file and the fault in one sentence.
 
-    Checked for each of ``roles``: its files are there and its secret is readable by this user
+    Checked: the ACL names a run and gives every role its own Zenoh session id; for each of
+    ``roles``: its files are there and its secret is readable by this user
     only; with ``auth="tls"`` also that its certificate is ``ca.pem``'s, valid now (``now``, UTC,
     default the clock's), names the role as its common name, and matches its key; and, for the
     certificates of the other roles that are present (a host holds every ``.pem``), the CA, the
@@ -208,6 +248,7 @@ def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=
     if not ks.is_dir():
         raise SecurityError(f"{ks}: not a folder (a keystore is the folder triseek keystore made)")
     keystore_run(ks)
+    role_ids(ks)
     for role in roles:
         files = _role_files(ks, role, auth)
         for what, path in files.items():
@@ -273,7 +314,8 @@ def _check_certificates(ks: Path, own: set[str], now) -> None:
 
 
 def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth: str = "tls") -> None:
-    """Make ``conf`` speak only mutual TLS as ``role`` and enforce the run's ACL.
+    """Make ``conf`` speak only mutual TLS as ``role``, with the role's Zenoh session id, and
+    enforce the run's ACL.
 
     Parameters
     ----------
@@ -299,9 +341,12 @@ def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth
     files = _role_files(ks, role, auth)
     try:
         doc = json.loads(files["acl"].read_text())
-        acl = access_control(doc["run"], "usernames") if auth == "password" else doc["access_control"]
+        zids = role_ids(ks)
+        acl = access_control(doc["run"], zids, "usernames") if auth == "password" else doc["access_control"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise SecurityError(f"{files['acl']}: not a triseek ACL ({err})") from None
+    # the one id the ACL admits this role under: a respawned process is the same session to its peers
+    conf.insert_json5("id", json.dumps(zids[role]))
     if auth == "password":
         conf.insert_json5("transport/link/protocols", json.dumps(["tcp"]))
         conf.insert_json5("transport/auth/usrpwd", json.dumps({

@@ -111,6 +111,7 @@ class Launcher:
         self.netem: dict | None = None  # the link emulator's final counters (packet emulation)
         self._netem_seq = 0
         self.respawned: list[str] = []  # children started a second time (never came alive)
+        self._zids: dict[str, str] | None = None  # a secured run's session id per role (its keystore's)
         #: mutual TLS with a per-run CA and the run's ACL (common.io.security); False: plain TCP
         self.secure = secure or keystore is not None
         self._given_keystore = keystore  # made ahead (triseek keystore): used as it is, kept
@@ -188,6 +189,10 @@ class Launcher:
                                + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
             topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
         le = topo.endpoints[roster.LAUNCHER]
+        if le.keystore is not None:  # the ids the ACL admits, for the judge to hold the trace's senders to
+            from common.io.security import role_ids
+
+            self._zids = role_ids(le.keystore)
         self._session = zenoh.open(zenoh_config(le.zenoh_config, le.mode, list(le.connect), list(le.listen),
                                                 le.keystore, roster.LAUNCHER, self.auth,
                                                 LOCKSTEP_PATIENCE_S if self.scenario.run.clock == "lockstep" else None))
@@ -248,7 +253,8 @@ class Launcher:
             # SIGTERM follows at once after a run that did not finish: the outcome must be in first
             self._control.end(outcome, error, injected, self._ended_wall_s, self.scenario,
                               wait_recorded=outcome != "finished",
-                              protocol=self._coordinator.protocol() if self._coordinator is not None else None)
+                              protocol=self._coordinator.protocol() if self._coordinator is not None else None,
+                              zids=self._zids)
             if outcome != "finished":
                 return  # SIGTERM follows (tear-down); the recorder finishes the file on it
             t0 = time.monotonic()

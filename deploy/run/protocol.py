@@ -100,7 +100,8 @@ class RunControl:
                          messages.encode(messages.Log(roster.LAUNCHER, self._log_seq, 0.0, level, text)))
 
     def end(self, outcome: str, error: str | None, injected: list[str], wall_s: float | None,
-            scenario: Scenario, wait_recorded: bool = False, protocol: dict | None = None) -> None:
+            scenario: Scenario, wait_recorded: bool = False, protocol: dict | None = None,
+            zids: dict[str, str] | None = None) -> None:
         """The launcher's outcome into the trace, then ``stop``. With ``wait_recorded``, waits
         (at most :data:`OUTCOME_WAIT_S`) until the recorder holds the outcome: for a run whose
         processes are stopped right after.
@@ -115,11 +116,14 @@ class RunControl:
             Wait until the recorder holds the outcome.
         protocol : dict, optional
             The lockstep coordinator's (:meth:`~deploy.run.coordinator.Coordinator.protocol`).
+        zids : dict, optional
+            A secured run's: the Zenoh session id each role was given (the judge holds the
+            sessions seen on a role's keys to it).
         """
         watch = RecorderWatch(self.session, self.run_id, roster.LAUNCHER) if wait_recorded else None
         self.session.put(keys.diag(self.run_id, roster.LAUNCHER), messages.encode(messages.Diag(
             roster.LAUNCHER, 1, 0.0,
-            launch_outcome(outcome, error, injected, wall_s, wall_misses_explained(scenario), protocol))))
+            launch_outcome(outcome, error, injected, wall_s, wall_misses_explained(scenario), protocol, zids))))
         if watch is not None:
             watch.wait(OUTCOME_WAIT_S)
         self._control.put(messages.encode(messages.Control(roster.LAUNCHER, 2, 0.0, "stop", 0.0)))
