@@ -209,6 +209,8 @@ class Agent:
     def on_message(self, key: str, payload: bytes, recv_wall: float = 0.0) -> None:
         """Take a state from the bus: decode, validate, keep the newest per sender."""
         try:
+            if len(payload) > messages.STATE_MAX_BYTES:
+                raise messages.MessageError(f"{len(payload)} bytes, more than a state's {messages.STATE_MAX_BYTES}")
             msg = messages.decode(payload)
             if not isinstance(msg, messages.State) or msg.sender not in roster.AGENTS:
                 raise messages.MessageError(f"expected a state from an agent on {key}")

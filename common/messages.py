@@ -44,6 +44,9 @@ SCHEMAS = (STATE, FIELD_QUERY, FIELD_SAMPLE, FIELD_ERROR, CONTROL, DIAG, LOG, RE
 HEAD = ("sender", "seq", "stamp")
 #: What a :class:`Control` may command.
 CONTROL_COMMANDS = ("start", "stop")
+#: The largest state a receiver decodes (bytes): a :class:`State` is some 150 bytes, so a larger
+#: payload on a state key is no state; it is dropped and counted unread (and kept cut to this).
+STATE_MAX_BYTES = 4096
 
 
 def _json(schema: dict, **kw):

@@ -54,6 +54,7 @@ from agents.drive.superstep import Runner
 from common import keys, messages, roster
 from common.io.clock import Interrupted, LockstepClock
 from common.io.netem import FaultyTransport
+from common.io.transport import LOCKSTEP_PATIENCE_S
 from common.process_faults import Mailbox
 
 #: Wall seconds a field query may take before the run is declared broken (not a fault of the
@@ -63,6 +64,9 @@ QUERY_TIMEOUT_S = 30.0
 QUERY_RETRY_S = 0.2
 #: How often (wall s) a blocked wait looks at the stop event.
 STOP_POLL_S = 0.5
+#: Wall seconds a tick's states may still be on the wire: its peers published them before they
+#: answered, so only a link held up delays them, and a link is held up at most its patience.
+STATES_WAIT_S = LOCKSTEP_PATIENCE_S
 
 
 class LockstepError(RuntimeError):
@@ -73,15 +77,21 @@ class Arrivals:
     """The peers' states as they come off Zenoh, in order per peer, until a tick takes them.
 
     It is the ``inner`` transport of the agent's :class:`~common.io.netem.FaultyTransport`, so
-    what a tick takes goes through the network layer on the main thread, at the tick's time."""
+    what a tick takes goes through the network layer on the main thread, at the tick's time.
 
-    def __init__(self, stop: threading.Event):
-        self.stop = stop
+    Whatever comes on a peer's state key is that peer's, counted and taken in order: on a
+    secured run only the peer's session can publish there (the ACL binds the key to the peer's
+    certificate and session id). The agent then drops and counts what cannot be a state of the
+    peer's (:meth:`~agents.step.Agent.on_message`), in its place in the order, so a peer's bad
+    message never makes its receivers wait for one of its states, nor take one early.
+    ``wait_s``: how long (wall s) :meth:`take` waits for states a tick says were published."""
+
+    def __init__(self, stop: threading.Event, wait_s: float = STATES_WAIT_S):
+        self.stop, self.wait_s = stop, wait_s
         self.cond = threading.Condition()
         self.queues: dict[str, collections.deque] = {r: collections.deque() for r in roster.AGENTS}
         self.arrived = {r: 0 for r in roster.AGENTS}
         self.taken = {r: 0 for r in roster.AGENTS}
-        self.others: collections.deque = collections.deque()  # on the state keys, from no known agent
         self._callbacks: list[tuple[str, object]] = []
 
     # -- the Transport side the network layer sees ----------------------------------------
@@ -89,30 +99,39 @@ class Arrivals:
         self._callbacks.append((key_expr, callback))
 
     def on_sample(self, peer: str, key: str, payload: bytes) -> None:
-        """A Zenoh callback: ``payload`` came on ``peer``'s state key."""
+        """A Zenoh callback: ``payload`` came on ``peer``'s state key (one too large to be a
+        state is kept cut: still no state, and a flood of them holds no memory)."""
         with self.cond:
-            if messages.peek(payload)[0] == peer:
-                self.queues[peer].append((key, payload))
-                self.arrived[peer] += 1
-            else:  # garbage or a forgery: taken with the next tick, never counted as the peer's
-                self.others.append((key, payload))
+            self.queues[peer].append((key, payload[:messages.STATE_MAX_BYTES + 1]))
+            self.arrived[peer] += 1
             self.cond.notify_all()
 
     def take(self, sent: dict) -> None:
-        """Hand on, per peer, the states up to count ``sent[peer]`` (waiting for those still on
-        the wire), in role order, then whatever came from no known agent."""
+        """Hand on, per peer, the states up to count ``sent[peer]`` (waiting, at most
+        ``wait_s``, for those still on the wire), in role order.
+
+        Raises
+        ------
+        LockstepError
+            A peer's states the tick counts did not all come within ``wait_s``: the peer
+            answered for states it never sent (its receivers would wait for ever).
+        """
+        deadline = time.monotonic() + self.wait_s
         with self.cond:
-            while any(self.arrived[r] < n for r, n in sent.items() if r in self.arrived):
+            while owed := [r for r, n in sorted(sent.items()) if r in self.arrived and self.arrived[r] < n]:
                 if self.stop.is_set():
                     raise Interrupted()
-                self.cond.wait(STOP_POLL_S)
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    r = owed[0]
+                    raise LockstepError(f"the coordinator's tick says {roster.name(r)} had published {sent[r]} "
+                                        f"states; {self.arrived[r]} came in {self.wait_s:g} s")
+                self.cond.wait(min(STOP_POLL_S, left))
             batch = []
             for r in roster.AGENTS:
                 for _ in range(max(0, sent.get(r, self.taken[r]) - self.taken[r])):
                     batch.append(self.queues[r].popleft())
                 self.taken[r] = max(self.taken[r], sent.get(r, self.taken[r]))
-            batch.extend(self.others)
-            self.others.clear()
         for key, payload in batch:
             for expr, callback in self._callbacks:
                 if expr == key:

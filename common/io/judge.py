@@ -249,9 +249,10 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
     for short in audit.shortfalls(tr, scenario):
         worse("degraded", short)
     for role, d in sorted(agents.items()):
-        n, c = d.get("implausible") or 0, d.get("conflicts") or 0
-        if n or c:
-            worse("degraded", f"{roster.name(role)} dropped {n} implausible and {c} conflicting states")
+        n, c, b = d.get("implausible") or 0, d.get("conflicts") or 0, d.get("bad_messages") or 0
+        if n or c or b:
+            worse("degraded", f"{roster.name(role)} dropped {n} implausible and {c} conflicting states"
+                              + (f", and {b} malformed or oversized messages" if b else ""))
     for role, d in sorted(tr.diags.items()):
         if isinstance(d, dict) and type(d.get("unfaulted")) is int and d["unfaulted"] > 0:
             worse("degraded", f"{d['unfaulted']} messages reached {roster.name(role)} before the start and met "

@@ -28,7 +28,8 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
   all reached the same instant with one state per instant each, and goes on from there.
 
 No sleeps and no timeouts decide anything: the waits only watch for a child that died and for
-an overall wall-time limit, either of which fails the run.
+a stall -- no answer taken for :data:`STALL_S` wall seconds -- either of which fails the run,
+naming the agents whose answers are owed. A run is never cut for being long, only for stopping.
 
 An answer is taken only if it can be its role's answer to the current tick (:meth:`Coordinator._admit`):
 from a live agent, for exactly the current tick's ``seq``, the first for it, its counts not
@@ -48,7 +49,9 @@ import time
 
 from common import keys, messages, roster
 from common.faults import FaultPlan
+from agents.drive.lockstep import QUERY_TIMEOUT_S
 from common.io.netem import LinkLayer
+from common.io.transport import LOCKSTEP_PATIENCE_S
 from common.process_faults import CRASH, Cursor
 from common.roster import LINK_ENDS
 
@@ -58,6 +61,10 @@ WATCH_S = 1.0
 DONE_MAX_BYTES = 4096
 #: Sessions told apart per role's key (bounded memory): answers from more are counted together.
 SOURCES_KEPT = 16
+#: Wall seconds without an answer taken after which the run has stalled and fails: a stopped
+#: process only delays a run as long as its links' patience, and a field query is retried for
+#: :data:`agents.drive.lockstep.QUERY_TIMEOUT_S`; beyond both together nothing is coming.
+STALL_S = LOCKSTEP_PATIENCE_S + QUERY_TIMEOUT_S
 
 
 class LockstepFailed(RuntimeError):
@@ -117,6 +124,7 @@ class Coordinator:
         self._sources: dict[str, collections.Counter] = {}
         self._session_of: dict[str, str | None] = {}
         self._digest, self._hashed = hashlib.sha256(), 0
+        self._progress = time.monotonic()  # when the last answer was taken (or the first tick sent)
         self._sub = session.declare_subscriber(keys.all_clock_done(run_id), self._on_done)
 
     def close(self) -> None:
@@ -149,6 +157,7 @@ class Coordinator:
                 return
             self._hash(payload)
             self._done[role] = done
+            self._progress = time.monotonic()
             if self._over or not all(r in self._done and self._done[r].seq >= self._epoch for r in self._live):
                 return
             try:
@@ -181,6 +190,15 @@ class Coordinator:
             return None
         self._session_of.setdefault(role, source)
         return done
+
+    def _stalled(self, stall_s: float) -> str:
+        """Why the run cannot go on: who owes an answer to the current tick (lock held)."""
+        waiting = sorted(r for r in self._live if r not in self._done or self._done[r].seq < self._epoch)
+        who = [self.supervisor.describe(r) if self.supervisor is not None else roster.name(r) for r in waiting]
+        dropped = [f"{n} on {roster.name(r)}'s key" for r, n in sorted(self.dropped.items()) if n]
+        return (f"stalled at t={self._t:g} s (virtual): no answer to tick {self._epoch} from {', '.join(who)} "
+                f"for {stall_s:g} s" + (f"; answers dropped (not the current tick's, or from another session): "
+                                          f"{', '.join(dropped)}" if dropped else ""))
 
     def protocol(self) -> dict:
         """The protocol as the coordinator saw it: ``dropped``, per role's key, the answers not
@@ -284,24 +302,21 @@ class Coordinator:
         self._tick([], [], final=True)
         self._over = True
 
-    def run(self, wall_limit_s: float) -> dict:
-        """Tick until every live agent's steps are done; returns counts for the summary."""
-        deadline = time.monotonic() + wall_limit_s
+    def run(self, stall_s: float = STALL_S) -> dict:
+        """Tick until every live agent's steps are done; returns counts for the summary.
+
+        Raises :class:`LockstepFailed` when no answer was taken for ``stall_s`` wall seconds,
+        naming the agents that owe one (however long the run is: only a stop ends it)."""
         t0 = time.perf_counter()
         with self._cond:
             self._tick([], [])
+            self._progress = time.monotonic()
             while not self._over:
                 if self.supervisor is not None:
                     self.supervisor.check()
-                if time.monotonic() > deadline:
-                    waiting = sorted(r for r in self._live if r not in self._done or self._done[r].seq < self._epoch)
-                    who = [self.supervisor.describe(r) if self.supervisor is not None else roster.name(r) for r in waiting]
-                    dropped = [f"{n} on {roster.name(r)}'s key" for r, n in sorted(self.dropped.items()) if n]
-                    raise LockstepFailed(f"no answer to tick {self._epoch} from {', '.join(who)} "
-                                         f"within the run's wall-time limit ({wall_limit_s:.0f} s)"
-                                         + (f"; answers dropped (not the current tick's, or from another "
-                                            f"session): {', '.join(dropped)}" if dropped else ""))
-                self._cond.wait(WATCH_S)
+                if time.monotonic() - self._progress > stall_s:
+                    raise LockstepFailed(self._stalled(stall_s))
+                self._cond.wait(min(WATCH_S, stall_s))
         if self._error is not None:
             raise self._error if isinstance(self._error, LockstepFailed) else LockstepFailed(str(self._error))
         return {"supersteps": self.supersteps, "instants": self.instants, "early_ticks": self.early_ticks,

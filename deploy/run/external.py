@@ -11,7 +11,7 @@ from common import keys, messages, roster
 from common.io.clock import WallClock
 from common.scenario import Scenario
 from deploy.run.coordinator import Coordinator, LockstepFailed
-from deploy.run.protocol import ALIVE_TIMEOUT_S, LaunchError, RunControl, lockstep_limit
+from deploy.run.protocol import ALIVE_TIMEOUT_S, LaunchError, RunControl
 
 
 def start_external(session, run_id: str, scenario: Scenario, timeout: float = ALIVE_TIMEOUT_S, log=print) -> dict:
@@ -62,7 +62,7 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
         log(f"run {run_id}: all alive after {time.monotonic() - t0:.2f} s; started ({scenario.run.clock} clock)")
         if coordinator is not None:
             try:
-                coordinator.run(lockstep_limit(scenario))
+                coordinator.run()
             except LockstepFailed as err:
                 raise LaunchError(str(err)) from None
             finally:

@@ -35,7 +35,7 @@ from deploy.netem import netns
 from deploy.run import topology
 from deploy.run.coordinator import Coordinator, LockstepFailed
 from deploy.run.prepare import RunRefused, prepare, private_file, refusals, run_id_for, write_summary  # noqa: F401 (the run's API)
-from deploy.run.protocol import ALIVE_TIMEOUT_S, LaunchError, RunControl, lockstep_limit
+from deploy.run.protocol import ALIVE_TIMEOUT_S, LaunchError, RunControl
 from deploy.run.supervisor import ChildFailed, Supervisor
 
 #: A child not alive this long after it was started is started once more (see Launcher._wait_alive).
@@ -225,7 +225,7 @@ class Launcher:
         on it -- until every agent has finished."""
         sup = self.supervisor
         if self._coordinator is not None:
-            self.lockstep = self._coordinator.run(lockstep_limit(self.scenario))
+            self.lockstep = self._coordinator.run()
             # the agents only report and exit after the final tick -- once the recorder holds
             # their messages, then their close sends what they still queued for a process that
             # fell behind (LOCKSTEP_PATIENCE_S each)

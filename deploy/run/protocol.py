@@ -20,9 +20,6 @@ from common.scenario import Scenario
 ALIVE_TIMEOUT_S = 30.0
 #: Wall seconds between the start broadcast and the common start time t = 0.
 START_LEAD_S = 0.5
-#: Wall-time limit of a lockstep run: this plus so much per simulated second (a run far slower
-#: than a step's CPU is stuck, not slow).
-LOCKSTEP_WALL_LIMIT_S, LOCKSTEP_WALL_PER_SIM_S = 60.0, 0.5
 #: After a run that did not finish: wall seconds to wait for the recorder to hold the outcome
 #: before the processes are stopped.
 OUTCOME_WAIT_S = 5.0
@@ -30,11 +27,6 @@ OUTCOME_WAIT_S = 5.0
 
 class LaunchError(RuntimeError):
     """The run could not be started or did not finish; the text says which process and why."""
-
-
-def lockstep_limit(scenario: Scenario) -> float:
-    """The wall-time limit of a lockstep run of ``scenario`` (s)."""
-    return LOCKSTEP_WALL_LIMIT_S + LOCKSTEP_WALL_PER_SIM_S * scenario.run.duration
 
 
 def wall_misses_explained(scenario: Scenario) -> int | None:
