@@ -150,6 +150,7 @@ class AgentNode:
             status = "interrupted"
         except LockstepError as err:
             log.error("lockstep clock: %s", err)
+            agent.errors.insert(0, f"lockstep clock: {err}")  # first in the final diag (and its log line)
             status = "failed"
         agent.stats.cpu_s = time.process_time() - cpu0
         with self.lock:
