@@ -24,14 +24,15 @@ from tests.test_bad_input import inproc_trace  # noqa: F401 (a fixture: an in-pr
 from tests.test_lockstep import _plan, _Sample, _Session
 
 RUN = "insider-stall"
-#: The stall limit the tests run with (wall s: a thread of a loaded 2-core host may wait a few
+#: The stall limit the tests run with (wall s: a thread of a loaded 2-core host may wait some
 #: hundred milliseconds for the CPU, which must not count as a stall).
-STALL_S = 1.0
+STALL_S = 1.5
 
 
-def _answering(coordinator, session, stop: threading.Event, quiet: str | None, after: float):
+def _answering(coordinator, session, stop: threading.Event, quiet: str, after: float, taken: list):
     """A thread answering every tick for every agent (nothing published, each wakes 0.1 s on),
-    agent ``quiet`` only for its first ``after`` wall seconds."""
+    agent ``quiet`` only for its first ``after`` wall seconds; ``taken`` gets the wall time of
+    each answer handed in."""
     def answer():
         t0, answered = time.monotonic(), 0
         while not stop.is_set() and time.monotonic() - t0 < 30:
@@ -40,12 +41,11 @@ def _answering(coordinator, session, stop: threading.Event, quiet: str | None, a
                 continue
             tick = session.ticks[answered]
             answered += 1
-            if tick.final:
-                return
             for r in roster.AGENTS:
                 if r == quiet and time.monotonic() - t0 > after:
                     continue
                 coordinator._on_done(_Sample(RUN, messages.Done(r, tick.seq, tick.stamp, 0, tick.stamp + 0.1, False)))
+                taken.append(time.monotonic())
 
     thread = threading.Thread(target=answer, daemon=True)
     thread.start()
@@ -53,24 +53,26 @@ def _answering(coordinator, session, stop: threading.Event, quiet: str | None, a
 
 
 def test_a_run_that_stops_answering_fails_within_the_stall_limit_naming_who_owes_the_answer():
+    """Answers for two stall limits of wall time (many ticks), then none from agent 2: the run
+    is not cut while it goes on, and fails one stall limit after the last answer, naming agent 2
+    alone (agents 0 and 1 answered the tick)."""
     session = _Session()
     coordinator = Coordinator(session, RUN, _plan({}))
-    stop = threading.Event()
-    thread = _answering(coordinator, session, stop, quiet="2", after=3 * STALL_S)
+    stop, taken = threading.Event(), []
     t0 = time.monotonic()
+    thread = _answering(coordinator, session, stop, "2", 2 * STALL_S, taken)
     try:
         with pytest.raises(LockstepFailed) as err:
             coordinator.run(STALL_S)
     finally:
         stop.set()
         thread.join(5)
-    took = time.monotonic() - t0
-    # longer than the limit while it went on (never cut for its length), bounded once it stopped
-    assert 3 * STALL_S + STALL_S <= took < 3 * STALL_S + STALL_S + 2.0, took
+    failed_at = time.monotonic()
     seq = session.ticks[-1].seq
-    assert seq > 20  # it went on, tick after tick, past several stall limits
     assert str(err.value).startswith(f"stalled at t={session.ticks[-1].stamp:g} s (virtual): no answer to tick "
                                      f"{seq} from agent 2 for {STALL_S:g} s"), err.value
+    assert failed_at - t0 >= 2 * STALL_S and seq > 20  # it went on past the stall limit, tick after tick
+    assert STALL_S <= failed_at - taken[-1] < STALL_S + 2.0, failed_at - taken[-1]  # bounded once it stopped
 
 
 # -- the agent's side ---------------------------------------------------------------------------
