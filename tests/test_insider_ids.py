@@ -112,8 +112,8 @@ def test_a_keystore_whose_roles_have_no_ids_of_their_own_is_refused(tmp_path, da
 
 def test_a_session_with_a_roles_key_under_another_id_gets_nothing_in(keystore):
     """Agent 2's key, a fresh id: its states (plain, and with timestamps forged to the genuine
-    agent 2's id) and its ``alive/2`` token never reach the recorder; the genuine agent 2's do,
-    under its assigned id."""
+    agent 2's id) and its ``alive/2`` token never reach the recorder, and its subscriber gets
+    nothing; the genuine agent 2's states do, under its assigned id."""
     import zenoh
 
     ids = role_ids(keystore)
@@ -140,6 +140,7 @@ def test_a_session_with_a_roles_key_under_another_id_gets_nothing_in(keystore):
 
         assert str(forged_stamp().get_id()) == ids["2"]
         insider.liveliness().declare_token(keys.alive(RUN, "2"))
+        overheard = _Inbox(insider, keys.run_root(RUN) + "/**")  # an agent may listen to the states: not it
         for _ in range(20):
             insider.put(keys.state(RUN, "2"), b"forged-plain")
             insider.put(keys.state(RUN, "2"), b"forged-stamped",
@@ -153,6 +154,10 @@ def test_a_session_with_a_roles_key_under_another_id_gets_nothing_in(keystore):
         assert {p for _k, p, _s in got} == {b"genuine-first", b"genuine-after"}, {p for _k, p, _s in got}
         assert {s for _k, _p, s in got} == {ids["2"]}
         assert alive == [], alive  # not even its token: a subject is a name and an id, never a name alone
+        rec.put(keys.state(RUN, "0"), b"for-agents")  # (as if relayed: the recorder may send anything out)
+        time.sleep(SETTLE_S)
+        heard = {p for _k, p, _s in overheard.got} - {b"forged-plain", b"forged-stamped", b"forged-log"}  # (its own)
+        assert heard == set(), heard  # nor anything out: its subscriber was refused
     finally:
         for s in reversed(opened):
             s.close()
