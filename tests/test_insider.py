@@ -214,3 +214,23 @@ def test_answers_from_a_second_session_with_agent_2s_key_never_reach_the_coordin
     assert protocol["dropped"] == {} and protocol["foreign"] == {}, protocol
     _scenario, ref = _assert_same_as_inproc(out, tmp_path)  # every position, bit for bit
     assert summary["final_error_m"] == ref.verdict.final_error_m  # the judge of the in-process run's own messages
+
+
+def test_with_the_roles_ids_given_an_answer_from_another_session_is_dropped_even_before_the_roles_first():
+    """The launcher of a secured run hands the coordinator the roles' ids: an answer from any
+    other session is dropped and counted as foreign, even one that comes before the role's
+    first answer (with no ids given it would be taken as the role's session)."""
+    zids = {r: f"{r}-genuine" for r in roster.AGENTS}
+    session = _Session()
+    coordinator = Coordinator(session, RUN, _plan({}), zids=zids)
+    coordinator._tick([], [])
+    coordinator._on_done(_Sample("2", _done(1, 0.0, 1, sender="2"), FORGER))  # well formed, first, not agent 2's
+    assert coordinator.dropped == {"2": 1} and len(session.ticks) == 1
+    for r in roster.AGENTS:
+        coordinator._on_done(_Sample(r, _done(1, 0.0, 1, sender=r), zids[r]))
+    assert session.ticks[-1].seq == 2 and coordinator._error is None
+    assert coordinator.protocol()["foreign"] == {"2": 1}
+    for r in roster.AGENTS:  # and the ids given are the roles' from the start: the next tick too
+        coordinator._on_done(_Sample(r, messages.encode(messages.Done(r, 2, 0.0, 1, 0.1, False)), zids[r]))
+    assert session.ticks[-1].seq == 3 and session.ticks[-1].stamp == 0.1 and coordinator._error is None
+    assert coordinator.dropped == {"2": 1}

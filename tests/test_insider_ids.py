@@ -38,8 +38,7 @@ def _open(ks, role, connect=(), listen=(), zid=None, mode="peer", auth="tls"):
     """A session with ``role``'s credentials, under the role's id or ``zid``."""
     import zenoh
 
-    conf = zenoh_config(None, mode, list(connect), list(listen), ks, role, auth)
-    conf.insert_json5("timestamping/enabled", "true")  # as every triseek session (deploy/zenoh/*.json5)
+    conf = zenoh_config(None, mode, list(connect), list(listen), ks, role, auth)  # (stamped: secure())
     if zid is not None:
         conf.insert_json5("id", json.dumps(zid))
     return zenoh.open(conf)

@@ -345,8 +345,11 @@ def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth
         acl = access_control(doc["run"], zids, "usernames") if auth == "password" else doc["access_control"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise SecurityError(f"{files['acl']}: not a triseek ACL ({err})") from None
-    # the one id the ACL admits this role under: a respawned process is the same session to its peers
+    # the one id the ACL admits this role under: a respawned process is the same session to its
+    # peers; and stamped, whatever a config file says: the coordinator and the judge tell a
+    # role's session by the id in its samples' timestamps
     conf.insert_json5("id", json.dumps(zids[role]))
+    conf.insert_json5("timestamping/enabled", "true")
     if auth == "password":
         conf.insert_json5("transport/link/protocols", json.dumps(["tcp"]))
         conf.insert_json5("transport/auth/usrpwd", json.dumps({

@@ -33,7 +33,8 @@ naming the agents whose answers are owed. A run is never cut for being long, onl
 
 An answer is taken only if it can be its role's answer to the current tick (:meth:`Coordinator._admit`):
 from a live agent, for exactly the current tick's ``seq``, the first for it, its counts not
-going back, and from the one Zenoh session that gave the role's first answer taken. Every other
+going back, and from the role's one Zenoh session -- the id its keystore gave it (which the ACL
+already holds its key to), else the session of its first answer taken. Every other
 answer is dropped and counted, and the counts and a digest of every tick sent and answer taken
 go into the launcher's outcome (:meth:`Coordinator.protocol`): an answer from someone else with a
 role's key can neither end, skip nor hold a wait, and the judge says it was there.
@@ -91,9 +92,13 @@ class Coordinator:
         The launcher's children, to signal and watch; ``None`` for processes started by hand.
     say : callable
         ``say(text, level)``: the run's log.
+    zids : dict, optional
+        A secured run's Zenoh session id per role (its keystore's): each agent's answers are
+        taken from that session only. Without it, from the session of its first answer taken.
     """
 
-    def __init__(self, session, run_id: str, plan: FaultPlan, supervisor=None, say=lambda text, level="INFO": None):
+    def __init__(self, session, run_id: str, plan: FaultPlan, supervisor=None, say=lambda text, level="INFO": None,
+                 zids: dict[str, str] | None = None):
         import zenoh
 
         self.run_id, self.plan, self.supervisor, self.say = run_id, plan, supervisor, say
@@ -122,7 +127,7 @@ class Coordinator:
         # the session of each agent's first answer taken; what was sent and taken, hashed
         self.dropped: collections.Counter = collections.Counter()
         self._sources: dict[str, collections.Counter] = {}
-        self._session_of: dict[str, str | None] = {}
+        self._session_of: dict[str, str | None] = {r: zids[r] for r in roster.AGENTS} if zids else {}
         self._digest, self._hashed = hashlib.sha256(), 0
         self._progress = time.monotonic()  # when the last answer was taken (or the first tick sent)
         self._sub = session.declare_subscriber(keys.all_clock_done(run_id), self._on_done)
@@ -172,7 +177,8 @@ class Coordinator:
 
         A live agent answers each tick once, with the tick's ``seq`` (its half never answers a
         tick twice nor one it has not had: :mod:`agents.drive.lockstep`), and its counts of states
-        published never go back; the role's session is the one of its first answer taken."""
+        published never go back; the role's session is the id given to it, else the one of its
+        first answer taken."""
         seen = self._sources.setdefault(role, collections.Counter())
         seen[source if source in seen or len(seen) < SOURCES_KEPT else "..."] += 1
         if role not in self._live or len(payload) > DONE_MAX_BYTES:
