@@ -530,7 +530,7 @@ def test_an_insider_with_a_roles_key_gets_nothing_into_a_run_under_its_own_id_or
     from tests.conftest import ROOT
     from tests.zenoh_util import kill_run, wait_for
 
-    run_id, duration = "insider-1", 100.0
+    run_id, duration = "insider-1", 200.0
     copies = []  # agent 2's states, bit for bit: the lockstep run equals the in-process one
     run_inproc(with_overrides(load("paper-field1"), {"run.duration": duration}), run_id=run_id,
                tap=lambda key, payload, _t: copies.append(payload) if key == keys.state(run_id, "2") else None)
@@ -540,28 +540,32 @@ def test_an_insider_with_a_roles_key_gets_nothing_into_a_run_under_its_own_id_or
     proc = subprocess.Popen(_run_argv(out, "--duration", str(duration), "--keystore", str(ks)), cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     insiders = []
-    sent = 0
+    sent = [0, 0]
     try:
         wait_for(lambda: (out / "agent2.log").exists() and "alive" in (out / "agent2.log").read_text(), 60, "agent 2")
         endpoints = {}
         for p in json.loads((out / "processes.json").read_text()):
             argv = open(f"/proc/{p['pid']}/cmdline").read().split("\0")
             endpoints[p["role"]] = argv[argv.index("--listen") + 1]
-        for zid in (new_zid(), ids["2"]):  # its own id, and agent 2's (while agent 2 is linked)
+        def insider(zid):
             conf = zenoh_config(ROOT / "deploy" / "zenoh" / "peer.json5", "peer",
                                 [endpoints["recorder"], endpoints["2"]], [], ks, "2")
             conf.insert_json5("id", json.dumps(zid))
-            insiders.append(zenoh.open(conf))
+            return zenoh.open(conf)
+
+        insiders.append(insider(new_zid()))  # an id of its own; then agent 2's, while agent 2 is linked
         genuine = bytes.fromhex(ids["2"])[::-1]  # a timestamp id's bytes: the id's, little-endian
         forged = messages.encode(messages.Log("2", 1, 0.0, "INFO", f"Zenoh session {insiders[0].zid()}"))
         while proc.poll() is None:
-            for insider in insiders:
-                insider.put(keys.log(run_id, "2"), forged)
+            for n, session in enumerate(insiders):
+                session.put(keys.log(run_id, "2"), forged)
                 for payload in copies[::10]:
-                    insider.put(keys.state(run_id, "2"), payload)
-                    insider.put(keys.state(run_id, "2"), payload,
+                    session.put(keys.state(run_id, "2"), payload)
+                    session.put(keys.state(run_id, "2"), payload,
                                 timestamp=zenoh.Timestamp(datetime.datetime.now(datetime.timezone.utc), genuine))
-                    sent += 2
+                    sent[n] += 2
+            if len(insiders) == 1:
+                insiders.append(insider(ids["2"]))
             time.sleep(0.05)
         stdout, stderr = proc.communicate(timeout=120)
     finally:
@@ -569,7 +573,7 @@ def test_an_insider_with_a_roles_key_gets_nothing_into_a_run_under_its_own_id_or
             insider.close()
         kill_run(proc, out)
     assert proc.returncode == 0, stderr[-2000:]
-    assert sent > 0, "the insiders never published"
+    assert len(insiders) == 2 and all(sent), f"the insiders published {sent} messages: the run ended first"
     assert str(insiders[0].zid()) != ids["2"] == str(insiders[1].zid())
     summary = json.loads(stdout)
     assert summary["status"] == "ok", summary["reasons"]
