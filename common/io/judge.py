@@ -32,6 +32,8 @@ from common.ideal import ideal_run
 from common.io import audit
 from common.process_faults import ProcessSchedule
 from common.io.trace import TraceContents, host_lateness
+from common.io.trace.links import last_step, link_stats, run_steps
+from common.io.trace.tables import StateTable
 
 STATUSES = ("ok", "degraded", "interrupted", "failed")
 #: A wall-clock run whose unexplained deadline misses exceed this fraction of agent-steps is degraded.
@@ -252,9 +254,9 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
                               "no link fault")
 
     # the numbers
-    states = checked["states"].get(roster.LEADER, {})
-    steps = max(states) if states else None
-    final_error = (float(np.linalg.norm(np.array(states[steps].position, dtype=float) - scenario.source))
+    states = checked["states"][roster.LEADER]
+    steps = int(states.steps[-1]) if len(states) else None
+    final_error = (float(np.linalg.norm(np.array(states.positions[-1], dtype=float) - scenario.source))
                    if steps is not None else None)
     if final_error is not None and not math.isfinite(final_error):
         final_error = None
@@ -360,12 +362,6 @@ def _protocol_reason(said: dict) -> str | None:
 # -- what of the content can be the run's ------------------------------------------------------
 
 
-def last_step(scenario) -> int:
-    """The run's last step ``N = duration / dt`` (its agents step ``0 .. N``)."""
-    ratio = scenario.run.duration / scenario.run.dt
-    return int(round(ratio)) if math.isfinite(ratio) else 2**63
-
-
 def _count(value, limit: int | None = None) -> bool:
     return type(value) is int and value >= 0 and (limit is None or value <= limit)
 
@@ -376,10 +372,10 @@ def checked_content(tr: TraceContents, scenario, findings: list[str]) -> dict:
     n = last_step(scenario)
     states, beyond = {}, {}
     for role in roster.AGENTS:
-        held = tr.states.get(role, {})
-        states[role] = {k: s for k, s in held.items() if k <= n}
+        held = tr.states.get(role) or StateTable()
+        states[role] = held.upto(n)
         if len(states[role]) != len(held):
-            beyond[role] = min(k for k in held if k > n)
+            beyond[role] = int(held.steps[len(states[role])])
     for role, first in beyond.items():
         findings.append(f"{len(tr.states[role]) - len(states[role])} states of {roster.name(role)} for steps beyond "
                         f"the run's last ({n}), the first for step {first}: not used")
@@ -388,10 +384,9 @@ def checked_content(tr: TraceContents, scenario, findings: list[str]) -> dict:
                         "their step (the first is kept)")
     for (topic, schema), count in sorted(tr.misplaced.items()):
         findings.append(f"{count} messages {schema} on {topic}, which is not their sender's key: not used")
-    steps, odd_rows = {}, 0
-    for role, rows in tr.steps.items():
-        steps[role] = {k: r for k, r in rows.items() if k <= n and r.queries <= n + 1}
-        odd_rows += len(rows) - len(steps[role])
+    steps, odd_rows = run_steps(tr, n), 0
+    for role, rows in steps.items():
+        odd_rows += len(tr.steps[role]) - len(rows)
     if odd_rows:
         findings.append(f"{odd_rows} step rows of receive reports for steps beyond the run's last ({n}) or with more "
                         "field queries than a run of that length makes: not used")
@@ -432,95 +427,6 @@ def _packets(tr: TraceContents, findings: list[str]) -> dict | None:
 
 def _number(v) -> bool:
     return type(v) in (int, float) and math.isfinite(v)
-
-
-# -- links -----------------------------------------------------------------------------------
-
-
-# -- links -----------------------------------------------------------------------------------
-
-
-def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = None) -> tuple[dict, dict]:
-    """``({"i->j": stats}, {"i->j": delays array})`` from the receivers' own reports.
-
-    Lost = messages the sender sent on the link that the receiver never got: for states, the
-    steps the sender reports as published (up to the receiver's own last step but one: the last
-    step only measures and publishes, nobody waits for the others' last states); for queries,
-    up to the number the agent reports having issued; for replies, one per query the field
-    service took from that agent.
-
-    A row that cannot be a message of the run -- from a sender that is no process of the run,
-    or (given the ``scenario``) with a sequence number or a time no run of its length has -- is
-    left out, and ``findings`` says how many."""
-    n = last_step(scenario) if scenario is not None else None
-    span = None
-    if scenario is not None:
-        d = scenario.run.duration
-        span = (-(d + 3600.0), 2 * d + 3600.0)  # generous: wall-clock runs stamp around their start
-    ends = set(roster.LINK_ENDS)
-    rows_by_link: dict[tuple[str, str], list] = {}
-    odd = {"sender": [], "seq": 0, "time": 0}
-    for receiver, rows in tr.received.items():
-        for row in rows:
-            if row.sender not in ends or row.sender == receiver:  # the receiver is one (the trace reader sees to it)
-                odd["sender"].append((row.sender, receiver))
-            elif n is not None and row.seq > n + 1:
-                odd["seq"] += 1
-            elif span is not None and not (span[0] <= row.sent_s <= span[1] and span[0] <= row.recv_s <= span[1]):
-                odd["time"] += 1
-            else:
-                rows_by_link.setdefault((row.sender, receiver), []).append(row)
-    if findings is not None:
-        if odd["sender"]:
-            sender, receiver = odd["sender"][0]
-            findings.append(f"{len(odd['sender'])} receive-report rows name a sender that is no link of the run "
-                            f"(e.g. {sender[:40]!r} in {roster.name(receiver)}'s): not used")
-        if odd["seq"]:
-            findings.append(f"{odd['seq']} receive-report rows have a sequence number beyond what a {n}-step run "
-                            "sends: not used")
-        if odd["time"]:
-            findings.append(f"{odd['time']} receive-report rows have times no message of the run can have: not used")
-    steps = {r: {k: row for k, row in s.items() if n is None or (k <= n and row.queries <= n + 1)}
-             for r, s in tr.steps.items()}
-    field_got: dict[str, set] = {}
-    for (sender, receiver), rows in rows_by_link.items():
-        if receiver == roster.FIELD:
-            field_got.setdefault(sender, set()).update(row.seq for row in rows)
-    published = {r: {k for k, row in s.items() if row.published} for r, s in steps.items()}
-    queries = {r: max((row.queries for row in s.values()), default=0) for r, s in steps.items()}
-    last = {r: max(s) for r, s in steps.items() if s}
-    states = {r: {k for k in held if n is None or k <= n} for r, held in tr.states.items()}
-    links, delays = {}, {}
-    for sender, receiver in sorted(rows_by_link):
-        rows = rows_by_link[(sender, receiver)]
-        first: dict[int, float] = {}
-        for _frm, seq, sent, recv in rows:
-            if seq not in first:
-                first[seq] = recv - sent
-        got = set(first)
-        if receiver == roster.FIELD or sender == roster.FIELD:
-            # queries and replies are numbered 1, 2, ...: the highest known count, counted not listed
-            known = queries.get(sender, 0) if receiver == roster.FIELD else len(field_got.get(receiver, ()))
-            top = max(max(got), known)
-            expected, lost = top, top - sum(1 for s in got if 1 <= s <= top)
-        else:
-            sent_steps = published.get(sender) or states.get(sender, set())
-            upto = last.get(receiver, max(sent_steps, default=0))
-            want = {k for k in sent_steps if k <= upto - 1} | got
-            expected, lost = len(want), len(want - got)
-        d = np.fromiter(first.values(), dtype=float)
-        link = f"{sender}->{receiver}"
-        delays[link] = d
-        links[link] = {
-            "expected": expected,
-            "delivered": len(got),
-            "lost": lost,
-            "duplicates": len(rows) - len(first),
-            "delay_p50_s": float(np.percentile(d, 50)),
-            "delay_p99_s": float(np.percentile(d, 99)),
-            "delay_max_s": float(d.max()),
-        }
-    return links, delays
 
 
 # -- who sent it ------------------------------------------------------------------------------

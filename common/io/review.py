@@ -38,6 +38,7 @@ import numpy as np
 from common import roster
 from common.io.judge import judged, sources
 from common.io.trace import TraceContents, TraceError, read_trace
+from common.io.trace.tables import StateTable, StepTable
 
 WITHIN_RADII = (1.0, 0.3)
 
@@ -82,7 +83,7 @@ def _review(tr: TraceContents, scenario, path: Path, with_series: bool) -> dict:
     verdict, seen = judged(tr, scenario)
     checked, delays = seen["checked"], seen["delays"]
     out = {"trace": str(path), "truncated": tr.truncated, "complete": tr.integrity.complete, **_summary(tr)}
-    metrics, series = _metrics(tr, scenario, checked, path, seen["ideal"])
+    metrics, series = _metrics(tr, scenario, checked, path, seen["ideal"], with_series)
     out.update(metrics)
     out["packets"] = seen["packets"]  # packet emulation: the link emulator's last counters (None otherwise)
     out["sources"] = sources(tr)
@@ -139,10 +140,29 @@ def _summary(tr: TraceContents) -> dict:
 
 
 def _positions(states: dict, role: str) -> tuple[np.ndarray, np.ndarray]:
-    held = states.get(role, {})
-    steps = np.array(sorted(held), dtype=np.int64)
-    pos = np.array([held[k].position for k in steps], dtype=float).reshape(-1, 2)
-    return steps, pos
+    held = states.get(role) or StateTable()
+    return held.steps.astype(np.int64), np.asarray(held.positions, dtype=float).reshape(-1, 2)
+
+
+#: Rows of the formation error computed at once (its temporaries are a few times this many floats).
+_BLOCK = 1 << 16
+
+
+def _formation_error(held: list[StateTable], formation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The steps where all three agents' states are in the trace, and the formation error
+    ``‖(x_1 − x_0 − d_1, x_2 − x_0 − d_2)‖`` (m) at each."""
+    common = held[0].steps
+    for h in held[1:]:
+        if not np.array_equal(common, h.steps):
+            common = np.intersect1d(common, h.steps, assume_unique=True)
+    at = [None if np.array_equal(common, h.steps) else np.searchsorted(h.steps, common) for h in held]
+    out = np.empty(common.size)
+    for lo in range(0, common.size, _BLOCK):
+        hi = min(lo + _BLOCK, common.size)
+        p = [h.positions[lo:hi] if i is None else h.positions[i[lo:hi]] for h, i in zip(held, at)]
+        out[lo:hi] = np.linalg.norm(np.concatenate([p[1] - p[0] - formation[0], p[2] - p[0] - formation[1]], axis=1),
+                                    axis=1)
+    return common, out
 
 
 def _first_within(t: np.ndarray, err: np.ndarray, radius: float) -> float | None:
@@ -150,7 +170,9 @@ def _first_within(t: np.ndarray, err: np.ndarray, radius: float) -> float | None
     return float(t[hit[0]]) if hit.size else None
 
 
-def _metrics(tr: TraceContents, scenario, checked: dict, path: Path, ideal: tuple) -> tuple[dict, dict]:
+def _metrics(tr: TraceContents, scenario, checked: dict, path: Path, ideal: tuple,
+             with_series: bool = True) -> tuple[dict, dict]:
+    """The review's metrics, and (``with_series``) the time series behind them for the plots."""
     dt, source = scenario.run.dt, scenario.source
     states = checked["states"]
     steps0, x0 = _positions(states, roster.LEADER)
@@ -167,29 +189,27 @@ def _metrics(tr: TraceContents, scenario, checked: dict, path: Path, ideal: tupl
         deviation = np.linalg.norm(x0 - ideal_x0, axis=1)
 
     # formation error at the steps where all three states are in the trace
-    common_steps = sorted(set.intersection(*(set(states.get(r, {})) for r in roster.AGENTS)))
-    formation = np.asarray(scenario.formation)
-    f_err = np.full(len(common_steps), np.nan)
-    for n, k in enumerate(common_steps):
-        p = [np.array(states[r][k].position) for r in roster.AGENTS]
-        f_err[n] = np.linalg.norm(np.concatenate([p[1] - p[0] - formation[0], p[2] - p[0] - formation[1]]))
+    common_steps, f_err = _formation_error([states.get(r) or StateTable() for r in roster.AGENTS],
+                                           np.asarray(scenario.formation))
 
     grad_series, grad_stats = {}, {}
     steps = checked["steps"]
-    last_step = {r: max(s) for r, s in steps.items() if s}  # only measures: never a g
-    leader_at = dict(zip(steps0.tolist(), x0))
     for role in roster.AGENTS:
-        mine = steps.get(role, {})
-        without = sum(1 for k, r in mine.items() if r.gx is None and k != last_step.get(role))
-        rows = [r for k, r in sorted(mine.items()) if r.gx is not None and k in leader_at]
-        if not rows:
+        c = steps[role].columns() if role in steps else StepTable().columns()
+        k, has_g = c["step"].astype(np.int64), ~np.isnan(c["gx"])
+        # the last step only measures: never a g
+        without = int(np.count_nonzero(~has_g[:-1]))
+        at = np.searchsorted(steps0, k)
+        rows = has_g & (at < steps0.size) & (steps0[np.minimum(at, steps0.size - 1)] == k)
+        if not rows.any():
             grad_stats[role] = {"peak": None, "median": None, "final": None, "steps_without_estimate": without}
             continue
-        k = np.array([r.step for r in rows])
-        g = np.array([[r.gx, r.gy] for r in rows], dtype=float)
-        true_g = scenario.field.gradient(np.array([leader_at[s] for s in k]))
+        k = k[rows]
+        g = np.stack([c["gx"][rows], c["gy"][rows]], axis=1)
+        true_g = scenario.field.gradient(x0[at[rows]])
         e = np.linalg.norm(g - true_g, axis=1)
-        grad_series[role] = (k * dt, e, np.linalg.norm(true_g, axis=1))
+        if with_series:
+            grad_series[role] = (k * dt, e, np.linalg.norm(true_g, axis=1))
         grad_stats[role] = {"peak": float(e.max()), "median": float(np.median(e)), "final": float(e[-1]),
                             "steps_without_estimate": without}
 
@@ -210,7 +230,9 @@ def _metrics(tr: TraceContents, scenario, checked: dict, path: Path, ideal: tupl
         "bound_reason": bound.get("reason"),
         "bound_status": bound.get("status"),
     }
-    series = {"t": t0, "error": err, "x0": x0, "ideal": ref, "formation_t": np.array(common_steps) * dt,
+    if not with_series:
+        return metrics, {}
+    series = {"t": t0, "error": err, "x0": x0, "ideal": ref, "formation_t": common_steps.astype(np.int64) * dt,
               "formation_error": f_err, "gradient": grad_series,
               "positions": {r: _positions(states, r) for r in roster.AGENTS}}
     return metrics, series

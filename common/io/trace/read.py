@@ -13,19 +13,24 @@ from common.io.trace.format import TRACE_FORMAT, TraceError, ns, short
 from common.io.trace.integrity import Integrity
 from common.io.trace.records import mapped
 from common.io.trace.scan import Scan
+from common.io.trace.tables import ReceivedTable, StateTable, StepTable
 
 
 @dataclass
 class TraceContents:
-    """Decoded contents of a trace, as review, the summary and the tests need them."""
+    """Decoded contents of a trace, as review, the summary and the tests need them.
+
+    What grows with the run -- the states, the step rows, the receive-report rows -- is held in
+    numpy columns (:mod:`common.io.trace.tables`), a few bytes a row; everything else is a few
+    entries per process or per channel. :meth:`settle` folds what was taken into the columns."""
 
     metadata: dict = field(default_factory=dict)  # ``triseek`` and ``triseek.end`` merged
-    states: dict = field(default_factory=lambda: defaultdict(dict))  # sender -> step -> State
+    states: dict = field(default_factory=lambda: defaultdict(StateTable))  # sender -> step -> State
     diags: dict = field(default_factory=dict)  # agent -> stats
     service_diags: dict = field(default_factory=dict)  # another process (the field service) -> stats
     netem: dict | None = None  # the link emulator's last counters (packet emulation)
-    received: dict = field(default_factory=lambda: defaultdict(list))  # receiver -> [from, seq, sent_s, recv_s]
-    steps: dict = field(default_factory=lambda: defaultdict(dict))  # agent -> step -> [k, x, y, gx, gy, age]
+    received: dict = field(default_factory=lambda: defaultdict(ReceivedTable))  # receiver -> [ReceivedRow]
+    steps: dict = field(default_factory=lambda: defaultdict(StepTable))  # agent -> step -> StepRow
     logs: list = field(default_factory=list)  # (log_ns, sender, level, text)
     counts: dict = field(default_factory=lambda: defaultdict(int))  # topic -> messages
     time_range: dict = field(default_factory=dict)  # topic -> [first, last] log_time ns
@@ -44,6 +49,16 @@ class TraceContents:
     attached_scenario: str | None = None
     #: metadata keys read from records with no checksum (an older triseek's): nothing vouches for them
     unverified_metadata: set = field(default_factory=set)
+
+    def settle(self) -> TraceContents:
+        """Fold the rows taken into the tables' columns, and the conflicts they hold into
+        :attr:`conflicts`; returns ``self``."""
+        for table in (*self.states.values(), *self.steps.values(), *self.received.values()):
+            table.settle()
+        for sender, table in self.states.items():
+            if table.conflicts:
+                self.conflicts[sender] = table.conflicts
+        return self
 
 
 def read_trace(path: str | Path, decode_views: bool = False) -> TraceContents:
@@ -94,7 +109,7 @@ def read_trace(path: str | Path, decode_views: bool = False) -> TraceContents:
         if integ.status == "truncated":
             raise TraceError(f"{path}: the file ends before any message of the run (a recorder killed at the start?)")
         raise TraceError(f"{path}: the trace holds no messages of the run (an empty trace)")
-    return out
+    return out.settle()
 
 
 def _metadata_of(out: TraceContents, records: dict, scan: Scan, path: Path) -> None:
@@ -163,10 +178,15 @@ class Collector:
     a trace's -- what the in-process world hands to the judge."""
 
     def __init__(self, engine: str):
-        self.contents = TraceContents(metadata={"engine": engine})
+        self._contents = TraceContents(metadata={"engine": engine})
+
+    @property
+    def contents(self) -> TraceContents:
+        """What was added so far, settled."""
+        return self._contents.settle()
 
     def add(self, key: str, payload: bytes, t: float) -> None:
-        _take(self.contents, key, _Message(ns(t), payload))
+        _take(self._contents, key, _Message(ns(t), payload))
 
 
 class _Message:
@@ -196,18 +216,11 @@ def _take(out: TraceContents, topic: str, msg) -> None:
         out.misplaced[(topic, messages.SCHEMA_OF[type(decoded)])] += 1  # on another's key: not the run's data
         return
     if isinstance(decoded, messages.State):
-        held = out.states[decoded.sender]
-        old = held.get(decoded.step)
-        if old is None or (old.gradient is None and decoded.gradient is not None
-                           and (old.position, old.measurement) == (decoded.position, decoded.measurement)):
-            held[decoded.step] = decoded
-        elif (old.position, old.measurement) != (decoded.position, decoded.measurement) or (
-                old.gradient is not None and decoded.gradient not in (None, old.gradient)):
-            out.conflicts[decoded.sender] += 1  # never silently preferred to the first (as the agents do)
+        out.states[decoded.sender].add(decoded)  # the first for its step kept (:class:`StateTable`)
     elif isinstance(decoded, messages.Report):
         out.received[decoded.sender].extend(decoded.received)
-        for row in decoded.steps:
-            out.steps[decoded.sender][row.step] = row
+        if decoded.steps:
+            out.steps[decoded.sender].extend(decoded.steps)
     elif isinstance(decoded, messages.Diag):
         (out.diags if roster.is_agent(decoded.sender) else out.service_diags)[decoded.sender] = decoded.stats
     elif isinstance(decoded, messages.Netem):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mmap
 import struct
 import zlib
 from collections import defaultdict
@@ -13,6 +14,9 @@ from common.io.trace.records import (ATTACHMENT, ATTACHMENT_INDEX, CHANNEL, CHUN
                                      METADATA_INDEX, SCHEMA, STATISTICS, SUMMARY_OFFSET, Cursor, Malformed,
                                      decompress, next_verified)
 from common.io.trace.summary import Index, footer_index, summary_at
+
+#: A mapped file's pages are released behind the reader in steps of this many bytes.
+_RELEASE_BYTES = 8 << 20
 
 
 class Scan:
@@ -49,6 +53,8 @@ class Scan:
         self._bad_at: dict = {}  # chunk offset -> BadChunk
         self._last_chunk: BadChunk | None = None  # the chunk just read, if bad (its message indexes follow it)
         self._data_crc_failed = False
+        self._crc, self._crc_at = 0, 0  # the CRC of the bytes before ``_crc_at``
+        self._released = 0  # the bytes before this one are released from memory (a mapped file's)
 
     # -- entry -----------------------------------------------------------------------------
     def is_mcap(self) -> bool:
@@ -68,6 +74,7 @@ class Scan:
         limit = self.index.summary_start if self.index is not None else self.n
         pos = 8
         while pos < limit:
+            self._passed(pos)
             end = pos + 9 + struct.unpack_from("<Q", self.buf, pos + 1)[0] if pos + 9 <= limit else None
             if end is None or end > limit:  # its header or its body runs past the data section
                 pos = self._short(pos, limit)
@@ -273,8 +280,23 @@ class Scan:
         self.data_end = end
         if crc == 0:
             self.integrity.unchecked("the data section as a whole: no CRC (written by an older triseek)")
-        elif zlib.crc32(self.buf[:pos]) != crc:
+        elif self._passed(pos) != crc:
             self._data_crc_failed = True
+
+    def _passed(self, pos: int) -> int:
+        """Every byte before ``pos`` is read (``pos`` never goes back): the data section's CRC
+        taken on to it, and a mapped file's pages behind it released, so that reading a trace
+        holds a bounded part of it in memory. Returns the CRC of the bytes before ``pos``."""
+        if pos > self._crc_at:
+            with memoryview(self.buf) as view:
+                self._crc = zlib.crc32(view[self._crc_at:pos], self._crc)
+            self._crc_at = pos
+        release = getattr(self.buf, "madvise", None) if hasattr(mmap, "MADV_DONTNEED") else None
+        if release is not None and pos - self._released >= _RELEASE_BYTES:
+            upto = pos - pos % mmap.PAGESIZE
+            release(mmap.MADV_DONTNEED, self._released, upto - self._released)
+            self._released = upto
+        return self._crc
 
     # -- after the data section ---------------------------------------------------------------
     def _tail(self) -> None:
