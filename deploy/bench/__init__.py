@@ -2,6 +2,7 @@
 
 - :mod:`~deploy.bench.core` -- in-process: the ideal solve, the batch RK4, the LMI solve;
 - :mod:`~deploy.bench.trace` -- the recorder and ``review --json`` on a whole trace;
+- :mod:`~deploy.bench.reading` -- the summary's and the review's memory and time per simulated hour;
 - :mod:`~deploy.bench.bare` -- bare Zenoh, the baseline of the distributed figures: a ping-pong
   between two processes and a run's traffic at a run's pace;
 - :mod:`~deploy.bench.host` -- what the host does to a run: stalled sleeps, waking, stolen CPU,
@@ -22,6 +23,7 @@ import importlib
 _HOMES = {
     "median_time": "core", "run_core": "core",
     "run_trace": "trace",
+    "run_reading": "reading",
     "RAW_ROLES": "bare", "RAW_RUN_ID": "bare", "ping_pong": "bare", "raw_run": "bare",
     "ThreadCPU": "host", "host_steal": "host", "sleep_stalls": "host", "wake_penalty": "host",
     "run_distributed": "system", "run_lockstep": "system", "run_security": "system",

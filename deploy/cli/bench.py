@@ -11,7 +11,7 @@ def cmd_bench(args) -> int:
     # in the order of the part argument's choices, which is the order results are printed in
     parts = {"core": bench.run_core, "trace": bench.run_trace, "lockstep": bench.run_lockstep,
              "zenoh": bench.run_distributed, "security": bench.run_security, "netem": bench.run_netem,
-             "sweep": bench.run_sweeps}
+             "sweep": bench.run_sweeps, "reading": bench.run_reading}
     result = {part: measure(quick=args.quick) for part, measure in parts.items() if args.part in ("all", part)}
     if args.json:
         print(to_json(result))
@@ -29,13 +29,15 @@ def _add_bench(subparsers) -> None:
     p = subparsers.add_parser("bench", help="benchmarks: the core and the distributed runtime")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
-    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "security", "netem", "sweep"],
+    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "security", "netem", "sweep",
+                                                 "reading"],
                    default="all",
                    help="core (ideal, batch, LMI), trace (recorder throughput, review time), lockstep (virtual "
                         "time over Zenoh against the in-process engine), zenoh (wall clock: latency, launch, "
                         "misses, CPU and host lateness by time_scale), security (mutual TLS and the ACL against "
                         "--insecure), netem (the packet emulator against a veth "
-                        "pair; root) or sweep (5x5x3 in-process, 3x3 Zenoh); "
+                        "pair; root), sweep (5x5x3 in-process, 3x3 Zenoh) or reading (the summary's and "
+                        "review's memory and time per simulated hour); "
                         "default all")
     p.set_defaults(func=cmd_bench)
 
