@@ -11,7 +11,10 @@ One module per concern, each importing only those before it:
 - :mod:`~common.io.trace.records`, :mod:`~common.io.trace.summary`, :mod:`~common.io.trace.scan`
   -- MCAP at the byte level: record bodies, the summary section, and the one pass over a file
   that checks every CRC and checksum before using what it covers;
+- :mod:`~common.io.trace.tables` -- the rows that grow with a run (states, step rows, receive
+  rows) as numpy columns, and as the mappings of decoded messages;
 - :mod:`~common.io.trace.read` -- :func:`read_trace`, decoding into :class:`TraceContents`;
+- :mod:`~common.io.trace.links` -- the per-link table, computed on those columns;
 - :mod:`~common.io.trace.recovery` -- :func:`recover` (``triseek trace recover``).
 
 Integrity: MCAP gives chunks and attachments a CRC, the summary section one in the footer, and
