@@ -222,3 +222,23 @@ def test_a_runs_folder_and_trace_are_private(tmp_path):
     finally:
         kill_run(proc, out)
         shutil.rmtree(parent, ignore_errors=True)
+
+
+def test_group_readable_shares_a_finished_run_with_the_group_only_and_follows_no_link(tmp_path):
+    from deploy.cli import build_parser
+    from deploy.run.prepare import share_with_group
+
+    out, outside = tmp_path / "run", tmp_path / "outside"
+    out.mkdir(mode=0o700)
+    outside.write_text("x")
+    outside.chmod(0o600)
+    for name in ("trace.mcap", "summary.json"):
+        (out / name).write_text("x")
+        (out / name).chmod(0o600)
+    (out / "link").symlink_to(outside)
+    share_with_group(out)
+    assert _mode(out) == 0o750
+    assert {n: _mode(out / n) for n in ("trace.mcap", "summary.json")} == {"trace.mcap": 0o640, "summary.json": 0o640}
+    assert _mode(outside) == 0o600  # the link was not followed
+    args = build_parser().parse_args(["run", "paper-field1", "--group-readable"])
+    assert args.group_readable and not build_parser().parse_args(["run", "paper-field1"]).group_readable

@@ -102,6 +102,10 @@ def _launch(args, scenario, path, out, run) -> int:
     except KeyboardInterrupt:
         raise _NotStarted from None
     result = launcher.run()
+    if args.group_readable:
+        from deploy.run.prepare import share_with_group
+
+        share_with_group(out)
     summary = result.summary
     if args.json:
         print(to_json(summary))
@@ -244,6 +248,9 @@ def _add_run(subparsers) -> None:
     p.add_argument("--from-trace", metavar="TRACE", type=in_file, help="re-run the experiment of a trace (its stored scenario)")
     p.add_argument("--out", metavar="DIR", type=out_folder, help="run folder (default runs/<name>-<time>/)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--group-readable", action="store_true",
+                   help="when the run ends, let your group read its folder (0750, files 0640); "
+                        "by default only you can (0700, 0600)")
     p.add_argument("--clock", choices=CLOCKS, help="lockstep: virtual time agreed over Zenoh, exact whatever the "
                    "host's load (the default); wall: real time x --time-scale (default: the scenario's)")
     p.add_argument("--time-scale", type=positive, help="simulated seconds per wall second (wall clock)")

@@ -78,6 +78,19 @@ def private_file(path, flags: int) -> int:
     return os.open(path, flags, 0o600)
 
 
+def share_with_group(out_dir: Path) -> None:
+    """Let the owner's group read a finished run's folder (``triseek run --group-readable``):
+    the folder 0750, each regular file in it 0640; links are not followed. Never other users."""
+    fd = os.open(out_dir, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+    try:
+        os.fchmod(fd, 0o750)
+        for entry in os.scandir(fd):
+            if entry.is_file(follow_symlinks=False):
+                os.chmod(entry.name, 0o640, dir_fd=fd)  # the folder is the owner's alone: no swap
+    finally:
+        os.close(fd)
+
+
 class RunRefused(LaunchError):
     """A run that :func:`refusals` refuses; raised by :func:`prepare` before anything is made."""
 
