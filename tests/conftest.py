@@ -1,4 +1,5 @@
 import os
+import subprocess
 import sys
 import tomllib
 from pathlib import Path
@@ -8,12 +9,48 @@ from hypothesis import HealthCheck, settings
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "deploy" / "scenarios"
+#: The ``triseek`` command run through this interpreter (a real OS process).
+TRISEEK = [sys.executable, "-m", "deploy.cli"]
 
 # Derandomised in CI so a red run can be reproduced; no deadlines on a shared 2-core machine.
 settings.register_profile("ci", derandomize=True, deadline=None, max_examples=60,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("dev", deadline=None, max_examples=100)
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+
+def triseek_run(out: Path, *args: str, timeout: float = 180, env: dict | None = None) -> tuple[int, str, str]:
+    """``triseek run ARGS --out OUT --json`` as a real process: its exit code, stdout and stderr.
+    The launcher and every child it recorded are stopped by PID however the wait ends."""
+    from tests.zenoh_util import kill_run
+
+    proc = subprocess.Popen(TRISEEK + ["run", *args, "--out", str(out), "--json"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+        return proc.returncode, stdout, stderr
+    finally:
+        kill_run(proc, out)
+
+
+#: xdist groups (``--dist loadgroup``: a group's tests run one after another on one worker).
+#: Tests that start CPU hogs, and the wall-clock runs that count deadline misses or time a
+#: reaction, share one: a hog never runs beside a run whose timing it would spoil.
+CPU_GROUP = "cpu"
+#: Namespaces, TUN devices and the netem cleanup of a dead launcher's leftovers: one at a time.
+PACKET_GROUP = "packet"
+
+
+def pytest_collection_modifyitems(config, items):
+    """A module's tests that share a module-scoped fixture go to one xdist worker, so the fixture
+    (a campaign of runs, a fuzzed corpus) is built once, not once per worker."""
+    for item in items:
+        if item.get_closest_marker("xdist_group"):
+            continue
+        info = getattr(item, "_fixtureinfo", None)
+        defs = [] if info is None else [d for ds in info.name2fixturedefs.values() for d in ds]
+        if any(d.scope in ("module", "package", "session") and d.baseid for d in defs):
+            item.add_marker(pytest.mark.xdist_group(f"module:{item.module.__name__}"))
 
 
 @pytest.fixture
@@ -24,5 +61,5 @@ def field1_doc() -> dict:
 
 @pytest.fixture
 def triseek_cmd() -> list[str]:
-    """The ``triseek`` command run through this interpreter (a real OS process)."""
-    return [sys.executable, "-m", "deploy.cli"]
+    """:data:`TRISEEK`, for tests that take it as a fixture."""
+    return list(TRISEEK)

@@ -16,7 +16,6 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -27,10 +26,9 @@ from agents.inproc import run_inproc
 from common.io.trace import read_trace
 from common.scenario import load_scenario
 from deploy.run.launcher import remove_stale_keystores
-from tests.conftest import ROOT
+from tests.conftest import ROOT, TRISEEK
 from tests.zenoh_util import kill_run, still_running, wait_for
 
-TRISEEK = [sys.executable, "-m", "deploy.cli"]
 #: simulated s: long enough that the run still goes at ACT_AFTER_S (200 s took 3.9-4.9 s of wall
 #: time on the lockstep clock here on 2026-12-18, 2.3 s on 2026-12-20)
 DURATION = 500.0
@@ -146,6 +144,7 @@ def exact_error():
             for d in (DURATION, OVER_THE_END_DURATION)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("role,sig", CASES)
 def test_fault_campaign(campaign, exact_error, role, sig):
     r = campaign[(role, sig)]
@@ -207,6 +206,7 @@ def test_a_stopped_child_is_named_as_stopped(tmp_path):
         child.proc.wait(10)
 
 
+@pytest.mark.root
 @pytest.mark.skipif(os.geteuid() != 0, reason="mounting a small tmpfs needs root (CI runs as root)")
 def test_a_full_disk_is_a_clear_error_and_leaves_a_readable_trace(tmp_path):
     """--out on a 1 MiB tmpfs: the recorder runs out of space mid-run. Expected: exit 1, the

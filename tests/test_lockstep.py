@@ -21,20 +21,12 @@ from common.io.trace import read_trace
 from common.scenario import load_scenario, to_toml
 from deploy.run.coordinator import Coordinator
 from deploy.study.sweep import load_sweep
-from tests.conftest import ROOT
-from tests.zenoh_util import kill_run
-
-TRISEEK = [sys.executable, "-m", "deploy.cli"]
+from tests.conftest import CPU_GROUP, ROOT, triseek_run
 
 
 def _run(out, *args, timeout=180):
-    proc = subprocess.Popen(TRISEEK + ["run", *args, "--out", str(out), "--json"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        stdout, stderr = proc.communicate(timeout=timeout)
-    finally:
-        kill_run(proc, out)
-    assert proc.returncode == 0, stdout + stderr
+    code, stdout, stderr = triseek_run(out, *args, timeout=timeout)
+    assert code == 0, stdout + stderr
     return json.loads(stdout)
 
 
@@ -82,7 +74,7 @@ def test_a_fault_free_lockstep_run_is_the_euler_recursion(tmp_path, layout, mode
     np.testing.assert_allclose(dist, ideal.euler(scenario), rtol=0, atol=1e-9)
 
 
-def _corner_docs(field1_doc):
+def _corner_docs():
     """The shipped sweep's corner points (smallest and largest delay x loss), on a shorter run,
     and the largest with the delay compensation (the states' velocities cross Zenoh too)."""
     sweep = load_sweep(ROOT / "deploy" / "sweeps" / "delay-loss.toml")
@@ -97,17 +89,16 @@ def _corner_docs(field1_doc):
     yield f"d{delay:g}-l{loss:g}-predict", doc
 
 
-def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, field1_doc):
-    # one after another: two at a time gained 4 s and, once in a clean-clone CI run, hung a
-    # launcher (docs/robustness.md)
-    for name, doc in _corner_docs(field1_doc):
-        path = tmp_path / f"{name}.toml"
-        path.write_text(to_toml(doc))
-        out = tmp_path / name
-        summary = _run(out, str(path))
-        assert summary["clock"] == "lockstep", summary
-        assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], (name, summary["lockstep"])
-        _assert_same_as_inproc(out, tmp_path)
+@pytest.mark.parametrize("name", [name for name, _doc in _corner_docs()])
+def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, name):
+    doc = dict(_corner_docs())[name]
+    path = tmp_path / f"{name}.toml"
+    path.write_text(to_toml(doc))
+    out = tmp_path / name
+    summary = _run(out, str(path))
+    assert summary["clock"] == "lockstep", summary
+    assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], (name, summary["lockstep"])
+    _assert_same_as_inproc(out, tmp_path)
 
 
 def _crash_and_pause_doc(field1_doc):
@@ -160,6 +151,8 @@ def test_faults_at_one_instant_are_applied_in_the_schedules_order_in_both_worlds
     _assert_same_as_inproc(out, tmp_path)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group(CPU_GROUP)
 def test_two_cpu_hogs_beside_a_lockstep_run_change_nothing(tmp_path, field1_doc):
     """Under load, and with process faults only: between the faults the agents go through the
     instants on their own (no tick per step), and still see what the in-process agents see."""

@@ -9,7 +9,6 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -21,10 +20,9 @@ from common.faults import FaultPlan, LinkSpec, Links, Partition
 from common.io.trace import read_trace
 from deploy.netem import netns
 from deploy.netem.emulator import Emulator, LinkState
-from tests.conftest import ROOT
+from tests.conftest import PACKET_GROUP, ROOT, TRISEEK
 from tests.zenoh_util import kill_run, still_running, wait_for
 
-TRISEEK = [sys.executable, "-m", "deploy.cli"]
 
 
 def _needs_root():
@@ -172,6 +170,9 @@ def _agent_links(trace_path: Path):
     return tr, out
 
 
+@pytest.mark.root
+@pytest.mark.packet
+@pytest.mark.xdist_group(PACKET_GROUP)
 def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path):
     """The issue's check: 50 ms + 10 % packet loss each way on the agents' links."""
     _needs_root()
@@ -207,6 +208,9 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
     assert 0.045 < delays[len(delays) // 2] < 0.08  # near 50 ms: nothing retransmitted
 
 
+@pytest.mark.root
+@pytest.mark.packet
+@pytest.mark.xdist_group(PACKET_GROUP)
 def test_router_and_clients_each_in_their_own_namespace(tmp_path):
     """The several-hosts layout on emulated links: router, field, recorder and agents each in a
     namespace, every message through the emulator."""
@@ -219,6 +223,9 @@ def test_router_and_clients_each_in_their_own_namespace(tmp_path):
     assert not any(a in "012" and b in "012" for a, _, b in (k.partition("->") for k in links))  # all via the router
 
 
+@pytest.mark.root
+@pytest.mark.packet
+@pytest.mark.xdist_group(PACKET_GROUP)
 def test_a_sigkilled_packet_mode_launcher_leaves_no_namespace_or_process(tmp_path):
     _needs_root()
     out = tmp_path / "killed"
@@ -253,6 +260,9 @@ def test_a_sigkilled_packet_mode_launcher_leaves_no_namespace_or_process(tmp_pat
     assert read_trace(out / "trace.mcap").states["0"], "the recorder finished its trace"
 
 
+@pytest.mark.root
+@pytest.mark.packet
+@pytest.mark.xdist_group(PACKET_GROUP)
 def test_netem_cleanup_removes_what_a_dead_launcher_left(tmp_path):
     _needs_root()
     dead = subprocess.Popen(["true"])
@@ -268,6 +278,9 @@ def test_netem_cleanup_removes_what_a_dead_launcher_left(tmp_path):
             subprocess.run(["ip", "netns", "del", name], timeout=30)
 
 
+@pytest.mark.root
+@pytest.mark.packet
+@pytest.mark.xdist_group(PACKET_GROUP)
 def test_without_the_privilege_packet_mode_exits_2_with_one_line(tmp_path):
     _needs_root()  # as root, drop the two capabilities for the child
     done = subprocess.run(["setpriv", "--bounding-set", "-net_admin,-sys_admin", "--inh-caps", "-net_admin,-sys_admin",

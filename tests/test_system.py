@@ -24,24 +24,18 @@ from common.scenario import load_scenario, parse_scenario, to_toml
 from common.io.trace import read_trace
 from common.io.judge import VERDICT_FIELDS
 from common.io.review import review
-from tests.conftest import ROOT
+from tests.conftest import CPU_GROUP, ROOT, TRISEEK, triseek_run
 from tests.zenoh_util import kill_run, still_running, wait_for
 
-TRISEEK = [sys.executable, "-m", "deploy.cli"]
 SUMMARY_KEYS = {"scenario", "run_id", "trace", "final_error_m", "ideal_final_error_m", "steps",
                 "deadline_misses", "wall_s", "time_scale", "status", "processes"}
 
 
 def _run(out, *args, timeout=120):
-    proc = subprocess.Popen(TRISEEK + ["run", *args, "--out", str(out), "--json"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        stdout, stderr = proc.communicate(timeout=timeout)
-        return proc.returncode, stdout, stderr
-    finally:
-        kill_run(proc, out)
+    return triseek_run(out, *args, timeout=timeout)
 
 
+@pytest.mark.xdist_group(CPU_GROUP)
 @pytest.mark.parametrize("layout,mode", [("peer", "local"), ("router", "leader")])
 def test_wall_clock_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, mode):
     # The equality is promised only for runs without a missed deadline. A host stall longer
@@ -206,6 +200,7 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
                 p.wait(10)
 
 
+@pytest.mark.xdist_group(CPU_GROUP)
 def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its_trace(tmp_path):
     out = tmp_path / "run"
     code, stdout, stderr = _run(out, "paper-field1", "--duration", "20", "--time-scale", "5", "--clock", "wall")
@@ -283,6 +278,7 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
     assert np.array_equal(a.initial, b.initial) and a.run.seed == b.run.seed and a.field == b.field
 
 
+@pytest.mark.xdist_group(CPU_GROUP)
 def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_completes(tmp_path):
     out = tmp_path / "run"
     ts = 10.0
@@ -368,6 +364,7 @@ def test_a_crashed_follower_ends_a_distributed_run_degraded_with_a_readable_trac
     assert tr.diags["0"]["peers_gone"] == 1
 
 
+@pytest.mark.xdist_group(CPU_GROUP)
 def test_a_wall_run_carries_out_the_process_fault_schedule_with_signals(tmp_path, field1_doc):
     """The wall world executes the one schedule (common/process_faults.py) as timers on the run's
     clock: SIGSTOP and SIGCONT for a pause, SIGKILL for a crash."""
@@ -388,6 +385,7 @@ def test_a_wall_run_carries_out_the_process_fault_schedule_with_signals(tmp_path
     assert max(tr.states["2"]) > 150 and max(tr.states["1"]) < 130  # agent 2 resumed; agent 1 is gone
 
 
+@pytest.mark.xdist_group(CPU_GROUP)
 def test_a_wall_run_that_misses_its_deadlines_says_degraded(tmp_path):
     """Two CPU hogs and a pace no host keeps (0.2 ms of wall per step): the run measured the
     host, so it must not say ok; the host's lateness measured in the run is in the summary."""
