@@ -1,8 +1,10 @@
 """A fault campaign: SIGKILL and SIGSTOP of each role of a real run, the launcher included.
 
 Every case is a `triseek run` (real processes, real Zenoh on loopback, the lockstep clock) with
-one process killed, or stopped for longer than Zenoh's default 10 s lease and then continued,
-while the agents are stepping. Asserted for each: the run's status and reason say what happened
+one process killed, or stopped for longer than the lease its links would have without the lockstep
+clock's patience and then continued, while the agents are stepping. Most stops outlast a short
+lease given to every process of the run (``TRISEEK_ZENOH_LEASE_S``); one outlasts Zenoh's own
+10 s default. Asserted for each: the run's status and reason say what happened
 (a stopped process on virtual time only delays the run, so its result must be exactly the
 in-process run's), no process of the run and no port it listened on is left after a bounded
 wait, and `triseek review` reads the trace.
@@ -24,6 +26,7 @@ import pytest
 
 from agents.inproc import run_inproc
 from common.io.trace import read_trace
+from common.io.transport import LEASE_ENV
 from common.scenario import load_scenario
 from deploy.run.launcher import remove_stale_keystores
 from tests.conftest import ROOT, TRISEEK
@@ -36,9 +39,14 @@ DURATION = 500.0
 #: killed recorder has left a trace with messages in it.
 ACT_AFTER_S = 2.0
 STEPS = 5000  # DURATION / dt
-#: Longer than Zenoh's default lease (10 s): without the lockstep clock's patience the stopped
-#: process's links would be torn down and the run lost.
-STOP_S = 11.0
+#: The lease every process of a short-stop case is given instead of Zenoh's 10 s
+#: (:data:`~common.io.transport.LEASE_ENV`), and a stop three times as long: without the lockstep
+#: clock's patience, in any process, the stopped process's links would be torn down and the run
+#: lost, as with the 10 s lease.
+SHORT_LEASE_S, SHORT_STOP_S = 1.0, 3.0
+#: The case stopped against Zenoh's own lease (no LEASE_ENV): for longer than its 10 s. The field
+#: service: a stopped one is also what makes the agents' queries go unanswered and be asked again.
+REAL_LEASE_CASE, REAL_STOP_S = ("field", "SIGSTOP"), 11.0
 CASES = [(role, sig) for sig in ("SIGKILL", "SIGSTOP") for role in ("launcher", "recorder", "field", "1")]
 CASES.append(("launcher-at-launch", "SIGKILL"))  # as soon as it has started its first children
 #: The recorder stopped from the agents' start until well after they finished: Zenoh's close
@@ -86,8 +94,11 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
     out = tmp / f"{role}-{sig}"
     over = role == OVER_THE_END
     duration = OVER_THE_END_DURATION if over else DURATION
+    short = sig == "SIGSTOP" and not over and (role, sig) != REAL_LEASE_CASE
+    env = {**os.environ, LEASE_ENV: str(SHORT_LEASE_S)} if short else {k: v for k, v in os.environ.items()
+                                                                       if k != LEASE_ENV}
     proc = subprocess.Popen(TRISEEK + ["run", "paper-field1", "--duration", str(duration), "--out", str(out), "--json"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     pids: dict = {}
     try:
         if role == "launcher-at-launch":
@@ -100,7 +111,7 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
         target = proc.pid if role.startswith("launcher") else pids["recorder" if over else role]
         os.kill(target, getattr(signal, sig))
         if sig == "SIGSTOP":
-            time.sleep(OVER_THE_END_STOP_S if over else STOP_S)
+            time.sleep(OVER_THE_END_STOP_S if over else SHORT_STOP_S if short else REAL_STOP_S)
             try:  # (the premise of OVER_THE_END: the agents finished while it was stopped)
                 finished = all("finished:" in (out / f"agent{i}.log").read_text() for i in "012")
             finally:
@@ -125,10 +136,11 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
 def campaign(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("campaign")
     try:
-        # the stops (11-16 s of nothing each) first; three at a time (five at once gained 4 s
-        # and, once in a clean-clone CI run, two runs chose the same free port: docs/robustness.md)
+        # the stops (3-16 s of nothing each) first, longest first; three at a time (five at once
+        # once had two runs choose the same free port: docs/robustness.md)
         with ThreadPoolExecutor(3) as pool:
-            futures = {case: pool.submit(_case, tmp, *case) for case in sorted(CASES, key=lambda c: c[1] != "SIGSTOP")}
+            first = sorted(CASES, key=lambda c: (c[1] != "SIGSTOP", c[0] != OVER_THE_END, c != REAL_LEASE_CASE))
+            futures = {case: pool.submit(_case, tmp, *case) for case in first}
             return {case: f.result() for case, f in futures.items()}
     finally:
         remove_stale_keystores()  # the killed launcher's

@@ -128,3 +128,66 @@ def test_two_processes_choosing_ports_at_once_never_choose_the_same():
         for p in procs:
             p.kill()
             p.wait(10)
+
+
+#: A child that holds a liveliness token on a session listening on argv[1]'s endpoint, then waits.
+_TOKEN_HOLDER = """
+import sys, time
+import zenoh
+from common.io.transport import zenoh_config
+with zenoh.open(zenoh_config(None, "peer", [], [sys.argv[1]])) as s:
+    token = s.liveliness().declare_token("triseek-test/lease/holder")
+    print("ready", flush=True)
+    time.sleep(60)
+"""
+
+
+def _lease_ms(conf) -> int:
+    return int(conf.get_json("transport/link/tx/lease"))
+
+
+def test_the_lease_the_environment_sets_is_what_a_stopped_peer_is_measured_against(monkeypatch):
+    """``TRISEEK_ZENOH_LEASE_S`` (the campaign's short stops outlast it, tests/test_campaign.py)
+    is the lease of real links: a peer stopped for three such leases is seen gone, which with
+    Zenoh's 10 s lease it would not be; a session that asks for patience keeps its own."""
+    import os
+    import queue
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import zenoh
+
+    from common.io.transport import LEASE_ENV, base_lease_s, zenoh_config
+    from deploy.run.topology import free_port
+    from tests.conftest import ROOT
+
+    monkeypatch.delenv(LEASE_ENV, raising=False)
+    assert base_lease_s() is None and _lease_ms(zenoh_config()) == 10000
+    for bad in ("0", "-1", "nan", "inf", "1e9", "soon"):
+        with pytest.raises(ValueError, match=LEASE_ENV):
+            base_lease_s({LEASE_ENV: bad})
+    monkeypatch.setenv(LEASE_ENV, "1")
+    assert _lease_ms(zenoh_config()) == 1000
+    assert _lease_ms(zenoh_config(patience_s=60.0)) == 60000
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    child = subprocess.Popen([sys.executable, "-c", _TOKEN_HOLDER, endpoint], cwd=ROOT, stdout=subprocess.PIPE,
+                             text=True, env={**os.environ, LEASE_ENV: "1"})
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        events = queue.Queue()
+        with zenoh.open(zenoh_config(None, "peer", [endpoint], [])) as s:
+            sub = s.liveliness().declare_subscriber("triseek-test/lease/**", lambda sample: events.put(sample.kind),
+                                                    history=True)
+            assert events.get(timeout=10) == zenoh.SampleKind.PUT
+            os.kill(child.pid, signal.SIGSTOP)
+            t0 = time.monotonic()
+            assert events.get(timeout=3.0) == zenoh.SampleKind.DELETE  # three leases of 1 s
+            assert time.monotonic() - t0 >= 0.5  # the lease's doing, not an exit
+            sub.undeclare()
+    finally:
+        os.kill(child.pid, signal.SIGCONT)
+        child.kill()
+        child.wait(10)

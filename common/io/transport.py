@@ -141,6 +141,35 @@ def use_one_runtime() -> None:
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
 
 
+#: Environment variable: wall seconds of the link lease of every session that asks for no
+#: patience, instead of Zenoh's default (10 s). A run's children inherit the launcher's
+#: environment, so one setting reaches every process of the run, the launcher's own session
+#: included; a fault test can then outlast the lease in seconds.
+LEASE_ENV = "TRISEEK_ZENOH_LEASE_S"
+#: The leases :data:`LEASE_ENV` may ask for (s): Zenoh sends keep-alives every quarter lease.
+LEASE_RANGE_S = (0.2, 3600.0)
+
+
+def base_lease_s(environ=None) -> float | None:
+    """The lease (s) :data:`LEASE_ENV` asks for in ``environ`` (default ``os.environ``), or
+    ``None``: Zenoh's default. Raises ``ValueError`` naming the variable for a value that is
+    not a number in :data:`LEASE_RANGE_S`."""
+    import math
+    import os
+
+    text = (os.environ if environ is None else environ).get(LEASE_ENV, "").strip()
+    if not text:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    lo, hi = LEASE_RANGE_S
+    if not lo <= value <= hi:
+        raise ValueError(f"{LEASE_ENV}={text!r}: expected wall seconds in [{lo:g}, {hi:g}]")
+    return value
+
+
 def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
                  connect: list[str] | None = None, listen: list[str] | None = None,
                  keystore: str | Path | None = None, role: str | None = None, auth: str = "tls",
@@ -165,7 +194,8 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
         ``"tls"`` or ``"password"`` (with ``keystore``).
     patience_s : float, optional
         Wall seconds of the link lease and of how long a blocked put waits before the link is
-        closed (:data:`LOCKSTEP_PATIENCE_S`); ``None`` keeps Zenoh's defaults.
+        closed (:data:`LOCKSTEP_PATIENCE_S`); ``None`` keeps Zenoh's defaults, but for the
+        lease :data:`LEASE_ENV` may set (:func:`base_lease_s`).
     """
     import zenoh
 
@@ -188,6 +218,8 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
         conf.insert_json5("transport/link/tx/lease", str(int(patience_s * 1000)))
         conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
                           str(int(patience_s * 1e6)))
+    elif (lease_s := base_lease_s()) is not None:
+        conf.insert_json5("transport/link/tx/lease", str(int(lease_s * 1000)))
     if keystore is not None:
         from common.io.security import secure
 
