@@ -33,6 +33,26 @@ def triseek_run(out: Path, *args: str, timeout: float = 180, env: dict | None = 
         kill_run(proc, out)
 
 
+def triseek_main(capsys, *args: str) -> tuple[int, str, str]:
+    """``deploy.cli.main(ARGS)`` in this process: its exit code (argparse's ``SystemExit``
+    included), stdout and stderr. A warning it raised counts as a stderr line, as a real
+    process would print it; an exception it raises fails the test, as a traceback would."""
+    import warnings
+
+    from deploy.cli import main
+
+    capsys.readouterr()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            code = main(list(args))
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else 2
+    out, err = capsys.readouterr()
+    err += "".join(f"{w.category.__name__}: {w.message}\n" for w in caught)
+    return code, out, err
+
+
 #: xdist groups (``--dist loadgroup``: a group's tests run one after another on one worker).
 #: Tests that start CPU hogs, and the wall-clock runs that count deadline misses or time a
 #: reaction, share one: a hog never runs beside a run whose timing it would spoil.

@@ -1,4 +1,5 @@
-"""The ``triseek`` command as a user runs it: real processes, JSON out."""
+"""The ``triseek`` command: a few runs as a user runs it (real processes, JSON out), and its
+exit codes and messages through ``deploy.cli.main(argv)`` in this process."""
 
 import json
 import os
@@ -6,13 +7,20 @@ import subprocess
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, triseek_main
 
 
 def _run(cmd, *args):
     proc = subprocess.run(cmd + list(args), capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     return proc.stdout
+
+
+def _main(capsys, *args) -> str:
+    """``triseek ARGS`` in this process: its stdout, with exit code 0 asserted."""
+    code, out, err = triseek_main(capsys, *args)
+    assert code == 0, err
+    return out
 
 
 def test_ideal_json_and_plot(triseek_cmd, tmp_path):
@@ -23,8 +31,8 @@ def test_ideal_json_and_plot(triseek_cmd, tmp_path):
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
 
 
-def test_ideal_batch_json(triseek_cmd):
-    out = json.loads(_run(triseek_cmd, "ideal", "--batch", "64", "--seed", "5", "--duration", "400", "--json"))
+def test_ideal_batch_json(capsys):
+    out = json.loads(_main(capsys, "ideal", "--batch", "64", "--seed", "5", "--duration", "400", "--json"))
     assert out["runs"] == 64 and out["seed"] == 5
     fe = out["final_error_m"]
     assert fe["min"] <= fe["median"] <= fe["max"] < 1.0
@@ -41,21 +49,21 @@ def test_bound_json_keys(triseek_cmd):
 
 
 @pytest.mark.parametrize("args", [["--lambda", "0"], ["--lambda", "0.01", "--best-lambda"], ["--gh", "x"]])
-def test_bad_arguments_exit_2(triseek_cmd, args):
-    proc = subprocess.run(triseek_cmd + ["bound"] + args, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+def test_bad_arguments_exit_2(capsys, args):
+    code, _out, err = triseek_main(capsys, "bound", *args)
+    assert code == 2 and err.strip()
 
 
 @pytest.mark.parametrize("args", [
     ["--batch", "5", "--dt", "1", "--duration", "0.4"],
     ["--batch", "5", "--seed", "-1"],
 ])
-def test_bad_batch_arguments_exit_2(triseek_cmd, args):
-    proc = subprocess.run(triseek_cmd + ["ideal"] + args, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr and proc.stderr.strip()
+def test_bad_batch_arguments_exit_2(capsys, args):
+    code, _out, err = triseek_main(capsys, "ideal", *args)
+    assert code == 2 and err.strip()
 
 
-def test_as_given_orientation_that_breaks_assumption2(triseek_cmd, tmp_path, field1_doc):
+def test_as_given_orientation_that_breaks_assumption2(capsys, tmp_path, field1_doc):
     """r2* on the other side of x0x1 than x2(0): R(t) must pass through singular."""
     from tests.test_scenario import _dump
 
@@ -63,9 +71,8 @@ def test_as_given_orientation_that_breaks_assumption2(triseek_cmd, tmp_path, fie
     field1_doc["formation"]["r2"] = [0.2, -0.3464101615137755]
     path = tmp_path / "flip.toml"
     path.write_text(_dump(field1_doc))
-    proc = subprocess.run(triseek_cmd + ["ideal", str(path)], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert "singular" in proc.stderr and "as_given" in proc.stderr
+    code, _out, err = triseek_main(capsys, "ideal", str(path))
+    assert code == 2 and "singular" in err and "as_given" in err
 
 
 def test_lemma1_bound_is_null_without_assumption2(tmp_path, field1_doc):
@@ -81,9 +88,9 @@ def test_lemma1_bound_is_null_without_assumption2(tmp_path, field1_doc):
     assert rep["lemma1_lower_bound"] is None
 
 
-def test_text_output_never_prints_python_none(triseek_cmd):
+def test_text_output_never_prints_python_none(capsys):
     # 20 s: never within 0.3 m of the source, so time_to_within has an absent value
-    out = _run(triseek_cmd, "ideal", "paper-field1", "--duration", "20")
+    out = _main(capsys, "ideal", "paper-field1", "--duration", "20")
     assert "None" not in out and "0.3=-" in out, out
 
 
@@ -120,19 +127,23 @@ def _strict(text):
     return json.loads(text, parse_constant=refuse)
 
 
-def test_bound_text_and_json(triseek_cmd):
+def test_bound_text_and_json(capsys):
     """The text output once raised on a numpy float64 (`value == []`); JSON is strict."""
-    out = _run(triseek_cmd, "bound", "paper-field1", "--gh", "0.01")
+    out = _main(capsys, "bound", "paper-field1", "--gh", "0.01")
     assert "bound_m" in out and "alpha2_star" in out
-    rep = _strict(_run(triseek_cmd, "bound", "paper-field1", "--json"))
+    rep = _strict(_main(capsys, "bound", "paper-field1", "--json"))
     assert rep["bound_m"] is None and rep["reason"]
 
 
 def _one_error_line(proc, path):
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
-    assert str(path) in lines[0] and "runs/" not in lines[0].replace(str(path), ""), lines[0]
-    return lines[0]
+    return _named(lines[0], path)
+
+
+def _named(line, path):
+    assert str(path) in line and "runs/" not in line.replace(str(path), ""), line
+    return line
 
 
 def _tree(root):
@@ -204,17 +215,17 @@ def test_a_run_folder_is_one_plain_path_component():
             _run_folder(run_id)
 
 
-def test_the_batch_step_is_checked_against_rk4(triseek_cmd, tmp_path, field1_doc):
+def test_the_batch_step_is_checked_against_rk4(capsys, tmp_path, field1_doc):
     from tests.test_scenario import _dump
 
     field1_doc["gains"]["k1"] = 10.0  # k1 dt = 1 at the file's dt: valid
     path = tmp_path / "stiff.toml"
     path.write_text(_dump(field1_doc))
-    proc = subprocess.run(triseek_cmd + ["ideal", str(path), "--batch", "4", "--duration", "5", "--dt", "0.3"],
-                          capture_output=True, text=True, timeout=120)
-    line = _one_error_line(proc, path)
+    code, _out, err = triseek_main(capsys, "ideal", str(path), "--batch", "4", "--duration", "5", "--dt", "0.3")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    line = _named(err.strip(), path)
     assert "(with --duration 5, --dt 0.3): gains.k1: expected k1 dt <= 2.785" in line, line
-    assert _strict(_run(triseek_cmd, "ideal", str(path), "--batch", "4", "--duration", "5", "--dt", "0.2",
+    assert _strict(_main(capsys, "ideal", str(path), "--batch", "4", "--duration", "5", "--dt", "0.2",
                         "--json"))["runs"] == 4
 
 
@@ -229,11 +240,9 @@ def test_an_ideal_past_its_time_limit_is_one_line(monkeypatch, capsys):
     assert "within 0.01 s of wall time" in err[0]
 
 
-def test_bound_with_delay_and_margin(triseek_cmd):
+def test_bound_with_delay_and_margin(capsys):
     def run(*args):
-        p = subprocess.run(triseek_cmd + ["bound", "paper-field1", "--disc-radius", "20", "--json", *args],
-                           capture_output=True, text=True, timeout=120)
-        return p.returncode, p.stdout, p.stderr
+        return triseek_main(capsys, "bound", "paper-field1", "--disc-radius", "20", "--json", *args)
 
     code, out, _ = run("--delay", "0.05", "--compensation", "predict", "--estimator", "aligned")
     r = json.loads(out)
@@ -246,16 +255,12 @@ def test_bound_with_delay_and_margin(triseek_cmd):
     assert code == 2 and "--delay -1" in err
 
 
-def test_bound_check_of_a_sweep_and_its_plot(triseek_cmd, tmp_path):
-    from tests.conftest import ROOT
-
+def test_bound_check_of_a_sweep_and_its_plot(capsys, tmp_path):
     results = ROOT / "deploy" / "sweeps" / "delay-compensation-results" / "results.json"
-    p = subprocess.run(triseek_cmd + ["bound", "paper-field1", "--disc-radius", "20", "--check", str(results),
-                                      "--plot", str(tmp_path / "b.png"), "--json"],
-                       capture_output=True, text=True, timeout=120)
-    r = json.loads(p.stdout)
-    assert p.returncode == 0 and r["outside"] == [] and r["a_priori"]["covered"] > 0, p.stderr
+    code, out, err = triseek_main(capsys, "bound", "paper-field1", "--disc-radius", "20", "--check", str(results),
+                                  "--plot", str(tmp_path / "b.png"), "--json")
+    r = json.loads(out)
+    assert code == 0 and r["outside"] == [] and r["a_priori"]["covered"] > 0, err
     assert (tmp_path / "b.png").stat().st_size > 10_000
-    bad = subprocess.run(triseek_cmd + ["bound", "paper-field1", "--check", str(tmp_path / "none.json")],
-                         capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "none.json" in bad.stderr
+    code, _out, err = triseek_main(capsys, "bound", "paper-field1", "--check", str(tmp_path / "none.json"))
+    assert code == 2 and "none.json" in err
