@@ -3,8 +3,6 @@ validation, and the in-process world under faults (repeatable, recovering, degra
 
 import copy
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,7 +13,7 @@ from common.faults import Burst, LinkFaults, LinkSpec, Partition
 from common.io.review import review
 from common.scenario import ScenarioError, parse_scenario, to_toml
 from deploy.catalog import load
-from tests.conftest import ROOT
+from tests.conftest import triseek_main
 
 N = 20000
 
@@ -84,7 +82,7 @@ def test_a_partition_cuts_only_inside_its_window():
     ({"processes": [{"role": "1", "action": "pause", "at": 10.0, "duration": 5.0},
                     {"role": "1", "action": "pause", "at": 12.0, "duration": 5.0}]}, "faults.processes[1]"),
 ])
-def test_bad_faults_sections_name_the_key(faults, key, tmp_path):
+def test_bad_faults_sections_name_the_key(faults, key, tmp_path, capsys):
     doc = load("paper-field1").resolved()
     doc["faults"] = faults
     with pytest.raises(ScenarioError) as err:
@@ -92,9 +90,8 @@ def test_bad_faults_sections_name_the_key(faults, key, tmp_path):
     assert f"s.toml: {key}:" in str(err.value)
     path = tmp_path / "bad.toml"
     path.write_text(to_toml(doc))
-    out = subprocess.run([sys.executable, "-m", "deploy.cli", "ideal", str(path)], cwd=ROOT, capture_output=True,
-                         text=True, timeout=60)
-    assert out.returncode == 2 and key in out.stderr
+    code, _out, err = triseek_main(capsys, "ideal", str(path))
+    assert code == 2 and key in err and len(err.strip().splitlines()) == 1, err
 
 
 # -- the in-process world under faults --------------------------------------------------------

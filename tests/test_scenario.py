@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from common.scenario import ScenarioError, load_scenario, parse_scenario, to_toml
-from tests.conftest import SCENARIOS
+from tests.conftest import SCENARIOS, triseek_main
 
 
 def _dump(doc: dict) -> str:
@@ -105,26 +105,26 @@ def test_bad_scenarios_name_file_and_key(field1_doc, name, mutate, key, expected
     assert expected in str(err.value)
 
 
-def test_cli_exits_2_with_one_line_naming_file_and_key(tmp_path, field1_doc, triseek_cmd):
+def test_cli_exits_2_with_one_line_naming_file_and_key(tmp_path, field1_doc, capsys):
     doc = copy.deepcopy(field1_doc)
     doc["gains"]["k1"] = -0.05
     path = tmp_path / "broken.toml"
     path.write_text(_dump(doc))
     for sub in ("ideal", "bound"):
-        proc = subprocess.run(triseek_cmd + [sub, str(path)], capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2
-        lines = proc.stderr.strip().splitlines()
-        assert len(lines) == 1 and "Traceback" not in proc.stderr
+        code, _out, err = triseek_main(capsys, sub, str(path))
+        assert code == 2
+        lines = err.strip().splitlines()
+        assert len(lines) == 1, lines
         assert str(path) in lines[0] and "gains.k1" in lines[0] and "positive" in lines[0]
 
 
-def test_cli_reports_invalid_toml_and_missing_files(tmp_path, triseek_cmd):
+def test_cli_reports_invalid_toml_and_missing_files(tmp_path, capsys):
     bad = tmp_path / "syntax.toml"
     bad.write_text("name = \n")
-    proc = subprocess.run(triseek_cmd + ["ideal", str(bad)], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "not valid TOML" in proc.stderr and str(bad) in proc.stderr
-    proc = subprocess.run(triseek_cmd + ["ideal", "no-such-scenario"], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "paper-field1" in proc.stderr and "Traceback" not in proc.stderr
+    code, _out, err = triseek_main(capsys, "ideal", str(bad))
+    assert code == 2 and "not valid TOML" in err and str(bad) in err
+    code, _out, err = triseek_main(capsys, "ideal", "no-such-scenario")
+    assert code == 2 and "paper-field1" in err
 
 
 @pytest.mark.parametrize("name", ["../../../x", "a b", "a/b", "*", "#", ".hidden", "x" * 65, ""])
