@@ -209,7 +209,9 @@ def test_a_stopped_child_is_named_as_stopped(tmp_path):
     sup = Supervisor(tmp_path)
     child = sup.spawn("1", "timeit", ["-n", "1000000000", "pass"])  # busy for minutes, no network
     try:
-        assert sup.describe("1") == f"agent 1 (pid {child.proc.pid})"
+        # a child still reading its interpreter from a busy disk is described as in I/O: the
+        # plain description once it runs
+        wait_for(lambda: sup.describe("1") == f"agent 1 (pid {child.proc.pid})", 30, "the child to run")
         os.kill(child.proc.pid, signal.SIGSTOP)
         wait_for(lambda: "stopped" in sup.describe("1"), 10, "the child to show as stopped")
         assert sup.describe("1") == f"agent 1 (pid {child.proc.pid}, stopped (SIGSTOP?))"
