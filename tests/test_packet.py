@@ -236,7 +236,10 @@ def test_a_sigkilled_packet_mode_launcher_leaves_no_namespace_or_process(tmp_pat
         wait_for(lambda: (out / "processes.json").exists() and len(json.loads((out / "processes.json").read_text())) == 5
                  and (out / "netem.pid").exists(), 60, "the run's processes")
         wait_for(lambda: len(_ours(proc.pid)) == 5, 30, "the namespaces")
-        time.sleep(2.0)
+        # stepping (every agent's log says it started), so the trace holds states to finish with
+        wait_for(lambda: all((out / f"agent{i}.log").exists() and "started (" in (out / f"agent{i}.log").read_text()
+                             for i in "012"), 60, "the agents' start")
+        time.sleep(1.5)
         pids = [p["pid"] for p in json.loads((out / "processes.json").read_text())]
         pids.append(int((out / "netem.pid").read_text()))
         os.kill(proc.pid, signal.SIGKILL)
