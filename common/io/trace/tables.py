@@ -33,6 +33,16 @@ def _is_step(k) -> bool:
     return isinstance(k, (int, np.integer)) and not isinstance(k, bool) and 0 <= k < 2**64
 
 
+def _row_of(steps: np.ndarray, step) -> int:
+    """The row of ``step`` in the sorted column ``steps``; KeyError if it has none."""
+    if not _is_step(step):
+        raise KeyError(step)
+    i = int(np.searchsorted(steps, step))
+    if i == steps.size or int(steps[i]) != step:
+        raise KeyError(step)
+    return i
+
+
 def _column(buf: array, dtype, width: int = 1) -> np.ndarray:
     """``buf`` as an owned numpy array (``width`` interleaved columns: shape ``(n, width)``)."""
     out = np.frombuffer(buf, dtype=dtype).copy() if len(buf) else np.zeros(0, dtype=dtype)
@@ -140,13 +150,7 @@ class StateTable(MutableMapping):
 
     # -- the mapping ------------------------------------------------------------------------
     def _row(self, step) -> int:
-        steps = self.steps
-        if not _is_step(step):
-            raise KeyError(step)
-        i = int(np.searchsorted(steps, step))
-        if i == steps.size or int(steps[i]) != step:
-            raise KeyError(step)
-        return i
+        return _row_of(self.steps, step)
 
     def __getitem__(self, step) -> State:
         i = self._row(step)
@@ -235,13 +239,7 @@ class StepTable(MutableMapping):
 
     def _row(self, step) -> int:
         self.settle()
-        steps = self._ints[:, 0]
-        if not _is_step(step):
-            raise KeyError(step)
-        i = int(np.searchsorted(steps, step))
-        if i == steps.size or int(steps[i]) != step:
-            raise KeyError(step)
-        return i
+        return _row_of(self._ints[:, 0], step)
 
     def __getitem__(self, step) -> StepRow:
         i = self._row(step)
