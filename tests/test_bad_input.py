@@ -300,15 +300,39 @@ def test_a_summary_is_written_whatever_a_diag_holds(inproc_trace, tmp_path):
 
 def test_ctrl_c_during_the_first_imports_is_one_line_and_130(tmp_path):
     """SIGINT at several instants of ``triseek run``'s first second (imports, the scenario, the
-    folder): exit 130, no traceback; before the run began, one line and no run folder. (Not in
-    Python's own start-up, before any of triseek's code runs: docs/robustness.md.)"""
-    for n, delay in enumerate((0.25, 0.5, 0.8, 1.1)):
+    folder): exit 130, no traceback; before the run began, one line and no run folder. The
+    instants count from when ``deploy.cli`` is imported (``-X importtime`` says so; ``main``, which
+    handles the signal, is called next), not from the process's start: in Python's own start-up
+    no triseek code runs yet (docs/robustness.md), and on a loaded host that start-up alone can
+    take most of a second."""
+    import threading
+
+    for n, delay in enumerate((0.1, 0.3, 0.6, 0.9)):
         out = tmp_path / f"run{n}"
-        p = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--duration", "2", "--out", str(out)],
-                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(delay)
-        p.send_signal(signal.SIGINT)
-        _stdout, stderr = p.communicate(timeout=60)
+        p = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "deploy.cli", "run", "--duration", "2",
+                              "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        lines: list[str] = []
+        ours = threading.Event()
+
+        def read(stream=p.stderr, lines=lines, ours=ours):
+            for line in stream:
+                lines.append(line)
+                if line.startswith("import time:") and line.rstrip().endswith("| deploy.cli"):
+                    ours.set()
+
+        reader = threading.Thread(target=read, daemon=True)
+        reader.start()
+        try:
+            assert ours.wait(60), "".join(lines)[-2000:]
+            time.sleep(delay)
+            p.send_signal(signal.SIGINT)
+            p.wait(60)
+        finally:
+            if p.poll() is None:
+                p.kill()
+                p.wait(10)
+            reader.join(10)
+        stderr = "".join(line for line in lines if not line.startswith("import time:"))
         # 130, or death by SIGINT itself (which a shell also shows as 130)
         assert p.returncode in (130, -signal.SIGINT) and "Traceback" not in stderr, (delay, stderr[-2000:])
         if not (out / "summary.json").exists():  # stopped before the run began

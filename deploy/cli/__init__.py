@@ -48,12 +48,37 @@ def build_parser():
     return parser
 
 
+#: The signals :func:`interrupt` has turned into KeyboardInterrupt in this process.
+SIGNALLED: list[int] = []
+
+
+def interrupt(signum, _frame):
+    """The handler of SIGINT (and, in a run or a sweep, SIGTERM): a KeyboardInterrupt, noted in
+    :data:`SIGNALLED` -- a C extension whose init it breaks raises ImportError instead."""
+    SIGNALLED.append(signum)
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
+    own = threading.current_thread() is threading.main_thread() and \
+        signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    old = signal.signal(signal.SIGINT, interrupt) if own else None
     try:
         return _main(argv)
     except KeyboardInterrupt:  # at any point, the first imports included
         print("triseek: interrupted", file=sys.stderr)
         return 130
+    except ImportError:
+        if not SIGNALLED:
+            raise
+        print("triseek: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if own and signal.getsignal(signal.SIGINT) is interrupt:
+            signal.signal(signal.SIGINT, old)
 
 
 def _main(argv: list[str] | None) -> int:

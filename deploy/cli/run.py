@@ -31,14 +31,13 @@ def cmd_run(args) -> int:
 
     from deploy.run.launcher import RunRefused, prepare, run_id_for
 
-    def sigterm(_signum, _frame):
-        raise KeyboardInterrupt
+    from deploy.cli import interrupt
 
-    signal.signal(signal.SIGTERM, sigterm)
+    signal.signal(signal.SIGTERM, interrupt)
     # Ctrl-C stops a run cleanly even when the run was started with SIGINT ignored (a script's
     # `cmd &` does that, and Python then installs no handler): never a launcher that shrugs off
     # SIGINT while its children run on
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, interrupt)
     if args.from_trace and args.scenario is not None:
         raise UsageError("give a scenario or --from-trace, not both")
     scenario = _scenario_from_trace(args.from_trace) if args.from_trace else load(args.scenario or DEFAULT_SCENARIO)

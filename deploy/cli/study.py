@@ -38,13 +38,12 @@ def cmd_sweep(args) -> int:
         if missing:
             raise UsageError(missing)
 
-    def sigterm(_signum, _frame):
-        raise KeyboardInterrupt
+    from deploy.cli import interrupt
 
     # SIGTERM stops a sweep as Ctrl-C does (its rows kept, a Zenoh point's processes stopped),
     # and Ctrl-C works in a sweep started with SIGINT ignored (a script's `cmd &`)
     old = {sig: signal.signal(sig, handler)
-           for sig, handler in ((signal.SIGTERM, sigterm), (signal.SIGINT, signal.default_int_handler))}
+           for sig, handler in ((signal.SIGTERM, interrupt), (signal.SIGINT, interrupt))}
     try:
         summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
                             clock=args.clock, emulation=args.emulation, transport=args.transport,
