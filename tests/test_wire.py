@@ -187,7 +187,12 @@ def test_the_lease_the_environment_sets_is_what_a_stopped_peer_is_measured_again
             assert events.get(timeout=3.0) == zenoh.SampleKind.DELETE  # three leases of 1 s
             assert time.monotonic() - t0 >= 0.5  # the lease's doing, not an exit
             sub.undeclare()
+            # gone before the session closes: a stopped peer's listener takes the connection our
+            # session retries, never answers its handshake, and the close waits on that
+            child.kill()
+            child.wait(10)
     finally:
-        os.kill(child.pid, signal.SIGCONT)
-        child.kill()
-        child.wait(10)
+        if child.poll() is None:
+            os.kill(child.pid, signal.SIGCONT)
+            child.kill()
+            child.wait(10)
