@@ -8,6 +8,7 @@ session under agent 2's id is refused its link while agent 2 is linked, and one 
 id first keeps the genuine agent 2 out.
 """
 
+import contextlib
 import datetime
 import json
 import threading
@@ -42,6 +43,22 @@ def _open(ks, role, connect=(), listen=(), zid=None, mode="peer", auth="tls"):
     if zid is not None:
         conf.insert_json5("id", json.dumps(zid))
     return zenoh.open(conf)
+
+
+@contextlib.contextmanager
+def _recorder(ks, key_expr):
+    """A recorder's session listening on a free TLS port, with an inbox on ``key_expr``:
+    ``(endpoint, session, inbox, opened)``; every session put in ``opened`` is closed after."""
+    (port,) = free_ports(1)
+    ep = f"tls/127.0.0.1:{port}"
+    opened = []
+    try:
+        rec = _open(ks, "recorder", listen=[ep])
+        opened.append(rec)
+        yield ep, rec, _Inbox(rec, key_expr), opened
+    finally:
+        for s in reversed(opened):
+            s.close()
 
 
 class _Inbox:
@@ -116,13 +133,7 @@ def test_a_session_with_a_roles_key_under_another_id_gets_nothing_in(keystore):
     import zenoh
 
     ids = role_ids(keystore)
-    (port,) = free_ports(1)
-    ep = f"tls/127.0.0.1:{port}"
-    opened = []
-    try:
-        rec = _open(keystore, "recorder", listen=[ep])
-        opened.append(rec)
-        inbox = _Inbox(rec, keys.run_root(RUN) + "/**")
+    with _recorder(keystore, keys.run_root(RUN) + "/**") as (ep, rec, inbox, opened):
         alive: list[str] = []
         rec.liveliness().declare_subscriber(keys.all_alive(RUN), lambda s: alive.append(str(s.key_expr)))
         genuine = _open(keystore, "2", connect=[ep])
@@ -157,9 +168,6 @@ def test_a_session_with_a_roles_key_under_another_id_gets_nothing_in(keystore):
         time.sleep(SETTLE_S)
         heard = {p for _k, p, _s in overheard.got} - {b"forged-plain", b"forged-stamped", b"forged-log"}  # (its own)
         assert heard == set(), heard  # nor anything out: its subscriber was refused
-    finally:
-        for s in reversed(opened):
-            s.close()
 
 
 def test_a_second_session_under_a_roles_id_is_refused_its_link_while_the_role_is_linked(keystore):
@@ -167,13 +175,7 @@ def test_a_second_session_under_a_roles_id_is_refused_its_link_while_the_role_is
     connect failures do not fail it), but with no link; nothing it puts arrives, and agent 2's
     link goes on."""
     ids = role_ids(keystore)
-    (port,) = free_ports(1)
-    ep = f"tls/127.0.0.1:{port}"
-    opened = []
-    try:
-        rec = _open(keystore, "recorder", listen=[ep])
-        opened.append(rec)
-        inbox = _Inbox(rec, keys.state(RUN, "2"))
+    with _recorder(keystore, keys.state(RUN, "2")) as (ep, rec, inbox, opened):
         genuine = _open(keystore, "2", connect=[ep])
         opened.append(genuine)
         assert _settle(inbox, genuine, keys.state(RUN, "2"), "genuine-first")
@@ -188,22 +190,13 @@ def test_a_second_session_under_a_roles_id_is_refused_its_link_while_the_role_is
         assert list(twin.info.peers_zid()) == []
         assert [str(z) for z in rec.info.peers_zid()] == [ids["2"]]
         assert all(p != b"twin" for _k, p, _s in inbox.got)
-    finally:
-        for s in reversed(opened):
-            s.close()
 
 
 def test_a_session_that_takes_a_roles_id_first_keeps_the_role_out_and_gets_nothing_in_without_its_key(keystore):
     """Agent 1's key under agent 2's id, linked first: the genuine agent 2 gets no link (its run
     cannot start: never ``ok``), and what the squatter puts on either agent's keys is refused."""
     ids = role_ids(keystore)
-    (port,) = free_ports(1)
-    ep = f"tls/127.0.0.1:{port}"
-    opened = []
-    try:
-        rec = _open(keystore, "recorder", listen=[ep])
-        opened.append(rec)
-        inbox = _Inbox(rec, keys.run_root(RUN) + "/**")
+    with _recorder(keystore, keys.run_root(RUN) + "/**") as (ep, rec, inbox, opened):
         squatter = _open(keystore, "1", connect=[ep], zid=ids["2"])
         opened.append(squatter)
         deadline = time.monotonic() + ARRIVES_S
@@ -222,9 +215,6 @@ def test_a_session_that_takes_a_roles_id_first_keeps_the_role_out_and_gets_nothi
         # the id free again, the genuine agent 2 links (Zenoh retries its connect)
         assert _settle(inbox, genuine, keys.state(RUN, "2"), "genuine-later", timeout=15.0)
         assert {s for _k, _p, s in inbox.got} == {ids["2"]}
-    finally:
-        for s in reversed(opened):
-            s.close()
 
 
 def test_through_the_router_with_passwords_a_roles_password_under_another_id_gets_nothing_in(tmp_path):
@@ -263,13 +253,7 @@ def test_a_respawned_process_is_the_same_session_to_its_peers(keystore):
     """A process started once more (the launcher respawns one whose open() hung) opens under its
     role's id again: the first try and the second are one session on the role's keys."""
     ids = role_ids(keystore)
-    (port,) = free_ports(1)
-    ep = f"tls/127.0.0.1:{port}"
-    opened = []
-    try:
-        rec = _open(keystore, "recorder", listen=[ep])
-        opened.append(rec)
-        inbox = _Inbox(rec, keys.run_root(RUN) + "/**")
+    with _recorder(keystore, keys.run_root(RUN) + "/**") as (ep, rec, inbox, opened):
         for attempt in ("first", "second"):
             field = _open(keystore, "field", connect=[ep])
             try:
@@ -277,9 +261,6 @@ def test_a_respawned_process_is_the_same_session_to_its_peers(keystore):
             finally:
                 field.close()
         assert {s for _k, _p, s in inbox.got} == {ids["field"]}
-    finally:
-        for s in reversed(opened):
-            s.close()
 
 
 def _judged_with_sources(scenario, tr0, sources: dict, zids: dict | None):
