@@ -66,13 +66,11 @@ def main(argv: list[str] | None = None) -> int:
     own = threading.current_thread() is threading.main_thread() and \
         signal.getsignal(signal.SIGINT) is signal.default_int_handler
     old = signal.signal(signal.SIGINT, interrupt) if own else None
+    SIGNALLED.clear()  # (main may run more than once in a process: a test's)
     try:
         return _main(argv)
-    except KeyboardInterrupt:  # at any point, the first imports included
-        print("triseek: interrupted", file=sys.stderr)
-        return 130
-    except ImportError:
-        if not SIGNALLED:
+    except (KeyboardInterrupt, ImportError) as err:  # at any point, the first imports included
+        if isinstance(err, ImportError) and not SIGNALLED:
             raise
         print("triseek: interrupted", file=sys.stderr)
         return 130
