@@ -32,13 +32,14 @@ from deploy.run.launcher import remove_stale_keystores
 from tests.conftest import ROOT, TRISEEK
 from tests.zenoh_util import kill_run, still_running, wait_for
 
-#: simulated s: long enough that the run still goes at ACT_AFTER_S (200 s took 3.9-4.9 s of wall
-#: time on the lockstep clock here on 2026-12-18, 2.3 s on 2026-12-20)
-DURATION = 500.0
-#: Wall seconds from the agents' start to the fault: past the recorder's first flush (1 s), so a
-#: killed recorder has left a trace with messages in it.
-ACT_AFTER_S = 2.0
-STEPS = 5000  # DURATION / dt
+#: Simulated s of a case's run, and wall s from the agents' start to the fault (the lockstep clock
+#: steps about 1000 steps a wall second on an idle host, slower on a loaded one, so each run is
+#: still stepping when its fault comes). A killed recorder is killed past its first chunk's end
+#: (1 s), so it has left a trace with messages in it; a stopped one is stopped for less time than
+#: its run has left, so the agents still step while it is stopped (the stop that outlasts the
+#: run is OVER_THE_END).
+DURATION, ACT_AFTER_S = 100.0, 0.3
+TIMING = {("recorder", "SIGKILL"): (300.0, 1.2), ("recorder", "SIGSTOP"): (500.0, 0.3)}
 #: The lease every process of a short-stop case is given instead of Zenoh's 10 s
 #: (:data:`~common.io.transport.LEASE_ENV`), and a stop three times as long: without the lockstep
 #: clock's patience, in any process, the stopped process's links would be torn down and the run
@@ -93,29 +94,33 @@ def _listening(ports: set[int]) -> set[int]:
 def _case(tmp: Path, role: str, sig: str) -> dict:
     out = tmp / f"{role}-{sig}"
     over = role == OVER_THE_END
-    duration = OVER_THE_END_DURATION if over else DURATION
+    duration, act_after = (OVER_THE_END_DURATION, 0.0) if over else TIMING.get((role, sig), (DURATION, ACT_AFTER_S))
     short = sig == "SIGSTOP" and not over and (role, sig) != REAL_LEASE_CASE
     env = {**os.environ, LEASE_ENV: str(SHORT_LEASE_S)} if short else {k: v for k, v in os.environ.items()
                                                                        if k != LEASE_ENV}
     proc = subprocess.Popen(TRISEEK + ["run", "paper-field1", "--duration", str(duration), "--out", str(out), "--json"],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     pids: dict = {}
+    gone_while_stopped = False
     try:
         if role == "launcher-at-launch":
             wait_for(lambda: (out / "processes.json").exists(), 60, "the launcher's first child")
         else:
             wait_for(lambda: _started(out), 60, "the agents' start")
-            time.sleep(0.0 if over else ACT_AFTER_S)
+            time.sleep(act_after)
         pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
         ports = _ports(pids.values())
         target = proc.pid if role.startswith("launcher") else pids["recorder" if over else role]
         os.kill(target, getattr(signal, sig))
         if sig == "SIGSTOP":
             time.sleep(OVER_THE_END_STOP_S if over else SHORT_STOP_S if short else REAL_STOP_S)
-            try:  # (the premise of OVER_THE_END: the agents finished while it was stopped)
+            try:  # the premise: only OVER_THE_END's agents finish while the process is stopped
                 finished = all("finished:" in (out / f"agent{i}.log").read_text() for i in "012")
             finally:
-                os.kill(target, signal.SIGCONT)
+                try:
+                    os.kill(target, signal.SIGCONT)
+                except ProcessLookupError:  # killed while stopped: the test names it
+                    gone_while_stopped = True
         try:
             stdout, stderr = proc.communicate(timeout=120)
         except subprocess.TimeoutExpired:
@@ -126,7 +131,8 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
         review = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT,
                                 capture_output=True, text=True, timeout=120)
         return {"rc": proc.returncode, "stdout": stdout, "stderr": stderr, "left": still_running(pids.values()),
-                "finished_while_stopped": sig == "SIGSTOP" and finished,
+                "finished_while_stopped": sig == "SIGSTOP" and finished, "duration": duration,
+                "gone_while_stopped": gone_while_stopped,
                 "ports_left": _listening(ports), "ports": ports, "review": review, "out": out}
     finally:
         kill_run(proc, out)
@@ -153,14 +159,14 @@ def exact_error():
     from common.scenario import with_overrides
 
     return {d: run_inproc(with_overrides(doc, {"run.duration": d})).final_error_m
-            for d in (DURATION, OVER_THE_END_DURATION)}
+            for d in {DURATION, OVER_THE_END_DURATION, TIMING[("recorder", "SIGSTOP")][0]}}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("role,sig", CASES)
 def test_fault_campaign(campaign, exact_error, role, sig):
     r = campaign[(role, sig)]
-    exact_error = exact_error[OVER_THE_END_DURATION if role == OVER_THE_END else DURATION]
+    exact_error = exact_error.get(r["duration"])  # (the stopped cases' durations)
     where = f"{sig} of {role}: rc {r['rc']}, stderr {r['stderr'][-600:]!r}"
     assert not r["left"], f"{where}: processes left: {r['left']}"
     assert r["ports"] and not r["ports_left"], f"{where}: ports still listened on: {r['ports_left']}"
@@ -186,11 +192,13 @@ def test_fault_campaign(campaign, exact_error, role, sig):
         # the trace holds every state and every step's row of every agent -- the recorder's too,
         # once continued (before Zenoh's shared memory was turned off, a stopped recorder lost a
         # third of the reports: common.io.transport).
+        assert not r["gone_while_stopped"], f"{where}: the stopped process was killed while stopped"
         assert r["rc"] == 0, where
-        assert r["finished_while_stopped"] or role != OVER_THE_END, f"{where}: the agents had not finished"
+        assert r["finished_while_stopped"] == (role == OVER_THE_END), f"{where}: agents finished while stopped: " \
+            f"{r['finished_while_stopped']}"
         trace = read_trace(r["out"] / "trace.mcap")
         said = [line for line in (r["out"] / "recorder.log").read_text().splitlines() if "WARNING" in line]
-        steps = int(OVER_THE_END_DURATION * 10) if role == OVER_THE_END else STEPS
+        steps = round(r["duration"] / 0.1)  # paper-field1's dt
         held = {a: (len(trace.steps[a]), len(trace.states[a])) for a in "012"}
         assert all(n == (steps + 1, steps + 1) for n in held.values()), (where, held, said)
         assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error, said)

@@ -20,7 +20,7 @@ from common.theory import bound_of
 from common.scenario import with_overrides
 from common.io.trace import TraceError, read_trace, recover
 from deploy.catalog import load
-from tests.conftest import ROOT
+from tests.conftest import ROOT, triseek_main
 
 TRISEEK = [sys.executable, "-m", "deploy.cli"]
 
@@ -124,12 +124,11 @@ def test_review_matches_the_run_and_an_independent_decoding(traced, short):
     assert res["status"] == "ok" and res["truncated"] is False
 
 
-def test_review_cli_json_keys_and_plots(traced, tmp_path):
+def test_review_cli_json_keys_and_plots(traced, tmp_path, capsys):
     _run, path = traced
-    out = subprocess.run(TRISEEK + ["review", str(path), "--json", "--plots", str(tmp_path / "plots")], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    res = json.loads(out.stdout)
+    code, stdout, stderr = triseek_main(capsys, "review", str(path), "--json", "--plots", str(tmp_path / "plots"))
+    assert code == 0, stderr
+    res = json.loads(stdout)
     assert {"channels", "duration_s", "final_error_m", "ideal_final_error_m", "max_deviation_from_ideal_m",
             "time_to_within_s", "bound_m", "links"} <= set(res)
     assert set(res["links"]["1->0"]) >= {"delivered", "lost", "delay_p50_s", "delay_p99_s", "delay_max_s"}
@@ -155,12 +154,13 @@ def test_torn_trace_reads_and_recovers(traced, tmp_path):
     assert not fixed.truncated and len(fixed.states["0"]) == len(tr.states["0"])
 
 
-def _cli(*args):
-    return subprocess.run(TRISEEK + list(args), cwd=ROOT, capture_output=True, text=True, timeout=60)
-
-
-def test_bad_traces_exit_2_with_a_message(tmp_path, traced):
+def test_bad_traces_exit_2_with_a_message(tmp_path, traced, capsys):
     _run, good = traced
+
+    def _cli(*args):
+        code, out, err = triseek_main(capsys, *args)
+        return subprocess.CompletedProcess(args, code, out, err)
+
     not_mcap = tmp_path / "notes.mcap"
     not_mcap.write_text("hello")
     out = _cli("review", str(not_mcap))

@@ -273,18 +273,16 @@ def test_attacks_on_a_running_run_change_nothing(tmp_path):
     from common.io.review import review
 
     assert review(out / "trace.mcap")["sources"]["foreign"] == {}  # every topic only from its own role
-    ref = run_inproc(with_overrides(load("paper-field1"), {"run.duration": 200.0}))
+    # every position equals the in-process run's, and the trace holds what that run's trace holds:
+    # the same states, the same receipts
+    ref = run_inproc(with_overrides(load("paper-field1"), {"run.duration": 200.0}), run_id,
+                     trace=tmp_path / "inproc.mcap")
     trace = read_trace(out / "trace.mcap")
     for i, r in enumerate("012"):
         assert len(trace.states[r]) == 2001
         for k, st in trace.states[r].items():
             assert np.array_equal(np.array(st.position), ref.positions[k, i]), (r, k)
-    # and the trace holds what a clean run's holds: the same states, the same receipts
-    clean = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "paper-field1", "--duration", "200",
-                            "--out", str(tmp_path / "clean"), "--json"], cwd=ROOT, capture_output=True, text=True,
-                           timeout=180)
-    assert clean.returncode == 0, clean.stderr[-2000:]
-    other = read_trace(tmp_path / "clean" / "trace.mcap")
+    other = read_trace(tmp_path / "inproc.mcap")
 
     def content(tr):
         states = {(r, k, st.position, st.measurement, st.gradient) for r, by in tr.states.items() for k, st in by.items()}
