@@ -102,3 +102,47 @@ def test_the_launchers_outcome_decides_failed_and_interrupted(tmp_path):
     assert not any("launcher" in r for r in inproc.reasons), inproc.reasons
     with pytest.raises(ValueError, match="outcome must be one of"):
         launch_outcome("fine", None, [], None)
+
+
+def _wall_trace(path, scenario, steps: int, misses: tuple[int, int, int], planned: int | None):
+    """A wall-clock run of ``steps`` steps whose agents say they missed ``misses`` deadlines and
+    whose launcher says the fault plan explains ``planned`` of them."""
+    w = TraceWriter(path, "r1", scenario, engine="zenoh")
+    for step in range(steps + 1):
+        for r in roster.AGENTS:
+            w.add(keys.state("r1", r), messages.encode(messages.State(r, step + 1, step, 0.1 * step, (1.0, float(r)),
+                                                                      1.0, None, 0.0)), None)
+    for r, n in zip(roster.AGENTS, misses):
+        w.add(keys.diag("r1", r), messages.encode(messages.Diag(r, steps + 2, 0.1 * steps, {
+            "status": "ok", "steps": steps, "deadline_misses": n})), None)
+    w.add(keys.diag("r1", roster.LAUNCHER), messages.encode(messages.Diag(
+        roster.LAUNCHER, 1, 0.0, launch_outcome("finished", None, [], 1.0, planned_misses=planned))), None)
+    w.finish()
+    return read_trace(path)
+
+
+def test_the_miss_budget_counts_the_misses_the_plan_does_not_explain(tmp_path):
+    """On the wall clock, deadline misses beyond those the fault plan explains measure the host:
+    more than MISS_BUDGET of the agent-steps is degraded, up to it is not; the lockstep clock has
+    no budget (its agents wait for each instant)."""
+    from common.io.judge import MISS_BUDGET
+    from common.scenario import with_overrides
+
+    sc = with_overrides(load_scenario(SCENARIOS / "paper-field1.toml"), {"run.clock": "wall", "run.duration": 100.0})
+    steps = 1000
+    budget = int(MISS_BUDGET * 3 * steps)  # 3 of 3000 agent-steps
+
+    def verdict(name, misses, planned):
+        return judge(_wall_trace(tmp_path / f"{name}.mcap", sc, steps, misses, planned), sc, ideal=False)
+
+    at = verdict("at", (budget, 0, 0), 0)
+    assert at.deadline_misses == budget and not any("missed their deadline" in r for r in at.reasons), at.reasons
+    over = verdict("over", (budget, 1, 0), 0)
+    assert over.status == "degraded" and any(f"{budget + 1} of {3 * steps} agent-steps" in r for r in over.reasons), \
+        over.reasons
+    # the misses the plan explains are not the host's
+    explained = verdict("explained", (budget + 40, 0, 0), 40)
+    assert not any("missed their deadline" in r for r in explained.reasons), explained.reasons
+    lockstep = with_overrides(sc, {"run.clock": "lockstep"})
+    calm = judge(_wall_trace(tmp_path / "lockstep.mcap", lockstep, steps, (500, 500, 500), 0), lockstep, ideal=False)
+    assert not any("missed their deadline" in r for r in calm.reasons), calm.reasons
