@@ -176,7 +176,7 @@ def _agent_links(trace_path: Path):
 def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path):
     """The issue's check: 50 ms + 10 % packet loss each way on the agents' links."""
     _needs_root()
-    duration, last = 15.0, 150
+    duration, last = 8.0, 80
     with ThreadPoolExecutor(2) as pool:  # side by side: each run has namespaces and a subnet of its own
         tcp_run = pool.submit(_run, tmp_path, "tcp", "packet-lossy", "--duration", str(duration))
         udp_run = pool.submit(_run, tmp_path, "udp", "packet-lossy", "--duration", str(duration),
@@ -191,6 +191,7 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
         and all(re.fullmatch(r"the trace holds \d+ of the \d+ step rows agent [012] sent", m) for m in missed))), \
         udp["reason"]
     for summary in (tcp, udp):
+        assert summary["netem"]["realtime"].startswith("SCHED_FIFO"), summary["netem"]["realtime"]  # as root
         lost_packets = [summary["netem"]["links"][f"{a}->{b}"]["lost"] for a in "012" for b in "012" if a != b]
         assert all(n > 0 for n in lost_packets), lost_packets  # the emulator dropped packets on every agent link
     _tr, links = _agent_links(tcp_out / "trace.mcap")

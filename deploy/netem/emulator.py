@@ -144,6 +144,7 @@ class Emulator:
         self.links = links
         self.clock: WallClock | None = None  # the run's time, from its start on (None before)
         self.other_packets = 0  # not IPv4, or to no node
+        self.realtime = "SCHED_OTHER"  # what :func:`common.io.proc.ask_realtime` granted, if asked
         self._timers: list = []  # (due monotonic, n, fd, packet, link)
         self._n = 0
         self.want_stats = False
@@ -247,6 +248,7 @@ class Emulator:
             out["sim"] = self.clock.sim_of_mono(now)
         if final:
             out["final"] = True
+            out["realtime"] = self.realtime
         return out
 
     def _emit(self, obj: dict) -> None:
@@ -375,6 +377,7 @@ def follow_launcher(emu: Emulator, lines=None) -> threading.Event:
 
 def serve(spec_path: str) -> int:
     """``triseek netem serve SPEC``: the launcher's emulator process."""
+    from common.io.proc import ask_realtime
     from common.scenario import ScenarioError, load_scenario
     from deploy.netem import netns
 
@@ -393,8 +396,11 @@ def serve(spec_path: str) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    # the network's delays are the plan's, not the host's: like the agents and the field service
+    # on the wall clock, the emulator asks not to wait behind the host's other work
+    emu.realtime = ask_realtime()
     told_to_stop = follow_launcher(emu)
-    emu._emit({"ready": True, "devices": {n.role: n.address for n in nodes}})
+    emu._emit({"ready": True, "devices": {n.role: n.address for n in nodes}, "realtime": emu.realtime})
     emu.run()
     if not told_to_stop.is_set():
         # a signal (the launcher's death signal) or the launcher's end of the pipe closing: it
