@@ -32,14 +32,15 @@ from deploy.run.launcher import remove_stale_keystores
 from tests.conftest import ROOT, TRISEEK
 from tests.zenoh_util import kill_run, still_running, wait_for
 
-#: Simulated s of a case's run, and wall s from the agents' start to the fault (the lockstep clock
-#: steps about 1000 steps a wall second on an idle host, slower on a loaded one, so each run is
-#: still stepping when its fault comes). A killed recorder is killed past its first chunk's end
-#: (1 s), so it has left a trace with messages in it; a stopped one is stopped for less time than
-#: its run has left, so the agents still step while it is stopped (the stop that outlasts the
-#: run is OVER_THE_END).
-DURATION, ACT_AFTER_S = 100.0, 0.3
-TIMING = {("recorder", "SIGKILL"): (300.0, 1.2), ("recorder", "SIGSTOP"): (500.0, 0.3)}
+#: Simulated s of a case's run, and wall s from the agents' start to the fault. The run's
+#: processes step on SCHED_FIFO, about 1000 steps a wall second however loaded the host, while
+#: this test's reaction to their start may lag by seconds on a loaded one: a kill ends the run,
+#: so a killed case's run is long (what it would step after the kill costs nothing); a stopped
+#: case's run steps for seconds past its fault (checked: no agent has finished when the stop
+#: ends, but OVER_THE_END's). A killed recorder is killed past its first chunk's end (1 s), so it
+#: has left a trace with messages in it.
+KILLED_DURATION, STOPPED_DURATION, ACT_AFTER_S = 1000.0, 300.0, 0.3
+TIMING = {("recorder", "SIGKILL"): (KILLED_DURATION, 1.2), ("recorder", "SIGSTOP"): (800.0, ACT_AFTER_S)}
 #: The lease every process of a short-stop case is given instead of Zenoh's 10 s
 #: (:data:`~common.io.transport.LEASE_ENV`), and a stop three times as long: without the lockstep
 #: clock's patience, in any process, the stopped process's links would be torn down and the run
@@ -94,7 +95,8 @@ def _listening(ports: set[int]) -> set[int]:
 def _case(tmp: Path, role: str, sig: str) -> dict:
     out = tmp / f"{role}-{sig}"
     over = role == OVER_THE_END
-    duration, act_after = (OVER_THE_END_DURATION, 0.0) if over else TIMING.get((role, sig), (DURATION, ACT_AFTER_S))
+    duration, act_after = (OVER_THE_END_DURATION, 0.0) if over else TIMING.get(
+        (role, sig), (KILLED_DURATION if sig == "SIGKILL" else STOPPED_DURATION, ACT_AFTER_S))
     short = sig == "SIGSTOP" and not over and (role, sig) != REAL_LEASE_CASE
     env = {**os.environ, LEASE_ENV: str(SHORT_LEASE_S)} if short else {k: v for k, v in os.environ.items()
                                                                        if k != LEASE_ENV}
@@ -159,7 +161,7 @@ def exact_error():
     from common.scenario import with_overrides
 
     return {d: run_inproc(with_overrides(doc, {"run.duration": d})).final_error_m
-            for d in {DURATION, OVER_THE_END_DURATION, TIMING[("recorder", "SIGSTOP")][0]}}
+            for d in {STOPPED_DURATION, OVER_THE_END_DURATION, TIMING[("recorder", "SIGSTOP")][0]}}
 
 
 @pytest.mark.slow
