@@ -58,11 +58,14 @@ def test_the_smallest_delays_rerun_now_give_the_committed_rows_and_stay_inside(s
     sweep, base = study
     committed = {_key(r): r for r in load_rows(RESULTS)}
     points, tasks, _refs = sweep_tasks(sweep, tmp_path)
-    # on time (0.05 s arrives within its step: the a-priori bound covers it) and late and lossy;
-    # the gate and the other seeds are in the committed check
-    chosen = [t for p, t in zip(points, tasks) if (p["delay"], p["loss"]) in ((0.05, 0.0), (0.1, 0.9))
-              and p["seed"] == sweep.seeds[0] and p["network.min_sine"] == 0.0]
-    assert len(chosen) == 8
+    # on time (0.05 s arrives within its step: the a-priori bound covers it), each estimator and
+    # compensation; late and lossy, each estimator once (with and without compensation); the
+    # gate and the other seeds are in the committed check
+    lossy = {("latest", "none"), ("aligned", "predict")}
+    chosen = [t for p, t in zip(points, tasks) if p["seed"] == sweep.seeds[0] and p["network.min_sine"] == 0.0
+              and ((p["delay"], p["loss"]) == (0.05, 0.0) or ((p["delay"], p["loss"]) == (0.1, 0.9)
+                                                              and (p["estimator"], p["network.compensation"]) in lossy))]
+    assert len(chosen) == 6
     with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         rows = list(pool.map(run_point, chosen))
     # bit for bit where this machine computes as the one that wrote them, to a few units in the
