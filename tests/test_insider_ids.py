@@ -249,9 +249,10 @@ def test_through_the_router_with_passwords_a_roles_password_under_another_id_get
             s.close()
 
 
-def test_a_respawned_process_is_the_same_session_to_its_peers(keystore):
-    """A process started once more (the launcher respawns one whose open() hung) opens under its
-    role's id again: the first try and the second are one session on the role's keys."""
+def test_a_role_opened_again_is_the_same_session_to_its_peers(keystore):
+    """A role's process opened again after its first session closed (started by hand again,
+    ``triseek start``; a keystore used again, ``triseek run --keystore``) opens under its role's
+    id again: the first session and the second are one session on the role's keys."""
     ids = role_ids(keystore)
     with _recorder(keystore, keys.run_root(RUN) + "/**") as (ep, rec, inbox, opened):
         for attempt in ("first", "second"):

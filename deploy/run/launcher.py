@@ -38,8 +38,6 @@ from deploy.run.prepare import RunRefused, prepare, private_file, refusals, run_
 from deploy.run.protocol import ALIVE_TIMEOUT_S, LaunchError, RunControl
 from deploy.run.supervisor import ChildFailed, Supervisor
 
-#: A child not alive this long after it was started is started once more (see Launcher._wait_alive).
-RESPAWN_AFTER_S = 10.0
 #: After the agents: wall seconds the field service and the recorder have, once told ``stop``,
 #: to send their last words and finish the trace by themselves (a recorder that fell behind --
 #: stopped, starved -- catches up here); then SIGTERM.
@@ -110,7 +108,6 @@ class Launcher:
         self.lockstep: dict | None = None  # the coordinator's counts, on the lockstep clock
         self.netem: dict | None = None  # the link emulator's final counters (packet emulation)
         self._netem_seq = 0
-        self.respawned: list[str] = []  # children started a second time (never came alive)
         self._zids: dict[str, str] | None = None  # a secured run's session id per role (its keystore's)
         #: mutual TLS with a per-run CA and the run's ACL (common.io.security); False: plain TCP
         self.secure = secure or keystore is not None
@@ -205,8 +202,7 @@ class Launcher:
         sup.spawn(roster.FIELD, "field_service", common + topo.endpoints[roster.FIELD].flags())
         for a in roster.AGENTS:
             sup.spawn(a, "agents", ["--id", a] + common + topo.endpoints[a].flags())
-        self._wait_alive()
-        control.wait_linked(check=sup.check)
+        control.wait_linked(check=sup.check)  # a child not alive in time fails the run, named (LaunchError)
         self._launch_to_alive = time.monotonic() - self._t_launch
 
     def _start_clock(self) -> None:
@@ -351,19 +347,6 @@ class Launcher:
         self._session.put(keys.netem(self.run_id), messages.encode(
             messages.Netem("netem", self._netem_seq, float(stats.get("sim", 0.0)), stats)))
 
-    def _wait_alive(self) -> None:
-        """Every child alive. A child not alive after :data:`RESPAWN_AFTER_S` has done nothing
-        yet -- no token, no start -- so starting it once more loses nothing; its first log is kept
-        as ``<role>.stuck.log`` and the summary says so (``respawned``). Why a fresh process's
-        Zenoh ``open()`` can fail to return is not known: docs/robustness.md."""
-        alive = self._control.alive
-        missing = alive.wait(set(roster.CHILDREN), RESPAWN_AFTER_S, check=self.supervisor.check)
-        for role in sorted(missing):
-            self._say(f"{roster.name(role)} not alive after {RESPAWN_AFTER_S:.0f} s: started once more", "WARNING")
-            self.supervisor.respawn(role)
-            self.respawned.append(role)
-        self._control.wait(alive, set(roster.CHILDREN), "alive", check=self.supervisor.check)
-
     def _say(self, text: str, level: str = "INFO") -> None:
         """Print ``text`` and put it in the trace's log (``log/launcher``)."""
         self.log(text)
@@ -381,8 +364,7 @@ class Launcher:
     # -- summary --------------------------------------------------------------------------
     def summarise(self, outcome: str, error: str | None, wall_s: float | None, launch_to_alive: float | None) -> dict:
         """The run's verdict (:func:`common.io.judge.judge` of its trace) and what only the
-        launcher knows: how it was run, the wall time, the start-up, respawns, the processes'
-        exit codes, ``launch_wall_s`` (the wall time as the launcher measured it: the verdict's
+        launcher knows: how it was run, the wall time, the start-up, the processes' exit codes, ``launch_wall_s`` (the wall time as the launcher measured it: the verdict's
         ``wall_s`` is the same number when the launcher's outcome reached the trace), and
         ``launch_error`` -- the launcher's error when its outcome did not reach the trace (the
         recorder was gone), which ``reason`` then also gives."""
@@ -420,7 +402,6 @@ class Launcher:
             **({"netem": self.netem} if self.netem is not None else {}),
             "gradient": sc.gradient_mode,
             "launch_to_alive_s": launch_to_alive,
-            "respawned": self.respawned,
             "processes": self.supervisor.processes(),
         }
 

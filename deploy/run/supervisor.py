@@ -16,7 +16,7 @@ import signal
 import subprocess
 import sys
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from common import roster
@@ -53,8 +53,6 @@ class Child:
     role: str
     proc: subprocess.Popen
     log_path: Path
-    module: str = ""
-    args: list = field(default_factory=list)
 
     @property
     def exit_code(self):
@@ -74,17 +72,6 @@ class Supervisor:
         self.prefix: dict[str, list[str]] = {}
         self._exited = threading.Condition()
 
-    def respawn(self, role: str) -> Child:
-        """Start ``role`` again with the same arguments, after SIGKILLing the stuck first try (a
-        process that never came alive: it has no state, and its log is kept beside the new one)."""
-        old = self.child(role)
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(old.proc.pid, signal.SIGKILL)
-        old.proc.wait()
-        self.children.remove(old)
-        old.log_path.rename(old.log_path.with_name(old.log_path.stem + ".stuck.log"))
-        return self.spawn(role, old.module, old.args)
-
     def spawn(self, role: str, module: str, args: list[str]) -> Child:
         log_path = self.out_dir / f"{roster.process_name(role)}.log"
         with open(log_path, "wb", opener=private_file) as logf:
@@ -92,7 +79,7 @@ class Supervisor:
                                     stdout=logf, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd(),
                                     env=launcher_env())  # the child dies with us: common.io.proc.die_with_parent
-        child = Child(role, proc, log_path, module, args)
+        child = Child(role, proc, log_path)
         self.children.append(child)
         threading.Thread(target=self._watch, args=(child,), daemon=True, name=f"watch-{role}").start()
         tmp = self.out_dir / "processes.json.tmp"  # replaced whole: a reader never sees half a file

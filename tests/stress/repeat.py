@@ -101,10 +101,10 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     try:
         summary = json.loads(stdout)
         row.update(status=summary["status"], reasons=summary.get("reasons", []),
-                   respawned=summary.get("respawned") or [])
+                   not_alive="not alive after" in (summary.get("reason") or ""))
     except (ValueError, KeyError, TypeError):
         row.update(status="no summary", reasons=[stderr.strip().splitlines()[-1] if stderr.strip() else ""],
-                   respawned=[])
+                   not_alive=False)
     if row["status"] == "ok" and not dumped and not args.keep:
         shutil.rmtree(folder, ignore_errors=True)
     return row
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                 results.write(json.dumps(row) + "\n")
                 results.flush()
                 counts[row["status"]] += 1
-                counts["respawned"] += bool(row["respawned"])
+                counts["not_alive"] += row["not_alive"]
                 counts["stuck"] += bool(row["stuck_dumps"])
                 if row["status"] != "ok":
                     print(f"{row['i']}: {row['status']}: {'; '.join(row['reasons'])[:200]}", flush=True)
