@@ -1,10 +1,11 @@
-"""Reproduce a fresh process's Zenoh ``open()`` that never returns (docs/robustness.md, *A fresh
-process's open() wedged by its own declarations*).
+"""Reproduce a fresh process's Zenoh ``open()`` that never returns (docs/robustness.md, the
+paragraph after *A session wedged by its own declaration*).
 
-``--peers`` peer processes listen on loopback TCP, each holding ``--tokens`` liveliness tokens
-and flooding puts while it declares and undeclares one token after another. Then, ``--opens`` times, a fresh process (a new interpreter: the runtime is
-one per process) starts as an agent does (``agents/__main__.py``): ``zenoh.open()`` connecting
-to them all, then subscribers, a liveliness subscriber, publishers and its liveliness token.
+``--peers`` peer processes listen on loopback TCP, linked to each other, each holding
+``--tokens`` liveliness tokens and flooding puts while it declares and undeclares one token
+after another. Then, ``--opens`` times, a fresh process (a new interpreter: Zenoh's runtime is
+one per process) starts as an agent does (``agents/__main__.py``): ``zenoh.open()`` linking to
+them all, then subscribers, a liveliness subscriber, publishers and its liveliness token.
 A fresh process that has not finished within ``--timeout`` seconds has its stacks taken
 (``py-spy dump --native``, ``gdb``'s ``thread apply all bt``, into ``--dumps``); one that has
 not finished ``--timeout`` seconds later still is stuck, killed, and counted by the last stage
@@ -70,7 +71,7 @@ def flood(port: int, earlier: list[int], seconds: float, tokens: int, lowlatency
     s = zenoh.open(_config(zenoh, port, earlier, lowlatency))
     s.declare_subscriber("x/**", lambda _s: None)
     s.liveliness().declare_subscriber("x/tok/**", lambda _s: None)
-    held = [s.liveliness().declare_token(f"x/tok/{os.getpid()}/held/{k}") for k in range(tokens)]  # noqa: F841
+    held = [s.liveliness().declare_token(f"x/tok/{os.getpid()}/held/{k}") for k in range(tokens)]  # noqa: F841 (alive while referenced)
     t0, n = time.monotonic(), 0
     while time.monotonic() - t0 < seconds:
         s.put(f"x/data/{os.getpid()}", b"p" * 300)
