@@ -14,7 +14,7 @@ A status is ``ok`` only when the run measured what it claims:
   (``findings``);
 - ``ok``: none of these.
 
-What only the launcher knows (exit codes, the time to start, respawns) is not judged here: the
+What only the launcher knows (exit codes, the time to start) is not judged here: the
 launcher puts its outcome in the trace (:func:`launch_outcome`, on ``launcher/diag``) before it
 stops the recorder, and its summary adds those facts beside the verdict.
 """

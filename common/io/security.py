@@ -345,7 +345,7 @@ def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth
         acl = access_control(doc["run"], zids, "usernames") if auth == "password" else doc["access_control"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise SecurityError(f"{files['acl']}: not a triseek ACL ({err})") from None
-    # the one id the ACL admits this role under: a respawned process is the same session to its
+    # the one id the ACL admits this role under: a process of the role opened again is the same session to its
     # peers; and stamped, whatever a config file says: the coordinator and the judge tell a
     # role's session by the id in its samples' timestamps
     conf.insert_json5("id", json.dumps(zids[role]))
