@@ -48,11 +48,13 @@ from tests.conftest import ROOT, SCENARIOS
 SEED = int(os.environ.get("TRISEEK_FUZZ_SEED", "13"))
 CASES = int(os.environ.get("TRISEEK_FUZZ_CASES", "300"))
 WORKERS = 2
-#: Per invocation: the worker's alarm (a "hang"), and the test's hard limit before it kills the worker.
+#: Per invocation: the CPU seconds the worker may spend on it (a "hang": work without end, which
+#: the process's own CPU time measures whatever the host's load), and the wall seconds before
+#: the test kills a worker that stopped answering (a hang that spends no CPU: a wait without end).
 SOFT_LIMIT_S = 8.0
-HARD_LIMIT_S = 20.0
+HARD_LIMIT_S = 120.0
 #: The whole fuzz; beyond it the remaining invocations are not run and the test fails.
-TOTAL_LIMIT_S = 150.0
+TOTAL_LIMIT_S = 900.0
 #: Address space of a worker (about 0.6 GB after its imports).
 WORKER_MEMORY_BYTES = 4 << 30
 #: Simulated seconds given with --duration (the ideal solve and the in-process run stay short).
@@ -123,7 +125,7 @@ def _worker() -> None:
     def on_alarm(_signum, _frame):
         raise _CaseTimeout
 
-    signal.signal(signal.SIGALRM, on_alarm)
+    signal.signal(signal.SIGPROF, on_alarm)
     # a case that allocates without limit fails in this worker (MemoryError), not on the shared machine
     resource.setrlimit(resource.RLIMIT_AS, (WORKER_MEMORY_BYTES, WORKER_MEMORY_BYTES))
     cwd = Path(sys.argv[1])
@@ -138,9 +140,9 @@ def _worker() -> None:
         with tempfile.TemporaryFile() as c_level:  # what C code writes to fds 1 and 2
             os.dup2(c_level.fileno(), 1)
             os.dup2(c_level.fileno(), 2)
-            t0 = time.monotonic()
+            t0, cpu0 = time.monotonic(), time.process_time()
             try:
-                signal.setitimer(signal.ITIMER_REAL, req["limit"])
+                signal.setitimer(signal.ITIMER_PROF, req["limit"])
                 with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
                     code = deploy.cli.main(req["argv"])
             except _CaseTimeout:
@@ -150,15 +152,15 @@ def _worker() -> None:
             except BaseException:
                 tb = traceback.format_exc()
             finally:
-                signal.setitimer(signal.ITIMER_REAL, 0)
-                wall = time.monotonic() - t0
+                signal.setitimer(signal.ITIMER_PROF, 0)
+                wall, cpu = time.monotonic() - t0, time.process_time() - cpu0
                 sys.stdout.flush(), sys.stderr.flush()
                 os.dup2(fd_out, 1)
                 os.dup2(fd_err, 2)
             c_level.seek(0)
             c_text = c_level.read().decode("utf-8", "replace")
         answers.write(json.dumps({"code": code, "stdout": out.getvalue(), "stderr": err.getvalue() + c_text,
-                                  "traceback": tb, "wall": wall}) + "\n")
+                                  "traceback": tb, "wall": wall, "cpu": cpu}) + "\n")
 
 
 class _Worker:
@@ -189,11 +191,11 @@ class _Worker:
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([fd], [], [], left)[0]:
                 self.stop()
-                return {"code": "hang", "stdout": "", "stderr": "", "traceback": None, "wall": HARD_LIMIT_S}
+                return {"code": "hang", "stdout": "", "stderr": "", "traceback": None, "wall": HARD_LIMIT_S, "cpu": 0.0}
             chunk = os.read(fd, 1 << 16)
             if not chunk:
                 self.stop()
-                return {"code": "died", "stdout": "", "stderr": "", "traceback": None, "wall": 0.0}
+                return {"code": "died", "stdout": "", "stderr": "", "traceback": None, "wall": 0.0, "cpu": 0.0}
             self.buffer += chunk
         line, _, self.buffer = self.buffer.partition(b"\n")
         return json.loads(line)
@@ -545,8 +547,8 @@ def _judge(case: Case, command: str, argv: list[str], ans: dict, new_runs: list[
         return "traceback: " + ans["traceback"].strip().splitlines()[-1][:200]
     if code in ("hang", "died"):
         return f"{code}: no answer within {SOFT_LIMIT_S:g} s"
-    if ans["wall"] > SOFT_LIMIT_S:
-        return f"hang: answered after {ans['wall']:.1f} s"
+    if ans["cpu"] > SOFT_LIMIT_S:
+        return f"hang: answered after {ans['cpu']:.1f} CPU s"
     if outside:
         return f"wrong: wrote outside runs/: {outside[:3]}"
     if code not in (0, 2):
@@ -628,10 +630,10 @@ def test_fuzzed_scenarios_exit_0_or_2_with_one_line(tmp_path):
     for case, _, _, _, verdict in results:
         per_case[case.path] = per_case.get(case.path, True) and verdict is None
     failures = [r for r in results if r[4] is not None]
-    slowest = sorted(results, key=lambda r: -r[3]["wall"])[:5]
+    slowest = sorted(results, key=lambda r: -r[3]["cpu"])[:5]
     summary = (f"{len(cases)} cases, {len(results)} invocations in {elapsed:.1f} s; cases clean "
                f"{sum(per_case.values())}/{len(per_case)}; invocations: {counts}; slowest: "
-               + ", ".join(f"{r[1]} {r[0].kind} ({r[0].detail[:30]}) {r[3]['wall']:.1f} s" for r in slowest))
+               + ", ".join(f"{r[1]} {r[0].kind} ({r[0].detail[:30]}) {r[3]['cpu']:.1f} CPU s" for r in slowest))
     print(summary)
     if os.environ.get("TRISEEK_FUZZ_REPORT"):
         Path(os.environ["TRISEEK_FUZZ_REPORT"]).write_text(json.dumps({

@@ -42,8 +42,11 @@ from deploy.catalog import load
 from tests.conftest import ROOT
 
 SEED = 13
-#: A review of these traces takes ~0.1 s; a case past this is a hang.
+#: A review of these traces takes ~0.1 CPU s; a case that spends more than this CPU time is a hang
+#: (the process's own CPU time, whatever the host's load). A worker silent for HANG_WALL_S wall
+#: seconds more is stopped: a hang that spends no CPU (a wait without end).
 CASE_LIMIT_S = 8.0
+HANG_WALL_S = 120.0
 RUN = "fz"
 
 #: One worker answers every case: reads ``{"argv": [...]}`` lines, runs ``deploy.cli.main``
@@ -54,6 +57,9 @@ warnings.simplefilter("always")  # a warning is printed every time, not once per
 out = sys.stdout
 sys.stdout = sys.stderr = io.StringIO()
 from deploy.cli import main
+# imported up front: the per-case limit is for the case, and a limit that interrupts an import
+# leaves the module half made for every later case
+import cvxpy, scipy.integrate, scipy.optimize, common.theory, common.io.review  # noqa: E401,F401
 
 class CaseTimeout(BaseException):
     pass
@@ -61,7 +67,7 @@ class CaseTimeout(BaseException):
 def expire(_signum, _frame):
     raise CaseTimeout()
 
-signal.signal(signal.SIGALRM, expire)
+signal.signal(signal.SIGPROF, expire)
 out.write("ready\n"); out.flush()
 for line in sys.stdin:
     req = json.loads(line)
@@ -70,11 +76,11 @@ for line in sys.stdin:
     t0 = time.perf_counter()
     try:
         with contextlib.redirect_stdout(so), contextlib.redirect_stderr(se):
-            signal.setitimer(signal.ITIMER_REAL, req["limit"])
+            signal.setitimer(signal.ITIMER_PROF, req["limit"])
             try:
                 rc = main(req["argv"])
             finally:
-                signal.setitimer(signal.ITIMER_REAL, 0)
+                signal.setitimer(signal.ITIMER_PROF, 0)
     except CaseTimeout:
         timed_out = True
     except BaseException:
@@ -95,9 +101,9 @@ class Worker:
     def _start(self):
         self.proc = subprocess.Popen([sys.executable, "-c", _WORKER], cwd=ROOT, stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, bufsize=1)
-        if self._line(60.0) != "ready\n":
+        if self._line(180.0) != "ready\n":
             self.stop()
-            raise RuntimeError("the fuzz worker did not start within 60 s")
+            raise RuntimeError("the fuzz worker did not start within 180 s")
 
     def _line(self, timeout: float) -> str | None:
         ready, _, _ = select.select([self.proc.stdout], [], [], timeout)
@@ -106,12 +112,12 @@ class Worker:
     def run(self, argv: list[str]) -> dict:
         self.proc.stdin.write(json.dumps({"argv": argv, "limit": CASE_LIMIT_S}) + "\n")
         self.proc.stdin.flush()
-        line = self._line(CASE_LIMIT_S + 10.0)
+        line = self._line(CASE_LIMIT_S + HANG_WALL_S)
         if not line:
             self.stop()
             self._start()
             return {"rc": None, "stdout": "", "stderr": "", "traceback": None, "timeout": True,
-                    "elapsed": CASE_LIMIT_S + 10.0}
+                    "elapsed": CASE_LIMIT_S + HANG_WALL_S}
         return json.loads(line)
 
     def stop(self):
