@@ -83,3 +83,53 @@ def field1_doc() -> dict:
 def triseek_cmd() -> list[str]:
     """:data:`TRISEEK`, for tests that take it as a fixture."""
     return list(TRISEEK)
+
+
+#: Where Zenoh's shared-memory segments live (``<id>.zenoh``). A session with shared memory on
+#: (Zenoh's default) makes one when it opens and leaves it behind when its process is killed;
+#: every session of triseek and its tests has it off (common.io.transport.zenoh_config).
+SHM_DIR = Path("/dev/shm")
+_SHM_BEFORE = pytest.StashKey[set]()
+_SHM_LEFT = pytest.StashKey[list]()
+
+
+def _zenoh_shm_files() -> set[str]:
+    return {p.name for p in SHM_DIR.glob("*zenoh*")} if SHM_DIR.is_dir() else set()
+
+
+def _shm_in_use() -> set[str]:
+    """Names of the files in :data:`SHM_DIR` some live process has mapped (a session still open)."""
+    names = set()
+    for maps in Path("/proc").glob("[0-9]*/maps"):
+        try:
+            text = maps.read_text()
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        names.update(line.rsplit("/", 1)[1] for line in text.splitlines() if f" {SHM_DIR}/" in line)
+    return names
+
+
+def pytest_sessionstart(session):
+    # on the xdist controller (or a run without xdist) only: the workers' sessions end before it does
+    if not hasattr(session.config, "workerinput"):
+        session.config.stash[_SHM_BEFORE] = _zenoh_shm_files()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Fail the run if it left a Zenoh shared-memory file: a session opened without
+    ``zenoh_config`` (shared memory on) in a process that was killed."""
+    before = session.config.stash.get(_SHM_BEFORE, None)
+    if before is None:
+        return
+    left = sorted(_zenoh_shm_files() - before - _shm_in_use())
+    if left:
+        session.config.stash[_SHM_LEFT] = left
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    left = config.stash.get(_SHM_LEFT, None)
+    if left:
+        terminalreporter.section("Zenoh shared memory left behind", sep="=", red=True)
+        terminalreporter.line(f"{', '.join(left)} in {SHM_DIR}: a session opened with shared memory on (not "
+                              "through common.io.transport.zenoh_config), in a process that was killed", red=True)
