@@ -2,8 +2,9 @@
 
 Subscribes to the run's whole key space and writes every sample as received into an MCAP trace
 (format in :mod:`common.io.trace`). Flushes a chunk at least once a second, so a crash loses at
-most the last second; finishes the file (summary, metadata, attachment) on SIGTERM/SIGINT, or
-after the run's ``stop`` control message once every process's final diag is in (or nothing more comes).
+most the last second; finishes the file (summary, metadata, attachment) after the run's ``stop``
+control message once every process's final diag is in (or nothing more comes), or on SIGTERM/SIGINT
+once the processes still there have sent theirs (at most :data:`SIGNAL_GRACE_S` later).
 """
 
 from __future__ import annotations
@@ -29,6 +30,11 @@ LINK_TIMEOUT_S = 30.0
 QUIET_S = 10.0
 #: ... and at most this long after the stop message, whatever still comes.
 FINISH_CAP_S = 60.0
+#: On SIGTERM/SIGINT the recorder still takes, at most this long (wall s), the final diags owed by
+#: the processes that were there when the signal came: the children of a killed launcher get
+#: SIGTERM together, and the agents answer theirs with their final diag. Below the launcher's
+#: ``STOP_TIMEOUT_S``, after which it SIGKILLs a recorder it stopped.
+SIGNAL_GRACE_S = 3.0
 #: While it builds the views at the finish, the recorder says how far it is this often (s).
 PROGRESS_EVERY_S = 5.0
 
@@ -58,10 +64,14 @@ class RunEnd:
         caller undeclares them.
     log : logging.Logger
         The recorder's logger.
+    present : callable, optional
+        ``present()``: the roles whose liveliness token is there now (:meth:`over_on_signal`).
     """
 
-    def __init__(self, scenario, run_id: str, session, recorded: dict, log):
+    def __init__(self, scenario, run_id: str, session, recorded: dict, log, present=frozenset):
         self.run_id, self.session, self.recorded, self.log = run_id, session, recorded, log
+        self.present = present
+        self._there_at_signal: set[str] | None = None
         self.lockstep = scenario.run.clock == "lockstep"
         self.diag_of = {keys.diag(run_id, r): r for r in (*roster.AGENTS, roster.FIELD, roster.LAUNCHER)}
         self.finals = {k for k, r in self.diag_of.items() if r not in scenario.faults.crashed}
@@ -107,10 +117,29 @@ class RunEnd:
                              self.late_since[1], 1e3 * (now - self.late_since[0]))
         return True
 
+    def over_on_signal(self, signalled: float, drained) -> bool:
+        """After SIGTERM/SIGINT (at ``signalled``, monotonic s): whether to end now -- every process
+        whose liveliness token was there at the first call has sent its final diag and nothing is
+        waiting to be written, or :data:`SIGNAL_GRACE_S` passed. Who was there is taken once: the
+        token of a process that has just sent its diag can be seen gone before that diag reaches
+        the inbox (the two come through different subscribers' callbacks)."""
+        if self._there_at_signal is None:
+            self._there_at_signal = set(self.present())
+        owed = sorted({self.diag_of[k] for k in self.finals} & self._there_at_signal)
+        if not owed and drained():
+            return True
+        if time.monotonic() - signalled <= SIGNAL_GRACE_S:
+            return False
+        if owed:
+            self.log.warning("ending the trace on a signal without the final diag of %s (not in %.0f s after it)",
+                             ", ".join(roster.name(r) for r in owed), SIGNAL_GRACE_S)
+        return True
+
 
 def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, stop) -> None:
-    """Write what arrives until ``stop`` or ``end`` says the run is over, flushing a chunk at
-    least every :data:`FLUSH_EVERY_S`.
+    """Write what arrives until ``end`` says the run is over (:meth:`RunEnd.over`, or once
+    ``stop`` is set :meth:`RunEnd.over_on_signal`), flushing a chunk at least every
+    :data:`FLUSH_EVERY_S`.
 
     Parameters
     ----------
@@ -126,18 +155,30 @@ def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, sto
         Set on SIGTERM/SIGINT.
     """
     next_flush = time.monotonic() + FLUSH_EVERY_S
-    while not stop.is_set():
+    signalled = None
+    while True:
+        if signalled is None and stop.is_set():
+            signalled = time.monotonic()
         try:
             key, payload, t, source = inbox.get(timeout=0.1)
             take(key, payload, t, source)
             end.took(key, payload)
         except queue.Empty:
             pass
-        if end.over(writer.stopped, inbox.empty):
+        if signalled is not None:
+            if end.over_on_signal(signalled, inbox.empty):
+                break
+        elif end.over(writer.stopped, inbox.empty):
             break
         if time.monotonic() >= next_flush:
             writer.flush()
             next_flush = time.monotonic() + FLUSH_EVERY_S
+
+
+def _present(watcher: TokenWatcher) -> set[str]:
+    """The roles whose liveliness token ``watcher`` sees now."""
+    with watcher.cond:
+        return set(watcher.roles)
 
 
 def _read_bound(bound_file: Path | None, log) -> dict | None:
@@ -263,7 +304,8 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         else:
             ready = session.liveliness().declare_token(keys.ready(run_id, roster.RECORDER))
         log.info("alive; recording %s to %s", keys.everything(run_id), out)
-        record(inbox, take, writer, RunEnd(scenario, run_id, session, recorded, log), stop)
+        end = RunEnd(scenario, run_id, session, recorded, log, present=lambda: _present(agents))
+        record(inbox, take, writer, end, stop)
     except OSError as err:  # the disk is full, or gone: keep what is on it, say so, end
         write_error = err
         log.error("cannot write the trace %s: %s; it keeps what was written before (%d messages taken); "

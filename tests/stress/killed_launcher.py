@@ -1,0 +1,126 @@
+"""``python -m tests.stress.killed_launcher [options] -- RUN ARGS``: start ``triseek run``, SIGKILL
+the launcher once the run is stepping -- as a harness's timeout does -- and check what its
+children left: every one gone, and a trace that holds every agent's final diag (not part of the
+test suite; docs/robustness.md gives the counts it measured).
+
+The children of a killed launcher get SIGTERM all at once (``PR_SET_PDEATHSIG``); the agents
+answer it with their final diag, the recorder by finishing the trace. One JSON line a repetition
+goes to ``DIR/results.jsonl``: what :func:`common.io.audit.missing` says the trace lacks, whether
+it is truncated, and the children still alive after ``--gone-within`` s (then killed by PID).
+Folders of repetitions that lacked nothing are removed unless ``--keep``.
+
+    python -m tests.stress.killed_launcher -n 200 --jobs 2 --hogs 1 -- docs/repro/lossy-link.toml
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+HOG = "while True: pass"
+
+
+def _started(folder: Path) -> bool:
+    logs = [folder / f"agent{i}.log" for i in "012"]
+    return all(p.exists() and "started (" in p.read_text() for p in logs)
+
+
+def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
+    from common.io import audit
+    from common.io.trace import TraceError, read_trace
+    from common.scenario import load_scenario
+    from tests.zenoh_util import kill_run, still_running
+
+    folder = out / str(i)
+    cmd = [sys.executable, "-m", "deploy.cli", "run", *run_args, "--out", str(folder), "--json"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    row = {"i": i, "missing": [], "truncated": None, "left_alive": [], "status": "ok"}
+    pids: list[int] = []
+    try:
+        deadline = time.monotonic() + 60.0
+        while not _started(folder):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                row["status"] = "no start" if proc.poll() is None else "ended before the kill"
+                return row
+            time.sleep(0.05)
+        time.sleep(args.after)
+        pids = [p["pid"] for p in json.loads((folder / "processes.json").read_text())]
+        if proc.poll() is not None:
+            row["status"] = "ended before the kill"
+            return row
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        deadline = time.monotonic() + args.gone_within
+        while still_running(pids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        row["left_alive"] = still_running(pids)
+        try:
+            trace = read_trace(folder / "trace.mcap")
+        except TraceError as err:
+            row.update(status="unreadable", missing=[str(err)])
+            return row
+        row["truncated"] = trace.truncated
+        row["missing"] = audit.missing(trace, load_scenario(folder / "scenario.toml"))
+        if row["left_alive"] or row["truncated"] or row["missing"]:
+            row["status"] = "incomplete" if not row["left_alive"] else "children left"
+    finally:
+        kill_run(proc, folder)
+        if row["status"] == "ok" and not args.keep:
+            shutil.rmtree(folder, ignore_errors=True)
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if "--" not in argv:
+        print("usage: python -m tests.stress.killed_launcher [options] -- RUN ARGS (see --help)", file=sys.stderr)
+        return 2
+    cut = argv.index("--")
+    ap = argparse.ArgumentParser(prog="python -m tests.stress.killed_launcher", description=__doc__.splitlines()[0])
+    ap.add_argument("-n", type=int, default=200, help="repetitions (default 200)")
+    ap.add_argument("--jobs", type=int, default=2, help="repetitions at once (default 2)")
+    ap.add_argument("--hogs", type=int, default=1, help="busy processes beside them (default 1)")
+    ap.add_argument("--after", type=float, default=1.0, help="wall s from the agents' start to the kill")
+    ap.add_argument("--gone-within", type=float, default=30.0, help="wall s the children have to exit")
+    ap.add_argument("--out", type=Path, default=Path("runs/killed-launcher"), help="folder of the repetitions")
+    ap.add_argument("--keep", action="store_true", help="keep the folders of repetitions that lacked nothing")
+    args = ap.parse_args(argv[:cut])
+    run_args = argv[cut + 1:]
+    out = args.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
+    counts: collections.Counter = collections.Counter()
+    try:
+        with (out / "results.jsonl").open("a") as results, ThreadPoolExecutor(args.jobs) as pool:
+            for row in pool.map(lambda i: _repeat(i, args, run_args, out), range(args.n)):
+                results.write(json.dumps(row) + "\n")
+                results.flush()
+                counts[row["status"]] += 1
+                if row["status"] != "ok":
+                    print(f"{row['i']}: {row['status']}: {'; '.join(row['missing'])[:200]} {row['left_alive']}",
+                          flush=True)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait(10)
+        from deploy.run.launcher import remove_stale_keystores
+
+        remove_stale_keystores()  # the killed launchers' (a next run would remove them too)
+    print(json.dumps(dict(counts), sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
