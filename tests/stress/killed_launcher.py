@@ -3,6 +3,11 @@ the launcher once the run is stepping -- as a harness's timeout does -- and chec
 children left: every one gone, and a trace that holds every agent's final diag (not part of the
 test suite; docs/robustness.md gives the counts it measured).
 
+With ``--poll`` the trace is also read while it is written, every 0.2 s from the agents' start
+until it holds a state of agent 0 (``seen_after_s``: wall s from the start; ``None``: not before
+the kill), and the launcher is killed ``--after`` s after that (as tests/stress/midrun_poll.py
+does for a wall-clock run).
+
 The children of a killed launcher get SIGTERM all at once (``PR_SET_PDEATHSIG``); the agents
 answer it with their final diag, the recorder by finishing the trace. One JSON line a repetition
 goes to ``DIR/results.jsonl``: what :func:`common.io.audit.missing` says the trace lacks, whether
@@ -45,6 +50,8 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     cmd = [sys.executable, "-m", "deploy.cli", "run", *run_args, "--out", str(folder), "--json"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     row = {"i": i, "missing": [], "truncated": None, "left_alive": [], "status": "ok"}
+    if args.poll:
+        row.update(seen_after_s=None, reads=0, read_errors={})
     pids: list[int] = []
     try:
         deadline = time.monotonic() + 60.0
@@ -53,6 +60,20 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
                 row["status"] = "no start" if proc.poll() is None else "ended before the kill"
                 return row
             time.sleep(0.05)
+        if args.poll:
+            from tests.stress.midrun_poll import _leader_states
+
+            t0, errors = time.monotonic(), collections.Counter()
+            while proc.poll() is None and row["seen_after_s"] is None:
+                n, err = _leader_states(folder / "trace.mcap")
+                row["reads"] += 1
+                if err:
+                    errors[err] += 1
+                if n:
+                    row["seen_after_s"] = round(time.monotonic() - t0, 3)
+                else:
+                    time.sleep(0.2)
+            row["read_errors"] = dict(errors)
         time.sleep(args.after)
         pids = [p["pid"] for p in json.loads((folder / "processes.json").read_text())]
         if proc.poll() is not None:
@@ -91,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="repetitions at once (default 2)")
     ap.add_argument("--hogs", type=int, default=1, help="busy processes beside them (default 1)")
     ap.add_argument("--after", type=float, default=1.0, help="wall s from the agents' start to the kill")
+    ap.add_argument("--poll", action="store_true", help="read the trace mid-run until it holds a leader state")
     ap.add_argument("--gone-within", type=float, default=30.0, help="wall s the children have to exit")
     ap.add_argument("--out", type=Path, default=Path("runs/killed-launcher"), help="folder of the repetitions")
     ap.add_argument("--keep", action="store_true", help="keep the folders of repetitions that lacked nothing")
@@ -106,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
                 results.write(json.dumps(row) + "\n")
                 results.flush()
                 counts[row["status"]] += 1
+                if args.poll:
+                    counts["leader state not seen before the kill"] += row["seen_after_s"] is None
                 if row["status"] != "ok":
                     print(f"{row['i']}: {row['status']}: {'; '.join(row['missing'])[:200]} {row['left_alive']}",
                           flush=True)
