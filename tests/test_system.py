@@ -21,7 +21,7 @@ import pytest
 from agents.inproc import run_inproc
 from common import ideal
 from common.scenario import load_scenario, parse_scenario, to_toml
-from common.io.trace import read_trace
+from common.io.trace import TraceError, read_trace
 from common.io.judge import VERDICT_FIELDS
 from common.io.review import review
 from tests.conftest import CPU_GROUP, ROOT, TRISEEK, triseek_run
@@ -89,14 +89,20 @@ def _start_background(out, *args):
 
 
 def _wait_started(out):
-    """Until every agent has its start (its log says so), then 1.5 s more: the run is stepping.
-    (Not from the trace: reading it mid-run once showed no state for a whole 30 s run here.)"""
+    """Until every agent has its start (its log says so) and the trace, read while it is being
+    written, holds a state of the leader: the run is stepping and the recorder is recording it."""
     def started():
         logs = [out / f"agent{i}.log" for i in "012"]
         return all(p.exists() and "started (" in p.read_text() for p in logs)
 
+    def leader_recorded():
+        try:
+            return len(read_trace(out / "trace.mcap").states.get("0", {})) > 0
+        except TraceError:  # no chunk with a message of the run on disk yet
+            return False
+
     wait_for(started, 60, "the agents' start")
-    time.sleep(1.5)
+    wait_for(leader_recorded, 30, "a state of the leader in the trace")
 
 
 def test_a_crashed_agent_ends_the_run_with_a_clear_status(tmp_path):
