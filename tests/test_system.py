@@ -455,6 +455,8 @@ def test_a_sigkilled_launcher_leaves_no_orphans_and_a_finished_trace(tmp_path):
             raise AssertionError(f"still there after 60 s (role: state): {left}") from None
         trace = read_trace(out / "trace.mcap")
         assert not trace.truncated and len(trace.states["0"]) > 0
+        # the recorder, told to stop together with the agents, took their last words first
+        assert set(trace.diags) >= {"0", "1", "2"}, sorted(trace.diags)
     finally:
         kill_run(proc, out)
         from deploy.run.launcher import remove_stale_keystores
