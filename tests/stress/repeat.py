@@ -10,7 +10,18 @@ frames, where installed) before the launcher's own limits end it. One JSON line 
 goes to ``DIR/results.jsonl``; the counts by status are printed at the end. The folders of
 runs that ended ``ok`` are removed unless ``--keep``.
 
+``--stop ROLE:AFTER_S:FOR_S`` stops one process of each repetition (SIGSTOP) ``AFTER_S`` wall
+seconds after every agent's log says it started, and continues it (SIGCONT) ``FOR_S`` later, as
+``tests/test_campaign.py`` does; ROLE is one of ``DIR/<i>/processes.json`` or ``launcher``.
+``--check-trace`` holds each trace to what the agents' final diags say they sent (states, step
+rows, reports: ``trace_short`` in the row) and, with ``--exact SCENARIO:DURATION``, the run's
+final error to the in-process run's (``exact``); a run that is ``ok`` with a final error that is
+not exact is counted as ``ok_not_exact``. The environment is passed on to every run
+(``TRISEEK_ZENOH_LEASE_S=1`` for the campaign's short lease).
+
     python -m tests.stress.repeat -n 200 --jobs 2 --hogs 1 -- --from-trace T.mcap --duration 1
+    TRISEEK_ZENOH_LEASE_S=1 python -m tests.stress.repeat -n 200 --jobs 2 --hogs 1 \
+        --stop recorder:2:3 --check-trace --exact paper-field1:500 -- paper-field1 --duration 500
 """
 
 from __future__ import annotations
@@ -20,6 +31,7 @@ import collections
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -67,6 +79,96 @@ def _dump(pid: int, path: Path) -> None:
     path.write_text("\n==========\n".join(parts))
 
 
+def _stop_spec(text: str) -> tuple[str, float, float]:
+    """``ROLE:AFTER_S:FOR_S`` as ``(role, after_s, for_s)``."""
+    try:
+        role, after, for_ = text.split(":")
+        return role, float(after), float(for_)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected ROLE:AFTER_S:FOR_S, e.g. recorder:2:3") from None
+
+
+def _exact_spec(text: str) -> tuple[str, float]:
+    """``SCENARIO:DURATION`` as ``(scenario, duration)``."""
+    name, _, duration = text.rpartition(":")
+    try:
+        return name, float(duration)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected SCENARIO:DURATION, e.g. paper-field1:500") from None
+
+
+def _exact_error(name: str, duration: float) -> float:
+    """The leader's final error of ``name`` run in-process for ``duration`` simulated s: on the
+    lockstep clock, every real run's."""
+    from agents.inproc import run_inproc
+    from common.scenario import load_scenario, with_overrides
+
+    path = Path(name) if name.endswith(".toml") else ROOT / "deploy" / "scenarios" / f"{name}.toml"
+    return run_inproc(with_overrides(load_scenario(path), {"run.duration": duration})).final_error_m
+
+
+def _started(folder: Path) -> bool:
+    logs = [folder / f"agent{i}.log" for i in "012"]
+    return all(p.exists() and "started (" in p.read_text(errors="replace") for p in logs)
+
+
+def _signal_role(proc: subprocess.Popen, folder: Path, spec: tuple[str, float, float], deadline: float,
+                 done: threading.Event) -> str | None:
+    """Stop ``spec``'s role of the run ``proc`` writes into ``folder`` and continue it, as
+    :func:`_stop_spec` says; what kept it from that, or ``None``. Ends by ``deadline``
+    (monotonic) or when ``done`` is set."""
+    role, after_s, for_s = spec
+    while not _started(folder):
+        if done.wait(0.05) or proc.poll() is not None or time.monotonic() > deadline:
+            return "the agents never started"
+    if done.wait(after_s):
+        return "the run ended before the stop"
+    if role == "launcher":
+        pid = proc.pid
+    else:
+        try:
+            pid = {p["role"]: p["pid"] for p in json.loads((folder / "processes.json").read_text())}[role]
+        except (OSError, ValueError, KeyError):
+            return f"no {role} in processes.json"
+    try:
+        os.kill(pid, signal.SIGSTOP)
+    except ProcessLookupError:
+        return f"{role} (pid {pid}) gone before the stop"
+    try:
+        done.wait(for_s)
+    finally:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    return None
+
+
+def _trace_check(folder: Path) -> dict:
+    """What the trace lacks against each agent's final diag (states, step rows, reports), and the
+    leader's final error it gives, from ``folder/trace.mcap``."""
+    from common import roster
+    from common.io.trace import read_trace
+
+    try:
+        tr = read_trace(folder / "trace.mcap")
+    except Exception as err:  # a torn or absent trace: the row says why, the loop goes on
+        return {"trace_error": f"{type(err).__name__}: {err}"[:300]}
+    short = {}
+    for r in roster.AGENTS:
+        d = tr.diags.get(r)
+        if not isinstance(d, dict):
+            short[f"diag/{r}"] = 1
+            continue
+        reports = sum(n for topic, n in tr.counts.items() if topic.endswith(f"/report/{r}"))
+        for what, held in (("states_published", len(tr.states.get(r, {}))), ("step_rows", len(tr.steps.get(r, {}))),
+                           ("reports", reports)):
+            sent = d.get(what)
+            if type(sent) is int and held < sent:
+                short[f"{what}/{r}"] = sent - held
+    return {"trace_short": short}
+
+
 def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     folder = out / str(i)
     cmd = [sys.executable, "-m", "deploy.cli", "run", *run_args, "--out", str(folder), "--json"]
@@ -86,6 +188,12 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
+    stopped: list = []
+    stopper = None
+    if args.stop:
+        stopper = threading.Thread(target=lambda: stopped.append(
+            _signal_role(proc, folder, args.stop, t0 + args.timeout, stop)), daemon=True)
+        stopper.start()
     try:
         stdout, stderr = proc.communicate(timeout=args.timeout)
     except subprocess.TimeoutExpired:
@@ -94,10 +202,15 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     finally:
         stop.set()
         watcher.join(5)
+        if stopper is not None:
+            stopper.join(args.stop[2] + 5)  # its SIGCONT is in its own finally
         if proc.poll() is None:
             proc.kill()
             proc.wait(30)
     row = {"i": i, "exit_code": proc.returncode, "wall_s": round(time.monotonic() - t0, 2), "stuck_dumps": len(dumped)}
+    if args.stop:
+        row["stop_missed"] = stopped[0] if stopped else "the stopper did not finish"
+    summary: dict = {}
     try:
         summary = json.loads(stdout)
         row.update(status=summary["status"], reasons=summary.get("reasons", []),
@@ -105,7 +218,15 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     except (ValueError, KeyError, TypeError):
         row.update(status="no summary", reasons=[stderr.strip().splitlines()[-1] if stderr.strip() else ""],
                    respawned=[])
-    if row["status"] == "ok" and not dumped and not args.keep:
+    clean = row["status"] == "ok"
+    if args.check_trace:
+        row.update(_trace_check(folder))
+        clean = clean and not row.get("trace_short") and "trace_error" not in row
+    if args.exact_error is not None:
+        row["final_error_m"] = summary.get("final_error_m") if isinstance(summary, dict) else None
+        row["exact"] = row["final_error_m"] == args.exact_error
+        clean = clean and row["exact"]
+    if clean and not dumped and not args.keep:
         shutil.rmtree(folder, ignore_errors=True)
     return row
 
@@ -124,8 +245,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=300.0, help="wall seconds a repetition may take")
     ap.add_argument("--out", type=Path, default=Path("runs/stress"), help="folder of the repetitions")
     ap.add_argument("--keep", action="store_true", help="keep the folders of runs that ended ok")
+    ap.add_argument("--stop", type=_stop_spec, metavar="ROLE:AFTER_S:FOR_S",
+                    help="SIGSTOP ROLE AFTER_S wall s after the agents start, SIGCONT FOR_S later")
+    ap.add_argument("--check-trace", action="store_true",
+                    help="count what each trace lacks against the agents' final diags")
+    ap.add_argument("--exact", type=_exact_spec, metavar="SCENARIO:DURATION",
+                    help="compare each run's final error with this scenario's in-process run")
     args = ap.parse_args(argv[:cut])
     run_args = argv[cut + 1:]
+    args.exact_error = _exact_error(*args.exact) if args.exact else None
+    if args.exact_error is not None:
+        print(f"in-process final error: {args.exact_error!r} m", flush=True)
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
@@ -138,8 +268,14 @@ def main(argv: list[str] | None = None) -> int:
                 counts[row["status"]] += 1
                 counts["respawned"] += bool(row["respawned"])
                 counts["stuck"] += bool(row["stuck_dumps"])
-                if row["status"] != "ok":
-                    print(f"{row['i']}: {row['status']}: {'; '.join(row['reasons'])[:200]}", flush=True)
+                counts["stop_missed"] += bool(row.get("stop_missed"))
+                counts["trace_short"] += bool(row.get("trace_short") or "trace_error" in row)
+                if "exact" in row:
+                    counts["not_exact"] += not row["exact"]
+                    counts["ok_not_exact"] += row["status"] == "ok" and not row["exact"]
+                if row["status"] != "ok" or row.get("trace_short") or row.get("exact") is False:
+                    print(f"{row['i']}: {row['status']}: {'; '.join(row['reasons'])[:200]} "
+                          f"short={row.get('trace_short')} err={row.get('final_error_m')}", flush=True)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
     finally:
