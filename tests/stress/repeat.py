@@ -16,7 +16,9 @@ seconds after every agent's log says it started, and continues it (SIGCONT) ``FO
 ``--check-trace`` holds each trace to what the agents' final diags say they sent (states, step
 rows, reports: ``trace_short`` in the row) and, with ``--exact SCENARIO:DURATION``, the run's
 final error to the in-process run's (``exact``); a run that is ``ok`` with a final error that is
-not exact is counted as ``ok_not_exact``. The environment is passed on to every run
+not exact is counted as ``ok_not_exact``. ``--net-counters`` keeps, per process of the run, the
+last UDP, IP-reassembly and device-drop counters of its network namespace (``/proc/<pid>/net``:
+in a packet-mode run each process has a namespace of its own; ``net`` in the row). The environment is passed on to every run
 (``TRISEEK_ZENOH_LEASE_S=1`` for the campaign's short lease).
 
     python -m tests.stress.repeat -n 200 --jobs 2 --hogs 1 -- --from-trace T.mcap --duration 1
@@ -169,6 +171,48 @@ def _trace_check(folder: Path) -> dict:
     return {"trace_short": short}
 
 
+#: The counters of a namespace that say where a datagram was lost: ``(table, field)`` of
+#: ``/proc/<pid>/net/snmp``.
+SNMP_FIELDS = (("Udp", "InDatagrams"), ("Udp", "RcvbufErrors"), ("Udp", "InErrors"), ("Udp", "SndbufErrors"),
+               ("Ip", "ReasmReqds"), ("Ip", "ReasmFails"), ("Ip", "ReasmTimeout"))
+
+
+def _net_counters(pid: int) -> dict | None:
+    """The :data:`SNMP_FIELDS` of ``pid``'s network namespace, and each device's received and
+    sent drops (``rx_drop``/``tx_drop``), or ``None`` once it is gone."""
+    try:
+        snmp = Path(f"/proc/{pid}/net/snmp").read_text().splitlines()
+        dev = Path(f"/proc/{pid}/net/dev").read_text().splitlines()[2:]
+    except OSError:
+        return None
+    tables = {}
+    for names, values in zip(snmp[::2], snmp[1::2]):
+        table, _, names = names.partition(":")
+        tables[table] = dict(zip(names.split(), values.partition(":")[2].split()))
+    out = {f"{t}.{f}": int(tables[t][f]) for t, f in SNMP_FIELDS if f in tables.get(t, {})}
+    for line in dev:
+        name, _, fields = line.partition(":")
+        f = fields.split()
+        if name.strip() != "lo" and len(f) >= 12:
+            out[f"{name.strip()}.rx_drop"], out[f"{name.strip()}.tx_drop"] = int(f[3]), int(f[11])
+    return out
+
+
+def _watch_net(folder: Path, done: threading.Event, last: dict) -> None:
+    """Until ``done``: every 0.2 s, the :func:`_net_counters` of each process in
+    ``folder/processes.json`` into ``last`` (role -> counters), so the values a process had
+    just before it ended are kept."""
+    while not done.wait(0.2):
+        try:
+            procs = json.loads((folder / "processes.json").read_text())
+        except (OSError, ValueError):
+            continue
+        for p in procs:
+            got = _net_counters(p["pid"])
+            if got is not None:
+                last[p["role"]] = got
+
+
 def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     folder = out / str(i)
     cmd = [sys.executable, "-m", "deploy.cli", "run", *run_args, "--out", str(folder), "--json"]
@@ -189,7 +233,11 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
     stopped: list = []
-    stopper = None
+    stopper = net_watcher = None
+    net: dict = {}
+    if args.net_counters:
+        net_watcher = threading.Thread(target=_watch_net, args=(folder, stop, net), daemon=True)
+        net_watcher.start()
     if args.stop:
         stopper = threading.Thread(target=lambda: stopped.append(
             _signal_role(proc, folder, args.stop, t0 + args.timeout, stop)), daemon=True)
@@ -204,12 +252,16 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
         watcher.join(5)
         if stopper is not None:
             stopper.join(args.stop[2] + 5)  # its SIGCONT is in its own finally
+        if net_watcher is not None:
+            net_watcher.join(5)
         if proc.poll() is None:
             proc.kill()
             proc.wait(30)
     row = {"i": i, "exit_code": proc.returncode, "wall_s": round(time.monotonic() - t0, 2), "stuck_dumps": len(dumped)}
     if args.stop:
         row["stop_missed"] = stopped[0] if stopped else "the stopper did not finish"
+    if args.net_counters:
+        row["net"] = net
     summary: dict = {}
     try:
         summary = json.loads(stdout)
@@ -229,6 +281,16 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     if clean and not dumped and not args.keep:
         shutil.rmtree(folder, ignore_errors=True)
     return row
+
+
+def _cancelled_on_interrupt(rows, pool: ThreadPoolExecutor):
+    """``rows`` as they come; on Ctrl-C the repetitions not yet begun are cancelled, so the
+    pool's end waits only for those running (each bounded by ``--timeout``)."""
+    try:
+        yield from rows
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -251,6 +313,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="count what each trace lacks against the agents' final diags")
     ap.add_argument("--exact", type=_exact_spec, metavar="SCENARIO:DURATION",
                     help="compare each run's final error with this scenario's in-process run")
+    ap.add_argument("--net-counters", action="store_true",
+                    help="keep each process's last UDP, IP-reassembly and device-drop counters of its namespace")
     args = ap.parse_args(argv[:cut])
     run_args = argv[cut + 1:]
     args.exact_error = _exact_error(*args.exact) if args.exact else None
@@ -262,7 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     counts: collections.Counter = collections.Counter()
     try:
         with (out / "results.jsonl").open("a") as results, ThreadPoolExecutor(args.jobs) as pool:
-            for row in pool.map(lambda i: _repeat(i, args, run_args, out), range(args.n)):
+            rows = pool.map(lambda i: _repeat(i, args, run_args, out), range(args.n))
+            for row in _cancelled_on_interrupt(rows, pool):
                 results.write(json.dumps(row) + "\n")
                 results.flush()
                 counts[row["status"]] += 1
