@@ -117,8 +117,9 @@ def _started(folder: Path) -> bool:
 def _signal_role(proc: subprocess.Popen, folder: Path, spec: tuple[str, float, float], deadline: float,
                  done: threading.Event) -> str | None:
     """Stop ``spec``'s role of the run ``proc`` writes into ``folder`` and continue it, as
-    :func:`_stop_spec` says; what kept it from that, or ``None``. Ends by ``deadline``
-    (monotonic) or when ``done`` is set."""
+    :func:`_stop_spec` says; what kept it from that, or whether every agent had finished just
+    before the SIGCONT (``"finished while stopped: True"``). Ends by ``deadline`` (monotonic)
+    or when ``done`` is set."""
     role, after_s, for_s = spec
     while not _started(folder):
         if done.wait(0.05) or proc.poll() is not None or time.monotonic() > deadline:
@@ -138,12 +139,13 @@ def _signal_role(proc: subprocess.Popen, folder: Path, spec: tuple[str, float, f
         return f"{role} (pid {pid}) gone before the stop"
     try:
         done.wait(for_s)
+        finished = all("finished:" in (folder / f"agent{i}.log").read_text(errors="replace") for i in "012")
     finally:
         try:
             os.kill(pid, signal.SIGCONT)
         except ProcessLookupError:
             pass
-    return None
+    return f"finished while stopped: {finished}"
 
 
 def _trace_check(folder: Path) -> dict:
@@ -259,9 +261,16 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
             proc.wait(30)
     row = {"i": i, "exit_code": proc.returncode, "wall_s": round(time.monotonic() - t0, 2), "stuck_dumps": len(dumped)}
     if args.stop:
-        row["stop_missed"] = stopped[0] if stopped else "the stopper did not finish"
+        said = stopped[0] if stopped else "the stopper did not finish"
+        row["stop_missed"] = None if said.startswith("finished while stopped") else said
+        row["finished_while_stopped"] = said.endswith(": True")
     if args.net_counters:
         row["net"] = net
+        # the link emulator's drops on each link into the recorder (a packet-mode run's summary)
+        netem = summary.get("netem") if isinstance(summary, dict) else None
+        links = (netem or {}).get("links") or {}
+        row["netem_to_recorder"] = {k: {f: v.get(f) for f in ("packets", "delivered", "lost", "queue_drops", "write_drops")}
+                                    for k, v in links.items() if k.endswith("->recorder") and isinstance(v, dict)}
     summary: dict = {}
     try:
         summary = json.loads(stdout)
@@ -334,6 +343,7 @@ def main(argv: list[str] | None = None) -> int:
                 counts["respawned"] += bool(row["respawned"])
                 counts["stuck"] += bool(row["stuck_dumps"])
                 counts["stop_missed"] += bool(row.get("stop_missed"))
+                counts["finished_while_stopped"] += bool(row.get("finished_while_stopped"))
                 counts["trace_short"] += bool(row.get("trace_short") or "trace_error" in row)
                 if "exact" in row:
                     counts["not_exact"] += not row["exact"]
