@@ -264,13 +264,6 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
         said = stopped[0] if stopped else "the stopper did not finish"
         row["stop_missed"] = None if said.startswith("finished while stopped") else said
         row["finished_while_stopped"] = said.endswith(": True")
-    if args.net_counters:
-        row["net"] = net
-        # the link emulator's drops on each link into the recorder (a packet-mode run's summary)
-        netem = summary.get("netem") if isinstance(summary, dict) else None
-        links = (netem or {}).get("links") or {}
-        row["netem_to_recorder"] = {k: {f: v.get(f) for f in ("packets", "delivered", "lost", "queue_drops", "write_drops")}
-                                    for k, v in links.items() if k.endswith("->recorder") and isinstance(v, dict)}
     summary: dict = {}
     try:
         summary = json.loads(stdout)
@@ -279,6 +272,13 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     except (ValueError, KeyError, TypeError):
         row.update(status="no summary", reasons=[stderr.strip().splitlines()[-1] if stderr.strip() else ""],
                    respawned=[])
+    if args.net_counters:
+        row["net"] = net
+        # the link emulator's drops on each link into the recorder (a packet-mode run's summary)
+        netem = summary.get("netem") if isinstance(summary, dict) else None
+        links = (netem or {}).get("links") or {}
+        row["netem_to_recorder"] = {k: {f: v.get(f) for f in ("packets", "delivered", "lost", "queue_drops", "write_drops")}
+                                    for k, v in links.items() if k.endswith("->recorder") and isinstance(v, dict)}
     clean = row["status"] == "ok"
     if args.check_trace:
         row.update(_trace_check(folder))
