@@ -209,7 +209,8 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     # Zenoh 1.x sends a put, query or reply of 3 KB or more between processes on one host
-    # through a shared-memory pool (on by default, allocated lazily), past the link and its TLS:
+    # through a shared-memory pool (on by default, allocated lazily), past the link and its TLS
+    # -- and, in packet mode, past the emulated network, whatever namespace each process is in:
     # a recorder that falls behind loses the large messages (the reports) that go that way, and
     # the first one blocks while the pool is made. Off, whatever a config file says: every
     # message goes through the link (docs/robustness.md).
