@@ -183,8 +183,10 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
                               "--transport", "udp", "--insecure")
         (tcp, tcp_out), (udp, udp_out) = tcp_run.result(), udp_run.result()
     assert tcp["status"] == "ok" and tcp["emulation"] == "packet", tcp["reason"]
-    # over UDP (best effort) the recorder itself may miss a message, e.g. a report (seen now and
-    # then, on unfaulted links): then the run says so, and that is all it may say
+    # the recorder's links are unfaulted, but UDP is best effort: a datagram meeting a full socket
+    # buffer or device queue on the way is gone (a report is one datagram of several IP
+    # fragments). Then the run says so, and that is all it may say. (The misses once seen here
+    # were Zenoh's shared memory, which carried the reports past the links: docs/robustness.md.)
     missed = (udp["reason"] or "").removeprefix("trace incomplete: ").split("; ")
     assert udp["emulation"] == "packet" and (udp["status"] == "ok" or (
         udp["status"] == "degraded" and udp["reason"].startswith("trace incomplete: ")
