@@ -31,13 +31,11 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from tests.stress.midrun_poll import poll_leader
+from tests.stress.repeat import repetition_arguments, started
+
 ROOT = Path(__file__).resolve().parents[2]
 HOG = "while True: pass"
-
-
-def _started(folder: Path) -> bool:
-    logs = [folder / f"agent{i}.log" for i in "012"]
-    return all(p.exists() and "started (" in p.read_text() for p in logs)
 
 
 def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
@@ -55,25 +53,13 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
     pids: list[int] = []
     try:
         deadline = time.monotonic() + 60.0
-        while not _started(folder):
+        while not started(folder):
             if proc.poll() is not None or time.monotonic() > deadline:
                 row["status"] = "no start" if proc.poll() is None else "ended before the kill"
                 return row
             time.sleep(0.05)
         if args.poll:
-            from tests.stress.midrun_poll import _leader_states
-
-            t0, errors = time.monotonic(), collections.Counter()
-            while proc.poll() is None and row["seen_after_s"] is None:
-                n, err = _leader_states(folder / "trace.mcap")
-                row["reads"] += 1
-                if err:
-                    errors[err] += 1
-                if n:
-                    row["seen_after_s"] = round(time.monotonic() - t0, 3)
-                else:
-                    time.sleep(0.2)
-            row["read_errors"] = dict(errors)
+            row["seen_after_s"], row["reads"], row["read_errors"] = poll_leader(folder, proc, 0.2)
         time.sleep(args.after)
         pids = [p["pid"] for p in json.loads((folder / "processes.json").read_text())]
         if proc.poll() is not None:
@@ -108,9 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cut = argv.index("--")
     ap = argparse.ArgumentParser(prog="python -m tests.stress.killed_launcher", description=__doc__.splitlines()[0])
-    ap.add_argument("-n", type=int, default=200, help="repetitions (default 200)")
-    ap.add_argument("--jobs", type=int, default=2, help="repetitions at once (default 2)")
-    ap.add_argument("--hogs", type=int, default=1, help="busy processes beside them (default 1)")
+    repetition_arguments(ap, hogs=1)
     ap.add_argument("--after", type=float, default=1.0, help="wall s from the agents' start to the kill")
     ap.add_argument("--poll", action="store_true", help="read the trace mid-run until it holds a leader state")
     ap.add_argument("--gone-within", type=float, default=30.0, help="wall s the children have to exit")

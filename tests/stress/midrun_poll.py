@@ -27,15 +27,12 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from tests.stress.repeat import repetition_arguments, started
+
 ROOT = Path(__file__).resolve().parents[2]
 HOG = "while True: pass"
 #: Wall seconds a repetition may take to show its agents' start.
 START_LIMIT_S = 60.0
-
-
-def _started(folder: Path) -> bool:
-    logs = [folder / f"agent{i}.log" for i in "012"]
-    return all(p.exists() and "started (" in p.read_text() for p in logs)
 
 
 def _leader_states(trace: Path) -> tuple[int, str | None]:
@@ -48,6 +45,22 @@ def _leader_states(trace: Path) -> tuple[int, str | None]:
         return 0, f"{type(err).__name__}: {str(err).replace(str(trace), 'TRACE')[:160]}"
 
 
+def poll_leader(folder: Path, proc: subprocess.Popen, every: float) -> tuple[float | None, int, dict]:
+    """Read the growing trace in ``folder`` every ``every`` wall s while ``proc`` runs, until a
+    read holds a leader state: the seconds until then (None: the run ended first), the reads,
+    and their errors by kind."""
+    t0, reads, errors = time.monotonic(), 0, collections.Counter()
+    while proc.poll() is None:
+        n, err = _leader_states(folder / "trace.mcap")
+        reads += 1
+        if err:
+            errors[err] += 1
+        if n:
+            return round(time.monotonic() - t0, 3), reads, dict(errors)
+        time.sleep(every)
+    return None, reads, dict(errors)
+
+
 def _repeat(i: int, args, out: Path) -> dict:
     from tests.zenoh_util import kill_run
 
@@ -56,26 +69,16 @@ def _repeat(i: int, args, out: Path) -> dict:
            "--time-scale", str(args.time_scale), "--clock", "wall", "--out", str(folder), "--json"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     row = {"i": i, "seen_after_s": None, "reads": 0, "errors": {}, "run_ended_first": False}
-    errors: collections.Counter = collections.Counter()
+    errors: dict = {}
     try:
         deadline = time.monotonic() + START_LIMIT_S
-        while not _started(folder):
+        while not started(folder):
             if proc.poll() is not None or time.monotonic() > deadline:
                 row["status"] = "no start"
                 return row
             time.sleep(0.05)
-        t0 = time.monotonic()
-        while proc.poll() is None:
-            n, err = _leader_states(folder / "trace.mcap")
-            row["reads"] += 1
-            if err:
-                errors[err] += 1
-            if n:
-                row["seen_after_s"] = round(time.monotonic() - t0, 3)
-                break
-            time.sleep(args.every)
-        else:
-            row["run_ended_first"] = True
+        row["seen_after_s"], row["reads"], errors = poll_leader(folder, proc, args.every)
+        row["run_ended_first"] = row["seen_after_s"] is None
         row["status"] = "seen" if row["seen_after_s"] is not None else "never seen"
         proc.send_signal(signal.SIGINT)
         try:
@@ -95,9 +98,7 @@ def _repeat(i: int, args, out: Path) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tests.stress.midrun_poll", description=__doc__.splitlines()[0])
-    ap.add_argument("-n", type=int, default=200, help="repetitions (default 200)")
-    ap.add_argument("--jobs", type=int, default=2, help="repetitions at once (default 2)")
-    ap.add_argument("--hogs", type=int, default=1, help="busy processes beside them (default 1)")
+    repetition_arguments(ap, hogs=1)
     ap.add_argument("--duration", type=float, default=60.0, help="simulated s of each run (default 60)")
     ap.add_argument("--time-scale", type=float, default=2.0, help="simulated s per wall s (default 2)")
     ap.add_argument("--every", type=float, default=0.2, help="wall s between reads (default 0.2)")

@@ -109,9 +109,18 @@ def _exact_error(name: str, duration: float) -> float:
     return run_inproc(with_overrides(load_scenario(path), {"run.duration": duration})).final_error_m
 
 
-def _started(folder: Path) -> bool:
+def started(folder: Path) -> bool:
+    """Whether every agent of the run in ``folder`` has logged its start."""
     logs = [folder / f"agent{i}.log" for i in "012"]
     return all(p.exists() and "started (" in p.read_text(errors="replace") for p in logs)
+
+
+def repetition_arguments(ap: argparse.ArgumentParser, hogs: int) -> None:
+    """The options every stress harness takes: how many repetitions, how many at once, beside how
+    many CPU hogs."""
+    ap.add_argument("-n", type=int, default=200, help="repetitions (default 200)")
+    ap.add_argument("--jobs", type=int, default=2, help="repetitions at once (default 2)")
+    ap.add_argument("--hogs", type=int, default=hogs, help=f"busy processes beside them (default {hogs})")
 
 
 def _signal_role(proc: subprocess.Popen, folder: Path, spec: tuple[str, float, float], deadline: float,
@@ -121,7 +130,7 @@ def _signal_role(proc: subprocess.Popen, folder: Path, spec: tuple[str, float, f
     before the SIGCONT (``"finished while stopped: True"``). Ends by ``deadline`` (monotonic)
     or when ``done`` is set."""
     role, after_s, for_s = spec
-    while not _started(folder):
+    while not started(folder):
         if done.wait(0.05) or proc.poll() is not None or time.monotonic() > deadline:
             return "the agents never started"
     if done.wait(after_s):
@@ -309,9 +318,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cut = argv.index("--")
     ap = argparse.ArgumentParser(prog="python -m tests.stress.repeat", description=__doc__.splitlines()[0])
-    ap.add_argument("-n", type=int, default=200, help="repetitions (default 200)")
-    ap.add_argument("--jobs", type=int, default=2, help="repetitions at once (default 2)")
-    ap.add_argument("--hogs", type=int, default=2, help="busy processes beside them (default 2)")
+    repetition_arguments(ap, hogs=2)
     ap.add_argument("--dump-after", type=float, default=15.0, help="dump a run's processes alive this long (s)")
     ap.add_argument("--timeout", type=float, default=300.0, help="wall seconds a repetition may take")
     ap.add_argument("--out", type=Path, default=Path("runs/stress"), help="folder of the repetitions")
