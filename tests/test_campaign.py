@@ -77,9 +77,11 @@ def _ports(pids) -> set[int]:
     return ports
 
 
-def _listening(ports: set[int]) -> set[int]:
-    """Those of ``ports`` that something on this host listens on (TCP, IPv4 and IPv6)."""
-    found = set()
+def _listening(ports: set[int], out: Path) -> set[int]:
+    """Those of ``ports`` that a process of the run in ``out`` (its command line names the folder)
+    listens on, TCP over IPv4 or IPv6. Once the run's processes are gone their ports are free, and
+    another run beside this one may draw one of them: not this run's leftover."""
+    inodes = {}
     for table in ("/proc/net/tcp", "/proc/net/tcp6"):
         try:
             lines = open(table).read().splitlines()[1:]
@@ -87,9 +89,20 @@ def _listening(ports: set[int]) -> set[int]:
             continue
         for line in lines:
             fields = line.split()
-            if fields[3] == "0A":  # LISTEN
-                found.add(int(fields[1].rsplit(":", 1)[1], 16))
-    return found & ports
+            port = int(fields[1].rsplit(":", 1)[1], 16)
+            if fields[3] == "0A" and port in ports:  # LISTEN
+                inodes[f"socket:[{fields[9]}]"] = port
+    found = set()
+    for entry in Path("/proc").iterdir():
+        if not inodes or not entry.name.isdigit():
+            continue
+        try:
+            held = {os.readlink(fd) for fd in (entry / "fd").iterdir()} & inodes.keys()
+            if held and str(out) in (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                found.update(inodes[i] for i in held)
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+    return found
 
 
 def _case(tmp: Path, role: str, sig: str) -> dict:
@@ -128,14 +141,14 @@ def _case(tmp: Path, role: str, sig: str) -> dict:
         except subprocess.TimeoutExpired:
             stdout, stderr = "", "(still running 120 s after the fault)"
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and (still_running(pids.values()) or _listening(ports)):
+        while time.monotonic() < deadline and (still_running(pids.values()) or _listening(ports, out)):
             time.sleep(0.2)
         review = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT,
                                 capture_output=True, text=True, timeout=120)
         return {"rc": proc.returncode, "stdout": stdout, "stderr": stderr, "left": still_running(pids.values()),
                 "finished_while_stopped": sig == "SIGSTOP" and finished, "duration": duration,
                 "gone_while_stopped": gone_while_stopped,
-                "ports_left": _listening(ports), "ports": ports, "review": review, "out": out}
+                "ports_left": _listening(ports, out), "ports": ports, "review": review, "out": out}
     finally:
         kill_run(proc, out)
 
