@@ -411,6 +411,11 @@ class TokenWatcher:
             (self.roles.add if sample.kind == self._put else self.roles.discard)(role)
             self.cond.notify_all()
 
+    def present(self) -> set[str]:
+        """The roles whose token is there now."""
+        with self.cond:
+            return set(self.roles)
+
     def wait(self, roles, timeout: float, stop: threading.Event | None = None, check=None) -> set[str]:
         """Wait until every role in ``roles`` is present; return the missing ones on timeout/stop.
 

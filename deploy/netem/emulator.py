@@ -400,7 +400,7 @@ def serve(spec_path: str) -> int:
     # on the wall clock, the emulator asks not to wait behind the host's other work
     emu.realtime = ask_realtime()
     told_to_stop = follow_launcher(emu)
-    emu._emit({"ready": True, "devices": {n.role: n.address for n in nodes}, "realtime": emu.realtime})
+    emu._emit({"ready": True, "devices": {n.role: n.address for n in nodes}})
     emu.run()
     if not told_to_stop.is_set():
         # a signal (the launcher's death signal) or the launcher's end of the pipe closing: it

@@ -175,12 +175,6 @@ def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, sto
             next_flush = time.monotonic() + FLUSH_EVERY_S
 
 
-def _present(watcher: TokenWatcher) -> set[str]:
-    """The roles whose liveliness token ``watcher`` sees now."""
-    with watcher.cond:
-        return set(watcher.roles)
-
-
 def _read_bound(bound_file: Path | None, log) -> dict | None:
     if bound_file is None:
         return None
@@ -304,7 +298,7 @@ def main(scenario_path: str, run_id: str, out: Path, zenoh_args, bound_file: Pat
         else:
             ready = session.liveliness().declare_token(keys.ready(run_id, roster.RECORDER))
         log.info("alive; recording %s to %s", keys.everything(run_id), out)
-        end = RunEnd(scenario, run_id, session, recorded, log, present=lambda: _present(agents))
+        end = RunEnd(scenario, run_id, session, recorded, log, present=agents.present)
         record(inbox, take, writer, end, stop)
     except OSError as err:  # the disk is full, or gone: keep what is on it, say so, end
         write_error = err

@@ -364,10 +364,11 @@ class Launcher:
     # -- summary --------------------------------------------------------------------------
     def summarise(self, outcome: str, error: str | None, wall_s: float | None, launch_to_alive: float | None) -> dict:
         """The run's verdict (:func:`common.io.judge.judge` of its trace) and what only the
-        launcher knows: how it was run, the wall time, the start-up, the processes' exit codes, ``launch_wall_s`` (the wall time as the launcher measured it: the verdict's
-        ``wall_s`` is the same number when the launcher's outcome reached the trace), and
-        ``launch_error`` -- the launcher's error when its outcome did not reach the trace (the
-        recorder was gone), which ``reason`` then also gives."""
+        launcher knows: how it was run, the wall time, the start-up, the processes' exit codes,
+        ``launch_wall_s`` (the wall time as the launcher measured it: the verdict's ``wall_s`` is
+        the same number when the launcher's outcome reached the trace), and ``launch_error`` --
+        the launcher's error when its outcome did not reach the trace (the recorder was gone),
+        which ``reason`` then also gives."""
         from common.io.judge import failed, judge
 
         sc = self.scenario
