@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import copy
 import json
-import subprocess
-import sys
 
 import pytest
 
@@ -18,20 +16,7 @@ from common.io.judge import VERDICT_FIELDS, judge, launch_outcome
 from common.io.trace import TraceWriter, read_trace
 from common.scenario import load_scenario, to_toml
 from deploy import cli
-from tests.conftest import ROOT, SCENARIOS
-from tests.zenoh_util import kill_run
-
-TRISEEK = [sys.executable, "-m", "deploy.cli"]
-
-
-def _triseek(args: list[str], out=None, timeout: float = 180) -> tuple[int, str, str]:
-    proc = subprocess.Popen(TRISEEK + args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        stdout, stderr = proc.communicate(timeout=timeout)
-        return proc.returncode, stdout, stderr
-    finally:
-        kill_run(proc, out)
-
+from tests.conftest import SCENARIOS, triseek_run
 
 def _faults(kind: str) -> dict:
     if kind == "crash":
@@ -53,7 +38,7 @@ def test_summary_and_review_give_one_verdict(tmp_path, field1_doc, kind, capsys)
     path = tmp_path / f"{kind}.toml"
     path.write_text(to_toml(doc))
     out = tmp_path / kind
-    code, stdout, stderr = _triseek(["run", str(path), "--out", str(out), "--json"], out)
+    code, stdout, stderr = triseek_run(out, str(path))
     assert code == 0, stderr[-2000:]
     summary = json.loads(stdout)
     capsys.readouterr()

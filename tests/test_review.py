@@ -3,7 +3,6 @@ against the run itself and against the mcap package's own reader, torn traces an
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import jsonschema
@@ -20,10 +19,7 @@ from common.theory import bound_of
 from common.scenario import with_overrides
 from common.io.trace import TraceError, read_trace, recover
 from deploy.catalog import load
-from tests.conftest import ROOT, triseek_main
-
-TRISEEK = [sys.executable, "-m", "deploy.cli"]
-
+from tests.conftest import ROOT, TRISEEK, triseek_main
 
 @pytest.fixture(scope="module")
 def short():

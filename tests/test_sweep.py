@@ -2,7 +2,6 @@
 
 import json
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -10,11 +9,8 @@ import pytest
 from common.scenario import ScenarioError
 from common.scenario import parse_scenario
 from deploy.study.sweep import load_sweep
-from tests.conftest import ROOT
+from tests.conftest import ROOT, TRISEEK
 from tests.reference import differing, faulted_floats
-
-TRISEEK = [sys.executable, "-m", "deploy.cli"]
-
 
 def _write(tmp_path, text):
     path = tmp_path / "s.toml"

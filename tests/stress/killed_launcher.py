@@ -28,14 +28,12 @@ import signal
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from tests.stress.midrun_poll import poll_leader
-from tests.stress.repeat import repetition_arguments, started
+from tests.stress.repeat import repeat_all, repetition_arguments, started
 
 ROOT = Path(__file__).resolve().parents[2]
-HOG = "while True: pass"
 
 
 def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
@@ -102,27 +100,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", action="store_true", help="keep the folders of repetitions that lacked nothing")
     args = ap.parse_args(argv[:cut])
     run_args = argv[cut + 1:]
-    out = args.out.resolve()
+    out = args.out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
-    counts: collections.Counter = collections.Counter()
+
+    def tally(row: dict, counts: collections.Counter) -> None:
+        counts[row["status"]] += 1
+        if args.poll:
+            counts["leader state not seen before the kill"] += row["seen_after_s"] is None
+        if row["status"] != "ok":
+            print(f"{row['i']}: {row['status']}: {'; '.join(row['missing'])[:200]} {row['left_alive']}", flush=True)
+
     try:
-        with (out / "results.jsonl").open("a") as results, ThreadPoolExecutor(args.jobs) as pool:
-            for row in pool.map(lambda i: _repeat(i, args, run_args, out), range(args.n)):
-                results.write(json.dumps(row) + "\n")
-                results.flush()
-                counts[row["status"]] += 1
-                if args.poll:
-                    counts["leader state not seen before the kill"] += row["seen_after_s"] is None
-                if row["status"] != "ok":
-                    print(f"{row['i']}: {row['status']}: {'; '.join(row['missing'])[:200]} {row['left_alive']}",
-                          flush=True)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        counts = repeat_all(args, lambda i: _repeat(i, args, run_args, out), tally)
     finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait(10)
         from deploy.run.launcher import remove_stale_keystores
 
         remove_stale_keystores()  # the killed launchers' (a next run would remove them too)

@@ -24,13 +24,11 @@ import signal
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from tests.stress.repeat import repetition_arguments, started
+from tests.stress.repeat import repeat_all, repetition_arguments, started
 
 ROOT = Path(__file__).resolve().parents[2]
-HOG = "while True: pass"
 #: Wall seconds a repetition may take to show its agents' start.
 START_LIMIT_S = 60.0
 
@@ -105,27 +103,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/midrun"), help="folder of the repetitions")
     ap.add_argument("--keep", action="store_true", help="keep the folders of runs whose leader state was seen")
     args = ap.parse_args(argv)
-    out = args.out.resolve()
+    out = args.out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
-    counts: collections.Counter = collections.Counter()
     seen: list[float] = []
+
+    def tally(row: dict, counts: collections.Counter) -> None:
+        counts[row["status"]] += 1
+        if row["seen_after_s"] is not None:
+            seen.append(row["seen_after_s"])
+        if row["status"] != "seen":
+            print(f"{row['i']}: {row['status']}: {row['errors']}", flush=True)
+
     try:
-        with (out / "results.jsonl").open("a") as results, ThreadPoolExecutor(args.jobs) as pool:
-            for row in pool.map(lambda i: _repeat(i, args, out), range(args.n)):
-                results.write(json.dumps(row) + "\n")
-                results.flush()
-                counts[row["status"]] += 1
-                if row["seen_after_s"] is not None:
-                    seen.append(row["seen_after_s"])
-                if row["status"] != "seen":
-                    print(f"{row['i']}: {row['status']}: {row['errors']}", flush=True)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        counts = repeat_all(args, lambda i: _repeat(i, args, out), tally)
     finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait(10)
         from deploy.run.launcher import remove_stale_keystores
 
         remove_stale_keystores()

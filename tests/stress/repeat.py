@@ -311,6 +311,27 @@ def _cancelled_on_interrupt(rows, pool: ThreadPoolExecutor):
         raise
 
 
+def repeat_all(args, one, tally) -> collections.Counter:
+    """``one(i)`` for each of ``args.n`` repetitions, ``args.jobs`` at once beside ``args.hogs`` CPU
+    hogs: each row appended to ``args.out/results.jsonl`` and given to ``tally(row, counts)``. A
+    Ctrl-C cancels the repetitions not yet begun; the hogs are stopped however it ends."""
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
+    counts: collections.Counter = collections.Counter()
+    try:
+        with (args.out / "results.jsonl").open("a") as results, ThreadPoolExecutor(args.jobs) as pool:
+            for row in _cancelled_on_interrupt(pool.map(one, range(args.n)), pool):
+                results.write(json.dumps(row) + "\n")
+                results.flush()
+                tally(row, counts)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait(10)
+    return counts
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if "--" not in argv:
@@ -336,34 +357,24 @@ def main(argv: list[str] | None = None) -> int:
     args.exact_error = _exact_error(*args.exact) if args.exact else None
     if args.exact_error is not None:
         print(f"in-process final error: {args.exact_error!r} m", flush=True)
-    out = args.out.resolve()
+    out = args.out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
-    counts: collections.Counter = collections.Counter()
-    try:
-        with (out / "results.jsonl").open("a") as results, ThreadPoolExecutor(args.jobs) as pool:
-            rows = pool.map(lambda i: _repeat(i, args, run_args, out), range(args.n))
-            for row in _cancelled_on_interrupt(rows, pool):
-                results.write(json.dumps(row) + "\n")
-                results.flush()
-                counts[row["status"]] += 1
-                counts["not_alive"] += row["not_alive"]
-                counts["stuck"] += bool(row["stuck_dumps"])
-                counts["stop_missed"] += bool(row.get("stop_missed"))
-                counts["finished_while_stopped"] += bool(row.get("finished_while_stopped"))
-                counts["trace_short"] += bool(row.get("trace_short") or "trace_error" in row)
-                if "exact" in row:
-                    counts["not_exact"] += not row["exact"]
-                    counts["ok_not_exact"] += row["status"] == "ok" and not row["exact"]
-                if row["status"] != "ok" or row.get("trace_short") or row.get("exact") is False:
-                    print(f"{row['i']}: {row['status']}: {'; '.join(row['reasons'])[:200]} "
-                          f"short={row.get('trace_short')} err={row.get('final_error_m')}", flush=True)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-    finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait(10)
+
+    def tally(row: dict, counts: collections.Counter) -> None:
+        counts[row["status"]] += 1
+        counts["not_alive"] += row["not_alive"]
+        counts["stuck"] += bool(row["stuck_dumps"])
+        counts["stop_missed"] += bool(row.get("stop_missed"))
+        counts["finished_while_stopped"] += bool(row.get("finished_while_stopped"))
+        counts["trace_short"] += bool(row.get("trace_short") or "trace_error" in row)
+        if "exact" in row:
+            counts["not_exact"] += not row["exact"]
+            counts["ok_not_exact"] += row["status"] == "ok" and not row["exact"]
+        if row["status"] != "ok" or row.get("trace_short") or row.get("exact") is False:
+            print(f"{row['i']}: {row['status']}: {'; '.join(row['reasons'])[:200]} "
+                  f"short={row.get('trace_short')} err={row.get('final_error_m')}", flush=True)
+
+    counts = repeat_all(args, lambda i: _repeat(i, args, run_args, out), tally)
     print(json.dumps(dict(counts), sort_keys=True))
     return 0
 
