@@ -109,10 +109,26 @@ def _shm_in_use() -> set[str]:
     return names
 
 
+#: The packages whose modules every process of a run imports.
+PACKAGES = ("agents", "common", "deploy", "field_service")
+
+
+def _compile_packages() -> None:
+    """Our modules' bytecode into ``__pycache__``, once, before any process of the suite starts.
+    An editable install leaves them uncompiled, and where PYTHONDONTWRITEBYTECODE is set (as on
+    some CI hosts) every one of the suite's several hundred processes would compile them again
+    (docs/testing.md, *Where the CPU goes*); bytecode already there is read whatever it says."""
+    import compileall
+
+    for name in PACKAGES:
+        compileall.compile_dir(ROOT / name, quiet=2)
+
+
 def pytest_sessionstart(session):
     # on the xdist controller (or a run without xdist) only: the workers' sessions end before it does
     if not hasattr(session.config, "workerinput"):
         session.config.stash[_SHM_BEFORE] = _zenoh_shm_files()
+        _compile_packages()
 
 
 def pytest_sessionfinish(session, exitstatus):
