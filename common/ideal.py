@@ -12,7 +12,6 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import integrate, optimize
 
 from common.field import GaussianField
 from common.formation import corollary1_bound, lemma1_lower_bound
@@ -125,6 +124,8 @@ def simulate(
         event.direction = -1
         return event
 
+    from scipy import integrate  # here: a cached ideal run (common.io.memo) needs no SciPy
+
     events = [within(rad) for rad in WITHIN_RADII]
     t0 = time.perf_counter()
     sol = integrate.solve_ivp(
@@ -171,6 +172,8 @@ def steady_state(scenario: Scenario) -> np.ndarray:
         pts = np.stack([x0, x0 + form[0], x0 + form[1]])
         grads = f.gradient(pts)
         return grads[1:] - grads[0]
+
+    from scipy import optimize
 
     sol = optimize.root(residual, np.array(scenario.source), jac=jac, method="hybr", options={"xtol": 1e-14})
     scale = abs(float(f.value(scenario.source))) or 1.0

@@ -124,6 +124,26 @@ def _compile_packages() -> None:
         compileall.compile_dir(ROOT / name, quiet=2)
 
 
+def pytest_configure(config):
+    """The suite's own cache of theory results (common.io.memo), empty at its start and removed at
+    its end, never the user's: every worker and every process it starts inherits it."""
+    import tempfile
+
+    from common.io.memo import CACHE_ENV
+
+    if not hasattr(config, "workerinput"):
+        config._triseek_cache = tempfile.mkdtemp(prefix="triseek-cache-")
+        os.environ[CACHE_ENV] = config._triseek_cache
+
+
+def pytest_unconfigure(config):
+    import shutil
+
+    folder = getattr(config, "_triseek_cache", None)
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def pytest_sessionstart(session):
     # on the xdist controller (or a run without xdist) only: the workers' sessions end before it does
     if not hasattr(session.config, "workerinput"):

@@ -28,8 +28,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from common import keys, roster
-from common.ideal import ideal_run
 from common.io import audit
+from common.io.memo import ideal_run
 from common.process_faults import ProcessSchedule
 from common.io.trace import TraceContents, host_lateness
 from common.io.trace.links import last_step, link_stats, run_steps

@@ -242,7 +242,7 @@ def _bound(tr: TraceContents, scenario) -> dict:
     """Theorem 1's bound: the writer's cached copy when it reads as one and its record's checksum
     vouches for it (an older triseek's trace has none: a damaged digit would go unseen), else
     computed."""
-    from common.theory import bound_of
+    from common.io.memo import bound_of
 
     cached = tr.metadata.get("bound_json")
     if cached is not None and "bound_json" in tr.unverified_metadata:

@@ -154,7 +154,7 @@ class Launcher:
     def _bound_ahead(self) -> None:
         """Theorem 1's bound into ``bound.json`` before anything runs: the recorder caches it in
         the trace, so neither the run nor the recorder's shutdown pays for it."""
-        from common.theory import bound_of
+        from common.io.memo import bound_of
 
         try:
             with open(self.out_dir / "bound.json", "w", opener=private_file) as f:

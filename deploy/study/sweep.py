@@ -83,7 +83,7 @@ def sweep_tasks(sweep: Sweep, out: Path, engine: str = "inproc", clock: str | No
         By :func:`_combo_key`: the ideal run's final error and time to 1 m, and the bound.
     """
     from common import ideal
-    from common.theory import bound_of
+    from common.io.memo import bound_of
 
     points = sweep.points()
     references: dict[str, dict] = {}
