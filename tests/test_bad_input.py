@@ -337,3 +337,27 @@ def test_ctrl_c_during_the_first_imports_is_one_line_and_130(tmp_path):
         assert p.returncode in (130, -signal.SIGINT) and "Traceback" not in stderr, (delay, stderr[-2000:])
         if not (out / "summary.json").exists():  # stopped before the run began
             assert stderr.strip() == "triseek: interrupted" and not out.exists(), (delay, stderr, _tree(tmp_path))
+
+
+def test_ctrl_c_while_the_run_folder_is_made_leaves_no_folder(tmp_path, monkeypatch, capsys):
+    """A Ctrl-C inside ``prepare``, between making the run's folder and writing its scenario (seen
+    once in a suite run: an empty folder left, no summary), is one line, 130 and no folder."""
+    import signal as signal_module
+
+    from deploy.run import launcher, prepare
+
+    def interrupted(scenario, out_dir, **_kw):
+        out_dir.mkdir(mode=0o700)
+        (out_dir / prepare.SCENARIO_FILE).write_text("# half written\n")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(launcher, "prepare", interrupted)
+    handlers = {s: signal_module.getsignal(s) for s in (signal_module.SIGINT, signal_module.SIGTERM)}
+    out = tmp_path / "run"
+    try:
+        code = cli.main(["run", "paper-field1", "--duration", "1", "--out", str(out)])
+    finally:
+        for s, h in handlers.items():
+            signal_module.signal(s, h)
+    assert code == 130 and capsys.readouterr().err.strip() == "triseek: interrupted"
+    assert not out.exists()

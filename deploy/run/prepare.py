@@ -17,6 +17,9 @@ from common.scenario import Scenario, as_run_reads_it, to_toml
 from deploy.run.protocol import LaunchError
 
 
+#: The run's resolved scenario in its folder: what every process of the run reads.
+SCENARIO_FILE = "scenario.toml"
+
 def run_id_for(name: str) -> str:
     """A run id unique on this host: the scenario's name, the UTC time and this process's PID."""
     return keys.check_run_id(f"{name}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{os.getpid()}")
@@ -66,7 +69,7 @@ def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None, *,
         raise RunRefused(refused)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     out_dir.mkdir(mode=0o700, exist_ok=True)  # private, as every file in it (private_file)
-    path = out_dir / "scenario.toml"
+    path = out_dir / SCENARIO_FILE
     with open(path, "w", opener=private_file) as f:
         f.write(to_toml(scenario.resolved()))
     return dataclasses.replace(scenario, path=str(path)), path
