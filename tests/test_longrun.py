@@ -185,11 +185,15 @@ def _review_peak(path) -> int:
         tracemalloc.stop()
 
 
-def test_review_holds_a_few_bytes_per_message_not_the_messages(tmp_path):
+def test_review_holds_a_few_bytes_per_message_not_the_messages(tmp_path, monkeypatch):
     """The review's peak Python memory grows by well under the decoded messages' size per message
     of the run: measured between a trace of the run's first fifth and one of the whole run, so
-    that what does not grow (imports, the ideal run, the bound) cancels out. A reader that
-    holds each decoded state and receive row as Python objects needs over 1.5 kB a message."""
+    that what does not grow (imports, the ideal run, the bound) cancels out -- both compute the
+    ideal run (no cache: one would be read, the other computed). A reader that holds each
+    decoded state and receive row as Python objects needs over 1.5 kB a message."""
+    from common.io.memo import CACHE_ENV
+
+    monkeypatch.setenv(CACHE_ENV, "off")
     scenario, traffic = _run()
     cut = max(i for i, (_k, _p, t) in enumerate(traffic) if t <= DURATION_S / 5)
     short = _trace_of(tmp_path / "short.mcap", scenario, traffic[:cut])

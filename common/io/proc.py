@@ -27,7 +27,7 @@ CLOSE_TIMEOUT_S = 3.0
 #: enough to fit, with its report thread and its close, in the launcher's FINISH_TIMEOUT_S); an
 #: agent on the lockstep clock waits LOCKSTEP_PATIENCE_S, as its links do.
 RECORDED_WAIT_S = 10.0
-#: A recorder whose liveliness token has not come this long after the watch began is gone.
+#: How long :class:`RecorderWatch` asks whether the recorder's liveliness token is there.
 RECORDER_SEEN_S = 2.0
 
 
@@ -252,16 +252,21 @@ class RecorderWatch:
         self._cond = threading.Condition()
         self._recorded = False
         self._alive: bool | None = None  # None: not heard yet
-        self._t0 = time.monotonic()
         lv = session.liveliness()
         self._subs = []
         try:
             self._subs.append(lv.declare_subscriber(keys.recorded(run_id, role), self._on_recorded, history=True))
             self._subs.append(lv.declare_subscriber(keys.alive(run_id, roster.RECORDER), self._on_alive, history=True))
+            # the history of a token already gone is nothing: ask whether the recorder is there now
+            there = any(r.ok is not None for r in lv.get(keys.alive(run_id, roster.RECORDER), timeout=RECORDER_SEEN_S))
         except Exception as err:  # cannot watch: the caller closes without the recorder's word
             self.error = f"cannot watch the recorder's tokens: {err}"
         else:
             self.error = None
+            with self._cond:
+                if self._alive is None:  # (the history's sample may come after the answer)
+                    self._alive = there
+                self._cond.notify_all()
 
     def _on_recorded(self, sample) -> None:
         with self._cond:
@@ -275,7 +280,7 @@ class RecorderWatch:
 
     def wait(self, timeout_s: float, stop: threading.Event | None = None) -> str:
         """Until the recorder holds the diag (``"recorded"``), is gone -- finished, crashed, or
-        never heard within :data:`RECORDER_SEEN_S` of the watch's start (``"recorder gone"``) --,
+        not there when the watch began (``"recorder gone"``) --,
         ``timeout_s`` passed (``"timeout"``) or ``stop`` is set (``"stopped"``); then undeclares."""
         deadline = time.monotonic() + timeout_s
         try:
@@ -285,7 +290,7 @@ class RecorderWatch:
                 while True:
                     if self._recorded:
                         return "recorded"
-                    if self._alive is False or (self._alive is None and time.monotonic() - self._t0 > RECORDER_SEEN_S):
+                    if self._alive is False:
                         return "recorder gone"
                     if stop is not None and stop.is_set():
                         return "stopped"

@@ -56,7 +56,8 @@ from common.io.transport import LOCKSTEP_PATIENCE_S
 from common.process_faults import CRASH, Cursor
 from common.roster import LINK_ENDS
 
-#: Wall seconds between looks at the children while waiting for answers (a dead child fails the run).
+#: Wall seconds between looks at the children while waiting for answers (a dead child fails the
+#: run; a child's exit also ends the wait at once).
 WATCH_S = 1.0
 #: The largest answer decoded (bytes): a Done is some hundred bytes; a larger one is dropped unread.
 DONE_MAX_BYTES = 4096
@@ -105,6 +106,8 @@ class Coordinator:
         self._pub = session.declare_publisher(keys.clock_tick(run_id), congestion_control=zenoh.CongestionControl.BLOCK,
                                               reliability=zenoh.Reliability.RELIABLE)
         self._cond = threading.Condition()
+        if supervisor is not None:  # a child's exit is seen at once, not at the next WATCH_S
+            supervisor.on_exit.append(self._wake)
         self._done: dict[str, messages.Done] = {}
         self.supersteps = 0
         self.instants = 0
@@ -133,6 +136,8 @@ class Coordinator:
         self._sub = session.declare_subscriber(keys.all_clock_done(run_id), self._on_done)
 
     def close(self) -> None:
+        if self.supervisor is not None and self._wake in self.supervisor.on_exit:
+            self.supervisor.on_exit.remove(self._wake)
         self._sub.undeclare()
         self._pub.undeclare()
 
@@ -303,6 +308,10 @@ class Coordinator:
                 raise LockstepFailed(f"{roster.name(r)} published {got - self._sent[r]} states in {n} instants "
                                      "run free (one each expected)")
         return {**self._sent, **expected}
+
+    def _wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
 
     def _finish(self) -> None:
         self._tick([], [], final=True)

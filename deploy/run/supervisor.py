@@ -71,6 +71,8 @@ class Supervisor:
         #: execs in place: the PID we signal is still the Python process's)
         self.prefix: dict[str, list[str]] = {}
         self._exited = threading.Condition()
+        #: called (from a watcher thread) when any child exits: a waiter of its own is woken
+        self.on_exit: list = []
 
     def spawn(self, role: str, module: str, args: list[str]) -> Child:
         log_path = self.out_dir / f"{roster.process_name(role)}.log"
@@ -92,6 +94,8 @@ class Supervisor:
         child.proc.wait()
         with self._exited:
             self._exited.notify_all()
+        for wake in list(self.on_exit):
+            wake()
 
     def child(self, role: str) -> Child | None:
         return next((c for c in self.children if c.role == role), None)
