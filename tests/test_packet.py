@@ -220,7 +220,14 @@ def test_router_and_clients_each_in_their_own_namespace(tmp_path):
     _needs_root()
     summary, out = _run(tmp_path, "router", "paper-field1", "--emulation", "packet", "--layout", "router",
                         "--duration", "3")
-    assert summary["status"] == "ok" and summary["steps"] == 30, summary
+    # ok, or degraded by the host alone: this 3 s wall-clock run has a budget of no deadline miss,
+    # and while other tests' lockstep runs keep both cores busy with real-time processes, the
+    # kernel gives the starved ordinary ones 50 ms of each second ahead of every SCHED_FIFO
+    # process, this run's too (docs/testing.md, *Failures seen*)
+    host_only = (summary["status"] == "degraded" and "; " not in summary["reason"]
+                 and "missed their deadline beyond the 0 the fault plan explains" in summary["reason"]
+                 and "the run measured the host" in summary["reason"])
+    assert (summary["status"] == "ok" or host_only) and summary["steps"] == 30, summary
     links = summary["netem"]["links"]
     assert {"0->router", "router->1", "field->router"} <= set(links)
     assert not any(a in "012" and b in "012" for a, _, b in (k.partition("->") for k in links))  # all via the router

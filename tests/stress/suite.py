@@ -1,0 +1,81 @@
+"""``python -m tests.stress.suite [-n N] [--hogs H]``: README's test command N times, each from
+no bytecode of our packages (as a fresh clone has none), beside H CPU hogs, with the host
+measured beside each run -- the suite's wall time is only comparable between hosts of one speed.
+
+Per run, one line: exit code, wall seconds, the share of both cores busy (``/proc/stat``), the
+load average, pytest's last line, and the host's speed before and after: the CPU seconds a
+fixed pure-Python loop takes (``host_loop_s``; on this project's 2-core VM it has been seen to
+vary by more than two times within an hour, with no steal time shown). The median of the wall
+times is printed at the end (docs/testing.md, *Measurements*).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+PACKAGES = ("agents", "common", "deploy", "field_service", "tests")
+HOG = "while True: pass"
+LOOP = "import time\nt = time.process_time()\nfor _ in range(30_000_000): pass\nprint(time.process_time() - t)"
+
+
+def readme_command() -> list[str]:
+    """The test command README.md gives (the part after the install), as argv."""
+    text = (ROOT / "README.md").read_text()
+    line = next(ln for ln in text.splitlines() if "pytest" in ln and ln.startswith("python3 -m venv"))
+    return line.split("&&")[-1].split()
+
+
+def host_loop_s() -> float:
+    return float(subprocess.run([sys.executable, "-c", LOOP], capture_output=True, text=True, check=True).stdout)
+
+
+def _busy() -> tuple[int, int]:
+    f = [int(v) for v in open("/proc/stat").readline().split()[1:8]]
+    return f[0] + f[1] + f[2] + f[5] + f[6], sum(f)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tests.stress.suite", description=__doc__.split("\n\n")[0])
+    p.add_argument("-n", type=int, default=3, help="runs (default 3)")
+    p.add_argument("--hogs", type=int, default=0, help="CPU hogs beside each run")
+    args = p.parse_args(argv)
+    cmd, walls = readme_command(), []
+    for i in range(1, args.n + 1):
+        for pkg in PACKAGES:
+            for cache in (ROOT / pkg).rglob("__pycache__"):
+                shutil.rmtree(cache, ignore_errors=True)
+        before = host_loop_s()
+        hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
+        try:
+            b0, t0 = _busy()
+            load0 = open("/proc/loadavg").read().split()[0]
+            w0 = time.monotonic()
+            run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+            wall = time.monotonic() - w0
+            b1, t1 = _busy()
+        finally:
+            for h in hogs:
+                h.kill()
+                h.wait()
+        after = host_loop_s()
+        walls.append(wall)
+        last = (run.stdout.strip().splitlines() or [""])[-1]
+        print(f"run {i}: rc {run.returncode}, wall {wall:.1f} s, busy {100 * (b1 - b0) / max(1, t1 - t0):.0f} %, "
+              f"load {load0} -> {open('/proc/loadavg').read().split()[0]}, hogs {args.hogs}, "
+              f"host_loop_s {before:.2f} -> {after:.2f}: {re.sub(r'=+', '', last).strip()}", flush=True)
+        if run.returncode != 0:
+            print("\n".join(ln for ln in run.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))), flush=True)
+    print(f"median wall {statistics.median(walls):.1f} s of {len(walls)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
