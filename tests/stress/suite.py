@@ -4,9 +4,11 @@ measured beside each run -- the suite's wall time is only comparable between hos
 
 Per run, one line: exit code, wall seconds, the share of both cores busy (``/proc/stat``), the
 load average, pytest's last line, and the host's speed before and after: the CPU seconds a
-fixed pure-Python loop takes (``host_loop_s``; on this project's 2-core VM it has been seen to
-vary by more than two times within an hour, with no steal time shown). The median of the wall
-times is printed at the end (docs/testing.md, *Measurements*).
+fixed pure-Python loop takes (``loop``) and the CPU of a small call right after a 3 ms sleep
+(``woken``, :func:`deploy.bench.host.wake_penalty`; the suite's processes mostly run just
+woken, and on this project's 2-core VM that cost has been seen to vary by more than two times
+within an hour, with no steal time shown). The median of the wall times is printed at the end
+(docs/testing.md, *Measurements*).
 """
 
 from __future__ import annotations
@@ -37,6 +39,12 @@ def host_loop_s() -> float:
     return float(subprocess.run([sys.executable, "-c", LOOP], capture_output=True, text=True, check=True).stdout)
 
 
+def host() -> str:
+    from deploy.bench.host import wake_penalty
+
+    return f"loop {host_loop_s():.2f} s, woken {wake_penalty(300)['python']['after_3ms_us']:.1f} us"
+
+
 def _busy() -> tuple[int, int]:
     f = [int(v) for v in open("/proc/stat").readline().split()[1:8]]
     return f[0] + f[1] + f[2] + f[5] + f[6], sum(f)
@@ -52,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         for pkg in PACKAGES:
             for cache in (ROOT / pkg).rglob("__pycache__"):
                 shutil.rmtree(cache, ignore_errors=True)
-        before = host_loop_s()
+        before = host()
         hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
         try:
             b0, t0 = _busy()
@@ -65,12 +73,12 @@ def main(argv: list[str] | None = None) -> int:
             for h in hogs:
                 h.kill()
                 h.wait()
-        after = host_loop_s()
+        after = host()
         walls.append(wall)
         last = (run.stdout.strip().splitlines() or [""])[-1]
         print(f"run {i}: rc {run.returncode}, wall {wall:.1f} s, busy {100 * (b1 - b0) / max(1, t1 - t0):.0f} %, "
               f"load {load0} -> {open('/proc/loadavg').read().split()[0]}, hogs {args.hogs}, "
-              f"host_loop_s {before:.2f} -> {after:.2f}: {re.sub(r'=+', '', last).strip()}", flush=True)
+              f"host {before} -> {after}: {re.sub(r'=+', '', last).strip()}", flush=True)
         if run.returncode != 0:
             print("\n".join(ln for ln in run.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))), flush=True)
     print(f"median wall {statistics.median(walls):.1f} s of {len(walls)}")
