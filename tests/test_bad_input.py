@@ -309,7 +309,9 @@ def test_ctrl_c_during_the_first_imports_is_one_line_and_130(tmp_path):
 
     for n, delay in enumerate((0.1, 0.3, 0.6, 0.9)):
         out = tmp_path / f"run{n}"
-        p = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "deploy.cli", "run", "--duration", "2",
+        # a run of ~10 wall s: its processes step on SCHED_FIFO, this test does not, and beside
+        # CPU hogs a 2 s run (20 steps) was over before the test's SIGINT came (exit 0)
+        p = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "deploy.cli", "run", "--duration", "1000",
                               "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         lines: list[str] = []
         ours = threading.Event()
