@@ -24,9 +24,11 @@ from tests.test_bad_input import inproc_trace  # noqa: F401 (a fixture: an in-pr
 from tests.test_lockstep import _plan, _Sample, _Session
 
 RUN = "insider-stall"
-#: The stall limit the tests run with (wall s: a thread of a loaded 2-core host may wait some
-#: hundred milliseconds for the CPU, which must not count as a stall).
-STALL_S = 1.5
+#: The stall limit the tests run with (wall s). The stand-in answering thread is an ordinary
+#: thread of this test process: while other tests' lockstep runs keep both cores busy with
+#: SCHED_FIFO processes, the kernel gives ordinary ones only 50 ms of each second, and in one
+#: CI run it answered nothing for 1.5 s (docs/testing.md, *Failures seen*).
+STALL_S = 3.0
 
 
 def _answering(coordinator, session, stop: threading.Event, quiet: str, after: float, taken: list):
