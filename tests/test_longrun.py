@@ -156,7 +156,9 @@ def test_the_launchers_wait_for_a_progressing_recorder_is_bounded(tmp_path):
     rec = _Recorder(tmp_path / "trace.mcap", None, False, sleep=True)
     t0 = time.monotonic()
     assert wait_finishing(rec, rec.trace, first_s=0.1, stall_s=0.05, limit_s=0.4) == {roster.RECORDER}
-    assert time.monotonic() - t0 < 1.0 and sum(rec.waits) == pytest.approx(0.4, abs=0.06)
+    # waited until the limit, not past it: by the wall clock (the waits asked for add up to less
+    # when this thread is kept from the CPU between them, as beside other tests' SCHED_FIFO runs)
+    assert 0.4 <= time.monotonic() - t0 < 1.0 and 0 < sum(rec.waits) <= 0.4 + 1e-9, rec.waits
 
 
 # -- reading a long trace -----------------------------------------------------------------------
