@@ -113,6 +113,14 @@ def _shm_in_use() -> set[str]:
 PACKAGES = ("agents", "common", "deploy", "field_service")
 
 
+def readme_commands() -> list[str]:
+    """README.md's set-up commands (its *Set up* section's ``sh`` blocks): the main job's, then the tests'."""
+    import re
+
+    block = re.search(r"## Set up\n(.*?)\n## ", (ROOT / "README.md").read_text(), re.S).group(1)
+    return re.findall(r"```sh\n(.*?)\n```", block, re.S)
+
+
 def _compile_packages() -> None:
     """Our modules' bytecode into ``__pycache__``, once, before any process of the suite starts.
     An editable install leaves them uncompiled, and where PYTHONDONTWRITEBYTECODE is set (as on

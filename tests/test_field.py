@@ -67,19 +67,16 @@ def test_third_derivative_matches_finite_differences_of_hessian(field, x, y):
 @given(fields())
 def test_value_vectorised_matches_direct_formula(field):
     pts = np.random.default_rng(0).uniform(-50, 50, size=(4, 3, 2))
-    direct = sum(
-        t.amplitude * np.exp(-np.einsum("...a,ab,...b->...", pts - t.center, np.array(t.q), pts - t.center))
-        for t in field.terms
-    )
+    parts = [(t.amplitude, pts - np.asarray(t.center), np.array(t.q)) for t in field.terms]
+    direct = sum(a * np.exp(-np.einsum("...a,ab,...b->...", d, q, d)) for a, d, q in parts)
     # exp(-s) carries the rounding of s, which two summation orders of the quadratic form leave
     # at a few eps times its terms' magnitude: far from a centre (s in the hundreds) that exceeds
     # a fixed 1e-13 (seen: 1.14e-13 at a value of 1e-116); below the smallest normal float the
     # values are subnormal, with no relative precision left
     eps = np.finfo(float).eps
-    slack = sum(t.amplitude * np.exp(-np.einsum("...a,ab,...b->...", pts - t.center, np.array(t.q), pts - t.center))
-                * 8 * eps * (1 + np.einsum("...a,ab,...b->...", np.abs(pts - t.center), np.abs(np.array(t.q)),
-                                           np.abs(pts - t.center)))
-                for t in field.terms)
+    slack = sum(a * np.exp(-np.einsum("...a,ab,...b->...", d, q, d))
+                * 8 * eps * (1 + np.einsum("...a,ab,...b->...", np.abs(d), np.abs(q), np.abs(d)))
+                for a, d, q in parts)
     assert np.all(np.abs(field.value(pts) - direct) <= 1e-13 * np.abs(direct) + slack + np.finfo(float).tiny), \
         np.max(np.abs(field.value(pts) - direct) / np.abs(direct))
     assert field.value(pts[0, 0]).shape == ()

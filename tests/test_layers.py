@@ -7,9 +7,8 @@ import ast
 import re
 import sys
 
-from tests.conftest import ROOT
+from tests.conftest import PACKAGES, ROOT
 
-PACKAGES = ("agents", "field_service", "common", "deploy")
 #: Each layer imports only from its own and the ones below it.
 LAYERS = (("common",), ("common.io",), ("agents", "field_service"), ("deploy",))
 #: The one import up a layer: time is the clock module's, and a scenario's check of how long a

@@ -67,19 +67,15 @@ def cmd_run(args) -> int:
         if missing:
             raise UsageError(missing)
     made = not out.exists()
-    prepared = False
     try:
         try:
             scenario, path = prepare(scenario, out, layout=args.layout, secure=not args.insecure, auth=args.auth)
         except RunRefused as err:
             raise UsageError(str(err)) from None
-        prepared = True
+        except KeyboardInterrupt:  # while it made the folder
+            raise _NotStarted from None
         return _launch(args, scenario, path, out, run)
-    except (_NotStarted, KeyboardInterrupt) as err:
-        if prepared and not isinstance(err, _NotStarted):
-            raise  # the launcher had taken charge: its folder is the run's
-        # Ctrl-C before the run began, while prepare made the folder or after: no folder of a
-        # run that never was
+    except _NotStarted:  # Ctrl-C before the run began: no folder of a run that never was
         (out / SCENARIO_FILE).unlink(missing_ok=True)
         if made:
             with contextlib.suppress(OSError):

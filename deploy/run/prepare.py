@@ -20,6 +20,7 @@ from deploy.run.protocol import LaunchError
 #: The run's resolved scenario in its folder: what every process of the run reads.
 SCENARIO_FILE = "scenario.toml"
 
+
 def run_id_for(name: str) -> str:
     """A run id unique on this host: the scenario's name, the UTC time and this process's PID."""
     return keys.check_run_id(f"{name}-{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{os.getpid()}")

@@ -20,19 +20,16 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-PACKAGES = ("agents", "common", "deploy", "field_service", "tests")
+from tests.conftest import PACKAGES, ROOT, readme_commands
+
 HOG = "while True: pass"
 LOOP = "import time\nt = time.process_time()\nfor _ in range(30_000_000): pass\nprint(time.process_time() - t)"
 
 
 def readme_command() -> list[str]:
     """The test command README.md gives (the part after the install), as argv."""
-    text = (ROOT / "README.md").read_text()
-    line = next(ln for ln in text.splitlines() if "pytest" in ln and ln.startswith("python3 -m venv"))
-    return line.split("&&")[-1].split()
+    return readme_commands()[1].split("&&")[-1].split()
 
 
 def host_loop_s() -> float:
@@ -57,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     cmd, walls = readme_command(), []
     for i in range(1, args.n + 1):
-        for pkg in PACKAGES:
+        for pkg in (*PACKAGES, "tests"):
             for cache in (ROOT / pkg).rglob("__pycache__"):
                 shutil.rmtree(cache, ignore_errors=True)
         before = host()
