@@ -25,6 +25,7 @@ from pathlib import Path
 import pytest
 
 from agents.inproc import run_inproc
+from common.io.judge import VERDICT_FIELDS
 from common.io.trace import read_trace
 from common.io.transport import LEASE_ENV
 from common.scenario import load_scenario
@@ -202,6 +203,8 @@ def test_fault_campaign(campaign, exact_error, role, sig):
         assert review["truncated"] is False, where
         return
     summary = json.loads(r["stdout"])
+    # one judge, a damaged trace (a killed recorder's) included: the summary's verdict is review's
+    assert {k: review[k] for k in VERDICT_FIELDS} == {k: summary[k] for k in VERDICT_FIELDS}, where
     if sig == "SIGSTOP":
         # On virtual time a stopped process only delays the run: the result is the run's own, and
         # the trace holds every state and every step's row of every agent -- the recorder's too,
