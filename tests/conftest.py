@@ -7,6 +7,10 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
+from common.io.proc import use_one_blas_thread
+
+use_one_blas_thread()  # before any test imports numpy: the tests' processes run as triseek's do
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "deploy" / "scenarios"
 #: The ``triseek`` command run through this interpreter (a real OS process).

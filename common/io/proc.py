@@ -76,6 +76,21 @@ def open_session(args, role: str | None = None, clock: str = "wall"):
                            f"{', config ' + str(args.zenoh_config) if args.zenoh_config else ''}): {err}") from None
 
 
+#: The environment that keeps OpenBLAS (numpy's and scipy's) to the calling thread. By default
+#: it starts a thread per core, which spin after each call before they sleep: triseek's matrices
+#: are a few rows, and the spinning took CPU from the run's own processes (docs/benchmarks.md,
+#: *One BLAS thread*).
+ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1"}
+
+
+def use_one_blas_thread() -> None:
+    """Set :data:`ONE_BLAS_THREAD` in this process's environment unless it sets the variable
+    already. OpenBLAS reads it when numpy is first imported, so call this before; the processes
+    this one starts inherit it."""
+    for name, value in ONE_BLAS_THREAD.items():
+        os.environ.setdefault(name, value)
+
+
 #: Set by the launcher in its children's environment: its PID (see :func:`die_with_parent`).
 PARENT_ENV = "TRISEEK_LAUNCHER_PID"
 _PR_SET_PDEATHSIG = 1

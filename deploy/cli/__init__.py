@@ -63,6 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
+    from common.io.proc import use_one_blas_thread
+
+    use_one_blas_thread()  # before numpy: this process and those it starts
+
     own = threading.current_thread() is threading.main_thread() and \
         signal.getsignal(signal.SIGINT) is signal.default_int_handler
     old = signal.signal(signal.SIGINT, interrupt) if own else None
