@@ -406,6 +406,7 @@ class TokenWatcher:
 
         self._put = zenoh.SampleKind.PUT
         self.roles: set[str] = set()
+        self._left: dict[str, float] = {}  # role -> when (monotonic s) its token last went
         self.cond = threading.Condition()
         self._session, self._key_expr = session, key_expr
         self._sub = session.liveliness().declare_subscriber(key_expr, self._on, history=True)
@@ -413,13 +414,20 @@ class TokenWatcher:
     def _on(self, sample) -> None:
         role = str(sample.key_expr).rsplit("/", 1)[-1]
         with self.cond:
-            (self.roles.add if sample.kind == self._put else self.roles.discard)(role)
+            if sample.kind == self._put:
+                self.roles.add(role)
+                self._left.pop(role, None)
+            else:
+                self.roles.discard(role)
+                self._left[role] = time.monotonic()
             self.cond.notify_all()
 
-    def present(self) -> set[str]:
-        """The roles whose token is there now."""
+    def present(self, left_within: float = 0.0) -> set[str]:
+        """The roles whose token is there now, and those whose token went in the last
+        ``left_within`` seconds."""
         with self.cond:
-            return set(self.roles)
+            now = time.monotonic()
+            return self.roles | {r for r, t in self._left.items() if now - t <= left_within}
 
     def wait(self, roles, timeout: float, stop: threading.Event | None = None, check=None) -> set[str]:
         """Wait until every role in ``roles`` is present; return the missing ones on timeout/stop.

@@ -65,10 +65,11 @@ class RunEnd:
     log : logging.Logger
         The recorder's logger.
     present : callable, optional
-        ``present()``: the roles whose liveliness token is there now (:meth:`over_on_signal`).
+        ``present(left_within)``: the roles whose liveliness token is there now or went in the
+        last ``left_within`` s (:meth:`over_on_signal`; :meth:`common.io.proc.TokenWatcher.present`).
     """
 
-    def __init__(self, scenario, run_id: str, session, recorded: dict, log, present=frozenset):
+    def __init__(self, scenario, run_id: str, session, recorded: dict, log, present=lambda left_within=0.0: set()):
         self.run_id, self.session, self.recorded, self.log = run_id, session, recorded, log
         self.present = present
         self._there_at_signal: set[str] | None = None
@@ -119,12 +120,14 @@ class RunEnd:
 
     def over_on_signal(self, signalled: float, drained) -> bool:
         """After SIGTERM/SIGINT (at ``signalled``, monotonic s): whether to end now -- every process
-        whose liveliness token was there at the first call has sent its final diag and nothing is
-        waiting to be written, or :data:`SIGNAL_GRACE_S` passed. Who was there is taken once: the
-        token of a process that has just sent its diag can be seen gone before that diag reaches
-        the inbox (the two come through different subscribers' callbacks)."""
+        whose liveliness token was there at the first call, or went in the :data:`SIGNAL_GRACE_S`
+        before it, has sent its final diag and nothing is waiting to be written; or
+        :data:`SIGNAL_GRACE_S` passed. Who was there is taken once. A token seen gone does not
+        mean its process's last messages are in: the token and the messages come through
+        different subscribers' callbacks, and a process that sent its diag and closed just before
+        the signal can be seen gone while its diag is still on its way to the inbox."""
         if self._there_at_signal is None:
-            self._there_at_signal = set(self.present())
+            self._there_at_signal = set(self.present(SIGNAL_GRACE_S))
         owed = sorted({self.diag_of[k] for k in self.finals} & self._there_at_signal)
         if not owed and drained():
             return True

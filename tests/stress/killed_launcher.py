@@ -8,6 +8,9 @@ until it holds a state of agent 0 (``seen_after_s``: wall s from the start; ``No
 the kill), and the launcher is killed ``--after`` s after that (as tests/stress/midrun_poll.py
 does for a wall-clock run).
 
+With ``--signal INT`` the launcher gets a Ctrl-C instead: it stops its children itself, and
+the trace must hold every agent's final diag all the same.
+
 The children of a killed launcher get SIGTERM all at once (``PR_SET_PDEATHSIG``); the agents
 answer it with their final diag, the recorder by finishing the trace. One JSON line a repetition
 goes to ``DIR/results.jsonl``: what :func:`common.io.audit.missing` says the trace lacks, whether
@@ -63,8 +66,8 @@ def _repeat(i: int, args, run_args: list[str], out: Path) -> dict:
         if proc.poll() is not None:
             row["status"] = "ended before the kill"
             return row
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
+        os.kill(proc.pid, getattr(signal, f"SIG{args.signal}"))
+        proc.wait(10 if args.signal == "KILL" else 60)
         deadline = time.monotonic() + args.gone_within
         while still_running(pids) and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -94,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tests.stress.killed_launcher", description=__doc__.splitlines()[0])
     repetition_arguments(ap, hogs=1)
     ap.add_argument("--after", type=float, default=1.0, help="wall s from the agents' start to the kill")
+    ap.add_argument("--signal", choices=("KILL", "INT"), default="KILL",
+                    help="what the launcher is sent: SIGKILL (a harness's timeout) or SIGINT (Ctrl-C)")
     ap.add_argument("--poll", action="store_true", help="read the trace mid-run until it holds a leader state")
     ap.add_argument("--gone-within", type=float, default=30.0, help="wall s the children have to exit")
     ap.add_argument("--out", type=Path, default=Path("runs/killed-launcher"), help="folder of the repetitions")

@@ -1,0 +1,80 @@
+"""When the recorder may end its trace after SIGTERM/SIGINT (``deploy.nodes.recorder.RunEnd``),
+with the liveliness tokens seen by a real :class:`~common.io.proc.TokenWatcher` over loopback.
+
+A process that sent its final diag and closed just before the recorder's signal is seen gone,
+while its diag can still be on its way to the recorder's inbox: the tokens and the messages come
+through different subscribers' callbacks."""
+
+import logging
+import time
+
+import pytest
+
+from common import keys, messages, roster
+from common.io.proc import TokenWatcher
+from common.scenario import load_scenario
+from deploy.nodes.recorder import SIGNAL_GRACE_S, RunEnd
+from tests.conftest import SCENARIOS
+from tests.zenoh_util import loopback_pair, wait_for
+
+RUN = "r1"
+
+
+@pytest.fixture
+def sessions():
+    a, b = loopback_pair()
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+def _diag(role: str) -> bytes:
+    return messages.encode(messages.Diag(role, 1, 0.0, {"status": "interrupted"}))
+
+
+def test_a_process_gone_just_before_the_signal_owes_its_final_diag(sessions):
+    recorder, other = sessions
+    watcher = TokenWatcher(recorder, keys.all_alive(RUN))
+    tokens = {r: other.liveliness().declare_token(keys.alive(RUN, r)) for r in roster.AGENTS}
+    try:
+        wait_for(lambda: watcher.present() == set(roster.AGENTS), 10, "the three tokens")
+        tokens.pop("2").undeclare()  # agent 2 sent its diag and closed ...
+        wait_for(lambda: "2" not in watcher.present(), 10, "agent 2's token to go")
+        assert "2" in watcher.present(SIGNAL_GRACE_S) and "2" not in watcher.present()
+        end = RunEnd(load_scenario(SCENARIOS / "paper-field1.toml"), RUN, recorder, {}, logging.getLogger("t"),
+                     present=watcher.present)
+        signalled = time.monotonic()  # ... and the signal comes before the diag is in the inbox
+        for r in ("0", "1"):
+            end.took(keys.diag(RUN, r), _diag(r))
+        end.took(keys.diag(RUN, roster.FIELD), _diag(roster.FIELD))
+        end.took(keys.diag(RUN, roster.LAUNCHER), _diag(roster.LAUNCHER))
+        assert not end.over_on_signal(signalled, lambda: True)  # agent 2's diag is owed
+        end.took(keys.diag(RUN, "2"), _diag("2"))
+        assert end.over_on_signal(signalled, lambda: True)
+    finally:
+        for t in tokens.values():
+            t.undeclare()
+        watcher.close()
+
+
+def test_a_process_long_gone_owes_nothing_and_a_missing_diag_is_given_up_after_the_grace(sessions, caplog):
+    recorder, other = sessions
+    watcher = TokenWatcher(recorder, keys.all_alive(RUN))
+    token = other.liveliness().declare_token(keys.alive(RUN, "1"))
+    try:
+        wait_for(lambda: watcher.present() == {"1"}, 10, "agent 1's token")
+        scenario = load_scenario(SCENARIOS / "paper-field1.toml")
+        end = RunEnd(scenario, RUN, recorder, {}, logging.getLogger("t"), present=watcher.present)
+        # agent 1 there at the signal, its diag never comes: owed for the grace, then named
+        assert not end.over_on_signal(time.monotonic(), lambda: True)
+        with caplog.at_level(logging.WARNING):
+            assert end.over_on_signal(time.monotonic() - SIGNAL_GRACE_S - 0.1, lambda: True)
+        assert "agent 1" in caplog.text
+        # a process whose token went longer than the grace before the signal owes nothing
+        long_gone = RunEnd(scenario, RUN, recorder, {}, logging.getLogger("t"), present=lambda left_within=0.0: set())
+        assert long_gone.over_on_signal(time.monotonic(), lambda: True)
+    finally:
+        token.undeclare()
+        watcher.close()
