@@ -162,7 +162,7 @@ class AgentNode:
         transport.publish(keys.diag(self.run_id, self.role), messages.encode(diag))
         log.info("finished: %s %s", status, diag.stats)
         held = self.recorder.wait(LOCKSTEP_PATIENCE_S if self.lockstep else RECORDED_WAIT_S, self.stop)
-        if held != "recorded":  # (on Ctrl-C, "stopped": the run is being ended anyway)
+        if held != "recorded":  # ("stopped": no word within SIGNALLED_WAIT_S of a signal; the run is being ended)
             log.log(logging.INFO if held == "stopped" else logging.WARNING,
                     "closing without the recorder's word that it holds this agent's messages: %s", held)
         return {"ok": 0, "interrupted": 130}.get(status, 1)

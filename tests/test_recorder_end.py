@@ -1,17 +1,21 @@
-"""When the recorder may end its trace after SIGTERM/SIGINT (``deploy.nodes.recorder.RunEnd``),
-with the liveliness tokens seen by a real :class:`~common.io.proc.TokenWatcher` over loopback.
+"""The end of a run stopped by a signal, on real Zenoh sessions over loopback: when the recorder
+may end its trace (``deploy.nodes.recorder.RunEnd`` with a :class:`~common.io.proc.TokenWatcher`),
+and how long a process still waits for the recorder's word on its final diag
+(:class:`~common.io.proc.RecorderWatch`).
 
 A process that sent its final diag and closed just before the recorder's signal is seen gone,
 while its diag can still be on its way to the recorder's inbox: the tokens and the messages come
-through different subscribers' callbacks."""
+through different subscribers' callbacks. And a process that closes its session right after its
+last puts can lose them: so it waits a moment for the word, signal or not."""
 
 import logging
+import threading
 import time
 
 import pytest
 
 from common import keys, messages, roster
-from common.io.proc import TokenWatcher
+from common.io.proc import SIGNALLED_WAIT_S, RecorderWatch, TokenWatcher
 from common.scenario import load_scenario
 from deploy.nodes.recorder import SIGNAL_GRACE_S, RunEnd
 from tests.conftest import SCENARIOS
@@ -78,3 +82,25 @@ def test_a_process_long_gone_owes_nothing_and_a_missing_diag_is_given_up_after_t
     finally:
         token.undeclare()
         watcher.close()
+
+
+def test_a_signalled_process_still_waits_a_moment_for_the_recorders_word(sessions):
+    recorder, agent = sessions
+    alive = recorder.liveliness().declare_token(keys.alive(RUN, roster.RECORDER))
+    said = []
+    try:
+        stop = threading.Event()
+        stop.set()  # the signal came before the final diag went out
+        watch = RecorderWatch(agent, RUN, "1")
+        word = threading.Timer(0.2, lambda: said.append(recorder.liveliness().declare_token(keys.recorded(RUN, "1"))))
+        word.start()
+        assert watch.wait(10.0, stop) == "recorded"  # the recorder took the diag 0.2 s later
+        word.join()
+        # no word at all: the process gives up SIGNALLED_WAIT_S after it saw the signal
+        watch = RecorderWatch(agent, RUN, "2")
+        t0 = time.monotonic()
+        assert watch.wait(10.0, stop) == "stopped"
+        assert SIGNALLED_WAIT_S <= time.monotonic() - t0 < SIGNALLED_WAIT_S + 5.0
+    finally:
+        for token in (*said, alive):
+            token.undeclare()

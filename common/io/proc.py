@@ -29,6 +29,12 @@ CLOSE_TIMEOUT_S = 3.0
 RECORDED_WAIT_S = 10.0
 #: How long :class:`RecorderWatch` asks whether the recorder's liveliness token is there.
 RECORDER_SEEN_S = 2.0
+#: How long a process stopped by a signal still waits for the recorder's word on its final diag:
+#: a session closed right after its last puts can drop them, so a process that closed at once
+#: lost its last report and its diag (docs/testing.md, *Failures seen*). Below the recorder's own
+#: grace on a signal (``deploy.nodes.recorder.SIGNAL_GRACE_S``) and, with the close, below the
+#: launcher's ``STOP_TIMEOUT_S``.
+SIGNALLED_WAIT_S = 1.0
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -295,9 +301,11 @@ class RecorderWatch:
 
     def wait(self, timeout_s: float, stop: threading.Event | None = None) -> str:
         """Until the recorder holds the diag (``"recorded"``), is gone -- finished, crashed, or
-        not there when the watch began (``"recorder gone"``) --,
-        ``timeout_s`` passed (``"timeout"``) or ``stop`` is set (``"stopped"``); then undeclares."""
+        not there when the watch began (``"recorder gone"``) --, ``timeout_s`` passed
+        (``"timeout"``), or :data:`SIGNALLED_WAIT_S` passed since ``stop`` was seen set
+        (``"stopped"``); then undeclares."""
         deadline = time.monotonic() + timeout_s
+        stopped_at = None
         try:
             if self.error:
                 return self.error
@@ -307,9 +315,12 @@ class RecorderWatch:
                         return "recorded"
                     if self._alive is False:
                         return "recorder gone"
-                    if stop is not None and stop.is_set():
+                    now = time.monotonic()
+                    if stopped_at is None and stop is not None and stop.is_set():
+                        stopped_at = now
+                    if stopped_at is not None and now > stopped_at + SIGNALLED_WAIT_S:
                         return "stopped"
-                    if time.monotonic() > deadline:
+                    if now > deadline:
                         return "timeout"
                     self._cond.wait(0.05)
         finally:
