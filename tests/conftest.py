@@ -1,3 +1,4 @@
+import contextlib
 import os
 import subprocess
 import sys
@@ -35,6 +36,32 @@ def triseek_run(out: Path, *args: str, timeout: float = 180, env: dict | None = 
         return proc.returncode, stdout, stderr
     finally:
         kill_run(proc, out)
+
+
+#: The real-time priority of a test thread that must act on a run while the run steps: above
+#: the run's own SCHED_FIFO processes (priority 1, :func:`common.io.proc.ask_realtime`).
+PROMPT_PRIORITY = 2
+
+
+@contextlib.contextmanager
+def promptly():
+    """Run the calling thread on SCHED_FIFO at :data:`PROMPT_PRIORITY` for the block, where
+    permitted (root): a test that signals a run at a moment of its progress then acts at that
+    moment, however loaded the host, instead of when the hogs and the run's own real-time
+    processes let it. The processes and threads it starts begin as ordinary ones
+    (``SCHED_RESET_ON_FORK``), so the run is scheduled as it would be without it; a thread that
+    must be prompt too enters the block itself. Every loop inside must sleep: a real-time thread
+    that spins starves the host."""
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(PROMPT_PRIORITY))
+    except OSError:  # not permitted: as prompt as the host allows
+        yield
+        return
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])
 
 
 def triseek_main(capsys, *args: str) -> tuple[int, str, str]:

@@ -26,7 +26,7 @@ from pathlib import Path
 import pytest
 
 from deploy import cli
-from tests.conftest import ROOT
+from tests.conftest import ROOT, promptly
 
 RUN = "bad-input"
 
@@ -317,17 +317,19 @@ def test_ctrl_c_during_the_first_imports_is_one_line_and_130(tmp_path):
         ours = threading.Event()
 
         def read(stream=p.stderr, lines=lines, ours=ours):
-            for line in stream:
-                lines.append(line)
-                if line.startswith("import time:") and line.rstrip().endswith("| deploy.cli"):
-                    ours.set()
+            with promptly():
+                for line in stream:
+                    lines.append(line)
+                    if line.startswith("import time:") and line.rstrip().endswith("| deploy.cli"):
+                        ours.set()
 
         reader = threading.Thread(target=read, daemon=True)
         reader.start()
         try:
-            assert ours.wait(60), "".join(lines)[-2000:]
-            time.sleep(delay)
-            p.send_signal(signal.SIGINT)
+            with promptly():  # the SIGINT at its instant, however loaded the host
+                assert ours.wait(60), "".join(lines)[-2000:]
+                time.sleep(delay)
+                p.send_signal(signal.SIGINT)
             p.wait(60)
         finally:
             if p.poll() is None:

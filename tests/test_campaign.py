@@ -30,7 +30,7 @@ from common.io.trace import read_trace
 from common.io.transport import LEASE_ENV
 from common.scenario import load_scenario
 from deploy.run.launcher import remove_stale_keystores
-from tests.conftest import ROOT, TRISEEK
+from tests.conftest import ROOT, TRISEEK, promptly
 from tests.zenoh_util import kill_run, still_running, wait_for
 
 #: Simulated s of a case's run, and wall s from the agents' start to the fault. The run's
@@ -107,6 +107,11 @@ def _listening(ports: set[int], out: Path) -> set[int]:
 
 
 def _case(tmp: Path, role: str, sig: str) -> dict:
+    with promptly():  # the signal at its moment of the run, however loaded the host
+        return _signalled_case(tmp, role, sig)
+
+
+def _signalled_case(tmp: Path, role: str, sig: str) -> dict:
     out = tmp / f"{role}-{sig}"
     over = role == OVER_THE_END
     duration, act_after = (OVER_THE_END_DURATION, 0.0) if over else TIMING.get(

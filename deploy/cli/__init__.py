@@ -63,15 +63,14 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
-    from common.io.proc import use_one_blas_thread
-
-    use_one_blas_thread()  # before numpy: this process and those it starts
-
     own = threading.current_thread() is threading.main_thread() and \
         signal.getsignal(signal.SIGINT) is signal.default_int_handler
     old = signal.signal(signal.SIGINT, interrupt) if own else None
     SIGNALLED.clear()  # (main may run more than once in a process: a test's)
     try:
+        from common.io.proc import use_one_blas_thread
+
+        use_one_blas_thread()  # before numpy: this process and those it starts
         return _main(argv)
     except (KeyboardInterrupt, ImportError) as err:  # at any point, the first imports included
         if isinstance(err, ImportError) and not SIGNALLED:

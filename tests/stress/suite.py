@@ -8,7 +8,8 @@ fixed pure-Python loop takes (``loop``) and the CPU of a small call right after 
 (``woken``, :func:`deploy.bench.host.wake_penalty`; the suite's processes mostly run just
 woken, and on this project's 2-core VM that cost has been seen to vary by more than two times
 within an hour, with no steal time shown). The median of the wall times is printed at the end
-(docs/testing.md, *Measurements*).
+(docs/testing.md, *Measurements*); each run's whole pytest output is kept in
+``runs/suite/run-N.log``.
 """
 
 from __future__ import annotations
@@ -72,12 +73,16 @@ def main(argv: list[str] | None = None) -> int:
                 h.wait()
         after = host()
         walls.append(wall)
+        log = ROOT / "runs" / "suite" / f"run-{i}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text(run.stdout + run.stderr)
         last = (run.stdout.strip().splitlines() or [""])[-1]
         print(f"run {i}: rc {run.returncode}, wall {wall:.1f} s, busy {100 * (b1 - b0) / max(1, t1 - t0):.0f} %, "
               f"load {load0} -> {open('/proc/loadavg').read().split()[0]}, hogs {args.hogs}, "
               f"host {before} -> {after}: {re.sub(r'=+', '', last).strip()}", flush=True)
         if run.returncode != 0:
             print("\n".join(ln for ln in run.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))), flush=True)
+            print(f"(pytest's whole output: {log})", flush=True)
     print(f"median wall {statistics.median(walls):.1f} s of {len(walls)}")
     return 0
 
