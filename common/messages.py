@@ -54,6 +54,12 @@ def _json(schema: dict, **kw):
     return field(metadata={"json": schema}, **kw)
 
 
+def _unsent_when_none():
+    """An optional field added after messages without it were recorded: ``None`` is not sent,
+    so a message without it encodes byte for byte as it did before the field existed."""
+    return field(default=None, metadata={"unsent_when_none": True})
+
+
 class MessageError(ValueError):
     """A payload that is not a valid triseek message; the text says what was wrong."""
 
@@ -63,7 +69,11 @@ class State:
     """Agent ``sender``'s state at step ``step``: position ``(x, y)`` m and the measurement taken
     there; ``gradient`` is the sender's estimate g (eq. g) when it has one (leader mode);
     ``velocity`` the velocity it moved with to get there (m/s, ``None`` before its first move),
-    from which a receiver predicts where it is now (``[network] compensation = "predict"``)."""
+    from which a receiver predicts where it is now (``[network] compensation = "predict"``);
+    ``leader_stamp`` (followers, ``[network] compensation = "throttle"`` only; ``None`` otherwise
+    and before their first move, and then not sent) the stamp of the leader state their last move
+    was based on -- every later move of theirs is based on one at least as new
+    (:mod:`common.throttle`)."""
 
     sender: str
     seq: int
@@ -74,6 +84,7 @@ class State:
     gradient: tuple[float, float] | None = None
     wall: float = 0.0
     velocity: tuple[float, float] | None = None
+    leader_stamp: float | None = _unsent_when_none()
 
 
 @dataclass(frozen=True)
@@ -294,12 +305,21 @@ def encode(msg) -> bytes:
     if schema is None:
         raise TypeError(f"not a triseek message: {type(msg).__name__}")
     # a shallow map (dataclasses.asdict deep-copies every row of a report); tuples pack as arrays
-    return _pack({"schema": schema, **{name: getattr(msg, name) for name in _field_names(type(msg))}})
+    d = {"schema": schema, **{name: getattr(msg, name) for name in _field_names(type(msg))}}
+    for name in _unsent_names(type(msg)):
+        if d[name] is None:
+            del d[name]
+    return _pack(d)
 
 
 @functools.cache
 def _field_names(cls) -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(cls))
+
+
+@functools.cache
+def _unsent_names(cls) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls) if f.metadata.get("unsent_when_none"))
 
 
 def peek(payload: bytes) -> tuple[str, int, float]:
@@ -359,10 +379,10 @@ def _decode(payload: bytes):
     seq = _int(d, "seq")
     stamp = _num(d, "stamp")
     if schema == STATE:
-        grad, vel = d.get("gradient"), d.get("velocity")
+        grad, vel, lead = d.get("gradient"), d.get("velocity"), d.get("leader_stamp")
         return State(sender, seq, _int(d, "step"), stamp, _vec(d, "position"), _num(d, "measurement"),
                      None if grad is None else _vec(d, "gradient"), _num(d, "wall"),
-                     None if vel is None else _vec(d, "velocity"))
+                     None if vel is None else _vec(d, "velocity"), None if lead is None else _num(d, "leader_stamp"))
     if schema == FIELD_QUERY:
         return FieldQuery(sender, seq, stamp, _vec(d, "position"), _num(d, "wall", 0.0))
     if schema == FIELD_SAMPLE:
@@ -443,11 +463,12 @@ def _head_ok(d) -> bool:
 def _fast_state(d):
     p, g, step, m, w = d.get("position"), d.get("gradient"), d.get("step"), d.get("measurement"), d.get("wall")
     v = d.get("velocity")  # absent in traces from before it was sent
+    lead = d.get("leader_stamp")  # sent by throttled followers only
     if (_head_ok(d) and type(step) is int and step >= 0 and _ok_vec(p) and _ok(m) and _ok(w)
-            and (g is None or _ok_vec(g)) and (v is None or _ok_vec(v))):
+            and (g is None or _ok_vec(g)) and (v is None or _ok_vec(v)) and (lead is None or _ok(lead))):
         return State(d["sender"], d["seq"], step, float(d["stamp"]), (float(p[0]), float(p[1])), float(m),
                      None if g is None else (float(g[0]), float(g[1])), float(w),
-                     None if v is None else (float(v[0]), float(v[1])))
+                     None if v is None else (float(v[0]), float(v[1])), None if lead is None else float(lead))
     return None
 
 

@@ -36,6 +36,18 @@ def test_round_trip(msg):
     assert messages.decode(messages.encode(msg)) == msg
 
 
+def test_a_state_without_a_leader_stamp_encodes_as_before_the_field_existed():
+    msg = messages.State("2", 4, 4, 0.4, (1.0, 2.0), 3.0, None, 0.5, (-0.5, 1.25))
+    old = msgpack.packb({"schema": messages.STATE, "sender": "2", "seq": 4, "step": 4, "stamp": 0.4,
+                         "position": [1.0, 2.0], "measurement": 3.0, "gradient": None, "wall": 0.5,
+                         "velocity": [-0.5, 1.25]}, use_bin_type=True)
+    assert messages.encode(msg) == old and messages.decode(old) == msg
+    stamped = dataclasses.replace(msg, leader_stamp=0.3)
+    assert messages.decode(messages.encode(stamped)) == stamped
+    with pytest.raises(messages.MessageError, match="leader_stamp"):
+        messages.decode(msgpack.packb({**msgpack.unpackb(old), "leader_stamp": math.nan}))
+
+
 def _state(**over):
     d = {"schema": messages.STATE, "sender": "1", "seq": 1, "step": 1, "stamp": 0.1,
          "position": [0.0, 1.0], "measurement": 2.0, "gradient": None, "wall": 0.0}
@@ -111,8 +123,11 @@ def test_reports_round_trip_and_bad_rows_are_rejected():
 # -- one spelling of each message's fields: the dataclasses -----------------------------------------
 
 #: sha256 of the JSON Schema records of every message schema, in :data:`messages.SCHEMAS` order:
-#: the schema records every trace has carried (deriving them must not change a byte).
-SCHEMA_RECORDS_SHA256 = "49b79c8afda66d4d615178d9e8b7e7edfdb61df733fb01a1cd32edb1ed4fd151"
+#: the schema records a trace carries (deriving them must not change a byte).
+SCHEMA_RECORDS_SHA256 = "a3848fe98d9449428bfcddeee822beeec4fbfc28741f1254a3c9d1009edc452e"
+#: ... and those every trace carried before the state's optional ``leader_stamp``: the same
+#: records without that one property.
+SCHEMA_RECORDS_BEFORE_LEADER_STAMP_SHA256 = "49b79c8afda66d4d615178d9e8b7e7edfdb61df733fb01a1cd32edb1ed4fd151"
 
 #: Values the decoders' checks constrain beyond the field's type.
 _CONSTRAINED = {(messages.Control, "command"): "stop",
@@ -181,6 +196,10 @@ def test_json_schemas_are_the_dataclass_fields_in_wire_order(cls):
 def test_the_schema_records_are_the_ones_traces_carry():
     records = [messages.json_schema(name) for name in messages.SCHEMAS]
     assert hashlib.sha256(b"".join(records)).hexdigest() == SCHEMA_RECORDS_SHA256
+    before = [json.loads(r) for r in records]
+    del before[messages.SCHEMAS.index(messages.STATE)]["properties"]["leader_stamp"]
+    assert hashlib.sha256(b"".join(json.dumps(r).encode() for r in before)).hexdigest() \
+        == SCHEMA_RECORDS_BEFORE_LEADER_STAMP_SHA256
     head = json.loads(messages.json_schema(messages.FIELD_ERROR))["properties"]
     assert list(head) == ["schema", *messages.HEAD]
     for record in records:
