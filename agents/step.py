@@ -28,7 +28,8 @@ import math
 import numpy as np
 
 from common import keys, messages, roster
-from common.law import SingularFormationError, gradient_estimate_3, sine_of, velocity_of
+from common.law import (THROTTLE_FREE_STEPS, SingularFormationError, capped, gradient_estimate_3, sine_of,
+                        throttle_budget, throttle_cap, tracking_velocity, velocity_of)
 from common.scenario import Scenario
 
 #: Steps of each peer's states an agent keeps.
@@ -170,7 +171,18 @@ class Agent:
         self.estimator = scenario.estimator
         self.staleness = scenario.staleness
         self.min_sine = scenario.min_sine
-        self.predict = scenario.compensation == "predict"
+        self.throttle = scenario.compensation == "throttle"
+        self.predict = scenario.compensation in ("predict", "throttle")
+        # throttle (common.law): the leader's path and the finite caps it applied, by step; a
+        # follower's planned aim p(k), the stamp of the leader state it is based on (its state's
+        # leader_stamp), the paper's feed-forward of its last step, whether it left the paper's law
+        self._path = np.zeros((self.n_steps + 1, 2)) if self.throttle and agent_id == 0 else None
+        self.speed_caps: dict[int, float] = {}
+        self._budget = throttle_budget(scenario.formation)
+        self._plan: tuple[float, float] | None = None
+        self._plan_base: float | None = None
+        self._paper_ff: tuple[float, float] | None = None
+        self.tracking = False
         #: the velocity of our last move (sent with our next state; None before the first)
         self.last_velocity: tuple[float, float] | None = None
         # steps kept per peer: enough for the aligned estimator to look back `staleness` s
@@ -342,7 +354,7 @@ class Agent:
             own = None
             if measurement is not None:
                 own = messages.State(self.role, k, k, t_k, (float(self.position[0]), float(self.position[1])),
-                                     measurement, None, self._wall(), self.last_velocity)
+                                     measurement, None, self._wall(), self.last_velocity, self._plan_base)
                 self._hold(self.id, own)
                 self.trajectory.append((k, own.position[0], own.position[1]))
                 if not (self.mode == "leader" and self.id == 0):
@@ -369,7 +381,7 @@ class Agent:
             if self.mode == "leader" and self.id == 0 and own is not None:
                 g = None if gradient is None else (float(gradient[0]), float(gradient[1]))
                 self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall(),
-                                             own.velocity))
+                                             own.velocity, own.leader_stamp))
             self.position = self.position + self.dt * velocity
             self.last_velocity = (float(velocity[0]), float(velocity[1]))
             self.stats.steps += 1
@@ -482,7 +494,56 @@ class Agent:
         return None, None
 
     def _velocity(self, k: int) -> tuple[np.ndarray, np.ndarray | None, float | None]:
-        """``(v_i, g, age)`` for step ``k``; ``age``: simulated seconds between step ``k`` and the
+        """``(v_i, g, age)`` for step ``k`` (:meth:`_law`); with ``throttle`` (common.law), the leader's
+        speed capped, and a follower's the paper's law only while every step so far had the step's
+        states it needs and the leader's moves were those it fed forward, else, from then on,
+        :func:`~common.law.tracking_velocity` onto the leader predicted (:meth:`_predicted`)."""
+        if not self.throttle:
+            return self._law(k)
+        v, g, age = self._law(k)
+        if self.id == 0:
+            self._path[k] = self.position
+            if g is not None:  # without g the leader holds still: nothing to cap
+                held = [self.history[j][self._newest[j]] for j in (1, 2) if j in self._newest]
+                stamps = [s.leader_stamp or 0.0 for s in held] + [0.0] * (2 - len(held))
+                stamps += ([self.state_at(j, k).stamp for j in (1, 2)] if self.estimator == "latest"
+                           else [k * self.dt - age])  # and the samples g was formed from
+                first = int(round(min(stamps) / self.dt))
+                cap = throttle_cap(self._path, self.position, first, k - THROTTLE_FREE_STEPS, self._budget, self.dt)
+                if cap < math.inf:
+                    self.speed_caps[k] = cap
+                    v = np.array(capped((float(v[0]), float(v[1])), cap))
+            return v, g, age
+        leader, k0 = self.history[0].get(k), self.scenario.gains.k0
+        needs = (0,) if self.mode == "leader" else (0, 1, 2)
+        self.tracking |= not (all(k in self.history[j] for j in needs) and not self.gone
+                              and (k == 0 or leader.velocity == self._paper_ff))
+        if not self.tracking:
+            self._paper_ff = (0.0, 0.0) if g is None else (k0 * float(g[0]), k0 * float(g[1]))
+            self._plan = (leader.position[0] + self.dt * self._paper_ff[0],
+                          leader.position[1] + self.dt * self._paper_ff[1])
+            self._plan_base = leader.stamp
+            return v, g, age
+        base = self._fresh(0, k)
+        if base is None:  # the paper's law stopped it (no usable leader state): plan afresh later
+            self._plan = None
+            return v, g, age
+        aim = self._plan or self._predicted(base, k)
+        self._plan, self._plan_base = self._predicted(base, k + 1), base.stamp
+        me = (float(self.position[0]), float(self.position[1]))
+        return np.array(tracking_velocity(self.id, aim, self._plan, me, self._formation, self.scenario.gains,
+                                          self.dt)), g, age
+
+    def _predicted(self, leader: messages.State, k: int) -> tuple[float, float]:
+        """:meth:`_aim`'s prediction at step ``k``, over at most :data:`~common.law.THROTTLE_FREE_STEPS` steps."""
+        age = k * self.dt - leader.stamp
+        v = (self._trend(leader, age) or leader.velocity) if age > 0.0 else None
+        ahead = min(age, THROTTLE_FREE_STEPS * self.dt)
+        return leader.position if v is None else (leader.position[0] + v[0] * ahead, leader.position[1] + v[1] * ahead)
+
+    def _law(self, k: int) -> tuple[np.ndarray, np.ndarray | None, float | None]:
+        """``(v_i, g, age)`` of the paper's law (with ``predict``, the followers' aim predicted)
+        for step ``k``; ``age``: simulated seconds between step ``k`` and the
         oldest neighbour sample g was formed from.
 
         Policy: g only from usable samples (:meth:`_estimate`); without g the law runs with

@@ -8,6 +8,7 @@ processes all call these same functions.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -217,3 +218,74 @@ def sine_of(p0, p1, p2) -> float:
     r2x, r2y = p2[0] - p0[0], p2[1] - p0[1]
     norm = ((r1x * r1x + r1y * r1y) * (r2x * r2x + r2y * r2y)) ** 0.5
     return (r1x * r2y - r1y * r2x) / norm if norm > 0 else 0.0
+
+
+# -- the throttle compensation ([network] compensation = "throttle", docs/throttle-draft.md) -----
+# Invariant: every position the leader reaches stays within the budget B = THROTTLE_BUDGET_FRACTION
+# sigma_min(R*) of each of its own positions since the oldest leader state any agent may still be
+# acting on, once that position is THROTTLE_FREE_STEPS steps old; younger ones it may leave at its
+# own speed. A follower aiming at such a state (predicted at most THROTTLE_FREE_STEPS steps ahead)
+# is then never farther than B plus the leader's free motion from where the leader is, at any
+# information age -- and a throttled follower tracks its aim exactly (no feed-forward of its own g).
+
+#: The leader's budget B as a fraction of the design triangle's sigma_min(R*) (m).
+THROTTLE_BUDGET_FRACTION = 0.1
+#: Steps a leader position is free of the budget, and a follower's largest prediction horizon.
+#: At least 2: on time a follower's last move was based on the leader's state of the step before.
+THROTTLE_FREE_STEPS = 3
+
+
+def throttle_budget(formation) -> float:
+    """The leader's budget B (m): :data:`THROTTLE_BUDGET_FRACTION` of sigma_min(R*) of ``formation`` ``(2, 2)``."""
+    return THROTTLE_BUDGET_FRACTION * float(np.linalg.svd(np.asarray(formation, float), compute_uv=False)[-1])
+
+
+def throttle_cap(path: np.ndarray, here, first: int, last: int, budget: float, dt: float) -> float:
+    r"""The leader's speed cap (m/s): the budget left after the farthest of its protected positions.
+
+    Parameters
+    ----------
+    path : array ``(N, 2)``
+        The leader's own position at each step, metres.
+    here : pair of float
+        Its position now, metres.
+    first, last : int
+        The protected steps, ``path[first:last + 1]`` (none when ``last < first``).
+    budget : float
+        B (:func:`throttle_budget`), metres.
+    dt : float
+        The step, seconds.
+
+    Returns
+    -------
+    float
+        :math:`\max(0, (B - \max_j |x_0 - x_0(j)|) / dt)`; ``inf`` with nothing protected.
+    """
+    if last < first:
+        return math.inf
+    seg = path[first:last + 1]
+    farthest = float(np.max(np.hypot(seg[:, 0] - here[0], seg[:, 1] - here[1])))
+    return max(0.0, (budget - farthest) / dt)
+
+
+def capped(v, cap: float) -> tuple[float, float]:
+    """``v`` scaled down to speed ``cap`` (m/s) if faster; ``v`` itself, unchanged, otherwise."""
+    speed = math.hypot(v[0], v[1])
+    if speed <= cap:
+        return v
+    s = cap / speed
+    return v[0] * s, v[1] * s
+
+
+def tracking_velocity(i: int, aim, aim_next, xi, formation, gains: Gains, dt: float) -> tuple[float, float]:
+    r"""A throttled follower's velocity: onto its planned aim, exactly.
+
+    .. math:: v_i = \frac{p(k+1) - p(k)}{dt} - k_i (x_i - p(k) - r_i^*)
+
+    so that :math:`x_i - p - r_i^*` shrinks by :math:`1 - k_i dt` each step whatever the aim
+    points ``aim`` = p(k) and ``aim_next`` = p(k + 1) (where it takes the leader to be, m) do.
+    """
+    k = gains.k1 if i == 1 else gains.k2
+    rs = formation[i - 1]
+    return ((aim_next[0] - aim[0]) / dt - k * (xi[0] - aim[0] - rs[0]),
+            (aim_next[1] - aim[1]) / dt - k * (xi[1] - aim[1] - rs[1]))

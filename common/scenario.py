@@ -44,8 +44,9 @@ __all__ = [
 ORIENTATIONS = ("assumption2", "as_given")
 ESTIMATORS = ("latest", "aligned")
 #: ``[network] compensation``: the paper's law as written, or followers aiming at the leader's
-#: position predicted from its last state (``x0(t_s) + v0(t_s) (t - t_s)``) to beat the delay.
-COMPENSATIONS = ("none", "predict")
+#: position predicted from its last state (``x0(t_s) + v0(t_s) (t - t_s)``) to beat the delay, or
+#: that plus a leader that never outruns its followers' information (``throttle``: common/law.py).
+COMPENSATIONS = ("none", "predict", "throttle")
 #: ``[run] clock``: virtual time agreed over Zenoh (exact whatever the host does), or the wall
 #: scaled by ``time_scale`` (real-time emulation).
 CLOCKS = ("lockstep", "wall")
