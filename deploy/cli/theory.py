@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from common.scenario import MAX_COORDINATE_M, MAX_DURATION_S, ScenarioError
+from common.scenario import COMPENSATIONS, ESTIMATORS, MAX_COORDINATE_M, MAX_DURATION_S, ScenarioError
 from deploy.catalog import DEFAULT_SCENARIO, load
 from deploy.cli._common import UsageError, count, in_file, out_file, positive, print_result, seed
 
@@ -158,9 +158,9 @@ def _add_bound(subparsers) -> None:
     p.add_argument("--delay", type=float, metavar="D", help="the bound when the information agents use is up to D "
                    "simulated s old (docs/delay-bound.md)")
     p.add_argument("--delay-margin", action="store_true", help="the largest D with a finite --delay bound")
-    p.add_argument("--compensation", choices=["none", "predict"], help="with --delay: the followers' aim "
-                   "(default: the scenario's [network] compensation)")
-    p.add_argument("--estimator", choices=["latest", "aligned"], help="with --delay: the estimator (default: the "
+    p.add_argument("--compensation", choices=COMPENSATIONS, help="with --delay: the followers' aim, or the "
+                   "throttle (docs/throttle-draft.md; default: the scenario's [network] compensation)")
+    p.add_argument("--estimator", choices=ESTIMATORS, help="with --delay: the estimator (default: the "
                    "scenario's)")
     p.add_argument("--hold", type=float, metavar="H", help="with --delay/--delay-margin: how long each decision "
                    "is held (default: the scenario's dt, as a run does; 0: the paper's continuous law)")
