@@ -73,7 +73,7 @@ class State:
     ``leader_stamp`` (followers, ``[network] compensation = "throttle"`` only; ``None`` otherwise
     and before their first move, and then not sent) the stamp of the leader state their last move
     was based on -- every later move of theirs is based on one at least as new
-    (:mod:`common.throttle`)."""
+    (:mod:`common.law`, the throttle)."""
 
     sender: str
     seq: int
