@@ -44,7 +44,7 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
       error :math:`\bar\Delta = e + \bar v h + \frac{k_0}{k_{min}} (M_H + L_b) \bar v d`;
     - the speeds :math:`\bar v = \max(k_0(M_H(b + \bar v d_b) + \epsilon),
       k_{max}(\bar\Delta + e) + k_0(M_H(b + \bar v D) + \epsilon))`;
-    - with ``throttle`` (docs/throttle-draft.md) instead: the leader moves at most
+    - with ``throttle`` (docs/throttle.md) instead: the leader moves at most
       :math:`X = \min(\bar v_0 D, \max(B, \bar v_0 E))` from any leader state in use (its
       budget B, E its free steps), :math:`\rho = \bar\Delta + X` (``latest``),
       :math:`\bar\Delta = X + \min(\bar v_0 D, \bar v_0 E)` (a follower tracks its aim exactly,
@@ -195,7 +195,7 @@ def throttle_time_to_ball(bound: float, lam: float, start: float, v_offset: floa
                           lag: float, hold: float, free: float) -> dict:
     r"""How long a throttled leader may take to come from ``start`` m to within (1 + 0.1) ``bound`` m of x*.
 
-    Step T4 of docs/throttle-draft.md. With :math:`V = z^T P_{zz} z` of the LMI and
+    Step T4 of docs/throttle.md. With :math:`V = z^T P_{zz} z` of the LMI and
     :math:`V_\infty = \sigma_{min}(P)\, b^2`, the capped leader moves along :math:`k_0 g` scaled by
     :math:`s \in [0, 1]`, so :math:`\dot V \le -s \lambda (V - V_\infty)`: per second at
     :math:`s = 1`, per metre of path :math:`\lambda (V - V_\infty) / v_{max}`. A capped step is

@@ -220,7 +220,7 @@ def sine_of(p0, p1, p2) -> float:
     return (r1x * r2y - r1y * r2x) / norm if norm > 0 else 0.0
 
 
-# -- the throttle compensation ([network] compensation = "throttle", docs/throttle-draft.md) -----
+# -- the throttle compensation ([network] compensation = "throttle", docs/throttle.md) -----
 # Invariant: every position the leader reaches stays within the budget B = THROTTLE_BUDGET_FRACTION
 # sigma_min(R*) of each of its own positions since the oldest leader state any agent may still be
 # acting on, once that position is THROTTLE_FREE_STEPS steps old; younger ones it may leave at its

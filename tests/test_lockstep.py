@@ -76,7 +76,7 @@ def test_a_fault_free_lockstep_run_is_the_euler_recursion(tmp_path, layout, mode
 
 def _corner_docs():
     """The shipped sweep's corner points (smallest and largest delay x loss), on a shorter run,
-    and the largest with the delay compensation (the states' velocities cross Zenoh too)."""
+    and the largest with each delay compensation (the states' velocities and leader stamps cross Zenoh too)."""
     sweep = load_sweep(ROOT / "deploy" / "sweeps" / "delay-loss.toml")
     for delay in (min(sweep.delays), max(sweep.delays)):
         for loss in (min(sweep.losses), max(sweep.losses)):
@@ -87,6 +87,9 @@ def _corner_docs():
     doc = copy.deepcopy(doc)
     doc["network"]["compensation"] = "predict"
     yield f"d{delay:g}-l{loss:g}-predict", doc
+    doc = copy.deepcopy(doc)  # the leader capped, the followers tracking, their leader_stamp on the wire
+    doc["network"]["compensation"] = "throttle"
+    yield f"d{delay:g}-l{loss:g}-throttle", doc
 
 
 @pytest.mark.parametrize("name", [name for name, _doc in _corner_docs()])

@@ -1,4 +1,4 @@
-"""The throttle compensation (docs/throttle-draft.md): the paper's law bit for bit on fresh data, a
+"""The throttle compensation (docs/throttle.md): the paper's law bit for bit on fresh data, a
 leader that never moves faster than its cap, the cap's pieces, and the bound it makes finite."""
 
 import copy

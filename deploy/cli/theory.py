@@ -159,7 +159,7 @@ def _add_bound(subparsers) -> None:
                    "simulated s old (docs/delay-bound.md)")
     p.add_argument("--delay-margin", action="store_true", help="the largest D with a finite --delay bound")
     p.add_argument("--compensation", choices=COMPENSATIONS, help="with --delay: the followers' aim, or the "
-                   "throttle (docs/throttle-draft.md; default: the scenario's [network] compensation)")
+                   "throttle (docs/throttle.md; default: the scenario's [network] compensation)")
     p.add_argument("--estimator", choices=ESTIMATORS, help="with --delay: the estimator (default: the "
                    "scenario's)")
     p.add_argument("--hold", type=float, metavar="H", help="with --delay/--delay-margin: how long each decision "
