@@ -9,7 +9,7 @@ fixed pure-Python loop takes (``loop``) and the CPU of a small call right after 
 woken, and on this project's 2-core VM that cost has been seen to vary by more than two times
 within an hour, with no steal time shown). The median of the wall times is printed at the end
 (docs/testing.md, *Measurements*); each run's whole pytest output is kept in
-``runs/suite/run-N.log``.
+``runs/suite/run-N-hogsH.log``.
 """
 
 from __future__ import annotations
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
                 h.wait()
         after = host()
         walls.append(wall)
-        log = ROOT / "runs" / "suite" / f"run-{i}.log"
+        log = ROOT / "runs" / "suite" / f"run-{i}-hogs{args.hogs}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text(run.stdout + run.stderr)
         last = (run.stdout.strip().splitlines() or [""])[-1]
