@@ -290,6 +290,8 @@ def plot_comparison(summaries: dict, path: str | Path) -> Path:
 
 
 BAND_PANELS = 6
+#: Panels side by side on a page of :func:`plot_sweep_bands`.
+BAND_COLUMNS = 2
 
 
 def plot_sweep_bands(summary: dict, outdir: str | Path, by: str | None = None) -> list[Path]:
@@ -320,10 +322,17 @@ def plot_sweep_bands(summary: dict, outdir: str | Path, by: str | None = None) -
     written = []
     for page in range(0, len(panels), BAND_PANELS):
         chunk = panels[page:page + BAND_PANELS]
-        fig, grid = plt.subplots(2, len(chunk), figsize=(4.4 * len(chunk) + 0.8, 7.2), squeeze=False,
-                                 sharex=True, gridspec_kw={"height_ratios": [2.2, 1]})
-        for col, panel in enumerate(chunk):
-            err_ax, div_ax = grid[0][col], grid[1][col]
+        # panels in rows of at most BAND_COLUMNS, each an error axis over a divergence axis: a
+        # page as wide as a document's column
+        cols = min(BAND_COLUMNS, len(chunk))
+        rows_n = -(-len(chunk) // cols)
+        fig, grid = plt.subplots(2 * rows_n, cols, figsize=(4.4 * cols + 0.8, 5.0 * rows_n + 0.6), squeeze=False,
+                                 gridspec_kw={"height_ratios": [2.2, 1] * rows_n})
+        for spare in range(len(chunk), rows_n * cols):
+            grid[2 * (spare // cols)][spare % cols].set_visible(False)
+            grid[2 * (spare // cols) + 1][spare % cols].set_visible(False)
+        for i, panel in enumerate(chunk):
+            err_ax, div_ax = grid[2 * (i // cols)][i % cols], grid[2 * (i // cols) + 1][i % cols]
             medians = []
             for n, level in enumerate(levels[by]):
                 rows = {c["delay"]: c for c in table
@@ -351,9 +360,10 @@ def plot_sweep_bands(summary: dict, outdir: str | Path, by: str | None = None) -
             div_ax.set_ylim(-0.05, 1.05)
             div_ax.grid(True, alpha=0.3)
             div_ax.set_xlabel("delay on each faulty link (simulated s)")
-        grid[0][0].set_ylabel("median final error ‖x0(T) − x*‖ (m)")
-        grid[1][0].set_ylabel("fraction diverged (> 10 m)")
-        grid[0][-1].legend(fontsize=7, loc="best")
+        for r in range(rows_n):
+            grid[2 * r][0].set_ylabel("median final error ‖x0(T) − x*‖ (m)")
+            grid[2 * r + 1][0].set_ylabel("fraction diverged (> 10 m)")
+        grid[0][0].legend(fontsize=7, loc="best")
         n = max(c["n"] for c in table)
         fig.suptitle(f"{summary['sweep']}: median over ≤ {n} seeds per cell, band: bootstrap 95 % interval of the "
                      f"median; {summary.get('duration_s', 0):g} s runs", fontsize=9)
