@@ -34,13 +34,13 @@ from tests.conftest import ROOT, TRISEEK, promptly
 from tests.zenoh_util import kill_run, still_running, wait_for
 
 #: Simulated s of a case's run, and wall s from the agents' start to the fault. The run's
-#: processes step on SCHED_FIFO, about 1000 steps a wall second however loaded the host, while
-#: this test's reaction to their start may lag by seconds on a loaded one: a kill ends the run,
-#: so a killed case's run is long (what it would step after the kill costs nothing); a stopped
-#: case's run steps for seconds past its fault (checked: no agent has finished when the stop
+#: processes step on SCHED_FIFO, about 1000 steps a wall second however loaded the host, and the
+#: test acts on them from a thread above them (:func:`tests.conftest.promptly`): a kill ends the
+#: run, so a killed case's run is long (what it would step after the kill costs nothing); a
+#: stopped case's run steps on past its fault (checked: no agent has finished when the stop
 #: ends, but OVER_THE_END's). A killed recorder is killed past its first chunk's end (1 s), so it
 #: has left a trace with messages in it.
-KILLED_DURATION, STOPPED_DURATION, ACT_AFTER_S = 1000.0, 300.0, 0.3
+KILLED_DURATION, STOPPED_DURATION, ACT_AFTER_S = 1000.0, 100.0, 0.3
 TIMING = {("recorder", "SIGKILL"): (KILLED_DURATION, 1.2), ("recorder", "SIGSTOP"): (800.0, ACT_AFTER_S)}
 #: The lease every process of a short-stop case is given instead of Zenoh's 10 s
 #: (:data:`~common.io.transport.LEASE_ENV`), and a stop three times as long: without the lockstep
