@@ -168,14 +168,14 @@ def test_two_cpu_hogs_beside_a_lockstep_run_change_nothing(tmp_path, field1_doc)
         path.write_text(to_toml(doc))
         out = tmp_path / "loaded"
         summary = _run(out, str(path))
-        assert summary["status"] == "degraded" and "agent 1 crashed at t=40 s" in summary["reason"]
-        # free from the first early instant to each fault, after each pause has ended, and after the crash
-        assert 0 < summary["lockstep"]["free_instants"] < summary["lockstep"]["early_ticks"], summary["lockstep"]
-        _assert_same_as_inproc(out, tmp_path)
     finally:
-        for p in hogs:
+        for p in hogs:  # the load was the run's; the comparison below needs none
             p.kill()
             p.wait(10)
+    assert summary["status"] == "degraded" and "agent 1 crashed at t=40 s" in summary["reason"]
+    # free from the first early instant to each fault, after each pause has ended, and after the crash
+    assert 0 < summary["lockstep"]["free_instants"] < summary["lockstep"]["early_ticks"], summary["lockstep"]
+    _assert_same_as_inproc(out, tmp_path)
 
 
 # -- the coordinator's decisions, without processes (a stand-in session) ----------------------------
