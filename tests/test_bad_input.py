@@ -365,3 +365,20 @@ def test_ctrl_c_while_the_run_folder_is_made_leaves_no_folder(tmp_path, monkeypa
             signal_module.signal(s, h)
     assert code == 130 and capsys.readouterr().err.strip() == "triseek: interrupted"
     assert not out.exists()
+
+
+def test_a_sigint_ignored_from_the_start_is_handled_from_mains_first_instant(monkeypatch):
+    """A command started with SIGINT ignored (a script's `cmd &`) takes Ctrl-C from ``main`` on,
+    not only once ``triseek run`` installs its own handler: a SIGINT in between was lost, and the
+    run went on to exit 0 (a suite run in the background, docs/robustness.md)."""
+    import signal as signal_module
+
+    seen = []
+    monkeypatch.setattr(cli, "_main", lambda argv: seen.append(signal_module.getsignal(signal_module.SIGINT)) or 0)
+    old = signal_module.signal(signal_module.SIGINT, signal_module.SIG_IGN)
+    try:
+        assert cli.main([]) == 0
+        assert signal_module.getsignal(signal_module.SIGINT) is signal_module.SIG_IGN  # restored after
+    finally:
+        signal_module.signal(signal_module.SIGINT, old)
+    assert seen == [cli.interrupt]

@@ -63,8 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
 
+    # ours to handle unless the embedding program set a handler of its own; a SIGINT ignored
+    # from the start (a script's `cmd &`) included, as `triseek run` overrides that anyway
     own = threading.current_thread() is threading.main_thread() and \
-        signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        signal.getsignal(signal.SIGINT) in (signal.default_int_handler, signal.SIG_IGN)
     old = signal.signal(signal.SIGINT, interrupt) if own else None
     SIGNALLED.clear()  # (main may run more than once in a process: a test's)
     try:
