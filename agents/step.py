@@ -178,7 +178,7 @@ class Agent:
         # leader_stamp), the paper's feed-forward of its last step, whether it left the paper's law
         self._path = np.zeros((self.n_steps + 1, 2)) if self.throttle and agent_id == 0 else None
         self.speed_caps: dict[int, float] = {}
-        self._budget = throttle_budget(scenario.formation)
+        self._budget = throttle_budget(scenario.formation) if self.throttle else None
         self._plan: tuple[float, float] | None = None
         self._plan_base: float | None = None
         self._paper_ff: tuple[float, float] | None = None

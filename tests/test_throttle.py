@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from agents.inproc import run_inproc
-from common import keys, messages, roster
+from common import messages, roster
 from common.law import (THROTTLE_BUDGET_FRACTION, THROTTLE_FREE_STEPS, Gains, capped, throttle_budget, throttle_cap,
                         tracking_velocity)
 from common.scenario import parse_scenario
