@@ -1,12 +1,11 @@
-"""One judge: a run's summary and ``triseek review`` of its trace carry the same verdict.
+"""One judge: ``triseek review`` of a trace carries :func:`common.io.judge.judge`'s verdict.
 
-Whole-system runs (real processes, lockstep clock) with and without faults; the summary is what
-``triseek run`` printed, the review what ``triseek review`` printed for the trace it left. The
-unit tests below judge hand-written traces for the launcher's outcome."""
+Hand-written traces: the review's verdict, the launcher's outcome, the miss budget. That a
+whole-system run's summary is the judge's verdict of the trace it left is checked where those
+runs are made (tests/test_lockstep.py, tests/test_system.py, tests/test_campaign.py)."""
 
 from __future__ import annotations
 
-import copy
 import json
 
 import pytest
@@ -14,51 +13,26 @@ import pytest
 from common import keys, messages, roster
 from common.io.judge import VERDICT_FIELDS, judge, launch_outcome
 from common.io.trace import TraceWriter, read_trace
-from common.scenario import load_scenario, to_toml
+from common.scenario import load_scenario
 from deploy import cli
-from tests.conftest import SCENARIOS, triseek_run
+from tests.conftest import SCENARIOS
 
-def _faults(kind: str) -> dict:
-    if kind == "crash":
-        return {"processes": [{"role": "2", "action": "crash", "at": 8.0}]}
-    if kind == "pause":
-        return {"processes": [{"role": "1", "action": "pause", "at": 5.0, "duration": 3.0},
-                              {"role": "field", "action": "pause", "at": 12.0, "duration": 1.5}]}
-    if kind == "loss":
-        return {"links": [{"from": a, "to": b, "loss": 0.3, "delay": 0.2}
-                          for a in roster.AGENTS for b in roster.AGENTS if a != b]}
-    return {}
-
-
-@pytest.mark.parametrize("kind", ["clean", "crash", "pause", "loss"])
-def test_summary_and_review_give_one_verdict(tmp_path, field1_doc, kind, capsys):
-    doc = copy.deepcopy(field1_doc)
-    doc["run"]["duration"] = 20.0
-    doc["faults"] = _faults(kind)
-    path = tmp_path / f"{kind}.toml"
-    path.write_text(to_toml(doc))
-    out = tmp_path / kind
-    code, stdout, stderr = triseek_run(out, str(path))
-    assert code == 0, stderr[-2000:]
-    summary = json.loads(stdout)
+def test_review_prints_the_verdict_the_judge_gives_and_opens_with_it(tmp_path, capsys):
+    """``triseek review`` of a trace: its JSON carries :func:`judge`'s verdict field by field, and
+    its text output opens with the verdict in one sentence naming the trace. (That the verdict
+    of a whole-system run's trace is its summary's: tests/test_lockstep.py's crash, pause and
+    lossy runs, tests/test_system.py's clean run, and every case of tests/test_campaign.py.)"""
+    sc = load_scenario(SCENARIOS / "paper-field1.toml")
+    path = tmp_path / "f.mcap"
+    verdict = judge(_trace(path, sc, launch_outcome("failed", "agent 2 exited with code -9", [], 1.0)), sc).as_dict()
     capsys.readouterr()
-    assert cli.main(["review", str(out / "trace.mcap"), "--json"]) == 0
+    assert cli.main(["review", str(path), "--json"]) == 0
     review = json.loads(capsys.readouterr().out)
-    assert {k: review[k] for k in VERDICT_FIELDS} == {k: summary[k] for k in VERDICT_FIELDS}
-    assert review["reason"] == summary["reason"] and summary["launch_error"] is None
-    expected = {"clean": "ok", "crash": "degraded", "pause": "degraded", "loss": "ok"}[kind]
-    assert summary["status"] == expected, summary["reasons"]
-    if kind == "crash":
-        assert summary["reasons"] == ["agent 2 crashed at t=8 s (injected)"]
-    if kind == "pause":
-        assert "agent 1 paused for 3 s at t=5 s (injected)" in summary["reason"]
-    if kind == "loss":
-        lost = sum(link["lost"] for name, link in summary["links"].items() if "field" not in name)
-        assert lost > 0, summary["links"]  # the plan's loss is in the per-link table, not in the status
-    # the text output opens with the verdict in one sentence
-    assert cli.main(["review", str(out / "trace.mcap")]) == 0
+    assert {k: review[k] for k in VERDICT_FIELDS} == {k: verdict[k] for k in VERDICT_FIELDS}
+    assert review["status"] == "failed" and review["reasons"][0] == "agent 2 exited with code -9"
+    assert cli.main(["review", str(path)]) == 0
     first = capsys.readouterr().out.splitlines()[0]
-    assert first.startswith(summary["status"]) and str(out / "trace.mcap") in first, first
+    assert first.startswith("failed") and str(path) in first, first
 
 
 def _trace(path, scenario, outcome: dict | None, engine: str = "zenoh"):

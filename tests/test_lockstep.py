@@ -17,6 +17,8 @@ import pytest
 
 from agents.inproc import run_inproc
 from common import ideal, keys, messages, roster
+from common.io.judge import VERDICT_FIELDS
+from common.io.review import review
 from common.io.trace import read_trace
 from common.scenario import load_scenario, to_toml
 from deploy.run.coordinator import Coordinator
@@ -44,7 +46,10 @@ def _delivered(trace):
     return {r: {(row.sender, row.seq) for row in rows} for r, rows in trace.received.items()}
 
 
-def _assert_same_as_inproc(out, tmp_path):
+def _assert_same_as_inproc(out, tmp_path, summary=None):
+    """Positions, delivered sets and the agents' counts of the run in ``out`` equal the in-process
+    run's; with ``summary`` (what ``triseek run`` printed), one judge: the verdict of its trace
+    (what ``triseek review`` gives) is the summary's, field by field."""
     scenario = load_scenario(out / "scenario.toml")
     inproc_trace = tmp_path / f"{out.name}-inproc.mcap"
     run = run_inproc(scenario, trace=inproc_trace)
@@ -56,6 +61,9 @@ def _assert_same_as_inproc(out, tmp_path):
         if role in ref.diags:
             for key in ("steps", "deadline_misses", "wait_timeouts", "field_failures", "no_gradient_steps", "received"):
                 assert dist.diags[role][key] == ref.diags[role][key], (role, key)
+    if summary is not None:  # triseek review's path: the scenario as the trace stores it, and its judge
+        rev = review(out / "trace.mcap")
+        assert {k: rev[k] for k in VERDICT_FIELDS} == {k: summary[k] for k in VERDICT_FIELDS}
     return scenario, run
 
 
@@ -101,7 +109,10 @@ def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, nam
     summary = _run(out, str(path))
     assert summary["clock"] == "lockstep", summary
     assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], (name, summary["lockstep"])
-    _assert_same_as_inproc(out, tmp_path)
+    _assert_same_as_inproc(out, tmp_path, summary)
+    if "-l0.9" in name:  # the plan's loss is in the per-link table, not in the status
+        assert summary["status"] == "ok", summary["reasons"]
+        assert sum(link["lost"] for k, link in summary["links"].items() if "field" not in k) > 0, summary["links"]
 
 
 def _crash_and_pause_doc(field1_doc):
@@ -132,7 +143,7 @@ def test_a_lockstep_run_with_crash_and_pauses_equals_the_inproc_run(tmp_path, fi
     # around the faults, where no agent publishes ahead
     assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], summary["lockstep"]
     assert summary["lockstep"]["free_instants"] == 0, summary["lockstep"]  # link faults: never on their own
-    _assert_same_as_inproc(out, tmp_path)
+    _assert_same_as_inproc(out, tmp_path, summary)
 
 
 def test_faults_at_one_instant_are_applied_in_the_schedules_order_in_both_worlds(tmp_path, field1_doc):
