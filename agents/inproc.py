@@ -120,7 +120,16 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     InprocRun
         The agents, their positions ``(N + 1, 3, 2)`` m at each step, the leader's final
         distance from the source (m) and the run's status.
+
+    Raises
+    ------
+    ValueError
+        A scenario no run applies yet (:func:`common.radio.refusal`).
     """
+    if scenario.radio is not None:
+        from common.radio import refusal
+
+        raise ValueError(refusal(scenario))
     clock = VirtualClock()
     world = World(scenario, clock)
     writer = None

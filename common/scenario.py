@@ -24,6 +24,7 @@ from common.faults import FaultPlan, parse_faults
 from common.formation import cross2, orient_assumption2, sine_between
 from common.io.clock import wall_span
 from common.law import Gains
+from common.radio import Radio, parse_radio
 from common.roster import GRADIENT_MODES
 from common.scenario_toml import MAX_FILE_BYTES, MAX_TOML_DEPTH, ScenarioError, read_toml, to_toml
 from common.scenario_values import (AMPLITUDE_RANGE, MAX_COORDINATE_M, MAX_DURATION_S, MAX_SIGNAL, MAX_STEPS,
@@ -110,6 +111,7 @@ class Scenario:
     emulation: str = "app"
     transport: str = "tcp"
     congestion: str = "block"
+    radio: Radio | None = None
     faults: FaultPlan = dc_field(default_factory=FaultPlan)
     raw: dict = dc_field(default_factory=dict, repr=False, compare=False)
 
@@ -154,7 +156,8 @@ class Scenario:
             "initial": {f"x{i}": self.initial[i].tolist() for i in range(3)},
             "network": {"gradient": self.gradient_mode, "estimator": self.estimator, "staleness": self.staleness,
                         "min_sine": self.min_sine, "compensation": self.compensation, "emulation": self.emulation,
-                        "transport": self.transport, "congestion": self.congestion},
+                        "transport": self.transport, "congestion": self.congestion,
+                        **({"radio": self.radio.to_doc()} if self.radio is not None else {})},
             **({"faults": self.faults.to_doc()} if not self.faults.empty else {}),
             "run": {
                 "duration": self.run.duration,
@@ -260,12 +263,12 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         r.fail("run.time_scale", f"a wall-clock run of {run.duration:g} simulated s at time_scale {run.time_scale:g} "
                                  f"lasts more than {MAX_DURATION_S:g} wall seconds")
     gradient_mode, estimator, staleness, min_sine, compensation = "local", "latest", DEFAULT_STALENESS_S, 0.0, "none"
-    emulation, transport, congestion = "app", "tcp", "block"
+    emulation, transport, congestion, radio = "app", "tcp", "block", None
     if "network" in data:
         net = r.table(data, "network")
         r.keys(net, "network", required=set(),
                optional={"gradient", "estimator", "staleness", "min_sine", "compensation", "emulation", "transport",
-                         "congestion"})
+                         "congestion", "radio"})
         emulation = r.choice(net, "emulation", "network", EMULATIONS)
         transport = r.choice(net, "transport", "network", TRANSPORTS)
         congestion = r.choice(net, "congestion", "network", CONGESTION)
@@ -280,6 +283,8 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
             min_sine = r.number(net, "min_sine", "network")
             if not 0.0 <= min_sine < 1.0:
                 raise ScenarioError(path, "network.min_sine", f"expected a number in [0, 1), got {min_sine:g}")
+        if "radio" in net:
+            radio = parse_radio(r, r.table(net, "radio", "network.radio"))
     faults = parse_faults(r, r.table(data, "faults"), run.duration) if "faults" in data else FaultPlan()
     _check_fault_times(r, faults)
     if emulation == "app":
@@ -342,6 +347,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         emulation=emulation,
         transport=transport,
         congestion=congestion,
+        radio=radio,
         faults=faults,
         raw=data,
     )

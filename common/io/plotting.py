@@ -375,3 +375,27 @@ def plot_sweep_bands(summary: dict, outdir: str | Path, by: str | None = None) -
 
 def _nan(v) -> float:
     return float(v) if v is not None else np.nan
+
+
+def plot_radio(name: str, radio, path: str | Path, sizes: list[int]) -> Path:
+    """The radio model's packet error rate against distance (log x), one line per message size
+    (the model's overhead added), with the SNR on a second axis (:class:`common.radio.Radio`)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    d = np.geomspace(1.0, 10_000.0, 400)
+    for n in sizes:
+        ax.plot(d, [radio.per_at_snr(radio.snr_db(x), n) for x in d], label=f"{n} B (+{radio.overhead_bytes} B overhead)")
+    snr = ax.twinx()
+    snr.plot(d, [radio.snr_db(x) for x in d], "k:", lw=1)
+    snr.set_ylabel("SNR (dB, dotted)")
+    ax.set_xscale("log")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("distance between the two robots (m)")
+    ax.set_ylabel("packet error rate")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="center left")
+    shadow = f", shadowing sigma {radio.shadowing_db:g} dB not drawn" if radio.shadowing_db else ""
+    ax.set_title(f"{name}: log-distance n = {radio.path_loss_exponent:g}, PL0 {radio.pl0_db:.1f} dB, "
+                 f"{radio.tx_power_dbm:g} dBm over {radio.noise_floor_dbm:g} dBm, {radio.error_model}{shadow}", fontsize=9)
+    fig.tight_layout()
+    return _save(fig, Path(path), plt)

@@ -167,6 +167,11 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
     except ScenarioError as err:
         log.error("%s", err)
         return log, stop, None, None, 2
+    if scenario.radio is not None:  # a process started by hand, past the launcher's refusals
+        from common.radio import refusal
+
+        log.error("%s", refusal(scenario))
+        return log, stop, None, None, 2
     if (realtime and scenario.run.clock == "wall") or scenario.run.clock == "lockstep":
         # before the session: Zenoh's threads, which run the callbacks, inherit it. On the
         # lockstep clock every process asks: nothing there waits for the wall, so priority

@@ -6,7 +6,7 @@ a malformed scenario, an argument, a path that cannot serve, a keystore a run ca
 exits with code 2 and one line naming the file, the option or the key and what was expected.
 
 One module per command family adds its commands (its ``COMMANDS``): :mod:`.theory` (ideal,
-bound), :mod:`.run` (run, start, router, keystore, netem), :mod:`.study` (sweep, sweep-stats,
+bound, radio), :mod:`.run` (run, start, router, keystore, netem), :mod:`.study` (sweep, sweep-stats,
 compare), :mod:`.review` (review, trace recover) and :mod:`.bench`; :mod:`._common` holds what
 several share.
 
@@ -22,7 +22,7 @@ __all__ = ["UsageError", "build_parser", "main"]
 
 #: The order ``triseek --help`` lists the commands in; a command of a family missing here fails
 #: every call, so a new one is placed, not appended by accident.
-_HELP_ORDER = ("ideal", "bound", "run", "start", "router", "bench", "sweep", "sweep-stats", "keystore", "compare",
+_HELP_ORDER = ("ideal", "bound", "radio", "run", "start", "router", "bench", "sweep", "sweep-stats", "keystore", "compare",
                "netem", "review", "trace")
 
 

@@ -29,8 +29,9 @@ def _number(kind, minimum, strict: bool):
     return parse
 
 
-#: The number argument types: a float > 0, a whole number >= 1, a seed (a whole number >= 0).
+#: The number argument types: a float > 0, a float >= 0, a whole number >= 1, a seed (a whole number >= 0).
 positive = _number(float, 0, strict=True)
+non_negative = _number(float, 0, strict=False)
 count = _number(int, 1, strict=False)
 seed = _number(int, 0, strict=False)
 

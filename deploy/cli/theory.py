@@ -1,4 +1,5 @@
-"""``triseek ideal`` and ``triseek bound``: the paper's closed loop and Theorem 1's bound, no processes."""
+"""``triseek ideal``, ``triseek bound`` and ``triseek radio``: the paper's closed loop, Theorem 1's bound
+and the radio model's numbers, no processes."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 
 from common.scenario import COMPENSATIONS, ESTIMATORS, MAX_COORDINATE_M, MAX_DURATION_S, ScenarioError
 from deploy.catalog import DEFAULT_SCENARIO, load
-from deploy.cli._common import UsageError, count, in_file, out_file, positive, print_result, seed
+from deploy.cli._common import UsageError, count, in_file, non_negative, out_file, positive, print_result, seed
 
 #: Largest ``triseek ideal --batch``: its arrays are about 1 kB per run.
 MAX_BATCH = 1_000_000
@@ -172,5 +173,50 @@ def _add_bound(subparsers) -> None:
     p.set_defaults(func=cmd_bound)
 
 
+def typical_state_bytes() -> int:
+    """The encoded size of an agent's state with every field set: what most agent-to-agent
+    messages are (``triseek radio``'s default frame)."""
+    from common import messages
+
+    return len(messages.encode(messages.State("1", 123456, 12345, 1234.5, (101.234567, -55.123456), 0.987654321,
+                                              (0.0123456789, -0.0234567891), 1234.5, (0.123456, -0.654321))))
+
+
+def cmd_radio(args) -> int:
+    scenario = load(args.scenario)
+    if scenario.radio is None:
+        raise ScenarioError(scenario.path, "network.radio", "missing: this scenario's links have no radio model "
+                                                           "(add a [network.radio] table, docs/radio.md)")
+    radio = scenario.radio
+    payload = typical_state_bytes() if args.bytes is None else args.bytes
+    result = {"scenario": scenario.name, **radio.at(args.distance, payload), "payload_bytes": payload,
+              "overhead_bytes": radio.overhead_bytes, "error_model": radio.error_model,
+              "shadowing_db": radio.shadowing_db,
+              "note": "the median link: the shadowing term of a run (sigma shadowing_db) is 0 here"}
+    if radio.error_model == "bpsk":
+        from common.radio import bpsk_ber
+
+        result["ber"] = bpsk_ber(result["snr_db"])
+    if args.plot:
+        from common.io.plotting import plot_radio
+
+        result["plot"] = str(plot_radio(scenario.name, radio, args.plot, sorted({payload, 32, 256, 1024})))
+    print_result(result, args.json)
+    return 0
+
+
+def _add_radio(subparsers) -> None:
+    """``triseek radio``."""
+    p = subparsers.add_parser("radio", help="the radio model's path loss, SNR and packet error rate at a distance")
+    p.add_argument("scenario", nargs="?", default=DEFAULT_SCENARIO, help="scenario file or shipped name (with a "
+                   "[network.radio] table)")
+    p.add_argument("--distance", type=non_negative, required=True, metavar="D", help="metres between the two robots")
+    p.add_argument("--bytes", type=count, metavar="B", help="the message's encoded size; the model adds its "
+                   "overhead_bytes (default: an agent's state)")
+    p.add_argument("--json", action="store_true", help="print JSON (keys path_loss_db, snr_db, per, ...)")
+    p.add_argument("--plot", metavar="PNG", type=out_file, help="PER against distance for a few frame sizes")
+    p.set_defaults(func=cmd_radio)
+
+
 #: Its commands, each added with its arguments and its function by ``adder(subparsers)``.
-COMMANDS = {"ideal": _add_ideal, "bound": _add_bound}
+COMMANDS = {"ideal": _add_ideal, "bound": _add_bound, "radio": _add_radio}

@@ -107,6 +107,10 @@ def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | 
     ``layout`` is one of :data:`deploy.run.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
     ``auth`` ``"tls"`` or ``"password"``.
     """
+    if scenario.radio is not None:
+        from common.radio import refusal
+
+        return refusal(scenario)
     if layout == "router" and scenario.emulation == "packet" and (scenario.faults.links or scenario.faults.partitions):
         return ("packet-level link faults need the peer layout: through a router every message crosses the "
                 "agent-router and router-agent links, not the agent-to-agent link the plan names")

@@ -1,0 +1,154 @@
+"""The radio model (common/radio.py, ``[network.radio]``, ``triseek radio``): its numbers equal the
+documented equations, computed here from them, and published reference points; bad tables name
+the file and key; the shadowing field is seeded, symmetric and correlated over its distance."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from common.radio import DEFAULT_OVERHEAD_BYTES, Radio, Shadowing, bpsk_ber, free_space_loss_db
+from common.scenario import ScenarioError, parse_scenario, to_toml
+from tests.conftest import triseek_main
+
+
+def _doc(field1_doc, radio: dict) -> dict:
+    doc = json.loads(json.dumps(field1_doc))
+    doc["name"] = "radio-test"
+    doc.setdefault("network", {})["radio"] = radio
+    return doc
+
+
+def test_the_model_is_its_equations(field1_doc):
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        radio = {"frequency_ghz": float(rng.uniform(0.1, 60)), "tx_power_dbm": float(rng.uniform(-10, 30)),
+                 "path_loss_exponent": float(rng.uniform(1.5, 6)), "noise_floor_dbm": float(rng.uniform(-110, -60)),
+                 "overhead_bytes": int(rng.integers(0, 200))}
+        if rng.random() < 0.5:
+            radio["reference_loss_db"] = float(rng.uniform(20, 80))
+        s = parse_scenario(_doc(field1_doc, radio), "r.toml")
+        d, n = float(10 ** rng.uniform(-1, 3.5)), int(rng.integers(1, 2000))
+        pl0 = radio.get("reference_loss_db", 20 * math.log10(4 * math.pi * radio["frequency_ghz"] * 1e9 / 299_792_458.0))
+        pl = pl0 + 10 * radio["path_loss_exponent"] * math.log10(max(d, 1.0))
+        snr = radio["tx_power_dbm"] - pl - radio["noise_floor_dbm"]
+        ber = 0.5 * math.erfc(math.sqrt(10 ** (snr / 10)))
+        per = 1 - (1 - ber) ** (8 * (n + radio["overhead_bytes"]))
+        got = s.radio.at(d, n)
+        assert got["path_loss_db"] == pytest.approx(pl, abs=1e-9) and got["snr_db"] == pytest.approx(snr, abs=1e-9)
+        assert got["per"] == pytest.approx(per, abs=1e-9) and got["frame_bytes"] == n + radio["overhead_bytes"]
+
+
+def test_published_reference_points():
+    # uncoded BPSK: BER 1e-5 at Eb/N0 = 9.59 dB (Sklar, Digital Communications, 2nd ed., fig. 4.25), 0.0786 at 0 dB
+    assert bpsk_ber(9.5) > 1e-5 > bpsk_ber(9.7)
+    assert bpsk_ber(0.0) == pytest.approx(0.0786496, abs=1e-7)  # Q(sqrt 2), from a table of the Q function
+    # ns-3's LogDistancePropagationLossModel: exponent 3, 46.6777 dB at 1 m -- free space at 5.15 GHz
+    # with c taken as 3e8 m/s (the exact c gives 0.006 dB more)
+    assert free_space_loss_db(5.15 * 299_792_458.0 / 3e8) == pytest.approx(46.6777, abs=5e-4)
+    r = Radio(frequency_ghz=5.15, reference_loss_db=46.6777)
+    assert r.path_loss_db(10.0) == pytest.approx(46.6777 + 30.0, abs=1e-9) and Radio().path_loss_exponent == 3.0
+    assert r.path_loss_db(0.2) == r.path_loss_db(1.0) == r.pl0_db  # nearer than d0: d0's loss
+    assert Radio().overhead_bytes == DEFAULT_OVERHEAD_BYTES == 28 + 8 + 20 + 32 + 8
+
+
+def test_a_measured_table_is_interpolated_in_snr_and_clamped(field1_doc):
+    s = parse_scenario(_doc(field1_doc, {"error_model": "table", "table": [[0, 1.0], [10, 0.5], [20, 0.0]]}), "r.toml")
+    r = s.radio
+    assert r.per_at_snr(-5, 100) == 1.0 and r.per_at_snr(25, 100) == 0.0
+    assert r.per_at_snr(5, 100) == pytest.approx(0.75, abs=1e-12) and r.per_at_snr(15, 1) == pytest.approx(0.25, abs=1e-12)
+    assert r.per_at_snr(10, 5000) == 0.5  # a table is of one frame size: the size does not enter
+
+
+@pytest.mark.parametrize("radio,key", [
+    ({"path_loss_exponent": 0.5}, "network.radio.path_loss_exponent"),
+    ({"frequency_ghz": "2.4"}, "network.radio.frequency_ghz"),
+    ({"shadowing_db": -1}, "network.radio.shadowing_db"),
+    ({"noise_floor_dbm": float("nan")}, "network.radio.noise_floor_dbm"),
+    ({"overhead_bytes": 1.5}, "network.radio.overhead_bytes"),
+    ({"model": "two-ray"}, "network.radio.model"),
+    ({"error_model": "qam"}, "network.radio.error_model"),
+    ({"error_model": "table"}, "network.radio.table"),
+    ({"table": [[0, 1], [1, 0]]}, "network.radio.table"),
+    ({"error_model": "table", "table": [[0, 1]]}, "network.radio.table"),
+    ({"error_model": "table", "table": [[0, 1], [0, 0.5]]}, "network.radio.table[1]"),
+    ({"error_model": "table", "table": [[0, 1.5], [3, 0.5]]}, "network.radio.table[0]"),
+    ({"error_model": "table", "table": [[0, 1], ["x", 0.5]]}, "network.radio.table"),
+    ({"range_m": 100}, "network.radio.range_m"),
+])
+def test_a_bad_radio_table_names_the_file_and_key(field1_doc, radio, key):
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(_doc(field1_doc, radio), "r.toml")
+    assert str(err.value).startswith(f"r.toml: {key}: "), str(err.value)
+
+
+def test_the_shadowing_is_seeded_symmetric_and_correlated_over_its_distance():
+    r = Radio(shadowing_db=6.0, shadowing_distance_m=20.0)
+    a, b = Shadowing(r, 1), Shadowing(r, 1)
+    assert a.db((1.0, 2.0), (30.0, -4.0)) == b.db((30.0, -4.0), (1.0, 2.0)) == b.db((1.0, 2.0), (30.0, -4.0))
+    assert Shadowing(r, 2).db((1.0, 2.0), (30.0, -4.0)) != a.db((1.0, 2.0), (30.0, -4.0))
+    assert Shadowing(Radio(), 1).db((0.0, 0.0), (500.0, 0.0)) == 0.0
+    # over many places and seeds: sigma, and the correlation exp(-1/2) one distance apart
+    rng = np.random.default_rng(0)
+    here, there = [], []
+    for seed in range(300):
+        s = Shadowing(r, seed)
+        for x in rng.uniform(-1e3, 1e3, (10, 2)):
+            here.append(s.db(x, x))
+            there.append(s.db(x + (20.0, 0.0), x + (20.0, 0.0)))
+    assert np.std(here) == pytest.approx(6.0, rel=0.1)
+    assert np.corrcoef(here, there)[0, 1] == pytest.approx(math.exp(-0.5), abs=0.08)
+
+
+def test_triseek_radio_prints_the_models_numbers_and_plots(field1_doc, tmp_path, capsys):
+    path = tmp_path / "r.toml"
+    path.write_text(to_toml(_doc(field1_doc, {"path_loss_exponent": 3.5, "tx_power_dbm": 10.0})))
+    code, out, err = triseek_main(capsys, "radio", str(path), "--distance", "40", "--bytes", "100", "--json",
+                                  "--plot", str(tmp_path / "per.png"))
+    r = json.loads(out)
+    assert code == 0, err
+    want = parse_scenario(_doc(field1_doc, {"path_loss_exponent": 3.5, "tx_power_dbm": 10.0}), "x").radio.at(40.0, 100)
+    assert {k: r[k] for k in ("path_loss_db", "snr_db", "per", "frame_bytes")} == {k: want[k] for k in
+                                                                                  ("path_loss_db", "snr_db", "per", "frame_bytes")}
+    assert 0 < r["per"] < 1 and (tmp_path / "per.png").stat().st_size > 10_000
+    code, out, err = triseek_main(capsys, "radio", str(path), "--distance", "5")
+    assert code == 0 and "path_loss_db" in out and "snr_db" in out and "per" in out
+    code, _out, err = triseek_main(capsys, "radio", "paper-field1", "--distance", "5")
+    assert code == 2 and "network.radio" in err and "paper-field1.toml" in err
+    code, _out, err = triseek_main(capsys, "radio", str(path), "--distance", "-1")
+    assert code == 2 and "--distance" in err
+
+
+def test_a_run_of_a_radio_scenario_is_refused_in_one_line_until_the_worlds_apply_it(field1_doc, tmp_path, capsys):
+    path = tmp_path / "r.toml"
+    path.write_text(to_toml(_doc(field1_doc, {})))
+    code, _out, err = triseek_main(capsys, "run", str(path), "--duration", "1", "--out", str(tmp_path / "run"))
+    assert code == 2 and f"{path}" in err and "network.radio" in err and not (tmp_path / "run").exists()
+    from agents.inproc import run_inproc
+
+    with pytest.raises(ValueError, match="network.radio"):
+        run_inproc(parse_scenario(_doc(field1_doc, {}), "r.toml"))
+
+
+def test_a_sweep_of_a_radio_scenario_is_refused_in_one_line(field1_doc, tmp_path, capsys):
+    (tmp_path / "r.toml").write_text(to_toml(_doc(field1_doc, {})))
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('name = "s"\nbase = "r.toml"\nseeds = [1]\nestimators = ["latest"]\n[grid]\ndelay = [0.0]\n'
+                     'loss = [0.0]\n[run]\nduration = 2.0\n')
+    code, _out, err = triseek_main(capsys, "sweep", str(sweep), "--out", str(tmp_path / "out"))
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "network.radio" in err and str(sweep) in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_huge_and_extreme_table_entries_are_one_line_errors(field1_doc):
+    for table, key in (([[10**400, 0.5], [2, 1]], "network.radio.table"),
+                       ([[-1e308, 0.0], [1e308, 1.0]], "network.radio.table[0]"),
+                       ([[True, 0.5], [2, 1]], "network.radio.table")):
+        with pytest.raises(ScenarioError) as err:
+            parse_scenario(_doc(field1_doc, {"error_model": "table", "table": table}), "r.toml")
+        assert str(err.value).startswith(f"r.toml: {key}: "), str(err.value)
+    with pytest.raises(ScenarioError, match="frequency_ghz"):
+        parse_scenario(_doc(field1_doc, {"frequency_ghz": 0.01}), "r.toml")  # d0 = 1 m would be in the near field
