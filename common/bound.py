@@ -7,6 +7,9 @@ holds for some :math:`\lambda > 0` (:mod:`common.lmi`), Theorem 1 gives
 .. math::
 
     \limsup_{t\to\infty} \|x_0(t) - x^*\| \le \alpha_2^* \sqrt{\frac{\gamma_1}{\lambda\, \sigma_{min}(P)}} .
+
+``bound_m`` is that, with the paper's :math:`\alpha_2^*`; ``bound_l2_m`` the same theorem with the
+tighter :func:`alpha2_l2_bound` (the delay-aware bound's :math:`\epsilon`, docs/delay-bound.md, step 3).
 """
 
 from __future__ import annotations
@@ -23,6 +26,17 @@ def alpha2_star_bound(scenario: Scenario, m_h: float) -> float:
     r = scenario.formation
     inv_norm = 1.0 / float(np.linalg.svd(r, compute_uv=False)[-1])
     return 0.5 * scenario.gains.k0 * m_h * inv_norm * float(np.sum(r * r))
+
+
+def alpha2_l2_bound(scenario: Scenario, m_h: float) -> float:
+    r""":math:`\frac{k_0 M_H}{2} \|R^{*-1}\| \sqrt{\|r_1^*\|^4 + \|r_2^*\|^4}`: Lemma 2's bound with the
+    vector of the two Taylor remainders :math:`h_i = \tfrac12 r_i^{*T} \nabla^2 f(\xi_i) r_i^*` taken
+    in the 2-norm. Each :math:`|h_i| \le \tfrac{M_H}{2} \|r_i^*\|^2`, so
+    :math:`\|h\| \le \tfrac{M_H}{2}\sqrt{\sum_i \|r_i^*\|^4}`, which the paper bounds further by the sum
+    of squares (:func:`alpha2_star_bound`; equal only when a row is zero)."""
+    r = scenario.formation
+    inv_norm = 1.0 / float(np.linalg.svd(r, compute_uv=False)[-1])
+    return 0.5 * scenario.gains.k0 * m_h * inv_norm * float(np.sqrt(np.sum(np.sum(r * r, axis=1) ** 2)))
 
 
 def bound_report(
@@ -63,6 +77,7 @@ def bound_report(
     alpha1 = 2.0 * g_h * k0
     # alpha2* must be an upper bound: use the certified M_H bound, not the attained estimate
     alpha2 = alpha2_star_bound(scenario, consts.M_H_analytic_upper)
+    alpha2_l2 = alpha2_l2_bound(scenario, consts.M_H_analytic_upper)
     constants = {"M_H": consts.M_H, "L_H": consts.L_H, "G_H": g_h, "region": consts.region,
                  "M_H_analytic_upper": consts.M_H_analytic_upper,
                  "G_H_source": "--gh" if gh is not None else "computed"}
@@ -73,10 +88,12 @@ def bound_report(
         "constants": constants,
         "alpha1": alpha1,
         "alpha2_star": alpha2,
+        "alpha2_l2": alpha2_l2,
         "sigma_min_over_gamma1": None,
         "tau_over_gamma1": None,
         "gamma2_over_gamma1": None,
         "bound_m": None,
+        "bound_l2_m": None,
         "certificate": {"lmi_max_eig": None, "p_min_eig": None},
         "max_feasible_gh": None,
         "solver": "CLARABEL",
@@ -108,6 +125,7 @@ def bound_report(
             tau_over_gamma1=res.tau / res.gamma1,
             gamma2_over_gamma1=res.gamma2 / res.gamma1,
             bound_m=bound_at(res, lam),
+            bound_l2_m=bound_at(res, lam) * alpha2_l2 / alpha2,
         )
         return _json_ready(out)
     a1_max = solver.max_feasible_alpha1(lam) if lam is not None else None

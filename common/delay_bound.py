@@ -36,7 +36,8 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
     - the triangle's rows are at most :math:`\rho = \bar\Delta + \bar v\, d` (``latest``) or
       :math:`\bar\Delta` (``aligned``) off the design rows; :math:`\sigma = \sigma_{min}(R^*) -
       \sqrt 2 \rho > 0` (the non-degeneracy that replaces Lemma 1), :math:`\bar r_i = |r_i^*| + \rho`;
-    - the remainder of eq. (g): :math:`\epsilon = \frac{M_H}{2\sigma} \sum_i \bar r_i^2`, its
+    - the remainder of eq. (g): :math:`\epsilon = \frac{M_H}{2\sigma} \sqrt{\sum_i \bar r_i^4}` (the two
+      remainders in the 2-norm; the paper's Lemma 2 sums them), its
       Lipschitz constant in the samples :math:`L_b`;
     - :math:`\alpha_2 = k_0 (\epsilon + M_H \bar v d_b)`, :math:`b = \kappa\, \alpha_2`;
     - the followers' aim error :math:`e = \bar v D` (stale leader) or, with ``predict``,
@@ -44,7 +45,7 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
       error :math:`\bar\Delta = e + \bar v h + \frac{k_0}{k_{min}} (M_H + L_b) \bar v d`;
     - the speeds :math:`\bar v = \max(k_0(M_H(b + \bar v d_b) + \epsilon),
       k_{max}(\bar\Delta + e) + k_0(M_H(b + \bar v D) + \epsilon))`;
-    - with ``throttle`` (docs/throttle.md) instead: the leader moves at most
+    - with ``throttle`` (docs/delay-bound.md, steps T1-T5) instead: the leader moves at most
       :math:`X = \min(\bar v_0 D, \max(B, \bar v_0 E))` from any leader state in use (its
       budget B, E its free steps), :math:`\rho = \bar\Delta + X` (``latest``),
       :math:`\bar\Delta = X + \min(\bar v_0 D, \bar v_0 E)` (a follower tracks its aim exactly,
@@ -95,7 +96,7 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
             raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
     base = base if base is not None else bound_report(scenario)
     out = {"delay_s": float(delay), "hold_s": hold, "compensation": compensation, "estimator": estimator,
-           "theorem1_bound_m": base["bound_m"], "region": base["constants"]["region"], "lambda": base["lambda"],
+           "theorem1_bound_m": base["bound_m"], "theorem1_l2_bound_m": base.get("bound_l2_m"), "region": base["constants"]["region"], "lambda": base["lambda"],
            "bound_m": None, "kappa": None, "alpha2": None, "speed_bound_mps": None, "formation_error_bound_m": None,
            "sigma_min_R": None, "sigma_min_R_star": None, "min_sine": None, "samples_within_m": None,
            "conditional_on_speed_mps": speed, "iterations": 0, "status": None, "reason": None}
@@ -138,7 +139,7 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
                               f"off the design formation's, and sigma_min(R*) = {sigma_star:.3g} m (Lemma 1 is lost)")
             return out
         r_bar = r_star + rho
-        w = 0.5 * m_h * float(np.sum(r_bar**2))
+        w = 0.5 * m_h * float(np.sqrt(np.sum(r_bar**4)))  # |the remainders|: each <= M_H r_i^2 / 2 (step 3)
         eps = w / sigma
         l_b = (float(np.sum(2 * m_h * r_bar + (5 / 6) * l_h * r_bar**2)) / sigma
                + 2 * float(np.sqrt(2.0)) * w / sigma**2)
@@ -195,7 +196,7 @@ def throttle_time_to_ball(bound: float, lam: float, start: float, v_offset: floa
                           lag: float, hold: float, free: float) -> dict:
     r"""How long a throttled leader may take to come from ``start`` m to within (1 + 0.1) ``bound`` m of x*.
 
-    Step T4 of docs/throttle.md. With :math:`V = z^T P_{zz} z` of the LMI and
+    Step T5 of docs/delay-bound.md. With :math:`V = z^T P_{zz} z` of the LMI and
     :math:`V_\infty = \sigma_{min}(P)\, b^2`, the capped leader moves along :math:`k_0 g` scaled by
     :math:`s \in [0, 1]`, so :math:`\dot V \le -s \lambda (V - V_\infty)`: per second at
     :math:`s = 1`, per metre of path :math:`\lambda (V - V_\infty) / v_{max}`. A capped step is

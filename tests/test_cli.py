@@ -247,7 +247,9 @@ def test_bound_with_delay_and_margin(capsys):
     code, out, _ = run("--delay", "0.05", "--compensation", "predict", "--estimator", "aligned")
     r = json.loads(out)
     assert code == 0 and r["compensation"] == "predict" and r["estimator"] == "aligned"
-    assert r["theorem1_bound_m"] < r["bound_m"] < 10 * r["theorem1_bound_m"]
+    # Theorem 1 with the 2-norm remainder (the delay-aware bound's epsilon at no delay), and the paper's
+    assert r["theorem1_l2_bound_m"] < r["bound_m"] < 10 * r["theorem1_l2_bound_m"]
+    assert r["theorem1_l2_bound_m"] < r["theorem1_bound_m"]
     code, out, _ = run("--delay-margin")
     m = json.loads(out)
     assert code == 0 and m["delay_margin_s"] > 0 and m["at_margin"]["bound_m"] is not None

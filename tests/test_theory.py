@@ -94,6 +94,34 @@ def test_max_feasible_gh_matches_small_gain_for_an_anisotropic_leader():
     assert not solver.solve(1.03 * expected, lam).feasible
 
 
+def test_the_2_norm_remainder_bounds_the_gradient_estimates_error_on_quadratic_fields():
+    """alpha2_l2 / k0 bounds |g - grad f| of eq. (g) on the design triangle for every field with
+    |Hessian| <= M_H; on quadratics (the remainder is exact) the worst found is within 20 % of it
+    (attained only for orthogonal rows: paper-field1's are 60 degrees apart), and the paper's
+    alpha2* is sqrt(2) looser for paper-field1's two equal rows."""
+    from common.bound import alpha2_l2_bound, alpha2_star_bound
+    from common.law import gradient_estimate_3
+    from deploy.catalog import load
+
+    s = load("paper-field1")
+    m_h = 0.03
+    limit = alpha2_l2_bound(s, m_h) / s.gains.k0
+    assert alpha2_star_bound(s, m_h) / s.gains.k0 == pytest.approx(limit * np.sqrt(2), rel=1e-12)
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    for _ in range(4000):
+        q = np.linalg.qr(rng.normal(size=(2, 2)))[0]
+        hess = q @ np.diag(rng.choice([-1.0, 1.0], 2) * m_h * rng.uniform(0.5, 1.0, 2) ** 0.1) @ q.T
+        x0 = rng.normal(size=2) * 10
+        f = lambda x: 0.5 * x @ hess @ x  # noqa: E731
+        p = [x0, x0 + s.formation[0], x0 + s.formation[1]]
+        g = np.array(gradient_estimate_3(*p, *(f(x) for x in p)))
+        err = float(np.linalg.norm(g - hess @ x0))
+        assert err <= limit * (1 + 1e-9), err
+        worst = max(worst, err)
+    assert worst > 0.8 * limit, (worst, limit)
+
+
 def test_bound_report_reproduces_the_closed_form_bound(field1):
     k = field1.gains
     rep = theory.bound_report(field1, lam=0.01, gh=0.01)
@@ -186,13 +214,18 @@ def field1_disc():
 
 
 def test_the_delay_bound_at_no_delay_is_theorem_1s(field1_disc):
+    """At no delay and no hold: Theorem 1 with the remainders in the 2-norm, which is the paper's
+    bound scaled by sqrt(sum |r_i*|^4) / sum |r_i*|^2 (1/sqrt 2 for paper-field1's equal rows)."""
     s, base = field1_disc
+    rows = np.sum(s.formation**2, axis=1)
+    assert base["bound_l2_m"] == pytest.approx(base["bound_m"] * np.sqrt(np.sum(rows**2)) / np.sum(rows), rel=1e-12)
+    assert base["bound_l2_m"] == pytest.approx(base["bound_m"] / np.sqrt(2), rel=1e-12)
     for est in ("latest", "aligned"):
-        for comp in ("none", "predict"):
+        for comp in ("none", "predict", "throttle"):
             r = theory.delay_bound(s, 0.0, comp, base=base, estimator=est, hold=0.0)
-            assert r["bound_m"] == pytest.approx(base["bound_m"], rel=1e-12), (est, comp)
+            assert r["bound_m"] == pytest.approx(base["bound_l2_m"], rel=1e-12), (est, comp)
             held = theory.delay_bound(s, 0.0, comp, base=base, estimator=est)  # a run's: each step held dt
-            assert held["hold_s"] == s.run.dt and base["bound_m"] < held["bound_m"] < 1.2 * base["bound_m"]
+            assert held["hold_s"] == s.run.dt and base["bound_l2_m"] < held["bound_m"] < 1.2 * base["bound_l2_m"]
 
 
 @pytest.mark.parametrize("hold", [0.0, 0.1])

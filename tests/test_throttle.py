@@ -119,7 +119,7 @@ def test_the_throttle_bound_is_theorem_1s_at_no_delay_and_finite_at_every_delay(
     s, base = field1_disc
     for est in ("latest", "aligned"):
         r = delay_bound(s, 0.0, "throttle", base=base, estimator=est, hold=0.0)
-        assert r["bound_m"] == pytest.approx(base["bound_m"], rel=1e-12), est
+        assert r["bound_m"] == pytest.approx(base["bound_l2_m"], rel=1e-12), est  # Theorem 1, remainders in the 2-norm
         held = {d: delay_bound(s, d, "throttle", base=base, estimator=est) for d in (0.0, 0.1, 1.0, 10.0, 30.0)}
         assert all(h["bound_m"] is not None and h["status"] == "optimal" for h in held.values()), held
         # past a second the budget, not the age, bounds every displacement: the bound stops growing
