@@ -4,7 +4,9 @@ Over the final window of a run (the last :data:`FINAL_WINDOW_S` simulated second
 information any agent's g was formed from (D2), the fastest any agent moved and the largest
 formation error (D3), the steps without a gradient estimate or without a measurement (D6), and
 the leader's largest distance from the source. A sweep row carries them, so every run can be
-set against :func:`common.delay_bound.delay_bound` at the age it actually saw.
+set against :func:`common.delay_bound.delay_bound` at the age it actually saw. And over the
+whole run (:func:`run_shape`), what says whether it diverged: where the leader started and how
+flat the flown triangle got once formed (:func:`deploy.study.stats.outcome`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,9 @@ import numpy as np
 
 #: Simulated seconds at the end of a run over which "from some time on" is measured.
 FINAL_WINDOW_S = 100.0
+#: Simulated seconds at the start of a run in which the triangle is still forming: the robots
+#: start where the scenario puts them, and only the triangle flown after this is held to a shape.
+FORMING_S = 10.0
 
 
 def final_window(positions: np.ndarray, rows: dict, source: np.ndarray, formation: np.ndarray, dt: float) -> dict:
@@ -35,8 +40,9 @@ def final_window(positions: np.ndarray, rows: dict, source: np.ndarray, formatio
     -------
     dict
         ``info_age_final_s`` (``None`` where no step in the window formed a g),
-        ``speed_final_mps`` and ``formation_error_final_m`` (``None`` when a position in the
-        window is unknown: a step without a measurement), ``no_gradient_final_steps``,
+        ``speed_final_mps`` (any agent's), ``leader_speed_final_mps`` and
+        ``formation_error_final_m`` (``None`` when a position in the window is unknown: a step
+        without a measurement), ``no_gradient_final_steps``,
         ``unmeasured_final_steps``, ``max_error_final_m``, ``final_window_s``.
     """
     n = positions.shape[0] - 1
@@ -61,7 +67,25 @@ def final_window(positions: np.ndarray, rows: dict, source: np.ndarray, formatio
     return {"info_age_final_s": max(ages) if ages else None,
             "speed_final_mps": speed,
             "formation_error_final_m": formation_error,
+            "leader_speed_final_mps": (float((np.linalg.norm(np.diff(window[:, 0], axis=0), axis=-1) / dt).max())
+                                       if known and len(window) > 1 else None),
             "no_gradient_final_steps": without,
             "unmeasured_final_steps": unmeasured,
             "max_error_final_m": float(err.max()) if err.size else None,
             "final_window_s": (n - first) * dt}
+
+
+def run_shape(positions: np.ndarray, source: np.ndarray, dt: float) -> dict:
+    """``initial_error_m``, the leader's distance from the source at the start, and
+    ``min_sine_after_10s``, the smallest |sin θ12| of the triangle the three robots flew after the
+    first :data:`FORMING_S` (``None`` if no step there has all three positions; two robots at one
+    place count as 0); ``positions`` as for :func:`final_window`."""
+    from common.formation import sine_between
+
+    late = positions[int(round(FORMING_S / dt)):]
+    known = np.isfinite(late).all(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sine = np.abs(sine_between(late[known, 1] - late[known, 0], late[known, 2] - late[known, 0]))
+    sine = np.nan_to_num(sine, nan=0.0)  # two robots at one place: as flat as a triangle gets
+    return {"initial_error_m": float(np.linalg.norm(positions[0, 0] - source)),
+            "min_sine_after_10s": float(sine.min()) if sine.size else None}

@@ -3,7 +3,7 @@
 Every run of deploy/sweeps/delay-compensation.toml that the derivation covers -- its final
 window's information age has a finite bound, it formed g at every step there -- must end inside
 the bound at that age: a run outside is a bug in the derivation or the code. Checked on the
-committed results (all 2800 runs) and on the study's points at the smallest delays re-run now
+committed results (every run) and on the study's points at the smallest delays re-run now
 (which must also reproduce the committed rows, so the committed results are this code's: bit for
 bit on the arithmetic that wrote them, else as tests/reference.py says).
 """
@@ -58,14 +58,15 @@ def test_the_smallest_delays_rerun_now_give_the_committed_rows_and_stay_inside(s
     sweep, base = study
     committed = {_key(r): r for r in load_rows(RESULTS)}
     points, tasks, _refs = sweep_tasks(sweep, tmp_path)
-    # on time (0.05 s arrives within its step: the a-priori bound covers it), each estimator and
-    # compensation; late and lossy, each estimator once (with and without compensation); the
-    # gate and the other seeds are in the committed check
-    lossy = {("latest", "none"), ("aligned", "predict")}
+    # on time (0.05 s arrives within its step: the a-priori bound covers it), each estimator with
+    # and without prediction (the throttle is `none` there, tests/test_throttle.py); late and
+    # lossy, each estimator once without compensation and once with; the gate and the other
+    # seeds are in the committed check
+    lossy = {("latest", "none"), ("aligned", "predict"), ("aligned", "throttle")}
     chosen = [t for p, t in zip(points, tasks) if p["seed"] == sweep.seeds[0] and p["network.min_sine"] == 0.0
-              and ((p["delay"], p["loss"]) == (0.05, 0.0) or ((p["delay"], p["loss"]) == (0.1, 0.9)
-                                                              and (p["estimator"], p["network.compensation"]) in lossy))]
-    assert len(chosen) == 6
+              and (((p["delay"], p["loss"]) == (0.05, 0.0) and p["network.compensation"] != "throttle")
+                   or ((p["delay"], p["loss"]) == (0.1, 0.9) and (p["estimator"], p["network.compensation"]) in lossy))]
+    assert len(chosen) == 7
     with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         rows = list(pool.map(run_point, chosen))
     # bit for bit where this machine computes as the one that wrote them, to a few units in the
@@ -96,11 +97,35 @@ def test_the_final_window_measures_what_the_bound_assumes():
     w = final_window(pos, rows, np.array([100.0, 100.0]), formation, dt)
     assert w["info_age_final_s"] == 0.3 and w["no_gradient_final_steps"] == 0 and w["unmeasured_final_steps"] == 0
     assert abs(w["speed_final_mps"] - 0.001) < 1e-9 and abs(w["formation_error_final_m"] - 0.05) < 1e-12
+    assert abs(w["leader_speed_final_mps"] - 0.001) < 1e-9
     assert abs(w["max_error_final_m"] - 0.2) < 1e-9 and w["final_window_s"] == 100.0
+    pos2 = pos.copy()
+    pos2[-20:, 1, 0] += np.arange(20) * 0.01 * dt  # a follower 1 cm/s faster at the end: not the leader
+    w2 = final_window(pos2, rows, np.array([100.0, 100.0]), formation, dt)
+    assert abs(w2["speed_final_mps"] - 0.011) < 1e-9 and abs(w2["leader_speed_final_mps"] - 0.001) < 1e-9
     pos[1990, 1] = np.nan  # a step without a measurement: no speed, and the row says so
     rows["1"][1990] = rows["1"][1990]._replace(published=0)
     w = final_window(pos, rows, np.array([100.0, 100.0]), formation, dt)
     assert w["speed_final_mps"] is None and w["unmeasured_final_steps"] == 1
+
+
+def test_the_run_shape_is_where_the_leader_started_and_the_flattest_formed_triangle():
+    import numpy as np
+
+    from common.settling import FORMING_S, run_shape
+
+    dt, n = 0.1, 300
+    x0 = np.zeros((n + 1, 2))
+    x0[0] = [3.0, 4.0]  # 5 m from the source at the start
+    pos = np.stack([x0, x0 + [0.4, 0.0], x0 + [0.2, 0.35]], 1)
+    pos[int(FORMING_S / dt) - 1, 2] = [0.4, 1e-4]  # flat while forming: not counted
+    pos[200, 2] = [0.2, 0.02]  # flatter once formed
+    pos[250, 1] = np.nan  # a step without a measurement: left out
+    shape = run_shape(pos, np.array([0.0, 0.0]), dt)
+    assert shape["initial_error_m"] == 5.0
+    assert abs(shape["min_sine_after_10s"] - 0.02 / np.hypot(0.2, 0.02)) < 1e-12
+    pos[260, 1] = pos[260, 0]  # two robots at one place: flat
+    assert run_shape(pos, np.array([0.0, 0.0]), dt)["min_sine_after_10s"] == 0.0
 
 
 def test_rows_outside_the_assumptions_are_not_covered(study):

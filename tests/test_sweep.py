@@ -217,6 +217,29 @@ def test_cells_count_divergence_and_never_within_1m():
     assert cell["median_time_to_1m_s"] == 200.0 and cell["ideal_final_error_m"] == 0.2
 
 
+def test_a_run_that_is_still_approaching_is_neither_converged_nor_diverged():
+    """The outcome of rows that record where the leader started and the flown triangle: ran
+    away (farther than it started), flat (|sin θ12| < 0.05 after 10 s), converged (within 1 m),
+    or still on its way -- a slow run 130 m out of 141 m is approaching, not diverged."""
+    from deploy.study.stats import cells, outcome
+
+    def row(seed, final, sine=0.8, start=141.4, status="ok"):
+        return {"delay": 1.0, "loss": 0.0, "estimator": "latest", "seed": seed, "final_error_m": final,
+                "time_to_1m_s": None, "status": status, "initial_error_m": start, "min_sine_after_10s": sine}
+
+    rows = [row(1, 0.23), row(2, 130.0), row(3, 150.0), row(4, 0.23, sine=0.03), row(5, None, status="error: X"),
+            row(6, 0.9, sine=0.05), row(7, 0.24, start=0.1)]  # the last began nearer than the ideal's error
+    assert [outcome(r) for r in rows] == ["converged", "approaching", "diverged", "diverged", "diverged", "converged",
+                                          "converged"]
+    (cell,) = cells(_summary(rows[:6]))
+    assert (cell["converged_fraction"], cell["approaching_fraction"], cell["diverged_fraction"]) == (2 / 6, 1 / 6, 3 / 6)
+    assert cell["flattened_fraction"] == 1 / 6
+    # rows from before those columns: the old rule, beyond 10 m
+    old = [{k: v for k, v in r.items() if k not in ("initial_error_m", "min_sine_after_10s")} for r in rows]
+    assert [outcome(r) for r in old] == ["converged", "diverged", "diverged", "converged", "diverged", "converged",
+                                         "converged"]
+
+
 def test_compare_pairs_cells_by_seed_and_says_when_the_interval_excludes_zero():
     from deploy.study.stats import compare
 
@@ -325,3 +348,13 @@ def test_a_killed_sweep_leaves_no_worker_running(tmp_path, triseek_cmd):
                 os.kill(w, signal.SIGKILL)
             except ProcessLookupError:
                 pass
+
+
+def test_the_study_page_holds_the_reports_tables_of_the_committed_results():
+    """docs/degradation-study.md's tables of the compensation study are what
+    ``python -m deploy.study.report`` prints from the committed results, verbatim."""
+    from deploy.study.report import report
+
+    results = json.loads((ROOT / "deploy" / "sweeps" / "delay-compensation-results" / "results.json").read_text())
+    page = (ROOT / "docs" / "degradation-study.md").read_text()
+    assert report(results) in page

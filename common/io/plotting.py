@@ -318,6 +318,8 @@ def plot_sweep_bands(summary: dict, outdir: str | Path, by: str | None = None) -
     rest = [a for a in axes if a != by]
     panels = list(dict.fromkeys(json.dumps([c[a] for a in rest]) for c in table))
     delays = sorted({c["delay"] for c in table})
+    # rows that record where the leader started: diverged by deploy.study.stats.diverged's rule
+    shaped = any("initial_error_m" in r for r in summary.get("results", []))
     cmap = plt.get_cmap("viridis")
     written = []
     for page in range(0, len(panels), BAND_PANELS):
@@ -362,11 +364,13 @@ def plot_sweep_bands(summary: dict, outdir: str | Path, by: str | None = None) -
             div_ax.set_xlabel("delay on each faulty link (simulated s)")
         for r in range(rows_n):
             grid[2 * r][0].set_ylabel("median final error ‖x0(T) − x*‖ (m)")
-            grid[2 * r + 1][0].set_ylabel("fraction diverged (> 10 m)")
+            grid[2 * r + 1][0].set_ylabel("fraction diverged" + ("" if shaped else " (> 10 m)"))
         grid[0][0].legend(fontsize=7, loc="best")
         n = max(c["n"] for c in table)
         fig.suptitle(f"{summary['sweep']}: median over ≤ {n} seeds per cell, band: bootstrap 95 % interval of the "
-                     f"median; {summary.get('duration_s', 0):g} s runs", fontsize=9)
+                     f"median; {summary.get('duration_s', 0):g} s runs"
+                     + ("\ndiverged: ended beyond 10 m and farther from x* than it started, or flew a flat triangle "
+                        "(|sin θ12| < 0.05) after 10 s" if shaped else ""), fontsize=9)
         fig.tight_layout()
         suffix = "" if page == 0 else f"-{page // BAND_PANELS + 1}"
         written.append(_save(fig, out / f"final_error_bands{suffix}.png", plt))

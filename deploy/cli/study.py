@@ -179,11 +179,12 @@ def cmd_sweep_stats(args) -> int:
         return format(v, spec) if isinstance(v, (int, float)) else "-"
 
     print("  ".join(f"{a:>10s}" for a in axes) + f" {'n':>3s} {'median m':>9s} {'95 % interval':>21s} {'diverged':>8s} "
-          f"{'never 1m':>8s} {'to 1m s':>8s}")
+          f"{'converged':>9s} {'never 1m':>8s} {'to 1m s':>8s}")
     for c in table:
         print("  ".join(f"{json.dumps(c[a]) if not isinstance(c[a], str) else c[a]:>10s}" for a in axes)
               + f" {c['n']:3d} {f(c['median_final_error_m'], '9.4g')} [{f(c['ci_low'], '9.4g')}, {f(c['ci_high'], '9.4g')}]"
-              f" {c['diverged_fraction']:8.2f} {c['never_within_1m_fraction']:8.2f} {f(c['median_time_to_1m_s'], '8.1f')}")
+              f" {c['diverged_fraction']:8.2f} {c['converged_fraction']:9.2f} {c['never_within_1m_fraction']:8.2f}"
+              f" {f(c['median_time_to_1m_s'], '8.1f')}")
     if comparison is not None:
         print(f"\n{comparison[0]['axis'] if comparison else args.compare}: {b!r} minus {a!r} (median final error, m)")
         others = [k for k in (comparison[0] if comparison else {}) if k not in

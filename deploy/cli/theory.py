@@ -3,7 +3,9 @@ and the radio model's numbers, no processes."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -117,10 +119,11 @@ def cmd_bound(args) -> int:
 
         try:
             rows = load_rows(args.check)
+            duration = json.loads(Path(args.check).read_text()).get("duration_s")
         except (OSError, ValueError) as err:
             raise UsageError(str(err)) from None
         base = result
-        result = check_runs(scenario, base, rows)
+        result = check_runs(scenario, base, rows, duration=duration if isinstance(duration, (int, float)) else None)
         if args.plot:
             result["plot"] = str(plot_bound_vs_delay(scenario, base, rows, result, args.plot))
         if not args.json:

@@ -7,7 +7,10 @@ age (the run's estimator, compensation and gate) is what the derivation promises
 the derivation's assumptions is a bug in the derivation or the code -- the check names it. Runs
 the derivation does not cover (no finite bound at their age, a g refused or a measurement
 missing in the final window, a settled speed or formation error above the bound's) are counted
-by reason.
+by reason. With ``throttle`` the bound's speed is the leader's alone (docs/delay-bound.md, step T2): a
+throttle row is held to it with its leader's settled speed. And a capped leader is slow anywhere,
+so a slow final window is no sign that a throttle run settled: where the cap can act at the
+row's age, the row is covered only if the run lasted at least T5's time to the ball.
 """
 
 from __future__ import annotations
@@ -55,15 +58,17 @@ def _why_not(row: dict) -> str | None:
     return None
 
 
-def check_runs(scenario: Scenario, base: dict, rows: list[dict]) -> dict:
+def check_runs(scenario: Scenario, base: dict, rows: list[dict], duration: float | None = None) -> dict:
     """Each row of a sweep of ``scenario`` (``base``: its :func:`~common.theory.bound_report`)
     against the bound at its final-window information age, with the scenario's ``dt`` as the
     hold: ``a_priori`` (D3's speeds and formation errors those of the fixed point: a run that
     settled faster or farther from its places is not covered) and ``given_speed`` (the bound for
     the speed the run settled at; a formation error beyond that bound's is not covered), for a
     run that stayed in the disc the constants hold on (D1). A covered run is inside when the
-    leader's largest error over the final window is within."""
+    leader's largest error over the final window is within. ``duration``: the runs' simulated
+    length (default the scenario's)."""
     cache: dict = {}
+    duration = scenario.run.duration if duration is None else duration
     radius = base.get("disc_radius_m")
     r_star = float(np.linalg.norm(scenario.formation, axis=1).max())
     forms = {"a_priori": {"covered_runs": [], "not_covered": {}}, "given_speed": {"covered_runs": [], "not_covered": {}}}
@@ -80,7 +85,13 @@ def check_runs(scenario: Scenario, base: dict, rows: list[dict]) -> dict:
         est = _get(row, "estimator", scenario.estimator)
         comp = _get(row, "compensation", scenario.compensation)
         gate = float(_get(row, "min_sine", scenario.min_sine))
-        age, speed, formation = float(row["info_age_final_s"]), row["speed_final_mps"], row["formation_error_final_m"]
+        # the speed D3 bounds: every agent's, or with the throttle the leader's (the followers' do not enter)
+        speed = row.get("leader_speed_final_mps") if comp == "throttle" else row["speed_final_mps"]
+        if speed is None:
+            for form in forms.values():
+                skip(form, "no leader speed measured in the final window (a throttle row of an older version)")
+            continue
+        age, formation = float(row["info_age_final_s"]), row["formation_error_final_m"]
         # D1: the leader and the samples it used stayed where the field constants hold
         reach = row["max_error_final_m"] + r_star + formation + speed * (age + scenario.run.dt)
         if radius is not None and reach > radius:
@@ -94,8 +105,12 @@ def check_runs(scenario: Scenario, base: dict, rows: list[dict]) -> dict:
             if key not in cache:
                 cache[key] = delay_bound(sc, age, comp, base=base, estimator=est, speed=given)
             b = cache[key]
+            capped_time = b.get("time_to_ball_s") if b.get("time_to_ball_s") != b.get("time_to_ball_uncapped_s") else None
             if b["bound_m"] is None:
                 skip(form, f"no finite bound at its age ({b['status']})")
+            elif comp == "throttle" and (capped_time is None and b.get("time_to_ball_uncapped_s") is None
+                                         or capped_time is not None and duration < capped_time):
+                skip(form, "a capped run shorter than T5's time to the ball at its age (still approaching, not settled)")
             elif speed > b["speed_bound_mps"] * (1 + 1e-9):
                 skip(form, "settled faster than the bound's speed (outside D3)")
             elif formation > b["formation_error_bound_m"]:
@@ -156,8 +171,8 @@ def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], check:
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 5))
-    colors = {("latest", "none"): "tab:red", ("latest", "predict"): "tab:orange",
-              ("aligned", "none"): "tab:blue", ("aligned", "predict"): "tab:green"}
+    colors = {("latest", "none"): "tab:red", ("latest", "predict"): "tab:orange", ("latest", "throttle"): "tab:brown",
+              ("aligned", "none"): "tab:blue", ("aligned", "predict"): "tab:green", ("aligned", "throttle"): "tab:purple"}
     covered = {(r["delay"], r["loss"], r["seed"], r["estimator"], r["compensation"], r["min_sine"])
                for r in check["a_priori"]["covered_runs"]}
     ages = [r.get("info_age_final_s") or 0.0 for r in rows]

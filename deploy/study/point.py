@@ -17,7 +17,8 @@ WITHIN_M = 1.0
 METRICS = ("final_error_m", "time_to_1m_s", "peak_gradient_error", "median_gradient_error",
            "no_gradient_steps_leader", "deadline_misses", "delivered_fraction", "delay_p50_s", "delay_p99_s",
            "packet_loss_fraction", "info_age_final_s", "speed_final_mps", "formation_error_final_m",
-           "no_gradient_final_steps", "unmeasured_final_steps", "max_error_final_m", "status", "wall_s")
+           "no_gradient_final_steps", "unmeasured_final_steps", "max_error_final_m", "leader_speed_final_mps",
+           "initial_error_m", "min_sine_after_10s", "status", "wall_s")
 
 
 def _metrics(scenario: Scenario, leader: np.ndarray, steps: np.ndarray, grad_rows: list) -> dict:
@@ -86,7 +87,7 @@ def _run_point(args: tuple) -> dict:
         from agents.inproc import run_inproc
         from common import messages
 
-        from common.settling import final_window
+        from common.settling import final_window, run_shape
 
         steps_of: dict[str, list] = {r: [] for r in roster.AGENTS}
         reports = {keys.report(doc["name"], r): r for r in roster.AGENTS}
@@ -105,7 +106,8 @@ def _run_point(args: tuple) -> dict:
                   "no_gradient_steps_leader": a0.stats.no_gradient_steps,
                   **_metrics(scenario, leader, steps, rows),
                   # what the delay-aware bound assumes, measured (triseek bound --check)
-                  **final_window(run.positions, steps_of, scenario.source, scenario.formation, scenario.run.dt)}
+                  **final_window(run.positions, steps_of, scenario.source, scenario.formation, scenario.run.dt),
+                  **run_shape(run.positions, scenario.source, scenario.run.dt)}
     else:
         from common.io.review import review
         from deploy.run.launcher import Launcher, prepare

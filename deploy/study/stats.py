@@ -22,6 +22,8 @@ BOOTSTRAP_SEED = 20240614
 LEVEL = 0.95
 DIVERGED_M = 10.0
 WITHIN_M = 1.0
+#: |sin θ12| below which the flown triangle counts as flat: eq. (g) no longer holds it up.
+FLAT_SINE = 0.05
 OLD_AXES = ("delay", "loss", "estimator")
 ALIASES = {"network.estimator": "estimator"}
 
@@ -65,16 +67,41 @@ def _final(row: dict) -> float | None:
     return float(v) if isinstance(v, (int, float)) and math.isfinite(v) and not str(row.get("status", "")).startswith("error") else None
 
 
+def flattened(row: dict) -> bool:
+    """The triangle the robots flew went flat after it formed (``min_sine_after_10s`` below
+    :data:`FLAT_SINE`; rows from before that column: never)."""
+    v = row.get("min_sine_after_10s")
+    return isinstance(v, (int, float)) and v < FLAT_SINE
+
+
 def diverged(row: dict) -> bool:
-    """A run diverged: no final error (an error row) or a final error over :data:`DIVERGED_M`."""
+    """A run diverged: no final error (an error row), a flat triangle after the first 10 s
+    (:func:`flattened`), or a final error over :data:`DIVERGED_M` and above the leader's initial
+    distance from the source (``initial_error_m``; a run that ends farther than it started but
+    within 10 m began near the source). Rows from before those columns: the final error over
+    :data:`DIVERGED_M` alone."""
     v = _final(row)
-    return v is None or v > DIVERGED_M
+    if v is None or flattened(row):
+        return True
+    start = row.get("initial_error_m")
+    return v > DIVERGED_M and (not isinstance(start, (int, float)) or v > start)
+
+
+def outcome(row: dict) -> str:
+    """``"diverged"`` (:func:`diverged`), ``"converged"`` (not diverged, the final error within
+    :data:`WITHIN_M`), or ``"approaching"``: neither, as a run slowed by a cap that has not
+    got there in its time."""
+    if diverged(row):
+        return "diverged"
+    return "converged" if _final(row) <= WITHIN_M else "approaching"
 
 
 def cells(summary: dict) -> list[dict]:
     """One row per cell, in the order the results have them: the axis values, ``n`` runs,
     ``seeds``, ``median_final_error_m`` with its bootstrap interval (``ci_low``, ``ci_high``;
-    over the runs that have a final error, ``n_final``), ``diverged_fraction``,
+    over the runs that have a final error, ``n_final``), the fractions of each :func:`outcome`
+    (``diverged_fraction``, ``converged_fraction``, ``approaching_fraction``) and
+    ``flattened_fraction`` (:func:`flattened`, a part of the diverged),
     ``never_within_1m_fraction``, ``median_time_to_1m_s`` (over the runs that got there) and the
     ideal run's final error for the cell's scenario."""
     axes = axes_of(summary)
@@ -87,13 +114,15 @@ def cells(summary: dict) -> list[dict]:
     for rows in groups.values():
         finals = [v for v in map(_final, rows) if v is not None]
         med = median_interval(finals)
+        outcomes = [outcome(r) for r in rows]
         t1 = [r["time_to_1m_s"] for r in rows if isinstance(r.get("time_to_1m_s"), (int, float))]
         ref = next((x for x in refs if all(x.get(a) == rows[0][a] for a in extra)), summary.get("ideal") or {})
         out.append({**{a: rows[0][a] for a in axes}, "n": len(rows), "seeds": [r.get("seed") for r in rows],
                     "n_final": len(finals),
                     "median_final_error_m": med[0] if med else None,
                     "ci_low": med[1] if med else None, "ci_high": med[2] if med else None,
-                    "diverged_fraction": sum(map(diverged, rows)) / len(rows),
+                    **{f"{kind}_fraction": outcomes.count(kind) / len(rows) for kind in OUTCOMES},
+                    "flattened_fraction": sum(map(flattened, rows)) / len(rows),
                     "never_within_1m_fraction": sum(not isinstance(r.get("time_to_1m_s"), (int, float))
                                                     for r in rows) / len(rows),
                     "median_time_to_1m_s": float(np.median(t1)) if t1 else None,
@@ -101,7 +130,9 @@ def cells(summary: dict) -> list[dict]:
     return out
 
 
+OUTCOMES = ("diverged", "converged", "approaching")
 CELL_FIELDS = ("n", "n_final", "median_final_error_m", "ci_low", "ci_high", "diverged_fraction",
+               "converged_fraction", "approaching_fraction", "flattened_fraction",
                "never_within_1m_fraction", "median_time_to_1m_s", "ideal_final_error_m")
 
 
