@@ -29,6 +29,7 @@ from common.io.netem import FaultyTransport, LinkLayer
 from common.io.judge import Verdict, judge
 from common.io.trace import Collector, TraceWriter
 from common.io.transport import InMemoryBus, InMemoryTransport
+from common.radio import refusal
 from common.process_faults import CRASH, Mailbox, ProcessEvent
 from common.scenario import Scenario
 from field_service.service import FieldService
@@ -126,10 +127,8 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     ValueError
         A scenario no run applies yet (:func:`common.radio.refusal`).
     """
-    if scenario.radio is not None:
-        from common.radio import refusal
-
-        raise ValueError(refusal(scenario))
+    if why := refusal(scenario):
+        raise ValueError(why)
     clock = VirtualClock()
     world = World(scenario, clock)
     writer = None

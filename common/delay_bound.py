@@ -96,7 +96,8 @@ def delay_bound(scenario: Scenario, delay: float, compensation: str | None = Non
             raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
     base = base if base is not None else bound_report(scenario)
     out = {"delay_s": float(delay), "hold_s": hold, "compensation": compensation, "estimator": estimator,
-           "theorem1_bound_m": base["bound_m"], "theorem1_l2_bound_m": base.get("bound_l2_m"), "region": base["constants"]["region"], "lambda": base["lambda"],
+           "theorem1_bound_m": base["bound_m"], "theorem1_l2_bound_m": base["bound_l2_m"],
+           "region": base["constants"]["region"], "lambda": base["lambda"],
            "bound_m": None, "kappa": None, "alpha2": None, "speed_bound_mps": None, "formation_error_bound_m": None,
            "sigma_min_R": None, "sigma_min_R_star": None, "min_sine": None, "samples_within_m": None,
            "conditional_on_speed_mps": speed, "iterations": 0, "status": None, "reason": None}

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.formation import sine_between
+
 #: Simulated seconds at the end of a run over which "from some time on" is measured.
 FINAL_WINDOW_S = 100.0
 #: Simulated seconds at the start of a run in which the triangle is still forming: the robots
@@ -59,16 +61,16 @@ def final_window(positions: np.ndarray, rows: dict, source: np.ndarray, formatio
                 ages.append(r.age_s)
     window = positions[first:]
     known = bool(np.isfinite(window).all())
-    speed = float((np.linalg.norm(np.diff(window, axis=0), axis=-1) / dt).max()) if known and len(window) > 1 else None
+    # per step and agent (m/s); the fastest of all, and of the leader
+    speeds = np.linalg.norm(np.diff(window, axis=0), axis=-1) / dt if known and len(window) > 1 else None
     formation_error = (float(np.linalg.norm(window[:, 1:] - window[:, :1] - formation, axis=-1).max())
                        if known else None)
     err = np.linalg.norm(window[:, 0] - source, axis=-1)
     err = err[np.isfinite(err)]
     return {"info_age_final_s": max(ages) if ages else None,
-            "speed_final_mps": speed,
+            "speed_final_mps": None if speeds is None else float(speeds.max()),
             "formation_error_final_m": formation_error,
-            "leader_speed_final_mps": (float((np.linalg.norm(np.diff(window[:, 0], axis=0), axis=-1) / dt).max())
-                                       if known and len(window) > 1 else None),
+            "leader_speed_final_mps": None if speeds is None else float(speeds[:, 0].max()),
             "no_gradient_final_steps": without,
             "unmeasured_final_steps": unmeasured,
             "max_error_final_m": float(err.max()) if err.size else None,
@@ -80,8 +82,6 @@ def run_shape(positions: np.ndarray, source: np.ndarray, dt: float) -> dict:
     ``min_sine_after_10s``, the smallest |sin θ12| of the triangle the three robots flew after the
     first :data:`FORMING_S` (``None`` if no step there has all three positions; two robots at one
     place count as 0); ``positions`` as for :func:`final_window`."""
-    from common.formation import sine_between
-
     late = positions[int(round(FORMING_S / dt)):]
     known = np.isfinite(late).all(axis=(1, 2))
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -24,8 +24,8 @@ def cmd_sweep(args) -> int:
     sweep = load_sweep(args.sweep, max_points=None if args.force else MAX_POINTS)
     from common.radio import refusal
 
-    if refusal(sweep.base):  # (its points are the base's, with axes that never add a radio)
-        raise UsageError(f"{args.sweep}: base {refusal(sweep.base)}")
+    if why := refusal(sweep.base):  # (its points are the base's, with axes that never add a radio)
+        raise UsageError(f"{args.sweep}: base {why}")
     if args.cluster is not None and args.engine == "zenoh":
         raise UsageError("--cluster runs in-process points (--engine zenoh runs six processes a point, on this host)")
     if args.jobs > 1 and args.engine == "zenoh":

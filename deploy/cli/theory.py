@@ -3,9 +3,7 @@ and the radio model's numbers, no processes."""
 
 from __future__ import annotations
 
-import json
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -115,14 +113,13 @@ def cmd_bound(args) -> int:
     elif args.delay_margin:
         result = delay_margin(scenario, args.compensation, base=result, estimator=args.estimator, hold=args.hold)
     elif args.check:
-        from deploy.study.boundcheck import check_runs, load_rows, plot_bound_vs_delay
+        from deploy.study.boundcheck import check_runs, load_results, plot_bound_vs_delay
 
         try:
-            rows = load_rows(args.check)
-            duration = json.loads(Path(args.check).read_text()).get("duration_s")
+            results = load_results(args.check)
         except (OSError, ValueError) as err:
             raise UsageError(str(err)) from None
-        base = result
+        base, rows, duration = result, results["results"], results.get("duration_s")
         result = check_runs(scenario, base, rows, duration=duration if isinstance(duration, (int, float)) else None)
         if args.plot:
             result["plot"] = str(plot_bound_vs_delay(scenario, base, rows, result, args.plot))

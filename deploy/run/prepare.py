@@ -13,6 +13,7 @@ from pathlib import Path
 from common import keys
 from common.io.jsonout import dumps
 from common.io.trace import TRACE_FILE, TraceError
+from common.radio import refusal
 from common.scenario import Scenario, as_run_reads_it, to_toml
 from deploy.run.protocol import LaunchError
 
@@ -107,10 +108,8 @@ def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | 
     ``layout`` is one of :data:`deploy.run.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
     ``auth`` ``"tls"`` or ``"password"``.
     """
-    if scenario.radio is not None:
-        from common.radio import refusal
-
-        return refusal(scenario)
+    if why := refusal(scenario):
+        return why
     if layout == "router" and scenario.emulation == "packet" and (scenario.faults.links or scenario.faults.partitions):
         return ("packet-level link faults need the peer layout: through a router every message crosses the "
                 "agent-router and router-agent links, not the agent-to-agent link the plan names")

@@ -105,11 +105,9 @@ def check_runs(scenario: Scenario, base: dict, rows: list[dict], duration: float
             if key not in cache:
                 cache[key] = delay_bound(sc, age, comp, base=base, estimator=est, speed=given)
             b = cache[key]
-            capped_time = b.get("time_to_ball_s") if b.get("time_to_ball_s") != b.get("time_to_ball_uncapped_s") else None
             if b["bound_m"] is None:
                 skip(form, f"no finite bound at its age ({b['status']})")
-            elif comp == "throttle" and (capped_time is None and b.get("time_to_ball_uncapped_s") is None
-                                         or capped_time is not None and duration < capped_time):
+            elif comp == "throttle" and _capped_unsettled(b, duration):
                 skip(form, "a capped run shorter than T5's time to the ball at its age (still approaching, not settled)")
             elif speed > b["speed_bound_mps"] * (1 + 1e-9):
                 skip(form, "settled faster than the bound's speed (outside D3)")
@@ -141,11 +139,26 @@ def check_runs(scenario: Scenario, base: dict, rows: list[dict], duration: float
     return out
 
 
-def load_rows(path: str | Path) -> list[dict]:
+def _capped_unsettled(b: dict, duration: float) -> bool:
+    """Whether a throttle run of ``duration`` s cannot be taken as settled by the bound ``b`` at its
+    age: the cap can act there (T5's time is not the uncapped one) and the run is shorter than
+    T5's time to the ball; without T5's time (no disc) it cannot be told, so it is not taken."""
+    if "time_to_ball_s" not in b:
+        return True
+    t = b["time_to_ball_s"]
+    return t is not None and t != b["time_to_ball_uncapped_s"] and duration < t
+
+
+def load_results(path: str | Path) -> dict:
+    """A sweep's ``results.json``; :class:`ValueError` if it is not one."""
     data = json.loads(Path(path).read_text())
     if not isinstance(data, dict) or not isinstance(data.get("results"), list):
         raise ValueError(f"{path}: not a sweep's results.json (no results)")
-    return data["results"]
+    return data
+
+
+def load_rows(path: str | Path) -> list[dict]:
+    return load_results(path)["results"]
 
 
 def plot_bound_vs_delay(scenario: Scenario, base: dict, rows: list[dict], check: dict, out: str | Path) -> Path:
