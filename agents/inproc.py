@@ -196,8 +196,10 @@ def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, bus: InMem
     (a sleep that is due, a query whose answer -- or give-up time -- has come, a wait whose
     condition holds or whose deadline has come); what they publish reaches the receivers when
     the superstep ends. Supersteps repeat while they deliver something or move an agent; then
-    virtual time jumps to the earliest of the agents' wake times and the clock's events
-    (deliveries, crashes, pauses), which run first.
+    virtual time jumps to the earliest of the agents' wake times and the clock's events that can
+    change what an agent does (crashes, pauses, a delivery to an agent that waits for one:
+    :meth:`~common.io.clock.VirtualClock.next_wake`); every call due by then runs first, in order,
+    the other agents' deliveries included.
 
     Parameters
     ----------
@@ -242,7 +244,8 @@ def schedule(agents: list[tuple[Agent, object]], clock: VirtualClock, bus: InMem
         if bus.release() or progressed:
             continue
         active = [r for role, r in runners.items() if not r.finished and not (world is not None and world.paused(role))]
-        nxt = min(min((r.wake_time(clock.now()) for r in active), default=math.inf), clock.next_event())
+        waiting = [role for role, r in runners.items() if r in active and r.waiting]
+        nxt = min(min((r.wake_time(clock.now()) for r in active), default=math.inf), clock.next_wake(waiting))
         if not math.isfinite(nxt) or nxt < clock.now() or (nxt == clock.now() and world is None):
             raise RuntimeError("in-process scheduler is stuck: no operation can complete")
         clock.run_events(nxt)

@@ -109,6 +109,9 @@ def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, nam
     summary = _run(out, str(path))
     assert summary["clock"] == "lockstep", summary
     assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], (name, summary["lockstep"])
+    if name.startswith("d20-"):  # every state comes after the next step: no agent waits for one, so
+        # a delivery makes no instant of its own (docs/step-semantics.md): one instant a step
+        assert summary["lockstep"]["instants"] == round(doc["run"]["duration"] / doc["run"]["dt"]), summary["lockstep"]
     _assert_same_as_inproc(out, tmp_path, summary)
     if "-l0.9" in name:  # the plan's loss is in the per-link table, not in the status
         assert summary["status"] == "ok", summary["reasons"]

@@ -30,6 +30,23 @@ def test_the_layer_delays_on_the_receivers_clock():
     assert got == [(1.5, 1)]
 
 
+def test_a_delivery_wakes_only_a_receiver_that_waits_and_runs_in_its_place_in_time():
+    bus, clock = InMemoryBus(), VirtualClock()
+    got = []
+    rx = FaultyTransport(InMemoryTransport(bus, "1"), "1", LinkLayer(PLAN, seed=1), clock)
+    rx.subscribe("k", lambda key, payload: got.append((clock.now(), messages.decode(payload).seq)))
+    InMemoryTransport(bus, "0").publish("k", _state(1, 0.0))
+    clock.at(3.0, got.append, "fault")
+    assert clock.next_wake([]) == 3.0 and clock.next_wake(["0", "2"]) == 3.0  # not theirs
+    assert clock.next_wake(["1"]) == 1.5 and clock.next_event() == 1.5  # receiver 1 waits for it
+    clock.at(1.0, got.append, "first")
+    assert clock.next_wake([]) == 1.0
+    clock.run_events(3.0, inclusive=False)  # each at its own time, in order
+    assert got == ["first", (1.5, 1)] and clock.now() == 1.5
+    clock.run_events(3.0)
+    assert got[-1] == "fault" and clock.next_wake(["1"]) == clock.next_event() == float("inf")
+
+
 def test_packet_mode_applies_no_link_fault_and_keeps_the_process_faults():
     """The one switch: with the network underneath applying link faults, the application must not."""
     app, packet = LinkLayer(PLAN, seed=1), LinkLayer(PLAN, seed=1, applies="packet")

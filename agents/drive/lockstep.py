@@ -287,6 +287,10 @@ class LockstepAgent:
             epoch = tick.seq
             if self.role in tick.crashed:
                 os._exit(137)  # started by hand, it crashes itself (the launcher's children are SIGKILLed)
+            # what came before the tick's instant first (deliveries wake no one: they may be due
+            # since the last tick), then the notices at it, then what is due at it
+            self.clock.run_events(tick.stamp, inclusive=False)
+            self.clock.advance_to(tick.stamp)
             for r in tick.crashed:
                 if roster.is_agent(r):
                     self._gone.add(r)
@@ -302,8 +306,9 @@ class LockstepAgent:
             self._instant(runner, tick.early)
             free = self._run_free(runner, tick.free_until) if tick.free_until is not None else 0
             now = self.clock.now()
-            wake = min(math.inf if (self.paused or runner.finished) else runner.wake_time(now),
-                       self.clock.next_event())
+            active = not (self.paused or runner.finished)
+            wake = min(runner.wake_time(now) if active else math.inf,
+                       self.clock.next_wake([self.role] if active and runner.waiting else []))
             done = messages.Done(self.role, epoch, now, self.sent, None if math.isinf(wake) else wake,
                                  runner.finished, self._ahead, free)
             self.zenoh.publish(keys.clock_done(self.run_id, self.role), messages.encode(done))

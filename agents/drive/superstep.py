@@ -35,6 +35,12 @@ class Runner:
     def finished(self) -> bool:
         return self.op is None
 
+    @property
+    def waiting(self) -> bool:
+        """Whether the pending operation is a :class:`~agents.step.WaitFor`: the only one a
+        delivery can end (:meth:`common.io.clock.VirtualClock.next_wake`)."""
+        return isinstance(self.op, WaitFor)
+
     def run(self, now: float) -> bool:
         """Resume the agent while its operation can complete at ``now``; whether it moved."""
         progressed = False

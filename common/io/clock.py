@@ -55,6 +55,12 @@ class Clock(ABC):
     def at(self, t: float, fn: Callable, *args) -> None:
         """Call ``fn(*args)`` at simulated time ``t`` (as soon as possible if ``t`` has passed)."""
 
+    def deliver_at(self, t: float, to: str, fn: Callable, *args) -> None:
+        """Call ``fn(*args)``, a delivery to role ``to``, at simulated time ``t``. On the wall it
+        is :meth:`at`; a virtual clock runs it in its place among the other calls, but it wakes
+        nobody by itself (:meth:`VirtualClock.next_wake`)."""
+        self.at(t, fn, *args)
+
     @abstractmethod
     def wait(self, ready: Callable[[], bool] | None, until: float, stop: threading.Event | None = None,
              cond: threading.Condition | None = None) -> bool:
@@ -215,12 +221,21 @@ class _Timers:
 
 class VirtualClock(Clock):
     """Simulated time that only the in-process scheduler advances; it owns the scheduler's
-    events (:meth:`at`), run in time order, ties in the order they were scheduled."""
+    events (:meth:`at`, :meth:`deliver_at`), run in time order, ties in the order they were
+    scheduled.
+
+    A delivery changes what its receiver does only if the receiver is waiting for a condition
+    (:class:`~agents.step.WaitFor`): any other operation -- a sleep, a field query -- ends at a time
+    fixed when it began. So the time to move to next (:meth:`next_wake`) counts a delivery only
+    for the receivers that wait; the others take theirs, each at its own time and in order, when
+    time next moves past it (:meth:`run_events`)."""
 
     def __init__(self) -> None:
         self.t = 0.0
-        self._events: list = []
+        self._events: list = []  # (t, n, fn, args, to): every call, in the order they run
         self._n = itertools.count()
+        self._loud: list = []  # (t, n) of the calls that are not deliveries
+        self._mail: dict[str, list] = {}  # receiver -> (t, n) of its deliveries
 
     def now(self) -> float:
         return self.t
@@ -233,16 +248,41 @@ class VirtualClock(Clock):
         return wall
 
     def at(self, t: float, fn, *args) -> None:
-        heapq.heappush(self._events, (max(t, self.t), next(self._n), fn, args))
+        self._push(t, None, fn, args)
+
+    def deliver_at(self, t: float, to: str, fn, *args) -> None:
+        self._push(t, to, fn, args)
+
+    def _push(self, t: float, to: str | None, fn, args) -> None:
+        entry = (max(t, self.t), next(self._n), fn, args, to)
+        heapq.heappush(self._events, entry)
+        heapq.heappush(self._loud if to is None else self._mail.setdefault(to, []), entry[:2])
+
+    def _pop(self):
+        """The earliest call, out of its own heap too (it is that heap's earliest as well)."""
+        t, _n, fn, args, to = heapq.heappop(self._events)
+        heapq.heappop(self._loud if to is None else self._mail[to])
+        return t, fn, args
 
     def next_event(self) -> float:
         """Simulated time of the earliest scheduled call (``inf`` if none)."""
         return self._events[0][0] if self._events else math.inf
 
-    def run_events(self, until: float) -> None:
-        """Run, in order, every call due by ``until``, moving time to each one's."""
-        while self._events and self._events[0][0] <= until:
-            t, _n, fn, args = heapq.heappop(self._events)
+    def next_wake(self, waiting=()) -> float:
+        """Simulated time of the earliest call that can change what a process does: any call
+        but a delivery, and a delivery to one of the roles ``waiting`` (``inf`` if none)."""
+        t = self._loud[0][0] if self._loud else math.inf
+        for role in waiting:
+            mail = self._mail.get(role)
+            if mail and mail[0][0] < t:
+                t = mail[0][0]
+        return t
+
+    def run_events(self, until: float, inclusive: bool = True) -> None:
+        """Run, in order, every call due by ``until`` (before it, if not ``inclusive``), moving
+        time to each one's."""
+        while self._events and (self._events[0][0] <= until if inclusive else self._events[0][0] < until):
+            t, fn, args = self._pop()
             self.advance_to(t)
             fn(*args)
 
@@ -257,7 +297,7 @@ class VirtualClock(Clock):
             if self.next_event() > until:
                 self.advance_to(until)
                 return bool(ready is not None and ready())
-            t, _n, fn, args = heapq.heappop(self._events)
+            t, fn, args = self._pop()
             self.advance_to(t)
             fn(*args)
         return True

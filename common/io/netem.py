@@ -173,7 +173,7 @@ class FaultyTransport:
                 if delay == 0.0:
                     self.deliver(callback, key, payload)
                 else:
-                    clock.at(now + delay, self.deliver, callback, key, payload)
+                    clock.deliver_at(now + delay, self.role, self.deliver, callback, key, payload)
 
         self.inner.subscribe(key_expr, on_message)
 

@@ -9,8 +9,9 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
   far; each receiver takes exactly those before it runs (no message in flight is ever missed,
   none from the running superstep is ever taken early -- termination detection by counts);
 - while the last superstep published anything, the next one runs at the same instant;
-- otherwise time jumps to the earliest of the agents' wake times (a sleep, a deadline, a
-  delayed delivery, the end of a pause) and of the schedule's process faults
+- otherwise time jumps to the earliest of the agents' wake times (a sleep, a deadline, the
+  end of a pause, a delayed delivery to an agent waiting for states:
+  :meth:`~common.io.clock.VirtualClock.next_wake`) and of the schedule's process faults
   (:mod:`common.process_faults`), which are applied
   there: a crash is a SIGKILL by the supervisor and a notice in the tick, a pause a notice (the
   paused agent holds its deliveries and does not step, as in-process); a pause or crash of the
