@@ -152,15 +152,34 @@ def readme_commands() -> list[str]:
     return re.findall(r"```sh\n(.*?)\n```", block, re.S)
 
 
-def _compile_packages() -> None:
+def _compile_packages(config) -> None:
     """Our modules' bytecode into ``__pycache__``, once, before any process of the suite starts.
     An editable install leaves them uncompiled, and where PYTHONDONTWRITEBYTECODE is set (as on
     some CI hosts) every one of the suite's several hundred processes would compile them again
-    (docs/testing.md, *Where the CPU goes*); bytecode already there is read whatever it says."""
+    (docs/testing.md, *Where the CPU goes*); bytecode already there is read whatever it says.
+    The test modules' too, as pytest rewrites them (their asserts made to explain themselves):
+    pytest keeps that only where bytecode may be written, so every worker rewrote every module at
+    its collection. That uses pytest's own rewriting functions, which are not its public API:
+    where they differ, the workers rewrite as before."""
     import compileall
 
-    for name in PACKAGES:
+    for name in (*PACKAGES, "tests"):
         compileall.compile_dir(ROOT / name, quiet=2)
+    if config.getoption("assertmode") != "rewrite":
+        return
+    try:
+        from _pytest.assertion.rewrite import (PYC_TAIL, _read_pyc, _rewrite_test, _write_pyc, assertstate_key,
+                                               get_cache_dir)
+
+        state = config.stash[assertstate_key]
+        for fn in sorted((ROOT / "tests").glob("test_*.py")):
+            pyc = get_cache_dir(fn) / (fn.name[:-3] + PYC_TAIL)
+            if _read_pyc(fn, pyc) is None:
+                pyc.parent.mkdir(exist_ok=True)
+                source_hash, code = _rewrite_test(fn, config)
+                _write_pyc(state, code, source_hash, pyc)
+    except Exception:  # noqa: BLE001 -- only a cache: a pytest whose internals differ rewrites as it did
+        return
 
 
 def pytest_configure(config):
@@ -187,7 +206,7 @@ def pytest_sessionstart(session):
     # on the xdist controller (or a run without xdist) only: the workers' sessions end before it does
     if not hasattr(session.config, "workerinput"):
         session.config.stash[_SHM_BEFORE] = _zenoh_shm_files()
-        _compile_packages()
+        _compile_packages(session.config)
 
 
 def pytest_sessionfinish(session, exitstatus):
