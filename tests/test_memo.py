@@ -30,9 +30,9 @@ def _counting(monkeypatch, module, name):
     calls = []
     real = getattr(module, name)
 
-    def counted(*args):
+    def counted(*args, **kwargs):
         calls.append(args)
-        return real(*args)
+        return real(*args, **kwargs)
 
     monkeypatch.setattr(module, name, counted)
     return calls
@@ -70,6 +70,16 @@ def test_other_inputs_are_a_miss(cache, scenario, monkeypatch, change):
     _same_run(run, ideal.ideal_run(other, 20.0)[0])
     if "initial.x1" not in change:  # the bound does not depend on where the robots start
         assert memo.bound_of(other) == theory.bound_of(other)
+
+
+def test_the_bound_commands_options_are_inputs(cache, scenario, monkeypatch):
+    """``triseek bound``'s report is kept by its options too."""
+    bounds = _counting(monkeypatch, theory, "bound_report")
+    for options in ({}, {"lam": 0.02}, {"best_lambda": True, "lam": None}, {"disc_radius": 20.0}, {"gh": 0.01}):
+        got = memo.bound_report(scenario, **options)
+        assert got == json.loads(json.dumps(theory.bound_report(scenario, **options))), options
+        assert memo.bound_report(scenario, **options) == got
+    assert len(bounds) == 2 * 5  # each computed once by the cache, once by the test
 
 
 def test_an_edit_of_the_theorys_source_is_a_miss(tmp_path):

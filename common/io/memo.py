@@ -1,4 +1,5 @@
-"""Theorem 1's bound and the ideal run, kept on disk by what they are computed from.
+"""Theorem 1's bound (``triseek bound``'s report) and the ideal run, kept on disk by what they
+are computed from.
 
 Both are pure functions of a scenario's field, source, formation and gains (the ideal run also
 of the initial positions and its horizon) and of the code and libraries that compute them. A
@@ -74,8 +75,9 @@ def code_digest(folder: Path = THEORY) -> str:
     return h.hexdigest()
 
 
-def _key(kind: str, scenario, **more) -> str:
-    """The entry's inputs, as canonical JSON (``repr`` keeps every float exact)."""
+def _key(kind: str, scenario, options: dict | None = None, **more) -> str:
+    """The entry's inputs, as canonical JSON (``repr`` keeps every float exact); ``options``: the
+    computation's own arguments, by name."""
     doc = {
         "kind": kind,
         "code": code_digest(),
@@ -85,6 +87,7 @@ def _key(kind: str, scenario, **more) -> str:
         "formation": [repr(float(v)) for v in np.asarray(scenario.formation).ravel()],
         "gains": [repr(float(scenario.gains.k0)), repr(float(scenario.gains.k1)), repr(float(scenario.gains.k2))],
         **{k: [repr(float(v)) for v in np.asarray(v, float).ravel()] for k, v in more.items()},
+        **({"options": {k: repr(v) for k, v in options.items()}} if options else {}),
     }
     return json.dumps(doc, sort_keys=True)
 
@@ -108,10 +111,11 @@ def _write(path: Path, write) -> None:
             os.unlink(tmp)
 
 
-def bound_of(scenario) -> dict:
-    """:func:`common.theory.bound_of`, from the cache when it holds it."""
+def _json_entry(kind: str, scenario, compute, options: dict | None = None):
+    """``compute()``, a JSON value, from the cache when it holds it under ``kind``, the
+    scenario's inputs and ``options``; as it reads back either way (lists, not tuples)."""
     folder = cache_dir()
-    key = _key("bound_of", scenario) if folder is not None else None
+    key = _key(kind, scenario, options) if folder is not None else None
     if key is not None:
         try:
             entry = json.loads(_entry(folder, key, ".json").read_text())
@@ -119,12 +123,34 @@ def bound_of(scenario) -> dict:
                 return entry["value"]
         except (OSError, ValueError, KeyError, TypeError):
             pass
-    from common.theory import bound_of as compute
-
-    value = compute(scenario)
+    value = json.loads(json.dumps(compute()))
     if key is not None:
         _write(_entry(folder, key, ".json"), lambda f: f.write(json.dumps({"key": key, "value": value}).encode()))
     return value
+
+
+def bound_of(scenario) -> dict:
+    """:func:`common.theory.bound_of`, from the cache when it holds it."""
+    def compute():
+        from common.theory import bound_of
+
+        return bound_of(scenario)
+
+    return _json_entry("bound_of", scenario, compute)
+
+
+def bound_report(scenario, lam: float | None = 0.01, best_lambda: bool = False, disc_radius: float | None = None,
+                 gh: float | None = None) -> dict:
+    """:func:`common.theory.bound_report` (``triseek bound``'s), from the cache when it holds it."""
+    options = {"lam": None if lam is None else float(lam), "best_lambda": bool(best_lambda),
+               "disc_radius": None if disc_radius is None else float(disc_radius), "gh": None if gh is None else float(gh)}
+
+    def compute():
+        from common.theory import bound_report
+
+        return bound_report(scenario, **options)
+
+    return _json_entry("bound_report", scenario, compute, options)
 
 
 def ideal_run(scenario, horizon: float):

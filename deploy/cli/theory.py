@@ -82,7 +82,8 @@ def batch_report(scenario, res, args) -> dict:
 
 
 def cmd_bound(args) -> int:
-    from common.theory import bound_report, delay_bound, delay_margin
+    from common.io import memo
+    from common.theory import delay_bound, delay_margin
 
     scenario = load(args.scenario)
     if args.disc_radius is not None and args.disc_radius > MAX_COORDINATE_M:
@@ -103,7 +104,7 @@ def cmd_bound(args) -> int:
         raise UsageError(f"--speed {args.speed:g}: expected a speed >= 0 (m/s)")
     if args.delay is not None and not (math.isfinite(args.delay) and 0 <= args.delay <= MAX_DURATION_S):
         raise UsageError(f"--delay {args.delay:g}: expected simulated seconds in [0, {MAX_DURATION_S:g}]")
-    result = bound_report(
+    result = memo.bound_report(
         scenario, lam=None if args.best_lambda else args.lam, best_lambda=args.best_lambda,
         disc_radius=args.disc_radius, gh=args.gh,
     )
