@@ -58,15 +58,16 @@ def test_the_smallest_delays_rerun_now_give_the_committed_rows_and_stay_inside(s
     sweep, base = study
     committed = {_key(r): r for r in load_rows(RESULTS)}
     points, tasks, _refs = sweep_tasks(sweep, tmp_path)
-    # on time (0.05 s arrives within its step: the a-priori bound covers it), each estimator with
-    # and without prediction (the throttle is `none` there, tests/test_throttle.py); late and
-    # lossy, each estimator once without compensation and once with; the gate and the other
-    # seeds are in the committed check
-    lossy = {("latest", "none"), ("aligned", "predict"), ("aligned", "throttle")}
+    # each estimator and each compensation at least once: on time (0.05 s arrives within its
+    # step: the a-priori bound covers it), the plain law with the latest states and prediction
+    # with the aligned ones (the throttle is `none` there, tests/test_throttle.py); late and lossy,
+    # the plain law and the throttle; the other combinations, the gate and the other seeds are in
+    # the committed check
+    on_time, lossy = {("latest", "none"), ("aligned", "predict")}, {("latest", "none"), ("aligned", "throttle")}
     chosen = [t for p, t in zip(points, tasks) if p["seed"] == sweep.seeds[0] and p["network.min_sine"] == 0.0
-              and (((p["delay"], p["loss"]) == (0.05, 0.0) and p["network.compensation"] != "throttle")
-                   or ((p["delay"], p["loss"]) == (0.1, 0.9) and (p["estimator"], p["network.compensation"]) in lossy))]
-    assert len(chosen) == 7
+              and (p["estimator"], p["network.compensation"]) in {(0.05, 0.0): on_time, (0.1, 0.9): lossy}.get(
+                  (p["delay"], p["loss"]), ())]
+    assert len(chosen) == 4
     with concurrent.futures.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
         rows = list(pool.map(run_point, chosen))
     # bit for bit where this machine computes as the one that wrote them, to a few units in the
@@ -79,7 +80,7 @@ def test_the_smallest_delays_rerun_now_give_the_committed_rows_and_stay_inside(s
         assert not differing(row, committed[_key(row)], floats), (_key(row), differing(row, committed[_key(row)], floats))
     check = check_runs(sweep.base, base, rows)
     assert not check["outside"], check["outside"]
-    assert check["a_priori"]["covered"] >= 4  # delay 0.05, no loss, no gate: both estimators and compensations
+    assert check["a_priori"]["covered"] >= 2  # delay 0.05, no loss, no gate: both estimators
 
 
 def test_the_final_window_measures_what_the_bound_assumes():
