@@ -33,8 +33,8 @@ STALL_S = 3.0
 
 def _answering(coordinator, session, stop: threading.Event, quiet: str, after: float, taken: list):
     """A thread answering every tick for every agent (nothing published, each wakes 0.1 s on),
-    agent ``quiet`` only for its first ``after`` wall seconds; ``taken`` gets the wall time of
-    each answer handed in."""
+    agent ``quiet`` only for its first ``after`` wall seconds, 10 ms after the tick (a run that
+    goes on, not one that keeps a core busy); ``taken`` gets the wall time of each answer handed in."""
     def answer():
         t0, answered = time.monotonic(), 0
         while not stop.is_set() and time.monotonic() - t0 < 30:
@@ -43,6 +43,7 @@ def _answering(coordinator, session, stop: threading.Event, quiet: str, after: f
                 continue
             tick = session.ticks[answered]
             answered += 1
+            time.sleep(0.01)
             for r in roster.AGENTS:
                 if r == quiet and time.monotonic() - t0 > after:
                     continue
