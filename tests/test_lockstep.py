@@ -67,7 +67,8 @@ def _assert_same_as_inproc(out, tmp_path, summary=None):
     return scenario, run
 
 
-@pytest.mark.parametrize("layout,mode", [("peer", "local"), ("peer", "leader"), ("router", "local"), ("router", "leader")])
+# both layouts and both gradient modes; the other two pairs are tests/test_system.py's wall-clock runs
+@pytest.mark.parametrize("layout,mode", [("peer", "leader"), ("router", "local")])
 def test_a_fault_free_lockstep_run_is_the_euler_recursion(tmp_path, layout, mode):
     out = tmp_path / "run"
     summary = _run(out, "paper-field1", "--duration", "30", "--layout", layout, "--gradient", mode)

@@ -36,6 +36,7 @@ def _run(out, *args, timeout=120):
 
 
 @pytest.mark.xdist_group(CPU_GROUP)
+# both layouts and both gradient modes; the other two pairs are tests/test_lockstep.py's lockstep runs
 @pytest.mark.parametrize("layout,mode", [("peer", "local"), ("router", "leader")])
 def test_wall_clock_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, mode):
     # The equality is promised only for runs without a missed deadline. A host stall longer
