@@ -49,7 +49,7 @@ class AgentNode:
     def __init__(self, role: str, scenario, run_id: str, session, log: logging.Logger, stop: threading.Event):
         self.role, self.scenario, self.run_id, self.session, self.log, self.stop = role, scenario, run_id, session, log, stop
         self.zenoh = ZenohTransport(session, scenario.congestion)
-        self.layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.emulation)
+        self.layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.emulation, radio=scenario.radio)
         self.transport = FaultyTransport(self.zenoh, role, self.layer, stop=stop)
         self.lockstep = scenario.run.clock == "lockstep"
         self.started = threading.Event()
@@ -60,6 +60,7 @@ class AgentNode:
         """The agent, its driver and every subscriber and publisher, then the ``alive`` token."""
         run_id, role = self.run_id, self.role
         self.agent = Agent(role, self.scenario, run_id, publish=None)
+        self.transport.position = self.agent.position_at  # the receiving end of its radio links
         if self.lockstep:  # time, deliveries and process faults come with the coordinator's ticks
             self.stepper = LockstepAgent(self.agent, self.zenoh, self.layer, run_id, self.stop)
             self.stepper.listen()

@@ -29,7 +29,6 @@ from common.io.netem import FaultyTransport, LinkLayer
 from common.io.judge import Verdict, judge
 from common.io.trace import Collector, TraceWriter
 from common.io.transport import InMemoryBus, InMemoryTransport
-from common.radio import refusal
 from common.process_faults import CRASH, Mailbox, ProcessEvent
 from common.scenario import Scenario
 from field_service.service import FieldService
@@ -63,7 +62,7 @@ class World(InMemoryBus):
         super().__init__()
         self.clock = clock
         self.plan = scenario.faults
-        self.layer = LinkLayer(self.plan, scenario.run.seed)
+        self.layer = LinkLayer(self.plan, scenario.run.seed, radio=scenario.radio)
         self.mailbox = {role: Mailbox() for role in roster.LINK_ENDS}
         self.agents: dict[str, Agent] = {}
         for event in self.layer.schedule.starts:
@@ -121,14 +120,7 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     InprocRun
         The agents, their positions ``(N + 1, 3, 2)`` m at each step, the leader's final
         distance from the source (m) and the run's status.
-
-    Raises
-    ------
-    ValueError
-        A scenario no run applies yet (:func:`common.radio.refusal`).
     """
-    if why := refusal(scenario):
-        raise ValueError(why)
     clock = VirtualClock()
     world = World(scenario, clock)
     writer = None
@@ -148,6 +140,7 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
         transport = FaultyTransport(InMemoryTransport(world, role), role, world.layer, clock,
                                     deliver=functools.partial(world.deliver, role))
         agent = Agent(role, scenario, run_id, publish=transport.publish, clock=clock)
+        transport.position = agent.position_at  # the receiving end of its radio links
         for expr in agent.subscriptions():
             transport.subscribe(expr, agent.on_message)
         agents.append((agent, transport))

@@ -20,13 +20,14 @@ loop. What it does when data is missing is a policy, documented on :meth:`Agent.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Generator
 
 import math
 
 import numpy as np
 
+from agents.stats import AgentStats
 from common import keys, messages, roster
 from common.law import (THROTTLE_FREE_STEPS, SingularFormationError, capped, gradient_estimate_3, sine_of,
                         throttle_budget, throttle_cap, tracking_velocity, velocity_of)
@@ -84,54 +85,6 @@ class WaitFor:
 Operation = SleepUntil | Query | WaitFor
 
 
-@dataclass
-class AgentStats:
-    """Counters an agent reports at the end of a run (all also in its diag message)."""
-
-    steps: int = 0
-    deadline_misses: int = 0
-    wait_timeouts: int = 0
-    late_steps: int = 0
-    field_failures: int = 0
-    no_data_steps: int = 0
-    no_gradient_steps: int = 0
-    singular_steps: int = 0
-    ill_conditioned_steps: int = 0
-    peers_gone: int = 0
-    bad_messages: int = 0
-    #: well-formed states that cannot be true (defence in depth: even an authorised peer may be
-    #: buggy): a step beyond the run's last, a position out of reach ...
-    implausible: int = 0
-    #: ... or a second, different state for a (sender, step) already held (the first is kept)
-    conflicts: int = 0
-    received: int = 0
-    #: what it sent, so a reader of the trace can tell a complete record from a partial one:
-    #: states published, step rows and reports sent (:mod:`common.io.audit`)
-    states_published: int = 0
-    step_rows: int = 0
-    reports: int = 0
-    unfaulted: int = 0  # messages taken before the run's clock existed: no link fault applied
-    realtime: str = "-"  # the scheduling the wall driver got (common.io.proc.ask_realtime)
-    cpu_s: float = 0.0  # the process's CPU time (all threads) from the start to its last step
-    latencies_s: list = field(default_factory=list)
-    #: wall seconds each wake-up came after the time it was due (the wall driver's; the host's
-    #: scheduling, measured in the run itself)
-    wake_lateness_s: list = field(default_factory=list)
-    first_misses: list = field(default_factory=list)  # [step, seconds late, data complete]
-
-    def as_dict(self) -> dict:
-        lat = np.array(self.latencies_s) if self.latencies_s else np.zeros(0)
-        wake = np.array(self.wake_lateness_s) * 1e3 if self.wake_lateness_s else np.zeros(0)
-        out = {k: v for k, v in self.__dict__.items() if k not in ("latencies_s", "wake_lateness_s")}
-        out["latency_p50_s"] = float(np.percentile(lat, 50)) if lat.size else None
-        out["latency_p99_s"] = float(np.percentile(lat, 99)) if lat.size else None
-        out["latency_max_s"] = float(lat.max()) if lat.size else None
-        out["wake_lateness_p50_ms"] = float(np.percentile(wake, 50)) if wake.size else None
-        out["wake_lateness_p99_ms"] = float(np.percentile(wake, 99)) if wake.size else None
-        out["wake_lateness_max_ms"] = float(wake.max()) if wake.size else None
-        return out
-
-
 class Agent:
     """Agent ``role`` of ``scenario`` in run ``run_id``.
 
@@ -165,6 +118,10 @@ class Agent:
         self.dt = scenario.run.dt
         self.n_steps = int(round(scenario.run.duration / self.dt))
         self.position = np.array(scenario.initial[agent_id], dtype=float)
+        #: by step k, where the robot is from t_k until its move of step k (a bounded window),
+        #: and the oldest and newest steps held (read by a receiving thread on the wall clock)
+        self._positions: dict[int, tuple[float, float]] = {0: (float(self.position[0]), float(self.position[1]))}
+        self._held_steps = (0, 0)
         # Per sender, the states held by step (a bounded window): a fast peer's step k+1 must
         # not leak into our step k, and time-aligned estimators need the history.
         self.history: dict[int, dict[int, messages.State]] = {j: {} for j in range(len(roster.AGENTS))}
@@ -314,6 +271,14 @@ class Agent:
             return hist[max(older)]
         return hist[min(hist)] if hist else None
 
+    def position_at(self, t: float) -> tuple[float, float]:
+        """Where this robot was at simulated time ``t``: x_i(k) from t_k on (k = floor(t / dt)),
+        or, for a step it has not reached (paused, behind), where it is now; for one older than
+        the window it keeps, the oldest it holds."""
+        oldest, newest = self._held_steps  # every step between them is held
+        k = min(max(int(math.floor(t / self.dt + 1e-9)), oldest), newest)
+        return self._positions.get(k) or self._positions[newest]
+
     # -- what a step needs -----------------------------------------------------------------
     def needed(self) -> tuple[int, ...]:
         """Indices of the agents whose step states this one needs (:func:`common.roster.needs`)."""
@@ -383,6 +348,9 @@ class Agent:
                 self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall(),
                                              own.velocity, own.leader_stamp))
             self.position = self.position + self.dt * velocity
+            self._positions[k + 1] = (float(self.position[0]), float(self.position[1]))
+            self._held_steps = (max(self._held_steps[0], k + 2 - self.window), k + 1)
+            self._positions.pop(k + 1 - self.window, None)
             self.last_velocity = (float(velocity[0]), float(velocity[1]))
             self.stats.steps += 1
             late = self._now() > deadline + 1e-9

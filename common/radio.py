@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common import roster
 from common.scenario_values import _is_finite_number
 
 #: Speed of light, m/s.
@@ -49,15 +50,20 @@ DEFAULT_OVERHEAD_BYTES = 96
 #: Random cosines summed for the shadowing field (its marginal is Gaussian to within a few %).
 SHADOWING_FEATURES = 64
 ERROR_MODELS = ("bpsk", "table")
-#: Why a run of a scenario with ``[network.radio]`` is refused: the model is computed by
-#: ``triseek radio``, and no world applies it to a run's links yet.
-NOT_APPLIED = ("the radio model is computed by `triseek radio`, but no run applies it to its links yet: "
-               "remove [network.radio] to run this scenario")
+#: Why a run of a scenario with ``[network.radio]`` and packet emulation is refused: the
+#: application applies the model, the packet-level emulator does not yet.
+NOT_APPLIED = ("the radio model is applied by the application (emulation = \"app\"), not yet by the packet-level "
+               "emulator: use emulation = \"app\", or remove [network.radio]")
 
 
-def refusal(scenario) -> str | None:
-    """Why a run of ``scenario`` is refused for its radio (``file: network.radio: ...``), or ``None``."""
-    return None if scenario.radio is None else f"{scenario.path}: network.radio: {NOT_APPLIED}"
+def refusal(scenario, emulation: str | None = None) -> str | None:
+    """Why a run of ``scenario`` (with ``emulation`` in place of its own, when given) is refused
+    for its radio (``file: network.radio: ...``), or ``None``."""
+    if scenario.radio is None or (emulation or scenario.emulation) == "app":
+        return None
+    return f"{scenario.path}: network.radio: {NOT_APPLIED}"
+
+
 MODELS = ("log-distance",)
 
 #: ``(default, low, high, unit)`` of each number of ``[network.radio]``.
@@ -209,3 +215,46 @@ def _table(r, rows, key: str) -> tuple:
     return out
 
 
+
+
+#: Sequence numbers per block of the radio's uniforms (one draw per message and link).
+BLOCK = 4096
+
+
+class RadioLinks:
+    """The radio of one run (``radio`` with ``seed``) on every link between two agents.
+
+    A message ``seq`` from ``src`` to ``dst`` of ``nbytes`` encoded bytes, sent while the two
+    robots are at ``a`` and ``b``, is lost when its link's uniform for ``seq`` -- a stream of
+    its own per run and directed link, apart from the other link faults' -- is below the PER of
+    the link at that moment (:meth:`state`): the same messages are lost in every world, and the
+    other faults decide as they would without a radio."""
+
+    def __init__(self, radio: Radio, seed: int):
+        self.radio, self.seed = radio, int(seed)
+        self.shadowing = Shadowing(radio, seed)
+        self._blocks: dict[tuple[str, str, int], np.ndarray] = {}
+
+    @staticmethod
+    def covers(src: str, dst: str) -> bool:
+        """Whether ``src -> dst`` is a radio link: between two agents (a robot's own sensor, the
+        field service, and the observers are not)."""
+        return src != dst and roster.is_agent(src) and roster.is_agent(dst)
+
+    def state(self, a, b, nbytes: int) -> tuple[float, float, float]:
+        """``(distance m, SNR dB, PER)`` of a message of ``nbytes`` between robots at ``a`` and ``b``."""
+        d = math.hypot(a[0] - b[0], a[1] - b[1])
+        snr = self.radio.snr_db(d, self.shadowing.db(a, b))
+        return d, snr, self.radio.per_at_snr(snr, nbytes)
+
+    def _uniform(self, src: str, dst: str, seq: int) -> float:
+        b, i = divmod(seq, BLOCK)
+        block = self._blocks.get((src, dst, b))
+        if block is None:
+            key = [self.seed, zlib.crc32(b"radio"), zlib.crc32(src.encode()), zlib.crc32(dst.encode()), b]
+            block = self._blocks[(src, dst, b)] = np.random.default_rng(key).random(BLOCK)
+        return float(block[i])
+
+    def lost(self, src: str, dst: str, seq: int, a, b, nbytes: int) -> bool:
+        """Whether message ``seq`` of ``nbytes`` from ``src`` at ``a`` to ``dst`` at ``b`` is lost."""
+        return self._uniform(src, dst, seq) < self.state(a, b, nbytes)[2]

@@ -22,6 +22,10 @@ topic                      schema                       content
                                                         formation error, its gradient estimate, the
                                                         true gradient, the estimate's error, the age
                                                         of the neighbour data it used
+``/triseek/radio``         ``triseek.radio_plot/1``     with ``[network.radio]``, per step whose three
+                                                        states arrived: each directed agent link's
+                                                        distance, SNR and the PER of the sender's state
+                                                        of that step (:mod:`common.radio`)
 =========================  ===========================  ===============================================
 
 The Foxglove schema records are Foxglove's published JSON Schemas (``common/foxglove_schemas``,
@@ -42,12 +46,15 @@ from pathlib import Path
 import numpy as np
 
 from common import messages, roster
+from common.radio import RadioLinks
 from common.scenario import Scenario
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "foxglove_schemas"
 FIXTURES, SCENE, TRAILS, TF = "/triseek/fixtures", "/triseek/scene", "/triseek/trails", "/tf"
-FIELD, LOG = "/triseek/field", "/triseek/log"
-AGENT_PLOT = "triseek.agent_plot/1"
+FIELD, LOG, RADIO = "/triseek/field", "/triseek/log", "/triseek/radio"
+AGENT_PLOT, RADIO_PLOT = "triseek.agent_plot/1", "triseek.radio_plot/1"
+#: The directed agent links of the radio view, in its ``links`` order.
+RADIO_LINKS = tuple((a, b) for a in roster.AGENTS for b in roster.AGENTS if a != b)
 #: Simulated seconds of path shown behind each robot, the spacing of its points, and how often
 #: the trails and the triangle are redrawn (decimated, to keep a trace small: docs/traces.md).
 TRAIL_S, TRAIL_POINT_S, TRAIL_EVERY_S, SCENE_EVERY_S = 100.0, 1.0, 5.0, 0.5
@@ -83,11 +90,33 @@ PLOT_JSON_SCHEMA = {
 }
 
 
+_TIMESTAMP = PLOT_JSON_SCHEMA["properties"]["timestamp"]
+RADIO_JSON_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": RADIO_PLOT,
+    "description": "The radio model on each directed agent link at one step (metres, dB)",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIMESTAMP,
+        "step": {"type": "integer", "minimum": 0},
+        "links": {"type": "array", "minItems": len(RADIO_LINKS), "maxItems": len(RADIO_LINKS), "items": {
+            "type": "object",
+            "properties": {"link": {"type": "string"}, "distance_m": {"type": "number"}, "snr_db": {"type": "number"},
+                           "per": {"type": "number", "minimum": 0, "maximum": 1}},
+            "required": ["link", "distance_m", "snr_db", "per"]}},
+    },
+    "required": ["timestamp", "step", "links"],
+}
+
+
 @cache
 def schema_bytes(name: str) -> bytes:
-    """The JSON Schema text of a view schema (a Foxglove one, or ``triseek.agent_plot/1``)."""
+    """The JSON Schema text of a view schema (a Foxglove one, ``triseek.agent_plot/1`` or
+    ``triseek.radio_plot/1``)."""
     if name == AGENT_PLOT:
         return json.dumps(PLOT_JSON_SCHEMA).encode()
+    if name == RADIO_PLOT:
+        return json.dumps(RADIO_JSON_SCHEMA).encode()
     return (SCHEMA_DIR / f"{name}.json").read_bytes()
 
 
@@ -148,6 +177,8 @@ class ViewBuilder:
         self.last_scene_step = -1
         self.last_triangle_t = self.last_trail_t = self.last_trail_point_t = -np.inf
         self.robot_size = max(0.05, 0.15 * float(np.linalg.norm(self.formation, axis=1).max()))
+        self.radio = RadioLinks(scenario.radio, scenario.run.seed) if scenario.radio is not None else None
+        self.sizes: dict[int, dict[str, int]] = {}  # with a radio: step -> sender -> its state's bytes
 
     # -- once ------------------------------------------------------------------------------
     def field_grid(self, extra_points=()) -> tuple:
@@ -200,6 +231,8 @@ class ViewBuilder:
         if st.step <= self.last_scene_step:
             return []
         self.positions.setdefault(st.step, {})[st.sender] = st.position
+        if self.radio is not None:
+            self.sizes.setdefault(st.step, {})[st.sender] = len(messages.encode(st))
         out = []
         for k in sorted(self.positions):
             held = self.positions[k]
@@ -207,8 +240,22 @@ class ViewBuilder:
                 break
             del self.positions[k]
             out += self._scene(k, held)
+            if self.radio is not None:
+                sizes = self.sizes.pop(k, {})
+                if len(held) == len(roster.AGENTS):
+                    out.append(self._radio(k, held, sizes))
             self.last_scene_step = k
         return out
+
+    def _radio(self, k: int, pos: dict, sizes: dict) -> tuple:
+        """``/triseek/radio`` at step ``k``: each directed link's distance, SNR and the PER of the
+        sender's state of the step, as the link decided it (the receiver where its own state says)."""
+        links = []
+        for a, b in RADIO_LINKS:
+            d, snr, per = self.radio.state(pos[a], pos[b], sizes[a])
+            links.append({"link": f"{a}->{b}", "distance_m": d, "snr_db": snr, "per": per})
+        t_ns = int(round(k * self.dt * 1e9))
+        return RADIO, RADIO_PLOT, t_ns, {"timestamp": _stamp(t_ns), "step": int(k), "links": links}
 
     def _scene(self, k: int, pos: dict) -> list[tuple]:
         """The views of step ``k`` from the states of that step that arrived (``pos``: sender ->

@@ -122,25 +122,78 @@ def test_triseek_radio_prints_the_models_numbers_and_plots(field1_doc, tmp_path,
     assert code == 2 and "--distance" in err
 
 
-def test_a_run_of_a_radio_scenario_is_refused_in_one_line_until_the_worlds_apply_it(field1_doc, tmp_path, capsys):
+def test_a_packet_run_of_a_radio_scenario_is_refused_in_one_line(field1_doc, tmp_path, capsys):
+    """The application applies the radio; the packet-level emulator does not yet."""
+    doc = _doc(field1_doc, {})
+    doc["network"]["emulation"], doc["run"]["clock"] = "packet", "wall"
     path = tmp_path / "r.toml"
-    path.write_text(to_toml(_doc(field1_doc, {})))
+    path.write_text(to_toml(doc))
     code, _out, err = triseek_main(capsys, "run", str(path), "--duration", "1", "--out", str(tmp_path / "run"))
     assert code == 2 and f"{path}" in err and "network.radio" in err and not (tmp_path / "run").exists()
-    from agents.inproc import run_inproc
-
-    with pytest.raises(ValueError, match="network.radio"):
-        run_inproc(parse_scenario(_doc(field1_doc, {}), "r.toml"))
-
-
-def test_a_sweep_of_a_radio_scenario_is_refused_in_one_line(field1_doc, tmp_path, capsys):
-    (tmp_path / "r.toml").write_text(to_toml(_doc(field1_doc, {})))
+    (tmp_path / "app.toml").write_text(to_toml(_doc(field1_doc, {})))
     sweep = tmp_path / "s.toml"
-    sweep.write_text('name = "s"\nbase = "r.toml"\nseeds = [1]\nestimators = ["latest"]\n[grid]\ndelay = [0.0]\n'
+    sweep.write_text('name = "s"\nbase = "app.toml"\nseeds = [1]\nestimators = ["latest"]\n[grid]\ndelay = [0.0]\n'
                      'loss = [0.0]\n[run]\nduration = 2.0\n')
-    code, _out, err = triseek_main(capsys, "sweep", str(sweep), "--out", str(tmp_path / "out"))
+    code, _out, err = triseek_main(capsys, "sweep", str(sweep), "--engine", "zenoh", "--emulation", "packet",
+                                   "--out", str(tmp_path / "out"))
     assert code == 2 and len(err.strip().splitlines()) == 1 and "network.radio" in err and str(sweep) in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_the_radio_loses_by_the_positions_and_leaves_the_other_faults_decisions_alone():
+    """Each message is lost when its own uniform is below the PER of where its two robots were;
+    the draws are the radio's own, so the link's other faults decide every surviving message as
+    they would without a radio."""
+    from common import messages
+    from common.faults import FaultPlan, LinkSpec
+    from common.io.netem import LinkLayer
+    from common.radio import RadioLinks
+
+    radio = Radio(tx_power_dbm=-1.0)
+    plan = FaultPlan(links=(LinkSpec("0", "1", delay=2.0, jitter=1.0, loss=0.2),))
+    plain, layer = LinkLayer(plan, seed=3), LinkLayer(plan, seed=3, radio=radio)
+    model = RadioLinks(radio, 3)
+    lost = 0
+    for seq in range(1, 2001):
+        near = 28.0 + 4.0 * (seq % 5) / 4  # 28 .. 32 m: PER from 0.02 to 0.42
+        state = messages.encode(messages.State("0", seq, seq, seq * 0.1, (near, 0.0), 1.0, None, seq * 0.1,
+                                               (0.0, 0.0)))
+        gone = layer.radio_lost("0", "1", seq, state, (0.0, 0.0))
+        per = model.state((near, 0.0), (0.0, 0.0), len(state))[2]
+        assert gone == (model._uniform("0", "1", seq) < per)
+        assert layer.fates("0", "1", seq, seq * 0.1) == plain.fates("0", "1", seq, seq * 0.1)
+        lost += gone
+    assert 0.1 * 2000 < lost < 0.3 * 2000  # the mean PER of those distances is ~0.19
+    assert not layer.radio_lost("0", "field", 1, state, (0.0, 0.0)) and not layer.faulted("field", "0")
+    assert layer.faulted("2", "1") and not plain.faulted("2", "1")  # every agent link is a radio link
+
+
+def test_a_radio_run_loses_what_the_model_says_and_is_the_same_in_both_worlds(tmp_path):
+    """radio-wide, its formation held at ~30 m (a state's PER ~0.13): on every agent link the
+    states lost are within the 99 % interval of the model's count (a sum of Bernoulli trials,
+    one per state, at the PER of where its robots were), in-process and on the lockstep clock,
+    whose runs are the same bit for bit; the trace's radio view has each link at each step."""
+    from common.io.review import review
+    from common.io.trace import read_trace
+    from common.views import RADIO, RADIO_LINKS
+    from tests.conftest import triseek_run
+    from tests.test_lockstep import _assert_same_as_inproc
+
+    out = tmp_path / "run"
+    code, stdout, stderr = triseek_run(out, "radio-wide", "--duration", "60")
+    assert code == 0, stderr
+    summary = json.loads(stdout)
+    assert summary["status"] == "ok" and summary["lockstep"]["free_instants"] == 0, summary["lockstep"]
+    _scenario, run = _assert_same_as_inproc(out, tmp_path, summary)
+    rev = review(out / "trace.mcap")
+    for link in (f"{a}->{b}" for a, b in RADIO_LINKS):
+        got = rev["links"][link]
+        assert got["radio_messages"] >= 590 and 0.05 < got["radio_per"] < 0.3, (link, got)
+        assert abs(got["lost"] - got["radio_lost_expected"]) <= 2.576 * got["radio_lost_sd"], (link, got)
+        assert summary["links"][link]["radio_lost_expected"] == got["radio_lost_expected"]
+    assert "radio_per" not in rev["links"]["0->field"]
+    tr = read_trace(out / "trace.mcap")
+    assert tr.counts[RADIO] >= 590, tr.counts.get(RADIO)
 
 
 def test_huge_and_extreme_table_entries_are_one_line_errors(field1_doc):

@@ -217,9 +217,12 @@ def test_layout_shows_topics_the_trace_has(traced):
     for cfg in layout["configById"].values():
         for p in cfg.get("paths", []):
             used.add(p["value"].split(".", 1)[0])
-    assert used <= topics, used - topics
-    plot_fields = {p["value"].split(".", 1)[1] for c in layout["configById"].values() for p in c.get("paths", [])}
+    assert used - {views.RADIO} <= topics, used - topics  # the radio's only where a scenario has one
+    paths = [p["value"] for c in layout["configById"].values() for p in c.get("paths", [])]
+    plot_fields = {p.split(".", 1)[1] for p in paths if not p.startswith(views.RADIO + ".")}
     assert plot_fields <= set(views.PLOT_JSON_SCHEMA["properties"])
+    radio = sorted(p for p in paths if p.startswith(views.RADIO + "."))  # one line per directed link
+    assert radio == [f"{views.RADIO}.links[{i}].per" for i in range(len(views.RADIO_LINKS))]
 
 
 def test_tf_poses_are_where_each_robot_was_at_the_stamped_step(short, tmp_path):

@@ -163,7 +163,8 @@ class LockstepAgent:
         agent.clock = self.clock
         self.arrivals = Arrivals(stop)
         self.mailbox = Mailbox()  # held while the ticks say this agent is paused
-        self.net = FaultyTransport(self.arrivals, self.role, layer, self.clock, deliver=self.mailbox.deliver)
+        self.net = FaultyTransport(self.arrivals, self.role, layer, self.clock, deliver=self.mailbox.deliver,
+                                   position=agent.position_at)
         for expr in agent.subscriptions():
             self.net.subscribe(expr, agent.on_message)
         self.sent = 0

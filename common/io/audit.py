@@ -2,7 +2,7 @@
 that otherwise went to plan is not ``ok``.
 
 Every agent says in its final diag what it sent -- states published, step rows and reports
-(:class:`agents.step.AgentStats`) -- so the trace can be checked against the senders' own
+(:class:`agents.stats.AgentStats`) -- so the trace can be checked against the senders' own
 counts: a recorder that was stopped, starved or killed leaves a record with fewer messages than
 were sent, and a run reviewed from such a record would report a wrong final error as if it were
 the run's. The diags also say what the agents could not do (measure, step), which the plan may

@@ -25,6 +25,7 @@ from typing import Callable
 from common import messages
 from common.faults import FaultPlan, LinkFaults, Links
 from common.process_faults import ProcessSchedule
+from common.radio import Radio, RadioLinks
 from common.roster import FIELD, LINK_ENDS
 
 APPLIERS = ("app", "packet")
@@ -37,23 +38,44 @@ def _call(callback, key: str, payload: bytes) -> None:
 
 
 class LinkLayer:
-    """The link faults of one run (``plan`` with ``seed``), applied by ``applies``."""
+    """The link faults of one run (``plan`` with ``seed``; ``radio``: the scenario's
+    ``[network.radio]``, on the links between agents), applied by ``applies``."""
 
-    def __init__(self, plan: FaultPlan, seed: int, applies: str = "app"):
+    def __init__(self, plan: FaultPlan, seed: int, applies: str = "app", radio: Radio | None = None):
         if applies not in APPLIERS:
             raise ValueError(f"link faults are applied by one of {APPLIERS}, got {applies!r}")
         self.plan, self.applies = plan, applies
         self.schedule = ProcessSchedule(plan)  # the process faults, whoever applies the link faults
         self._links = Links(plan, seed) if applies == "app" else None
+        self.radio = RadioLinks(radio, seed) if radio is not None and applies == "app" else None
 
     def link(self, src: str, dst: str) -> LinkFaults | None:
         """The faults this layer applies on ``src -> dst`` (``None``: it passes messages as they are)."""
         return self._links.get(src, dst) if self._links is not None else None
 
+    def faulted(self, src: str, dst: str) -> bool:
+        """Whether this layer may delay, drop or duplicate what goes ``src -> dst``."""
+        return self.link(src, dst) is not None or (self.radio is not None and self.radio.covers(src, dst))
+
     def fates(self, src: str, dst: str, seq: int, t_send: float) -> list[float]:
         """Delays (simulated s) of the copies of message ``seq`` sent at ``t_send`` that arrive."""
         link = self.link(src, dst)
         return [0.0] if link is None else link.decide(seq, t_send)
+
+    def radio_lost(self, src: str, dst: str, seq: int, payload: bytes, receiver_at) -> bool:
+        """Whether the radio loses message ``seq`` (``payload``) from ``src`` to ``dst``: decided
+        from where the two robots were when it was sent -- the sender's position in the state,
+        the receiver's ``receiver_at`` (its own position then) -- and the message's size. Only
+        states cross a radio link; anything else is passed on, to be counted by the receiver."""
+        if self.radio is None or receiver_at is None or not self.radio.covers(src, dst):
+            return False
+        try:
+            msg = messages.decode(payload)
+        except messages.MessageError:
+            return False
+        if not isinstance(msg, messages.State):
+            return False
+        return self.radio.lost(src, dst, seq, msg.position, receiver_at, len(payload))
 
     # -- the field query's rule, the same in both worlds -------------------------------------
     def touches_queries(self, agent: str) -> bool:
@@ -112,7 +134,7 @@ class LinkLayer:
 
     def faults_into(self, dst: str) -> bool:
         """Whether this layer applies a fault on any link into ``dst``."""
-        return any(self.link(src, dst) is not None for src in LINK_ENDS if src != dst)
+        return any(self.faulted(src, dst) for src in LINK_ENDS if src != dst)
 
 
 class FaultyTransport:
@@ -136,13 +158,18 @@ class FaultyTransport:
         paused or crashed receiver).
     stop : threading.Event, optional
         Ends the waits of :meth:`query`.
+    position : callable, optional
+        ``position(t)``: where this role's robot was at simulated time ``t`` (an agent's
+        :meth:`~agents.step.Agent.position_at`): the receiving end of its radio links. May be set
+        later; until then the radio loses nothing.
     """
 
     def __init__(self, inner, role: str, layer: LinkLayer, clock=None, deliver: Deliver | None = None,
-                 stop: threading.Event | None = None):
+                 stop: threading.Event | None = None, position=None):
         self.inner, self.role, self.layer, self.clock = inner, role, layer, clock
         self.deliver = deliver or _call
         self.stop = stop
+        self.position = position
         self.unfaulted = 0
 
     def publish(self, key: str, payload: bytes) -> None:
@@ -161,15 +188,18 @@ class FaultyTransport:
         def on_message(key: str, payload: bytes) -> None:
             sender, seq, wall = messages.peek(payload)
             clock = self.clock
-            if not sender or self.layer.link(sender, self.role) is None:
+            if not sender or not self.layer.faulted(sender, self.role):
                 self.deliver(callback, key, payload)
                 return
             if clock is None:
                 self.unfaulted += 1
                 self.deliver(callback, key, payload)
                 return
-            now = clock.now()
-            for delay in self.layer.fates(sender, self.role, seq, clock.sim_of_wall(wall)):
+            now, t_send = clock.now(), clock.sim_of_wall(wall)
+            if self.layer.radio_lost(sender, self.role, seq, payload,
+                                     None if self.position is None else self.position(t_send)):
+                return
+            for delay in self.layer.fates(sender, self.role, seq, t_send):
                 if delay == 0.0:
                     self.deliver(callback, key, payload)
                 else:

@@ -60,6 +60,13 @@ def _print_review(result: dict) -> None:
     for link, l in result["links"].items():
         print(f"{link:18s} {l['delivered']:9d} {l['lost']:6d} {l['duplicates']:5d} {l['delay_p50_s']:10.4g} "
               f"{l['delay_p99_s']:10.4g} {l['delay_max_s']:10.4g}")
+    radio = {link: l for link, l in result["links"].items() if "radio_per" in l}
+    if radio:
+        print(f"\n{'radio link':18s} {'states':>9s} {'model PER':>10s} {'lost: model':>12s} {'± sd':>8s} {'measured':>9s}")
+        for link, l in radio.items():
+            per = "-" if l["radio_per"] is None else f"{l['radio_per']:.4f}"
+            print(f"{link:18s} {l['radio_messages']:9d} {per:>10s} {l['radio_lost_expected']:12.1f} "
+                  f"{l['radio_lost_sd']:8.1f} {l['lost']:9d}")
     if result.get("packets"):
         print_packet_links(result["packets"])
     for topic, roles in result.get("sources", {}).get("foreign", {}).items():

@@ -97,10 +97,12 @@ class Coordinator:
     zids : dict, optional
         A secured run's Zenoh session id per role (its keystore's): each agent's answers are
         taken from that session only. Without it, from the session of its first answer taken.
+    radio : Radio, optional
+        The scenario's ``[network.radio]``: its links lose states, so the agents never run free.
     """
 
     def __init__(self, session, run_id: str, plan: FaultPlan, supervisor=None, say=lambda text, level="INFO": None,
-                 zids: dict[str, str] | None = None):
+                 zids: dict[str, str] | None = None, radio=None):
         import zenoh
 
         self.run_id, self.plan, self.supervisor, self.say = run_id, plan, supervisor, say
@@ -119,7 +121,7 @@ class Coordinator:
         self._t, self._epoch = 0.0, 0
         # the agents may run free only where the network layer delays, drops and duplicates
         # nothing (between agents, nor on the field queries)
-        layer = LinkLayer(plan, seed=0)  # whether a link is faulted does not depend on the seed
+        layer = LinkLayer(plan, seed=0, radio=radio)  # whether a link is faulted does not depend on the seed
         self._links_clean = not any(layer.faults_into(r) for r in LINK_ENDS)
         self._schedule = layer.schedule
         self._faults = Cursor(self._schedule)  # the process faults, taken at their instants

@@ -7,8 +7,9 @@ import math
 
 import numpy as np
 
-from common import roster
+from common import messages, roster
 from common.io.trace.read import TraceContents
+from common.radio import RadioLinks
 
 
 def last_step(scenario) -> int:
@@ -85,8 +86,10 @@ def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = No
     queries = {r: int(c["queries"].max()) if c["queries"].size else 0 for r, c in steps.items()}
     last = {r: int(c["step"][-1]) for r, c in steps.items() if c["step"].size}
     states = {r: (held.upto(n) if n is not None else held).steps for r, held in tr.states.items()}
+    radio = RadioLinks(scenario.radio, scenario.run.seed) if scenario is not None and scenario.radio else None
     links, delays = {}, {}
     for sender, receiver in sorted(by_link):
+        model = None
         seq, delay = _rows(*by_link[(sender, receiver)])  # one link's at a time: the largest part of the judge's memory
         got, at = np.unique(seq, return_index=True)
         at.sort()  # each sequence number's first delivery, in the order taken
@@ -103,6 +106,8 @@ def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = No
             owed = sent_steps[sent_steps <= upto - 1] if upto >= 1 else sent_steps[:0]
             want = np.union1d(owed, got)
             expected, lost = int(want.size), int(np.setdiff1d(owed, got, assume_unique=True).size)
+            if radio is not None and radio.covers(sender, receiver):
+                model = _radio_model(radio, tr, sender, receiver, owed)
         d = delay[at]
         link = f"{sender}->{receiver}"
         delays[link] = d
@@ -115,7 +120,30 @@ def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = No
             "delay_p99_s": float(np.percentile(d, 99)),
             "delay_max_s": float(d.max()),
         }
+        if model is not None:
+            links[link].update(model)
+            model = None
     return links, delays
+
+
+def _radio_model(radio: RadioLinks, tr: TraceContents, sender: str, receiver: str, owed: np.ndarray) -> dict:
+    """What the radio model says of the states a link owed (:func:`link_stats`): each one's PER,
+    from the sender's position in it, the receiver's at that step (its own state of the step, or
+    the latest before) and the state's encoded size -- the numbers the link decided it by. Their
+    mean (``radio_per``), and the count they should lose with its standard deviation (a sum of
+    Bernoulli trials): ``radio_lost_expected`` and ``radio_lost_sd``, against the measured ``lost``."""
+    held, at = tr.states.get(sender), tr.states.get(receiver)
+    per = []
+    if held is not None and at is not None and len(at):
+        steps, where = at.steps, at.positions
+        for k in owed.tolist():
+            i = int(np.searchsorted(steps, k, side="right")) - 1
+            if k in held and i >= 0:
+                state = held[k]
+                per.append(radio.state(state.position, where[i], len(messages.encode(state)))[2])
+    p = np.asarray(per, dtype=float)
+    return {"radio_messages": int(p.size), "radio_per": float(p.mean()) if p.size else None,
+            "radio_lost_expected": float(p.sum()), "radio_lost_sd": float(np.sqrt(np.sum(p * (1.0 - p))))}
 
 
 def _rows(c: dict, good: np.ndarray, code: int) -> tuple[np.ndarray, np.ndarray]:

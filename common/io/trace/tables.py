@@ -68,10 +68,11 @@ class StateTable(MutableMapping):
 
     Columns (after :meth:`settle`, as :meth:`columns` gives them): ``step``, ``seq``
     (``uint64``); ``stamp``, ``x``, ``y``, ``measurement``, ``gx``, ``gy``, ``wall``, ``vx``,
-    ``vy`` (float64, ``NaN`` for an absent gradient or velocity), sorted by step, one row a step.
+    ``vy``, ``leader_stamp`` (float64, ``NaN`` for an absent gradient, velocity or leader stamp),
+    sorted by step, one row a step: every field of the state, which it encodes back to.
     """
 
-    FLOATS = ("stamp", "x", "y", "measurement", "gx", "gy", "wall", "vx", "vy")
+    FLOATS = ("stamp", "x", "y", "measurement", "gx", "gy", "wall", "vx", "vy", "leader_stamp")
 
     def __init__(self):
         self.sender: str | None = None
@@ -86,7 +87,7 @@ class StateTable(MutableMapping):
         self._new_ints.extend((s.step, s.seq))
         g, v = s.gradient or (_NAN, _NAN), s.velocity or (_NAN, _NAN)
         self._new_floats.extend((s.stamp, s.position[0], s.position[1], s.measurement, g[0], g[1], s.wall,
-                                 v[0], v[1]))
+                                 v[0], v[1], _NAN if s.leader_stamp is None else s.leader_stamp))
 
     def settle(self) -> None:
         """Fold the rows taken since the last call into the columns (the rule above)."""
@@ -155,9 +156,9 @@ class StateTable(MutableMapping):
     def __getitem__(self, step) -> State:
         i = self._row(step)
         seq = int(self._ints[i, 1])
-        stamp, x, y, m, gx, gy, wall, vx, vy = self._floats[i].tolist()
+        stamp, x, y, m, gx, gy, wall, vx, vy, lead = self._floats[i].tolist()
         return State(self.sender, seq, int(step), stamp, (x, y), m, None if gx != gx else (gx, gy), wall,
-                     None if vx != vx else (vx, vy))
+                     None if vx != vx else (vx, vy), None if lead != lead else lead)
 
     def __setitem__(self, step, s: State) -> None:
         if s.step != step:
