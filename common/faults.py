@@ -183,6 +183,11 @@ class LinkFaults:
         self._blocks: dict[int, np.ndarray] = {}
         self._bad: list[bool] = []  # Gilbert-Elliott state per sequence number (burst links)
 
+    @property
+    def least_delay(self) -> float:
+        """The least delay (simulated s) a copy of a message that arrives can have."""
+        return max(0.0, self.spec.delay - self.spec.jitter)
+
     def _uniforms(self, seq: int) -> np.ndarray:
         b, i = divmod(seq, BLOCK)
         block = self._blocks.get(b)

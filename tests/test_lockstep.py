@@ -110,9 +110,14 @@ def test_lockstep_runs_equal_the_inproc_runs_at_the_sweeps_corners(tmp_path, nam
     summary = _run(out, str(path))
     assert summary["clock"] == "lockstep", summary
     assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], (name, summary["lockstep"])
-    if name.startswith("d20-"):  # every state comes after the next step: no agent waits for one, so
-        # a delivery makes no instant of its own (docs/step-semantics.md): one instant a step
-        assert summary["lockstep"]["instants"] == round(doc["run"]["duration"] / doc["run"]["dt"]), summary["lockstep"]
+    if name.startswith("d0-l0.9"):  # states on time but lost: an agent waits for one, never free
+        assert summary["lockstep"]["free_instants"] == 0, summary["lockstep"]
+    else:  # no faults, or every state after the next step (no agent waits for one): a delivery
+        # makes no instant of its own (docs/step-semantics.md), one instant a step, and the agents
+        # go through all but the first few on their own
+        steps = round(doc["run"]["duration"] / doc["run"]["dt"])
+        assert summary["lockstep"]["instants"] == steps, summary["lockstep"]
+        assert summary["lockstep"]["free_instants"] >= steps - 5, summary["lockstep"]
     _assert_same_as_inproc(out, tmp_path, summary)
     if "-l0.9" in name:  # the plan's loss is in the per-link table, not in the status
         assert summary["status"] == "ok", summary["reasons"]
@@ -146,7 +151,7 @@ def test_a_lockstep_run_with_crash_and_pauses_equals_the_inproc_run(tmp_path, fi
     # both ways through an instant: one superstep where every waking agent published ahead, two
     # around the faults, where no agent publishes ahead
     assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], summary["lockstep"]
-    assert summary["lockstep"]["free_instants"] == 0, summary["lockstep"]  # link faults: never on their own
+    assert summary["lockstep"]["free_instants"] == 0, summary["lockstep"]  # a field link faulted: never on their own
     _assert_same_as_inproc(out, tmp_path, summary)
 
 
@@ -259,10 +264,14 @@ def _plan(doc_faults):
     ({"links": [{"src": "0", "dst": "1", "loss": 0.1}]}, None),  # the network layer drops: never free
     ({"links": [{"src": "field", "dst": "1", "delay": 0.05}]}, None),  # a field reply delayed
     ({"partitions": [{"links": (("0", "2"),), "start": 50.0, "end": 60.0}]}, None),
+    # every state of a link past the next step (0.2 +- 0.05 s, dt 0.1): no one waits, free
+    ({"links": [{"src": "0", "dst": "1", "delay": 0.2, "jitter": 0.05, "loss": 0.5}]}, math.inf),
+    ({"links": [{"src": "0", "dst": "1", "delay": 0.2, "jitter": 0.1}]}, None),  # one copy could make it
+    ({"links": [{"src": "*", "dst": "*", "delay": 0.3}]}, None),  # the field's links too
 ])
 def test_the_coordinator_lets_the_agents_run_free_only_where_nothing_else_can_happen(faults, free_until):
     run_id, session = "unit", _Session()
-    coordinator = Coordinator(session, run_id, _plan(faults))
+    coordinator = Coordinator(session, run_id, _plan(faults), dt=0.1)
     _start(coordinator, session, run_id)
     tick = session.ticks[-1]
     if tick.stamp < 0.1:  # a fault's instant comes first (the field's pause): a plain tick, then 0.1

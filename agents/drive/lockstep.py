@@ -34,7 +34,8 @@ where a superstep's first run can publish (the leader's g), never runs ahead.
 **Running free.** An early tick may also carry ``free_until`` (the coordinator decides where:
 :mod:`deploy.run.coordinator`). The agent then goes on by itself through every instant before it for
 which it published ahead: each is the early tick the coordinator would have sent -- nothing
-else can happen there, so the counts to take follow from the last ones taken, one more state
+else can happen there (deliveries, if its links delay states past the next step, are its own:
+it waits for none), so the counts to take follow from the last ones taken, one more state
 per live peer -- and it answers once, at the last, with how many it went through (Done
 ``free``). An agent that finds it did not publish exactly one state ahead fails at once (its
 peers would wait for it for ever): that cannot happen where the coordinator frees.

@@ -22,8 +22,8 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
   instant in one), else they count as published at that instant and the next superstep
   takes them;
 - where nothing but the agents' steps can happen -- every live agent wakes at the early tick's
-  instant, the network layer applies no link fault (no delivery is ever scheduled), no pause is
-  still to end, the field service has not crashed -- the early tick also carries
+  instant, no link can bring a state within its step or touch a field query (:func:`frees`),
+  no pause is still to end, the field service has not crashed -- the early tick also carries
   ``free_until``, the next process fault's time: the agents go on through the instants before
   it by themselves (:mod:`agents.drive.lockstep`) and answer once; the coordinator checks that they
   all reached the same instant with one state per instant each, and goes on from there.
@@ -68,6 +68,9 @@ SOURCES_KEPT = 16
 #: process only delays a run as long as its links' patience, and a field query is retried for
 #: :data:`agents.drive.lockstep.QUERY_TIMEOUT_S`; beyond both together nothing is coming.
 STALL_S = LOCKSTEP_PATIENCE_S + QUERY_TIMEOUT_S
+#: Simulated seconds beyond a step that a link's least delay must exceed for its states to count
+#: as never on time (:func:`frees`): past the float rounding of ``t_k + delay`` against ``t_{k+1}``.
+FREE_MARGIN_S = 1e-6
 
 
 class LockstepFailed(RuntimeError):
@@ -98,11 +101,14 @@ class Coordinator:
         A secured run's Zenoh session id per role (its keystore's): each agent's answers are
         taken from that session only. Without it, from the session of its first answer taken.
     radio : Radio, optional
-        The scenario's ``[network.radio]``: its links lose states, so the agents never run free.
+        The scenario's ``[network.radio]`` (its links lose states).
+    dt : float, optional
+        The scenario's step (s): with it, links that delay every state past the next step do not
+        keep the agents from running free (:func:`frees`).
     """
 
     def __init__(self, session, run_id: str, plan: FaultPlan, supervisor=None, say=lambda text, level="INFO": None,
-                 zids: dict[str, str] | None = None, radio=None):
+                 zids: dict[str, str] | None = None, radio=None, dt: float | None = None):
         import zenoh
 
         self.run_id, self.plan, self.supervisor, self.say = run_id, plan, supervisor, say
@@ -119,10 +125,8 @@ class Coordinator:
         self._live = set(roster.AGENTS)
         self._sent = {r: 0 for r in roster.AGENTS}
         self._t, self._epoch = 0.0, 0
-        # the agents may run free only where the network layer delays, drops and duplicates
-        # nothing (between agents, nor on the field queries)
         layer = LinkLayer(plan, seed=0, radio=radio)  # whether a link is faulted does not depend on the seed
-        self._links_clean = not any(layer.faults_into(r) for r in LINK_ENDS)
+        self._links_free = frees(layer, dt)
         self._schedule = layer.schedule
         self._faults = Cursor(self._schedule)  # the process faults, taken at their instants
         self.injected: list[str] = self._faults.injected  # the process faults it applied, for the run's status
@@ -282,11 +286,10 @@ class Coordinator:
 
     def _free_until(self, due: list) -> float | None:
         """How far the agents may run on their own from an early tick at ``self._t``: up to the
-        next process fault, if every live agent wakes now, none is paused or has deliveries
-        scheduled (the network layer applies no link fault) and the field service answers at
-        once; else ``None``."""
+        next process fault, if every live agent wakes now, none is paused, the links let them
+        (:func:`frees`) and the field service answers at once; else ``None``."""
         t = self._t
-        if not (self._links_clean and not self._schedule.crashed_by(roster.FIELD, t)
+        if not (self._links_free and not self._schedule.crashed_by(roster.FIELD, t)
                 and not self._schedule.pause_open(t) and set(due) == self._live):
             return None
         return self._faults.next_time
@@ -341,6 +344,23 @@ class Coordinator:
                 "free_instants": self.free_instants,
                 "virtual_end_s": self._t,
                 "lockstep_wall_s": time.perf_counter() - t0, "protocol": self.protocol()}
+
+
+def frees(layer: LinkLayer, dt: float | None) -> bool:
+    """Whether the links let the agents run free: nothing delays, drops or duplicates a field
+    query or its reply, and every agent link either passes states as they are or delays each
+    past the next step (by more than ``dt`` and :data:`FREE_MARGIN_S`: then no state is ever
+    on time, no agent waits for one, and an instant holds nothing but the agents' steps; its
+    losses and late deliveries are each receiver's own). ``dt`` ``None``: only unfaulted links."""
+    for a in LINK_ENDS:
+        for b in LINK_ENDS:
+            if a == b or not layer.faulted(a, b):
+                continue
+            link = layer.link(a, b)
+            late = dt is not None and link is not None and link.least_delay > dt + FREE_MARGIN_S
+            if roster.FIELD in (a, b) or not late:
+                return False
+    return True
 
 
 def _source(sample) -> str | None:

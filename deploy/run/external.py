@@ -58,7 +58,7 @@ def start_external(session, run_id: str, scenario: Scenario, timeout: float = AL
         run.wait_linked(timeout)
         if scenario.run.clock == "lockstep":
             coordinator = Coordinator(session, run_id, scenario.faults, None, lambda text, _level="INFO": log(text),
-                                      radio=scenario.radio)
+                                      radio=scenario.radio, dt=scenario.run.dt)
         start_wall = run.start()
         log(f"run {run_id}: all alive after {time.monotonic() - t0:.2f} s; started ({scenario.run.clock} clock)")
         if coordinator is not None:

@@ -209,7 +209,8 @@ class Launcher:
         """The common start time, broadcast (and the link emulator's clock set to it)."""
         if self.scenario.run.clock == "lockstep":
             self._coordinator = Coordinator(self._session, self.run_id, self.scenario.faults, self.supervisor,
-                                            self._say_safely, self._zids, radio=self.scenario.radio)
+                                            self._say_safely, self._zids, radio=self.scenario.radio,
+                                            dt=self.scenario.run.dt)
         self._start_wall = self._control.start()
         if self._emulator is not None:
             self._emulator.start_at(self._start_wall)
