@@ -19,23 +19,25 @@ def _state(seq: int, t: float) -> bytes:
     return messages.encode(messages.State("0", seq, seq, t, (0.0, 0.0), 1.0, None, t))
 
 
-def test_the_layer_delays_on_the_receivers_clock():
+def _sent_over_the_plans_link() -> tuple[VirtualClock, list]:
+    """A state sent at t = 0 over PLAN's 1.5 s link to receiver 1: the clock, and what 1 got (t, seq)."""
     bus, clock = InMemoryBus(), VirtualClock()
     got = []
     rx = FaultyTransport(InMemoryTransport(bus, "1"), "1", LinkLayer(PLAN, seed=1), clock)
     rx.subscribe("k", lambda key, payload: got.append((clock.now(), messages.decode(payload).seq)))
     InMemoryTransport(bus, "0").publish("k", _state(1, 0.0))
+    return clock, got
+
+
+def test_the_layer_delays_on_the_receivers_clock():
+    clock, got = _sent_over_the_plans_link()
     assert got == [] and clock.next_event() == 1.5
     clock.run_events(2.0)
     assert got == [(1.5, 1)]
 
 
 def test_a_delivery_wakes_only_a_receiver_that_waits_and_runs_in_its_place_in_time():
-    bus, clock = InMemoryBus(), VirtualClock()
-    got = []
-    rx = FaultyTransport(InMemoryTransport(bus, "1"), "1", LinkLayer(PLAN, seed=1), clock)
-    rx.subscribe("k", lambda key, payload: got.append((clock.now(), messages.decode(payload).seq)))
-    InMemoryTransport(bus, "0").publish("k", _state(1, 0.0))
+    clock, got = _sent_over_the_plans_link()
     clock.at(3.0, got.append, "fault")
     assert clock.next_wake([]) == 3.0 and clock.next_wake(["0", "2"]) == 3.0  # not theirs
     assert clock.next_wake(["1"]) == 1.5 and clock.next_event() == 1.5  # receiver 1 waits for it
