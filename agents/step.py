@@ -118,10 +118,12 @@ class Agent:
         self.dt = scenario.run.dt
         self.n_steps = int(round(scenario.run.duration / self.dt))
         self.position = np.array(scenario.initial[agent_id], dtype=float)
-        #: by step k, where the robot is from t_k until its move of step k (a bounded window),
-        #: and the oldest and newest steps held (read by a receiving thread on the wall clock)
-        self._positions: dict[int, tuple[float, float]] = {0: (float(self.position[0]), float(self.position[1]))}
-        self._held_steps = (0, 0)
+        #: row k: where the robot is from t_k until its move of step k, for every step it has
+        #: reached (0 .. _reached); a row is written before _reached names it and never again,
+        #: so a receiving thread on the wall clock reads only finished rows
+        self._xy = np.full((self.n_steps + 2, 2), np.nan)
+        self._xy[0] = self.position
+        self._reached = 0
         # Per sender, the states held by step (a bounded window): a fast peer's step k+1 must
         # not leak into our step k, and time-aligned estimators need the history.
         self.history: dict[int, dict[int, messages.State]] = {j: {} for j in range(len(roster.AGENTS))}
@@ -273,11 +275,9 @@ class Agent:
 
     def position_at(self, t: float) -> tuple[float, float]:
         """Where this robot was at simulated time ``t``: x_i(k) from t_k on (k = floor(t / dt)),
-        or, for a step it has not reached (paused, behind), where it is now; for one older than
-        the window it keeps, the oldest it holds."""
-        oldest, newest = self._held_steps  # every step between them is held
-        k = min(max(int(math.floor(t / self.dt + 1e-9)), oldest), newest)
-        return self._positions.get(k) or self._positions[newest]
+        or, for a step it has not reached (paused, behind), where it is now."""
+        k = min(max(int(math.floor(t / self.dt + 1e-9)), 0), self._reached)
+        return float(self._xy[k, 0]), float(self._xy[k, 1])
 
     # -- what a step needs -----------------------------------------------------------------
     def needed(self) -> tuple[int, ...]:
@@ -348,9 +348,8 @@ class Agent:
                 self._publish(messages.State(self.role, k, k, t_k, own.position, own.measurement, g, self._wall(),
                                              own.velocity, own.leader_stamp))
             self.position = self.position + self.dt * velocity
-            self._positions[k + 1] = (float(self.position[0]), float(self.position[1]))
-            self._held_steps = (max(self._held_steps[0], k + 2 - self.window), k + 1)
-            self._positions.pop(k + 1 - self.window, None)
+            self._xy[k + 1] = self.position
+            self._reached = k + 1
             self.last_velocity = (float(velocity[0]), float(velocity[1]))
             self.stats.steps += 1
             late = self._now() > deadline + 1e-9

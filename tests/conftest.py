@@ -163,7 +163,7 @@ def _compile_packages(config) -> None:
     where they differ, the workers rewrite as before."""
     import compileall
 
-    for name in (*PACKAGES, "tests"):
+    for name in (*PACKAGES, "tests"):  # (tests/ for its helpers: pytest loads the test modules itself)
         compileall.compile_dir(ROOT / name, quiet=2)
     if config.getoption("assertmode") != "rewrite":
         return
@@ -172,14 +172,17 @@ def _compile_packages(config) -> None:
                                                get_cache_dir)
 
         state = config.stash[assertstate_key]
-        for fn in sorted((ROOT / "tests").glob("test_*.py")):
-            pyc = get_cache_dir(fn) / (fn.name[:-3] + PYC_TAIL)
-            if _read_pyc(fn, pyc) is None:
-                pyc.parent.mkdir(exist_ok=True)
-                source_hash, code = _rewrite_test(fn, config)
-                _write_pyc(state, code, source_hash, pyc)
     except Exception:  # noqa: BLE001 -- only a cache: a pytest whose internals differ rewrites as it did
         return
+    for fn in sorted((ROOT / "tests").glob("test_*.py")):
+        try:
+            pyc = get_cache_dir(fn) / (fn.name[:-3] + PYC_TAIL)
+            if _read_pyc(fn, pyc) is None:
+                pyc.parent.mkdir(parents=True, exist_ok=True)
+                source_hash, code = _rewrite_test(fn, config)
+                _write_pyc(state, code, source_hash, pyc)
+        except Exception:  # noqa: BLE001 -- that module is rewritten by the workers, as it was
+            continue
 
 
 def pytest_configure(config):

@@ -158,14 +158,34 @@ def test_the_radio_loses_by_the_positions_and_leaves_the_other_faults_decisions_
         near = 28.0 + 4.0 * (seq % 5) / 4  # 28 .. 32 m: PER from 0.02 to 0.42
         state = messages.encode(messages.State("0", seq, seq, seq * 0.1, (near, 0.0), 1.0, None, seq * 0.1,
                                                (0.0, 0.0)))
-        gone = layer.radio_lost("0", "1", seq, state, (0.0, 0.0))
+        gone = layer.radio_lost("0", "1", seq, state, lambda t: (0.0, 0.0))  # the receiver stays at the origin
         per = model.state((near, 0.0), (0.0, 0.0), len(state))[2]
         assert gone == (model._uniform("0", "1", seq) < per)
         assert layer.fates("0", "1", seq, seq * 0.1) == plain.fates("0", "1", seq, seq * 0.1)
         lost += gone
     assert 0.1 * 2000 < lost < 0.3 * 2000  # the mean PER of those distances is ~0.19
-    assert not layer.radio_lost("0", "field", 1, state, (0.0, 0.0)) and not layer.faulted("field", "0")
+    assert not layer.radio_lost("0", "field", 1, state, lambda t: (0.0, 0.0)) and not layer.faulted("field", "0")
     assert layer.faulted("2", "1") and not plain.faulted("2", "1")  # every agent link is a radio link
+
+
+def test_a_radio_link_that_delivers_nothing_still_has_its_row(tmp_path):
+    """A radio too weak for the formation: every state lost, each agent link in the review with
+    what it owed, its model PER ~1, and no delays (and the text output prints it)."""
+    from agents.inproc import run_inproc
+    from common.io.review import review
+    from common.scenario import load_scenario, with_overrides
+    from tests.conftest import ROOT
+
+    deaf = with_overrides(load_scenario(ROOT / "deploy" / "scenarios" / "radio-wide.toml"),
+                          {"network.radio.tx_power_dbm": -30.0, "run.duration": 3.0})
+    run_inproc(deaf, trace=tmp_path / "deaf.mcap")
+    rev = review(tmp_path / "deaf.mcap")
+    for a in "012":
+        for b in "012":
+            if a != b:
+                got = rev["links"][f"{a}->{b}"]
+                assert got["delivered"] == 0 and got["lost"] == got["expected"] == got["radio_messages"] >= 28, got
+                assert got["radio_per"] > 0.999 and got["delay_p50_s"] is None, got
 
 
 def test_a_radio_run_loses_what_the_model_says_and_is_the_same_in_both_worlds(tmp_path):

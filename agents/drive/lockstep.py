@@ -4,9 +4,11 @@ The same :class:`~agents.step.Agent`, the same Zenoh messages and the same netwo
 wall-clock run -- but time is the coordinator's (:mod:`deploy.run.coordinator`). For each tick
 (:class:`~common.messages.Tick`, superstep ``seq`` at simulated time ``stamp``) the process:
 
-1. applies the process faults of this instant (a peer crashed: ``peer_gone``; itself paused:
-   deliveries are held until the pause ends);
-2. runs its scheduled calls due by ``stamp`` (delayed deliveries, the end of its pause);
+1. runs its scheduled calls due before ``stamp`` (delayed deliveries, which wake no one, may be
+   due since the last tick: each runs at its own time), then applies the process faults of this
+   instant (a peer crashed: ``peer_gone``; itself paused: deliveries are held until the pause
+   ends);
+2. runs its scheduled calls due at ``stamp`` (deliveries, the end of its pause);
 3. takes, from each peer, exactly the states the tick says that peer had published before
    this superstep -- waiting for any still on the wire -- and passes them through the
    network layer at ``stamp`` (delivered now, delayed, dropped, duplicated);

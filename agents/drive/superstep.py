@@ -6,7 +6,8 @@ instant ``t`` every agent runs its operations while they can complete at ``t``
 (:meth:`Runner.run`), with only the messages delivered before the superstep began; what they
 publish is delivered when the superstep ends. Supersteps repeat at ``t`` while they deliver
 something, then time jumps to the earliest moment anything can happen (:meth:`Runner.wake_time`,
-the clock's events). Every agent therefore sees the same messages whatever order the agents
+and the clock's calls that can change what an agent does:
+:meth:`~common.io.clock.VirtualClock.next_wake`). Every agent therefore sees the same messages whatever order the agents
 run in, which is what lets real processes on the lockstep clock reproduce the in-process run bit
 for bit.
 """

@@ -4,7 +4,9 @@ Simulated time ``t`` counts from the run's common start. Everything that waits, 
 converts between wall and simulated time asks a :class:`Clock`:
 
 - :meth:`Clock.now` -- simulated seconds since the start;
-- :meth:`Clock.at` -- run a callable at a simulated time (delayed deliveries, process faults);
+- :meth:`Clock.at` -- run a callable at a simulated time (process faults, a pause's end);
+- :meth:`Clock.deliver_at` -- the same for a delayed delivery to a role, which on a virtual clock
+  wakes nobody by itself (:meth:`VirtualClock.next_wake`);
 - :meth:`Clock.wait` -- block until a condition holds, a simulated time passes, or a stop event.
 
 :class:`WallClock` maps simulated time to the wall through ``time_scale`` (simulated seconds per
@@ -306,8 +308,9 @@ class VirtualClock(Clock):
 class LockstepClock(VirtualClock):
     """Virtual time agreed over Zenoh: this process's simulated time moves only when the
     coordinator's tick says so (:mod:`deploy.run.coordinator`, :mod:`agents.drive.lockstep`). Like the
-    in-process clock it owns this process's scheduled calls (delayed deliveries), which the
-    driver runs when a tick reaches their time; nothing here reads the wall."""
+    in-process clock it owns this process's scheduled calls (delayed deliveries, its pause's
+    end), which the driver runs, each at its own time, at the first tick at or after it; nothing
+    here reads the wall."""
 
     def follow(self, t: float) -> None:
         """Time is now ``t`` (a tick, or a message stamped later than the last tick seen)."""

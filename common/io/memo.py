@@ -142,7 +142,7 @@ def bound_of(scenario) -> dict:
 def bound_report(scenario, lam: float | None = 0.01, best_lambda: bool = False, disc_radius: float | None = None,
                  gh: float | None = None) -> dict:
     """:func:`common.theory.bound_report` (``triseek bound``'s), from the cache when it holds it."""
-    options = {"lam": None if lam is None else float(lam), "best_lambda": bool(best_lambda),
+    options = {"lam": None if lam is None or best_lambda else float(lam), "best_lambda": bool(best_lambda),
                "disc_radius": None if disc_radius is None else float(disc_radius), "gh": None if gh is None else float(gh)}
 
     def compute():

@@ -1,7 +1,8 @@
 """The one network layer: where the scenario's link faults are applied, in every world.
 
 :class:`LinkLayer` holds a run's link decisions (:mod:`common.faults`, pure functions of seed,
-link, sequence number and send time) and the one switch for *who* applies them:
+link, sequence number and send time; the radio's, of seed, link, sequence number, the two robots'
+positions and the message's size: :mod:`common.radio`) and the one switch for *who* applies them:
 
 - ``"app"`` -- the application: receivers delay, drop and duplicate what they take off the
   transport (this module);
@@ -64,10 +65,11 @@ class LinkLayer:
 
     def radio_lost(self, src: str, dst: str, seq: int, payload: bytes, receiver_at) -> bool:
         """Whether the radio loses message ``seq`` (``payload``) from ``src`` to ``dst``: decided
-        from where the two robots were when it was sent -- the sender's position in the state,
-        the receiver's ``receiver_at`` (its own position then) -- and the message's size. Only
-        states cross a radio link; anything else is passed on, to be counted by the receiver."""
-        if self.radio is None or receiver_at is None or not self.radio.covers(src, dst):
+        from where the two robots were at the state's step -- the sender's position in it, the
+        receiver's ``receiver_at(stamp)`` (its own then) -- and the message's size. Only states
+        cross a radio link; anything else is passed on, to be counted and dropped by the receiver."""
+        if (self.radio is None or receiver_at is None or not self.radio.covers(src, dst)
+                or len(payload) > messages.STATE_MAX_BYTES):
             return False
         try:
             msg = messages.decode(payload)
@@ -75,7 +77,7 @@ class LinkLayer:
             return False
         if not isinstance(msg, messages.State):
             return False
-        return self.radio.lost(src, dst, seq, msg.position, receiver_at, len(payload))
+        return self.radio.lost(src, dst, seq, msg.position, receiver_at(msg.stamp), len(payload))
 
     # -- the field query's rule, the same in both worlds -------------------------------------
     def touches_queries(self, agent: str) -> bool:
@@ -196,8 +198,7 @@ class FaultyTransport:
                 self.deliver(callback, key, payload)
                 return
             now, t_send = clock.now(), clock.sim_of_wall(wall)
-            if self.layer.radio_lost(sender, self.role, seq, payload,
-                                     None if self.position is None else self.position(t_send)):
+            if self.layer.radio_lost(sender, self.role, seq, payload, self.position):
                 return
             for delay in self.layer.fates(sender, self.role, seq, t_send):
                 if delay == 0.0:

@@ -159,7 +159,7 @@ def plot_review(result: dict, series: dict, outdir: str | Path) -> list[Path]:
 
     # 4. per-link delay histograms
     delays = series["delays"]
-    links = sorted(delays)
+    links = sorted(link for link, d in delays.items() if len(d))  # (a link that delivered nothing has none)
     if links:
         cols = 3
         rows = (len(links) + cols - 1) // cols

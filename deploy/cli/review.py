@@ -58,11 +58,12 @@ def _print_review(result: dict) -> None:
         print(f"unverified: {part}")
     print(f"\n{'link (as received)':18s} {'delivered':>9s} {'lost':>6s} {'dup':>5s} {'delay p50':>10s} {'p99':>10s} {'max':>10s}  (simulated s)")
     for link, l in result["links"].items():
-        print(f"{link:18s} {l['delivered']:9d} {l['lost']:6d} {l['duplicates']:5d} {l['delay_p50_s']:10.4g} "
-              f"{l['delay_p99_s']:10.4g} {l['delay_max_s']:10.4g}")
+        d = [("-" if l[k] is None else f"{l[k]:.4g}") for k in ("delay_p50_s", "delay_p99_s", "delay_max_s")]
+        print(f"{link:18s} {l['delivered']:9d} {l['lost']:6d} {l['duplicates']:5d} {d[0]:>10s} {d[1]:>10s} {d[2]:>10s}")
     radio = {link: l for link, l in result["links"].items() if "radio_per" in l}
     if radio:
-        print(f"\n{'radio link':18s} {'states':>9s} {'model PER':>10s} {'lost: model':>12s} {'± sd':>8s} {'measured':>9s}")
+        print(f"\n{'radio link':18s} {'states':>9s} {'model PER':>10s} {'lost: model':>12s} {'± sd':>8s} "
+              f"{'all lost':>9s}")
         for link, l in radio.items():
             per = "-" if l["radio_per"] is None else f"{l['radio_per']:.4f}"
             print(f"{link:18s} {l['radio_messages']:9d} {per:>10s} {l['radio_lost_expected']:12.1f} "

@@ -350,8 +350,9 @@ def frees(layer: LinkLayer, dt: float | None) -> bool:
     """Whether the links let the agents run free: nothing delays, drops or duplicates a field
     query or its reply, and every agent link either passes states as they are or delays each
     past the next step (by more than ``dt`` and :data:`FREE_MARGIN_S`: then no state is ever
-    on time, no agent waits for one, and an instant holds nothing but the agents' steps; its
-    losses and late deliveries are each receiver's own). ``dt`` ``None``: only unfaulted links."""
+    on time, no agent waits for one after its first step -- and a free window starts only at an
+    early tick, after it -- and an instant holds nothing but the agents' steps; its losses and
+    late deliveries are each receiver's own). ``dt`` ``None``: only unfaulted links."""
     for a in LINK_ENDS:
         for b in LINK_ENDS:
             if a == b or not layer.faulted(a, b):

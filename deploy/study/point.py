@@ -137,9 +137,10 @@ def _agent_link_stats(links: dict, netem: dict | None) -> dict:
     out: dict = {}
     if ours:
         delivered = sum(v["delivered"] for v in ours.values())
+        timed = [v for v in ours.values() if v["delay_p50_s"] is not None]  # (a radio link may deliver nothing)
         out.update(delivered_fraction=delivered / max(1, delivered + sum(v["lost"] for v in ours.values())),
-                   delay_p50_s=float(np.median([v["delay_p50_s"] for v in ours.values()])),
-                   delay_p99_s=max(v["delay_p99_s"] for v in ours.values()))
+                   delay_p50_s=float(np.median([v["delay_p50_s"] for v in timed])) if timed else None,
+                   delay_p99_s=max(v["delay_p99_s"] for v in timed) if timed else None)
     if netem:
         pk = [v for k, v in netem.get("links", {}).items() if all(roster.is_agent(r) for r in k.split("->"))]
         if pk:

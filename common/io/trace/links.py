@@ -107,7 +107,7 @@ def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = No
             want = np.union1d(owed, got)
             expected, lost = int(want.size), int(np.setdiff1d(owed, got, assume_unique=True).size)
             if radio is not None and radio.covers(sender, receiver):
-                model = _radio_model(radio, tr, sender, receiver, owed)
+                model = _radio_model(radio, tr.states.get(sender), steps.get(receiver), owed)
         d = delay[at]
         link = f"{sender}->{receiver}"
         delays[link] = d
@@ -122,25 +122,37 @@ def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = No
         }
         if model is not None:
             links[link].update(model)
-            model = None
+    if radio is not None:  # a radio link that delivered nothing still owed its states
+        for sender in roster.AGENTS:
+            for receiver in roster.AGENTS:
+                link = f"{sender}->{receiver}"
+                if sender == receiver or link in links or receiver not in last:
+                    continue
+                sent_steps = published.get(sender, states.get(sender, np.zeros(0, dtype=np.uint64)))
+                owed = sent_steps[sent_steps <= last[receiver] - 1]
+                links[link] = {"expected": int(owed.size), "delivered": 0, "lost": int(owed.size), "duplicates": 0,
+                               "delay_p50_s": None, "delay_p99_s": None, "delay_max_s": None,
+                               **_radio_model(radio, tr.states.get(sender), steps.get(receiver), owed)}
+                delays[link] = np.zeros(0)
     return links, delays
 
 
-def _radio_model(radio: RadioLinks, tr: TraceContents, sender: str, receiver: str, owed: np.ndarray) -> dict:
+def _radio_model(radio: RadioLinks, held, receiver_steps: dict | None, owed: np.ndarray) -> dict:
     """What the radio model says of the states a link owed (:func:`link_stats`): each one's PER,
-    from the sender's position in it, the receiver's at that step (its own state of the step, or
-    the latest before) and the state's encoded size -- the numbers the link decided it by. Their
-    mean (``radio_per``), and the count they should lose with its standard deviation (a sum of
-    Bernoulli trials): ``radio_lost_expected`` and ``radio_lost_sd``, against the measured ``lost``."""
-    held, at = tr.states.get(sender), tr.states.get(receiver)
+    from the sender's position in it (``held``: the sender's states), the receiver's at that step
+    (its step row of the step, or for a step it had not reached, its latest: ``receiver_steps``,
+    its step rows' columns) and the state's encoded size -- the numbers the link decided it by.
+    Their mean (``radio_per``), and the count they should lose with its standard deviation (a
+    sum of Bernoulli trials): ``radio_lost_expected`` and ``radio_lost_sd``, beside ``lost``
+    (which counts the link's every loss, the plan's own included)."""
     per = []
-    if held is not None and at is not None and len(at):
-        steps, where = at.steps, at.positions
+    if held is not None and receiver_steps is not None and receiver_steps["step"].size:
+        steps, xs, ys = receiver_steps["step"], receiver_steps["x"], receiver_steps["y"]
         for k in owed.tolist():
             i = int(np.searchsorted(steps, k, side="right")) - 1
             if k in held and i >= 0:
                 state = held[k]
-                per.append(radio.state(state.position, where[i], len(messages.encode(state)))[2])
+                per.append(radio.state(state.position, (float(xs[i]), float(ys[i])), len(messages.encode(state)))[2])
     p = np.asarray(per, dtype=float)
     return {"radio_messages": int(p.size), "radio_per": float(p.mean()) if p.size else None,
             "radio_lost_expected": float(p.sum()), "radio_lost_sd": float(np.sqrt(np.sum(p * (1.0 - p))))}
