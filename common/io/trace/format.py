@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import socket
 import zlib
-from importlib import metadata as importlib_metadata
 from pathlib import Path
 
 from common import messages
@@ -102,9 +101,11 @@ def _git_revision() -> str:
 
 def version(dist: str) -> str:
     """The installed version of a distribution, or ``unknown``."""
+    from importlib import metadata  # (only a trace's writer asks: its readers do without the import)
+
     try:
-        return importlib_metadata.version(dist)
-    except importlib_metadata.PackageNotFoundError:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
         return "unknown"
 
 
