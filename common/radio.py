@@ -76,10 +76,21 @@ RANGES = {
     "shadowing_distance_m": (10.0, 0.01, 1e6, "m"),
 }
 REFERENCE_LOSS_RANGE = (0.0, 200.0)
+#: ``range_m``: where a state's PER is 0.5, in place of ``tx_power_dbm`` (metres).
+RANGE_M_RANGE = (D0_M, 1e6)
 #: The SNRs a measured table may name, dB.
 TABLE_SNR_RANGE = (-1000.0, 1000.0)
 OVERHEAD_RANGE = (0, 65_535)
 MAX_TABLE_ROWS = 1000
+
+
+def typical_state_bytes() -> int:
+    """The encoded size of an agent's state with every field set: what most agent-to-agent
+    messages are (``triseek radio``'s default frame, and the frame ``range_m`` is of)."""
+    from common import messages
+
+    return len(messages.encode(messages.State("1", 123456, 12345, 1234.5, (101.234567, -55.123456), 0.987654321,
+                                              (0.0123456789, -0.0234567891), 1234.5, (0.123456, -0.654321))))
 
 
 def free_space_loss_db(frequency_ghz: float, distance_m: float = D0_M) -> float:
@@ -107,6 +118,9 @@ class Radio:
     table: tuple[tuple[float, float], ...] = ()
     overhead_bytes: int = DEFAULT_OVERHEAD_BYTES
     model: str = "log-distance"
+    #: given instead of the power: the distance where a typical state's PER is 0.5 (the power is
+    #: then what puts it there, :func:`power_for_range`)
+    range_m: float | None = None
 
     @property
     def pl0_db(self) -> float:
@@ -135,7 +149,8 @@ class Radio:
                 "per": self.per_at_snr(snr, payload_bytes)}
 
     def to_doc(self) -> dict:
-        doc = {"model": self.model, "frequency_ghz": self.frequency_ghz, "tx_power_dbm": self.tx_power_dbm,
+        doc = {"model": self.model, "frequency_ghz": self.frequency_ghz,
+               **({"range_m": self.range_m} if self.range_m is not None else {"tx_power_dbm": self.tx_power_dbm}),
                "path_loss_exponent": self.path_loss_exponent, "noise_floor_dbm": self.noise_floor_dbm,
                "shadowing_db": self.shadowing_db, "shadowing_distance_m": self.shadowing_distance_m,
                "error_model": self.error_model, "overhead_bytes": self.overhead_bytes}
@@ -144,6 +159,33 @@ class Radio:
         if self.table:
             doc["table"] = [list(row) for row in self.table]
         return doc
+
+
+def snr_for_per(radio: Radio, per: float, payload_bytes: int) -> float | None:
+    """The SNR (dB) at which a message of ``payload_bytes`` has packet error rate ``per``: by
+    bisection for BPSK (its PER falls with the SNR), the first crossing of a measured table;
+    ``None`` where the curve never crosses it."""
+    if radio.error_model == "table":
+        rows = radio.table
+        for (x0, y0), (x1, y1) in zip(rows, rows[1:]):
+            if (y0 - per) * (y1 - per) <= 0 and y0 != y1:
+                return x0 + (per - y0) * (x1 - x0) / (y1 - y0)
+        return None
+    lo, hi = -100.0, 100.0  # PER 1 and 0 for any frame
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if radio.per_at_snr(mid, payload_bytes) > per:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def power_for_range(radio: Radio, range_m: float) -> float | None:
+    """The transmit power (dBm) at which a typical state's PER is 0.5 at ``range_m`` (the median
+    link), or ``None`` where no SNR gives that PER."""
+    snr = snr_for_per(radio, 0.5, typical_state_bytes())
+    return None if snr is None else snr + radio.path_loss_db(range_m) + radio.noise_floor_dbm
 
 
 def _interpolate(table, x: float) -> float:
@@ -178,7 +220,9 @@ def parse_radio(r, data: dict, where: str = "network.radio") -> Radio:
     """Validate ``[network.radio]`` with a scenario reader ``r`` (:class:`common.scenario_values._Reader`)."""
 
     r.keys(data, where, required=set(), optional={"model", *RANGES, "reference_loss_db", "error_model", "table",
-                                                   "overhead_bytes"})
+                                                   "overhead_bytes", "range_m"})
+    if "range_m" in data and "tx_power_dbm" in data:
+        r.fail(f"{where}.range_m", "give tx_power_dbm or range_m (which sets the power), not both")
     r.choice(data, "model", where, MODELS)
     values = {k: (r.bounded(data, k, where, lo, hi, unit) if k in data else default)
               for k, (default, lo, hi, unit) in RANGES.items()}
@@ -195,7 +239,18 @@ def parse_radio(r, data: dict, where: str = "network.radio") -> Radio:
         r.fail(f"{where}.table", 'a table is read only with error_model = "table"')
     overhead = (r.integer(data, "overhead_bytes", where, *OVERHEAD_RANGE) if "overhead_bytes" in data
                 else DEFAULT_OVERHEAD_BYTES)
-    return Radio(reference_loss_db=ref, error_model=error_model, table=table, overhead_bytes=overhead, **values)
+    radio = Radio(reference_loss_db=ref, error_model=error_model, table=table, overhead_bytes=overhead, **values)
+    if "range_m" not in data:
+        return radio
+    range_m = r.bounded(data, "range_m", where, *RANGE_M_RANGE, "m")
+    power = power_for_range(radio, range_m)
+    lo, hi = RANGES["tx_power_dbm"][1:3]
+    if power is None:
+        r.fail(f"{where}.range_m", "the table's PER never crosses 0.5: no distance is where a state's PER is 0.5")
+    if not lo <= power <= hi:
+        r.fail(f"{where}.range_m", f"{range_m:g} m needs a transmit power of {power:.4g} dBm, beyond [{lo:g}, {hi:g}] dBm")
+    return Radio(reference_loss_db=ref, error_model=error_model, table=table, overhead_bytes=overhead,
+                 **{**values, "tx_power_dbm": power}, range_m=range_m)
 
 
 def _table(r, rows, key: str) -> tuple:

@@ -77,7 +77,9 @@ def test_a_measured_table_is_interpolated_in_snr_and_clamped(field1_doc):
     ({"error_model": "table", "table": [[0, 1], [0, 0.5]]}, "network.radio.table[1]"),
     ({"error_model": "table", "table": [[0, 1.5], [3, 0.5]]}, "network.radio.table[0]"),
     ({"error_model": "table", "table": [[0, 1], ["x", 0.5]]}, "network.radio.table"),
-    ({"range_m": 100}, "network.radio.range_m"),
+    ({"range_m": 0.5}, "network.radio.range_m"),  # nearer than d0 = 1 m
+    ({"range_m": "far"}, "network.radio.range_m"),
+    ({"rangee_m": 30}, "network.radio.rangee_m"),  # (a typo: the known keys listed)
 ])
 def test_a_bad_radio_table_names_the_file_and_key(field1_doc, radio, key):
     with pytest.raises(ScenarioError) as err:
@@ -225,3 +227,32 @@ def test_huge_and_extreme_table_entries_are_one_line_errors(field1_doc):
         assert str(err.value).startswith(f"r.toml: {key}: "), str(err.value)
     with pytest.raises(ScenarioError, match="frequency_ghz"):
         parse_scenario(_doc(field1_doc, {"frequency_ghz": 0.01}), "r.toml")  # d0 = 1 m would be in the near field
+
+
+def test_range_m_sets_the_power_that_puts_a_states_per_at_one_half_there(field1_doc):
+    """``range_m`` in place of ``tx_power_dbm``: the median link's PER for a typical state is 0.5
+    at that distance, whatever the exponent or the error model; the power is the one a file that
+    gave it would read; the two together, an unreachable power or a table that never crosses 0.5
+    are one-line errors naming the key."""
+    from common.radio import typical_state_bytes
+
+    n = typical_state_bytes()
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        radio = {"range_m": float(rng.uniform(5, 80)), "path_loss_exponent": float(rng.uniform(2, 4))}
+        s = parse_scenario(_doc(field1_doc, radio), "r.toml")
+        assert s.radio.at(radio["range_m"], n)["per"] == pytest.approx(0.5, abs=1e-9)
+        given = parse_scenario(_doc(field1_doc, {"tx_power_dbm": s.radio.tx_power_dbm,
+                                                 "path_loss_exponent": radio["path_loss_exponent"]}), "r.toml")
+        assert given.radio.at(33.0, n) == s.radio.at(33.0, n)
+        again = parse_scenario(json.loads(json.dumps({**s.resolved(), "name": "again"})), "again.toml")
+        assert again.radio == s.radio  # the resolved scenario keeps range_m, not the power
+    table = {"error_model": "table", "table": [[0, 1.0], [10, 0.8], [20, 0.2], [30, 0.0]], "range_m": 40.0}
+    s = parse_scenario(_doc(field1_doc, table), "r.toml")
+    assert s.radio.at(40.0, n)["snr_db"] == pytest.approx(15.0, abs=1e-9)  # 0.5 is halfway from 0.8 to 0.2
+    for radio, says in (({"range_m": 30.0, "tx_power_dbm": 0.0}, "not both"),
+                        ({"range_m": 1e6, "path_loss_exponent": 8.0}, "transmit power"),
+                        ({"error_model": "table", "table": [[0, 0.4], [10, 0.1]], "range_m": 30.0}, "never crosses")):
+        with pytest.raises(ScenarioError) as err:
+            parse_scenario(_doc(field1_doc, radio), "r.toml")
+        assert str(err.value).startswith("r.toml: network.radio.range_m: ") and says in str(err.value), str(err.value)

@@ -174,21 +174,14 @@ def _add_bound(subparsers) -> None:
     p.set_defaults(func=cmd_bound)
 
 
-def typical_state_bytes() -> int:
-    """The encoded size of an agent's state with every field set: what most agent-to-agent
-    messages are (``triseek radio``'s default frame)."""
-    from common import messages
-
-    return len(messages.encode(messages.State("1", 123456, 12345, 1234.5, (101.234567, -55.123456), 0.987654321,
-                                              (0.0123456789, -0.0234567891), 1234.5, (0.123456, -0.654321))))
-
-
 def cmd_radio(args) -> int:
     scenario = load(args.scenario)
     if scenario.radio is None:
         raise ScenarioError(scenario.path, "network.radio", "missing: this scenario's links have no radio model "
                                                            "(add a [network.radio] table, docs/radio.md)")
     radio = scenario.radio
+    from common.radio import typical_state_bytes
+
     payload = typical_state_bytes() if args.bytes is None else args.bytes
     result = {"scenario": scenario.name, **radio.at(args.distance, payload), "payload_bytes": payload,
               "overhead_bytes": radio.overhead_bytes, "error_model": radio.error_model,
