@@ -179,7 +179,7 @@ def test_a_radio_link_that_delivers_nothing_still_has_its_row(tmp_path):
     from tests.conftest import ROOT
 
     deaf = with_overrides(load_scenario(ROOT / "deploy" / "scenarios" / "radio-wide.toml"),
-                          {"network.radio.tx_power_dbm": -30.0, "run.duration": 3.0})
+                          {"network.radio.range_m": 5.0, "run.duration": 3.0})
     run_inproc(deaf, trace=tmp_path / "deaf.mcap")
     rev = review(tmp_path / "deaf.mcap")
     for a in "012":
@@ -191,7 +191,7 @@ def test_a_radio_link_that_delivers_nothing_still_has_its_row(tmp_path):
 
 
 def test_a_radio_run_loses_what_the_model_says_and_is_the_same_in_both_worlds(tmp_path):
-    """radio-wide, its formation held at ~30 m (a state's PER ~0.13): on every agent link the
+    """radio-wide, its formation held at ~30 m (a state's PER ~0.155): on every agent link the
     states lost are within the 99 % interval of the model's count (a sum of Bernoulli trials,
     one per state, at the PER of where its robots were), in-process and on the lockstep clock,
     whose runs are the same bit for bit; the trace's radio view has each link at each step."""
