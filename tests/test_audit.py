@@ -60,3 +60,19 @@ def test_failed_measurements_are_shortfalls_and_a_planned_crash_sends_no_diag(cl
     failed = {a: tr.diags[a]["field_failures"] for a in "012"}
     assert all(n > 0 for n in failed.values())
     assert short == [f"agent {a} could not measure {failed[a]} times (field queries failed)" for a in "012"]
+
+
+def test_on_the_wall_a_failed_measurement_the_plan_cannot_explain_is_the_hosts(clean):
+    """A wall-clock run whose plan touches no field query: its failed measurements are replies
+    after their deadline, which the shortfall lays at the host's door; with a fault on an agent's
+    field link, or in virtual time, it says only that they failed."""
+    sc, tr, doc = clean
+    tr = copy.copy(tr)
+    tr.diags = {r: ({**d, "field_failures": 2} if r == "1" else d) for r, d in tr.diags.items()}
+    plain = "agent 1 could not measure 2 times (field queries failed)"
+    assert audit.shortfalls(tr, sc) == [plain]  # in virtual time every failure is the plan's
+    [host] = audit.shortfalls(tr, sc, on_the_wall=True)
+    assert host.startswith(plain[:-1]) and "the run measured the host" in host
+    faulted = copy.deepcopy(doc)
+    faulted["faults"] = {"links": [{"from": "field", "to": "1", "delay": 0.05}]}
+    assert audit.shortfalls(tr, parse_scenario(faulted), on_the_wall=True) == [plain]

@@ -224,9 +224,10 @@ def test_router_and_clients_each_in_their_own_namespace(tmp_path):
     # and while other tests' lockstep runs keep both cores busy with real-time processes, the
     # kernel gives the starved ordinary ones 50 ms of each second ahead of every SCHED_FIFO
     # process, this run's too (docs/testing.md, *Failures seen*)
-    host_only = (summary["status"] == "degraded" and len(summary["reasons"]) == 1
-                 and "missed their deadline beyond the 0 the fault plan explains" in summary["reasons"][0]
-                 and "the run measured the host" in summary["reasons"][0])
+    # (or a field reply after its deadline, which the judge likewise lays at the host's door: this
+    # plan faults no query)
+    host_only = (summary["status"] == "degraded"
+                 and all("the run measured the host" in why for why in summary["reasons"]))
     assert (summary["status"] == "ok" or host_only) and summary["steps"] == 30, summary
     links = summary["netem"]["links"]
     assert {"0->router", "router->1", "field->router"} <= set(links)

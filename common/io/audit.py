@@ -39,17 +39,28 @@ def missing(tr: TraceContents, scenario: Scenario) -> list[str]:
     return out
 
 
-def shortfalls(tr: TraceContents, scenario: Scenario) -> list[str]:
-    """What the agents could not do, from their diags: failed measurements, steps not made."""
+def shortfalls(tr: TraceContents, scenario: Scenario, on_the_wall: bool = False) -> list[str]:
+    """What the agents could not do, from their diags: failed measurements, steps not made.
+
+    ``on_the_wall``: the run's processes followed the wall clock; a failed measurement of an agent
+    whose queries the fault plan touches nowhere (no fault on its field links, no pause or crash
+    of the field service) is then a reply after its step's deadline -- the host's doing -- and
+    said so."""
+    from common.io.netem import LinkLayer
+
     out = []
     crashed = scenario.faults.crashed
+    plan = LinkLayer(scenario.faults, scenario.run.seed)  # the plan's faults, whoever applies them
     n_steps = int(round(scenario.run.duration / scenario.run.dt))
     for r, d in sorted(tr.diags.items()):
         if not (roster.is_agent(r) and isinstance(d, dict)):
             continue
         failed, steps = d.get("field_failures"), d.get("steps")
         if type(failed) is int and failed > 0:
-            out.append(f"{roster.name(r)} could not measure {failed} times (field queries failed)")
+            host = on_the_wall and not plan.touches_queries(r)
+            out.append(f"{roster.name(r)} could not measure {failed} times (field queries failed"
+                       + ("; the fault plan touches none of them: replies after their step's deadline, the run "
+                          "measured the host)" if host else ")"))
         if r not in crashed and type(steps) is int and steps < n_steps:
             out.append(f"{roster.name(r)} made {steps} of its {n_steps} steps")
     return out

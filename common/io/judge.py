@@ -248,7 +248,7 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
         lacks = audit.missing(tr, scenario)
         if lacks:
             worse("degraded", "trace incomplete: " + "; ".join(lacks))
-    for short in audit.shortfalls(tr, scenario):
+    for short in audit.shortfalls(tr, scenario, on_the_wall=scenario.run.clock == "wall" and engine != "inproc"):
         worse("degraded", short)
     for role, d in sorted(agents.items()):
         n, c, b = d.get("implausible") or 0, d.get("conflicts") or 0, d.get("bad_messages") or 0
