@@ -64,6 +64,14 @@ def _started(out: Path) -> bool:
     return all(p.exists() and "started (" in p.read_text() for p in logs)
 
 
+def _leader_recorded(out: Path) -> bool:
+    """The growing trace of the run in ``out`` holds a state of the leader."""
+    try:
+        return len(read_trace(out / "trace.mcap").states.get("0", {})) > 0
+    except Exception:  # noqa: BLE001 -- not there yet, or its first chunk still being written
+        return False
+
+
 def _ports(pids) -> set[int]:
     """The ports the processes were told to listen on (their command lines)."""
     ports = set()
@@ -128,6 +136,9 @@ def _signalled_case(tmp: Path, role: str, sig: str) -> dict:
             wait_for(lambda: (out / "processes.json").exists(), 60, "the launcher's first child")
         else:
             wait_for(lambda: _started(out), 60, "the agents' start")
+            if not over:  # the run's trace holds a leader state before the fault (on a slow host
+                # 0.3 s after the agents' start it once held none: docs/testing.md, *Failures seen*)
+                wait_for(lambda: _leader_recorded(out), 60, "a leader state in the trace")
             time.sleep(act_after)
         pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
         ports = _ports(pids.values())
