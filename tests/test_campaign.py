@@ -31,6 +31,7 @@ from common.io.transport import LEASE_ENV
 from common.scenario import load_scenario
 from deploy.run.launcher import remove_stale_keystores
 from tests.conftest import ROOT, TRISEEK, promptly
+from tests.stress.midrun_poll import _leader_states
 from tests.zenoh_util import kill_run, still_running, wait_for
 
 #: Simulated s of a case's run, and wall s from the agents' start to the fault. The run's
@@ -62,14 +63,6 @@ OVER_THE_END_DURATION, OVER_THE_END_STOP_S = 100.0, 16.0
 def _started(out: Path) -> bool:
     logs = [out / f"agent{i}.log" for i in "012"]
     return all(p.exists() and "started (" in p.read_text() for p in logs)
-
-
-def _leader_recorded(out: Path) -> bool:
-    """The growing trace of the run in ``out`` holds a state of the leader."""
-    try:
-        return len(read_trace(out / "trace.mcap").states.get("0", {})) > 0
-    except Exception:  # noqa: BLE001 -- not there yet, or its first chunk still being written
-        return False
 
 
 def _ports(pids) -> set[int]:
@@ -138,7 +131,7 @@ def _signalled_case(tmp: Path, role: str, sig: str) -> dict:
             wait_for(lambda: _started(out), 60, "the agents' start")
             if not over:  # the run's trace holds a leader state before the fault (on a slow host
                 # 0.3 s after the agents' start it once held none: docs/testing.md, *Failures seen*)
-                wait_for(lambda: _leader_recorded(out), 60, "a leader state in the trace")
+                wait_for(lambda: _leader_states(out / "trace.mcap")[0], 60, "a leader state in the trace")
             time.sleep(act_after)
         pids = {p["role"]: p["pid"] for p in json.loads((out / "processes.json").read_text())}
         ports = _ports(pids.values())
