@@ -47,23 +47,12 @@ D0_M = 1.0
 #: LLC/SNAP (8), IPv4 (20), TCP with the timestamp option (32) and Zenoh's frame and message
 #: header (about 8).
 DEFAULT_OVERHEAD_BYTES = 96
+#: The part of those headers below IP (802.11 MAC header and FCS, LLC/SNAP): what the packet
+#: plane adds to an IP packet's length to make its frame (the packet carries the rest itself).
+LINK_LAYER_BYTES = 36
 #: Random cosines summed for the shadowing field (its marginal is Gaussian to within a few %).
 SHADOWING_FEATURES = 64
 ERROR_MODELS = ("bpsk", "table")
-#: Why a run of a scenario with ``[network.radio]`` and packet emulation is refused: the
-#: application applies the model, the packet-level emulator does not yet.
-NOT_APPLIED = ("the radio model is applied by the application (emulation = \"app\"), not yet by the packet-level "
-               "emulator: use emulation = \"app\", or remove [network.radio]")
-
-
-def refusal(scenario, emulation: str | None = None) -> str | None:
-    """Why a run of ``scenario`` (with ``emulation`` in place of its own, when given) is refused
-    for its radio (``file: network.radio: ...``), or ``None``."""
-    if scenario.radio is None or (emulation or scenario.emulation) == "app":
-        return None
-    return f"{scenario.path}: network.radio: {NOT_APPLIED}"
-
-
 MODELS = ("log-distance",)
 
 #: ``(default, low, high, unit)`` of each number of ``[network.radio]``.
@@ -135,9 +124,13 @@ class Radio:
 
     def per_at_snr(self, snr_db: float, payload_bytes: int) -> float:
         """The packet error rate of a message of ``payload_bytes`` (the overhead is added here)."""
+        return self.per_of_frame(snr_db, payload_bytes + self.overhead_bytes)
+
+    def per_of_frame(self, snr_db: float, frame_bytes: int) -> float:
+        """The packet error rate of a frame of ``frame_bytes``, headers and all."""
         if self.error_model == "table":
             return _interpolate(self.table, snr_db)
-        bits = 8 * (payload_bytes + self.overhead_bytes)
+        bits = 8 * frame_bytes
         ber = bpsk_ber(snr_db)
         return 1.0 if ber >= 1.0 else -math.expm1(bits * math.log1p(-ber))
 
@@ -302,14 +295,23 @@ class RadioLinks:
         snr = self.radio.snr_db(d, self.shadowing.db(a, b))
         return d, snr, self.radio.per_at_snr(snr, nbytes)
 
-    def _uniform(self, src: str, dst: str, seq: int) -> float:
+    def uniform(self, src: str, dst: str, seq: int) -> float:
+        """Link ``src -> dst``'s uniform for message (or packet) ``seq``: a message is lost when
+        it is below the link's PER."""
         b, i = divmod(seq, BLOCK)
         block = self._blocks.get((src, dst, b))
         if block is None:
             key = [self.seed, zlib.crc32(b"radio"), zlib.crc32(src.encode()), zlib.crc32(dst.encode()), b]
             block = self._blocks[(src, dst, b)] = np.random.default_rng(key).random(BLOCK)
+            self._blocks.pop((src, dst, b - 2), None)  # a long run's memory stays flat (a block is its key's)
         return float(block[i])
 
     def lost(self, src: str, dst: str, seq: int, a, b, nbytes: int) -> bool:
         """Whether message ``seq`` of ``nbytes`` from ``src`` at ``a`` to ``dst`` at ``b`` is lost."""
-        return self._uniform(src, dst, seq) < self.state(a, b, nbytes)[2]
+        return self.uniform(src, dst, seq) < self.state(a, b, nbytes)[2]
+
+    def packet_per(self, a, b, packet_bytes: int) -> float:
+        """The PER of an IP packet of ``packet_bytes`` between robots at ``a`` and ``b`` (the
+        packet plane: its frame is the packet and :data:`LINK_LAYER_BYTES`)."""
+        d = math.hypot(a[0] - b[0], a[1] - b[1])
+        return self.radio.per_of_frame(self.radio.snr_db(d, self.shadowing.db(a, b)), packet_bytes + LINK_LAYER_BYTES)

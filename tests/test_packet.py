@@ -86,6 +86,46 @@ def test_the_kth_packet_on_a_link_meets_the_same_fate_for_a_seed():
     assert 0.2 < 1 - len(runs[0]) / 400 < 0.4  # Bernoulli 0.3
 
 
+def test_the_radio_loses_the_kth_packet_by_its_uniform_and_the_positions_it_was_told():
+    """On a radio link the k-th packet is lost when the radio's uniform for k is below the PER
+    of the two robots' last told positions for a frame of the packet and its link-layer headers;
+    the link's other faults still decide first, from their own draws, and the counters carry the
+    model's expected count and the positions' age."""
+    from common.radio import LINK_LAYER_BYTES, Radio, RadioLinks
+
+    radio = RadioLinks(Radio(tx_power_dbm=-1.0), 5)
+    emu, pairs, addrs = _emulator(LinkSpec("0", "1", loss=0.2), 5)
+    plain, plain_pairs, _ = _emulator(LinkSpec("0", "1", loss=0.2), 5)
+    try:
+        emu.radio, emu.links[("0", "1")].radio = radio, True
+        emu.positions = {"0": (0.0, (0.0, 0.0)), "1": (0.0, (30.0, 0.0))}
+        expected, pers, got_through, t0 = [], [], [], time.monotonic()
+        for n in range(600):
+            if n == 300:
+                emu.learn("1", 1.0, (28.0, 0.0))  # the robot came nearer: its links lose less
+                emu.learn("1", 0.5, (40.0, 0.0))  # an older position than the one held: ignored
+            pkt = _ipv4(addrs["0"], addrs["1"], n) + bytes(200)  # a state's size
+            emu._forward("0", pkt, t0)
+            plain._forward("0", pkt, t0)
+            per = radio.packet_per((0.0, 0.0), (30.0 if n < 300 else 28.0, 0.0), len(pkt))
+            assert per == Radio(tx_power_dbm=-1.0).per_of_frame(
+                radio.radio.snr_db(30.0 if n < 300 else 28.0), len(pkt) + LINK_LAYER_BYTES)
+            if n in set(_delivered(plain_pairs, "1")):  # the plan's loss let it through
+                pers.append(per)
+                if radio.uniform("0", "1", n) >= per:
+                    expected.append(n)
+            got_through += _delivered(pairs, "1")  # (drained as it goes: a full socket would block)
+        assert got_through == expected
+        got = emu.links[("0", "1")].stats(time.monotonic())
+        assert got["radio_packets"] == len(pers) and got["radio_lost"] == len(pers) - len(expected)
+        assert got["radio_lost_expected"] == pytest.approx(sum(pers)) and 0.05 < got["radio_per"] < 0.4, got
+        assert got["lost"] == 600 - len(pers)  # the plan's own losses, counted apart
+        assert got["radio_age_max_ms"] >= 0.0
+    finally:
+        _close(pairs)
+        _close(plain_pairs)
+
+
 def test_delayed_packets_wait_and_a_rate_limit_drops_beyond_its_queue():
     emu, pairs, addrs = _emulator(LinkSpec("0", "1", delay=0.2, rate_kbit=80.0, queue=5), 1)
     try:
@@ -209,6 +249,55 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
     assert 0.03 < loss < 0.25, loss  # ~10 % of the packets, i.e. of the (one-packet) states
     delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
     assert 0.045 < delays[len(delays) // 2] < 0.08  # near 50 ms: nothing retransmitted
+
+
+def _radio_packet_scenario(tmp_path: Path) -> Path:
+    """radio-wide in packet mode, real time, 10 s, its radio a measured-style table (PER 1 at
+    5 dB to 0 at 15 dB, 0.5 at 38 m: ~0.19 at the formation's 30 m) -- a PER of the distance
+    alone, whatever a packet's size, which this test can then compute from the trace."""
+    import tomllib
+
+    from common.scenario import to_toml
+
+    doc = tomllib.loads((ROOT / "deploy" / "scenarios" / "radio-wide.toml").read_text())
+    doc["name"], doc["network"]["emulation"] = "radio-packet", "packet"
+    doc["network"]["radio"].update({"error_model": "table", "table": [[5.0, 1.0], [15.0, 0.0]], "range_m": 38.0})
+    doc["run"].update({"clock": "wall", "time_scale": 1.0, "duration": 10.0})
+    path = tmp_path / "radio-packet.toml"
+    path.write_text(to_toml(doc))
+    return path
+
+
+@pytest.mark.root
+@pytest.mark.packet
+@pytest.mark.xdist_group(PACKET_GROUP)
+def test_the_packet_plane_radio_loses_what_the_model_says_of_where_the_robots_are(tmp_path, capsys):
+    """The link emulator learns the robots' positions from their states (relayed by the
+    launcher) and loses each packet between two agents by the model: on every agent link the
+    packets lost are within the 99 % interval of the model's count, the model's mean PER is the
+    one this test computes from the trace's positions, and the positions it used were about a
+    step old."""
+    from common.scenario import load_scenario
+    from common.views import RADIO_LINKS
+    from tests.conftest import triseek_main
+
+    _needs_root()
+    path = _radio_packet_scenario(tmp_path)
+    summary, out = _run(tmp_path, "radio", str(path))
+    assert summary["status"] == "ok" and summary["emulation"] == "packet", summary["reasons"]
+    scenario, tr = load_scenario(path), read_trace(out / "trace.mcap")
+    rows = {r: tr.steps[r].columns() for r in "012"}
+    for a, b in RADIO_LINKS:
+        got = summary["netem"]["links"][f"{a}->{b}"]
+        assert got["radio_packets"] >= 150 and got["lost"] == 0, got  # (the plan faults nothing else)
+        assert abs(got["radio_lost"] - got["radio_lost_expected"]) <= 2.576 * got["radio_lost_sd"], got
+        n = min(rows[a]["step"].size, rows[b]["step"].size)
+        d = np.hypot(rows[a]["x"][:n] - rows[b]["x"][:n], rows[a]["y"][:n] - rows[b]["y"][:n])
+        per = np.mean([scenario.radio.per_of_frame(scenario.radio.snr_db(float(x)), 0) for x in d])
+        assert 0.1 < per < 0.3 and abs(got["radio_per"] - per) < 0.02, (got, per)
+        assert got["radio_age_p50_ms"] <= 2e3 * scenario.run.dt, got  # the last step's position, or the one before
+    code, text, err = triseek_main(capsys, "review", str(out / "trace.mcap"))
+    assert code == 0 and "radio link" in text and "position age" in text, err
 
 
 @pytest.mark.root

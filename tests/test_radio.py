@@ -124,22 +124,17 @@ def test_triseek_radio_prints_the_models_numbers_and_plots(field1_doc, tmp_path,
     assert code == 2 and "--distance" in err
 
 
-def test_a_packet_run_of_a_radio_scenario_is_refused_in_one_line(field1_doc, tmp_path, capsys):
-    """The application applies the radio; the packet-level emulator does not yet."""
+def test_a_packet_run_of_a_radio_scenario_through_a_router_is_refused_in_one_line(field1_doc, tmp_path, capsys):
+    """The packet plane's radio is between two robots: through a router, which is none, every
+    packet would cross a link the model cannot place."""
     doc = _doc(field1_doc, {})
     doc["network"]["emulation"], doc["run"]["clock"] = "packet", "wall"
     path = tmp_path / "r.toml"
     path.write_text(to_toml(doc))
-    code, _out, err = triseek_main(capsys, "run", str(path), "--duration", "1", "--out", str(tmp_path / "run"))
-    assert code == 2 and f"{path}" in err and "network.radio" in err and not (tmp_path / "run").exists()
-    (tmp_path / "app.toml").write_text(to_toml(_doc(field1_doc, {})))
-    sweep = tmp_path / "s.toml"
-    sweep.write_text('name = "s"\nbase = "app.toml"\nseeds = [1]\nestimators = ["latest"]\n[grid]\ndelay = [0.0]\n'
-                     'loss = [0.0]\n[run]\nduration = 2.0\n')
-    code, _out, err = triseek_main(capsys, "sweep", str(sweep), "--engine", "zenoh", "--emulation", "packet",
-                                   "--out", str(tmp_path / "out"))
-    assert code == 2 and len(err.strip().splitlines()) == 1 and "network.radio" in err and str(sweep) in err, err
-    assert not (tmp_path / "out").exists()
+    code, _out, err = triseek_main(capsys, "run", str(path), "--layout", "router", "--duration", "1",
+                                   "--out", str(tmp_path / "run"))
+    assert code == 2 and len(err.strip().splitlines()) == 1 and f"{path}" in err and ": network.radio: " in err, err
+    assert "peer layout" in err and not (tmp_path / "run").exists()
 
 
 def test_the_radio_loses_by_the_positions_and_leaves_the_other_faults_decisions_alone():
@@ -162,7 +157,7 @@ def test_the_radio_loses_by_the_positions_and_leaves_the_other_faults_decisions_
                                                (0.0, 0.0)))
         gone = layer.radio_lost("0", "1", seq, state, lambda t: (0.0, 0.0))  # the receiver stays at the origin
         per = model.state((near, 0.0), (0.0, 0.0), len(state))[2]
-        assert gone == (model._uniform("0", "1", seq) < per)
+        assert gone == (model.uniform("0", "1", seq) < per)
         assert layer.fates("0", "1", seq, seq * 0.1) == plain.fates("0", "1", seq, seq * 0.1)
         lost += gone
     assert 0.1 * 2000 < lost < 0.3 * 2000  # the mean PER of those distances is ~0.19
@@ -256,3 +251,26 @@ def test_range_m_sets_the_power_that_puts_a_states_per_at_one_half_there(field1_
         with pytest.raises(ScenarioError) as err:
             parse_scenario(_doc(field1_doc, radio), "r.toml")
         assert str(err.value).startswith("r.toml: network.radio.range_m: ") and says in str(err.value), str(err.value)
+
+
+def test_a_wall_clock_radio_run_loses_what_the_model_says(tmp_path):
+    """The application plane's radio on the wall clock (the same code as in the other worlds,
+    with real deliveries): radio-wide for 20 simulated s at its time scale, on every agent link
+    the states lost within the 99 % interval of the model's count, and the deadline misses its
+    losses cause counted as the plan's (an in-process run of the scenario), not the host's."""
+    from common.views import RADIO_LINKS
+    from tests.conftest import triseek_run
+
+    code, stdout, stderr = triseek_run(tmp_path / "run", "radio-wide", "--clock", "wall", "--duration", "20")
+    assert code == 0, stderr
+    summary = json.loads(stdout)
+    # ok, or degraded by the host alone (a wall-clock run has a miss budget: docs/testing.md)
+    host_only = (summary["status"] == "degraded"
+                 and all("the run measured the host" in why for why in summary["reasons"]))
+    assert summary["status"] == "ok" or host_only, summary["reasons"]
+    # a lost state is a wait to the deadline: the misses the radio causes are the plan's, not the host's
+    assert summary["misses_explained"] > 0 and summary["deadline_misses"] >= summary["misses_explained"], summary
+    for a, b in RADIO_LINKS:
+        got = summary["links"][f"{a}->{b}"]
+        assert got["radio_messages"] >= 190 and 0.05 < got["radio_per"] < 0.3, got
+        assert abs(got["lost"] - got["radio_lost_expected"]) <= 2.576 * got["radio_lost_sd"], got

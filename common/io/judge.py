@@ -277,9 +277,11 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
 
     # the host, on the wall clock: a miss the plan does not explain is the host's, not the network's
     explained = None
-    packet_faults = scenario.emulation == "packet" and bool(scenario.faults.links or scenario.faults.partitions)
+    packet_faults = scenario.emulation == "packet" and bool(scenario.faults.links or scenario.faults.partitions
+                                                            or scenario.radio is not None)
     if scenario.run.clock == "wall" and engine != "inproc" and not packet_faults and steps and misses is not None:
-        explained = planned_misses if planned_misses is not None else 0 if scenario.faults.empty else None
+        clean = scenario.faults.empty and scenario.radio is None
+        explained = planned_misses if planned_misses is not None else 0 if clean else None
         if explained is None:
             explained = 0
             worse("degraded", "the launcher did not say how many deadline misses the fault plan explains: the "
@@ -418,10 +420,12 @@ def _packets(tr: TraceContents, findings: list[str]) -> dict | None:
     stats = tr.netem
     if stats is None:
         return None
-    counters = ("packets", "lost", "partitioned", "queue_drops", "duplicated")
+    counters = ("packets", "lost", "partitioned", "queue_drops", "duplicated", "radio_packets", "radio_lost")
+    numbers = ("delay_p50_ms", "delay_p99_ms", "delay_max_ms", "radio_per", "radio_age_p50_ms", "radio_age_max_ms")
     for name, c in stats.get("links", {}).items():
         if not (all(_count(c.get(k, 0)) for k in counters)
-                and all(c.get(k) is None or _number(c.get(k)) for k in ("delay_p50_ms", "delay_p99_ms", "delay_max_ms"))):
+                and all(c.get(k) is None or _number(c.get(k)) for k in numbers)
+                and ("radio_packets" not in c or all(_number(c.get(k)) for k in ("radio_lost_expected", "radio_lost_sd")))):
             findings.append(f"the link emulator's counters for {name[:40]!r} are not counts: none of its counters shown")
             return None
     try:

@@ -157,7 +157,6 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
         ``code`` is 0 on success, else the exit code to return (2: bad scenario, 1: no
         session), with the reason already logged; ``session`` is ``None`` when not connected.
     """
-    from common.radio import refusal
     from common.scenario import ScenarioError, load_scenario
 
     die_with_parent()
@@ -167,9 +166,6 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
         scenario = load_scenario(scenario_path)
     except ScenarioError as err:
         log.error("%s", err)
-        return log, stop, None, None, 2
-    if why := refusal(scenario):  # a process started by hand, past the launcher's refusals
-        log.error("%s", why)
         return log, stop, None, None, 2
     if (realtime and scenario.run.clock == "wall") or scenario.run.clock == "lockstep":
         # before the session: Zenoh's threads, which run the callbacks, inherit it. On the

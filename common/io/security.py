@@ -163,7 +163,9 @@ def access_control(run_id: str, zids: dict[str, str], subject_key: str = "cert_c
                "query": [keys.field_sample(run_id)]} for a in roster.AGENTS},
         roster.FIELD: {"declare_subscriber": [keys.control(run_id)]},
         roster.RECORDER: {"declare_subscriber": [f"{root}/**"]},
-        roster.LAUNCHER: {"declare_subscriber": [keys.state(run_id, roster.LEADER), keys.all_clock_done(run_id)]},
+        # (every agent's state: in a packet run with a radio it relays their positions to the
+        # link emulator, deploy/run/launcher.py)
+        roster.LAUNCHER: {"declare_subscriber": [keys.all_states(run_id), keys.all_clock_done(run_id)]},
     }
     for key, (role, how) in keys.publications(run_id).items():
         for message in _PUBLISHED_WITH[how]:

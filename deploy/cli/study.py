@@ -22,11 +22,6 @@ def cmd_sweep(args) -> int:
     except ValueError as err:
         raise UsageError(str(err)) from None
     sweep = load_sweep(args.sweep, max_points=None if args.force else MAX_POINTS)
-    from common.radio import refusal
-
-    # (its points are the base's, with axes that never add a radio; in-process, links are the app's)
-    if args.engine == "zenoh" and (why := refusal(sweep.base, args.emulation)):
-        raise UsageError(f"{args.sweep}: base {why}")
     if args.cluster is not None and args.engine == "zenoh":
         raise UsageError("--cluster runs in-process points (--engine zenoh runs six processes a point, on this host)")
     if args.jobs > 1 and args.engine == "zenoh":

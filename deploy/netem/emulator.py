@@ -104,6 +104,11 @@ class LinkState:
     duplicated: int = 0
     unfaulted: int = 0  # before the start
     write_drops: int = 0  # the destination device's queue was full
+    radio: bool = False  # a radio link (between two agents, with [network.radio])
+    radio_lost: int = 0
+    radio_per_sum: float = 0.0  # the model's PER summed over the packets it decided
+    radio_var_sum: float = 0.0  # and PER (1 - PER): the variance of the count it loses
+    radio_age: "DelayHistogram" = field(default_factory=lambda: DelayHistogram())  # of the positions used, s
     busy_until: float = 0.0
     in_queue: deque = field(default_factory=deque)  # transmission finish times not yet passed
     delays: "DelayHistogram" = field(default_factory=lambda: DelayHistogram())
@@ -112,11 +117,19 @@ class LinkState:
         while self.in_queue and self.in_queue[0] <= now:
             self.in_queue.popleft()
         d = self.delays
-        return {"packets": self.packets, "bytes": self.bytes, "delivered": self.delivered, "lost": self.lost,
-                "partitioned": self.partitioned, "queue_drops": self.queue_drops, "duplicated": self.duplicated,
-                "unfaulted": self.unfaulted, "write_drops": self.write_drops, "queued": len(self.in_queue),
-                "delay_p50_ms": d.quantile_ms(0.5), "delay_p99_ms": d.quantile_ms(0.99),
-                "delay_max_ms": None if d.n == 0 else round(d.max_s * 1e3, 3)}
+        out = {"packets": self.packets, "bytes": self.bytes, "delivered": self.delivered, "lost": self.lost,
+               "partitioned": self.partitioned, "queue_drops": self.queue_drops, "duplicated": self.duplicated,
+               "unfaulted": self.unfaulted, "write_drops": self.write_drops, "queued": len(self.in_queue),
+               "delay_p50_ms": d.quantile_ms(0.5), "delay_p99_ms": d.quantile_ms(0.99),
+               "delay_max_ms": None if d.n == 0 else round(d.max_s * 1e3, 3)}
+        if self.radio:
+            age = self.radio_age
+            out.update({"radio_packets": age.n, "radio_lost": self.radio_lost,
+                        "radio_per": self.radio_per_sum / age.n if age.n else None,
+                        "radio_lost_expected": self.radio_per_sum, "radio_lost_sd": math.sqrt(self.radio_var_sum),
+                        "radio_age_p50_ms": age.quantile_ms(0.5),
+                        "radio_age_max_ms": None if age.n == 0 else round(age.max_s * 1e3, 3)})
+        return out
 
 
 class Emulator:
@@ -134,11 +147,20 @@ class Emulator:
         The run's; the emulator's times come from a :class:`~common.io.clock.WallClock`.
     out : file
         Where its counters are written, one JSON line each.
+    radio : RadioLinks, optional
+        The run's radio (:mod:`common.radio`): it loses packets on the links marked ``radio``,
+        by the robots' positions (:meth:`learn`, from ``positions`` at the start).
+    positions : dict, optional
+        Agent role -> its position at t = 0 (the scenario's start).
     """
 
     def __init__(self, devices: dict[str, int], addresses: dict[str, str], links: dict[tuple[str, str], LinkState],
-                 time_scale: float, out=sys.stdout):
+                 time_scale: float, out=sys.stdout, radio=None, positions: dict | None = None):
         self.devices, self.time_scale, self.out = devices, time_scale, out
+        self.radio = radio
+        # role -> (the simulated time of the position, (x, y)): replaced whole, so a reader on
+        # another thread sees one position or the next, never half of each
+        self.positions = {role: (0.0, tuple(xy)) for role, xy in (positions or {}).items()}
         self.by_fd = {fd: role for role, fd in devices.items()}
         self.by_addr = {socket.inet_aton(a): role for role, a in addresses.items()}
         self.links = links
@@ -168,6 +190,12 @@ class Emulator:
         except OSError:
             pass
 
+    def learn(self, role: str, stamp: float, xy) -> None:
+        """Agent ``role`` was at ``xy`` at simulated time ``stamp`` (its state, relayed by the launcher)."""
+        held = self.positions.get(role)
+        if held is None or stamp >= held[0]:
+            self.positions[role] = (float(stamp), (float(xy[0]), float(xy[1])))
+
     def link(self, src: str, dst: str) -> LinkState:
         ls = self.links.get((src, dst))
         if ls is None:
@@ -188,7 +216,7 @@ class Emulator:
         ls.bytes += len(pkt)
         fd = self.devices[dst]
         clock = self.clock
-        if clock is None or ls.faults is None and not ls.rate_bytes_s:
+        if clock is None or ls.faults is None and not ls.rate_bytes_s and not ls.radio:
             if clock is None:
                 ls.unfaulted += 1
             self._send(fd, pkt, ls, now, now)
@@ -215,6 +243,8 @@ class Emulator:
             depart = max(now, ls.busy_until) + len(pkt) / ls.rate_bytes_s
             ls.busy_until = depart
             ls.in_queue.append(depart)
+        if ls.radio and self._radio_lost(ls, src, dst, k, len(pkt), t_sim):
+            return
         if len(delays) > 1:
             ls.duplicated += 1
         for d in delays:
@@ -224,6 +254,19 @@ class Emulator:
             else:
                 self._n += 1
                 heapq.heappush(self._timers, (due, self._n, fd, pkt, ls, now))
+
+    def _radio_lost(self, ls: LinkState, src: str, dst: str, k: int, nbytes: int, t_sim: float) -> bool:
+        """Whether the radio loses packet ``k`` of link ``ls`` (``nbytes`` long, at ``t_sim``):
+        its own uniform against the PER of where the two robots were last heard to be."""
+        (t_a, a), (t_b, b) = self.positions[src], self.positions[dst]
+        per = self.radio.packet_per(a, b, nbytes)
+        ls.radio_per_sum += per
+        ls.radio_var_sum += per * (1.0 - per)
+        ls.radio_age.add(max(0.0, t_sim - min(t_a, t_b)))
+        if self.radio.uniform(src, dst, k) < per:
+            ls.radio_lost += 1
+            return True
+        return False
 
     def _send(self, fd: int, pkt: bytes, ls: LinkState, sent: float, now: float) -> None:
         try:
@@ -335,8 +378,10 @@ def open_devices(nodes, prefix_len: int) -> dict[str, int]:
 
 def plan_links(scenario, roles) -> dict[tuple[str, str], LinkState]:
     """Every directed link between ``roles``, with the scenario's faults and rate limit where
-    the plan has them; the launcher's and the recorder's links are never faulted."""
+    the plan has them, and the radio between two agents where the scenario has one; the
+    launcher's and the recorder's links are never faulted."""
     from common.faults import Links
+    from common.radio import RadioLinks
 
     plan = Links(scenario.faults, scenario.run.seed)
     links = {}
@@ -348,20 +393,29 @@ def plan_links(scenario, roles) -> dict[tuple[str, str], LinkState]:
             faults = plan.get(a, b) if planned else None
             spec_ab = scenario.faults.spec(a, b) if planned else None
             rate, queue = (spec_ab.rate_kbit, spec_ab.queue) if spec_ab is not None else (0.0, 0)
-            links[(a, b)] = LinkState(f"{a}->{b}", faults, rate * 1000 / 8, queue)
+            links[(a, b)] = LinkState(f"{a}->{b}", faults, rate * 1000 / 8, queue,
+                                      radio=scenario.radio is not None and RadioLinks.covers(a, b))
     return links
 
 
 def follow_launcher(emu: Emulator, lines=None) -> threading.Event:
-    """Carry out the launcher's commands (``start T``, ``stats``, ``stop``) from ``lines`` (by
-    default stdin) on a thread of its own; stops ``emu`` on ``stop`` or when the pipe closes. The event returned is
-    set when the launcher said ``stop`` (a closed pipe means it is gone)."""
+    """Carry out the launcher's commands (``start T``, ``pos ROLE T X Y``, ``stats``, ``stop``)
+    from ``lines`` (by default stdin) on a thread of its own; stops ``emu`` on ``stop`` or when
+    the pipe closes. The event returned is set when the launcher said ``stop`` (a closed pipe
+    means it is gone)."""
     told_to_stop = threading.Event()
 
     def control() -> None:
         for line in sys.stdin if lines is None else lines:
             words = line.split()
-            if words[:1] == ["start"] and len(words) == 2:
+            if words[:1] == ["pos"] and len(words) == 5 and words[1] in emu.positions:
+                try:
+                    t, x, y = (float(w) for w in words[2:])
+                except ValueError:
+                    continue
+                if math.isfinite(t) and math.isfinite(x) and math.isfinite(y):
+                    emu.learn(words[1], t, (x, y))
+            elif words[:1] == ["start"] and len(words) == 2:
                 emu.start_at(float(words[1]))
             elif words[:1] == ["stats"]:
                 emu.want_stats = True
@@ -389,7 +443,13 @@ def serve(spec_path: str) -> int:
         return 2
     nodes = [netns.Node(**n) for n in spec["nodes"]]
     devices = open_devices(nodes, spec["prefix_len"])
-    emu = Emulator(devices, {n.role: n.address for n in nodes}, plan_links(scenario, devices), scenario.run.time_scale)
+    radio = None
+    if scenario.radio is not None:
+        from common.radio import RadioLinks
+
+        radio = RadioLinks(scenario.radio, scenario.run.seed)
+    emu = Emulator(devices, {n.role: n.address for n in nodes}, plan_links(scenario, devices), scenario.run.time_scale,
+                   radio=radio, positions={roster.agent(i): scenario.initial[i] for i in range(len(roster.AGENTS))})
 
     def on_signal(_sig, _frame):
         emu.stop()
@@ -440,6 +500,7 @@ class EmulatorProcess:
         self.final: dict | None = None
         self._ready = threading.Event()
         self._fresh = threading.Event()  # a stats line was handed on
+        self._send_lock = threading.Lock()
         self._ready_msg: dict | None = None
         with self.log_path.open("wb") as logf:
             self.proc = subprocess.Popen([sys.executable, "-u", "-m", "deploy.netem.emulator", str(self.spec_path)],
@@ -476,14 +537,19 @@ class EmulatorProcess:
                                + (": " + " | ".join(tail) if tail else "") + f" (log: {self.log_path})")
 
     def _send(self, line: str) -> None:
-        try:
-            self.proc.stdin.write(line + "\n")
-            self.proc.stdin.flush()
-        except (BrokenPipeError, ValueError, OSError):
-            pass
+        with self._send_lock:  # the launcher's thread and Zenoh's callbacks (positions) both write
+            try:
+                self.proc.stdin.write(line + "\n")
+                self.proc.stdin.flush()
+            except (BrokenPipeError, ValueError, OSError):
+                pass
 
     def start_at(self, start_wall: float) -> None:
         self._send(f"start {start_wall!r}")
+
+    def position(self, role: str, stamp: float, xy) -> None:
+        """Tell the emulator where agent ``role`` was at simulated time ``stamp`` (its radio's input)."""
+        self._send(f"pos {role} {stamp!r} {float(xy[0])!r} {float(xy[1])!r}")
 
     def snapshot(self, timeout: float) -> None:
         """Ask for a stats line now and wait (at most ``timeout`` s) until ``on_stats`` has had it."""

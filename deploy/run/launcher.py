@@ -194,6 +194,8 @@ class Launcher:
                                                 le.keystore, roster.LAUNCHER, self.auth,
                                                 LOCKSTEP_PATIENCE_S if self.scenario.run.clock == "lockstep" else None))
         self._control = control = RunControl(self._session, self.run_id)
+        if self._emulator is not None and self.scenario.radio is not None:
+            self._session.declare_subscriber(keys.all_states(self.run_id), self._relay_position)
         # the recorder first, alive (subscribed) before anyone else starts: the trace then has
         # every process's log from its first line sent over Zenoh
         sup.spawn(roster.RECORDER, "deploy.nodes.recorder",
@@ -339,6 +341,19 @@ class Launcher:
             netns.remove(nodes)
             raise
         return nodes, emulator
+
+    def _relay_position(self, sample) -> None:
+        """An agent's state: where it was, to the link emulator's radio (packet plane). Its link
+        to us is never faulted, so a position is as old as the state's step and its transit;
+        what is no state of the agent its key names is dropped (the ACL lets only that agent
+        publish there)."""
+        try:
+            msg = messages.decode(sample.payload.to_bytes())
+        except messages.MessageError:
+            return
+        if (isinstance(msg, messages.State) and roster.is_agent(msg.sender)
+                and str(sample.key_expr) == keys.state(self.run_id, msg.sender)):
+            self._emulator.position(msg.sender, msg.stamp, msg.position)
 
     def _publish_netem(self, stats: dict) -> None:
         """The emulator's counters, into the trace (``netem/stats``); from its reader thread."""

@@ -86,7 +86,9 @@ def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = No
     queries = {r: int(c["queries"].max()) if c["queries"].size else 0 for r, c in steps.items()}
     last = {r: int(c["step"][-1]) for r, c in steps.items() if c["step"].size}
     states = {r: (held.upto(n) if n is not None else held).steps for r, held in tr.states.items()}
-    radio = RadioLinks(scenario.radio, scenario.run.seed) if scenario is not None and scenario.radio else None
+    # (in a packet run the link emulator applies the radio, per packet, and counts it: judge._packets)
+    radio = (RadioLinks(scenario.radio, scenario.run.seed)
+             if scenario is not None and scenario.radio and scenario.emulation == "app" else None)
     links, delays = {}, {}
     for sender, receiver in sorted(by_link):
         model = None
