@@ -142,7 +142,27 @@ def test_a_formation_axis_is_oriented_as_the_file_says(tmp_path):
             assert sc.formation.tolist() == base.formation.tolist()
 
 
+def test_the_scale_axis_scales_the_formation_and_the_followers_start_together(tmp_path):
+    """``formation.scale``: the formation's rows as written and each follower's start offset from
+    the leader, times the factor -- the shape, the orientation and the start in formation kept."""
+    sweep = load_sweep(_write(tmp_path, GOOD.replace("loss = [0.5]", 'loss = [0.5]\n"formation.scale" = [1.0, 2.5]')))
+    base, seen = sweep.base, set()
+    for p in sweep.points():
+        sc = parse_scenario(sweep.scenario_doc(p, "inproc"))
+        s = p["formation.scale"]
+        seen.add(s)
+        assert np.array_equal(sc.formation_as_given, s * base.formation_as_given), (s, sc.formation_as_given)
+        assert np.allclose(sc.initial[1:] - sc.initial[0], s * (base.initial[1:] - base.initial[0]), atol=1e-12)
+        assert np.array_equal(sc.initial[0], base.initial[0]) and sc.orientation == base.orientation
+        assert np.allclose(sc.formation, s * base.formation, atol=1e-12)  # oriented as the base was
+        assert f"scale_{s:g}" in sc.name
+    assert seen == {1.0, 2.5}
+
+
 @pytest.mark.parametrize("grid,key", [
+    ('"formation.scale" = [0.0]', "grid.formation.scale"),
+    ('"formation.scale" = ["big"]', "grid.formation.scale"),
+    ('"formation.scale" = [2.0]\n"initial.x1" = [[1.0, 1.0]]', "grid.formation.scale"),
     ('"gains.k1" = [0.05, -1.0]', "grid.gains.k1"),
     ('"network.min_sine" = [1.5]', "grid.network.min_sine"),
     ('"network.nope" = [1]', "grid.network.nope"),

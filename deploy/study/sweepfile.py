@@ -11,6 +11,7 @@ A sweep file (format in README, *Sweeps*; ``deploy/sweeps/delay-loss.toml`` is s
     delay = [0.0, 2.0, 5.0, 10.0, 20.0]   # simulated s, on every link of [links]
     loss = [0.0, 0.3, 0.5, 0.7, 0.9]      # Bernoulli probability
     "network.min_sine" = [0.0, 0.3]       # any scenario key, dotted (quoted: one TOML key)
+    "formation.scale" = [0.9, 1.0, 1.1]   # the formation and the followers' start offsets, scaled
     [grid.gains]                          # or as a nested table: the axis gains.k1
     k1 = [0.05, 0.1]
     [links]
@@ -89,6 +90,13 @@ class Sweep:
             "run.duration": self.duration, "run.seed": point["seed"], "network.estimator": point["estimator"],
             "run.time_scale": self.zenoh_time_scale if engine == "zenoh" else None})
         given = {key: copy.deepcopy(point[key]) for key, _values in self.extra if key in point}
+        scale = given.pop(SCALE, None)
+        if scale is not None:  # the formation's rows as written, and where the followers start from the leader
+            x0 = self.base.initial[0]
+            given.setdefault("formation.r1", (scale * self.base.formation_as_given[0]).tolist())
+            given.setdefault("formation.r2", (scale * self.base.formation_as_given[1]).tolist())
+            for i in (1, 2):
+                given.setdefault(f"initial.x{i}", (x0 + scale * (self.base.initial[i] - x0)).tolist())
         if any(k.split(".")[0] in ("formation", "initial") for k in given):
             # resolved() pins the formation as oriented for the base's initial positions; a point
             # that moves either orients it again, as the file says
@@ -96,7 +104,8 @@ class Sweep:
                                 "r2": self.base.formation_as_given[1].tolist(), "orientation": self.base.orientation}
         override_doc(doc, given)
         doc["name"] = _fit_name(f"{self.name}-d{_safe(point['delay'])}-l{_safe(point['loss'])}-{point['estimator']}"
-                                + "".join(f"-{self._chunk(k, point[k])}" for k in given), f"-s{point['seed']}")
+                                + "".join(f"-{self._chunk(k, point[k])}" for k, _values in self.extra if k in point),
+                                f"-s{point['seed']}")
         if point["delay"] or point["loss"]:
             doc["faults"] = {"links": [{"from": a, "to": b, "delay": point["delay"],
                                         "jitter": self.jitter_fraction * point["delay"], "loss": point["loss"]}
@@ -118,6 +127,11 @@ class Sweep:
 
 ESTIMATOR = "estimator"
 FAULT_AXES = ("delay", "loss")
+#: The one axis that is no scenario key: a factor on the base's formation (its rows as written)
+#: and on its followers' start offsets from the leader, together -- the formation's size, with
+#: its shape and the robots' start in it kept.
+SCALE = "formation.scale"
+SCALE_RANGE = (1e-3, 1e3)
 NOT_AN_AXIS = {"name": "the runs are named by the sweep", "run.seed": "give the seeds as seeds = [...]",
                "faults": "link faults are the delay and loss axes on [links]"}
 
@@ -229,6 +243,10 @@ def load_sweep(path: str | Path, max_points: int | None = MAX_POINTS) -> Sweep:
             fail(f"grid.{key}", f"expected a non-empty list of values, got {values!r}")
         if any(values[i] == values[j] for i in range(len(values)) for j in range(i)):
             fail(f"grid.{key}", f"expected distinct values, got {values!r}")
+        if key == SCALE:
+            numbers(f"grid.{key}", "grid", values, *SCALE_RANGE, f"a factor in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}]")
+            if any(k in ("formation.r1", "formation.r2", "initial.x1", "initial.x2") for k, _v in entries):
+                fail(f"grid.{key}", "scales formation.r1, r2 and initial.x1, x2, which the grid also gives: keep one")
         names.append(column)
         if column != ESTIMATOR:
             extra.append((key, tuple(values)))
