@@ -378,3 +378,14 @@ def test_the_study_page_holds_the_reports_tables_of_the_committed_results():
     results = json.loads((ROOT / "deploy" / "sweeps" / "delay-compensation-results" / "results.json").read_text())
     page = (ROOT / "docs" / "degradation-study.md").read_text()
     assert report(results) in page
+
+
+def test_the_radio_page_holds_the_stretch_loss_tables_of_the_committed_results(capsys):
+    """docs/radio.md's tables and counts of the stretch-loss study are what
+    ``python -m deploy.study.radio_loop`` prints from the three committed sweeps, verbatim."""
+    from deploy.study.radio_loop import main
+
+    assert main([]) == 0
+    printed = [line for line in capsys.readouterr().out.splitlines() if line.strip()]
+    page = (ROOT / "docs" / "radio.md").read_text().splitlines()
+    assert len(printed) > 40 and [line for line in printed if line not in page] == []

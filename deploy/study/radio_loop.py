@@ -1,11 +1,14 @@
-"""The tables and the plot of docs/radio.md, *The stretch-loss loop*, from the two committed sweeps.
+"""The tables and the plot of docs/radio.md, *The stretch-loss loop*, from the three committed sweeps.
 
     python -m deploy.study.radio_loop [--plot PNG]
 
 prints, as Markdown, every cell of ``radio-loop`` at the radio range where runs leave the steady
 state, beside the ``radio-loop-fixed`` cell of the same delay and compensation whose fixed loss is
 that radio's PER at the formation's 30 m, and the counts of runs off the steady state in each
-study; ``--plot`` draws the final errors of both against the delay.
+study; then every cell of ``radio-scale`` (the formation's size as the axis, the radio's range
+fixed at 32 m) at a scale where runs leave theirs, beside the ``radio-loop`` cell whose range gives
+the same PER at the start (32 m / scale); ``--plot`` draws the final errors of the first two
+against the delay.
 """
 
 from __future__ import annotations
@@ -34,6 +37,37 @@ def per_at_side(range_m: float, exponent: float) -> float:
     """The PER of a local-mode state at the formation's side, for a radio of that range and exponent."""
     power = power_for_range(Radio(path_loss_exponent=exponent), range_m)
     return Radio(path_loss_exponent=exponent, tx_power_dbm=power).at(SIDE_M, STATE_BYTES)["per"]
+
+
+def _scale_cells() -> dict:
+    cells = defaultdict(list)
+    for r in _results("radio-scale"):
+        cells[(r["formation.scale"], r["network.radio.path_loss_exponent"], r["delay"],
+               r["network.compensation"])].append(r)
+    return cells
+
+
+def _scale_table(radio: dict) -> None:
+    """radio-scale's cells where a run leaves its steady state (the leader settles at the
+    formation's circumradius, so a scaled formation's steady state is scaled too), each beside
+    radio-loop's cell of the range that starts it at the same PER."""
+    cells = _scale_cells()
+    off = lambda s, rows: [r for r in rows if abs(r["final_error_m"] - s * STEADY_M) > OFF_M]  # noqa: E731
+    scales = sorted({k[0] for k, rows in cells.items() if off(k[0], rows)})
+    print("\n| scale | side (m) | n | PER at the side | delay (s) | compensation | final error (m) | steady (m) "
+          "| formation error (m) | radio-loop range (m) | its final error (m) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for (scale, n, delay, comp), rows in sorted(cells.items()):
+        if scale not in scales:
+            continue
+        rng = min({k[0] for k in radio}, key=lambda r: abs(r - 32.0 / scale))
+        same = radio.get((rng, n, delay, comp), [])
+        print(f"| {scale:g} | {SIDE_M * scale:.1f} | {n:g} | {per_at_side(32.0 / scale, n):.3f} | {delay:g} | {comp} "
+              f"| {_seeds(rows, 'final_error_m')} | {scale * STEADY_M:.1f} | {_seeds(rows, 'formation_error_final_m')} "
+              f"| {rng:g} | {_seeds(same, 'final_error_m')} |")
+    print(f"\nradio-scale runs more than {OFF_M:g} m from their steady state (scale x {STEADY_M:g} m): "
+          f"{sum(len(off(k[0], rows)) for k, rows in cells.items())} of {sum(len(rows) for rows in cells.values())} "
+          f"(scales {scales or 'none'}).")
 
 
 def _cells():
@@ -78,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nRuns more than {OFF_M:g} m from the steady state ({STEADY_M:g} m): "
           f"radio {sum(len(off(rows)) for rows in radio.values())} of {n_radio} (ranges {ranges or 'none'}), "
           f"fixed loss {sum(len(off(rows)) for rows in fixed.values())} of {n_fixed}.")
+    _scale_table(radio)
     if args.plot:
         _plot(radio, fixed, ranges, args.plot)
         print(f"\n{args.plot}")
