@@ -54,6 +54,12 @@ def test_bad_arguments_exit_2(capsys, args):
     assert code == 2 and err.strip()
 
 
+@pytest.mark.parametrize("snaplen", ["0", "65536", "1.5"])
+def test_a_capture_snaplen_outside_a_packet_is_a_usage_error(capsys, tmp_path, snaplen):
+    code, _out, err = triseek_main(capsys, "run", "--pcap-snaplen", snaplen, "--out", str(tmp_path / "r"))
+    assert code == 2 and "--pcap-snaplen" in err and not (tmp_path / "r").exists(), err
+
+
 @pytest.mark.parametrize("args", [
     ["--batch", "5", "--dt", "1", "--duration", "0.4"],
     ["--batch", "5", "--seed", "-1"],

@@ -199,6 +199,44 @@ def _run(tmp_path: Path, name: str, *flags: str) -> tuple[dict, Path]:
     return json.loads(stdout), out
 
 
+#: A capture's fates (the first word of each packet's comment) -> the emulator's counter of it.
+_FATE_COUNTERS = {"lost": "lost", "partitioned": "partitioned", "queue-drop": "queue_drops",
+                  "duplicated": "duplicated", "radio-lost": "radio_lost", "unfaulted": "unfaulted"}
+
+
+def _check_capture(out: Path, netem: dict, snaplen: int) -> dict:
+    """``packets.pcapng`` read by scapy: each packet on the interface of its directed link (its
+    addresses are that link's ends'), at most ``snaplen`` bytes of it, stamped in order within
+    its link, and per link as many packets of each fate as the emulator counted. Returns the
+    fate counts per link."""
+    from collections import Counter
+
+    from scapy.layers.inet import IP
+    from scapy.utils import RawPcapNgReader
+
+    address = {n["role"]: n["address"] for n in json.loads((out / "netem-spec.json").read_text())["nodes"]}
+    fates: dict[str, Counter] = {}
+    last: dict[str, float] = {}
+    for data, meta in RawPcapNgReader(str(out / "packets.pcapng")):
+        link = meta.ifname.decode()
+        src, _, dst = link.partition("->")
+        ip = IP(data)
+        assert (ip.src, ip.dst) == (address[src], address[dst]) and len(data) <= min(snaplen, meta.wirelen), link
+        stamp = ((meta.tshigh << 32) | meta.tslow) / meta.tsresol
+        assert stamp >= last.get(link, 0.0), link  # one link's packets in the order the emulator took them
+        last[link] = stamp
+        (comment,) = meta.comments
+        fates.setdefault(link, Counter())[comment.decode().split()[0]] += 1
+    assert set(fates) == set(netem["links"]), (set(fates) ^ set(netem["links"]))
+    for link, counted in netem["links"].items():
+        got = fates[link]
+        assert sum(got.values()) == counted["packets"], (link, got, counted)
+        assert {f: got[f] for f in _FATE_COUNTERS} == {f: counted.get(c, 0) for f, c in _FATE_COUNTERS.items()}, \
+            (link, got, counted)
+    assert netem["pcap"]["packets"] == sum(sum(c.values()) for c in fates.values())
+    return fates
+
+
 def _agent_links(trace_path: Path):
     """Per agent-to-agent link: (sent, received seqs, delays in s) from the trace."""
     tr = read_trace(trace_path)
@@ -220,9 +258,13 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
     with ThreadPoolExecutor(2) as pool:  # side by side: each run has namespaces and a subnet of its own
         tcp_run = pool.submit(_run, tmp_path, "tcp", "packet-lossy", "--duration", str(duration))
         udp_run = pool.submit(_run, tmp_path, "udp", "packet-lossy", "--duration", str(duration),
-                              "--transport", "udp", "--insecure")
+                              "--transport", "udp", "--insecure", "--no-pcap")
         (tcp, tcp_out), (udp, udp_out) = tcp_run.result(), udp_run.result()
     assert tcp["status"] == "ok" and tcp["emulation"] == "packet", tcp["reason"]
+    # the capture: every packet of every link with its fate, as the emulator counted them
+    fates = _check_capture(tcp_out, tcp["netem"], snaplen=256)
+    assert all(fates[f"{a}->{b}"]["lost"] > 0 for a in "012" for b in "012" if a != b)
+    assert not (udp_out / "packets.pcapng").exists() and "pcap" not in udp["netem"]
     # the recorder's links are unfaulted, but UDP is best effort: a datagram meeting a full socket
     # buffer or device queue on the way is gone (a report is one datagram of several IP
     # fragments). Then the run says so, and that is all it may say. (The misses once seen here
@@ -283,8 +325,10 @@ def test_the_packet_plane_radio_loses_what_the_model_says_of_where_the_robots_ar
 
     _needs_root()
     path = _radio_packet_scenario(tmp_path)
-    summary, out = _run(tmp_path, "radio", str(path))
+    summary, out = _run(tmp_path, "radio", str(path), "--pcap-snaplen", "64")
     assert summary["status"] == "ok" and summary["emulation"] == "packet", summary["reasons"]
+    fates = _check_capture(out, summary["netem"], snaplen=64)
+    assert all(fates[f"{a}->{b}"]["radio-lost"] > 0 for a, b in RADIO_LINKS)
     scenario, tr = load_scenario(path), read_trace(out / "trace.mcap")
     rows = {r: tr.steps[r].columns() for r in "012"}
     for a, b in RADIO_LINKS:

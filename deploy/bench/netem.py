@@ -3,8 +3,9 @@ plain veth pair measured in the same run (root).
 
 Two namespaces linked by a veth pair (the baseline) and two more linked through the emulator
 (:mod:`deploy.netem.emulator`, one TUN device each); a UDP echo measures the round trip on each, a
-UDP flood the packets per second each carries and the emulator's CPU per packet, and a link with
-a 50 ms delay how close the emulated delay is to what was asked.
+UDP flood the packets per second each carries and the emulator's CPU per packet (with and without
+its capture, ``packets.pcapng``), and a link with a 50 ms delay how close the emulated delay is to
+what was asked.
 """
 
 from __future__ import annotations
@@ -139,7 +140,8 @@ def run_netem(quick: bool = False) -> dict:
     from common.scenario import to_toml
     from deploy.netem import netns
     from deploy.catalog import load
-    from deploy.netem.emulator import EmulatorProcess
+    from deploy.netem.control import EmulatorProcess
+    from deploy.netem.pcap import DEFAULT_SNAPLEN, PCAP_FILE
 
     missing = netns.missing_privilege()
     if missing:
@@ -159,7 +161,9 @@ def run_netem(quick: bool = False) -> dict:
                             "configuring the veth baseline", veth[side])
         out["veth"] = _measure(veth["a"], veth["b"], "10.199.0.2", samples, flood_s)
         base = load("paper-field1").raw
-        for label, faults in (("emulator", None), ("emulator_50ms", {"links": [{"from": "0", "to": "1", "delay": 0.05}]})):
+        cases = (("emulator", None, False), ("emulator_pcap", None, True),
+                 ("emulator_50ms", {"links": [{"from": "0", "to": "1", "delay": 0.05}]}, False))
+        for label, faults, capture in cases:
             with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
                 doc = json.loads(json.dumps(base))
                 doc["run"].update(clock="wall", time_scale=1.0)
@@ -173,8 +177,9 @@ def run_netem(quick: bool = False) -> dict:
                 netns.create(nodes)
                 emu = None
                 try:
+                    pcap = {"path": str(Path(tmp) / PCAP_FILE), "snaplen": DEFAULT_SNAPLEN} if capture else None
                     emu = EmulatorProcess({"scenario": str(Path(tmp) / "scenario.toml"), "prefix_len": net.prefixlen,
-                                           "nodes": [vars(n) for n in nodes.values()]}, tmp)
+                                           "nodes": [vars(n) for n in nodes.values()], "pcap": pcap}, tmp)
                     emu.wait_ready(30)
                     emu.start_at(time.time())
                     out[label] = _measure(nodes["0"].netns, nodes["1"].netns, nodes["1"].address,
@@ -182,7 +187,9 @@ def run_netem(quick: bool = False) -> dict:
                                           emu.proc.pid)
                 finally:
                     if emu is not None:
-                        emu.stop()
+                        final = emu.stop()
+                        if capture and final and final.get("pcap"):
+                            out[label]["pcap_bytes_per_packet"] = final["pcap"]["bytes"] / max(1, final["pcap"]["packets"])
                     netns.remove(nodes)
     finally:
         netns.remove({k: netns.Node(k, v, "", "") for k, v in veth.items()})
@@ -191,6 +198,11 @@ def run_netem(quick: bool = False) -> dict:
     out["floor_added_per_hop_us"] = 1e3 * (e["rtt_p50_ms"] - v["rtt_p50_ms"]) / 2
     if e["flood_packets_per_s"] and v["flood_packets_per_s"]:
         out["capacity_over_veth"] = e["flood_packets_per_s"] / v["flood_packets_per_s"]
+    c = out["emulator_pcap"]
+    if "emulator_cpu_us_per_packet" in c and "emulator_cpu_us_per_packet" in e:
+        # packets.pcapng: what writing each packet with its fate costs the emulator, beside it without
+        out["capture_cpu_us_per_packet"] = c["emulator_cpu_us_per_packet"] - e["emulator_cpu_us_per_packet"]
+        out["capture_cpu_over_plain"] = c["emulator_cpu_us_per_packet"] / e["emulator_cpu_us_per_packet"]
     d = out["emulator_50ms"]
     out["delay_50ms_error_p50_ms"] = d["rtt_p50_ms"] - 50.0 - e["rtt_p50_ms"]
     return out

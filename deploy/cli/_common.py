@@ -12,17 +12,19 @@ from pathlib import Path
 import numpy as np
 
 
-def _number(kind, minimum, strict: bool):
-    """An argparse type: ``kind`` (int or float), finite, ``> minimum`` if strict else ``>= minimum``."""
+def _number(kind, minimum, strict: bool, maximum=None):
+    """An argparse type: ``kind`` (int or float), finite, ``> minimum`` if strict else ``>= minimum``
+    (and ``<= maximum``, given one)."""
     word = "a whole number" if kind is int else "a number"
-    bound = f"{'>' if strict else '>='} {minimum:g}"
+    bound = f"{'>' if strict else '>='} {minimum:g}" + (f" and <= {maximum:g}" if maximum is not None else "")
 
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {word}, got {text!r}") from None
-        if not np.isfinite(value) or (value <= minimum if strict else value < minimum):
+        if (not np.isfinite(value) or (value <= minimum if strict else value < minimum)
+                or (maximum is not None and value > maximum)):
             raise argparse.ArgumentTypeError(f"expected {word} {bound}, got {text!r}")
         return value
 
@@ -34,6 +36,8 @@ positive = _number(float, 0, strict=True)
 non_negative = _number(float, 0, strict=False)
 count = _number(int, 1, strict=False)
 seed = _number(int, 0, strict=False)
+#: The bytes of each packet a packet-mode run's capture keeps.
+snaplen = _number(int, 1, strict=False, maximum=65535)
 
 
 class UsageError(Exception):

@@ -8,8 +8,9 @@ import sys
 from common import keys, roster
 from common.scenario import CLOCKS, as_run_reads_it
 from deploy.catalog import DEFAULT_SCENARIO, load
+from deploy.netem.pcap import DEFAULT_SNAPLEN
 from deploy.cli._common import (UsageError, add_network_arguments, checked_folder, in_file, in_folder, new_folder,
-                                out_folder, positive, print_packet_links, print_present, print_result, role_address,
+                                out_folder, positive, print_packet_links, snaplen, print_present, print_result, role_address,
                                 run_id, to_json)
 
 #: What a verdict's one sentence (common.io.judge.sentence) already says, or a table shows.
@@ -100,7 +101,7 @@ def _launch(args, scenario, path, out, run) -> int:
         launcher = Launcher(scenario, path, out, layout=args.layout, run_id=run,
                             log=(lambda m: print(m, file=sys.stderr)) if args.json else print,
                             secure=not args.insecure, keystore=Path(args.keystore) if args.keystore else None,
-                            auth=args.auth)
+                            auth=args.auth, pcap_snaplen=None if args.no_pcap else args.pcap_snaplen)
     except KeyboardInterrupt:
         raise _NotStarted from None
     result = launcher.run()
@@ -260,6 +261,10 @@ def _add_run(subparsers) -> None:
     p.add_argument("--layout", choices=["peer", "router"], default="peer", help="Zenoh layout (default peer mesh)")
     p.add_argument("--gradient", choices=["local", "leader"], help="where g is formed (default: the scenario's)")
     add_network_arguments(p)
+    p.add_argument("--no-pcap", action="store_true", help="packet emulation: no packets.pcapng in the run folder")
+    p.add_argument("--pcap-snaplen", type=snaplen, default=DEFAULT_SNAPLEN, metavar="BYTES",
+                   help=f"packet emulation: the bytes of each packet packets.pcapng keeps (default {DEFAULT_SNAPLEN}; "
+                        "its length on the wire is kept whole)")
     p.add_argument("--keystore", metavar="DIR", type=in_folder, help="use this keystore (triseek keystore) and its run id instead "
                    "of making one for the run")
     p.add_argument("--auth", choices=["tls", "password"], default="tls", help="how processes prove their role: "

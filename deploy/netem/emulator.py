@@ -12,11 +12,17 @@ unfaulted and uncounted in k. Times in the plan are simulated seconds; the run's
 :class:`~common.io.clock.WallClock` turns them into wall seconds (packet mode runs in real time by
 default).
 
+With ``[network.radio]`` the links between two agents also lose packets by the robots'
+positions (:meth:`Emulator._radio_lost`, docs/radio.md), and with a capture every packet a link
+takes goes into ``packets.pcapng`` with its fate (:mod:`deploy.netem.pcap`).
+
 Protocol with the launcher, over pipes: the emulator prints one JSON line ``{"ready": true}``
 once every device is up, then one stats line a second (``{"stats": {...}}``: per directed link
 packets, bytes, delivered, lost, partitioned, queue drops, duplicated, queued now, emulated delay
-p50/p99/max in ms) and a last one with ``"final": true`` when stdin says ``stop`` or closes, or
-on SIGTERM. The launcher sends ``start <unix wall time of t=0>`` when the run starts.
+p50/p99/max in ms, and on a radio link the ``radio_*`` counters of :meth:`LinkState.stats`; the
+capture's packets and bytes) and a last one with ``"final": true`` when stdin says ``stop`` or
+closes, or on SIGTERM. The launcher sends ``start <unix wall time of t=0>`` when the run starts
+and, with a radio, ``pos <agent> <simulated time> <x> <y>`` for each state an agent publishes.
 """
 
 from __future__ import annotations
@@ -33,7 +39,6 @@ import signal
 import socket
 import struct
 import sys
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -152,12 +157,15 @@ class Emulator:
         by the robots' positions (:meth:`learn`, from ``positions`` at the start).
     positions : dict, optional
         Agent role -> its position at t = 0 (the scenario's start).
+    pcap : PcapWriter, optional
+        Where every packet a link takes is written with its fate (:mod:`deploy.netem.pcap`).
     """
 
     def __init__(self, devices: dict[str, int], addresses: dict[str, str], links: dict[tuple[str, str], LinkState],
-                 time_scale: float, out=sys.stdout, radio=None, positions: dict | None = None):
+                 time_scale: float, out=sys.stdout, radio=None, positions: dict | None = None, pcap=None):
         self.devices, self.time_scale, self.out = devices, time_scale, out
         self.radio = radio
+        self.pcap = pcap
         # role -> (the simulated time of the position, (x, y)): replaced whole, so a reader on
         # another thread sees one position or the next, never half of each
         self.positions = {role: (0.0, tuple(xy)) for role, xy in (positions or {}).items()}
@@ -214,13 +222,27 @@ class Emulator:
         ls = self.link(src, dst)
         ls.packets += 1
         ls.bytes += len(pkt)
+        fate, dues = self._fate(ls, src, dst, pkt, now)
+        if self.pcap is not None:
+            self._capture(ls, pkt, now, fate, dues)
         fd = self.devices[dst]
+        for due in dues:
+            if due <= now:
+                self._send(fd, pkt, ls, now, now)
+            else:
+                self._n += 1
+                heapq.heappush(self._timers, (due, self._n, fd, pkt, ls, now))
+
+    def _fate(self, ls: LinkState, src: str, dst: str, pkt: bytes, now: float) -> tuple[str, list[float]]:
+        """What link ``ls`` does with ``pkt``, taken at monotonic time ``now``: its fate (a word of
+        :mod:`deploy.netem.pcap`'s) and the monotonic times its copies are due (none: dropped);
+        the link's counters of the decision are kept here."""
         clock = self.clock
-        if clock is None or ls.faults is None and not ls.rate_bytes_s and not ls.radio:
-            if clock is None:
-                ls.unfaulted += 1
-            self._send(fd, pkt, ls, now, now)
-            return
+        if clock is None:
+            ls.unfaulted += 1
+            return "unfaulted", [now]
+        if ls.faults is None and not ls.rate_bytes_s and not ls.radio:
+            return "delivered", [now]
         t_sim = clock.sim_of_mono(now)
         k = ls.k
         ls.k += 1
@@ -228,32 +250,34 @@ class Emulator:
         if ls.faults is not None:
             if any(p.start <= t_sim < p.end for p in ls.faults.partitions):
                 ls.partitioned += 1
-                return
+                return "partitioned", []
             delays = ls.faults.decide(k, t_sim)
             if not delays:
                 ls.lost += 1
-                return
+                return "lost", []
         depart = now
         if ls.rate_bytes_s:
             while ls.in_queue and ls.in_queue[0] <= now:
                 ls.in_queue.popleft()
             if len(ls.in_queue) >= ls.queue_limit:
                 ls.queue_drops += 1
-                return
+                return "queue-drop", []
             depart = max(now, ls.busy_until) + len(pkt) / ls.rate_bytes_s
             ls.busy_until = depart
             ls.in_queue.append(depart)
         if ls.radio and self._radio_lost(ls, src, dst, k, len(pkt), t_sim):
-            return
+            return "radio-lost", []
         if len(delays) > 1:
             ls.duplicated += 1
-        for d in delays:
-            due = depart + clock.wall_span(d)
-            if due <= now:
-                self._send(fd, pkt, ls, now, now)
-            else:
-                self._n += 1
-                heapq.heappush(self._timers, (due, self._n, fd, pkt, ls, now))
+        return ("duplicated" if len(delays) > 1 else "delivered"), [depart + clock.wall_span(d) for d in delays]
+
+    def _capture(self, ls: LinkState, pkt: bytes, now: float, fate: str, dues: list[float]) -> None:
+        """``pkt`` into the capture, stamped on the run's clock, its fate and emulated delays as its comment."""
+        clock = self.clock
+        stamp = time.time() if clock is None else clock.start_wall + clock.sim_of_mono(now)
+        if dues:
+            fate += " delay_ms=" + ",".join(f"{max(0.0, due - now) * 1e3:.3f}" for due in dues)
+        self.pcap.packet(ls.name, stamp, pkt, fate)
 
     def _radio_lost(self, ls: LinkState, src: str, dst: str, k: int, nbytes: int, t_sim: float) -> bool:
         """Whether the radio loses packet ``k`` of link ``ls`` (``nbytes`` long, at ``t_sim``):
@@ -289,6 +313,8 @@ class Emulator:
                "other_packets": self.other_packets, "in_flight": len(self._timers)}
         if self.clock is not None:
             out["sim"] = self.clock.sim_of_mono(now)
+        if self.pcap is not None:
+            out["pcap"] = {"packets": self.pcap.packets, "bytes": self.pcap.bytes, "snaplen": self.pcap.snaplen}
         if final:
             out["final"] = True
             out["realtime"] = self.realtime
@@ -329,6 +355,8 @@ class Emulator:
                 self.want_stats = False
                 self._emit({"stats": self.stats()})
                 next_stats = now + STATS_EVERY_S
+        if self.pcap is not None:
+            self.pcap.close()
         self._emit({"stats": self.stats(final=True)})
 
 
@@ -398,37 +426,6 @@ def plan_links(scenario, roles) -> dict[tuple[str, str], LinkState]:
     return links
 
 
-def follow_launcher(emu: Emulator, lines=None) -> threading.Event:
-    """Carry out the launcher's commands (``start T``, ``pos ROLE T X Y``, ``stats``, ``stop``)
-    from ``lines`` (by default stdin) on a thread of its own; stops ``emu`` on ``stop`` or when
-    the pipe closes. The event returned is set when the launcher said ``stop`` (a closed pipe
-    means it is gone)."""
-    told_to_stop = threading.Event()
-
-    def control() -> None:
-        for line in sys.stdin if lines is None else lines:
-            words = line.split()
-            if words[:1] == ["pos"] and len(words) == 5 and words[1] in emu.positions:
-                try:
-                    t, x, y = (float(w) for w in words[2:])
-                except ValueError:
-                    continue
-                if math.isfinite(t) and math.isfinite(x) and math.isfinite(y):
-                    emu.learn(words[1], t, (x, y))
-            elif words[:1] == ["start"] and len(words) == 2:
-                emu.start_at(float(words[1]))
-            elif words[:1] == ["stats"]:
-                emu.want_stats = True
-                emu.wake()
-            elif words[:1] == ["stop"]:
-                told_to_stop.set()
-                break
-        emu.stop()  # "stop", or the launcher closed the pipe (it is gone)
-
-    threading.Thread(target=control, daemon=True, name="control").start()
-    return told_to_stop
-
-
 def serve(spec_path: str) -> int:
     """``triseek netem serve SPEC``: the launcher's emulator process."""
     from common.io.proc import ask_realtime
@@ -448,8 +445,14 @@ def serve(spec_path: str) -> int:
         from common.radio import RadioLinks
 
         radio = RadioLinks(scenario.radio, scenario.run.seed)
+    pcap = None
+    if spec.get("pcap"):
+        from deploy.netem.pcap import PcapWriter
+
+        pcap = PcapWriter(spec["pcap"]["path"], spec["pcap"]["snaplen"])
     emu = Emulator(devices, {n.role: n.address for n in nodes}, plan_links(scenario, devices), scenario.run.time_scale,
-                   radio=radio, positions={roster.agent(i): scenario.initial[i] for i in range(len(roster.AGENTS))})
+                   radio=radio, positions={roster.agent(i): scenario.initial[i] for i in range(len(roster.AGENTS))},
+                   pcap=pcap)
 
     def on_signal(_sig, _frame):
         emu.stop()
@@ -459,6 +462,8 @@ def serve(spec_path: str) -> int:
     # the network's delays are the plan's, not the host's: like the agents and the field service
     # on the wall clock, the emulator asks not to wait behind the host's other work
     emu.realtime = ask_realtime()
+    from deploy.netem.control import follow_launcher
+
     told_to_stop = follow_launcher(emu)
     emu._emit({"ready": True, "devices": {n.role: n.address for n in nodes}})
     emu.run()
@@ -481,92 +486,6 @@ def _remove_orphaned(nodes) -> list[str]:
     while time.monotonic() < deadline and any(netns.pids(n.netns) for n in named.values()):
         time.sleep(0.2)
     return netns.remove(named)
-
-
-class EmulatorProcess:
-    """The launcher's handle on ``triseek netem serve``: start it, tell it the start time, take
-    its stats lines (``on_stats(dict)``, from a reader thread), stop it (its final stats)."""
-
-    def __init__(self, spec: dict, out_dir, on_stats=lambda stats: None):
-        import subprocess
-        from pathlib import Path
-
-        from common.io.proc import launcher_env
-
-        self.spec_path = Path(out_dir) / "netem-spec.json"
-        self.spec_path.write_text(json.dumps(spec, indent=2))
-        self.log_path = Path(out_dir) / "netem.log"
-        self.on_stats = on_stats
-        self.final: dict | None = None
-        self._ready = threading.Event()
-        self._fresh = threading.Event()  # a stats line was handed on
-        self._send_lock = threading.Lock()
-        self._ready_msg: dict | None = None
-        with self.log_path.open("wb") as logf:
-            self.proc = subprocess.Popen([sys.executable, "-u", "-m", "deploy.netem.emulator", str(self.spec_path)],
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=logf, text=True,
-                                         start_new_session=True, env=launcher_env())  # dies with us: die_with_parent
-        (Path(out_dir) / "netem.pid").write_text(f"{self.proc.pid}\n")  # for whoever must clean up by PID
-        self._reader = threading.Thread(target=self._read, daemon=True, name="netem-reader")
-        self._reader.start()
-
-    def _read(self) -> None:
-        for line in self.proc.stdout:
-            try:
-                msg = json.loads(line)
-            except ValueError:
-                continue
-            if msg.get("ready"):
-                self._ready_msg = msg
-                self._ready.set()
-            elif "stats" in msg:
-                if msg["stats"].get("final"):
-                    self.final = msg["stats"]
-                try:
-                    self.on_stats(msg["stats"])
-                except Exception:  # the session may be going down: the stats are still kept here
-                    pass
-                self._fresh.set()
-        self._ready.set()
-
-    def wait_ready(self, timeout: float) -> None:
-        if not self._ready.wait(timeout) or self._ready_msg is None:
-            tail = self.log_path.read_text(errors="replace").strip().splitlines()[-3:]
-            code = self.proc.poll()
-            raise RuntimeError("the link emulator did not come up" + (f" (exit code {code})" if code is not None else "")
-                               + (": " + " | ".join(tail) if tail else "") + f" (log: {self.log_path})")
-
-    def _send(self, line: str) -> None:
-        with self._send_lock:  # the launcher's thread and Zenoh's callbacks (positions) both write
-            try:
-                self.proc.stdin.write(line + "\n")
-                self.proc.stdin.flush()
-            except (BrokenPipeError, ValueError, OSError):
-                pass
-
-    def start_at(self, start_wall: float) -> None:
-        self._send(f"start {start_wall!r}")
-
-    def position(self, role: str, stamp: float, xy) -> None:
-        """Tell the emulator where agent ``role`` was at simulated time ``stamp`` (its radio's input)."""
-        self._send(f"pos {role} {stamp!r} {float(xy[0])!r} {float(xy[1])!r}")
-
-    def snapshot(self, timeout: float) -> None:
-        """Ask for a stats line now and wait (at most ``timeout`` s) until ``on_stats`` has had it."""
-        self._fresh.clear()
-        self._send("stats")
-        self._fresh.wait(timeout)
-
-    def stop(self, timeout: float = 10.0) -> dict | None:
-        """Stop forwarding; the final stats (``None`` if it died without them)."""
-        self._send("stop")
-        try:
-            self.proc.wait(timeout)
-        except Exception:
-            self.proc.kill()
-            self.proc.wait(5)
-        self._reader.join(5)
-        return self.final
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -32,6 +32,7 @@ from common.io.transport import LOCKSTEP_PATIENCE_S, zenoh_config
 from common.process_faults import ProcessSchedule
 from common.scenario import Scenario
 from deploy.netem import netns
+from deploy.netem.pcap import DEFAULT_SNAPLEN, PCAP_FILE
 from deploy.run import topology
 from deploy.run.coordinator import Coordinator, LockstepFailed
 from deploy.run.prepare import RunRefused, prepare, private_file, refusals, run_id_for, write_summary  # noqa: F401 (the run's API)
@@ -89,7 +90,7 @@ class Launcher:
 
     def __init__(self, scenario: Scenario, scenario_file: Path, out_dir: Path, layout: str = "peer",
                  run_id: str | None = None, log=print, secure: bool = True, keystore: Path | None = None,
-                 auth: str = "tls"):
+                 auth: str = "tls", pcap_snaplen: int | None = DEFAULT_SNAPLEN):
         if layout not in topology.LAYOUTS:
             raise ValueError(f"layout must be one of {topology.LAYOUTS}, got {layout!r}")
         self.scenario, self.scenario_file, self.out_dir, self.layout = scenario, scenario_file, out_dir, layout
@@ -113,6 +114,7 @@ class Launcher:
         self.secure = secure or keystore is not None
         self._given_keystore = keystore  # made ahead (triseek keystore): used as it is, kept
         self.auth = auth  # "tls" (mutual TLS) or "password" (the fallback, router layout)
+        self.pcap_snaplen = pcap_snaplen  # packet emulation: packets.pcapng's bytes a packet (None: no capture)
         self._keys_dir: Path | None = None
         # what the run's steps hand on to each other (Launcher.run)
         self._bound_args: list[str] = []
@@ -317,7 +319,7 @@ class Launcher:
     def _start_emulator(self):
         """Packet emulation: a namespace per child, the link emulator between them (the launcher
         stays on the host, behind a TUN device of its own). Stale namespaces of killed runs go first."""
-        from deploy.netem.emulator import EmulatorProcess
+        from deploy.netem.control import EmulatorProcess
 
         missing = netns.missing_privilege()
         if missing:
@@ -332,7 +334,9 @@ class Launcher:
         try:
             netns.create(nodes)
             spec = {"scenario": str(self.scenario_file), "prefix_len": net.prefixlen,
-                    "nodes": [vars(n) for n in nodes.values()]}
+                    "nodes": [vars(n) for n in nodes.values()],
+                    "pcap": None if self.pcap_snaplen is None else {"path": str(self.out_dir / PCAP_FILE),
+                                                                     "snaplen": self.pcap_snaplen}}
             emulator = EmulatorProcess(spec, self.out_dir, self._publish_netem)
             emulator.wait_ready(ALIVE_TIMEOUT_S)
         except BaseException:
