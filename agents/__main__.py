@@ -49,7 +49,8 @@ class AgentNode:
     def __init__(self, role: str, scenario, run_id: str, session, log: logging.Logger, stop: threading.Event):
         self.role, self.scenario, self.run_id, self.session, self.log, self.stop = role, scenario, run_id, session, log, stop
         self.zenoh = ZenohTransport(session, scenario.congestion)
-        self.layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.emulation, radio=scenario.radio)
+        self.layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.link_faults_by("zenoh"),
+                               radio=scenario.radio)
         self.transport = FaultyTransport(self.zenoh, role, self.layer, stop=stop)
         self.lockstep = scenario.run.clock == "lockstep"
         self.started = threading.Event()

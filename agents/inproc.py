@@ -175,7 +175,7 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
 def planned_misses(scenario: Scenario) -> int:
     """The deadline misses of ``scenario`` in virtual time: those its faults cause, against
     which a wall-clock run's misses are the host's (:mod:`common.io.judge`)."""
-    if scenario.faults.empty and scenario.radio is None:
+    if scenario.plan_empty:
         return 0
     return int(sum(a.stats.deadline_misses for a in run_inproc(scenario).agents))
 

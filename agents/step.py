@@ -180,13 +180,7 @@ class Agent:
     def on_message(self, key: str, payload: bytes, recv_wall: float = 0.0) -> None:
         """Take a state from the bus: decode, validate, keep the newest per sender."""
         try:
-            if len(payload) > messages.STATE_MAX_BYTES:
-                raise messages.MessageError(f"{len(payload)} bytes, more than a state's {messages.STATE_MAX_BYTES}")
-            msg = messages.decode(payload)
-            if not isinstance(msg, messages.State) or msg.sender not in roster.AGENTS:
-                raise messages.MessageError(f"expected a state from an agent on {key}")
-            if keys.state(self.run_id, msg.sender) != key:
-                raise messages.MessageError(f"state from {msg.sender} arrived on {key}")
+            msg = keys.state_on(self.run_id, key, payload)
         except messages.MessageError as err:
             self.stats.bad_messages += 1
             if len(self.errors) < 20:

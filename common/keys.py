@@ -215,6 +215,20 @@ def expected_key(schema: str, sender: str) -> str | None:
     return None
 
 
+def state_on(run: str, key: str, payload: bytes) -> messages.State:
+    """The state ``payload`` carries on ``key``, if it is one an agent of run ``run`` sent there:
+    at most :data:`~common.messages.STATE_MAX_BYTES`, a :class:`~common.messages.State` of an
+    agent, on that agent's state key. Else :class:`~common.messages.MessageError` saying which."""
+    if len(payload) > messages.STATE_MAX_BYTES:
+        raise messages.MessageError(f"{len(payload)} bytes, more than a state's {messages.STATE_MAX_BYTES}")
+    msg = messages.decode(payload)
+    if not isinstance(msg, messages.State) or msg.sender not in roster.AGENTS:
+        raise messages.MessageError(f"expected a state from an agent on {key}")
+    if state(run, msg.sender) != key:
+        raise messages.MessageError(f"state from {msg.sender} arrived on {key}")
+    return msg
+
+
 _PLACE = "x"  # a run id, only to spell the part of a key after ``triseek/<run>/``
 _ANY = "\0"  # a role chunk no role has: marks where a family's keys name their role
 

@@ -234,7 +234,9 @@ class Netem:
     """The packet-level link emulator's counters (:mod:`deploy.netem.emulator`), relayed by the
     launcher about once a second; ``stats["links"]`` maps ``"src->dst"`` to that directed
     link's packets, bytes, delivered, lost, partitioned, queue drops, duplicated, queued now and
-    emulated delay p50/p99/max (ms); ``stats["final"]`` marks the last."""
+    emulated delay p50/p99/max (ms), and on a radio link the ``radio_*`` counters
+    (:meth:`deploy.netem.emulator.LinkState.stats`); ``stats["pcap"]`` the capture's packets,
+    bytes and snap length; ``stats["final"]`` marks the last."""
 
     sender: str
     seq: int

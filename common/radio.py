@@ -289,10 +289,14 @@ class RadioLinks:
         field service, and the observers are not)."""
         return src != dst and roster.is_agent(src) and roster.is_agent(dst)
 
+    def _link(self, a, b) -> tuple[float, float]:
+        """``(distance m, SNR dB)`` of the link between robots at ``a`` and ``b``."""
+        d = math.hypot(a[0] - b[0], a[1] - b[1])
+        return d, self.radio.snr_db(d, self.shadowing.db(a, b))
+
     def state(self, a, b, nbytes: int) -> tuple[float, float, float]:
         """``(distance m, SNR dB, PER)`` of a message of ``nbytes`` between robots at ``a`` and ``b``."""
-        d = math.hypot(a[0] - b[0], a[1] - b[1])
-        snr = self.radio.snr_db(d, self.shadowing.db(a, b))
+        d, snr = self._link(a, b)
         return d, snr, self.radio.per_at_snr(snr, nbytes)
 
     def uniform(self, src: str, dst: str, seq: int) -> float:
@@ -313,5 +317,4 @@ class RadioLinks:
     def packet_per(self, a, b, packet_bytes: int) -> float:
         """The PER of an IP packet of ``packet_bytes`` between robots at ``a`` and ``b`` (the
         packet plane: its frame is the packet and :data:`LINK_LAYER_BYTES`)."""
-        d = math.hypot(a[0] - b[0], a[1] - b[1])
-        return self.radio.per_of_frame(self.radio.snr_db(d, self.shadowing.db(a, b)), packet_bytes + LINK_LAYER_BYTES)
+        return self.radio.per_of_frame(self._link(a, b)[1], packet_bytes + LINK_LAYER_BYTES)

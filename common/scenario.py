@@ -116,6 +116,22 @@ class Scenario:
     raw: dict = dc_field(default_factory=dict, repr=False, compare=False)
 
     @property
+    def plan_empty(self) -> bool:
+        """Whether nothing is injected: no link or process fault, no partition, no radio."""
+        return self.faults.empty and self.radio is None
+
+    @property
+    def links_faulted(self) -> bool:
+        """Whether something acts on its links: a link fault, a partition, or the radio."""
+        return bool(self.faults.links or self.faults.partitions) or self.radio is not None
+
+    def link_faults_by(self, engine: str | None) -> str:
+        """Who applies its link faults and radio in a run of ``engine`` (a trace's ``engine``):
+        ``"packet"``, the link emulator, in a run of processes with ``emulation = "packet"``;
+        else ``"app"``, the receiving application (the in-process world always)."""
+        return "packet" if engine != "inproc" and self.emulation == "packet" else "app"
+
+    @property
     def assumption2_holds(self) -> bool:
         """Whether the formation as used satisfies Assumption 2 for the initial positions.
 

@@ -350,6 +350,10 @@ def odd_cases(src: Path, tmp: Path, last_ns: int) -> list[tuple[str, Path, objec
     diag = lambda role, stats: messages.encode(messages.Diag(role, 2, 30.0, stats))  # noqa: E731
     netem = messages.encode(messages.Netem("launcher", 1, 1.0, {"links": {"0->1": {"packets": "many", "lost": []}},
                                                                 "final": True}))
+    radio = {"packets": 10, "lost": 0, "radio_packets": 5, "radio_lost": 1, "radio_per": 7.0,
+             "radio_lost_expected": 1.0, "radio_lost_sd": 0.5, "radio_age_p50_ms": 1.0, "radio_age_max_ms": 2.0}
+    radio_odd = lambda **c: messages.encode(messages.Netem("launcher", 1, 1.0, {"links": {"0->1": {**radio, **c}},  # noqa: E731
+                                                                             "final": True}))
     cases = {
         "report row from sender 1->x": [(rep("0"), report("0", [row("1->x")]), 10**9)],
         "report row seq 2**62": [(rep("1"), report("1", [row("0", 2**62)]), 10**9)],
@@ -372,6 +376,10 @@ def odd_cases(src: Path, tmp: Path, last_ns: int) -> list[tuple[str, Path, objec
         "state of agent 9 on agent 0's key": [(keys.state(RUN, "0"), _state("9", 3), 10**8)],
         "netem counters not numbers": [(keys.netem(RUN), netem, 10**9)],
         "netem counters on agent 0's state key": [(keys.state(RUN, "0"), netem, 10**9)],
+        "netem radio PER 7": [(keys.netem(RUN), radio_odd(), 10**9)],
+        "netem radio counters without a PER": [(keys.netem(RUN), radio_odd(radio_per=None, radio_lost_expected=None),
+                                                10**9)],
+        "netem radio losing more than it decided": [(keys.netem(RUN), radio_odd(radio_per=0.2, radio_lost=6), 10**9)],
     }
     return [(name, rewrite(src, tmp / f"odd-{n}.mcap", inject=inject), _flagged)
             for n, (name, inject) in enumerate(cases.items())]

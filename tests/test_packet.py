@@ -98,7 +98,10 @@ def test_the_radio_loses_the_kth_packet_by_its_uniform_and_the_positions_it_was_
     plain, plain_pairs, _ = _emulator(LinkSpec("0", "1", loss=0.2), 5)
     try:
         emu.radio, emu.links[("0", "1")].radio = radio, True
+        emu.start_at(time.time() - 5.0)  # 5 s into the run
         emu.positions = {"0": (0.0, (0.0, 0.0)), "1": (0.0, (30.0, 0.0))}
+        emu.learn("1", 1e300, (500.0, 0.0))  # a stamp ahead of the run's time: refused, counted
+        assert emu.positions["1"] == (0.0, (30.0, 0.0)) and emu.positions_refused == 1
         expected, pers, got_through, t0 = [], [], [], time.monotonic()
         for n in range(600):
             if n == 300:

@@ -163,6 +163,7 @@ def test_the_scale_axis_scales_the_formation_and_the_followers_start_together(tm
     ('"formation.scale" = [0.0]', "grid.formation.scale"),
     ('"formation.scale" = ["big"]', "grid.formation.scale"),
     ('"formation.scale" = [2.0]\n"initial.x1" = [[1.0, 1.0]]', "grid.formation.scale"),
+    ('"formation.scale" = [2.0]\n"initial.x0" = [[50.0, 50.0]]', "grid.formation.scale"),
     ('"gains.k1" = [0.05, -1.0]', "grid.gains.k1"),
     ('"network.min_sine" = [1.5]', "grid.network.min_sine"),
     ('"network.nope" = [1]', "grid.network.nope"),

@@ -36,6 +36,8 @@ from common.io.trace.links import last_step, link_stats, run_steps
 from common.io.trace.tables import StateTable
 
 STATUSES = ("ok", "degraded", "interrupted", "failed")
+#: A packet run's radio whose positions are older than this many steps at the median is degraded.
+RADIO_STALE_STEPS = 3
 #: A wall-clock run whose unexplained deadline misses exceed this fraction of agent-steps is degraded.
 MISS_BUDGET = 1e-3
 #: Diagnostics counters that count steps: none can exceed the run's steps.
@@ -277,11 +279,11 @@ def judged(tr: TraceContents, scenario, *, ideal=None) -> tuple[Verdict, dict]:
 
     # the host, on the wall clock: a miss the plan does not explain is the host's, not the network's
     explained = None
-    packet_faults = scenario.emulation == "packet" and bool(scenario.faults.links or scenario.faults.partitions
-                                                            or scenario.radio is not None)
+    packet_faults = scenario.link_faults_by(engine) == "packet" and scenario.links_faulted
+    if packet_faults and scenario.radio is not None and packets is not None:
+        _radio_positions(packets, scenario.run.dt, worse)
     if scenario.run.clock == "wall" and engine != "inproc" and not packet_faults and steps and misses is not None:
-        clean = scenario.faults.empty and scenario.radio is None
-        explained = planned_misses if planned_misses is not None else 0 if clean else None
+        explained = planned_misses if planned_misses is not None else 0 if scenario.plan_empty else None
         if explained is None:
             explained = 0
             worse("degraded", "the launcher did not say how many deadline misses the fault plan explains: the "
@@ -420,12 +422,13 @@ def _packets(tr: TraceContents, findings: list[str]) -> dict | None:
     stats = tr.netem
     if stats is None:
         return None
-    counters = ("packets", "lost", "partitioned", "queue_drops", "duplicated", "radio_packets", "radio_lost")
-    numbers = ("delay_p50_ms", "delay_p99_ms", "delay_max_ms", "radio_per", "radio_age_p50_ms", "radio_age_max_ms")
-    for name, c in stats.get("links", {}).items():
-        if not (all(_count(c.get(k, 0)) for k in counters)
+    counters = ("packets", "lost", "partitioned", "queue_drops", "duplicated")
+    numbers = ("delay_p50_ms", "delay_p99_ms", "delay_max_ms")
+    links = stats.get("links", {})
+    for name, c in (links.items() if isinstance(links, dict) else [("links", None)]):
+        if not (isinstance(c, dict) and all(_count(c.get(k, 0)) for k in counters)
                 and all(c.get(k) is None or _number(c.get(k)) for k in numbers)
-                and ("radio_packets" not in c or all(_number(c.get(k)) for k in ("radio_lost_expected", "radio_lost_sd")))):
+                and ("radio_packets" not in c or _radio_counters(c))):
             findings.append(f"the link emulator's counters for {name[:40]!r} are not counts: none of its counters shown")
             return None
     try:
@@ -434,6 +437,42 @@ def _packets(tr: TraceContents, findings: list[str]) -> dict | None:
         findings.append("the link emulator's report holds values that are not JSON numbers or text: not shown")
         return None
     return stats
+
+
+def _radio_positions(packets: dict, dt: float, worse) -> None:
+    """A packet run's radio decided on the robots' positions, relayed to the emulator as the
+    agents publish them: about a step old. A link whose median is older than
+    :data:`RADIO_STALE_STEPS` steps, or that had no radio, did not measure what the run claims."""
+    stale, missing = [], []
+    for a in roster.AGENTS:
+        for b in roster.AGENTS:
+            c = packets.get("links", {}).get(f"{a}->{b}")
+            if a == b or c is None:
+                continue
+            if "radio_packets" not in c:
+                missing.append(f"{a}->{b}")
+            elif c["radio_age_p50_ms"] is not None and c["radio_age_p50_ms"] > RADIO_STALE_STEPS * dt * 1e3:
+                stale.append(f"{a}->{b} {c['radio_age_p50_ms']:.0f} ms")
+    if missing:
+        worse("degraded", f"the link emulator applied no radio on {', '.join(missing)}: those links' losses are "
+                          "not the radio's")
+    if stale:
+        worse("degraded", f"the link emulator's radio decided on positions more than {RADIO_STALE_STEPS} steps old "
+                          f"at the median ({', '.join(stale)}): its losses are of where the robots were, not are")
+
+
+def _radio_counters(c: dict) -> bool:
+    """Whether a radio link's counters (:meth:`deploy.netem.emulator.LinkState.stats`) are all
+    there and can be a link's: counts within its packets, a PER, an expected count and its sd
+    that a sum of that many Bernoulli trials can have."""
+    n = c.get("radio_packets")
+    if not (_count(n, c.get("packets") if _count(c.get("packets")) else None) and _count(c.get("radio_lost"), n)):
+        return False
+    per, expected, sd = c.get("radio_per"), c.get("radio_lost_expected"), c.get("radio_lost_sd")
+    ages = [c.get(k) for k in ("radio_age_p50_ms", "radio_age_max_ms")]
+    return ((per is None if n == 0 else _number(per) and 0.0 <= per <= 1.0)
+            and _number(expected) and 0.0 <= expected <= n and _number(sd) and 0.0 <= sd <= math.sqrt(n) / 2 + 1e-9
+            and all(a is None if n == 0 else _number(a) and a >= 0.0 for a in ages))
 
 
 def _number(v) -> bool:

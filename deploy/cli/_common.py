@@ -216,15 +216,27 @@ def print_packet_links(netem: dict) -> None:
             ms = [("-" if c.get(k) is None else f"{c[k]:.1f}") for k in ("delay_p50_ms", "delay_p99_ms", "delay_max_ms")]
             print(f"{name:18s} {c.get('packets', 0):8d} {c.get('lost', 0):6d} {c.get('partitioned', 0):6d} "
                   f"{c.get('queue_drops', 0):6d} {c.get('duplicated', 0):5d} {ms[0]:>10s} {ms[1]:>8s} {ms[2]:>8s}")
-    radio = {name: c for name, c in sorted(netem.get("links", {}).items()) if "radio_packets" in c}
-    if radio:
-        print(f"\n{'radio link':18s} {'packets':>8s} {'model PER':>10s} {'lost: model':>12s} {'± sd':>8s} "
-              f"{'radio lost':>10s} {'position age p50':>17s} {'max':>8s}  (simulated ms)")
-        for name, c in radio.items():
-            per = "-" if c["radio_per"] is None else f"{c['radio_per']:.4f}"
+    print_radio_links({name: c for name, c in sorted(netem.get("links", {}).items()) if "radio_packets" in c},
+                      "packets", "radio_packets", "radio lost", "radio_lost", ages=True)
+
+
+def print_radio_links(links: dict, unit: str, count_key: str, lost_label: str, lost_key: str,
+                      ages: bool = False) -> None:
+    """The radio model against what each link lost: ``links`` (link -> its counters) decided
+    ``count_key`` ``unit`` each at a mean PER, the count the model says they lose ± its sd, and
+    what they lost (``lost_key``); with ``ages``, how old the positions were (the packet plane)."""
+    if not links:
+        return
+    print(f"\n{'radio link':18s} {unit:>9s} {'model PER':>10s} {'lost: model':>12s} {'± sd':>8s} {lost_label:>10s}"
+          + (f" {'position age p50':>17s} {'max':>8s}  (simulated ms)" if ages else ""))
+    for name, c in links.items():
+        per = "-" if c["radio_per"] is None else f"{c['radio_per']:.4f}"
+        line = (f"{name:18s} {c[count_key]:9d} {per:>10s} {c['radio_lost_expected']:12.1f} {c['radio_lost_sd']:8.1f} "
+                f"{c[lost_key]:10d}")
+        if ages:
             age = [("-" if c.get(k) is None else f"{c[k]:.1f}") for k in ("radio_age_p50_ms", "radio_age_max_ms")]
-            print(f"{name:18s} {c['radio_packets']:8d} {per:>10s} {c['radio_lost_expected']:12.1f} "
-                  f"{c['radio_lost_sd']:8.1f} {c['radio_lost']:10d} {age[0]:>17s} {age[1]:>8s}")
+            line += f" {age[0]:>17s} {age[1]:>8s}"
+        print(line)
 
 
 def add_network_arguments(p) -> None:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 
-from deploy.cli._common import in_file, out_file, out_folder, print_packet_links, print_present, print_result, to_json
+from deploy.cli._common import (in_file, out_file, out_folder, print_packet_links, print_present, print_radio_links,
+                                print_result, to_json)
 
 
 def cmd_review(args) -> int:
@@ -60,14 +61,8 @@ def _print_review(result: dict) -> None:
     for link, l in result["links"].items():
         d = [("-" if l[k] is None else f"{l[k]:.4g}") for k in ("delay_p50_s", "delay_p99_s", "delay_max_s")]
         print(f"{link:18s} {l['delivered']:9d} {l['lost']:6d} {l['duplicates']:5d} {d[0]:>10s} {d[1]:>10s} {d[2]:>10s}")
-    radio = {link: l for link, l in result["links"].items() if "radio_per" in l}
-    if radio:
-        print(f"\n{'radio link':18s} {'states':>9s} {'model PER':>10s} {'lost: model':>12s} {'± sd':>8s} "
-              f"{'all lost':>9s}")
-        for link, l in radio.items():
-            per = "-" if l["radio_per"] is None else f"{l['radio_per']:.4f}"
-            print(f"{link:18s} {l['radio_messages']:9d} {per:>10s} {l['radio_lost_expected']:12.1f} "
-                  f"{l['radio_lost_sd']:8.1f} {l['lost']:9d}")
+    print_radio_links({link: l for link, l in result["links"].items() if "radio_per" in l},
+                      "states", "radio_messages", "all lost", "lost")
     if result.get("packets"):
         print_packet_links(result["packets"])
     for topic, roles in result.get("sources", {}).get("foreign", {}).items():

@@ -54,6 +54,9 @@ CLONE_NEWNET = 0x40000000
 READ_BURST = 64
 STATS_EVERY_S = 1.0
 MTU = 65535
+#: How far (simulated s) a relayed position's stamp may be ahead of the emulator's clock: the
+#: two clocks are one host's, or hosts' whose offset this covers.
+LEARN_AHEAD_S = 0.5
 
 
 class DelayHistogram:
@@ -174,6 +177,7 @@ class Emulator:
         self.links = links
         self.clock: WallClock | None = None  # the run's time, from its start on (None before)
         self.other_packets = 0  # not IPv4, or to no node
+        self.positions_refused = 0  # :meth:`learn`
         self.realtime = "SCHED_OTHER"  # what :func:`common.io.proc.ask_realtime` granted, if asked
         self._timers: list = []  # (due monotonic, n, fd, packet, link)
         self._n = 0
@@ -199,8 +203,15 @@ class Emulator:
             pass
 
     def learn(self, role: str, stamp: float, xy) -> None:
-        """Agent ``role`` was at ``xy`` at simulated time ``stamp`` (its state, relayed by the launcher)."""
+        """Agent ``role`` was at ``xy`` at simulated time ``stamp`` (its state, relayed by the
+        launcher). A state is stamped at its step and published after it, so a stamp ahead of
+        this clock by more than :data:`LEARN_AHEAD_S` (or any before the start) is refused and
+        counted: it would hold a robot where it says until the run's time caught up with it."""
         held = self.positions.get(role)
+        clock = self.clock
+        if clock is None or stamp > clock.sim_of_mono(time.monotonic()) + LEARN_AHEAD_S:
+            self.positions_refused += 1
+            return
         if held is None or stamp >= held[0]:
             self.positions[role] = (float(stamp), (float(xy[0]), float(xy[1])))
 
@@ -311,6 +322,8 @@ class Emulator:
         now = time.monotonic()
         out = {"wall": time.time(), "links": {ls.name: ls.stats(now) for ls in self.links.values() if ls.packets},
                "other_packets": self.other_packets, "in_flight": len(self._timers)}
+        if self.radio is not None:
+            out["positions_refused"] = self.positions_refused
         if self.clock is not None:
             out["sim"] = self.clock.sim_of_mono(now)
         if self.pcap is not None:

@@ -115,6 +115,7 @@ class Launcher:
         self._given_keystore = keystore  # made ahead (triseek keystore): used as it is, kept
         self.auth = auth  # "tls" (mutual TLS) or "password" (the fallback, router layout)
         self.pcap_snaplen = pcap_snaplen  # packet emulation: packets.pcapng's bytes a packet (None: no capture)
+        self._relay_dropped = 0  # messages on the agents' state keys that were no state of theirs
         self._keys_dir: Path | None = None
         # what the run's steps hand on to each other (Launcher.run)
         self._bound_args: list[str] = []
@@ -250,6 +251,9 @@ class Launcher:
         try:
             if outcome == "interrupted":
                 self._say_safely("interrupted (Ctrl-C or SIGTERM): stopping the run", "WARNING")
+            if self._relay_dropped:
+                self._say_safely(f"dropped {self._relay_dropped} messages on the agents' state keys that were no "
+                                 "state of that agent: not relayed to the link emulator's radio", "WARNING")
             injected = self.supervisor.injected + (self._coordinator.injected if self._coordinator is not None else [])
             # SIGTERM follows at once after a run that did not finish: the outcome must be in first
             self._control.end(outcome, error, injected, self._ended_wall_s, self.scenario,
@@ -349,15 +353,14 @@ class Launcher:
     def _relay_position(self, sample) -> None:
         """An agent's state: where it was, to the link emulator's radio (packet plane). Its link
         to us is never faulted, so a position is as old as the state's step and its transit;
-        what is no state of the agent its key names is dropped (the ACL lets only that agent
-        publish there)."""
+        what is no state of the agent its key names is counted and dropped (the ACL lets only
+        that agent publish there); the emulator refuses a stamp ahead of its clock."""
         try:
-            msg = messages.decode(sample.payload.to_bytes())
+            msg = keys.state_on(self.run_id, str(sample.key_expr), sample.payload.to_bytes())
         except messages.MessageError:
+            self._relay_dropped += 1  # said in the trace's log at the end (Launcher._end)
             return
-        if (isinstance(msg, messages.State) and roster.is_agent(msg.sender)
-                and str(sample.key_expr) == keys.state(self.run_id, msg.sender)):
-            self._emulator.position(msg.sender, msg.stamp, msg.position)
+        self._emulator.position(msg.sender, msg.stamp, msg.position)
 
     def _publish_netem(self, stats: dict) -> None:
         """The emulator's counters, into the trace (``netem/stats``); from its reader thread."""

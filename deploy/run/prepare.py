@@ -107,13 +107,13 @@ def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | 
     ``layout`` is one of :data:`deploy.run.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
     ``auth`` ``"tls"`` or ``"password"``.
     """
-    if layout == "router" and scenario.emulation == "packet" and (scenario.faults.links or scenario.faults.partitions):
+    if layout == "router" and scenario.link_faults_by("zenoh") == "packet" and scenario.links_faulted:
+        if scenario.radio is not None:
+            return (f"{scenario.path}: network.radio: the packet plane's radio is between two robots, which needs the "
+                    "peer layout: through a router every packet crosses the agent-router and router-agent links, "
+                    "and the router is no robot")
         return ("packet-level link faults need the peer layout: through a router every message crosses the "
                 "agent-router and router-agent links, not the agent-to-agent link the plan names")
-    if layout == "router" and scenario.emulation == "packet" and scenario.radio is not None:
-        return (f"{scenario.path}: network.radio: the packet plane's radio is between two robots, which needs the "
-                "peer layout: through a router every packet crosses the agent-router and router-agent links, "
-                "and the router is no robot")
     if secure and scenario.transport == "udp":
         return ("Zenoh has no TLS over UDP, so a UDP run cannot authenticate its processes: run it with "
                 "--insecure to accept that")

@@ -245,8 +245,9 @@ def load_sweep(path: str | Path, max_points: int | None = MAX_POINTS) -> Sweep:
             fail(f"grid.{key}", f"expected distinct values, got {values!r}")
         if key == SCALE:
             numbers(f"grid.{key}", "grid", values, *SCALE_RANGE, f"a factor in [{SCALE_RANGE[0]:g}, {SCALE_RANGE[1]:g}]")
-            if any(k in ("formation.r1", "formation.r2", "initial.x1", "initial.x2") for k, _v in entries):
-                fail(f"grid.{key}", "scales formation.r1, r2 and initial.x1, x2, which the grid also gives: keep one")
+            if any(k in ("formation.r1", "formation.r2", "initial.x0", "initial.x1", "initial.x2") for k, _v in entries):
+                fail(f"grid.{key}", "scales formation.r1, r2 and initial.x1, x2 about the base's x0, which the grid "
+                                    "also gives: keep one")
         names.append(column)
         if column != ESTIMATOR:
             extra.append((key, tuple(values)))

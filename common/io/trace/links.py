@@ -87,8 +87,8 @@ def link_stats(tr: TraceContents, scenario=None, findings: list[str] | None = No
     last = {r: int(c["step"][-1]) for r, c in steps.items() if c["step"].size}
     states = {r: (held.upto(n) if n is not None else held).steps for r, held in tr.states.items()}
     # (in a packet run the link emulator applies the radio, per packet, and counts it: judge._packets)
-    radio = (RadioLinks(scenario.radio, scenario.run.seed)
-             if scenario is not None and scenario.radio and scenario.emulation == "app" else None)
+    radio = (RadioLinks(scenario.radio, scenario.run.seed) if scenario is not None and scenario.radio
+             and scenario.link_faults_by(tr.metadata.get("engine")) == "app" else None)
     links, delays = {}, {}
     for sender, receiver in sorted(by_link):
         model = None
