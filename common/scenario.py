@@ -53,7 +53,8 @@ COMPENSATIONS = ("none", "predict", "throttle")
 CLOCKS = ("lockstep", "wall")
 #: ``[network] emulation``: where link faults are applied (deploy/netem/emulator.py for "packet").
 EMULATIONS = ("app", "packet")
-TRANSPORTS = ("tcp", "udp")
+#: Zenoh's links: TCP (TLS by default), UDP (best effort, unauthenticated) or QUIC (TLS 1.3 over UDP).
+TRANSPORTS = ("tcp", "udp", "quic")
 #: ``[network] congestion``: what a put does when Zenoh's queue to a peer is full (a slow link).
 CONGESTION = ("block", "drop")
 #: Default ``[network] staleness``: neighbour data older than this (simulated s) is not used.
@@ -310,7 +311,8 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
                                     'a rate limit acts on packets: set [network] emulation = "packet"')
         if transport != "tcp":
             raise ScenarioError(path, "network.transport",
-                                'the application-level network layer runs over TCP; "udp" needs emulation = "packet"')
+                                'the application-level network layer runs over TCP; "udp" and "quic" need '
+                                'emulation = "packet"')
     elif clock != "wall":
         raise ScenarioError(path, "run.clock",
                             'packet emulation runs on the wall clock (kernel and Zenoh timers do not follow '

@@ -181,7 +181,7 @@ def test_run_refuses_before_it_writes_anything(triseek_cmd, tmp_path, field1_doc
 def test_what_a_run_refuses_is_refused_before_anything_is_made(tmp_path):
     """One list (deploy.run.launcher.refusals), checked by prepare before the run's folder exists;
     a run it lets through is written once, as its processes read it."""
-    from common.scenario import load_scenario, parse_scenario, to_toml
+    from common.scenario import ScenarioError, load_scenario, parse_scenario, to_toml
     from deploy.catalog import load
     from deploy.run.launcher import RunRefused, prepare, refusals
 
@@ -196,6 +196,12 @@ def test_what_a_run_refuses_is_refused_before_anything_is_made(tmp_path):
         assert not out.exists()
     udp = lossy.raw | {"network": {"emulation": "packet", "transport": "udp"}}
     assert refusals(parse_scenario(udp), "peer", False, "tls") is None  # --insecure accepts it
+    quic = parse_scenario(lossy.raw | {"network": {"emulation": "packet", "transport": "quic"}})
+    assert refusals(quic, "peer", True, "tls") is None
+    for secure, auth in ((False, "tls"), (True, "password")):  # QUIC is TLS: no plain or password QUIC
+        assert "QUIC is TLS 1.3" in refusals(quic, "peer", secure, auth)
+    with pytest.raises(ScenarioError, match='"udp" and "quic" need emulation = "packet"'):
+        parse_scenario(load("paper-field1").raw | {"network": {"transport": "quic"}})
     assert refusals(load("paper-field1"), "router", True, "password") is None
     sc, path = prepare(lossy, out, {"run.duration": 30.0}, layout="peer")
     assert path == out / "scenario.toml" and sc.path == str(path) and sc.run.duration == 30.0

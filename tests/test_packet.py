@@ -240,6 +240,20 @@ def _check_capture(out: Path, netem: dict, snaplen: int) -> dict:
     return fates
 
 
+def _capture_protocols(out: Path) -> dict[int, int]:
+    """IP protocol number -> the packets of that protocol on the agent-to-agent links of a run's capture."""
+    from collections import Counter
+
+    from scapy.utils import RawPcapNgReader
+
+    seen = Counter()
+    for data, meta in RawPcapNgReader(str(out / "packets.pcapng")):
+        src, _, dst = meta.ifname.decode().partition("->")
+        if src in "012" and dst in "012":
+            seen[data[9]] += 1
+    return dict(seen)
+
+
 def _agent_links(trace_path: Path):
     """Per agent-to-agent link: (sent, received seqs, delays in s) from the trace."""
     tr = read_trace(trace_path)
@@ -254,15 +268,18 @@ def _agent_links(trace_path: Path):
 @pytest.mark.root
 @pytest.mark.packet
 @pytest.mark.xdist_group(PACKET_GROUP)
-def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path):
-    """The issue's check: 50 ms + 10 % packet loss each way on the agents' links."""
+def test_over_tcp_and_quic_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path):
+    """The issue's check: 50 ms + 10 % packet loss each way on the agents' links, over TCP, UDP
+    and QUIC."""
     _needs_root()
     duration, last = 8.0, 80
-    with ThreadPoolExecutor(2) as pool:  # side by side: each run has namespaces and a subnet of its own
+    with ThreadPoolExecutor(3) as pool:  # side by side: each run has namespaces and a subnet of its own
         tcp_run = pool.submit(_run, tmp_path, "tcp", "packet-lossy", "--duration", str(duration))
         udp_run = pool.submit(_run, tmp_path, "udp", "packet-lossy", "--duration", str(duration),
                               "--transport", "udp", "--insecure", "--no-pcap")
-        (tcp, tcp_out), (udp, udp_out) = tcp_run.result(), udp_run.result()
+        quic_run = pool.submit(_run, tmp_path, "quic", "packet-lossy", "--duration", str(duration),
+                               "--transport", "quic")
+        (tcp, tcp_out), (udp, udp_out), (quic, quic_out) = tcp_run.result(), udp_run.result(), quic_run.result()
     assert tcp["status"] == "ok" and tcp["emulation"] == "packet", tcp["reason"]
     # the capture: every packet of every link with its fate, as the emulator counted them
     fates = _check_capture(tcp_out, tcp["netem"], snaplen=256)
@@ -294,6 +311,16 @@ def test_over_tcp_packet_loss_becomes_delay_and_over_udp_lost_messages(tmp_path)
     assert 0.03 < loss < 0.25, loss  # ~10 % of the packets, i.e. of the (one-packet) states
     delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
     assert 0.045 < delays[len(delays) // 2] < 0.08  # near 50 ms: nothing retransmitted
+    # QUIC: TLS 1.3 over UDP, authenticated as TCP's TLS is, and reliable as TCP is
+    assert quic["status"] == "ok" and quic["security"] == "mutual TLS + ACL", quic["reasons"]
+    protocols = _capture_protocols(quic_out)
+    assert protocols.get(17, 0) > 500 and 6 not in protocols, protocols  # UDP (and ICMP at the start), no TCP
+    _tr, links = _agent_links(quic_out / "trace.mcap")
+    for (a, b), rows in links.items():
+        seqs = {r.seq for r in rows}
+        assert set(range(last - 5)) <= seqs, (a, b, sorted(set(range(last - 5)) - seqs))
+    delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
+    assert delays[len(delays) // 2] > 0.045 and delays[int(0.99 * len(delays))] > 0.1  # retransmissions
 
 
 def _radio_packet_scenario(tmp_path: Path) -> Path:

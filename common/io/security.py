@@ -315,9 +315,10 @@ def _check_certificates(ks: Path, own: set[str], now) -> None:
                 raise SecurityError(f"{key_path}: not the key of {path} (the key of another role or keystore?)")
 
 
-def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth: str = "tls") -> None:
-    """Make ``conf`` speak only mutual TLS as ``role``, with the role's Zenoh session id, and
-    enforce the run's ACL.
+def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth: str = "tls",
+           link: str = "tls") -> None:
+    """Make ``conf`` speak only mutual TLS as ``role`` -- over TCP (``link`` ``"tls"``) or QUIC
+    (``"quic"``, TLS 1.3 over UDP) --, with the role's Zenoh session id, and enforce the run's ACL.
 
     Parameters
     ----------
@@ -331,6 +332,9 @@ def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth
         Enforce the run's ACL on this process's ingress (not for a router's clients).
     auth : str
         ``"tls"`` (a certificate) or ``"password"`` (the role's password over TCP).
+    link : str
+        ``"tls"`` or ``"quic"``: the only link protocol the session opens (both read their
+        certificates from ``transport/link/tls``).
 
     Raises
     ------
@@ -362,7 +366,9 @@ def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth
     tls = {"root_ca_certificate": str(files["ca"]), "listen_private_key": str(files["key"]),
            "listen_certificate": str(files["cert"]), "connect_private_key": str(files["key"]),
            "connect_certificate": str(files["cert"]), "enable_mtls": True, "verify_name_on_connect": True}
-    conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+    if link not in ("tls", "quic"):
+        raise ValueError(f"link must be tls or quic, got {link!r}")
+    conf.insert_json5("transport/link/protocols", json.dumps([link]))
     conf.insert_json5("transport/link/tls", json.dumps(tls))
     if carries_acl:
         conf.insert_json5("access_control", json.dumps(acl))

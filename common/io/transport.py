@@ -226,7 +226,8 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
 
         if not listen:  # Zenoh's default listens on plain TCP on every interface: not here
             conf.insert_json5("listen/endpoints", "[]")
-        secure(conf, keystore, role, carries_acl=mode != "client", auth=auth)
+        quic = any(e.startswith("quic/") for e in list(listen or []) + list(connect or []))
+        secure(conf, keystore, role, carries_acl=mode != "client", auth=auth, link="quic" if quic else "tls")
     return conf
 
 

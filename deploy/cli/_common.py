@@ -246,8 +246,9 @@ def add_network_arguments(p) -> None:
     p.add_argument("--emulation", choices=EMULATIONS, help="where link faults act: app (the receiving process "
                    "drops and holds messages; the default) or packet (every process in a network namespace, "
                    "faults on its packets; root; wall clock, real time unless --time-scale)")
-    p.add_argument("--transport", choices=TRANSPORTS, help="Zenoh's links: tcp (reliable, the default) or udp "
-                   "(best effort; packet emulation)")
+    p.add_argument("--transport", choices=TRANSPORTS, help="Zenoh's links: tcp (reliable, the default), udp "
+                   "(best effort, unauthenticated) or quic (reliable, TLS 1.3 over UDP); udp and quic need packet "
+                   "emulation")
     p.add_argument("--insecure", action="store_true", help="plain TCP with no authentication or access control "
                    "(the default is mutual TLS with a per-run CA and an ACL per role); needed for --transport udp")
     p.add_argument("--congestion", choices=CONGESTION, help="a put to a full queue: block (the default: nothing "

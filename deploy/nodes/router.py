@@ -29,10 +29,10 @@ def as_router(zenoh_args, log) -> int:
     if not zenoh_args.listen:
         tls = zenoh_args.keystore and getattr(zenoh_args, "auth", "tls") == "tls"
         zenoh_args.listen = ["tls/127.0.0.1:7447" if tls else "tcp/127.0.0.1:7447"]
-    exposed = [e for e in zenoh_args.listen if not e.startswith("tls/") and not _loopback(e)]
+    exposed = [e for e in zenoh_args.listen if not e.startswith(("tls/", "quic/")) and not _loopback(e)]
     if exposed and not zenoh_args.insecure:
         log.error("refusing to listen on %s: plain TCP beyond loopback lets anyone who reaches the port into the "
-                  "run; give --keystore DIR and tls/ endpoints (triseek keystore), or --insecure", ", ".join(exposed))
+                  "run; give --keystore DIR and tls/ or quic/ endpoints (triseek keystore), or --insecure", ", ".join(exposed))
         return 2
     if exposed:
         log.warning("--insecure: listening on %s with no authentication and no access control", ", ".join(exposed))

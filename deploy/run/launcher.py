@@ -187,7 +187,8 @@ class Launcher:
             router = sup.spawn(roster.ROUTER, "deploy.nodes.router", ["--listen", topo.router_listen,
                                                                 "--clock", self.scenario.run.clock]
                                + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
-            topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host)
+            topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host,
+                                    udp=topo.router_listen.startswith("quic/"))
         le = topo.endpoints[roster.LAUNCHER]
         if le.keystore is not None:  # the ids the ACL admits, for the judge to hold the trace's senders to
             from common.io.security import role_ids

@@ -118,8 +118,8 @@ PACKET_PORT = 7447
 def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
                 roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN, keystore: Path | None = None) -> Topology:
     """Like :func:`plan`, on the emulated network (:mod:`deploy.netem.netns`): each role listens on
-    its own address (``addresses``), over ``transport`` (``"tcp"``, as TLS with ``keystore``,
-    or ``"udp"``, which Zenoh cannot secure).
+    its own address (``addresses``), over ``transport`` (``"tcp"``, as TLS with ``keystore``;
+    ``"udp"``, which Zenoh cannot secure; or ``"quic"``, TLS 1.3 over UDP, with ``keystore``).
 
     Parameters
     ----------
@@ -128,7 +128,7 @@ def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
     addresses : dict
         Role -> its IPv4 address inside its namespace.
     transport : str
-        ``"tcp"`` or ``"udp"``.
+        ``"tcp"``, ``"udp"`` or ``"quic"``.
     roles : tuple of str
         The roles that take part (the launcher and the children, by default).
     keystore : Path, optional
@@ -137,6 +137,8 @@ def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     proto = "tls" if keystore is not None and transport == "tcp" else transport
+    if proto == "quic" and keystore is None:
+        raise ValueError("QUIC is TLS: a QUIC topology needs the run's keystore")
     if layout == "router":
         return _wire(layout, roles, {}, f"{proto}/{addresses[roster.ROUTER]}:{PACKET_PORT}", keystore)
     return _wire(layout, roles, {r: f"{proto}/{addresses[r]}:{PACKET_PORT}" for r in roles}, keystore=keystore)
@@ -237,15 +239,32 @@ def _lock_port(port: int) -> bool:
     _held[port] = fd
     return True
 
-def wait_listening(port: int, timeout: float, proc: subprocess.Popen, host: str = "127.0.0.1") -> None:
-    """Block until ``proc`` (a router) accepts TCP connections on ``host:port``."""
+def wait_listening(port: int, timeout: float, proc: subprocess.Popen, host: str = "127.0.0.1",
+                   udp: bool = False) -> None:
+    """Block until ``proc`` (a router) accepts TCP connections on ``host:port``, or with ``udp``
+    (QUIC) holds a UDP socket bound to ``port`` -- as its own network namespace sees it
+    (``/proc/<pid>/net/udp``): a UDP port answers no probe that is not QUIC."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise TopologyError(f"router exited with code {proc.returncode} before listening")
+        if udp:
+            if _udp_bound(proc.pid, port):
+                return
+            time.sleep(0.02)
+            continue
         try:
             with socket.create_connection((host, port), timeout=0.2):
                 return
         except OSError:
             time.sleep(0.02)
     raise TopologyError(f"router not listening on port {port} after {timeout:.0f} s")
+
+
+def _udp_bound(pid: int, port: int) -> bool:
+    """Whether a UDP socket in ``pid``'s network namespace is bound to ``port`` (IPv4)."""
+    try:
+        rows = Path(f"/proc/{pid}/net/udp").read_text().splitlines()[1:]
+    except OSError:
+        return False
+    return any(int(row.split()[1].rsplit(":", 1)[1], 16) == port for row in rows if len(row.split()) > 1)
