@@ -189,7 +189,7 @@ def test_what_a_run_refuses_is_refused_before_anything_is_made(tmp_path):
     out = tmp_path / "run"
     for overrides, kwargs, words in (
             ({}, {"layout": "router"}, "packet-level link faults need the peer layout"),
-            ({"network.transport": "udp"}, {}, "Zenoh has no TLS over UDP"),
+            ({"network.transport": "udp"}, {"auth": "password"}, "over UDP a run's processes prove their roles"),
             ({}, {"auth": "password"}, "it needs --layout router")):
         with pytest.raises(RunRefused, match=words):
             prepare(lossy, out, overrides, **kwargs)
@@ -198,8 +198,9 @@ def test_what_a_run_refuses_is_refused_before_anything_is_made(tmp_path):
     assert refusals(parse_scenario(udp), "peer", False, "tls") is None  # --insecure accepts it
     quic = parse_scenario(lossy.raw | {"network": {"emulation": "packet", "transport": "quic"}})
     assert refusals(quic, "peer", True, "tls") is None
-    for secure, auth in ((False, "tls"), (True, "password")):  # QUIC is TLS: no plain or password QUIC
-        assert "QUIC is TLS 1.3" in refusals(quic, "peer", secure, auth)
+    assert "QUIC is TLS 1.3" in refusals(quic, "peer", False, "tls")  # no plain QUIC
+    assert "prove their roles by certificates" in refusals(quic, "peer", True, "password")
+    assert refusals(parse_scenario(udp), "peer", True, "tls") is None  # secured: QUIC's datagrams
     with pytest.raises(ScenarioError, match='"udp" and "quic" need emulation = "packet"'):
         parse_scenario(load("paper-field1").raw | {"network": {"transport": "quic"}})
     assert refusals(load("paper-field1"), "router", True, "password") is None

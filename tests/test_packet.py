@@ -323,6 +323,30 @@ def test_over_tcp_and_quic_packet_loss_becomes_delay_and_over_udp_lost_messages(
     assert delays[len(delays) // 2] > 0.045 and delays[int(0.99 * len(delays))] > 0.1  # retransmissions
 
 
+@pytest.mark.root
+@pytest.mark.packet
+@pytest.mark.xdist_group(PACKET_GROUP)
+def test_secured_udp_is_quic_datagrams_best_effort_and_authenticated(tmp_path):
+    """``--transport udp`` without ``--insecure``: QUIC's unreliable datagrams (``?rel=0``), mutual
+    TLS 1.3 and the run's ACL -- and the link faults act as over plain UDP, states lost and
+    nothing retransmitted."""
+    _needs_root()
+    duration, last = 8.0, 80
+    summary, out = _run(tmp_path, "udp", "packet-lossy", "--duration", str(duration), "--transport", "udp")
+    missed = (summary["reason"] or "").removeprefix("trace incomplete: ").split("; ")
+    assert summary["security"] == "mutual TLS + ACL" and (summary["status"] == "ok" or (
+        summary["status"] == "degraded" and summary["reason"].startswith("trace incomplete: ")
+        and all(re.fullmatch(r"the trace holds \d+ of the \d+ step rows agent [012] sent", m) for m in missed))), \
+        summary["reason"]
+    protocols = _capture_protocols(out)
+    assert protocols.get(17, 0) > 500 and 6 not in protocols, protocols
+    _tr, links = _agent_links(out / "trace.mcap")
+    got = sum(len({r.seq for r in rows}) for rows in links.values())
+    assert 0.03 < 1 - got / (6 * (last + 1)) < 0.25, got  # ~10 % of the (one-datagram) states
+    delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
+    assert 0.045 < delays[len(delays) // 2] < 0.08 and delays[int(0.99 * len(delays))] < 0.2  # none retransmitted
+
+
 def _radio_packet_scenario(tmp_path: Path) -> Path:
     """radio-wide in packet mode, real time, 10 s, its radio a measured-style table (PER 1 at
     5 dB to 0 at 15 dB, 0.5 at 38 m: ~0.19 at the formation's 30 m) -- a PER of the distance

@@ -188,7 +188,7 @@ class Launcher:
                                                                 "--clock", self.scenario.run.clock]
                                + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
             topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host,
-                                    udp=topo.router_listen.startswith("quic/"))
+                                    udp=topo.router_listen.startswith(("quic/", "udp/")))
         le = topo.endpoints[roster.LAUNCHER]
         if le.keystore is not None:  # the ids the ACL admits, for the judge to hold the trace's senders to
             from common.io.security import role_ids

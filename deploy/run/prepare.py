@@ -114,12 +114,12 @@ def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | 
                     "and the router is no robot")
         return ("packet-level link faults need the peer layout: through a router every message crosses the "
                 "agent-router and router-agent links, not the agent-to-agent link the plan names")
-    if secure and scenario.transport == "udp":
-        return ("Zenoh has no TLS over UDP, so a UDP run cannot authenticate its processes: run it with "
-                "--insecure to accept that, or use --transport quic (TLS 1.3 over UDP, reliable)")
-    if scenario.transport == "quic" and not (secure and auth == "tls"):
-        return ("QUIC is TLS 1.3: a QUIC run's processes prove their roles by their certificates (drop --insecure "
-                "and --auth password)")
+    if scenario.transport in ("udp", "quic") and secure and auth != "tls":
+        return ("over UDP a run's processes prove their roles by certificates (QUIC, TLS 1.3): --auth password "
+                "needs --transport tcp")
+    if scenario.transport == "quic" and not secure:
+        return ("QUIC is TLS 1.3: a QUIC run's processes prove their roles by their certificates (drop --insecure, "
+                "or use --transport udp --insecure for plain UDP)")
     if auth == "password" and layout != "router":
         return ("user/password authentication (--auth password) is checked only on the listening side of a link, so "
                 "in a peer mesh half the links would not know who is at the other end: it needs --layout router")

@@ -118,8 +118,9 @@ PACKET_PORT = 7447
 def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
                 roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN, keystore: Path | None = None) -> Topology:
     """Like :func:`plan`, on the emulated network (:mod:`deploy.netem.netns`): each role listens on
-    its own address (``addresses``), over ``transport`` (``"tcp"``, as TLS with ``keystore``;
-    ``"udp"``, which Zenoh cannot secure; or ``"quic"``, TLS 1.3 over UDP, with ``keystore``).
+    its own address (``addresses``), over ``transport``: ``"tcp"`` (TLS with ``keystore``),
+    ``"udp"`` (best effort: with ``keystore``, QUIC's datagrams, TLS 1.3; without, plain UDP) or
+    ``"quic"`` (reliable, TLS 1.3 over UDP; ``keystore`` needed).
 
     Parameters
     ----------
@@ -136,12 +137,15 @@ def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-    proto = "tls" if keystore is not None and transport == "tcp" else transport
-    if proto == "quic" and keystore is None:
+    if transport == "quic" and keystore is None:
         raise ValueError("QUIC is TLS: a QUIC topology needs the run's keystore")
+    # secured, UDP is QUIC's unreliable datagrams (``?rel=0`` on every endpoint: a link forms
+    # only where both ends say it), authenticated as QUIC's streams are
+    proto, tail = {("tcp", True): ("tls", ""), ("udp", True): ("quic", "?rel=0")}.get(
+        (transport, keystore is not None), (transport, ""))
     if layout == "router":
-        return _wire(layout, roles, {}, f"{proto}/{addresses[roster.ROUTER]}:{PACKET_PORT}", keystore)
-    return _wire(layout, roles, {r: f"{proto}/{addresses[r]}:{PACKET_PORT}" for r in roles}, keystore=keystore)
+        return _wire(layout, roles, {}, f"{proto}/{addresses[roster.ROUTER]}:{PACKET_PORT}{tail}", keystore)
+    return _wire(layout, roles, {r: f"{proto}/{addresses[r]}:{PACKET_PORT}{tail}" for r in roles}, keystore=keystore)
 
 
 def free_port() -> int:
