@@ -48,7 +48,9 @@ class AgentNode:
 
     def __init__(self, role: str, scenario, run_id: str, session, log: logging.Logger, stop: threading.Event):
         self.role, self.scenario, self.run_id, self.session, self.log, self.stop = role, scenario, run_id, session, log, stop
-        self.zenoh = ZenohTransport(session, scenario.congestion)
+        # over UDP the states are best effort (QUIC's datagrams when secured); all else reliable
+        self.zenoh = ZenohTransport(session, scenario.congestion,
+                                    best_effort=keys.is_state if scenario.transport == "udp" else None)
         self.layer = LinkLayer(scenario.faults, scenario.run.seed, applies=scenario.link_faults_by("zenoh"),
                                radio=scenario.radio)
         self.transport = FaultyTransport(self.zenoh, role, self.layer, stop=stop)

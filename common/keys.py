@@ -50,6 +50,12 @@ def state(run: str, agent: int | str) -> str:
     return f"{run_root(run)}/agent/{agent}/state"
 
 
+def is_state(key: str) -> bool:
+    """Whether ``key`` is an agent's state key (:func:`state`) of some run."""
+    parts = key.split("/")
+    return len(parts) == 5 and parts[0] == PREFIX and parts[2] == "agent" and parts[4] == "state"
+
+
 @functools.lru_cache(maxsize=1024)
 def all_states(run: str) -> str:
     return f"{run_root(run)}/agent/*/state"

@@ -2,7 +2,8 @@
 
 A *role* is always a string on the wire, in keys, in traces and in fault plans: the agents
 ``"0"`` (the leader), ``"1"``, ``"2"``; the field service ``"field"``; the observers and
-coordinators ``"recorder"``, ``"launcher"`` and, in the router layout, ``"router"``. An agent's
+coordinators ``"recorder"``, ``"launcher"``, in the router layout ``"router"``, and with a live
+view ``"live"``. An agent's
 *index* (``0 1 2``) is only used to index arrays (initial positions, formation rows).
 """
 
@@ -15,6 +16,8 @@ FIELD = "field"
 RECORDER = "recorder"
 LAUNCHER = "launcher"
 ROUTER = "router"
+#: The live view (``triseek run --live``): it only listens, and no run waits for it.
+LIVE = "live"
 
 #: Services the agents query.
 SERVICES = (FIELD,)
@@ -28,7 +31,9 @@ CHILDREN = OBSERVERS + SERVICES + AGENTS
 #: The processes that declare a ``ready`` token once linked to everyone they talk to.
 LINKED = OBSERVERS + AGENTS
 #: Stop order (SIGTERM rank): agents first, so the trace sees the end; the router last.
-STOP_RANK = {**{a: 0 for a in AGENTS}, FIELD: 1, RECORDER: 2, ROUTER: 3}
+STOP_RANK = {**{a: 0 for a in AGENTS}, FIELD: 1, RECORDER: 2, LIVE: 2, ROUTER: 3}
+#: The processes beside a run, not of it: their exit does not end it.
+ASIDE = (LIVE,)
 GRADIENT_MODES = ("local", "leader")
 
 

@@ -34,7 +34,7 @@ from pathlib import Path
 from common import keys, roster
 
 #: The roles that get a certificate.
-ROLES = (roster.LAUNCHER, roster.RECORDER, roster.FIELD, *roster.AGENTS, roster.ROUTER)
+ROLES = (roster.LAUNCHER, roster.RECORDER, roster.FIELD, *roster.AGENTS, roster.ROUTER, roster.LIVE)
 CA_FILE, ACL_FILE, PASSWORDS_FILE = "ca.pem", "acl.json", "passwords.txt"
 #: How processes prove their role: a certificate (mutual TLS), or a user name and password
 #: (the fallback where TLS is not wanted; Zenoh checks it on the listening side of a link only,
@@ -163,6 +163,7 @@ def access_control(run_id: str, zids: dict[str, str], subject_key: str = "cert_c
                "query": [keys.field_sample(run_id)]} for a in roster.AGENTS},
         roster.FIELD: {"declare_subscriber": [keys.control(run_id)]},
         roster.RECORDER: {"declare_subscriber": [f"{root}/**"]},
+        roster.LIVE: {"declare_subscriber": [f"{root}/**"]},  # it listens, and publishes nothing
         # (every agent's state: in a packet run with a radio it relays their positions to the
         # link emulator, deploy/run/launcher.py)
         roster.LAUNCHER: {"declare_subscriber": [keys.all_states(run_id), keys.all_clock_done(run_id)]},

@@ -234,11 +234,14 @@ def zenoh_config(config_file: str | Path | None = None, mode: str | None = None,
 class ZenohTransport:
     """:class:`Transport` over an open ``zenoh.Session`` (which the caller owns and closes)."""
 
-    def __init__(self, session, congestion: str = "block"):
+    def __init__(self, session, congestion: str = "block", best_effort=None):
         import zenoh
 
         self._zenoh = zenoh
         self.session = session
+        # the keys published best effort (a predicate; None: none): on a link that has a
+        # best-effort path (QUIC datagrams, plain UDP) they take it, elsewhere the reliable one
+        self._best_effort = best_effort or (lambda key: False)
         # "block": a put waits while the link's queue is full (nothing lost, the publisher
         # stalls); "drop": the put is dropped instead ([network] congestion)
         self._congestion = zenoh.CongestionControl.DROP if congestion == "drop" else zenoh.CongestionControl.BLOCK
@@ -250,9 +253,10 @@ class ZenohTransport:
         with self._lock:
             pub = self._publishers.get(key)
             if pub is None:
+                r = self._zenoh.Reliability
                 pub = self.session.declare_publisher(
                     key, congestion_control=self._congestion,
-                    reliability=self._zenoh.Reliability.RELIABLE)
+                    reliability=r.BEST_EFFORT if self._best_effort(key) else r.RELIABLE)
                 self._publishers[key] = pub
             return pub
 

@@ -36,8 +36,9 @@ positive = _number(float, 0, strict=True)
 non_negative = _number(float, 0, strict=False)
 count = _number(int, 1, strict=False)
 seed = _number(int, 0, strict=False)
-#: The bytes of each packet a packet-mode run's capture keeps.
+#: The bytes of each packet a packet-mode run's capture keeps; a TCP port.
 snaplen = _number(int, 1, strict=False, maximum=65535)
+port_number = _number(int, 1, strict=False, maximum=65535)
 
 
 class UsageError(Exception):

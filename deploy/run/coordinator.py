@@ -105,10 +105,14 @@ class Coordinator:
     dt : float, optional
         The scenario's step (s): with it, links that delay every state past the next step do not
         keep the agents from running free (:func:`frees`).
+    pace : float, optional
+        At most this many simulated seconds a wall second (``triseek run --pace``, to watch a
+        run live): each tick waits until its instant's wall time. Pacing only waits: the run is
+        the unpaced one, bit for bit.
     """
 
     def __init__(self, session, run_id: str, plan: FaultPlan, supervisor=None, say=lambda text, level="INFO": None,
-                 zids: dict[str, str] | None = None, radio=None, dt: float | None = None):
+                 zids: dict[str, str] | None = None, radio=None, dt: float | None = None, pace: float | None = None):
         import zenoh
 
         self.run_id, self.plan, self.supervisor, self.say = run_id, plan, supervisor, say
@@ -126,7 +130,9 @@ class Coordinator:
         self._sent = {r: 0 for r in roster.AGENTS}
         self._t, self._epoch = 0.0, 0
         layer = LinkLayer(plan, seed=0, radio=radio)  # whether a link is faulted does not depend on the seed
-        self._links_free = frees(layer, dt)
+        # (a paced run takes every instant's tick: the agents running free would outrun the pace)
+        self._links_free = frees(layer, dt) and pace is None
+        self.pace, self._t0_wall = pace, None
         self._schedule = layer.schedule
         self._faults = Cursor(self._schedule)  # the process faults, taken at their instants
         self.injected: list[str] = self._faults.injected  # the process faults it applied, for the run's status
@@ -152,6 +158,10 @@ class Coordinator:
               early: dict | None = None, free_until: float | None = None) -> None:
         self._epoch += 1
         self._freed = free_until is not None
+        if self.pace is not None:  # only waits: what the tick says is what it would say unpaced
+            now = time.monotonic()
+            self._t0_wall = now if self._t0_wall is None else self._t0_wall
+            time.sleep(max(0.0, min(self._t0_wall + self._t / self.pace - now, PACE_WAIT_MAX_S)))
         payload = messages.encode(messages.Tick(roster.LAUNCHER, self._epoch, self._t,
                                                 dict(self._sent) if sent is None else sent,
                                                 crashed, paused, final, early, free_until))
@@ -344,6 +354,10 @@ class Coordinator:
                 "free_instants": self.free_instants,
                 "virtual_end_s": self._t,
                 "lockstep_wall_s": time.perf_counter() - t0, "protocol": self.protocol()}
+
+
+#: The longest a paced tick waits (wall s): a jump to a far instant is not waited out whole.
+PACE_WAIT_MAX_S = 1.0
 
 
 def frees(layer: LinkLayer, dt: float | None) -> bool:

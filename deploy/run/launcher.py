@@ -63,6 +63,10 @@ class RunResult:
         return self.summary["status"]
 
 
+#: Wall seconds the live view has to serve before the run starts without it.
+LIVE_UP_S = 15.0
+
+
 class Launcher:
     """One distributed run of ``scenario`` (its file ``scenario_file``) into ``out_dir``.
 
@@ -90,7 +94,8 @@ class Launcher:
 
     def __init__(self, scenario: Scenario, scenario_file: Path, out_dir: Path, layout: str = "peer",
                  run_id: str | None = None, log=print, secure: bool = True, keystore: Path | None = None,
-                 auth: str = "tls", pcap_snaplen: int | None = DEFAULT_SNAPLEN):
+                 auth: str = "tls", pcap_snaplen: int | None = DEFAULT_SNAPLEN, live: tuple[str, int] | None = None,
+                 pace: float | None = None):
         if layout not in topology.LAYOUTS:
             raise ValueError(f"layout must be one of {topology.LAYOUTS}, got {layout!r}")
         self.scenario, self.scenario_file, self.out_dir, self.layout = scenario, scenario_file, out_dir, layout
@@ -116,6 +121,8 @@ class Launcher:
         self.auth = auth  # "tls" (mutual TLS) or "password" (the fallback, router layout)
         self.pcap_snaplen = pcap_snaplen  # packet emulation: packets.pcapng's bytes a packet (None: no capture)
         self._relay_dropped = 0  # messages on the agents' state keys that were no state of theirs
+        self.live = live  # (host, port) of the live view's WebSocket server (deploy.nodes.live), or None
+        self.pace = pace  # lockstep: at most this many simulated seconds a wall second (None: as fast as it goes)
         self._keys_dir: Path | None = None
         # what the run's steps hand on to each other (Launcher.run)
         self._bound_args: list[str] = []
@@ -180,7 +187,8 @@ class Launcher:
                                         self.scenario.transport, keystore=keystore)
             sup.prefix = {r: n.exec_prefix() for r, n in nodes.items()}
         else:
-            topo = topology.plan(self.layout, keystore=self._make_keystore(), auth=self.auth)
+            roles = (roster.LAUNCHER, *roster.CHILDREN, *((roster.LIVE,) if self.live else ()))
+            topo = topology.plan(self.layout, roles, keystore=self._make_keystore(), auth=self.auth)
         common = ["--scenario", str(self.scenario_file), "--run", self.run_id]
         if topo.router_listen is not None:
             ks = topo.endpoints[roster.LAUNCHER].keystore
@@ -209,14 +217,34 @@ class Launcher:
         for a in roster.AGENTS:
             sup.spawn(a, "agents", ["--id", a] + common + topo.endpoints[a].flags())
         control.wait_linked(check=sup.check)  # a child not alive in time fails the run, named (LaunchError)
+        if self.live:
+            self._start_live(topo.endpoints[roster.LIVE], common)
         self._launch_to_alive = time.monotonic() - self._t_launch
+
+    def _start_live(self, endpoint, common: list[str]) -> None:
+        """The live view, beside the run: linked to every process (the last of the mesh) and
+        listening on its port before the clock starts, so a viewer sees the run from its first
+        step; if it does not come up, the run goes on without it (said)."""
+        from deploy.nodes.live import SERVING
+
+        host, port = self.live
+        child = self.supervisor.spawn(roster.LIVE, "deploy.nodes.live",
+                                      common + ["--host", host, "--port", str(port)] + endpoint.flags())
+        deadline = time.monotonic() + LIVE_UP_S
+        while time.monotonic() < deadline and child.exit_code is None:
+            if SERVING in child.log_path.read_text(errors="replace"):  # its own word: serving, subscribed
+                self._say(f"live view: ws://{host}:{port} (Foxglove: Open connection, Foxglove WebSocket)")
+                return
+            time.sleep(0.05)
+        self._say(f"live view not serving on {host}:{port} after {LIVE_UP_S:.0f} s (its log: {child.log_path}); "
+                  "the run goes on without it", "WARNING")
 
     def _start_clock(self) -> None:
         """The common start time, broadcast (and the link emulator's clock set to it)."""
         if self.scenario.run.clock == "lockstep":
             self._coordinator = Coordinator(self._session, self.run_id, self.scenario.faults, self.supervisor,
                                             self._say_safely, self._zids, radio=self.scenario.radio,
-                                            dt=self.scenario.run.dt)
+                                            dt=self.scenario.run.dt, pace=self.pace)
         self._start_wall = self._control.start()
         if self._emulator is not None:
             self._emulator.start_at(self._start_wall)

@@ -101,12 +101,12 @@ class Supervisor:
         return next((c for c in self.children if c.role == role), None)
 
     def check(self, finished_ok: frozenset[str] = frozenset()) -> None:
-        """Raise :class:`ChildFailed` for a child that exited, unless it is one we crashed or one
-        in ``finished_ok`` that exited with code 0."""
+        """Raise :class:`ChildFailed` for a child that exited, unless it is one we crashed, one
+        in ``finished_ok`` that exited with code 0, or one beside the run (:data:`common.roster.ASIDE`)."""
         for c in self.children:
             code = c.exit_code
-            if c.role in self.crashed and code == -signal.SIGKILL:
-                continue  # the crash we injected
+            if c.role in self.crashed and code == -signal.SIGKILL or c.role in roster.ASIDE:
+                continue  # the crash we injected, or a process beside the run (its log says why it ended)
             if code is not None and not (c.role in finished_ok and code == 0):
                 tail = c.log_path.read_text(errors="replace").strip().splitlines()[-3:]
                 raise ChildFailed(f"{roster.name(c.role)} (pid {c.proc.pid}) exited with code {code}"

@@ -119,7 +119,8 @@ def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
                 roles: tuple[str, ...] = (roster.LAUNCHER,) + roster.CHILDREN, keystore: Path | None = None) -> Topology:
     """Like :func:`plan`, on the emulated network (:mod:`deploy.netem.netns`): each role listens on
     its own address (``addresses``), over ``transport``: ``"tcp"`` (TLS with ``keystore``),
-    ``"udp"`` (best effort: with ``keystore``, QUIC's datagrams, TLS 1.3; without, plain UDP) or
+    ``"udp"`` (best effort: with ``keystore``, the states as QUIC datagrams and the rest on its
+    stream, TLS 1.3; without, plain UDP) or
     ``"quic"`` (reliable, TLS 1.3 over UDP; ``keystore`` needed).
 
     Parameters
@@ -139,9 +140,10 @@ def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if transport == "quic" and keystore is None:
         raise ValueError("QUIC is TLS: a QUIC topology needs the run's keystore")
-    # secured, UDP is QUIC's unreliable datagrams (``?rel=0`` on every endpoint: a link forms
-    # only where both ends say it), authenticated as QUIC's streams are
-    proto, tail = {("tcp", True): ("tls", ""), ("udp", True): ("quic", "?rel=0")}.get(
+    # secured, UDP is QUIC with a datagram link beside its stream on each connection
+    # (``?mixed_rel=1`` on every endpoint: the ends must agree): best-effort publications
+    # (the agents' states) go as datagrams, the rest reliably, all of it under TLS 1.3
+    proto, tail = {("tcp", True): ("tls", ""), ("udp", True): ("quic", "?mixed_rel=1")}.get(
         (transport, keystore is not None), (transport, ""))
     if layout == "router":
         return _wire(layout, roles, {}, f"{proto}/{addresses[roster.ROUTER]}:{PACKET_PORT}{tail}", keystore)
