@@ -89,6 +89,9 @@ def test_a_live_run_serves_every_view_with_its_schema_and_the_run_s_time(tmp_pat
     summary = json.loads(stdout)
     assert summary["status"] == "ok", summary["reasons"]
     assert 60 / 15 * 0.9 < summary["lockstep"]["lockstep_wall_s"] < 60 / 15 * 3, summary["lockstep"]
+    from tests.test_lockstep import _assert_same_as_inproc
+
+    _assert_same_as_inproc(out, tmp_path, summary)  # paced and watched, the run is the in-process run, bit for bit
     assert "time" in seen["info"]["capabilities"], seen["info"]
     for topic, schema in VIEWS.items():
         channel = seen["channels"].get(topic)
