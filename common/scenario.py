@@ -53,7 +53,8 @@ COMPENSATIONS = ("none", "predict", "throttle")
 CLOCKS = ("lockstep", "wall")
 #: ``[network] emulation``: where link faults are applied (deploy/netem/emulator.py for "packet").
 EMULATIONS = ("app", "packet")
-#: Zenoh's links: TCP (TLS by default), UDP (best effort, unauthenticated) or QUIC (TLS 1.3 over UDP).
+#: Zenoh's links: TCP (TLS by default), UDP (the states best effort: QUIC's datagrams, or plain UDP
+#: with ``--insecure``) or QUIC (reliable, TLS 1.3 over UDP).
 TRANSPORTS = ("tcp", "udp", "quic")
 #: ``[network] congestion``: what a put does when Zenoh's queue to a peer is full (a slow link).
 CONGESTION = ("block", "drop")

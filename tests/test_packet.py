@@ -86,6 +86,36 @@ def test_the_kth_packet_on_a_link_meets_the_same_fate_for_a_seed():
     assert 0.2 < 1 - len(runs[0]) / 400 < 0.4  # Bernoulli 0.3
 
 
+def test_a_capture_that_cannot_write_stops_capturing_and_says_why_the_network_goes_on():
+    """A full disk (``/dev/full``) ends the capture, not the emulated network: every packet is still
+    forwarded, and the emulator's stats say where the capture ended and why."""
+    from deploy.netem.pcap import PcapWriter
+
+    emu, pairs, addrs = _emulator(LinkSpec("0", "1", loss=0.0), 1)
+    try:
+        emu.pcap = PcapWriter("/dev/full", 256)
+        got = []
+        for n in range(3000):  # well past the writer's 64 kB buffer
+            emu._forward("0", _ipv4(addrs["0"], addrs["1"], n) + bytes(100), time.monotonic())
+            got += _delivered(pairs, "1")
+        emu.pcap.close()
+        assert got == list(range(3000))
+        capture = emu.stats()["pcap"]
+        assert capture["error"] and "capture ends at packet" in capture["error"] and capture["packets"] < 3000, capture
+    finally:
+        _close(pairs)
+
+
+def test_the_router_s_port_is_read_past_its_endpoint_s_metadata(tmp_path):
+    from common.io.security import make_keystore
+    from deploy.run.topology import plan_packet
+
+    ks = make_keystore(tmp_path / "ks", "r", "router", {"router": ["10.9.0.7"]})
+    topo = plan_packet("router", {r: "10.9.0.7" for r in ("launcher", "recorder", "field", "0", "1", "2", "router")},
+                       "udp", keystore=ks)
+    assert topo.router_listen == "quic/10.9.0.7:7447?mixed_rel=1" and topo.router_port == 7447
+
+
 def test_the_radio_loses_the_kth_packet_by_its_uniform_and_the_positions_it_was_told():
     """On a radio link the k-th packet is lost when the radio's uniform for k is below the PER
     of the two robots' last told positions for a frame of the packet and its link-layer headers;
@@ -327,9 +357,9 @@ def test_over_tcp_and_quic_packet_loss_becomes_delay_and_over_udp_lost_messages(
 @pytest.mark.packet
 @pytest.mark.xdist_group(PACKET_GROUP)
 def test_secured_udp_is_quic_datagrams_best_effort_and_authenticated(tmp_path):
-    """``--transport udp`` without ``--insecure``: QUIC's unreliable datagrams (``?rel=0``), mutual
-    TLS 1.3 and the run's ACL -- and the link faults act as over plain UDP, states lost and
-    nothing retransmitted."""
+    """``--transport udp`` without ``--insecure``: the states as QUIC's unreliable datagrams (on
+    ``?mixed_rel=1`` endpoints, the rest on QUIC's stream), mutual TLS 1.3 and the run's ACL -- and
+    the link faults act on the states as over plain UDP: lost, nothing retransmitted."""
     _needs_root()
     duration, last = 8.0, 80
     summary, out = _run(tmp_path, "udp", "packet-lossy", "--duration", str(duration), "--transport", "udp")

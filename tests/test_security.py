@@ -579,3 +579,26 @@ def test_an_insider_with_a_roles_key_gets_nothing_into_a_run_under_its_own_id_or
     assert src["sessions"] == {r: [ids[r]] for r in src["sessions"]}, src["sessions"]
     assert set(src["sessions"]) >= {"0", "1", "2", "field", "recorder", "launcher"}
     assert src["foreign"] == {} and src["shared"] == {}
+
+
+def test_a_keystore_made_before_the_live_role_still_serves_every_run_but_a_live_view(tmp_path):
+    """A role beside the run (roster.ASIDE: the live view) is optional in a keystore: one made
+    without it gives every other role its id and ACL, and only the live view is refused."""
+    import json as _json
+
+    from common.io.security import SecurityError, access_control, check_keystore, make_keystore, role_ids
+    from common.roster import LIVE
+
+    ks = make_keystore(tmp_path / "ks", "old", "peer")
+    acl = _json.loads((ks / "acl.json").read_text())
+    del acl["zids"][LIVE]
+    acl["access_control"] = access_control("old", acl["zids"])
+    (ks / "acl.json").write_text(_json.dumps(acl))
+    (ks / f"{LIVE}.pem").unlink(missing_ok=True)
+    ids = role_ids(ks)
+    assert LIVE not in ids and {"launcher", "recorder", "field", "0", "1", "2"} <= set(ids)
+    assert all(s["id"] != f"role-{LIVE}" for s in acl["access_control"]["subjects"])
+    check_keystore(ks, ("launcher", "recorder", "field", "0", "1", "2"))
+    with pytest.raises(SecurityError):
+        check_keystore(ks, (LIVE,))
+

@@ -174,6 +174,8 @@ def access_control(run_id: str, zids: dict[str, str], subject_key: str = "cert_c
     watch = [keys.all_alive(run_id), keys.all_ready(run_id), keys.all_recorded(run_id)]
     rules, policies = [], []
     for role, allowed in perms.items():
+        if role not in zids:  # a role beside the run that this keystore predates
+            continue
         ids = []
         for message, exprs in allowed.items():
             rid = f"{role}-{message}"
@@ -187,7 +189,7 @@ def access_control(run_id: str, zids: dict[str, str], subject_key: str = "cert_c
     # ("**" does not match a verbatim chunk: the lockstep clock's keys are named too)
     rules.append({"id": "egress", "messages": _ALL_MESSAGES, "flows": ["egress"], "permission": "allow",
                   "key_exprs": ["**", f"{root}/@clock/**"]})
-    subjects = [{"id": f"role-{role}", subject_key: [role], "zids": [zids[role]]} for role in ROLES]
+    subjects = [{"id": f"role-{role}", subject_key: [role], "zids": [zids[role]]} for role in ROLES if role in zids]
     policies.append({"id": "policy-run", "rules": ["watch", "egress"], "subjects": [s["id"] for s in subjects]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
@@ -220,15 +222,18 @@ def role_ids(keystore: str | Path) -> dict[str, str]:
     path = Path(keystore) / ACL_FILE
     try:
         zids = json.loads(path.read_text())["zids"]
-        bad = [r for r in ROLES if not (isinstance(zids.get(r), str) and _ZID.match(zids[r]))]
+        # a keystore made before a role beside the run (roster.ASIDE) existed serves every run
+        # but one that wants that role
+        roles = [r for r in ROLES if r not in roster.ASIDE or r in zids]
+        bad = [r for r in roles if not (isinstance(zids.get(r), str) and _ZID.match(zids[r]))]
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
         raise SecurityError(f"{path}: gives the roles no Zenoh session ids ({err}); make the keystore again") from None
     if bad:
         raise SecurityError(f"{path}: no valid Zenoh session id (hex, no leading 0) for role {bad[0]!r}; make the "
                             "keystore again")
-    if len(set(zids[r] for r in ROLES)) != len(ROLES):
+    if len(set(zids[r] for r in roles)) != len(roles):
         raise SecurityError(f"{path}: two roles have the same Zenoh session id; make the keystore again")
-    return {r: zids[r] for r in ROLES}
+    return {r: zids[r] for r in roles}
 
 
 def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=None) -> None:

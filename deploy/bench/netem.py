@@ -188,7 +188,7 @@ def run_netem(quick: bool = False) -> dict:
                 finally:
                     if emu is not None:
                         final = emu.stop()
-                        if capture and final and final.get("pcap"):
+                        if capture and final and final.get("pcap") and label in out:
                             out[label]["pcap_bytes_per_packet"] = final["pcap"]["bytes"] / max(1, final["pcap"]["packets"])
                     netns.remove(nodes)
     finally:

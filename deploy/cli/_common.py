@@ -36,9 +36,8 @@ positive = _number(float, 0, strict=True)
 non_negative = _number(float, 0, strict=False)
 count = _number(int, 1, strict=False)
 seed = _number(int, 0, strict=False)
-#: The bytes of each packet a packet-mode run's capture keeps; a TCP port.
-snaplen = _number(int, 1, strict=False, maximum=65535)
-port_number = _number(int, 1, strict=False, maximum=65535)
+#: A whole number of 16 bits but 0: a port, the bytes of a packet a capture keeps.
+u16 = _number(int, 1, strict=False, maximum=65535)
 
 
 class UsageError(Exception):
@@ -248,9 +247,9 @@ def add_network_arguments(p) -> None:
                    "drops and holds messages; the default) or packet (every process in a network namespace, "
                    "faults on its packets; root; wall clock, real time unless --time-scale)")
     p.add_argument("--transport", choices=TRANSPORTS, help="Zenoh's links: tcp (reliable, the default), udp "
-                   "(best effort, unauthenticated) or quic (reliable, TLS 1.3 over UDP); udp and quic need packet "
-                   "emulation")
-    p.add_argument("--insecure", action="store_true", help="plain TCP with no authentication or access control "
-                   "(the default is mutual TLS with a per-run CA and an ACL per role); needed for --transport udp")
+                   "(the states best effort: QUIC datagrams, or plain UDP with --insecure) or quic (reliable, TLS 1.3 "
+                   "over UDP); udp and quic need packet emulation")
+    p.add_argument("--insecure", action="store_true", help="plain TCP (or UDP) with no authentication or access "
+                   "control (the default is mutual TLS with a per-run CA and an ACL per role)")
     p.add_argument("--congestion", choices=CONGESTION, help="a put to a full queue: block (the default: nothing "
                    "lost, the publisher waits) or drop (wall clock)")

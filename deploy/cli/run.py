@@ -9,8 +9,9 @@ from common import keys, roster
 from common.scenario import CLOCKS, as_run_reads_it
 from deploy.catalog import DEFAULT_SCENARIO, load
 from deploy.netem.pcap import DEFAULT_SNAPLEN
+from deploy.run.topology import is_loopback
 from deploy.cli._common import (UsageError, add_network_arguments, checked_folder, in_file, in_folder, new_folder,
-                                out_folder, port_number, positive, print_packet_links, snaplen, print_present, print_result, role_address,
+                                out_folder, positive, print_packet_links, u16, print_present, print_result, role_address,
                                 run_id, to_json)
 
 #: What a verdict's one sentence (common.io.judge.sentence) already says, or a table shows.
@@ -61,11 +62,6 @@ def cmd_run(args) -> int:
     # the one parse of the scenario with its overrides, naming the user's file; prepare takes it
     # as it is, refuses what a run refuses and writes it, all before anything is made
     scenario = as_run_reads_it(scenario, overrides)
-    if args.pace is not None and scenario.run.clock != "lockstep":
-        raise UsageError("--pace holds a lockstep run to a speed; a wall-clock run goes at its own (--time-scale)")
-    if args.live and scenario.emulation == "packet":
-        raise UsageError("--live serves the app plane's runs (a packet run's processes are in namespaces the live view "
-                         "is not in)")
     if scenario.emulation == "packet":
         from deploy.netem.netns import missing_privilege
 
@@ -75,7 +71,8 @@ def cmd_run(args) -> int:
     made = not out.exists()
     try:
         try:
-            scenario, path = prepare(scenario, out, layout=args.layout, secure=not args.insecure, auth=args.auth)
+            scenario, path = prepare(scenario, out, layout=args.layout, secure=not args.insecure, auth=args.auth,
+                                     live=args.live, pace=args.pace)
         except RunRefused as err:
             raise UsageError(str(err)) from None
         except KeyboardInterrupt:  # while it made the folder
@@ -137,7 +134,7 @@ def _say_before_start(args, scenario) -> None:
     if args.insecure:
         print("triseek: warning: --insecure: plain TCP, no authentication, no access control: any process that "
               "reaches a port of this run can read it and change its result", file=sys.stderr)
-    if args.live and args.live_host not in ("127.0.0.1", "localhost", "::1"):
+    if args.live and not is_loopback(args.live_host):
         print(f"triseek: warning: --live-host {args.live_host}: the live view has no authentication; whoever reaches "
               f"{args.live_host}:{args.live_port} can watch the run (docs/security.md)", file=sys.stderr)
     _warn_packet_time_scale(scenario)
@@ -272,13 +269,13 @@ def _add_run(subparsers) -> None:
     add_network_arguments(p)
     p.add_argument("--live", action="store_true", help="serve the run's views to the Foxglove app while it runs "
                    "(Open connection, Foxglove WebSocket, ws://HOST:PORT)")
-    p.add_argument("--live-port", type=port_number, default=8765, help="the live view's port (default 8765)")
+    p.add_argument("--live-port", type=u16, default=8765, help="the live view's port (default 8765)")
     p.add_argument("--live-host", default="127.0.0.1", help="the address it listens on (default 127.0.0.1; another "
                    "lets anyone who reaches it watch the run: docs/security.md)")
     p.add_argument("--pace", type=positive, metavar="R", help="lockstep: at most R simulated seconds a wall second "
                    "(to watch it live; pacing only waits, the run is the same)")
     p.add_argument("--no-pcap", action="store_true", help="packet emulation: no packets.pcapng in the run folder")
-    p.add_argument("--pcap-snaplen", type=snaplen, default=DEFAULT_SNAPLEN, metavar="BYTES",
+    p.add_argument("--pcap-snaplen", type=u16, default=DEFAULT_SNAPLEN, metavar="BYTES",
                    help=f"packet emulation: the bytes of each packet packets.pcapng keeps (default {DEFAULT_SNAPLEN}; "
                         "its length on the wire is kept whole)")
     p.add_argument("--keystore", metavar="DIR", type=in_folder, help="use this keystore (triseek keystore) and its run id instead "

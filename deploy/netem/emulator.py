@@ -233,9 +233,10 @@ class Emulator:
         ls = self.link(src, dst)
         ls.packets += 1
         ls.bytes += len(pkt)
-        fate, dues = self._fate(ls, src, dst, pkt, now)
+        clock = self.clock  # once: the control thread may start it between the decision and the capture
+        fate, dues = self._fate(ls, src, dst, pkt, now, clock)
         if self.pcap is not None:
-            self._capture(ls, pkt, now, fate, dues)
+            self._capture(ls, pkt, now, fate, dues, clock)
         fd = self.devices[dst]
         for due in dues:
             if due <= now:
@@ -244,11 +245,11 @@ class Emulator:
                 self._n += 1
                 heapq.heappush(self._timers, (due, self._n, fd, pkt, ls, now))
 
-    def _fate(self, ls: LinkState, src: str, dst: str, pkt: bytes, now: float) -> tuple[str, list[float]]:
-        """What link ``ls`` does with ``pkt``, taken at monotonic time ``now``: its fate (a word of
-        :mod:`deploy.netem.pcap`'s) and the monotonic times its copies are due (none: dropped);
-        the link's counters of the decision are kept here."""
-        clock = self.clock
+    def _fate(self, ls: LinkState, src: str, dst: str, pkt: bytes, now: float, clock) -> tuple[str, list[float]]:
+        """What link ``ls`` does with ``pkt``, taken at monotonic time ``now`` on the run's
+        ``clock`` (``None`` before the start): its fate (a word of :mod:`deploy.netem.pcap`'s) and
+        the monotonic times its copies are due (none: dropped); the link's counters of the
+        decision are kept here."""
         if clock is None:
             ls.unfaulted += 1
             return "unfaulted", [now]
@@ -282,9 +283,8 @@ class Emulator:
             ls.duplicated += 1
         return ("duplicated" if len(delays) > 1 else "delivered"), [depart + clock.wall_span(d) for d in delays]
 
-    def _capture(self, ls: LinkState, pkt: bytes, now: float, fate: str, dues: list[float]) -> None:
-        """``pkt`` into the capture, stamped on the run's clock, its fate and emulated delays as its comment."""
-        clock = self.clock
+    def _capture(self, ls: LinkState, pkt: bytes, now: float, fate: str, dues: list[float], clock) -> None:
+        """``pkt`` into the capture, stamped on the run's ``clock``, its fate and emulated delays as its comment."""
         stamp = time.time() if clock is None else clock.start_wall + clock.sim_of_mono(now)
         if dues:
             fate += " delay_ms=" + ",".join(f"{max(0.0, due - now) * 1e3:.3f}" for due in dues)
@@ -327,7 +327,8 @@ class Emulator:
         if self.clock is not None:
             out["sim"] = self.clock.sim_of_mono(now)
         if self.pcap is not None:
-            out["pcap"] = {"packets": self.pcap.packets, "bytes": self.pcap.bytes, "snaplen": self.pcap.snaplen}
+            out["pcap"] = {"packets": self.pcap.packets, "bytes": self.pcap.bytes, "snaplen": self.pcap.snaplen,
+                           **({"error": self.pcap.error} if self.pcap.error else {})}
         if final:
             out["final"] = True
             out["realtime"] = self.realtime

@@ -53,6 +53,7 @@ class PcapWriter:
         self.snaplen = snaplen
         self.packets = 0
         self.bytes = 0
+        self.error: str | None = None  # why it stopped writing (a full disk): the network goes on without it
         self._ids: dict[str, int] = {}
         # (the emulator runs as root; the run folder's files are its user's alone: 0600)
         self._f = open(path, "wb", buffering=1 << 16, opener=lambda p, flags: os.open(p, flags, 0o600))
@@ -61,7 +62,13 @@ class PcapWriter:
         self._write(_block(_SHB, struct.pack("<IHHq", _BYTE_ORDER_MAGIC, 1, 0, -1) + options))
 
     def _write(self, data: bytes) -> None:
-        self._f.write(data)
+        if self.error is not None:
+            return
+        try:
+            self._f.write(data)
+        except OSError as err:
+            self.error = f"{err.strerror or err}: the capture ends at packet {self.packets}"
+            return
         self.bytes += len(data)
 
     def _interface(self, link: str) -> int:
@@ -80,8 +87,12 @@ class PcapWriter:
         body = (struct.pack("<IIIII", n, us >> 32, us & 0xFFFFFFFF, len(data), len(pkt)) + data
                 + b"\0" * (-len(data) % 4) + _option(_OPT_COMMENT, comment.encode()) + _option(_OPT_END, b""))
         self._write(_block(_EPB, body))
-        self.packets += 1
+        if self.error is None:
+            self.packets += 1
 
     def close(self) -> None:
         if not self._f.closed:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError as err:  # what was buffered could not be written
+                self.error = self.error or f"{err.strerror or err}: the capture's last packets were not written"

@@ -14,6 +14,7 @@ processes and is not part of the run: nothing waits for it, and its end is not t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import queue
 import sys
@@ -24,7 +25,8 @@ from common.io.proc import SessionError, add_run_arguments, add_zenoh_arguments,
 
 #: Wall seconds between two sendings of the one-off views; and between two time broadcasts.
 ONCE_EVERY_S, TIME_EVERY_S = 5.0, 0.05
-#: The most messages waiting for their views; beyond it the oldest wait (the view falls behind).
+#: The most messages waiting for their views; beyond it the newest are dropped and counted (the
+#: run's publishers never wait for the live view).
 INBOX_MAX = 100_000
 #: What its log says once it serves and listens to the run (the launcher waits for it).
 SERVING = "serving the live view on"
@@ -102,7 +104,11 @@ def main(scenario_path: str, run_id: str, host: str, port: int, zenoh_args) -> i
     log, stop, scenario, _, code = start(roster.LIVE, scenario_path, zenoh_args, connect=False)
     if code:
         return code
-    os.nice(10)  # the run's processes first
+    # the run's processes first: no real-time priority (start() asks it on the lockstep clock)
+    # before any thread of Zenoh or of the server exists, and a lower one than theirs
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    os.nice(10)
     try:
         live = LiveView(scenario, run_id, host, port)
     except Exception as err:  # the port taken, most likely: one line, and the run goes on without it
@@ -115,8 +121,16 @@ def main(scenario_path: str, run_id: str, host: str, port: int, zenoh_args) -> i
         live.stop()
         return 1
     inbox: queue.Queue = queue.Queue(INBOX_MAX)
-    sub = session.declare_subscriber(keys.everything(run_id),
-                                     lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes())))
+    dropped = 0
+
+    def on_sample(sample) -> None:
+        nonlocal dropped
+        try:
+            inbox.put_nowait((str(sample.key_expr), sample.payload.to_bytes()))
+        except queue.Full:
+            dropped += 1
+
+    sub = session.declare_subscriber(keys.everything(run_id), on_sample)
     log.info("%s ws://%s:%d (Foxglove: Open connection, Foxglove WebSocket)", SERVING, host, live.server.port)
     try:
         while not stop.is_set():
@@ -127,7 +141,8 @@ def main(scenario_path: str, run_id: str, host: str, port: int, zenoh_args) -> i
             live.tick()
         return 0
     finally:
-        log.info("live view stopped: %d view messages sent, %d messages it could not draw", live.sent, live.errors)
+        log.info("live view stopped: %d view messages sent, %d messages it could not draw, %d dropped behind",
+                 live.sent, live.errors, dropped)
         try:
             sub.undeclare()
         except Exception as err:  # the session may be going down

@@ -62,16 +62,10 @@ def main(zenoh_args) -> int:
 
 
 def _loopback(endpoint: str) -> bool:
-    """Whether a Zenoh endpoint (``proto/host:port``) listens on loopback only."""
-    import ipaddress
+    """Whether a Zenoh endpoint (``proto/host:port[?metadata]``) listens on loopback only."""
+    from deploy.run.topology import is_loopback
 
-    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
+    return is_loopback(endpoint.split("?", 1)[0].split("/", 1)[-1].rsplit(":", 1)[0].strip("[]"))
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

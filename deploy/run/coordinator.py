@@ -161,7 +161,11 @@ class Coordinator:
         if self.pace is not None:  # only waits: what the tick says is what it would say unpaced
             now = time.monotonic()
             self._t0_wall = now if self._t0_wall is None else self._t0_wall
-            time.sleep(max(0.0, min(self._t0_wall + self._t / self.pace - now, PACE_WAIT_MAX_S)))
+            wait = self._t0_wall + self._t / self.pace - now
+            if wait > PACE_WAIT_MAX_S:  # a jump to a far instant: waited in part, the pace's origin moved by the rest
+                self._t0_wall -= wait - PACE_WAIT_MAX_S
+                wait = PACE_WAIT_MAX_S
+            time.sleep(max(0.0, wait))
         payload = messages.encode(messages.Tick(roster.LAUNCHER, self._epoch, self._t,
                                                 dict(self._sent) if sent is None else sent,
                                                 crashed, paused, final, early, free_until))
@@ -356,7 +360,8 @@ class Coordinator:
                 "lockstep_wall_s": time.perf_counter() - t0, "protocol": self.protocol()}
 
 
-#: The longest a paced tick waits (wall s): a jump to a far instant is not waited out whole.
+#: The longest a paced tick waits (wall s, in a Zenoh callback, the coordinator's lock held): a
+#: jump to a far instant is not waited out whole.
 PACE_WAIT_MAX_S = 1.0
 
 

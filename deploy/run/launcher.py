@@ -217,9 +217,9 @@ class Launcher:
         for a in roster.AGENTS:
             sup.spawn(a, "agents", ["--id", a] + common + topo.endpoints[a].flags())
         control.wait_linked(check=sup.check)  # a child not alive in time fails the run, named (LaunchError)
+        self._launch_to_alive = time.monotonic() - self._t_launch
         if self.live:
             self._start_live(topo.endpoints[roster.LIVE], common)
-        self._launch_to_alive = time.monotonic() - self._t_launch
 
     def _start_live(self, endpoint, common: list[str]) -> None:
         """The live view, beside the run: linked to every process (the last of the mesh) and

@@ -27,12 +27,13 @@ def run_id_for(name: str) -> str:
 
 
 def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None, *, layout: str = "peer",
-            secure: bool = True, auth: str = "tls") -> tuple[Scenario, Path]:
+            secure: bool = True, auth: str = "tls", live: bool = False, pace: float | None = None
+            ) -> tuple[Scenario, Path]:
     """The one way into a run's folder: ``scenario`` with ``overrides`` as the run's processes will
     read it, checked against what a run refuses, written once to ``out_dir/scenario.toml``.
 
-    Nothing is written when it raises. ``layout``, ``secure`` and ``auth`` are the
-    :class:`Launcher`'s that will run it.
+    Nothing is written when it raises. ``layout``, ``secure``, ``auth``, ``live`` (a live view)
+    and ``pace`` are the :class:`Launcher`'s that will run it.
 
     Parameters
     ----------
@@ -65,7 +66,7 @@ def prepare(scenario: Scenario, out_dir: Path, overrides: dict | None = None, *,
     # validated as the run's processes will read it, before the folder exists: an error names
     # the user's file (and the overrides), never a half-made run folder
     scenario = as_run_reads_it(scenario, overrides)
-    refused = refusals(scenario, layout, secure, auth)
+    refused = refusals(scenario, layout, secure, auth, live=live, pace=pace)
     if refused:
         raise RunRefused(refused)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -99,14 +100,20 @@ class RunRefused(LaunchError):
     """A run that :func:`refusals` refuses; raised by :func:`prepare` before anything is made."""
 
 
-def refusals(scenario: Scenario, layout: str, secure: bool, auth: str) -> str | None:
+def refusals(scenario: Scenario, layout: str, secure: bool, auth: str, *, live: bool = False,
+             pace: float | None = None) -> str | None:
     """Why a run of ``scenario`` is refused, or ``None``: the one list of what a run refuses,
     checked once (by :func:`prepare`) before anything is made. Whether this machine can make
     network namespaces is the machine's question, asked where they are made (:mod:`deploy.netem.netns`).
 
     ``layout`` is one of :data:`deploy.run.topology.LAYOUTS`, ``secure`` False for ``--insecure``,
-    ``auth`` ``"tls"`` or ``"password"``.
+    ``auth`` ``"tls"`` or ``"password"``, ``live`` True for a live view, ``pace`` a lockstep pace.
     """
+    if pace is not None and scenario.run.clock != "lockstep":
+        return "--pace holds a lockstep run to a speed; a wall-clock run goes at its own (--time-scale)"
+    if live and scenario.emulation == "packet":
+        return ("--live serves the app plane's runs (a packet run's processes are in namespaces the live view is "
+                "not in)")
     if layout == "router" and scenario.link_faults_by("zenoh") == "packet" and scenario.links_faulted:
         if scenario.radio is not None:
             return (f"{scenario.path}: network.radio: the packet plane's radio is between two robots, which needs the "

@@ -73,8 +73,8 @@ class Topology:
     router_listen: str | None = None
 
     @property
-    def router_port(self) -> int | None:
-        return None if self.router_listen is None else int(self.router_listen.rsplit(":", 1)[1])
+    def router_port(self) -> int | None:  # (past the address: ``?metadata`` of the endpoint)
+        return None if self.router_listen is None else int(self.router_listen.split("?", 1)[0].rsplit(":", 1)[1])
 
     @property
     def router_host(self) -> str:
@@ -148,6 +148,18 @@ def plan_packet(layout: str, addresses: dict[str, str], transport: str = "tcp",
     if layout == "router":
         return _wire(layout, roles, {}, f"{proto}/{addresses[roster.ROUTER]}:{PACKET_PORT}{tail}", keystore)
     return _wire(layout, roles, {r: f"{proto}/{addresses[r]}:{PACKET_PORT}{tail}" for r in roles}, keystore=keystore)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names this machine's loopback (``localhost``, 127.0.0.0/8, ``::1``)."""
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def free_port() -> int:
