@@ -400,9 +400,9 @@ def _radio_packet_scenario(tmp_path: Path) -> Path:
 def test_the_packet_plane_radio_loses_what_the_model_says_of_where_the_robots_are(tmp_path, capsys):
     """The link emulator learns the robots' positions from their states (relayed by the
     launcher) and loses each packet between two agents by the model: on every agent link the
-    packets lost are within the 99 % interval of the model's count, the model's mean PER is the
-    one this test computes from the trace's positions, and the positions it used were about a
-    step old."""
+    packets lost are within 4 sd of the model's count (3.3 over the six), the model's mean PER is
+    the one this test computes from the trace's positions, and the positions it used were about
+    a step old."""
     from common.scenario import load_scenario
     from common.views import RADIO_LINKS
     from tests.conftest import triseek_main
@@ -415,15 +415,22 @@ def test_the_packet_plane_radio_loses_what_the_model_says_of_where_the_robots_ar
     assert all(fates[f"{a}->{b}"]["radio-lost"] > 0 for a, b in RADIO_LINKS)
     scenario, tr = load_scenario(path), read_trace(out / "trace.mcap")
     rows = {r: tr.steps[r].columns() for r in "012"}
+    # Which packet meets which of the radio's draws changes from run to run (acknowledgements,
+    # retransmissions, keep-alives number them), so unlike the lockstep test's this count is a
+    # fresh random draw each time: 4 sd on each link and 3.3 over the six keep a false alarm
+    # below ~0.2 % a run (2.576 on each of six links would raise one in ~6 %).
+    lost = expected = var = 0.0
     for a, b in RADIO_LINKS:
         got = summary["netem"]["links"][f"{a}->{b}"]
         assert got["radio_packets"] >= 150 and got["lost"] == 0, got  # (the plan faults nothing else)
-        assert abs(got["radio_lost"] - got["radio_lost_expected"]) <= 2.576 * got["radio_lost_sd"], got
+        assert abs(got["radio_lost"] - got["radio_lost_expected"]) <= 4.0 * got["radio_lost_sd"], got
+        lost, expected, var = lost + got["radio_lost"], expected + got["radio_lost_expected"], var + got["radio_lost_sd"] ** 2
         n = min(rows[a]["step"].size, rows[b]["step"].size)
         d = np.hypot(rows[a]["x"][:n] - rows[b]["x"][:n], rows[a]["y"][:n] - rows[b]["y"][:n])
         per = np.mean([scenario.radio.per_of_frame(scenario.radio.snr_db(float(x)), 0) for x in d])
         assert 0.1 < per < 0.3 and abs(got["radio_per"] - per) < 0.02, (got, per)
         assert got["radio_age_p50_ms"] <= 2e3 * scenario.run.dt, got  # the last step's position, or the one before
+    assert abs(lost - expected) <= 3.3 * var ** 0.5, (lost, expected, var ** 0.5)
     code, text, err = triseek_main(capsys, "review", str(out / "trace.mcap"))
     assert code == 0 and "radio link" in text and "position age" in text, err
 
