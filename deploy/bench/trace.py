@@ -45,6 +45,7 @@ def run_trace(quick: bool = False) -> dict:
         tmp = Path(tmp)
 
         def recorder():
+            (tmp / "rec.mcap").unlink(missing_ok=True)  # a trace is never written over: each repeat anew
             w = TraceWriter(tmp / "rec.mcap", "bench", scenario, engine="inproc")
             for key, payload, t in traffic:
                 w.add(key, payload, t)
