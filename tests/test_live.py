@@ -3,7 +3,6 @@
 
 import asyncio
 import json
-import socket
 import struct
 import subprocess
 import time
@@ -18,12 +17,6 @@ VIEWS = {"/tf": "foxglove.FrameTransforms", "/triseek/scene": "foxglove.SceneUpd
          "/triseek/trails": "foxglove.SceneUpdate", "/triseek/field": "foxglove.Grid",
          "/triseek/fixtures": "foxglove.SceneUpdate", "/triseek/log": "foxglove.Log",
          **{f"/triseek/agent/{a}/plot": "triseek.agent_plot/1" for a in "012"}}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def _watch(port: int, seconds: float) -> dict:
@@ -76,7 +69,9 @@ def test_a_live_run_serves_every_view_with_its_schema_and_the_run_s_time(tmp_pat
 
     from common.views import schema_bytes
 
-    port, out = _free_port(), tmp_path / "run"
+    from deploy.run.topology import free_port
+
+    port, out = free_port(), tmp_path / "run"  # locked, outside the ephemeral range (topology's rule)
     proc = subprocess.Popen(TRISEEK + ["run", "paper-field1", "--duration", "60", "--live", "--live-port", str(port),
                                        "--pace", "15", "--out", str(out), "--json"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
