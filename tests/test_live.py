@@ -7,7 +7,6 @@ import struct
 import subprocess
 import time
 
-
 from tests.conftest import ROOT, TRISEEK
 from tests.zenoh_util import kill_run
 
