@@ -270,6 +270,13 @@ def _check_capture(out: Path, netem: dict, snaplen: int) -> dict:
     return fates
 
 
+def _ok_but_for_the_host(summary: dict) -> bool:
+    """``ok``, or ``degraded`` with every reason the host's (the judge says "the run measured the
+    host": a wall-clock run's late steps or late field replies that its plan cannot explain)."""
+    return summary["status"] == "ok" or (summary["status"] == "degraded" and bool(summary["reasons"])
+                                         and all("the run measured the host" in why for why in summary["reasons"]))
+
+
 def _capture_protocols(out: Path) -> dict[int, int]:
     """IP protocol number -> the packets of that protocol on the agent-to-agent links of a run's capture."""
     from collections import Counter
@@ -310,7 +317,9 @@ def test_over_tcp_and_quic_packet_loss_becomes_delay_and_over_udp_lost_messages(
         quic_run = pool.submit(_run, tmp_path, "quic", "packet-lossy", "--duration", str(duration),
                                "--transport", "quic")
         (tcp, tcp_out), (udp, udp_out), (quic, quic_out) = tcp_run.result(), udp_run.result(), quic_run.result()
-    assert tcp["status"] == "ok" and tcp["emulation"] == "packet", tcp["reason"]
+    # ok, or degraded by the host alone: three packet runs side by side, beside the suite's other
+    # workers, once put a field reply of each agent past its deadline (docs/testing.md)
+    assert _ok_but_for_the_host(tcp) and tcp["emulation"] == "packet", tcp["reasons"]
     # the capture: every packet of every link with its fate, as the emulator counted them
     fates = _check_capture(tcp_out, tcp["netem"], snaplen=256)
     assert all(fates[f"{a}->{b}"]["lost"] > 0 for a in "012" for b in "012" if a != b)
@@ -342,7 +351,7 @@ def test_over_tcp_and_quic_packet_loss_becomes_delay_and_over_udp_lost_messages(
     delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
     assert 0.045 < delays[len(delays) // 2] < 0.08  # near 50 ms: nothing retransmitted
     # QUIC: TLS 1.3 over UDP, authenticated as TCP's TLS is, and reliable as TCP is
-    assert quic["status"] == "ok" and quic["security"] == "mutual TLS + ACL", quic["reasons"]
+    assert _ok_but_for_the_host(quic) and quic["security"] == "mutual TLS + ACL", quic["reasons"]
     protocols = _capture_protocols(quic_out)
     assert protocols.get(17, 0) > 500 and 6 not in protocols, protocols  # UDP (and ICMP at the start), no TCP
     _tr, links = _agent_links(quic_out / "trace.mcap")
@@ -450,9 +459,7 @@ def test_router_and_clients_each_in_their_own_namespace(tmp_path):
     # process, this run's too (docs/testing.md, *Failures seen*)
     # (or a field reply after its deadline, which the judge likewise lays at the host's door: this
     # plan faults no query)
-    host_only = (summary["status"] == "degraded"
-                 and all("the run measured the host" in why for why in summary["reasons"]))
-    assert (summary["status"] == "ok" or host_only) and summary["steps"] == 30, summary
+    assert _ok_but_for_the_host(summary) and summary["steps"] == 30, summary
     links = summary["netem"]["links"]
     assert {"0->router", "router->1", "field->router"} <= set(links)
     assert not any(a in "012" and b in "012" for a, _, b in (k.partition("->") for k in links))  # all via the router
