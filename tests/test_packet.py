@@ -270,6 +270,12 @@ def _check_capture(out: Path, netem: dict, snaplen: int) -> dict:
     return fates
 
 
+def _published(tr, sender: str, below: int) -> set[int]:
+    """The sequence numbers of the states ``sender`` published before step ``below``, from the
+    trace (a state's sequence number is its step's: ``seq = step``)."""
+    return {int(k) for k in tr.states[sender].steps if int(k) < below}
+
+
 def _ok_but_for_the_host(summary: dict) -> bool:
     """``ok``, or ``degraded`` with every reason the host's (the judge says "the run measured the
     host": a wall-clock run's late steps or late field replies that its plan cannot explain)."""
@@ -337,11 +343,12 @@ def test_over_tcp_and_quic_packet_loss_becomes_delay_and_over_udp_lost_messages(
         assert summary["netem"]["realtime"].startswith("SCHED_FIFO"), summary["netem"]["realtime"]  # as root
         lost_packets = [summary["netem"]["links"][f"{a}->{b}"]["lost"] for a in "012" for b in "012" if a != b]
         assert all(n > 0 for n in lost_packets), lost_packets  # the emulator dropped packets on every agent link
-    _tr, links = _agent_links(tcp_out / "trace.mcap")
+    tr, links = _agent_links(tcp_out / "trace.mcap")
     for (a, b), rows in links.items():
-        seqs = {r.seq for r in rows}
-        # over TCP no message is lost, only those still being retransmitted when the run ended
-        assert set(range(last - 5)) <= seqs, (a, b, sorted(set(range(last - 5)) - seqs))
+        # over TCP no state is lost, only those still being retransmitted when the run ended (of
+        # those its sender published: a step whose measurement failed publishes none)
+        missing = _published(tr, a, last - 5) - {r.seq for r in rows}
+        assert not missing, (a, b, sorted(missing))
     delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
     assert delays[len(delays) // 2] > 0.045 and delays[int(0.99 * len(delays))] > 0.1  # retransmissions: far above 50 ms
     _tr, links = _agent_links(udp_out / "trace.mcap")
@@ -354,10 +361,10 @@ def test_over_tcp_and_quic_packet_loss_becomes_delay_and_over_udp_lost_messages(
     assert _ok_but_for_the_host(quic) and quic["security"] == "mutual TLS + ACL", quic["reasons"]
     protocols = _capture_protocols(quic_out)
     assert protocols.get(17, 0) > 500 and 6 not in protocols, protocols  # UDP (and ICMP at the start), no TCP
-    _tr, links = _agent_links(quic_out / "trace.mcap")
+    tr, links = _agent_links(quic_out / "trace.mcap")
     for (a, b), rows in links.items():
-        seqs = {r.seq for r in rows}
-        assert set(range(last - 5)) <= seqs, (a, b, sorted(set(range(last - 5)) - seqs))
+        missing = _published(tr, a, last - 5) - {r.seq for r in rows}
+        assert not missing, (a, b, sorted(missing))
     delays = sorted(r.recv_s - r.sent_s for rows in links.values() for r in rows)
     assert delays[len(delays) // 2] > 0.045 and delays[int(0.99 * len(delays))] > 0.1  # retransmissions
 
