@@ -11,8 +11,8 @@ from deploy.catalog import DEFAULT_SCENARIO, load
 from deploy.netem.pcap import DEFAULT_SNAPLEN
 from deploy.run.topology import is_loopback
 from deploy.cli._common import (UsageError, add_network_arguments, checked_folder, in_file, in_folder, new_folder,
-                                out_folder, positive, print_packet_links, u16, print_present, print_result, role_address,
-                                run_id, to_json)
+                                out_folder, positive, print_packet_links, print_present, print_result, role_address,
+                                run_id, to_json, u16)
 
 #: What a verdict's one sentence (common.io.judge.sentence) already says, or a table shows.
 _IN_SENTENCE = ("status", "reasons", "reason", "final_error_m", "ideal_final_error_m", "simulated_s", "wall_s", "trace")

@@ -120,6 +120,7 @@ class Launcher:
         self._given_keystore = keystore  # made ahead (triseek keystore): used as it is, kept
         self.auth = auth  # "tls" (mutual TLS) or "password" (the fallback, router layout)
         self.pcap_snaplen = pcap_snaplen  # packet emulation: packets.pcapng's bytes a packet (None: no capture)
+        self._relay = None  # the subscriber that relays the agents' positions to the link emulator (radio)
         self._relay_dropped = 0  # messages on the agents' state keys that were no state of theirs
         self.live = live  # (host, port) of the live view's WebSocket server (deploy.nodes.live), or None
         self.pace = pace  # lockstep: at most this many simulated seconds a wall second (None: as fast as it goes)
@@ -196,7 +197,7 @@ class Launcher:
                                                                 "--clock", self.scenario.run.clock]
                                + (["--keystore", str(ks), "--auth", self.auth] if ks else []))
             topology.wait_listening(topo.router_port, ALIVE_TIMEOUT_S, router.proc, topo.router_host,
-                                    udp=topo.router_listen.startswith(("quic/", "udp/")))
+                                    udp=topo.router_over_udp)
         le = topo.endpoints[roster.LAUNCHER]
         if le.keystore is not None:  # the ids the ACL admits, for the judge to hold the trace's senders to
             from common.io.security import role_ids
@@ -207,7 +208,7 @@ class Launcher:
                                                 LOCKSTEP_PATIENCE_S if self.scenario.run.clock == "lockstep" else None))
         self._control = control = RunControl(self._session, self.run_id)
         if self._emulator is not None and self.scenario.radio is not None:
-            self._session.declare_subscriber(keys.all_states(self.run_id), self._relay_position)
+            self._relay = self._session.declare_subscriber(keys.all_states(self.run_id), self._relay_position)
         # the recorder first, alive (subscribed) before anyone else starts: the trace then has
         # every process's log from its first line sent over Zenoh
         sup.spawn(roster.RECORDER, "deploy.nodes.recorder",

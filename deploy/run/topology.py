@@ -77,6 +77,11 @@ class Topology:
         return None if self.router_listen is None else int(self.router_listen.split("?", 1)[0].rsplit(":", 1)[1])
 
     @property
+    def router_over_udp(self) -> bool:
+        """Whether the router listens on UDP (QUIC or plain): no TCP connect tells it is up."""
+        return self.router_listen is not None and self.router_listen.startswith(("quic/", "udp/"))
+
+    @property
     def router_host(self) -> str:
         return "127.0.0.1" if self.router_listen is None else self.router_listen.split("/", 1)[1].rsplit(":", 1)[0]
 

@@ -22,8 +22,9 @@ from pathlib import Path
 from common.radio import Radio, power_for_range
 
 SWEEPS = Path(__file__).resolve().parents[1] / "sweeps"
-#: The formation's side (m) and its size in bytes of a local-mode state, as radio-wide has them.
-SIDE_M, STATE_BYTES = 30.0, 164
+#: The formation's side (m), its radio's range (m) and the size in bytes of a local-mode state,
+#: as radio-wide has them.
+SIDE_M, RANGE_M, STATE_BYTES = 30.0, 32.0, 164
 #: Where radio-wide's leader is after 300 s without a fault (the studies' clean cells: 17.66 m;
 #: 17.4-17.7 m with the delays), and how far from it a run has left it (m).
 STEADY_M, OFF_M = 17.6, 1.0
@@ -33,51 +34,50 @@ def _results(name: str) -> list[dict]:
     return json.loads((SWEEPS / f"{name}-results" / "results.json").read_text())["results"]
 
 
+def _cells(name: str, *axes: str) -> dict:
+    """A committed sweep's rows by their values of ``axes`` (the seeds of a cell together)."""
+    cells = defaultdict(list)
+    for r in _results(name):
+        cells[tuple(r[a] for a in axes)].append(r)
+    return cells
+
+
+def _off(rows: list, scale: float = 1.0) -> list:
+    """The runs more than :data:`OFF_M` from the steady state of a formation ``scale`` times radio-wide's."""
+    return [r for r in rows if abs(r["final_error_m"] - scale * STEADY_M) > OFF_M]
+
+
+def _header(*columns: str) -> None:
+    print("| " + " | ".join(columns) + " |")
+    print("| " + " | ".join("---" for _ in columns) + " |")
+
+
 def per_at_side(range_m: float, exponent: float) -> float:
     """The PER of a local-mode state at the formation's side, for a radio of that range and exponent."""
     power = power_for_range(Radio(path_loss_exponent=exponent), range_m)
     return Radio(path_loss_exponent=exponent, tx_power_dbm=power).at(SIDE_M, STATE_BYTES)["per"]
 
 
-def _scale_cells() -> dict:
-    cells = defaultdict(list)
-    for r in _results("radio-scale"):
-        cells[(r["formation.scale"], r["network.radio.path_loss_exponent"], r["delay"],
-               r["network.compensation"])].append(r)
-    return cells
-
-
 def _scale_table(radio: dict) -> None:
     """radio-scale's cells where a run leaves its steady state (the leader settles at the
     formation's circumradius, so a scaled formation's steady state is scaled too), each beside
     radio-loop's cell of the range that starts it at the same PER."""
-    cells = _scale_cells()
-    off = lambda s, rows: [r for r in rows if abs(r["final_error_m"] - s * STEADY_M) > OFF_M]  # noqa: E731
-    scales = sorted({k[0] for k, rows in cells.items() if off(k[0], rows)})
-    print("\n| scale | side (m) | n | PER at the side | delay (s) | compensation | final error (m) | steady (m) "
-          "| formation error (m) | radio-loop range (m) | its final error (m) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    cells = _cells("radio-scale", "formation.scale", "network.radio.path_loss_exponent", "delay", "network.compensation")
+    scales = sorted({k[0] for k, rows in cells.items() if _off(rows, k[0])})
+    print()
+    _header("scale", "side (m)", "n", "PER at the side", "delay (s)", "compensation", "final error (m)", "steady (m)",
+            "formation error (m)", "radio-loop range (m)", "its final error (m)")
     for (scale, n, delay, comp), rows in sorted(cells.items()):
         if scale not in scales:
             continue
-        rng = min({k[0] for k in radio}, key=lambda r: abs(r - 32.0 / scale))
+        rng = min({k[0] for k in radio}, key=lambda r: abs(r - RANGE_M / scale))
         same = radio.get((rng, n, delay, comp), [])
-        print(f"| {scale:g} | {SIDE_M * scale:.1f} | {n:g} | {per_at_side(32.0 / scale, n):.3f} | {delay:g} | {comp} "
+        print(f"| {scale:g} | {SIDE_M * scale:.1f} | {n:g} | {per_at_side(RANGE_M / scale, n):.3f} | {delay:g} | {comp} "
               f"| {_seeds(rows, 'final_error_m')} | {scale * STEADY_M:.1f} | {_seeds(rows, 'formation_error_final_m')} "
               f"| {rng:g} | {_seeds(same, 'final_error_m')} |")
     print(f"\nradio-scale runs more than {OFF_M:g} m from their steady state (scale x {STEADY_M:g} m): "
-          f"{sum(len(off(k[0], rows)) for k, rows in cells.items())} of {sum(len(rows) for rows in cells.values())} "
+          f"{sum(len(_off(rows, k[0])) for k, rows in cells.items())} of {sum(len(rows) for rows in cells.values())} "
           f"(scales {scales or 'none'}).")
-
-
-def _cells():
-    radio, fixed = defaultdict(list), defaultdict(list)
-    for r in _results("radio-loop"):
-        radio[(r["network.radio.range_m"], r["network.radio.path_loss_exponent"], r["delay"],
-               r["network.compensation"])].append(r)
-    for r in _results("radio-loop-fixed"):
-        fixed[(r["loss"], r["delay"], r["network.compensation"])].append(r)
-    return radio, fixed
 
 
 def _matching(fixed: dict, p: float, delay: float, comp: str) -> tuple[float, list]:
@@ -93,12 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m deploy.study.radio_loop", description=__doc__.splitlines()[0])
     ap.add_argument("--plot", metavar="PNG", help="draw the final errors of both studies against the delay")
     args = ap.parse_args(argv)
-    radio, fixed = _cells()
-    off = lambda rows: [r for r in rows if abs(r["final_error_m"] - STEADY_M) > OFF_M]  # noqa: E731
-    ranges = sorted({k[0] for k, rows in radio.items() if off(rows)})
-    print("| range (m) | n | PER at 30 m | delay (s) | compensation | radio: final error (m) | its formation error (m) "
-          "| fixed loss | final error (m) | formation error (m) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    radio = _cells("radio-loop", "network.radio.range_m", "network.radio.path_loss_exponent", "delay",
+                   "network.compensation")
+    fixed = _cells("radio-loop-fixed", "loss", "delay", "network.compensation")
+    ranges = sorted({k[0] for k, rows in radio.items() if _off(rows)})
+    _header("range (m)", "n", "PER at 30 m", "delay (s)", "compensation", "radio: final error (m)",
+            "its formation error (m)", "fixed loss", "final error (m)", "formation error (m)")
     for (rng, n, delay, comp), rows in sorted(radio.items()):
         if rng not in ranges:
             continue
@@ -110,8 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     n_radio = sum(len(rows) for rows in radio.values())
     n_fixed = sum(len(rows) for rows in fixed.values())
     print(f"\nRuns more than {OFF_M:g} m from the steady state ({STEADY_M:g} m): "
-          f"radio {sum(len(off(rows)) for rows in radio.values())} of {n_radio} (ranges {ranges or 'none'}), "
-          f"fixed loss {sum(len(off(rows)) for rows in fixed.values())} of {n_fixed}.")
+          f"radio {sum(len(_off(rows)) for rows in radio.values())} of {n_radio} (ranges {ranges or 'none'}), "
+          f"fixed loss {sum(len(_off(rows)) for rows in fixed.values())} of {n_fixed}.")
     _scale_table(radio)
     if args.plot:
         _plot(radio, fixed, ranges, args.plot)
