@@ -124,6 +124,12 @@ def plot_topic(agent: str) -> str:
     return f"/triseek/agent/{agent}/plot"
 
 
+#: Each view topic's schema (the per-agent plots': :data:`AGENT_PLOT`).
+SCHEMA_OF = {FIXTURES: "foxglove.SceneUpdate", SCENE: "foxglove.SceneUpdate", TRAILS: "foxglove.SceneUpdate",
+             TF: "foxglove.FrameTransforms", FIELD: "foxglove.Grid", LOG: "foxglove.Log", RADIO: RADIO_PLOT,
+             **{plot_topic(a): AGENT_PLOT for a in roster.AGENTS}}
+
+
 def _stamp(ns: int) -> dict:
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
@@ -180,6 +186,11 @@ class ViewBuilder:
         self.radio = RadioLinks(scenario.radio, scenario.run.seed) if scenario.radio is not None else None
         self.sizes: dict[int, dict[str, int]] = {}  # with a radio: step -> sender -> its state's bytes
 
+    def topics(self) -> dict[str, str]:
+        """The views this run has, topic -> schema: every one of :data:`SCHEMA_OF`, the radio's
+        only with ``[network.radio]``."""
+        return {t: schema for t, schema in SCHEMA_OF.items() if t != RADIO or self.radio is not None}
+
     # -- once ------------------------------------------------------------------------------
     def field_grid(self, extra_points=()) -> tuple:
         """``foxglove.Grid`` of f over the run's area: the start, the source and a margin."""
@@ -197,7 +208,7 @@ class ViewBuilder:
                "column_count": GRID_CELLS, "cell_size": {"x": cell, "y": cell}, "row_stride": 4 * GRID_CELLS,
                "cell_stride": 4, "fields": [{"name": "value", "offset": 0, "type": 7}],
                "data": base64.b64encode(values.tobytes()).decode()}
-        return FIELD, "foxglove.Grid", 0, msg
+        return FIELD, SCHEMA_OF[FIELD], 0, msg
 
     def fixtures(self) -> tuple:
         """The robots (locked to their frames, moved by ``/tf``) and the source."""
@@ -206,7 +217,7 @@ class ViewBuilder:
                 for i in range(3)]
         ents.append(_entity(0, "source", spheres=[_sphere(*self.source, self.robot_size, (1.0, 0.85, 0.1))],
                             texts=[_text(*self.source, "source x*", (1.0, 0.85, 0.1))]))
-        return FIXTURES, "foxglove.SceneUpdate", 0, {"deletions": [], "entities": ents}
+        return FIXTURES, SCHEMA_OF[FIXTURES], 0, {"deletions": [], "entities": ents}
 
     # -- per message -----------------------------------------------------------------------
     def on_message(self, topic: str, msg, log_ns: int) -> list[tuple]:
@@ -215,7 +226,7 @@ class ViewBuilder:
         if isinstance(msg, messages.Report) and msg.sender in roster.AGENTS and msg.steps:
             return self._plots(msg.sender, msg.steps, log_ns)
         if isinstance(msg, messages.Log):
-            return [(LOG, "foxglove.Log", log_ns, {
+            return [(LOG, SCHEMA_OF[LOG], log_ns, {
                 "timestamp": _stamp(log_ns), "level": _LEVELS.get(msg.level, 0), "message": msg.text,
                 "name": msg.sender, "file": "", "line": 0})]
         return []
@@ -255,7 +266,7 @@ class ViewBuilder:
             d, snr, per = self.radio.state(pos[a], pos[b], sizes[a])
             links.append({"link": f"{a}->{b}", "distance_m": d, "snr_db": snr, "per": per})
         t_ns = int(round(k * self.dt * 1e9))
-        return RADIO, RADIO_PLOT, t_ns, {"timestamp": _stamp(t_ns), "step": int(k), "links": links}
+        return RADIO, SCHEMA_OF[RADIO], t_ns, {"timestamp": _stamp(t_ns), "step": int(k), "links": links}
 
     def _scene(self, k: int, pos: dict) -> list[tuple]:
         """The views of step ``k`` from the states of that step that arrived (``pos``: sender ->
@@ -266,14 +277,14 @@ class ViewBuilder:
         stamp = _stamp_json(t_ns)
         tf = ('{"transforms":[' + ",".join(_TF_ITEM % (stamp, i, _num(pos[r][0]), _num(pos[r][1]))
                                            for i, r in enumerate(roster.AGENTS) if r in pos) + "]}").encode()
-        out = [(TF, "foxglove.FrameTransforms", log_ns, tf)]
+        out = [(TF, SCHEMA_OF[TF], log_ns, tf)]
         if len(pos) < len(roster.AGENTS):
             return out
         p = [pos[r] for r in roster.AGENTS]
         if t - self.last_triangle_t >= SCENE_EVERY_S - 1e-9:
             self.last_triangle_t = t
             desired = [(p[0][0] + r[0], p[0][1] + r[1]) for r in self.formation]
-            out.append((SCENE, "foxglove.SceneUpdate", log_ns, {"deletions": [], "entities": [
+            out.append((SCENE, SCHEMA_OF[SCENE], log_ns, {"deletions": [], "entities": [
                 _entity(t_ns, "formation", lines=[
                     _line(p, (0.3, 0.3, 0.3), kind=1),  # the triangle as flown
                     _line([p[0], desired[0], desired[1]], (0.6, 0.6, 0.6), kind=1, thickness=1.0, alpha=0.6)])]}))
@@ -284,7 +295,7 @@ class ViewBuilder:
                 self.trails[r] = (self.trails[r] + [pos[r]])[-keep:]
         if t - self.last_trail_t >= TRAIL_EVERY_S - 1e-9:
             self.last_trail_t = t
-            out.append((TRAILS, "foxglove.SceneUpdate", log_ns, {"deletions": [], "entities": [
+            out.append((TRAILS, SCHEMA_OF[TRAILS], log_ns, {"deletions": [], "entities": [
                 _entity(t_ns, f"trail{r}", lines=[_line(self.trails[r], _COLORS[roster.index(r)], kind=0, thickness=1.5)])
                 for r in roster.AGENTS if len(self.trails[r]) >= 2]}))
         return out
@@ -309,7 +320,7 @@ class ViewBuilder:
             msg = _PLOT % (_stamp_json(t_ns), int(k),
                            _num(float(np.hypot(x - self.source[0], y - self.source[1]))), _num(formation_err),
                            _vec_json(gx, gy), _vec_json(*tg) if tg is not None else "null", _num(err), _num(age))
-            out.append((topic, AGENT_PLOT, t_ns, msg.encode()))  # logged at the step's time
+            out.append((topic, SCHEMA_OF[topic], t_ns, msg.encode()))  # logged at the step's time
         return out
 
 

@@ -22,6 +22,7 @@ import time
 
 from common import keys, messages, roster, views
 from common.io.proc import SessionError, add_run_arguments, add_zenoh_arguments, close_session, open_session, start
+from common.io.trace.format import ns
 
 #: Wall seconds between two sendings of the one-off views; and between two time broadcasts.
 ONCE_EVERY_S, TIME_EVERY_S = 5.0, 0.05
@@ -39,7 +40,6 @@ class LiveView:
         import foxglove
 
         self._foxglove = foxglove
-        self.run_id = run_id
         live = self
 
         class Listener(foxglove.ServerListener):
@@ -50,23 +50,21 @@ class LiveView:
         self.server = foxglove.start_server(name=f"triseek {run_id}", host=host, port=port,
                                             capabilities=[foxglove.Capability.Time], server_listener=Listener())
         self.builder = views.ViewBuilder(scenario)
-        self.channels: dict[str, object] = {}
+        # every view's channel from the start: a viewer subscribed on the first advertisement
+        # gets a view's first message too (a channel made at its first message would lose it)
+        self.channels = {topic: self._new_channel(topic, schema) for topic, schema in self.builder.topics().items()}
         self.once = [self.builder.field_grid(), self.builder.fixtures()]
         self.now_ns = 0
         self.sent = self.errors = 0
         self._last_once = self._last_time = 0.0
 
-    def _channel(self, topic: str, schema: str):
-        ch = self.channels.get(topic)
-        if ch is None:
-            fg = self._foxglove
-            ch = self.channels[topic] = fg.Channel(topic, schema=fg.Schema(name=schema, encoding="jsonschema",
-                                                                         data=views.schema_bytes(schema)),
-                                                   message_encoding="json")
-        return ch
+    def _new_channel(self, topic: str, schema: str):
+        fg = self._foxglove
+        return fg.Channel(topic, schema=fg.Schema(name=schema, encoding="jsonschema", data=views.schema_bytes(schema)),
+                          message_encoding="json")
 
-    def _log(self, topic: str, schema: str, log_ns: int, msg: dict) -> None:
-        self._channel(topic, schema).log(views.encode(msg), log_time=max(0, log_ns))
+    def _log(self, topic: str, _schema: str, log_ns: int, msg: dict) -> None:
+        self.channels[topic].log(views.encode(msg), log_time=log_ns)
         self.sent += 1
 
     def take(self, key: str, payload: bytes) -> None:
@@ -76,7 +74,7 @@ class LiveView:
         except messages.MessageError:
             self.errors += 1
             return
-        stamp_ns = int(max(0.0, min(getattr(msg, "stamp", 0.0) or 0.0, 1e9)) * 1e9)
+        stamp_ns = ns(getattr(msg, "stamp", 0.0))
         self.now_ns = max(self.now_ns, stamp_ns)
         try:
             for view in self.builder.on_message(key, msg, stamp_ns):
