@@ -1,8 +1,17 @@
 """The benchmark's baselines measure what they say (not how fast: that is `triseek bench`'s job)."""
 
+import contextlib
+import json
 import math
+import os
+import signal
+import subprocess
+
+import pytest
 
 from deploy.bench import ping_pong
+from deploy.cli.bench import PARTS
+from tests.conftest import PACKET_GROUP, TRISEEK
 
 
 def test_the_raw_baselines_come_from_a_second_process_and_are_per_message():
@@ -53,3 +62,60 @@ def test_the_wake_penalty_is_per_call_cpu_hot_and_after_sleeps():
     for row in out.values():
         assert set(row) == {"hot_us", "after_1ms_us", "after_3ms_us"}, row
         assert all(0 < v < 1000 for v in row.values()), row
+
+
+#: What each part must report: the ratios of docs/benchmarks.md, each beside its baseline.
+REPORTED = {
+    "core": ("ideal_solve_over_rhs", "ideal_rhs_only_ms", "batch_over_exp_baseline", "bound_over_clarabel"),
+    "trace": ("recorder_over_mcap_time_ratio", "recorder_during_run_over_mcap_time", "mcap_writer_msgs_per_s"),
+    "lockstep": ("lockstep_over_inproc_time", "inproc_wall_s", "agent_step_over_round_trip_cpu",
+                 "raw_pingpong_cpu_ms_per_round_trip", "field_query_over_raw_queryable_cpu", "raw_query_cpu_ms_queryable"),
+    "zenoh": ("agent_cpu_over_raw_run", "field_cpu_over_raw_run", "state_over_raw_run_p50", "raw_pingpong_one_way_p50_s"),
+    "security": ("lockstep_wall_s_secure_over_insecure", "wall_agent_cpu_ms_per_step_secure_over_insecure"),
+    "netem": ("floor_rtt_p50_over_veth", "capacity_over_veth", "capture_cpu_over_plain"),
+    "sweep": ("inproc", "zenoh"),
+    "reading": ("traces", "per_simulated_hour"),
+}
+
+
+def _numbers(value, path=""):
+    """Every number in a JSON value, with its path."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _numbers(v, f"{path}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _numbers(v, f"{path}[{i}]")
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        yield path, value
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("part", [pytest.param(p, marks=[pytest.mark.root, pytest.mark.packet,
+                                                         pytest.mark.xdist_group(PACKET_GROUP)] if p == "netem" else [])
+                                  for p in PARTS])
+def test_every_bench_part_runs_and_reports_its_ratios(part):
+    """``triseek bench PART --smoke --json`` as a user runs it: exit 0, every figure the part
+    promises present, every number finite, every ratio (``*_over_*``) a positive number; the
+    lockstep run equal to the in-process one. (netem without root says why it skipped.)"""
+    proc = subprocess.Popen([*TRISEEK, "bench", part, "--smoke", "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        stdout, stderr = proc.communicate(timeout=600)
+    finally:  # the benchmark and whatever it started, by its process group
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == 0, stderr[-3000:]
+    result = json.loads(stdout)[part]
+    if part == "netem" and os.geteuid() != 0:
+        assert "skipped" in result, result
+        return
+    missing = [k for k in REPORTED[part] if result.get(k) in (None, {}, [])]
+    assert not missing, (missing, result)
+    for path, v in _numbers(result):
+        assert math.isfinite(v), (path, v)
+        if "_over_" in path.rsplit(".", 1)[-1]:
+            assert v > 0, (path, v)
+    if part == "lockstep":
+        assert result["status"] == "ok" and result["bit_identical_to_inproc"] is True, result

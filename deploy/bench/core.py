@@ -12,6 +12,19 @@ import numpy as np
 from deploy.catalog import load
 
 
+#: How much each benchmark measures: ``full`` (the figures of docs/benchmarks.md), ``quick`` (fewer
+#: repeats, shorter runs) and ``smoke`` (every figure once, at the smallest size that still
+#: yields it: the test that every part runs, not a measurement).
+SIZES = ("full", "quick", "smoke")
+
+
+def sized(size: str, full, quick, smoke):
+    """The value of ``size`` (one of :data:`SIZES`)."""
+    if size not in SIZES:
+        raise ValueError(f"a benchmark size is one of {SIZES}, got {size!r}")
+    return {"full": full, "quick": quick, "smoke": smoke}[size]
+
+
 def median_time(fn, repeats: int) -> float:
     """The median wall time of ``fn()`` over ``repeats`` calls (s)."""
     times = []
@@ -22,12 +35,12 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def run_core(quick: bool = False) -> dict:
+def run_core(size: str = "full") -> dict:
     """Ideal solve (2000 s), batch RK4 (10000 runs x 500 s at dt 0.05), LMI solve time."""
     from common import ideal, theory
 
     scenario = load("paper-field1")
-    repeats = 3 if quick else 7
+    repeats = sized(size, 7, 3, 1)
 
     # ideal: solve_ivp time; baseline = the same number of right-hand-side calls made directly
     runs = [ideal.simulate(scenario, duration=2000.0) for _ in range(repeats)]
@@ -38,7 +51,7 @@ def run_core(quick: bool = False) -> dict:
     rhs_s = median_time(lambda: [rhs(0.0, state) for _ in range(nfev)], repeats)
 
     # batch: ns per system-step; baseline = the 12 exp() calls per step (4 RK4 stages x 3 agents)
-    n, duration, dt = (2000, 100.0, 0.05) if quick else (10000, 500.0, 0.05)
+    n, duration, dt = sized(size, (10000, 500.0, 0.05), (2000, 100.0, 0.05), (200, 20.0, 0.05))
     initial = ideal.random_initial_conditions(scenario, n, seed=0, spread=1.0)
     batch = ideal.simulate_batch(scenario, initial, duration, dt)
     ns_step = batch.wall_s / (n * batch.steps) * 1e9
@@ -58,7 +71,7 @@ def run_core(quick: bool = False) -> dict:
         if not res.feasible:
             raise RuntimeError(f"the benchmark's LMI should be feasible; the solver says {res.status}")
 
-    lmi_s = median_time(one_solve, 5 if quick else 21)
+    lmi_s = median_time(one_solve, sized(size, 21, 5, 1))
     return {
         "ideal_2000s_solve_ms": solve_s * 1e3,
         "ideal_rhs_only_ms": rhs_s * 1e3,

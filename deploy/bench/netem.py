@@ -136,8 +136,9 @@ def _cpu(pid: int | None) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def run_netem(quick: bool = False) -> dict:
+def run_netem(size: str = "full") -> dict:
     from common.scenario import to_toml
+    from deploy.bench.core import sized
     from deploy.netem import netns
     from deploy.catalog import load
     from deploy.netem.control import EmulatorProcess
@@ -146,7 +147,7 @@ def run_netem(quick: bool = False) -> dict:
     missing = netns.missing_privilege()
     if missing:
         return {"skipped": missing}
-    samples, flood_s = (500, 1.0) if quick else (3000, 3.0)
+    samples, flood_s = sized(size, (3000, 3.0), (500, 1.0), (100, 0.3))
     pid = os.getpid()
     veth = {"a": f"{netns.PREFIX}{pid}-va", "b": f"{netns.PREFIX}{pid}-vb"}
     out: dict = {}

@@ -16,9 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-#: In-process runs measured by default (simulated s), and with ``--quick``.
-DURATIONS_S = (1000.0, 4000.0)
-QUICK_DURATIONS_S = (200.0, 800.0)
+#: In-process runs measured (simulated s), by size (:data:`deploy.bench.core.SIZES`).
+DURATIONS_S = {"full": (1000.0, 4000.0), "quick": (200.0, 800.0), "smoke": (50.0, 200.0)}
 
 
 def summary_of(path: str | Path) -> dict:
@@ -80,9 +79,9 @@ def per_hour(rows: list[dict]) -> dict:
             for what in ("summary", "review")}
 
 
-def run_reading(quick: bool = False, traces: list[str] | None = None) -> dict:
+def run_reading(size: str = "full", traces: list[str] | None = None) -> dict:
     """The summary and the review on ``traces``, or on two in-process paper-field1 runs of
-    :data:`DURATIONS_S` (``quick``: :data:`QUICK_DURATIONS_S`), and their growth per hour."""
+    :data:`DURATIONS_S` of ``size``, and their growth per hour."""
     with tempfile.TemporaryDirectory() as tmp:
         if traces is None:
             from agents.inproc import run_inproc
@@ -90,7 +89,7 @@ def run_reading(quick: bool = False, traces: list[str] | None = None) -> dict:
             from deploy.catalog import load
 
             traces = []
-            for d in QUICK_DURATIONS_S if quick else DURATIONS_S:
+            for d in DURATIONS_S[size]:
                 path = Path(tmp) / f"inproc-{d:g}.mcap"
                 run_inproc(with_overrides(load("paper-field1"), {"run.duration": d}), "bench", trace=path)
                 traces.append(str(path))

@@ -7,10 +7,11 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
+from deploy.bench.core import sized
 from deploy.catalog import SWEEPS_DIR
 
 
-def run_sweeps(quick: bool = False, zenoh: bool = True) -> dict:
+def run_sweeps(size: str = "full", zenoh: bool = True) -> dict:
     """The issue's sweep targets: the shipped delay-loss sweep cut to a 5 x 5 grid x 3 seeds
     (one estimator, ``latest``) in-process with 2 jobs, and a 3 x 3 x 1 grid with the Zenoh
     engine; baseline: the same in-process grid with 1 job."""
@@ -18,9 +19,9 @@ def run_sweeps(quick: bool = False, zenoh: bool = True) -> dict:
 
     shipped = load_sweep(SWEEPS_DIR / "delay-loss.toml")
     grid = dataclasses.replace(shipped, estimators=("latest",))
-    if quick:
+    if size != "full":
         grid = dataclasses.replace(grid, delays=grid.delays[:2], losses=grid.losses[:2], seeds=grid.seeds[:1],
-                                   duration=100.0)
+                                   duration=sized(size, grid.duration, 100.0, 20.0))
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -33,8 +34,8 @@ def run_sweeps(quick: bool = False, zenoh: bool = True) -> dict:
         if zenoh:
             # on the base scenario's clock: lockstep
             z = dataclasses.replace(grid, delays=(0.0, 5.0, 20.0), losses=(0.0, 0.5, 0.9), seeds=grid.seeds[:1])
-            if quick:
-                z = dataclasses.replace(z, delays=(0.0, 5.0), losses=(0.0,), duration=50.0)
+            z = dataclasses.replace(z, **sized(size, {}, {"delays": (0.0, 5.0), "losses": (0.0,), "duration": 50.0},
+                                               {"delays": (5.0,), "losses": (0.0,), "duration": 20.0}))
             zr = run_sweep(z, "zenoh", jobs=1, out=tmp / "zenoh")
             out["zenoh"] = {"runs": zr["runs"], "duration_s": z.duration, "clock": zr["clock"],
                             "wall_s": zr["wall_s"],

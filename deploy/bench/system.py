@@ -15,6 +15,7 @@ from common import roster
 from common.io.clock import wall_span
 from common.scenario import with_overrides
 from deploy.bench.bare import ping_pong, raw_run
+from deploy.bench.core import sized
 from deploy.bench.host import ThreadCPU, host_steal, sleep_stalls, wake_penalty
 from deploy.catalog import load
 
@@ -29,17 +30,17 @@ def _median_cpu(summary: dict) -> float:
     return float(np.median(list(cpu.values()))) if cpu else float("nan")
 
 
-def run_lockstep(quick: bool = False) -> dict:
-    """The lockstep clock's speed: paper-field1 (500 s; 100 s with ``quick``) as real processes on
+def run_lockstep(size: str = "full") -> dict:
+    """The lockstep clock's speed: paper-field1 (500 s; 100 s ``quick``, 20 s ``smoke``) as real processes on
     virtual time, against the in-process engine running the same scenario in the same benchmark;
     the agents' CPU per step; and whether the two agree (they must, bit for bit)."""
     from agents.inproc import run_inproc
     from common.io.trace import read_trace
     from deploy.run.launcher import Launcher, prepare
 
-    baseline = ping_pong(500 if quick else 2000)
+    baseline = ping_pong(sized(size, 2000, 500, 200))
     scenario = load("paper-field1")
-    duration = 100.0 if quick else scenario.run.duration
+    duration = sized(size, scenario.run.duration, 100.0, 20.0)
     t0 = time.perf_counter()
     ref = run_inproc(with_overrides(scenario, {"run.duration": duration}))
     inproc_s = time.perf_counter() - t0
@@ -74,7 +75,7 @@ def run_lockstep(quick: bool = False) -> dict:
         "bit_identical_to_inproc": bool(same),
     }
 
-def run_security(quick: bool = False) -> dict:
+def run_security(size: str = "full") -> dict:
     """What mutual TLS and the ACL cost: the same runs secured (the default) and ``--insecure``,
     alternating, in this benchmark: paper-field1 on the lockstep clock (wall time, CPU per step)
     and on the wall clock at time_scale 10 (state delivery p50/p99, CPU per step), each with its
@@ -82,11 +83,11 @@ def run_security(quick: bool = False) -> dict:
     from deploy.run.launcher import Launcher, prepare
 
     scenario = load("paper-field1")
-    duration = 50.0 if quick else 200.0
+    duration = sized(size, 200.0, 50.0, 10.0)
     rows = []
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         for clock in ("lockstep", "wall"):
-            for secure in (True, False, True, False):
+            for secure in sized(size, (True, False, True, False), (True, False, True, False), (True, False)):
                 out = Path(tmp) / f"{clock}-{secure}-{len(rows)}"
                 sc, path = prepare(scenario, out, {"run.clock": clock, "run.time_scale": 10.0, "run.duration": duration},
                                    secure=secure)
@@ -115,7 +116,7 @@ def run_security(quick: bool = False) -> dict:
     return out
 
 
-def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0, 100.0)) -> dict:
+def run_distributed(size: str = "full", time_scales=(2.0, 5.0, 10.0, 25.0, 50.0, 100.0)) -> dict:
     """Wall-clock runs of paper-field1, 500 s at dt 0.1, by time_scale: the miss rate, state
     delivery, the agents' CPU per step and the field service's per query, each next to a bare
     skeleton run at the same pace just before it (:func:`raw_run`), and the host's wake-up
@@ -123,17 +124,17 @@ def run_distributed(quick: bool = False, time_scales=(2.0, 5.0, 10.0, 25.0, 50.0
     launch-to-alive; the largest time_scale within the deadline-miss budget (0.1 %)."""
     from deploy.run.launcher import Launcher, prepare
 
-    baseline = ping_pong(500 if quick else 2000)
-    stalls = sleep_stalls(3.0 if quick else 10.0)
-    penalty = wake_penalty(200 if quick else 500)
+    baseline = ping_pong(sized(size, 2000, 500, 200))
+    stalls = sleep_stalls(sized(size, 10.0, 3.0, 1.0))
+    penalty = wake_penalty(sized(size, 500, 200, 50))
     scenario = load("paper-field1")
-    duration = 100.0 if quick else scenario.run.duration
+    duration = sized(size, scenario.run.duration, 100.0, 20.0)
     runs = []
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
-        for ts in (time_scales[2:] if quick else time_scales):
+        for ts in sized(size, time_scales, time_scales[2:], time_scales[-2:-1]):
             # bare Zenoh doing the run's traffic at its pace, just before it (about 10 s of it)
             period = wall_span(scenario.run.dt, ts)
-            raw = raw_run(period, max(200, min(1000, int((3.0 if quick else 10.0) / period))))
+            raw = raw_run(period, max(200, min(1000, int(sized(size, 10.0, 3.0, 0.4) / period))))
             out = Path(tmp) / f"ts{ts:g}"
             sc, path = prepare(scenario, out, {"run.clock": "wall", "run.time_scale": ts, "run.duration": duration})
             steal0 = host_steal()

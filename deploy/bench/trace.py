@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from common.scenario import with_overrides
-from deploy.bench.core import median_time
+from deploy.bench.core import median_time, sized
 from deploy.catalog import load
 
 
@@ -25,30 +25,35 @@ def _bus_traffic(scenario, run_id: str = "bench") -> list[tuple[str, bytes, floa
     return traffic
 
 
-def run_trace(quick: bool = False) -> dict:
-    """Recorder throughput (TraceWriter: decode, raw channels, Foxglove views) against the mcap
-    writer writing the same payloads directly, and ``review --json`` on a 500 s paper-field1 trace."""
+def run_trace(size: str = "full") -> dict:
+    """Recorder throughput (TraceWriter as the recorder uses it: each message decoded and written
+    to its raw channel as it comes, the Foxglove views built from the file at the finish) against
+    the mcap writer writing the same payloads directly, and ``review --json`` on a 500 s
+    paper-field1 trace."""
     from mcap.writer import CompressionType, Writer
 
     from common.theory import bound_of
     from common.io.trace import TraceWriter
 
     scenario = load("paper-field1")
-    if quick:
-        scenario = with_overrides(scenario, {"run.duration": 100.0})
+    scenario = with_overrides(scenario, {"run.duration": sized(size, scenario.run.duration, 100.0, 20.0)})
     traffic = _bus_traffic(scenario)
     t0 = time.perf_counter()
     bound = bound_of(scenario)  # computed once, by whoever starts the run (cached in the trace for review)
     bound_s = time.perf_counter() - t0
-    repeats = 1 if quick else 3
+    repeats = sized(size, 3, 1, 1)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
 
-        def recorder():
+        during: list[float] = []
+
+        def recorder():  # as the recorder writes a run: the raw channels as messages come, the views at the finish
             (tmp / "rec.mcap").unlink(missing_ok=True)  # a trace is never written over: each repeat anew
-            w = TraceWriter(tmp / "rec.mcap", "bench", scenario, engine="inproc")
+            w = TraceWriter(tmp / "rec.mcap", "bench", scenario, engine="inproc", views_at_finish=True)
+            t0 = time.perf_counter()
             for key, payload, t in traffic:
                 w.add(key, payload, t)
+            during.append(time.perf_counter() - t0)
             w.finish(bound)
 
         def raw_mcap():
@@ -83,6 +88,9 @@ def run_trace(quick: bool = False) -> dict:
         "recorder_msgs_per_s": n / rec_s,
         "mcap_writer_msgs_per_s": n / raw_s,
         "recorder_over_mcap_time_ratio": rec_s / raw_s,
+        # the part of it while the run goes on, beside the agents; the rest is the views, at the finish
+        "recorder_during_run_over_mcap_time": statistics.median(during) / raw_s,
+        "recorder_views_at_finish_s": rec_s - statistics.median(during),
         "trace_mb": size / 1e6,
         "bound_at_finish_s": bound_s,
         "review_json_s": statistics.median(review_s),

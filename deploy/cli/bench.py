@@ -5,14 +5,16 @@ from __future__ import annotations
 from deploy.cli._common import print_result, to_json, to_text
 
 
+#: The parts, in the order results are printed in: part -> its function in :mod:`deploy.bench`.
+PARTS = {"core": "run_core", "trace": "run_trace", "lockstep": "run_lockstep", "zenoh": "run_distributed",
+         "security": "run_security", "netem": "run_netem", "sweep": "run_sweeps", "reading": "run_reading"}
+
+
 def cmd_bench(args) -> int:
     from deploy import bench
 
-    # in the order of the part argument's choices, which is the order results are printed in
-    parts = {"core": bench.run_core, "trace": bench.run_trace, "lockstep": bench.run_lockstep,
-             "zenoh": bench.run_distributed, "security": bench.run_security, "netem": bench.run_netem,
-             "sweep": bench.run_sweeps, "reading": bench.run_reading}
-    result = {part: measure(quick=args.quick) for part, measure in parts.items() if args.part in ("all", part)}
+    size = "smoke" if args.smoke else "quick" if args.quick else "full"
+    result = {part: getattr(bench, fn)(size) for part, fn in PARTS.items() if args.part in ("all", part)}
     if args.json:
         print(to_json(result))
     else:
@@ -28,10 +30,12 @@ def _add_bench(subparsers) -> None:
     """``triseek bench``."""
     p = subparsers.add_parser("bench", help="benchmarks: the core and the distributed runtime")
     p.add_argument("--json", action="store_true", help="print JSON")
-    p.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
-    p.add_argument("part", nargs="?", choices=["all", "core", "trace", "lockstep", "zenoh", "security", "netem", "sweep",
-                                                 "reading"],
-                   default="all",
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="smaller batch, fewer repeats, shorter runs")
+    size.add_argument("--smoke", action="store_true",
+                      help="every figure once at the smallest size that yields it: whether each part runs, "
+                           "not a measurement")
+    p.add_argument("part", nargs="?", choices=["all", *PARTS], default="all",
                    help="core (ideal, batch, LMI), trace (recorder throughput, review time), lockstep (virtual "
                         "time over Zenoh against the in-process engine), zenoh (wall clock: latency, launch, "
                         "misses, CPU and host lateness by time_scale), security (mutual TLS and the ACL against "
