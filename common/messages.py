@@ -7,17 +7,15 @@ so that delivery latency can be measured on one machine. Decoding validates type
 finiteness and raises :class:`MessageError`; receivers count and drop bad messages.
 
 The dataclasses are the one spelling of each message's fields: :func:`encode` writes their
-fields, the JSON Schemas of a trace's schema records (:func:`json_schema`) and the report rows'
-cell kinds are derived from them, and a test holds the decoders to them.
+fields, the JSON Schemas of a trace's schema records (:func:`common.io.trace.format.json_schema`)
+and the report rows' cell kinds are derived from them, and a test holds the decoders to them.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import types
 import typing
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -249,51 +247,6 @@ SCHEMA_OF = {State: STATE, FieldQuery: FIELD_QUERY, FieldSample: FIELD_SAMPLE, C
              Diag: DIAG, Log: LOG, Report: REPORT, Tick: TICK, Done: DONE, Netem: NETEM}
 
 
-# -- JSON Schemas, derived from the dataclasses --------------------------------------------------
-
-_J_NUM = {"type": "number"}
-_J_STR = {"type": "string"}
-_J_INT = {"type": "integer", "minimum": 0}
-_J_VEC = {"type": "array", "items": _J_NUM, "minItems": 2, "maxItems": 2}
-_J_ROWS = {"type": "array", "items": {"type": "array"}}
-_J_PLAIN = {str: _J_STR, int: _J_INT, float: _J_NUM, bool: {"type": "boolean"}, dict: {"type": "object"},
-            list: {"type": "array"}}
-
-
-def _json_of(kind) -> dict:
-    """The JSON Schema of a field of Python type ``kind`` (a type hint of the dataclasses above)."""
-    if kind in _J_PLAIN:
-        return _J_PLAIN[kind]
-    if kind == tuple[float, float]:
-        return _J_VEC
-    origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin is list:  # a list of rows (report rows, [role, until] pairs)
-        return _J_ROWS
-    if origin in (types.UnionType, typing.Union) and len(args) == 2 and args[1] is type(None):
-        return {"anyOf": [_json_of(args[0]), {"type": "null"}]}
-    raise TypeError(f"no JSON Schema for a message field of type {kind!r}")
-
-
-def _json_properties(cls) -> dict:
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    order = [*HEAD, *(name for name in fields if name not in HEAD)]  # the wire's head first
-    return {"schema": _J_STR, **{name: fields[name].metadata.get("json") or _json_of(hints[name]) for name in order}}
-
-
-#: The JSON Schema properties (of the msgpack map) of each message schema.
-JSON_SCHEMAS = {schema: _json_properties(cls) for cls, schema in SCHEMA_OF.items()}
-_J_HEAD = {"schema": _J_STR, "sender": _J_STR, "seq": _J_INT, "stamp": _J_NUM}
-
-
-def json_schema(name: str) -> bytes:
-    """The JSON Schema record (draft 2020-12) of message schema ``name`` for a trace's raw
-    channels; a schema without a dataclass (:data:`FIELD_ERROR`) gets the common head."""
-    props = JSON_SCHEMAS.get(name, _J_HEAD)  # never a crash: an unknown name gets the head
-    return json.dumps({"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name,
-                       "type": "object", "properties": props, "required": sorted(_J_HEAD)}).encode()
-
-
 # -- encoding -------------------------------------------------------------------------------------
 
 
@@ -411,8 +364,8 @@ def _decode(payload: bytes):
         steps = _rows(d, "steps", _STEP_ROW)
         if any((row[3] is None) != (row[4] is None) for row in steps):
             raise MessageError("steps: gx and gy must both be numbers or both null")
-        return Report(sender, seq, stamp, [ReceivedRow(*row) for row in _rows(d, "received", _RECEIVED_ROW)],
-                      [StepRow(*row) for row in steps])
+        return Report(sender, seq, stamp, list(map(_MAKE_RECEIVED, _rows(d, "received", _RECEIVED_ROW))),
+                      list(map(_MAKE_STEP, steps)))
     if schema == TICK:
         sent, crashed, paused, final = d.get("sent"), d.get("crashed"), d.get("paused"), d.get("final")
         if not (isinstance(sent, dict) and all(type(k) is str and type(v) is int and v >= 0 for k, v in sent.items())):
@@ -462,29 +415,73 @@ def _head_ok(d) -> bool:
     return type(d.get("sender")) is str and type(seq) is int and seq >= 0 and _ok(d.get("stamp"))
 
 
+#: The types of a JSON number on the wire (``bool`` is neither).
+_REAL = (float, int)
+_new = object.__new__
+
+
+def _made(cls, fields: dict):
+    """A ``cls`` holding ``fields`` (every field of it), made without the frozen ``__init__``'s
+    ``object.__setattr__`` per field, which is most of a decode: the decoders below run for every
+    message every receiver takes. Equal to ``cls(**fields)`` (tests/test_messages.py)."""
+    obj = _new(cls)
+    obj.__dict__.update(fields)
+    return obj
+
+
 def _fast_state(d):
-    p, g, step, m, w = d.get("position"), d.get("gradient"), d.get("step"), d.get("measurement"), d.get("wall")
-    v = d.get("velocity")  # absent in traces from before it was sent
-    lead = d.get("leader_stamp")  # sent by throttled followers only
-    if (_head_ok(d) and type(step) is int and step >= 0 and _ok_vec(p) and _ok(m) and _ok(w)
-            and (g is None or _ok_vec(g)) and (v is None or _ok_vec(v)) and (lead is None or _ok(lead))):
-        return State(d["sender"], d["seq"], step, float(d["stamp"]), (float(p[0]), float(p[1])), float(m),
-                     None if g is None else (float(g[0]), float(g[1])), float(w),
-                     None if v is None else (float(v[0]), float(v[1])), None if lead is None else float(lead))
-    return None
+    """A well-formed state, checked inline; ``None`` for anything else (the general decoder then
+    decides, and says what is wrong). The numbers are checked finite through their sum: a sum that
+    is not finite (a NaN or an infinity among them, or finite numbers that overflow together)
+    goes to the general decoder."""
+    try:
+        sender, seq, step, stamp, (x, y), m, w = (d["sender"], d["seq"], d["step"], d["stamp"], d["position"],
+                                                  d["measurement"], d["wall"])
+        g, v, lead = d.get("gradient"), d.get("velocity"), d.get("leader_stamp")
+        if not (type(sender) is str and type(seq) is int and type(step) is int and seq >= 0 and step >= 0
+                and type(d["position"]) is list and type(x) in _REAL and type(y) in _REAL and type(m) in _REAL
+                and type(stamp) in _REAL and type(w) in _REAL):
+            return None
+        total = x + y + m + stamp + w
+        if g is not None:
+            gx, gy = g
+            if not (type(g) is list and type(gx) in _REAL and type(gy) in _REAL):
+                return None
+            total += gx + gy
+            g = (float(gx), float(gy))
+        if v is not None:
+            vx, vy = v
+            if not (type(v) is list and type(vx) in _REAL and type(vy) in _REAL):
+                return None
+            total += vx + vy
+            v = (float(vx), float(vy))
+        if lead is not None:
+            if type(lead) not in _REAL:
+                return None
+            total += lead
+            lead = float(lead)
+        if not math.isfinite(total):
+            return None
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return None
+    return _made(State, {"sender": sender, "seq": seq, "step": step, "stamp": float(stamp),
+                         "position": (float(x), float(y)), "measurement": float(m), "gradient": g, "wall": float(w),
+                         "velocity": v, "leader_stamp": lead})
 
 
 def _fast_query(d):
     p, w = d.get("position"), d.get("wall", 0.0)
     if _head_ok(d) and _ok_vec(p) and _ok(w):
-        return FieldQuery(d["sender"], d["seq"], float(d["stamp"]), (float(p[0]), float(p[1])), float(w))
+        return _made(FieldQuery, {"sender": d["sender"], "seq": d["seq"], "stamp": float(d["stamp"]),
+                                  "position": (float(p[0]), float(p[1])), "wall": float(w)})
     return None
 
 
 def _fast_sample(d):
     p, v, w = d.get("position"), d.get("value"), d.get("wall", 0.0)
     if _head_ok(d) and _ok_vec(p) and _ok(v) and _ok(w):
-        return FieldSample(d["sender"], d["seq"], float(d["stamp"]), (float(p[0]), float(p[1])), float(v), float(w))
+        return _made(FieldSample, {"sender": d["sender"], "seq": d["seq"], "stamp": float(d["stamp"]),
+                                   "position": (float(p[0]), float(p[1])), "value": float(v), "wall": float(w)})
     return None
 
 
@@ -493,29 +490,49 @@ _MISSING = object()
 #: The cell kinds of the report rows, in order (``float | None``: nullable).
 _RECEIVED_ROW = tuple(typing.get_type_hints(ReceivedRow).values())
 _STEP_ROW = tuple(typing.get_type_hints(StepRow).values())
+#: A row of cells checked by :func:`_rows` as the named tuple (its length checked there too).
+_MAKE_RECEIVED = functools.partial(tuple.__new__, ReceivedRow)
+_MAKE_STEP = functools.partial(tuple.__new__, StepRow)
+
+
+_NUMBER_TYPES = frozenset(_REAL)
+_NULLABLE_TYPES = _NUMBER_TYPES | {type(None)}
+
+
+def _finite(cells) -> bool:
+    """Whether every cell (each a float or an int) is finite: through their sum, and cell by cell
+    only where the sum is not (a NaN or an infinity, or finite cells that overflow together)."""
+    try:
+        if math.isfinite(sum(cells)):
+            return True
+    except OverflowError:  # an int too large for a float
+        pass
+    return all(math.isfinite(c) for c in cells)
 
 
 def _rows(d, key, kinds) -> list:
     """A list of fixed-length rows whose cells have the given kinds (``float | None``: nullable).
 
-    Checked column by column (reports carry thousands of cells per second)."""
+    Checked column by column, on the set of a column's cell types (reports carry thousands of
+    cells per second)."""
     rows = d.get(key)
     if not isinstance(rows, list):
         raise MessageError(f"{key}: expected a list of rows, got {type(rows).__name__}")
     n = len(kinds)
-    if not all(type(row) is list and len(row) == n for row in rows):
-        raise MessageError(f"{key}: expected rows of {n} cells")
     if not rows:
         return rows
+    if set(map(type, rows)) != {list} or set(map(len, rows)) != {n}:
+        raise MessageError(f"{key}: expected rows of {n} cells")
     for col, kind in zip(zip(*rows), kinds):
+        types = set(map(type, col))
         if kind is str:
-            ok = all(type(c) is str for c in col)
+            ok = types == {str}
         elif kind is int:
-            ok = all(type(c) is int and c >= 0 for c in col)
-        else:
-            nullable = kind is not float
-            ok = all((type(c) is float or type(c) is int) and math.isfinite(c) or (nullable and c is None)
-                     for c in col)
+            ok = types == {int} and min(col) >= 0
+        elif kind is float:
+            ok = types <= _NUMBER_TYPES and _finite(col)
+        else:  # nullable
+            ok = types <= _NULLABLE_TYPES and _finite([c for c in col if c is not None] if type(None) in types else col)
         if not ok:
             raise MessageError(f"{key}: a cell is not {getattr(kind, '__name__', str(kind))}")
     return rows

@@ -12,6 +12,7 @@ import msgpack
 import pytest
 
 from common import keys, messages
+from common.io.trace import JSON_SCHEMAS, json_schema
 from common.io.transport import key_matches
 
 
@@ -187,20 +188,20 @@ def test_both_decoders_take_every_field_of_the_dataclass(cls, monkeypatch):
 
 @pytest.mark.parametrize("cls", list(messages.SCHEMA_OF), ids=lambda c: c.__name__)
 def test_json_schemas_are_the_dataclass_fields_in_wire_order(cls):
-    props = messages.JSON_SCHEMAS[messages.SCHEMA_OF[cls]]
+    props = JSON_SCHEMAS[messages.SCHEMA_OF[cls]]
     names = [f.name for f in dataclasses.fields(cls)]
     assert list(props) == ["schema", *messages.HEAD, *(n for n in names if n not in messages.HEAD)]
     assert set(msgpack.unpackb(messages.encode(_full(cls)))) == set(props)
 
 
 def test_the_schema_records_are_the_ones_traces_carry():
-    records = [messages.json_schema(name) for name in messages.SCHEMAS]
+    records = [json_schema(name) for name in messages.SCHEMAS]
     assert hashlib.sha256(b"".join(records)).hexdigest() == SCHEMA_RECORDS_SHA256
     before = [json.loads(r) for r in records]
     del before[messages.SCHEMAS.index(messages.STATE)]["properties"]["leader_stamp"]
     assert hashlib.sha256(b"".join(json.dumps(r).encode() for r in before)).hexdigest() \
         == SCHEMA_RECORDS_BEFORE_LEADER_STAMP_SHA256
-    head = json.loads(messages.json_schema(messages.FIELD_ERROR))["properties"]
+    head = json.loads(json_schema(messages.FIELD_ERROR))["properties"]
     assert list(head) == ["schema", *messages.HEAD]
     for record in records:
         assert list(json.loads(record)["properties"])[:len(head)] == list(head)
@@ -220,3 +221,33 @@ def test_every_message_schema_has_one_key_family_and_its_sender_names_the_key():
         for p in keys.PUBLICATIONS:
             if p.roles and key in {p.key("r1", r) for r in p.roles} and p.owner is None:
                 assert all(keys.expected_key(s, role) == key[len(root):] for s in p.carries), key
+
+
+_STATE_WIRE = {"schema": messages.STATE, "sender": "1", "seq": 7, "step": 7, "stamp": 0.7, "position": [1.5, -2.0],
+               "measurement": 0.25, "gradient": [0.1, 0.2], "wall": 12.5, "velocity": [0.3, 0.4], "leader_stamp": 0.6}
+
+
+@pytest.mark.parametrize("change", [
+    {}, {"gradient": None, "velocity": None, "leader_stamp": None}, {"position": [1, 2]}, {"stamp": 1},
+    {"position": [math.nan, 0.0]}, {"measurement": math.inf}, {"gradient": [-math.inf, 0.0]}, {"leader_stamp": math.nan},
+    {"position": [1e308, 1e308]}, {"velocity": [1e308, 1e308]}, {"wall": 2 ** 64 - 1}, {"position": [2 ** 63, 0.0]},
+    {"position": [True, 0.0]}, {"seq": True}, {"seq": -1}, {"step": 1.0}, {"position": [1.0, 2.0, 3.0]},
+    {"position": {"x": 1.0, "y": 2.0}}, {"position": "ab"}, {"gradient": [1.0]}, {"velocity": {"a": 1, "b": 2}},
+    {"sender": 1}, {"position": None}, {"wall": None}, {"leader_stamp": "0.6"},
+], ids=repr)
+def test_the_fast_state_decoder_decides_as_the_general_one(change, monkeypatch):
+    """Whatever a state carries, the inline checks accept what the general decoder accepts, and
+    make the same message of it; the rest they leave to it."""
+    d = {**_STATE_WIRE, **change}
+    payload = msgpack.packb({k: v for k, v in d.items() if not (v is None and k == "leader_stamp")}, use_bin_type=True)
+
+    def outcome():
+        messages._last = (None, None)  # no answer from the last decode's cache
+        try:
+            return messages.decode(payload)
+        except messages.MessageError as err:
+            return type(err)
+
+    fast = outcome()
+    monkeypatch.setattr(messages, "_FAST", {})
+    assert outcome() == fast

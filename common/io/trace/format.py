@@ -17,8 +17,11 @@ MCAP gives metadata records no CRC, so triseek seals each of its own with a ``ch
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import socket
+import types
+import typing
 import zlib
 from pathlib import Path
 
@@ -40,10 +43,49 @@ def ns(seconds: float) -> int:
     return min(int(round(seconds * 1e9)), NS_MAX) if seconds < 9.2e9 else NS_MAX
 
 
-#: JSON Schemas (of the msgpack maps) for the schema records of the raw channels: the message
-#: dataclasses' own (:func:`common.messages.json_schema`).
-JSON_SCHEMAS = messages.JSON_SCHEMAS
-json_schema = messages.json_schema
+# -- JSON Schemas of the raw channels' schema records: the message dataclasses' own ---------------
+
+_J_NUM = {"type": "number"}
+_J_STR = {"type": "string"}
+_J_INT = {"type": "integer", "minimum": 0}
+_J_VEC = {"type": "array", "items": _J_NUM, "minItems": 2, "maxItems": 2}
+_J_ROWS = {"type": "array", "items": {"type": "array"}}
+_J_PLAIN = {str: _J_STR, int: _J_INT, float: _J_NUM, bool: {"type": "boolean"}, dict: {"type": "object"},
+            list: {"type": "array"}}
+
+
+def _json_of(kind) -> dict:
+    """The JSON Schema of a field of Python type ``kind`` (a type hint of a message dataclass)."""
+    if kind in _J_PLAIN:
+        return _J_PLAIN[kind]
+    if kind == tuple[float, float]:
+        return _J_VEC
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is list:  # a list of rows (report rows, [role, until] pairs)
+        return _J_ROWS
+    if origin in (types.UnionType, typing.Union) and len(args) == 2 and args[1] is type(None):
+        return {"anyOf": [_json_of(args[0]), {"type": "null"}]}
+    raise TypeError(f"no JSON Schema for a message field of type {kind!r}")
+
+
+def _json_properties(cls) -> dict:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    order = [*messages.HEAD, *(name for name in fields if name not in messages.HEAD)]  # the wire's head first
+    return {"schema": _J_STR, **{name: fields[name].metadata.get("json") or _json_of(hints[name]) for name in order}}
+
+
+#: The JSON Schema properties (of the msgpack map) of each message schema.
+JSON_SCHEMAS = {schema: _json_properties(cls) for cls, schema in messages.SCHEMA_OF.items()}
+_J_HEAD = {"schema": _J_STR, "sender": _J_STR, "seq": _J_INT, "stamp": _J_NUM}
+
+
+def json_schema(name: str) -> bytes:
+    """The JSON Schema record (draft 2020-12) of message schema ``name`` for a trace's raw
+    channels; a schema without a dataclass (``FIELD_ERROR``) gets the common head."""
+    props = JSON_SCHEMAS.get(name, _J_HEAD)  # never a crash: an unknown name gets the head
+    return json.dumps({"$schema": "https://json-schema.org/draft/2020-12/schema", "title": name,
+                       "type": "object", "properties": props, "required": sorted(_J_HEAD)}).encode()
 
 
 def run_metadata(run_id: str, scenario_toml: str, time_scale: float, seed: int, engine: str) -> dict:
