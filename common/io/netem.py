@@ -49,6 +49,7 @@ class LinkLayer:
         self.schedule = ProcessSchedule(plan)  # the process faults, whoever applies the link faults
         self._links = Links(plan, seed) if applies == "app" else None
         self.radio = RadioLinks(radio, seed) if radio is not None and applies == "app" else None
+        self._touched: dict[str, bool] = {}  # touches_queries, by agent (the plan is fixed)
 
     def link(self, src: str, dst: str) -> LinkFaults | None:
         """The faults this layer applies on ``src -> dst`` (``None``: it passes messages as they are)."""
@@ -82,8 +83,11 @@ class LinkLayer:
     # -- the field query's rule, the same in both worlds -------------------------------------
     def touches_queries(self, agent: str) -> bool:
         """Whether anything can delay or lose agent ``agent``'s field queries or their replies."""
-        return (self.link(agent, FIELD) is not None or self.link(FIELD, agent) is not None
-                or self.schedule.concerns(FIELD))
+        touched = self._touched.get(agent)
+        if touched is None:
+            touched = self._touched[agent] = (self.link(agent, FIELD) is not None or self.link(FIELD, agent) is not None
+                                              or self.schedule.concerns(FIELD))
+        return touched
 
     def query_arrival(self, agent: str, seq: int, t_send: float, now: float) -> float | None:
         """Simulated time agent ``agent``'s query ``seq`` (sent at ``t_send``, handled from ``now``)
@@ -123,6 +127,9 @@ class LinkLayer:
             the query at simulated time ``t_arr``.
         """
         deadline = max(deadline, now)
+        if not self.touches_queries(agent):  # the rule below, where nothing can delay or lose
+            reply = ask(payload, now)
+            return (now, reply) if reply is not None else (deadline, None)
         t_arr = self.query_arrival(agent, messages.peek(payload)[1], now, now)
         if t_arr is None:
             return deadline, None
