@@ -26,6 +26,9 @@ class Inbox:
         self.agent = agent
         self.cond = threading.Condition(threading.RLock())
         self.outbox: list[tuple[str, bytes]] = []
+        #: what the driver waits for (a WaitFor's ``ready``), if it waits: a message that leaves
+        #: it false does not wake the driver (each wake-up costs the host more than the check)
+        self.waiting = None
         agent.publish = lambda key, payload: self.outbox.append((key, payload))
 
     def flush(self, transport) -> None:
@@ -38,7 +41,8 @@ class Inbox:
         recv = time.time()
         with self.cond:
             self.agent.on_message(key, payload, recv)
-            self.cond.notify_all()
+            if self.waiting is None or self.waiting():
+                self.cond.notify_all()
 
 
 def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threading.Event) -> None:
@@ -83,7 +87,11 @@ def drive(agent: Agent, inbox: Inbox, transport, clock: WallClock, stop: threadi
             result = transport.query(op.key, op.payload, timeout, op.deadline)
         elif isinstance(op, WaitFor):
             with inbox.cond:
-                result = clock.wait(op.ready, op.deadline, stop, inbox.cond)
+                inbox.waiting = op.ready
+                try:
+                    result = clock.wait(op.ready, op.deadline, stop, inbox.cond)
+                finally:
+                    inbox.waiting = None
         else:
             raise TypeError(f"unknown operation {op!r}")
         with inbox.cond:
