@@ -115,7 +115,8 @@ def test_every_bench_part_runs_and_reports_its_ratios(part):
     assert not missing, (missing, result)
     for path, v in _numbers(result):
         assert math.isfinite(v), (path, v)
-        if "_over_" in path.rsplit(".", 1)[-1]:
+        name = path.rsplit(".", 1)[-1]
+        if "_over_" in name and not name.rsplit("_over_", 1)[1][:1].isdigit():  # a ratio (not "stalls_over_10ms")
             assert v > 0, (path, v)
     if part == "lockstep":
         assert result["status"] == "ok" and result["bit_identical_to_inproc"] is True, result
