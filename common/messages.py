@@ -443,18 +443,15 @@ def _fast_state(d):
                 and type(stamp) in _REAL and type(w) in _REAL):
             return None
         total = x + y + m + stamp + w
-        if g is not None:
-            gx, gy = g
-            if not (type(g) is list and type(gx) in _REAL and type(gy) in _REAL):
-                return None
-            total += gx + gy
-            g = (float(gx), float(gy))
-        if v is not None:
-            vx, vy = v
-            if not (type(v) is list and type(vx) in _REAL and type(vy) in _REAL):
-                return None
-            total += vx + vy
-            v = (float(vx), float(vy))
+        pairs = []
+        for p in (g, v):  # the optional vectors
+            if p is not None:
+                if not (type(p) is list and len(p) == 2 and type(p[0]) in _REAL and type(p[1]) in _REAL):
+                    return None
+                total += p[0] + p[1]
+                p = (float(p[0]), float(p[1]))
+            pairs.append(p)
+        g, v = pairs
         if lead is not None:
             if type(lead) not in _REAL:
                 return None
