@@ -147,7 +147,7 @@ def run_netem(size: str = "full") -> dict:
     missing = netns.missing_privilege()
     if missing:
         return {"skipped": missing}
-    samples, flood_s = sized(size, (3000, 3.0), (500, 1.0), (100, 0.3))
+    samples, flood_s = sized(size, (3000, 3.0), (500, 1.0), (100, 1.0))  # a flood of 1 s: CPU ticks enough to read
     pid = os.getpid()
     veth = {"a": f"{netns.PREFIX}{pid}-va", "b": f"{netns.PREFIX}{pid}-vb"}
     out: dict = {}
@@ -200,7 +200,7 @@ def run_netem(size: str = "full") -> dict:
     if e["flood_packets_per_s"] and v["flood_packets_per_s"]:
         out["capacity_over_veth"] = e["flood_packets_per_s"] / v["flood_packets_per_s"]
     c = out["emulator_pcap"]
-    if "emulator_cpu_us_per_packet" in c and "emulator_cpu_us_per_packet" in e:
+    if c.get("emulator_cpu_us_per_packet") and e.get("emulator_cpu_us_per_packet"):  # CPU is read in clock ticks
         # packets.pcapng: what writing each packet with its fate costs the emulator, beside it without
         out["capture_cpu_us_per_packet"] = c["emulator_cpu_us_per_packet"] - e["emulator_cpu_us_per_packet"]
         out["capture_cpu_over_plain"] = c["emulator_cpu_us_per_packet"] / e["emulator_cpu_us_per_packet"]
