@@ -135,6 +135,7 @@ def test_a_state_that_cannot_be_used_is_dropped_counted_and_never_blocks_the_gen
     stepper.arrivals.on_sample("2", key, payload)
     if not first:
         stepper.arrivals.on_sample("2", key, _state(step=1))
+    stepper.arrivals.take({"2": 0})  # drains the channel, hands on nothing
     assert max(len(p) for _k, p in stepper.arrivals.queues["2"]) <= messages.STATE_MAX_BYTES + 1, what  # kept cut
     t0 = time.monotonic()
     stepper.arrivals.take({"1": 0, "2": 3})

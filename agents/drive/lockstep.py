@@ -57,7 +57,7 @@ from agents.drive.superstep import Runner
 from common import keys, messages, roster
 from common.io.clock import Interrupted, LockstepClock
 from common.io.netem import FaultyTransport
-from common.io.transport import LOCKSTEP_PATIENCE_S
+from common.io.transport import LOCKSTEP_PATIENCE_S, ChannelClosed
 from common.process_faults import Mailbox
 
 #: Wall seconds a field query may take before the run is declared broken (not a fault of the
@@ -76,38 +76,127 @@ class LockstepError(RuntimeError):
     """The lockstep protocol cannot go on (a reply that never came, a tick out of order)."""
 
 
+class _Memory:
+    """A peer's channel in memory (:meth:`Arrivals.on_sample` fills it): what a process without
+    Zenoh channels, or a unit test, hands the arrivals; the API of
+    :class:`~common.io.transport.SampleChannel`."""
+
+    _CLOSED = object()
+
+    def __init__(self):
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+
+    def put(self, item: tuple[str, bytes]) -> None:
+        self._q.put(item)
+
+    def _item(self, item):
+        if item is self._CLOSED:
+            self._q.put(item)  # closed for every later call too
+            raise ChannelClosed()
+        return item
+
+    def try_recv(self):
+        try:
+            return self._item(self._q.get_nowait())
+        except queue.Empty:
+            return None
+
+    def recv(self):
+        return self._item(self._q.get())
+
+    def close(self) -> None:
+        self._q.put(self._CLOSED)
+
+
 class Arrivals:
     """The peers' states as they come off Zenoh, in order per peer, until a tick takes them.
 
     It is the ``inner`` transport of the agent's :class:`~common.io.netem.FaultyTransport`, so
     what a tick takes goes through the network layer on the main thread, at the tick's time.
+    Each peer's states wait in a channel of their own (:meth:`listen`:
+    :meth:`~common.io.transport.ZenohTransport.channel`) until :meth:`take` drains it on the main
+    thread: no other thread wakes for a state. While :meth:`take` waits, a watchdog thread ends
+    the wait (it closes the channels) on a stop or when ``wait_s`` has passed.
 
     Whatever comes on a peer's state key is that peer's, counted and taken in order: on a
     secured run only the peer's session can publish there (the ACL binds the key to the peer's
     certificate and session id). The agent then drops and counts what cannot be a state of the
     peer's (:meth:`~agents.step.Agent.on_message`), in its place in the order, so a peer's bad
-    message never makes its receivers wait for one of its states, nor take one early.
+    message never makes its receivers wait for one of its states, nor take one early. A channel
+    holds at most ``capacity`` messages (a peer is never more than a few states ahead of a tick),
+    and what is drained is kept cut to a state's size: a flood of large messages on the key holds
+    little memory, and loses its oldest, so the run stops with the peer named (:meth:`take`).
     ``wait_s``: how long (wall s) :meth:`take` waits for states a tick says were published."""
 
     def __init__(self, stop: threading.Event, wait_s: float = STATES_WAIT_S):
         self.stop, self.wait_s = stop, wait_s
-        self.cond = threading.Condition()
+        self.channels: dict[str, object] = {r: _Memory() for r in roster.AGENTS}
         self.queues: dict[str, collections.deque] = {r: collections.deque() for r in roster.AGENTS}
         self.arrived = {r: 0 for r in roster.AGENTS}
         self.taken = {r: 0 for r in roster.AGENTS}
         self._callbacks: list[tuple[str, object]] = []
+        self._lock = threading.Lock()  # the watchdog's view of the wait
+        self._waiting_since: float | None = None
+        self._ended: str | None = None  # why the watchdog closed the channels: "stop" or "patience"
+        self._watchdog: threading.Thread | None = None
+        self._done = threading.Event()
+
+    def listen(self, zenoh, keys_by_peer: dict[str, str], capacity: int = 64) -> None:
+        """Take each peer's states from a Zenoh channel on its key (``zenoh``: the process's
+        :class:`~common.io.transport.ZenohTransport`)."""
+        for peer, key in keys_by_peer.items():
+            self.channels[peer] = zenoh.channel(key, capacity)
 
     # -- the Transport side the network layer sees ----------------------------------------
     def subscribe(self, key_expr: str, callback) -> None:
         self._callbacks.append((key_expr, callback))
 
     def on_sample(self, peer: str, key: str, payload: bytes) -> None:
-        """A Zenoh callback: ``payload`` came on ``peer``'s state key (one too large to be a
-        state is kept cut: still no state, and a flood of them holds no memory)."""
-        with self.cond:
-            self.queues[peer].append((key, payload[:messages.STATE_MAX_BYTES + 1]))
-            self.arrived[peer] += 1
-            self.cond.notify_all()
+        """``payload`` came on ``peer``'s state key (a peer whose channel is in memory)."""
+        self.channels[peer].put((key, payload))
+
+    def _add(self, peer: str, item: tuple[str, bytes]) -> None:
+        key, payload = item
+        self.queues[peer].append((key, payload[:messages.STATE_MAX_BYTES + 1]))
+        self.arrived[peer] += 1
+
+    def _wait_for_one(self, peer: str, owed: int) -> None:
+        """Wait for ``peer``'s next state; the error that ends the wait otherwise."""
+        with self._lock:
+            if self._ended is None:
+                self._waiting_since = time.monotonic()
+        if self._watchdog is None:
+            self._watchdog = threading.Thread(target=self._watch, daemon=True, name="arrivals-watchdog")
+            self._watchdog.start()
+        try:
+            item = self.channels[peer].recv()
+        except ChannelClosed:
+            if self._ended == "patience":
+                raise LockstepError(f"the coordinator's tick says {roster.name(peer)} had published {owed} "
+                                    f"states; {self.arrived[peer]} came in {self.wait_s:g} s") from None
+            raise Interrupted() from None
+        finally:
+            with self._lock:
+                self._waiting_since = None
+        self._add(peer, item)
+
+    def _watch(self) -> None:
+        """Close every channel on a stop, or once a wait has lasted ``wait_s`` (the watchdog thread)."""
+        while not self._done.wait(STOP_POLL_S):
+            with self._lock:
+                since = self._waiting_since
+                if self.stop.is_set():
+                    self._ended = "stop"
+                elif since is not None and time.monotonic() - since >= self.wait_s:
+                    self._ended = "patience"
+                if self._ended is not None:
+                    for channel in self.channels.values():
+                        channel.close()
+                    return
+
+    def close(self) -> None:
+        """End the watchdog (the channels are undeclared with the process's transport)."""
+        self._done.set()
 
     def take(self, sent: dict) -> None:
         """Hand on, per peer, the states up to count ``sent[peer]`` (waiting, at most
@@ -118,23 +207,25 @@ class Arrivals:
         LockstepError
             A peer's states the tick counts did not all come within ``wait_s``: the peer
             answered for states it never sent (its receivers would wait for ever).
+        Interrupted
+            The run was stopped meanwhile.
         """
-        deadline = time.monotonic() + self.wait_s
-        with self.cond:
-            while owed := [r for r, n in sorted(sent.items()) if r in self.arrived and self.arrived[r] < n]:
-                if self.stop.is_set():
-                    raise Interrupted()
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    r = owed[0]
-                    raise LockstepError(f"the coordinator's tick says {roster.name(r)} had published {sent[r]} "
-                                        f"states; {self.arrived[r]} came in {self.wait_s:g} s")
-                self.cond.wait(min(STOP_POLL_S, left))
-            batch = []
-            for r in roster.AGENTS:
-                for _ in range(max(0, sent.get(r, self.taken[r]) - self.taken[r])):
-                    batch.append(self.queues[r].popleft())
-                self.taken[r] = max(self.taken[r], sent.get(r, self.taken[r]))
+        for r, n in sorted(sent.items()):
+            if r not in self.arrived:
+                continue
+            channel = self.channels[r]
+            try:
+                while (item := channel.try_recv()) is not None:
+                    self._add(r, item)
+            except ChannelClosed:
+                pass  # the watchdog has ended the run's waits: the wait below says why
+            while self.arrived[r] < n:
+                self._wait_for_one(r, n)
+        batch = []
+        for r in roster.AGENTS:
+            for _ in range(max(0, sent.get(r, self.taken[r]) - self.taken[r])):
+                batch.append(self.queues[r].popleft())
+            self.taken[r] = max(self.taken[r], sent.get(r, self.taken[r]))
         for key, payload in batch:
             for expr, callback in self._callbacks:
                 if expr == key:
@@ -180,10 +271,7 @@ class LockstepAgent:
 
     def listen(self) -> None:
         """Subscribe to the peers' states and to the ticks (before the process says it is ready)."""
-        for peer in roster.AGENTS:
-            if peer != self.role:
-                self.zenoh.subscribe(keys.state(self.run_id, peer),
-                                     lambda key, payload, peer=peer: self.arrivals.on_sample(peer, key, payload))
+        self.arrivals.listen(self.zenoh, {p: keys.state(self.run_id, p) for p in roster.AGENTS if p != self.role})
         self.zenoh.subscribe(keys.clock_tick(self.run_id), self._on_tick)
         self.zenoh.declare_publisher(keys.clock_done(self.run_id, self.role))
 
@@ -280,6 +368,12 @@ class LockstepAgent:
 
     def run(self) -> None:
         """Supersteps until the final tick; raises :class:`~common.io.clock.Interrupted` on stop."""
+        try:
+            self._supersteps()
+        finally:
+            self.arrivals.close()
+
+    def _supersteps(self) -> None:
         runner = Runner(self.agent, self._answer)
         epoch = 0
         while True:

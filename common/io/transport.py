@@ -274,6 +274,13 @@ class ZenohTransport:
 
         self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 
+    def channel(self, key_expr: str, capacity: int) -> "SampleChannel":
+        """The samples on keys matching ``key_expr``, kept for whoever takes them
+        (:class:`SampleChannel`): no callback thread wakes for each."""
+        sub = self.session.declare_subscriber(key_expr, self._zenoh.handlers.RingChannel(capacity))
+        self._entities.append(sub)
+        return SampleChannel(sub, self._zenoh.ZError)
+
     def serve(self, key: str, handler: Handler) -> None:
         def on_query(query):
             payload = query.payload.to_bytes() if query.payload is not None else b""
@@ -313,3 +320,39 @@ class ZenohTransport:
                 pass
         self._entities.clear()
         self._publishers.clear()
+
+
+class ChannelClosed(Exception):
+    """The channel was closed (:meth:`SampleChannel.close`): nothing more comes."""
+
+
+class SampleChannel:
+    """A subscriber's samples, ``(key, payload)`` each, in their order, taken on the thread that
+    asks (:meth:`ZenohTransport.channel`). It holds at most its capacity: past that the oldest is
+    dropped, so a flood on the key can never stall the session's other receipts.
+    :meth:`close`, from any thread, ends a :meth:`recv` that waits."""
+
+    def __init__(self, subscriber, zerror):
+        self._sub, self._handler, self._zerror = subscriber, subscriber.handler, zerror
+
+    def try_recv(self) -> tuple[str, bytes] | None:
+        """The next sample, or ``None`` if none is there."""
+        try:
+            sample = self._handler.try_recv()
+        except self._zerror:
+            raise ChannelClosed() from None
+        return None if sample is None else (str(sample.key_expr), sample.payload.to_bytes())
+
+    def recv(self) -> tuple[str, bytes]:
+        """The next sample, waiting for it (the GIL released) until one comes or :meth:`close`."""
+        try:
+            sample = self._handler.recv()
+        except self._zerror:
+            raise ChannelClosed() from None
+        return str(sample.key_expr), sample.payload.to_bytes()
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except self._zerror:  # already undeclared
+            pass
