@@ -11,7 +11,7 @@ import pytest
 
 from deploy.bench import ping_pong
 from deploy.cli.bench import PARTS
-from tests.conftest import PACKET_GROUP, TRISEEK
+from tests.conftest import CPU_GROUP, PACKET_GROUP, TRISEEK
 
 
 def test_the_raw_baselines_come_from_a_second_process_and_are_per_message():
@@ -78,45 +78,66 @@ REPORTED = {
 }
 
 
+#: Figures named ``x_over_y`` that are counts past a threshold, not ratios (they may be 0).
+NOT_RATIOS = {"stalls_over_10ms"}
+
+
 def _numbers(value, path=""):
-    """Every number in a JSON value, with its path."""
+    """Every number and every null in a JSON value, with its path (JSON has no NaN: triseek's
+    JSON writes a NaN or an infinity as null)."""
     if isinstance(value, dict):
         for k, v in value.items():
             yield from _numbers(v, f"{path}.{k}")
     elif isinstance(value, list):
         for i, v in enumerate(value):
             yield from _numbers(v, f"{path}[{i}]")
-    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+    elif value is None or (isinstance(value, (int, float)) and not isinstance(value, bool)):
         yield path, value
 
 
+def _bench(part: str) -> subprocess.Popen:
+    """``triseek bench PART --smoke --json``, in a process group of its own."""
+    return subprocess.Popen([*TRISEEK, "bench", part, "--smoke", "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("part", [pytest.param(p, marks=[pytest.mark.root, pytest.mark.packet,
-                                                         pytest.mark.xdist_group(PACKET_GROUP)] if p == "netem" else [])
-                                  for p in PARTS])
+@pytest.mark.parametrize("part", [
+    pytest.param(p, marks=[pytest.mark.root, pytest.mark.packet, pytest.mark.xdist_group(PACKET_GROUP)] if p == "netem"
+                 # wall-clock runs on SCHED_FIFO: never beside the runs that count missed deadlines
+                 else [pytest.mark.xdist_group(CPU_GROUP)] if p in ("zenoh", "security") else [])
+    for p in PARTS])
 def test_every_bench_part_runs_and_reports_its_ratios(part):
     """``triseek bench PART --smoke --json`` as a user runs it: exit 0, every figure the part
     promises present, every number finite, every ratio (``*_over_*``) a positive number; the
-    lockstep run equal to the in-process one. (netem without root says why it skipped.)"""
-    proc = subprocess.Popen([*TRISEEK, "bench", part, "--smoke", "--json"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    lockstep run equal to the in-process one."""
+    proc = _bench(part)
     try:
         stdout, stderr = proc.communicate(timeout=600)
-    finally:  # the benchmark and whatever it started, by its process group
+    finally:
+        if proc.poll() is None:  # a Ctrl-C first, so the benchmark's own clean-up runs
+            proc.send_signal(signal.SIGINT)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.communicate(timeout=15)
+        # what is left of its group (its runs' children die with it: PR_SET_PDEATHSIG)
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
+        if part == "netem":
+            from deploy.netem import netns
+
+            netns.cleanup()
     assert proc.returncode == 0, stderr[-3000:]
     result = json.loads(stdout)[part]
-    if part == "netem" and os.geteuid() != 0:
-        assert "skipped" in result, result
-        return
+    if "skipped" in result:
+        pytest.skip(result["skipped"])
     missing = [k for k in REPORTED[part] if result.get(k) in (None, {}, [])]
     assert not missing, (missing, result)
     for path, v in _numbers(result):
-        assert math.isfinite(v), (path, v)
         name = path.rsplit(".", 1)[-1]
-        if "_over_" in name and not name.rsplit("_over_", 1)[1][:1].isdigit():  # a ratio (not "stalls_over_10ms")
-            assert v > 0, (path, v)
+        if "_over_" in name and name not in NOT_RATIOS:
+            assert v is not None and v > 0, (path, v)
+        else:
+            assert v is None or math.isfinite(v), (path, v)
     if part == "lockstep":
         assert result["status"] == "ok" and result["bit_identical_to_inproc"] is True, result

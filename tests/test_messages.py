@@ -244,7 +244,7 @@ def test_the_fast_state_decoder_decides_as_the_general_one(change, monkeypatch):
     def outcome():
         messages._last = (None, None)  # no answer from the last decode's cache
         try:
-            return messages.decode(payload)
+            return repr(messages.decode(payload))  # repr: 1 == 1.0, but a float encodes apart from an int
         except messages.MessageError as err:
             return type(err)
 

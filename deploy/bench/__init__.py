@@ -21,7 +21,7 @@ import importlib
 
 #: Every public name of the benchmarks, by the module that defines it.
 _HOMES = {
-    "SIZES": "core", "median_time": "core", "run_core": "core", "sized": "core",
+    "SIZES": "core", "median_time": "core", "pings": "core", "run_core": "core", "run_seconds": "core", "sized": "core",
     "run_trace": "trace",
     "run_reading": "reading",
     "RAW_ROLES": "bare", "RAW_RUN_ID": "bare", "ping_pong": "bare", "raw_run": "bare",

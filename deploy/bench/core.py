@@ -25,6 +25,16 @@ def sized(size: str, full, quick, smoke):
     return {"full": full, "quick": quick, "smoke": smoke}[size]
 
 
+def run_seconds(size: str, full: float) -> float:
+    """The simulated length of a benchmark's run whose full size is ``full`` s."""
+    return sized(size, full, 100.0, 20.0)
+
+
+def pings(size: str) -> int:
+    """Round trips of the ping-pong baseline (:func:`deploy.bench.bare.ping_pong`)."""
+    return sized(size, 2000, 500, 200)
+
+
 def median_time(fn, repeats: int) -> float:
     """The median wall time of ``fn()`` over ``repeats`` calls (s)."""
     times = []

@@ -130,10 +130,17 @@ def _measure(ns_a: str, ns_b: str, addr_b: str, samples: int, flood_s: float, cp
 
 
 def _cpu(pid: int | None) -> float:
+    """Process ``pid``'s CPU time so far (s), to the nanosecond (``schedstat``; ``stat`` counts
+    10 ms ticks, too coarse for a short flood)."""
     if not pid:
         return 0.0
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    ns = 0
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            ns += int(Path(f"/proc/{pid}/task/{tid}/schedstat").read_text().split()[0])
+        except FileNotFoundError:  # a thread that ended meanwhile (the emulator's live as long as it)
+            pass
+    return ns / 1e9
 
 
 def run_netem(size: str = "full") -> dict:
@@ -147,7 +154,7 @@ def run_netem(size: str = "full") -> dict:
     missing = netns.missing_privilege()
     if missing:
         return {"skipped": missing}
-    samples, flood_s = sized(size, (3000, 3.0), (500, 1.0), (100, 1.0))  # a flood of 1 s: CPU ticks enough to read
+    samples, flood_s = sized(size, (3000, 3.0), (500, 1.0), (100, 0.5))
     pid = os.getpid()
     veth = {"a": f"{netns.PREFIX}{pid}-va", "b": f"{netns.PREFIX}{pid}-vb"}
     out: dict = {}
@@ -200,7 +207,7 @@ def run_netem(size: str = "full") -> dict:
     if e["flood_packets_per_s"] and v["flood_packets_per_s"]:
         out["capacity_over_veth"] = e["flood_packets_per_s"] / v["flood_packets_per_s"]
     c = out["emulator_pcap"]
-    if c.get("emulator_cpu_us_per_packet") and e.get("emulator_cpu_us_per_packet"):  # CPU is read in clock ticks
+    if c.get("emulator_cpu_us_per_packet") and e.get("emulator_cpu_us_per_packet"):
         # packets.pcapng: what writing each packet with its fate costs the emulator, beside it without
         out["capture_cpu_us_per_packet"] = c["emulator_cpu_us_per_packet"] - e["emulator_cpu_us_per_packet"]
         out["capture_cpu_over_plain"] = c["emulator_cpu_us_per_packet"] / e["emulator_cpu_us_per_packet"]

@@ -16,8 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
-#: In-process runs measured (simulated s), by size (:data:`deploy.bench.core.SIZES`).
-DURATIONS_S = {"full": (1000.0, 4000.0), "quick": (200.0, 800.0), "smoke": (50.0, 200.0)}
+#: In-process runs measured (simulated s): full, quick and smoke (:func:`deploy.bench.core.sized`).
+DURATIONS_S = ((1000.0, 4000.0), (200.0, 800.0), (50.0, 200.0))
 
 
 def summary_of(path: str | Path) -> dict:
@@ -89,7 +89,9 @@ def run_reading(size: str = "full", traces: list[str] | None = None) -> dict:
             from deploy.catalog import load
 
             traces = []
-            for d in DURATIONS_S[size]:
+            from deploy.bench.core import sized
+
+            for d in sized(size, *DURATIONS_S):
                 path = Path(tmp) / f"inproc-{d:g}.mcap"
                 run_inproc(with_overrides(load("paper-field1"), {"run.duration": d}), "bench", trace=path)
                 traces.append(str(path))

@@ -15,7 +15,7 @@ from common import roster
 from common.io.clock import wall_span
 from common.scenario import with_overrides
 from deploy.bench.bare import ping_pong, raw_run
-from deploy.bench.core import sized
+from deploy.bench.core import pings, run_seconds, sized
 from deploy.bench.host import ThreadCPU, host_steal, sleep_stalls, wake_penalty
 from deploy.catalog import load
 
@@ -38,9 +38,9 @@ def run_lockstep(size: str = "full") -> dict:
     from common.io.trace import read_trace
     from deploy.run.launcher import Launcher, prepare
 
-    baseline = ping_pong(sized(size, 2000, 500, 200))
+    baseline = ping_pong(pings(size))
     scenario = load("paper-field1")
-    duration = sized(size, scenario.run.duration, 100.0, 20.0)
+    duration = run_seconds(size, scenario.run.duration)
     t0 = time.perf_counter()
     ref = run_inproc(with_overrides(scenario, {"run.duration": duration}))
     inproc_s = time.perf_counter() - t0
@@ -124,11 +124,11 @@ def run_distributed(size: str = "full", time_scales=(2.0, 5.0, 10.0, 25.0, 50.0,
     launch-to-alive; the largest time_scale within the deadline-miss budget (0.1 %)."""
     from deploy.run.launcher import Launcher, prepare
 
-    baseline = ping_pong(sized(size, 2000, 500, 200))
+    baseline = ping_pong(pings(size))
     stalls = sleep_stalls(sized(size, 10.0, 3.0, 1.0))
     penalty = wake_penalty(sized(size, 500, 200, 50))
     scenario = load("paper-field1")
-    duration = sized(size, scenario.run.duration, 100.0, 20.0)
+    duration = run_seconds(size, scenario.run.duration)
     runs = []
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         for ts in sized(size, time_scales, time_scales[2:], time_scales[-2:-1]):

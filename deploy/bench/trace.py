@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 from common.scenario import with_overrides
-from deploy.bench.core import median_time, sized
+from deploy.bench.core import median_time, run_seconds, sized
 from deploy.catalog import load
 
 
@@ -36,7 +36,7 @@ def run_trace(size: str = "full") -> dict:
     from common.io.trace import TraceWriter
 
     scenario = load("paper-field1")
-    scenario = with_overrides(scenario, {"run.duration": sized(size, scenario.run.duration, 100.0, 20.0)})
+    scenario = with_overrides(scenario, {"run.duration": run_seconds(size, scenario.run.duration)})
     traffic = _bus_traffic(scenario)
     t0 = time.perf_counter()
     bound = bound_of(scenario)  # computed once, by whoever starts the run (cached in the trace for review)
@@ -46,6 +46,7 @@ def run_trace(size: str = "full") -> dict:
         tmp = Path(tmp)
 
         during: list[float] = []
+        finishing: list[float] = []
 
         def recorder():  # as the recorder writes a run: the raw channels as messages come, the views at the finish
             (tmp / "rec.mcap").unlink(missing_ok=True)  # a trace is never written over: each repeat anew
@@ -54,7 +55,9 @@ def run_trace(size: str = "full") -> dict:
             for key, payload, t in traffic:
                 w.add(key, payload, t)
             during.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
             w.finish(bound)
+            finishing.append(time.perf_counter() - t0)
 
         def raw_mcap():
             with (tmp / "raw.mcap").open("wb") as f:
@@ -69,8 +72,13 @@ def run_trace(size: str = "full") -> dict:
                     w.add_message(ch, ns, payload, ns)
                 w.finish()
 
-        rec_s = median_time(recorder, repeats)
-        raw_s = median_time(raw_mcap, repeats)
+        # interleaved, so that both see the host in the same state; the baseline, ten times
+        # shorter, three times after each of the recorder's
+        rec, raw = [], []
+        for _ in range(repeats):
+            rec.append(median_time(recorder, 1))
+            raw += [median_time(raw_mcap, 1) for _ in range(3)]
+        rec_s, raw_s = statistics.median(rec), statistics.median(raw)
         review_s = []
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -90,7 +98,7 @@ def run_trace(size: str = "full") -> dict:
         "recorder_over_mcap_time_ratio": rec_s / raw_s,
         # the part of it while the run goes on, beside the agents; the rest is the views, at the finish
         "recorder_during_run_over_mcap_time": statistics.median(during) / raw_s,
-        "recorder_views_at_finish_s": rec_s - statistics.median(during),
+        "recorder_views_at_finish_s": statistics.median(finishing),
         "trace_mb": size / 1e6,
         "bound_at_finish_s": bound_s,
         "review_json_s": statistics.median(review_s),

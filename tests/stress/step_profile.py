@@ -109,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"the run failed (exit {run.returncode}): {run.stderr.strip()[-2000:]}", file=sys.stderr)
             return 1
         summary, sums = json.loads(run.stdout), json.loads(out.read_text())
+    if not sums:
+        print(f"agent {args.role} ran none of the functions timed (not on the lockstep clock?)", file=sys.stderr)
+        return 1
     steps = summary["steps"] or 1
     print(f"{args.scenario}, {args.duration:g} s, agent {args.role}: {summary['status']}, {steps} steps, "
           f"lockstep wall {summary.get('lockstep', {}).get('lockstep_wall_s', float('nan')):.2f} s")
