@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import queue
+import select
 import subprocess
 import sys
 import tempfile
@@ -126,6 +127,10 @@ def ping_pong(samples: int = 2000) -> dict:
 RAW_RUN_ID = "bench-raw"
 #: The skeleton's processes, in start order (each connects to those before it, as in a run).
 RAW_ROLES = (roster.FIELD, roster.RECORDER, *roster.AGENTS)
+#: Wall seconds a skeleton process may take to be linked to the others (imports, TLS, the mesh).
+RAW_LINK_TIMEOUT_S = 60.0
+#: Wall seconds between the last process linked and the first step.
+RAW_START_AFTER_S = 0.5
 
 
 def _raw_main(argv: list[str]) -> int:
@@ -140,7 +145,7 @@ def _raw_main(argv: list[str]) -> int:
     from common.io.transport import zenoh_config
 
     role, setup = argv[0], json.loads(argv[1])
-    start, period, steps, warm = setup["start_wall"], setup["period_s"], setup["steps"], setup["warm_up"]
+    period, steps, warm = setup["period_s"], setup["steps"], setup["warm_up"]
     if role != roster.RECORDER:  # as in a wall run: agents and field service ask, the recorder does not
         ask_realtime()
     session = zenoh.open(zenoh_config(setup["config"], "peer", setup["connect"][role], [setup["listen"][role]],
@@ -155,7 +160,6 @@ def _raw_main(argv: list[str]) -> int:
         if seen >= set(RAW_ROLES) - {role}:
             linked.set()
 
-    end = start + (steps + 2) * period + 3.0  # the agents' last step, their last query and a margin
     if role == roster.FIELD:
         reply = messages.encode(messages.FieldSample(roster.FIELD, 1, 0.1, (100.0, 100.0), 999.0, time.time()))
         served = CpuSpan()
@@ -196,6 +200,14 @@ def _raw_main(argv: list[str]) -> int:
     # the token last, as in a run: a peer that sees it sees this process's subscribers and queryable
     entities.append(session.liveliness().declare_subscriber(keys.all_alive(run), on_alive, history=True))
     entities.append(session.liveliness().declare_token(keys.alive(run, role)))
+    # as a run's launcher does, the parent starts the steps once every process is linked to the
+    # others: it says when on stdin, after each has said so on stdout
+    if not linked.wait(RAW_LINK_TIMEOUT_S):
+        raise SystemExit(f"{role}: not linked to {sorted(set(RAW_ROLES) - {role} - seen)} "
+                         f"within {RAW_LINK_TIMEOUT_S:g} s")
+    print(json.dumps({"linked": role}), flush=True)
+    start = float(sys.stdin.readline())
+    end = start + (steps + 2) * period + 3.0  # the agents' last step, their last query and a margin
     if role == roster.FIELD:
         time.sleep(max(0.0, end - time.time()))
         out.update(queries=served.n, cpu_ms_per_query=served.ms_per_call())
@@ -203,8 +215,6 @@ def _raw_main(argv: list[str]) -> int:
         time.sleep(max(0.0, end - time.time()))
         out.update(states=taken[0])
     else:
-        if not linked.wait(max(0.0, start - time.time())):
-            raise SystemExit(f"agent {role}: not linked to {sorted(set(RAW_ROLES) - {role} - seen)} by the start")
         start_mono = time.monotonic() + (start - time.time())
         late = cpu0 = 0
         for k in range(steps):
@@ -236,6 +246,22 @@ def _raw_main(argv: list[str]) -> int:
     return 0
 
 
+def _start_when_linked(procs: dict, timeout_s: float) -> None:
+    """Wait until every skeleton process says it is linked (a line on its stdout), then tell them
+    all the start's wall time (a line on their stdin)."""
+    deadline = time.monotonic() + timeout_s
+    for r, p in procs.items():
+        ready, _, _ = select.select([p.stdout], [], [], max(0.0, deadline - time.monotonic()))
+        line = p.stdout.readline() if ready else ""
+        if not line:
+            raise RuntimeError(f"the bare skeleton run's {roster.process_name(r)} was not linked to the others "
+                               f"within {timeout_s:g} s (exit {p.poll()})")
+    start = time.time() + RAW_START_AFTER_S
+    for p in procs.values():
+        p.stdin.write(f"{start!r}\n")
+        p.stdin.flush()
+
+
 def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: int = 50) -> dict:
     """The baseline for a wall run's delivery and CPU: bare Zenoh doing a run's traffic at the
     run's pace -- three agent processes that each put a state every ``period_s``, take their two
@@ -255,15 +281,15 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
         eps = topo.endpoints
         setup = {"config": str(eps[roster.FIELD].zenoh_config), "keystore": str(keystore or ""),
                  "listen": {r: eps[r].listen[0] for r in RAW_ROLES}, "connect": {r: list(eps[r].connect) for r in RAW_ROLES},
-                 "period_s": period_s, "steps": steps + warm_up, "warm_up": warm_up,
-                 "start_wall": time.time() + 5.0}  # imports, sessions and the mesh's links first
+                 "period_s": period_s, "steps": steps + warm_up, "warm_up": warm_up}
         procs: dict = {}
         outs = {}
         try:
             for r in RAW_ROLES:
                 procs[r] = subprocess.Popen([sys.executable, "-m", "deploy.bench.bare", "--raw", r, json.dumps(setup)],
-                                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True)
-            limit = time.monotonic() + 5.0 + (steps + warm_up) * period_s + 60
+                                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            _start_when_linked(procs, RAW_LINK_TIMEOUT_S + 30)
+            limit = time.monotonic() + RAW_START_AFTER_S + (steps + warm_up) * period_s + 60
             for r, p in procs.items():
                 try:
                     outs[r] = p.communicate(timeout=max(1.0, limit - time.monotonic()))[0]
