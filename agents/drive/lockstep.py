@@ -125,7 +125,7 @@ class Arrivals:
     message never makes its receivers wait for one of its states, nor take one early. A channel
     holds at most ``capacity`` messages (a peer is never more than a few states ahead of a tick),
     and what is drained is kept cut to a state's size: a flood of large messages on the key holds
-    little memory, and loses its oldest, so the run stops with the peer named (:meth:`take`).
+    little memory and loses its oldest (docs/security.md).
     ``wait_s``: how long (wall s) :meth:`take` waits for states a tick says were published."""
 
     def __init__(self, stop: threading.Event, wait_s: float = STATES_WAIT_S):
