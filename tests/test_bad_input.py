@@ -26,7 +26,7 @@ from pathlib import Path
 import pytest
 
 from deploy import cli
-from tests.conftest import ROOT, promptly
+from tests.conftest import ROOT, promptly, triseek_main
 
 RUN = "bad-input"
 
@@ -296,6 +296,51 @@ def test_a_summary_is_written_whatever_a_diag_holds(inproc_trace, tmp_path):
 
 
 # -- Ctrl-C during the first second -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("where", ["the scenario's parse", "the launcher's making"])
+def test_a_ctrl_c_whose_interrupt_python_lost_still_stops_the_run(where, tmp_path, monkeypatch, capsys):
+    """A SIGINT whose KeyboardInterrupt was raised inside a call Python makes on its own (seen
+    beside CPU hogs: in importlib's module-lock weakref callback, "Exception ignored in ...", and
+    the run went on to exit 0) is still a Ctrl-C: the run never begins, one line, exit 130, no
+    folder."""
+    import deploy.cli.run as run_cmd
+    import deploy.run.launcher as launcher_mod
+
+    owner, name = (run_cmd, "as_run_reads_it") if where == "the scenario's parse" else (launcher_mod, "Launcher")
+    real = getattr(owner, name)
+
+    def lost(*args, **kwargs):
+        cli.SIGNALLED.append(signal.SIGINT)  # as interrupt() notes it; its exception went nowhere
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, lost)
+    code, _out, err = triseek_main(capsys, "run", "--duration", "1", "--out", str(tmp_path / "run"))
+    assert code == 130 and err.strip() == "triseek: interrupted" and not (tmp_path / "run").exists(), (code, err)
+
+
+def test_an_interrupt_raised_in_a_weakref_callback_is_lost_and_still_seen():
+    """The mechanism, in a process of its own: a KeyboardInterrupt raised in a weakref callback
+    goes nowhere (CPython prints "Exception ignored in"), and :func:`deploy.cli.raise_if_interrupted`
+    raises it at the next place the run moves on."""
+    code = ("import gc, os, signal, weakref\n"
+            "from deploy import cli\n"
+            "signal.signal(signal.SIGINT, cli.interrupt)\n"
+            "class T: pass\n"
+            "t = T()\n"
+            "def cb(_ref):\n"
+            "    os.kill(os.getpid(), signal.SIGINT)\n"
+            "    for _ in range(1000): pass  # the handler runs here, inside the callback\n"
+            "r = weakref.ref(t, cb)\n"
+            "del t; gc.collect()\n"
+            "print('went on', cli.SIGNALLED, flush=True)\n"
+            "try:\n"
+            "    cli.raise_if_interrupted()\n"
+            "except KeyboardInterrupt:\n"
+            "    print('raised', flush=True)\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "Exception ignored" in out.stderr, out
+    assert out.stdout.splitlines() == [f"went on [{int(signal.SIGINT)}]", "raised"], out
 
 
 def test_ctrl_c_during_the_first_imports_is_one_line_and_130(tmp_path):

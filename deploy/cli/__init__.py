@@ -59,6 +59,14 @@ def interrupt(signum, _frame):
     raise KeyboardInterrupt
 
 
+def raise_if_interrupted() -> None:
+    """The KeyboardInterrupt of a signal :func:`interrupt` took whose exception was lost: raised
+    inside a call Python makes on its own (a weakref's callback, a finalizer: "Exception ignored
+    in ..."), it never reaches the code that was running. Asked where a run moves on."""
+    if SIGNALLED:
+        raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
     import threading

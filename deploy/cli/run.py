@@ -34,7 +34,7 @@ def cmd_run(args) -> int:
     from deploy.run.launcher import RunRefused, prepare, run_id_for
     from deploy.run.prepare import SCENARIO_FILE
 
-    from deploy.cli import interrupt
+    from deploy.cli import interrupt, raise_if_interrupted
 
     signal.signal(signal.SIGTERM, interrupt)
     # Ctrl-C stops a run cleanly even when the run was started with SIGINT ignored (a script's
@@ -71,6 +71,7 @@ def cmd_run(args) -> int:
     made = not out.exists()
     try:
         try:
+            raise_if_interrupted()
             scenario, path = prepare(scenario, out, layout=args.layout, secure=not args.insecure, auth=args.auth,
                                      live=args.live, pace=args.pace)
         except RunRefused as err:
@@ -94,6 +95,7 @@ def _launch(args, scenario, path, out, run) -> int:
     """``triseek run`` from its prepared folder on: the launcher, its summary printed."""
     from pathlib import Path
 
+    from deploy.cli import raise_if_interrupted
     from deploy.run.launcher import Launcher
 
     try:
@@ -105,6 +107,7 @@ def _launch(args, scenario, path, out, run) -> int:
                             secure=not args.insecure, keystore=Path(args.keystore) if args.keystore else None,
                             auth=args.auth, pcap_snaplen=None if args.no_pcap else args.pcap_snaplen,
                             live=(args.live_host, args.live_port) if args.live else None, pace=args.pace)
+        raise_if_interrupted()
     except KeyboardInterrupt:
         raise _NotStarted from None
     result = launcher.run()
