@@ -284,7 +284,7 @@ def peek(payload: bytes) -> tuple[str, int, float]:
     try:
         d = msgpack.unpackb(payload)
         sender, seq, wall = d.get("sender"), d.get("seq"), d.get("wall", 0.0)
-        if (type(sender) is str and type(seq) is int and seq >= 0 and type(wall) in (int, float)
+        if (type(sender) is str and type(seq) is int and seq >= 0 and type(wall) in _REAL
                 and math.isfinite(wall)):
             return sender, seq, float(wall)
     except Exception:  # not msgpack, not a map: the receiver will count and drop it
@@ -382,7 +382,7 @@ def _decode(payload: bytes):
                                   and all(type(k) is str and type(v) is int and v >= 0 for k, v in early.items()))):
             raise MessageError("early: expected null or a map of role -> count")
         free_until = d.get("free_until")
-        if not (free_until is None or (early is not None and type(free_until) in (int, float)
+        if not (free_until is None or (early is not None and type(free_until) in _REAL
                                        and free_until > stamp)):  # inf: no end but the steps'
             raise MessageError("free_until: expected null, or with early a time after the stamp")
         return Tick(sender, seq, stamp, sent, crashed, paused, final, early,
@@ -402,8 +402,12 @@ def _decode(payload: bytes):
     return Log(sender, seq, stamp, _str(d, "level"), _str(d, "text"))
 
 
+#: The types of a JSON number on the wire (``bool`` is neither).
+_REAL = (float, int)
+
+
 def _ok(v) -> bool:
-    return (type(v) is float or type(v) is int) and math.isfinite(v)
+    return type(v) in _REAL and math.isfinite(v)
 
 
 def _ok_vec(v) -> bool:
@@ -415,8 +419,6 @@ def _head_ok(d) -> bool:
     return type(d.get("sender")) is str and type(seq) is int and seq >= 0 and _ok(d.get("stamp"))
 
 
-#: The types of a JSON number on the wire (``bool`` is neither).
-_REAL = (float, int)
 _new = object.__new__
 
 
