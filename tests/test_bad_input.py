@@ -238,6 +238,34 @@ def test_a_process_started_by_hand_with_an_expired_certificate_says_so_at_once(k
     assert "field.pem: expired" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
+def test_only_the_keystore_a_launcher_made_skips_its_childrens_certificate_checks(keystore, tmp_path, monkeypatch):
+    """A launcher's children are told the keystore it made (their certificates are its own):
+    they check its files, not its certificates. Any other keystore is checked whole."""
+    import zenoh
+
+    from common.io.security import CHECKED_ENV, SecurityError, made_env, secure
+    from deploy.catalog import load
+    from deploy.run.launcher import Launcher
+
+    bad = _damaged(keystore, tmp_path, lambda ks: _reissue(ks, "field", days=(-30, -1)))
+    with pytest.raises(SecurityError, match="field.pem: expired"):
+        secure(zenoh.Config(), bad, "field")
+    monkeypatch.setenv(CHECKED_ENV, str(keystore.resolve()))  # the word for another keystore
+    with pytest.raises(SecurityError, match="field.pem: expired"):
+        secure(zenoh.Config(), bad, "field")
+    monkeypatch.setenv(*made_env(bad).popitem())
+    secure(zenoh.Config(), bad, "field")  # (the damage is one only a certificate check finds)
+    (bad / "field.key").unlink()
+    with pytest.raises(SecurityError, match="field.key: missing"):
+        secure(zenoh.Config(), bad, "field")
+
+    launcher = Launcher(load("paper-field1"), tmp_path / "scenario.toml", tmp_path / "out")
+    made = launcher._make_keystore()
+    try:
+        assert launcher.supervisor.env == made_env(made)
+    finally:
+        shutil.rmtree(made, ignore_errors=True)
+
 # -- a trace's diags are data -----------------------------------------------------------------
 
 

@@ -92,6 +92,21 @@ def test_an_edit_of_the_theorys_source_is_a_miss(tmp_path):
     assert memo.code_digest(folder) != before and memo.code_digest(folder) == memo.code_digest(folder)
 
 
+def test_the_libraries_versions_in_the_key_are_those_installed(tmp_path, monkeypatch):
+    from importlib.metadata import version
+
+    assert memo._installed(memo._LIBRARIES) == {lib: version(lib) for lib in memo._LIBRARIES}
+    other = tmp_path / "numpy-0.1.dist-info"  # a numpy ahead of the installed one on the path
+    other.mkdir()
+    before = memo.code_digest()
+    monkeypatch.syspath_prepend(str(tmp_path))
+    memo.code_digest.cache_clear()
+    try:
+        assert memo._installed(("numpy",)) == {"numpy": "0.1"} and memo.code_digest() != before
+    finally:
+        memo.code_digest.cache_clear()
+
+
 def test_a_damaged_or_foreign_entry_is_computed_again(cache, scenario, monkeypatch):
     good, _ = memo.ideal_run(scenario, 30.0)
     bound = memo.bound_of(scenario)

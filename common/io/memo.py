@@ -62,17 +62,33 @@ THEORY = Path(__file__).resolve().parents[1]
 @functools.cache
 def code_digest(folder: Path = THEORY) -> str:
     """The SHA-256 of the source of the modules in ``folder`` and of the libraries' versions."""
-    from importlib.metadata import PackageNotFoundError, version
-
     h = hashlib.sha256()
     for path in sorted(folder.glob("*.py")):
         h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    versions = _installed(_LIBRARIES)
     for lib in _LIBRARIES:
-        try:
-            h.update(f"{lib}={version(lib)}\0".encode())
-        except PackageNotFoundError:
-            h.update(f"{lib}=none\0".encode())
+        h.update(f"{lib}={versions.get(lib, 'none')}\0".encode())
     return h.hexdigest()
+
+
+def _installed(names) -> dict[str, str]:
+    """The version of each of ``names`` that is installed, from the first ``<name>-<version>.dist-info``
+    folder on ``sys.path``, as the import system would find the package (``importlib.metadata``
+    reads the same folders, at some 13 ms a name)."""
+    import sys
+
+    found: dict[str, str] = {}
+    for entry in sys.path:
+        try:
+            listed = os.listdir(entry or ".")
+        except OSError:
+            continue
+        for name in listed:
+            lib, _, rest = name.partition("-")
+            lib = lib.lower().replace("_", "-")
+            if rest.endswith(".dist-info") and lib in names and lib not in found:
+                found[lib] = rest[:-len(".dist-info")]
+    return found
 
 
 def _key(kind: str, scenario, options: dict | None = None, **more) -> str:

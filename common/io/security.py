@@ -42,6 +42,12 @@ CA_FILE, ACL_FILE, PASSWORDS_FILE = "ca.pem", "acl.json", "passwords.txt"
 AUTHS = ("tls", "password")
 #: Certificates outlive a run by this much at most.
 VALID_DAYS = 7
+#: Set by a launcher for the children it starts, to the keystore it made for the run: its
+#: certificates are the launcher's own, valid by construction, so :func:`secure` checks only
+#: that the role's files are there (importing ``cryptography`` and checking every certificate
+#: was a sixth of a child's start). A process started by hand, or with another keystore,
+#: checks everything.
+CHECKED_ENV = "TRISEEK_KEYSTORE_MADE"
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
                  "liveliness_query", "declare_liveliness_subscriber"]
 
@@ -236,7 +242,13 @@ def role_ids(keystore: str | Path) -> dict[str, str]:
     return {r: zids[r] for r in roles}
 
 
-def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=None) -> None:
+def made_env(keystore: str | Path) -> dict[str, str]:
+    """The environment that tells a launcher's children ``keystore`` is the one it made (:data:`CHECKED_ENV`)."""
+    return {CHECKED_ENV: str(Path(keystore).resolve())}
+
+
+def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=None,
+                   certificates: bool = True) -> None:
     """Refuse a keystore ``roles`` cannot use, with the file and the fault in one sentence.
 
     Checked: the ACL names a run and gives every role its own Zenoh session id; for each of
@@ -244,7 +256,7 @@ def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=
     only; with ``auth="tls"`` also that its certificate is ``ca.pem``'s, valid now (``now``, UTC,
     default the clock's), names the role as its common name, and matches its key; and, for the
     certificates of the other roles that are present (a host holds every ``.pem``), the CA, the
-    validity and the name. A TLS handshake that fails says nothing a launcher can show: a peer
+    validity and the name (not with ``certificates`` false). A TLS handshake that fails says nothing a launcher can show: a peer
     just never links, so these faults are named here, before a session is opened.
 
     Raises
@@ -267,7 +279,7 @@ def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=
         mode = secret.stat().st_mode & 0o777
         if mode & 0o077:
             raise SecurityError(f"{secret}: a secret readable by others (mode {oct(mode)}); chmod 600 it")
-    if auth != "password":
+    if auth != "password" and certificates:
         _check_certificates(ks, set(roles), now)
 
 
@@ -349,7 +361,7 @@ def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth
         expired, of another CA or role.
     """
     ks = Path(keystore)
-    check_keystore(ks, (role,), auth)
+    check_keystore(ks, (role,), auth, certificates=os.environ.get(CHECKED_ENV) != str(ks.resolve()))
     files = _role_files(ks, role, auth)
     try:
         doc = json.loads(files["acl"].read_text())

@@ -340,15 +340,17 @@ class Launcher:
     def _make_keystore(self, hosts: dict | None = None) -> Path | None:
         """A secure run's keystore, in a private temporary folder removed when the run ends
         (never in the run folder: the keys are secrets, the folder is shared)."""
-        from common.io.security import make_keystore
+        from common.io.security import made_env, make_keystore
 
         if not self.secure:
             return None
         if self._given_keystore is not None:
-            return Path(self._given_keystore)
+            return Path(self._given_keystore)  # checked by each process that uses it
         remove_stale_keystores()
         self._keys_dir = Path(tempfile.mkdtemp(prefix=f"{KEYS_PREFIX}{os.getpid()}-"))  # mode 0700
-        return make_keystore(self._keys_dir, self.run_id, self.layout, hosts)
+        made = make_keystore(self._keys_dir, self.run_id, self.layout, hosts)
+        self.supervisor.env.update(made_env(made))
+        return made
 
     def _start_emulator(self):
         """Packet emulation: a namespace per child, the link emulator between them (the launcher

@@ -73,6 +73,8 @@ class Supervisor:
         self._exited = threading.Condition()
         #: called (from a watcher thread) when any child exits: a waiter of its own is woken
         self.on_exit: list = []
+        #: added to every child's environment (:func:`common.io.proc.launcher_env`'s)
+        self.env: dict[str, str] = {}
 
     def spawn(self, role: str, module: str, args: list[str]) -> Child:
         log_path = self.out_dir / f"{roster.process_name(role)}.log"
@@ -80,7 +82,7 @@ class Supervisor:
             proc = subprocess.Popen([*self.prefix.get(role, []), sys.executable, "-u", "-m", module, *args],
                                     stdout=logf, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, start_new_session=True, cwd=os.getcwd(),
-                                    env=launcher_env())  # the child dies with us: common.io.proc.die_with_parent
+                                    env={**launcher_env(), **self.env})  # the child dies with us: common.io.proc.die_with_parent
         child = Child(role, proc, log_path)
         self.children.append(child)
         threading.Thread(target=self._watch, args=(child,), daemon=True, name=f"watch-{role}").start()
