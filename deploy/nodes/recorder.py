@@ -24,6 +24,10 @@ from common.io.proc import (SessionError, TokenWatcher, add_run_arguments, add_z
 from common.io.trace import TraceError, TraceWriter
 
 FLUSH_EVERY_S = 1.0
+#: How often (wall s) the recorder takes what has come, and at most how much at a time: a
+#: message wakes no thread of the recorder's but the one Zenoh hands it to (the one that queues
+#: it), and a backlog still lets the trace be flushed and the run's end be seen between batches.
+TAKE_EVERY_S, TAKE_AT_MOST = 0.02, 4096
 LINK_TIMEOUT_S = 30.0
 #: After the run's stop message the recorder waits for every process's final diag; it gives up
 #: on one that died without it once nothing has come for this long (s) ...
@@ -162,12 +166,14 @@ def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, sto
     while True:
         if signalled is None and stop.is_set():
             signalled = time.monotonic()
-        try:
-            key, payload, t, source = inbox.get(timeout=0.1)
+        for _ in range(TAKE_AT_MOST):
+            try:
+                key, payload, t, source = inbox.get_nowait()
+            except queue.Empty:
+                time.sleep(TAKE_EVERY_S)
+                break
             take(key, payload, t, source)
             end.took(key, payload)
-        except queue.Empty:
-            pass
         if signalled is not None:
             if end.over_on_signal(signalled, inbox.empty):
                 break
