@@ -39,15 +39,16 @@ from tests.zenoh_util import kill_run, still_running, wait_for
 #: test acts on them from a thread above them (:func:`tests.conftest.promptly`): a kill ends the
 #: run, so a killed case's run is long (what it would step after the kill costs nothing); a
 #: stopped case's run steps on past its fault (checked: no agent has finished when the stop
-#: ends, but OVER_THE_END's). A killed recorder is killed past its first chunk's end (1 s), so it
-#: has left a trace with messages in it.
+#: ends, but OVER_THE_END's). Every signalled case acts once the trace holds a leader state, so
+#: a killed recorder has left a chunk with messages in it. The stopped recorder's agents step on
+#: through its stop, so its run is long enough to outlast the stop at the host's fastest.
 KILLED_DURATION, STOPPED_DURATION, ACT_AFTER_S = 1000.0, 100.0, 0.3
-TIMING = {("recorder", "SIGKILL"): (KILLED_DURATION, 1.2), ("recorder", "SIGSTOP"): (800.0, ACT_AFTER_S)}
+TIMING = {("recorder", "SIGSTOP"): (550.0, ACT_AFTER_S)}
 #: The lease every process of a short-stop case is given instead of Zenoh's 10 s
-#: (:data:`~common.io.transport.LEASE_ENV`), and a stop three times as long: without the lockstep
+#: (:data:`~common.io.transport.LEASE_ENV`), and a stop twice as long: without the lockstep
 #: clock's patience, in any process, the stopped process's links would be torn down and the run
 #: lost, as with the 10 s lease.
-SHORT_LEASE_S, SHORT_STOP_S = 1.0, 3.0
+SHORT_LEASE_S, SHORT_STOP_S = 1.0, 2.0
 #: The case stopped against Zenoh's own lease (no LEASE_ENV): for longer than its 10 s. The field
 #: service: a stopped one is also what makes the agents' queries go unanswered and be asked again.
 REAL_LEASE_CASE, REAL_STOP_S = ("field", "SIGSTOP"), 11.0
