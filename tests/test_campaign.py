@@ -9,8 +9,9 @@ lease given to every process of the run (``TRISEEK_ZENOH_LEASE_S``); one outlast
 in-process run's), no process of the run and no port it listened on is left after a bounded
 wait, and `triseek review` reads the trace.
 
-The cases run three at a time: a stopped process costs no CPU, and on the lockstep clock the
-other runs' load changes nothing.
+The cases run two at a time: a stopped process costs no CPU, and on the lockstep clock the
+other runs' load changes nothing (but the CPU of every step: three at a time cost about a tenth
+more CPU than two, docs/testing.md).
 """
 
 import json
@@ -168,9 +169,9 @@ def _signalled_case(tmp: Path, role: str, sig: str) -> dict:
 def campaign(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("campaign")
     try:
-        # the stops (3-16 s of nothing each) first, longest first; three at a time (five at once
-        # once had two runs choose the same free port: docs/robustness.md)
-        with ThreadPoolExecutor(3) as pool:
+        # the stops (2-16 s of nothing each) first, longest first (five at once once had two runs
+        # choose the same free port: docs/robustness.md)
+        with ThreadPoolExecutor(2) as pool:
             first = sorted(CASES, key=lambda c: (c[1] != "SIGSTOP", c[0] != OVER_THE_END, c != REAL_LEASE_CASE))
             futures = {case: pool.submit(_case, tmp, *case) for case in first}
             return {case: f.result() for case, f in futures.items()}
