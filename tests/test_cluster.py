@@ -24,7 +24,7 @@ duration = {duration}
 TIMEOUT_S = 120.0
 
 
-def _sweep(tmp_path, duration=30.0):
+def _sweep(tmp_path, duration=10.0):
     path = tmp_path / "cl.toml"
     path.write_text(SWEEP.format(duration=duration))
     return load_sweep(path)
