@@ -104,3 +104,47 @@ def test_a_signalled_process_still_waits_a_moment_for_the_recorders_word(session
     finally:
         for token in (*said, alive):
             token.undeclare()
+
+
+def test_the_first_agent_state_is_flushed_at_once_and_a_backlog_is_taken_in_batches(monkeypatch):
+    """``record``: a chunk ends as soon as the first agent state is in, not a flush period later;
+    later messages wait for the period; a backlog is taken at most TAKE_AT_MOST at a time, the
+    run's end asked between batches."""
+    import collections
+    import queue
+
+    from deploy.nodes import recorder
+
+    monkeypatch.setattr(recorder, "FLUSH_EVERY_S", 3600.0)
+    monkeypatch.setattr(recorder, "TAKE_AT_MOST", 5)
+    inbox = queue.SimpleQueue()
+    log_key, state_key = keys.log(RUN, roster.LAUNCHER), keys.state(RUN, "1")
+    events = []
+
+    class Writer:
+        stopped = False
+
+        def flush(self):
+            events.append(("flush", dict(end.taken)))
+
+    class End:
+        run_id = RUN
+        taken = collections.Counter()
+
+        def took(self, key, _payload):
+            self.taken[key] += 1
+
+        def over(self, _stopped, drained):
+            events.append(("asked", sum(self.taken.values())))
+            return drained() and self.taken[state_key] == 12
+
+    end = End()
+    for key in [log_key, log_key, state_key] + [state_key] * 11:
+        inbox.put((key, b"", None, None))
+    t0 = time.monotonic()
+    recorder.record(inbox, lambda *_: None, Writer(), end, threading.Event())
+    assert time.monotonic() - t0 < 5
+    flushes = [taken for what, taken in events if what == "flush"]
+    assert flushes == [{log_key: 2, state_key: 3}], events  # after the first batch, which held a state
+    asked = [n for what, n in events if what == "asked"]
+    assert asked[:3] == [5, 10, 14], asked

@@ -146,7 +146,9 @@ class RunEnd:
 def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, stop) -> None:
     """Write what arrives until ``end`` says the run is over (:meth:`RunEnd.over`, or once
     ``stop`` is set :meth:`RunEnd.over_on_signal`), flushing a chunk at least every
-    :data:`FLUSH_EVERY_S`.
+    :data:`FLUSH_EVERY_S`, and as soon as the first agent state is in: a growing trace holds the
+    run's start (what a run that dies at once leaves; what a test acting mid-run waits for)
+    within :data:`TAKE_EVERY_S` of it, not a second later.
 
     Parameters
     ----------
@@ -163,6 +165,7 @@ def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, sto
     """
     next_flush = time.monotonic() + FLUSH_EVERY_S
     signalled = None
+    states = [keys.state(end.run_id, r) for r in roster.AGENTS]  # until the first is in
     while True:
         if signalled is None and stop.is_set():
             signalled = time.monotonic()
@@ -179,6 +182,9 @@ def record(inbox: queue.SimpleQueue, take, writer: TraceWriter, end: RunEnd, sto
                 break
         elif end.over(writer.stopped, inbox.empty):
             break
+        if states and any(end.taken[k] for k in states):
+            states = []
+            next_flush = 0.0
         if time.monotonic() >= next_flush:
             writer.flush()
             next_flush = time.monotonic() + FLUSH_EVERY_S
