@@ -31,7 +31,7 @@ from common.io.trace import read_trace
 from common.io.transport import LEASE_ENV
 from common.scenario import load_scenario
 from deploy.run.launcher import remove_stale_keystores
-from tests.conftest import ROOT, TRISEEK, promptly
+from tests.conftest import ROOT, TRISEEK, promptly, triseek_main
 from tests.stress.midrun_poll import _leader_states
 from tests.zenoh_util import kill_run, still_running, wait_for
 
@@ -155,12 +155,10 @@ def _signalled_case(tmp: Path, role: str, sig: str) -> dict:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and (still_running(pids.values()) or _listening(ports, out)):
             time.sleep(0.2)
-        review = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT,
-                                capture_output=True, text=True, timeout=120)
         return {"rc": proc.returncode, "stdout": stdout, "stderr": stderr, "left": still_running(pids.values()),
                 "finished_while_stopped": sig == "SIGSTOP" and finished, "duration": duration,
                 "gone_while_stopped": gone_while_stopped,
-                "ports_left": _listening(ports, out), "ports": ports, "review": review, "out": out}
+                "ports_left": _listening(ports, out), "ports": ports, "out": out}
     finally:
         kill_run(proc, out)
 
@@ -191,23 +189,22 @@ def exact_error():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("role,sig", CASES)
-def test_fault_campaign(campaign, exact_error, role, sig):
+def test_fault_campaign(campaign, exact_error, role, sig, capsys):
     r = campaign[(role, sig)]
     exact_error = exact_error.get(r["duration"])  # (the stopped cases' durations)
     where = f"{sig} of {role}: rc {r['rc']}, stderr {r['stderr'][-600:]!r}"
     assert not r["left"], f"{where}: processes left: {r['left']}"
     assert r["ports"] and not r["ports_left"], f"{where}: ports still listened on: {r['ports_left']}"
+    # `triseek review` of the trace, in this process (an exception fails the test as a traceback would)
+    code, out, err = triseek_main(capsys, "review", str(r["out"] / "trace.mcap"), "--json")
     if role == "launcher-at-launch":
         # killed before the run began: every child gone with it; the recorder's trace holds at
         # most the start-up, and review reads it or says in one line that it holds no run
-        rev = r["review"]
         assert r["rc"] == -9 and not (r["out"] / "summary.json").exists(), where
-        assert "Traceback" not in rev.stderr and (rev.returncode == 0 or (rev.returncode == 2 and
-                                                                         len(rev.stderr.strip().splitlines()) == 1)), \
-            (where, rev.returncode, rev.stderr[-600:])
+        assert code == 0 or (code == 2 and len(err.strip().splitlines()) == 1), (where, code, err[-600:])
         return
-    assert r["review"].returncode == 0 and "Traceback" not in r["review"].stderr, (where, r["review"].stderr[-600:])
-    review = json.loads(r["review"].stdout)
+    assert code == 0, (where, err[-600:])
+    review = json.loads(out)
     if role == "launcher" and sig == "SIGKILL":
         # no launcher, no summary: the children died with it and the recorder finished the trace
         assert r["rc"] == -9 and not (r["out"] / "summary.json").exists(), where
@@ -259,7 +256,7 @@ def test_a_stopped_child_is_named_as_stopped(tmp_path):
 
 @pytest.mark.root
 @pytest.mark.skipif(os.geteuid() != 0, reason="mounting a small tmpfs needs root (CI runs as root)")
-def test_a_full_disk_is_a_clear_error_and_leaves_a_readable_trace(tmp_path):
+def test_a_full_disk_is_a_clear_error_and_leaves_a_readable_trace(tmp_path, capsys):
     """--out on a 1 MiB tmpfs: the recorder runs out of space mid-run. Expected: exit 1, the
     reason names the recorder and the full disk, no traceback, no half-written summary, and a
     trace that review reads up to the failure."""
@@ -278,10 +275,9 @@ def test_a_full_disk_is_a_clear_error_and_leaves_a_readable_trace(tmp_path):
         assert "recorder" in summary["reason"] and "No space left on device" in summary["reason"], summary["reason"]
         assert not (out / "summary.json").exists() or json.loads((out / "summary.json").read_text())
         assert "cannot write" in stderr and "summary" in stderr, stderr[-2000:]
-        review = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT,
-                                capture_output=True, text=True, timeout=120)
-        assert review.returncode == 0, review.stderr[-2000:]
-        assert json.loads(review.stdout)["truncated"] is True
+        code, review, err = triseek_main(capsys, "review", str(out / "trace.mcap"), "--json")
+        assert code == 0, err[-2000:]
+        assert json.loads(review)["truncated"] is True
     finally:
         kill_run(proc, out)
         subprocess.run(["umount", "-l", str(mnt)], timeout=30)
