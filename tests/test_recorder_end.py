@@ -89,6 +89,11 @@ def test_a_signalled_process_still_waits_a_moment_for_the_recorders_word(session
     alive = recorder.liveliness().declare_token(keys.alive(RUN, roster.RECORDER))
     said = []
     try:
+        # as in a run, whose processes link to the recorder before they start: the watch's own
+        # question is answered from the agent session's table, where a token declared a moment
+        # ago may not be yet (asked at once, 300 of 300 missed it; docs/testing.md, *Failures seen*)
+        wait_for(lambda: any(r.ok is not None for r in agent.liveliness().get(keys.alive(RUN, roster.RECORDER))),
+                 10, "the recorder's token at the agent")
         stop = threading.Event()
         stop.set()  # the signal came before the final diag went out
         watch = RecorderWatch(agent, RUN, "1")
@@ -148,3 +153,4 @@ def test_the_first_agent_state_is_flushed_at_once_and_a_backlog_is_taken_in_batc
     assert flushes == [{log_key: 2, state_key: 3}], events  # after the first batch, which held a state
     asked = [n for what, n in events if what == "asked"]
     assert asked[:3] == [5, 10, 14], asked
+
