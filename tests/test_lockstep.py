@@ -21,7 +21,7 @@ from common.io.judge import VERDICT_FIELDS
 from common.io.review import review
 from common.io.trace import read_trace
 from common.scenario import load_scenario, to_toml
-from deploy.run.coordinator import Coordinator
+from deploy.run.coordinator import FREE_SPAN_INSTANTS, Coordinator
 from deploy.study.sweep import load_sweep
 from tests.conftest import CPU_GROUP, ROOT, triseek_run
 
@@ -258,14 +258,15 @@ def _plan(doc_faults):
 
 
 @pytest.mark.parametrize("faults,free_until", [
-    ({}, math.inf),  # nothing in the plan: free to the steps' end
+    ({}, 0.1 + FREE_SPAN_INSTANTS * 0.1),  # nothing in the plan: free for the longest span
     ({"processes": [{"role": "2", "action": "crash", "at": 5.0}]}, 5.0),  # up to the next fault
+    ({"processes": [{"role": "2", "action": "crash", "at": 500.0}]}, 0.1 + FREE_SPAN_INSTANTS * 0.1),
     ({"processes": [{"role": "field", "action": "pause", "at": 0.05, "duration": 1.0}]}, None),  # a pause to end
     ({"links": [{"src": "0", "dst": "1", "loss": 0.1}]}, None),  # the network layer drops: never free
     ({"links": [{"src": "field", "dst": "1", "delay": 0.05}]}, None),  # a field reply delayed
     ({"partitions": [{"links": (("0", "2"),), "start": 50.0, "end": 60.0}]}, None),
     # every state of a link past the next step (0.2 +- 0.05 s, dt 0.1): no one waits, free
-    ({"links": [{"src": "0", "dst": "1", "delay": 0.2, "jitter": 0.05, "loss": 0.5}]}, math.inf),
+    ({"links": [{"src": "0", "dst": "1", "delay": 0.2, "jitter": 0.05, "loss": 0.5}]}, 0.1 + FREE_SPAN_INSTANTS * 0.1),
     ({"links": [{"src": "0", "dst": "1", "delay": 0.2, "jitter": 0.1}]}, None),  # one copy could make it
     ({"links": [{"src": "*", "dst": "*", "delay": 0.3}]}, None),  # the field's links too
 ])

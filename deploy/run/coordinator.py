@@ -24,8 +24,8 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
 - where nothing but the agents' steps can happen -- every live agent wakes at the early tick's
   instant, no link can bring a state within its step or touch a field query (:func:`frees`),
   no pause is still to end, the field service has not crashed -- the early tick also carries
-  ``free_until``, the next process fault's time: the agents go on through the instants before
-  it by themselves (:mod:`agents.drive.lockstep`) and answer once; the coordinator checks that they
+  ``free_until``, the next process fault's time (at most :data:`FREE_SPAN_INSTANTS` steps on):
+  the agents go on through the instants before it by themselves (:mod:`agents.drive.lockstep`) and answer once; the coordinator checks that they
   all reached the same instant with one state per instant each, and goes on from there.
 
 No sleeps and no timeouts decide anything: the waits only watch for a child that died and for
@@ -68,6 +68,11 @@ SOURCES_KEPT = 16
 #: process only delays a run as long as its links' patience, and a field query is retried for
 #: :data:`agents.drive.lockstep.QUERY_TIMEOUT_S`; beyond both together nothing is coming.
 STALL_S = LOCKSTEP_PATIENCE_S + QUERY_TIMEOUT_S
+#: The most instants the agents go through on their own before they answer (``free_until`` is
+#: at most this many steps ahead): a free stretch has to end in an answer well within
+#: :data:`STALL_S`, or a long run would be taken for a stalled one (at ~1300 instants a wall
+#: second here, 1000 take under a second; STALL_S allows some 100 times slower).
+FREE_SPAN_INSTANTS = 1000
 #: Simulated seconds beyond a step that a link's least delay must exceed for its states to count
 #: as never on time (:func:`frees`): past the float rounding of ``t_k + delay`` against ``t_{k+1}``.
 FREE_MARGIN_S = 1e-6
@@ -132,6 +137,7 @@ class Coordinator:
         layer = LinkLayer(plan, seed=0, radio=radio)  # whether a link is faulted does not depend on the seed
         # (a paced run takes every instant's tick: the agents running free would outrun the pace)
         self._links_free = frees(layer, dt) and pace is None
+        self._free_span_s = math.inf if dt is None else FREE_SPAN_INSTANTS * dt
         self.pace, self._t0_wall = pace, None
         self._schedule = layer.schedule
         self._faults = Cursor(self._schedule)  # the process faults, taken at their instants
@@ -300,13 +306,14 @@ class Coordinator:
 
     def _free_until(self, due: list) -> float | None:
         """How far the agents may run on their own from an early tick at ``self._t``: up to the
-        next process fault, if every live agent wakes now, none is paused, the links let them
-        (:func:`frees`) and the field service answers at once; else ``None``."""
+        next process fault, and at most :data:`FREE_SPAN_INSTANTS` steps, if every live agent
+        wakes now, none is paused, the links let them (:func:`frees`) and the field service
+        answers at once; else ``None``."""
         t = self._t
         if not (self._links_free and not self._schedule.crashed_by(roster.FIELD, t)
                 and not self._schedule.pause_open(t) and set(due) == self._live):
             return None
-        return self._faults.next_time
+        return min(self._faults.next_time, t + self._free_span_s)
 
     def _ran_free(self, answers: dict) -> dict:
         """The answers to a tick that let the agents run free: move to the instant they reached
