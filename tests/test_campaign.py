@@ -10,8 +10,8 @@ in-process run's), no process of the run and no port it listened on is left afte
 wait, and `triseek review` reads the trace.
 
 The cases run two at a time: a stopped process costs no CPU, and on the lockstep clock the
-other runs' load changes nothing (but the CPU of every step: three at a time cost about a tenth
-more CPU than two, docs/testing.md).
+other runs' load changes nothing but the CPU each step costs (more at three at a time:
+docs/testing.md).
 """
 
 import json

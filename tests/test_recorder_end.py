@@ -91,7 +91,7 @@ def test_a_signalled_process_still_waits_a_moment_for_the_recorders_word(session
     try:
         # as in a run, whose processes link to the recorder before they start: the watch's own
         # question is answered from the agent session's table, where a token declared a moment
-        # ago may not be yet (asked at once, 300 of 300 missed it; docs/testing.md, *Failures seen*)
+        # ago may not be yet (docs/testing.md, *Failures seen*)
         wait_for(lambda: any(r.ok is not None for r in agent.liveliness().get(keys.alive(RUN, roster.RECORDER))),
                  10, "the recorder's token at the agent")
         stop = threading.Event()

@@ -72,9 +72,9 @@ def code_digest(folder: Path = THEORY) -> str:
 
 
 def _installed(names) -> dict[str, str]:
-    """The version of each of ``names`` that is installed, from the first ``<name>-<version>.dist-info``
-    folder on ``sys.path``, as the import system would find the package (``importlib.metadata``
-    reads the same folders, at some 13 ms a name)."""
+    """The version of each of ``names`` that is installed, from the first
+    ``<name>-<version>.dist-info`` folder on ``sys.path`` (the folders ``importlib.metadata``
+    reads, each listed once instead of searched per name)."""
     import sys
 
     found: dict[str, str] = {}

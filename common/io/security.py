@@ -44,9 +44,8 @@ AUTHS = ("tls", "password")
 VALID_DAYS = 7
 #: Set by a launcher for the children it starts, to the keystore it made for the run: its
 #: certificates are the launcher's own, valid by construction, so :func:`secure` checks only
-#: that the role's files are there (importing ``cryptography`` and checking every certificate
-#: was a sixth of a child's start). A process started by hand, or with another keystore,
-#: checks everything.
+#: that the role's files are there and private, not the certificates again in every child
+#: (docs/security.md). A process started by hand, or with another keystore, checks everything.
 CHECKED_ENV = "TRISEEK_KEYSTORE_MADE"
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
                  "liveliness_query", "declare_liveliness_subscriber"]
@@ -256,8 +255,9 @@ def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=
     only; with ``auth="tls"`` also that its certificate is ``ca.pem``'s, valid now (``now``, UTC,
     default the clock's), names the role as its common name, and matches its key; and, for the
     certificates of the other roles that are present (a host holds every ``.pem``), the CA, the
-    validity and the name (not with ``certificates`` false). A TLS handshake that fails says nothing a launcher can show: a peer
-    just never links, so these faults are named here, before a session is opened.
+    validity and the name (not with ``certificates`` false). A TLS handshake that fails says
+    nothing a launcher can show: a peer just never links, so these faults are named here, before
+    a session is opened.
 
     Raises
     ------

@@ -25,8 +25,9 @@ The launcher runs a :class:`Coordinator` in place of waiting on the wall. It pub
   instant, no link can bring a state within its step or touch a field query (:func:`frees`),
   no pause is still to end, the field service has not crashed -- the early tick also carries
   ``free_until``, the next process fault's time (at most :data:`FREE_SPAN_INSTANTS` steps on):
-  the agents go on through the instants before it by themselves (:mod:`agents.drive.lockstep`) and answer once; the coordinator checks that they
-  all reached the same instant with one state per instant each, and goes on from there.
+  the agents go on through the instants before it by themselves (:mod:`agents.drive.lockstep`)
+  and answer once; the coordinator checks that they all reached the same instant with one state
+  per instant each, and goes on from there.
 
 No sleeps and no timeouts decide anything: the waits only watch for a child that died and for
 a stall -- no answer taken for :data:`STALL_S` wall seconds -- either of which fails the run,
@@ -70,8 +71,8 @@ SOURCES_KEPT = 16
 STALL_S = LOCKSTEP_PATIENCE_S + QUERY_TIMEOUT_S
 #: The most instants the agents go through on their own before they answer (``free_until`` is
 #: at most this many steps ahead): a free stretch has to end in an answer well within
-#: :data:`STALL_S`, or a long run would be taken for a stalled one (at ~1300 instants a wall
-#: second here, 1000 take under a second; STALL_S allows some 100 times slower).
+#: :data:`STALL_S`, or a long run would be taken for a stalled one (docs/robustness.md, *Long
+#: runs*); a host would have to step a hundred times slower than ours for 1000 to take that long.
 FREE_SPAN_INSTANTS = 1000
 #: Simulated seconds beyond a step that a link's least delay must exceed for its states to count
 #: as never on time (:func:`frees`): past the float rounding of ``t_k + delay`` against ``t_{k+1}``.
