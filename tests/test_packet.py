@@ -438,7 +438,10 @@ def test_the_packet_plane_radio_loses_what_the_model_says_of_where_the_robots_ar
     lost = expected = var = 0.0
     for a, b in RADIO_LINKS:
         got = summary["netem"]["links"][f"{a}->{b}"]
-        assert got["radio_packets"] >= 150 and got["lost"] == 0, got  # (the plan faults nothing else)
+        # enough packets for the counts below to say something (a loaded host's TCP sends the same
+        # states in fewer, fuller segments: docs/testing.md, *Failures seen*); the plan faults
+        # nothing else
+        assert got["radio_packets"] >= 100 and got["lost"] == 0, got
         assert abs(got["radio_lost"] - got["radio_lost_expected"]) <= 4.0 * got["radio_lost_sd"], got
         lost, expected, var = lost + got["radio_lost"], expected + got["radio_lost_expected"], var + got["radio_lost_sd"] ** 2
         n = min(rows[a]["step"].size, rows[b]["step"].size)
