@@ -243,14 +243,14 @@ def test_only_the_keystore_a_launcher_made_skips_its_childrens_certificate_check
     they check its files, not its certificates. Any other keystore is checked whole."""
     import zenoh
 
-    from common.io.security import CHECKED_ENV, SecurityError, made_env, secure
+    from common.io.security import MADE_ENV, SecurityError, made_env, secure
     from deploy.catalog import load
     from deploy.run.launcher import Launcher
 
     bad = _damaged(keystore, tmp_path, lambda ks: _reissue(ks, "field", days=(-30, -1)))
     with pytest.raises(SecurityError, match="field.pem: expired"):
         secure(zenoh.Config(), bad, "field")
-    monkeypatch.setenv(CHECKED_ENV, str(keystore.resolve()))  # the word for another keystore
+    monkeypatch.setenv(MADE_ENV, str(keystore.resolve()))  # the word for another keystore
     with pytest.raises(SecurityError, match="field.pem: expired"):
         secure(zenoh.Config(), bad, "field")
     monkeypatch.setenv(*made_env(bad).popitem())

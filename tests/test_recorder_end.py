@@ -134,7 +134,9 @@ def test_the_first_agent_state_is_flushed_at_once_and_a_backlog_is_taken_in_batc
 
     class End:
         run_id = RUN
-        taken = collections.Counter()
+
+        def __init__(self):
+            self.taken = collections.Counter()
 
         def took(self, key, _payload):
             self.taken[key] += 1

@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import stat
+import sys
 import tempfile
 import zipfile
 from pathlib import Path
@@ -75,8 +76,6 @@ def _installed(names) -> dict[str, str]:
     """The version of each of ``names`` that is installed, from the first
     ``<name>-<version>.dist-info`` folder on ``sys.path`` (the folders ``importlib.metadata``
     reads, each listed once instead of searched per name)."""
-    import sys
-
     found: dict[str, str] = {}
     for entry in sys.path:
         try:

@@ -46,7 +46,7 @@ VALID_DAYS = 7
 #: certificates are the launcher's own, valid by construction, so :func:`secure` checks only
 #: that the role's files are there and private, not the certificates again in every child
 #: (docs/security.md). A process started by hand, or with another keystore, checks everything.
-CHECKED_ENV = "TRISEEK_KEYSTORE_MADE"
+MADE_ENV = "TRISEEK_KEYSTORE_MADE"
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",
                  "liveliness_query", "declare_liveliness_subscriber"]
 
@@ -242,8 +242,8 @@ def role_ids(keystore: str | Path) -> dict[str, str]:
 
 
 def made_env(keystore: str | Path) -> dict[str, str]:
-    """The environment that tells a launcher's children ``keystore`` is the one it made (:data:`CHECKED_ENV`)."""
-    return {CHECKED_ENV: str(Path(keystore).resolve())}
+    """The environment that tells a launcher's children ``keystore`` is the one it made (:data:`MADE_ENV`)."""
+    return {MADE_ENV: str(Path(keystore).resolve())}
 
 
 def check_keystore(keystore: str | Path, roles=ROLES, auth: str = "tls", *, now=None,
@@ -361,7 +361,7 @@ def secure(conf, keystore: str | Path, role: str, carries_acl: bool = True, auth
         expired, of another CA or role.
     """
     ks = Path(keystore)
-    check_keystore(ks, (role,), auth, certificates=os.environ.get(CHECKED_ENV) != str(ks.resolve()))
+    check_keystore(ks, (role,), auth, certificates=os.environ.get(MADE_ENV) != made_env(ks)[MADE_ENV])
     files = _role_files(ks, role, auth)
     try:
         doc = json.loads(files["acl"].read_text())
