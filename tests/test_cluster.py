@@ -37,7 +37,7 @@ def _rows(summary):
 @pytest.fixture(scope="module")
 def local_rows(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("local")
-    return _rows(run_sweep(_sweep(tmp), jobs=1, out=tmp / "out"))
+    return _rows(run_sweep(_sweep(tmp), jobs=1, out=tmp / "out", plots=False))
 
 
 def _children():
@@ -74,7 +74,7 @@ def test_a_local_cluster_gives_the_local_rows_and_spawns_its_workers(tmp_path, l
 
     try:
         summary = run_sweep(_sweep(tmp_path), jobs=2, out=tmp_path / "out", cluster="local", progress=progress,
-                            cluster_timeout=TIMEOUT_S)
+                            cluster_timeout=TIMEOUT_S, plots=False)
     finally:
         left = _stop_left(before)
     assert not left
@@ -101,7 +101,7 @@ def test_a_worker_killed_mid_sweep_has_its_points_run_again(tmp_path, local_rows
                     killed.append(pids[0])
 
             summary = run_sweep(_sweep(tmp_path), jobs=2, out=tmp_path / "out", cluster=cluster.scheduler_address,
-                                progress=progress, cluster_timeout=TIMEOUT_S)
+                                progress=progress, cluster_timeout=TIMEOUT_S, plots=False)
     finally:
         cluster.close()
         left = _stop_left(before)

@@ -77,10 +77,13 @@ def test_a_small_sweep_end_to_end(tmp_path):
         assert (out_dir / name).stat().st_size > 500, name
     header = (out_dir / "results.csv").read_text().splitlines()[0].split(",")
     assert header[:6] == ["delay", "loss", "estimator", "seed", "final_error_m", "time_to_1m_s"]
-    # the same sweep again: identical numbers (in-process runs repeat exactly)
-    again = subprocess.run(TRISEEK + ["sweep", str(path), "--json", "--out", str(tmp_path / "again")], cwd=ROOT,
-                           capture_output=True, text=True, timeout=300)
-    assert [r["final_error_m"] for r in json.loads(again.stdout)["results"]] == [r["final_error_m"] for r in summary["results"]]
+    # the same sweep again: identical numbers (in-process runs repeat exactly); without plots, no picture
+    again = subprocess.run(TRISEEK + ["sweep", str(path), "--json", "--no-plots", "--out", str(tmp_path / "again")],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+    redone = json.loads(again.stdout)
+    assert [r["final_error_m"] for r in redone["results"]] == [r["final_error_m"] for r in summary["results"]]
+    assert redone["plots"] == [] and not list((tmp_path / "again").glob("*.png")) and len(summary["plots"]) >= 4
+    assert (tmp_path / "again" / "cells.csv").read_text() == (out_dir / "cells.csv").read_text()
     # two sweeps of the same grid side by side; another grid is refused
     cmp = subprocess.run(TRISEEK + ["compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'again' / 'results.json'}",
                                     "--out", str(tmp_path / "cmp")], cwd=ROOT, capture_output=True, text=True, timeout=120)

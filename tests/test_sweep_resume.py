@@ -102,7 +102,7 @@ def test_force_lifts_the_point_limit(tmp_path, capsys, monkeypatch):
 
 def test_an_interrupted_sweep_resumes_to_the_rows_of_an_uninterrupted_one(tmp_path):
     sweep = load_sweep(_sweep_file(tmp_path))
-    whole = run_sweep(sweep, out=tmp_path / "whole")
+    whole = run_sweep(sweep, out=tmp_path / "whole", plots=False)
     out = tmp_path / "cut"
 
     def stop_after_three(done, total, elapsed, row):
@@ -110,7 +110,7 @@ def test_an_interrupted_sweep_resumes_to_the_rows_of_an_uninterrupted_one(tmp_pa
             raise KeyboardInterrupt
 
     with pytest.raises(SweepInterrupted) as stop:
-        run_sweep(sweep, out=out, progress=stop_after_three)
+        run_sweep(sweep, out=out, progress=stop_after_three, plots=False)
     assert (stop.value.done, stop.value.total, stop.value.rows) == (3, 8, out / ROWS_FILE)
     assert not (out / "results.json").exists()
     lines = (out / ROWS_FILE).read_text().splitlines()
@@ -118,7 +118,7 @@ def test_an_interrupted_sweep_resumes_to_the_rows_of_an_uninterrupted_one(tmp_pa
     with (out / ROWS_FILE).open("a") as f:  # a kill in the middle of a row: that point runs again
         f.write('{"key": "[0.0, 0.5')
     said = []
-    again = run_sweep(sweep, out=out, log=said.append)
+    again = run_sweep(sweep, out=out, log=said.append, plots=False)
     assert said == [f"resuming {out}: 3 of 8 points done, 5 to run"]
     assert again["resumed"] == 3 and "resumed" not in whole
     assert _rows(again["results"]) == _rows(whole["results"])
@@ -131,7 +131,7 @@ def test_an_interrupted_sweep_resumes_to_the_rows_of_an_uninterrupted_one(tmp_pa
     assert [l.rsplit(",", 1)[0] for l in (out / "results.csv").read_text().splitlines()] == \
         [l.rsplit(",", 1)[0] for l in (tmp_path / "whole" / "results.csv").read_text().splitlines()]
     # everything done: nothing runs again, the same rows
-    assert run_sweep(sweep, out=out)["results"] == again["results"]
+    assert run_sweep(sweep, out=out, plots=False)["results"] == again["results"]
 
 
 def test_parallel_workers_stop_on_ctrl_c_and_a_killed_points_leftovers_are_removed(tmp_path):
@@ -148,7 +148,7 @@ def test_parallel_workers_stop_on_ctrl_c_and_a_killed_points_leftovers_are_remov
             raise KeyboardInterrupt
 
     with pytest.raises(SweepInterrupted) as stop:
-        run_sweep(sweep, jobs=2, out=out, progress=stop_at_once)
+        run_sweep(sweep, jobs=2, out=out, progress=stop_at_once, plots=False)
     done = stop.value.done
     assert 1 <= done < 8  # the first row, and the points running then: never a queued one after them
     assert len((out / ROWS_FILE).read_text().splitlines()) == 1 + done
@@ -160,7 +160,7 @@ def test_parallel_workers_stop_on_ctrl_c_and_a_killed_points_leftovers_are_remov
     (out / "runs" / pending[0]).mkdir(parents=True)
     (out / "runs" / pending[0] / "trace.mcap").write_bytes(b"\x89MCAP0\r\n")
     said = []
-    again = run_sweep(sweep, out=out, log=said.append)
+    again = run_sweep(sweep, out=out, log=said.append, plots=False)
     assert said[1] == f"removed what 2 unfinished points' runs left in {out} (run folders, traces)"
     assert not (out / "runs" / pending[0]).exists()
     assert _rows(again["results"]) == reference and all(r["status"] == "ok" for r in again["results"])
@@ -170,13 +170,13 @@ def test_parallel_workers_stop_on_ctrl_c_and_a_killed_points_leftovers_are_remov
 def test_a_folder_it_cannot_resume_is_refused_in_one_line(tmp_path, capsys):
     path = _sweep_file(tmp_path)
     out = tmp_path / "o"
-    run_sweep(load_sweep(path), out=out)
+    run_sweep(load_sweep(path), out=out, plots=False)
     # another setup's rows: refused, nothing run; --fresh starts over
     other = _sweep_file(tmp_path, duration=12.0)
     assert main(["sweep", str(other), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "another sweep setup" in err and "--fresh" in err
-    assert main(["sweep", str(other), "--out", str(out), "--fresh", "--json"]) == 0
+    assert main(["sweep", str(other), "--out", str(out), "--fresh", "--json", "--no-plots"]) == 0
     fresh = json.loads(capsys.readouterr().out)
     assert "resumed" not in fresh and fresh["duration_s"] == 12.0
     # leftovers of the sweep's points but no rows file (not a resumable sweep's folder): refused
@@ -184,12 +184,12 @@ def test_a_folder_it_cannot_resume_is_refused_in_one_line(tmp_path, capsys):
     name = sweep_tasks(load_sweep(other), out)[1][0][0]["name"]
     (out / "runs" / name).mkdir(parents=True)
     with pytest.raises(ResumeError, match="no results.jsonl"):
-        run_sweep(load_sweep(other), out=out)
+        run_sweep(load_sweep(other), out=out, plots=False)
     assert (out / "runs" / name).exists()
     # a damaged rows file: refused, naming the line
     (out / ROWS_FILE).write_text(json.dumps({"format": "nope"}) + "\n")
     with pytest.raises(ResumeError, match="not a sweep's rows file"):
-        run_sweep(load_sweep(other), out=out)
+        run_sweep(load_sweep(other), out=out, plots=False)
 
 
 def test_ctrl_c_on_a_real_sweep_exits_130_with_one_line_then_it_resumes(tmp_path, triseek_cmd):
@@ -212,6 +212,6 @@ def test_ctrl_c_on_a_real_sweep_exits_130_with_one_line_then_it_resumes(tmp_path
     done = int(line.split("interrupted: ")[1].split(" of ")[0])
     assert len((out / ROWS_FILE).read_text().splitlines()) == 1 + done
     sweep = load_sweep(path)
-    resumed = run_sweep(sweep, out=out)
+    resumed = run_sweep(sweep, out=out, plots=False)
     assert resumed.get("resumed") == done
     assert _rows(resumed["results"]) == _rows(run_point(t) for t in sweep_tasks(sweep, tmp_path / "ref")[1])

@@ -25,8 +25,8 @@ def run_sweeps(size: str = "full", zenoh: bool = True) -> dict:
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        two = run_sweep(grid, "inproc", jobs=2, out=tmp / "inproc2")
-        one = run_sweep(grid, "inproc", jobs=1, out=tmp / "inproc1")
+        two = run_sweep(grid, "inproc", jobs=2, out=tmp / "inproc2", plots=False)
+        one = run_sweep(grid, "inproc", jobs=1, out=tmp / "inproc1", plots=False)
         out["inproc"] = {"runs": two["runs"], "duration_s": grid.duration, "wall_s_2_jobs": two["wall_s"],
                          "wall_s_1_job": one["wall_s"], "speedup_2_jobs": one["wall_s"] / two["wall_s"],
                          "simulated_s_per_wall_s_2_jobs": two["simulated_s_per_wall_s"],
@@ -36,7 +36,7 @@ def run_sweeps(size: str = "full", zenoh: bool = True) -> dict:
             z = dataclasses.replace(grid, delays=(0.0, 5.0, 20.0), losses=(0.0, 0.5, 0.9), seeds=grid.seeds[:1])
             z = dataclasses.replace(z, **sized(size, {}, {"delays": (0.0, 5.0), "losses": (0.0,), "duration": 50.0},
                                                {"delays": (5.0,), "losses": (0.0,), "duration": 20.0}))
-            zr = run_sweep(z, "zenoh", jobs=1, out=tmp / "zenoh")
+            zr = run_sweep(z, "zenoh", jobs=1, out=tmp / "zenoh", plots=False)
             out["zenoh"] = {"runs": zr["runs"], "duration_s": z.duration, "clock": zr["clock"],
                             "wall_s": zr["wall_s"],
                             "deadline_misses": [r["deadline_misses"] for r in zr["results"]],

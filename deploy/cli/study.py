@@ -48,7 +48,7 @@ def cmd_sweep(args) -> int:
         summary = run_sweep(sweep, engine=args.engine, jobs=args.jobs, out=Path(args.out) if args.out else None,
                             clock=args.clock, emulation=args.emulation, transport=args.transport,
                             congestion=args.congestion, secure=not args.insecure, cluster=args.cluster,
-                            progress=progress_printer(), fresh=args.fresh,
+                            progress=progress_printer(), fresh=args.fresh, plots=not args.no_plots,
                             log=lambda line: print(f"triseek: {line}", file=sys.stderr))
     except ResumeError as err:
         raise UsageError(str(err)) from None
@@ -77,7 +77,7 @@ def cmd_sweep(args) -> int:
           f"{summary['ideal']['time_to_1m_s']} s; bound: {summary['bound'].get('bound_m')}")
     kept = f" ({summary['resumed']} kept from an earlier run)" if summary.get("resumed") else ""
     print(f"{summary['runs']} runs{kept} in {summary['wall_s']:.1f} s ({summary['simulated_s_per_wall_s']:.0f} "
-          f"simulated s per wall s); results and plots in {summary['out']}")
+          f"simulated s per wall s); results{' and plots' if summary['plots'] else ''} in {summary['out']}")
     return _sweep_code(summary)
 
 
@@ -223,6 +223,8 @@ def _add_sweep(subparsers) -> None:
                    "an interrupted run of the same sweep is resumed")
     p.add_argument("--fresh", action="store_true", help="start over in --out: drop its rows and what its points left")
     p.add_argument("--force", action="store_true", help=f"run a grid of more than {MAX_POINTS} points")
+    p.add_argument("--no-plots", action="store_true", help="write the results without their plots "
+                   "(sweep-stats --out draws the bands later)")
     add_network_arguments(p)
     p.set_defaults(func=cmd_sweep)
 

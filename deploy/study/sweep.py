@@ -121,9 +121,10 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
               progress=None, clock: str | None = None, emulation: str | None = None,
               transport: str | None = None, congestion: str | None = None, secure: bool = True,
               cluster: str | None = None, cluster_timeout: float | None = None, fresh: bool = False,
-              log=None) -> dict:
+              log=None, plots: bool = True) -> dict:
     """Run every point not yet done; write ``results.csv``, ``cells.csv``
-    (:mod:`deploy.study.stats`), ``results.json`` and the plots into ``out``.
+    (:mod:`deploy.study.stats`), ``results.json`` and (unless ``plots`` is false) the plots
+    into ``out``.
 
     Each row is appended to ``out/results.jsonl`` (:mod:`deploy.study.journal`) as its point
     ends. A folder holding that file from the same setup is resumed: its rows are kept, the
@@ -160,6 +161,10 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
     log : callable, optional
         ``log(line)`` for what the sweep does besides running points (resuming, removing
         leftovers).
+    plots : bool
+        Draw the plots (:func:`~common.io.plotting.plot_sweep`, :func:`~common.io.plotting.plot_sweep_bands`);
+        without them ``plots`` is empty (``triseek sweep-stats RESULTS --out DIR`` draws the
+        bands later).
 
     Returns
     -------
@@ -261,12 +266,15 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
         w.writerows(results)
-    from common.io.plotting import plot_sweep, plot_sweep_bands
     from deploy.study.stats import cells, write_cells_csv
 
     summary["cells"] = cells(summary)
     write_cells_csv(summary, summary["cells"], out / "cells.csv")
-    summary["plots"] = [str(p) for p in plot_sweep(summary, out) + plot_sweep_bands(summary, out)]
+    summary["plots"] = []
+    if plots:
+        from common.io.plotting import plot_sweep, plot_sweep_bands
+
+        summary["plots"] = [str(p) for p in plot_sweep(summary, out) + plot_sweep_bands(summary, out)]
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     return summary
 
