@@ -4,6 +4,7 @@ and the verdict, modules of one size. Read from the source (``ast``), nothing im
 from __future__ import annotations
 
 import ast
+import functools
 import re
 import sys
 
@@ -17,7 +18,10 @@ UPWARD_ALLOWED = {("common.scenario", "common.io.clock")}
 MAX_LINES = 600
 
 
-def _modules() -> dict[str, ast.Module]:
+@functools.cache
+def _modules() -> dict[str, tuple]:
+    """Each module's name -> (path, tree), parsed once per process (when a test first asks,
+    not at collection: every xdist worker collects this file)."""
     out = {}
     for pkg in PACKAGES:
         for path in sorted((ROOT / pkg).rglob("*.py")):
@@ -25,8 +29,6 @@ def _modules() -> dict[str, ast.Module]:
             out[name] = (path, ast.parse(path.read_text(), str(path)))
     return out
 
-
-MODULES = _modules()
 
 
 def _imports(tree: ast.Module) -> set[str]:
@@ -37,8 +39,8 @@ def _imports(tree: ast.Module) -> set[str]:
             out.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             out.add(node.module)
-            out.update(f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in MODULES)
-    return {m for m in out if m in MODULES}
+            out.update(f"{node.module}.{a.name}" for a in node.names if f"{node.module}.{a.name}" in _modules())
+    return {m for m in out if m in _modules()}
 
 
 def test_each_layer_imports_only_from_the_ones_below():
@@ -46,13 +48,13 @@ def test_each_layer_imports_only_from_the_ones_below():
         return max(((i, len(p)) for i, ps in enumerate(LAYERS) for p in ps if m == p or m.startswith(p + ".")),
                    key=lambda t: t[1])[0]
 
-    upward = sorted((m, d) for m, (_, tree) in MODULES.items() for d in _imports(tree)
+    upward = sorted((m, d) for m, (_, tree) in _modules().items() for d in _imports(tree)
                     if layer(d) > layer(m) and (m, d) not in UPWARD_ALLOWED)
     assert not upward, upward
 
 
 def test_no_import_cycle():
-    graph = {m: _imports(tree) - {m} for m, (_, tree) in MODULES.items()}
+    graph = {m: _imports(tree) - {m} for m, (_, tree) in _modules().items()}
     index, low, stack, on, cycles = {}, {}, [], set(), []
     counter = [0]
 
@@ -88,15 +90,16 @@ def test_no_import_cycle():
 
 
 def test_no_module_over_600_lines_and_deploy_holds_packages():
-    long = {m: n for m, (p, _) in MODULES.items() if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    long = {m: n for m, (p, _) in _modules().items() if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert not long, long
     top = sorted(p.name for p in (ROOT / "deploy").glob("*.py"))
     assert len(top) <= 3, top
 
 
+@functools.cache
 def _code_lines(module_path) -> list[tuple[int, str]]:
     """A module's lines without comments and docstrings: what it computes, not what it says."""
-    tree = ast.parse(module_path.read_text())
+    tree = next(t for p, t in _modules().values() if p == module_path)
     doc = set()
     for node in ast.walk(tree):
         if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body \
@@ -108,7 +111,7 @@ def _code_lines(module_path) -> list[tuple[int, str]]:
 
 def _where(pattern: str) -> set[str]:
     rx = re.compile(pattern)
-    return {m for m, (p, _) in MODULES.items() if any(rx.search(line) for _, line in _code_lines(p))}
+    return {m for m, (p, _) in _modules().items() if any(rx.search(line) for _, line in _code_lines(p))}
 
 
 def test_one_home_for_time_link_faults_process_faults_and_the_verdict():
@@ -127,7 +130,7 @@ def test_one_home_for_time_link_faults_process_faults_and_the_verdict():
 
 def test_no_dated_measurement_in_a_code_comment():
     dated = re.compile(r"#.*\b20\d\d-[01]\d-[0-3]\d\b")
-    found = [f"{p.relative_to(ROOT)}:{i}" for p, _ in MODULES.values()
+    found = [f"{p.relative_to(ROOT)}:{i}" for p, _ in _modules().values()
              for i, line in enumerate(p.read_text().splitlines(), 1) if dated.search(line)]
     assert not found, found
 
@@ -136,7 +139,7 @@ def test_the_readmes_layout_names_every_module():
     text = (ROOT / "README.md").read_text()
     layout = text[text.index("## Layout"):text.index("## Read on")]
     named = set(re.findall(r"`([\w/]+\.py)`", layout))
-    missing = sorted(str(p.relative_to(ROOT)) for p, _ in MODULES.values()
+    missing = sorted(str(p.relative_to(ROOT)) for p, _ in _modules().values()
                      if p.name != "__init__.py" or p.parent.name == "cli"
                      if p.name not in named and str(p.relative_to(ROOT)) not in named)
     assert not missing, missing
