@@ -9,7 +9,7 @@ import pytest
 from common.scenario import ScenarioError
 from common.scenario import parse_scenario
 from deploy.study.sweep import load_sweep
-from tests.conftest import ROOT, TRISEEK
+from tests.conftest import ROOT, TRISEEK, triseek_main
 from tests.reference import differing, faulted_floats
 
 def _write(tmp_path, text):
@@ -56,7 +56,7 @@ def test_bad_sweep_files_name_the_key(tmp_path, change, key):
     assert out.returncode == 2 and out.stderr.startswith("triseek: ") and key in out.stderr
 
 
-def test_a_small_sweep_end_to_end(tmp_path):
+def test_a_small_sweep_end_to_end(tmp_path, capsys):
     path = _write(tmp_path, GOOD)
     out_dir = tmp_path / "out"
     out = subprocess.run(TRISEEK + ["sweep", str(path), "--jobs", "2", "--json", "--out", str(out_dir)], cwd=ROOT,
@@ -78,24 +78,24 @@ def test_a_small_sweep_end_to_end(tmp_path):
     header = (out_dir / "results.csv").read_text().splitlines()[0].split(",")
     assert header[:6] == ["delay", "loss", "estimator", "seed", "final_error_m", "time_to_1m_s"]
     # the same sweep again: identical numbers (in-process runs repeat exactly); without plots, no picture
-    again = subprocess.run(TRISEEK + ["sweep", str(path), "--json", "--no-plots", "--out", str(tmp_path / "again")],
-                           cwd=ROOT, capture_output=True, text=True, timeout=300)
-    redone = json.loads(again.stdout)
+    code, again, err = triseek_main(capsys, "sweep", str(path), "--json", "--no-plots", "--out", str(tmp_path / "again"))
+    assert code == 0, err
+    redone = json.loads(again)
     assert [r["final_error_m"] for r in redone["results"]] == [r["final_error_m"] for r in summary["results"]]
     assert redone["plots"] == [] and not list((tmp_path / "again").glob("*.png")) and len(summary["plots"]) >= 4
     assert (tmp_path / "again" / "cells.csv").read_text() == (out_dir / "cells.csv").read_text()
     # two sweeps of the same grid side by side; another grid is refused
-    cmp = subprocess.run(TRISEEK + ["compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'again' / 'results.json'}",
-                                    "--out", str(tmp_path / "cmp")], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert cmp.returncode == 0, cmp.stderr
+    code, _, err = triseek_main(capsys, "compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'again' / 'results.json'}",
+                                "--out", str(tmp_path / "cmp"))
+    assert code == 0, err
     lines = (tmp_path / "cmp" / "comparison.csv").read_text().splitlines()
     assert len(lines) == 1 + 16 and (tmp_path / "cmp" / "comparison.png").stat().st_size > 500
     other = json.loads((out_dir / "results.json").read_text())
     other["results"] = other["results"][:3]
     (tmp_path / "other.json").write_text(json.dumps(other))
-    bad = subprocess.run(TRISEEK + ["compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'other.json'}",
-                                    "--out", str(tmp_path / "cmp2")], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and "same grid" in bad.stderr
+    code, _, err = triseek_main(capsys, "compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'other.json'}",
+                                "--out", str(tmp_path / "cmp2"))
+    assert code == 2 and "same grid" in err and err.count("\n") == 1, err
 
 
 AXES = """name = "axes"
