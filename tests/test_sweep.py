@@ -2,6 +2,7 @@
 
 import json
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,6 +85,14 @@ def test_a_small_sweep_end_to_end(tmp_path, capsys):
     assert [r["final_error_m"] for r in redone["results"]] == [r["final_error_m"] for r in summary["results"]]
     assert redone["plots"] == [] and not list((tmp_path / "again").glob("*.png")) and len(summary["plots"]) >= 4
     assert (tmp_path / "again" / "cells.csv").read_text() == (out_dir / "cells.csv").read_text()
+    # once more with plots: the kept rows, nothing run, every figure drawn; then without: none left
+    code, text, err = triseek_main(capsys, "sweep", str(path), "--json", "--out", str(tmp_path / "again"))
+    drawn = json.loads(text)
+    assert code == 0 and drawn["resumed"] == 8 and drawn["results"] == redone["results"], err
+    assert sorted(Path(p).name for p in drawn["plots"]) == sorted(Path(p).name for p in summary["plots"])
+    assert all(Path(p).is_file() for p in drawn["plots"])
+    assert triseek_main(capsys, "sweep", str(path), "--json", "--no-plots", "--out", str(tmp_path / "again"))[0] == 0
+    assert not list((tmp_path / "again").glob("*.png"))
     # two sweeps of the same grid side by side; another grid is refused
     code, _, err = triseek_main(capsys, "compare", f"a={out_dir / 'results.json'}", f"b={tmp_path / 'again' / 'results.json'}",
                                 "--out", str(tmp_path / "cmp"))

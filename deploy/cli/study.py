@@ -224,7 +224,7 @@ def _add_sweep(subparsers) -> None:
     p.add_argument("--fresh", action="store_true", help="start over in --out: drop its rows and what its points left")
     p.add_argument("--force", action="store_true", help=f"run a grid of more than {MAX_POINTS} points")
     p.add_argument("--no-plots", action="store_true", help="write the results without their plots "
-                   "(sweep-stats --out draws the bands later)")
+                   "(the same command again without it draws them, running nothing)")
     add_network_arguments(p)
     p.set_defaults(func=cmd_sweep)
 

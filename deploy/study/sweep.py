@@ -163,8 +163,9 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         leftovers).
     plots : bool
         Draw the plots (:func:`~common.io.plotting.plot_sweep`, :func:`~common.io.plotting.plot_sweep_bands`);
-        without them ``plots`` is empty (``triseek sweep-stats RESULTS --out DIR`` draws the
-        bands later).
+        without them ``plots`` is empty (the same sweep into the same ``out`` with them draws
+        them later, its points kept). Either way the figures an earlier sweep drew in ``out``
+        are removed first.
 
     Returns
     -------
@@ -260,6 +261,8 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         "out": str(out),
         "results": results,
     }
+    for drawn in _drawn_before(out):  # the folder holds this sweep's figures only (if any)
+        drawn.unlink(missing_ok=True)
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     fields = [*sweep.columns, "seed", *METRICS]
     with (out / "results.csv").open("w", newline="") as f:
@@ -277,6 +280,16 @@ def run_sweep(sweep: Sweep, engine: str = "inproc", jobs: int = 1, out: Path | N
         summary["plots"] = [str(p) for p in plot_sweep(summary, out) + plot_sweep_bands(summary, out)]
     (out / "results.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _drawn_before(out: Path) -> list[Path]:
+    """The figures an earlier sweep into ``out`` drew, as its ``results.json`` lists them."""
+    try:
+        listed = json.loads((out / "results.json").read_text()).get("plots", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    here = out.resolve()
+    return [Path(p) for p in listed if isinstance(p, str) and Path(p).resolve().parent == here]
 
 
 def _run_in_pool(tasks: list[tuple], jobs: int, done, say) -> None:
