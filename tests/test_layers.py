@@ -30,7 +30,6 @@ def _modules() -> dict[str, tuple]:
     return out
 
 
-
 def _imports(tree: ast.Module) -> set[str]:
     """Every triseek module a module imports, at import time or inside a function."""
     out = set()

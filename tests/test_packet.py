@@ -470,11 +470,13 @@ def test_router_and_clients_each_in_their_own_namespace(tmp_path):
     # (or a field reply after its deadline, which the judge likewise lays at the host's door: this
     # plan faults no query)
     assert _ok_but_for_the_host(summary), summary
-    # every agent stepped to the run's end; the leader's last state in the trace is its last step
-    # unless a late field reply left a step of the end unpublished (agents.step.Agent.run)
+    # every agent stepped to the run's end and measured most of its steps (a step whose field
+    # reply came late is not published: agents.step.Agent.run), so the leader's last state in
+    # the trace is its last step, or a step of the end it measured
     diags = read_trace(out / "trace.mcap").diags
-    assert all(diags[r]["steps"] == 30 for r in "012"), diags
-    assert summary["steps"] == 30 or summary["status"] == "degraded", summary
+    assert all(diags[r]["steps"] == 30 and diags[r]["field_failures"] <= 10 for r in "012"), diags
+    assert summary["steps"] == 30 or (summary["status"] == "degraded" and summary["steps"] is not None
+                                      and summary["steps"] >= 30 - diags["0"]["field_failures"]), (summary, diags)
     links = summary["netem"]["links"]
     assert {"0->router", "router->1", "field->router"} <= set(links)
     assert not any(a in "012" and b in "012" for a, _, b in (k.partition("->") for k in links))  # all via the router
