@@ -30,6 +30,7 @@ from common.io.judge import VERDICT_FIELDS
 from common.io.trace import read_trace
 from common.io.transport import LEASE_ENV
 from common.scenario import load_scenario
+from deploy.run.coordinator import FREE_SPAN_INSTANTS
 from deploy.run.launcher import remove_stale_keystores
 from tests.conftest import ROOT, TRISEEK, promptly, triseek_main
 from tests.stress.midrun_poll import _leader_states
@@ -44,7 +45,11 @@ from tests.zenoh_util import kill_run, still_running, wait_for
 #: a killed recorder has left a chunk with messages in it. The stopped recorder's agents step on
 #: through its stop, so its run is long enough to outlast the stop at the host's fastest.
 KILLED_DURATION, STOPPED_DURATION, ACT_AFTER_S = 1000.0, 100.0, 0.3
-TIMING = {("recorder", "SIGSTOP"): (550.0, ACT_AFTER_S)}
+#: A stopped launcher (the lockstep coordinator) holds up only agents that need its answer: a
+#: fault-free run's agents go up to FREE_SPAN_INSTANTS instants on their own, so its run is three
+#: of those long, and a stop landing in the first two keeps them from the end.
+TIMING = {("recorder", "SIGSTOP"): (550.0, ACT_AFTER_S),
+          ("launcher", "SIGSTOP"): (3 * FREE_SPAN_INSTANTS * 0.1, ACT_AFTER_S)}  # paper-field1's dt
 #: The lease every process of a short-stop case is given instead of Zenoh's 10 s
 #: (:data:`~common.io.transport.LEASE_ENV`), and a stop twice as long: without the lockstep
 #: clock's patience, in any process, the stopped process's links would be torn down and the run
@@ -184,7 +189,7 @@ def exact_error():
     from common.scenario import with_overrides
 
     return {d: run_inproc(with_overrides(doc, {"run.duration": d})).final_error_m
-            for d in {STOPPED_DURATION, OVER_THE_END_DURATION, TIMING[("recorder", "SIGSTOP")][0]}}
+            for d in {STOPPED_DURATION, OVER_THE_END_DURATION, *(d for d, _ in TIMING.values())}}
 
 
 @pytest.mark.slow
