@@ -78,10 +78,11 @@ def test_wall_clock_calls_run_in_order_and_failures_are_counted():
         raise RuntimeError("a delivery that fails")
 
     try:
-        clock.at(clock.now() + 2.0, order.append, "second")
-        clock.at(clock.now() + 1.0, boom)
-        clock.at(clock.now() + 0.5, order.append, "first")
-        clock.at(clock.now() + 3.0, done.set)
+        t0 = clock.now()  # one reading: the calls keep their order however long each at() takes
+        clock.at(t0 + 2.0, order.append, "second")
+        clock.at(t0 + 1.0, boom)
+        clock.at(t0 + 0.5, order.append, "first")
+        clock.at(t0 + 3.0, done.set)
         assert done.wait(10)
         assert order == ["first", "second"] and clock.errors == 1
     finally:
