@@ -45,11 +45,12 @@ from tests.zenoh_util import kill_run, still_running, wait_for
 #: a killed recorder has left a chunk with messages in it. The stopped recorder's agents step on
 #: through its stop, so its run is long enough to outlast the stop at the host's fastest.
 KILLED_DURATION, STOPPED_DURATION, ACT_AFTER_S = 1000.0, 100.0, 0.3
+DT = 0.1  # paper-field1's step (s)
 #: A stopped launcher (the lockstep coordinator) holds up only agents that need its answer: a
 #: fault-free run's agents go up to FREE_SPAN_INSTANTS instants on their own, so its run is three
 #: of those long, and a stop landing in the first two keeps them from the end.
 TIMING = {("recorder", "SIGSTOP"): (550.0, ACT_AFTER_S),
-          ("launcher", "SIGSTOP"): (3 * FREE_SPAN_INSTANTS * 0.1, ACT_AFTER_S)}  # paper-field1's dt
+          ("launcher", "SIGSTOP"): (3 * FREE_SPAN_INSTANTS * DT, ACT_AFTER_S)}
 #: The lease every process of a short-stop case is given instead of Zenoh's 10 s
 #: (:data:`~common.io.transport.LEASE_ENV`), and a stop twice as long: without the lockstep
 #: clock's patience, in any process, the stopped process's links would be torn down and the run
@@ -229,7 +230,7 @@ def test_fault_campaign(campaign, exact_error, role, sig, capsys):
             f"{r['finished_while_stopped']}"
         trace = read_trace(r["out"] / "trace.mcap")
         said = [line for line in (r["out"] / "recorder.log").read_text().splitlines() if "WARNING" in line]
-        steps = round(r["duration"] / 0.1)  # paper-field1's dt
+        steps = round(r["duration"] / DT)
         held = {a: (len(trace.steps[a]), len(trace.states[a])) for a in "012"}
         assert all(n == (steps + 1, steps + 1) for n in held.values()), (where, held, said)
         assert summary["final_error_m"] == exact_error, (where, summary["final_error_m"], exact_error, said)

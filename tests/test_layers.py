@@ -96,9 +96,8 @@ def test_no_module_over_600_lines_and_deploy_holds_packages():
 
 
 @functools.cache
-def _code_lines(module_path) -> list[tuple[int, str]]:
+def _code_lines(module_path, tree) -> list[tuple[int, str]]:
     """A module's lines without comments and docstrings: what it computes, not what it says."""
-    tree = next(t for p, t in _modules().values() if p == module_path)
     doc = set()
     for node in ast.walk(tree):
         if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body \
@@ -110,7 +109,7 @@ def _code_lines(module_path) -> list[tuple[int, str]]:
 
 def _where(pattern: str) -> set[str]:
     rx = re.compile(pattern)
-    return {m for m, (p, _) in _modules().items() if any(rx.search(line) for _, line in _code_lines(p))}
+    return {m for m, (p, tree) in _modules().items() if any(rx.search(line) for _, line in _code_lines(p, tree))}
 
 
 def test_one_home_for_time_link_faults_process_faults_and_the_verdict():

@@ -257,16 +257,20 @@ def _plan(doc_faults):
                      processes=tuple(ProcessFault(**p) for p in doc_faults.get("processes", ())))
 
 
+#: Where a free stretch from the early tick at 0.1 s (dt 0.1) ends with no fault before it.
+SPAN_END = 0.1 + FREE_SPAN_INSTANTS * 0.1
+
+
 @pytest.mark.parametrize("faults,free_until", [
-    ({}, 0.1 + FREE_SPAN_INSTANTS * 0.1),  # nothing in the plan: free for the longest span
+    ({}, SPAN_END),  # nothing in the plan: free for the longest span
     ({"processes": [{"role": "2", "action": "crash", "at": 5.0}]}, 5.0),  # up to the next fault
-    ({"processes": [{"role": "2", "action": "crash", "at": 500.0}]}, 0.1 + FREE_SPAN_INSTANTS * 0.1),
+    ({"processes": [{"role": "2", "action": "crash", "at": 500.0}]}, SPAN_END),
     ({"processes": [{"role": "field", "action": "pause", "at": 0.05, "duration": 1.0}]}, None),  # a pause to end
     ({"links": [{"src": "0", "dst": "1", "loss": 0.1}]}, None),  # the network layer drops: never free
     ({"links": [{"src": "field", "dst": "1", "delay": 0.05}]}, None),  # a field reply delayed
     ({"partitions": [{"links": (("0", "2"),), "start": 50.0, "end": 60.0}]}, None),
     # every state of a link past the next step (0.2 +- 0.05 s, dt 0.1): no one waits, free
-    ({"links": [{"src": "0", "dst": "1", "delay": 0.2, "jitter": 0.05, "loss": 0.5}]}, 0.1 + FREE_SPAN_INSTANTS * 0.1),
+    ({"links": [{"src": "0", "dst": "1", "delay": 0.2, "jitter": 0.05, "loss": 0.5}]}, SPAN_END),
     ({"links": [{"src": "0", "dst": "1", "delay": 0.2, "jitter": 0.1}]}, None),  # one copy could make it
     ({"links": [{"src": "*", "dst": "*", "delay": 0.3}]}, None),  # the field's links too
 ])

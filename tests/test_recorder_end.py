@@ -155,4 +155,3 @@ def test_the_first_agent_state_is_flushed_at_once_and_a_backlog_is_taken_in_batc
     assert flushes == [{log_key: 2, state_key: 3}], events  # after the first batch, which held a state
     asked = [n for what, n in events if what == "asked"]
     assert asked[:3] == [5, 10, 14], asked
-
