@@ -67,7 +67,8 @@ def test_the_wake_penalty_is_per_call_cpu_hot_and_after_sleeps():
 #: What each part must report: the ratios of docs/benchmarks.md, each beside its baseline.
 REPORTED = {
     "core": ("ideal_solve_over_rhs", "ideal_rhs_only_ms", "batch_over_exp_baseline", "bound_over_clarabel"),
-    "trace": ("recorder_over_mcap_time_ratio", "recorder_during_run_over_mcap_time", "mcap_writer_msgs_per_s"),
+    "trace": ("recorder_over_mcap_time_ratio", "recorder_during_run_over_mcap_time", "mcap_writer_msgs_per_s",
+              "mcap_writer_floor_over_mcap_time", "recorder_over_floor_time"),
     "lockstep": ("lockstep_over_inproc_time", "inproc_wall_s", "agent_step_over_round_trip_cpu",
                  "raw_pingpong_cpu_ms_per_round_trip", "field_query_over_raw_queryable_cpu", "raw_query_cpu_ms_queryable"),
     "zenoh": ("agent_cpu_over_raw_run", "field_cpu_over_raw_run", "state_over_raw_run_p50", "raw_pingpong_one_way_p50_s"),

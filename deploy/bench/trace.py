@@ -25,11 +25,21 @@ def _bus_traffic(scenario, run_id: str = "bench") -> list[tuple[str, bytes, floa
     return traffic
 
 
+def _records(path: Path) -> list[tuple[str, bytes, int]]:
+    """Every message of the trace at ``path``: topic, payload, log time (ns), in the file's order."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        messages = make_reader(f).iter_messages(log_time_order=False)
+        return [(channel.topic, msg.data, msg.log_time) for _schema, channel, msg in messages]
+
+
 def run_trace(size: str = "full") -> dict:
     """Recorder throughput (TraceWriter as the recorder uses it: each message decoded and written
     to its raw channel as it comes, the Foxglove views built from the file at the finish) against
-    the mcap writer writing the same payloads directly, and ``review --json`` on a 500 s
-    paper-field1 trace."""
+    the mcap writer writing the same payloads directly; the writer's floor (the same writer putting
+    down every message of the recorder's trace, views included, already encoded); and ``review
+    --json`` on a 500 s paper-field1 trace."""
     from mcap.writer import CompressionType, Writer
 
     from common.theory import bound_of
@@ -72,13 +82,29 @@ def run_trace(size: str = "full") -> dict:
                     w.add_message(ch, ns, payload, ns)
                 w.finish()
 
-        # interleaved, so that both see the host in the same state; the baseline, ten times
-        # shorter, three times after each of the recorder's
-        rec, raw = [], []
+        def every_record():  # the writer alone, writing every message the recorder's trace holds
+            with (tmp / "floor.mcap").open("wb") as f:
+                w = Writer(f, compression=CompressionType.NONE)
+                w.start()
+                channels: dict[str, int] = {}
+                for key, payload, ns in held:
+                    ch = channels.get(key)
+                    if ch is None:
+                        ch = channels[key] = w.register_channel(key, "msgpack", 0)
+                    w.add_message(ch, ns, payload, ns)
+                w.finish()
+
+        # interleaved, so that both see the host in the same state; the baselines, each several
+        # times shorter, after each of the recorder's
+        rec, raw, floor = [], [], []
+        held: list[tuple[str, bytes, int]] = []
         for _ in range(repeats):
             rec.append(median_time(recorder, 1))
+            if not held:
+                held = _records(tmp / "rec.mcap")
             raw += [median_time(raw_mcap, 1) for _ in range(3)]
-        rec_s, raw_s = statistics.median(rec), statistics.median(raw)
+            floor += [median_time(every_record, 1) for _ in range(2)]
+        rec_s, raw_s, floor_s = statistics.median(rec), statistics.median(raw), statistics.median(floor)
         review_s = []
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -98,6 +124,12 @@ def run_trace(size: str = "full") -> dict:
         "recorder_over_mcap_time_ratio": rec_s / raw_s,
         # the part of it while the run goes on, beside the agents; the rest is the views, at the finish
         "recorder_during_run_over_mcap_time": statistics.median(during) / raw_s,
+        # the writer alone putting down every record of the recorder's trace (raw channels and
+        # views, already encoded) against the raw payloads alone: no recorder writing that trace
+        # can go below it
+        "view_messages": len(held) - n,
+        "mcap_writer_floor_over_mcap_time": floor_s / raw_s,
+        "recorder_over_floor_time": rec_s / floor_s,
         "recorder_views_at_finish_s": statistics.median(finishing),
         "trace_mb": size / 1e6,
         "bound_at_finish_s": bound_s,
