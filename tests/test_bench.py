@@ -42,6 +42,7 @@ def test_the_skeleton_baseline_is_a_runs_processes_over_its_tls():
     assert out["field_queries"] == 3 * (steps + warm), out
     assert 0 < out["p50_s"] <= out["p99_s"] and out["p50_s"] < out["period_s"], out
     assert 0 < out["agent_cpu_ms_per_step"] < 10 and 0 < out["field_cpu_ms_per_query"] < 10, out
+    assert out["messages_missing"] == 0, out
 
 
 def test_host_steal_is_a_fraction_of_the_cpu_time_between_two_readings():
@@ -70,6 +71,7 @@ REPORTED = {
     "trace": ("recorder_over_mcap_time_ratio", "recorder_during_run_over_mcap_time", "mcap_writer_msgs_per_s",
               "mcap_writer_floor_over_mcap_time", "recorder_over_floor_time"),
     "lockstep": ("lockstep_over_inproc_time", "inproc_wall_s", "agent_step_over_round_trip_cpu",
+                 "bare_chain_over_inproc_time", "lockstep_over_bare_chain_time", "agent_step_over_bare_chain_cpu",
                  "raw_pingpong_cpu_ms_per_round_trip", "field_query_over_raw_queryable_cpu", "raw_query_cpu_ms_queryable"),
     "zenoh": ("agent_cpu_over_raw_run", "field_cpu_over_raw_run", "state_over_raw_run_p50", "raw_pingpong_one_way_p50_s"),
     "security": ("lockstep_wall_s_secure_over_insecure", "wall_agent_cpu_ms_per_step_secure_over_insecure"),
@@ -142,3 +144,5 @@ def test_every_bench_part_runs_and_reports_its_ratios(part):
             assert v is None or math.isfinite(v), (path, v)
     if part == "lockstep":
         assert result["status"] == "ok" and result["bit_identical_to_inproc"] is True, result
+        # the bare chain stepped as the run does: every state and reply taken, no step left waiting
+        assert result["bare_chain_late_steps"] == 0 and result["bare_chain_messages_missing"] == 0, result

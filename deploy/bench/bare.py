@@ -131,12 +131,17 @@ RAW_ROLES = (roster.FIELD, roster.RECORDER, *roster.AGENTS)
 RAW_LINK_TIMEOUT_S = 60.0
 #: Wall seconds between the last process linked and the first step.
 RAW_START_AFTER_S = 0.5
+#: Chained (``period_s`` 0, as on the lockstep clock): wall seconds an agent waits for its peers'
+#: states of a step before it counts the step late and goes on, and the longest a whole chained
+#: skeleton run may take.
+RAW_CHAIN_WAIT_S, RAW_CHAIN_LIMIT_S = 10.0, 300.0
 
 
 def _raw_main(argv: list[str]) -> int:
     """``python -m deploy.bench.bare --raw ROLE SETUP_JSON``: one process of the bare skeleton run
     (:func:`raw_run`). An agent steps on the wall grid: its state put, its peers' two states
-    taken by a bare callback (waited for until the next step), one field query; the field service
+    taken by a bare callback (waited for until the next step), one field query; chained (period
+    0), each step as soon as the last one's peer states and reply are in. The field service
     answers with a sample-sized reply; the recorder takes every state. Each prints what it
     measured as JSON on stdout."""
     import zenoh
@@ -207,12 +212,14 @@ def _raw_main(argv: list[str]) -> int:
                          f"within {RAW_LINK_TIMEOUT_S:g} s")
     print(json.dumps({"linked": role}), flush=True)
     start = float(sys.stdin.readline())
-    end = start + (steps + 2) * period + 3.0  # the agents' last step, their last query and a margin
+    chained = period == 0
+    # the agents' last step, their last query and a margin; chained, until all of it is in
+    end = start + (RAW_CHAIN_LIMIT_S if chained else (steps + 2) * period + 3.0)
     if role == roster.FIELD:
-        time.sleep(max(0.0, end - time.time()))
+        _idle_until(end, lambda: chained and served.n >= len(roster.AGENTS) * steps)
         out.update(queries=served.n, cpu_ms_per_query=served.ms_per_call())
     elif role == roster.RECORDER:
-        time.sleep(max(0.0, end - time.time()))
+        _idle_until(end, lambda: chained and taken[0] >= len(roster.AGENTS) * steps)
         out.update(states=taken[0])
     else:
         start_mono = time.monotonic() + (start - time.time())
@@ -224,26 +231,36 @@ def _raw_main(argv: list[str]) -> int:
             if pause > 0:
                 time.sleep(pause)
             pub.put(messages.encode(messages.State(role, k, k, 0.1 * k, (100.0, 100.0), 999.0, None, time.time())))
+            wait = RAW_CHAIN_WAIT_S if chained else max(0.0, start_mono + (k + 1) * period - time.monotonic())
             with cond:
-                on_time = cond.wait_for(lambda: held.get(k, 0) >= 2, max(0.0, start_mono + (k + 1) * period - time.monotonic()))
+                on_time = cond.wait_for(lambda: held.get(k, 0) >= 2, wait)
             # late as an agent counts it: the step's states not all in, or its work not done, by
             # its deadline (the next step's measurement may still come after it)
-            late += int(k >= warm and (not on_time or time.monotonic() > start_mono + (k + 1) * period))
+            overdue = not chained and time.monotonic() > start_mono + (k + 1) * period
+            late += int(k >= warm and (not on_time or overdue))
             query = messages.encode(messages.FieldQuery(role, k + 1, 0.1 * (k + 1), (100.0, 100.0), time.time()))
-            for r in session.get(keys.field_sample(run), payload=query, timeout=max(period, 0.1)):
+            for r in session.get(keys.field_sample(run), payload=query, timeout=wait if chained else max(period, 0.1)):
                 if r.ok is not None:
                     r.ok.payload.to_bytes()
                     break
         cpu_ms = 1e3 * (time.process_time() - cpu0) / (steps - warm)
+        wall_s = time.monotonic() - start_mono  # chained: the steps' wall time, the warm-up's included
         with cond:  # the peers' last states (a slow peer's are its slowest deliveries: kept)
             cond.wait_for(lambda: held.get(steps - 1, 0) >= 2, 2.0)
-            out.update(cpu_ms_per_step=cpu_ms, late_steps=late, delays=list(delays))
-        time.sleep(max(0.0, start + (steps + 1) * period - time.time()))  # peers still taking our last state
+            out.update(cpu_ms_per_step=cpu_ms, late_steps=late, delays=list(delays), wall_s=wall_s)
+        # peers still taking our last state
+        time.sleep(max(0.0, 0.2 if chained else start + (steps + 1) * period - time.time()))
     print(json.dumps(out), flush=True)
     for e in reversed(entities):
         e.undeclare()
     close_session(session)
     return 0
+
+
+def _idle_until(end: float, done) -> None:
+    """Sleep until the Unix time ``end`` or until ``done()`` holds, looking every 50 ms."""
+    while time.time() < end and not done():
+        time.sleep(min(0.05, max(0.0, end - time.time())))
 
 
 def _start_when_linked(procs: dict, timeout_s: float) -> None:
@@ -271,7 +288,9 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
     and none of triseek's code. Delivery: receive time minus the sender's stamp, as the agents
     count it, after ``warm_up`` steps; CPU: an agent process's per step after ``warm_up`` steps
     (a run's agents count from their first), the field service's per query from its first
-    answer to its last (as a run's)."""
+    answer to its last (as a run's). ``period_s`` 0: chained, as on the lockstep clock -- each
+    step as soon as the peers' states and the reply of the last one are in -- and the steps'
+    wall time (the slowest agent's, per step) is the lockstep clock's floor."""
     from common.io.security import make_keystore
     from deploy.run.topology import plan
 
@@ -289,7 +308,8 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
                 procs[r] = subprocess.Popen([sys.executable, "-m", "deploy.bench.bare", "--raw", r, json.dumps(setup)],
                                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
             _start_when_linked(procs, RAW_LINK_TIMEOUT_S + 30)
-            limit = time.monotonic() + RAW_START_AFTER_S + (steps + warm_up) * period_s + 60
+            span = RAW_CHAIN_LIMIT_S if period_s == 0 else (steps + warm_up) * period_s
+            limit = time.monotonic() + RAW_START_AFTER_S + span + 60
             for r, p in procs.items():
                 try:
                     outs[r] = p.communicate(timeout=max(1.0, limit - time.monotonic()))[0]
@@ -315,10 +335,15 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
             "scheduling": got[roster.AGENTS[0]]["scheduling"],
             "p50_s": float(np.percentile(delays, 50)), "p99_s": float(np.percentile(delays, 99)),
             "agent_cpu_ms_per_step": float(np.median([got[a]["cpu_ms_per_step"] for a in roster.AGENTS])),
+            "wall_ms_per_step": 1e3 * max(got[a]["wall_s"] for a in roster.AGENTS) / (steps + warm_up),
             "late_steps": sum(got[a]["late_steps"] for a in roster.AGENTS),
             "field_queries": got[roster.FIELD]["queries"],
             "field_cpu_ms_per_query": got[roster.FIELD]["cpu_ms_per_query"],
-            "recorder_states": got[roster.RECORDER]["states"]}
+            "recorder_states": got[roster.RECORDER]["states"],
+            # states a peer (after the warm-up) or the recorder did not take, queries not answered
+            "messages_missing": (2 * len(roster.AGENTS) * steps - len(delays)
+                                 + 2 * len(roster.AGENTS) * (steps + warm_up) - got[roster.RECORDER]["states"]
+                                 - got[roster.FIELD]["queries"])}
 
 
 if __name__ == "__main__":

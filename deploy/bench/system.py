@@ -32,8 +32,11 @@ def _median_cpu(summary: dict) -> float:
 
 def run_lockstep(size: str = "full") -> dict:
     """The lockstep clock's speed: paper-field1 (500 s; 100 s ``quick``, 20 s ``smoke``) as real processes on
-    virtual time, against the in-process engine running the same scenario in the same benchmark;
-    the agents' CPU per step; and whether the two agree (they must, bit for bit)."""
+    virtual time, against the in-process engine running the same scenario in the same benchmark
+    and against bare Zenoh stepping the same chain (:func:`~deploy.bench.bare.raw_run` chained:
+    each step's states and field query as soon as the last step's are in, as many steps, just
+    before and just after the run); the agents' CPU per step; and whether the run and the
+    in-process engine agree (they must, bit for bit)."""
     from agents.inproc import run_inproc
     from common.io.trace import read_trace
     from deploy.run.launcher import Launcher, prepare
@@ -44,6 +47,8 @@ def run_lockstep(size: str = "full") -> dict:
     t0 = time.perf_counter()
     ref = run_inproc(with_overrides(scenario, {"run.duration": duration}))
     inproc_s = time.perf_counter() - t0
+    steps = int(round(duration / scenario.run.dt))
+    chains = [raw_run(0.0, steps)]
     with tempfile.TemporaryDirectory(prefix="triseek-bench-") as tmp:
         out = Path(tmp) / "lockstep"
         sc, path = prepare(scenario, out, {"run.clock": "lockstep", "run.duration": duration})
@@ -52,12 +57,23 @@ def run_lockstep(size: str = "full") -> dict:
         trace = read_trace(out / "trace.mcap")
         same = all(np.array_equal(np.array(st.position), ref.positions[k, i])
                    for i, r in enumerate(roster.AGENTS) for k, st in trace.states[r].items())
-    steps = int(round(duration / scenario.run.dt))
+    chains.append(raw_run(0.0, steps))
+    chain_s = steps * float(np.mean([c["wall_ms_per_step"] for c in chains])) / 1e3
+    chain_cpu = float(np.mean([c["agent_cpu_ms_per_step"] for c in chains]))
     wall = summary["lockstep"]["lockstep_wall_s"]
     return {
         "duration_s": duration, "steps": steps, "status": summary["status"],
         "lockstep_wall_s": wall, "lockstep_real_time_factor": duration / wall, "lockstep_steps_per_s": steps / wall,
         "inproc_wall_s": inproc_s, "inproc_steps_per_s": steps / inproc_s, "lockstep_over_inproc_time": wall / inproc_s,
+        # bare Zenoh's floor for the same chain of steps (the mean of the two skeleton runs)
+        "bare_chain_wall_s": chain_s, "bare_chain_wall_s_each": [steps * c["wall_ms_per_step"] / 1e3 for c in chains],
+        "bare_chain_over_inproc_time": chain_s / inproc_s, "lockstep_over_bare_chain_time": wall / chain_s,
+        "bare_chain_agent_cpu_ms_per_step": chain_cpu,
+        # steps whose peer states took longer than the chain's wait, and states or replies the
+        # skeleton's processes did not take: 0 and 0 in a chain that measured what it claims
+        "bare_chain_late_steps": sum(c["late_steps"] for c in chains),
+        "bare_chain_messages_missing": sum(c["messages_missing"] for c in chains),
+        "agent_step_over_bare_chain_cpu": _median_cpu(summary) / chain_cpu,
         "supersteps": summary["lockstep"]["supersteps"], "launch_to_alive_s": summary["launch_to_alive_s"],
         "agent_cpu_ms_per_step": summary["cpu_ms_per_step"],
         # the same CPU by thread group (sampled, so a little under the total): the Python main
