@@ -35,8 +35,8 @@ def run_lockstep(size: str = "full") -> dict:
     virtual time, against the in-process engine running the same scenario in the same benchmark
     and against bare Zenoh stepping the same chain (:func:`~deploy.bench.bare.raw_run` chained:
     each step's states and field query as soon as the last step's are in, as many steps, just
-    before and just after the run); the agents' CPU per step; and whether the run and the
-    in-process engine agree (they must, bit for bit)."""
+    before the run and, but for ``smoke``, just after it); the agents' CPU per step; and whether
+    the run and the in-process engine agree (they must, bit for bit)."""
     from agents.inproc import run_inproc
     from common.io.trace import read_trace
     from deploy.run.launcher import Launcher, prepare
@@ -57,7 +57,8 @@ def run_lockstep(size: str = "full") -> dict:
         trace = read_trace(out / "trace.mcap")
         same = all(np.array_equal(np.array(st.position), ref.positions[k, i])
                    for i, r in enumerate(roster.AGENTS) for k, st in trace.states[r].items())
-    chains.append(raw_run(0.0, steps))
+    if size != "smoke":  # (the smoke size: every figure once)
+        chains.append(raw_run(0.0, steps))
     chain_s = steps * float(np.mean([c["wall_ms_per_step"] for c in chains])) / 1e3
     chain_cpu = float(np.mean([c["agent_cpu_ms_per_step"] for c in chains]))
     wall = summary["lockstep"]["lockstep_wall_s"]
@@ -65,7 +66,7 @@ def run_lockstep(size: str = "full") -> dict:
         "duration_s": duration, "steps": steps, "status": summary["status"],
         "lockstep_wall_s": wall, "lockstep_real_time_factor": duration / wall, "lockstep_steps_per_s": steps / wall,
         "inproc_wall_s": inproc_s, "inproc_steps_per_s": steps / inproc_s, "lockstep_over_inproc_time": wall / inproc_s,
-        # bare Zenoh's floor for the same chain of steps (the mean of the two skeleton runs)
+        # bare Zenoh's floor for the same chain of steps (the mean of the skeleton runs)
         "bare_chain_wall_s": chain_s, "bare_chain_wall_s_each": [steps * c["wall_ms_per_step"] / 1e3 for c in chains],
         "bare_chain_over_inproc_time": chain_s / inproc_s, "lockstep_over_bare_chain_time": wall / chain_s,
         "bare_chain_agent_cpu_ms_per_step": chain_cpu,
