@@ -146,3 +146,5 @@ def test_every_bench_part_runs_and_reports_its_ratios(part):
         assert result["status"] == "ok" and result["bit_identical_to_inproc"] is True, result
         # the bare chain stepped as the run does: every state and reply taken, no step left waiting
         assert result["bare_chain_late_steps"] == 0 and result["bare_chain_messages_missing"] == 0, result
+    if part == "trace":  # the floor read the recorder's trace back: its raw messages and views
+        assert result["view_messages"] > 0, result

@@ -132,9 +132,10 @@ RAW_LINK_TIMEOUT_S = 60.0
 #: Wall seconds between the last process linked and the first step.
 RAW_START_AFTER_S = 0.5
 #: Chained (``period_s`` 0, as on the lockstep clock): wall seconds an agent waits for its peers'
-#: states of a step before it counts the step late and goes on, and the longest a whole chained
-#: skeleton run may take.
-RAW_CHAIN_WAIT_S, RAW_CHAIN_LIMIT_S = 10.0, 300.0
+#: states of a step, or for its query's reply, before it counts the step late and goes on.
+RAW_CHAIN_WAIT_S = 10.0
+#: Chained: the longest a whole skeleton run may take (wall s).
+RAW_CHAIN_LIMIT_S = 300.0
 
 
 def _raw_main(argv: list[str]) -> int:
@@ -217,16 +218,18 @@ def _raw_main(argv: list[str]) -> int:
     end = start + (RAW_CHAIN_LIMIT_S if chained else (steps + 2) * period + 3.0)
     if role == roster.FIELD:
         _idle_until(end, lambda: chained and served.n >= len(roster.AGENTS) * steps)
+        time.sleep(0.2 if chained else 0.0)  # the last replies on their way before the session closes
         out.update(queries=served.n, cpu_ms_per_query=served.ms_per_call())
     elif role == roster.RECORDER:
         _idle_until(end, lambda: chained and taken[0] >= len(roster.AGENTS) * steps)
         out.update(states=taken[0])
     else:
         start_mono = time.monotonic() + (start - time.time())
-        late = cpu0 = 0
+        late = cpu0 = replies = 0
+        wall0 = start_mono
         for k in range(steps):
             if k == warm:
-                cpu0 = time.process_time()
+                cpu0, wall0 = time.process_time(), time.monotonic()
             pause = start_mono + k * period - time.monotonic()
             if pause > 0:
                 time.sleep(pause)
@@ -235,19 +238,22 @@ def _raw_main(argv: list[str]) -> int:
             with cond:
                 on_time = cond.wait_for(lambda: held.get(k, 0) >= 2, wait)
             # late as an agent counts it: the step's states not all in, or its work not done, by
-            # its deadline (the next step's measurement may still come after it)
+            # its deadline (the next step's measurement may still come after it); chained, a
+            # step that waited for its states at all is counted, the warm-up's too
             overdue = not chained and time.monotonic() > start_mono + (k + 1) * period
-            late += int(k >= warm and (not on_time or overdue))
+            late += int((chained or k >= warm) and (not on_time or overdue))
             query = messages.encode(messages.FieldQuery(role, k + 1, 0.1 * (k + 1), (100.0, 100.0), time.time()))
             for r in session.get(keys.field_sample(run), payload=query, timeout=wait if chained else max(period, 0.1)):
                 if r.ok is not None:
                     r.ok.payload.to_bytes()
+                    replies += 1
                     break
         cpu_ms = 1e3 * (time.process_time() - cpu0) / (steps - warm)
-        wall_s = time.monotonic() - start_mono  # chained: the steps' wall time, the warm-up's included
+        wall_ms = 1e3 * (time.monotonic() - wall0) / (steps - warm)  # chained: a step's wall time, as the CPU's
         with cond:  # the peers' last states (a slow peer's are its slowest deliveries: kept)
             cond.wait_for(lambda: held.get(steps - 1, 0) >= 2, 2.0)
-            out.update(cpu_ms_per_step=cpu_ms, late_steps=late, delays=list(delays), wall_s=wall_s)
+            out.update(cpu_ms_per_step=cpu_ms, late_steps=late, delays=list(delays), replies=replies,
+                       wall_ms_per_step=wall_ms)
         # peers still taking our last state
         time.sleep(max(0.0, 0.2 if chained else start + (steps + 1) * period - time.time()))
     print(json.dumps(out), flush=True)
@@ -314,8 +320,9 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
                 try:
                     outs[r] = p.communicate(timeout=max(1.0, limit - time.monotonic()))[0]
                 except subprocess.TimeoutExpired:
+                    pace = "chained" if period_s == 0 else f"every {period_s:g} s"
                     raise RuntimeError(f"the bare skeleton run's {roster.process_name(r)} did not finish "
-                                       f"({steps + warm_up} steps every {period_s:g} s)") from None
+                                       f"({steps + warm_up} steps {pace})") from None
         finally:
             for p in procs.values():
                 if p.poll() is None:
@@ -331,19 +338,21 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
     delays = np.array([d for a in roster.AGENTS for d in got[a]["delays"]])
     if not len(delays) or got[roster.FIELD]["queries"] < 2:
         raise RuntimeError(f"the bare skeleton run delivered nothing: {got}")
-    return {"period_s": period_s, "secure": secure, "steps": steps, "samples": len(delays),
-            "scheduling": got[roster.AGENTS[0]]["scheduling"],
-            "p50_s": float(np.percentile(delays, 50)), "p99_s": float(np.percentile(delays, 99)),
-            "agent_cpu_ms_per_step": float(np.median([got[a]["cpu_ms_per_step"] for a in roster.AGENTS])),
-            "wall_ms_per_step": 1e3 * max(got[a]["wall_s"] for a in roster.AGENTS) / (steps + warm_up),
-            "late_steps": sum(got[a]["late_steps"] for a in roster.AGENTS),
-            "field_queries": got[roster.FIELD]["queries"],
-            "field_cpu_ms_per_query": got[roster.FIELD]["cpu_ms_per_query"],
-            "recorder_states": got[roster.RECORDER]["states"],
-            # states a peer (after the warm-up) or the recorder did not take, queries not answered
-            "messages_missing": (2 * len(roster.AGENTS) * steps - len(delays)
-                                 + 2 * len(roster.AGENTS) * (steps + warm_up) - got[roster.RECORDER]["states"]
-                                 - got[roster.FIELD]["queries"])}
+    out = {"period_s": period_s, "secure": secure, "steps": steps, "samples": len(delays),
+           "scheduling": got[roster.AGENTS[0]]["scheduling"],
+           "p50_s": float(np.percentile(delays, 50)), "p99_s": float(np.percentile(delays, 99)),
+           "agent_cpu_ms_per_step": float(np.median([got[a]["cpu_ms_per_step"] for a in roster.AGENTS])),
+           "late_steps": sum(got[a]["late_steps"] for a in roster.AGENTS),
+           "field_queries": got[roster.FIELD]["queries"],
+           "field_cpu_ms_per_query": got[roster.FIELD]["cpu_ms_per_query"],
+           "recorder_states": got[roster.RECORDER]["states"],
+           # states a peer (after the warm-up) or the recorder did not take, replies an agent did not get
+           "messages_missing": (2 * len(roster.AGENTS) * steps - len(delays)
+                                + len(roster.AGENTS) * (steps + warm_up) - got[roster.RECORDER]["states"]
+                                + len(roster.AGENTS) * (steps + warm_up) - sum(got[a]["replies"] for a in roster.AGENTS))}
+    if period_s == 0:  # chained: the slowest agent's wall time a step after the warm-up (paced, it is the period)
+        out["wall_ms_per_step"] = max(got[a]["wall_ms_per_step"] for a in roster.AGENTS)
+    return out
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ def run_trace(size: str = "full") -> dict:
 
     from common.theory import bound_of
     from common.io.trace import TraceWriter
+    from common.io.trace.writer import CHUNK_BYTES, DATA_CRCS
 
     scenario = load("paper-field1")
     scenario = with_overrides(scenario, {"run.duration": run_seconds(size, scenario.run.duration)})
@@ -82,9 +83,9 @@ def run_trace(size: str = "full") -> dict:
                     w.add_message(ch, ns, payload, ns)
                 w.finish()
 
-        def every_record():  # the writer alone, writing every message the recorder's trace holds
+        def every_record():  # the writer alone, as the recorder's is set, writing every message its trace holds
             with (tmp / "floor.mcap").open("wb") as f:
-                w = Writer(f, compression=CompressionType.NONE)
+                w = Writer(f, compression=CompressionType.NONE, chunk_size=CHUNK_BYTES, enable_data_crcs=DATA_CRCS)
                 w.start()
                 channels: dict[str, int] = {}
                 for key, payload, ns in held:
@@ -124,9 +125,9 @@ def run_trace(size: str = "full") -> dict:
         "recorder_over_mcap_time_ratio": rec_s / raw_s,
         # the part of it while the run goes on, beside the agents; the rest is the views, at the finish
         "recorder_during_run_over_mcap_time": statistics.median(during) / raw_s,
-        # the writer alone putting down every record of the recorder's trace (raw channels and
-        # views, already encoded) against the raw payloads alone: no recorder writing that trace
-        # can go below it
+        # the writer alone, with the recorder's chunk size and CRCs, putting down every record of
+        # the recorder's trace (raw channels and views, already encoded) against the raw payloads
+        # alone: no recorder writing that trace can go below it
         "view_messages": len(held) - n,
         "mcap_writer_floor_over_mcap_time": floor_s / raw_s,
         "recorder_over_floor_time": rec_s / floor_s,

@@ -13,6 +13,9 @@ from common.io.trace.format import (INVALID_SUFFIX, MESSAGE_ENCODING, NS_MAX, Tr
 #: Views built at the finish are written in batches of this many messages, each ending a chunk:
 #: the trace grows while they are built (the launcher waits on that), and a kill loses one batch.
 VIEW_BATCH = 4096
+#: The mcap writer's chunk size (bytes) and data CRCs, as every trace is written (see
+#: :class:`TraceWriter`; ``triseek bench trace`` times the writer's floor with them).
+CHUNK_BYTES, DATA_CRCS = 1 << 18, True
 
 
 class TraceWriter:
@@ -71,7 +74,7 @@ class TraceWriter:
         # Small chunks: a crash or a full disk loses at most the open chunk, which must stay small
         # even in a run fast enough to fill one before the recorder's first flush()
         # (docs/robustness.md).
-        self.writer = Writer(self.file, compression=CompressionType.NONE, chunk_size=1 << 18, enable_data_crcs=True)
+        self.writer = Writer(self.file, compression=CompressionType.NONE, chunk_size=CHUNK_BYTES, enable_data_crcs=DATA_CRCS)
         self.writer.start(profile="", library=f"triseek {version('triseek')}")
         self.run_id, self.scenario = run_id, scenario
         self.time_scale = float(time_scale if time_scale is not None else scenario.run.time_scale)
