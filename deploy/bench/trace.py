@@ -34,14 +34,29 @@ def _records(path: Path) -> list[tuple[str, bytes, int]]:
         return [(channel.topic, msg.data, msg.log_time) for _schema, channel, msg in messages]
 
 
+def _bare_write(path: Path, records, **options) -> None:
+    """``mcap``'s ``Writer`` alone (uncompressed, ``options`` its other settings) writing
+    ``records``, ``(topic, payload, log time ns)`` each, a channel per topic."""
+    from mcap.writer import CompressionType, Writer
+
+    with path.open("wb") as f:
+        w = Writer(f, compression=CompressionType.NONE, **options)
+        w.start()
+        channels: dict[str, int] = {}
+        for key, payload, ns in records:
+            ch = channels.get(key)
+            if ch is None:
+                ch = channels[key] = w.register_channel(key, "msgpack", 0)
+            w.add_message(ch, ns, payload, ns)
+        w.finish()
+
+
 def run_trace(size: str = "full") -> dict:
     """Recorder throughput (TraceWriter as the recorder uses it: each message decoded and written
     to its raw channel as it comes, the Foxglove views built from the file at the finish) against
     the mcap writer writing the same payloads directly; the writer's floor (the same writer putting
     down every message of the recorder's trace, views included, already encoded); and ``review
     --json`` on a 500 s paper-field1 trace."""
-    from mcap.writer import CompressionType, Writer
-
     from common.theory import bound_of
     from common.io.trace import TraceWriter
     from common.io.trace.writer import CHUNK_BYTES, DATA_CRCS
@@ -70,30 +85,11 @@ def run_trace(size: str = "full") -> dict:
             w.finish(bound)
             finishing.append(time.perf_counter() - t0)
 
-        def raw_mcap():
-            with (tmp / "raw.mcap").open("wb") as f:
-                w = Writer(f, compression=CompressionType.NONE)
-                w.start()
-                channels: dict[str, int] = {}
-                for key, payload, t in traffic:
-                    ch = channels.get(key)
-                    if ch is None:
-                        ch = channels[key] = w.register_channel(key, "msgpack", 0)
-                    ns = int(t * 1e9)
-                    w.add_message(ch, ns, payload, ns)
-                w.finish()
+        def raw_mcap():  # the baseline: the raw payloads alone, at mcap's default settings
+            _bare_write(tmp / "raw.mcap", ((key, payload, int(t * 1e9)) for key, payload, t in traffic))
 
         def every_record():  # the writer alone, as the recorder's is set, writing every message its trace holds
-            with (tmp / "floor.mcap").open("wb") as f:
-                w = Writer(f, compression=CompressionType.NONE, chunk_size=CHUNK_BYTES, enable_data_crcs=DATA_CRCS)
-                w.start()
-                channels: dict[str, int] = {}
-                for key, payload, ns in held:
-                    ch = channels.get(key)
-                    if ch is None:
-                        ch = channels[key] = w.register_channel(key, "msgpack", 0)
-                    w.add_message(ch, ns, payload, ns)
-                w.finish()
+            _bare_write(tmp / "floor.mcap", held, chunk_size=CHUNK_BYTES, enable_data_crcs=DATA_CRCS)
 
         # interleaved, so that both see the host in the same state; the baselines, each several
         # times shorter, after each of the recorder's
