@@ -239,7 +239,7 @@ def _raw_main(argv: list[str]) -> int:
                 on_time = cond.wait_for(lambda: held.get(k, 0) >= 2, wait)
             # late as an agent counts it: the step's states not all in, or its work not done, by
             # its deadline (the next step's measurement may still come after it); chained, a
-            # step that waited for its states at all is counted, the warm-up's too
+            # step whose states did not all come within the wait, the warm-up's too
             overdue = not chained and time.monotonic() > start_mono + (k + 1) * period
             late += int((chained or k >= warm) and (not on_time or overdue))
             query = messages.encode(messages.FieldQuery(role, k + 1, 0.1 * (k + 1), (100.0, 100.0), time.time()))
