@@ -136,6 +136,8 @@ RAW_START_AFTER_S = 0.5
 RAW_CHAIN_WAIT_S = 10.0
 #: Chained: the longest a whole skeleton run may take (wall s).
 RAW_CHAIN_LIMIT_S = 300.0
+#: Chained: how long (wall s) a process that is done stays up, its last messages on their way.
+RAW_CHAIN_LINGER_S = 0.2
 
 
 def _raw_main(argv: list[str]) -> int:
@@ -218,7 +220,8 @@ def _raw_main(argv: list[str]) -> int:
     end = start + (RAW_CHAIN_LIMIT_S if chained else (steps + 2) * period + 3.0)
     if role == roster.FIELD:
         _idle_until(end, lambda: chained and served.n >= len(roster.AGENTS) * steps)
-        time.sleep(0.2 if chained else 0.0)  # the last replies on their way before the session closes
+        if chained:
+            time.sleep(RAW_CHAIN_LINGER_S)
         out.update(queries=served.n, cpu_ms_per_query=served.ms_per_call())
     elif role == roster.RECORDER:
         _idle_until(end, lambda: chained and taken[0] >= len(roster.AGENTS) * steps)
@@ -255,7 +258,7 @@ def _raw_main(argv: list[str]) -> int:
             out.update(cpu_ms_per_step=cpu_ms, late_steps=late, delays=list(delays), replies=replies,
                        wall_ms_per_step=wall_ms)
         # peers still taking our last state
-        time.sleep(max(0.0, 0.2 if chained else start + (steps + 1) * period - time.time()))
+        time.sleep(RAW_CHAIN_LINGER_S if chained else max(0.0, start + (steps + 1) * period - time.time()))
     print(json.dumps(out), flush=True)
     for e in reversed(entities):
         e.undeclare()
@@ -338,6 +341,7 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
     delays = np.array([d for a in roster.AGENTS for d in got[a]["delays"]])
     if not len(delays) or got[roster.FIELD]["queries"] < 2:
         raise RuntimeError(f"the bare skeleton run delivered nothing: {got}")
+    sent = len(roster.AGENTS) * (steps + warm_up)  # states, and queries, each sent
     out = {"period_s": period_s, "secure": secure, "steps": steps, "samples": len(delays),
            "scheduling": got[roster.AGENTS[0]]["scheduling"],
            "p50_s": float(np.percentile(delays, 50)), "p99_s": float(np.percentile(delays, 99)),
@@ -347,9 +351,8 @@ def raw_run(period_s: float, steps: int = 1000, secure: bool = True, warm_up: in
            "field_cpu_ms_per_query": got[roster.FIELD]["cpu_ms_per_query"],
            "recorder_states": got[roster.RECORDER]["states"],
            # states a peer (after the warm-up) or the recorder did not take, replies an agent did not get
-           "messages_missing": (2 * len(roster.AGENTS) * steps - len(delays)
-                                + len(roster.AGENTS) * (steps + warm_up) - got[roster.RECORDER]["states"]
-                                + len(roster.AGENTS) * (steps + warm_up) - sum(got[a]["replies"] for a in roster.AGENTS))}
+           "messages_missing": (2 * len(roster.AGENTS) * steps - len(delays) + sent - got[roster.RECORDER]["states"]
+                                + sent - sum(got[a]["replies"] for a in roster.AGENTS))}
     if period_s == 0:  # chained: the slowest agent's wall time a step after the warm-up (paced, it is the period)
         out["wall_ms_per_step"] = max(got[a]["wall_ms_per_step"] for a in roster.AGENTS)
     return out

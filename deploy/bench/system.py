@@ -59,7 +59,8 @@ def run_lockstep(size: str = "full") -> dict:
                    for i, r in enumerate(roster.AGENTS) for k, st in trace.states[r].items())
     if size != "smoke":  # (the smoke size: every figure once)
         chains.append(raw_run(0.0, steps))
-    chain_s = steps * float(np.mean([c["wall_ms_per_step"] for c in chains])) / 1e3
+    chain_each = [steps * c["wall_ms_per_step"] / 1e3 for c in chains]
+    chain_s = float(np.mean(chain_each))
     chain_cpu = float(np.mean([c["agent_cpu_ms_per_step"] for c in chains]))
     wall = summary["lockstep"]["lockstep_wall_s"]
     return {
@@ -67,7 +68,7 @@ def run_lockstep(size: str = "full") -> dict:
         "lockstep_wall_s": wall, "lockstep_real_time_factor": duration / wall, "lockstep_steps_per_s": steps / wall,
         "inproc_wall_s": inproc_s, "inproc_steps_per_s": steps / inproc_s, "lockstep_over_inproc_time": wall / inproc_s,
         # bare Zenoh's floor for the same chain of steps (the mean of the skeleton runs)
-        "bare_chain_wall_s": chain_s, "bare_chain_wall_s_each": [steps * c["wall_ms_per_step"] / 1e3 for c in chains],
+        "bare_chain_wall_s": chain_s, "bare_chain_wall_s_each": chain_each,
         "bare_chain_over_inproc_time": chain_s / inproc_s, "lockstep_over_bare_chain_time": wall / chain_s,
         "bare_chain_agent_cpu_ms_per_step": chain_cpu,
         # steps whose peer states took longer than the chain's wait, and states or replies the

@@ -13,9 +13,11 @@ from common.io.trace.format import (INVALID_SUFFIX, MESSAGE_ENCODING, NS_MAX, Tr
 #: Views built at the finish are written in batches of this many messages, each ending a chunk:
 #: the trace grows while they are built (the launcher waits on that), and a kill loses one batch.
 VIEW_BATCH = 4096
-#: The mcap writer's chunk size (bytes) and data CRCs, as every trace is written (see
-#: :class:`TraceWriter`; ``triseek bench trace`` times the writer's floor with them).
-CHUNK_BYTES, DATA_CRCS = 1 << 18, True
+#: The mcap writer's chunk size (bytes), as every trace is written (see :class:`TraceWriter`;
+#: ``triseek bench trace`` times the writer's floor with it and :data:`DATA_CRCS`).
+CHUNK_BYTES = 1 << 18
+#: Whether the writer puts a CRC on the data section (see :class:`TraceWriter`).
+DATA_CRCS = True
 
 
 class TraceWriter:
