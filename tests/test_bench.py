@@ -72,6 +72,7 @@ REPORTED = {
               "mcap_writer_floor_over_mcap_time", "recorder_over_floor_time"),
     "lockstep": ("lockstep_over_inproc_time", "inproc_wall_s", "agent_step_over_round_trip_cpu",
                  "bare_chain_over_inproc_time", "lockstep_over_bare_chain_time", "agent_step_over_bare_chain_cpu",
+                 "field_query_over_bare_chain_cpu", "bare_chain_field_cpu_ms_per_query",
                  "raw_pingpong_cpu_ms_per_round_trip", "field_query_over_raw_queryable_cpu", "raw_query_cpu_ms_queryable"),
     "zenoh": ("agent_cpu_over_raw_run", "field_cpu_over_raw_run", "state_over_raw_run_p50", "raw_pingpong_one_way_p50_s"),
     "security": ("lockstep_wall_s_secure_over_insecure", "wall_agent_cpu_ms_per_step_secure_over_insecure"),

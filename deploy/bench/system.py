@@ -62,6 +62,7 @@ def run_lockstep(size: str = "full") -> dict:
     chain_each = [steps * c["wall_ms_per_step"] / 1e3 for c in chains]
     chain_s = float(np.mean(chain_each))
     chain_cpu = float(np.mean([c["agent_cpu_ms_per_step"] for c in chains]))
+    chain_field_cpu = float(np.mean([c["field_cpu_ms_per_query"] for c in chains]))
     wall = summary["lockstep"]["lockstep_wall_s"]
     return {
         "duration_s": duration, "steps": steps, "status": summary["status"],
@@ -76,6 +77,10 @@ def run_lockstep(size: str = "full") -> dict:
         "bare_chain_late_steps": sum(c["late_steps"] for c in chains),
         "bare_chain_messages_missing": sum(c["messages_missing"] for c in chains),
         "agent_step_over_bare_chain_cpu": _median_cpu(summary) / chain_cpu,
+        # the chain's bare field service: the run's TLS, mesh, scheduling and three queriers at
+        # once, which the ping-pong queryable below (plain TCP, one querier) has not
+        "bare_chain_field_cpu_ms_per_query": chain_field_cpu,
+        "field_query_over_bare_chain_cpu": (summary["field_cpu_ms_per_query"] or math.nan) / chain_field_cpu,
         "supersteps": summary["lockstep"]["supersteps"], "launch_to_alive_s": summary["launch_to_alive_s"],
         "agent_cpu_ms_per_step": summary["cpu_ms_per_step"],
         # the same CPU by thread group (sampled, so a little under the total): the Python main
