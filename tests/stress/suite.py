@@ -2,12 +2,15 @@
 no bytecode of our packages (as a fresh clone has none), beside H CPU hogs, with the host
 measured beside each run -- the suite's wall time is only comparable between hosts of one speed.
 
-Per run, one line: exit code, wall seconds, the share of both cores busy (``/proc/stat``), the
-load average, pytest's last line, and the host's speed before and after: the CPU seconds a
-fixed pure-Python loop takes (``loop``) and the CPU of a small call right after a 3 ms sleep
-(``woken``, :func:`deploy.bench.host.wake_penalty`; the suite's processes mostly run just
-woken, and on this project's 2-core VM that cost has been seen to vary by more than two times
-within an hour, with no steal time shown). The median of the wall times is printed at the end
+Per run, one line: exit code, wall seconds, the CPU seconds of the command and its waited-for
+children, the share of both cores busy (``/proc/stat``), the load average, pytest's last line,
+and the host's speed before and after: the CPU seconds a fixed pure-Python loop takes
+(``loop``), the CPU of a fresh interpreter importing numpy and zenoh (``start``: the suite is
+mostly processes starting and stepping, and that cost has moved threefold while the loop did
+not), and the CPU of a small call right after a 3 ms sleep (``woken``,
+:func:`deploy.bench.host.wake_penalty`; the suite's processes mostly run just woken, and on this
+project's 2-core VM that cost has been seen to vary by more than two times within an hour, with
+no steal time shown). The median of the wall times is printed at the end
 (docs/testing.md, *Measurements*); each run's whole pytest output is kept in
 ``runs/suite/run-N-hogsH.log``.
 """
@@ -15,7 +18,9 @@ within an hour, with no steal time shown). The median of the wall times is print
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import resource
 import shutil
 import statistics
 import subprocess
@@ -26,6 +31,7 @@ from tests.conftest import PACKAGES, ROOT, readme_commands
 
 HOG = "while True: pass"
 LOOP = "import time\nt = time.process_time()\nfor _ in range(30_000_000): pass\nprint(time.process_time() - t)"
+START = "import numpy, zenoh"
 
 
 def readme_command() -> list[str]:
@@ -37,10 +43,29 @@ def host_loop_s() -> float:
     return float(subprocess.run([sys.executable, "-c", LOOP], capture_output=True, text=True, check=True).stdout)
 
 
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def host_start_s(repeats: int = 5) -> float:
+    """The median CPU seconds of a fresh interpreter importing what every run's process imports
+    first: the start that a suite repeats some 460 times, and that follows the host's memory and
+    caches where the loop does not (0.6 s loops beside 0.15-0.2 s starts: docs/testing.md)."""
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    costs = []
+    for _ in range(repeats):
+        c0 = _children_cpu()
+        subprocess.run([sys.executable, "-c", START], check=True, env=env)
+        costs.append(_children_cpu() - c0)
+    return statistics.median(costs)
+
+
 def host() -> str:
     from deploy.bench.host import wake_penalty
 
-    return f"loop {host_loop_s():.2f} s, woken {wake_penalty(300)['python']['after_3ms_us']:.1f} us"
+    return (f"loop {host_loop_s():.2f} s, start {host_start_s():.3f} s, "
+            f"woken {wake_penalty(300)['python']['after_3ms_us']:.1f} us")
 
 
 def _busy() -> tuple[int, int]:
@@ -63,9 +88,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             b0, t0 = _busy()
             load0 = open("/proc/loadavg").read().split()[0]
-            w0 = time.monotonic()
+            w0, c0 = time.monotonic(), _children_cpu()
             run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-            wall = time.monotonic() - w0
+            wall, cpu = time.monotonic() - w0, _children_cpu() - c0
             b1, t1 = _busy()
         finally:
             for h in hogs:
@@ -77,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         log.parent.mkdir(parents=True, exist_ok=True)
         log.write_text(run.stdout + run.stderr)
         last = (run.stdout.strip().splitlines() or [""])[-1]
-        print(f"run {i}: rc {run.returncode}, wall {wall:.1f} s, busy {100 * (b1 - b0) / max(1, t1 - t0):.0f} %, "
+        print(f"run {i}: rc {run.returncode}, wall {wall:.1f} s, cpu {cpu:.0f} s, busy {100 * (b1 - b0) / max(1, t1 - t0):.0f} %, "
               f"load {load0} -> {open('/proc/loadavg').read().split()[0]}, hogs {args.hogs}, "
               f"host {before} -> {after}: {re.sub(r'=+', '', last).strip()}", flush=True)
         if run.returncode != 0:
