@@ -48,13 +48,14 @@ def test_the_shipped_sweep_loads_and_has_the_issue_grid():
     (("[run]", "[run]\nspeed = 2"), "run"),
     (("base = \"paper-field1\"", "base = \"nowhere\""), ""),
 ])
-def test_bad_sweep_files_name_the_key(tmp_path, change, key):
+def test_bad_sweep_files_name_the_key(tmp_path, capsys, change, key):
     path = _write(tmp_path, GOOD.replace(*change))
     with pytest.raises(ScenarioError) as err:
         load_sweep(path)
     assert key in str(err.value)
-    out = subprocess.run(TRISEEK + ["sweep", str(path)], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and out.stderr.startswith("triseek: ") and key in out.stderr
+    # the command, in this process (a refusal that failed would run the 30 s sweep here: bounded)
+    code, _out, stderr = triseek_main(capsys, "sweep", str(path), "--out", str(tmp_path / "out"))
+    assert code == 2 and stderr.startswith("triseek: ") and key in stderr and len(stderr.splitlines()) == 1
 
 
 def test_a_small_sweep_end_to_end(tmp_path, capsys):
@@ -296,13 +297,13 @@ def test_compare_pairs_cells_by_seed_and_says_when_the_interval_excludes_zero():
     assert not unpaired[5.0]["paired"] and unpaired[5.0]["excludes_zero"] and not unpaired[0.0]["excludes_zero"]
 
 
-def test_sweep_stats_reads_the_committed_results(tmp_path):
+def test_sweep_stats_reads_the_committed_results(tmp_path, capsys):
     path = ROOT / "deploy" / "sweeps" / "delay-loss-results" / "results.json"
     committed = json.loads(path.read_text())
-    out = subprocess.run(TRISEEK + ["sweep-stats", str(path), "--compare", "network.estimator=latest,aligned", "--json",
-                                    "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    got = json.loads(out.stdout)
+    code, stdout, stderr = triseek_main(capsys, "sweep-stats", str(path), "--compare", "network.estimator=latest,aligned",
+                                        "--json", "--out", str(tmp_path))
+    assert code == 0, stderr
+    got = json.loads(stdout)
     assert len(got["cells"]) == 2 * 5 * 5 and all(c["n"] == 3 for c in got["cells"])
     for c in got["cells"]:
         runs = [r for r in committed["results"] if (r["delay"], r["loss"], r["estimator"]) == (c["delay"], c["loss"], c["estimator"])]
@@ -312,9 +313,8 @@ def test_sweep_stats_reads_the_committed_results(tmp_path):
     assert (tmp_path / "cells.csv").read_text().splitlines()[0].startswith("delay,loss,estimator,n,")
     assert (tmp_path / "final_error_bands.png").stat().st_size > 500
     for bad, key in (("gains.k9=1,2", "gains.k9"), ("estimator=latest,newest", "newest"), ("estimator", "AXIS=A,B")):
-        r = subprocess.run(TRISEEK + ["sweep-stats", str(path), "--compare", bad], cwd=ROOT, capture_output=True,
-                           text=True, timeout=60)
-        assert r.returncode == 2 and str(path) in r.stderr and key in r.stderr, r.stderr
+        code, _out, stderr = triseek_main(capsys, "sweep-stats", str(path), "--compare", bad)
+        assert code == 2 and str(path) in stderr and key in stderr and len(stderr.splitlines()) == 1, stderr
 
 
 def test_points_of_many_axes_get_distinct_run_ids_within_the_limit(tmp_path):

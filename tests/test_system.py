@@ -24,7 +24,7 @@ from common.scenario import load_scenario, parse_scenario, to_toml
 from common.io.trace import TraceError, read_trace
 from common.io.judge import VERDICT_FIELDS
 from common.io.review import review
-from tests.conftest import CPU_GROUP, ROOT, TRISEEK, triseek_run
+from tests.conftest import CPU_GROUP, ROOT, TRISEEK, triseek_main, triseek_run
 from tests.zenoh_util import kill_run, still_running, wait_for
 
 SUMMARY_KEYS = {"scenario", "run_id", "trace", "final_error_m", "ideal_final_error_m", "steps",
@@ -208,15 +208,14 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
 
 
 @pytest.mark.xdist_group(CPU_GROUP)
-def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its_trace(tmp_path):
+def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its_trace(tmp_path, capsys):
     out = tmp_path / "run"
     code, stdout, stderr = _run(out, "paper-field1", "--duration", "20", "--time-scale", "5", "--clock", "wall")
     assert code == 0, stdout + stderr
     summary = json.loads(stdout)
-    rev = subprocess.run(TRISEEK + ["review", str(out / "trace.mcap"), "--json"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120)
-    assert rev.returncode == 0, rev.stderr
-    res = json.loads(rev.stdout)
+    code, stdout, stderr = triseek_main(capsys, "review", str(out / "trace.mcap"), "--json")
+    assert code == 0, stderr
+    res = json.loads(stdout)
     # (two norms of the same vector, computed as a row of an array and alone: equal to 1 ulp)
     assert res["final_error_m"] == pytest.approx(summary["final_error_m"], rel=1e-12)
     assert res["final_step"] == summary["steps"] == 200
@@ -286,7 +285,7 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
 
 
 @pytest.mark.xdist_group(CPU_GROUP)
-def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_completes(tmp_path):
+def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_completes(tmp_path, capsys):
     out = tmp_path / "run"
     ts = 10.0
     proc = _start_background(out, "paper-field1", "--duration", "300", "--time-scale", str(ts), "--clock", "wall")
@@ -303,10 +302,9 @@ def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_compl
     finally:
         kill_run(proc, out)
     trace = out / "trace.mcap"
-    rev = subprocess.run(TRISEEK + ["review", str(trace), "--json"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=120)
-    assert rev.returncode == 0, rev.stderr
-    res = json.loads(rev.stdout)
+    code, stdout, stderr = triseek_main(capsys, "review", str(trace), "--json")
+    assert code == 0, stderr
+    res = json.loads(stdout)
     assert res["truncated"] is True and res["status"] == "failed" and res["reasons"][0].startswith("trace truncated")
     summary = json.loads((out / "summary.json").read_text())
     assert {k: res[k] for k in VERDICT_FIELDS} == {k: summary[k] for k in VERDICT_FIELDS}  # one judge
@@ -330,10 +328,9 @@ def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_compl
     last_sim = res["final_step"] * 0.1
     assert sim_at_kill - last_sim <= (1.0 + 0.5) * ts, (sim_at_kill, last_sim)  # 1 s flush + 0.5 s slack
 
-    rec = subprocess.run(TRISEEK + ["trace", "recover", str(trace), "--in-place", "--json"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120)
-    assert rec.returncode == 0, rec.stderr
-    assert json.loads(rec.stdout)["complete"] is True
+    code, stdout, stderr = triseek_main(capsys, "trace", "recover", str(trace), "--in-place", "--json")
+    assert code == 0, stderr
+    assert json.loads(stdout)["complete"] is True
     from mcap.reader import make_reader
 
     with trace.open("rb") as f:
