@@ -27,7 +27,7 @@ from common import keys, messages, roster
 from common.io.clock import VirtualClock
 from common.io.netem import FaultyTransport, LinkLayer
 from common.io.judge import Verdict, judge
-from common.io.trace import Collector, TraceWriter
+from common.io.trace import Collector, TraceContents, TraceWriter
 from common.io.transport import InMemoryBus, InMemoryTransport
 from common.process_faults import CRASH, Mailbox, ProcessEvent
 from common.scenario import Scenario
@@ -43,6 +43,7 @@ class InprocRun:
     positions: np.ndarray  # (N + 1, 3, 2): agent positions at each step's measurement (NaN: none)
     final_error_m: float
     verdict: Verdict  # the one judge's, of what the run published (common.io.judge)
+    record: TraceContents  # what the run published, as read_trace reads the trace of it
 
     @property
     def status(self) -> str:
@@ -119,7 +120,8 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
     -------
     InprocRun
         The agents, their positions ``(N + 1, 3, 2)`` m at each step, the leader's final
-        distance from the source (m) and the run's status.
+        distance from the source (m), the run's verdict and its record (what a trace of it
+        holds, without writing one).
     """
     clock = VirtualClock()
     world = World(scenario, clock)
@@ -169,7 +171,8 @@ def run_inproc(scenario: Scenario, run_id: str = "inproc", trace: Path | None = 
         for k, x, y in agent.trajectory:
             positions[k, agent.id] = (x, y)
     error = float(np.linalg.norm(agents[0][0].position - scenario.source))  # where the leader ended
-    return InprocRun([a for a, _ in agents], positions, error, judge(record.contents, scenario, ideal=False))
+    contents = record.contents
+    return InprocRun([a for a, _ in agents], positions, error, judge(contents, scenario, ideal=False), contents)
 
 
 def planned_misses(scenario: Scenario) -> int:

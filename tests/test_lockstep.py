@@ -46,14 +46,20 @@ def _delivered(trace):
     return {r: {(row.sender, row.seq) for row in rows} for r, rows in trace.received.items()}
 
 
-def _assert_same_as_inproc(out, tmp_path, summary=None):
+def _assert_same_as_inproc(out, tmp_path, summary=None, inproc_trace=False):
     """Positions, delivered sets and the agents' counts of the run in ``out`` equal the in-process
-    run's; with ``summary`` (what ``triseek run`` printed), one judge: the verdict of its trace
-    (what ``triseek review`` gives) is the summary's, field by field."""
+    run's (its record; with ``inproc_trace``, read back from the trace it writes); with
+    ``summary`` (what ``triseek run`` printed), one judge: the verdict of its trace (what
+    ``triseek review`` gives) is the summary's, field by field."""
     scenario = load_scenario(out / "scenario.toml")
-    inproc_trace = tmp_path / f"{out.name}-inproc.mcap"
-    run = run_inproc(scenario, trace=inproc_trace)
-    dist, ref = read_trace(out / "trace.mcap"), read_trace(inproc_trace)
+    if inproc_trace:
+        path = tmp_path / f"{out.name}-inproc.mcap"
+        run = run_inproc(scenario, trace=path)
+        ref = read_trace(path)
+    else:
+        run = run_inproc(scenario)
+        ref = run.record
+    dist = read_trace(out / "trace.mcap")
     steps = run.positions.shape[0] - 1
     np.testing.assert_array_equal(_positions(dist, steps), run.positions)  # bit for bit, NaN where none
     assert _delivered(dist) == _delivered(ref)
@@ -152,7 +158,8 @@ def test_a_lockstep_run_with_crash_and_pauses_equals_the_inproc_run(tmp_path, fi
     # around the faults, where no agent publishes ahead
     assert 0 < summary["lockstep"]["early_ticks"] < summary["lockstep"]["instants"], summary["lockstep"]
     assert summary["lockstep"]["free_instants"] == 0, summary["lockstep"]  # a field link faulted: never on their own
-    _assert_same_as_inproc(out, tmp_path, summary)
+    # the richest run: the in-process trace file, read back, equals the distributed one too
+    _assert_same_as_inproc(out, tmp_path, summary, inproc_trace=True)
 
 
 def test_faults_at_one_instant_are_applied_in_the_schedules_order_in_both_worlds(tmp_path, field1_doc):
