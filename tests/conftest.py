@@ -67,7 +67,9 @@ def promptly():
 def triseek_main(capsys, *args: str) -> tuple[int, str, str]:
     """``deploy.cli.main(ARGS)`` in this process: its exit code (argparse's ``SystemExit``
     included), stdout and stderr. A warning it raised counts as a stderr line, as a real
-    process would print it; an exception it raises fails the test, as a traceback would."""
+    process would print it; an exception it raises fails the test, as a traceback would.
+    ``capsys`` may be pytest's ``capfd`` instead: then what native code (Zenoh's) writes to
+    the file descriptors is in the output too, as a real process's would be."""
     import warnings
 
     from deploy.cli import main

@@ -187,3 +187,26 @@ def test_a_velocity_beyond_reach_is_implausible(short):
     a.on_message(keys.state("t", 0), messages.encode(messages.State("0", 1, 1, 0.1, (0.0, 0.0), 1.0, None, 0.0,
                                                                     (1e300, 0.0))))
     assert a.stats.implausible == 1 and not a.history[0]
+
+
+def test_the_record_is_what_the_runs_trace_holds(tmp_path, field1_doc):
+    """``InprocRun.record`` (what the lockstep comparisons take) is what ``read_trace`` reads
+    back from the trace the same run writes: states, receipts, step rows, diags and counts."""
+    from common.io.trace import read_trace
+
+    doc = copy.deepcopy(field1_doc)
+    doc["run"]["duration"] = 20.0
+    doc["faults"] = {"links": [{"from": "1", "to": "0", "delay": 0.3, "jitter": 0.1, "loss": 0.3, "duplicate": 0.1},
+                               {"from": "2", "to": "field", "delay": 0.05, "loss": 0.2}],
+                     "processes": [{"role": "2", "action": "crash", "at": 15.0}]}
+    path = tmp_path / "t.mcap"
+    run = run_inproc(parse_scenario(doc, "record.toml"), trace=path)
+    rec, back = run.record, read_trace(path)
+    assert set(rec.states) == set(back.states) == set(roster.AGENTS)
+    for r in roster.AGENTS:
+        assert {k: s.position for k, s in rec.states[r].items()} == {k: s.position for k, s in back.states[r].items()}
+        assert len(rec.steps[r]) == len(back.steps[r]) > 0
+    assert {r: sorted((row.sender, row.seq) for row in rows) for r, rows in rec.received.items()} == \
+        {r: sorted((row.sender, row.seq) for row in rows) for r, rows in back.received.items()}
+    assert rec.diags == back.diags and rec.service_diags == back.service_diags and set(rec.diags) == {"0", "1"}
+    assert dict(rec.counts) == {topic: back.counts[topic] for topic in rec.counts}

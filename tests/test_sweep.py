@@ -46,15 +46,15 @@ def test_the_shipped_sweep_loads_and_has_the_issue_grid():
     (("estimators = [\"latest\", \"aligned\"]", "estimators = [\"newest\"]"), "estimators"),
     (("jitter_fraction = 0.1", "jitter = 0.1"), "links.jitter"),
     (("[run]", "[run]\nspeed = 2"), "run"),
-    (("base = \"paper-field1\"", "base = \"nowhere\""), ""),
+    (("base = \"paper-field1\"", "base = \"nowhere\""), "nowhere"),
 ])
-def test_bad_sweep_files_name_the_key(tmp_path, capsys, change, key):
+def test_bad_sweep_files_name_the_key(tmp_path, capfd, change, key):
     path = _write(tmp_path, GOOD.replace(*change))
     with pytest.raises(ScenarioError) as err:
         load_sweep(path)
     assert key in str(err.value)
     # the command, in this process (a refusal that failed would run the 30 s sweep here: bounded)
-    code, _out, stderr = triseek_main(capsys, "sweep", str(path), "--out", str(tmp_path / "out"))
+    code, _out, stderr = triseek_main(capfd, "sweep", str(path), "--out", str(tmp_path / "out"))
     assert code == 2 and stderr.startswith("triseek: ") and key in stderr and len(stderr.splitlines()) == 1
 
 
@@ -297,10 +297,10 @@ def test_compare_pairs_cells_by_seed_and_says_when_the_interval_excludes_zero():
     assert not unpaired[5.0]["paired"] and unpaired[5.0]["excludes_zero"] and not unpaired[0.0]["excludes_zero"]
 
 
-def test_sweep_stats_reads_the_committed_results(tmp_path, capsys):
+def test_sweep_stats_reads_the_committed_results(tmp_path, capfd):
     path = ROOT / "deploy" / "sweeps" / "delay-loss-results" / "results.json"
     committed = json.loads(path.read_text())
-    code, stdout, stderr = triseek_main(capsys, "sweep-stats", str(path), "--compare", "network.estimator=latest,aligned",
+    code, stdout, stderr = triseek_main(capfd, "sweep-stats", str(path), "--compare", "network.estimator=latest,aligned",
                                         "--json", "--out", str(tmp_path))
     assert code == 0, stderr
     got = json.loads(stdout)
@@ -313,7 +313,7 @@ def test_sweep_stats_reads_the_committed_results(tmp_path, capsys):
     assert (tmp_path / "cells.csv").read_text().splitlines()[0].startswith("delay,loss,estimator,n,")
     assert (tmp_path / "final_error_bands.png").stat().st_size > 500
     for bad, key in (("gains.k9=1,2", "gains.k9"), ("estimator=latest,newest", "newest"), ("estimator", "AXIS=A,B")):
-        code, _out, stderr = triseek_main(capsys, "sweep-stats", str(path), "--compare", bad)
+        code, _out, stderr = triseek_main(capfd, "sweep-stats", str(path), "--compare", bad)
         assert code == 2 and str(path) in stderr and key in stderr and len(stderr.splitlines()) == 1, stderr
 
 

@@ -208,12 +208,12 @@ def test_processes_started_by_hand_with_a_router_as_on_several_hosts(tmp_path):
 
 
 @pytest.mark.xdist_group(CPU_GROUP)
-def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its_trace(tmp_path, capsys):
+def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its_trace(tmp_path, capfd):
     out = tmp_path / "run"
     code, stdout, stderr = _run(out, "paper-field1", "--duration", "20", "--time-scale", "5", "--clock", "wall")
     assert code == 0, stdout + stderr
     summary = json.loads(stdout)
-    code, stdout, stderr = triseek_main(capsys, "review", str(out / "trace.mcap"), "--json")
+    code, stdout, stderr = triseek_main(capfd, "review", str(out / "trace.mcap"), "--json")
     assert code == 0, stderr
     res = json.loads(stdout)
     # (two norms of the same vector, computed as a row of an array and alone: equal to 1 ulp)
@@ -285,7 +285,7 @@ def test_review_of_a_distributed_run_agrees_with_its_summary_and_reruns_from_its
 
 
 @pytest.mark.xdist_group(CPU_GROUP)
-def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_completes(tmp_path, capsys):
+def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_completes(tmp_path, capfd):
     out = tmp_path / "run"
     ts = 10.0
     proc = _start_background(out, "paper-field1", "--duration", "300", "--time-scale", str(ts), "--clock", "wall")
@@ -302,7 +302,7 @@ def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_compl
     finally:
         kill_run(proc, out)
     trace = out / "trace.mcap"
-    code, stdout, stderr = triseek_main(capsys, "review", str(trace), "--json")
+    code, stdout, stderr = triseek_main(capfd, "review", str(trace), "--json")
     assert code == 0, stderr
     res = json.loads(stdout)
     assert res["truncated"] is True and res["status"] == "failed" and res["reasons"][0].startswith("trace truncated")
@@ -328,7 +328,7 @@ def test_a_recorder_killed_mid_run_leaves_a_trace_review_reads_and_recover_compl
     last_sim = res["final_step"] * 0.1
     assert sim_at_kill - last_sim <= (1.0 + 0.5) * ts, (sim_at_kill, last_sim)  # 1 s flush + 0.5 s slack
 
-    code, stdout, stderr = triseek_main(capsys, "trace", "recover", str(trace), "--in-place", "--json")
+    code, stdout, stderr = triseek_main(capfd, "trace", "recover", str(trace), "--in-place", "--json")
     assert code == 0, stderr
     assert json.loads(stdout)["complete"] is True
     from mcap.reader import make_reader

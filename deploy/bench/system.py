@@ -78,7 +78,8 @@ def run_lockstep(size: str = "full") -> dict:
         "bare_chain_messages_missing": sum(c["messages_missing"] for c in chains),
         "agent_step_over_bare_chain_cpu": _median_cpu(summary) / chain_cpu,
         # the chain's bare field service: the run's TLS, mesh, scheduling and three queriers at
-        # once, which the ping-pong queryable below (plain TCP, one querier) has not
+        # once, which the ping-pong queryable below (plain TCP, one querier) has not (`bench
+        # zenoh`'s field_cpu_over_raw_run is the same comparison for paced wall-clock runs)
         "bare_chain_field_cpu_ms_per_query": chain_field_cpu,
         "field_query_over_bare_chain_cpu": (summary["field_cpu_ms_per_query"] or math.nan) / chain_field_cpu,
         "supersteps": summary["lockstep"]["supersteps"], "launch_to_alive_s": summary["launch_to_alive_s"],

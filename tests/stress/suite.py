@@ -6,8 +6,8 @@ Per run, one line: exit code, wall seconds, the CPU seconds of the command and i
 children, the share of both cores busy (``/proc/stat``), the load average, pytest's last line,
 and the host's speed before and after: the CPU seconds a fixed pure-Python loop takes
 (``loop``), the CPU of a fresh interpreter importing numpy and zenoh (``start``: the suite is
-mostly processes starting and stepping, and that cost has moved threefold while the loop did
-not), and the CPU of a small call right after a 3 ms sleep (``woken``,
+mostly processes starting and stepping, and that cost has moved while the loop did not), and
+the CPU of a small call right after a 3 ms sleep (``woken``,
 :func:`deploy.bench.host.wake_penalty`; the suite's processes mostly run just woken, and on this
 project's 2-core VM that cost has been seen to vary by more than two times within an hour, with
 no steal time shown). The median of the wall times is printed at the end
@@ -48,15 +48,15 @@ def _children_cpu() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def host_start_s(repeats: int = 5) -> float:
+def host_start_s(repeats: int = 5) -> float | None:
     """The median CPU seconds of a fresh interpreter importing what every run's process imports
-    first: the start that a suite repeats some 460 times, and that follows the host's memory and
-    caches where the loop does not (0.6 s loops beside 0.15-0.2 s starts: docs/testing.md)."""
+    first, the start a suite repeats in each of its processes; ``None`` if one failed."""
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     costs = []
     for _ in range(repeats):
         c0 = _children_cpu()
-        subprocess.run([sys.executable, "-c", START], check=True, env=env)
+        if subprocess.run([sys.executable, "-c", START], env=env).returncode != 0:
+            return None
         costs.append(_children_cpu() - c0)
     return statistics.median(costs)
 
@@ -64,7 +64,8 @@ def host_start_s(repeats: int = 5) -> float:
 def host() -> str:
     from deploy.bench.host import wake_penalty
 
-    return (f"loop {host_loop_s():.2f} s, start {host_start_s():.3f} s, "
+    start = host_start_s()
+    return (f"loop {host_loop_s():.2f} s, start {'?' if start is None else f'{start:.3f}'} s, "
             f"woken {wake_penalty(300)['python']['after_3ms_us']:.1f} us")
 
 
