@@ -64,24 +64,24 @@ def promptly():
         os.sched_setscheduler(0, before[0], before[1])
 
 
-def triseek_main(capsys, *args: str) -> tuple[int, str, str]:
+def triseek_main(capture, *args: str) -> tuple[int, str, str]:
     """``deploy.cli.main(ARGS)`` in this process: its exit code (argparse's ``SystemExit``
     included), stdout and stderr. A warning it raised counts as a stderr line, as a real
     process would print it; an exception it raises fails the test, as a traceback would.
-    ``capsys`` may be pytest's ``capfd`` instead: then what native code (Zenoh's) writes to
-    the file descriptors is in the output too, as a real process's would be."""
+    ``capture`` is pytest's ``capsys``, or ``capfd``: then what native code (Zenoh's) writes
+    to the file descriptors is in the output too, as a real process's would be."""
     import warnings
 
     from deploy.cli import main
 
-    capsys.readouterr()
+    capture.readouterr()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             code = main(list(args))
         except SystemExit as exc:
             code = exc.code if isinstance(exc.code, int) else 2
-    out, err = capsys.readouterr()
+    out, err = capture.readouterr()
     err += "".join(f"{w.category.__name__}: {w.message}\n" for w in caught)
     return code, out, err
 

@@ -45,7 +45,7 @@ from tests.zenoh_util import kill_run, still_running, wait_for
 #: a killed recorder has left a chunk with messages in it. The stopped recorder's agents step on
 #: through its stop, so its run is long enough to outlast the stop at the host's fastest.
 KILLED_DURATION, STOPPED_DURATION, ACT_AFTER_S = 1000.0, 100.0, 0.3
-DT = 0.1  # paper-field1's step (s)
+DT = load_scenario(ROOT / "deploy" / "scenarios" / "paper-field1.toml").run.dt  # its step (s)
 #: A stopped launcher (the lockstep coordinator) holds up only agents that need its answer: a
 #: fault-free run's agents go up to FREE_SPAN_INSTANTS instants on their own, so its run is three
 #: of those long, and a stop landing in the first two keeps them from the end.

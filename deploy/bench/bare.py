@@ -219,12 +219,12 @@ def _raw_main(argv: list[str]) -> int:
     # the agents' last step, their last query and a margin; chained, until all of it is in
     end = start + (RAW_CHAIN_LIMIT_S if chained else (steps + 2) * period + 3.0)
     if role == roster.FIELD:
-        _idle_until(end, lambda: chained and served.n >= len(roster.AGENTS) * steps)
+        _idle_until(end, (lambda: served.n >= len(roster.AGENTS) * steps) if chained else None)
         if chained:
             time.sleep(RAW_CHAIN_LINGER_S)
         out.update(queries=served.n, cpu_ms_per_query=served.ms_per_call())
     elif role == roster.RECORDER:
-        _idle_until(end, lambda: chained and taken[0] >= len(roster.AGENTS) * steps)
+        _idle_until(end, (lambda: taken[0] >= len(roster.AGENTS) * steps) if chained else None)
         out.update(states=taken[0])
     else:
         start_mono = time.monotonic() + (start - time.time())
@@ -266,8 +266,12 @@ def _raw_main(argv: list[str]) -> int:
     return 0
 
 
-def _idle_until(end: float, done) -> None:
-    """Sleep until the Unix time ``end`` or until ``done()`` holds, looking every 50 ms."""
+def _idle_until(end: float, done=None) -> None:
+    """Sleep until the Unix time ``end``, or until ``done()`` holds, looking every 50 ms; without
+    ``done``, in one sleep (a paced baseline wakes for nothing of its own)."""
+    if done is None:
+        time.sleep(max(0.0, end - time.time()))
+        return
     while time.time() < end and not done():
         time.sleep(min(0.05, max(0.0, end - time.time())))
 

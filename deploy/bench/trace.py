@@ -73,6 +73,7 @@ def run_trace(size: str = "full") -> dict:
 
         during: list[float] = []
         finishing: list[float] = []
+        held: list[tuple[str, bytes, int]] = []  # the recorder's trace, read back once it exists
 
         def recorder():  # as the recorder writes a run: the raw channels as messages come, the views at the finish
             (tmp / "rec.mcap").unlink(missing_ok=True)  # a trace is never written over: each repeat anew
@@ -94,11 +95,10 @@ def run_trace(size: str = "full") -> dict:
         # interleaved, so that both see the host in the same state; the baselines, each several
         # times shorter, after each of the recorder's
         rec, raw, floor = [], [], []
-        held: list[tuple[str, bytes, int]] = []
         for _ in range(repeats):
             rec.append(median_time(recorder, 1))
             if not held:
-                held = _records(tmp / "rec.mcap")
+                held[:] = _records(tmp / "rec.mcap")
             raw += [median_time(raw_mcap, 1) for _ in range(3)]
             floor += [median_time(every_record, 1) for _ in range(2)]
         rec_s, raw_s, floor_s = statistics.median(rec), statistics.median(raw), statistics.median(floor)
