@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, settings
 
-from common.io.proc import use_one_blas_thread
+from common.io.proc import WALL_PRIORITY, use_one_blas_thread
 
 use_one_blas_thread()  # before any test imports numpy: the tests' processes run as triseek's do
 
@@ -39,8 +39,8 @@ def triseek_run(out: Path, *args: str, timeout: float = 180, env: dict | None = 
 
 
 #: The real-time priority of a test thread that must act on a run while the run steps: above
-#: the run's own SCHED_FIFO processes (priority 1, :func:`common.io.proc.ask_realtime`).
-PROMPT_PRIORITY = 2
+#: the run's own SCHED_FIFO processes (:data:`common.io.proc.WALL_PRIORITY` and below).
+PROMPT_PRIORITY = WALL_PRIORITY + 1
 
 
 @contextlib.contextmanager

@@ -9,6 +9,7 @@ equal the in-process run bit for bit; and two CPU-burning processes beside it ch
 import copy
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -18,6 +19,7 @@ import pytest
 from agents.inproc import run_inproc
 from common import ideal, keys, messages, roster
 from common.io.judge import VERDICT_FIELDS
+from common.io.proc import LOCKSTEP_PRIORITY
 from common.io.review import review
 from common.io.trace import read_trace
 from common.scenario import load_scenario, to_toml
@@ -79,6 +81,8 @@ def test_a_fault_free_lockstep_run_is_the_euler_recursion(tmp_path, layout, mode
     out = tmp_path / "run"
     summary = _run(out, "paper-field1", "--duration", "30", "--layout", layout, "--gradient", mode)
     assert summary["status"] == "ok" and summary["clock"] == "lockstep" and summary["deadline_misses"] == 0
+    if os.geteuid() == 0:  # below a wall-clock run's processes: nothing here waits for the wall
+        assert set(summary["realtime"].values()) == {f"SCHED_FIFO {LOCKSTEP_PRIORITY}"}, summary["realtime"]
     # in local mode every step's instant but the first and the last is one superstep (states
     # published ahead); in leader mode, where the leader publishes after computing g, none is
     assert summary["lockstep"]["early_ticks"] == (299 if mode == "local" else 0), summary["lockstep"]

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from common.faults import FaultPlan, LinkSpec, Links, Partition
+from common.io.proc import WALL_PRIORITY
 from common.io.trace import read_trace
 from deploy.netem import netns
 from deploy.netem.emulator import Emulator, LinkState
@@ -340,7 +341,7 @@ def test_over_tcp_and_quic_packet_loss_becomes_delay_and_over_udp_lost_messages(
         and all(re.fullmatch(r"the trace holds \d+ of the \d+ step rows agent [012] sent", m) for m in missed))), \
         udp["reason"]
     for summary in (tcp, udp):
-        assert summary["netem"]["realtime"].startswith("SCHED_FIFO"), summary["netem"]["realtime"]  # as root
+        assert summary["netem"]["realtime"] == f"SCHED_FIFO {WALL_PRIORITY}", summary["netem"]["realtime"]  # as root
         lost_packets = [summary["netem"]["links"][f"{a}->{b}"]["lost"] for a in "012" for b in "012" if a != b]
         assert all(n > 0 for n in lost_packets), lost_packets  # the emulator dropped packets on every agent link
     tr, links = _agent_links(tcp_out / "trace.mcap")

@@ -21,6 +21,7 @@ import pytest
 from agents.inproc import run_inproc
 from common import ideal
 from common.scenario import load_scenario, parse_scenario, to_toml
+from common.io.proc import WALL_PRIORITY
 from common.io.trace import TraceError, read_trace
 from common.io.judge import VERDICT_FIELDS
 from common.io.review import review
@@ -421,7 +422,8 @@ def test_a_wall_run_that_misses_its_deadlines_says_degraded(tmp_path):
     # every agent and the field service say what scheduling they got (as root: what they asked for)
     assert set(summary["realtime"]) == {"0", "1", "2", "field"} and all(summary["realtime"].values()), summary
     if os.geteuid() == 0:
-        assert all(v.startswith("SCHED_FIFO") for v in summary["realtime"].values()), summary["realtime"]
+        # above any lockstep run's processes, which may hold a core for long stretches
+        assert all(v == f"SCHED_FIFO {WALL_PRIORITY}" for v in summary["realtime"].values()), summary["realtime"]
     assert summary["field_cpu_ms_per_query"] > 0
     trace_end = read_trace(out / "trace.mcap").metadata
     assert json.loads(trace_end["host_lateness_ms"]) == host

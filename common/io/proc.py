@@ -172,7 +172,8 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
         # lockstep clock every process asks: nothing there waits for the wall, so priority
         # changes no result, only how soon the run's processes get a core on a busy host (a
         # recorder left behind real-time agents can lose messages: docs/robustness.md)
-        log.info("real-time scheduling: %s", ask_realtime())
+        priority = WALL_PRIORITY if scenario.run.clock == "wall" else LOCKSTEP_PRIORITY
+        log.info("real-time scheduling: %s", ask_realtime(priority))
     if not connect:
         return log, stop, scenario, None, 0
     try:
@@ -364,8 +365,15 @@ def hard_exit(code: int) -> None:
     os._exit(code)
 
 
-def ask_realtime(priority: int = 1) -> str:
-    """Ask for real-time scheduling (SCHED_FIFO, lowest priority) for the calling thread and the
+#: SCHED_FIFO priorities: a wall-clock run's processes, whose deadlines are the wall's, above a
+#: lockstep run's, which ask only not to fall behind one another. A real-time process is not
+#: preempted by another of its priority, and a lockstep one busy for a long stretch (a recorder
+#: finishing its trace) would otherwise hold a core from a wall-clock run beside it.
+LOCKSTEP_PRIORITY, WALL_PRIORITY = 1, 2
+
+
+def ask_realtime(priority: int) -> str:
+    """Ask for real-time scheduling (SCHED_FIFO at ``priority``) for the calling thread and the
     threads it starts from then on; what was granted, as text for the summary."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))

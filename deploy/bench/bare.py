@@ -149,13 +149,13 @@ def _raw_main(argv: list[str]) -> int:
     measured as JSON on stdout."""
     import zenoh
 
-    from common.io.proc import CpuSpan, ask_realtime, close_session, current_scheduling
+    from common.io.proc import WALL_PRIORITY, CpuSpan, ask_realtime, close_session, current_scheduling
     from common.io.transport import zenoh_config
 
     role, setup = argv[0], json.loads(argv[1])
     period, steps, warm = setup["period_s"], setup["steps"], setup["warm_up"]
     if role != roster.RECORDER:  # as in a wall run: agents and field service ask, the recorder does not
-        ask_realtime()
+        ask_realtime(WALL_PRIORITY)
     session = zenoh.open(zenoh_config(setup["config"], "peer", setup["connect"][role], [setup["listen"][role]],
                                       setup["keystore"] or None, role))
     run, out = RAW_RUN_ID, {"role": role, "scheduling": current_scheduling()}

@@ -442,7 +442,7 @@ def plan_links(scenario, roles) -> dict[tuple[str, str], LinkState]:
 
 def serve(spec_path: str) -> int:
     """``triseek netem serve SPEC``: the launcher's emulator process."""
-    from common.io.proc import ask_realtime
+    from common.io.proc import WALL_PRIORITY, ask_realtime
     from common.scenario import ScenarioError, load_scenario
     from deploy.netem import netns
 
@@ -475,7 +475,7 @@ def serve(spec_path: str) -> int:
     signal.signal(signal.SIGINT, on_signal)
     # the network's delays are the plan's, not the host's: like the agents and the field service
     # on the wall clock, the emulator asks not to wait behind the host's other work
-    emu.realtime = ask_realtime()
+    emu.realtime = ask_realtime(WALL_PRIORITY)
     from deploy.netem.control import follow_launcher
 
     told_to_stop = follow_launcher(emu)
