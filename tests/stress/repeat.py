@@ -6,7 +6,10 @@ Each repetition is ``triseek run RUN ARGS --out DIR/<i> --json``; ``--jobs`` of 
 and ``--hogs`` busy processes beside them. A process of a repetition still alive
 ``--dump-after`` seconds after its repetition started has its stacks written to
 ``DIR/<i>/stuck-<pid>.txt`` (``py-spy dump`` for Python's, ``gdb`` for every thread's native
-frames, where installed) before the launcher's own limits end it. One JSON line a repetition
+frames, where installed) before the launcher's own limits end it. Taking the stacks stops the
+process (``gdb`` attaches with ptrace), so a repetition dumped while it still runs is no longer
+the run it was: keep ``--dump-after`` (60 s by default) well past a repetition's normal length
+under the load of the loop. One JSON line a repetition
 goes to ``DIR/results.jsonl``; the counts by status are printed at the end. The folders of
 runs that ended ``ok`` are removed unless ``--keep``.
 
@@ -340,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     cut = argv.index("--")
     ap = argparse.ArgumentParser(prog="python -m tests.stress.repeat", description=__doc__.splitlines()[0])
     repetition_arguments(ap, hogs=2)
-    ap.add_argument("--dump-after", type=float, default=15.0, help="dump a run's processes alive this long (s)")
+    ap.add_argument("--dump-after", type=float, default=60.0, help="dump a run's processes alive this long (s)")
     ap.add_argument("--timeout", type=float, default=300.0, help="wall seconds a repetition may take")
     ap.add_argument("--out", type=Path, default=Path("runs/stress"), help="folder of the repetitions")
     ap.add_argument("--keep", action="store_true", help="keep the folders of runs that ended ok")
