@@ -62,17 +62,62 @@ def test_failed_measurements_are_shortfalls_and_a_planned_crash_sends_no_diag(cl
     assert short == [f"agent {a} could not measure {failed[a]} times (field queries failed)" for a in "012"]
 
 
-def test_on_the_wall_a_failed_measurement_the_plan_cannot_explain_is_the_hosts(clean):
-    """A wall-clock run whose plan touches no field query: its failed measurements are replies
-    after their deadline, which the shortfall lays at the host's door; with a fault on an agent's
-    field link, or in virtual time, it says only that they failed."""
+def _failed_on_the_wall(tr, agent: str, fates: dict):
+    """``tr`` with ``agent``'s measurements of the steps in ``fates`` failed, each query
+    ``"late"`` (taken by the field service after its deadline), ``"in time"`` (taken in time,
+    its reply lost or late) or ``"never"`` (never taken), as a wall-clock run would record them."""
+    from common.io.trace.tables import ReceivedTable
+
+    tr = copy.deepcopy(tr)
+    dt = 0.1
+    by_seq = {}
+    for k, fate in fates.items():
+        row = tr.steps[agent][k]
+        tr.steps[agent][k] = row._replace(published=0)
+        by_seq[row.queries] = (k, fate)
+    took = ReceivedTable()
+    kept = []
+    for r in tr.received["field"]:
+        k, fate = by_seq.get(r.seq, (None, None)) if r.sender == agent else (None, None)
+        if fate == "never":
+            continue
+        kept.append(r._replace(recv_s=(k + 1) * dt + 0.05) if fate == "late" else r)
+    took.extend(kept)
+    tr.received["field"] = took
+    tr.service_diags = {**tr.service_diags, "field": {**tr.service_diags["field"], "answered": len(kept)}}
+    tr.diags = {r: ({**d, "field_failures": len(fates)} if r == agent else d) for r, d in tr.diags.items()}
+    return tr
+
+
+def test_on_the_wall_a_failed_measurement_is_told_by_where_its_query_went(clean):
+    """A wall-clock run whose plan touches no field query: each failed measurement's query is
+    followed in the field service's receipts. Taken after its deadline, or in time with no reply
+    back by then, is the host's doing; never taken is a loss the plan does not make, and then
+    the host is not blamed. In virtual time, or with a fault on the agent's field link, the
+    shortfall says only that they failed."""
     sc, tr, doc = clean
-    tr = copy.copy(tr)
-    tr.diags = {r: ({**d, "field_failures": 2} if r == "1" else d) for r, d in tr.diags.items()}
-    plain = "agent 1 could not measure 2 times (field queries failed)"
-    assert audit.shortfalls(tr, sc) == [plain]  # in virtual time every failure is the plan's
-    [host] = audit.shortfalls(tr, sc, on_the_wall=True)
-    assert host.startswith(plain[:-1]) and "the run measured the host" in host
+    plain = "agent 1 could not measure 3 times (field queries failed)"
+    hosts = _failed_on_the_wall(tr, "1", {50: "late", 51: "late", 52: "in time"})
+    assert audit.shortfalls(hosts, sc) == [plain]  # in virtual time every failure is the plan's
+    assert audit.shortfalls(hosts, sc, on_the_wall=True) == [
+        "agent 1 could not measure 3 times (field queries failed; the fault plan touches none of them: the "
+        "field service took 2 after their deadline, 1 taken in time had no reply back by it: the run measured "
+        "the host)"]
     faulted = copy.deepcopy(doc)
     faulted["faults"] = {"links": [{"from": "field", "to": "1", "delay": 0.05}]}
-    assert audit.shortfalls(tr, parse_scenario(faulted), on_the_wall=True) == [plain]
+    assert audit.shortfalls(hosts, parse_scenario(faulted), on_the_wall=True) == [plain]
+    lost = _failed_on_the_wall(tr, "1", {50: "late", 60: "never", 61: "never"})
+    assert audit.shortfalls(lost, sc, on_the_wall=True) == [
+        "agent 1 could not measure 3 times (field queries failed; the fault plan touches none of them: the "
+        "field service took 1 after their deadline, 2 never reached the field service, lost on a link the plan "
+        "does not fault)"]
+    # the field service's receipts short of what it answered, or the step rows short of the
+    # failures: nothing is said of where they went, nor blamed on the host
+    unknown = copy.deepcopy(hosts)
+    unknown.service_diags["field"]["answered"] += 1
+    other = copy.deepcopy(hosts)
+    other.diags["1"]["field_failures"] = 4
+    for t, n in ((unknown, 3), (other, 4)):
+        assert audit.shortfalls(t, sc, on_the_wall=True) == [
+            f"agent 1 could not measure {n} times (field queries failed; the fault plan touches none of them: "
+            "where they went the trace cannot tell)"]

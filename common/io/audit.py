@@ -42,10 +42,12 @@ def missing(tr: TraceContents, scenario: Scenario) -> list[str]:
 def shortfalls(tr: TraceContents, scenario: Scenario, on_the_wall: bool = False) -> list[str]:
     """What the agents could not do, from their diags: failed measurements, steps not made.
 
-    ``on_the_wall``: the run's processes followed the wall clock; a failed measurement of an agent
-    whose queries the fault plan touches nowhere (no fault on its field links, no pause or crash
-    of the field service) is then a reply after its step's deadline -- the host's doing -- and
-    said so."""
+    ``on_the_wall``: the run's processes followed the wall clock. A failed measurement of an
+    agent whose queries the fault plan touches nowhere (no fault on its field links, no pause or
+    crash of the field service) is then told by where the trace shows its query went
+    (:func:`failed_queries`): taken by the field service after its deadline, or taken in time
+    with its reply not back by then, is the host's doing, and said so; never taken is a loss the
+    plan does not make, and said so."""
     from common.io.netem import LinkLayer
 
     out = []
@@ -57,10 +59,57 @@ def shortfalls(tr: TraceContents, scenario: Scenario, on_the_wall: bool = False)
             continue
         failed, steps = d.get("field_failures"), d.get("steps")
         if type(failed) is int and failed > 0:
-            host = on_the_wall and not plan.touches_queries(r)
-            out.append(f"{roster.name(r)} could not measure {failed} times (field queries failed"
-                       + ("; the fault plan touches none of them: replies after their step's deadline, the run "
-                          "measured the host)" if host else ")"))
+            why = ""
+            if on_the_wall and not plan.touches_queries(r):
+                why = "; the fault plan touches none of them: " + _where_they_went(
+                    failed_queries(tr, r, scenario.run.dt, failed))
+            out.append(f"{roster.name(r)} could not measure {failed} times (field queries failed{why})")
         if r not in crashed and type(steps) is int and steps < n_steps:
             out.append(f"{roster.name(r)} made {steps} of its {n_steps} steps")
     return out
+
+
+def failed_queries(tr: TraceContents, agent: str, dt: float, failed: int) -> tuple[int, int, int] | None:
+    """Where the queries of ``agent``'s ``failed`` failed measurements went: how many the field
+    service took after their deadline, took in time, and never took -- ``None`` when the trace
+    cannot tell (fewer unmeasured step rows than failures, or fewer receipts in the field
+    service's reports than its diag says it answered).
+
+    Step ``k``'s row names the query of its measurement (``queries``), which had until
+    ``t_(k+1)`` (:meth:`agents.step.Agent.run`); the field service's receipts give the simulated
+    time it took each query."""
+    service, took, rows = tr.service_diags.get(roster.FIELD), tr.received.get(roster.FIELD), tr.steps.get(agent)
+    if not (isinstance(service, dict) and type(service.get("answered")) is int and took is not None and rows):
+        return None
+    if len(took) != service["answered"]:
+        return None
+    cols = rows.columns()
+    unmeasured = cols["published"] == 0
+    if int(unmeasured.sum()) != failed:
+        return None
+    taken: dict[int, float] = {}
+    if agent in took.names:
+        rc = took.columns()
+        mine = rc["sender"] == took.names.index(agent)
+        taken = dict(zip(rc["seq"][mine].tolist(), rc["recv_s"][mine].tolist()))
+    late = in_time = never = 0
+    for k, q in zip(cols["step"][unmeasured].tolist(), cols["queries"][unmeasured].tolist()):
+        t = taken.get(q)
+        if t is None:
+            never += 1
+        elif t > (k + 1) * dt + 1e-9:
+            late += 1
+        else:
+            in_time += 1
+    return late, in_time, never
+
+
+def _where_they_went(where: tuple[int, int, int] | None) -> str:
+    if where is None:
+        return "where they went the trace cannot tell"
+    late, in_time, never = where
+    parts = ([f"the field service took {late} after their deadline"] if late else []) + \
+        ([f"{in_time} taken in time had no reply back by it"] if in_time else [])
+    if never:
+        return ", ".join(parts + [f"{never} never reached the field service, lost on a link the plan does not fault"])
+    return ", ".join(parts) + ": the run measured the host"
