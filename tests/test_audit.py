@@ -2,6 +2,7 @@
 (common.io.audit): checked on in-process traces, whole and with messages taken out."""
 
 import copy
+import dataclasses
 
 import pytest
 
@@ -62,62 +63,82 @@ def test_failed_measurements_are_shortfalls_and_a_planned_crash_sends_no_diag(cl
     assert short == [f"agent {a} could not measure {failed[a]} times (field queries failed)" for a in "012"]
 
 
-def _failed_on_the_wall(tr, agent: str, fates: dict):
-    """``tr`` with ``agent``'s measurements of the steps in ``fates`` failed, each query
-    ``"late"`` (taken by the field service after its deadline), ``"in time"`` (taken in time,
-    its reply lost or late) or ``"never"`` (never taken), as a wall-clock run would record them."""
+def _failed_on_the_wall(tr, agent: str, taken: dict):
+    """``tr`` with ``agent``'s measurements of the steps in ``taken`` failed, each query taken by
+    the field service at the simulated time given (``None``: never taken), and its receipt
+    taken a second time a second later (the first counts), as a wall-clock run records them."""
     from common.io.trace.tables import ReceivedTable
 
     tr = copy.deepcopy(tr)
-    dt = 0.1
     by_seq = {}
-    for k, fate in fates.items():
+    for k, t in taken.items():
         row = tr.steps[agent][k]
         tr.steps[agent][k] = row._replace(published=0)
-        by_seq[row.queries] = (k, fate)
-    took = ReceivedTable()
+        by_seq[row.queries] = t
     kept = []
     for r in tr.received["field"]:
-        k, fate = by_seq.get(r.seq, (None, None)) if r.sender == agent else (None, None)
-        if fate == "never":
+        if r.sender == agent and r.seq in by_seq:
+            if by_seq[r.seq] is None:
+                continue
+            r = r._replace(recv_s=by_seq[r.seq])
+            kept += [r, r._replace(recv_s=r.recv_s + 1.0)]
             continue
-        kept.append(r._replace(recv_s=(k + 1) * dt + 0.05) if fate == "late" else r)
+        kept.append(r)
+    took = ReceivedTable()
     took.extend(kept)
     tr.received["field"] = took
     tr.service_diags = {**tr.service_diags, "field": {**tr.service_diags["field"], "answered": len(kept)}}
-    tr.diags = {r: ({**d, "field_failures": len(fates)} if r == agent else d) for r, d in tr.diags.items()}
+    tr.diags = {r: ({**d, "field_failures": len(taken)} if r == agent else d) for r, d in tr.diags.items()}
     return tr
 
 
 def test_on_the_wall_a_failed_measurement_is_told_by_where_its_query_went(clean):
     """A wall-clock run whose plan touches no field query: each failed measurement's query is
-    followed in the field service's receipts. Taken after its deadline, or in time with no reply
-    back by then, is the host's doing; never taken is a loss the plan does not make, and then
-    the host is not blamed. In virtual time, or with a fault on the agent's field link, the
-    shortfall says only that they failed."""
+    followed in the field service's receipts. Step k's query was waited for until t_(k+1), and
+    at least 0.1 wall s from its sending; taken after that, it was late. Over a transport that
+    loses nothing every such failure is the host's; over a best-effort one only when all were
+    late. In virtual time, or with a fault on the agent's field link, the shortfall says only
+    that they failed."""
     sc, tr, doc = clean
-    plain = "agent 1 could not measure 3 times (field queries failed)"
-    hosts = _failed_on_the_wall(tr, "1", {50: "late", 51: "late", 52: "in time"})
-    assert audit.shortfalls(hosts, sc) == [plain]  # in virtual time every failure is the plan's
-    assert audit.shortfalls(hosts, sc, on_the_wall=True) == [
-        "agent 1 could not measure 3 times (field queries failed; the fault plan touches none of them: the "
-        "field service took 2 after their deadline, 1 taken in time had no reply back by it: the run measured "
-        "the host)"]
+    assert len(tr.received["field"]) == tr.service_diags["field"]["answered"] > 0  # what the rule relies on
+    dt = sc.run.dt
+    sent = {r.seq: r.sent_s for r in tr.received["field"] if r.sender == "1"}
+    query = {k: tr.steps["1"][k].queries for k in (50, 51, 52, 53)}
+    one = dataclasses.replace(sc, run=dataclasses.replace(sc.run, time_scale=1.0))
+    ends = {k: max((k + 1) * dt, sent[query[k]] + 0.1) for k in query}  # at time_scale 1
+    late_and_not = {50: ends[50] + 1e-6, 51: ends[51] + 0.2, 52: ends[52], 53: ends[53] - 0.05}
+    hosts = _failed_on_the_wall(tr, "1", late_and_not)
+    plain = "agent 1 could not measure 4 times (field queries failed)"
+    assert audit.shortfalls(hosts, one) == [plain]  # in virtual time every failure is the plan's
+    told = ("agent 1 could not measure 4 times (field queries failed; the fault plan touches none of them: the "
+            "field service took 2 after the agent had stopped waiting, 2 taken in time had no reply back by then")
+    assert audit.shortfalls(hosts, one, on_the_wall=True) == [told + ": the run measured the host)"]
+    udp = dataclasses.replace(one, transport="udp")
+    assert audit.shortfalls(hosts, udp, on_the_wall=True) == [told + ": late, or lost on a best-effort link)"]
+    all_late = _failed_on_the_wall(tr, "1", {50: ends[50] + 0.01, 51: ends[51] + 0.01})
+    assert audit.shortfalls(all_late, udp, on_the_wall=True) == [
+        "agent 1 could not measure 2 times (field queries failed; the fault plan touches none of them: the "
+        "field service took 2 after the agent had stopped waiting: the run measured the host)"]
+    # at time_scale 5 the 0.1 wall s a query may always wait is 0.5 simulated s
+    five = dataclasses.replace(sc, run=dataclasses.replace(sc.run, time_scale=5.0))
+    assert audit.failed_queries(hosts, "1", five, 4) == (0, 4, 0) != audit.failed_queries(hosts, "1", one, 4)
     faulted = copy.deepcopy(doc)
     faulted["faults"] = {"links": [{"from": "field", "to": "1", "delay": 0.05}]}
     assert audit.shortfalls(hosts, parse_scenario(faulted), on_the_wall=True) == [plain]
-    lost = _failed_on_the_wall(tr, "1", {50: "late", 60: "never", 61: "never"})
-    assert audit.shortfalls(lost, sc, on_the_wall=True) == [
+    lost = _failed_on_the_wall(tr, "1", {50: ends[50] + 0.01, 60: None, 61: None})
+    assert audit.failed_queries(lost, "1", one, 3) == (1, 0, 2)
+    assert audit.shortfalls(lost, udp, on_the_wall=True) == [
         "agent 1 could not measure 3 times (field queries failed; the fault plan touches none of them: the "
-        "field service took 1 after their deadline, 2 never reached the field service, lost on a link the plan "
-        "does not fault)"]
-    # the field service's receipts short of what it answered, or the step rows short of the
-    # failures: nothing is said of where they went, nor blamed on the host
+        "field service took 1 after the agent had stopped waiting, the field service has no receipt of 2: late, "
+        "or lost on a best-effort link)"]
+    # the field service's receipts not as many as it answered, or the step rows not as many as
+    # the failures: where they went is not said
     unknown = copy.deepcopy(hosts)
     unknown.service_diags["field"]["answered"] += 1
     other = copy.deepcopy(hosts)
-    other.diags["1"]["field_failures"] = 4
-    for t, n in ((unknown, 3), (other, 4)):
-        assert audit.shortfalls(t, sc, on_the_wall=True) == [
+    other.diags["1"]["field_failures"] = 5
+    for t, n in ((unknown, 4), (other, 5)):
+        assert audit.failed_queries(t, "1", one, n) is None
+        assert audit.shortfalls(t, udp, on_the_wall=True) == [
             f"agent 1 could not measure {n} times (field queries failed; the fault plan touches none of them: "
-            "where they went the trace cannot tell)"]
+            "the trace cannot tell where they went, late or lost on a best-effort link)"]

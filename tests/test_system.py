@@ -62,6 +62,9 @@ def test_wall_clock_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, m
     steps = summary["steps"]
     assert steps == 20
     dist = np.array([[trace.states[str(i)][k].position for i in range(3)] for k in range(steps + 1)])
+    # a receipt of every query the field service answered: what the judge follows a failed
+    # measurement's query by (common.io.audit.failed_queries)
+    assert len(trace.received["field"]) == trace.service_diags["field"]["answered"] == 3 * (steps + 1)
     inproc = run_inproc(scenario).positions
     euler = ideal.euler(scenario)
     np.testing.assert_allclose(dist, inproc, rtol=0, atol=1e-9)

@@ -7,10 +7,7 @@ import threading
 import time
 
 from agents.step import Agent, Published, Query, SleepUntil, WaitFor
-from common.io.clock import Interrupted, WallClock
-
-#: Wall seconds a field query may always wait, even when its step is already late.
-QUERY_MIN_WAIT_S = 0.1
+from common.io.clock import QUERY_MIN_WAIT_S, Interrupted, WallClock
 
 __all__ = ["Inbox", "Interrupted", "drive", "QUERY_MIN_WAIT_S"]
 

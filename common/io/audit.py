@@ -45,9 +45,9 @@ def shortfalls(tr: TraceContents, scenario: Scenario, on_the_wall: bool = False)
     ``on_the_wall``: the run's processes followed the wall clock. A failed measurement of an
     agent whose queries the fault plan touches nowhere (no fault on its field links, no pause or
     crash of the field service) is then told by where the trace shows its query went
-    (:func:`failed_queries`): taken by the field service after its deadline, or taken in time
-    with its reply not back by then, is the host's doing, and said so; never taken is a loss the
-    plan does not make, and said so."""
+    (:func:`failed_queries`), and laid at the host's door where nothing else can explain it: on
+    a transport that loses nothing (TCP, QUIC streams) always; on a best-effort one (UDP) only
+    when every such query was taken by the field service after the agent had stopped waiting."""
     from common.io.netem import LinkLayer
 
     out = []
@@ -62,22 +62,27 @@ def shortfalls(tr: TraceContents, scenario: Scenario, on_the_wall: bool = False)
             why = ""
             if on_the_wall and not plan.touches_queries(r):
                 why = "; the fault plan touches none of them: " + _where_they_went(
-                    failed_queries(tr, r, scenario.run.dt, failed))
+                    failed_queries(tr, r, scenario, failed), lossless=scenario.transport != "udp")
             out.append(f"{roster.name(r)} could not measure {failed} times (field queries failed{why})")
         if r not in crashed and type(steps) is int and steps < n_steps:
             out.append(f"{roster.name(r)} made {steps} of its {n_steps} steps")
     return out
 
 
-def failed_queries(tr: TraceContents, agent: str, dt: float, failed: int) -> tuple[int, int, int] | None:
-    """Where the queries of ``agent``'s ``failed`` failed measurements went: how many the field
-    service took after their deadline, took in time, and never took -- ``None`` when the trace
-    cannot tell (fewer unmeasured step rows than failures, or fewer receipts in the field
-    service's reports than its diag says it answered).
+def failed_queries(tr: TraceContents, agent: str, scenario: Scenario, failed: int) -> tuple[int, int, int] | None:
+    """Where the queries of a wall-clock run's agent's ``failed`` failed measurements went: how
+    many the field service took after the agent had stopped waiting, how many it took before,
+    and how many it has no receipt of -- ``None`` when the trace cannot tell (not as many
+    unmeasured step rows as failures, or not as many receipts in the field service's reports as
+    its diag says it answered).
 
-    Step ``k``'s row names the query of its measurement (``queries``), which had until
-    ``t_(k+1)`` (:meth:`agents.step.Agent.run`); the field service's receipts give the simulated
-    time it took each query."""
+    Step ``k``'s row names the query of its measurement (``queries``). The agent waited for its
+    reply until ``t_(k+1)``, and at least :data:`~common.io.clock.QUERY_MIN_WAIT_S` of wall time
+    from sending it (:meth:`agents.step.Agent.run`, :func:`agents.drive.wall.drive`); the field
+    service's receipts give the simulated times each query was sent and taken (the first
+    receipt of a query counts)."""
+    from common.io.clock import QUERY_MIN_WAIT_S, sim_span
+
     service, took, rows = tr.service_diags.get(roster.FIELD), tr.received.get(roster.FIELD), tr.steps.get(agent)
     if not (isinstance(service, dict) and type(service.get("answered")) is int and took is not None and rows):
         return None
@@ -87,29 +92,35 @@ def failed_queries(tr: TraceContents, agent: str, dt: float, failed: int) -> tup
     unmeasured = cols["published"] == 0
     if int(unmeasured.sum()) != failed:
         return None
-    taken: dict[int, float] = {}
+    receipts: dict[int, tuple[float, float]] = {}  # query seq -> (sent, taken)
     if agent in took.names:
         rc = took.columns()
         mine = rc["sender"] == took.names.index(agent)
-        taken = dict(zip(rc["seq"][mine].tolist(), rc["recv_s"][mine].tolist()))
+        for q, sent, taken in zip(rc["seq"][mine].tolist(), rc["sent_s"][mine].tolist(), rc["recv_s"][mine].tolist()):
+            receipts.setdefault(q, (sent, taken))
+    grace = sim_span(QUERY_MIN_WAIT_S, scenario.run.time_scale)
     late = in_time = never = 0
     for k, q in zip(cols["step"][unmeasured].tolist(), cols["queries"][unmeasured].tolist()):
-        t = taken.get(q)
-        if t is None:
+        if q not in receipts:
             never += 1
-        elif t > (k + 1) * dt + 1e-9:
+            continue
+        sent, taken = receipts[q]
+        if taken > max((k + 1) * scenario.run.dt, sent + grace):
             late += 1
         else:
             in_time += 1
     return late, in_time, never
 
 
-def _where_they_went(where: tuple[int, int, int] | None) -> str:
+def _where_they_went(where: tuple[int, int, int] | None, lossless: bool) -> str:
+    """The tail of a failed-measurement reason (:func:`shortfalls`)."""
+    host = ": the run measured the host"
     if where is None:
-        return "where they went the trace cannot tell"
+        return "the trace cannot tell where they went" + (host if lossless else ", late or lost on a best-effort link")
     late, in_time, never = where
-    parts = ([f"the field service took {late} after their deadline"] if late else []) + \
-        ([f"{in_time} taken in time had no reply back by it"] if in_time else [])
-    if never:
-        return ", ".join(parts + [f"{never} never reached the field service, lost on a link the plan does not fault"])
-    return ", ".join(parts) + ": the run measured the host"
+    parts = ([f"the field service took {late} after the agent had stopped waiting"] if late else []) \
+        + ([f"{in_time} taken in time had no reply back by then"] if in_time else []) \
+        + ([f"the field service has no receipt of {never}"] if never else [])
+    if lossless or not (in_time or never):
+        return ", ".join(parts) + host
+    return ", ".join(parts) + ": late, or lost on a best-effort link"

@@ -36,6 +36,17 @@ log = logging.getLogger("triseek.clock")
 STOP_POLL_S = 0.1
 
 
+#: Wall seconds a wall-clock agent's field query may always wait, even when its step is
+#: already late (:func:`agents.drive.wall.drive`; the judge follows the same rule).
+QUERY_MIN_WAIT_S = 0.1
+
+
+def sim_span(wall_seconds: float, time_scale: float) -> float:
+    """Simulated seconds that ``wall_seconds`` of wall time cover at ``time_scale`` (a finished
+    run's, judged from its trace)."""
+    return wall_seconds * time_scale
+
+
 def wall_span(sim_seconds: float, time_scale: float) -> float:
     """Wall seconds that ``sim_seconds`` of simulated time last at ``time_scale``, for a run that
     has no clock yet (a benchmark's pacing before the run)."""

@@ -373,13 +373,17 @@ LOCKSTEP_PRIORITY, WALL_PRIORITY = 1, 2
 
 
 def ask_realtime(priority: int) -> str:
-    """Ask for real-time scheduling (SCHED_FIFO at ``priority``) for the calling thread and the
-    threads it starts from then on; what was granted, as text for the summary."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, OSError) as err:  # not Linux, or not permitted (no CAP_SYS_NICE)
-        return f"no ({getattr(err, 'strerror', None) or type(err).__name__})"
-    return f"SCHED_FIFO {priority}"
+    """Ask for real-time scheduling (SCHED_FIFO at ``priority``, else at 1 where only that is
+    permitted: ``RLIMIT_RTPRIO``) for the calling thread and the threads it starts from then on;
+    what was granted, as text for the summary."""
+    err = None
+    for p in sorted({priority, 1}, reverse=True):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(p))
+            return f"SCHED_FIFO {p}"
+        except (AttributeError, OSError) as e:  # not Linux, or not permitted (no CAP_SYS_NICE)
+            err = e
+    return f"no ({getattr(err, 'strerror', None) or type(err).__name__})"
 
 
 def current_scheduling() -> str:
