@@ -56,6 +56,8 @@ def test_wall_clock_run_equals_inproc_and_euler_step_by_step(tmp_path, layout, m
     assert summary["deadline_misses"] == 0 and summary["status"] == "ok", summary["reasons"]
     assert {p["role"] for p in summary["processes"]} >= {"field", "recorder", "0", "1", "2"}
     assert all(p["exit_code"] == 0 for p in summary["processes"])
+    if layout == "router" and os.geteuid() == 0:  # every message passes through it: as the agents
+        assert f"real-time scheduling: SCHED_FIFO {WALL_PRIORITY}" in (out / "router.log").read_text()
 
     scenario = load_scenario(out / "scenario.toml")
     trace = read_trace(out / "trace.mcap")

@@ -172,8 +172,7 @@ def start(role: str, scenario_path: str, zenoh_args, connect: bool = True, realt
         # lockstep clock every process asks: nothing there waits for the wall, so priority
         # changes no result, only how soon the run's processes get a core on a busy host (a
         # recorder left behind real-time agents can lose messages: docs/robustness.md)
-        priority = WALL_PRIORITY if scenario.run.clock == "wall" else LOCKSTEP_PRIORITY
-        log.info("real-time scheduling: %s", ask_realtime(priority))
+        log.info("real-time scheduling: %s", ask_realtime(realtime_priority(scenario.run.clock)))
     if not connect:
         return log, stop, scenario, None, 0
     try:
@@ -370,6 +369,11 @@ def hard_exit(code: int) -> None:
 #: preempted by another of its priority, and a lockstep one busy for a long stretch (a recorder
 #: finishing its trace) would otherwise hold a core from a wall-clock run beside it.
 LOCKSTEP_PRIORITY, WALL_PRIORITY = 1, 2
+
+
+def realtime_priority(clock: str) -> int:
+    """The SCHED_FIFO priority a run's process asks for on ``clock`` ("wall" or "lockstep")."""
+    return WALL_PRIORITY if clock == "wall" else LOCKSTEP_PRIORITY
 
 
 def ask_realtime(priority: int) -> str:

@@ -13,8 +13,8 @@ import sys
 from pathlib import Path
 
 from common import roster
-from common.io.proc import (SessionError, add_zenoh_arguments, close_session, die_with_parent, hard_exit, open_session,
-                            setup_logging, stop_event)
+from common.io.proc import (SessionError, add_zenoh_arguments, ask_realtime, close_session, die_with_parent, hard_exit,
+                            open_session, realtime_priority, setup_logging, stop_event)
 from deploy.catalog import ZENOH_DIR
 
 ROUTER_CONFIG = ZENOH_DIR / "router.json5"
@@ -46,8 +46,12 @@ def main(zenoh_args) -> int:
     code = as_router(zenoh_args, log)
     if code:
         return code
+    clock = getattr(zenoh_args, "clock", "wall")
+    # before the session, as the run's other processes (common.io.proc.start): every message of
+    # the router layout passes through this process
+    log.info("real-time scheduling: %s", ask_realtime(realtime_priority(clock)))
     try:
-        session = open_session(zenoh_args, roster.ROUTER, getattr(zenoh_args, "clock", "wall"))
+        session = open_session(zenoh_args, roster.ROUTER, clock)
     except SessionError as err:
         log.error("%s", err)
         return 1
