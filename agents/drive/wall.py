@@ -9,7 +9,7 @@ import time
 from agents.step import Agent, Published, Query, SleepUntil, WaitFor
 from common.io.clock import QUERY_MIN_WAIT_S, Interrupted, WallClock
 
-__all__ = ["Inbox", "Interrupted", "drive", "QUERY_MIN_WAIT_S"]
+__all__ = ["Inbox", "Interrupted", "drive"]
 
 
 class Inbox:
